@@ -1,0 +1,1 @@
+//! Image preprocessing (to be written).

@@ -1,0 +1,2 @@
+//! The tiny model generator (to be written).
+pub mod tokenizer;

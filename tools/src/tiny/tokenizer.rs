@@ -1,0 +1,1 @@
+//! Tiny LLaMA-style tokenizer generator (to be written).
