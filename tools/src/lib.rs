@@ -1,4 +1,14 @@
 //! # vla-tools
 //!
-//! Offline tools around the runtime: the tiny and synthetic model writers, and the command line.
+//! Offline tools around the runtime: the tiny and synthetic model writers, the inspection report,
+//! and the `vla` / `vla-tools` command lines.
+pub mod error;
+pub mod init;
+pub mod inspect;
+pub mod logging;
+pub mod sample;
+pub mod synthetic;
 pub mod tiny;
+pub mod writer;
+
+pub use error::{Error, Result};

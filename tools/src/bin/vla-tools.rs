@@ -1,1 +1,72 @@
-fn main() {}
+//! `vla-tools`: writers of generated model directories.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use vla_tools::{synthetic, tiny, Result};
+
+#[derive(Parser)]
+#[command(name = "vla-tools", version, about = "Model writers for tests and benchmarks")]
+struct Cli {
+    #[arg(short, long, global = true)]
+    verbose: bool,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Write the tiny test model (real layout, CI-sized dims).
+    MakeTiny {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, value_enum, default_value = "dense")]
+        variant: tiny::Variant,
+    },
+    /// Write random bf16 weights with the exact names, shapes and shard layout of a config.
+    MakeSynthetic {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Largest shard in bytes (default: the conversion script's 7 GB); 0 = one file.
+        #[arg(long)]
+        shard_bytes: Option<usize>,
+    },
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::MakeTiny { out, seed, variant } => {
+            tiny::write_tiny(&out, seed, variant)?;
+            println!("wrote {}", out.display());
+        }
+        Cmd::MakeSynthetic { config, out, seed, shard_bytes } => {
+            let shard = match shard_bytes {
+                Some(0) => None,
+                Some(n) => Some(n),
+                None => Some(synthetic::HF_SHARD_BYTES),
+            };
+            synthetic::write_synthetic(&config, &out, seed, shard, true)?;
+            println!("wrote {}", out.display());
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    vla_tools::logging::init(cli.verbose);
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,173 @@
+//! The operations the model needs, behind one trait so the same model code runs on every device.
+//!
+//! Buffers hold activations as rows of a row-major matrix; ops address them by element offset and
+//! row stride, so the model can write straight into KV-cache rows or into one tower's columns of the
+//! fused feature matrix without copies. Everything the model needs is allocated when it is built, so a
+//! decode step allocates nothing (the CUDA backend captures it as a graph).
+
+pub mod cpu;
+
+use crate::checkpoint::TensorRef;
+use crate::error::Result;
+
+/// What happens to `x·Wᵀ (+ bias)` before it lands in the output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Activation {
+    #[default]
+    None,
+    /// Exact (erf) GELU, as timm and the projector use.
+    Gelu,
+}
+
+/// A strided window on a buffer: row `r`, column `c` is element `offset + r·stride + c`.
+#[derive(Debug, Clone, Copy)]
+pub struct Layout {
+    pub offset: usize,
+    pub stride: usize,
+}
+
+impl Layout {
+    /// Dense rows of `cols` elements, starting at row `row0`.
+    pub fn rows(cols: usize, row0: usize) -> Layout {
+        Layout { offset: row0 * cols, stride: cols }
+    }
+    /// Columns starting at `col0` of a matrix whose rows are `stride` wide.
+    pub fn cols(col0: usize, stride: usize) -> Layout {
+        Layout { offset: col0, stride }
+    }
+}
+
+/// Shape of one attention call.
+#[derive(Debug, Clone, Copy)]
+pub struct AttentionShape {
+    /// Query rows.
+    pub q_rows: usize,
+    /// Key/value rows visible to the last query row.
+    pub kv_rows: usize,
+    pub num_heads: usize,
+    pub num_kv_heads: usize,
+    pub head_dim: usize,
+    /// `Some(p)`: causal, query row `i` sits at position `p + i` and sees keys `0..=p + i`.
+    pub causal_offset: Option<usize>,
+    pub scale: f32,
+}
+
+/// Operations of one device. `Buf` holds activations (f32 on the CPU), `Mat` a weight matrix
+/// `[out, in]`, `Vector` a small parameter vector (bias, norm weight), `Ids` token ids on the device.
+pub trait Backend {
+    type Buf;
+    type Mat;
+    type Vector;
+    type Ids;
+
+    /// Short name for errors and logs.
+    fn name(&self) -> &'static str;
+
+    /// A weight matrix from a stored tensor, seen as `[shape[0], rest]`.
+    fn matrix(&self, t: &TensorRef) -> Result<Self::Mat>;
+    /// A weight matrix from host values (`rows × cols`), for merged or generated weights.
+    fn matrix_from_f32(&self, data: &[f32], rows: usize, cols: usize) -> Result<Self::Mat>;
+    fn vector(&self, data: &[f32]) -> Result<Self::Vector>;
+    fn alloc(&self, len: usize) -> Result<Self::Buf>;
+    fn alloc_ids(&self, len: usize) -> Result<Self::Ids>;
+
+    /// Host → device, at element `offset`.
+    fn write(&self, dst: &mut Self::Buf, offset: usize, data: &[f32]) -> Result<()>;
+    /// Device → host.
+    fn read(&self, src: &Self::Buf, offset: usize, len: usize) -> Result<Vec<f32>>;
+    fn write_ids(&self, dst: &mut Self::Ids, offset: usize, ids: &[u32]) -> Result<()>;
+    fn read_ids(&self, src: &Self::Ids, offset: usize, len: usize) -> Result<Vec<u32>>;
+
+    /// `y = act(x·Wᵀ + bias) ⊙ scale`, then `out = y` or, with `residual`, `out += y`.
+    #[allow(clippy::too_many_arguments)]
+    fn linear(
+        &self,
+        x: &Self::Buf,
+        xl: Layout,
+        rows: usize,
+        w: &Self::Mat,
+        bias: Option<&Self::Vector>,
+        act: Activation,
+        scale: Option<&Self::Vector>,
+        residual: bool,
+        out: &mut Self::Buf,
+        ol: Layout,
+    ) -> Result<()>;
+
+    /// SwiGLU: `out = SiLU(x·Gᵀ) ⊙ (x·Uᵀ)`, dense rows.
+    fn gate_up_silu(&self, x: &Self::Buf, rows: usize, gate: &Self::Mat, up: &Self::Mat, out: &mut Self::Buf) -> Result<()>;
+
+    /// LayerNorm over dense rows of `dim`.
+    #[allow(clippy::too_many_arguments)]
+    fn layer_norm(
+        &self,
+        x: &Self::Buf,
+        rows: usize,
+        dim: usize,
+        w: &Self::Vector,
+        b: &Self::Vector,
+        eps: f32,
+        out: &mut Self::Buf,
+    ) -> Result<()>;
+
+    /// RMSNorm (HF LLaMA semantics) of rows `row0..row0+rows` into dense rows of `out`.
+    #[allow(clippy::too_many_arguments)]
+    fn rms_norm(
+        &self,
+        x: &Self::Buf,
+        row0: usize,
+        rows: usize,
+        dim: usize,
+        w: &Self::Vector,
+        eps: f32,
+        out: &mut Self::Buf,
+    ) -> Result<()>;
+
+    /// Rotate-half RoPE in place on `rows` rows (`heads × head_dim` wide, dense from row `row0`),
+    /// the first at position `pos0`.
+    #[allow(clippy::too_many_arguments)]
+    fn rope(
+        &self,
+        x: &mut Self::Buf,
+        row0: usize,
+        rows: usize,
+        heads: usize,
+        head_dim: usize,
+        pos0: usize,
+        theta: f32,
+    ) -> Result<()>;
+
+    /// Softmax attention; heads are contiguous `head_dim` blocks of each row. Output: dense rows of
+    /// `num_heads × head_dim`.
+    #[allow(clippy::too_many_arguments)]
+    fn attention(
+        &self,
+        q: &Self::Buf,
+        ql: Layout,
+        k: &Self::Buf,
+        kl: Layout,
+        v: &Self::Buf,
+        vl: Layout,
+        shape: AttentionShape,
+        out: &mut Self::Buf,
+    ) -> Result<()>;
+
+    /// Copies a `rows × cols` block between strided windows.
+    fn copy(&self, src: &Self::Buf, sl: Layout, rows: usize, cols: usize, dst: &mut Self::Buf, dl: Layout) -> Result<()>;
+
+    /// Adds a parameter block (`rows × cols`, e.g. position embeddings) into `x`.
+    fn add_block(&self, x: &mut Self::Buf, xl: Layout, rows: usize, cols: usize, p: &Self::Vector) -> Result<()>;
+
+    /// Copies a parameter vector into rows of `x` (class and register tokens).
+    fn set_rows(&self, x: &mut Self::Buf, xl: Layout, rows: usize, cols: usize, p: &Self::Vector) -> Result<()>;
+
+    /// Cuts `channels` channels of a CHW image (from channel `c0`) into `patch × patch` patches,
+    /// row-major over the patch grid, each flattened in (c, ky, kx) order.
+    fn patchify(&self, pixels: &Self::Buf, c0: usize, channels: usize, size: usize, patch: usize, out: &mut Self::Buf) -> Result<()>;
+
+    /// Gathers rows of `table` for the ids `ids[i0..i0+n]` into dense rows of `out` starting at `row0`.
+    fn embed(&self, table: &Self::Mat, ids: &Self::Ids, i0: usize, n: usize, out: &mut Self::Buf, row0: usize) -> Result<()>;
+
+    /// `ids[slot] = argmax(logits[0..n])`, ties to the lowest id, on the device.
+    fn argmax(&self, logits: &Self::Buf, n: usize, ids: &mut Self::Ids, slot: usize) -> Result<()>;
+}

@@ -1,0 +1,176 @@
+//! The LLaMA decoder with per-layer widths: layer `i` has its own number of attention heads, KV heads
+//! and MLP channels (a DWIP-pruned checkpoint), and a layer with zero heads or zero channels keeps
+//! only its residual path. The KV cache is sized per layer by that layer's KV heads.
+
+use crate::backend::{Activation, AttentionShape, Backend, Layout};
+use crate::checkpoint::Checkpoint;
+use crate::config::{LayerSpec, LlmSpec};
+use crate::error::{Error, Result};
+use crate::schema::LLM;
+
+pub struct Layer<B: Backend> {
+    pub spec: LayerSpec,
+    input_norm: B::Vector,
+    q: B::Mat,
+    k: B::Mat,
+    v: B::Mat,
+    o: B::Mat,
+    post_norm: B::Vector,
+    gate: B::Mat,
+    up: B::Mat,
+    down: B::Mat,
+}
+
+pub struct Llama<B: Backend> {
+    pub spec: LlmSpec,
+    pub embed: B::Mat,
+    pub layers: Vec<Layer<B>>,
+    final_norm: B::Vector,
+    lm_head: B::Mat,
+}
+
+/// Buffers of the decoder, sized for `max_seq` positions.
+pub struct LlmState<B: Backend> {
+    pub max_seq: usize,
+    /// Residual stream, `max_rows × hidden` (prefill rows, then one decode row).
+    pub h: B::Buf,
+    a: B::Buf,
+    q: B::Buf,
+    o: B::Buf,
+    mlp: B::Buf,
+    /// Final-norm output of the last row and its logits.
+    pub y: B::Buf,
+    pub logits: B::Buf,
+    k_cache: Vec<B::Buf>,
+    v_cache: Vec<B::Buf>,
+}
+
+impl<B: Backend> Llama<B> {
+    pub fn load(be: &B, ck: &Checkpoint, spec: &LlmSpec) -> Result<Self> {
+        let vec = |n: &str| -> Result<B::Vector> { be.vector(&ck.get(n)?.to_f32_vec()) };
+        let mat = |n: &str| -> Result<B::Mat> { be.matrix(ck.get(n)?) };
+        let layers = spec
+            .layers
+            .iter()
+            .enumerate()
+            .map(|(i, l)| {
+                let p = format!("{LLM}.layers.{i}");
+                Ok(Layer {
+                    spec: *l,
+                    input_norm: vec(&format!("{p}.input_layernorm.weight"))?,
+                    q: mat(&format!("{p}.self_attn.q_proj.weight"))?,
+                    k: mat(&format!("{p}.self_attn.k_proj.weight"))?,
+                    v: mat(&format!("{p}.self_attn.v_proj.weight"))?,
+                    o: mat(&format!("{p}.self_attn.o_proj.weight"))?,
+                    post_norm: vec(&format!("{p}.post_attention_layernorm.weight"))?,
+                    gate: mat(&format!("{p}.mlp.gate_proj.weight"))?,
+                    up: mat(&format!("{p}.mlp.up_proj.weight"))?,
+                    down: mat(&format!("{p}.mlp.down_proj.weight"))?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Llama {
+            spec: spec.clone(),
+            embed: mat(&format!("{LLM}.embed_tokens.weight"))?,
+            layers,
+            final_norm: vec(&format!("{LLM}.norm.weight"))?,
+            lm_head: mat("language_model.lm_head.weight")?,
+        })
+    }
+
+    /// Plans every buffer for sequences of up to `max_seq` positions.
+    pub fn state(&self, be: &B, max_seq: usize) -> Result<LlmState<B>> {
+        let s = &self.spec;
+        let hd = s.head_dim;
+        let max_q = s.layers.iter().map(|l| l.num_heads * hd).max().unwrap_or(0).max(1);
+        let max_f = s.layers.iter().map(|l| l.intermediate).max().unwrap_or(0).max(1);
+        let mut k_cache = Vec::new();
+        let mut v_cache = Vec::new();
+        for l in &s.layers {
+            let w = (l.num_kv_heads * hd).max(1);
+            k_cache.push(be.alloc(max_seq * w)?);
+            v_cache.push(be.alloc(max_seq * w)?);
+        }
+        Ok(LlmState {
+            max_seq,
+            h: be.alloc(max_seq * s.hidden)?,
+            a: be.alloc(max_seq * s.hidden)?,
+            q: be.alloc(max_seq * max_q)?,
+            o: be.alloc(max_seq * max_q)?,
+            mlp: be.alloc(max_seq * max_f)?,
+            y: be.alloc(s.hidden)?,
+            logits: be.alloc(s.vocab)?,
+            k_cache,
+            v_cache,
+        })
+    }
+
+    /// Runs all layers on `rows` rows of `st.h` (dense from row 0) at positions `pos0..pos0+rows`,
+    /// appending their keys and values to the cache; then the final norm and the logits of the last row.
+    pub fn forward(&self, be: &B, st: &mut LlmState<B>, rows: usize, pos0: usize) -> Result<()> {
+        if pos0 + rows > st.max_seq {
+            return Err(Error::Input(format!(
+                "sequence of {} positions exceeds the planned maximum of {}",
+                pos0 + rows,
+                st.max_seq
+            )));
+        }
+        for i in 0..self.layers.len() {
+            self.layer_forward(be, st, i, rows, pos0)?;
+        }
+        self.head(be, st, rows - 1)
+    }
+
+    /// One decoder layer (public so tools can run layers one at a time).
+    pub fn layer_forward(&self, be: &B, st: &mut LlmState<B>, i: usize, rows: usize, pos0: usize) -> Result<()> {
+        let s = &self.spec;
+        let (d, hd) = (s.hidden, s.head_dim);
+        let eps = s.rms_eps as f32;
+        let l = &self.layers[i];
+        let (qw, kw, f) = (l.spec.num_heads * hd, l.spec.num_kv_heads * hd, l.spec.intermediate);
+        let dense = Layout::rows(d, 0);
+        if qw > 0 {
+            be.rms_norm(&st.h, 0, rows, d, &l.input_norm, eps, &mut st.a)?;
+            be.linear(&st.a, dense, rows, &l.q, None, Activation::None, None, false, &mut st.q, Layout::rows(qw, 0))?;
+            let kc = &mut st.k_cache[i];
+            be.linear(&st.a, dense, rows, &l.k, None, Activation::None, None, false, kc, Layout::rows(kw, pos0))?;
+            be.linear(&st.a, dense, rows, &l.v, None, Activation::None, None, false, &mut st.v_cache[i], Layout::rows(kw, pos0))?;
+            let theta = s.rope_theta as f32;
+            be.rope(&mut st.q, 0, rows, l.spec.num_heads, hd, pos0, theta)?;
+            be.rope(&mut st.k_cache[i], pos0, rows, l.spec.num_kv_heads, hd, pos0, theta)?;
+            let shape = AttentionShape {
+                q_rows: rows,
+                kv_rows: pos0 + rows,
+                num_heads: l.spec.num_heads,
+                num_kv_heads: l.spec.num_kv_heads,
+                head_dim: hd,
+                causal_offset: Some(pos0),
+                scale: 1.0 / (hd as f32).sqrt(),
+            };
+            be.attention(
+                &st.q,
+                Layout::rows(qw, 0),
+                &st.k_cache[i],
+                Layout::rows(kw, 0),
+                &st.v_cache[i],
+                Layout::rows(kw, 0),
+                shape,
+                &mut st.o,
+            )?;
+            be.linear(&st.o, Layout::rows(qw, 0), rows, &l.o, None, Activation::None, None, true, &mut st.h, dense)?;
+        }
+        if f > 0 {
+            be.rms_norm(&st.h, 0, rows, d, &l.post_norm, eps, &mut st.a)?;
+            be.gate_up_silu(&st.a, rows, &l.gate, &l.up, &mut st.mlp)?;
+            be.linear(&st.mlp, Layout::rows(f, 0), rows, &l.down, None, Activation::None, None, true, &mut st.h, dense)?;
+        }
+        Ok(())
+    }
+
+    /// Final norm of row `row` into `st.y`, and its logits into `st.logits`.
+    pub fn head(&self, be: &B, st: &mut LlmState<B>, row: usize) -> Result<()> {
+        let d = self.spec.hidden;
+        be.rms_norm(&st.h, row, 1, d, &self.final_norm, self.spec.rms_eps as f32, &mut st.y)?;
+        be.linear(&st.y, Layout::rows(d, 0), 1, &self.lm_head, None, Activation::None, None, false, &mut st.logits, Layout::rows(self.spec.vocab, 0))
+    }
+}

@@ -1,0 +1,170 @@
+//! The OpenVLA model, written once against [`Backend`]: vision towers, projector, LLaMA decoder and
+//! greedy decoding of the action tokens.
+
+pub mod llama;
+pub mod projector;
+pub mod vision;
+
+use crate::backend::{Backend, Layout};
+use crate::checkpoint::Checkpoint;
+use crate::config::ModelSpec;
+use crate::error::{Error, Result};
+use crate::schema::tower_prefix;
+
+pub use llama::{Llama, LlmState};
+pub use projector::Projector;
+pub use vision::{Tower, TowerScratch};
+
+/// The result of one greedy generation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Generation {
+    pub tokens: Vec<u32>,
+    /// Final-norm hidden state at each position whose logits chose a token (`tokens.len() × hidden`).
+    pub hidden: Vec<f32>,
+    /// Length of the multimodal prefill sequence.
+    pub seq_len: usize,
+}
+
+/// Every buffer of one forward pass, planned at load.
+pub struct Workspace<B: Backend> {
+    pixels: B::Buf,
+    towers: Vec<TowerScratch<B>>,
+    features: B::Buf,
+    proj_a: B::Buf,
+    proj_b: B::Buf,
+    ids: B::Ids,
+    pub llm: LlmState<B>,
+    max_text: usize,
+    max_new: usize,
+}
+
+pub struct OpenVla<B: Backend> {
+    pub spec: ModelSpec,
+    pub towers: Vec<Tower<B>>,
+    pub projector: Projector<B>,
+    pub llm: Llama<B>,
+}
+
+impl<B: Backend> OpenVla<B> {
+    /// Builds the model from a validated checkpoint.
+    pub fn load(be: &B, ck: &Checkpoint, spec: &ModelSpec) -> Result<Self> {
+        let towers = spec
+            .towers
+            .iter()
+            .enumerate()
+            .map(|(i, t)| Tower::load(be, ck, t, tower_prefix(i)))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(OpenVla {
+            spec: spec.clone(),
+            towers,
+            projector: Projector::load(be, ck, &spec.projector)?,
+            llm: Llama::load(be, ck, &spec.llm)?,
+        })
+    }
+
+    pub fn num_patches(&self) -> usize {
+        self.spec.towers[0].num_patches()
+    }
+
+    /// Number of pixel values one image needs (3 channels per tower, CHW).
+    pub fn pixel_len(&self) -> usize {
+        self.spec.towers.iter().map(|t| 3 * t.image_size * t.image_size).sum()
+    }
+
+    /// Plans the buffers for prompts of up to `max_text` token ids and `new_tokens` generated ones.
+    pub fn workspace(&self, be: &B, max_text: usize, new_tokens: usize) -> Result<Workspace<B>> {
+        let np = self.num_patches();
+        let vision_dim = self.spec.projector.dims[0];
+        let widest = self.spec.projector.dims.iter().copied().max().unwrap_or(0);
+        Ok(Workspace {
+            pixels: be.alloc(self.pixel_len())?,
+            towers: self.towers.iter().map(|t| t.scratch(be)).collect::<Result<Vec<_>>>()?,
+            features: be.alloc(np * vision_dim)?,
+            proj_a: be.alloc(np * widest)?,
+            proj_b: be.alloc(np * widest)?,
+            ids: be.alloc_ids(max_text + new_tokens)?,
+            llm: self.llm.state(be, np + max_text + new_tokens)?,
+            max_text,
+            max_new: new_tokens,
+        })
+    }
+
+    /// The image half: pixels (CHW per tower, stacked) → one embedding per patch, left in `ws.proj_a`
+    /// or `ws.proj_b` (the returned flag says which: true = `proj_a`).
+    fn image_embeddings(&self, be: &B, ws: &mut Workspace<B>, pixels: &[f32]) -> Result<bool> {
+        if pixels.len() != self.pixel_len() {
+            return Err(Error::Input(format!(
+                "expected {} pixel values ({} towers × 3 × H × W), got {}",
+                self.pixel_len(),
+                self.towers.len(),
+                pixels.len()
+            )));
+        }
+        be.write(&mut ws.pixels, 0, pixels)?;
+        let vision_dim = self.spec.projector.dims[0];
+        let mut col = 0;
+        let mut c0 = 0;
+        for (t, s) in self.towers.iter().zip(ws.towers.iter_mut()) {
+            t.forward(be, &ws.pixels, c0, s, &mut ws.features, col, vision_dim)?;
+            col += t.cfg.embed_dim;
+            c0 += 3;
+        }
+        self.projector.forward(be, &ws.features, self.num_patches(), &mut ws.proj_a, &mut ws.proj_b)
+    }
+
+    /// Greedy generation of `n` tokens for one image and one tokenized prompt (`ids[0]` is BOS; the
+    /// image embeddings go right after it). With `keep_hidden`, the final-norm hidden state of every
+    /// deciding position is read back too (tests and pruning tools); otherwise only the tokens are.
+    pub fn generate(
+        &self,
+        be: &B,
+        ws: &mut Workspace<B>,
+        pixels: &[f32],
+        ids: &[u32],
+        n: usize,
+        keep_hidden: bool,
+    ) -> Result<Generation> {
+        if ids.is_empty() {
+            return Err(Error::Input("empty prompt: at least the BOS token is needed".into()));
+        }
+        if ids.len() > ws.max_text {
+            return Err(Error::Input(format!(
+                "prompt has {} tokens, more than the {} this policy was planned for",
+                ids.len(),
+                ws.max_text
+            )));
+        }
+        if n == 0 || n > ws.max_new {
+            return Err(Error::Input(format!("cannot generate {n} tokens (planned for 1..={})", ws.max_new)));
+        }
+        let d = self.spec.llm.hidden;
+        let np = self.num_patches();
+        let in_a = self.image_embeddings(be, ws, pixels)?;
+        let t = ids.len() + np;
+        be.write_ids(&mut ws.ids, 0, ids)?;
+        let st = &mut ws.llm;
+        // [BOS, image patches, rest of the prompt]
+        be.embed(&self.llm.embed, &ws.ids, 0, 1, &mut st.h, 0)?;
+        let z = if in_a { &ws.proj_a } else { &ws.proj_b };
+        be.copy(z, Layout::rows(d, 0), np, d, &mut st.h, Layout::rows(d, 1))?;
+        be.embed(&self.llm.embed, &ws.ids, 1, ids.len() - 1, &mut st.h, 1 + np)?;
+        self.llm.forward(be, st, t, 0)?;
+        let mut hidden = Vec::new();
+        if keep_hidden {
+            hidden.extend(be.read(&st.y, 0, d)?);
+        }
+        let base = ids.len();
+        be.argmax(&st.logits, self.spec.llm.vocab, &mut ws.ids, base)?;
+        for k in 1..n {
+            // The token chosen at step k-1 is embedded on the device: no host round trip.
+            be.embed(&self.llm.embed, &ws.ids, base + k - 1, 1, &mut st.h, 0)?;
+            self.llm.forward(be, st, 1, t + k - 1)?;
+            if keep_hidden {
+                hidden.extend(be.read(&st.y, 0, d)?);
+            }
+            be.argmax(&st.logits, self.spec.llm.vocab, &mut ws.ids, base + k)?;
+        }
+        let tokens = be.read_ids(&ws.ids, base, n)?;
+        Ok(Generation { tokens, hidden, seq_len: t })
+    }
+}

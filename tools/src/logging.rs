@@ -1,0 +1,9 @@
+//! `tracing` set-up shared by the binaries: logs go to stderr so `--json` output on stdout stays clean.
+
+use tracing_subscriber::EnvFilter;
+
+pub fn init(verbose: bool) {
+    let default = if verbose { "debug" } else { "info" };
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
+}
