@@ -8,7 +8,9 @@
 //!   kernel stretched by in/out on downscale, weights normalised in f32, rows gathered first into an f32
 //!   intermediate, then columns) and rounds half to even and clamps like the eval script. It is written
 //!   from a description of TF's kernel, uses the platform `sinf`, and cannot reproduce TF's exact
-//!   summation / contraction, so it is **not bit-exact** against TF (expect rare one-level differences);
+//!   summation / contraction, so it is **not bit-exact** against TF (measured against TF 2.22.0 CPU:
+//!   0 to 3 bytes of a 224x224x3 output one level off; gathering columns first instead was just as
+//!   close, so the pass order could not be confirmed from outputs);
 //! * the JPEG encode/decode that the eval script applies before resizing is **not reproduced**;
 //! * [`tf_center_crop_and_resize`] reproduces TF's CPU `crop_and_resize` bilinear arithmetic in f32
 //!   step by step, plus TF's `convert_image_dtype` rules (u8 -> f32 is `v * (1/255)`, f32 -> u8 is
@@ -32,7 +34,8 @@ pub fn rotate_180(img: &RgbImage) -> RgbImage {
 
 /// Lanczos kernel as in TF's `sampling_kernels.h` (f32, its own value of pi).
 fn tf_lanczos(radius: f32, x: f32) -> f32 {
-    const K_PI: f32 = 3.141_592_653_59;
+    // TF writes `constexpr float kPI = 3.14159265359`, which rounds to the same f32 as `PI`.
+    const K_PI: f32 = std::f32::consts::PI;
     let x = x.abs();
     if x > radius {
         return 0.0;

@@ -14,13 +14,15 @@
 //! * [`libero_eval_transform`]'s resize (only when the frame is not already 224x224): a
 //!   re-implementation of TF's `scale_and_translate` Lanczos-3 with antialias in f32. The float
 //!   summation order, `sinf` and compiler contraction can differ from TF's build, so a pixel can land one
-//!   level off after rounding. It is not bit-exact against TF.
+//!   level off after rounding: it is **not bit-exact** against TF. (Measured once with the opt-in test
+//!   `image_libero_tf_parity` against TF 2.22.0 CPU: 0 to 3 of 150,528 bytes one level off per random
+//!   image, never more.)
 //! * The eval script's JPEG encode/decode round trip before that resize (`tf.image.encode_jpeg` /
 //!   `decode_image`) is **not reproduced** at all; feed frames that already went through it if you need
 //!   parity with the Python eval.
-//! * The 90%-area centre crop (`tf.image.crop_and_resize`, bilinear) follows TF's kernel in f32 operation
-//!   by operation and should match it except for possible FMA contraction differences; it has not been
-//!   checked against TF on this machine.
+//! * The 90%-area centre crop (`tf.image.crop_and_resize`, bilinear, plus TF's `convert_image_dtype`
+//!   rules) follows TF's kernel in f32 operation by operation. It matched TF 2.22.0 CPU bit for bit on
+//!   random 224x224 images in that opt-in test, but another TF build could contract differently.
 //!
 //! Layout conventions: [`RgbImage`] is HWC, row-major, RGB8, tightly packed. Pixel values are CHW f32,
 //! one 3-channel block per vision tower, towers stacked along the channel axis (6x224x224 for OpenVLA).
@@ -111,10 +113,7 @@ impl RgbImage {
     pub fn new(width: u32, height: u32, data: Vec<u8>) -> Result<Self> {
         let want = checked_len(width, height, 3)?;
         if data.len() != want {
-            return Err(Error::Image(format!(
-                "RGB8 image {width}x{height} needs {want} bytes, got {}",
-                data.len()
-            )));
+            return Err(Error::Image(format!("RGB8 image {width}x{height} needs {want} bytes, got {}", data.len())));
         }
         Ok(RgbImage { width, height, data })
     }
@@ -196,13 +195,11 @@ impl RgbImage {
             .map_err(|e| Error::io(path, e))?
             .with_guessed_format()
             .map_err(|e| Error::io(path, e))?;
-        let decoded = reader
-            .decode()
-            .map_err(|e| Error::Image(format!("{}: cannot decode image: {e}", path.display())))?;
+        let decoded =
+            reader.decode().map_err(|e| Error::Image(format!("{}: cannot decode image: {e}", path.display())))?;
         let rgb = decoded.to_rgb8();
         let (width, height) = rgb.dimensions();
-        RgbImage::new(width, height, rgb.into_raw())
-            .map_err(|e| Error::Image(format!("{}: {e}", path.display())))
+        RgbImage::new(width, height, rgb.into_raw()).map_err(|e| Error::Image(format!("{}: {e}", path.display())))
     }
 
     /// Writes the image as a PNG file (for dumping golden / debug images).
@@ -242,16 +239,13 @@ pub(crate) mod test_util {
         /// Seeded from `VLA_TEST_SEED` when set, otherwise from the clock (fresh inputs on every run).
         /// The seed is printed so a failure can be replayed.
         pub fn from_env_or_time(tag: &str) -> Self {
-            let seed = std::env::var("VLA_TEST_SEED")
-                .ok()
-                .and_then(|s| s.parse::<u64>().ok())
-                .unwrap_or_else(|| {
-                    let t = std::time::SystemTime::now()
-                        .duration_since(std::time::UNIX_EPOCH)
-                        .map(|d| d.as_nanos() as u64)
-                        .unwrap_or(0);
-                    t ^ (std::process::id() as u64).rotate_left(32)
-                });
+            let seed = std::env::var("VLA_TEST_SEED").ok().and_then(|s| s.parse::<u64>().ok()).unwrap_or_else(|| {
+                let t = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map(|d| d.as_nanos() as u64)
+                    .unwrap_or(0);
+                t ^ (std::process::id() as u64).rotate_left(32)
+            });
             eprintln!("[{tag}] VLA_TEST_SEED={seed}");
             Rng(seed)
         }

@@ -363,7 +363,9 @@ print(PIL.__version__)
             .map(|&(w, h, ow, oh)| Case { img: random_image(&mut rng, w, h), ow, oh, filter: PilFilter::Bicubic })
             .collect();
         for filter in [PilFilter::Bilinear, PilFilter::Lanczos] {
-            for &(w, h, ow, oh) in &[(640, 480, 224, 224), (rng.range(5, 400), rng.range(5, 400), rng.range(5, 400), rng.range(5, 400))] {
+            for &(w, h, ow, oh) in
+                &[(640, 480, 224, 224), (rng.range(5, 400), rng.range(5, 400), rng.range(5, 400), rng.range(5, 400))]
+            {
                 cases.push(Case { img: random_image(&mut rng, w, h), ow, oh, filter });
             }
         }

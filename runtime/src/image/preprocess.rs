@@ -246,10 +246,9 @@ impl PreprocessorConfig {
             }
         }
         if self.interpolations.len() != n {
-            return Err(self.err(format!(
-                "interpolations has {} entries but input_sizes has {n}",
-                self.interpolations.len()
-            )));
+            return Err(
+                self.err(format!("interpolations has {} entries but input_sizes has {n}", self.interpolations.len()))
+            );
         }
         for (t, i) in self.interpolations.iter().enumerate() {
             if i != "bicubic" {
@@ -303,11 +302,7 @@ impl PreprocessorConfig {
             match (&self.means, &self.stds) {
                 (Some(m), Some(s)) => {
                     if m.len() != n || s.len() != n {
-                        return Err(self.err(format!(
-                            "means/stds have {}/{} entries, expected {n}",
-                            m.len(),
-                            s.len()
-                        )));
+                        return Err(self.err(format!("means/stds have {}/{} entries, expected {n}", m.len(), s.len())));
                     }
                     m.iter().copied().zip(s.iter().copied()).collect()
                 }
@@ -325,9 +320,8 @@ impl PreprocessorConfig {
         let mut std = Vec::with_capacity(n);
         for (t, (m, s)) in params.iter().enumerate() {
             if m.iter().chain(s).any(|v| !v.is_finite()) || s.iter().any(|&v| v as f32 == 0.0) {
-                return Err(self.err(format!(
-                    "normalisation of tower {t}: mean {m:?} / std {s:?} must be finite with std != 0"
-                )));
+                return Err(self
+                    .err(format!("normalisation of tower {t}: mean {m:?} / std {s:?} must be finite with std != 0")));
             }
             mean.push(m.map(|v| v as f32));
             std.push(s.map(|v| v as f32));
@@ -510,8 +504,13 @@ mod tests {
         let cfg = PreprocessorConfig::load(dir.path()).unwrap();
         let r = cfg.resolve().unwrap();
         assert_eq!((r.width, r.height, r.num_towers()), (224, 224, 2));
-        assert_eq!(r.mean[0], [0.484375f32, 0.455078125, 0.40625]);
-        assert_eq!(r.std[0], [0.228515625f32, 0.2236328125, 0.224609375]);
+        assert_eq!(r.mean[0], DINO_MEAN.map(|v| v as f32));
+        assert_eq!(r.std[0], DINO_STD.map(|v| v as f32));
+        // The defaults are the ImageNet constants rounded to bf16 (and exact in f32).
+        for (b, nominal) in DINO_MEAN.iter().chain(&DINO_STD).zip(DINO_MEAN_NOMINAL.iter().chain(&DINO_STD_NOMINAL)) {
+            assert_eq!(half::bf16::from_f64(*nominal).to_f64(), *b);
+            assert_eq!(*b as f32 as f64, *b);
+        }
         assert_eq!((r.mean[1], r.std[1]), ([0.5f32; 3], [0.5f32; 3]));
         assert_eq!(cfg.source(), Some(dir.path().join(PREPROCESSOR_CONFIG_FILE).as_path()));
 
@@ -591,8 +590,14 @@ mod tests {
             (r#"{"interpolations": ["bicubic"]}"#, "interpolations has 1 entries"),
             (r#"{"input_sizes": [[3,224,224],[3,384,384]]}"#, "differ between towers"),
             (r#"{"means": [[0.5,0.5,0.5],[0.5,0.5,0.5]]}"#, "only one of means / stds"),
-            (r#"{"tvf_normalize_params": [{"mean": [0,0,0], "std": [0,1,1]}, {"mean": [0,0,0], "std": [1,1,1]}]}"#, "std != 0"),
-            (r#"{"tvf_resize_params": [{"size": [224,224], "interpolation": 2}, {"size": [224,224], "interpolation": 3}]}"#, "interpolation = 2"),
+            (
+                r#"{"tvf_normalize_params": [{"mean": [0,0,0], "std": [0,1,1]}, {"mean": [0,0,0], "std": [1,1,1]}]}"#,
+                "std != 0",
+            ),
+            (
+                r#"{"tvf_resize_params": [{"size": [224,224], "interpolation": 2}, {"size": [224,224], "interpolation": 3}]}"#,
+                "interpolation = 2",
+            ),
             (r#"{"tvf_crop_params": [{"output_size": [200,200]}, {"output_size": [224,224]}]}"#, "centre crop"),
             (r#"{"input_sizes": [[3,224,224]], "interpolations": ["bicubic"]}"#, "no default for 1 tower"),
             (r#"{"tvf_do_letterbox": true}"#, "letterbox"),
