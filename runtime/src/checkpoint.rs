@@ -162,7 +162,9 @@ impl Checkpoint {
             for (name, file) in &index.weight_map {
                 by_file.entry(file.as_str()).or_default().push(name.as_str());
             }
-            for (file, names) in by_file {
+            // Every named shard must exist before any is opened: otherwise a missing shard would be
+            // reported as "tensor in this shard but not mapped here" by a shard opened before it.
+            for file in by_file.keys() {
                 if file.contains('/') || file.contains("..") {
                     return Err(Error::config(&index_path, format!("shard name `{file}` must be a plain file name")));
                 }
@@ -170,6 +172,9 @@ impl Checkpoint {
                 if !path.exists() {
                     return Err(Error::MissingFile { path, what: "safetensors shard named by the index" });
                 }
+            }
+            for (file, names) in by_file {
+                let path = dir.join(file);
                 let (shard, found) = open_shard(&path)?;
                 for n in &names {
                     if !found.contains_key(*n) {

@@ -563,3 +563,92 @@ impl Backend for Cpu {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deterministic pseudo-random values in [-1, 1) (fresh per seed).
+    fn rand(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    fn naive_linear(x: &[f32], rows: usize, w: &[f32], n: usize, k: usize) -> Vec<f64> {
+        let mut y = vec![0.0f64; rows * n];
+        for r in 0..rows {
+            for j in 0..n {
+                y[r * n + j] = (0..k).map(|i| x[r * k + i] as f64 * w[j * k + i] as f64).sum();
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn linear_matches_naive_for_every_row_count_and_epilogue() {
+        let be = Cpu;
+        let seed = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(7, |d| d.as_nanos() as u64);
+        for (rows, n, k) in [(1, 200, 344), (3, 129, 72), (5, 344, 200), (37, 257, 136)] {
+            let x = rand(rows * k, seed ^ 1);
+            let w = rand(n * k, seed ^ 2);
+            let bias = rand(n, seed ^ 3);
+            let scale = rand(n, seed ^ 4);
+            let mat = be.matrix_from_f32(&w, n, k).unwrap();
+            let base = rand(rows * n, seed ^ 5);
+            let mut out = base.clone();
+            be.linear(&x, Layout::rows(k, 0), rows, &mat, Some(&bias), Activation::Gelu, Some(&scale), true, &mut out, Layout::rows(n, 0))
+                .unwrap();
+            let want = naive_linear(&x, rows, &w, n, k);
+            for i in 0..rows * n {
+                let j = i % n;
+                let e = base[i] as f64 + gelu((want[i] + bias[j] as f64) as f32) as f64 * scale[j] as f64;
+                assert!((out[i] as f64 - e).abs() < 1e-4, "rows {rows} n {n} k {k} at {i}: {} vs {e} (seed {seed})", out[i]);
+            }
+        }
+    }
+
+    #[test]
+    fn attention_matches_naive_with_gqa_and_causal_offset() {
+        let be = Cpu;
+        let (heads, kv_heads, hd, q_rows, kv_rows, p) = (6, 2, 24, 3, 10, 7);
+        let q = rand(q_rows * heads * hd, 11);
+        let k = rand(kv_rows * kv_heads * hd, 12);
+        let v = rand(kv_rows * kv_heads * hd, 13);
+        let mut out = vec![f32::NAN; q_rows * heads * hd];
+        let shape = AttentionShape { q_rows, kv_rows, num_heads: heads, num_kv_heads: kv_heads, head_dim: hd, causal_offset: Some(p), scale: 0.3 };
+        let (qw, kw) = (heads * hd, kv_heads * hd);
+        be.attention(&q, Layout::rows(qw, 0), &k, Layout::rows(kw, 0), &v, Layout::rows(kw, 0), shape, &mut out).unwrap();
+        for i in 0..q_rows {
+            for h in 0..heads {
+                let g = h / (heads / kv_heads);
+                let vis = p + i + 1;
+                let s: Vec<f64> = (0..vis)
+                    .map(|j| (0..hd).map(|d| q[i * qw + h * hd + d] as f64 * k[j * kw + g * hd + d] as f64).sum::<f64>() * 0.3)
+                    .collect();
+                let m = s.iter().cloned().fold(f64::MIN, f64::max);
+                let z: f64 = s.iter().map(|x| (x - m).exp()).sum();
+                for d in 0..hd {
+                    let e: f64 = (0..vis).map(|j| (s[j] - m).exp() / z * v[j * kw + g * hd + d] as f64).sum();
+                    assert!((out[i * qw + h * hd + d] as f64 - e).abs() < 1e-5);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn argmax_ties_go_to_the_lowest_id() {
+        let be = Cpu;
+        let mut ids = vec![0u32; 2];
+        be.argmax(&vec![0.5, 2.0, -1.0, 2.0], 4, &mut ids, 1).unwrap();
+        assert_eq!(ids[1], 1);
+        be.argmax(&vec![f32::NAN, -3.0, -2.0], 3, &mut ids, 0).unwrap();
+        assert_eq!(ids[0], 2);
+    }
+}

@@ -1,0 +1,98 @@
+// Shared prelude of every kernel source (prepended by vla-kernels before NVRTC compiles a file).
+// No CUDA headers: bf16 is an `unsigned short` handled with bit operations and inline PTX, so NVRTC
+// needs no include path. All activations are f32 in device memory; weights are bf16.
+#pragma once
+
+typedef unsigned short bf16_t;
+typedef unsigned int u32;
+typedef unsigned long long u64;
+
+#define VLA_INF __int_as_float(0x7f800000)
+#define VLA_DEVICE __device__ __forceinline__
+
+VLA_DEVICE float bf16_to_f32(bf16_t b) { return __uint_as_float(((u32)b) << 16); }
+
+// Two packed bf16 (low half = element 0) to two floats.
+VLA_DEVICE float bf16lo(u32 w) { return __uint_as_float(w << 16); }
+VLA_DEVICE float bf16hi(u32 w) { return __uint_as_float(w & 0xffff0000u); }
+
+// Round-to-nearest-even f32 -> packed bf16x2: `lo` goes to the low half (the lower k index).
+VLA_DEVICE u32 pack_bf16x2(float lo, float hi) {
+    u32 r;
+    asm("cvt.rn.bf16x2.f32 %0, %1, %2;" : "=r"(r) : "f"(hi), "f"(lo));
+    return r;
+}
+
+VLA_DEVICE float gelu_erf(float x) { return 0.5f * x * (1.0f + erff(x * 0.70710678118654752440f)); }
+VLA_DEVICE float silu(float x) { return x / (1.0f + expf(-x)); }
+
+VLA_DEVICE float warp_sum(float v) {
+#pragma unroll
+    for (int o = 16; o > 0; o >>= 1) v += __shfl_xor_sync(0xffffffffu, v, o);
+    return v;
+}
+VLA_DEVICE float warp_max(float v) {
+#pragma unroll
+    for (int o = 16; o > 0; o >>= 1) v = fmaxf(v, __shfl_xor_sync(0xffffffffu, v, o));
+    return v;
+}
+
+// Block-wide sum for blockDim.x a multiple of 32 (<= 1024); `sh` holds 32 floats. All threads get it.
+VLA_DEVICE float block_sum(float v, float* sh) {
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nw = blockDim.x >> 5;
+    v = warp_sum(v);
+    __syncthreads();
+    if (lane == 0) sh[warp] = v;
+    __syncthreads();
+    float t = lane < nw ? sh[lane] : 0.0f;
+    return warp_sum(t);
+}
+
+// Epilogue shared by the GEMM and GEMV kernels: y = act(acc + bias) * scale; out = y or out += y.
+// act: 0 none, 1 exact GELU.
+struct Epilogue {
+    const float* bias;   // [N] or null
+    const float* scale;  // [N] or null
+    int act;
+    int residual;
+};
+
+VLA_DEVICE float apply_epilogue(const Epilogue& e, float acc, int col) {
+    if (e.bias) acc += e.bias[col];
+    if (e.act == 1) acc = gelu_erf(acc);
+    if (e.scale) acc *= e.scale[col];
+    return acc;
+}
+
+VLA_DEVICE void store_out(const Epilogue& e, float* p, float v) {
+    if (e.residual) *p += v; else *p = v;
+}
+
+// ---- Ampere+ asynchronous copies and tensor-core primitives (inline PTX) ----
+VLA_DEVICE u32 smem_u32(const void* p) { return (u32)__cvta_generic_to_shared(p); }
+
+// 16-byte global -> shared copy; `src_bytes` < 16 zero-fills the rest (0 = all zeros).
+VLA_DEVICE void cp_async16(void* smem, const void* gmem, int src_bytes) {
+    asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(smem_u32(smem)), "l"(gmem), "r"(src_bytes));
+}
+VLA_DEVICE void cp_async4(void* smem, const void* gmem, int src_bytes) {
+    asm volatile("cp.async.ca.shared.global [%0], [%1], 4, %2;\n" ::"r"(smem_u32(smem)), "l"(gmem), "r"(src_bytes));
+}
+VLA_DEVICE void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::); }
+template <int N>
+VLA_DEVICE void cp_async_wait() { asm volatile("cp.async.wait_group %0;\n" ::"n"(N)); }
+
+VLA_DEVICE void ldmatrix_x4(u32& r0, u32& r1, u32& r2, u32& r3, const void* smem) {
+    asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+                 : "=r"(r0), "=r"(r1), "=r"(r2), "=r"(r3)
+                 : "r"(smem_u32(smem)));
+}
+
+// D = A(16x16 bf16, row) * B(16x8 bf16, col) + D, f32 accumulators.
+VLA_DEVICE void mma_bf16_16816(float* d, const u32* a, u32 b0, u32 b1) {
+    asm volatile(
+        "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, "
+        "{%0,%1,%2,%3};\n"
+        : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
+        : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
+}
