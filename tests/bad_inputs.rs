@@ -779,7 +779,6 @@ fn bad_runtime_inputs_are_errors_and_the_policy_keeps_working() {
 /// silently accepted (data longer than width × height × 3). Not a loader bug: the fix belongs in
 /// `runtime/src/policy.rs` (validate the image first) or `runtime/src/image/libero.rs`.
 #[test]
-#[ignore = "known bug: the LIBERO image transform runs before the image is validated (policy.rs)"]
 fn bad_images_with_libero_transform_are_errors() {
     let (_tmp, dir) = fresh();
     let opts = PolicyOptions::default().libero(true);

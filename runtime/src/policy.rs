@@ -194,6 +194,7 @@ impl Policy {
     /// back the final hidden states).
     pub fn predict_detailed(&mut self, image: &RgbImage, instruction: &str, keep_hidden: bool) -> Result<Prediction> {
         let t0 = Instant::now();
+        image.validate()?;
         let prompt_ids = self.tokenizer.prompt_ids(instruction)?;
         let frame;
         let img = if self.options.libero_image {

@@ -118,6 +118,20 @@ impl RgbImage {
         Ok(RgbImage { width, height, data })
     }
 
+    /// Checks an image built by hand (the fields are public): sides > 0 and exactly `w*h*3` bytes.
+    pub fn validate(&self) -> Result<()> {
+        let want = checked_len(self.width, self.height, 3)?;
+        if self.data.len() != want {
+            return Err(Error::Image(format!(
+                "RGB8 image {}x{} needs {want} bytes, got {}",
+                self.width,
+                self.height,
+                self.data.len()
+            )));
+        }
+        Ok(())
+    }
+
     /// An image of one colour.
     pub fn filled(width: u32, height: u32, rgb: [u8; 3]) -> Result<Self> {
         let n = checked_len(width, height, 3)?;
