@@ -1,2 +1,126 @@
 //! CUDA C++ kernel sources, one op family per file, embedded in the crate and compiled at run time
-//! with NVRTC. The CUDA backend (a later milestone) builds on this crate; it knows shapes, not models.
+//! with NVRTC (feature `cuda`) for the GPU's own architecture, with the CUBINs cached on disk.
+//!
+//! The sources use no CUDA headers (bf16 is an `unsigned short` handled with bit operations, tensor
+//! cores and asynchronous copies are inline PTX), so NVRTC needs no include path. Every source is
+//! compiled with the shared prelude [`COMMON`] in front of it. This crate knows CUDA and shapes,
+//! nothing about models: the CUDA backend of `vla-runtime` launches the kernels.
+
+#[cfg(feature = "cuda")]
+pub mod nvrtc;
+
+/// The prelude prepended to every source: bf16 helpers, warp/block reductions, the fused linear
+/// epilogue, and the PTX wrappers (cp.async, ldmatrix, mma.sync).
+pub const COMMON: &str = include_str!("../cu/common.cuh");
+
+/// One kernel source file.
+#[derive(Debug, Clone, Copy)]
+pub struct Source {
+    /// Module name (the file name without `.cu`).
+    pub name: &'static str,
+    /// The CUDA C++ text of the file (without the prelude).
+    pub code: &'static str,
+    /// The `extern "C"` kernels it defines.
+    pub kernels: &'static [&'static str],
+}
+
+impl Source {
+    /// The full text NVRTC compiles: the prelude, then the file.
+    pub fn full_text(&self) -> String {
+        let mut s = String::with_capacity(COMMON.len() + self.code.len() + 64);
+        s.push_str(COMMON);
+        s.push_str("\n#line 1 \"");
+        s.push_str(self.name);
+        s.push_str(".cu\"\n");
+        s.push_str(self.code);
+        s
+    }
+}
+
+pub const GEMM: Source = Source {
+    name: "gemm",
+    code: include_str!("../cu/gemm.cu"),
+    kernels: &[
+        "gemm_128x128",
+        "gemm_64x128",
+        "gemm_64x64",
+        "gemm_64x64_a4",
+        "gemm_dual_128x128",
+        "gemm_dual_64x128",
+        "gemm_dual_64x64_a4",
+    ],
+};
+pub const GEMV: Source = Source {
+    name: "gemv",
+    code: include_str!("../cu/gemv.cu"),
+    kernels: &["gemv_r1", "gemv_r8", "gemv_r1_xs", "gemv_r8_xs", "gemv_dual_r1", "gemv_dual_r8", "gemv_dual_r8_xs"],
+};
+pub const ATTENTION: Source = Source {
+    name: "attention",
+    code: include_str!("../cu/attention.cu"),
+    kernels: &[
+        "attn_prefill_d32",
+        "attn_prefill_d64",
+        "attn_prefill_d96",
+        "attn_prefill_d128",
+        "attn_prefill_d256",
+        "attn_decode",
+        "attn_combine",
+    ],
+};
+pub const NORM: Source = Source { name: "norm", code: include_str!("../cu/norm.cu"), kernels: &["rms_norm", "layer_norm"] };
+pub const ROPE: Source = Source { name: "rope", code: include_str!("../cu/rope.cu"), kernels: &["rope"] };
+pub const ELEMENTWISE: Source =
+    Source { name: "elementwise", code: include_str!("../cu/elementwise.cu"), kernels: &["add_block", "set_rows"] };
+pub const COPY: Source = Source { name: "copy", code: include_str!("../cu/copy.cu"), kernels: &["copy2d", "fill_u32"] };
+pub const EMBEDDING: Source = Source { name: "embedding", code: include_str!("../cu/embedding.cu"), kernels: &["embed"] };
+pub const PATCHIFY: Source = Source { name: "patchify", code: include_str!("../cu/patchify.cu"), kernels: &["patchify"] };
+pub const ARGMAX: Source = Source { name: "argmax", code: include_str!("../cu/argmax.cu"), kernels: &["argmax"] };
+
+/// Every source, in a fixed order.
+pub const SOURCES: &[Source] = &[GEMM, GEMV, ATTENTION, NORM, ROPE, ELEMENTWISE, COPY, EMBEDDING, PATCHIFY, ARGMAX];
+
+/// The architectures the project targets (Ampere A100/A10, Jetson Orin, Ada RTX 4090, Hopper).
+pub const TARGET_ARCHS: &[&str] = &["sm_80", "sm_86", "sm_87", "sm_89", "sm_90"];
+
+/// 64-bit FNV-1a, stable across Rust versions (the disk cache key).
+pub fn fnv1a64(parts: &[&[u8]]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for p in parts {
+        for &b in *p {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+        // Separator so ("ab", "c") and ("a", "bc") differ.
+        h ^= 0xff;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_source_names_its_kernels() {
+        for s in SOURCES {
+            assert!(!s.kernels.is_empty());
+            for k in s.kernels {
+                let needle1 = format!(" {k}(");
+                let needle2 = format!("({k}, ");
+                assert!(
+                    s.code.contains(&needle1) || s.code.contains(&needle2),
+                    "{}.cu does not define kernel {k}",
+                    s.name
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn cache_key_is_stable() {
+        assert_eq!(fnv1a64(&[b"a"]), fnv1a64(&[b"a"]));
+        assert_ne!(fnv1a64(&[b"ab", b"c"]), fnv1a64(&[b"a", b"bc"]));
+    }
+}

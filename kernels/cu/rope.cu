@@ -1,0 +1,30 @@
+// Rotate-half RoPE (HF LLaMA layout: dim i pairs with i + hd/2), in place, f32 angles as
+// transformers 4.40 computes them: inv_freq = 1 / theta^(2i/hd), angle = pos * inv_freq.
+// The first row's position is `pos0`, plus `*pos_dev` when `pos_dev` is set (decode graphs).
+
+struct RopeParams {
+    float* X;            // row r at X + r * ld
+    const int* pos_dev;  // optional device-side position offset
+    int rows, heads, hd, ld, pos0;
+    float theta;
+};
+
+extern "C" __global__ void __launch_bounds__(256) rope(RopeParams p) {
+    const int half = p.hd >> 1;
+    const long long total = (long long)p.rows * p.heads * half;
+    for (long long idx = blockIdx.x * (long long)blockDim.x + threadIdx.x; idx < total;
+         idx += (long long)gridDim.x * blockDim.x) {
+        const int i = (int)(idx % half);
+        const long long rh = idx / half;
+        const int h = (int)(rh % p.heads);
+        const int r = (int)(rh / p.heads);
+        const int pos = p.pos0 + r + (p.pos_dev ? *p.pos_dev : 0);
+        const float inv_freq = 1.0f / powf(p.theta, (float)(2 * i) / (float)p.hd);
+        float s, c;
+        sincosf((float)pos * inv_freq, &s, &c);
+        float* x = p.X + (size_t)r * p.ld + h * p.hd;
+        const float x1 = x[i], x2 = x[i + half];
+        x[i] = x1 * c - x2 * s;
+        x[i + half] = x2 * c + x1 * s;
+    }
+}
