@@ -6,6 +6,7 @@ pub mod error;
 pub mod init;
 pub mod inspect;
 pub mod logging;
+pub mod prune;
 pub mod sample;
 pub mod synthetic;
 pub mod tiny;

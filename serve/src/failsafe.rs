@@ -1,0 +1,1 @@
+//! Fail-safe rules shared by the serving paths (to be written).
