@@ -21,6 +21,7 @@ pub mod image;
 pub mod model;
 pub mod policy;
 pub mod prompt;
+pub mod rng;
 pub mod schema;
 
 pub use action::Action;

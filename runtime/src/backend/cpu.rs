@@ -568,17 +568,8 @@ impl Backend for Cpu {
 mod tests {
     use super::*;
 
-    /// Deterministic pseudo-random values in [-1, 1) (fresh per seed).
     fn rand(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-            })
-            .collect()
+        crate::rng::Rng::new(seed).vec_f32(n)
     }
 
     fn naive_linear(x: &[f32], rows: usize, w: &[f32], n: usize, k: usize) -> Vec<f64> {
@@ -594,7 +585,7 @@ mod tests {
     #[test]
     fn linear_matches_naive_for_every_row_count_and_epilogue() {
         let be = Cpu;
-        let seed = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(7, |d| d.as_nanos() as u64);
+        let seed = crate::rng::Rng::from_env_or_time("cpu linear").next_u64();
         for (rows, n, k) in [(1, 200, 344), (3, 129, 72), (5, 344, 200), (37, 257, 136)] {
             let x = rand(rows * k, seed ^ 1);
             let w = rand(n * k, seed ^ 2);

@@ -246,41 +246,7 @@ impl RgbImage {
 pub(crate) mod test_util {
     use super::RgbImage;
 
-    /// SplitMix64: a small deterministic generator so the tests need no extra dependency.
-    pub struct Rng(pub u64);
-
-    impl Rng {
-        /// Seeded from `VLA_TEST_SEED` when set, otherwise from the clock (fresh inputs on every run).
-        /// The seed is printed so a failure can be replayed.
-        pub fn from_env_or_time(tag: &str) -> Self {
-            let seed = std::env::var("VLA_TEST_SEED").ok().and_then(|s| s.parse::<u64>().ok()).unwrap_or_else(|| {
-                let t = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map(|d| d.as_nanos() as u64)
-                    .unwrap_or(0);
-                t ^ (std::process::id() as u64).rotate_left(32)
-            });
-            eprintln!("[{tag}] VLA_TEST_SEED={seed}");
-            Rng(seed)
-        }
-        pub fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-        /// Uniform in `lo..=hi`.
-        pub fn range(&mut self, lo: u32, hi: u32) -> u32 {
-            lo + (self.next_u64() % (hi - lo + 1) as u64) as u32
-        }
-        pub fn byte(&mut self) -> u8 {
-            (self.next_u64() >> 56) as u8
-        }
-        pub fn unit(&mut self) -> f64 {
-            (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-        }
-    }
+    pub use crate::rng::Rng;
 
     /// A random test image: uniform noise, a smooth field plus noise, or hard 0/255 structures (which
     /// drive the bicubic overshoot into the clamps), chosen at random.

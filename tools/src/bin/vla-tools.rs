@@ -65,7 +65,7 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            vla_tools::logging::report(&e);
             ExitCode::FAILURE
         }
     }
