@@ -3,6 +3,7 @@
 
 pub mod llama;
 pub mod projector;
+pub mod teacher;
 pub mod vision;
 
 use crate::backend::{Backend, Layout};
