@@ -5,7 +5,15 @@
 //! vla-prune apply --model DIR --out DIR [--merge 2+3@0.5 ...] [--drop 2,5] [--layers-keep 0,1,3]
 //!                 [--width-ratio 0.3 | --width-target-params 4.3e9] [--round-mlp-to 64] [--json]
 //! vla-prune apply --model DIR --out DIR --recipe configs/recipes/NAME.toml
+//! vla-prune calib --manifest frames.jsonl --out calib.json [-n 30] [--heldout 500] [--seed 0]
+//! vla-prune skip-layers --model DIR --calib calib.json --out-json skip.json --png skip.png
+//! vla-prune dlp  --model DIR --calib calib.json --out DIR [--ratio 0.3 | --remove K] [--tau 0.9] [--alpha 0.5]
+//! vla-prune talp --model DIR --calib calib.json --out DIR [--ratio 0.3 | --remove K]
+//!                [--evaluator 'CMD' [--evaluator-input mask|checkpoint]] [--iterative]
 //! ```
+//!
+//! `calib`, `skip-layers`, `dlp` and `talp` run the model on the CPU backend (teacher forcing, spec §2);
+//! the external evaluator protocol of `talp` is documented in `vla_tools::prune::depth`.
 //!
 //! `apply` is data-free: merges and drops are given explicitly (or, with `--recipe`, the recipe's layer
 //! counts with the highest non-protected layers removed), and width groups are chosen by the L2 norm of
@@ -15,12 +23,22 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
+use std::time::Instant;
+use vla_runtime::model::teacher::Positions;
 use vla_runtime::policy::open_checkpoint;
+use vla_tools::prune::calib::{self, CalibSet};
+use vla_tools::prune::depth::{
+    self, DepthTarget, DlpOptions, EvalInput, ExternalMetric, ProxyMetric, TalpOptions, TaskMetric,
+};
 use vla_tools::prune::plan::{
     Allocation, AllocatorKind, Protected, WidthAmount, WidthStage, DEFAULT_TOLERANCE, PAPER_TOKENS,
 };
+use vla_tools::prune::proxy::{self, Evaluator};
 use vla_tools::prune::recipe::{Recipe, DEFAULT_ROUND_MLP_TO};
+use vla_tools::prune::skip;
+use vla_tools::prune::surgery::DepthEdit;
 use vla_tools::prune::surgery::{parse_layer_list, ApplyOptions, DepthOp, WriteOptions};
 use vla_tools::prune::{apply, apply_options_from_recipe, plan_json, plan_recipe};
 use vla_tools::{Error, Result};
@@ -29,7 +47,7 @@ use vla_tools::{Error, Result};
 #[command(
     name = "vla-prune",
     version,
-    about = "DWIP pruning of OpenVLA checkpoints: plans, recipes and checkpoint surgery"
+    about = "DWIP pruning of OpenVLA checkpoints: plans, recipes, checkpoint surgery, calibration, skip-layer study, DLP and TALP"
 )]
 struct Cli {
     /// More logging (or set RUST_LOG).
@@ -42,6 +60,119 @@ struct Cli {
 #[derive(Subcommand)]
 #[allow(clippy::large_enum_variant)]
 enum Cmd {
+    /// Calibration set from demonstrations: N frames (and disjoint held-out frames) with a fixed seed.
+    Calib {
+        /// JSONL manifest: {"image", "instruction", "action": [7], "task"?, "episode"?, "t"?} per line.
+        #[arg(long)]
+        manifest: Option<PathBuf>,
+        /// LIBERO HDF5 demonstration file (not implemented yet).
+        #[arg(long)]
+        libero_hdf5: Option<PathBuf>,
+        /// Calibration file to write (JSON).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(short, long, default_value_t = calib::DEFAULT_N)]
+        n: usize,
+        /// Held-out frames for the proxy metric (disjoint from the N).
+        #[arg(long, default_value_t = calib::DEFAULT_HELDOUT)]
+        heldout: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The manifest's gripper is raw LIBERO (−1 open … +1 close): clip to [0, 1] and flip.
+        #[arg(long)]
+        libero_gripper: bool,
+        /// Apply LIBERO's eval-time image transform (center crop 0.9 area) before preprocessing.
+        #[arg(long)]
+        libero_image: bool,
+        /// Dataset statistics key for the action tokens (default: the model's only one).
+        #[arg(long)]
+        unnorm_key: Option<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Skip each decoder layer alone: proxy metric change and final hidden state cosine (Fig. 2).
+    SkipLayers {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        calib: PathBuf,
+        /// JSON result file.
+        #[arg(long)]
+        out_json: Option<PathBuf>,
+        /// PNG heat map (layers × tasks).
+        #[arg(long)]
+        png: Option<PathBuf>,
+        /// Use the calibration frames instead of the held-out ones.
+        #[arg(long)]
+        use_calib: bool,
+        #[arg(long)]
+        json: bool,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Dynamic layer pruning: top-down merges of adjacent layers accepted when mean cos(h_L) ≥ τ.
+    Dlp {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        calib: PathBuf,
+        /// Output model directory.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0.9)]
+        tau: f64,
+        #[arg(long, default_value_t = 0.5)]
+        alpha: f64,
+        /// Depth ratio: ceil(ratio · layers) merges.
+        #[arg(long, default_value_t = 0.3)]
+        ratio: f64,
+        /// Number of merges (overrides --ratio).
+        #[arg(long)]
+        remove: Option<usize>,
+        #[arg(long, default_value = "0,1,-1")]
+        protected: String,
+        #[arg(long)]
+        no_merge_norms: bool,
+        /// h_L positions: action (the 7 deciding positions) or last.
+        #[arg(long, default_value = "action")]
+        positions: String,
+        /// When a pass accepts nothing, apply its best candidate instead of stopping.
+        #[arg(long)]
+        fallback_best: bool,
+        #[arg(long)]
+        json: bool,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Task-driven layer pruning: removes the layers whose removal hurts the metric least.
+    Talp {
+        #[arg(long)]
+        model: PathBuf,
+        /// Calibration file (held-out frames for the built-in proxy).
+        #[arg(long)]
+        calib: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0.3)]
+        ratio: f64,
+        #[arg(long)]
+        remove: Option<usize>,
+        #[arg(long, default_value = "0,1,-1")]
+        protected: String,
+        /// External evaluator command (sh -c): JSON request on stdin, {"success_rate": x} on stdout.
+        #[arg(long)]
+        evaluator: Option<String>,
+        /// What the evaluator receives: mask (layer mask + base model) or checkpoint (a pruned temp dir).
+        #[arg(long, default_value = "mask")]
+        evaluator_input: String,
+        /// Re-score the remaining layers after each removal.
+        #[arg(long)]
+        iterative: bool,
+        #[arg(long)]
+        json: bool,
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Shapes, parameter counts and FLOPs of a recipe, without data or weights.
     Plan {
         /// Recipe file (configs/recipes/*.toml).
@@ -111,8 +242,260 @@ enum Cmd {
     },
 }
 
+fn bar(quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let b = ProgressBar::new(0);
+    b.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} ({elapsed}, eta {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    b
+}
+
+fn target(remove: Option<usize>, ratio: f64) -> DepthTarget {
+    remove.map_or(DepthTarget::Ratio(ratio), DepthTarget::Remove)
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
+        Cmd::Calib { manifest, libero_hdf5, out, n, heldout, seed, libero_gripper, libero_image, unnorm_key, json } => {
+            let (frames, source) = match (manifest, libero_hdf5) {
+                (Some(m), None) => {
+                    let f = calib::read_manifest(&m, libero_gripper)?;
+                    let src = json!({"kind": "jsonl", "path": m.display().to_string(), "frames_total": f.len()});
+                    (f, src)
+                }
+                (None, Some(h)) => (calib::read_libero_hdf5(&h)?, json!({})),
+                _ => return Err(Error::Usage("give exactly one of --manifest and --libero-hdf5".into())),
+            };
+            let mut c = calib::build(&frames, n, heldout, seed, source)?;
+            c.libero_image = libero_image;
+            c.unnorm_key = unnorm_key;
+            c.save(&out)?;
+            let summary = json!({
+                "out": out.display().to_string(), "seed": seed, "n": c.samples.len(), "heldout": c.heldout.len(),
+                "frames_total": frames.len(), "samples": c.samples.iter().map(|f| f.id).collect::<Vec<_>>(),
+                "tasks": calib::tasks_of(&c.samples).len(),
+            });
+            if json {
+                println!("{summary}");
+            } else {
+                println!(
+                    "calibration: {} frames (+{} held out) of {} sampled with seed {seed} → {}\nmanifest lines: {:?}",
+                    c.samples.len(),
+                    c.heldout.len(),
+                    frames.len(),
+                    out.display(),
+                    c.samples.iter().map(|f| f.id).collect::<Vec<_>>()
+                );
+            }
+        }
+        Cmd::SkipLayers { model, calib: cpath, out_json, png, use_calib, json, quiet } => {
+            let c = CalibSet::load(&cpath)?;
+            let (frames, heldout) = if use_calib { (&c.samples[..], false) } else { c.eval_frames() };
+            let t0 = Instant::now();
+            let prep = proxy::prepare(&model, &c, frames)?;
+            let mut ev = Evaluator::for_frames(&model, &c, &prep, Positions::Action(7))?;
+            let study = skip::skip_study(&mut ev, &prep, heldout, &bar(quiet || json))?;
+            let mut v = serde_json::to_value(&study).map_err(|e| Error::Usage(e.to_string()))?;
+            v["model"] = json!(model.display().to_string());
+            v["calib"] = json!(cpath.display().to_string());
+            v["metric"] = json!("teacher-forced proxy (spec §5.3): score = ΔL1_arm + ΔL1_gripper (normalised space), Δacc; hidden_cos = mean cos(h_L) at the 7 action positions vs the unpruned model");
+            if let Some(p) = &png {
+                skip::write_heatmap(&study, p, &format!("skip-layers: {} ({} frames)", model.display(), study.frames))?;
+                v["png"] = json!(p.display().to_string());
+            }
+            v["seconds"] = json!(t0.elapsed().as_secs_f64());
+            if let Some(o) = &out_json {
+                vla_tools::writer::write_json(o, &v)?;
+            }
+            if json {
+                println!("{v}");
+            } else {
+                println!(
+                    "baseline: acc {:.3}, L1 arm {:.4}, L1 gripper {:.4} ({} frames{})",
+                    study.baseline.acc,
+                    study.baseline.l1_arm,
+                    study.baseline.l1_gripper,
+                    study.frames,
+                    if heldout { ", held out" } else { ", calibration set" }
+                );
+                println!("| layer | Δacc | ΔL1 arm | ΔL1 grip | score | cos h_L |\n|---|---|---|---|---|---|");
+                for r in &study.layers {
+                    println!(
+                        "| {}{} | {:+.3} | {:+.4} | {:+.4} | {:+.4} | {:.5} |",
+                        r.layer,
+                        if r.protected_by_default { "*" } else { "" },
+                        r.delta_acc,
+                        r.delta_l1_arm,
+                        r.delta_l1_gripper,
+                        r.score,
+                        r.hidden_cos
+                    );
+                }
+            }
+        }
+        Cmd::Dlp {
+            model,
+            calib: cpath,
+            out,
+            tau,
+            alpha,
+            ratio,
+            remove,
+            protected,
+            no_merge_norms,
+            positions,
+            fallback_best,
+            json,
+            quiet,
+        } => {
+            let c = CalibSet::load(&cpath)?;
+            let t0 = Instant::now();
+            let prep = proxy::prepare(&model, &c, &c.samples)?;
+            let (_, spec, _) = open_checkpoint(&model)?;
+            let n = spec.llm.layers.len();
+            let o = DlpOptions {
+                tau,
+                alpha,
+                target: target(remove, ratio),
+                protected: Protected::parse(&protected)?.resolve(n)?,
+                merge_norms: !no_merge_norms,
+                positions: proxy::parse_positions(&positions)?,
+                fallback_best,
+            };
+            let r = depth::dlp(&model, &c, &prep, &o, &bar(quiet || json))?;
+            let recipe = json!({"depth": {
+                "method": "DLP", "removed": r.removed, "target_removed": r.target_removed, "reached_target": r.reached_target, "stop_reason": r.stop_reason,
+                "tau": tau, "alpha": alpha, "hidden_positions": positions, "merge_norms": !no_merge_norms,
+                "protected": protected, "fallback_best": fallback_best,
+                "decisions": depth::decision_tuples(&r.decisions),
+            }, "calibration": {"file": cpath.display().to_string(), "n": c.samples.len(), "seed": c.seed,
+                "frames": c.samples.iter().map(|f| f.id).collect::<Vec<_>>()}});
+            let decisions = json!({"depth": {"dlp": r.decisions}});
+            let oc = depth::write_depth(
+                &model,
+                &out,
+                &r.edit,
+                !no_merge_norms,
+                recipe,
+                decisions,
+                !(quiet || json),
+                format!("vla-prune dlp: {}", out.display()),
+            )?;
+            let v = json!({"out": oc.out, "decoder_layers": oc.decoder_layers, "total_parameters": oc.total_parameters,
+                "removed": r.removed, "target_removed": r.target_removed, "reached_target": r.reached_target, "stop_reason": r.stop_reason,
+                "layers": r.layers, "decisions": r.decisions, "seconds": t0.elapsed().as_secs_f64()});
+            if json {
+                println!("{v}");
+            } else {
+                for d in &r.decisions {
+                    println!(
+                        "pass {} merge {}+{}: cos {:.6} {}{}",
+                        d.pass,
+                        d.lower,
+                        d.upper,
+                        d.cos,
+                        if d.accepted { "accepted" } else { "rejected" },
+                        if d.fallback { " (fallback)" } else { "" }
+                    );
+                }
+                if !r.reached_target {
+                    println!(
+                        "note: {} of {} merges made: {}{}",
+                        r.removed,
+                        r.target_removed,
+                        r.stop_reason,
+                        if r.stop_reason.contains("tau") {
+                            " (--fallback-best applies the best candidate instead)"
+                        } else {
+                            ""
+                        }
+                    );
+                }
+                print!("{}", oc.report.markdown());
+                println!("\nwrote {}", oc.out.display());
+            }
+        }
+        Cmd::Talp {
+            model,
+            calib: cpath,
+            out,
+            ratio,
+            remove,
+            protected,
+            evaluator,
+            evaluator_input,
+            iterative,
+            json,
+            quiet,
+        } => {
+            let t0 = Instant::now();
+            let (_, spec, _) = open_checkpoint(&model)?;
+            let n = spec.llm.layers.len();
+            let prot = Protected::parse(&protected)?.resolve(n)?;
+            let o = TalpOptions { target: target(remove, ratio), protected: prot.clone(), iterative };
+            let c = cpath.as_deref().map(CalibSet::load).transpose()?;
+            let prep;
+            let mut metric: Box<dyn TaskMetric> = match &evaluator {
+                Some(cmd) => {
+                    let mode = match evaluator_input.as_str() {
+                        "mask" => EvalInput::Mask,
+                        "checkpoint" => EvalInput::Checkpoint,
+                        m => return Err(Error::Usage(format!("--evaluator-input `{m}`: expected mask or checkpoint"))),
+                    };
+                    Box::new(ExternalMetric {
+                        command: cmd.clone(),
+                        mode,
+                        model: model.clone(),
+                        protected: prot.clone(),
+                    })
+                }
+                None => {
+                    let c = c
+                        .as_ref()
+                        .ok_or_else(|| Error::Usage("the built-in proxy needs --calib (or give --evaluator)".into()))?;
+                    prep = proxy::prepare(&model, c, c.eval_frames().0)?;
+                    let ev = Evaluator::for_frames(&model, c, &prep, Positions::Action(7))?;
+                    Box::new(ProxyMetric { ev, prep: &prep })
+                }
+            };
+            let r = depth::talp(n, metric.as_mut(), &o, &bar(quiet || json))?;
+            drop(metric);
+            let mut edit = DepthEdit::new(n, prot);
+            for &l in &r.removed {
+                edit.drop_layer(l)?;
+            }
+            let recipe = json!({"depth": {"method": "TALP", "removed": r.removed.len(), "layers_removed": r.removed,
+                "metric": r.metric, "iterative": iterative, "protected": protected, "baseline": r.baseline,
+                "final_score": r.final_score}});
+            let decisions = json!({"depth": {"talp": r.scores}});
+            let oc = depth::write_depth(
+                &model,
+                &out,
+                &edit,
+                true,
+                recipe,
+                decisions,
+                !(quiet || json),
+                format!("vla-prune talp: {}", out.display()),
+            )?;
+            let v = json!({"out": oc.out, "decoder_layers": oc.decoder_layers, "total_parameters": oc.total_parameters,
+                "removed": r.removed, "kept": r.kept, "metric": r.metric, "baseline": r.baseline, "final_score": r.final_score,
+                "scores": r.scores, "seconds": t0.elapsed().as_secs_f64()});
+            if json {
+                println!("{v}");
+            } else {
+                println!(
+                    "metric: {}\nbaseline {:.4}; removed {:?}; final {:?}",
+                    r.metric, r.baseline, r.removed, r.final_score
+                );
+                print!("{}", oc.report.markdown());
+                println!("\nwrote {}", oc.out.display());
+            }
+        }
         Cmd::Plan { recipe, config, json } => {
             let r = Recipe::load(&recipe)?;
             let (p, report, cfg) = plan_recipe(&r, config.as_deref())?;

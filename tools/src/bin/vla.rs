@@ -1,6 +1,6 @@
 //! `vla`: run a policy on an image, inspect a checkpoint, or try the whole thing on the tiny model.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 

@@ -7,11 +7,23 @@
 //! * [`surgery`]: merges, drops, renumbering and width slicing of real tensors, and the writer of a
 //!   pruned model directory (`dwip` config block, kept-index sidecar, report).
 //! * [`report`]: the per-layer table (markdown) of a plan or of a produced model.
+//! * [`calib`]: calibration sets (JSONL manifest, deterministic sampling) and action tokenisation.
+//! * [`proxy`]: teacher-forced evaluation: h_L at the action positions and the offline proxy metrics.
+//! * [`skip`]: the skip-layer study and its PNG heat map.
+//! * [`depth`]: DLP and TALP (with the external evaluator protocol).
+pub mod calib;
+pub mod depth;
+pub mod grad;
 pub mod plan;
+pub mod proxy;
 pub mod recipe;
 pub mod report;
+pub mod skip;
 pub mod surgery;
+pub mod taylor;
 
+/// The progress bar type the long steps take (re-exported so callers need no `indicatif` dependency).
+pub use indicatif::ProgressBar;
 use std::path::{Path, PathBuf};
 
 use serde_json::{json, Value};

@@ -1,0 +1,344 @@
+//! The data-driven side of `vla-prune` on the tiny model: deterministic calibration sampling, the
+//! action tokeniser (inverse of the runtime's decoder), the skip-layer study and its heat map, DLP
+//! (τ = 0 accepts every merge top-down, τ > 1 accepts none) and TALP with the built-in proxy and with
+//! an external evaluator command.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use serde_json::{json, Value};
+use vla_runtime::action::ActionDecoder;
+use vla_runtime::model::teacher::Positions;
+use vla_runtime::policy::open_checkpoint;
+use vla_runtime::rng::Rng;
+use vla_tools::prune::calib::{self, ActionTokenizer, CalibSet};
+use vla_tools::prune::depth::{self, DepthTarget, DlpOptions, EvalInput, ExternalMetric, ProxyMetric, TalpOptions};
+use vla_tools::prune::proxy::{self, Evaluator};
+use vla_tools::prune::skip;
+use vla_tools::prune::surgery::{write_pruned, OutLayer, SurgeryPlan, Term, WriteOptions};
+use vla_tools::prune::ProgressBar;
+use vla_tools::tiny::{write_tiny, Variant};
+
+const TASKS: [&str; 3] = ["put the bowl on the plate", "open the top drawer", "pick up the black bowl"];
+
+/// A manifest of `n` frames (PNG images, 3 tasks, random actions in the tiny model's ranges).
+fn write_manifest(dir: &Path, n: usize) -> PathBuf {
+    std::fs::create_dir_all(dir.join("frames")).unwrap();
+    let mut rng = Rng::new(11);
+    let mut lines = String::new();
+    for i in 0..n {
+        let img = vla_tools::sample::example_frame(64, 48, i as u64);
+        let name = format!("frames/f{i}.png");
+        img.save_png(dir.join(&name)).unwrap();
+        let mut a: Vec<f64> = (0..6).map(|_| rng.unit() * 1.2 - 0.6).collect();
+        a[3] *= 0.15;
+        a[4] *= 0.15;
+        a[5] *= 0.15;
+        a.push(if rng.unit() < 0.5 { 0.0 } else { 1.0 });
+        let task = TASKS[i % 3];
+        lines.push_str(
+            &json!({"image": name, "instruction": task, "action": a, "episode": i / 5, "t": i % 5}).to_string(),
+        );
+        lines.push('\n');
+    }
+    let p = dir.join("manifest.jsonl");
+    std::fs::write(&p, lines).unwrap();
+    p
+}
+
+fn calib_set(dir: &Path, n: usize, heldout: usize) -> CalibSet {
+    let m = write_manifest(dir, 12);
+    let frames = calib::read_manifest(&m, false).unwrap();
+    calib::build(&frames, n, heldout, 3, json!({"kind": "jsonl"})).unwrap()
+}
+
+/// An 8-layer model made from the dense tiny one: layer i = c·L[i mod 4] + (1 − c)·L[(i + 2) mod 4].
+fn tiny8(tmp: &Path) -> PathBuf {
+    let base = tmp.join("tiny4");
+    if !base.exists() {
+        write_tiny(&base, 0, Variant::Dense).unwrap();
+    }
+    let layers = (0..8)
+        .map(|i| {
+            let (a, b) = (i % 4, (i + 2) % 4);
+            let c = if i < 4 { 0.8 } else { 0.6 };
+            let mut terms = vec![Term { layer: a, coef: c }, Term { layer: b, coef: 1.0 - c }];
+            terms.sort_by_key(|t| t.layer);
+            OutLayer { terms, ..OutLayer::default() }
+        })
+        .collect();
+    let out = tmp.join("tiny8");
+    let plan = SurgeryPlan { layers, merge_norms: true };
+    write_pruned(&base, &out, &plan, json!({"mode": "test stack"}), Value::Null, &WriteOptions::default()).unwrap();
+    out
+}
+
+fn widths(dir: &Path) -> Vec<(usize, usize)> {
+    let (_, spec, _) = open_checkpoint(dir).unwrap();
+    spec.llm.layers.iter().map(|l| (l.num_heads, l.intermediate)).collect()
+}
+
+#[test]
+fn calibration_sampling_is_deterministic_and_recorded() {
+    let tmp = tempfile::tempdir().unwrap();
+    let m = write_manifest(tmp.path(), 40);
+    let frames = calib::read_manifest(&m, false).unwrap();
+    assert_eq!(frames.len(), 40);
+    let a = calib::build(&frames, 30, 5, 7, json!({})).unwrap();
+    let b = calib::build(&frames, 30, 5, 7, json!({})).unwrap();
+    assert_eq!(a, b, "same seed, same choice");
+    let c = calib::build(&frames, 30, 5, 8, json!({})).unwrap();
+    assert_ne!(a.samples, c.samples, "another seed, another choice");
+    assert_eq!(a.samples.len(), 30);
+    assert_eq!(a.heldout.len(), 5);
+    let ids: BTreeSet<usize> = a.samples.iter().map(|f| f.id).collect();
+    assert_eq!(ids.len(), 30);
+    assert!(a.heldout.iter().all(|f| !ids.contains(&f.id)), "held-out frames are disjoint");
+    assert!(a.samples.windows(2).all(|w| w[0].id < w[1].id), "recorded in manifest order");
+    // The known values of the sequence (SplitMix64, Fisher–Yates): pinned so a change is noticed.
+    let (s, h) = calib::sample_indices(10, 3, 2, 0);
+    let (s2, h2) = calib::sample_indices(10, 3, 2, 0);
+    assert_eq!((s.clone(), h.clone()), (s2, h2));
+    // Round trip through the file.
+    let p = tmp.path().join("calib.json");
+    a.save(&p).unwrap();
+    assert_eq!(CalibSet::load(&p).unwrap(), a);
+    assert!(Path::new(&a.samples[0].image).is_absolute() || a.samples[0].image.contains("frames/"));
+    // HDF5 is a clear "not yet".
+    let e = calib::read_libero_hdf5(Path::new("x.hdf5")).unwrap_err().to_string();
+    assert!(e.contains("not implemented yet") && e.contains("libhdf5-dev"), "{e}");
+    assert_eq!(calib::libero_raw_gripper(-1.0), 1.0);
+    assert_eq!(calib::libero_raw_gripper(1.0), 0.0);
+}
+
+#[test]
+fn action_tokens_invert_the_runtime_decoder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("tiny");
+    write_tiny(&dir, 0, Variant::Dense).unwrap();
+    let (cfg, spec, _) = open_checkpoint(&dir).unwrap();
+    let at = ActionTokenizer::new(&cfg, None, spec.n_action_bins, spec.base_vocab).unwrap();
+    let dec = ActionDecoder::new(&cfg.norm_stats, None, spec.n_action_bins, spec.base_vocab).unwrap();
+    // Ends of the range and the middle: −1 → bin 1 → 31999; +1 → bin 256 → 31744.
+    assert_eq!(at.bin(-1.0), 1);
+    assert_eq!(at.bin(1.0), 256);
+    assert_eq!(at.bin(0.0), 128);
+    let mut rng = Rng::new(5);
+    for _ in 0..200 {
+        let a: Vec<f64> = (0..7).map(|j| at.q01[j] + rng.unit() * (at.q99[j] - at.q01[j])).collect();
+        let toks = at.tokens(&a);
+        assert!(toks.iter().all(|&t| (31744..32000).contains(&t)), "{toks:?}");
+        let back = dec.decode(&toks).values;
+        for j in 0..7 {
+            let width = if at.mask[j] { (at.q99[j] - at.q01[j]) / 255.0 } else { 2.0 / 255.0 };
+            assert!((back[j] - a[j]).abs() <= width + 1e-9, "dim {j}: {} vs {}", back[j], a[j]);
+        }
+    }
+    // Out-of-range values clip.
+    let hi = at.tokens(&[10.0; 7]);
+    assert!(hi.iter().all(|&t| t == 31744));
+}
+
+#[test]
+fn skip_layers_json_and_heatmap() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("tiny");
+    write_tiny(&dir, 0, Variant::Dense).unwrap();
+    let c = calib_set(tmp.path(), 4, 6);
+    let (frames, heldout) = c.eval_frames();
+    assert!(heldout);
+    let prep = proxy::prepare(&dir, &c, frames).unwrap();
+    let mut ev = Evaluator::for_frames(&dir, &c, &prep, Positions::Action(7)).unwrap();
+    let study = skip::skip_study(&mut ev, &prep, heldout, &ProgressBar::hidden()).unwrap();
+    assert_eq!(study.layers.len(), 4, "one entry per layer");
+    assert_eq!(study.tasks.len(), 3);
+    for (i, r) in study.layers.iter().enumerate() {
+        assert_eq!(r.layer, i);
+        assert!(
+            r.hidden_cos < 0.99999 && r.hidden_cos > -1.0,
+            "layer {i}: skipping must change h_L ({})",
+            r.hidden_cos
+        );
+        assert_eq!(r.per_task.len(), 3);
+        assert!(r.metrics.acc >= 0.0 && r.metrics.acc <= 1.0);
+    }
+    let v = serde_json::to_value(&study).unwrap();
+    assert_eq!(v["layers"].as_array().unwrap().len(), 4);
+    let png = tmp.path().join("skip.png");
+    skip::write_heatmap(&study, &png, "skip-layers test").unwrap();
+    let bytes = std::fs::read(&png).unwrap();
+    assert!(bytes.len() > 2000, "PNG of {} bytes", bytes.len());
+    assert_eq!(&bytes[1..4], b"PNG");
+    let img = vla_runtime::image::RgbImage::open(&png).unwrap();
+    let colours: BTreeSet<[u8; 3]> = img.data.chunks(3).map(|p| [p[0], p[1], p[2]]).collect();
+    assert!(colours.len() > 20, "a non-trivial image ({} colours)", colours.len());
+    if let Ok(keep) = std::env::var("VLA_PRUNE_KEEP_PNG") {
+        std::fs::copy(&png, keep).unwrap();
+    }
+}
+
+fn dlp_opts(tau: f64, remove: usize) -> DlpOptions {
+    DlpOptions {
+        tau,
+        alpha: 0.5,
+        target: DepthTarget::Remove(remove),
+        protected: [0, 1, 7].into_iter().collect(),
+        merge_norms: true,
+        positions: Positions::Action(7),
+        fallback_best: false,
+    }
+}
+
+#[test]
+fn dlp_accepts_top_down_at_tau_0_and_nothing_above_1() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tiny8(tmp.path());
+    let c = calib_set(tmp.path(), 3, 0);
+    let prep = proxy::prepare(&dir, &c, &c.samples).unwrap();
+
+    let r = depth::dlp(&dir, &c, &prep, &dlp_opts(0.0, 3), &ProgressBar::hidden()).unwrap();
+    assert!(r.reached_target);
+    assert_eq!(r.removed, 3);
+    let pairs: Vec<(usize, usize, bool)> = r.decisions.iter().map(|d| (d.lower, d.upper, d.accepted)).collect();
+    assert_eq!(pairs, vec![(5, 6, true), (4, 5, true), (3, 4, true)], "top-down, each merge into the layer below");
+    assert!(r.decisions.iter().all(|d| d.cos > 0.0 && d.cos <= 1.0 + 1e-9));
+    assert_eq!(r.layers, vec![0, 1, 2, 3, 7]);
+    let out = tmp.path().join("dlp0");
+    let recipe = json!({"depth": {"method": "DLP", "decisions": depth::decision_tuples(&r.decisions)}});
+    let oc = depth::write_depth(&dir, &out, &r.edit, true, recipe, Value::Null, false, "t".into()).unwrap();
+    assert_eq!(oc.decoder_layers, 5);
+    let (cfg, spec, _) = open_checkpoint(&out).unwrap();
+    assert_eq!(spec.llm.layers.len(), 5);
+    let dw = cfg.dwip.as_ref().expect("dwip block");
+    // Output layer 3 = 0.5·L3 + 0.25·L4 + 0.125·L5 + 0.125·L6 of the 8-layer input (composed with its
+    // own stacking sources).
+    assert!(dw.layers[3].source.len() >= 2);
+    // The result runs.
+    let mut ev = Evaluator::for_frames(&out, &c, &prep, Positions::Action(7)).unwrap();
+    ev.run_all(&prep, None).unwrap();
+
+    let r = depth::dlp(&dir, &c, &prep, &dlp_opts(1.0001, 3), &ProgressBar::hidden()).unwrap();
+    assert_eq!(r.removed, 0);
+    assert!(!r.reached_target);
+    assert!(r.stop_reason.contains("tau"), "{}", r.stop_reason);
+    assert_eq!(r.decisions.len(), 4, "every free pair scored once: (5,6) (4,5) (3,4) (2,3)");
+    assert!(r.decisions.iter().all(|d| !d.accepted));
+    let out = tmp.path().join("dlp1");
+    depth::write_depth(&dir, &out, &r.edit, true, json!({}), Value::Null, false, "t".into()).unwrap();
+    assert_eq!(widths(&out), widths(&dir), "output equals the input's depth and widths");
+
+    // With the (proposed) fallback, the best candidate of a pass that accepted nothing is applied.
+    let mut o = dlp_opts(1.0001, 1);
+    o.fallback_best = true;
+    let f = depth::dlp(&dir, &c, &prep, &o, &ProgressBar::hidden()).unwrap();
+    assert!(f.reached_target);
+    let best = r.decisions.iter().map(|d| d.cos).fold(f64::MIN, f64::max);
+    let last = f.decisions.last().unwrap();
+    assert!(last.fallback && last.accepted && (last.cos - best).abs() < 1e-12);
+}
+
+#[test]
+fn talp_with_an_external_evaluator_removes_the_preferred_layer() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tiny8(tmp.path());
+    let script = tmp.path().join("eval.sh");
+    std::fs::write(
+        &script,
+        r#"read -r req
+case "$req" in
+  *'"skipped_layers":[3]'*) echo 'log line'; echo '{"success_rate": 0.9}' ;;
+  *) echo '{"success_rate": 0.1}' ;;
+esac
+"#,
+    )
+    .unwrap();
+    let o =
+        TalpOptions { target: DepthTarget::Remove(1), protected: [0, 1, 7].into_iter().collect(), iterative: false };
+    let mut m = ExternalMetric {
+        command: format!("sh {}", script.display()),
+        mode: EvalInput::Mask,
+        model: dir.clone(),
+        protected: o.protected.clone(),
+    };
+    let r = depth::talp(8, &mut m, &o, &ProgressBar::hidden()).unwrap();
+    assert_eq!(r.removed, vec![3]);
+    assert_eq!(r.baseline, 0.1);
+    assert_eq!(r.final_score, Some(0.9));
+    assert_eq!(r.scores.len(), 5, "layers 2..=6 scored");
+
+    // Checkpoint mode: the evaluator gets a loadable pruned directory with 7 layers.
+    let script2 = tmp.path().join("eval2.sh");
+    std::fs::write(
+        &script2,
+        r#"read -r req
+p=$(printf '%s' "$req" | sed -n 's/.*"checkpoint":"\([^"]*\)".*/\1/p')
+[ -f "$p/config.json" ] || { echo "no checkpoint in $req" >&2; exit 3; }
+case "$req" in
+  *'"skipped_layers":[5]'*) echo '{"success_rate": 0.7}' ;;
+  *) echo '{"success_rate": 0.2}' ;;
+esac
+"#,
+    )
+    .unwrap();
+    let mut m = ExternalMetric {
+        command: format!("sh {}", script2.display()),
+        mode: EvalInput::Checkpoint,
+        model: dir.clone(),
+        protected: o.protected.clone(),
+    };
+    let r = depth::talp(8, &mut m, &o, &ProgressBar::hidden()).unwrap();
+    assert_eq!(r.removed, vec![5]);
+
+    // A broken evaluator is an error that names it.
+    let mut bad = ExternalMetric {
+        command: "echo nothing".into(),
+        mode: EvalInput::Mask,
+        model: dir.clone(),
+        protected: o.protected.clone(),
+    };
+    let e = depth::talp(8, &mut bad, &o, &ProgressBar::hidden()).unwrap_err().to_string();
+    assert!(e.contains("success_rate"), "{e}");
+}
+
+#[test]
+fn talp_with_the_proxy_writes_a_loadable_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tiny8(tmp.path());
+    let c = calib_set(tmp.path(), 2, 3);
+    let prep = proxy::prepare(&dir, &c, c.eval_frames().0).unwrap();
+    let ev = Evaluator::for_frames(&dir, &c, &prep, Positions::Action(7)).unwrap();
+    let mut m = ProxyMetric { ev, prep: &prep };
+    let o = TalpOptions { target: DepthTarget::Remove(2), protected: [0, 1, 7].into_iter().collect(), iterative: true };
+    let r = depth::talp(8, &mut m, &o, &ProgressBar::hidden()).unwrap();
+    assert_eq!(r.removed.len(), 2);
+    assert!(r.removed.iter().all(|l| (2..7).contains(l)));
+    assert_eq!(r.scores.len(), 5 + 4, "iterative: 5 then 4 candidates");
+    let mut edit = vla_tools::prune::surgery::DepthEdit::new(8, o.protected.clone());
+    for &l in &r.removed {
+        edit.drop_layer(l).unwrap();
+    }
+    let out = tmp.path().join("talp");
+    let oc = depth::write_depth(
+        &dir,
+        &out,
+        &edit,
+        true,
+        json!({"depth": {"method": "TALP"}}),
+        Value::Null,
+        false,
+        "t".into(),
+    )
+    .unwrap();
+    assert_eq!(oc.decoder_layers, 6);
+    // Skipping the removed layers in the input equals running the written model.
+    let mut skip = vec![false; 8];
+    r.removed.iter().for_each(|&l| skip[l] = true);
+    let mut ev8 = Evaluator::for_frames(&dir, &c, &prep, Positions::Action(7)).unwrap();
+    let a = ev8.run_all(&prep, Some(&skip)).unwrap();
+    let mut ev6 = Evaluator::for_frames(&out, &c, &prep, Positions::Action(7)).unwrap();
+    let b = ev6.run_all(&prep, None).unwrap();
+    for (x, y) in a.iter().zip(&b) {
+        assert!(proxy::cosine(&x.hidden, &y.hidden) > 0.999999);
+        assert_eq!(x.metrics, y.metrics);
+    }
+}

@@ -1,0 +1,353 @@
+//! First-order Taylor importance of the coupled width groups and the width-pruning stage (WP) on the
+//! CPU (`shared/docs/dwip-pruning.md` §2.5, §2.7, §6).
+//!
+//! * **Loss** (§2.5): mean next-token cross-entropy over the scored positions of every calibration
+//!   sample (HF's label-masked mean). [`CalibSample::targets`] are the teacher-forced target ids; the
+//!   decoder is fed `[BOS, image, prompt[1..], targets[..n-1]]` and the logits at the `n` positions
+//!   from the last prompt token on predict `targets[0..n]`. The brief of this stage scores the 7
+//!   action tokens; §2.5 also scores the EOS (pass 8 targets, the 8th being 2, to get that).
+//! * **Gradients**: [`grad::Decoder::backward`], the whole calibration set as one batch, layer by
+//!   layer from the top; each layer's gradient G (of the *batch-mean* loss) is reduced to group scores
+//!   right away and dropped.
+//! * **Groups** (§6.2): head (for GQA: KV group) `u` = rows `R_u` of q (all query heads of the group),
+//!   k and v, and columns `R_u` of o; MLP channel `j` = row `j` of gate and up, column `j` of down.
+//! * **Scores** (§6.3, `s = W ⊙ G`, group reduction `sum`):
+//!   * [`TaylorVariant::ParamFirst`] (default, LLM-Pruner's `param_first` = Element¹):
+//!     `I = Σ_{member rows} Σ_c |s_rc| + Σ_{member cols} Σ_r |s_rc|`;
+//!   * [`TaylorVariant::Vectorize`] (LLM-Pruner's `vectorize`): `I = Σ_rows |Σ_c s_rc| + Σ_cols |Σ_r s_rc|`;
+//!   * [`TaylorVariant::Group`]: `I = |Σ_{group} s|`, the absolute first-order change of the loss
+//!     when the whole group is removed (LLM-Pruner's paper, group level).
+//!
+//!   Every variant also yields the signed sum `Σ_{group} W ⊙ G` ([`LayerScores::head_signed`],
+//!   [`LayerScores::channel_signed`]): the derivative of the loss along the group's removal direction,
+//!   `d/dε L(W_group·(1 − ε))|₀ = −Σ W ⊙ G`; the tests check it against finite differences.
+//! * **WP** ([`width_prune`]): per-layer input/output cosines from the runtime's teacher-forced pass
+//!   (mean over samples), the allocation and rounding of [`plan::plan`] (softmax allocator of §6.4,
+//!   protected layers, whole heads, MLP widths rounded to `round_mlp_to`), kept groups = the highest
+//!   scores (ties: lower index), ascending; written with [`surgery::write_pruned`]. One shot (T = 1).
+
+use std::path::Path;
+use std::time::Instant;
+
+use serde::Serialize;
+use serde_json::{json, Value};
+use tracing::info;
+use vla_runtime::backend::cpu::Cpu;
+use vla_runtime::config::ModelSpec;
+use vla_runtime::model::teacher::Positions;
+use vla_runtime::model::OpenVla;
+use vla_runtime::policy::open_checkpoint;
+
+use crate::error::{Error, Result};
+use crate::prune::grad::{Decoder, LayerGrads, LayerWeights, Real, Sample};
+use crate::prune::plan::{self, Allocation, Protected, PruneSpec, WidthAmount, WidthStage, PAPER_TOKENS};
+use crate::prune::surgery::{self, OutLayer, SurgeryPlan, Term, WriteOptions};
+
+/// How the element saliences `W ⊙ G` are reduced to a group score (§6.3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TaylorVariant {
+    /// Σ |W ⊙ G| over the group's elements (LLM-Pruner `param_first`, reduction `sum`).
+    #[default]
+    ParamFirst,
+    /// Σ over the group's rows/columns of |Σ along the row/column of W ⊙ G| (LLM-Pruner `vectorize`).
+    Vectorize,
+    /// |Σ over the whole group of W ⊙ G|.
+    Group,
+}
+
+/// Group scores of one layer.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct LayerScores {
+    /// Per KV unit (= per head for MHA).
+    pub heads: Vec<f64>,
+    /// Per MLP channel.
+    pub channels: Vec<f64>,
+    /// Σ W ⊙ G over each head group (signed).
+    pub head_signed: Vec<f64>,
+    /// Σ W ⊙ G over each channel group (signed).
+    pub channel_signed: Vec<f64>,
+}
+
+impl LayerScores {
+    fn add(&mut self, o: &LayerScores) {
+        let add = |a: &mut Vec<f64>, b: &[f64]| {
+            if a.is_empty() {
+                *a = b.to_vec();
+            } else {
+                a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
+            }
+        };
+        add(&mut self.heads, &o.heads);
+        add(&mut self.channels, &o.channels);
+        add(&mut self.head_signed, &o.head_signed);
+        add(&mut self.channel_signed, &o.channel_signed);
+    }
+}
+
+/// Per-row reductions of `W ⊙ G` (`rows × cols`): (Σ_c s, Σ_c |s|) for each row.
+fn row_red<R: Real>(w: &[R], g: &[R], rows: usize, cols: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut s = vec![0.0; rows];
+    let mut a = vec![0.0; rows];
+    for r in 0..rows {
+        for c in 0..cols {
+            let x = w[r * cols + c].to_f64() * g[r * cols + c].to_f64();
+            s[r] += x;
+            a[r] += x.abs();
+        }
+    }
+    (s, a)
+}
+
+/// Per-column reductions of `W ⊙ G`: (Σ_r s, Σ_r |s|) for each column.
+fn col_red<R: Real>(w: &[R], g: &[R], rows: usize, cols: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut s = vec![0.0; cols];
+    let mut a = vec![0.0; cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            let x = w[r * cols + c].to_f64() * g[r * cols + c].to_f64();
+            s[c] += x;
+            a[c] += x.abs();
+        }
+    }
+    (s, a)
+}
+
+/// The group scores of one layer from its weights and the gradient of the loss.
+pub fn layer_scores<R: Real>(
+    w: &LayerWeights<R>,
+    g: &LayerGrads<R>,
+    hidden: usize,
+    head_dim: usize,
+    variant: TaylorVariant,
+) -> LayerScores {
+    let (nh, nkv, f) = (w.spec.num_heads, w.spec.num_kv_heads, w.spec.intermediate);
+    let group = nh.checked_div(nkv).unwrap_or(1);
+    let (qw, kw) = (nh * head_dim, nkv * head_dim);
+    let unit_q = group * head_dim;
+    // Per-vector score of the variant, and the signed sum.
+    let score = |s: f64, a: f64| match variant {
+        TaylorVariant::ParamFirst => a,
+        TaylorVariant::Vectorize => s.abs(),
+        TaylorVariant::Group => s,
+    };
+    let mut heads = vec![0.0; nkv];
+    let mut hs = vec![0.0; nkv];
+    let mut put = |v: (Vec<f64>, Vec<f64>), per: usize| {
+        for (i, (s, a)) in v.0.iter().zip(&v.1).enumerate() {
+            heads[i / per] += score(*s, *a);
+            hs[i / per] += s;
+        }
+    };
+    if qw > 0 {
+        put(row_red(&w.q, &g.q, qw, hidden), unit_q);
+        put(row_red(&w.k, &g.k, kw, hidden), head_dim);
+        put(row_red(&w.v, &g.v, kw, hidden), head_dim);
+        put(col_red(&w.o, &g.o, hidden, qw), unit_q);
+    }
+    let mut channels = vec![0.0; f];
+    let mut cs = vec![0.0; f];
+    if f > 0 {
+        for v in [
+            row_red(&w.gate, &g.gate, f, hidden),
+            row_red(&w.up, &g.up, f, hidden),
+            col_red(&w.down, &g.down, hidden, f),
+        ] {
+            for (j, (s, a)) in v.0.iter().zip(&v.1).enumerate() {
+                channels[j] += score(*s, *a);
+                cs[j] += s;
+            }
+        }
+    }
+    if variant == TaylorVariant::Group {
+        heads.iter_mut().for_each(|x| *x = x.abs());
+        channels.iter_mut().for_each(|x| *x = x.abs());
+    }
+    LayerScores { heads, channels, head_signed: hs, channel_signed: cs }
+}
+
+/// Taylor scores of every layer over a batch (one forward/backward; the gradient is that of the
+/// batch-mean loss). Returns (scores per layer, batch loss).
+pub fn taylor_scores<R: Real>(
+    dec: &Decoder<R>,
+    batch: &[Sample<R>],
+    variant: TaylorVariant,
+) -> Result<(Vec<LayerScores>, f64)> {
+    let mut scores = vec![LayerScores::default(); dec.layers.len()];
+    let (d, hd) = (dec.hidden, dec.head_dim);
+    let loss = dec.backward(batch, |l, w, g| scores[l].add(&layer_scores(w, g, d, hd, variant)))?;
+    Ok((scores, loss))
+}
+
+/// One calibration sample: preprocessed pixels, prompt ids (BOS first, 29871 last) and the
+/// teacher-forced targets (the 7 action token ids, optionally followed by EOS).
+#[derive(Debug, Clone)]
+pub struct CalibSample {
+    pub pixels: Vec<f32>,
+    pub prompt: Vec<u32>,
+    pub targets: Vec<u32>,
+}
+
+/// The decoder-side sample of a calibration sample (`x` from `OpenVla::decoder_input`).
+pub fn to_sample<R: Real>(
+    x: &[f32],
+    hidden: usize,
+    prompt_len: usize,
+    num_patches: usize,
+    targets: &[u32],
+) -> Sample<R> {
+    let rows = x.len() / hidden;
+    let first = num_patches + prompt_len - 1;
+    Sample {
+        x: x.iter().map(|&v| R::from_f64(v as f64)).collect(),
+        rows,
+        positions: (0..targets.len()).map(|k| first + k).collect(),
+        targets: targets.to_vec(),
+    }
+}
+
+/// Options of the WP stage.
+#[derive(Debug, Clone)]
+pub struct WpOptions {
+    /// Mean width ratio over the prunable layers.
+    pub ratio: f64,
+    pub allocation: Allocation,
+    pub round_mlp_to: usize,
+    pub protected: Protected,
+    pub variant: TaylorVariant,
+}
+
+impl Default for WpOptions {
+    fn default() -> Self {
+        WpOptions {
+            ratio: 0.0,
+            allocation: Allocation::default(),
+            round_mlp_to: 64,
+            protected: Protected::paper(),
+            variant: TaylorVariant::default(),
+        }
+    }
+}
+
+/// What the WP stage decided.
+#[derive(Debug, Clone, Serialize)]
+pub struct WpResult {
+    pub similarities: Vec<f64>,
+    pub ratios: Vec<f64>,
+    pub loss: f64,
+    pub scores: Vec<LayerScores>,
+    /// Per layer: kept query heads and kept channels (ascending).
+    pub kept_heads: Vec<Vec<usize>>,
+    pub kept_channels: Vec<Vec<usize>>,
+}
+
+/// Scores, allocation and kept groups of WP on a loaded model (f64 gradients on the CPU).
+pub fn wp_decide(
+    model: &OpenVla<Cpu>,
+    ck: &vla_runtime::checkpoint::Checkpoint,
+    spec: &ModelSpec,
+    samples: &[CalibSample],
+    opts: &WpOptions,
+) -> Result<WpResult> {
+    if samples.is_empty() {
+        return Err(Error::Usage("WP needs at least one calibration sample".into()));
+    }
+    let be = Cpu;
+    let n = spec.llm.layers.len();
+    let max_text = samples.iter().map(|s| s.prompt.len()).max().unwrap_or(1);
+    let max_new = samples.iter().map(|s| s.targets.len()).max().unwrap_or(1).max(1);
+    let mut ws = model.workspace(&be, max_text, max_new)?;
+    // §2.7: per-layer similarity, mean over samples of the per-token mean cosine.
+    let mut sims = vec![0.0; n];
+    let mut batch: Vec<Sample<f64>> = Vec::with_capacity(samples.len());
+    let t0 = Instant::now();
+    for s in samples {
+        let tf = model.teacher_forced(&be, &mut ws, &s.pixels, &s.prompt, &s.targets, Positions::Last, None, true)?;
+        sims.iter_mut().zip(&tf.layer_cosine).for_each(|(a, b)| *a += b / samples.len() as f64);
+        let x = model.decoder_input(&be, &mut ws, &s.pixels, &s.prompt, &s.targets)?;
+        batch.push(to_sample(&x, spec.llm.hidden, s.prompt.len(), model.num_patches(), &s.targets));
+    }
+    info!(ms = t0.elapsed().as_secs_f64() * 1e3, "wp: similarities and decoder inputs");
+    let dec = Decoder::<f64>::load(ck, &spec.llm)?;
+    let t1 = Instant::now();
+    let (scores, loss) = taylor_scores(&dec, &batch, opts.variant)?;
+    info!(ms = t1.elapsed().as_secs_f64() * 1e3, loss, "wp: Taylor scores");
+    drop(batch);
+    let stage = WidthStage {
+        amount: WidthAmount::Ratio(opts.ratio),
+        allocation: opts.allocation,
+        round_mlp_to: opts.round_mlp_to,
+        protected: opts.protected.clone(),
+        similarities: Some(sims.clone()),
+    };
+    let p = plan::plan(spec, &PruneSpec { depth: vec![], width: Some(stage), tokens: PAPER_TOKENS })?;
+    let mut kept_heads = Vec::with_capacity(n);
+    let mut kept_channels = Vec::with_capacity(n);
+    let mut ratios = Vec::with_capacity(n);
+    for (i, pl) in p.layers.iter().enumerate() {
+        let src = spec.llm.layers[i];
+        let group = src.num_heads.checked_div(src.num_kv_heads).unwrap_or(1);
+        let units = surgery::top_indices(&scores[i].heads, pl.num_kv_heads);
+        kept_heads.push(units.iter().flat_map(|u| u * group..(u + 1) * group).collect());
+        kept_channels.push(surgery::top_indices(&scores[i].channels, pl.intermediate));
+        ratios.push(pl.ratio);
+    }
+    Ok(WpResult { similarities: sims, ratios, loss, scores, kept_heads, kept_channels })
+}
+
+/// The surgery of a WP result on a model of architecture `spec` (no depth change).
+pub fn wp_surgery(spec: &ModelSpec, r: &WpResult, protected: &Protected) -> Result<SurgeryPlan> {
+    let n = spec.llm.layers.len();
+    let prot = protected.resolve(n)?;
+    let layers = (0..n)
+        .map(|i| {
+            let src = spec.llm.layers[i];
+            OutLayer {
+                terms: vec![Term { layer: i, coef: 1.0 }],
+                kept_heads: (r.kept_heads[i].len() != src.num_heads).then(|| r.kept_heads[i].clone()),
+                kept_channels: (r.kept_channels[i].len() != src.intermediate).then(|| r.kept_channels[i].clone()),
+                protected: prot.contains(&i),
+                ratio: r.ratios[i],
+            }
+        })
+        .collect();
+    Ok(SurgeryPlan { layers, merge_norms: true })
+}
+
+/// WP on the model directory `input` with the calibration `samples`; writes the pruned model to `out`.
+pub fn width_prune(
+    input: &Path,
+    out: &Path,
+    samples: &[CalibSample],
+    opts: &WpOptions,
+    wopts: &WriteOptions,
+) -> Result<(surgery::Outcome, WpResult)> {
+    let (_, spec, ck) = open_checkpoint(input)?;
+    let model = OpenVla::load(&Cpu, &ck, &spec)?;
+    let r = wp_decide(&model, &ck, &spec, samples, opts)?;
+    drop(model);
+    drop(ck);
+    let sp = wp_surgery(&spec, &r, &opts.protected)?;
+    let decisions: Vec<Value> = (0..spec.llm.layers.len())
+        .map(|i| json!({"layer": i, "heads": r.kept_heads[i].len(), "channels": r.kept_channels[i].len(), "ratio": r.ratios[i], "similarity": r.similarities[i]}))
+        .collect();
+    let width = json!({
+        "method": "WP",
+        "importance": format!("taylor first order ({})", serde_json::to_value(opts.variant).unwrap_or_default().as_str().unwrap_or("")),
+        "loss": "mean cross-entropy of the teacher-forced targets",
+        "calibration_loss": r.loss,
+        "samples": samples.len(),
+        "ratio_mean": opts.ratio,
+        "allocator": serde_json::to_value(opts.allocation.kind).unwrap_or_default(),
+        "beta": opts.allocation.beta,
+        "r_max": opts.allocation.r_max,
+        "round_mlp_to": opts.round_mlp_to,
+        "protected": opts.protected.0,
+        "similarities": r.similarities,
+        "per_layer_ratio": r.ratios,
+        "pruned_layers": decisions,
+    });
+    let recipe = json!({"name": "wp", "width": {"ratio": opts.ratio, "round_mlp_to": opts.round_mlp_to}});
+    let outcome = surgery::write_pruned(input, out, &sp, recipe, json!({"depth": Value::Null, "width": width}), wopts)?;
+    Ok((outcome, r))
+}
