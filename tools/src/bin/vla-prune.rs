@@ -38,6 +38,7 @@ use vla_tools::prune::plan::{
 use vla_tools::prune::proxy::{self, Evaluator};
 use vla_tools::prune::recipe::{Recipe, DEFAULT_ROUND_MLP_TO};
 use vla_tools::prune::skip;
+use vla_tools::prune::taylor::{width_prune, CalibSample, WpOptions};
 use vla_tools::prune::surgery::DepthEdit;
 use vla_tools::prune::surgery::{parse_layer_list, ApplyOptions, DepthOp, WriteOptions};
 use vla_tools::prune::{apply, apply_options_from_recipe, plan_json, plan_recipe};
@@ -139,6 +140,28 @@ enum Cmd {
         /// When a pass accepts nothing, apply its best candidate instead of stopping.
         #[arg(long)]
         fallback_best: bool,
+        #[arg(long)]
+        json: bool,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Width pruning: Taylor importance of heads and MLP channels from the calibration set's action
+    /// cross-entropy, per-layer ratios from input/output similarity (CPU gradients).
+    Wp {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        calib: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Mean width ratio over the prunable layers.
+        #[arg(long)]
+        ratio: f64,
+        /// MLP widths are rounded to a multiple of this (1 = the paper's floor rounding).
+        #[arg(long, default_value_t = DEFAULT_ROUND_MLP_TO)]
+        round_mlp_to: usize,
+        #[arg(long, default_value = "0,1,-1")]
+        protected: String,
         #[arg(long)]
         json: bool,
         #[arg(long)]
@@ -417,6 +440,25 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 print!("{}", oc.report.markdown());
                 println!("\nwrote {}", oc.out.display());
+            }
+        }
+        Cmd::Wp { model, calib: cpath, out, ratio, round_mlp_to, protected, json, quiet } => {
+            let c = CalibSet::load(&cpath)?;
+            let t0 = Instant::now();
+            let samples: Vec<CalibSample> = proxy::prepare(&model, &c, &c.samples)?
+                .into_iter()
+                .map(|p| CalibSample { pixels: p.pixels, prompt: p.prompt, targets: p.targets })
+                .collect();
+            let opts = WpOptions { ratio, round_mlp_to, protected: Protected::parse(&protected)?, ..WpOptions::default() };
+            let wopts = WriteOptions { progress: !(quiet || json), ..WriteOptions::default() };
+            let (oc, r) = width_prune(&model, &out, &samples, &opts, &wopts)?;
+            if json {
+                let v = json!({"out": oc.out, "decoder_layers": oc.decoder_layers, "total_parameters": oc.total_parameters,
+                    "loss": r.loss, "similarities": r.similarities, "ratios": r.ratios, "seconds": t0.elapsed().as_secs_f64()});
+                println!("{v}");
+            } else {
+                print!("{}", oc.report.markdown());
+                println!("\nwrote {} ({:.1} s)", oc.out.display(), t0.elapsed().as_secs_f64());
             }
         }
         Cmd::Talp {
