@@ -44,3 +44,6 @@ extern "C" __global__ void __launch_bounds__(1024) argmax(ArgmaxParams p) {
         if (lane == 0) p.ids[p.slot] = bi == 0x7fffffff ? 0u : (u32)bi;
     }
 }
+
+// Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(ArgmaxParams) == 24, "ArgmaxParams layout");

@@ -165,12 +165,22 @@ extern "C" __global__ void __launch_bounds__(128) attn_decode(AttnParams p) {
     const int n = max(0, je - jb);
     for (int d = tid; d < hd; d += 128) qs[d] = p.Q[h * hd + d];
     __syncthreads();
-    for (int jj = warp; jj < n; jj += 4) {
-        const float* kr = p.K + (size_t)(jb + jj) * p.ldk + kvh * hd;
-        float a = 0.0f;
-        for (int d = lane; d < hd; d += 32) a = fmaf(qs[d], kr[d], a);
-        a = warp_sum(a);
-        if (lane == 0) sc[jj] = a * p.scale;
+    // Each warp takes 4 keys at a time (all their loads in flight before the reductions).
+    for (int j0 = 4 * warp; j0 < n; j0 += 16) {
+        float a[4];
+#pragma unroll
+        for (int u = 0; u < 4; ++u) {
+            a[u] = 0.0f;
+            if (j0 + u < n) {
+                const float* kr = p.K + (size_t)(jb + j0 + u) * p.ldk + kvh * hd;
+                for (int d = lane; d < hd; d += 32) a[u] = fmaf(qs[d], kr[d], a[u]);
+            }
+        }
+#pragma unroll
+        for (int u = 0; u < 4; ++u) {
+            const float s = warp_sum(a[u]);
+            if (lane == 0 && j0 + u < n) sc[j0 + u] = s * p.scale;
+        }
     }
     __syncthreads();
     float mx = -VLA_INF;
@@ -224,3 +234,6 @@ extern "C" __global__ void __launch_bounds__(128) attn_combine(AttnParams p) {
         p.O[h * hd + d] = num / den;
     }
 }
+
+// Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(AttnParams) == 104, "AttnParams layout");

@@ -25,3 +25,36 @@ extern "C" __global__ void __launch_bounds__(256) fill_u32(FillParams p) {
     for (long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x; i < p.n; i += (long long)gridDim.x * blockDim.x)
         p.D[i] = p.value;
 }
+
+// Uniform random bf16 values in [-scale, scale) from a counter hash (benchmark weights made on the
+// device: no 13 GB upload).
+struct RandParams {
+    bf16_t* D;
+    long long n;
+    u64 seed;
+    float scale;
+};
+
+VLA_DEVICE u32 mix32(u64 x) {
+    x ^= x >> 33;
+    x *= 0xff51afd7ed558ccdULL;
+    x ^= x >> 33;
+    x *= 0xc4ceb9fe1a85ec53ULL;
+    x ^= x >> 33;
+    return (u32)x;
+}
+
+extern "C" __global__ void __launch_bounds__(256) fill_random_bf16(RandParams p) {
+    for (long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x; i < p.n; i += (long long)gridDim.x * blockDim.x) {
+        const float u = (float)(mix32(p.seed + (u64)i * 0x9E3779B97F4A7C15ULL) >> 8) * (1.0f / 16777216.0f);
+        const float v = (2.0f * u - 1.0f) * p.scale;
+        bf16_t r;
+        asm("cvt.rn.bf16.f32 %0, %1;" : "=h"(r) : "f"(v));
+        p.D[i] = r;
+    }
+}
+
+// Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(CopyParams) == 32, "CopyParams layout");
+static_assert(sizeof(FillParams) == 24, "FillParams layout");
+static_assert(sizeof(RandParams) == 32, "RandParams layout");

@@ -23,3 +23,6 @@ extern "C" __global__ void __launch_bounds__(256) set_rows(BlockParams p) {
         p.X[(size_t)r * p.ld + c] = p.P[i];
     }
 }
+
+// Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(BlockParams) == 32, "BlockParams layout");

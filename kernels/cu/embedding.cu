@@ -23,3 +23,6 @@ extern "C" __global__ void __launch_bounds__(128) embed(EmbedParams p) {
     const bf16_t* row = p.table + (size_t)id * p.ldw;
     for (int c = threadIdx.x; c < p.dim; c += blockDim.x) o[c] = bf16_to_f32(row[c]);
 }
+
+// Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(EmbedParams) == 56, "EmbedParams layout");

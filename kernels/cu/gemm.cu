@@ -1,68 +1,60 @@
 // Tensor-core GEMM for prefill and the vision towers: C[m, n] = sum_k A[m, k] * W[n, k].
-// A: f32 activations (rounded to bf16 when a fragment is built, as the reference rounds activations
-// before every bf16 product); W: bf16 weights [N][ldw] (ldw a multiple of 8, zero-padded past K).
-// mma.sync m16n8k16 bf16 -> f32, a 3-stage cp.async pipeline, any M and N, any K (the weight rows are
-// padded; the A tile is zero-filled past K and M). Fused epilogue: bias, exact GELU, per-channel scale
-// (LayerScale), residual add; or, in the DUAL variant, SiLU(x·Gᵀ) ⊙ (x·Uᵀ) for the LLaMA MLP.
+// A: bf16 activations [M][lda] (the host converts the f32 activations once per product with
+// `to_bf16`, which is also where the reference rounds activations to bf16); W: bf16 weights
+// [N][ldw]. Both row strides are multiples of 8 and zero padded past K, so every tile row is
+// 16-byte aligned. mma.sync m16n8k16 bf16 -> f32 with ldmatrix fragments, a 4-stage cp.async
+// pipeline, any M and N. Fused epilogue: bias, exact GELU, per-channel scale (LayerScale), residual
+// add; or, in the DUAL variant, SiLU(x·Gᵀ) ⊙ (x·Uᵀ) for the LLaMA MLP. Split-K (gridDim.z > 1)
+// writes raw partial sums to `partial` ([z][M][N]); `splitk_reduce` then sums and applies the epilogue.
 
 struct GemmParams {
-    const float* A;    // row m at A + m * lda
+    const bf16_t* A;   // row m at A + m * lda
     const bf16_t* W;   // [N][ldw]
     const bf16_t* W2;  // DUAL: the up projection, same shape as W
     float* C;          // row m at C + m * ldc
+    float* partial;    // split-K partial sums, or null
     Epilogue ep;
     int M, N, K, lda, ldw, ldc;
+    int k_split;       // K range of one split (a multiple of 32)
+    int pad;
 };
 
-template <int BM, int BN, int WM, int WN, int STAGES, bool DUAL, bool AVEC>
+template <int BM, int BN, int WM, int WN, int STAGES, bool DUAL>
 __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
     constexpr int BK = 32;
-    constexpr int AS = BK + 8;  // f32 row stride of the A tile: conflict-free 8-byte fragment loads
-    constexpr int BS = BK + 8;  // bf16 row stride of the W tile: conflict-free ldmatrix
+    constexpr int SS = BK + 8;  // bf16 row stride of both tiles: conflict-free ldmatrix
     constexpr int WARPS_N = BN / WN;
     constexpr int THREADS = (BM / WM) * WARPS_N * 32;
     constexpr int MI = WM / 16, NI = WN / 8;
     static_assert(NI % 2 == 0, "ldmatrix.x4 loads two n-tiles");
-    float* As = reinterpret_cast<float*>(smem);
-    bf16_t* Bs = reinterpret_cast<bf16_t*>(smem + STAGES * BM * AS * 4);
+    bf16_t* As = reinterpret_cast<bf16_t*>(smem);
+    bf16_t* Bs = As + STAGES * BM * SS;
 
     const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
     const int wm = warp / WARPS_N, wn = warp % WARPS_N;
     const int g = lane >> 2, t = lane & 3;
     const int m0 = blockIdx.y * BM;
     const int n0 = blockIdx.x * (DUAL ? BN / 2 : BN);
-    const int ktiles = (p.K + BK - 1) / BK;
+    const int kb = blockIdx.z * p.k_split;
+    const int ke = min(p.K, kb + p.k_split);
+    const int ktiles = ke > kb ? (ke - kb + BK - 1) / BK : 0;
 
     auto load_tile = [&](int stage, int kt) {
-        const int k0 = kt * BK;
-        float* as = As + stage * BM * AS;
-        if (AVEC) {
+        const int k0 = kb + kt * BK;
+        bf16_t* as = As + stage * BM * SS;
 #pragma unroll
-            for (int c = tid; c < BM * BK / 4; c += THREADS) {
-                const int r = c / (BK / 4), kc = (c % (BK / 4)) * 4;
-                const int gm = m0 + r, gk = k0 + kc;
-                const float* src = p.A;
-                int bytes = 0;
-                if (gm < p.M && gk < p.K) {
-                    src = p.A + (size_t)gm * p.lda + gk;
-                    bytes = 16;
-                }
-                cp_async16(as + r * AS + kc, src, bytes);
+        for (int c = tid; c < BM * BK / 8; c += THREADS) {
+            const int r = c / (BK / 8), kc = (c % (BK / 8)) * 8;
+            const int gm = m0 + r, gk = k0 + kc;
+            const bf16_t* src = p.A;
+            int bytes = 0;
+            if (gm < p.M && gk < ke) {
+                src = p.A + (size_t)gm * p.lda + gk;
+                bytes = 16;
             }
-        } else {
-            for (int c = tid; c < BM * BK; c += THREADS) {
-                const int r = c / BK, kc = c % BK;
-                const int gm = m0 + r, gk = k0 + kc;
-                const float* src = p.A;
-                int bytes = 0;
-                if (gm < p.M && gk < p.K) {
-                    src = p.A + (size_t)gm * p.lda + gk;
-                    bytes = 4;
-                }
-                cp_async4(as + r * AS + kc, src, bytes);
-            }
+            cp_async16(as + r * SS + kc, src, bytes);
         }
-        bf16_t* bs = Bs + stage * BN * BS;
+        bf16_t* bs = Bs + stage * BN * SS;
 #pragma unroll
         for (int c = tid; c < BN * BK / 8; c += THREADS) {
             const int r = c / (BK / 8), kc = (c % (BK / 8)) * 8;
@@ -79,11 +71,11 @@ __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
             }
             const bf16_t* src = p.W;
             int bytes = 0;
-            if (gn < p.N && gk < p.K) {
+            if (gn < p.N && gk < ke) {
                 src = w + (size_t)gn * p.ldw + gk;
                 bytes = 16;
             }
-            cp_async16(bs + r * BS + kc, src, bytes);
+            cp_async16(bs + r * SS + kc, src, bytes);
         }
     };
 
@@ -108,29 +100,23 @@ __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
         if (nk < ktiles) load_tile(nk % STAGES, nk);
         cp_async_commit();
 
-        const float* as = As + (kt % STAGES) * BM * AS;
-        const bf16_t* bs = Bs + (kt % STAGES) * BN * BS;
+        const bf16_t* as = As + (kt % STAGES) * BM * SS;
+        const bf16_t* bs = Bs + (kt % STAGES) * BN * SS;
 #pragma unroll
         for (int kk = 0; kk < BK / 16; ++kk) {
             u32 af[MI][4];
 #pragma unroll
             for (int i = 0; i < MI; ++i) {
-                const float* a = as + (wm * WM + i * 16 + g) * AS + kk * 16 + 2 * t;
-                const float2 x0 = *reinterpret_cast<const float2*>(a);
-                const float2 x1 = *reinterpret_cast<const float2*>(a + 8 * AS);
-                const float2 x2 = *reinterpret_cast<const float2*>(a + 8);
-                const float2 x3 = *reinterpret_cast<const float2*>(a + 8 * AS + 8);
-                af[i][0] = pack_bf16x2(x0.x, x0.y);
-                af[i][1] = pack_bf16x2(x1.x, x1.y);
-                af[i][2] = pack_bf16x2(x2.x, x2.y);
-                af[i][3] = pack_bf16x2(x3.x, x3.y);
+                const int arow = wm * WM + i * 16 + (lane & 15);
+                const int acol = kk * 16 + (lane >> 4) * 8;
+                ldmatrix_x4(af[i][0], af[i][1], af[i][2], af[i][3], as + arow * SS + acol);
             }
             u32 bfr[NI][2];
 #pragma unroll
             for (int j = 0; j < NI; j += 2) {
                 const int nrow = wn * WN + j * 8 + (lane & 7) + ((lane >> 4) << 3);
                 const int kcol = kk * 16 + ((lane >> 3) & 1) * 8;
-                ldmatrix_x4(bfr[j][0], bfr[j][1], bfr[j + 1][0], bfr[j + 1][1], bs + nrow * BS + kcol);
+                ldmatrix_x4(bfr[j][0], bfr[j][1], bfr[j + 1][0], bfr[j + 1][1], bs + nrow * SS + kcol);
             }
 #pragma unroll
             for (int i = 0; i < MI; ++i)
@@ -147,11 +133,11 @@ __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
         for (int h = 0; h < 2; ++h) {
             const int row = m0 + wm * WM + i * 16 + g + h * 8;
             if (row >= p.M) continue;
-            float* crow = p.C + (size_t)row * p.ldc;
 #pragma unroll
             for (int j = 0; j < NI; ++j) {
                 if (DUAL) {
                     if (j & 1) continue;
+                    float* crow = p.C + (size_t)row * p.ldc;
                     const int col = n0 + ((wn * WN + j * 8) >> 4) * 8 + 2 * t;
 #pragma unroll
                     for (int e = 0; e < 2; ++e) {
@@ -159,9 +145,17 @@ __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
                     }
                 } else {
                     const int col = n0 + wn * WN + j * 8 + 2 * t;
+                    if (p.partial) {
+                        float* prow = p.partial + ((size_t)blockIdx.z * p.M + row) * p.N;
 #pragma unroll
-                    for (int e = 0; e < 2; ++e) {
-                        if (col + e < p.N) store_out(p.ep, crow + col + e, apply_epilogue(p.ep, acc[i][j][2 * h + e], col + e));
+                        for (int e = 0; e < 2; ++e)
+                            if (col + e < p.N) prow[col + e] = acc[i][j][2 * h + e];
+                    } else {
+                        float* crow = p.C + (size_t)row * p.ldc;
+#pragma unroll
+                        for (int e = 0; e < 2; ++e) {
+                            if (col + e < p.N) store_out(p.ep, crow + col + e, apply_epilogue(p.ep, acc[i][j][2 * h + e], col + e));
+                        }
                     }
                 }
             }
@@ -169,19 +163,67 @@ __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
     }
 }
 
-#define VLA_GEMM(name, BM, BN, WM, WN, DUAL, AVEC)                                                   \
+#define VLA_GEMM(name, BM, BN, WM, WN, DUAL)                                                         \
     extern "C" __global__ void __launch_bounds__((BM / WM) * (BN / WN) * 32) name(GemmParams p) {   \
         extern __shared__ __align__(16) char smem[];                                                 \
-        gemm_body<BM, BN, WM, WN, 3, DUAL, AVEC>(p, smem);                                           \
+        gemm_body<BM, BN, WM, WN, 4, DUAL>(p, smem);                                                 \
     }
 
 // Tile configurations (BM x BN, warp tile WM x WN); the host picks the largest that fills the GPU.
-VLA_GEMM(gemm_128x128, 128, 128, 64, 32, false, true)
-VLA_GEMM(gemm_64x128, 64, 128, 32, 32, false, true)
-VLA_GEMM(gemm_64x64, 64, 64, 32, 32, false, true)
-// A not 16-byte aligned (odd strides or offsets): 4-byte copies of A.
-VLA_GEMM(gemm_64x64_a4, 64, 64, 32, 32, false, false)
+VLA_GEMM(gemm_128x128, 128, 128, 64, 32, false)
+VLA_GEMM(gemm_64x128, 64, 128, 32, 32, false)
+VLA_GEMM(gemm_64x64, 64, 64, 32, 32, false)
 // SiLU(x·Gᵀ) ⊙ (x·Uᵀ): BN/2 output columns per block.
-VLA_GEMM(gemm_dual_128x128, 128, 128, 64, 32, true, true)
-VLA_GEMM(gemm_dual_64x128, 64, 128, 32, 32, true, true)
-VLA_GEMM(gemm_dual_64x64_a4, 64, 64, 32, 32, true, false)
+VLA_GEMM(gemm_dual_128x128, 128, 128, 64, 32, true)
+VLA_GEMM(gemm_dual_64x128, 64, 128, 32, 32, true)
+VLA_GEMM(gemm_dual_64x64, 64, 64, 32, 32, true)
+
+// Sums the split-K partials and applies the epilogue. One thread per output element.
+struct ReduceParams {
+    const float* partial;  // [splits][M][N]
+    float* C;
+    Epilogue ep;
+    int M, N, ldc, splits;
+};
+
+extern "C" __global__ void __launch_bounds__(256) splitk_reduce(ReduceParams p) {
+    const long long total = (long long)p.M * p.N;
+    for (long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x; i < total; i += (long long)gridDim.x * blockDim.x) {
+        float s = 0.0f;
+        for (int z = 0; z < p.splits; ++z) s += p.partial[(size_t)z * total + i];
+        const int row = (int)(i / p.N), col = (int)(i % p.N);
+        store_out(p.ep, p.C + (size_t)row * p.ldc + col, apply_epilogue(p.ep, s, col));
+    }
+}
+
+// f32 activations (any stride and alignment) -> bf16 rows of `ldd` (a multiple of 8), zero padded
+// past `cols`: the GEMM's A operand. One thread per 8 output elements (one 16-byte store).
+struct ToBf16Params {
+    const float* S;  // row r at S + r * lds
+    bf16_t* D;       // row r at D + r * ldd
+    int rows, cols, lds, ldd;
+};
+
+extern "C" __global__ void __launch_bounds__(256) to_bf16(ToBf16Params p) {
+    const int per_row = p.ldd >> 3;
+    const long long total = (long long)p.rows * per_row;
+    for (long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x; i < total; i += (long long)gridDim.x * blockDim.x) {
+        const int r = (int)(i / per_row), c0 = (int)(i % per_row) * 8;
+        const float* s = p.S + (size_t)r * p.lds;
+        float v[8];
+#pragma unroll
+        for (int e = 0; e < 8; ++e) v[e] = c0 + e < p.cols ? s[c0 + e] : 0.0f;
+        uint4 o;
+        o.x = pack_bf16x2(v[0], v[1]);
+        o.y = pack_bf16x2(v[2], v[3]);
+        o.z = pack_bf16x2(v[4], v[5]);
+        o.w = pack_bf16x2(v[6], v[7]);
+        *reinterpret_cast<uint4*>(p.D + (size_t)r * p.ldd + c0) = o;
+    }
+}
+
+// Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(GemmParams) == 96, "GemmParams layout");
+static_assert(sizeof(Epilogue) == 24, "Epilogue layout");
+static_assert(sizeof(ReduceParams) == 56, "ReduceParams layout");
+static_assert(sizeof(ToBf16Params) == 32, "ToBf16Params layout");

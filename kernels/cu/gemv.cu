@@ -130,3 +130,6 @@ VLA_GEMV(gemv_r8_xs, 8, false, false)
 VLA_GEMV(gemv_dual_r1, 1, true, true)
 VLA_GEMV(gemv_dual_r8, 8, true, true)
 VLA_GEMV(gemv_dual_r8_xs, 8, true, false)
+
+// Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(GemvParams) == 80, "GemvParams layout");

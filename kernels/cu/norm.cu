@@ -37,3 +37,6 @@ extern "C" __global__ void __launch_bounds__(256) layer_norm(NormParams p) {
     const float inv = 1.0f / sqrtf(var + p.eps);
     for (int j = threadIdx.x; j < p.dim; j += blockDim.x) y[j] = ((x[j] - mean) * inv) * p.W[j] + p.B[j];
 }
+
+// Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(NormParams) == 48, "NormParams layout");

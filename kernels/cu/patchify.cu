@@ -19,3 +19,6 @@ extern "C" __global__ void __launch_bounds__(256) patchify(PatchParams p) {
         p.out[i] = p.px[((size_t)(p.c0 + c) * p.size + py * p.patch + ky) * p.size + pxx * p.patch + kx];
     }
 }
+
+// Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(PatchParams) == 32, "PatchParams layout");

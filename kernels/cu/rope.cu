@@ -19,12 +19,21 @@ extern "C" __global__ void __launch_bounds__(256) rope(RopeParams p) {
         const int h = (int)(rh % p.heads);
         const int r = (int)(rh / p.heads);
         const int pos = p.pos0 + r + (p.pos_dev ? *p.pos_dev : 0);
-        const float inv_freq = 1.0f / powf(p.theta, (float)(2 * i) / (float)p.hd);
-        float s, c;
-        sincosf((float)pos * inv_freq, &s, &c);
+        // theta^e and sin/cos in double, rounded once to f32: the correctly rounded f32 values the
+        // CPU reference's libm gives (CUDA's powf/sincosf are 1-2 ulp off, which at positions in the
+        // thousands moves angles by ~1e-4). A few thousand calls per step: the cost is noise.
+        const float e = (float)(2 * i) / (float)p.hd;
+        const float inv_freq = 1.0f / (float)pow((double)p.theta, (double)e);
+        const float ang = (float)pos * inv_freq;
+        double sd, cd;
+        sincos((double)ang, &sd, &cd);
+        const float s = (float)sd, c = (float)cd;
         float* x = p.X + (size_t)r * p.ld + h * p.hd;
         const float x1 = x[i], x2 = x[i + half];
         x[i] = x1 * c - x2 * s;
         x[i + half] = x2 * c + x1 * s;
     }
 }
+
+// Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(RopeParams) == 40, "RopeParams layout");

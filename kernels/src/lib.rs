@@ -44,10 +44,11 @@ pub const GEMM: Source = Source {
         "gemm_128x128",
         "gemm_64x128",
         "gemm_64x64",
-        "gemm_64x64_a4",
         "gemm_dual_128x128",
         "gemm_dual_64x128",
-        "gemm_dual_64x64_a4",
+        "gemm_dual_64x64",
+        "splitk_reduce",
+        "to_bf16",
     ],
 };
 pub const GEMV: Source = Source {
@@ -72,7 +73,8 @@ pub const NORM: Source = Source { name: "norm", code: include_str!("../cu/norm.c
 pub const ROPE: Source = Source { name: "rope", code: include_str!("../cu/rope.cu"), kernels: &["rope"] };
 pub const ELEMENTWISE: Source =
     Source { name: "elementwise", code: include_str!("../cu/elementwise.cu"), kernels: &["add_block", "set_rows"] };
-pub const COPY: Source = Source { name: "copy", code: include_str!("../cu/copy.cu"), kernels: &["copy2d", "fill_u32"] };
+pub const COPY: Source =
+    Source { name: "copy", code: include_str!("../cu/copy.cu"), kernels: &["copy2d", "fill_u32", "fill_random_bf16"] };
 pub const EMBEDDING: Source = Source { name: "embedding", code: include_str!("../cu/embedding.cu"), kernels: &["embed"] };
 pub const PATCHIFY: Source = Source { name: "patchify", code: include_str!("../cu/patchify.cu"), kernels: &["patchify"] };
 pub const ARGMAX: Source = Source { name: "argmax", code: include_str!("../cu/argmax.cu"), kernels: &["argmax"] };

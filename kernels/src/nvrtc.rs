@@ -332,7 +332,7 @@ pub struct KernelInfo {
 
 fn num_before(s: &str, word: &str) -> Option<u32> {
     let i = s.find(word)?;
-    s[..i].split(|c: char| !c.is_ascii_digit()).filter(|t| !t.is_empty()).last()?.parse().ok()
+    s[..i].split(|c: char| !c.is_ascii_digit()).rfind(|t| !t.is_empty())?.parse().ok()
 }
 
 /// Parses `ptxas -v` output (in an NVRTC log) into one entry per kernel.

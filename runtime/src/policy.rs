@@ -157,10 +157,21 @@ impl Policy {
                 let ws = model.workspace(&be, options.max_prompt_tokens, n_new)?;
                 Box::new(BackendEngine { be, model, ws })
             }
+            #[cfg(feature = "cuda")]
+            Device::Cuda(n) => {
+                let be = crate::backend::cuda::Cuda::new(n)?;
+                let model = OpenVla::load(&be, &ck, &spec)?;
+                let ws = model.workspace(&be, options.max_prompt_tokens, n_new)?;
+                Box::new(BackendEngine { be, model, ws })
+            }
+            #[cfg(not(feature = "cuda"))]
             Device::Cuda(n) => {
                 return Err(Error::Backend {
                     backend: "cuda",
-                    msg: format!("device cuda:{n} requested, but this build has no CUDA backend yet; use --device cpu"),
+                    msg: format!(
+                        "device cuda:{n} requested, but this build has no CUDA backend (build with `--features cuda`); \
+                         use --device cpu"
+                    ),
                 })
             }
         };

@@ -6,6 +6,8 @@
 //! decode step allocates nothing (the CUDA backend captures it as a graph).
 
 pub mod cpu;
+#[cfg(feature = "cuda")]
+pub mod cuda;
 
 use crate::checkpoint::TensorRef;
 use crate::error::Result;
@@ -170,4 +172,22 @@ pub trait Backend {
 
     /// `ids[slot] = argmax(logits[0..n])`, ties to the lowest id, on the device.
     fn argmax(&self, logits: &Self::Buf, n: usize, ids: &mut Self::Ids, slot: usize) -> Result<()>;
+
+    /// Replays the work recorded under `key` (a CUDA graph of the decode steps). `Ok(false)` when
+    /// nothing is recorded under `key`; the default backend records nothing.
+    fn graph_replay(&self, _key: u64) -> Result<bool> {
+        Ok(false)
+    }
+
+    /// Starts recording the ops that follow under `key` instead of running them; `Ok(false)` when
+    /// this backend does not record (then the caller runs the ops eagerly).
+    fn graph_begin(&self, _key: u64) -> Result<bool> {
+        Ok(false)
+    }
+
+    /// Ends the recording begun by [`graph_begin`](Self::graph_begin). The recorded work has not
+    /// run yet: replay it with [`graph_replay`](Self::graph_replay).
+    fn graph_end(&self, _key: u64) -> Result<()> {
+        Ok(())
+    }
 }

@@ -37,7 +37,11 @@ pub struct Workspace<B: Backend> {
     pub llm: LlmState<B>,
     max_text: usize,
     max_new: usize,
+    /// Identifies this workspace's buffers in graph keys (a recorded graph holds their addresses).
+    id: u64,
 }
+
+static NEXT_WORKSPACE: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
 
 pub struct OpenVla<B: Backend> {
     pub spec: ModelSpec,
@@ -87,6 +91,7 @@ impl<B: Backend> OpenVla<B> {
             llm: self.llm.state(be, np + max_text + new_tokens)?,
             max_text,
             max_new: new_tokens,
+            id: NEXT_WORKSPACE.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
         })
     }
 
@@ -156,16 +161,51 @@ impl<B: Backend> OpenVla<B> {
         }
         let base = ids.len();
         be.argmax(&st.logits, self.spec.llm.vocab, &mut ws.ids, base)?;
-        for k in 1..n {
-            // The token chosen at step k-1 is embedded on the device: no host round trip.
-            be.embed(&self.llm.embed, &ws.ids, base + k - 1, 1, &mut st.h, 0)?;
-            self.llm.forward(be, st, 1, t + k - 1)?;
-            if keep_hidden {
-                hidden.extend(be.read(&st.y, 0, d)?);
+        if keep_hidden || n == 1 {
+            self.decode_steps(be, ws, base, t, n, keep_hidden.then_some(&mut hidden))?;
+        } else {
+            // The decode steps need nothing from the host: record them once per (workspace, prompt
+            // length, tokens) as a graph where the backend can, and replay it.
+            let key = (ws.id << 32) ^ ((t as u64) << 8) ^ n as u64;
+            if !be.graph_replay(key)? {
+                if be.graph_begin(key)? {
+                    let recorded = self.decode_steps(be, ws, base, t, n, None);
+                    let ended = be.graph_end(key);
+                    recorded?;
+                    ended?;
+                    if !be.graph_replay(key)? {
+                        return Err(Error::Backend { backend: be.name(), msg: "recorded decode graph is missing".into() });
+                    }
+                } else {
+                    self.decode_steps(be, ws, base, t, n, None)?;
+                }
             }
-            be.argmax(&st.logits, self.spec.llm.vocab, &mut ws.ids, base + k)?;
         }
         let tokens = be.read_ids(&ws.ids, base, n)?;
         Ok(Generation { tokens, hidden, seq_len: t })
+    }
+
+    /// Decode steps 1..n after a prefill of `t` positions: the token chosen at step k-1 is embedded
+    /// on the device (no host round trip), so the steps can be recorded as one graph.
+    fn decode_steps(
+        &self,
+        be: &B,
+        ws: &mut Workspace<B>,
+        base: usize,
+        t: usize,
+        n: usize,
+        mut hidden: Option<&mut Vec<f32>>,
+    ) -> Result<()> {
+        let d = self.spec.llm.hidden;
+        let st = &mut ws.llm;
+        for k in 1..n {
+            be.embed(&self.llm.embed, &ws.ids, base + k - 1, 1, &mut st.h, 0)?;
+            self.llm.forward(be, st, 1, t + k - 1)?;
+            if let Some(h) = hidden.as_deref_mut() {
+                h.extend(be.read(&st.y, 0, d)?);
+            }
+            be.argmax(&st.logits, self.spec.llm.vocab, &mut ws.ids, base + k)?;
+        }
+        Ok(())
     }
 }

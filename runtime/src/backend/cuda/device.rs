@@ -1,0 +1,160 @@
+//! Opening a GPU: driver probe, context and stream, kernel compilation (NVRTC, disk cache) and the
+//! table of loaded kernels. Every failure is a typed [`Error::Backend`], never a panic: cudarc panics
+//! when a library or symbol is missing, so the driver is probed first and the first calls into it
+//! run under `catch_unwind`.
+
+use std::collections::HashMap;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::Arc;
+use std::time::Instant;
+
+use cudarc::driver::sys::{CUdevice_attribute, CUfunction_attribute};
+use cudarc::driver::{CudaContext, CudaFunction, CudaStream};
+use cudarc::nvrtc::Ptx;
+use tracing::{debug, info};
+use vla_kernels::nvrtc::{self, CompileOptions};
+
+use super::err;
+use crate::error::Result;
+
+/// What the backend knows about its GPU.
+#[derive(Debug, Clone)]
+pub struct DeviceInfo {
+    pub ordinal: usize,
+    pub name: String,
+    /// e.g. `sm_90`.
+    pub arch: String,
+    pub sms: usize,
+    pub smem_optin: usize,
+    pub total_mem: usize,
+    /// Where libnvrtc came from, and how many modules came from the disk cache.
+    pub nvrtc: String,
+    pub cached_modules: usize,
+    /// Kernel modules (source files) loaded.
+    pub modules: usize,
+    pub compile_ms: f64,
+}
+
+pub(super) struct Opened {
+    pub ctx: Arc<CudaContext>,
+    pub stream: Arc<CudaStream>,
+    pub funcs: HashMap<&'static str, CudaFunction>,
+    pub info: DeviceInfo,
+}
+
+fn guarded<T>(what: &str, f: impl FnOnce() -> std::result::Result<T, cudarc::driver::DriverError>) -> Result<T> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(Ok(v)) => Ok(v),
+        Ok(Err(e)) => Err(err(format!("{what}: {e}"))),
+        Err(p) => {
+            let msg = p
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "panic in the CUDA bindings".into());
+            Err(err(format!("{what}: {msg}")))
+        }
+    }
+}
+
+/// Dynamic shared memory each kernel may need beyond the default 48 KB.
+fn smem_needs() -> Vec<(&'static str, usize)> {
+    vec![
+        ("gemm_128x128", super::gemm_smem(128, 128)),
+        ("gemm_64x128", super::gemm_smem(64, 128)),
+        ("gemm_64x64", super::gemm_smem(64, 64)),
+        ("gemm_dual_128x128", super::gemm_smem(128, 128)),
+        ("gemm_dual_64x128", super::gemm_smem(64, 128)),
+        ("gemm_dual_64x64", super::gemm_smem(64, 64)),
+        ("attn_prefill_d256", super::attn_prefill_smem(256)),
+        ("attn_decode", 48 * 1024),
+    ]
+}
+
+pub(super) fn open(ordinal: usize) -> Result<Opened> {
+    // SAFETY: only dlopen()s the driver by cudarc's candidate names.
+    if !unsafe { cudarc::driver::sys::is_culib_present() } {
+        return Err(err(format!(
+            "cuda:{ordinal}: the NVIDIA driver library (libcuda.so.1) was not found: no NVIDIA driver on this \
+             machine, or its folder is not on LD_LIBRARY_PATH / in the ld.so cache"
+        )));
+    }
+    let count = guarded("cuInit / cuDeviceGetCount", CudaContext::device_count)?;
+    if count <= 0 {
+        return Err(err(format!("cuda:{ordinal}: the driver reports no CUDA device")));
+    }
+    if ordinal >= count as usize {
+        return Err(err(format!("cuda:{ordinal} requested, but the driver reports {count} device(s) (cuda:0..{})", count - 1)));
+    }
+    let ctx = guarded(&format!("cuda:{ordinal}: creating the context"), || CudaContext::new(ordinal))?;
+    // One stream, ordered by hand: no per-slice event bookkeeping (keeps launches and graph capture lean).
+    // SAFETY: called before any allocation of this backend; all its work goes to one stream.
+    unsafe { ctx.disable_event_tracking() };
+    let stream = guarded("creating a stream", || ctx.new_stream())?;
+    let name = guarded("device name", || ctx.name())?;
+    let (maj, min) = guarded("compute capability", || ctx.compute_capability())?;
+    if maj < 8 {
+        return Err(err(format!(
+            "cuda:{ordinal} ({name}) has compute capability {maj}.{min}; the kernels need 8.0 or newer (Ampere+)"
+        )));
+    }
+    let arch = format!("sm_{maj}{min}");
+    let sms = guarded("SM count", || ctx.attribute(CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT))? as usize;
+    let smem_optin =
+        guarded("shared memory", || ctx.attribute(CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MAX_SHARED_MEMORY_PER_BLOCK_OPTIN))?
+            as usize;
+    let total_mem = guarded("memory size", || ctx.total_mem())?;
+
+    let nvrtc_from = nvrtc::load_nvrtc().map_err(|e| err(format!("NVRTC: {e}")))?;
+    let opts = CompileOptions { ptxas_verbose: true, line_info: true, cache_dir: nvrtc::default_cache_dir() };
+    let t0 = Instant::now();
+    // Compile the sources in parallel (NVRTC programs are independent).
+    let compiled: Vec<std::result::Result<nvrtc::Compiled, String>> = std::thread::scope(|s| {
+        let handles: Vec<_> = vla_kernels::SOURCES
+            .iter()
+            .map(|src| {
+                let (arch, opts) = (&arch, &opts);
+                s.spawn(move || nvrtc::compile(src, arch, opts).map_err(|e| e.to_string()))
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err("NVRTC thread panicked".to_string()))).collect()
+    });
+    let compile_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let mut funcs = HashMap::new();
+    let mut cached = 0;
+    for (src, c) in vla_kernels::SOURCES.iter().zip(compiled) {
+        let c = c.map_err(|e| err(format!("compiling kernels for {arch}: {e}")))?;
+        cached += c.cached as usize;
+        for k in nvrtc::parse_ptxas(&c.log) {
+            debug!(kernel = %k.name, regs = k.registers, spill_st = k.spill_stores, spill_ld = k.spill_loads, stack = k.stack_bytes, "ptxas");
+        }
+        let module = guarded(&format!("loading module {} ({arch})", src.name), || ctx.load_module(Ptx::from_binary(c.cubin)))?;
+        for k in src.kernels {
+            let f = guarded(&format!("kernel {k}"), || module.load_function(k))?;
+            funcs.insert(*k, f);
+        }
+    }
+    for (k, need) in smem_needs() {
+        if need > 48 * 1024 {
+            let f = funcs.get(k).ok_or_else(|| err(format!("kernel {k} missing")))?;
+            let v = need.min(smem_optin) as i32;
+            guarded(&format!("{k}: shared memory limit"), || {
+                f.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, v)
+            })?;
+        }
+    }
+    let info = DeviceInfo {
+        ordinal,
+        name,
+        arch,
+        sms,
+        smem_optin,
+        total_mem,
+        nvrtc: nvrtc_from,
+        cached_modules: cached,
+        modules: vla_kernels::SOURCES.len(),
+        compile_ms,
+    };
+    info!(device = %info.name, arch = %info.arch, sms, cached, ms = compile_ms, "CUDA backend ready");
+    Ok(Opened { ctx, stream, funcs, info })
+}

@@ -1,0 +1,897 @@
+//! The CUDA backend (feature `cuda`): the kernels of `vla-kernels`, compiled with NVRTC for the
+//! GPU's own architecture at construction (CUBINs cached on disk), launched on one stream.
+//!
+//! Storage: weight matrices are bf16 on the device, uploaded once, rows padded to a multiple of 8
+//! elements (zeros) so every weight row is 16-byte aligned; activations, parameter vectors and the KV
+//! cache are f32, like the CPU reference, so every elementwise op, norm and softmax matches it to
+//! f32 rounding. Products round their activation operand to bf16 on the tensor-core path (rows > 8,
+//! as the reference's bf16 activations are) and keep it f32 on the GEMV path (decode, rows ≤ 8).
+//!
+//! Every buffer comes from [`Backend::alloc`] (the model plans them at load); the ops themselves
+//! never allocate, except the attention split scratch, which grows once to the largest decode shape
+//! seen (stream-ordered, before any graph capture).
+
+mod device;
+pub mod params;
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use cudarc::driver::sys::{CUgraphInstantiate_flags, CUstreamCaptureMode};
+use cudarc::driver::{
+    CudaContext, CudaFunction, CudaGraph, CudaSlice, CudaStream, DevicePtr, DeviceRepr, LaunchConfig, PushKernelArg,
+};
+use half::bf16;
+
+/// The cudarc this backend is built on (benchmarks and tests use its events, graphs and cuBLAS).
+pub use cudarc;
+pub use device::DeviceInfo;
+use params::*;
+
+use super::{Activation, AttentionShape, Backend, Layout};
+use crate::checkpoint::{Dtype, TensorRef};
+use crate::error::{Error, Result};
+
+pub(crate) fn err(msg: impl Into<String>) -> Error {
+    Error::Backend { backend: "cuda", msg: msg.into() }
+}
+
+/// Dynamic shared memory of a GEMM tile configuration (4 stages of BM×40 and BN×40 bf16 tiles;
+/// see gemm.cu).
+pub(crate) const fn gemm_smem(bm: usize, bn: usize) -> usize {
+    4 * (bm + bn) * 40 * 2
+}
+
+/// Dynamic shared memory of the prefill attention kernel for head dim `hd` (Q, K, V tiles).
+pub(crate) const fn attn_prefill_smem(hd: usize) -> usize {
+    (16 * hd + 32 * (hd + 1) + 32 * hd) * 4
+}
+
+/// Rows up to which a product runs as a GEMV (decode) instead of the tensor-core GEMM.
+pub const GEMV_MAX_ROWS: usize = 8;
+
+/// Activations: f32 on the device.
+pub struct CudaBuf {
+    data: CudaSlice<f32>,
+    len: usize,
+}
+
+impl CudaBuf {
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// A weight matrix `[rows, cols]` in bf16, row stride `ld` (a multiple of 8, zero padded).
+pub struct CudaMat {
+    pub rows: usize,
+    pub cols: usize,
+    pub ld: usize,
+    data: CudaSlice<u16>,
+}
+
+impl CudaMat {
+    /// The device storage (bf16 bits, `rows × ld`), e.g. to hand to cuBLAS as a yardstick.
+    pub fn raw(&self) -> &CudaSlice<u16> {
+        &self.data
+    }
+}
+
+/// A parameter vector (bias, norm weight, position embedding) in f32.
+pub struct CudaVector {
+    data: CudaSlice<f32>,
+    len: usize,
+}
+
+/// Token ids on the device.
+pub struct CudaIds {
+    data: CudaSlice<u32>,
+    len: usize,
+}
+
+/// The CUDA backend on one GPU.
+pub struct Cuda {
+    ctx: Arc<CudaContext>,
+    stream: Arc<CudaStream>,
+    funcs: HashMap<&'static str, CudaFunction>,
+    info: DeviceInfo,
+    /// Bit 0: an embedding id was outside the vocabulary (set by the embed kernel).
+    err_flag: CudaSlice<u32>,
+    /// Decode attention split partials; grows only for very long contexts, and never while a graph
+    /// is being recorded. Replaced buffers are kept alive (recorded graphs may point at them).
+    scratch: Mutex<Scratch<f32>>,
+    /// bf16 copy of a GEMM's activation operand (rows × K padded to 8), and split-K partial sums.
+    a16: Mutex<Scratch<u16>>,
+    partial: Mutex<Scratch<f32>>,
+    /// Recorded decode graphs by key, most recent last.
+    graphs: Mutex<Vec<(u64, Graph)>>,
+    capturing: AtomicBool,
+}
+
+struct Scratch<T> {
+    live: CudaSlice<T>,
+    retired: Vec<CudaSlice<T>>,
+}
+
+/// A recorded graph. cudarc's `CudaGraph` is not `Send` because graph objects must not be used
+/// from two threads at once; here every use goes through the `graphs` mutex.
+struct Graph(CudaGraph);
+// SAFETY: see above: all access is serialised by `Cuda::graphs`.
+unsafe impl Send for Graph {}
+
+/// Recorded graphs kept per backend (one per prompt length in use).
+const MAX_GRAPHS: usize = 16;
+
+/// Floats of attention split scratch allocated up front: heads × splits × (head_dim + 2) for
+/// heads × splits ≤ 2·SMs + heads, head_dim ≤ 256 — far more than any decode shape up to 12k keys.
+const SCRATCH_FLOATS: usize = 1 << 20;
+
+fn ptr<T>(s: &CudaSlice<T>, st: &CudaStream) -> u64 {
+    // Event tracking is off: the guard records nothing.
+    let (p, _guard) = s.device_ptr(st);
+    p
+}
+
+fn i32_of(v: usize, what: &str) -> Result<i32> {
+    i32::try_from(v).map_err(|_| err(format!("{what} = {v} does not fit the kernels' 32-bit indices")))
+}
+
+fn check(len: usize, need: usize, what: &str) -> Result<()> {
+    if need > len {
+        return Err(err(format!("{what}: needs {need} elements, buffer holds {len}")));
+    }
+    Ok(())
+}
+
+/// Last element touched by a `rows × cols` window, plus one.
+fn extent(l: Layout, rows: usize, cols: usize) -> usize {
+    if rows == 0 || cols == 0 {
+        0
+    } else {
+        l.offset + (rows - 1) * l.stride + cols
+    }
+}
+
+fn grid1d(total: usize, block: usize) -> u32 {
+    total.div_ceil(block).clamp(1, 1 << 16) as u32
+}
+
+impl Cuda {
+    /// Opens GPU `ordinal`: probes the driver, creates the context and stream, compiles (or loads
+    /// from the disk cache) every kernel for the GPU's architecture. Errors if there is no driver, no
+    /// GPU, no such ordinal, no NVRTC, or a kernel does not compile.
+    pub fn new(ordinal: usize) -> Result<Cuda> {
+        let o = device::open(ordinal)?;
+        let err_flag = o.stream.alloc_zeros::<u32>(1).map_err(|e| err(format!("allocating the error flag: {e}")))?;
+        let live = o.stream.alloc_zeros::<f32>(SCRATCH_FLOATS).map_err(|e| err(format!("allocating attention scratch: {e}")))?;
+        let a16 = o.stream.alloc_zeros::<u16>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
+        let partial = o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
+        Ok(Cuda {
+            ctx: o.ctx,
+            stream: o.stream,
+            funcs: o.funcs,
+            info: o.info,
+            err_flag,
+            scratch: Mutex::new(Scratch { live, retired: Vec::new() }),
+            a16: Mutex::new(Scratch { live: a16, retired: Vec::new() }),
+            partial: Mutex::new(Scratch { live: partial, retired: Vec::new() }),
+            graphs: Mutex::new(Vec::new()),
+            capturing: AtomicBool::new(false),
+        })
+    }
+
+    pub fn info(&self) -> &DeviceInfo {
+        &self.info
+    }
+
+    pub fn stream(&self) -> &Arc<CudaStream> {
+        &self.stream
+    }
+
+    pub fn context(&self) -> &Arc<CudaContext> {
+        &self.ctx
+    }
+
+    /// Waits for all queued work; reports asynchronous kernel faults.
+    pub fn synchronize(&self) -> Result<()> {
+        self.stream.synchronize().map_err(|e| err(format!("synchronize: {e}")))
+    }
+
+    /// Fills a buffer with a bit pattern (tests poison outputs with NaN this way).
+    pub fn fill_bits(&self, buf: &mut CudaBuf, bits: u32) -> Result<()> {
+        let p = FillParams { d: ptr(&buf.data, &self.stream), n: buf.len as i64, value: bits };
+        self.launch("fill_u32", (grid1d(buf.len, 256), 1, 1), 256, 0, p)
+    }
+
+    /// Device address of a buffer (for benchmarks that drive kernels directly).
+    pub fn buf_ptr(&self, b: &CudaBuf) -> u64 {
+        ptr(&b.data, &self.stream)
+    }
+
+    /// A bf16 matrix from raw bf16 bits (`rows × cols`, dense).
+    pub fn matrix_from_bf16(&self, data: &[u16], rows: usize, cols: usize) -> Result<CudaMat> {
+        check(data.len(), rows * cols, "matrix")?;
+        let ld = cols.div_ceil(8).max(1) * 8;
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        let dev = if ld == cols && rows > 0 {
+            self.stream.clone_htod(&data[..rows * cols])
+        } else {
+            let mut padded = vec![0u16; rows.max(1) * ld];
+            for r in 0..rows {
+                padded[r * ld..r * ld + cols].copy_from_slice(&data[r * cols..(r + 1) * cols]);
+            }
+            self.stream.clone_htod(&padded)
+        }
+        .map_err(|e| err(format!("uploading a {rows}×{cols} matrix: {e}")))?;
+        Ok(CudaMat { rows, cols, ld, data: dev })
+    }
+
+    fn launch<P: DeviceRepr>(&self, k: &'static str, grid: (u32, u32, u32), block: u32, smem: usize, p: P) -> Result<()> {
+        let f = self.funcs.get(k).ok_or_else(|| err(format!("kernel {k} is not loaded")))?;
+        let mut b = self.stream.launch_builder(f);
+        b.arg(&p);
+        let cfg = LaunchConfig { grid_dim: grid, block_dim: (block, 1, 1), shared_mem_bytes: smem as u32 };
+        // SAFETY: every kernel takes exactly one parameter struct, mirrored in `params`; the host
+        // checked that each pointer + extent lies inside its allocation before building `p`.
+        unsafe { b.launch(cfg) }.map(|_| ()).map_err(|e| err(format!("{k}: launch {grid:?}×{block}: {e}")))
+    }
+
+    fn check_device_errors(&self) -> Result<()> {
+        let mut f = [0u32];
+        // SAFETY: `f` has room for the 1-element flag; synchronised right after.
+        unsafe { cudarc::driver::result::memcpy_dtoh_async(&mut f, ptr(&self.err_flag, &self.stream), self.stream.cu_stream()) }
+            .map_err(|e| err(format!("reading the error flag: {e}")))?;
+        self.synchronize()?;
+        if f[0] != 0 {
+            let z = [0u32];
+            // SAFETY: 4 bytes into the 1-element flag.
+            unsafe { cudarc::driver::result::memcpy_htod_async(ptr(&self.err_flag, &self.stream), &z, self.stream.cu_stream()) }
+                .map_err(|e| err(format!("clearing the error flag: {e}")))?;
+            return Err(Error::Input("a token id outside the vocabulary reached the embedding (detected on the GPU)".into()));
+        }
+        Ok(())
+    }
+
+    fn alloc_f32(&self, len: usize) -> Result<CudaSlice<f32>> {
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        self.stream.alloc_zeros::<f32>(len.max(1)).map_err(|e| err(format!("allocating {len} floats: {e}")))
+    }
+
+    /// A scratch buffer of at least `need` elements (grown outside graph recording; replaced
+    /// buffers stay alive because recorded graphs may point at them).
+    fn grow<T: DeviceRepr + cudarc::driver::ValidAsZeroBits>(&self, m: &Mutex<Scratch<T>>, need: usize, what: &str) -> Result<u64> {
+        let mut g = m.lock().map_err(|_| err(format!("{what} lock poisoned")))?;
+        if g.live.len() < need {
+            if self.capturing.load(Ordering::Acquire) {
+                return Err(err(format!("{what} of {} elements too small ({need}) while recording a graph", g.live.len())));
+            }
+            self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+            let new = self
+                .stream
+                .alloc_zeros::<T>(need.next_power_of_two())
+                .map_err(|e| err(format!("allocating {what} of {need} elements: {e}")))?;
+            let old = std::mem::replace(&mut g.live, new);
+            g.retired.push(old);
+        }
+        Ok(ptr(&g.live, &self.stream))
+    }
+
+    /// The attention split scratch, at least `need` floats.
+    fn scratch_ptr(&self, need: usize) -> Result<u64> {
+        self.grow(&self.scratch, need, "attention scratch")
+    }
+
+    /// A `rows × cols` bf16 matrix of uniform random values in `[-scale, scale)`, generated on the
+    /// device (benchmarks with real model shapes; `cols` must be a multiple of 8).
+    pub fn random_matrix(&self, rows: usize, cols: usize, seed: u64, scale: f32) -> Result<CudaMat> {
+        if cols % 8 != 0 {
+            return Err(err(format!("random_matrix: {cols} columns is not a multiple of 8")));
+        }
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        // SAFETY: every element is written by the kernel below before any use.
+        let data = unsafe { self.stream.alloc::<u16>((rows * cols).max(1)) }
+            .map_err(|e| err(format!("allocating a {rows}×{cols} matrix: {e}")))?;
+        let p = RandParams { d: ptr(&data, &self.stream), n: (rows * cols) as i64, seed, scale };
+        self.launch("fill_random_bf16", (grid1d(rows * cols, 256), 1, 1), 256, 0, p)?;
+        Ok(CudaMat { rows, cols, ld: cols, data })
+    }
+
+    /// Picks the first tile config that puts at least one block on every SM (else the smallest).
+    fn pick_tile<'a>(&self, cands: &'a [(&'static str, usize, usize)], m: usize, n_out: usize, dual: bool) -> &'a (&'static str, usize, usize) {
+        let ok: Vec<&(&str, usize, usize)> =
+            cands.iter().filter(|c| gemm_smem(c.1, c.2) <= self.info.smem_optin.max(48 * 1024)).collect();
+        for c in &ok {
+            let bn_out = if dual { c.2 / 2 } else { c.2 };
+            if m.div_ceil(c.1) * n_out.div_ceil(bn_out) >= self.info.sms {
+                return c;
+            }
+        }
+        ok.last().copied().unwrap_or(&cands[cands.len() - 1])
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn product(
+        &self,
+        x: u64,
+        xl: Layout,
+        rows: usize,
+        w: &CudaMat,
+        w2: Option<&CudaMat>,
+        ep: Epilogue,
+        out: u64,
+        ldo: usize,
+    ) -> Result<()> {
+        let (n, k) = (w.rows, w.cols);
+        let dual = w2.is_some();
+        let w2p = w2.map(|m| ptr(&m.data, &self.stream)).unwrap_or(0);
+        let wp = ptr(&w.data, &self.stream);
+        let (ri, ni, ki) = (i32_of(rows, "rows")?, i32_of(n, "N")?, i32_of(k, "K")?);
+        let (ldx, ldw, ldy) = (i32_of(xl.stride, "input stride")?, i32_of(w.ld, "weight stride")?, i32_of(ldo, "output stride")?);
+        let aligned = xl.offset % 4 == 0 && (rows == 1 || xl.stride % 4 == 0);
+        if rows <= GEMV_MAX_ROWS {
+            let name = match (dual, rows == 1, aligned) {
+                (false, true, true) => "gemv_r1",
+                (false, true, false) => "gemv_r1_xs",
+                (false, false, true) => "gemv_r8",
+                (false, false, false) => "gemv_r8_xs",
+                (true, true, true) => "gemv_dual_r1",
+                (true, false, true) => "gemv_dual_r8",
+                (true, _, false) => "gemv_dual_r8_xs",
+            };
+            let p = GemvParams { x, w: wp, w2: w2p, y: out, ep, rows: ri, n: ni, k: ki, ldx, ldw, ldy };
+            return self.launch(name, (n.div_ceil(8) as u32, 1, 1), 256, 0, p);
+        }
+        // Tensor cores: the activation operand as bf16 rows padded to a multiple of 8 (this is where
+        // activations are rounded to bf16, as the reference rounds them before every product).
+        let lda = k.div_ceil(8).max(1) * 8;
+        let a16 = self.grow(&self.a16, rows * lda, "GEMM activation scratch")?;
+        let conv = ToBf16Params { s: x, d: a16, rows: ri, cols: ki, lds: ldx, ldd: i32_of(lda, "K")? };
+        self.launch("to_bf16", (grid1d(rows * lda / 8, 256), 1, 1), 256, 0, conv)?;
+        let cands: &[(&'static str, usize, usize)] = if dual {
+            &[("gemm_dual_128x128", 128, 128), ("gemm_dual_64x128", 64, 128), ("gemm_dual_64x64", 64, 64)]
+        } else {
+            &[("gemm_128x128", 128, 128), ("gemm_64x128", 64, 128), ("gemm_64x64", 64, 64)]
+        };
+        let &(name, bm, bn) = self.pick_tile(cands, rows, n, dual);
+        let bn_out = if dual { bn / 2 } else { bn };
+        let threads = if bm == 128 || bn == 128 { 256 } else { 128 };
+        let blocks = n.div_ceil(bn_out) * rows.div_ceil(bm);
+        // Split K when the output tiles alone leave SMs idle (the towers' fc2, narrow pruned layers).
+        let mut splits = 1;
+        if !dual && blocks < self.info.sms && k >= 1024 {
+            splits = self.info.sms.div_ceil(blocks).min(k / 512).clamp(1, 8);
+        }
+        let k_split = k.div_ceil(splits).div_ceil(32) * 32;
+        let splits = k.div_ceil(k_split.max(1)).max(1);
+        let grid = (n.div_ceil(bn_out) as u32, rows.div_ceil(bm) as u32, splits as u32);
+        if grid.1 > 65535 {
+            return Err(err(format!("GEMM with {rows} rows exceeds the grid limit")));
+        }
+        let partial = if splits > 1 { self.grow(&self.partial, splits * rows * n, "split-K scratch")? } else { 0 };
+        let p = GemmParams {
+            a: a16,
+            w: wp,
+            w2: w2p,
+            c: out,
+            partial,
+            ep,
+            m: ri,
+            n: ni,
+            k: ki,
+            lda: lda as i32,
+            ldw,
+            ldc: ldy,
+            k_split: i32_of(k_split.max(32), "K split")?,
+            pad: 0,
+        };
+        self.launch(name, grid, threads, gemm_smem(bm, bn), p)?;
+        if splits > 1 {
+            let r = ReduceParams { partial, c: out, ep, m: ri, n: ni, ldc: ldy, splits: splits as i32 };
+            self.launch("splitk_reduce", (grid1d(rows * n, 256), 1, 1), 256, 0, r)?;
+        }
+        Ok(())
+    }
+}
+
+impl Backend for Cuda {
+    type Buf = CudaBuf;
+    type Mat = CudaMat;
+    type Vector = CudaVector;
+    type Ids = CudaIds;
+
+    fn name(&self) -> &'static str {
+        "cuda"
+    }
+
+    fn matrix(&self, t: &TensorRef) -> Result<CudaMat> {
+        let rows = t.shape.first().copied().unwrap_or(1);
+        let cols = if rows == 0 { t.shape.iter().skip(1).product() } else { t.numel() / rows };
+        match t.dtype {
+            Dtype::BF16 => match t.as_bf16() {
+                Some(s) => self.matrix_from_bf16(bytemuck::cast_slice::<bf16, u16>(s), rows, cols),
+                None => {
+                    let v: Vec<u16> = t.bytes().chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
+                    self.matrix_from_bf16(&v, rows, cols)
+                }
+            },
+            // Converted once to bf16 (the GPU computes with bf16 weights).
+            Dtype::F16 | Dtype::F32 => self.matrix_from_f32(&t.to_f32_vec(), rows, cols),
+        }
+        .map_err(|e| match e {
+            Error::Backend { backend, msg } => Error::Backend { backend, msg: format!("tensor `{}`: {msg}", t.name) },
+            e => e,
+        })
+    }
+
+    fn matrix_from_f32(&self, data: &[f32], rows: usize, cols: usize) -> Result<CudaMat> {
+        check(data.len(), rows * cols, "matrix")?;
+        let bits: Vec<u16> = data[..rows * cols].iter().map(|&v| bf16::from_f32(v).to_bits()).collect();
+        self.matrix_from_bf16(&bits, rows, cols)
+    }
+
+    fn vector(&self, data: &[f32]) -> Result<CudaVector> {
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        let d = if data.is_empty() { self.stream.alloc_zeros::<f32>(1) } else { self.stream.clone_htod(data) }
+            .map_err(|e| err(format!("uploading a vector of {}: {e}", data.len())))?;
+        Ok(CudaVector { data: d, len: data.len() })
+    }
+
+    fn alloc(&self, len: usize) -> Result<CudaBuf> {
+        Ok(CudaBuf { data: self.alloc_f32(len)?, len })
+    }
+
+    fn alloc_ids(&self, len: usize) -> Result<CudaIds> {
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        let d = self.stream.alloc_zeros::<u32>(len.max(1)).map_err(|e| err(format!("allocating {len} ids: {e}")))?;
+        Ok(CudaIds { data: d, len })
+    }
+
+    fn write(&self, dst: &mut CudaBuf, offset: usize, data: &[f32]) -> Result<()> {
+        check(dst.len, offset + data.len(), "write")?;
+        if data.is_empty() {
+            return Ok(());
+        }
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        // SAFETY: the destination range was checked against the allocation; a pageable source is
+        // staged by the driver before the call returns.
+        unsafe {
+            cudarc::driver::result::memcpy_htod_async(ptr(&dst.data, &self.stream) + 4 * offset as u64, data, self.stream.cu_stream())
+        }
+        .map_err(|e| err(format!("write of {} floats: {e}", data.len())))
+    }
+
+    fn read(&self, src: &CudaBuf, offset: usize, len: usize) -> Result<Vec<f32>> {
+        check(src.len, offset + len, "read")?;
+        let mut out = vec![0.0f32; len];
+        if len > 0 {
+            self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+            // SAFETY: checked range; synchronised before `out` is used.
+            unsafe {
+                cudarc::driver::result::memcpy_dtoh_async(&mut out, ptr(&src.data, &self.stream) + 4 * offset as u64, self.stream.cu_stream())
+            }
+            .map_err(|e| err(format!("read of {len} floats: {e}")))?;
+        }
+        self.check_device_errors()?;
+        Ok(out)
+    }
+
+    fn write_ids(&self, dst: &mut CudaIds, offset: usize, ids: &[u32]) -> Result<()> {
+        if offset + ids.len() > dst.len {
+            return Err(err(format!("write_ids: {} ids at {offset} exceed {}", ids.len(), dst.len)));
+        }
+        if ids.is_empty() {
+            return Ok(());
+        }
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        // SAFETY: checked range; pageable source staged before return.
+        unsafe {
+            cudarc::driver::result::memcpy_htod_async(ptr(&dst.data, &self.stream) + 4 * offset as u64, ids, self.stream.cu_stream())
+        }
+        .map_err(|e| err(format!("write_ids: {e}")))
+    }
+
+    fn read_ids(&self, src: &CudaIds, offset: usize, len: usize) -> Result<Vec<u32>> {
+        if offset + len > src.len {
+            return Err(err(format!("read_ids: {len} ids at {offset} exceed {}", src.len)));
+        }
+        let mut out = vec![0u32; len];
+        if len > 0 {
+            self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+            // SAFETY: checked range; synchronised before `out` is used.
+            unsafe {
+                cudarc::driver::result::memcpy_dtoh_async(&mut out, ptr(&src.data, &self.stream) + 4 * offset as u64, self.stream.cu_stream())
+            }
+            .map_err(|e| err(format!("read_ids: {e}")))?;
+        }
+        self.check_device_errors()?;
+        Ok(out)
+    }
+
+    fn linear(
+        &self,
+        x: &CudaBuf,
+        xl: Layout,
+        rows: usize,
+        w: &CudaMat,
+        bias: Option<&CudaVector>,
+        act: Activation,
+        scale: Option<&CudaVector>,
+        residual: bool,
+        out: &mut CudaBuf,
+        ol: Layout,
+    ) -> Result<()> {
+        let (n, k) = (w.rows, w.cols);
+        check(x.len, extent(xl, rows, k), "linear input")?;
+        check(out.len, extent(ol, rows, n), "linear output")?;
+        if bias.is_some_and(|b| b.len != n) || scale.is_some_and(|s| s.len != n) {
+            return Err(err(format!("linear: bias/scale length differs from {n} outputs")));
+        }
+        if rows == 0 || n == 0 {
+            return Ok(());
+        }
+        let ep = Epilogue {
+            bias: bias.map(|b| ptr(&b.data, &self.stream)).unwrap_or(0),
+            scale: scale.map(|s| ptr(&s.data, &self.stream)).unwrap_or(0),
+            act: (act == Activation::Gelu) as i32,
+            residual: residual as i32,
+        };
+        let xp = ptr(&x.data, &self.stream) + 4 * xl.offset as u64;
+        let op = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
+        self.product(xp, xl, rows, w, None, ep, op, ol.stride)
+    }
+
+    fn gate_up_silu(&self, x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &mut CudaBuf) -> Result<()> {
+        let (f, k) = (gate.rows, gate.cols);
+        if up.rows != f || up.cols != k || up.ld != gate.ld {
+            return Err(err("gate_up_silu: gate and up shapes differ"));
+        }
+        check(x.len, rows * k, "gate_up input")?;
+        check(out.len, rows * f, "gate_up output")?;
+        if rows == 0 || f == 0 {
+            return Ok(());
+        }
+        let xp = ptr(&x.data, &self.stream);
+        let op = ptr(&out.data, &self.stream);
+        self.product(xp, Layout::rows(k, 0), rows, gate, Some(up), Epilogue::default(), op, f)
+    }
+
+    fn layer_norm(
+        &self,
+        x: &CudaBuf,
+        rows: usize,
+        dim: usize,
+        w: &CudaVector,
+        b: &CudaVector,
+        eps: f32,
+        out: &mut CudaBuf,
+    ) -> Result<()> {
+        check(x.len, rows * dim, "layer_norm input")?;
+        check(out.len, rows * dim, "layer_norm output")?;
+        check(w.len, dim, "layer_norm weight")?;
+        check(b.len, dim, "layer_norm bias")?;
+        if rows == 0 || dim == 0 {
+            return Ok(());
+        }
+        let p = NormParams {
+            x: ptr(&x.data, &self.stream),
+            w: ptr(&w.data, &self.stream),
+            b: ptr(&b.data, &self.stream),
+            y: ptr(&out.data, &self.stream),
+            rows: i32_of(rows, "rows")?,
+            dim: i32_of(dim, "dim")?,
+            eps,
+        };
+        self.launch("layer_norm", (rows as u32, 1, 1), 256, 0, p)
+    }
+
+    fn rms_norm(
+        &self,
+        x: &CudaBuf,
+        row0: usize,
+        rows: usize,
+        dim: usize,
+        w: &CudaVector,
+        eps: f32,
+        out: &mut CudaBuf,
+    ) -> Result<()> {
+        check(x.len, (row0 + rows) * dim, "rms_norm input")?;
+        check(out.len, rows * dim, "rms_norm output")?;
+        check(w.len, dim, "rms_norm weight")?;
+        if rows == 0 || dim == 0 {
+            return Ok(());
+        }
+        let p = NormParams {
+            x: ptr(&x.data, &self.stream) + 4 * (row0 * dim) as u64,
+            w: ptr(&w.data, &self.stream),
+            b: 0,
+            y: ptr(&out.data, &self.stream),
+            rows: i32_of(rows, "rows")?,
+            dim: i32_of(dim, "dim")?,
+            eps,
+        };
+        self.launch("rms_norm", (rows as u32, 1, 1), 256, 0, p)
+    }
+
+    fn rope(
+        &self,
+        x: &mut CudaBuf,
+        row0: usize,
+        rows: usize,
+        heads: usize,
+        head_dim: usize,
+        pos0: usize,
+        theta: f32,
+    ) -> Result<()> {
+        let width = heads * head_dim;
+        check(x.len, (row0 + rows) * width, "rope")?;
+        let total = rows * heads * (head_dim / 2);
+        if total == 0 {
+            return Ok(());
+        }
+        let p = RopeParams {
+            x: ptr(&x.data, &self.stream) + 4 * (row0 * width) as u64,
+            pos_dev: 0,
+            rows: i32_of(rows, "rows")?,
+            heads: i32_of(heads, "heads")?,
+            hd: i32_of(head_dim, "head_dim")?,
+            ld: i32_of(width, "width")?,
+            pos0: {
+                i32_of(pos0 + rows, "position")?;
+                pos0 as i32
+            },
+            theta,
+        };
+        self.launch("rope", (grid1d(total, 256), 1, 1), 256, 0, p)
+    }
+
+    fn attention(
+        &self,
+        q: &CudaBuf,
+        ql: Layout,
+        k: &CudaBuf,
+        kl: Layout,
+        v: &CudaBuf,
+        vl: Layout,
+        s: AttentionShape,
+        out: &mut CudaBuf,
+    ) -> Result<()> {
+        let hd = s.head_dim;
+        if s.num_kv_heads == 0 || s.num_heads % s.num_kv_heads != 0 {
+            return Err(err(format!("attention: {} heads over {} kv heads", s.num_heads, s.num_kv_heads)));
+        }
+        let qw = s.num_heads * hd;
+        let kw = s.num_kv_heads * hd;
+        check(q.len, extent(ql, s.q_rows, qw), "attention q")?;
+        check(k.len, extent(kl, s.kv_rows, kw), "attention k")?;
+        check(v.len, extent(vl, s.kv_rows, kw), "attention v")?;
+        check(out.len, s.q_rows * qw, "attention output")?;
+        if let Some(p) = s.causal_offset {
+            if p + s.q_rows > s.kv_rows {
+                return Err(err("attention: causal queries beyond the keys"));
+            }
+        }
+        if s.q_rows == 0 || qw == 0 {
+            return Ok(());
+        }
+        if hd > 256 {
+            return Err(err(format!("attention: head dim {hd} > 256 is not supported")));
+        }
+        if s.kv_rows == 0 {
+            return Err(err("attention: no keys"));
+        }
+        let mut p = AttnParams {
+            q: ptr(&q.data, &self.stream) + 4 * ql.offset as u64,
+            k: ptr(&k.data, &self.stream) + 4 * kl.offset as u64,
+            v: ptr(&v.data, &self.stream) + 4 * vl.offset as u64,
+            o: ptr(&out.data, &self.stream),
+            part_o: 0,
+            part_ml: 0,
+            q_rows: i32_of(s.q_rows, "q rows")?,
+            kv_rows: i32_of(s.kv_rows, "kv rows")?,
+            heads: i32_of(s.num_heads, "heads")?,
+            kv_heads: i32_of(s.num_kv_heads, "kv heads")?,
+            hd: hd as i32,
+            ldq: i32_of(ql.stride, "q stride")?,
+            ldk: i32_of(kl.stride, "k stride")?,
+            ldv: i32_of(vl.stride, "v stride")?,
+            ldo: qw as i32,
+            causal: s.causal_offset.is_some() as i32,
+            causal_off: i32_of(s.causal_offset.unwrap_or(0), "causal offset")?,
+            splits: 1,
+            chunk: 0,
+            scale: s.scale,
+        };
+        if s.q_rows == 1 {
+            // Flash-decoding: split the visible keys so heads × splits fills the GPU.
+            let vis = match s.causal_offset {
+                Some(o) => o + 1,
+                None => s.kv_rows,
+            };
+            let max_chunk = (48 * 1024 / 4) - hd;
+            // About 16 keys per block (short dependency chains, many blocks), at most 64 splits.
+            let want = (2 * self.info.sms).div_ceil(s.num_heads).max(1);
+            let mut splits = want.max(vis.div_ceil(16)).min(64).min(vis).max(1);
+            splits = splits.max(vis.div_ceil(max_chunk));
+            let chunk = vis.div_ceil(splits);
+            let splits = vis.div_ceil(chunk);
+            p.splits = i32_of(splits, "splits")?;
+            p.chunk = i32_of(chunk, "chunk")?;
+            if splits > 1 {
+                let n_o = s.num_heads * splits * hd;
+                let base = self.scratch_ptr(n_o + 2 * s.num_heads * splits)?;
+                p.part_o = base;
+                p.part_ml = base + 4 * n_o as u64;
+            }
+            self.launch("attn_decode", (s.num_heads as u32, splits as u32, 1), 128, (hd + chunk) * 4, p)?;
+            if splits > 1 {
+                self.launch("attn_combine", (s.num_heads as u32, 1, 1), 128, 0, p)?;
+            }
+            return Ok(());
+        }
+        let name = match hd {
+            0..=32 => "attn_prefill_d32",
+            33..=64 => "attn_prefill_d64",
+            65..=96 => "attn_prefill_d96",
+            97..=128 => "attn_prefill_d128",
+            _ => "attn_prefill_d256",
+        };
+        let smem = attn_prefill_smem(hd);
+        if smem > self.info.smem_optin.max(48 * 1024) {
+            return Err(err(format!("attention: head dim {hd} needs {smem} B of shared memory")));
+        }
+        let grid = (s.q_rows.div_ceil(16) as u32, s.num_heads as u32, 1);
+        self.launch(name, grid, 128, smem, p)
+    }
+
+    fn copy(&self, src: &CudaBuf, sl: Layout, rows: usize, cols: usize, dst: &mut CudaBuf, dl: Layout) -> Result<()> {
+        check(src.len, extent(sl, rows, cols), "copy source")?;
+        check(dst.len, extent(dl, rows, cols), "copy destination")?;
+        if rows == 0 || cols == 0 {
+            return Ok(());
+        }
+        let p = CopyParams {
+            s: ptr(&src.data, &self.stream) + 4 * sl.offset as u64,
+            d: ptr(&dst.data, &self.stream) + 4 * dl.offset as u64,
+            rows: i32_of(rows, "rows")?,
+            cols: i32_of(cols, "cols")?,
+            lds: i32_of(sl.stride, "stride")?,
+            ldd: i32_of(dl.stride, "stride")?,
+        };
+        self.launch("copy2d", (grid1d(rows * cols, 256), 1, 1), 256, 0, p)
+    }
+
+    fn add_block(&self, x: &mut CudaBuf, xl: Layout, rows: usize, cols: usize, p: &CudaVector) -> Result<()> {
+        check(x.len, extent(xl, rows, cols), "add_block")?;
+        check(p.len, rows * cols, "add_block parameter")?;
+        if rows == 0 || cols == 0 {
+            return Ok(());
+        }
+        let prm = BlockParams {
+            x: ptr(&x.data, &self.stream) + 4 * xl.offset as u64,
+            p: ptr(&p.data, &self.stream),
+            rows: i32_of(rows, "rows")?,
+            cols: i32_of(cols, "cols")?,
+            ld: i32_of(xl.stride, "stride")?,
+        };
+        self.launch("add_block", (grid1d(rows * cols, 256), 1, 1), 256, 0, prm)
+    }
+
+    fn set_rows(&self, x: &mut CudaBuf, xl: Layout, rows: usize, cols: usize, p: &CudaVector) -> Result<()> {
+        check(x.len, extent(xl, rows, cols), "set_rows")?;
+        check(p.len, rows * cols, "set_rows parameter")?;
+        if rows == 0 || cols == 0 {
+            return Ok(());
+        }
+        let prm = BlockParams {
+            x: ptr(&x.data, &self.stream) + 4 * xl.offset as u64,
+            p: ptr(&p.data, &self.stream),
+            rows: i32_of(rows, "rows")?,
+            cols: i32_of(cols, "cols")?,
+            ld: i32_of(xl.stride, "stride")?,
+        };
+        self.launch("set_rows", (grid1d(rows * cols, 256), 1, 1), 256, 0, prm)
+    }
+
+    fn patchify(&self, pixels: &CudaBuf, c0: usize, channels: usize, size: usize, patch: usize, out: &mut CudaBuf) -> Result<()> {
+        if patch == 0 {
+            return Err(err("patchify: patch size 0"));
+        }
+        let g = size / patch;
+        let pl = channels * patch * patch;
+        check(pixels.len, (c0 + channels) * size * size, "patchify input")?;
+        check(out.len, g * g * pl, "patchify output")?;
+        if g == 0 || pl == 0 {
+            return Ok(());
+        }
+        let p = PatchParams {
+            px: ptr(&pixels.data, &self.stream),
+            out: ptr(&out.data, &self.stream),
+            c0: i32_of(c0, "c0")?,
+            channels: i32_of(channels, "channels")?,
+            size: i32_of(size, "size")?,
+            patch: i32_of(patch, "patch")?,
+        };
+        self.launch("patchify", (grid1d(g * g * pl, 256), 1, 1), 256, 0, p)
+    }
+
+    fn embed(&self, table: &CudaMat, ids: &CudaIds, i0: usize, n: usize, out: &mut CudaBuf, row0: usize) -> Result<()> {
+        let d = table.cols;
+        check(out.len, (row0 + n) * d, "embed output")?;
+        if i0 + n > ids.len {
+            return Err(err("embed: id range out of bounds"));
+        }
+        if n == 0 || d == 0 {
+            return Ok(());
+        }
+        let p = EmbedParams {
+            table: ptr(&table.data, &self.stream),
+            ids: ptr(&ids.data, &self.stream),
+            out: ptr(&out.data, &self.stream) + 4 * (row0 * d) as u64,
+            err: ptr(&self.err_flag, &self.stream),
+            n: i32_of(n, "n")?,
+            i0: i32_of(i0, "i0")?,
+            dim: i32_of(d, "dim")?,
+            ldw: i32_of(table.ld, "ld")?,
+            vocab: i32_of(table.rows, "vocab")?,
+        };
+        self.launch("embed", (n as u32, 1, 1), 128, 0, p)
+    }
+
+    fn argmax(&self, logits: &CudaBuf, n: usize, ids: &mut CudaIds, slot: usize) -> Result<()> {
+        check(logits.len, n, "argmax")?;
+        if slot >= ids.len || n == 0 {
+            return Err(err("argmax: slot out of range or empty logits"));
+        }
+        let p = ArgmaxParams {
+            x: ptr(&logits.data, &self.stream),
+            ids: ptr(&ids.data, &self.stream),
+            n: i32_of(n, "n")?,
+            slot: i32_of(slot, "slot")?,
+        };
+        self.launch("argmax", (1, 1, 1), 1024, 0, p)
+    }
+
+    fn graph_replay(&self, key: u64) -> Result<bool> {
+        let g = self.graphs.lock().map_err(|_| err("graph table lock poisoned"))?;
+        match g.iter().find(|(k, _)| *k == key) {
+            Some((_, gr)) => {
+                gr.0.launch().map_err(|e| err(format!("replaying the decode graph: {e}")))?;
+                Ok(true)
+            }
+            None => Ok(false),
+        }
+    }
+
+    fn graph_begin(&self, _key: u64) -> Result<bool> {
+        if std::env::var_os("VLA_CUDA_GRAPHS").is_some_and(|v| v == "0" || v == "off") {
+            return Ok(false);
+        }
+        if self.capturing.swap(true, Ordering::AcqRel) {
+            return Err(err("graph_begin: already recording"));
+        }
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        if let Err(e) = self.stream.begin_capture(CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL) {
+            self.capturing.store(false, Ordering::Release);
+            return Err(err(format!("starting graph capture: {e}")));
+        }
+        Ok(true)
+    }
+
+    fn graph_end(&self, key: u64) -> Result<()> {
+        let ended = self.stream.end_capture(CUgraphInstantiate_flags(0));
+        self.capturing.store(false, Ordering::Release);
+        let graph = ended.map_err(|e| err(format!("ending graph capture: {e}")))?.ok_or_else(|| err("graph capture recorded nothing"))?;
+        graph.upload().map_err(|e| err(format!("uploading the decode graph: {e}")))?;
+        let mut g = self.graphs.lock().map_err(|_| err("graph table lock poisoned"))?;
+        g.retain(|(k, _)| *k != key);
+        if g.len() >= MAX_GRAPHS {
+            g.remove(0);
+        }
+        g.push((key, Graph(graph)));
+        Ok(())
+    }
+}

@@ -1,0 +1,236 @@
+//! Kernel parameter blocks, `#[repr(C)]` mirrors of the structs in `kernels/cu/*.cu` (each kernel
+//! takes one struct by value). Pointers are raw device addresses, already offset to the window.
+
+use cudarc::driver::DeviceRepr;
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Epilogue {
+    pub bias: u64,
+    pub scale: u64,
+    pub act: i32,
+    pub residual: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GemmParams {
+    pub a: u64,
+    pub w: u64,
+    pub w2: u64,
+    pub c: u64,
+    pub partial: u64,
+    pub ep: Epilogue,
+    pub m: i32,
+    pub n: i32,
+    pub k: i32,
+    pub lda: i32,
+    pub ldw: i32,
+    pub ldc: i32,
+    pub k_split: i32,
+    pub pad: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ReduceParams {
+    pub partial: u64,
+    pub c: u64,
+    pub ep: Epilogue,
+    pub m: i32,
+    pub n: i32,
+    pub ldc: i32,
+    pub splits: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ToBf16Params {
+    pub s: u64,
+    pub d: u64,
+    pub rows: i32,
+    pub cols: i32,
+    pub lds: i32,
+    pub ldd: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GemvParams {
+    pub x: u64,
+    pub w: u64,
+    pub w2: u64,
+    pub y: u64,
+    pub ep: Epilogue,
+    pub rows: i32,
+    pub n: i32,
+    pub k: i32,
+    pub ldx: i32,
+    pub ldw: i32,
+    pub ldy: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct AttnParams {
+    pub q: u64,
+    pub k: u64,
+    pub v: u64,
+    pub o: u64,
+    pub part_o: u64,
+    pub part_ml: u64,
+    pub q_rows: i32,
+    pub kv_rows: i32,
+    pub heads: i32,
+    pub kv_heads: i32,
+    pub hd: i32,
+    pub ldq: i32,
+    pub ldk: i32,
+    pub ldv: i32,
+    pub ldo: i32,
+    pub causal: i32,
+    pub causal_off: i32,
+    pub splits: i32,
+    pub chunk: i32,
+    pub scale: f32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NormParams {
+    pub x: u64,
+    pub w: u64,
+    pub b: u64,
+    pub y: u64,
+    pub rows: i32,
+    pub dim: i32,
+    pub eps: f32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RopeParams {
+    pub x: u64,
+    pub pos_dev: u64,
+    pub rows: i32,
+    pub heads: i32,
+    pub hd: i32,
+    pub ld: i32,
+    pub pos0: i32,
+    pub theta: f32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct BlockParams {
+    pub x: u64,
+    pub p: u64,
+    pub rows: i32,
+    pub cols: i32,
+    pub ld: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct CopyParams {
+    pub s: u64,
+    pub d: u64,
+    pub rows: i32,
+    pub cols: i32,
+    pub lds: i32,
+    pub ldd: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FillParams {
+    pub d: u64,
+    pub n: i64,
+    pub value: u32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RandParams {
+    pub d: u64,
+    pub n: i64,
+    pub seed: u64,
+    pub scale: f32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct EmbedParams {
+    pub table: u64,
+    pub ids: u64,
+    pub out: u64,
+    pub err: u64,
+    pub n: i32,
+    pub i0: i32,
+    pub dim: i32,
+    pub ldw: i32,
+    pub vocab: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PatchParams {
+    pub px: u64,
+    pub out: u64,
+    pub c0: i32,
+    pub channels: i32,
+    pub size: i32,
+    pub patch: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ArgmaxParams {
+    pub x: u64,
+    pub ids: u64,
+    pub n: i32,
+    pub slot: i32,
+}
+
+// SAFETY: plain-old-data `#[repr(C)]` structs of integers, floats and device addresses, laid out as
+// the CUDA structs they mirror (checked by the size test below).
+unsafe impl DeviceRepr for GemmParams {}
+unsafe impl DeviceRepr for ReduceParams {}
+unsafe impl DeviceRepr for ToBf16Params {}
+unsafe impl DeviceRepr for GemvParams {}
+unsafe impl DeviceRepr for AttnParams {}
+unsafe impl DeviceRepr for NormParams {}
+unsafe impl DeviceRepr for RopeParams {}
+unsafe impl DeviceRepr for BlockParams {}
+unsafe impl DeviceRepr for CopyParams {}
+unsafe impl DeviceRepr for FillParams {}
+unsafe impl DeviceRepr for RandParams {}
+unsafe impl DeviceRepr for EmbedParams {}
+unsafe impl DeviceRepr for PatchParams {}
+unsafe impl DeviceRepr for ArgmaxParams {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::mem::size_of;
+
+    /// Sizes as the CUDA compiler lays out the same structs (x86-64 / aarch64, LP64).
+    #[test]
+    fn layouts_match_the_cuda_structs() {
+        assert_eq!(size_of::<Epilogue>(), 24);
+        assert_eq!(size_of::<GemmParams>(), 96);
+        assert_eq!(size_of::<ReduceParams>(), 56);
+        assert_eq!(size_of::<ToBf16Params>(), 32);
+        assert_eq!(size_of::<GemvParams>(), 80);
+        assert_eq!(size_of::<AttnParams>(), 104);
+        assert_eq!(size_of::<NormParams>(), 48);
+        assert_eq!(size_of::<RopeParams>(), 40);
+        assert_eq!(size_of::<BlockParams>(), 32);
+        assert_eq!(size_of::<CopyParams>(), 32);
+        assert_eq!(size_of::<FillParams>(), 24);
+        assert_eq!(size_of::<RandParams>(), 32);
+        assert_eq!(size_of::<EmbedParams>(), 56);
+        assert_eq!(size_of::<PatchParams>(), 32);
+        assert_eq!(size_of::<ArgmaxParams>(), 24);
+    }
+}

@@ -1,0 +1,802 @@
+//! The CUDA backend against the CPU reference backend: every op on fresh random inputs with the
+//! outputs poisoned (NaN) before the kernel runs, including the odd widths pruning produces; then the
+//! whole policy on the golden cases (same 7 tokens as the CPU engine, final hidden state cosine ≥
+//! 0.999 against the float32 reference).
+//!
+//! Needs a GPU: `cargo test --release --features cuda --test cuda_backend` on a GPU machine
+//! (`kernels/scripts/device-run.sh`). Without one every GPU test fails with the reason: they never
+//! pass by skipping. CI (no GPU) does not build this file: it compiles every kernel source instead.
+#![cfg(feature = "cuda")]
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use half::bf16;
+use serde_json::Value;
+use vla_runtime::backend::cpu::Cpu;
+use vla_runtime::backend::cuda::{Cuda, CudaBuf};
+use vla_runtime::backend::{Activation, AttentionShape, Backend, Layout};
+use vla_runtime::image::RgbImage;
+use vla_runtime::{Device, Policy};
+use vla_tools::tiny::{write_tiny, Variant};
+
+const NAN_BITS: u32 = 0x7fc0_0000;
+
+fn gpu() -> &'static Cuda {
+    static GPU: OnceLock<Cuda> = OnceLock::new();
+    GPU.get_or_init(|| match Cuda::new(0) {
+        Ok(c) => {
+            let i = c.info();
+            eprintln!(
+                "GPU: {} ({}, {} SMs, {} MiB), NVRTC from {}, {} of {} modules from the cache, {:.0} ms",
+                i.name,
+                i.arch,
+                i.sms,
+                i.total_mem >> 20,
+                i.nvrtc,
+                i.cached_modules,
+                i.modules,
+                i.compile_ms
+            );
+            c
+        }
+        Err(e) => panic!("the CUDA backend did not open (these tests need a GPU): {e}"),
+    })
+}
+
+/// SplitMix64: reproducible per seed, fresh per test call site.
+struct Rng(u64);
+impl Rng {
+    fn new(seed: u64) -> Rng {
+        let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
+        Rng(seed ^ t)
+    }
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+    fn uniform(&mut self) -> f32 {
+        (self.next() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+    }
+    fn vec(&mut self, n: usize, scale: f32) -> Vec<f32> {
+        (0..n).map(|_| self.uniform() * scale).collect()
+    }
+    /// Values exactly representable in bf16 (weights).
+    fn vec_bf16(&mut self, n: usize, scale: f32) -> Vec<f32> {
+        (0..n).map(|_| bf(self.uniform() * scale)).collect()
+    }
+}
+
+fn bf(x: f32) -> f32 {
+    bf16::from_f32(x).to_f32()
+}
+
+fn upload(g: &Cuda, data: &[f32]) -> CudaBuf {
+    let mut b = g.alloc(data.len()).unwrap();
+    g.write(&mut b, 0, data).unwrap();
+    b
+}
+
+fn poisoned(g: &Cuda, len: usize) -> CudaBuf {
+    let mut b = g.alloc(len).unwrap();
+    g.fill_bits(&mut b, NAN_BITS).unwrap();
+    b
+}
+
+/// ‖got − want‖ / ‖want‖ over the elements `idx` selects (all when None); NaN anywhere fails.
+fn rel_err(got: &[f32], want: &[f32], what: &str) -> f64 {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    let (mut num, mut den) = (0.0f64, 0.0f64);
+    for (i, (a, b)) in got.iter().zip(want).enumerate() {
+        assert!(a.is_finite() || !b.is_finite(), "{what}: element {i} is {a} (want {b}): not written or wrong");
+        num += ((a - b) as f64).powi(2);
+        den += (*b as f64).powi(2);
+    }
+    (num / den.max(1e-30)).sqrt()
+}
+
+fn assert_close(got: &[f32], want: &[f32], tol: f64, what: &str) {
+    let e = rel_err(got, want, what);
+    assert!(e <= tol, "{what}: relative error {e:.3e} > {tol:.1e}");
+    eprintln!("{what}: rel err {e:.2e}");
+}
+
+// ---------------------------------------------------------------------------------------------
+
+#[allow(clippy::too_many_arguments)]
+fn check_linear(
+    g: &Cuda,
+    rng: &mut Rng,
+    rows: usize,
+    n: usize,
+    k: usize,
+    bias: bool,
+    act: Activation,
+    scale: bool,
+    residual: bool,
+    strided: bool,
+) {
+    let cpu = Cpu;
+    // Input window: dense, or columns of a wider matrix at an odd offset.
+    let (xl, x_len) = if strided { (Layout { offset: 3, stride: k + 5 }, 3 + rows * (k + 5)) } else { (Layout::rows(k, 0), rows * k) };
+    let (ol, o_len) = if strided { (Layout { offset: 2, stride: n + 3 }, 2 + rows * (n + 3)) } else { (Layout::rows(n, 0), rows * n) };
+    let x = rng.vec(x_len, 1.0);
+    let w = rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt());
+    let b = rng.vec(n, 0.5);
+    let s = rng.vec(n, 1.0);
+    let o0 = rng.vec(o_len, 1.0);
+    // The tensor-core path (rows > 8) rounds x to bf16: give the reference the same operand, so
+    // the comparison measures the kernel, not bf16.
+    let xr: Vec<f32> = if rows > 8 { x.iter().map(|&v| bf(v)).collect() } else { x.clone() };
+
+    let wc = cpu.matrix_from_f32(&w, n, k).unwrap();
+    let (bc, sc) = (cpu.vector(&b).unwrap(), cpu.vector(&s).unwrap());
+    let mut want = o0.clone();
+    cpu.linear(&xr, xl, rows, &wc, bias.then_some(&bc), act, scale.then_some(&sc), residual, &mut want, ol).unwrap();
+
+    let wg = g.matrix_from_f32(&w, n, k).unwrap();
+    let (bg, sg) = (g.vector(&b).unwrap(), g.vector(&s).unwrap());
+    let xg = upload(g, &x);
+    let mut og = if residual { upload(g, &o0) } else { poisoned(g, o_len) };
+    if !residual {
+        // Elements outside the window must stay untouched: give them known values.
+        for r in 0..=rows {
+            let (a, e) = if r == 0 { (0, ol.offset) } else { (ol.offset + (r - 1) * ol.stride + n, (ol.offset + r * ol.stride).min(o_len)) };
+            if e > a {
+                g.write(&mut og, a, &o0[a..e]).unwrap();
+            }
+        }
+    }
+    g.linear(&xg, xl, rows, &wg, bias.then_some(&bg), act, scale.then_some(&sg), residual, &mut og, ol).unwrap();
+    let got = g.read(&og, 0, o_len).unwrap();
+    let tol = 2e-5 * (k as f64).sqrt().max(1.0);
+    assert_close(
+        &got,
+        &want,
+        tol,
+        &format!("linear rows {rows} N {n} K {k} bias {bias} {act:?} scale {scale} residual {residual} strided {strided}"),
+    );
+}
+
+#[test]
+fn linear_matches_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(1);
+    // (rows, N, K): decode GEMV, few rows, tower and prefill GEMMs, pruned widths (200, 344, 72·3),
+    // the patch embedding (K = 588, not a multiple of 8), M not a multiple of any tile.
+    let shapes = [
+        (1, 128, 128),
+        (1, 200, 344),
+        (1, 32064, 128),
+        (3, 344, 200),
+        (8, 216, 128),
+        (9, 128, 344),
+        (261, 432, 144),
+        (256, 128, 588),
+        (256, 144, 588),
+        (17, 216, 64),
+        (300, 256, 344),
+        (278, 1024, 512),
+        (64, 4096, 1024),
+        (261, 1024, 4096),
+        (40, 200, 2048),
+    ];
+    for (i, &(rows, n, k)) in shapes.iter().enumerate() {
+        check_linear(g, &mut rng, rows, n, k, false, Activation::None, false, false, false);
+        let act = if i % 2 == 0 { Activation::Gelu } else { Activation::None };
+        check_linear(g, &mut rng, rows, n, k, true, act, i % 3 == 0, i % 2 == 1, false);
+        check_linear(g, &mut rng, rows, n, k, i % 2 == 0, Activation::None, false, i % 3 != 0, true);
+    }
+}
+
+#[test]
+fn linear_bf16_rounding_stays_within_bf16_tolerance() {
+    let g = gpu();
+    let mut rng = Rng::new(2);
+    let (rows, n, k) = (261, 432, 144);
+    let cpu = Cpu;
+    let x = rng.vec(rows * k, 1.0);
+    let w = rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt());
+    let mut want = vec![0.0; rows * n];
+    cpu.linear(&x, Layout::rows(k, 0), rows, &cpu.matrix_from_f32(&w, n, k).unwrap(), None, Activation::None, None, false, &mut want, Layout::rows(n, 0))
+        .unwrap();
+    let mut og = poisoned(g, rows * n);
+    g.linear(&upload(g, &x), Layout::rows(k, 0), rows, &g.matrix_from_f32(&w, n, k).unwrap(), None, Activation::None, None, false, &mut og, Layout::rows(n, 0))
+        .unwrap();
+    assert_close(&g.read(&og, 0, rows * n).unwrap(), &want, 1e-2, "linear, f32 reference (bf16 activation rounding)");
+}
+
+#[test]
+fn gate_up_silu_matches_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(3);
+    let cpu = Cpu;
+    for &(rows, f, k) in &[(1, 344, 128), (1, 200, 128), (5, 256, 128), (9, 344, 128), (280, 344, 128), (64, 200, 200), (33, 1000, 256)] {
+        let x = rng.vec(rows * k, 1.0);
+        let gw = rng.vec_bf16(f * k, 1.0 / (k as f32).sqrt());
+        let uw = rng.vec_bf16(f * k, 1.0 / (k as f32).sqrt());
+        let xr: Vec<f32> = if rows > 8 { x.iter().map(|&v| bf(v)).collect() } else { x.clone() };
+        let mut want = vec![0.0; rows * f];
+        cpu.gate_up_silu(&xr, rows, &cpu.matrix_from_f32(&gw, f, k).unwrap(), &cpu.matrix_from_f32(&uw, f, k).unwrap(), &mut want).unwrap();
+        let mut og = poisoned(g, rows * f);
+        g.gate_up_silu(&upload(g, &x), rows, &g.matrix_from_f32(&gw, f, k).unwrap(), &g.matrix_from_f32(&uw, f, k).unwrap(), &mut og).unwrap();
+        assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("gate_up_silu rows {rows} F {f} K {k}"));
+    }
+}
+
+#[test]
+fn norms_match_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(4);
+    let cpu = Cpu;
+    for &(rows, dim) in &[(261, 128), (256, 144), (3, 1024), (1, 4096), (7, 72)] {
+        let x: Vec<f32> = rng.vec(rows * dim, 2.0).iter().map(|v| v + 0.3).collect();
+        let (w, b) = (rng.vec(dim, 1.0), rng.vec(dim, 0.5));
+        let mut want = vec![0.0; rows * dim];
+        cpu.layer_norm(&x, rows, dim, &w, &b, 1e-6, &mut want).unwrap();
+        let mut og = poisoned(g, rows * dim);
+        g.layer_norm(&upload(g, &x), rows, dim, &g.vector(&w).unwrap(), &g.vector(&b).unwrap(), 1e-6, &mut og).unwrap();
+        assert_close(&g.read(&og, 0, rows * dim).unwrap(), &want, 1e-5, &format!("layer_norm {rows}×{dim}"));
+
+        let row0 = rows / 3;
+        let n = rows - row0;
+        let mut want = vec![0.0; n * dim];
+        cpu.rms_norm(&x, row0, n, dim, &w, 1e-6, &mut want).unwrap();
+        let mut og = poisoned(g, n * dim);
+        g.rms_norm(&upload(g, &x), row0, n, dim, &g.vector(&w).unwrap(), 1e-6, &mut og).unwrap();
+        assert_close(&g.read(&og, 0, n * dim).unwrap(), &want, 1e-5, &format!("rms_norm rows {row0}..{rows} ×{dim}"));
+    }
+}
+
+#[test]
+fn rope_matches_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(5);
+    let cpu = Cpu;
+    for &(total, row0, rows, heads, hd, pos0) in &[(30, 2, 20, 4, 32, 7), (300, 0, 278, 2, 128, 0), (400, 290, 1, 32, 128, 290), (10, 9, 1, 3, 32, 2047)] {
+        let x = rng.vec(total * heads * hd, 1.0);
+        let mut want = x.clone();
+        cpu.rope(&mut want, row0, rows, heads, hd, pos0, 10000.0).unwrap();
+        let mut xg = upload(g, &x);
+        g.rope(&mut xg, row0, rows, heads, hd, pos0, 10000.0).unwrap();
+        assert_close(&g.read(&xg, 0, x.len()).unwrap(), &want, 1e-5, &format!("rope rows {row0}+{rows} heads {heads} hd {hd} pos {pos0}"));
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn check_attention(g: &Cuda, rng: &mut Rng, q_rows: usize, kv_rows: usize, heads: usize, kv_heads: usize, hd: usize, causal: Option<usize>, fused: bool) {
+    let cpu = Cpu;
+    let (qw, kw) = (heads * hd, kv_heads * hd);
+    let scale = 1.0 / (hd as f32).sqrt();
+    let shape = AttentionShape { q_rows, kv_rows, num_heads: heads, num_kv_heads: kv_heads, head_dim: hd, causal_offset: causal, scale };
+    let want_len = q_rows * qw;
+    let mut want = vec![0.0; want_len];
+    let mut og = poisoned(g, want_len);
+    if fused {
+        // The towers' layout: one qkv row [q | k | v] per token.
+        assert_eq!(q_rows, kv_rows);
+        let w = qw + 2 * kw;
+        let qkv = rng.vec(q_rows * w, 2.0);
+        let (ql, kl, vl) = (Layout::cols(0, w), Layout::cols(qw, w), Layout::cols(qw + kw, w));
+        cpu.attention(&qkv, ql, &qkv, kl, &qkv, vl, shape, &mut want).unwrap();
+        let b = upload(g, &qkv);
+        g.attention(&b, ql, &b, kl, &b, vl, shape, &mut og).unwrap();
+    } else {
+        // The decoder's layout: dense q rows, K/V cache rows.
+        let q = rng.vec(q_rows * qw, 2.0);
+        let k = rng.vec(kv_rows * kw, 2.0);
+        let v = rng.vec(kv_rows * kw, 1.0);
+        let (ql, kl) = (Layout::rows(qw, 0), Layout::rows(kw, 0));
+        cpu.attention(&q, ql, &k, kl, &v, kl, shape, &mut want).unwrap();
+        g.attention(&upload(g, &q), ql, &upload(g, &k), kl, &upload(g, &v), kl, shape, &mut og).unwrap();
+    }
+    assert_close(
+        &g.read(&og, 0, want_len).unwrap(),
+        &want,
+        1e-5,
+        &format!("attention q {q_rows} kv {kv_rows} heads {heads}/{kv_heads} hd {hd} causal {causal:?} fused {fused}"),
+    );
+}
+
+#[test]
+fn attention_matches_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(6);
+    // Towers (non-causal, fused qkv rows): tiny dims 64 / 72, OpenVLA's 16 × 64 and 16 × 72.
+    check_attention(g, &mut rng, 261, 261, 2, 2, 64, None, true);
+    check_attention(g, &mut rng, 256, 256, 2, 2, 72, None, true);
+    check_attention(g, &mut rng, 261, 261, 16, 16, 64, None, true);
+    check_attention(g, &mut rng, 256, 256, 16, 16, 72, None, true);
+    // Decoder prefill (causal from 0), tiny head dim 32 and LLaMA's 128, pruned head counts.
+    check_attention(g, &mut rng, 278, 278, 4, 4, 32, Some(0), false);
+    check_attention(g, &mut rng, 291, 291, 3, 3, 32, Some(0), false);
+    check_attention(g, &mut rng, 278, 278, 32, 32, 128, Some(0), false);
+    // A few rows after a cached prefix (prefill kernel, causal offset).
+    check_attention(g, &mut rng, 5, 30, 4, 4, 32, Some(25), false);
+    // Decode: one row over the cache (split-KV path), GQA, odd head dims.
+    check_attention(g, &mut rng, 1, 5, 2, 2, 32, Some(4), false);
+    check_attention(g, &mut rng, 1, 283, 4, 4, 32, Some(282), false);
+    check_attention(g, &mut rng, 1, 290, 32, 32, 128, Some(289), false);
+    check_attention(g, &mut rng, 1, 2048, 32, 32, 128, Some(2047), false);
+    check_attention(g, &mut rng, 1, 100, 8, 2, 64, Some(99), false);
+    check_attention(g, &mut rng, 40, 40, 8, 2, 64, Some(0), false);
+    check_attention(g, &mut rng, 33, 33, 3, 3, 40, None, false);
+    check_attention(g, &mut rng, 20, 20, 2, 2, 256, Some(0), false);
+}
+
+#[test]
+fn data_movement_ops_match_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(7);
+    let cpu = Cpu;
+    // copy between strided windows
+    let src = rng.vec(300 * 40, 1.0);
+    let dst0 = rng.vec(260 * 100, 1.0);
+    let (sl, dl) = (Layout::rows(40, 5), Layout::cols(33, 100));
+    let mut want = dst0.clone();
+    cpu.copy(&src, sl, 256, 40, &mut want, dl).unwrap();
+    let mut dg = upload(g, &dst0);
+    g.copy(&upload(g, &src), sl, 256, 40, &mut dg, dl).unwrap();
+    assert_eq!(g.read(&dg, 0, want.len()).unwrap(), want, "copy");
+    // add_block, set_rows
+    let x0 = rng.vec(261 * 128, 1.0);
+    let pos = rng.vec(256 * 128, 1.0);
+    let pre = rng.vec(5 * 128, 1.0);
+    let mut want = x0.clone();
+    cpu.add_block(&mut want, Layout::rows(128, 5), 256, 128, &pos).unwrap();
+    cpu.set_rows(&mut want, Layout::rows(128, 0), 5, 128, &pre).unwrap();
+    let mut xg = upload(g, &x0);
+    g.add_block(&mut xg, Layout::rows(128, 5), 256, 128, &g.vector(&pos).unwrap()).unwrap();
+    g.set_rows(&mut xg, Layout::rows(128, 0), 5, 128, &g.vector(&pre).unwrap()).unwrap();
+    assert_eq!(g.read(&xg, 0, want.len()).unwrap(), want, "add_block + set_rows");
+    // patchify: the second tower's channels of a 6-channel image
+    let px = rng.vec(6 * 224 * 224, 2.0);
+    let mut want = vec![0.0; 256 * 588];
+    cpu.patchify(&px, 3, 3, 224, 14, &mut want).unwrap();
+    let mut og = poisoned(g, 256 * 588);
+    g.patchify(&upload(g, &px), 3, 3, 224, 14, &mut og).unwrap();
+    assert_eq!(g.read(&og, 0, want.len()).unwrap(), want, "patchify");
+}
+
+#[test]
+fn embed_and_argmax_match_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(8);
+    let cpu = Cpu;
+    let (vocab, d) = (32064, 136);
+    let table = rng.vec_bf16(vocab * d, 1.0);
+    let tc = cpu.matrix_from_f32(&table, vocab, d).unwrap();
+    let tg = g.matrix_from_f32(&table, vocab, d).unwrap();
+    let ids: Vec<u32> = (0..20).map(|i| if i == 3 { vocab as u32 - 1 } else { (rng.next() % vocab as u64) as u32 }).collect();
+    let mut idc = cpu.alloc_ids(32).unwrap();
+    let mut idg = g.alloc_ids(32).unwrap();
+    cpu.write_ids(&mut idc, 4, &ids).unwrap();
+    g.write_ids(&mut idg, 4, &ids).unwrap();
+    let mut want = vec![0.0; 30 * d];
+    cpu.embed(&tc, &idc, 5, 17, &mut want, 9).unwrap();
+    let mut og = upload(g, &want.iter().map(|_| 0.0).collect::<Vec<_>>());
+    g.embed(&tg, &idg, 5, 17, &mut og, 9).unwrap();
+    assert_eq!(g.read(&og, 0, want.len()).unwrap(), want, "embed");
+    // An id outside the vocabulary is an error (raised by the device, seen at the next read).
+    g.write_ids(&mut idg, 0, &[vocab as u32]).unwrap();
+    g.embed(&tg, &idg, 0, 1, &mut og, 0).unwrap();
+    assert!(g.read(&og, 0, d).is_err(), "out-of-vocabulary id must fail");
+    assert!(g.read(&og, 0, d).is_ok(), "the error flag is cleared once reported");
+
+    // argmax: random, ties (lowest id wins), NaN never wins, all-NaN gives 0.
+    for case in 0..5 {
+        let n = [32064usize, 1000, 7, 32064, 5][case];
+        let mut x = rng.vec(n, 10.0);
+        match case {
+            1 => {
+                let m = x.iter().cloned().fold(f32::MIN, f32::max) + 1.0;
+                x[700] = m;
+                x[300] = m;
+                x[999] = m;
+            }
+            2 => {
+                x[0] = f32::NAN;
+                x[4] = f32::NAN;
+            }
+            3 => x.iter_mut().for_each(|v| *v = bf(*v * 0.01)), // many exact ties at bf16 resolution
+            4 => x.iter_mut().for_each(|v| *v = f32::NAN),
+            _ => {}
+        }
+        let mut ic = cpu.alloc_ids(4).unwrap();
+        let mut ig = g.alloc_ids(4).unwrap();
+        cpu.argmax(&x, n, &mut ic, 2).unwrap();
+        g.argmax(&upload(g, &x), n, &mut ig, 2).unwrap();
+        assert_eq!(g.read_ids(&ig, 2, 1).unwrap(), cpu.read_ids(&ic, 2, 1).unwrap(), "argmax case {case}");
+    }
+}
+
+#[test]
+fn device_errors_are_typed() {
+    // A bad ordinal is an error, never a panic (also without a GPU: then the driver probe fails).
+    match Cuda::new(4096) {
+        Ok(_) => panic!("cuda:4096 opened"),
+        Err(e) => eprintln!("cuda:4096 -> {e}"),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+
+fn golden_dir() -> PathBuf {
+    // Relative to the working directory when run from a copy of the repository (the GPU machine
+    // runs prebuilt test binaries from the repository root), else the source tree.
+    let here = Path::new("tests/golden");
+    if here.is_dir() {
+        return here.to_path_buf();
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden")
+}
+
+fn cosine(a: &[f32], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let (mut ab, mut aa, mut bb) = (0.0, 0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        let x = *x as f64;
+        ab += x * y;
+        aa += x * x;
+        bb += y * y;
+    }
+    ab / (aa.sqrt() * bb.sqrt())
+}
+
+fn check_policy(variant: Variant, file: &str) {
+    gpu();
+    let golden: Value = serde_json::from_str(&std::fs::read_to_string(golden_dir().join(file)).unwrap()).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("model");
+    write_tiny(&dir, 0, variant).unwrap();
+    let mut gpu_policy = Policy::load(&dir, Device::Cuda(0)).unwrap();
+    let mut cpu_policy = Policy::load(&dir, Device::Cpu).unwrap();
+    for (i, case) in golden["cases"].as_array().unwrap().iter().enumerate() {
+        let img = RgbImage::open(golden_dir().join(case["image"].as_str().unwrap())).unwrap();
+        let instr = case["instruction"].as_str().unwrap();
+        let pg = gpu_policy.predict_detailed(&img, instr, true).unwrap();
+        let pc = cpu_policy.predict_detailed(&img, instr, true).unwrap();
+        let want: Vec<u32> = case["f32"]["tokens"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect();
+        let href: Vec<f64> = case["f32"]["hidden"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        let cos = cosine(&pg.generation.hidden, &href);
+        let cos_cpu = cosine(&pc.generation.hidden, &href);
+        eprintln!(
+            "{file} case {i}: gpu tokens {:?}, cpu {:?}, reference {want:?}; hidden cosine vs f32 reference: gpu {cos:.6}, cpu {cos_cpu:.6}",
+            pg.generation.tokens, pc.generation.tokens
+        );
+        assert_eq!(pg.generation.tokens, pc.generation.tokens, "{file} case {i}: GPU and CPU tokens differ");
+        assert_eq!(pg.generation.tokens, want, "{file} case {i}: tokens differ from the reference");
+        assert!(cos >= 0.999, "{file} case {i}: final hidden state cosine {cos} < 0.999");
+        // predict without hidden states (the deployed path) gives the same action.
+        let a = gpu_policy.predict(&img, instr).unwrap();
+        assert_eq!(a.tokens, pg.action.tokens, "{file} case {i}: predict vs predict_detailed");
+    }
+}
+
+#[test]
+fn cuda_policy_matches_cpu_dense() {
+    check_policy(Variant::Dense, "tiny-dense.json");
+}
+
+#[test]
+fn cuda_policy_matches_cpu_pruned() {
+    check_policy(Variant::Pruned, "tiny-pruned.json");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Timings with OpenVLA-7B shapes (random bf16 weights made on the GPU). Not a pass/fail test:
+// `cargo test --release --features cuda --test cuda_backend -- --ignored --nocapture openvla7b`;
+// `VLA_BENCH_OUT=file.md` also writes the table there.
+
+mod timing {
+    use super::*;
+    use vla_runtime::backend::cuda::cudarc::cublas::{CudaBlas, Gemm, GemmConfig};
+    use vla_runtime::backend::cuda::cudarc::cublas::sys::cublasOperation_t;
+    use vla_runtime::backend::cuda::cudarc::driver::sys::{CUevent_flags, CUgraphInstantiate_flags, CUstreamCaptureMode};
+    use vla_runtime::backend::cuda::CudaMat;
+
+    fn median(mut v: Vec<f64>) -> f64 {
+        v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        v[v.len() / 2]
+    }
+
+    /// Median wall time of `f` on the device (ms), after `warm` untimed runs.
+    fn time_ms(g: &Cuda, warm: usize, reps: usize, f: &mut dyn FnMut(usize)) -> f64 {
+        let ctx = g.context();
+        for i in 0..warm {
+            f(i);
+        }
+        let mut v = Vec::new();
+        for i in 0..reps {
+            let e0 = ctx.new_event(Some(CUevent_flags::CU_EVENT_DEFAULT)).unwrap();
+            let e1 = ctx.new_event(Some(CUevent_flags::CU_EVENT_DEFAULT)).unwrap();
+            e0.record(g.stream()).unwrap();
+            f(i);
+            e1.record(g.stream()).unwrap();
+            v.push(e0.elapsed_ms(&e1).unwrap() as f64);
+        }
+        g.synchronize().unwrap();
+        median(v)
+    }
+
+    struct Layer {
+        q: CudaMat,
+        k: CudaMat,
+        v: CudaMat,
+        o: CudaMat,
+        gate: CudaMat,
+        up: CudaMat,
+        down: CudaMat,
+        kc: CudaBuf,
+        vc: CudaBuf,
+    }
+
+    #[test]
+    #[ignore = "GPU timing with OpenVLA-7B shapes (13 GB of weights); run with --ignored"]
+    fn openvla7b_timing() {
+        let g = gpu();
+        let mut out = Vec::<String>::new();
+        let mut line = |s: String| {
+            eprintln!("{s}");
+            out.push(s);
+        };
+        let info = g.info().clone();
+        line(format!("device: {} ({}, {} SMs)", info.name, info.arch, info.sms));
+        let (d, heads, hd, f, vocab, nl) = (4096usize, 32usize, 128usize, 11008usize, 32064usize, 32usize);
+        let max_seq = 320;
+        let st = g.stream().clone();
+
+        // Device copy bandwidth (bytes read + written), 1 GiB each way, driver copy and our copy2d.
+        let n = 1usize << 28;
+        let src = g.alloc(n).unwrap();
+        let mut dst = g.alloc(n).unwrap();
+        let (sp, dp) = (g.buf_ptr(&src), g.buf_ptr(&dst));
+        let t_copy = time_ms(g, 3, 20, &mut |_| unsafe {
+            vla_runtime::backend::cuda::cudarc::driver::result::memcpy_dtod_async(dp, sp, 4 * n, st.cu_stream()).unwrap();
+        });
+        let copy_bw = 8.0 * n as f64 / t_copy / 1e6;
+        let t_copy2 = time_ms(g, 3, 20, &mut |_| g.copy(&src, Layout::rows(4096, 0), n / 4096, 4096, &mut dst, Layout::rows(4096, 0)).unwrap());
+        line(format!("device copy 1 GiB (cuMemcpyDtoD): {t_copy:.3} ms = {copy_bw:.0} GB/s (read + write); copy2d kernel {:.0} GB/s", 8.0 * n as f64 / t_copy2 / 1e6));
+        drop(src);
+        drop(dst);
+
+        // A 7B decoder with random weights.
+        let t0 = std::time::Instant::now();
+        let s = 0.02f32;
+        let layers: Vec<Layer> = (0..nl)
+            .map(|i| {
+                let seed = 1000 * i as u64;
+                let mut kc = g.alloc(max_seq * d).unwrap();
+                let mut vc = g.alloc(max_seq * d).unwrap();
+                g.fill_bits(&mut kc, 0x3c23_d70a).unwrap(); // 0.01: not zeros
+                g.fill_bits(&mut vc, 0x3c23_d70a).unwrap();
+                Layer {
+                    q: g.random_matrix(d, d, seed + 1, s).unwrap(),
+                    k: g.random_matrix(d, d, seed + 2, s).unwrap(),
+                    v: g.random_matrix(d, d, seed + 3, s).unwrap(),
+                    o: g.random_matrix(d, d, seed + 4, s).unwrap(),
+                    gate: g.random_matrix(f, d, seed + 5, s).unwrap(),
+                    up: g.random_matrix(f, d, seed + 6, s).unwrap(),
+                    down: g.random_matrix(d, f, seed + 7, s).unwrap(),
+                    kc,
+                    vc,
+                }
+            })
+            .collect();
+        let lm_head = g.random_matrix(vocab, d, 99, s).unwrap();
+        let embed = g.random_matrix(vocab, d, 98, s).unwrap();
+        let norm = g.vector(&vec![1.0f32; d]).unwrap();
+        g.synchronize().unwrap();
+        line(format!("7B decoder weights generated on the GPU in {:.1} s", t0.elapsed().as_secs_f64()));
+        let mut rng = Rng::new(11);
+        let t = 280; // prefill length (256 patches + 24 prompt ids)
+        let mut h = upload(g, &rng.vec(max_seq * d, 1.0));
+        let mut a = g.alloc(max_seq * d).unwrap();
+        let mut q = g.alloc(max_seq * d).unwrap();
+        let mut o = g.alloc(max_seq * d).unwrap();
+        let mut mlp = g.alloc(max_seq * f).unwrap();
+        let mut y = g.alloc(d).unwrap();
+        let mut logits = g.alloc(vocab).unwrap();
+        let mut ids = g.alloc_ids(8).unwrap();
+        g.write_ids(&mut ids, 0, &[1, 2, 3, 4, 5, 6, 7, 8]).unwrap();
+        let mut ids_out = g.alloc_ids(8).unwrap();
+
+        let mut layers = layers;
+        // One forward over `rows` rows at `pos0`, exactly as model/llama.rs runs it.
+        let mut forward = |rows: usize, pos0: usize, layers: &mut Vec<Layer>, h: &mut CudaBuf, gemv_only: bool| {
+            let dense = Layout::rows(d, 0);
+            for l in layers.iter_mut() {
+                if !gemv_only {
+                    g.rms_norm(h, 0, rows, d, &norm, 1e-6, &mut a).unwrap();
+                }
+                g.linear(&a, dense, rows, &l.q, None, Activation::None, None, false, &mut q, dense).unwrap();
+                g.linear(&a, dense, rows, &l.k, None, Activation::None, None, false, &mut l.kc, Layout::rows(d, pos0)).unwrap();
+                g.linear(&a, dense, rows, &l.v, None, Activation::None, None, false, &mut l.vc, Layout::rows(d, pos0)).unwrap();
+                if !gemv_only {
+                    g.rope(&mut q, 0, rows, heads, hd, pos0, 10000.0).unwrap();
+                    g.rope(&mut l.kc, pos0, rows, heads, hd, pos0, 10000.0).unwrap();
+                    let shape = AttentionShape {
+                        q_rows: rows,
+                        kv_rows: pos0 + rows,
+                        num_heads: heads,
+                        num_kv_heads: heads,
+                        head_dim: hd,
+                        causal_offset: Some(pos0),
+                        scale: 1.0 / (hd as f32).sqrt(),
+                    };
+                    g.attention(&q, dense, &l.kc, dense, &l.vc, dense, shape, &mut o).unwrap();
+                }
+                g.linear(&o, dense, rows, &l.o, None, Activation::None, None, true, h, dense).unwrap();
+                if !gemv_only {
+                    g.rms_norm(h, 0, rows, d, &norm, 1e-6, &mut a).unwrap();
+                }
+                g.gate_up_silu(&a, rows, &l.gate, &l.up, &mut mlp).unwrap();
+                g.linear(&mlp, Layout::rows(f, 0), rows, &l.down, None, Activation::None, None, true, h, dense).unwrap();
+            }
+            if !gemv_only {
+                g.rms_norm(h, rows - 1, 1, d, &norm, 1e-6, &mut y).unwrap();
+            }
+            g.linear(&y, dense, 1, &lm_head, None, Activation::None, None, false, &mut logits, Layout::rows(vocab, 0)).unwrap();
+            if !gemv_only {
+                g.argmax(&logits, vocab, &mut ids_out, 0).unwrap();
+            }
+        };
+        let bytes_step = 2.0 * (nl * (4 * d * d + 3 * d * f) + vocab * d) as f64;
+
+        let t_prefill = time_ms(g, 2, 10, &mut |_| forward(t, 0, &mut layers, &mut h, false));
+        let prefill_flops = 2.0 * t as f64 * (nl * (4 * d * d + 3 * d * f)) as f64 + 4.0 * (d * nl) as f64 * (t * (t + 1) / 2) as f64;
+        line(format!("7B prefill T={t}: {t_prefill:.2} ms ({:.0} TFLOP/s)", prefill_flops / t_prefill / 1e9));
+        let t_dec = time_ms(g, 3, 20, &mut |_| {
+            g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
+            forward(1, t, &mut layers, &mut h, false)
+        });
+        line(format!(
+            "7B decode step (eager, ctx {}): {t_dec:.3} ms = {:.0} GB/s weights, {:.1} % of copy bandwidth",
+            t + 1,
+            bytes_step / t_dec / 1e6,
+            100.0 * bytes_step / t_dec / 1e6 / copy_bw
+        ));
+        let t_gemv = time_ms(g, 3, 20, &mut |_| forward(1, t, &mut layers, &mut h, true));
+        line(format!(
+            "7B decode products only (7 GEMV × 32 + lm_head, {:.2} GB): {t_gemv:.3} ms = {:.0} GB/s = {:.1} % of copy bandwidth",
+            bytes_step / 1e9,
+            bytes_step / t_gemv / 1e6,
+            100.0 * bytes_step / t_gemv / 1e6 / copy_bw
+        ));
+        // The same decode step recorded as a CUDA graph and replayed.
+        g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
+        forward(1, t, &mut layers, &mut h, false);
+        g.synchronize().unwrap();
+        st.begin_capture(CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL).unwrap();
+        g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
+        forward(1, t, &mut layers, &mut h, false);
+        let graph = st.end_capture(CUgraphInstantiate_flags(0)).unwrap().unwrap();
+        graph.upload().unwrap();
+        let t_graph = time_ms(g, 3, 20, &mut |_| graph.launch().unwrap());
+        line(format!(
+            "7B decode step (CUDA graph replay): {t_graph:.3} ms = {:.1} % of copy bandwidth; 6 steps {:.2} ms",
+            100.0 * bytes_step / t_graph / 1e6 / copy_bw,
+            6.0 * t_graph
+        ));
+
+        // Per-shape GEMV bandwidth, rotating over the 32 layers (each matrix > L2 on its own pass).
+        let x = upload(g, &rng.vec(f, 1.0));
+        let mut yv = g.alloc(2 * f).unwrap();
+        for (name, pick, n_, k_) in [
+            ("q/k/v/o 4096×4096", 0usize, d, d),
+            ("gate+up (dual) 2×11008×4096", 1, f, d),
+            ("down 4096×11008", 2, d, f),
+        ] {
+            let tm = time_ms(g, 3, 32, &mut |i| {
+                let l = &layers[i % nl];
+                match pick {
+                    0 => g.linear(&x, Layout::rows(k_, 0), 1, &l.q, None, Activation::None, None, false, &mut yv, Layout::rows(n_, 0)).unwrap(),
+                    1 => g.gate_up_silu(&x, 1, &l.gate, &l.up, &mut yv).unwrap(),
+                    _ => g.linear(&x, Layout::rows(k_, 0), 1, &l.down, None, Activation::None, None, false, &mut yv, Layout::rows(n_, 0)).unwrap(),
+                }
+            });
+            let bytes = 2.0 * (n_ * k_) as f64 * if pick == 1 { 2.0 } else { 1.0 };
+            line(format!("  GEMV {name}: {:.1} µs = {:.0} GB/s ({:.1} % of copy)", tm * 1e3, bytes / tm / 1e6, 100.0 * bytes / tm / 1e6 / copy_bw));
+        }
+        let tm = time_ms(g, 3, 20, &mut |_| {
+            g.linear(&x, Layout::rows(d, 0), 1, &lm_head, None, Activation::None, None, false, &mut logits, Layout::rows(vocab, 0)).unwrap()
+        });
+        let bytes = 2.0 * (vocab * d) as f64;
+        line(format!("  GEMV lm_head 32064×4096: {:.1} µs = {:.0} GB/s ({:.1} % of copy)", tm * 1e3, bytes / tm / 1e6, 100.0 * bytes / tm / 1e6 / copy_bw));
+
+        // Prefill-shape GEMMs (M = 280) and tower GEMMs (M = 261): ours vs cuBLAS bf16.
+        let blas = CudaBlas::new(st.clone()).unwrap();
+        let xa = upload(g, &rng.vec(t * f, 1.0));
+        let a16: Vec<bf16> = rng.vec(t * f, 1.0).iter().map(|&v| bf16::from_f32(v)).collect();
+        let a16 = st.clone_htod(&a16).unwrap();
+        let mut c16 = st.alloc_zeros::<bf16>(t * 2 * f).unwrap();
+        let mut cbuf = g.alloc(t * 2 * f).unwrap();
+        let tower_qkv = g.random_matrix(3 * 1024, 1024, 7, s).unwrap();
+        let tower_fc1 = g.random_matrix(4096, 1024, 8, s).unwrap();
+        let tower_fc2 = g.random_matrix(1024, 4096, 9, s).unwrap();
+        let shapes: Vec<(&str, usize, usize, usize)> = vec![
+            ("prefill q/k/v/o", t, d, d),
+            ("prefill gate|up", t, f, d),
+            ("prefill down", t, d, f),
+            ("DINOv2 qkv", 261, 3 * 1024, 1024),
+            ("DINOv2 fc1", 261, 4096, 1024),
+            ("DINOv2 fc2", 261, 1024, 4096),
+        ];
+        for (i, (name, m, n_, k_)) in shapes.into_iter().enumerate() {
+            let mat = |j: usize| -> &CudaMat {
+                match i {
+                    0 => &layers[j % nl].q,
+                    1 => &layers[j % nl].gate,
+                    2 => &layers[j % nl].down,
+                    3 => &tower_qkv,
+                    4 => &tower_fc1,
+                    _ => &tower_fc2,
+                }
+            };
+            let ours = time_ms(g, 3, 20, &mut |j| {
+                if i == 1 {
+                    g.gate_up_silu(&xa, m, &layers[j % nl].gate, &layers[j % nl].up, &mut cbuf).unwrap()
+                } else {
+                    g.linear(&xa, Layout::rows(k_, 0), m, mat(j), None, Activation::None, None, false, &mut cbuf, Layout::rows(n_, 0)).unwrap()
+                }
+            });
+            let reps = if i == 1 { 2 } else { 1 };
+            let cublas = time_ms(g, 3, 20, &mut |j| {
+                for r in 0..reps {
+                    let w = if r == 0 { mat(j) } else { &layers[j % nl].up };
+                    let wv = unsafe { w.raw().transmute::<bf16>(n_ * k_) }.unwrap();
+                    let cfg = GemmConfig {
+                        transa: cublasOperation_t::CUBLAS_OP_T,
+                        transb: cublasOperation_t::CUBLAS_OP_N,
+                        m: n_ as i32,
+                        n: m as i32,
+                        k: k_ as i32,
+                        alpha: bf16::ONE,
+                        lda: k_ as i32,
+                        ldb: k_ as i32,
+                        beta: bf16::ZERO,
+                        ldc: n_ as i32,
+                    };
+                    unsafe { blas.gemm(cfg, &wv, &a16, &mut c16) }.unwrap();
+                }
+            });
+            let flops = 2.0 * (m * n_ * k_) as f64 * reps as f64;
+            line(format!(
+                "  GEMM {name} M={m} N={n_}{} K={k_}: ours {:.1} µs ({:.0} TFLOP/s), cuBLAS {:.1} µs ({:.0} TFLOP/s): {:.0} % of cuBLAS",
+                if i == 1 { "×2" } else { "" },
+                ours * 1e3,
+                flops / ours / 1e9,
+                cublas * 1e3,
+                flops / cublas / 1e9,
+                100.0 * cublas / ours
+            ));
+        }
+        // Attention: prefill (causal, 32 × 128) and the DINOv2 tower (16 × 64, fused qkv rows).
+        let qkv = upload(g, &rng.vec(261 * 3 * 1024, 1.0));
+        let mut ob = g.alloc(t * d).unwrap();
+        let tpa = time_ms(g, 3, 20, &mut |j| {
+            let l = &layers[j % nl];
+            let shape = AttentionShape { q_rows: t, kv_rows: t, num_heads: heads, num_kv_heads: heads, head_dim: hd, causal_offset: Some(0), scale: 0.088 };
+            g.attention(&q, Layout::rows(d, 0), &l.kc, Layout::rows(d, 0), &l.vc, Layout::rows(d, 0), shape, &mut ob).unwrap()
+        });
+        line(format!("  attention prefill T={t} 32×128 causal: {:.1} µs ({:.1} TFLOP/s)", tpa * 1e3, 2.0 * 2.0 * (heads * hd) as f64 * (t * (t + 1) / 2) as f64 / tpa / 1e9));
+        let tta = time_ms(g, 3, 20, &mut |_| {
+            let shape = AttentionShape { q_rows: 261, kv_rows: 261, num_heads: 16, num_kv_heads: 16, head_dim: 64, causal_offset: None, scale: 0.125 };
+            g.attention(&qkv, Layout::cols(0, 3072), &qkv, Layout::cols(1024, 3072), &qkv, Layout::cols(2048, 3072), shape, &mut ob).unwrap()
+        });
+        line(format!("  attention DINOv2 261 16×64: {:.1} µs ({:.1} TFLOP/s)", tta * 1e3, 4.0 * 1024.0 * 261.0 * 261.0 / tta / 1e9));
+        let tda = time_ms(g, 3, 20, &mut |j| {
+            let l = &layers[j % nl];
+            let shape = AttentionShape { q_rows: 1, kv_rows: t + 1, num_heads: heads, num_kv_heads: heads, head_dim: hd, causal_offset: Some(t), scale: 0.088 };
+            g.attention(&q, Layout::rows(d, 0), &l.kc, Layout::rows(d, 0), &l.vc, Layout::rows(d, 0), shape, &mut ob).unwrap()
+        });
+        let kv_bytes = 2.0 * 4.0 * ((t + 1) * d) as f64;
+        line(format!("  attention decode ctx {} 32×128 (f32 KV): {:.1} µs = {:.0} GB/s", t + 1, tda * 1e3, kv_bytes / tda / 1e6));
+        if let Some(p) = std::env::var_os("VLA_BENCH_OUT") {
+            std::fs::write(p, out.join("\n") + "\n").unwrap();
+        }
+    }
+}
