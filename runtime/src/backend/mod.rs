@@ -8,6 +8,7 @@
 pub mod cpu;
 #[cfg(feature = "cuda")]
 pub mod cuda;
+pub mod floor;
 
 use crate::checkpoint::TensorRef;
 use crate::error::Result;
@@ -70,6 +71,27 @@ pub trait Backend {
     /// A weight matrix from host values (`rows × cols`), for merged or generated weights.
     fn matrix_from_f32(&self, data: &[f32], rows: usize, cols: usize) -> Result<Self::Mat>;
     fn vector(&self, data: &[f32]) -> Result<Self::Vector>;
+
+    /// A `rows × cols` matrix of uniform random values in `[-scale, scale)`, reproducible per
+    /// `seed` (synthetic weights for benchmarks). The default generates on the host and uploads
+    /// with [`matrix_from_f32`](Self::matrix_from_f32); the CUDA backend generates on the device.
+    fn random_matrix(&self, rows: usize, cols: usize, seed: u64, scale: f32) -> Result<Self::Mat> {
+        use rayon::prelude::*;
+        const CHUNK: usize = 1 << 16;
+        let mut v = vec![0.0f32; rows * cols];
+        v.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
+            let mut rng = crate::rng::Rng::new(seed.wrapping_add((c as u64).wrapping_mul(0xD1B5_4A32_D192_ED03)));
+            chunk.iter_mut().for_each(|x| *x = scale * (2.0 * rng.uniform() - 1.0));
+        });
+        self.matrix_from_f32(&v, rows, cols)
+    }
+
+    /// Waits until every queued operation has finished (phase timing). The default (a backend whose
+    /// ops run synchronously, like the CPU) returns at once.
+    fn synchronize(&self) -> Result<()> {
+        Ok(())
+    }
+
     fn alloc(&self, len: usize) -> Result<Self::Buf>;
     fn alloc_ids(&self, len: usize) -> Result<Self::Ids>;
 

@@ -3,9 +3,9 @@
 //! only its residual path. The KV cache is sized per layer by that layer's KV heads.
 
 use crate::backend::{Activation, AttentionShape, Backend, Layout};
-use crate::checkpoint::Checkpoint;
 use crate::config::{LayerSpec, LlmSpec};
 use crate::error::{Error, Result};
+use crate::model::weights::Weights;
 use crate::schema::LLM;
 
 pub struct Layer<B: Backend> {
@@ -46,35 +46,37 @@ pub struct LlmState<B: Backend> {
 }
 
 impl<B: Backend> Llama<B> {
-    pub fn load(be: &B, ck: &Checkpoint, spec: &LlmSpec) -> Result<Self> {
-        let vec = |n: &str| -> Result<B::Vector> { be.vector(&ck.get(n)?.to_f32_vec()) };
-        let mat = |n: &str| -> Result<B::Mat> { be.matrix(ck.get(n)?) };
+    pub fn load<W: Weights + ?Sized>(be: &B, w: &W, spec: &LlmSpec) -> Result<Self> {
+        let (d, hd, vocab) = (spec.hidden, spec.head_dim, spec.vocab);
+        let vec = |n: &str| -> Result<B::Vector> { be.vector(&w.values(n, &[d])?) };
+        let mat = |n: &str, rows: usize, cols: usize| -> Result<B::Mat> { w.matrix(be, n, &[rows, cols]) };
         let layers = spec
             .layers
             .iter()
             .enumerate()
             .map(|(i, l)| {
                 let p = format!("{LLM}.layers.{i}");
+                let (qw, kw, f) = (l.num_heads * hd, l.num_kv_heads * hd, l.intermediate);
                 Ok(Layer {
                     spec: *l,
                     input_norm: vec(&format!("{p}.input_layernorm.weight"))?,
-                    q: mat(&format!("{p}.self_attn.q_proj.weight"))?,
-                    k: mat(&format!("{p}.self_attn.k_proj.weight"))?,
-                    v: mat(&format!("{p}.self_attn.v_proj.weight"))?,
-                    o: mat(&format!("{p}.self_attn.o_proj.weight"))?,
+                    q: mat(&format!("{p}.self_attn.q_proj.weight"), qw, d)?,
+                    k: mat(&format!("{p}.self_attn.k_proj.weight"), kw, d)?,
+                    v: mat(&format!("{p}.self_attn.v_proj.weight"), kw, d)?,
+                    o: mat(&format!("{p}.self_attn.o_proj.weight"), d, qw)?,
                     post_norm: vec(&format!("{p}.post_attention_layernorm.weight"))?,
-                    gate: mat(&format!("{p}.mlp.gate_proj.weight"))?,
-                    up: mat(&format!("{p}.mlp.up_proj.weight"))?,
-                    down: mat(&format!("{p}.mlp.down_proj.weight"))?,
+                    gate: mat(&format!("{p}.mlp.gate_proj.weight"), f, d)?,
+                    up: mat(&format!("{p}.mlp.up_proj.weight"), f, d)?,
+                    down: mat(&format!("{p}.mlp.down_proj.weight"), d, f)?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Llama {
             spec: spec.clone(),
-            embed: mat(&format!("{LLM}.embed_tokens.weight"))?,
+            embed: mat(&format!("{LLM}.embed_tokens.weight"), vocab, d)?,
             layers,
             final_norm: vec(&format!("{LLM}.norm.weight"))?,
-            lm_head: mat("language_model.lm_head.weight")?,
+            lm_head: mat("language_model.lm_head.weight", vocab, d)?,
         })
     }
 

@@ -5,6 +5,7 @@ pub mod llama;
 pub mod projector;
 pub mod teacher;
 pub mod vision;
+pub mod weights;
 
 use crate::backend::{Backend, Layout};
 use crate::checkpoint::Checkpoint;
@@ -15,6 +16,66 @@ use crate::schema::tower_prefix;
 pub use llama::{Llama, LlmState};
 pub use projector::Projector;
 pub use vision::{Tower, TowerScratch};
+pub use weights::{Synthetic, Weights};
+
+/// A phase of one generation, as [`OpenVla::generate_phased`] observes it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Phase {
+    /// Vision tower `i` (tower 0 includes the upload of the pixels).
+    Tower(usize),
+    Projector,
+    /// Embedding, assembly of `[BOS, patches, prompt]`, all decoder layers, the first token.
+    Prefill,
+    /// Decode step `k` (1-based): one position through every layer, the next token.
+    Decode(usize),
+}
+
+impl Phase {
+    pub fn label(&self) -> String {
+        match self {
+            Phase::Tower(i) => format!("tower {i}"),
+            Phase::Projector => "projector".into(),
+            Phase::Prefill => "prefill".into(),
+            Phase::Decode(k) => format!("decode {k}"),
+        }
+    }
+}
+
+/// Wall time of one phase.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhaseTime {
+    pub phase: Phase,
+    pub seconds: f64,
+}
+
+/// Marks phase boundaries: waits for the device ([`Backend::synchronize`]) and records the time
+/// since the previous mark.
+struct PhaseClock {
+    last: std::time::Instant,
+    times: Vec<PhaseTime>,
+}
+
+impl PhaseClock {
+    fn start<B: Backend>(be: &B) -> Result<Self> {
+        be.synchronize()?;
+        Ok(PhaseClock { last: std::time::Instant::now(), times: Vec::new() })
+    }
+    fn mark<B: Backend>(&mut self, be: &B, phase: Phase) -> Result<()> {
+        be.synchronize()?;
+        let now = std::time::Instant::now();
+        self.times.push(PhaseTime { phase, seconds: (now - self.last).as_secs_f64() });
+        self.last = now;
+        Ok(())
+    }
+}
+
+/// Marks `phase` when a clock is running.
+fn mark<B: Backend>(clock: &mut Option<&mut PhaseClock>, be: &B, phase: Phase) -> Result<()> {
+    match clock {
+        Some(c) => c.mark(be, phase),
+        None => Ok(()),
+    }
+}
 
 /// The result of one greedy generation.
 #[derive(Debug, Clone, PartialEq)]
@@ -53,17 +114,23 @@ pub struct OpenVla<B: Backend> {
 impl<B: Backend> OpenVla<B> {
     /// Builds the model from a validated checkpoint.
     pub fn load(be: &B, ck: &Checkpoint, spec: &ModelSpec) -> Result<Self> {
+        Self::load_from(be, ck, spec)
+    }
+
+    /// Builds the model from any weight source (a checkpoint, or [`Synthetic`] random weights of
+    /// the exact shapes of `spec`).
+    pub fn load_from<W: Weights + ?Sized>(be: &B, w: &W, spec: &ModelSpec) -> Result<Self> {
         let towers = spec
             .towers
             .iter()
             .enumerate()
-            .map(|(i, t)| Tower::load(be, ck, t, tower_prefix(i)))
+            .map(|(i, t)| Tower::load(be, w, t, tower_prefix(i)))
             .collect::<Result<Vec<_>>>()?;
         Ok(OpenVla {
             spec: spec.clone(),
             towers,
-            projector: Projector::load(be, ck, &spec.projector)?,
-            llm: Llama::load(be, ck, &spec.llm)?,
+            projector: Projector::load(be, w, &spec.projector)?,
+            llm: Llama::load(be, w, &spec.llm)?,
         })
     }
 
@@ -98,6 +165,16 @@ impl<B: Backend> OpenVla<B> {
     /// The image half: pixels (CHW per tower, stacked) → one embedding per patch, left in `ws.proj_a`
     /// or `ws.proj_b` (the returned flag says which: true = `proj_a`).
     fn image_embeddings(&self, be: &B, ws: &mut Workspace<B>, pixels: &[f32]) -> Result<bool> {
+        self.image_embeddings_observed(be, ws, pixels, None)
+    }
+
+    fn image_embeddings_observed(
+        &self,
+        be: &B,
+        ws: &mut Workspace<B>,
+        pixels: &[f32],
+        mut clock: Option<&mut PhaseClock>,
+    ) -> Result<bool> {
         if pixels.len() != self.pixel_len() {
             return Err(Error::Input(format!(
                 "expected {} pixel values ({} towers × 3 × H × W), got {}",
@@ -110,12 +187,15 @@ impl<B: Backend> OpenVla<B> {
         let vision_dim = self.spec.projector.dims[0];
         let mut col = 0;
         let mut c0 = 0;
-        for (t, s) in self.towers.iter().zip(ws.towers.iter_mut()) {
+        for (i, (t, s)) in self.towers.iter().zip(ws.towers.iter_mut()).enumerate() {
             t.forward(be, &ws.pixels, c0, s, &mut ws.features, col, vision_dim)?;
             col += t.cfg.embed_dim;
             c0 += 3;
+            mark(&mut clock, be, Phase::Tower(i))?;
         }
-        self.projector.forward(be, &ws.features, self.num_patches(), &mut ws.proj_a, &mut ws.proj_b)
+        let in_a = self.projector.forward(be, &ws.features, self.num_patches(), &mut ws.proj_a, &mut ws.proj_b)?;
+        mark(&mut clock, be, Phase::Projector)?;
+        Ok(in_a)
     }
 
     /// Greedy generation of `n` tokens for one image and one tokenized prompt (`ids[0]` is BOS; the
@@ -130,31 +210,11 @@ impl<B: Backend> OpenVla<B> {
         n: usize,
         keep_hidden: bool,
     ) -> Result<Generation> {
-        if ids.is_empty() {
-            return Err(Error::Input("empty prompt: at least the BOS token is needed".into()));
-        }
-        if ids.len() > ws.max_text {
-            return Err(Error::Input(format!(
-                "prompt has {} tokens, more than the {} this policy was planned for",
-                ids.len(),
-                ws.max_text
-            )));
-        }
-        if n == 0 || n > ws.max_new {
-            return Err(Error::Input(format!("cannot generate {n} tokens (planned for 1..={})", ws.max_new)));
-        }
+        self.check_request(ws, ids, n)?;
         let d = self.spec.llm.hidden;
-        let np = self.num_patches();
         let in_a = self.image_embeddings(be, ws, pixels)?;
-        let t = ids.len() + np;
-        be.write_ids(&mut ws.ids, 0, ids)?;
+        let t = self.prefill(be, ws, ids, in_a)?;
         let st = &mut ws.llm;
-        // [BOS, image patches, rest of the prompt]
-        be.embed(&self.llm.embed, &ws.ids, 0, 1, &mut st.h, 0)?;
-        let z = if in_a { &ws.proj_a } else { &ws.proj_b };
-        be.copy(z, Layout::rows(d, 0), np, d, &mut st.h, Layout::rows(d, 1))?;
-        be.embed(&self.llm.embed, &ws.ids, 1, ids.len() - 1, &mut st.h, 1 + np)?;
-        self.llm.forward(be, st, t, 0)?;
         let mut hidden = Vec::new();
         if keep_hidden {
             hidden.extend(be.read(&st.y, 0, d)?);
@@ -185,6 +245,65 @@ impl<B: Backend> OpenVla<B> {
         Ok(Generation { tokens, hidden, seq_len: t })
     }
 
+    /// Checks a generation request against the workspace's plan.
+    fn check_request(&self, ws: &Workspace<B>, ids: &[u32], n: usize) -> Result<()> {
+        if ids.is_empty() {
+            return Err(Error::Input("empty prompt: at least the BOS token is needed".into()));
+        }
+        if ids.len() > ws.max_text {
+            return Err(Error::Input(format!(
+                "prompt has {} tokens, more than the {} this policy was planned for",
+                ids.len(),
+                ws.max_text
+            )));
+        }
+        if n == 0 || n > ws.max_new {
+            return Err(Error::Input(format!("cannot generate {n} tokens (planned for 1..={})", ws.max_new)));
+        }
+        Ok(())
+    }
+
+    /// Writes `[BOS, image patches, rest of the prompt]` into the residual stream and runs every
+    /// decoder layer on it (logits of the last position in `ws.llm.logits`). Returns its length.
+    fn prefill(&self, be: &B, ws: &mut Workspace<B>, ids: &[u32], in_a: bool) -> Result<usize> {
+        let d = self.spec.llm.hidden;
+        let np = self.num_patches();
+        let t = ids.len() + np;
+        be.write_ids(&mut ws.ids, 0, ids)?;
+        let st = &mut ws.llm;
+        be.embed(&self.llm.embed, &ws.ids, 0, 1, &mut st.h, 0)?;
+        let z = if in_a { &ws.proj_a } else { &ws.proj_b };
+        be.copy(z, Layout::rows(d, 0), np, d, &mut st.h, Layout::rows(d, 1))?;
+        be.embed(&self.llm.embed, &ws.ids, 1, ids.len() - 1, &mut st.h, 1 + np)?;
+        self.llm.forward(be, st, t, 0)?;
+        Ok(t)
+    }
+
+    /// [`generate`](Self::generate) with its phases observed: the backend is synchronized
+    /// ([`Backend::synchronize`]) at every phase boundary (each vision tower, the projector, the
+    /// prefill with its first token, each decode step) and the wall time of each phase is returned.
+    /// The decode steps run eagerly, one at a time (no graph replay), so the sum of the phases is
+    /// an upper bound of what `generate` takes; time `generate` itself for the headline figure.
+    pub fn generate_phased(
+        &self,
+        be: &B,
+        ws: &mut Workspace<B>,
+        pixels: &[f32],
+        ids: &[u32],
+        n: usize,
+    ) -> Result<(Generation, Vec<PhaseTime>)> {
+        self.check_request(ws, ids, n)?;
+        let mut clock = PhaseClock::start(be)?;
+        let in_a = self.image_embeddings_observed(be, ws, pixels, Some(&mut clock))?;
+        let t = self.prefill(be, ws, ids, in_a)?;
+        let base = ids.len();
+        be.argmax(&ws.llm.logits, self.spec.llm.vocab, &mut ws.ids, base)?;
+        clock.mark(be, Phase::Prefill)?;
+        self.decode_steps_observed(be, ws, base, t, n, None, Some(&mut clock))?;
+        let tokens = be.read_ids(&ws.ids, base, n)?;
+        Ok((Generation { tokens, hidden: Vec::new(), seq_len: t }, clock.times))
+    }
+
     /// Decode steps 1..n after a prefill of `t` positions: the token chosen at step k-1 is embedded
     /// on the device (no host round trip), so the steps can be recorded as one graph.
     fn decode_steps(
@@ -194,7 +313,21 @@ impl<B: Backend> OpenVla<B> {
         base: usize,
         t: usize,
         n: usize,
+        hidden: Option<&mut Vec<f32>>,
+    ) -> Result<()> {
+        self.decode_steps_observed(be, ws, base, t, n, hidden, None)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn decode_steps_observed(
+        &self,
+        be: &B,
+        ws: &mut Workspace<B>,
+        base: usize,
+        t: usize,
+        n: usize,
         mut hidden: Option<&mut Vec<f32>>,
+        mut clock: Option<&mut PhaseClock>,
     ) -> Result<()> {
         let d = self.spec.llm.hidden;
         let st = &mut ws.llm;
@@ -205,6 +338,7 @@ impl<B: Backend> OpenVla<B> {
                 h.extend(be.read(&st.y, 0, d)?);
             }
             be.argmax(&st.logits, self.spec.llm.vocab, &mut ws.ids, base + k)?;
+            mark(&mut clock, be, Phase::Decode(k))?;
         }
         Ok(())
     }

@@ -2,9 +2,9 @@
 //! (`no-align+fused-gelu-mlp`: 3 linears; `gelu-mlp`: 2).
 
 use crate::backend::{Activation, Backend, Layout};
-use crate::checkpoint::Checkpoint;
 use crate::config::ProjectorSpec;
 use crate::error::Result;
+use crate::model::weights::Weights;
 
 pub struct Projector<B: Backend> {
     pub spec: ProjectorSpec,
@@ -12,12 +12,13 @@ pub struct Projector<B: Backend> {
 }
 
 impl<B: Backend> Projector<B> {
-    pub fn load(be: &B, ck: &Checkpoint, spec: &ProjectorSpec) -> Result<Self> {
+    pub fn load<W: Weights + ?Sized>(be: &B, w: &W, spec: &ProjectorSpec) -> Result<Self> {
         let fcs = (1..spec.dims.len())
             .map(|n| {
+                let (out, inp) = (spec.dims[n], spec.dims[n - 1]);
                 Ok((
-                    be.matrix(ck.get(&format!("projector.fc{n}.weight"))?)?,
-                    be.vector(&ck.get(&format!("projector.fc{n}.bias"))?.to_f32_vec())?,
+                    w.matrix(be, &format!("projector.fc{n}.weight"), &[out, inp])?,
+                    be.vector(&w.values(&format!("projector.fc{n}.bias"), &[out])?)?,
                 ))
             })
             .collect::<Result<Vec<_>>>()?;

@@ -3,9 +3,9 @@
 //! pre-norm blocks with optional LayerScale, no final norm, prefix tokens dropped.
 
 use crate::backend::{Activation, AttentionShape, Backend, Layout};
-use crate::checkpoint::Checkpoint;
 use crate::config::TowerConfig;
 use crate::error::Result;
+use crate::model::weights::Weights;
 
 pub struct Block<B: Backend> {
     norm1: (B::Vector, B::Vector),
@@ -38,37 +38,41 @@ pub struct TowerScratch<B: Backend> {
 }
 
 impl<B: Backend> Tower<B> {
-    pub fn load(be: &B, ck: &Checkpoint, cfg: &TowerConfig, prefix: &str) -> Result<Self> {
-        let vec = |n: &str| -> Result<B::Vector> { be.vector(&ck.get(&format!("{prefix}.{n}"))?.to_f32_vec()) };
-        let mat = |n: &str| -> Result<B::Mat> { be.matrix(ck.get(&format!("{prefix}.{n}"))?) };
-        let lin = |n: &str| -> Result<(B::Mat, B::Vector)> { Ok((mat(&format!("{n}.weight"))?, vec(&format!("{n}.bias"))?)) };
+    pub fn load<W: Weights + ?Sized>(be: &B, w: &W, cfg: &TowerConfig, prefix: &str) -> Result<Self> {
+        let d = cfg.embed_dim;
+        let vec = |n: &str, shape: &[usize]| -> Result<B::Vector> { be.vector(&w.values(&format!("{prefix}.{n}"), shape)?) };
+        let mat = |n: &str, shape: &[usize]| -> Result<B::Mat> { w.matrix(be, &format!("{prefix}.{n}"), shape) };
+        let lin = |n: &str, out: usize, inp: usize| -> Result<(B::Mat, B::Vector)> {
+            Ok((mat(&format!("{n}.weight"), &[out, inp])?, vec(&format!("{n}.bias"), &[out])?))
+        };
         let mut prefix_tokens = Vec::new();
         if cfg.class_token {
-            prefix_tokens.extend(ck.get(&format!("{prefix}.cls_token"))?.to_f32_vec());
+            prefix_tokens.extend(w.values(&format!("{prefix}.cls_token"), &[1, 1, d])?);
         }
         if cfg.num_registers > 0 {
-            prefix_tokens.extend(ck.get(&format!("{prefix}.reg_token"))?.to_f32_vec());
+            prefix_tokens.extend(w.values(&format!("{prefix}.reg_token"), &[1, cfg.num_registers, d])?);
         }
         let blocks = (0..=cfg.feature_block)
             .map(|i| {
                 let b = format!("blocks.{i}");
+                let m = cfg.mlp_hidden_dim;
                 Ok(Block {
-                    norm1: (vec(&format!("{b}.norm1.weight"))?, vec(&format!("{b}.norm1.bias"))?),
-                    qkv: lin(&format!("{b}.attn.qkv"))?,
-                    proj: lin(&format!("{b}.attn.proj"))?,
-                    ls1: if cfg.layerscale { Some(vec(&format!("{b}.ls1.scale_factor"))?) } else { None },
-                    norm2: (vec(&format!("{b}.norm2.weight"))?, vec(&format!("{b}.norm2.bias"))?),
-                    fc1: lin(&format!("{b}.mlp.fc1"))?,
-                    fc2: lin(&format!("{b}.mlp.fc2"))?,
-                    ls2: if cfg.layerscale { Some(vec(&format!("{b}.ls2.scale_factor"))?) } else { None },
+                    norm1: (vec(&format!("{b}.norm1.weight"), &[d])?, vec(&format!("{b}.norm1.bias"), &[d])?),
+                    qkv: lin(&format!("{b}.attn.qkv"), 3 * d, d)?,
+                    proj: lin(&format!("{b}.attn.proj"), d, d)?,
+                    ls1: if cfg.layerscale { Some(vec(&format!("{b}.ls1.scale_factor"), &[d])?) } else { None },
+                    norm2: (vec(&format!("{b}.norm2.weight"), &[d])?, vec(&format!("{b}.norm2.bias"), &[d])?),
+                    fc1: lin(&format!("{b}.mlp.fc1"), m, d)?,
+                    fc2: lin(&format!("{b}.mlp.fc2"), d, m)?,
+                    ls2: if cfg.layerscale { Some(vec(&format!("{b}.ls2.scale_factor"), &[d])?) } else { None },
                 })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Tower {
             cfg: cfg.clone(),
-            patch_w: mat("patch_embed.proj.weight")?,
-            patch_b: vec("patch_embed.proj.bias")?,
-            pos: vec("pos_embed")?,
+            patch_w: mat("patch_embed.proj.weight", &[d, 3, cfg.patch_size, cfg.patch_size])?,
+            patch_b: vec("patch_embed.proj.bias", &[d])?,
+            pos: vec("pos_embed", &[1, cfg.num_patches(), d])?,
             prefix: if prefix_tokens.is_empty() { None } else { Some(be.vector(&prefix_tokens)?) },
             blocks,
         })

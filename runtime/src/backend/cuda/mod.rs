@@ -12,6 +12,7 @@
 //! seen (stream-ordered, before any graph capture).
 
 mod device;
+pub mod floor;
 pub mod params;
 
 use std::collections::HashMap;
@@ -405,6 +406,14 @@ impl Backend for Cuda {
 
     fn name(&self) -> &'static str {
         "cuda"
+    }
+
+    fn random_matrix(&self, rows: usize, cols: usize, seed: u64, scale: f32) -> Result<CudaMat> {
+        floor::random_matrix_any(self, rows, cols, seed, scale)
+    }
+
+    fn synchronize(&self) -> Result<()> {
+        Cuda::synchronize(self)
     }
 
     fn matrix(&self, t: &TensorRef) -> Result<CudaMat> {
