@@ -300,7 +300,9 @@ fn recipe_output_loads_matches_the_plan_and_keeps_non_decoder_tensors() {
     assert_eq!(o.total_parameters, plan.pruned.total_params);
     assert_eq!(out_spec.llm.layers, plan.spec().llm.layers);
     let l1 = out_spec.llm.layers[1];
-    assert_eq!((l1.num_heads, l1.num_kv_heads, l1.intermediate), (2, 2, 176)); // 50 %: 2 of 4 heads; floor(172) → 176 (×8)
+    // The recipe's target (10.44 M) solves to a ratio just under 50 %: 2 of 4 heads; floor(344·(1 − r)) → 176 (×8).
+    assert!((plan.layers[1].ratio - 0.5).abs() < 0.02, "{}", plan.layers[1].ratio);
+    assert_eq!((l1.num_heads, l1.num_kv_heads, l1.intermediate), (2, 2, 176));
     outputs(&out);
 
     // Everything outside the decoder layers is byte-identical to the input.
@@ -381,7 +383,8 @@ fn recipe_output_loads_matches_the_plan_and_keeps_non_decoder_tensors() {
     assert_eq!(r["layers"][1]["intermediate"], 176);
     let md = std::fs::read_to_string(out.join(REPORT_MD)).unwrap();
     assert!(
-        md.contains("| layer | source | protected |") && md.contains("| 1 | 1 |  | 0.5000 | 2 | 2 | 176 |"),
+        md.contains("| layer | source | protected |")
+            && md.contains(&format!("| 1 | 1 |  | {:.4} | 2 | 2 | 176 |", plan.layers[1].ratio)),
         "{md}"
     );
 }

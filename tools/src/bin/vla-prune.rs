@@ -10,7 +10,12 @@
 //! vla-prune dlp  --model DIR --calib calib.json --out DIR [--ratio 0.3 | --remove K] [--tau 0.9] [--alpha 0.5]
 //! vla-prune talp --model DIR --calib calib.json --out DIR [--ratio 0.3 | --remove K]
 //!                [--evaluator 'CMD' [--evaluator-input mask|checkpoint]] [--iterative]
+//! vla-prune wp   --model DIR --calib calib.json --out DIR --ratio 0.3 [--round-mlp-to 64]
+//! vla-prune dwip --recipe configs/recipes/NAME.toml --model DIR --calib calib.json --out DIR [--json]
 //! ```
+//!
+//! `dwip` is the whole pipeline of a recipe (`vla_tools::prune::dwip`): its depth stages (DLP / TALP, each
+//! capped by the parameter target), then WP with the mean ratio solved for the target, one output model.
 //!
 //! `calib`, `skip-layers`, `dlp` and `talp` run the model on the CPU backend (teacher forcing, spec §2);
 //! the external evaluator protocol of `talp` is documented in `vla_tools::prune::depth`.
@@ -38,6 +43,7 @@ use vla_tools::prune::plan::{
 use vla_tools::prune::proxy::{self, Evaluator};
 use vla_tools::prune::recipe::{Recipe, DEFAULT_ROUND_MLP_TO};
 use vla_tools::prune::skip;
+use vla_tools::prune::dwip;
 use vla_tools::prune::taylor::{width_prune, CalibSample, WpOptions};
 use vla_tools::prune::surgery::DepthEdit;
 use vla_tools::prune::surgery::{parse_layer_list, ApplyOptions, DepthOp, WriteOptions};
@@ -48,7 +54,7 @@ use vla_tools::{Error, Result};
 #[command(
     name = "vla-prune",
     version,
-    about = "DWIP pruning of OpenVLA checkpoints: plans, recipes, checkpoint surgery, calibration, skip-layer study, DLP and TALP"
+    about = "DWIP pruning of OpenVLA checkpoints: plans, recipes, checkpoint surgery, calibration, skip-layer study, DLP, TALP, WP and the combined pipeline"
 )]
 struct Cli {
     /// More logging (or set RUST_LOG).
@@ -191,6 +197,29 @@ enum Cmd {
         /// Re-score the remaining layers after each removal.
         #[arg(long)]
         iterative: bool,
+        #[arg(long)]
+        json: bool,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// The DWIP pipeline of a recipe: depth stages (DLP/TALP), then Taylor WP with the width ratio
+    /// solved for the recipe's parameter target; one output model with the whole record.
+    Dwip {
+        /// Recipe file (configs/recipes/*.toml).
+        #[arg(long)]
+        recipe: PathBuf,
+        #[arg(long)]
+        model: PathBuf,
+        /// Calibration file (`vla-prune calib`).
+        #[arg(long)]
+        calib: PathBuf,
+        /// Output model directory (written under a temporary name, then renamed).
+        #[arg(long)]
+        out: PathBuf,
+        /// Largest shard in bytes (default: one file, or 7 GB shards when the input is sharded).
+        #[arg(long)]
+        shard_bytes: Option<usize>,
+        /// Print one JSON summary on stdout instead of the report.
         #[arg(long)]
         json: bool,
         #[arg(long)]
@@ -536,6 +565,47 @@ fn run(cli: Cli) -> Result<()> {
                 );
                 print!("{}", oc.report.markdown());
                 println!("\nwrote {}", oc.out.display());
+            }
+        }
+        Cmd::Dwip { recipe, model, calib: cpath, out, shard_bytes, json, quiet } => {
+            let r = Recipe::load(&recipe)?;
+            let c = CalibSet::load(&cpath)?;
+            let o = dwip::DwipOptions { progress: !(quiet || json), shard_bytes, calib_path: Some(cpath.clone()) };
+            let res = dwip::dwip(&r, &model, &c, &out, &o)?;
+            if json {
+                let mut v = serde_json::to_value(&res).map_err(|e| Error::Usage(e.to_string()))?;
+                v["report"] = res.report.to_json();
+                println!("{v}");
+            } else {
+                for s in &res.depth {
+                    println!(
+                        "depth stage {} ({:?}): {} → {} layers ({} of {} requested{})",
+                        s.stage,
+                        s.method,
+                        s.layers_before,
+                        s.layers_after,
+                        s.removed,
+                        s.requested,
+                        if s.capped_by_target { ", capped by the target" } else { "" }
+                    );
+                }
+                if let Some(w) = &res.width {
+                    println!(
+                        "width (WP): mean ratio {:.4}, per layer {}",
+                        w["ratio_mean"].as_f64().unwrap_or(f64::NAN),
+                        w["per_layer_ratio"]
+                    );
+                }
+                if let (Some(t), Some(e)) = (res.target_params, res.target_error) {
+                    println!(
+                        "parameters: {} (target {t:.0}, {:+.3} %, tolerance {:.2} %)",
+                        res.total_parameters,
+                        e * 100.0,
+                        res.tolerance * 100.0
+                    );
+                }
+                print!("\n{}", res.report.markdown());
+                println!("\nwrote {} ({:.1} s)", res.out.display(), res.seconds);
             }
         }
         Cmd::Plan { recipe, config, json } => {

@@ -169,12 +169,38 @@ pub struct DlpResult {
 
 /// Runs DLP on the model directory `input` with the calibration frames `prep`.
 pub fn dlp(input: &Path, calib: &CalibSet, prep: &[Prepared], o: &DlpOptions, bar: &ProgressBar) -> Result<DlpResult> {
+    dlp_against(input, calib, prep, o, bar, None)
+}
+
+/// The final hidden states (at `positions`) of the model directory `dir` on the frames `prep`: DLP's
+/// reference h_L.
+pub fn reference_hidden(dir: &Path, calib: &CalibSet, prep: &[Prepared], positions: Positions) -> Result<Vec<FrameResult>> {
+    Evaluator::for_frames(dir, calib, prep, positions)?.run_all(prep, None)
+}
+
+/// DLP with the candidates compared against `reference` (the h_L of an earlier model, e.g. the
+/// unpruned one when `input` is already depth-pruned by an earlier stage: Appendix B, "compare DLP
+/// candidates against the original model's h_L"); `None`: against `input` itself.
+pub fn dlp_against(
+    input: &Path,
+    calib: &CalibSet,
+    prep: &[Prepared],
+    o: &DlpOptions,
+    bar: &ProgressBar,
+    reference: Option<&[FrameResult]>,
+) -> Result<DlpResult> {
     if !(0.0..=1.0).contains(&o.alpha) {
         return Err(Error::Usage(format!("--alpha {} must be in [0, 1]", o.alpha)));
     }
     let mut base = Evaluator::for_frames(input, calib, prep, o.positions)?;
     let n = base.num_layers();
-    let reference: Vec<FrameResult> = base.run_all(prep, None)?;
+    let reference: Vec<FrameResult> = match reference {
+        Some(r) if r.len() == prep.len() => r.to_vec(),
+        Some(r) => {
+            return Err(Error::Usage(format!("DLP reference has {} frames, the calibration set {}", r.len(), prep.len())))
+        }
+        None => base.run_all(prep, None)?,
+    };
     drop(base);
     let k = o.target.layers(n);
     let mut edit = DepthEdit::new(n, o.protected.clone());

@@ -11,8 +11,11 @@
 //! * [`proxy`]: teacher-forced evaluation: h_L at the action positions and the offline proxy metrics.
 //! * [`skip`]: the skip-layer study and its PNG heat map.
 //! * [`depth`]: DLP and TALP (with the external evaluator protocol).
+//! * [`taylor`], [`grad`]: first-order Taylor importance (CPU backward pass) and WP.
+//! * [`dwip`]: the combined pipeline (`vla-prune dwip`): depth stages, then WP to a parameter target.
 pub mod calib;
 pub mod depth;
+pub mod dwip;
 pub mod grad;
 pub mod plan;
 pub mod proxy;

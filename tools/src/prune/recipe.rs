@@ -24,6 +24,7 @@
 //! alpha = 0.5                            # dlp: W[l-1] + alpha·(W[l] − W[l-1])
 //! merge_norms = true                     # dlp: merge the two RMSNorm gains too (false: LaCo)
 //! hidden_positions = "action"            # dlp: "action" | "all" | "last"
+//! # fallback_best = false                # dlp: a pass that accepts nothing applies its best candidate
 //! # metric = "proxy"                     # talp: "proxy" | "external"
 //! # variant = "static"                   # talp: "static" | "iterative"
 //! # evaluator = "cmd ..."                # talp: external evaluator command (metric = "external")
@@ -128,6 +129,9 @@ pub struct DepthRecipe {
     pub merge_norms: Option<bool>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hidden_positions: Option<HiddenPositions>,
+    /// dlp: when a whole top-down pass accepts nothing, apply its best candidate (§4.4's fallback).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fallback_best: Option<bool>,
     // TALP
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub metric: Option<TalpMetric>,
@@ -336,6 +340,7 @@ impl Recipe {
                     ("alpha", d.alpha.is_some()),
                     ("merge_norms", d.merge_norms.is_some()),
                     ("hidden_positions", d.hidden_positions.is_some()),
+                    ("fallback_best", d.fallback_best.is_some()),
                 ] {
                     if set {
                         return Err(self
@@ -458,6 +463,7 @@ impl Recipe {
                 d.alpha.get_or_insert(0.5);
                 d.merge_norms.get_or_insert(true);
                 d.hidden_positions.get_or_insert(HiddenPositions::Action);
+                d.fallback_best.get_or_insert(false);
             }
             if d.method == DepthMethod::Talp {
                 d.metric.get_or_insert(TalpMetric::Proxy);

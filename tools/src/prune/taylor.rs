@@ -211,6 +211,9 @@ pub fn to_sample<R: Real>(
 pub struct WpOptions {
     /// Mean width ratio over the prunable layers.
     pub ratio: f64,
+    /// When set, replaces `ratio`: e.g. a parameter target, solved by [`plan::plan`]'s bisection on the
+    /// mean ratio with this model's similarities and allocator (§7.3).
+    pub amount: Option<WidthAmount>,
     pub allocation: Allocation,
     pub round_mlp_to: usize,
     pub protected: Protected,
@@ -221,6 +224,7 @@ impl Default for WpOptions {
     fn default() -> Self {
         WpOptions {
             ratio: 0.0,
+            amount: None,
             allocation: Allocation::default(),
             round_mlp_to: 64,
             protected: Protected::paper(),
@@ -239,6 +243,10 @@ pub struct WpResult {
     /// Per layer: kept query heads and kept channels (ascending).
     pub kept_heads: Vec<Vec<usize>>,
     pub kept_channels: Vec<Vec<usize>>,
+    /// The allocation the plan made: mean ratio used, closed-form ratio and target error for a target.
+    pub decision: Option<plan::WidthDecision>,
+    /// Parameters of the pruned model (exact, from the plan's widths).
+    pub planned_params: usize,
 }
 
 /// Scores, allocation and kept groups of WP on a loaded model (f64 gradients on the CPU).
@@ -274,7 +282,7 @@ pub fn wp_decide(
     info!(ms = t1.elapsed().as_secs_f64() * 1e3, loss, "wp: Taylor scores");
     drop(batch);
     let stage = WidthStage {
-        amount: WidthAmount::Ratio(opts.ratio),
+        amount: opts.amount.unwrap_or(WidthAmount::Ratio(opts.ratio)),
         allocation: opts.allocation,
         round_mlp_to: opts.round_mlp_to,
         protected: opts.protected.clone(),
@@ -292,7 +300,16 @@ pub fn wp_decide(
         kept_channels.push(surgery::top_indices(&scores[i].channels, pl.intermediate));
         ratios.push(pl.ratio);
     }
-    Ok(WpResult { similarities: sims, ratios, loss, scores, kept_heads, kept_channels })
+    Ok(WpResult {
+        similarities: sims,
+        ratios,
+        loss,
+        scores,
+        kept_heads,
+        kept_channels,
+        decision: p.width.clone(),
+        planned_params: p.pruned.total_params,
+    })
 }
 
 /// The surgery of a WP result on a model of architecture `spec` (no depth change).
@@ -337,7 +354,7 @@ pub fn width_prune(
         "loss": "mean cross-entropy of the teacher-forced targets",
         "calibration_loss": r.loss,
         "samples": samples.len(),
-        "ratio_mean": opts.ratio,
+        "ratio_mean": r.decision.as_ref().map_or(opts.ratio, |d| d.ratio_mean),
         "allocator": serde_json::to_value(opts.allocation.kind).unwrap_or_default(),
         "beta": opts.allocation.beta,
         "r_max": opts.allocation.r_max,
