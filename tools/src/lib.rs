@@ -2,6 +2,7 @@
 //!
 //! Offline tools around the runtime: the tiny and synthetic model writers, the inspection report,
 //! and the `vla` / `vla-tools` command lines.
+pub mod bench;
 pub mod error;
 pub mod init;
 pub mod inspect;

@@ -1,0 +1,200 @@
+//! The report of one `vla-bench` run: JSON (everything) and markdown (the tables).
+
+use std::fmt::Write as _;
+
+use serde::Serialize;
+use vla_runtime::backend::floor::CopyBandwidth;
+
+use super::{BenchOptions, GemmShape, RowResult};
+
+/// Everything one run measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub title: String,
+    /// "cpu" or "cuda:N (name)".
+    pub device: String,
+    /// True when the rows are the tiny model's shapes (CPU tables).
+    pub tiny_shapes: bool,
+    pub weights: String,
+    pub options: BenchOptions,
+    pub copy_reference: String,
+    pub copy_bandwidth: CopyBandwidth,
+    pub gemm_reference: String,
+    /// Every reference GEMM measured: (shape, µs).
+    pub gemm_floor_us: Vec<(GemmShape, f64)>,
+    pub rows: Vec<RowResult>,
+    pub notes: Vec<String>,
+}
+
+/// The notes every report carries (what the numbers mean).
+pub fn standard_notes(o: &BenchOptions, tiny: bool) -> Vec<String> {
+    let mut n = vec![
+        format!(
+            "latency: wall time of one action (OpenVla::generate: pixel upload, towers, projector, prefill, 6 decode \
+             steps, token read-back), random pixels and {} prompt ids, median and p90 of {} runs after {} warm-up runs",
+            o.prompt_tokens, o.runs, o.warmup
+        ),
+        "phases: OpenVla::generate_phased (device synchronized at every boundary, decode steps launched eagerly, \
+         no graph replay), medians of the same number of runs"
+            .into(),
+        "floor = Σ reference-GEMM time of every product of the towers, projector and prefill + (bytes of every \
+         decoder linear weight + lm_head + the f32 KV cache at that step's context, per decode step, and lm_head once \
+         for the prefill's last row) / copy bandwidth. Attention FLOPs, norms, RoPE, activations, embedding and \
+         launch gaps are not in the floor; % of floor = floor / median latency"
+            .into(),
+        "FLOPs: the paper's convention (attention + MLP of the decoder layers, 2·T·P_lin + 4·T²·head_dim·heads per \
+         layer) at T = 128 and at the real prefill length; OpenVLA-7B gives 1.667 T at 128 where the paper prints \
+         1.39, so compare ratios"
+            .into(),
+    ];
+    if tiny {
+        n.push(
+            "TINY SHAPES: these rows are the recipes applied to the tiny test model's widths (hidden 128, 4 heads, \
+             MLP 344, vocab 32064, tiny towers) with 32 decoder layers; parameter targets are first resolved on \
+             OpenVLA-7B (layers removed, width ratio). They exercise the tool; they are not OpenVLA-7B figures"
+                .into(),
+        );
+    }
+    n
+}
+
+fn b(x: usize) -> String {
+    if x >= 100_000_000 {
+        format!("{:.3}", x as f64 / 1e9)
+    } else {
+        format!("{:.4}", x as f64 / 1e9)
+    }
+}
+
+fn opt(x: Option<f64>, prec: usize) -> String {
+    x.map(|v| format!("{v:.prec$}")).unwrap_or_else(|| "–".into())
+}
+
+/// The report as markdown: the main table, phases, floor parts, notes.
+pub fn markdown(r: &BenchReport) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "## {}\n", r.title);
+    let _ = writeln!(
+        s,
+        "Device: {}. Weights: {}. Copy bandwidth: {:.1} GB/s ({}, bytes read + written). GEMM floor: {}.{}\n",
+        r.device,
+        r.weights,
+        r.copy_bandwidth.bytes_per_s / 1e9,
+        r.copy_reference,
+        r.gemm_reference,
+        if r.tiny_shapes { " **Tiny shapes** (see notes)." } else { "" }
+    );
+    let paper = r.rows.iter().any(|x| x.paper.is_some());
+    let _ = write!(
+        s,
+        "| row | params (B) | LLM params (B) | layers | latency ms (median) | p90 ms | Hz | TFLOPs @128 | TFLOPs @{} | speed-up | floor ms | % of floor |",
+        r.rows.first().map(|x| x.seq_len).unwrap_or(0)
+    );
+    if paper {
+        let _ = write!(s, " paper params (B) | paper ms (RTX 4090) | paper Hz | paper speed-up |");
+    }
+    let _ = writeln!(s);
+    let _ = write!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
+    if paper {
+        let _ = write!(s, "---|---|---|---|");
+    }
+    let _ = writeln!(s);
+    for x in &r.rows {
+        let _ = write!(
+            s,
+            "| {} | {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.4} | {:.4} | {} | {:.2} | {:.1} |",
+            x.label,
+            b(x.counts.params),
+            b(x.counts.llm_params),
+            x.counts.decoder_layers,
+            x.latency.median_ms,
+            x.latency.p90_ms,
+            x.hz,
+            x.counts.flops_128 as f64 / 1e12,
+            x.counts.flops_seq as f64 / 1e12,
+            x.speedup.map(|v| format!("{v:.2}x")).unwrap_or_else(|| "–".into()),
+            x.floor.total_ms,
+            100.0 * x.fraction_of_floor
+        );
+        if paper {
+            match &x.paper {
+                Some(p) => {
+                    let _ = write!(
+                        s,
+                        " {:.1} | {:.1} | {:.2}{} | {:.2}x{} |",
+                        p.params_b,
+                        p.latency_ms,
+                        p.hz,
+                        if p.derived { "*" } else { "" },
+                        p.speedup,
+                        if p.derived { "*" } else { "" }
+                    );
+                }
+                None => {
+                    let _ = write!(s, " – | – | – | – |");
+                }
+            }
+        }
+        let _ = writeln!(s);
+    }
+    if r.rows.iter().any(|x| x.paper.as_ref().is_some_and(|p| p.derived)) {
+        let _ = writeln!(s, "\n\\* derived from the paper's latency (1000 / ms, 338.3 / ms): Table IV prints latency only.");
+    }
+
+    let _ = writeln!(s, "\n### Phases (medians, ms; synchronized at every boundary, eager decode)\n");
+    let nd = r.rows.iter().map(|x| x.phases.decode_ms.len()).max().unwrap_or(0);
+    let nt = r.rows.iter().map(|x| x.phases.towers_ms.len()).max().unwrap_or(0);
+    let _ = write!(s, "| row |");
+    for i in 0..nt {
+        let _ = write!(s, " tower {i} |");
+    }
+    let _ = write!(s, " projector | prefill |");
+    for k in 1..=nd {
+        let _ = write!(s, " decode {k} |");
+    }
+    let _ = writeln!(s, " sum of phases | fast path (median) |");
+    let _ = writeln!(s, "|---|{}", "---|".repeat(nt + 2 + nd + 2));
+    for x in &r.rows {
+        let p = &x.phases;
+        let _ = write!(s, "| {} |", x.label);
+        for i in 0..nt {
+            let _ = write!(s, " {} |", opt(p.towers_ms.get(i).copied(), 2));
+        }
+        let _ = write!(s, " {:.2} | {:.2} |", p.projector_ms, p.prefill_ms);
+        for k in 0..nd {
+            let _ = write!(s, " {} |", opt(p.decode_ms.get(k).copied(), 3));
+        }
+        let _ = writeln!(s, " {:.2} | {:.2} |", p.total_ms, x.latency.median_ms);
+    }
+
+    let _ = writeln!(s, "\n### Floor of one action (ms)\n");
+    let _ = writeln!(
+        s,
+        "| row | towers GEMM | projector GEMM | prefill GEMM (T = {}) | prefill lm_head read | decode: MB read / step | decode × {} | floor | GEMMs (distinct shapes) |",
+        r.rows.first().map(|x| x.seq_len).unwrap_or(0),
+        r.rows.first().map(|x| x.floor.decode_steps).unwrap_or(0)
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    for x in &r.rows {
+        let f = &x.floor;
+        let _ = writeln!(
+            s,
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.1} | {:.3} | {:.3} | {} ({}) |",
+            x.label,
+            f.vision_gemm_ms,
+            f.projector_gemm_ms,
+            f.prefill_gemm_ms,
+            f.prefill_head_ms,
+            f.decode_bytes_per_step / 1e6,
+            f.decode_ms,
+            f.total_ms,
+            f.gemms,
+            f.distinct_gemm_shapes
+        );
+    }
+    let _ = writeln!(s, "\nNotes:\n");
+    for n in &r.notes {
+        let _ = writeln!(s, "- {n}");
+    }
+    s
+}
