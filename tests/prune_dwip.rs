@@ -80,7 +80,7 @@ fn tiny_demo_recipe_prunes_depth_then_width_to_the_target() {
     let tmp = tempfile::tempdir().unwrap();
     let model = tmp.path().join("tiny");
     write_tiny(&model, 0, Variant::Dense).unwrap();
-    let c = calib_set(tmp.path(), 3);
+    let c = calib_set(tmp.path(), 2);
     let recipe = tiny_recipe();
     let out = tmp.path().join("dwip");
     let r = dwip(&recipe, &model, &c, &out, &quiet()).unwrap();

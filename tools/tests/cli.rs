@@ -1,4 +1,5 @@
-//! The command lines, run as a user would: `vla inspect`, `vla run --json`, `vla demo`, `vla-tools make-tiny`.
+//! The command lines, run as a user would: `vla inspect`, `vla run --json`, `vla demo` (with its DWIP part),
+//! `vla-tools make-tiny`, `vla-prune dwip` (a recipe it cannot run).
 
 use std::path::Path;
 use std::process::Command;
@@ -62,6 +63,54 @@ fn run_json_prints_exactly_one_object_and_demo_runs() {
     assert!(err.contains("bridge_orig") && err.contains("libero_spatial"), "{err}");
 
     let demo = stdout_of(vla().args(["demo", "--json", "--cache"]).arg(tmp.path().join("cache")));
+    assert_eq!(demo.trim().lines().count(), 1, "{demo}");
     let v: serde_json::Value = serde_json::from_str(demo.trim()).unwrap();
     assert_eq!(v["tokens"].as_array().unwrap().len(), 7);
+    // The demo also prunes the tiny model with the tiny-demo recipe (DLP, then WP to the target).
+    let p = &v["pruned"];
+    assert_eq!(p["recipe"], "tiny-demo");
+    assert_eq!(p["cached"], false);
+    assert_eq!(p["tokens"].as_array().unwrap().len(), 7);
+    assert_eq!(p["action"].as_array().unwrap().len(), 7);
+    assert_eq!((p["original_decoder_layers"].as_u64(), p["decoder_layers"].as_u64()), (Some(4), Some(3)));
+    let (n0, n1, t) =
+        (p["original_parameters"].as_f64().unwrap(), p["parameters"].as_f64().unwrap(), p["target_params"].as_f64().unwrap());
+    assert!(n1 < n0 && ((n1 - t) / t).abs() <= 0.005, "{p}");
+    assert!(p["time_per_action_ms"].as_f64().unwrap() > 0.0);
+    let pruned_dir = std::path::PathBuf::from(p["model"].as_str().unwrap());
+    assert!(pruned_dir.join("config.json").exists() && pruned_dir.starts_with(tmp.path().join("cache")));
+    // A second run reuses the pruned model.
+    let again: serde_json::Value =
+        serde_json::from_str(stdout_of(vla().args(["demo", "--json", "--cache"]).arg(tmp.path().join("cache"))).trim())
+            .unwrap();
+    assert_eq!(again["pruned"]["cached"], true);
+    assert_eq!(again["pruned"]["tokens"], p["tokens"]);
+}
+
+fn vla_prune() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_vla-prune"))
+}
+
+#[test]
+fn dwip_refuses_a_recipe_it_cannot_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let recipe = tmp.path().join("empty.toml");
+    std::fs::write(&recipe, "name = \"empty\"\n").unwrap();
+    let calib = tmp.path().join("calib.json");
+    std::fs::write(&calib, r#"{"schema": "vla-prune-calib/1", "seed": 0, "n": 0, "source": {}, "samples": [], "heldout": []}"#).unwrap();
+    let out = vla_prune()
+        .args(["dwip", "--recipe"])
+        .arg(&recipe)
+        .arg("--model")
+        .arg(tmp.path().join("no-model"))
+        .arg("--calib")
+        .arg(&calib)
+        .arg("--out")
+        .arg(tmp.path().join("out"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("empty.toml") && err.contains("nothing to prune"), "{err}");
+    assert!(!tmp.path().join("out").exists());
 }

@@ -59,7 +59,8 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Make the tiny model (once, in a cache folder), run it on an example frame, print the action.
+    /// Make the tiny model (once, in a cache folder), run it on an example frame, print the action;
+    /// then prune it with the tiny-demo DWIP recipe (once, cached) and compare original and pruned.
     Demo {
         /// Where the tiny model is kept.
         #[arg(long)]
@@ -101,6 +102,129 @@ fn print_action(policy: &Policy, tokens: &[u32], values: &[f64], json_out: bool,
     }
 }
 
+/// The small DWIP recipe, built in (so `vla demo` needs no checkout).
+const TINY_RECIPE: &str = include_str!("../../../configs/recipes/tiny-demo.toml");
+const TINY_RECIPE_PATH: &str = "configs/recipes/tiny-demo.toml";
+
+/// Median time per action of `policy` over three predictions (each policy has predicted once before).
+fn time_per_action(policy: &mut Policy, frame: &RgbImage, instruction: &str) -> Result<f64> {
+    let mut t: Vec<f64> = (0..3)
+        .map(|_| policy.predict(frame, instruction).map(|_| policy.last_timings().total_ms))
+        .collect::<std::result::Result<_, _>>()?;
+    t.sort_by(f64::total_cmp);
+    Ok(t[t.len() / 2])
+}
+
+/// The DWIP part of the demo: a calibration set of the tiny model's own actions on example frames,
+/// `vla-prune dwip` with the tiny-demo recipe (cached next to the tiny model), then original vs pruned.
+fn demo_dwip(
+    cache: &std::path::Path,
+    model: &std::path::Path,
+    policy: &mut Policy,
+    frame: &RgbImage,
+    instruction: &str,
+    original: &vla_runtime::Action,
+    json_out: bool,
+) -> Result<serde_json::Value> {
+    use vla_tools::prune::{calib, dwip, recipe::Recipe};
+    let recipe = Recipe::parse(TINY_RECIPE, std::path::Path::new(TINY_RECIPE_PATH))?;
+    let out = cache.join("tiny-seed0-dwip");
+    let stamp = cache.join("tiny-seed0-dwip.recipe.toml");
+    let cached = out.join("config.json").exists() && std::fs::read_to_string(&stamp).is_ok_and(|s| s == TINY_RECIPE);
+    let t0 = Instant::now();
+    let mut made = None;
+    if !cached {
+        if !json_out {
+            eprintln!("pruning the tiny model with the {} recipe into {}", recipe.name, out.display());
+        }
+        // Calibration: example frames and the unpruned model's own actions (self-distillation).
+        let cdir = cache.join("tiny-seed0-calib");
+        std::fs::create_dir_all(&cdir).map_err(|e| Error::Usage(format!("{}: {e}", cdir.display())))?;
+        let tasks = ["pick up the black bowl and place it on the plate", "open the top drawer", "put the bowl on the stove"];
+        let mut frames = Vec::new();
+        for i in 0..recipe.calibration.n {
+            let img = sample::example_frame(160, 120, 100 + i as u64);
+            let path = cdir.join(format!("frame{i}.png"));
+            img.save_png(&path)?;
+            let task = tasks[i % tasks.len()];
+            let a = policy.predict(&img, task)?;
+            frames.push(calib::Frame {
+                id: i,
+                image: path.display().to_string(),
+                instruction: task.to_string(),
+                action: a.values,
+                task: task.to_string(),
+                episode: None,
+                t: None,
+            });
+        }
+        let c = calib::build(&frames, recipe.calibration.n, 0, recipe.calibration.seed, json!({"kind": "vla demo: the tiny model's own actions on example frames"}))?;
+        let r = dwip::dwip(&recipe, model, &c, &out, &dwip::DwipOptions::default())?;
+        std::fs::write(&stamp, TINY_RECIPE).map_err(|e| Error::Usage(format!("{}: {e}", stamp.display())))?;
+        made = Some(r);
+    }
+    let prune_s = t0.elapsed().as_secs_f64();
+    let mut pruned = Policy::load(&out, Device::Cpu)?;
+    let b = pruned.predict(frame, instruction)?;
+    let (n0, n1) = (open_checkpoint(model)?.2.num_params(), open_checkpoint(&out)?.2.num_params());
+    let (l0, l1) = (open_checkpoint(model)?.1.llm.layers.len(), open_checkpoint(&out)?.1.llm.layers.len());
+    let t_orig = time_per_action(policy, frame, instruction)?;
+    let t_pruned = time_per_action(&mut pruned, frame, instruction)?;
+    let target = recipe.width.as_ref().and_then(|w| w.target_params);
+    if !json_out {
+        println!("\nDWIP on the tiny model, recipe {}: {}", recipe.name, recipe.description.as_deref().unwrap_or(""));
+        match &made {
+            Some(r) => println!("pruned model: {} (made in {prune_s:.1} s)", r.out.display()),
+            None => println!("pruned model: {} (cached)", out.display()),
+        }
+        println!("\n{:>16} {:>22} {:>22}", "", "original", "pruned");
+        println!("{:>16} {:>22} {:>22}", "decoder layers", l0, l1);
+        println!(
+            "{:>16} {:>22} {:>22}",
+            "parameters",
+            vla_tools::inspect::commas(n0),
+            format!("{} ({:+.2} %)", vla_tools::inspect::commas(n1), (n1 as f64 / n0 as f64 - 1.0) * 100.0)
+        );
+        if let Some(t) = target {
+            println!(
+                "{:>16} {:>22} {:>22}",
+                "target",
+                "",
+                format!("{} ({:+.3} %)", vla_tools::inspect::commas(t as usize), (n1 as f64 - t) / t * 100.0)
+            );
+        }
+        let names = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"];
+        for i in 0..original.values.len() {
+            println!(
+                "{:>16} {:>22} {:>22}",
+                names.get(i).unwrap_or(&"?"),
+                format!("{:+.5} ({})", original.values[i], original.tokens[i]),
+                format!("{:+.5} ({})", b.values[i], b.tokens[i])
+            );
+        }
+        println!("{:>16} {:>22} {:>22}", "time per action", format!("{t_orig:.1} ms"), format!("{t_pruned:.1} ms"));
+        println!(
+            "(action values with their tokens; time: median of 3 predictions on the CPU. No recovery fine-tuning,\n \
+             and the tiny model's weights are random, so the pruned model's actions differ.)\n"
+        );
+    }
+    Ok(json!({
+        "model": out,
+        "recipe": recipe.name,
+        "cached": made.is_none(),
+        "prune_s": made.as_ref().map(|_| prune_s),
+        "tokens": b.tokens,
+        "action": b.values,
+        "decoder_layers": l1,
+        "parameters": n1,
+        "original_decoder_layers": l0,
+        "original_parameters": n0,
+        "target_params": target,
+        "time_per_action_ms": t_pruned,
+        "original_time_per_action_ms": t_orig,
+    }))
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Run { model, image, instruction, unnorm_key, libero, device, json } => {
@@ -125,7 +249,8 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Cmd::Demo { cache, json } => {
-            let dir = cache.unwrap_or_else(cache_dir).join("tiny-seed0");
+            let cache_root = cache.unwrap_or_else(cache_dir);
+            let dir = cache_root.join("tiny-seed0");
             if !dir.join("config.json").exists() {
                 eprintln!("making the tiny model in {}", dir.display());
                 tiny::write_tiny(&dir, 0, tiny::Variant::Dense)?;
@@ -139,8 +264,12 @@ fn run(cli: Cli) -> Result<()> {
             if !json {
                 println!("tiny model: {} (loaded in {load_ms:.0} ms)", dir.display());
                 println!("instruction: {instruction:?}, example frame 640x480\n");
+                print_action(&policy, &a.tokens, &a.values, false, json!({}));
             }
-            print_action(&policy, &a.tokens, &a.values, json, json!({"model": dir, "load_ms": load_ms}));
+            let pruned = demo_dwip(&cache_root, &dir, &mut policy, &frame, instruction, &a, json)?;
+            if json {
+                print_action(&policy, &a.tokens, &a.values, true, json!({"model": dir, "load_ms": load_ms, "pruned": pruned}));
+            }
         }
     }
     Ok(())
