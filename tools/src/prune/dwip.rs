@@ -230,6 +230,24 @@ fn params_after_removing(spec: &ModelSpec, stage: &DepthStage, k: usize) -> Resu
     Ok(plan::plan(spec, &PruneSpec { depth: vec![st], width: None, tokens: PAPER_TOKENS })?.pruned.total_params)
 }
 
+/// The layers a depth stage removes from `spec`: `requested`, capped by a global parameter target
+/// `(target, tolerance)`: at most the fewest layers that reach `target · (1 + tolerance)`, one fewer if
+/// that overshoots below `target · (1 − tolerance)` and a width stage follows to close the gap.
+pub fn capped_depth(
+    spec: &ModelSpec,
+    stage: &DepthStage,
+    requested: usize,
+    target: Option<(f64, f64)>,
+    width_follows: bool,
+) -> Result<usize> {
+    let Some((t, tol)) = target else { return Ok(requested) };
+    let Some(mut fit) = layers_to_fit(spec, stage, t, tol) else { return Ok(requested) };
+    if width_follows && fit > 0 && (params_after_removing(spec, stage, fit)? as f64) < t * (1.0 - tol) {
+        fit -= 1;
+    }
+    Ok(requested.min(fit))
+}
+
 /// Writes the depth-only model `groups` of `input` into a fresh temporary directory.
 fn write_intermediate(input: &Path, groups: &[Vec<Term>], merge_norms: bool) -> Result<(TempDir, PathBuf)> {
     let tmp = TempDir::new("dwip")?;
@@ -311,15 +329,7 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
                 "depth stage {si}: {requested} layers to remove, but only {free} of {n} are not protected"
             )));
         }
-        let mut k = requested;
-        if let Some(t) = target {
-            if let Some(mut fit) = layers_to_fit(&cur_spec, st, t, tolerance) {
-                if recipe.width.is_some() && fit > 0 && (params_after_removing(&cur_spec, st, fit)? as f64) < t * (1.0 - tolerance) {
-                    fit -= 1;
-                }
-                k = k.min(fit);
-            }
-        }
+        let k = capped_depth(&cur_spec, st, requested, target.map(|t| (t, tolerance)), recipe.width.is_some())?;
         let capped = k < requested;
         info!(stage = si, method = ?d.method, requested, k, capped, layers = n, "dwip: depth stage");
         let (edit, details) = if k == 0 {
@@ -657,6 +667,24 @@ mod tests {
         for f in ["dwip-4.3b.toml", "tiny-demo.toml", "table4-dlp30-wp32.toml", "table4-talp15-dlp15-wp32.toml", "table4-talp30-dlp30.toml"] {
             check_recipe(&Recipe::load(&dir.join(f)).unwrap()).unwrap_or_else(|e| panic!("{f}: {e}"));
         }
+    }
+
+    #[test]
+    fn the_depth_threshold_is_capped_by_the_target_on_openvla_7b() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/openvla-7b.json");
+        let spec = vla_runtime::config::OpenVlaConfig::load(&path).unwrap().spec(&path).unwrap();
+        let st = DepthStage { method: DepthMethod::Dlp, amount: DepthAmount::Ratio(0.3), protected: plan::Protected::paper() };
+        let t = Some((4.3e9, DEFAULT_TOLERANCE));
+        // 4.3 B needs 16 layers (4.303 B): DLP 30 % (10 layers) is the threshold, WP closes the rest.
+        assert_eq!(capped_depth(&spec, &st, 10, t, true).unwrap(), 10);
+        // Depth 70 % (23 layers) would overshoot: capped at the 16 that reach the target band.
+        assert_eq!(capped_depth(&spec, &st, 23, t, true).unwrap(), 16);
+        assert_eq!(capped_depth(&spec, &st, 23, t, false).unwrap(), 16);
+        // 5.4 B: 11 layers give 5.315 B (−1.6 %, below the band): 10 layers, then WP.
+        let t = Some((5.4e9, DEFAULT_TOLERANCE));
+        assert_eq!(capped_depth(&spec, &st, 23, t, true).unwrap(), 10);
+        assert_eq!(capped_depth(&spec, &st, 23, t, false).unwrap(), 11);
+        assert_eq!(capped_depth(&spec, &st, 23, None, true).unwrap(), 23);
     }
 
     #[test]
