@@ -275,20 +275,26 @@ fn check_attention(g: &Cuda, rng: &mut Rng, q_rows: usize, kv_rows: usize, heads
     let want_len = q_rows * qw;
     let mut want = vec![0.0; want_len];
     let mut og = poisoned(g, want_len);
+    // Inputs exactly representable in bf16: the tensor-core kernel (several query rows, head dim
+    // ≤ 128) rounds Q, K, V and the probabilities to bf16 as the reference does, so only the
+    // probability rounding separates it from the f32 CPU result.
+    let tc = q_rows > 1 && hd <= 128;
+    let bf = |v: Vec<f32>| -> Vec<f32> { v.into_iter().map(|x| bf16::from_f32(x).to_f32()).collect() };
+    let tol = if tc { 4e-3 } else { 1e-5 };
     if fused {
         // The towers' layout: one qkv row [q | k | v] per token.
         assert_eq!(q_rows, kv_rows);
         let w = qw + 2 * kw;
-        let qkv = rng.vec(q_rows * w, 2.0);
+        let qkv = bf(rng.vec(q_rows * w, 2.0));
         let (ql, kl, vl) = (Layout::cols(0, w), Layout::cols(qw, w), Layout::cols(qw + kw, w));
         cpu.attention(&qkv, ql, &qkv, kl, &qkv, vl, shape, &mut want).unwrap();
         let b = upload(g, &qkv);
         g.attention(&b, ql, &b, kl, &b, vl, shape, &mut og).unwrap();
     } else {
         // The decoder's layout: dense q rows, K/V cache rows.
-        let q = rng.vec(q_rows * qw, 2.0);
-        let k = rng.vec(kv_rows * kw, 2.0);
-        let v = rng.vec(kv_rows * kw, 1.0);
+        let q = bf(rng.vec(q_rows * qw, 2.0));
+        let k = bf(rng.vec(kv_rows * kw, 2.0));
+        let v = bf(rng.vec(kv_rows * kw, 1.0));
         let (ql, kl) = (Layout::rows(qw, 0), Layout::rows(kw, 0));
         cpu.attention(&q, ql, &k, kl, &v, kl, shape, &mut want).unwrap();
         g.attention(&upload(g, &q), ql, &upload(g, &k), kl, &upload(g, &v), kl, shape, &mut og).unwrap();
@@ -296,9 +302,43 @@ fn check_attention(g: &Cuda, rng: &mut Rng, q_rows: usize, kv_rows: usize, heads
     assert_close(
         &g.read(&og, 0, want_len).unwrap(),
         &want,
-        1e-5,
+        tol,
         &format!("attention q {q_rows} kv {kv_rows} heads {heads}/{kv_heads} hd {hd} causal {causal:?} fused {fused}"),
     );
+}
+
+/// The decoder's q/k/v products in one launch (`linear3`) vs three CPU products: decode rows,
+/// unequal widths (GQA-like k/v, pruned q), outputs at a cache row offset.
+#[test]
+fn linear3_matches_cpu() {
+    let g = gpu();
+    let cpu = Cpu;
+    let mut rng = Rng::new(31);
+    for &(rows, k, widths) in &[(1usize, 512usize, [384usize, 128, 128]), (3, 264, [96, 64, 64]), (1, 4096, [4096, 4096, 4096]), (12, 128, [128, 64, 64])] {
+        let x = rng.vec(rows * k, 1.0);
+        let xg = upload(g, &x);
+        let ws: Vec<Vec<f32>> = widths.iter().map(|&n| rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt())).collect();
+        let wc: Vec<_> = ws.iter().zip(widths).map(|(w, n)| cpu.matrix_from_f32(w, n, k).unwrap()).collect();
+        let wg: Vec<_> = ws.iter().zip(widths).map(|(w, n)| g.matrix_from_f32(w, n, k).unwrap()).collect();
+        let pos0 = 5;
+        let lens: Vec<usize> = widths.iter().map(|&n| (pos0 + rows) * n).collect();
+        let mut want: Vec<Vec<f32>> = lens.iter().map(|&l| rng.vec(l, 1.0)).collect();
+        let mut got: Vec<CudaBuf> = want.iter().map(|w| upload(g, w)).collect();
+        let xr: Vec<f32> = if rows > 8 { x.iter().map(|&v| bf(v)).collect() } else { x.clone() };
+        let [w0, w1, w2] = &mut want[..] else { unreachable!() };
+        let ls = [Layout::rows(widths[0], 0), Layout::rows(widths[1], pos0), Layout::rows(widths[2], pos0)];
+        cpu.linear3(&xr, Layout::rows(k, 0), rows, [&wc[0], &wc[1], &wc[2]], [(w0, ls[0]), (w1, ls[1]), (w2, ls[2])]).unwrap();
+        let [g0, g1, g2] = &mut got[..] else { unreachable!() };
+        // Poison the rows the products write; the rows before them keep known values.
+        for (b, (&n, l)) in [&mut *g0, &mut *g1, &mut *g2].into_iter().zip(widths.iter().zip(ls)) {
+            g.write(b, l.offset, &vec![f32::NAN; rows * n]).unwrap();
+        }
+        g.linear3(&xg, Layout::rows(k, 0), rows, [&wg[0], &wg[1], &wg[2]], [(g0, ls[0]), (g1, ls[1]), (g2, ls[2])]).unwrap();
+        for (i, b) in got.iter().enumerate() {
+            let tol = 2e-5 * (k as f64).sqrt();
+            assert_close(&g.read(b, 0, lens[i]).unwrap(), &want[i], tol, &format!("linear3 rows {rows} k {k} product {i} n {}", widths[i]));
+        }
+    }
 }
 
 #[test]
@@ -503,8 +543,10 @@ mod timing {
         v[v.len() / 2]
     }
 
-    /// Median wall time of `f` on the device (ms), after `warm` untimed runs.
+    /// Median device time of one call of `f` (ms), after `warm` untimed runs. Each sample times
+    /// 8 calls queued back to back, so the host's launch cost stays off the device's clock.
     fn time_ms(g: &Cuda, warm: usize, reps: usize, f: &mut dyn FnMut(usize)) -> f64 {
+        const BATCH: usize = 8;
         let ctx = g.context();
         for i in 0..warm {
             f(i);
@@ -514,9 +556,11 @@ mod timing {
             let e0 = ctx.new_event(Some(CUevent_flags::CU_EVENT_DEFAULT)).unwrap();
             let e1 = ctx.new_event(Some(CUevent_flags::CU_EVENT_DEFAULT)).unwrap();
             e0.record(g.stream()).unwrap();
-            f(i);
+            for b in 0..BATCH {
+                f(i * BATCH + b);
+            }
             e1.record(g.stream()).unwrap();
-            v.push(e0.elapsed_ms(&e1).unwrap() as f64);
+            v.push(e0.elapsed_ms(&e1).unwrap() as f64 / BATCH as f64);
         }
         g.synchronize().unwrap();
         median(v)

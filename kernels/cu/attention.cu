@@ -2,7 +2,7 @@
 // integer head groups). Prefill and the towers: flash-style, one block per (16 query rows, head), key
 // tiles of 32 in shared memory, online softmax, 4 query rows per warp (a lane per key for Q·Kᵀ, a lane
 // per output dim for P·V). Decode (one query row): split over the keys (flash-decoding), one block per
-// (head, split), and a combine kernel. Scores and statistics in f32; exp is the precise expf.
+// (head, split); the last split of each head to finish merges them. Scores and statistics in f32; exp is the precise expf.
 
 struct AttnParams {
     const float* Q;
@@ -141,6 +141,186 @@ VLA_ATTN(attn_prefill_d96, 3)
 VLA_ATTN(attn_prefill_d128, 4)
 VLA_ATTN(attn_prefill_d256, 8)
 
+// ---- Tensor-core flash attention (prefill and towers, head dims up to 128) ----
+// Grid (ceil(q_rows / 64), heads), 4 warps; each warp owns 16 query rows. Q, K and V tiles are
+// rounded to bf16 into shared memory (the reference runs attention in bf16); S = Q·Kᵀ and O = P·V
+// on mma.sync m16n8k16 with f32 accumulators; the online softmax keeps f32 row statistics in base 2.
+// The S accumulators of two adjacent key n-tiles are exactly the A fragment of P for P·V, so P never
+// leaves registers. DP is the head dim padded to a multiple of 16 (zeros beyond hd).
+
+// Rows [r0, r0 + valid) of a head's f32 columns [0, hd) -> 64 bf16 rows of stride SS (zero padded).
+template <int DP>
+VLA_DEVICE void tile_to_bf16(bf16_t* dst, const float* src, int ld, int r0, int valid, int hd, bool vec4) {
+    constexpr int SS = DP + 8, CPR = DP / 4;
+#pragma unroll 4
+    for (int c = threadIdx.x; c < 64 * CPR; c += 128) {
+        const int r = c / CPR, d = (c % CPR) * 4;
+        float v0 = 0.0f, v1 = 0.0f, v2 = 0.0f, v3 = 0.0f;
+        if (r < valid) {
+            const float* sp = src + (size_t)(r0 + r) * ld + d;
+            if (vec4 && d + 4 <= hd) {
+                const float4 x = *reinterpret_cast<const float4*>(sp);
+                v0 = x.x; v1 = x.y; v2 = x.z; v3 = x.w;
+            } else {
+                if (d < hd) v0 = sp[0];
+                if (d + 1 < hd) v1 = sp[1];
+                if (d + 2 < hd) v2 = sp[2];
+                if (d + 3 < hd) v3 = sp[3];
+            }
+        }
+        uint2 o;
+        o.x = pack_bf16x2(v0, v1);
+        o.y = pack_bf16x2(v2, v3);
+        *reinterpret_cast<uint2*>(dst + r * SS + d) = o;
+    }
+}
+
+VLA_DEVICE bool aligned16(const float* p, int ld) { return (((unsigned long long)p | ((unsigned long long)ld * 4)) & 15) == 0; }
+
+template <int DP>
+VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
+    constexpr int BQ = 64, BKV = 64, SS = DP + 8;  // SS*2 bytes is an odd multiple of 16: conflict-free ldmatrix
+    constexpr int KT = DP / 16, NT = DP / 8, ST = BKV / 8;
+    bf16_t* Ks = sm;              // [BKV][SS]; holds the Q tile before the loop
+    bf16_t* Vs = sm + BKV * SS;   // [BKV][SS]
+    const int hd = p.hd;
+    const int h = blockIdx.y, kvh = h / (p.heads / p.kv_heads);
+    const int i0 = blockIdx.x * BQ;
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, g = lane >> 2, t = lane & 3;
+    const float* qb = p.Q + h * hd;
+    const float* kb = p.K + kvh * hd;
+    const float* vb = p.V + kvh * hd;
+    const bool vq = (hd & 3) == 0 && aligned16(qb, p.ldq);
+    const bool vk = (hd & 3) == 0 && aligned16(kb, p.ldk);
+    const bool vv = (hd & 3) == 0 && aligned16(vb, p.ldv);
+
+    tile_to_bf16<DP>(Ks, qb, p.ldq, i0, min(BQ, p.q_rows - i0), hd, vq);
+    __syncthreads();
+    u32 qf[KT][4];
+#pragma unroll
+    for (int kk = 0; kk < KT; ++kk)
+        ldmatrix_x4(qf[kk][0], qf[kk][1], qf[kk][2], qf[kk][3], Ks + (warp * 16 + (lane & 15)) * SS + kk * 16 + (lane >> 4) * 8);
+
+    float o[NT][4];
+#pragma unroll
+    for (int n = 0; n < NT; ++n) o[n][0] = o[n][1] = o[n][2] = o[n][3] = 0.0f;
+    float mrow[2] = {-VLA_INF, -VLA_INF}, lrow[2] = {0.0f, 0.0f};
+    const int last = min(i0 + BQ, p.q_rows) - 1;
+    const int kv_end = p.causal ? min(p.kv_rows, p.causal_off + last + 1) : p.kv_rows;
+    const int r0 = i0 + warp * 16 + g;
+    // Keys j < vis[r] are visible to this thread's rows r0 and r0 + 8.
+    const int vis0 = p.causal ? min(kv_end, p.causal_off + r0 + 1) : kv_end;
+    const int vis1 = p.causal ? min(kv_end, p.causal_off + r0 + 9) : kv_end;
+    const int warp_vis = p.causal ? min(kv_end, p.causal_off + i0 + warp * 16 + 16) : kv_end;
+    const float sl2 = p.scale * 1.44269504088896341f;
+
+    for (int j0 = 0; j0 < kv_end; j0 += BKV) {
+        __syncthreads();  // the previous tile (or the Q tile) is consumed
+        const int valid = min(BKV, kv_end - j0);
+        tile_to_bf16<DP>(Ks, kb, p.ldk, j0, valid, hd, vk);
+        tile_to_bf16<DP>(Vs, vb, p.ldv, j0, valid, hd, vv);
+        __syncthreads();
+        if (j0 >= warp_vis) continue;  // every key of this tile is masked for this warp's rows
+
+        float s[ST][4];
+#pragma unroll
+        for (int n = 0; n < ST; ++n) s[n][0] = s[n][1] = s[n][2] = s[n][3] = 0.0f;
+#pragma unroll
+        for (int kk = 0; kk < KT; ++kk) {
+#pragma unroll
+            for (int n = 0; n < ST; n += 2) {
+                u32 b0, b1, b2, b3;
+                ldmatrix_x4(b0, b1, b2, b3, Ks + (n * 8 + (lane & 7) + ((lane >> 4) << 3)) * SS + kk * 16 + ((lane >> 3) & 1) * 8);
+                mma_bf16_16816(s[n], qf[kk], b0, b1);
+                mma_bf16_16816(s[n + 1], qf[kk], b2, b3);
+            }
+        }
+        // Mask, scale to base 2, new row maxima (a row's 64 keys live in the 4 lanes of a quad).
+        float mx[2] = {mrow[0], mrow[1]};
+#pragma unroll
+        for (int n = 0; n < ST; ++n)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) {
+                const int j = j0 + n * 8 + 2 * t + (e & 1);
+                const float v = j < ((e < 2) ? vis0 : vis1) ? s[n][e] * sl2 : -VLA_INF;
+                s[n][e] = v;
+                mx[e >> 1] = fmaxf(mx[e >> 1], v);
+            }
+        float corr[2];
+#pragma unroll
+        for (int r = 0; r < 2; ++r) {
+            mx[r] = fmaxf(mx[r], __shfl_xor_sync(0xffffffffu, mx[r], 1));
+            mx[r] = fmaxf(mx[r], __shfl_xor_sync(0xffffffffu, mx[r], 2));
+            corr[r] = mrow[r] == -VLA_INF ? 0.0f : exp2f(mrow[r] - mx[r]);
+            mrow[r] = mx[r];
+            lrow[r] *= corr[r];  // per-lane partial sums; the quad is summed at the end
+        }
+#pragma unroll
+        for (int n = 0; n < ST; ++n)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) {
+                const float pv = s[n][e] == -VLA_INF ? 0.0f : exp2f(s[n][e] - mx[e >> 1]);
+                s[n][e] = pv;
+                lrow[e >> 1] += pv;
+            }
+#pragma unroll
+        for (int n = 0; n < NT; ++n) {
+            o[n][0] *= corr[0];
+            o[n][1] *= corr[0];
+            o[n][2] *= corr[1];
+            o[n][3] *= corr[1];
+        }
+        // O += P·V, 16 keys at a time; V rows are keys (k-major), hence ldmatrix.trans.
+#pragma unroll
+        for (int kc = 0; kc < BKV / 16; ++kc) {
+            u32 a[4];
+            a[0] = pack_bf16x2(s[2 * kc][0], s[2 * kc][1]);
+            a[1] = pack_bf16x2(s[2 * kc][2], s[2 * kc][3]);
+            a[2] = pack_bf16x2(s[2 * kc + 1][0], s[2 * kc + 1][1]);
+            a[3] = pack_bf16x2(s[2 * kc + 1][2], s[2 * kc + 1][3]);
+#pragma unroll
+            for (int n = 0; n < NT; n += 2) {
+                u32 b0, b1, b2, b3;
+                ldmatrix_x4_trans(b0, b1, b2, b3, Vs + (kc * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * SS + n * 8 + (lane >> 4) * 8);
+                mma_bf16_16816(o[n], a, b0, b1);
+                mma_bf16_16816(o[n + 1], a, b2, b3);
+            }
+        }
+    }
+    float inv[2];
+#pragma unroll
+    for (int r = 0; r < 2; ++r) {
+        float l = lrow[r];
+        l += __shfl_xor_sync(0xffffffffu, l, 1);
+        l += __shfl_xor_sync(0xffffffffu, l, 2);
+        inv[r] = l > 0.0f ? 1.0f / l : 0.0f;
+    }
+#pragma unroll
+    for (int hh = 0; hh < 2; ++hh) {
+        const int i = r0 + 8 * hh;
+        if (i >= p.q_rows) continue;
+        float* orow = p.O + (size_t)i * p.ldo + h * hd;
+#pragma unroll
+        for (int n = 0; n < NT; ++n) {
+            const int c = n * 8 + 2 * t;
+            if (c < hd) orow[c] = o[n][2 * hh] * inv[hh];
+            if (c + 1 < hd) orow[c + 1] = o[n][2 * hh + 1] * inv[hh];
+        }
+    }
+}
+
+#define VLA_ATTN_TC(name, DP)                                                  \
+    extern "C" __global__ void __launch_bounds__(128) name(AttnParams p) {    \
+        extern __shared__ __align__(16) bf16_t sm_tc[];                        \
+        attn_tc_body<DP>(p, sm_tc);                                            \
+    }
+
+VLA_ATTN_TC(attn_tc_d32, 32)
+VLA_ATTN_TC(attn_tc_d64, 64)
+VLA_ATTN_TC(attn_tc_d80, 80)
+VLA_ATTN_TC(attn_tc_d96, 96)
+VLA_ATTN_TC(attn_tc_d128, 128)
+
 VLA_DEVICE float block_max(float v, float* sh) {
     const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nw = blockDim.x >> 5;
     v = warp_max(v);
@@ -211,26 +391,39 @@ extern "C" __global__ void __launch_bounds__(128) attn_decode(AttnParams p) {
             p.part_o[((size_t)h * p.splits + s) * hd + d] = acc;
         }
     }
-    if (p.splits > 1 && tid == 0) {
+    if (p.splits == 1) return;
+    __shared__ int is_last;
+    if (tid == 0) {
         p.part_ml[((size_t)h * p.splits + s) * 2] = n > 0 ? mx : -VLA_INF;
         p.part_ml[((size_t)h * p.splits + s) * 2 + 1] = n > 0 ? sum : 0.0f;
     }
-}
-
-// Merges the decode splits of each head. Grid (heads), 128 threads.
-extern "C" __global__ void __launch_bounds__(128) attn_combine(AttnParams p) {
-    const int h = blockIdx.x, hd = p.hd;
+    // The last split of a head to finish merges them all (no second launch). Counters live after
+    // the (max, sum) pairs, start at zero and are reset here, so graph replays find them zeroed.
+    __syncthreads();
+    if (tid == 0) {
+        __threadfence();
+        int* counter = reinterpret_cast<int*>(p.part_ml + (size_t)p.heads * p.splits * 2) + h;
+        is_last = atomicAdd(counter, 1) == p.splits - 1;
+        if (is_last) *counter = 0;
+    }
+    __syncthreads();
+    if (!is_last) return;
+    __threadfence();
+    // Other blocks' partials: read through L2 (__ldcg), never a stale L1 line.
     const float* ml = p.part_ml + (size_t)h * p.splits * 2;
     float M = -VLA_INF;
-    for (int s = 0; s < p.splits; ++s)
-        if (ml[2 * s + 1] > 0.0f) M = fmaxf(M, ml[2 * s]);
-    float den = 0.0f;
-    for (int s = 0; s < p.splits; ++s)
-        if (ml[2 * s + 1] > 0.0f) den += expf(ml[2 * s] - M) * ml[2 * s + 1];
-    for (int d = threadIdx.x; d < hd; d += blockDim.x) {
-        float num = 0.0f;
-        for (int s = 0; s < p.splits; ++s)
-            if (ml[2 * s + 1] > 0.0f) num += expf(ml[2 * s] - M) * p.part_o[((size_t)h * p.splits + s) * hd + d];
+    for (int z = 0; z < p.splits; ++z)
+        if (__ldcg(ml + 2 * z + 1) > 0.0f) M = fmaxf(M, __ldcg(ml + 2 * z));
+    for (int d = tid; d < hd; d += 128) {
+        float num = 0.0f, den = 0.0f;
+        for (int z = 0; z < p.splits; ++z) {
+            const float l = __ldcg(ml + 2 * z + 1);
+            if (l > 0.0f) {
+                const float w = expf(__ldcg(ml + 2 * z) - M);
+                den += w * l;
+                num += w * __ldcg(p.part_o + ((size_t)h * p.splits + z) * hd + d);
+            }
+        }
         p.O[h * hd + d] = num / den;
     }
 }

@@ -88,6 +88,13 @@ VLA_DEVICE void ldmatrix_x4(u32& r0, u32& r1, u32& r2, u32& r3, const void* smem
                  : "r"(smem_u32(smem)));
 }
 
+// Four transposed 8x8 b16 matrices: for B operands stored k-major (rows = k), e.g. V in P·V.
+VLA_DEVICE void ldmatrix_x4_trans(u32& r0, u32& r1, u32& r2, u32& r3, const void* smem) {
+    asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+                 : "=r"(r0), "=r"(r1), "=r"(r2), "=r"(r3)
+                 : "r"(smem_u32(smem)));
+}
+
 // D = A(16x16 bf16, row) * B(16x8 bf16, col) + D, f32 accumulators.
 VLA_DEVICE void mma_bf16_16816(float* d, const u32* a, u32 b0, u32 b1) {
     asm volatile(

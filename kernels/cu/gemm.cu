@@ -169,13 +169,18 @@ __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
         gemm_body<BM, BN, WM, WN, 4, DUAL>(p, smem);                                                 \
     }
 
-// Tile configurations (BM x BN, warp tile WM x WN); the host picks the largest that fills the GPU.
-VLA_GEMM(gemm_128x128, 128, 128, 64, 32, false)
-VLA_GEMM(gemm_64x128, 64, 128, 32, 32, false)
+// Tile configurations (BM x BN, warp tile WM x WN), all 4 warps: large warp tiles keep the
+// ldmatrix:mma ratio low (64x64: 8 ldmatrix.x4 per 32 mma). The host picks per shape with a cost
+// model (tile waste at the M edge, waves over the SMs, split-K traffic). 96 rows fits the prompt
+// lengths (261 tower tokens, ~280 prefill positions) in three row tiles with little padding.
+VLA_GEMM(gemm_128x128, 128, 128, 64, 64, false)
+VLA_GEMM(gemm_96x128, 96, 128, 48, 64, false)
+VLA_GEMM(gemm_64x128, 64, 128, 32, 64, false)
 VLA_GEMM(gemm_64x64, 64, 64, 32, 32, false)
 // SiLU(x·Gᵀ) ⊙ (x·Uᵀ): BN/2 output columns per block.
-VLA_GEMM(gemm_dual_128x128, 128, 128, 64, 32, true)
-VLA_GEMM(gemm_dual_64x128, 64, 128, 32, 32, true)
+VLA_GEMM(gemm_dual_128x128, 128, 128, 64, 64, true)
+VLA_GEMM(gemm_dual_96x128, 96, 128, 48, 64, true)
+VLA_GEMM(gemm_dual_64x128, 64, 128, 32, 64, true)
 VLA_GEMM(gemm_dual_64x64, 64, 64, 32, 32, true)
 
 // Sums the split-K partials and applies the epilogue. One thread per output element.

@@ -46,10 +46,10 @@ VLA_DEVICE float dot8(const uint4& w, const float* x) {
 }
 
 template <int R, bool DUAL, bool XVEC>
-VLA_DEVICE void gemv_body(const GemvParams& p) {
+VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
     constexpr int U = 4;  // 16-byte chunks in flight per lane
     const int lane = threadIdx.x & 31;
-    const int n = blockIdx.x * (blockDim.x >> 5) + (threadIdx.x >> 5);
+    const int n = block * (blockDim.x >> 5) + (threadIdx.x >> 5);
     if (n >= p.N) return;
     const bf16_t* w = p.W + (size_t)n * p.ldw;
     const bf16_t* w2 = DUAL ? p.W2 + (size_t)n * p.ldw : nullptr;
@@ -121,7 +121,7 @@ VLA_DEVICE void gemv_body(const GemvParams& p) {
 }
 
 #define VLA_GEMV(name, R, DUAL, XVEC) \
-    extern "C" __global__ void __launch_bounds__(256) name(GemvParams p) { gemv_body<R, DUAL, XVEC>(p); }
+    extern "C" __global__ void __launch_bounds__(256) name(GemvParams p) { gemv_body<R, DUAL, XVEC>(p, blockIdx.x); }
 
 VLA_GEMV(gemv_r1, 1, false, true)
 VLA_GEMV(gemv_r8, 8, false, true)
@@ -131,5 +131,27 @@ VLA_GEMV(gemv_dual_r1, 1, true, true)
 VLA_GEMV(gemv_dual_r8, 8, true, true)
 VLA_GEMV(gemv_dual_r8_xs, 8, true, false)
 
+// Three products of one input in one launch (decode's q, k, v): the blocks are split between the
+// matrices in order, `blocks[i]` each, so the tail of one overlaps the start of the next.
+struct Gemv3Params {
+    GemvParams m[3];
+    int blocks[3];
+    int pad;
+};
+
+template <int R>
+VLA_DEVICE void gemv3_body(const Gemv3Params& p) {
+    int b = blockIdx.x, i = 0;
+    while (i < 2 && b >= p.blocks[i]) {
+        b -= p.blocks[i];
+        ++i;
+    }
+    gemv_body<R, false, true>(p.m[i], b);
+}
+
+extern "C" __global__ void __launch_bounds__(256) gemv3_r1(Gemv3Params p) { gemv3_body<1>(p); }
+extern "C" __global__ void __launch_bounds__(256) gemv3_r8(Gemv3Params p) { gemv3_body<8>(p); }
+
 // Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(Gemv3Params) == 256, "Gemv3Params layout");
 static_assert(sizeof(GemvParams) == 80, "GemvParams layout");

@@ -42,9 +42,11 @@ pub const GEMM: Source = Source {
     code: include_str!("../cu/gemm.cu"),
     kernels: &[
         "gemm_128x128",
+        "gemm_96x128",
         "gemm_64x128",
         "gemm_64x64",
         "gemm_dual_128x128",
+        "gemm_dual_96x128",
         "gemm_dual_64x128",
         "gemm_dual_64x64",
         "splitk_reduce",
@@ -54,7 +56,17 @@ pub const GEMM: Source = Source {
 pub const GEMV: Source = Source {
     name: "gemv",
     code: include_str!("../cu/gemv.cu"),
-    kernels: &["gemv_r1", "gemv_r8", "gemv_r1_xs", "gemv_r8_xs", "gemv_dual_r1", "gemv_dual_r8", "gemv_dual_r8_xs"],
+    kernels: &[
+        "gemv_r1",
+        "gemv_r8",
+        "gemv_r1_xs",
+        "gemv_r8_xs",
+        "gemv_dual_r1",
+        "gemv_dual_r8",
+        "gemv_dual_r8_xs",
+        "gemv3_r1",
+        "gemv3_r8",
+    ],
 };
 pub const ATTENTION: Source = Source {
     name: "attention",
@@ -65,8 +77,12 @@ pub const ATTENTION: Source = Source {
         "attn_prefill_d96",
         "attn_prefill_d128",
         "attn_prefill_d256",
+        "attn_tc_d32",
+        "attn_tc_d64",
+        "attn_tc_d80",
+        "attn_tc_d96",
+        "attn_tc_d128",
         "attn_decode",
-        "attn_combine",
     ],
 };
 pub const NORM: Source = Source { name: "norm", code: include_str!("../cu/norm.cu"), kernels: &["rms_norm", "layer_norm"] };

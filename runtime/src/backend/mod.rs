@@ -118,6 +118,15 @@ pub trait Backend {
         ol: Layout,
     ) -> Result<()>;
 
+    /// Three plain products of one input, `outs[i] = x·Wᵢᵀ` (the decoder's q, k and v). A backend
+    /// may run them as one launch; the default runs three [`Backend::linear`]s.
+    fn linear3(&self, x: &Self::Buf, xl: Layout, rows: usize, ws: [&Self::Mat; 3], outs: [(&mut Self::Buf, Layout); 3]) -> Result<()> {
+        for (w, (out, ol)) in ws.into_iter().zip(outs) {
+            self.linear(x, xl, rows, w, None, Activation::None, None, false, out, ol)?;
+        }
+        Ok(())
+    }
+
     /// SwiGLU: `out = SiLU(x·Gᵀ) ⊙ (x·Uᵀ)`, dense rows.
     fn gate_up_silu(&self, x: &Self::Buf, rows: usize, gate: &Self::Mat, up: &Self::Mat, out: &mut Self::Buf) -> Result<()>;
 

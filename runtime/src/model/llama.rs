@@ -133,10 +133,13 @@ impl<B: Backend> Llama<B> {
         let dense = Layout::rows(d, 0);
         if qw > 0 {
             be.rms_norm(&st.h, 0, rows, d, &l.input_norm, eps, &mut st.a)?;
-            be.linear(&st.a, dense, rows, &l.q, None, Activation::None, None, false, &mut st.q, Layout::rows(qw, 0))?;
-            let kc = &mut st.k_cache[i];
-            be.linear(&st.a, dense, rows, &l.k, None, Activation::None, None, false, kc, Layout::rows(kw, pos0))?;
-            be.linear(&st.a, dense, rows, &l.v, None, Activation::None, None, false, &mut st.v_cache[i], Layout::rows(kw, pos0))?;
+            be.linear3(
+                &st.a,
+                dense,
+                rows,
+                [&l.q, &l.k, &l.v],
+                [(&mut st.q, Layout::rows(qw, 0)), (&mut st.k_cache[i], Layout::rows(kw, pos0)), (&mut st.v_cache[i], Layout::rows(kw, pos0))],
+            )?;
             let theta = s.rope_theta as f32;
             be.rope(&mut st.q, 0, rows, l.spec.num_heads, hd, pos0, theta)?;
             be.rope(&mut st.k_cache[i], pos0, rows, l.spec.num_kv_heads, hd, pos0, theta)?;

@@ -61,9 +61,11 @@ fn guarded<T>(what: &str, f: impl FnOnce() -> std::result::Result<T, cudarc::dri
 fn smem_needs() -> Vec<(&'static str, usize)> {
     vec![
         ("gemm_128x128", super::gemm_smem(128, 128)),
+        ("gemm_96x128", super::gemm_smem(96, 128)),
         ("gemm_64x128", super::gemm_smem(64, 128)),
         ("gemm_64x64", super::gemm_smem(64, 64)),
         ("gemm_dual_128x128", super::gemm_smem(128, 128)),
+        ("gemm_dual_96x128", super::gemm_smem(96, 128)),
         ("gemm_dual_64x128", super::gemm_smem(64, 128)),
         ("gemm_dual_64x64", super::gemm_smem(64, 64)),
         ("attn_prefill_d256", super::attn_prefill_smem(256)),

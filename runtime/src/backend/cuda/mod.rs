@@ -49,6 +49,16 @@ pub(crate) const fn attn_prefill_smem(hd: usize) -> usize {
     (16 * hd + 32 * (hd + 1) + 32 * hd) * 4
 }
 
+/// The tensor-core attention kernels and the (padded) head dim each handles.
+const ATTN_TC: &[(&str, usize)] =
+    &[("attn_tc_d32", 32), ("attn_tc_d64", 64), ("attn_tc_d80", 80), ("attn_tc_d96", 96), ("attn_tc_d128", 128)];
+
+/// Dynamic shared memory of the tensor-core attention kernel: K and V tiles of 64 bf16 rows of
+/// `dp + 8` (the Q tile reuses the K tile before the key loop).
+pub(crate) const fn attn_tc_smem(dp: usize) -> usize {
+    2 * 64 * (dp + 8) * 2
+}
+
 /// Rows up to which a product runs as a GEMV (decode) instead of the tensor-core GEMM.
 pub const GEMV_MAX_ROWS: usize = 8;
 
@@ -301,17 +311,45 @@ impl Cuda {
         Ok(CudaMat { rows, cols, ld: cols, data })
     }
 
-    /// Picks the first tile config that puts at least one block on every SM (else the smallest).
-    fn pick_tile<'a>(&self, cands: &'a [(&'static str, usize, usize)], m: usize, n_out: usize, dual: bool) -> &'a (&'static str, usize, usize) {
-        let ok: Vec<&(&str, usize, usize)> =
-            cands.iter().filter(|c| gemm_smem(c.1, c.2) <= self.info.smem_optin.max(48 * 1024)).collect();
-        for c in &ok {
-            let bn_out = if dual { c.2 / 2 } else { c.2 };
-            if m.div_ceil(c.1) * n_out.div_ceil(bn_out) >= self.info.sms {
-                return c;
+    /// Picks the tile configuration and split-K factor with the lowest estimated time for an
+    /// `m × n_out × k` product: waves of output tiles over the SMs (padding at the M and N edges
+    /// counted), a per-configuration efficiency (smaller warp tiles feed the tensor cores worse),
+    /// and, for split-K, the partial-sum traffic and the reduce launch.
+    fn pick_gemm(&self, m: usize, n_out: usize, k: usize, dual: bool) -> (&'static str, usize, usize, usize) {
+        const CANDS: [(&str, &str, usize, usize, f64); 4] = [
+            ("gemm_128x128", "gemm_dual_128x128", 128, 128, 1.0),
+            ("gemm_96x128", "gemm_dual_96x128", 96, 128, 0.97),
+            ("gemm_64x128", "gemm_dual_64x128", 64, 128, 0.9),
+            ("gemm_64x64", "gemm_dual_64x64", 64, 64, 0.7),
+        ];
+        // Rough H100-class rates; only their ratio to each other matters for the choice.
+        const SM_RATE: f64 = 3.0e12; // tensor FLOP/s of one SM with mma.sync
+        const BW: f64 = 2.5e12; // bytes/s for the split-K partials
+        let sms = self.info.sms.max(1);
+        let smem_max = self.info.smem_optin.max(48 * 1024);
+        let mut best = (CANDS[3].0, CANDS[3].2, CANDS[3].3, 1usize);
+        let mut best_t = f64::INFINITY;
+        for &(plain, dual_name, bm, bn, eff) in &CANDS {
+            if gemm_smem(bm, bn) > smem_max {
+                continue;
+            }
+            let bn_out = if dual { bn / 2 } else { bn };
+            let tiles = m.div_ceil(bm) * n_out.div_ceil(bn_out);
+            let max_split = if dual || k < 1024 { 1 } else { (k / 512).min(8) };
+            for splits in 1..=max_split {
+                let ks = k.div_ceil(splits).div_ceil(32) * 32;
+                let waves = (tiles * splits).div_ceil(sms);
+                let mut t = waves as f64 * 2.0 * (bm * bn * ks) as f64 / (SM_RATE * eff);
+                if splits > 1 {
+                    t += (2 * splits * m * n_out * 4) as f64 / BW + 2e-6;
+                }
+                if t < best_t * 0.98 {
+                    best_t = t;
+                    best = (if dual { dual_name } else { plain }, bm, bn, splits);
+                }
             }
         }
-        ok.last().copied().unwrap_or(&cands[cands.len() - 1])
+        best
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -352,20 +390,9 @@ impl Cuda {
         let a16 = self.grow(&self.a16, rows * lda, "GEMM activation scratch")?;
         let conv = ToBf16Params { s: x, d: a16, rows: ri, cols: ki, lds: ldx, ldd: i32_of(lda, "K")? };
         self.launch("to_bf16", (grid1d(rows * lda / 8, 256), 1, 1), 256, 0, conv)?;
-        let cands: &[(&'static str, usize, usize)] = if dual {
-            &[("gemm_dual_128x128", 128, 128), ("gemm_dual_64x128", 64, 128), ("gemm_dual_64x64", 64, 64)]
-        } else {
-            &[("gemm_128x128", 128, 128), ("gemm_64x128", 64, 128), ("gemm_64x64", 64, 64)]
-        };
-        let &(name, bm, bn) = self.pick_tile(cands, rows, n, dual);
+        let (name, bm, bn, splits) = self.pick_gemm(rows, n, k, dual);
         let bn_out = if dual { bn / 2 } else { bn };
-        let threads = if bm == 128 || bn == 128 { 256 } else { 128 };
-        let blocks = n.div_ceil(bn_out) * rows.div_ceil(bm);
-        // Split K when the output tiles alone leave SMs idle (the towers' fc2, narrow pruned layers).
-        let mut splits = 1;
-        if !dual && blocks < self.info.sms && k >= 1024 {
-            splits = self.info.sms.div_ceil(blocks).min(k / 512).clamp(1, 8);
-        }
+        let threads = 128;
         let k_split = k.div_ceil(splits).div_ceil(32) * 32;
         let splits = k.div_ceil(k_split.max(1)).max(1);
         let grid = (n.div_ceil(bn_out) as u32, rows.div_ceil(bm) as u32, splits as u32);
@@ -553,6 +580,41 @@ impl Backend for Cuda {
         self.product(xp, xl, rows, w, None, ep, op, ol.stride)
     }
 
+    fn linear3(&self, x: &CudaBuf, xl: Layout, rows: usize, ws: [&CudaMat; 3], outs: [(&mut CudaBuf, Layout); 3]) -> Result<()> {
+        let k = ws[0].cols;
+        let aligned = xl.offset % 4 == 0 && (rows == 1 || xl.stride % 4 == 0);
+        let one_launch = rows >= 1 && rows <= GEMV_MAX_ROWS && aligned && ws.iter().all(|w| w.cols == k && w.rows > 0);
+        if !one_launch {
+            for (w, (out, ol)) in ws.into_iter().zip(outs) {
+                self.linear(x, xl, rows, w, None, Activation::None, None, false, out, ol)?;
+            }
+            return Ok(());
+        }
+        check(x.len, extent(xl, rows, k), "linear3 input")?;
+        let xp = ptr(&x.data, &self.stream) + 4 * xl.offset as u64;
+        let mut p = Gemv3Params::default();
+        for (i, (w, (out, ol))) in ws.iter().zip(outs).enumerate() {
+            check(out.len, extent(ol, rows, w.rows), "linear3 output")?;
+            p.m[i] = GemvParams {
+                x: xp,
+                w: ptr(&w.data, &self.stream),
+                w2: 0,
+                y: ptr(&out.data, &self.stream) + 4 * ol.offset as u64,
+                ep: Epilogue::default(),
+                rows: i32_of(rows, "rows")?,
+                n: i32_of(w.rows, "N")?,
+                k: i32_of(k, "K")?,
+                ldx: i32_of(xl.stride, "input stride")?,
+                ldw: i32_of(w.ld, "weight stride")?,
+                ldy: i32_of(ol.stride, "output stride")?,
+            };
+            p.blocks[i] = i32_of(w.rows.div_ceil(8), "blocks")?;
+        }
+        let total: i32 = p.blocks.iter().sum();
+        let name = if rows == 1 { "gemv3_r1" } else { "gemv3_r8" };
+        self.launch(name, (total as u32, 1, 1), 256, 0, p)
+    }
+
     fn gate_up_silu(&self, x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &mut CudaBuf) -> Result<()> {
         let (f, k) = (gate.rows, gate.cols);
         if up.rows != f || up.cols != k || up.ld != gate.ld {
@@ -731,15 +793,18 @@ impl Backend for Cuda {
             p.chunk = i32_of(chunk, "chunk")?;
             if splits > 1 {
                 let n_o = s.num_heads * splits * hd;
-                let base = self.scratch_ptr(n_o + 2 * s.num_heads * splits)?;
+                // Partial outputs, (max, sum) pairs, then one zeroed counter per head.
+                let base = self.scratch_ptr(n_o + 2 * s.num_heads * splits + s.num_heads)?;
                 p.part_o = base;
                 p.part_ml = base + 4 * n_o as u64;
             }
-            self.launch("attn_decode", (s.num_heads as u32, splits as u32, 1), 128, (hd + chunk) * 4, p)?;
-            if splits > 1 {
-                self.launch("attn_combine", (s.num_heads as u32, 1, 1), 128, 0, p)?;
-            }
-            return Ok(());
+            return self.launch("attn_decode", (s.num_heads as u32, splits as u32, 1), 128, (hd + chunk) * 4, p);
+        }
+        // Tensor cores for head dims up to 128 (every OpenVLA and tiny-model shape): the head dim
+        // is padded to the next instantiated width.
+        if let Some(&(name, dp)) = ATTN_TC.iter().find(|&&(_, dp)| hd <= dp) {
+            let grid = (s.q_rows.div_ceil(64) as u32, s.num_heads as u32, 1);
+            return self.launch(name, grid, 128, attn_tc_smem(dp), p);
         }
         let name = match hd {
             0..=32 => "attn_prefill_d32",

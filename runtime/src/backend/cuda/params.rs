@@ -72,6 +72,14 @@ pub struct GemvParams {
 
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default)]
+pub struct Gemv3Params {
+    pub m: [GemvParams; 3],
+    pub blocks: [i32; 3],
+    pub pad: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
 pub struct AttnParams {
     pub q: u64,
     pub k: u64,
@@ -198,6 +206,7 @@ unsafe impl DeviceRepr for GemmParams {}
 unsafe impl DeviceRepr for ReduceParams {}
 unsafe impl DeviceRepr for ToBf16Params {}
 unsafe impl DeviceRepr for GemvParams {}
+unsafe impl DeviceRepr for Gemv3Params {}
 unsafe impl DeviceRepr for AttnParams {}
 unsafe impl DeviceRepr for NormParams {}
 unsafe impl DeviceRepr for RopeParams {}
@@ -222,6 +231,7 @@ mod tests {
         assert_eq!(size_of::<ReduceParams>(), 56);
         assert_eq!(size_of::<ToBf16Params>(), 32);
         assert_eq!(size_of::<GemvParams>(), 80);
+        assert_eq!(size_of::<Gemv3Params>(), 256);
         assert_eq!(size_of::<AttnParams>(), 104);
         assert_eq!(size_of::<NormParams>(), 48);
         assert_eq!(size_of::<RopeParams>(), 40);
