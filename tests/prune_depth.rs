@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{json, Value};
 use vla_runtime::action::ActionDecoder;
+use vla_runtime::backend::cpu::Cpu;
 use vla_runtime::model::teacher::Positions;
 use vla_runtime::policy::open_checkpoint;
 use vla_runtime::rng::Rng;
@@ -15,7 +16,7 @@ use vla_tools::prune::calib::{self, ActionTokenizer, CalibSet};
 use vla_tools::prune::depth::{self, DepthTarget, DlpOptions, EvalInput, ExternalMetric, ProxyMetric, TalpOptions};
 use vla_tools::prune::proxy::{self, Evaluator};
 use vla_tools::prune::skip;
-use vla_tools::prune::surgery::{write_pruned, OutLayer, SurgeryPlan, Term, WriteOptions};
+use vla_tools::prune::surgery::{write_pruned, DepthEdit, OutLayer, SurgeryPlan, Term, WriteOptions};
 use vla_tools::prune::ProgressBar;
 use vla_tools::tiny::{write_tiny, Variant};
 
@@ -341,4 +342,136 @@ fn talp_with_the_proxy_writes_a_loadable_checkpoint() {
         assert!(proxy::cosine(&x.hidden, &y.hidden) > 0.999999);
         assert_eq!(x.metrics, y.metrics);
     }
+}
+
+/// Decisions as comparable tuples (pass, lower, upper, position, accepted, fallback).
+fn decision_keys(r: &depth::DlpResult) -> Vec<(usize, usize, usize, usize, bool, bool)> {
+    r.decisions.iter().map(|d| (d.pass, d.lower, d.upper, d.position, d.accepted, d.fallback)).collect()
+}
+
+fn assert_same_dlp(a: &depth::DlpResult, b: &depth::DlpResult, what: &str) {
+    assert_eq!(decision_keys(a), decision_keys(b), "{what}: decisions");
+    for (x, y) in a.decisions.iter().zip(&b.decisions) {
+        assert!((x.cos - y.cos).abs() < 1e-5, "{what}: cos {} vs {} ({}+{})", x.cos, y.cos, x.lower, x.upper);
+    }
+    assert_eq!(a.layers, b.layers, "{what}: layers");
+    assert_eq!(a.edit.groups(), b.edit.groups(), "{what}: merge coefficients");
+    assert_eq!((a.removed, a.reached_target, &a.stop_reason), (b.removed, b.reached_target, &b.stop_reason), "{what}");
+}
+
+#[test]
+fn dlp_in_memory_suffix_search_matches_the_checkpoint_path() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tiny8(tmp.path());
+    let c = calib_set(tmp.path(), 6, 0);
+    let prep = proxy::prepare(&dir, &c, &c.samples).unwrap();
+    let hidden = ProgressBar::hidden();
+
+    // The first-pass cosines (nothing accepted) pick a τ between them, so runs mix accepts and rejects.
+    let none = depth::dlp_against_checkpoints(&dir, &c, &prep, &dlp_opts(1.0001, 3), &hidden, None).unwrap();
+    let mut cs: Vec<f64> = none.decisions.iter().map(|d| d.cos).collect();
+    cs.sort_by(f64::total_cmp);
+    let mid = (cs[cs.len() / 2 - 1] + cs[cs.len() / 2]) / 2.0;
+    eprintln!("first-pass cosines {cs:?}, tau {mid}");
+
+    let mut cases = vec![("tau 0", dlp_opts(0.0, 3)), ("tau > 1", dlp_opts(1.0001, 3)), ("mixed", dlp_opts(mid, 3))];
+    let mut o = dlp_opts(mid, 4);
+    o.fallback_best = true;
+    o.alpha = 0.25;
+    cases.push(("multi-pass, fallback, alpha 0.25", o));
+    let mut o = dlp_opts(mid, 2);
+    o.merge_norms = false;
+    o.positions = Positions::Last;
+    o.alpha = 0.75;
+    cases.push(("no norm merge, last position, alpha 0.75", o));
+    let (mut t_old, mut t_new) = (0.0, 0.0);
+    for (what, o) in &cases {
+        let t0 = std::time::Instant::now();
+        let old = depth::dlp_against_checkpoints(&dir, &c, &prep, o, &hidden, None).unwrap();
+        let t1 = std::time::Instant::now();
+        let new = depth::dlp(&dir, &c, &prep, o, &hidden).unwrap();
+        let t2 = std::time::Instant::now();
+        t_old += (t1 - t0).as_secs_f64();
+        t_new += (t2 - t1).as_secs_f64();
+        eprintln!("{what}: {} candidates, checkpoints {:.3} s, in memory {:.3} s", old.decisions.len(), (t1 - t0).as_secs_f64(), (t2 - t1).as_secs_f64());
+        assert_same_dlp(&old, &new, what);
+        // Every cache stride gives exactly the same numbers.
+        for stride in [1, 2, 100] {
+            let eo = depth::DlpEngineOptions { checkpoint_stride: Some(stride) };
+            let s = depth::dlp_on(&Cpu, &dir, &prep, o, &hidden, None, &eo).unwrap();
+            assert_same_dlp(&new, &s, &format!("{what}, stride {stride}"));
+            assert!(new.decisions.iter().zip(&s.decisions).all(|(a, b)| a.cos == b.cos), "{what}, stride {stride}: bit-identical");
+        }
+    }
+    eprintln!("DLP on the 8-layer tiny model, {} frames, {} runs: checkpoint path {t_old:.3} s, in-memory suffix path {t_new:.3} s", prep.len(), cases.len());
+    let mixed = &cases[2].1;
+    let r = depth::dlp(&dir, &c, &prep, mixed, &hidden).unwrap();
+    assert!(r.decisions.iter().any(|d| d.accepted) && r.decisions.iter().any(|d| !d.accepted), "mixed run: {:?}", decision_keys(&r));
+
+    // Against an external reference (the dwip pipeline's use), both paths agree too.
+    let reference = depth::reference_hidden(&dir, &c, &prep, Positions::Action(7)).unwrap();
+    let a = depth::dlp_against_checkpoints(&dir, &c, &prep, mixed, &hidden, Some(&reference)).unwrap();
+    let b = depth::dlp_against(&dir, &c, &prep, mixed, &hidden, Some(&reference)).unwrap();
+    assert_same_dlp(&a, &b, "external reference");
+}
+
+#[test]
+fn dlp_suffix_pass_equals_a_full_pass() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tiny8(tmp.path());
+    let c = calib_set(tmp.path(), 4, 0);
+    let prep = proxy::prepare(&dir, &c, &c.samples).unwrap();
+    let pos = Positions::Action(7);
+    let eo = depth::DlpEngineOptions { checkpoint_stride: Some(3) };
+    let mut e = depth::DlpEngine::new(&Cpu, &dir, &prep, pos, true, &eo, true).unwrap();
+    // The reference is the evaluator's full teacher-forced pass.
+    let reference = depth::reference_hidden(&dir, &c, &prep, pos).unwrap();
+    let r = e.reference.clone().unwrap();
+    assert_eq!(r.len(), prep.len());
+    for (a, b) in reference.iter().zip(&r) {
+        assert_eq!(&a.hidden, b, "engine reference = evaluator pass");
+    }
+    assert_eq!(e.full_hidden().unwrap(), r);
+
+    let protected: BTreeSet<usize> = [0, 1, 7].into_iter().collect();
+    let full_of = |edit: &DepthEdit, tag: &str| -> Vec<Vec<f32>> {
+        let out = tmp.path().join(tag);
+        write_pruned(&dir, &out, &depth::plan_of(edit, true), json!({}), Value::Null, &WriteOptions::default()).unwrap();
+        let mut ev = Evaluator::for_frames(&out, &c, &prep, pos).unwrap();
+        ev.run_all(&prep, None).unwrap().into_iter().map(|f| f.hidden).collect()
+    };
+    let close = |a: &[Vec<f32>], b: &[Vec<f32>], what: &str| {
+        for (x, y) in a.iter().zip(b) {
+            assert_eq!(x.len(), y.len());
+            let m = x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max);
+            assert!(m <= 1e-5, "{what}: max |Δh| {m}");
+        }
+    };
+    // Candidate (3, 4) of the input model: layers 3.. run from the cached stream.
+    let cur = DepthEdit::new(8, protected);
+    let mut cand = cur.clone();
+    cand.merge(3, 4, 0.5).unwrap();
+    let suffix = e.candidate_hidden(4, &cand).unwrap();
+    close(&suffix, &full_of(&cand, "c34"), "candidate 3+4 vs its checkpoint");
+    // Rejected: the model is unchanged.
+    assert_eq!(e.full_hidden().unwrap(), r);
+    // Accepted: the merged layer stays, and a full pass of the engine's model equals the suffix pass.
+    e.accept(4, &cand).unwrap();
+    assert_eq!(e.llm().layers.len(), 7);
+    assert_eq!(e.full_hidden().unwrap(), suffix, "suffix pass = full pass of the same in-memory model");
+    // A chained candidate below it: (2, 3) where 3 is already 0.5·L3 + 0.5·L4.
+    let mut cand2 = cand.clone();
+    cand2.merge(2, 3, 0.5).unwrap();
+    let s2 = e.candidate_hidden(3, &cand2).unwrap();
+    close(&s2, &full_of(&cand2, "c23"), "chained candidate vs its checkpoint");
+    e.accept(3, &cand2).unwrap();
+    assert_eq!(e.full_hidden().unwrap(), s2);
+    // A candidate above the accepted ones (the next pass): (5, 6) on the 6-layer model.
+    let anchors = cand2.anchors();
+    assert_eq!(anchors, vec![0, 1, 2, 5, 6, 7]);
+    let mut cand3 = cand2.clone();
+    cand3.merge(5, 6, 0.5).unwrap();
+    let s3 = e.candidate_hidden(4, &cand3).unwrap();
+    close(&s3, &full_of(&cand3, "c56"), "next-pass candidate vs its checkpoint");
+    assert!(e.stats.peak_boundaries <= e.max_boundaries(), "{:?} vs {}", e.stats, e.max_boundaries());
 }

@@ -21,6 +21,41 @@ pub struct Layer<B: Backend> {
     down: B::Mat,
 }
 
+/// One decoder layer's weights on the host, row-major `[out, in]` like the checkpoint.
+#[derive(Debug, Clone, Default)]
+pub struct HostLayer {
+    pub input_norm: Vec<f32>,
+    pub q: Vec<f32>,
+    pub k: Vec<f32>,
+    pub v: Vec<f32>,
+    pub o: Vec<f32>,
+    pub post_norm: Vec<f32>,
+    pub gate: Vec<f32>,
+    pub up: Vec<f32>,
+    pub down: Vec<f32>,
+}
+
+impl HostLayer {
+    /// Checkpoint name suffixes (after `layers.{i}.`) of the nine tensors, in field order.
+    pub const SUFFIXES: [&'static str; 9] = [
+        "input_layernorm.weight",
+        "self_attn.q_proj.weight",
+        "self_attn.k_proj.weight",
+        "self_attn.v_proj.weight",
+        "self_attn.o_proj.weight",
+        "post_attention_layernorm.weight",
+        "mlp.gate_proj.weight",
+        "mlp.up_proj.weight",
+        "mlp.down_proj.weight",
+    ];
+
+    /// The tensors in [`SUFFIXES`](Self::SUFFIXES) order.
+    pub fn from_tensors(t: [Vec<f32>; 9]) -> Self {
+        let [input_norm, q, k, v, o, post_norm, gate, up, down] = t;
+        HostLayer { input_norm, q, k, v, o, post_norm, gate, up, down }
+    }
+}
+
 pub struct Llama<B: Backend> {
     pub spec: LlmSpec,
     pub embed: B::Mat,
@@ -47,30 +82,10 @@ pub struct LlmState<B: Backend> {
 
 impl<B: Backend> Llama<B> {
     pub fn load<W: Weights + ?Sized>(be: &B, w: &W, spec: &LlmSpec) -> Result<Self> {
-        let (d, hd, vocab) = (spec.hidden, spec.head_dim, spec.vocab);
+        let (d, vocab) = (spec.hidden, spec.vocab);
         let vec = |n: &str| -> Result<B::Vector> { be.vector(&w.values(n, &[d])?) };
         let mat = |n: &str, rows: usize, cols: usize| -> Result<B::Mat> { w.matrix(be, n, &[rows, cols]) };
-        let layers = spec
-            .layers
-            .iter()
-            .enumerate()
-            .map(|(i, l)| {
-                let p = format!("{LLM}.layers.{i}");
-                let (qw, kw, f) = (l.num_heads * hd, l.num_kv_heads * hd, l.intermediate);
-                Ok(Layer {
-                    spec: *l,
-                    input_norm: vec(&format!("{p}.input_layernorm.weight"))?,
-                    q: mat(&format!("{p}.self_attn.q_proj.weight"), qw, d)?,
-                    k: mat(&format!("{p}.self_attn.k_proj.weight"), kw, d)?,
-                    v: mat(&format!("{p}.self_attn.v_proj.weight"), kw, d)?,
-                    o: mat(&format!("{p}.self_attn.o_proj.weight"), d, qw)?,
-                    post_norm: vec(&format!("{p}.post_attention_layernorm.weight"))?,
-                    gate: mat(&format!("{p}.mlp.gate_proj.weight"), f, d)?,
-                    up: mat(&format!("{p}.mlp.up_proj.weight"), f, d)?,
-                    down: mat(&format!("{p}.mlp.down_proj.weight"), d, f)?,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let layers = (0..spec.layers.len()).map(|i| Self::load_layer(be, w, spec, i)).collect::<Result<Vec<_>>>()?;
         Ok(Llama {
             spec: spec.clone(),
             embed: mat(&format!("{LLM}.embed_tokens.weight"), vocab, d)?,
@@ -78,6 +93,85 @@ impl<B: Backend> Llama<B> {
             final_norm: vec(&format!("{LLM}.norm.weight"))?,
             lm_head: mat("language_model.lm_head.weight", vocab, d)?,
         })
+    }
+
+    /// Decoder layer `i` of `spec` from the weight source `w` (what [`load`](Self::load) does for
+    /// every layer).
+    pub fn load_layer<W: Weights + ?Sized>(be: &B, w: &W, spec: &LlmSpec, i: usize) -> Result<Layer<B>> {
+        let (d, hd) = (spec.hidden, spec.head_dim);
+        let l = spec
+            .layers
+            .get(i)
+            .ok_or_else(|| Error::Input(format!("layer {i} of a {}-layer decoder", spec.layers.len())))?;
+        let vec = |n: &str| -> Result<B::Vector> { be.vector(&w.values(n, &[d])?) };
+        let mat = |n: &str, rows: usize, cols: usize| -> Result<B::Mat> { w.matrix(be, n, &[rows, cols]) };
+        let p = format!("{LLM}.layers.{i}");
+        let (qw, kw, f) = (l.num_heads * hd, l.num_kv_heads * hd, l.intermediate);
+        Ok(Layer {
+            spec: *l,
+            input_norm: vec(&format!("{p}.input_layernorm.weight"))?,
+            q: mat(&format!("{p}.self_attn.q_proj.weight"), qw, d)?,
+            k: mat(&format!("{p}.self_attn.k_proj.weight"), kw, d)?,
+            v: mat(&format!("{p}.self_attn.v_proj.weight"), kw, d)?,
+            o: mat(&format!("{p}.self_attn.o_proj.weight"), d, qw)?,
+            post_norm: vec(&format!("{p}.post_attention_layernorm.weight"))?,
+            gate: mat(&format!("{p}.mlp.gate_proj.weight"), f, d)?,
+            up: mat(&format!("{p}.mlp.up_proj.weight"), f, d)?,
+            down: mat(&format!("{p}.mlp.down_proj.weight"), d, f)?,
+        })
+    }
+
+    /// A decoder layer of widths `ls` from host values (merged weights: depth pruning evaluates
+    /// candidate merges in memory). Matrices are uploaded with [`Backend::matrix_from_f32`].
+    pub fn layer_from_host(&self, be: &B, ls: LayerSpec, w: &HostLayer) -> Result<Layer<B>> {
+        let (d, hd) = (self.spec.hidden, self.spec.head_dim);
+        let (qw, kw, f) = (ls.num_heads * hd, ls.num_kv_heads * hd, ls.intermediate);
+        let shapes: [(&str, &[f32], usize); 9] = [
+            ("input_layernorm", &w.input_norm, d),
+            ("q_proj", &w.q, qw * d),
+            ("k_proj", &w.k, kw * d),
+            ("v_proj", &w.v, kw * d),
+            ("o_proj", &w.o, d * qw),
+            ("post_attention_layernorm", &w.post_norm, d),
+            ("gate_proj", &w.gate, f * d),
+            ("up_proj", &w.up, f * d),
+            ("down_proj", &w.down, d * f),
+        ];
+        for (name, v, n) in shapes {
+            if v.len() != n {
+                return Err(Error::Input(format!("host layer: {name} has {} values, the layer's widths need {n}", v.len())));
+            }
+        }
+        Ok(Layer {
+            spec: ls,
+            input_norm: be.vector(&w.input_norm)?,
+            q: be.matrix_from_f32(&w.q, qw, d)?,
+            k: be.matrix_from_f32(&w.k, kw, d)?,
+            v: be.matrix_from_f32(&w.v, kw, d)?,
+            o: be.matrix_from_f32(&w.o, d, qw)?,
+            post_norm: be.vector(&w.post_norm)?,
+            gate: be.matrix_from_f32(&w.gate, f, d)?,
+            up: be.matrix_from_f32(&w.up, f, d)?,
+            down: be.matrix_from_f32(&w.down, d, f)?,
+        })
+    }
+
+    /// Replaces the layers `range` by `with` (their specs too) and returns the removed ones, in
+    /// order. Buffers planned by [`state`](Self::state) before stay valid as long as no new layer is
+    /// wider than the widest planned one and the layer count does not grow.
+    pub fn replace_layers(&mut self, range: std::ops::Range<usize>, with: Vec<Layer<B>>) -> Result<Vec<Layer<B>>> {
+        if range.start > range.end || range.end > self.layers.len() {
+            return Err(Error::Input(format!("layers {range:?} of a {}-layer decoder", self.layers.len())));
+        }
+        let specs: Vec<LayerSpec> = with.iter().map(|l| l.spec).collect();
+        self.spec.layers.splice(range.clone(), specs);
+        Ok(self.layers.splice(range, with).collect())
+    }
+
+    /// The final norm of row `row` of `st.h` into `st.y` (the final hidden state, no logits).
+    pub fn final_norm(&self, be: &B, st: &mut LlmState<B>, row: usize) -> Result<()> {
+        let d = self.spec.hidden;
+        be.rms_norm(&st.h, row, 1, d, &self.final_norm, self.spec.rms_eps as f32, &mut st.y)
     }
 
     /// Plans every buffer for sequences of up to `max_seq` positions.

@@ -72,6 +72,71 @@ impl<B: Backend> OpenVla<B> {
         be.read(&ws.llm.h, 0, t * self.spec.llm.hidden)
     }
 
+    /// The sequence rows that `positions` reads for a prompt of `prompt_len` ids and `n_targets`
+    /// teacher-forcing targets.
+    pub fn position_rows(&self, prompt_len: usize, n_targets: usize, positions: Positions) -> Result<Vec<usize>> {
+        let np = self.num_patches();
+        Ok(match positions {
+            Positions::Action(n) => {
+                if n == 0 || n > n_targets.max(1) {
+                    return Err(Error::Input(format!("{n} action positions need at least {n} targets")));
+                }
+                (0..n).map(|k| np + prompt_len - 1 + k).collect()
+            }
+            Positions::Last => vec![np + prompt_len - 1],
+        })
+    }
+
+    /// The suffix of a teacher-forced pass: `h` (`t × hidden`, the residual stream entering decoder
+    /// layer `first`, e.g. cached from an earlier pass) is written to the residual stream, layers
+    /// `first..` run, and the final-norm hidden states of `rows` are returned (`rows × hidden`, no
+    /// logits). With `first = 0` and `h` = [`decoder_input`](Self::decoder_input) this is exactly
+    /// the hidden-state part of [`teacher_forced`](Self::teacher_forced).
+    pub fn teacher_suffix(&self, be: &B, ws: &mut Workspace<B>, h: &[f32], t: usize, first: usize, rows: &[usize]) -> Result<Vec<f32>> {
+        let d = self.spec.llm.hidden;
+        self.run_layers(be, ws, h, t, first..self.llm.layers.len(), &mut |_, _| Ok(()))?;
+        let st = &mut ws.llm;
+        let mut out = Vec::with_capacity(rows.len() * d);
+        for &r in rows {
+            if r >= t {
+                return Err(Error::Input(format!("row {r} of a {t}-row sequence")));
+            }
+            self.llm.final_norm(be, st, r)?;
+            out.extend(be.read(&st.y, 0, d)?);
+        }
+        Ok(out)
+    }
+
+    /// Writes `h` (`t × hidden`) to the residual stream and runs the decoder layers `layers` on it;
+    /// `after(i, ws)` is called after layer `i` (e.g. to read the stream entering layer `i + 1`).
+    pub fn run_layers(
+        &self,
+        be: &B,
+        ws: &mut Workspace<B>,
+        h: &[f32],
+        t: usize,
+        layers: std::ops::Range<usize>,
+        after: &mut dyn FnMut(usize, &mut Workspace<B>) -> Result<()>,
+    ) -> Result<()> {
+        let d = self.spec.llm.hidden;
+        if h.len() != t * d || t == 0 || t > ws.llm.max_seq {
+            return Err(Error::Input(format!(
+                "residual stream of {} values for {t} rows × {d} (at most {} rows planned)",
+                h.len(),
+                ws.llm.max_seq
+            )));
+        }
+        if layers.end > self.llm.layers.len() {
+            return Err(Error::Input(format!("layers {layers:?} of a {}-layer decoder", self.llm.layers.len())));
+        }
+        be.write(&mut ws.llm.h, 0, h)?;
+        for i in layers {
+            self.llm.layer_forward(be, &mut ws.llm, i, t, 0)?;
+            after(i, ws)?;
+        }
+        Ok(())
+    }
+
     /// Runs `[BOS, image, prompt[1..], targets[..n-1]]` through the decoder in one pass. `skip[i]`
     /// skips decoder layer `i` (residual only); `None` runs every layer.
     #[allow(clippy::too_many_arguments)]
@@ -91,7 +156,6 @@ impl<B: Backend> OpenVla<B> {
             return Err(Error::Input(format!("skip mask must have {n_layers} entries")));
         }
         let d = self.spec.llm.hidden;
-        let np = self.num_patches();
         let t = self.assemble(be, ws, pixels, prompt, targets)?;
         let st = &mut ws.llm;
         let mut cos = Vec::new();
@@ -110,15 +174,7 @@ impl<B: Backend> OpenVla<B> {
                 cos.push(mean);
             }
         }
-        let rows: Vec<usize> = match positions {
-            Positions::Action(n) => {
-                if n == 0 || n > targets.len().max(1) {
-                    return Err(Error::Input(format!("{n} action positions need at least {n} targets")));
-                }
-                (0..n).map(|k| np + prompt.len() - 1 + k).collect()
-            }
-            Positions::Last => vec![np + prompt.len() - 1],
-        };
+        let rows = self.position_rows(prompt.len(), targets.len(), positions)?;
         let vocab = self.spec.llm.vocab;
         let mut out = TeacherOutput { seq_len: t, layer_cosine: cos, ..Default::default() };
         for r in rows {

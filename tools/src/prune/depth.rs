@@ -4,14 +4,46 @@
 //!
 //! # How DLP evaluates a candidate
 //!
-//! Each candidate merge is materialised as a **temporary checkpoint** written with surgery's own writer
-//! ([`surgery::write_pruned`], the exact merge arithmetic of the final output: f32 `Σ coef·W`, one bf16
-//! rounding), loaded with the runtime's loader, run on the calibration frames and deleted. This is the
-//! simplest path that is guaranteed to score exactly what is finally written, and it is fast for the
-//! tiny model (milliseconds per candidate). For OpenVLA-7B it costs one ~13 GB write per candidate,
-//! which is far too slow: the device-scale path (in-memory merge of the two layers' matrices with
-//! `Backend::matrix_from_f32`, suffix-only forwards from a cached residual stream, §4.5) needs the runtime
-//! to expose per-layer weight replacement and is **not implemented yet**.
+//! [`DlpEngine`] keeps **one** model in memory (any [`Backend`]; the tools use the CPU) whose layer
+//! list is the current, already-accepted model. A candidate merge of the current layers
+//! `(pos − 1, pos)` is built as one layer: every tensor is `Σ coef · W` over the candidate group's input
+//! layers, computed on the host from the (bf16) source tensors of the mapped input checkpoint with
+//! exactly surgery's arithmetic (f32, the same term order, one rounding to bf16, so the scored layer
+//! is bit-identical to what [`surgery::write_pruned`] would write), uploaded with
+//! [`Backend::matrix_from_f32`] and substituted for the pair ([`Llama::replace_layers`]); no other layer
+//! is reloaded and no checkpoint is written. On reject the pair is put back; on accept the merged
+//! layer stays and the two originals are dropped (device memory never exceeds the input model plus
+//! one layer).
+//!
+//! Only the **suffix** runs: the residual stream entering layer `pos − 1` does not depend on the
+//! candidate, so it is cached per calibration frame and a candidate runs layers `pos − 1 ..` of the
+//! candidate model plus the final norm at the h_L rows (no vision towers, no embedding, no lm_head);
+//! the unpruned reference h_L is computed once.
+//!
+//! ## Residual-stream cache and its memory bound
+//!
+//! Boundary `b` = the stream entering current layer `b`, for every frame (`4 · d · Σ_i T_i` bytes;
+//! `T_i` = frame i's sequence length). The cache keeps boundary 0 (the decoder input), a
+//! *checkpoint* every `K` layers (`K = ceil(√L)` by default, [`DlpEngineOptions::checkpoint_stride`])
+//! and the boundaries of the one stride segment `[⌊j/K⌋·K, ⌊j/K⌋·K + K)` the window is in. A request
+//! for boundary `j` runs the layers from the nearest cached boundary below it, storing the checkpoints
+//! and the segment on the way; as the window slides down inside a segment every input is a hit, and
+//! entering the next segment down costs at most `K − 1` layer runs per frame. An accept at `pos`
+//! changes only layers `≥ pos − 1`, so it invalidates boundaries `> pos − 1` and nothing below the
+//! window. At most
+//!
+//! ```text
+//!   B_max = ceil(L / K) + K − 1   boundaries   →   B_max · 4 · d · Σ_i T_i  bytes (host)
+//! ```
+//!
+//! are held (plus the reference h_L, `4 · d · rows · N`, and one candidate layer on the device). For
+//! OpenVLA-7B (L = 32, K = 6, d = 4096) and N = 30 frames of T ≈ 280: 11 × 138 MB ≈ 1.5 GB of host
+//! memory, against 4.4 GB for caching all 32 boundaries. Per top-down pass the cache costs at most
+//! about one extra full forward (re-filling the checkpoints above the previous pass's accepts, and
+//! one segment fill of at most `K − 1` layers per stride).
+//!
+//! The original implementation (a **temporary checkpoint** per candidate, loaded and run in full) is
+//! kept as [`dlp_against_checkpoints`] so tests can check that both make the same decisions.
 //!
 //! # TALP metrics and the external evaluator protocol
 //!
@@ -36,22 +68,32 @@
 //!   layers deleted, the rest renumbered) that the evaluator can load with the runtime; it is deleted
 //!   after the response. A non-zero exit status or a response without a numeric `success_rate` is an error.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
 
 use indicatif::ProgressBar;
 use serde::Serialize;
 use serde_json::{json, Value};
+use rayon::prelude::*;
 use tracing::info;
+use vla_runtime::backend::cpu::Cpu;
+use vla_runtime::backend::Backend;
+use vla_runtime::checkpoint::{Checkpoint, Dtype};
+use vla_runtime::config::{LayerSpec, ModelSpec};
+use vla_runtime::model::llama::{HostLayer, Layer, Llama};
 use vla_runtime::model::teacher::Positions;
+use vla_runtime::model::{OpenVla, Workspace};
+use vla_runtime::policy::open_checkpoint;
+use vla_runtime::schema::LLM;
 
 use crate::error::{io, Error, Result};
 use crate::prune::calib::CalibSet;
-use crate::prune::proxy::{mean_cosine, Evaluator, FrameResult, Metrics, Prepared};
-use crate::prune::surgery::{self, DepthEdit, OutLayer, Outcome, SurgeryPlan, WriteOptions};
+use crate::prune::proxy::{cosine, mean_cosine, Evaluator, FrameResult, Metrics, Prepared};
+use crate::prune::surgery::{self, DepthEdit, OutLayer, Outcome, SurgeryPlan, Term, WriteOptions};
 
 /// A temporary directory (removed on drop).
 pub struct TempDir(pub PathBuf);
@@ -180,7 +222,8 @@ pub fn reference_hidden(dir: &Path, calib: &CalibSet, prep: &[Prepared], positio
 
 /// DLP with the candidates compared against `reference` (the h_L of an earlier model, e.g. the
 /// unpruned one when `input` is already depth-pruned by an earlier stage: Appendix B, "compare DLP
-/// candidates against the original model's h_L"); `None`: against `input` itself.
+/// candidates against the original model's h_L"); `None`: against `input` itself. Runs on the CPU
+/// backend with the in-memory, suffix-only evaluation (module docs).
 pub fn dlp_against(
     input: &Path,
     calib: &CalibSet,
@@ -189,9 +232,67 @@ pub fn dlp_against(
     bar: &ProgressBar,
     reference: Option<&[FrameResult]>,
 ) -> Result<DlpResult> {
-    if !(0.0..=1.0).contains(&o.alpha) {
-        return Err(Error::Usage(format!("--alpha {} must be in [0, 1]", o.alpha)));
-    }
+    let _ = calib;
+    dlp_on(&Cpu, input, prep, o, bar, reference, &DlpEngineOptions::default())
+}
+
+/// [`dlp_against`] on any backend, with explicit cache settings.
+pub fn dlp_on<B: Backend>(
+    be: &B,
+    input: &Path,
+    prep: &[Prepared],
+    o: &DlpOptions,
+    bar: &ProgressBar,
+    reference: Option<&[FrameResult]>,
+    eo: &DlpEngineOptions,
+) -> Result<DlpResult> {
+    check_alpha(o)?;
+    let t0 = Instant::now();
+    let mut engine = DlpEngine::new(be, input, prep, o.positions, o.merge_norms, eo, reference.is_none())?;
+    let reference: Vec<Vec<f32>> = match reference {
+        Some(r) if r.len() == prep.len() => r.iter().map(|f| f.hidden.clone()).collect(),
+        Some(r) => {
+            return Err(Error::Usage(format!("DLP reference has {} frames, the calibration set {}", r.len(), prep.len())))
+        }
+        None => engine.reference.take().unwrap_or_default(),
+    };
+    info!(
+        frames = prep.len(),
+        layers = engine.num_layers(),
+        stride = engine.stride,
+        boundary_mb = engine.boundary_bytes() as f64 / 1e6,
+        max_cache_mb = (engine.max_boundaries() * engine.boundary_bytes()) as f64 / 1e6,
+        setup_s = t0.elapsed().as_secs_f64(),
+        "dlp: in-memory engine ready"
+    );
+    let n = engine.num_layers();
+    let mut scorer = EngineScorer { engine: &mut engine, reference: &reference };
+    let r = search(n, o, bar, &mut scorer)?;
+    info!(
+        candidates = engine.stats.candidates,
+        layer_runs = engine.stats.layer_runs,
+        cache_fill_layer_runs = engine.stats.fill_layer_runs,
+        peak_cache_mb = engine.stats.peak_cache_bytes as f64 / 1e6,
+        seconds = t0.elapsed().as_secs_f64(),
+        "dlp: done"
+    );
+    Ok(r)
+}
+
+/// The original DLP evaluation, kept as the reference implementation for tests: every candidate is
+/// written as a temporary checkpoint with surgery's writer, loaded and run in full (vision towers,
+/// every layer, lm_head). Same search, same decisions as [`dlp_against`] (to float tolerance), but
+/// one checkpoint write per candidate: only usable on small models.
+#[doc(hidden)]
+pub fn dlp_against_checkpoints(
+    input: &Path,
+    calib: &CalibSet,
+    prep: &[Prepared],
+    o: &DlpOptions,
+    bar: &ProgressBar,
+    reference: Option<&[FrameResult]>,
+) -> Result<DlpResult> {
+    check_alpha(o)?;
     let mut base = Evaluator::for_frames(input, calib, prep, o.positions)?;
     let n = base.num_layers();
     let reference: Vec<FrameResult> = match reference {
@@ -202,21 +303,80 @@ pub fn dlp_against(
         None => base.run_all(prep, None)?,
     };
     drop(base);
+    let mut scorer = CheckpointScorer { input, calib, prep, o, reference: &reference };
+    search(n, o, bar, &mut scorer)
+}
+
+fn check_alpha(o: &DlpOptions) -> Result<()> {
+    if !(0.0..=1.0).contains(&o.alpha) {
+        return Err(Error::Usage(format!("--alpha {} must be in [0, 1]", o.alpha)));
+    }
+    Ok(())
+}
+
+/// How the DLP search scores a candidate and applies an accepted one.
+trait CandidateScorer {
+    /// s̄ of `cand`: the current model `cur` with its layers `(pos − 1, pos)` merged.
+    fn score(&mut self, cur: &DepthEdit, pos: usize, cand: &DepthEdit) -> Result<f64>;
+    /// `cand` (scored at `pos` on the current model `cur`) becomes the current model.
+    fn accept(&mut self, cur: &DepthEdit, pos: usize, cand: &DepthEdit) -> Result<()>;
+}
+
+struct CheckpointScorer<'a> {
+    input: &'a Path,
+    calib: &'a CalibSet,
+    prep: &'a [Prepared],
+    o: &'a DlpOptions,
+    reference: &'a [FrameResult],
+}
+
+impl CandidateScorer for CheckpointScorer<'_> {
+    fn score(&mut self, _cur: &DepthEdit, _pos: usize, cand: &DepthEdit) -> Result<f64> {
+        let tmp = TempDir::new("dlp")?;
+        let dir = write_temp(self.input, cand, self.o.merge_norms, &tmp)?;
+        let mut ev = Evaluator::for_frames(&dir, self.calib, self.prep, self.o.positions)?;
+        let res = ev.run_all(self.prep, None)?;
+        Ok(mean_cosine(self.reference, &res))
+    }
+    fn accept(&mut self, _cur: &DepthEdit, _pos: usize, _cand: &DepthEdit) -> Result<()> {
+        Ok(())
+    }
+}
+
+struct EngineScorer<'e, 'b, B: Backend> {
+    engine: &'e mut DlpEngine<'b, B>,
+    reference: &'e [Vec<f32>],
+}
+
+impl<B: Backend> CandidateScorer for EngineScorer<'_, '_, B> {
+    fn score(&mut self, cur: &DepthEdit, pos: usize, cand: &DepthEdit) -> Result<f64> {
+        self.engine.check_current(cur)?;
+        let hidden = self.engine.candidate_hidden(pos, cand)?;
+        Ok(mean_cos(self.reference, &hidden))
+    }
+    fn accept(&mut self, cur: &DepthEdit, pos: usize, cand: &DepthEdit) -> Result<()> {
+        self.engine.check_current(cur)?;
+        self.engine.accept(pos, cand)
+    }
+}
+
+/// [`mean_cosine`] on bare hidden states (same order of summation).
+fn mean_cos(reference: &[Vec<f32>], other: &[Vec<f32>]) -> f64 {
+    let n = reference.len().max(1) as f64;
+    reference.iter().zip(other).map(|(a, b)| cosine(a, b)).sum::<f64>() / n
+}
+
+/// The top-down sliding-window search of §4.4 (shared by both evaluations).
+fn search(n: usize, o: &DlpOptions, bar: &ProgressBar, scorer: &mut dyn CandidateScorer) -> Result<DlpResult> {
     let k = o.target.layers(n);
     let mut edit = DepthEdit::new(n, o.protected.clone());
     let mut decisions = Vec::new();
     let mut removed = 0usize;
     let mut pass = 0usize;
     let mut stop = "target reached";
+    let mut scored = 0usize;
     bar.set_length(k as u64);
     bar.set_message("dlp merges");
-    let score = |edit: &DepthEdit| -> Result<f64> {
-        let tmp = TempDir::new("dlp")?;
-        let dir = write_temp(input, edit, o.merge_norms, &tmp)?;
-        let mut ev = Evaluator::for_frames(&dir, calib, prep, o.positions)?;
-        let res = ev.run_all(prep, None)?;
-        Ok(mean_cosine(&reference, &res))
-    };
     while removed < k {
         pass += 1;
         let mut accepted_this_pass = 0usize;
@@ -239,26 +399,24 @@ pub fn dlp_against(
             any = true;
             let mut cand = edit.clone();
             cand.merge(lo, up, o.alpha)?;
-            let s = score(&cand)?;
+            bar.set_message(format!("dlp pass {pass}: scoring {lo}+{up} (candidate {})", scored + 1));
+            let t0 = Instant::now();
+            let s = scorer.score(&edit, pos, &cand)?;
+            scored += 1;
             let ok = s >= o.tau;
-            info!(pass, lower = lo, upper = up, cos = s, accepted = ok, "dlp candidate");
-            decisions.push(DlpDecision {
-                pass,
-                lower: lo,
-                upper: up,
-                position: pos,
-                cos: s,
-                accepted: ok,
-                fallback: false,
-            });
+            info!(pass, lower = lo, upper = up, position = pos, cos = s, accepted = ok, ms = t0.elapsed().as_secs_f64() * 1e3, scored, "dlp candidate");
+            decisions.push(DlpDecision { pass, lower: lo, upper: up, position: pos, cos: s, accepted: ok, fallback: false });
             if best.as_ref().is_none_or(|b| s > b.0) {
                 best = Some((s, lo, up, pos, cand.clone()));
             }
             if ok {
+                scorer.accept(&edit, pos, &cand)?;
                 edit = cand;
                 removed += 1;
                 accepted_this_pass += 1;
                 bar.inc(1);
+            } else {
+                bar.tick();
             }
             pos -= 1;
         }
@@ -270,15 +428,8 @@ pub fn dlp_against(
             match (o.fallback_best, best) {
                 (true, Some((s, lo, up, bpos, cand))) => {
                     info!(pass, lower = lo, upper = up, cos = s, "dlp fallback: best candidate of the pass");
-                    decisions.push(DlpDecision {
-                        pass,
-                        lower: lo,
-                        upper: up,
-                        position: bpos,
-                        cos: s,
-                        accepted: true,
-                        fallback: true,
-                    });
+                    decisions.push(DlpDecision { pass, lower: lo, upper: up, position: bpos, cos: s, accepted: true, fallback: true });
+                    scorer.accept(&edit, bpos, &cand)?;
                     edit = cand;
                     removed += 1;
                     bar.inc(1);
@@ -303,6 +454,348 @@ pub fn dlp_against(
         layers: edit.anchors(),
         edit,
     })
+}
+
+/// Settings of [`DlpEngine`]'s residual-stream cache.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DlpEngineOptions {
+    /// Checkpoint every `K` layer boundaries (module docs); `None`: `ceil(√L)`. `1` caches every
+    /// boundary (fastest, `L` boundaries of memory); `≥ L` only the decoder input (least memory,
+    /// each candidate re-runs the layers below the window from it).
+    pub checkpoint_stride: Option<usize>,
+}
+
+/// Counters of a [`DlpEngine`] (for logs and tests).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct EngineStats {
+    pub candidates: usize,
+    /// Decoder layer runs of one frame, all kinds.
+    pub layer_runs: usize,
+    /// Of which: re-filling cached boundaries.
+    pub fill_layer_runs: usize,
+    pub peak_cache_bytes: usize,
+    pub peak_boundaries: usize,
+}
+
+/// One calibration frame's fixed inputs.
+struct FrameIn {
+    /// Sequence length.
+    t: usize,
+    /// h_L rows (sequence coordinates).
+    rows: Vec<usize>,
+}
+
+/// The in-memory DLP evaluator (module docs): one model whose layers are the current DLP model, the
+/// mapped input checkpoint as the host source of every merge, and the residual-stream cache.
+pub struct DlpEngine<'b, B: Backend> {
+    be: &'b B,
+    ck: Checkpoint,
+    spec_in: ModelSpec,
+    model: OpenVla<B>,
+    ws: Workspace<B>,
+    merge_norms: bool,
+    frames: Vec<FrameIn>,
+    /// Checkpoint stride K.
+    pub stride: usize,
+    /// Boundary b → per frame, the `t × d` stream entering current layer b. Key 0 always present.
+    cache: BTreeMap<usize, Vec<Vec<f32>>>,
+    /// Groups (input-layer terms) of the current layers.
+    groups: Vec<Vec<Term>>,
+    /// The last scored candidate's merged layer, reused if it is accepted.
+    pending: Option<(usize, Vec<Term>, Layer<B>)>,
+    /// The unpruned model's h_L per frame, when asked for at construction.
+    pub reference: Option<Vec<Vec<f32>>>,
+    pub stats: EngineStats,
+}
+
+/// `Σ coef · W` of the input layers `terms` for the tensor `suffix`, with surgery's arithmetic (f32,
+/// terms in order, zero coefficients skipped, one rounding to bf16), as f32 values.
+fn merged_tensor(ck: &Checkpoint, terms: &[Term], suffix: &str) -> Result<(Vec<f32>, Vec<usize>)> {
+    let name = |l: usize| format!("{LLM}.layers.{l}.{suffix}");
+    let mut srcs = Vec::new();
+    for t in terms.iter().filter(|t| t.coef != 0.0) {
+        srcs.push((ck.get(&name(t.layer))?, t.coef as f32));
+    }
+    if srcs.is_empty() {
+        srcs.push((ck.get(&name(terms[0].layer))?, 0.0));
+    }
+    let shape = srcs[0].0.shape.clone();
+    for (t, _) in &srcs[1..] {
+        if t.shape != shape {
+            return Err(Error::Usage(format!(
+                "cannot merge {} {:?} with {} {:?}: different widths",
+                srcs[0].0.name, shape, t.name, t.shape
+            )));
+        }
+    }
+    let (rows, cols) = match shape.len() {
+        1 => (1, shape[0]),
+        2 => (shape[0], shape[1]),
+        _ => return Err(Error::Usage(format!("{}: unexpected shape {shape:?}", srcs[0].0.name))),
+    };
+    let mut out = vec![0f32; rows * cols];
+    if cols == 0 {
+        return Ok((out, shape));
+    }
+    out.par_chunks_mut(cols).enumerate().for_each_init(
+        || vec![0f32; cols],
+        |tmp, (r, o)| {
+            let read = |t: &vla_runtime::checkpoint::TensorRef, o: &mut [f32]| {
+                if t.shape.len() == 1 {
+                    t.rows_to_f32(0, t.shape[0], o)
+                } else {
+                    t.rows_to_f32(r, r + 1, o)
+                }
+            };
+            let (t0, c0) = srcs[0];
+            read(t0, o);
+            if c0 != 1.0 {
+                o.iter_mut().for_each(|x| *x *= c0);
+            }
+            for &(t, c) in &srcs[1..] {
+                read(t, tmp);
+                o.iter_mut().zip(tmp.iter()).for_each(|(o, x)| *o += c * x);
+            }
+            o.iter_mut().for_each(|x| *x = half::bf16::from_f32(*x).to_f32());
+        },
+    );
+    Ok((out, shape))
+}
+
+impl<'b, B: Backend> DlpEngine<'b, B> {
+    /// Loads `input` on `be`, computes every frame's decoder input (the only use of the vision towers)
+    /// and, with `want_reference`, the h_L of the input model itself (stored in `reference`).
+    pub fn new(
+        be: &'b B,
+        input: &Path,
+        prep: &[Prepared],
+        positions: Positions,
+        merge_norms: bool,
+        eo: &DlpEngineOptions,
+        want_reference: bool,
+    ) -> Result<Self> {
+        let (_, spec_in, ck) = open_checkpoint(input)?;
+        let model = OpenVla::load(be, &ck, &spec_in)?;
+        let max_text = prep.iter().map(|p| p.prompt.len()).max().unwrap_or(1).max(1);
+        let max_new = prep.iter().map(|p| p.targets.len()).max().unwrap_or(1).max(1);
+        let mut ws = model.workspace(be, max_text, max_new)?;
+        let n = spec_in.llm.layers.len();
+        let d = spec_in.llm.hidden;
+        let mut frames = Vec::with_capacity(prep.len());
+        let mut h0 = Vec::with_capacity(prep.len());
+        for p in prep {
+            let h = model.decoder_input(be, &mut ws, &p.pixels, &p.prompt, &p.targets)?;
+            // The evaluator's rows: the action positions of all targets, the first `m` of them
+            // (`Last` is the first action position).
+            let all = model.position_rows(p.prompt.len(), p.targets.len(), Positions::Action(p.targets.len()))?;
+            let m = match positions {
+                Positions::Action(m) => m.min(all.len()),
+                Positions::Last => 1,
+            };
+            frames.push(FrameIn { t: h.len() / d, rows: all[..m].to_vec() });
+            h0.push(h);
+        }
+        let stride = eo.checkpoint_stride.unwrap_or_else(|| (n as f64).sqrt().ceil() as usize).max(1);
+        let mut e = DlpEngine {
+            be,
+            groups: (0..n).map(|i| vec![Term { layer: i, coef: 1.0 }]).collect(),
+            ck,
+            spec_in,
+            model,
+            ws,
+            merge_norms,
+            frames,
+            stride,
+            cache: BTreeMap::from([(0, h0)]),
+            pending: None,
+            reference: None,
+            stats: EngineStats::default(),
+        };
+        e.note_cache();
+        if want_reference {
+            // The input model as loaded (what `Evaluator` runs), seeding the checkpoints.
+            e.reference = Some(e.run_from(0, true)?);
+        }
+        // A candidate checkpoint stores every decoder tensor in bf16: a layer whose tensors are not
+        // bf16 is scored rounded, as the checkpoint path would (only for non-bf16 inputs).
+        let mut rebuilt = false;
+        for i in 0..n {
+            let all_bf16 = HostLayer::SUFFIXES
+                .iter()
+                .all(|s| e.ck.get(&format!("{LLM}.layers.{i}.{s}")).is_ok_and(|t| t.dtype == Dtype::BF16));
+            if !all_bf16 {
+                let l = e.build_layer(&[Term { layer: i, coef: 1.0 }])?;
+                e.model.llm.replace_layers(i..i + 1, vec![l])?;
+                rebuilt = true;
+            }
+        }
+        if rebuilt {
+            e.invalidate_above(0);
+        }
+        Ok(e)
+    }
+
+    pub fn num_layers(&self) -> usize {
+        self.model.llm.layers.len()
+    }
+
+    /// Bytes of one cached boundary (all frames).
+    pub fn boundary_bytes(&self) -> usize {
+        self.frames.iter().map(|f| f.t).sum::<usize>() * self.spec_in.llm.hidden * 4
+    }
+
+    /// The most boundaries the cache holds for the input model: `ceil(L / K) + K − 1` (module docs).
+    pub fn max_boundaries(&self) -> usize {
+        let l = self.spec_in.llm.layers.len().max(1);
+        l.div_ceil(self.stride) + self.stride - 1
+    }
+
+    fn note_cache(&mut self) {
+        let nb = self.cache.len();
+        self.stats.peak_boundaries = self.stats.peak_boundaries.max(nb);
+        self.stats.peak_cache_bytes = self.stats.peak_cache_bytes.max(nb * self.boundary_bytes());
+    }
+
+    /// Errors unless the engine's layers are those of `cur`.
+    fn check_current(&self, cur: &DepthEdit) -> Result<()> {
+        if cur.groups() != self.groups.as_slice() {
+            return Err(Error::Usage("internal: DLP engine out of step with the search".into()));
+        }
+        Ok(())
+    }
+
+    /// The layer `Σ coef · layer[term]` of the input model, built on the host and uploaded.
+    fn build_layer(&self, terms: &[Term]) -> Result<Layer<B>> {
+        let ls: LayerSpec = self.spec_in.llm.layers[terms[0].layer];
+        if let Some(t) = terms.iter().find(|t| self.spec_in.llm.layers[t.layer] != ls) {
+            return Err(Error::Usage(format!(
+                "cannot merge layers {} and {}: different widths ({ls:?} vs {:?})",
+                terms[0].layer, t.layer, self.spec_in.llm.layers[t.layer]
+            )));
+        }
+        let mut tensors: [Vec<f32>; 9] = Default::default();
+        for (slot, suffix) in tensors.iter_mut().zip(HostLayer::SUFFIXES) {
+            let own = [Term { layer: terms[0].layer, coef: 1.0 }];
+            let ts: &[Term] = if suffix.ends_with("layernorm.weight") && !self.merge_norms { &own } else { terms };
+            *slot = merged_tensor(&self.ck, ts, suffix)?.0;
+        }
+        Ok(self.model.llm.layer_from_host(self.be, ls, &HostLayer::from_tensors(tensors))?)
+    }
+
+    /// Drops every cached boundary above `b`.
+    fn invalidate_above(&mut self, b: usize) {
+        self.cache.retain(|&k, _| k <= b);
+    }
+
+    /// Makes sure boundary `j` is cached (module docs).
+    fn ensure_input(&mut self, j: usize) -> Result<()> {
+        if self.cache.contains_key(&j) {
+            return Ok(());
+        }
+        let kk = self.stride;
+        let seg = j / kk * kk;
+        // Segment boundaries of other segments go; checkpoints and boundary 0 stay.
+        self.cache.retain(|&b, _| b % kk == 0 || (b >= seg && b < seg + kk));
+        let from = *self.cache.range(..=j).next_back().map(|x| x.0).unwrap_or(&0);
+        let mut fresh: BTreeMap<usize, Vec<Vec<f32>>> =
+            (from + 1..=j).filter(|b| b % kk == 0 || *b >= seg).map(|b| (b, Vec::with_capacity(self.frames.len()))).collect();
+        let d = self.spec_in.llm.hidden;
+        let (be, model, ws, cache) = (self.be, &self.model, &mut self.ws, &self.cache);
+        for (i, f) in self.frames.iter().enumerate() {
+            let h = &cache[&from][i];
+            model.run_layers(be, ws, h, f.t, from..j, &mut |l, ws| {
+                if let Some(v) = fresh.get_mut(&(l + 1)) {
+                    v.push(be.read(&ws.llm.h, 0, f.t * d)?);
+                }
+                Ok(())
+            })?;
+        }
+        let runs = (j - from) * self.frames.len();
+        self.stats.layer_runs += runs;
+        self.stats.fill_layer_runs += runs;
+        self.cache.extend(fresh);
+        self.note_cache();
+        Ok(())
+    }
+
+    /// h_L of every frame for the current layers, from boundary `first` (which must be cached); with
+    /// `store`, the checkpoints above `first` are cached on the way.
+    fn run_from(&mut self, first: usize, store: bool) -> Result<Vec<Vec<f32>>> {
+        let n = self.model.llm.layers.len();
+        let kk = self.stride;
+        let d = self.spec_in.llm.hidden;
+        let mut fresh: BTreeMap<usize, Vec<Vec<f32>>> = if store {
+            (first + 1..n).filter(|b| b % kk == 0 && !self.cache.contains_key(b)).map(|b| (b, Vec::new())).collect()
+        } else {
+            BTreeMap::new()
+        };
+        let (be, model, ws, cache) = (self.be, &self.model, &mut self.ws, &self.cache);
+        let mut out = Vec::with_capacity(self.frames.len());
+        for (i, f) in self.frames.iter().enumerate() {
+            let h = &cache[&first][i];
+            model.run_layers(be, ws, h, f.t, first..n, &mut |l, ws| {
+                if let Some(v) = fresh.get_mut(&(l + 1)) {
+                    v.push(be.read(&ws.llm.h, 0, f.t * d)?);
+                }
+                Ok(())
+            })?;
+            let st = &mut ws.llm;
+            let mut hid = Vec::with_capacity(f.rows.len() * d);
+            for &r in &f.rows {
+                model.llm.final_norm(be, st, r)?;
+                hid.extend(be.read(&st.y, 0, d)?);
+            }
+            out.push(hid);
+        }
+        self.stats.layer_runs += (n - first) * self.frames.len();
+        self.cache.extend(fresh);
+        self.note_cache();
+        Ok(out)
+    }
+
+    /// h_L of every frame for the current model, a full pass from the decoder input (tests).
+    pub fn full_hidden(&mut self) -> Result<Vec<Vec<f32>>> {
+        self.run_from(0, false)
+    }
+
+    /// h_L of every frame for `cand` = the current model with layers `(pos − 1, pos)` merged as in
+    /// `cand`: only layers `pos − 1 ..` run, from the cached stream entering layer `pos − 1`.
+    pub fn candidate_hidden(&mut self, pos: usize, cand: &DepthEdit) -> Result<Vec<Vec<f32>>> {
+        let n = self.model.llm.layers.len();
+        if pos == 0 || pos >= n || cand.groups().len() + 1 != n {
+            return Err(Error::Usage(format!("DLP candidate at position {pos} of {n} layers")));
+        }
+        self.pending = None;
+        let group = cand.groups()[pos - 1].clone();
+        self.ensure_input(pos - 1)?;
+        let layer = self.build_layer(&group)?;
+        let pair = self.model.llm.replace_layers(pos - 1..pos + 1, vec![layer])?;
+        let res = self.run_from(pos - 1, false);
+        let mut back = self.model.llm.replace_layers(pos - 1..pos, pair)?;
+        self.stats.candidates += 1;
+        if let Some(l) = back.pop() {
+            self.pending = Some((pos, group, l));
+        }
+        res
+    }
+
+    /// `cand` (scored at `pos`) becomes the current model: its merged layer replaces the pair.
+    pub fn accept(&mut self, pos: usize, cand: &DepthEdit) -> Result<()> {
+        let group = cand.groups()[pos - 1].clone();
+        let layer = match self.pending.take() {
+            Some((p, g, l)) if p == pos && g == group => l,
+            _ => self.build_layer(&group)?,
+        };
+        drop(self.model.llm.replace_layers(pos - 1..pos + 1, vec![layer])?);
+        self.groups = cand.groups().to_vec();
+        self.invalidate_above(pos - 1);
+        Ok(())
+    }
+
+    /// The decoder (its current layers), for tests.
+    pub fn llm(&self) -> &Llama<B> {
+        &self.model.llm
+    }
 }
 
 /// The `[[upper, cos, accepted], ...]` form of the decisions (spec §8.2).
