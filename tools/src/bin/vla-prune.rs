@@ -6,6 +6,7 @@
 //!                 [--width-ratio 0.3 | --width-target-params 4.3e9] [--round-mlp-to 64] [--json]
 //! vla-prune apply --model DIR --out DIR --recipe configs/recipes/NAME.toml
 //! vla-prune calib --manifest frames.jsonl --out calib.json [-n 30] [--heldout 500] [--seed 0]
+//! vla-prune calib --libero-hdf5 DEMO.hdf5|DIR ... --out calib.json [-n 30] [--seed 0] [--keep-noops]  (feature hdf5)
 //! vla-prune skip-layers --model DIR --calib calib.json --out-json skip.json --png skip.png
 //! vla-prune dlp  --model DIR --calib calib.json --out DIR [--ratio 0.3 | --remove K] [--tau 0.9] [--alpha 0.5]
 //! vla-prune talp --model DIR --calib calib.json --out DIR [--ratio 0.3 | --remove K]
@@ -72,9 +73,14 @@ enum Cmd {
         /// JSONL manifest: {"image", "instruction", "action": [7], "task"?, "episode"?, "t"?} per line.
         #[arg(long)]
         manifest: Option<PathBuf>,
-        /// LIBERO HDF5 demonstration file (not implemented yet).
+        /// LIBERO HDF5 demonstration files (robomimic layout) or folders of them; needs a build with
+        /// `--features hdf5`. The chosen frames are written as PNG into `<out stem>.frames/`; implies
+        /// --libero-image and the raw-gripper conversion.
+        #[arg(long, visible_alias = "hdf5", num_args = 1..)]
+        libero_hdf5: Vec<PathBuf>,
+        /// With --libero-hdf5: keep the no-op steps (default: dropped like OpenVLA's `*_no_noops` sets).
         #[arg(long)]
-        libero_hdf5: Option<PathBuf>,
+        keep_noops: bool,
         /// Calibration file to write (JSON).
         #[arg(long)]
         out: PathBuf,
@@ -312,23 +318,39 @@ fn target(remove: Option<usize>, ratio: f64) -> DepthTarget {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
-        Cmd::Calib { manifest, libero_hdf5, out, n, heldout, seed, libero_gripper, libero_image, unnorm_key, json } => {
-            let (frames, source) = match (manifest, libero_hdf5) {
-                (Some(m), None) => {
+        Cmd::Calib {
+            manifest,
+            libero_hdf5,
+            keep_noops,
+            out,
+            n,
+            heldout,
+            seed,
+            libero_gripper,
+            libero_image,
+            unnorm_key,
+            json,
+        } => {
+            let (mut c, frames_total) = match (manifest, libero_hdf5.is_empty()) {
+                (Some(m), true) => {
                     let f = calib::read_manifest(&m, libero_gripper)?;
                     let src = json!({"kind": "jsonl", "path": m.display().to_string(), "frames_total": f.len()});
-                    (f, src)
+                    let mut c = calib::build(&f, n, heldout, seed, src)?;
+                    c.libero_image = libero_image;
+                    (c, f.len())
                 }
-                (None, Some(h)) => (calib::read_libero_hdf5(&h)?, json!({})),
+                (None, false) => {
+                    // Raw LIBERO: gripper conversion and the eval image transform are implied.
+                    let opts = calib::LiberoOptions { skip_noops: !keep_noops };
+                    calib::libero_calib(&libero_hdf5, &opts, n, heldout, seed, &out)?
+                }
                 _ => return Err(Error::Usage("give exactly one of --manifest and --libero-hdf5".into())),
             };
-            let mut c = calib::build(&frames, n, heldout, seed, source)?;
-            c.libero_image = libero_image;
             c.unnorm_key = unnorm_key;
             c.save(&out)?;
             let summary = json!({
                 "out": out.display().to_string(), "seed": seed, "n": c.samples.len(), "heldout": c.heldout.len(),
-                "frames_total": frames.len(), "samples": c.samples.iter().map(|f| f.id).collect::<Vec<_>>(),
+                "frames_total": frames_total, "samples": c.samples.iter().map(|f| f.id).collect::<Vec<_>>(),
                 "tasks": calib::tasks_of(&c.samples).len(),
             });
             if json {
@@ -338,7 +360,7 @@ fn run(cli: Cli) -> Result<()> {
                     "calibration: {} frames (+{} held out) of {} sampled with seed {seed} → {}\nmanifest lines: {:?}",
                     c.samples.len(),
                     c.heldout.len(),
-                    frames.len(),
+                    frames_total,
                     out.display(),
                     c.samples.iter().map(|f| f.id).collect::<Vec<_>>()
                 );
