@@ -423,7 +423,9 @@ fn dlp_suffix_pass_equals_a_full_pass() {
     let prep = proxy::prepare(&dir, &c, &c.samples).unwrap();
     let pos = Positions::Action(7);
     let eo = depth::DlpEngineOptions { checkpoint_stride: Some(3) };
+    let t0 = std::time::Instant::now();
     let mut e = depth::DlpEngine::new(&Cpu, &dir, &prep, pos, true, &eo, true).unwrap();
+    eprintln!("engine setup (load, {} decoder inputs, reference pass): {:.3} s", prep.len(), t0.elapsed().as_secs_f64());
     // The reference is the evaluator's full teacher-forced pass.
     let reference = depth::reference_hidden(&dir, &c, &prep, pos).unwrap();
     let r = e.reference.clone().unwrap();
@@ -451,8 +453,17 @@ fn dlp_suffix_pass_equals_a_full_pass() {
     let cur = DepthEdit::new(8, protected);
     let mut cand = cur.clone();
     cand.merge(3, 4, 0.5).unwrap();
+    let t0 = std::time::Instant::now();
     let suffix = e.candidate_hidden(4, &cand).unwrap();
-    close(&suffix, &full_of(&cand, "c34"), "candidate 3+4 vs its checkpoint");
+    let t1 = std::time::Instant::now();
+    let full = full_of(&cand, "c34");
+    eprintln!(
+        "one candidate, {} frames: in-memory suffix {:.1} ms, temporary checkpoint + full pass {:.1} ms",
+        prep.len(),
+        (t1 - t0).as_secs_f64() * 1e3,
+        t1.elapsed().as_secs_f64() * 1e3
+    );
+    close(&suffix, &full, "candidate 3+4 vs its checkpoint");
     // Rejected: the model is unchanged.
     assert_eq!(e.full_hidden().unwrap(), r);
     // Accepted: the merged layer stays, and a full pass of the engine's model equals the suffix pass.
