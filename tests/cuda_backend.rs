@@ -511,8 +511,12 @@ fn check_policy(variant: Variant, file: &str) {
         assert_eq!(pg.generation.tokens, want, "{file} case {i}: tokens differ from the reference");
         assert!(cos >= 0.999, "{file} case {i}: final hidden state cosine {cos} < 0.999");
         // predict without hidden states (the deployed path) gives the same action.
-        let a = gpu_policy.predict(&img, instr).unwrap();
-        assert_eq!(a.tokens, pg.action.tokens, "{file} case {i}: predict vs predict_detailed");
+        // The first call of a prompt length runs eagerly, the second records the whole action as a
+        // graph and replays it, the third only replays: all three give the same tokens.
+        for call in 0..3 {
+            let a = gpu_policy.predict(&img, instr).unwrap();
+            assert_eq!(a.tokens, pg.action.tokens, "{file} case {i}: predict call {call} vs predict_detailed");
+        }
     }
 }
 

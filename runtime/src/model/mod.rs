@@ -100,6 +100,8 @@ pub struct Workspace<B: Backend> {
     max_new: usize,
     /// Identifies this workspace's buffers in graph keys (a recorded graph holds their addresses).
     id: u64,
+    /// Graph keys that already ran once eagerly (their scratch buffers are sized).
+    warmed: Vec<u64>,
 }
 
 static NEXT_WORKSPACE: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
@@ -159,22 +161,19 @@ impl<B: Backend> OpenVla<B> {
             max_text,
             max_new: new_tokens,
             id: NEXT_WORKSPACE.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
+            warmed: Vec::new(),
         })
     }
 
     /// The image half: pixels (CHW per tower, stacked) → one embedding per patch, left in `ws.proj_a`
     /// or `ws.proj_b` (the returned flag says which: true = `proj_a`).
     fn image_embeddings(&self, be: &B, ws: &mut Workspace<B>, pixels: &[f32]) -> Result<bool> {
-        self.image_embeddings_observed(be, ws, pixels, None)
+        self.write_pixels(be, ws, pixels)?;
+        self.image_embeddings_observed(be, ws, None)
     }
 
-    fn image_embeddings_observed(
-        &self,
-        be: &B,
-        ws: &mut Workspace<B>,
-        pixels: &[f32],
-        mut clock: Option<&mut PhaseClock>,
-    ) -> Result<bool> {
+    /// Checks and uploads one image's pixel values into the workspace.
+    fn write_pixels(&self, be: &B, ws: &mut Workspace<B>, pixels: &[f32]) -> Result<()> {
         if pixels.len() != self.pixel_len() {
             return Err(Error::Input(format!(
                 "expected {} pixel values ({} towers × 3 × H × W), got {}",
@@ -183,7 +182,11 @@ impl<B: Backend> OpenVla<B> {
                 pixels.len()
             )));
         }
-        be.write(&mut ws.pixels, 0, pixels)?;
+        be.write(&mut ws.pixels, 0, pixels)
+    }
+
+    /// The towers and the projector over the pixels already in `ws.pixels`.
+    fn image_embeddings_observed(&self, be: &B, ws: &mut Workspace<B>, mut clock: Option<&mut PhaseClock>) -> Result<bool> {
         let vision_dim = self.spec.projector.dims[0];
         let mut col = 0;
         let mut c0 = 0;
@@ -212,37 +215,52 @@ impl<B: Backend> OpenVla<B> {
     ) -> Result<Generation> {
         self.check_request(ws, ids, n)?;
         let d = self.spec.llm.hidden;
-        let in_a = self.image_embeddings(be, ws, pixels)?;
-        let t = self.prefill(be, ws, ids, in_a)?;
-        let st = &mut ws.llm;
-        let mut hidden = Vec::new();
-        if keep_hidden {
-            hidden.extend(be.read(&st.y, 0, d)?);
-        }
+        // Host inputs first: a recorded graph reads them from the workspace.
+        self.write_pixels(be, ws, pixels)?;
+        be.write_ids(&mut ws.ids, 0, ids)?;
         let base = ids.len();
-        be.argmax(&st.logits, self.spec.llm.vocab, &mut ws.ids, base)?;
+        let t = base + self.num_patches();
+        let mut hidden = Vec::new();
         if keep_hidden || n == 1 {
+            let in_a = self.image_embeddings_observed(be, ws, None)?;
+            self.prefill(be, ws, base, in_a)?;
+            if keep_hidden {
+                hidden.extend(be.read(&ws.llm.y, 0, d)?);
+            }
+            be.argmax(&ws.llm.logits, self.spec.llm.vocab, &mut ws.ids, base)?;
             self.decode_steps(be, ws, base, t, n, keep_hidden.then_some(&mut hidden))?;
         } else {
-            // The decode steps need nothing from the host: record them once per (workspace, prompt
-            // length, tokens) as a graph where the backend can, and replay it.
+            // The whole action (towers, projector, prefill, decode steps) needs nothing more from
+            // the host: where the backend can, it is recorded once per (workspace, prompt length,
+            // tokens) as a graph and replayed. The first call of a key runs eagerly so every scratch
+            // buffer reaches its size before a recording (which must not allocate).
             let key = (ws.id << 32) ^ ((t as u64) << 8) ^ n as u64;
             if !be.graph_replay(key)? {
-                if be.graph_begin(key)? {
-                    let recorded = self.decode_steps(be, ws, base, t, n, None);
+                if ws.warmed.contains(&key) && be.graph_begin(key)? {
+                    let recorded = self.action(be, ws, base, n);
                     let ended = be.graph_end(key);
                     recorded?;
                     ended?;
                     if !be.graph_replay(key)? {
-                        return Err(Error::Backend { backend: be.name(), msg: "recorded decode graph is missing".into() });
+                        return Err(Error::Backend { backend: be.name(), msg: "recorded action graph is missing".into() });
                     }
                 } else {
-                    self.decode_steps(be, ws, base, t, n, None)?;
+                    self.action(be, ws, base, n)?;
+                    ws.warmed.push(key);
                 }
             }
         }
         let tokens = be.read_ids(&ws.ids, base, n)?;
         Ok(Generation { tokens, hidden, seq_len: t })
+    }
+
+    /// One action from the inputs already in the workspace: image embeddings, prefill, the first
+    /// token and the decode steps, all on the device.
+    fn action(&self, be: &B, ws: &mut Workspace<B>, base: usize, n: usize) -> Result<()> {
+        let in_a = self.image_embeddings_observed(be, ws, None)?;
+        let t = self.prefill(be, ws, base, in_a)?;
+        be.argmax(&ws.llm.logits, self.spec.llm.vocab, &mut ws.ids, base)?;
+        self.decode_steps(be, ws, base, t, n, None)
     }
 
     /// Checks a generation request against the workspace's plan.
@@ -265,16 +283,15 @@ impl<B: Backend> OpenVla<B> {
 
     /// Writes `[BOS, image patches, rest of the prompt]` into the residual stream and runs every
     /// decoder layer on it (logits of the last position in `ws.llm.logits`). Returns its length.
-    fn prefill(&self, be: &B, ws: &mut Workspace<B>, ids: &[u32], in_a: bool) -> Result<usize> {
+    fn prefill(&self, be: &B, ws: &mut Workspace<B>, n_ids: usize, in_a: bool) -> Result<usize> {
         let d = self.spec.llm.hidden;
         let np = self.num_patches();
-        let t = ids.len() + np;
-        be.write_ids(&mut ws.ids, 0, ids)?;
+        let t = n_ids + np;
         let st = &mut ws.llm;
         be.embed(&self.llm.embed, &ws.ids, 0, 1, &mut st.h, 0)?;
         let z = if in_a { &ws.proj_a } else { &ws.proj_b };
         be.copy(z, Layout::rows(d, 0), np, d, &mut st.h, Layout::rows(d, 1))?;
-        be.embed(&self.llm.embed, &ws.ids, 1, ids.len() - 1, &mut st.h, 1 + np)?;
+        be.embed(&self.llm.embed, &ws.ids, 1, n_ids - 1, &mut st.h, 1 + np)?;
         self.llm.forward(be, st, t, 0)?;
         Ok(t)
     }
@@ -293,9 +310,11 @@ impl<B: Backend> OpenVla<B> {
         n: usize,
     ) -> Result<(Generation, Vec<PhaseTime>)> {
         self.check_request(ws, ids, n)?;
+        self.write_pixels(be, ws, pixels)?;
+        be.write_ids(&mut ws.ids, 0, ids)?;
         let mut clock = PhaseClock::start(be)?;
-        let in_a = self.image_embeddings_observed(be, ws, pixels, Some(&mut clock))?;
-        let t = self.prefill(be, ws, ids, in_a)?;
+        let in_a = self.image_embeddings_observed(be, ws, Some(&mut clock))?;
+        let t = self.prefill(be, ws, ids.len(), in_a)?;
         let base = ids.len();
         be.argmax(&ws.llm.logits, self.spec.llm.vocab, &mut ws.ids, base)?;
         clock.mark(be, Phase::Prefill)?;
