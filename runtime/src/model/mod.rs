@@ -246,7 +246,9 @@ impl<B: Backend> OpenVla<B> {
                     }
                 } else {
                     self.action(be, ws, base, n)?;
-                    ws.warmed.push(key);
+                    if !ws.warmed.contains(&key) {
+                        ws.warmed.push(key);
+                    }
                 }
             }
         }
