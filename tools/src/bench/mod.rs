@@ -218,6 +218,10 @@ pub struct Floor {
     pub total_ms: f64,
     pub distinct_gemm_shapes: usize,
     pub gemms: usize,
+    /// FLOPs of every product in the GEMM part (2·m·n·k summed).
+    pub gemm_flops: f64,
+    /// Bytes read by the weight-streaming part (prefill lm_head + every decode step).
+    pub read_bytes: f64,
 }
 
 /// The copy bandwidth and the reference GEMM times, measured once per shape per run.
@@ -294,6 +298,8 @@ impl<'p> FloorCache<'p> {
             total_ms: 0.0,
             distinct_gemm_shapes: gemms.iter().map(|g| g.1).collect::<std::collections::BTreeSet<_>>().len(),
             gemms: gemms.iter().map(|g| g.2).sum(),
+            gemm_flops: gemms.iter().map(|(_, g, c)| 2.0 * (g.m * g.n * g.k * c) as f64).sum(),
+            read_bytes: head + decode_bytes,
         };
         let total = f.vision_gemm_ms + f.projector_gemm_ms + f.prefill_gemm_ms + f.prefill_head_ms + f.decode_ms;
         Ok(Floor { total_ms: total, ..f })

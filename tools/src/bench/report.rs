@@ -70,7 +70,26 @@ fn opt(x: Option<f64>, prec: usize) -> String {
     x.map(|v| format!("{v:.prec$}")).unwrap_or_else(|| "–".into())
 }
 
-/// The report as markdown: the main table, phases, floor parts, notes.
+/// A card to project onto: dense bf16 tensor rate with f32 accumulation, and memory bandwidth.
+pub struct Card {
+    pub name: &'static str,
+    pub tflops: f64,
+    pub gb_s: f64,
+}
+
+/// RTX 4090 (Ada datasheet: 165.2 TFLOP/s bf16 dense with f32 accumulate, 1008 GB/s) and Jetson AGX
+/// Orin 64 GB (204.8 GB/s; about 42.5 TFLOP/s dense fp16/bf16 tensor, a quarter of the GPU's 170
+/// sparse INT8 TOPS).
+pub const CARDS: &[Card] = &[Card { name: "RTX 4090", tflops: 165.2, gb_s: 1008.0 }, Card { name: "AGX Orin", tflops: 42.5, gb_s: 204.8 }];
+
+/// (floor on `c`, projected latency on `c`) of one row, in ms.
+pub fn project(x: &RowResult, c: &Card) -> (f64, f64) {
+    let floor = 1e3 * (x.floor.gemm_flops / (c.tflops * 1e12) + x.floor.read_bytes / (c.gb_s * 1e9));
+    let frac = if x.fraction_of_floor > 0.0 { x.fraction_of_floor } else { 1.0 };
+    (floor, floor / frac)
+}
+
+/// The report as markdown: the main table, phases, floor parts, projections, notes.
 pub fn markdown(r: &BenchReport) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "## {}\n", r.title);
@@ -191,6 +210,29 @@ pub fn markdown(r: &BenchReport) -> String {
             f.gemms,
             f.distinct_gemm_shapes
         );
+    }
+    if !r.tiny_shapes {
+        let _ = writeln!(s, "\n### Projection to other cards (ms)\n");
+        let _ = writeln!(
+            s,
+            "Floor on the card from its datasheet rates (GEMM FLOPs / tensor rate + bytes read / memory bandwidth), \
+             divided by the fraction of the floor this run reached: what the same kernels would give if they reach \
+             the same fraction there. Rates: {}.\n",
+            CARDS.iter().map(|c| format!("{} {} TFLOP/s, {} GB/s", c.name, c.tflops, c.gb_s)).collect::<Vec<_>>().join("; ")
+        );
+        let _ = write!(s, "| row |");
+        for c in CARDS {
+            let _ = write!(s, " {} floor | {} projected | {} Hz |", c.name, c.name, c.name);
+        }
+        let _ = writeln!(s, "\n|---|{}", "---|---|---|".repeat(CARDS.len()));
+        for x in &r.rows {
+            let _ = write!(s, "| {} |", x.label);
+            for c in CARDS {
+                let (floor, proj) = project(x, c);
+                let _ = write!(s, " {floor:.1} | {proj:.1} | {:.2} |", 1e3 / proj);
+            }
+            let _ = writeln!(s);
+        }
     }
     let _ = writeln!(s, "\nNotes:\n");
     for n in &r.notes {
