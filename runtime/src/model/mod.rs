@@ -214,7 +214,6 @@ impl<B: Backend> OpenVla<B> {
         keep_hidden: bool,
     ) -> Result<Generation> {
         self.check_request(ws, ids, n)?;
-        let d = self.spec.llm.hidden;
         // Host inputs first: a recorded graph reads them from the workspace.
         self.write_pixels(be, ws, pixels)?;
         be.write_ids(&mut ws.ids, 0, ids)?;
@@ -222,13 +221,7 @@ impl<B: Backend> OpenVla<B> {
         let t = base + self.num_patches();
         let mut hidden = Vec::new();
         if keep_hidden || n == 1 {
-            let in_a = self.image_embeddings_observed(be, ws, None)?;
-            self.prefill(be, ws, base, in_a)?;
-            if keep_hidden {
-                hidden.extend(be.read(&ws.llm.y, 0, d)?);
-            }
-            be.argmax(&ws.llm.logits, self.spec.llm.vocab, &mut ws.ids, base)?;
-            self.decode_steps(be, ws, base, t, n, keep_hidden.then_some(&mut hidden))?;
+            self.action(be, ws, base, n, keep_hidden.then_some(&mut hidden))?;
         } else {
             // The whole action (towers, projector, prefill, decode steps) needs nothing more from
             // the host: where the backend can, it is recorded once per (workspace, prompt length,
@@ -237,7 +230,7 @@ impl<B: Backend> OpenVla<B> {
             let key = (ws.id << 32) ^ ((t as u64) << 8) ^ n as u64;
             if !be.graph_replay(key)? {
                 if ws.warmed.contains(&key) && be.graph_begin(key)? {
-                    let recorded = self.action(be, ws, base, n);
+                    let recorded = self.action(be, ws, base, n, None);
                     let ended = be.graph_end(key);
                     recorded?;
                     ended?;
@@ -245,7 +238,7 @@ impl<B: Backend> OpenVla<B> {
                         return Err(Error::Backend { backend: be.name(), msg: "recorded action graph is missing".into() });
                     }
                 } else {
-                    self.action(be, ws, base, n)?;
+                    self.action(be, ws, base, n, None)?;
                     if !ws.warmed.contains(&key) {
                         ws.warmed.push(key);
                     }
@@ -257,12 +250,16 @@ impl<B: Backend> OpenVla<B> {
     }
 
     /// One action from the inputs already in the workspace: image embeddings, prefill, the first
-    /// token and the decode steps, all on the device.
-    fn action(&self, be: &B, ws: &mut Workspace<B>, base: usize, n: usize) -> Result<()> {
+    /// token and the decode steps, all on the device; with `hidden`, each deciding position's
+    /// final-norm hidden state is read back too.
+    fn action(&self, be: &B, ws: &mut Workspace<B>, base: usize, n: usize, mut hidden: Option<&mut Vec<f32>>) -> Result<()> {
         let in_a = self.image_embeddings_observed(be, ws, None)?;
         let t = self.prefill(be, ws, base, in_a)?;
+        if let Some(h) = hidden.as_deref_mut() {
+            h.extend(be.read(&ws.llm.y, 0, self.spec.llm.hidden)?);
+        }
         be.argmax(&ws.llm.logits, self.spec.llm.vocab, &mut ws.ids, base)?;
-        self.decode_steps(be, ws, base, t, n, None)
+        self.decode_steps(be, ws, base, t, n, hidden)
     }
 
     /// Checks a generation request against the workspace's plan.
