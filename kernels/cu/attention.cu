@@ -2,7 +2,7 @@
 // integer head groups). Prefill and the towers: flash-style, one block per (16 query rows, head), key
 // tiles of 32 in shared memory, online softmax, 4 query rows per warp (a lane per key for Q·Kᵀ, a lane
 // per output dim for P·V). Decode (one query row): split over the keys (flash-decoding), one block per
-// (head, split); the last split of each head to finish merges them. Scores and statistics in f32; exp is the precise expf.
+// (head, split), and a combine kernel. Scores and statistics in f32; exp is the precise expf.
 
 struct AttnParams {
     const float* Q;
@@ -391,39 +391,26 @@ extern "C" __global__ void __launch_bounds__(128) attn_decode(AttnParams p) {
             p.part_o[((size_t)h * p.splits + s) * hd + d] = acc;
         }
     }
-    if (p.splits == 1) return;
-    __shared__ int is_last;
-    if (tid == 0) {
+    if (p.splits > 1 && tid == 0) {
         p.part_ml[((size_t)h * p.splits + s) * 2] = n > 0 ? mx : -VLA_INF;
         p.part_ml[((size_t)h * p.splits + s) * 2 + 1] = n > 0 ? sum : 0.0f;
     }
-    // The last split of a head to finish merges them all (no second launch). Counters live after
-    // the (max, sum) pairs, start at zero and are reset here, so graph replays find them zeroed.
-    __syncthreads();
-    if (tid == 0) {
-        __threadfence();
-        int* counter = reinterpret_cast<int*>(p.part_ml + (size_t)p.heads * p.splits * 2) + h;
-        is_last = atomicAdd(counter, 1) == p.splits - 1;
-        if (is_last) *counter = 0;
-    }
-    __syncthreads();
-    if (!is_last) return;
-    __threadfence();
-    // Other blocks' partials: read through L2 (__ldcg), never a stale L1 line.
+}
+
+// Merges the decode splits of each head. Grid (heads), 128 threads.
+extern "C" __global__ void __launch_bounds__(128) attn_combine(AttnParams p) {
+    const int h = blockIdx.x, hd = p.hd;
     const float* ml = p.part_ml + (size_t)h * p.splits * 2;
     float M = -VLA_INF;
-    for (int z = 0; z < p.splits; ++z)
-        if (__ldcg(ml + 2 * z + 1) > 0.0f) M = fmaxf(M, __ldcg(ml + 2 * z));
-    for (int d = tid; d < hd; d += 128) {
-        float num = 0.0f, den = 0.0f;
-        for (int z = 0; z < p.splits; ++z) {
-            const float l = __ldcg(ml + 2 * z + 1);
-            if (l > 0.0f) {
-                const float w = expf(__ldcg(ml + 2 * z) - M);
-                den += w * l;
-                num += w * __ldcg(p.part_o + ((size_t)h * p.splits + z) * hd + d);
-            }
-        }
+    for (int s = 0; s < p.splits; ++s)
+        if (ml[2 * s + 1] > 0.0f) M = fmaxf(M, ml[2 * s]);
+    float den = 0.0f;
+    for (int s = 0; s < p.splits; ++s)
+        if (ml[2 * s + 1] > 0.0f) den += expf(ml[2 * s] - M) * ml[2 * s + 1];
+    for (int d = threadIdx.x; d < hd; d += blockDim.x) {
+        float num = 0.0f;
+        for (int s = 0; s < p.splits; ++s)
+            if (ml[2 * s + 1] > 0.0f) num += expf(ml[2 * s] - M) * p.part_o[((size_t)h * p.splits + s) * hd + d];
         p.O[h * hd + d] = num / den;
     }
 }

@@ -83,6 +83,7 @@ pub const ATTENTION: Source = Source {
         "attn_tc_d96",
         "attn_tc_d128",
         "attn_decode",
+        "attn_combine",
     ],
 };
 pub const NORM: Source = Source { name: "norm", code: include_str!("../cu/norm.cu"), kernels: &["rms_norm", "layer_norm"] };

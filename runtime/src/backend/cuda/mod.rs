@@ -793,12 +793,15 @@ impl Backend for Cuda {
             p.chunk = i32_of(chunk, "chunk")?;
             if splits > 1 {
                 let n_o = s.num_heads * splits * hd;
-                // Partial outputs, (max, sum) pairs, then one zeroed counter per head.
-                let base = self.scratch_ptr(n_o + 2 * s.num_heads * splits + s.num_heads)?;
+                let base = self.scratch_ptr(n_o + 2 * s.num_heads * splits)?;
                 p.part_o = base;
                 p.part_ml = base + 4 * n_o as u64;
             }
-            return self.launch("attn_decode", (s.num_heads as u32, splits as u32, 1), 128, (hd + chunk) * 4, p);
+            self.launch("attn_decode", (s.num_heads as u32, splits as u32, 1), 128, (hd + chunk) * 4, p)?;
+            if splits > 1 {
+                self.launch("attn_combine", (s.num_heads as u32, 1, 1), 128, 0, p)?;
+            }
+            return Ok(());
         }
         // Tensor cores for head dims up to 128 (every OpenVLA and tiny-model shape): the head dim
         // is padded to the next instantiated width.
