@@ -14,7 +14,7 @@ use rayon::prelude::*;
 use crate::error::Result;
 
 /// A measured copy bandwidth.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct CopyBandwidth {
     /// Bytes read + written per second.
     pub bytes_per_s: f64,

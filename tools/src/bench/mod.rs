@@ -26,7 +26,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tracing::info;
 use vla_runtime::backend::floor::{CopyBandwidth, FloorProbe};
 use vla_runtime::backend::Backend;
@@ -43,7 +43,7 @@ use crate::prune::recipe::Recipe;
 pub const ACTION_TOKENS: usize = 7;
 
 /// How each configuration is measured.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct BenchOptions {
     pub runs: usize,
     pub warmup: usize,
@@ -60,7 +60,7 @@ impl Default for BenchOptions {
 }
 
 /// Which kind of pruning a row is (the plot's series).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Series {
     Original,
@@ -87,7 +87,7 @@ pub struct Job {
 }
 
 /// Median, p90 and the raw samples (milliseconds).
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Stats {
     pub median_ms: f64,
     pub p90_ms: f64,
@@ -121,7 +121,7 @@ impl Stats {
 }
 
 /// One product of the floor: `count` GEMMs of `[m×k]·[n×k]ᵀ`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 pub struct GemmShape {
     pub m: usize,
     pub n: usize,
@@ -129,7 +129,7 @@ pub struct GemmShape {
 }
 
 /// Where a product runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Stage {
     Vision,
@@ -204,7 +204,7 @@ pub fn kv_bytes(spec: &ModelSpec, ctx: usize, kv_elem_bytes: usize) -> f64 {
 }
 
 /// The floor of one action, by part.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Floor {
     pub vision_gemm_ms: f64,
     pub projector_gemm_ms: f64,
@@ -307,7 +307,7 @@ impl<'p> FloorCache<'p> {
 }
 
 /// Per-phase medians (ms) of the observed runs.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Phases {
     /// Each vision tower (tower 0 includes the pixel upload).
     pub towers_ms: Vec<f64>,
@@ -321,7 +321,7 @@ pub struct Phases {
 }
 
 /// Parameter and FLOP counts of a configuration.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Counts {
     pub params: usize,
     /// Embedding, decoder layers, final norm, lm_head.
@@ -346,7 +346,7 @@ pub fn counts(spec: &ModelSpec, seq: usize) -> Counts {
 }
 
 /// Everything measured for one configuration.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RowResult {
     pub name: String,
     pub label: String,
@@ -494,7 +494,7 @@ pub fn module_params(spec: &ModelSpec) -> Vec<(Module, usize)> {
 // Tables III and IV.
 
 /// Which paper table.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Table {
     III,
     IV,

@@ -3,15 +3,15 @@
 //! speed-up are derived here as 1000 / latency and 338.3 / latency (the paper's own definitions,
 //! §1.5).
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::Table;
 
 /// One row of the paper's tables.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Figures {
-    pub table: &'static str,
-    pub row: &'static str,
+    pub table: String,
+    pub row: String,
     pub params_b: f64,
     pub latency_ms: f64,
     pub hz: f64,
@@ -49,8 +49,8 @@ const ROWS: &[(&str, &str, &str, f64, f64, Option<f64>, Option<f64>, Option<f64>
 /// The paper's figures for the row `recipe` reproduces.
 pub fn figures(recipe: &str) -> Option<Figures> {
     ROWS.iter().find(|r| r.0 == recipe).map(|&(_, table, row, params_b, latency_ms, hz, tflops, speedup, tsr)| Figures {
-        table,
-        row,
+        table: table.into(),
+        row: row.into(),
         params_b,
         latency_ms,
         hz: hz.unwrap_or(1e3 / latency_ms),

@@ -2,13 +2,13 @@
 
 use std::fmt::Write as _;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use vla_runtime::backend::floor::CopyBandwidth;
 
 use super::{BenchOptions, GemmShape, RowResult};
 
 /// Everything one run measured.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct BenchReport {
     pub title: String,
     /// "cpu" or "cuda:N (name)".

@@ -89,6 +89,12 @@ enum Cmd {
     Model {
         dir: PathBuf,
     },
+    /// Re-renders an earlier run's `--json` report as markdown (stdout or --markdown) and, with
+    /// --plot, as a PNG (e.g. on a machine with a TrueType font when the GPU machine had none).
+    Render {
+        /// A report written by `--json`.
+        report: PathBuf,
+    },
 }
 
 enum What {
@@ -202,7 +208,42 @@ fn device_name(d: Device) -> String {
     }
 }
 
+/// `vla-bench render REPORT.json`: the markdown and plot of a saved report, nothing measured.
+fn render(cli: &Cli, path: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_path_buf(), source })?;
+    let report: BenchReport = serde_json::from_str(&text)
+        .map_err(|e| Error::Usage(format!("{}: not a vla-bench --json report: {e}", path.display())))?;
+    write_outputs(cli, &report, None)
+}
+
+/// Markdown to stdout (or --markdown), the JSON where --json says, the plot where --plot says.
+fn write_outputs(cli: &Cli, report: &BenchReport, json: Option<String>) -> Result<()> {
+    let md = markdown(report);
+    match (cli.json.as_deref(), json) {
+        (Some("-"), Some(json)) => {
+            eprint!("{md}");
+            println!("{json}");
+        }
+        (Some(p), Some(json)) => {
+            std::fs::write(p, json + "\n").map_err(|source| Error::Io { path: p.into(), source })?;
+            print!("{md}");
+        }
+        _ => print!("{md}"),
+    }
+    if let Some(p) = &cli.markdown {
+        std::fs::write(p, &md).map_err(|source| Error::Io { path: p.clone(), source })?;
+    }
+    if let Some(p) = &cli.plot {
+        bench::plot::write_plot(report, p)?;
+        eprintln!("plot: {}", p.display());
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
+    if let Some(Cmd::Render { report }) = &cli.cmd {
+        return render(&cli, report);
+    }
     let what = match (&cli.cmd, &cli.synthetic, &cli.model) {
         (Some(Cmd::Synthetic { config }), None, None) => What::One(job_from_config(config)?),
         (Some(Cmd::Model { dir }), None, None) => What::One(job_from_model(dir)?),
@@ -287,27 +328,8 @@ fn run(cli: Cli) -> Result<()> {
         gemm_floor_us: fs.gemm_us,
         rows,
     };
-    let md = markdown(&report);
     let json = serde_json::to_string_pretty(&report).map_err(|e| Error::Usage(e.to_string()))?;
-    match cli.json.as_deref() {
-        Some("-") => {
-            eprint!("{md}");
-            println!("{json}");
-        }
-        Some(p) => {
-            std::fs::write(p, json + "\n").map_err(|source| Error::Io { path: p.into(), source })?;
-            print!("{md}");
-        }
-        None => print!("{md}"),
-    }
-    if let Some(p) = &cli.markdown {
-        std::fs::write(p, &md).map_err(|source| Error::Io { path: p.clone(), source })?;
-    }
-    if let Some(p) = &cli.plot {
-        bench::plot::write_plot(&report, p)?;
-        eprintln!("plot: {}", p.display());
-    }
-    Ok(())
+    write_outputs(&cli, &report, Some(json))
 }
 
 fn main() -> ExitCode {
