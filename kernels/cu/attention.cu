@@ -1,8 +1,8 @@
 // Softmax attention over f32 Q/K/V rows (heads are contiguous head_dim blocks of each row; GQA by
-// integer head groups). Prefill and the towers: flash-style, one block per (16 query rows, head), key
-// tiles of 32 in shared memory, online softmax, 4 query rows per warp (a lane per key for Q·Kᵀ, a lane
-// per output dim for P·V). Decode (one query row): split over the keys (flash-decoding), one block per
-// (head, split), and a combine kernel. Scores and statistics in f32; exp is the precise expf.
+// integer head groups). Prefill and the towers: the tensor-core flash kernel (`attn_tc_*`, head dims
+// up to 128); wider heads: an f32 flash-style kernel, one block per (16 query rows, head), key tiles
+// of 32 in shared memory, 4 query rows per warp. Decode (one query row): split over the keys
+// (flash-decoding), one block per (head, split), and a combine kernel, in f32 with the precise expf.
 
 struct AttnParams {
     const float* Q;
@@ -135,10 +135,7 @@ VLA_DEVICE void attn_prefill_body(const AttnParams& p, float* sm) {
         attn_prefill_body<DPL>(p, sm_attn);                                    \
     }
 
-VLA_ATTN(attn_prefill_d32, 1)
-VLA_ATTN(attn_prefill_d64, 2)
-VLA_ATTN(attn_prefill_d96, 3)
-VLA_ATTN(attn_prefill_d128, 4)
+// Head dims 129..256 only: everything narrower runs on the tensor-core kernel below.
 VLA_ATTN(attn_prefill_d256, 8)
 
 // ---- Tensor-core flash attention (prefill and towers, head dims up to 128) ----

@@ -72,10 +72,6 @@ pub const ATTENTION: Source = Source {
     name: "attention",
     code: include_str!("../cu/attention.cu"),
     kernels: &[
-        "attn_prefill_d32",
-        "attn_prefill_d64",
-        "attn_prefill_d96",
-        "attn_prefill_d128",
         "attn_prefill_d256",
         "attn_tc_d32",
         "attn_tc_d64",

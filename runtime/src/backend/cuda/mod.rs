@@ -809,13 +809,8 @@ impl Backend for Cuda {
             let grid = (s.q_rows.div_ceil(64) as u32, s.num_heads as u32, 1);
             return self.launch(name, grid, 128, attn_tc_smem(dp), p);
         }
-        let name = match hd {
-            0..=32 => "attn_prefill_d32",
-            33..=64 => "attn_prefill_d64",
-            65..=96 => "attn_prefill_d96",
-            97..=128 => "attn_prefill_d128",
-            _ => "attn_prefill_d256",
-        };
+        // Wider heads (up to 256): the f32 CUDA-core kernel.
+        let name = "attn_prefill_d256";
         let smem = attn_prefill_smem(hd);
         if smem > self.info.smem_optin.max(48 * 1024) {
             return Err(err(format!("attention: head dim {hd} needs {smem} B of shared memory")));
