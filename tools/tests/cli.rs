@@ -114,3 +114,21 @@ fn dwip_refuses_a_recipe_it_cannot_run() {
     assert!(err.contains("empty.toml") && err.contains("nothing to prune"), "{err}");
     assert!(!tmp.path().join("out").exists());
 }
+
+#[test]
+fn dlp_rejects_an_unknown_device_before_any_work() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = vla_prune()
+        .args(["dlp", "--device", "gpu7", "--model"])
+        .arg(tmp.path().join("no-model"))
+        .arg("--calib")
+        .arg(tmp.path().join("no-calib.json"))
+        .arg("--out")
+        .arg(tmp.path().join("out"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("gpu7"), "{err}");
+    assert!(!tmp.path().join("out").exists());
+}

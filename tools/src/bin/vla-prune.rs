@@ -152,6 +152,9 @@ enum Cmd {
         /// When a pass accepts nothing, apply its best candidate instead of stopping.
         #[arg(long)]
         fallback_best: bool,
+        /// Where the candidate passes run: cpu or cuda[:N] (`cuda` needs a build with `--features cuda`).
+        #[arg(long, default_value = "cpu")]
+        device: String,
         #[arg(long)]
         json: bool,
         #[arg(long)]
@@ -423,9 +426,11 @@ fn run(cli: Cli) -> Result<()> {
             no_merge_norms,
             positions,
             fallback_best,
+            device,
             json,
             quiet,
         } => {
+            let device: vla_runtime::Device = device.parse()?;
             let c = CalibSet::load(&cpath)?;
             let t0 = Instant::now();
             let prep = proxy::prepare(&model, &c, &c.samples)?;
@@ -440,7 +445,7 @@ fn run(cli: Cli) -> Result<()> {
                 positions: proxy::parse_positions(&positions)?,
                 fallback_best,
             };
-            let r = depth::dlp(&model, &c, &prep, &o, &bar(quiet || json))?;
+            let r = depth::dlp_on_device(device, &model, &prep, &o, &bar(quiet || json), None)?;
             let recipe = json!({"depth": {
                 "method": "DLP", "removed": r.removed, "target_removed": r.target_removed, "reached_target": r.reached_target, "stop_reason": r.stop_reason,
                 "tau": tau, "alpha": alpha, "hidden_positions": positions, "merge_norms": !no_merge_norms,

@@ -236,6 +236,29 @@ pub fn dlp_against(
     dlp_on(&Cpu, input, prep, o, bar, reference, &DlpEngineOptions::default())
 }
 
+/// [`dlp_against`] on the device `device` names (`cuda:N` needs the `cuda` feature).
+pub fn dlp_on_device(
+    device: vla_runtime::Device,
+    input: &Path,
+    prep: &[Prepared],
+    o: &DlpOptions,
+    bar: &ProgressBar,
+    reference: Option<&[FrameResult]>,
+) -> Result<DlpResult> {
+    let eo = DlpEngineOptions::default();
+    match device {
+        vla_runtime::Device::Cpu => dlp_on(&Cpu, input, prep, o, bar, reference, &eo),
+        #[cfg(feature = "cuda")]
+        vla_runtime::Device::Cuda(n) => dlp_on(&vla_runtime::backend::cuda::Cuda::new(n)?, input, prep, o, bar, reference, &eo),
+        #[cfg(not(feature = "cuda"))]
+        vla_runtime::Device::Cuda(n) => Err(vla_runtime::Error::Backend {
+            backend: "cuda",
+            msg: format!("cuda:{n} requested, but vla-tools was built without `--features cuda`"),
+        }
+        .into()),
+    }
+}
+
 /// [`dlp_against`] on any backend, with explicit cache settings.
 pub fn dlp_on<B: Backend>(
     be: &B,
