@@ -7,7 +7,7 @@ use std::sync::Arc;
 use half::bf16;
 use rayon::prelude::*;
 
-use super::{Activation, AttentionShape, Backend, Layout};
+use super::{extent, Activation, AttentionShape, Backend, Layout};
 use crate::checkpoint::{Dtype, TensorRef};
 use crate::error::{Error, Result};
 
@@ -50,14 +50,6 @@ fn check(len: usize, need: usize, what: &str) -> Result<()> {
     Ok(())
 }
 
-/// Last element touched by a `rows × cols` window, plus one.
-fn extent(l: Layout, rows: usize, cols: usize) -> usize {
-    if rows == 0 || cols == 0 {
-        0
-    } else {
-        l.offset + (rows - 1) * l.stride + cols
-    }
-}
 
 #[inline]
 fn bf16_to_f32(b: bf16) -> f32 {

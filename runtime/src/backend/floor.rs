@@ -72,7 +72,7 @@ impl FloorProbe for CpuFloor {
     }
 
     fn copy_reference(&self) -> String {
-        format!("parallel memcpy of {} MiB", self.copy_floats * 4 >> 20)
+        format!("parallel memcpy of {} MiB", (self.copy_floats * 4) >> 20)
     }
 
     fn copy_bandwidth(&mut self) -> Result<CopyBandwidth> {

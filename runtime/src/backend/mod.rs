@@ -121,10 +121,7 @@ pub trait Backend {
     /// Three plain products of one input, `outs[i] = x·Wᵢᵀ` (the decoder's q, k and v). A backend
     /// may run them as one launch; the default runs three [`Backend::linear`]s.
     fn linear3(&self, x: &Self::Buf, xl: Layout, rows: usize, ws: [&Self::Mat; 3], outs: [(&mut Self::Buf, Layout); 3]) -> Result<()> {
-        for (w, (out, ol)) in ws.into_iter().zip(outs) {
-            self.linear(x, xl, rows, w, None, Activation::None, None, false, out, ol)?;
-        }
-        Ok(())
+        linear3_each(self, x, xl, rows, ws, outs)
     }
 
     /// SwiGLU: `out = SiLU(x·Gᵀ) ⊙ (x·Uᵀ)`, dense rows.
@@ -221,4 +218,28 @@ pub trait Backend {
     fn graph_end(&self, _key: u64) -> Result<()> {
         Ok(())
     }
+}
+
+/// Last element touched by a `rows × cols` window, plus one (buffer-length checks of every backend).
+pub(crate) fn extent(l: Layout, rows: usize, cols: usize) -> usize {
+    if rows == 0 || cols == 0 {
+        0
+    } else {
+        l.offset + (rows - 1) * l.stride + cols
+    }
+}
+
+/// [`Backend::linear3`] as three plain [`Backend::linear`]s (the default, and a backend's fallback).
+pub(crate) fn linear3_each<B: Backend + ?Sized>(
+    be: &B,
+    x: &B::Buf,
+    xl: Layout,
+    rows: usize,
+    ws: [&B::Mat; 3],
+    outs: [(&mut B::Buf, Layout); 3],
+) -> Result<()> {
+    for (w, (out, ol)) in ws.into_iter().zip(outs) {
+        be.linear(x, xl, rows, w, None, Activation::None, None, false, out, ol)?;
+    }
+    Ok(())
 }

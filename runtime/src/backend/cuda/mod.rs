@@ -30,7 +30,7 @@ pub use cudarc;
 pub use device::DeviceInfo;
 use params::*;
 
-use super::{Activation, AttentionShape, Backend, Layout};
+use super::{extent, Activation, AttentionShape, Backend, Layout};
 use crate::checkpoint::{Dtype, TensorRef};
 use crate::error::{Error, Result};
 
@@ -158,14 +158,11 @@ fn check(len: usize, need: usize, what: &str) -> Result<()> {
     Ok(())
 }
 
-/// Last element touched by a `rows × cols` window, plus one.
-fn extent(l: Layout, rows: usize, cols: usize) -> usize {
-    if rows == 0 || cols == 0 {
-        0
-    } else {
-        l.offset + (rows - 1) * l.stride + cols
-    }
+/// The GEMV's 16-byte input loads need 4-float alignment of every input row.
+fn gemv_x_aligned(xl: Layout, rows: usize) -> bool {
+    xl.offset % 4 == 0 && (rows == 1 || xl.stride % 4 == 0)
 }
+
 
 fn grid1d(total: usize, block: usize) -> u32 {
     total.div_ceil(block).clamp(1, 1 << 16) as u32
@@ -352,6 +349,43 @@ impl Cuda {
         best
     }
 
+    /// `add_block` / `set_rows`: a `rows × cols` window of `x` combined with a dense parameter block.
+    fn block_op(&self, kernel: &'static str, x: &mut CudaBuf, xl: Layout, rows: usize, cols: usize, p: &CudaVector) -> Result<()> {
+        check(x.len, extent(xl, rows, cols), kernel)?;
+        if p.len < rows * cols {
+            return Err(err(format!("{kernel} parameter: needs {} elements, buffer holds {}", rows * cols, p.len)));
+        }
+        if rows == 0 || cols == 0 {
+            return Ok(());
+        }
+        let prm = BlockParams {
+            x: ptr(&x.data, &self.stream) + 4 * xl.offset as u64,
+            p: ptr(&p.data, &self.stream),
+            rows: i32_of(rows, "rows")?,
+            cols: i32_of(cols, "cols")?,
+            ld: i32_of(xl.stride, "stride")?,
+        };
+        self.launch(kernel, (grid1d(rows * cols, 256), 1, 1), 256, 0, prm)
+    }
+
+    /// The GEMV parameters of `out = x·Wᵀ` (x and out as device addresses of their first element).
+    #[allow(clippy::too_many_arguments)]
+    fn gemv_params(&self, x: u64, xl: Layout, rows: usize, w: &CudaMat, w2: u64, ep: Epilogue, out: u64, ldo: usize) -> Result<GemvParams> {
+        Ok(GemvParams {
+            x,
+            w: ptr(&w.data, &self.stream),
+            w2,
+            y: out,
+            ep,
+            rows: i32_of(rows, "rows")?,
+            n: i32_of(w.rows, "N")?,
+            k: i32_of(w.cols, "K")?,
+            ldx: i32_of(xl.stride, "input stride")?,
+            ldw: i32_of(w.ld, "weight stride")?,
+            ldy: i32_of(ldo, "output stride")?,
+        })
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn product(
         &self,
@@ -370,9 +404,8 @@ impl Cuda {
         let wp = ptr(&w.data, &self.stream);
         let (ri, ni, ki) = (i32_of(rows, "rows")?, i32_of(n, "N")?, i32_of(k, "K")?);
         let (ldx, ldw, ldy) = (i32_of(xl.stride, "input stride")?, i32_of(w.ld, "weight stride")?, i32_of(ldo, "output stride")?);
-        let aligned = xl.offset % 4 == 0 && (rows == 1 || xl.stride % 4 == 0);
         if rows <= GEMV_MAX_ROWS {
-            let name = match (dual, rows == 1, aligned) {
+            let name = match (dual, rows == 1, gemv_x_aligned(xl, rows)) {
                 (false, true, true) => "gemv_r1",
                 (false, true, false) => "gemv_r1_xs",
                 (false, false, true) => "gemv_r8",
@@ -381,7 +414,7 @@ impl Cuda {
                 (true, false, true) => "gemv_dual_r8",
                 (true, _, false) => "gemv_dual_r8_xs",
             };
-            let p = GemvParams { x, w: wp, w2: w2p, y: out, ep, rows: ri, n: ni, k: ki, ldx, ldw, ldy };
+            let p = self.gemv_params(x, xl, rows, w, w2p, ep, out, ldo)?;
             return self.launch(name, (n.div_ceil(8) as u32, 1, 1), 256, 0, p);
         }
         // Tensor cores: the activation operand as bf16 rows padded to a multiple of 8 (this is where
@@ -582,32 +615,17 @@ impl Backend for Cuda {
 
     fn linear3(&self, x: &CudaBuf, xl: Layout, rows: usize, ws: [&CudaMat; 3], outs: [(&mut CudaBuf, Layout); 3]) -> Result<()> {
         let k = ws[0].cols;
-        let aligned = xl.offset % 4 == 0 && (rows == 1 || xl.stride % 4 == 0);
-        let one_launch = rows >= 1 && rows <= GEMV_MAX_ROWS && aligned && ws.iter().all(|w| w.cols == k && w.rows > 0);
+        let one_launch = (1..=GEMV_MAX_ROWS).contains(&rows) && gemv_x_aligned(xl, rows) && ws.iter().all(|w| w.cols == k && w.rows > 0);
         if !one_launch {
-            for (w, (out, ol)) in ws.into_iter().zip(outs) {
-                self.linear(x, xl, rows, w, None, Activation::None, None, false, out, ol)?;
-            }
-            return Ok(());
+            return super::linear3_each(self, x, xl, rows, ws, outs);
         }
         check(x.len, extent(xl, rows, k), "linear3 input")?;
         let xp = ptr(&x.data, &self.stream) + 4 * xl.offset as u64;
         let mut p = Gemv3Params::default();
         for (i, (w, (out, ol))) in ws.iter().zip(outs).enumerate() {
             check(out.len, extent(ol, rows, w.rows), "linear3 output")?;
-            p.m[i] = GemvParams {
-                x: xp,
-                w: ptr(&w.data, &self.stream),
-                w2: 0,
-                y: ptr(&out.data, &self.stream) + 4 * ol.offset as u64,
-                ep: Epilogue::default(),
-                rows: i32_of(rows, "rows")?,
-                n: i32_of(w.rows, "N")?,
-                k: i32_of(k, "K")?,
-                ldx: i32_of(xl.stride, "input stride")?,
-                ldw: i32_of(w.ld, "weight stride")?,
-                ldy: i32_of(ol.stride, "output stride")?,
-            };
+            let y = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
+            p.m[i] = self.gemv_params(xp, xl, rows, w, 0, Epilogue::default(), y, ol.stride)?;
             p.blocks[i] = i32_of(w.rows.div_ceil(8), "blocks")?;
         }
         let total: i32 = p.blocks.iter().sum();
@@ -837,35 +855,11 @@ impl Backend for Cuda {
     }
 
     fn add_block(&self, x: &mut CudaBuf, xl: Layout, rows: usize, cols: usize, p: &CudaVector) -> Result<()> {
-        check(x.len, extent(xl, rows, cols), "add_block")?;
-        check(p.len, rows * cols, "add_block parameter")?;
-        if rows == 0 || cols == 0 {
-            return Ok(());
-        }
-        let prm = BlockParams {
-            x: ptr(&x.data, &self.stream) + 4 * xl.offset as u64,
-            p: ptr(&p.data, &self.stream),
-            rows: i32_of(rows, "rows")?,
-            cols: i32_of(cols, "cols")?,
-            ld: i32_of(xl.stride, "stride")?,
-        };
-        self.launch("add_block", (grid1d(rows * cols, 256), 1, 1), 256, 0, prm)
+        self.block_op("add_block", x, xl, rows, cols, p)
     }
 
     fn set_rows(&self, x: &mut CudaBuf, xl: Layout, rows: usize, cols: usize, p: &CudaVector) -> Result<()> {
-        check(x.len, extent(xl, rows, cols), "set_rows")?;
-        check(p.len, rows * cols, "set_rows parameter")?;
-        if rows == 0 || cols == 0 {
-            return Ok(());
-        }
-        let prm = BlockParams {
-            x: ptr(&x.data, &self.stream) + 4 * xl.offset as u64,
-            p: ptr(&p.data, &self.stream),
-            rows: i32_of(rows, "rows")?,
-            cols: i32_of(cols, "cols")?,
-            ld: i32_of(xl.stride, "stride")?,
-        };
-        self.launch("set_rows", (grid1d(rows * cols, 256), 1, 1), 256, 0, prm)
+        self.block_op("set_rows", x, xl, rows, cols, p)
     }
 
     fn patchify(&self, pixels: &CudaBuf, c0: usize, channels: usize, size: usize, patch: usize, out: &mut CudaBuf) -> Result<()> {
