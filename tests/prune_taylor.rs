@@ -10,7 +10,10 @@
 //!    difference to 1e-3; on two real calibration samples (image, prompt, 7 action targets);
 //! 3. the self-contained forward's final hidden states match the runtime's teacher-forced pass
 //!    (cosine > 0.99999 at each of the 7 action positions), f64 and f32;
-//! 4. width ratio 0 keeps every group (and the written model gives the same tokens and hidden
+//! 4. the runtime's backend-generic backward (`Llama::taylor_pass` on the CPU backend, f32: the
+//!    code path the GPU runs) gives the f64 reference's loss and group scores (every variant's
+//!    scores and the signed sums, to 1e-4 of each layer's largest);
+//! 5. width ratio 0 keeps every group (and the written model gives the same tokens and hidden
 //!    states); ratio 0.5 keeps the highest-scoring groups of the one prunable layer.
 
 use std::path::{Path, PathBuf};
@@ -26,7 +29,7 @@ use vla_runtime::{Device, Policy};
 use vla_tools::prune::grad::{Decoder, LayerTensor, Sample};
 use vla_tools::prune::surgery::{top_indices, WriteOptions};
 use vla_tools::prune::taylor::{
-    taylor_scores, to_sample, width_prune, CalibSample, TaylorVariant, WpOptions,
+    grad_sample, taylor_scores, taylor_scores_on, to_sample, width_prune, CalibSample, TaylorVariant, WpOptions,
 };
 use vla_tools::sample::example_frame;
 use vla_tools::tiny::{write_tiny, Variant};
@@ -266,7 +269,7 @@ fn width_ratio_zero_keeps_every_group_and_half_keeps_the_top_scores() {
     let wopts = WriteOptions { progress: false, ..WriteOptions::default() };
 
     let out0 = tmp.path().join("wp0");
-    let (o0, r0) = width_prune(&dir, &out0, &cal, &WpOptions::default(), &wopts).unwrap();
+    let (o0, r0) = width_prune(Device::Cpu, &dir, &out0, &cal, &WpOptions::default(), &wopts).unwrap();
     for (i, l) in spec.llm.layers.iter().enumerate() {
         assert_eq!(r0.kept_heads[i], (0..l.num_heads).collect::<Vec<_>>(), "layer {i} heads");
         assert_eq!(r0.kept_channels[i], (0..l.intermediate).collect::<Vec<_>>(), "layer {i} channels");
@@ -287,7 +290,7 @@ fn width_ratio_zero_keeps_every_group_and_half_keeps_the_top_scores() {
     // Ratio 0.5: only layer 2 is prunable (0, 1 and the last are protected) and gets the whole ratio.
     let out5 = tmp.path().join("wp5");
     let opts = WpOptions { ratio: 0.5, ..WpOptions::default() };
-    let (o5, r5) = width_prune(&dir, &out5, &cal, &opts, &wopts).unwrap();
+    let (o5, r5) = width_prune(Device::Cpu, &dir, &out5, &cal, &opts, &wopts).unwrap();
     assert!((r5.ratios[2] - 0.5).abs() < 1e-12);
     assert_eq!(r5.kept_heads[2], top_indices(&r5.scores[2].heads, 2));
     assert_eq!(r5.kept_channels[2], top_indices(&r5.scores[2].channels, 192), "floor(344·0.5) = 172 → 192");
@@ -300,4 +303,50 @@ fn width_ratio_zero_keeps_every_group_and_half_keeps_the_top_scores() {
     assert_eq!(spec5.llm.layers[2].intermediate, 192);
     assert!(o5.total_parameters < o0.total_parameters);
     Policy::load(&out5, Device::Cpu).unwrap().predict(&frame, "open the top drawer").unwrap();
+}
+
+/// Largest |a − b| over the largest |b|.
+fn rel_max(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let m = b.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    a.iter().zip(b).fold(0.0f64, |e, (x, y)| e.max((x - y).abs())) / m.max(1e-300)
+}
+
+#[test]
+fn backend_taylor_pass_matches_the_f64_reference() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tiny(tmp.path());
+    let (_, spec, ck) = open_checkpoint(&dir).unwrap();
+    let model = OpenVla::load(&Cpu, &ck, &spec).unwrap();
+    let cal = calib(&dir);
+    let reference = samples(&model, &cal);
+    let dec = Decoder::<f64>::load(&ck, &spec.llm).unwrap();
+    let mut ws = model.workspace(&Cpu, 64, 8).unwrap();
+    let d = spec.llm.hidden;
+    let batch: Vec<_> = cal
+        .iter()
+        .map(|s| {
+            let x = model.decoder_input(&Cpu, &mut ws, &s.pixels, &s.prompt, &s.targets).unwrap();
+            grad_sample(x, d, s.prompt.len(), model.num_patches(), &s.targets)
+        })
+        .collect();
+    let mut worst = 0.0f64;
+    for variant in [TaylorVariant::ParamFirst, TaylorVariant::Vectorize, TaylorVariant::Group] {
+        let (want, loss64) = taylor_scores(&dec, &reference, variant).unwrap();
+        let (got, loss32) = taylor_scores_on(&Cpu, &model, &batch, variant).unwrap();
+        assert!((loss32 - loss64).abs() < 1e-4 * loss64, "loss {loss32} vs f64 {loss64}");
+        for (l, (g, w)) in got.iter().zip(&want).enumerate() {
+            for (what, a, b) in [
+                ("heads", &g.heads, &w.heads),
+                ("channels", &g.channels, &w.channels),
+                ("head_signed", &g.head_signed, &w.head_signed),
+                ("channel_signed", &g.channel_signed, &w.channel_signed),
+            ] {
+                let e = rel_max(a, b);
+                worst = worst.max(e);
+                assert!(e < 1e-4, "{variant:?} layer {l} {what}: relative error {e:.2e}");
+            }
+        }
+    }
+    eprintln!("backend Taylor pass vs f64 reference: worst relative error {worst:.2e}");
 }

@@ -1,5 +1,5 @@
 // RMSNorm (HF LLaMA: x * rsqrt(mean(x²) + eps), then * weight) and LayerNorm (two-pass mean and
-// variance, then * weight + bias). One block per row, statistics in f32.
+// variance, then * weight + bias), and RMSNorm's backward. One block per row, statistics in f32.
 
 struct NormParams {
     const float* X;  // input row r at X + r * dim
@@ -38,5 +38,35 @@ extern "C" __global__ void __launch_bounds__(256) layer_norm(NormParams p) {
     for (int j = threadIdx.x; j < p.dim; j += blockDim.x) y[j] = ((x[j] - mean) * inv) * p.W[j] + p.B[j];
 }
 
-// Layout shared with runtime/src/backend/cuda/params.rs.
+struct NormBackParams {
+    const float* X;   // forward input, dense rows × dim
+    const float* W;
+    const float* dY;
+    float* dX;        // dX += the gradient
+    int rows, dim;
+    float eps;
+    int pad;
+};
+
+// RMSNorm backward (one block per row): with r = rsqrt(mean(x²) + eps),
+// dx = r·(w ⊙ dy) − x·r³·Σ(w ⊙ dy ⊙ x)/dim, added into dX.
+extern "C" __global__ void __launch_bounds__(256) rms_norm_backward(NormBackParams p) {
+    __shared__ float red[32];
+    const size_t o = (size_t)blockIdx.x * p.dim;
+    const float* x = p.X + o;
+    const float* dy = p.dY + o;
+    float ss = 0.0f, dot = 0.0f;
+    for (int j = threadIdx.x; j < p.dim; j += blockDim.x) {
+        ss = fmaf(x[j], x[j], ss);
+        dot = fmaf(p.W[j] * dy[j], x[j], dot);
+    }
+    ss = block_sum(ss, red);
+    dot = block_sum(dot, red);
+    const float r = 1.0f / sqrtf(ss / (float)p.dim + p.eps);
+    const float c = r * r * r * dot / (float)p.dim;
+    for (int j = threadIdx.x; j < p.dim; j += blockDim.x) p.dX[o + j] += r * p.W[j] * dy[j] - x[j] * c;
+}
+
+// Layouts shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(NormParams) == 48, "NormParams layout");
+static_assert(sizeof(NormBackParams) == 48, "NormBackParams layout");

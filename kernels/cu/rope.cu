@@ -9,7 +9,9 @@ struct RopeParams {
     float theta;
 };
 
-extern "C" __global__ void __launch_bounds__(256) rope(RopeParams p) {
+// SIGN = -1 rotates by the negative angle: the transpose, for the backward pass.
+template <int SIGN>
+VLA_DEVICE void rope_body(const RopeParams& p) {
     const int half = p.hd >> 1;
     const long long total = (long long)p.rows * p.heads * half;
     for (long long idx = blockIdx.x * (long long)blockDim.x + threadIdx.x; idx < total;
@@ -27,13 +29,16 @@ extern "C" __global__ void __launch_bounds__(256) rope(RopeParams p) {
         const float ang = (float)pos * inv_freq;
         double sd, cd;
         sincos((double)ang, &sd, &cd);
-        const float s = (float)sd, c = (float)cd;
+        const float s = SIGN * (float)sd, c = (float)cd;
         float* x = p.X + (size_t)r * p.ld + h * p.hd;
         const float x1 = x[i], x2 = x[i + half];
         x[i] = x1 * c - x2 * s;
         x[i + half] = x2 * c + x1 * s;
     }
 }
+
+extern "C" __global__ void __launch_bounds__(256) rope(RopeParams p) { rope_body<1>(p); }
+extern "C" __global__ void __launch_bounds__(256) rope_inverse(RopeParams p) { rope_body<-1>(p); }
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(RopeParams) == 40, "RopeParams layout");

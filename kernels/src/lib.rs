@@ -82,10 +82,24 @@ pub const ATTENTION: Source = Source {
         "attn_combine",
     ],
 };
-pub const NORM: Source = Source { name: "norm", code: include_str!("../cu/norm.cu"), kernels: &["rms_norm", "layer_norm"] };
-pub const ROPE: Source = Source { name: "rope", code: include_str!("../cu/rope.cu"), kernels: &["rope"] };
-pub const ELEMENTWISE: Source =
-    Source { name: "elementwise", code: include_str!("../cu/elementwise.cu"), kernels: &["add_block", "set_rows"] };
+pub const ATTENTION_BACKWARD: Source = Source {
+    name: "attention_backward",
+    code: include_str!("../cu/attention_backward.cu"),
+    kernels: &["attn_bwd_dq", "attn_bwd_dkv"],
+};
+pub const LINEAR_BACKWARD: Source = Source {
+    name: "linear_backward",
+    code: include_str!("../cu/linear_backward.cu"),
+    kernels: &["mm_grad_input", "mm_grad_weight", "salience_rows", "salience_cols"],
+};
+pub const NORM: Source =
+    Source { name: "norm", code: include_str!("../cu/norm.cu"), kernels: &["rms_norm", "layer_norm", "rms_norm_backward"] };
+pub const ROPE: Source = Source { name: "rope", code: include_str!("../cu/rope.cu"), kernels: &["rope", "rope_inverse"] };
+pub const ELEMENTWISE: Source = Source {
+    name: "elementwise",
+    code: include_str!("../cu/elementwise.cu"),
+    kernels: &["add_block", "set_rows", "swiglu_backward"],
+};
 pub const COPY: Source =
     Source { name: "copy", code: include_str!("../cu/copy.cu"), kernels: &["copy2d", "fill_u32", "fill_random_bf16"] };
 pub const EMBEDDING: Source = Source { name: "embedding", code: include_str!("../cu/embedding.cu"), kernels: &["embed"] };
@@ -93,7 +107,8 @@ pub const PATCHIFY: Source = Source { name: "patchify", code: include_str!("../c
 pub const ARGMAX: Source = Source { name: "argmax", code: include_str!("../cu/argmax.cu"), kernels: &["argmax"] };
 
 /// Every source, in a fixed order.
-pub const SOURCES: &[Source] = &[GEMM, GEMV, ATTENTION, NORM, ROPE, ELEMENTWISE, COPY, EMBEDDING, PATCHIFY, ARGMAX];
+pub const SOURCES: &[Source] =
+    &[GEMM, GEMV, ATTENTION, ATTENTION_BACKWARD, LINEAR_BACKWARD, NORM, ROPE, ELEMENTWISE, COPY, EMBEDDING, PATCHIFY, ARGMAX];
 
 /// The architectures the project targets (Ampere A100/A10, Jetson Orin, Ada RTX 4090, Hopper).
 pub const TARGET_ARCHS: &[&str] = &["sm_80", "sm_86", "sm_87", "sm_89", "sm_90"];

@@ -16,9 +16,10 @@ use crate::prompt::PromptTokenizer;
 use crate::schema::model_tensors;
 
 /// Where the policy runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Device {
     /// The multi-threaded f32 reference backend.
+    #[default]
     Cpu,
     /// An NVIDIA GPU by ordinal (the CUDA backend).
     Cuda(usize),

@@ -5,6 +5,7 @@
 //! fused feature matrix without copies. Everything the model needs is allocated when it is built, so a
 //! decode step allocates nothing (the CUDA backend captures it as a graph).
 
+pub mod backward;
 pub mod cpu;
 #[cfg(feature = "cuda")]
 pub mod cuda;
@@ -92,6 +93,7 @@ pub trait Backend {
         Ok(())
     }
 
+    /// A buffer of `len` zeros.
     fn alloc(&self, len: usize) -> Result<Self::Buf>;
     fn alloc_ids(&self, len: usize) -> Result<Self::Ids>;
 

@@ -10,15 +10,15 @@ use crate::schema::LLM;
 
 pub struct Layer<B: Backend> {
     pub spec: LayerSpec,
-    input_norm: B::Vector,
-    q: B::Mat,
-    k: B::Mat,
-    v: B::Mat,
-    o: B::Mat,
-    post_norm: B::Vector,
-    gate: B::Mat,
-    up: B::Mat,
-    down: B::Mat,
+    pub(crate) input_norm: B::Vector,
+    pub(crate) q: B::Mat,
+    pub(crate) k: B::Mat,
+    pub(crate) v: B::Mat,
+    pub(crate) o: B::Mat,
+    pub(crate) post_norm: B::Vector,
+    pub(crate) gate: B::Mat,
+    pub(crate) up: B::Mat,
+    pub(crate) down: B::Mat,
 }
 
 /// One decoder layer's weights on the host, row-major `[out, in]` like the checkpoint.
@@ -60,8 +60,8 @@ pub struct Llama<B: Backend> {
     pub spec: LlmSpec,
     pub embed: B::Mat,
     pub layers: Vec<Layer<B>>,
-    final_norm: B::Vector,
-    lm_head: B::Mat,
+    pub(crate) final_norm: B::Vector,
+    pub(crate) lm_head: B::Mat,
 }
 
 /// Buffers of the decoder, sized for `max_seq` positions.

@@ -1,6 +1,7 @@
 //! The OpenVLA model, written once against [`Backend`]: vision towers, projector, LLaMA decoder and
 //! greedy decoding of the action tokens.
 
+pub mod backward;
 pub mod llama;
 pub mod projector;
 pub mod teacher;

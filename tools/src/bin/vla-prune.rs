@@ -161,7 +161,7 @@ enum Cmd {
         quiet: bool,
     },
     /// Width pruning: Taylor importance of heads and MLP channels from the calibration set's action
-    /// cross-entropy, per-layer ratios from input/output similarity (CPU gradients).
+    /// cross-entropy (gradients on --device), per-layer ratios from input/output similarity.
     Wp {
         #[arg(long)]
         model: PathBuf,
@@ -177,6 +177,10 @@ enum Cmd {
         round_mlp_to: usize,
         #[arg(long, default_value = "0,1,-1")]
         protected: String,
+        /// Where the forward and backward passes run: cpu or cuda[:N] (`cuda` needs a build with
+        /// `--features cuda`).
+        #[arg(long, default_value = "cpu")]
+        device: String,
         #[arg(long)]
         json: bool,
         #[arg(long)]
@@ -228,6 +232,10 @@ enum Cmd {
         /// Largest shard in bytes (default: one file, or 7 GB shards when the input is sharded).
         #[arg(long)]
         shard_bytes: Option<usize>,
+        /// Where DLP's candidate passes and WP's forward and backward passes run: cpu or cuda[:N]
+        /// (`cuda` needs a build with `--features cuda`; TALP's proxy runs on the CPU).
+        #[arg(long, default_value = "cpu")]
+        device: String,
         /// Print one JSON summary on stdout instead of the report.
         #[arg(long)]
         json: bool,
@@ -498,7 +506,8 @@ fn run(cli: Cli) -> Result<()> {
                 println!("\nwrote {}", oc.out.display());
             }
         }
-        Cmd::Wp { model, calib: cpath, out, ratio, round_mlp_to, protected, json, quiet } => {
+        Cmd::Wp { model, calib: cpath, out, ratio, round_mlp_to, protected, device, json, quiet } => {
+            let device: vla_runtime::Device = device.parse()?;
             let c = CalibSet::load(&cpath)?;
             let t0 = Instant::now();
             let samples: Vec<CalibSample> = proxy::prepare(&model, &c, &c.samples)?
@@ -507,7 +516,7 @@ fn run(cli: Cli) -> Result<()> {
                 .collect();
             let opts = WpOptions { ratio, round_mlp_to, protected: Protected::parse(&protected)?, ..WpOptions::default() };
             let wopts = WriteOptions { progress: !(quiet || json), ..WriteOptions::default() };
-            let (oc, r) = width_prune(&model, &out, &samples, &opts, &wopts)?;
+            let (oc, r) = width_prune(device, &model, &out, &samples, &opts, &wopts)?;
             if json {
                 let v = json!({"out": oc.out, "decoder_layers": oc.decoder_layers, "total_parameters": oc.total_parameters,
                     "loss": r.loss, "similarities": r.similarities, "ratios": r.ratios, "seconds": t0.elapsed().as_secs_f64()});
@@ -594,10 +603,11 @@ fn run(cli: Cli) -> Result<()> {
                 println!("\nwrote {}", oc.out.display());
             }
         }
-        Cmd::Dwip { recipe, model, calib: cpath, out, shard_bytes, json, quiet } => {
+        Cmd::Dwip { recipe, model, calib: cpath, out, shard_bytes, device, json, quiet } => {
+            let device: vla_runtime::Device = device.parse()?;
             let r = Recipe::load(&recipe)?;
             let c = CalibSet::load(&cpath)?;
-            let o = dwip::DwipOptions { progress: !(quiet || json), shard_bytes, calib_path: Some(cpath.clone()) };
+            let o = dwip::DwipOptions { progress: !(quiet || json), shard_bytes, calib_path: Some(cpath.clone()), device };
             let res = dwip::dwip(&r, &model, &c, &out, &o)?;
             if json {
                 let mut v = serde_json::to_value(&res).map_err(|e| Error::Usage(e.to_string()))?;

@@ -251,11 +251,7 @@ pub fn dlp_on_device(
         #[cfg(feature = "cuda")]
         vla_runtime::Device::Cuda(n) => dlp_on(&vla_runtime::backend::cuda::Cuda::new(n)?, input, prep, o, bar, reference, &eo),
         #[cfg(not(feature = "cuda"))]
-        vla_runtime::Device::Cuda(n) => Err(vla_runtime::Error::Backend {
-            backend: "cuda",
-            msg: format!("cuda:{n} requested, but vla-tools was built without `--features cuda`"),
-        }
-        .into()),
+        vla_runtime::Device::Cuda(n) => Err(crate::prune::no_cuda(n)),
     }
 }
 

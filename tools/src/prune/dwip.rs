@@ -52,6 +52,7 @@ use vla_runtime::config::{LayerSpec, ModelSpec};
 use vla_runtime::model::teacher::Positions;
 use vla_runtime::model::OpenVla;
 use vla_runtime::policy::open_checkpoint;
+use vla_runtime::Device;
 
 use crate::error::{Error, Result};
 use crate::prune::calib::CalibSet;
@@ -141,9 +142,11 @@ pub fn check_recipe(r: &Recipe) -> std::result::Result<(), RecipeError> {
     Ok(())
 }
 
-/// How the pipeline writes.
+/// How the pipeline runs and writes.
 #[derive(Debug, Clone, Default)]
 pub struct DwipOptions {
+    /// Where DLP's candidate passes and WP's forward and backward passes run.
+    pub device: vla_runtime::Device,
     /// Progress bars on stderr.
     pub progress: bool,
     /// Largest shard of the output (default: as the input).
@@ -341,10 +344,13 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
                         HiddenPositions::Last => Positions::Last,
                         _ => Positions::Action(7),
                     };
-                    if !references.iter().any(|(p, _)| *p == positions) {
+                    // While no layer is gone yet, DLP's engine computes the original h_L itself (on the
+                    // device); afterwards it comes from the original model, once per position set.
+                    let untouched = cur_dir == model;
+                    if !untouched && !references.iter().any(|(p, _)| *p == positions) {
                         references.push((positions, depth::reference_hidden(model, calib, &prep_cal, positions)?));
                     }
-                    let reference = &references.iter().find(|(p, _)| *p == positions).map(|r| &r.1).unwrap_or_else(|| unreachable!());
+                    let reference = references.iter().find(|(p, _)| *p == positions).map(|r| &r.1[..]);
                     let o = DlpOptions {
                         tau: d.tau.unwrap_or(0.9),
                         alpha: d.alpha.unwrap_or(0.5),
@@ -354,7 +360,7 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
                         positions,
                         fallback_best: d.fallback_best.unwrap_or(false),
                     };
-                    let r = depth::dlp_against(&cur_dir, calib, &prep_cal, &o, &bar(opts.progress), Some(reference))?;
+                    let r = depth::dlp_on_device(opts.device, &cur_dir, &prep_cal, &o, &bar(opts.progress), if untouched { None } else { reference })?;
                     if !r.reached_target {
                         warn!(stage = si, removed = r.removed, target = k, reason = %r.stop_reason, "dlp stopped short");
                     }
@@ -470,9 +476,16 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
             .collect();
         let tw = Instant::now();
         let (_, spec_w, ck) = open_checkpoint(&cur_dir)?;
-        let m = OpenVla::load(&Cpu, &ck, &spec_w)?;
-        let r = taylor::wp_decide(&m, &ck, &spec_w, &samples, &wopts)?;
-        drop(m);
+        let r = match opts.device {
+            Device::Cpu => taylor::wp_decide(&Cpu, &OpenVla::load(&Cpu, &ck, &spec_w)?, &spec_w, &samples, &wopts)?,
+            #[cfg(feature = "cuda")]
+            Device::Cuda(n) => {
+                let be = vla_runtime::backend::cuda::Cuda::new(n)?;
+                taylor::wp_decide(&be, &OpenVla::load(&be, &ck, &spec_w)?, &spec_w, &samples, &wopts)?
+            }
+            #[cfg(not(feature = "cuda"))]
+            Device::Cuda(n) => return Err(crate::prune::no_cuda(n)),
+        };
         drop(ck);
         info!(s = tw.elapsed().as_secs_f64(), params = r.planned_params, "dwip: width stage decided");
         let prot = w.protected.resolve(nd)?;

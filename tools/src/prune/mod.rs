@@ -27,6 +27,13 @@ pub mod taylor;
 
 /// The progress bar type the long steps take (re-exported so callers need no `indicatif` dependency).
 pub use indicatif::ProgressBar;
+
+/// The error for `cuda:N` in a build without the `cuda` feature.
+#[cfg(not(feature = "cuda"))]
+pub(crate) fn no_cuda(n: usize) -> crate::error::Error {
+    vla_runtime::Error::Backend { backend: "cuda", msg: format!("cuda:{n} requested, but vla-tools was built without `--features cuda`") }
+        .into()
+}
 use std::path::{Path, PathBuf};
 
 use serde_json::{json, Value};

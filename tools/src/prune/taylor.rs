@@ -32,11 +32,14 @@ use std::time::Instant;
 use serde::Serialize;
 use serde_json::{json, Value};
 use tracing::info;
+use vla_runtime::backend::backward::{Backward, Salience};
 use vla_runtime::backend::cpu::Cpu;
-use vla_runtime::config::ModelSpec;
+use vla_runtime::config::{LayerSpec, ModelSpec};
+use vla_runtime::model::backward::{GradSample, LayerSalience};
 use vla_runtime::model::teacher::Positions;
 use vla_runtime::model::OpenVla;
 use vla_runtime::policy::open_checkpoint;
+use vla_runtime::Device;
 
 use crate::error::{Error, Result};
 use crate::prune::grad::{Decoder, LayerGrads, LayerWeights, Real, Sample};
@@ -85,35 +88,22 @@ impl LayerScores {
     }
 }
 
-/// Per-row reductions of `W ⊙ G` (`rows × cols`): (Σ_c s, Σ_c |s|) for each row.
-fn row_red<R: Real>(w: &[R], g: &[R], rows: usize, cols: usize) -> (Vec<f64>, Vec<f64>) {
-    let mut s = vec![0.0; rows];
-    let mut a = vec![0.0; rows];
+/// The row and column reductions of `W ⊙ G` (`rows × cols`) on the host, in f64.
+fn salience_of<R: Real>(w: &[R], g: &[R], rows: usize, cols: usize) -> Salience {
+    let mut out = Salience { row_sum: vec![0.0; rows], row_abs: vec![0.0; rows], col_sum: vec![0.0; cols], col_abs: vec![0.0; cols] };
     for r in 0..rows {
         for c in 0..cols {
             let x = w[r * cols + c].to_f64() * g[r * cols + c].to_f64();
-            s[r] += x;
-            a[r] += x.abs();
+            out.row_sum[r] += x;
+            out.row_abs[r] += x.abs();
+            out.col_sum[c] += x;
+            out.col_abs[c] += x.abs();
         }
     }
-    (s, a)
+    out
 }
 
-/// Per-column reductions of `W ⊙ G`: (Σ_r s, Σ_r |s|) for each column.
-fn col_red<R: Real>(w: &[R], g: &[R], rows: usize, cols: usize) -> (Vec<f64>, Vec<f64>) {
-    let mut s = vec![0.0; cols];
-    let mut a = vec![0.0; cols];
-    for r in 0..rows {
-        for c in 0..cols {
-            let x = w[r * cols + c].to_f64() * g[r * cols + c].to_f64();
-            s[c] += x;
-            a[c] += x.abs();
-        }
-    }
-    (s, a)
-}
-
-/// The group scores of one layer from its weights and the gradient of the loss.
+/// The group scores of one layer from its weights and the gradient of the loss (the f64 path).
 pub fn layer_scores<R: Real>(
     w: &LayerWeights<R>,
     g: &LayerGrads<R>,
@@ -121,9 +111,26 @@ pub fn layer_scores<R: Real>(
     head_dim: usize,
     variant: TaylorVariant,
 ) -> LayerScores {
-    let (nh, nkv, f) = (w.spec.num_heads, w.spec.num_kv_heads, w.spec.intermediate);
+    let (qw, kw, f) = (w.spec.num_heads * head_dim, w.spec.num_kv_heads * head_dim, w.spec.intermediate);
+    let heads = qw > 0;
+    let mlp = f > 0;
+    let sal = LayerSalience {
+        q: heads.then(|| salience_of(&w.q, &g.q, qw, hidden)),
+        k: heads.then(|| salience_of(&w.k, &g.k, kw, hidden)),
+        v: heads.then(|| salience_of(&w.v, &g.v, kw, hidden)),
+        o: heads.then(|| salience_of(&w.o, &g.o, hidden, qw)),
+        gate: mlp.then(|| salience_of(&w.gate, &g.gate, f, hidden)),
+        up: mlp.then(|| salience_of(&w.up, &g.up, f, hidden)),
+        down: mlp.then(|| salience_of(&w.down, &g.down, hidden, f)),
+    };
+    scores_from_salience(w.spec, head_dim, &sal, variant)
+}
+
+/// The group scores of one layer from the saliences of its matrices: a head group owns rows of q,
+/// k, v and columns of o; a channel owns a row of gate and up and a column of down.
+pub fn scores_from_salience(spec: LayerSpec, head_dim: usize, s: &LayerSalience, variant: TaylorVariant) -> LayerScores {
+    let (nh, nkv, f) = (spec.num_heads, spec.num_kv_heads, spec.intermediate);
     let group = nh.checked_div(nkv).unwrap_or(1);
-    let (qw, kw) = (nh * head_dim, nkv * head_dim);
     let unit_q = group * head_dim;
     // Per-vector score of the variant, and the signed sum.
     let score = |s: f64, a: f64| match variant {
@@ -133,27 +140,32 @@ pub fn layer_scores<R: Real>(
     };
     let mut heads = vec![0.0; nkv];
     let mut hs = vec![0.0; nkv];
-    let mut put = |v: (Vec<f64>, Vec<f64>), per: usize| {
-        for (i, (s, a)) in v.0.iter().zip(&v.1).enumerate() {
+    let mut put = |sum: &[f64], abs: &[f64], per: usize| {
+        for (i, (s, a)) in sum.iter().zip(abs).enumerate() {
             heads[i / per] += score(*s, *a);
             hs[i / per] += s;
         }
     };
-    if qw > 0 {
-        put(row_red(&w.q, &g.q, qw, hidden), unit_q);
-        put(row_red(&w.k, &g.k, kw, hidden), head_dim);
-        put(row_red(&w.v, &g.v, kw, hidden), head_dim);
-        put(col_red(&w.o, &g.o, hidden, qw), unit_q);
+    if nh > 0 {
+        if let Some(q) = &s.q {
+            put(&q.row_sum, &q.row_abs, unit_q);
+        }
+        for m in [&s.k, &s.v].into_iter().flatten() {
+            put(&m.row_sum, &m.row_abs, head_dim);
+        }
+        if let Some(o) = &s.o {
+            put(&o.col_sum, &o.col_abs, unit_q);
+        }
     }
     let mut channels = vec![0.0; f];
     let mut cs = vec![0.0; f];
     if f > 0 {
-        for v in [
-            row_red(&w.gate, &g.gate, f, hidden),
-            row_red(&w.up, &g.up, f, hidden),
-            col_red(&w.down, &g.down, hidden, f),
-        ] {
-            for (j, (s, a)) in v.0.iter().zip(&v.1).enumerate() {
+        fn rows(m: &Option<Salience>) -> Option<(&[f64], &[f64])> {
+            m.as_ref().map(|m| (&m.row_sum[..], &m.row_abs[..]))
+        }
+        let vecs = [rows(&s.gate), rows(&s.up), s.down.as_ref().map(|m| (&m.col_sum[..], &m.col_abs[..]))];
+        for (sum, abs) in vecs.into_iter().flatten() {
+            for (j, (s, a)) in sum.iter().zip(abs).enumerate() {
                 channels[j] += score(*s, *a);
                 cs[j] += s;
             }
@@ -177,6 +189,32 @@ pub fn taylor_scores<R: Real>(
     let (d, hd) = (dec.hidden, dec.head_dim);
     let loss = dec.backward(batch, |l, w, g| scores[l].add(&layer_scores(w, g, d, hd, variant)))?;
     Ok((scores, loss))
+}
+
+/// Taylor scores of every layer on the runtime's model and backend (f32; on the GPU with the CUDA
+/// backend): [`vla_runtime::model::Llama::taylor_pass`] reduces each layer's gradient to saliences as
+/// soon as the batch has gone through it. Returns (scores per layer, batch loss).
+pub fn taylor_scores_on<B: Backward>(
+    be: &B,
+    model: &OpenVla<B>,
+    batch: &[GradSample],
+    variant: TaylorVariant,
+) -> Result<(Vec<LayerScores>, f64)> {
+    let specs = model.llm.spec.layers.clone();
+    let hd = model.llm.spec.head_dim;
+    let mut scores = vec![LayerScores::default(); specs.len()];
+    let loss = model.llm.taylor_pass(be, batch, |l, sal| {
+        scores[l] = scores_from_salience(specs[l], hd, &sal, variant);
+        Ok(())
+    })?;
+    Ok((scores, loss))
+}
+
+/// The decoder-side sample of a calibration sample for [`taylor_scores_on`] (`x` from
+/// `OpenVla::decoder_input`).
+pub fn grad_sample(x: Vec<f32>, hidden: usize, prompt_len: usize, num_patches: usize, targets: &[u32]) -> GradSample {
+    let rows = x.len() / hidden.max(1);
+    GradSample { x, rows, first: num_patches + prompt_len - 1, targets: targets.to_vec() }
 }
 
 /// One calibration sample: preprocessed pixels, prompt ids (BOS first, 29871 last) and the
@@ -249,37 +287,31 @@ pub struct WpResult {
     pub planned_params: usize,
 }
 
-/// Scores, allocation and kept groups of WP on a loaded model (f64 gradients on the CPU).
-pub fn wp_decide(
-    model: &OpenVla<Cpu>,
-    ck: &vla_runtime::checkpoint::Checkpoint,
-    spec: &ModelSpec,
-    samples: &[CalibSample],
-    opts: &WpOptions,
-) -> Result<WpResult> {
+/// Scores, allocation and kept groups of WP on a model loaded on the backend `be` (the forward and
+/// backward passes run there: CPU for tests, CUDA for OpenVLA-7B).
+pub fn wp_decide<B: Backward>(be: &B, model: &OpenVla<B>, spec: &ModelSpec, samples: &[CalibSample], opts: &WpOptions) -> Result<WpResult> {
     if samples.is_empty() {
         return Err(Error::Usage("WP needs at least one calibration sample".into()));
     }
-    let be = Cpu;
     let n = spec.llm.layers.len();
     let max_text = samples.iter().map(|s| s.prompt.len()).max().unwrap_or(1);
     let max_new = samples.iter().map(|s| s.targets.len()).max().unwrap_or(1).max(1);
-    let mut ws = model.workspace(&be, max_text, max_new)?;
+    let mut ws = model.workspace(be, max_text, max_new)?;
     // §2.7: per-layer similarity, mean over samples of the per-token mean cosine.
     let mut sims = vec![0.0; n];
-    let mut batch: Vec<Sample<f64>> = Vec::with_capacity(samples.len());
+    let mut batch: Vec<GradSample> = Vec::with_capacity(samples.len());
     let t0 = Instant::now();
     for s in samples {
-        let tf = model.teacher_forced(&be, &mut ws, &s.pixels, &s.prompt, &s.targets, Positions::Last, None, true)?;
+        let tf = model.teacher_forced(be, &mut ws, &s.pixels, &s.prompt, &s.targets, Positions::Last, None, true)?;
         sims.iter_mut().zip(&tf.layer_cosine).for_each(|(a, b)| *a += b / samples.len() as f64);
-        let x = model.decoder_input(&be, &mut ws, &s.pixels, &s.prompt, &s.targets)?;
-        batch.push(to_sample(&x, spec.llm.hidden, s.prompt.len(), model.num_patches(), &s.targets));
+        let x = model.decoder_input(be, &mut ws, &s.pixels, &s.prompt, &s.targets)?;
+        batch.push(grad_sample(x, spec.llm.hidden, s.prompt.len(), model.num_patches(), &s.targets));
     }
+    drop(ws);
     info!(ms = t0.elapsed().as_secs_f64() * 1e3, "wp: similarities and decoder inputs");
-    let dec = Decoder::<f64>::load(ck, &spec.llm)?;
     let t1 = Instant::now();
-    let (scores, loss) = taylor_scores(&dec, &batch, opts.variant)?;
-    info!(ms = t1.elapsed().as_secs_f64() * 1e3, loss, "wp: Taylor scores");
+    let (scores, loss) = taylor_scores_on(be, model, &batch, opts.variant)?;
+    info!(ms = t1.elapsed().as_secs_f64() * 1e3, loss, backend = be.name(), "wp: Taylor scores");
     drop(batch);
     let stage = WidthStage {
         amount: opts.amount.unwrap_or(WidthAmount::Ratio(opts.ratio)),
@@ -331,8 +363,10 @@ pub fn wp_surgery(spec: &ModelSpec, r: &WpResult, protected: &Protected) -> Resu
     Ok(SurgeryPlan { layers, merge_norms: true })
 }
 
-/// WP on the model directory `input` with the calibration `samples`; writes the pruned model to `out`.
+/// WP on the model directory `input` with the calibration `samples`, its passes on `device`; writes
+/// the pruned model to `out`.
 pub fn width_prune(
+    device: Device,
     input: &Path,
     out: &Path,
     samples: &[CalibSample],
@@ -340,9 +374,16 @@ pub fn width_prune(
     wopts: &WriteOptions,
 ) -> Result<(surgery::Outcome, WpResult)> {
     let (_, spec, ck) = open_checkpoint(input)?;
-    let model = OpenVla::load(&Cpu, &ck, &spec)?;
-    let r = wp_decide(&model, &ck, &spec, samples, opts)?;
-    drop(model);
+    let r = match device {
+        Device::Cpu => wp_decide(&Cpu, &OpenVla::load(&Cpu, &ck, &spec)?, &spec, samples, opts)?,
+        #[cfg(feature = "cuda")]
+        Device::Cuda(n) => {
+            let be = vla_runtime::backend::cuda::Cuda::new(n)?;
+            wp_decide(&be, &OpenVla::load(&be, &ck, &spec)?, &spec, samples, opts)?
+        }
+        #[cfg(not(feature = "cuda"))]
+        Device::Cuda(n) => return Err(crate::prune::no_cuda(n)),
+    };
     drop(ck);
     let sp = wp_surgery(&spec, &r, &opts.protected)?;
     let decisions: Vec<Value> = (0..spec.llm.layers.len())

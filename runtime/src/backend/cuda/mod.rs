@@ -11,6 +11,7 @@
 //! never allocate, except the attention split scratch, which grows once to the largest decode shape
 //! seen (stream-ordered, before any graph capture).
 
+mod backward;
 mod device;
 pub mod floor;
 pub mod params;
@@ -236,6 +237,41 @@ impl Cuda {
         }
         .map_err(|e| err(format!("uploading a {rows}×{cols} matrix: {e}")))?;
         Ok(CudaMat { rows, cols, ld, data: dev })
+    }
+
+    /// RoPE (`rope`) or its inverse (`rope_inverse`) in place on rows `row0..row0+rows`.
+    #[allow(clippy::too_many_arguments)]
+    fn rope_kernel(
+        &self,
+        kernel: &'static str,
+        x: &mut CudaBuf,
+        row0: usize,
+        rows: usize,
+        heads: usize,
+        head_dim: usize,
+        pos0: usize,
+        theta: f32,
+    ) -> Result<()> {
+        let width = heads * head_dim;
+        check(x.len, (row0 + rows) * width, "rope")?;
+        let total = rows * heads * (head_dim / 2);
+        if total == 0 {
+            return Ok(());
+        }
+        let p = RopeParams {
+            x: ptr(&x.data, &self.stream) + 4 * (row0 * width) as u64,
+            pos_dev: 0,
+            rows: i32_of(rows, "rows")?,
+            heads: i32_of(heads, "heads")?,
+            hd: i32_of(head_dim, "head_dim")?,
+            ld: i32_of(width, "width")?,
+            pos0: {
+                i32_of(pos0 + rows, "position")?;
+                pos0 as i32
+            },
+            theta,
+        };
+        self.launch(kernel, (grid1d(total, 256), 1, 1), 256, 0, p)
     }
 
     fn launch<P: DeviceRepr>(&self, k: &'static str, grid: (u32, u32, u32), block: u32, smem: usize, p: P) -> Result<()> {
@@ -715,26 +751,7 @@ impl Backend for Cuda {
         pos0: usize,
         theta: f32,
     ) -> Result<()> {
-        let width = heads * head_dim;
-        check(x.len, (row0 + rows) * width, "rope")?;
-        let total = rows * heads * (head_dim / 2);
-        if total == 0 {
-            return Ok(());
-        }
-        let p = RopeParams {
-            x: ptr(&x.data, &self.stream) + 4 * (row0 * width) as u64,
-            pos_dev: 0,
-            rows: i32_of(rows, "rows")?,
-            heads: i32_of(heads, "heads")?,
-            hd: i32_of(head_dim, "head_dim")?,
-            ld: i32_of(width, "width")?,
-            pos0: {
-                i32_of(pos0 + rows, "position")?;
-                pos0 as i32
-            },
-            theta,
-        };
-        self.launch("rope", (grid1d(total, 256), 1, 1), 256, 0, p)
+        self.rope_kernel("rope", x, row0, rows, heads, head_dim, pos0, theta)
     }
 
     fn attention(

@@ -200,6 +200,86 @@ pub struct ArgmaxParams {
     pub slot: i32,
 }
 
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct MmParams {
+    pub a: u64,
+    pub b: u64,
+    pub c: u64,
+    pub a_rs: i64,
+    pub a_cs: i64,
+    pub b_rs: i64,
+    pub b_cs: i64,
+    pub m: i32,
+    pub n: i32,
+    pub k: i32,
+    pub ldc: i32,
+    pub accumulate: i32,
+    pub pad: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SalienceParams {
+    pub w: u64,
+    pub g: u64,
+    pub row_sum: u64,
+    pub row_abs: u64,
+    pub col_sum: u64,
+    pub col_abs: u64,
+    pub rows: i32,
+    pub cols: i32,
+    pub ldw: i32,
+    pub rows_per_block: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct AttnBwdParams {
+    pub q: u64,
+    pub k: u64,
+    pub v: u64,
+    pub o: u64,
+    pub d_o: u64,
+    pub dq: u64,
+    pub dk: u64,
+    pub dv: u64,
+    pub p: u64,
+    pub ds: u64,
+    pub q_rows: i32,
+    pub kv_rows: i32,
+    pub heads: i32,
+    pub kv_heads: i32,
+    pub hd: i32,
+    pub causal: i32,
+    pub offset: i32,
+    pub scale: f32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NormBackParams {
+    pub x: u64,
+    pub w: u64,
+    pub dy: u64,
+    pub dx: u64,
+    pub rows: i32,
+    pub dim: i32,
+    pub eps: f32,
+    pub pad: i32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SwigluBackParams {
+    pub a: u64,
+    pub b: u64,
+    pub dh: u64,
+    pub da: u64,
+    pub db: u64,
+    pub n: i64,
+}
+
 // SAFETY: plain-old-data `#[repr(C)]` structs of integers, floats and device addresses, laid out as
 // the CUDA structs they mirror (checked by the size test below).
 unsafe impl DeviceRepr for GemmParams {}
@@ -217,6 +297,11 @@ unsafe impl DeviceRepr for RandParams {}
 unsafe impl DeviceRepr for EmbedParams {}
 unsafe impl DeviceRepr for PatchParams {}
 unsafe impl DeviceRepr for ArgmaxParams {}
+unsafe impl DeviceRepr for MmParams {}
+unsafe impl DeviceRepr for SalienceParams {}
+unsafe impl DeviceRepr for AttnBwdParams {}
+unsafe impl DeviceRepr for NormBackParams {}
+unsafe impl DeviceRepr for SwigluBackParams {}
 
 #[cfg(test)]
 mod tests {
@@ -242,5 +327,10 @@ mod tests {
         assert_eq!(size_of::<EmbedParams>(), 56);
         assert_eq!(size_of::<PatchParams>(), 32);
         assert_eq!(size_of::<ArgmaxParams>(), 24);
+        assert_eq!(size_of::<MmParams>(), 80);
+        assert_eq!(size_of::<SalienceParams>(), 64);
+        assert_eq!(size_of::<AttnBwdParams>(), 112);
+        assert_eq!(size_of::<NormBackParams>(), 48);
+        assert_eq!(size_of::<SwigluBackParams>(), 48);
     }
 }

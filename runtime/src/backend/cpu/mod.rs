@@ -11,6 +11,8 @@ use super::{extent, Activation, AttentionShape, Backend, Layout};
 use crate::checkpoint::{Dtype, TensorRef};
 use crate::error::{Error, Result};
 
+mod backward;
+
 /// The CPU backend. Cheap to clone; it holds no state.
 #[derive(Debug, Clone, Default)]
 pub struct Cpu;
@@ -205,6 +207,32 @@ fn dense<'a>(x: &'a [f32], l: Layout, rows: usize, cols: usize, tmp: &'a mut Vec
     }
 }
 
+/// Rotate-half RoPE on rows `row0..row0+rows` by `sign` times the angle (`-1`: the inverse, which is
+/// the transpose, for the backward pass).
+#[allow(clippy::too_many_arguments)]
+fn rotate(x: &mut [f32], row0: usize, rows: usize, heads: usize, head_dim: usize, pos0: usize, theta: f32, sign: f32) -> Result<()> {
+    let width = heads * head_dim;
+    check(x.len(), (row0 + rows) * width, "rope")?;
+    let half = head_dim / 2;
+    // As transformers 4.40.1 computes them: inv_freq and angles in f32.
+    let inv_freq: Vec<f32> = (0..half).map(|i| 1.0 / theta.powf((2 * i) as f32 / head_dim as f32)).collect();
+    x[row0 * width..(row0 + rows) * width].par_chunks_mut(width.max(1)).enumerate().for_each(|(r, row)| {
+        let pos = (pos0 + r) as f32;
+        for i in 0..half {
+            let a = pos * inv_freq[i];
+            let (s, c) = a.sin_cos();
+            let s = sign * s;
+            for h in 0..heads {
+                let base = h * head_dim;
+                let (x1, x2) = (row[base + i], row[base + i + half]);
+                row[base + i] = x1 * c - x2 * s;
+                row[base + i + half] = x2 * c + x1 * s;
+            }
+        }
+    });
+    Ok(())
+}
+
 impl Backend for Cpu {
     type Buf = Vec<f32>;
     type Mat = CpuMat;
@@ -393,25 +421,7 @@ impl Backend for Cpu {
         pos0: usize,
         theta: f32,
     ) -> Result<()> {
-        let width = heads * head_dim;
-        check(x.len(), (row0 + rows) * width, "rope")?;
-        let half = head_dim / 2;
-        // As transformers 4.40.1 computes them: inv_freq and angles in f32.
-        let inv_freq: Vec<f32> = (0..half).map(|i| 1.0 / theta.powf((2 * i) as f32 / head_dim as f32)).collect();
-        x[row0 * width..(row0 + rows) * width].par_chunks_mut(width.max(1)).enumerate().for_each(|(r, row)| {
-            let pos = (pos0 + r) as f32;
-            for i in 0..half {
-                let a = pos * inv_freq[i];
-                let (s, c) = a.sin_cos();
-                for h in 0..heads {
-                    let base = h * head_dim;
-                    let (x1, x2) = (row[base + i], row[base + i + half]);
-                    row[base + i] = x1 * c - x2 * s;
-                    row[base + i + half] = x2 * c + x1 * s;
-                }
-            }
-        });
-        Ok(())
+        rotate(x, row0, rows, heads, head_dim, pos0, theta, 1.0)
     }
 
     fn attention(
