@@ -1,5 +1,6 @@
-//! The CUDA backend against the CPU reference backend: every op on fresh random inputs with the
-//! outputs poisoned (NaN) before the kernel runs, including the odd widths pruning produces; then the
+//! The CUDA backend against the CPU reference backend: every op (the backward ops of width
+//! pruning's Taylor pass too) on fresh random inputs with the outputs poisoned (NaN) before the
+//! kernel runs, including the odd widths pruning produces; the Taylor pass of the tiny model; then the
 //! whole policy on the golden cases (same 7 tokens as the CPU engine, final hidden state cosine ≥
 //! 0.999 against the float32 reference).
 //!
@@ -15,6 +16,7 @@ use half::bf16;
 use serde_json::Value;
 use vla_runtime::backend::cpu::Cpu;
 use vla_runtime::backend::cuda::{Cuda, CudaBuf};
+use vla_runtime::backend::backward::Backward;
 use vla_runtime::backend::{Activation, AttentionShape, Backend, Layout};
 use vla_runtime::image::RgbImage;
 use vla_runtime::{Device, Policy};
@@ -528,6 +530,174 @@ fn cuda_policy_matches_cpu_dense() {
 #[test]
 fn cuda_policy_matches_cpu_pruned() {
     check_policy(Variant::Pruned, "tiny-pruned.json");
+}
+
+// ---------------------------------------------------------------------------------------------
+// The backward ops (width pruning's Taylor pass) against the CPU reference: f32 on both sides,
+// random inputs, outputs poisoned unless the op accumulates.
+
+#[test]
+fn linear_backward_and_weight_grad_match_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(21);
+    let cpu = Cpu;
+    // (rows, outputs n, inputs k): prefill rows, pruned odd widths (k not a multiple of 8: padded
+    // rows), decode-like few rows, one 7B MLP block.
+    for &(rows, n, k) in &[(280, 96, 72), (37, 344, 100), (3, 131, 64), (280, 1376, 512)] {
+        let dy = rng.vec(rows * n, 1.0);
+        let w = rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt());
+        let (wc, wg) = (cpu.matrix_from_f32(&w, n, k).unwrap(), g.matrix_from_f32(&w, n, k).unwrap());
+        let dyg = upload(g, &dy);
+        for accumulate in [false, true] {
+            let o0 = rng.vec(rows * k, 1.0);
+            let mut want = o0.clone();
+            cpu.linear_backward(&dy, rows, &wc, accumulate, &mut want).unwrap();
+            let mut og = if accumulate { upload(g, &o0) } else { poisoned(g, rows * k) };
+            g.linear_backward(&dyg, rows, &wg, accumulate, &mut og).unwrap();
+            let tol = 2e-6 * (n as f64).sqrt().max(1.0);
+            assert_close(&g.read(&og, 0, rows * k).unwrap(), &want, tol, &format!("linear_backward rows {rows} n {n} k {k} accumulate {accumulate}"));
+        }
+        // Weight gradient, accumulated twice into random values (two samples of a batch).
+        let x = rng.vec(rows * k, 1.0);
+        let g0 = rng.vec(n * k, 1.0);
+        let mut want = g0.clone();
+        cpu.weight_grad(&dy, &x, rows, n, k, &mut want).unwrap();
+        cpu.weight_grad(&dy, &x, rows, n, k, &mut want).unwrap();
+        let (xg, mut gg) = (upload(g, &x), upload(g, &g0));
+        g.weight_grad(&dyg, &xg, rows, n, k, &mut gg).unwrap();
+        g.weight_grad(&dyg, &xg, rows, n, k, &mut gg).unwrap();
+        let tol = 2e-6 * (rows as f64).sqrt().max(1.0);
+        assert_close(&g.read(&gg, 0, n * k).unwrap(), &want, tol, &format!("weight_grad rows {rows} n {n} k {k}"));
+        // Saliences of W ⊙ G.
+        let sc = cpu.salience(&wc, &want).unwrap();
+        let sg = g.salience(&wg, &gg).unwrap();
+        for (what, a, b) in [("row_sum", &sg.row_sum, &sc.row_sum), ("row_abs", &sg.row_abs, &sc.row_abs), ("col_sum", &sg.col_sum, &sc.col_sum), ("col_abs", &sg.col_abs, &sc.col_abs)] {
+            let a: Vec<f32> = a.iter().map(|&x| x as f32).collect();
+            let b: Vec<f32> = b.iter().map(|&x| x as f32).collect();
+            assert_close(&a, &b, 1e-4, &format!("salience {what} {n}×{k}"));
+        }
+    }
+}
+
+#[test]
+fn norm_rope_swiglu_backward_match_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(22);
+    let cpu = Cpu;
+    for &(rows, dim) in &[(280, 4096), (7, 96), (33, 100)] {
+        let x = rng.vec(rows * dim, 2.0);
+        let w = rng.vec(dim, 1.0);
+        let dy = rng.vec(rows * dim, 1.0);
+        let dx0 = rng.vec(rows * dim, 1.0);
+        let mut want = dx0.clone();
+        cpu.rms_norm_backward(&x, rows, dim, &w, 1e-6, &dy, &mut want).unwrap();
+        let mut dxg = upload(g, &dx0);
+        g.rms_norm_backward(&upload(g, &x), rows, dim, &g.vector(&w).unwrap(), 1e-6, &upload(g, &dy), &mut dxg).unwrap();
+        assert_close(&g.read(&dxg, 0, rows * dim).unwrap(), &want, 1e-5, &format!("rms_norm_backward {rows}×{dim}"));
+    }
+    for &(rows, heads, hd, pos0) in &[(280, 32, 128, 0), (20, 3, 32, 7)] {
+        let x = rng.vec(rows * heads * hd, 1.0);
+        let mut want = x.clone();
+        cpu.rope_backward(&mut want, rows, heads, hd, pos0, 10000.0).unwrap();
+        let mut xg = upload(g, &x);
+        g.rope_backward(&mut xg, rows, heads, hd, pos0, 10000.0).unwrap();
+        assert_close(&g.read(&xg, 0, x.len()).unwrap(), &want, 1e-5, &format!("rope_backward rows {rows} heads {heads} hd {hd}"));
+    }
+    let n = 280 * 344 + 5;
+    let (a, b, dh) = (rng.vec(n, 4.0), rng.vec(n, 2.0), rng.vec(n, 1.0));
+    let (mut da, mut db) = (vec![0.0; n], vec![0.0; n]);
+    cpu.swiglu_backward(&a, &b, &dh, n, &mut da, &mut db).unwrap();
+    let (mut dag, mut dbg) = (poisoned(g, n), poisoned(g, n));
+    g.swiglu_backward(&upload(g, &a), &upload(g, &b), &upload(g, &dh), n, &mut dag, &mut dbg).unwrap();
+    assert_close(&g.read(&dag, 0, n).unwrap(), &da, 1e-5, "swiglu_backward da");
+    assert_close(&g.read(&dbg, 0, n).unwrap(), &db, 1e-5, "swiglu_backward db");
+}
+
+#[test]
+fn attention_backward_matches_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(23);
+    let cpu = Cpu;
+    // (q rows, kv rows, heads, kv heads, head dim, causal offset): the prefill of the tiny model and
+    // of OpenVLA-7B, GQA, queries after a prefix, and no mask.
+    for &(nq, nk, heads, kvh, hd, causal) in &[
+        (37, 37, 4, 4, 32, Some(0)),
+        (280, 280, 32, 32, 128, Some(0)),
+        (45, 45, 6, 2, 64, Some(0)),
+        (5, 20, 4, 2, 80, Some(15)),
+        (17, 23, 2, 1, 96, None),
+    ] {
+        let (qw, kw) = (heads * hd, kvh * hd);
+        let shape = AttentionShape { q_rows: nq, kv_rows: nk, num_heads: heads, num_kv_heads: kvh, head_dim: hd, causal_offset: causal, scale: 1.0 / (hd as f32).sqrt() };
+        let (q, k, v) = (rng.vec(nq * qw, 2.0), rng.vec(nk * kw, 2.0), rng.vec(nk * kw, 1.0));
+        let dout = rng.vec(nq * qw, 1.0);
+        let mut out = vec![0.0; nq * qw];
+        cpu.attention(&q, Layout::rows(qw, 0), &k, Layout::rows(kw, 0), &v, Layout::rows(kw, 0), shape, &mut out).unwrap();
+        let (mut dq, mut dk, mut dv) = (vec![0.0; nq * qw], vec![0.0; nk * kw], vec![0.0; nk * kw]);
+        cpu.attention_backward(&q, &k, &v, &out, &dout, shape, &mut dq, &mut dk, &mut dv).unwrap();
+        let (mut dqg, mut dkg, mut dvg) = (poisoned(g, nq * qw), poisoned(g, nk * kw), poisoned(g, nk * kw));
+        let (qg, kg, vg, og, dog) = (upload(g, &q), upload(g, &k), upload(g, &v), upload(g, &out), upload(g, &dout));
+        g.attention_backward(&qg, &kg, &vg, &og, &dog, shape, &mut dqg, &mut dkg, &mut dvg).unwrap();
+        let what = format!("attention_backward q {nq} kv {nk} heads {heads}/{kvh} hd {hd} causal {causal:?}");
+        assert_close(&g.read(&dqg, 0, nq * qw).unwrap(), &dq, 1e-4, &format!("{what} dq"));
+        assert_close(&g.read(&dkg, 0, nk * kw).unwrap(), &dk, 1e-4, &format!("{what} dk"));
+        assert_close(&g.read(&dvg, 0, nk * kw).unwrap(), &dv, 1e-4, &format!("{what} dv"));
+    }
+}
+
+/// The whole Taylor pass of WP on the tiny model, GPU vs CPU: the GPU's forward rounds the
+/// activations of its tensor-core products to bf16 (as inference does), so the gradients differ at
+/// bf16 level; the loss must agree to 1e-2 (relative), every layer's score vectors to cosine ≥ 0.999
+/// and to 5e-2 of their largest element, and both must keep the same top half of the channels in
+/// at least 90 % of places.
+#[test]
+fn taylor_pass_matches_cpu() {
+    use vla_runtime::image::{pixel_values, PreprocessorConfig};
+    use vla_runtime::model::OpenVla;
+    use vla_runtime::policy::open_checkpoint;
+    use vla_runtime::prompt::PromptTokenizer;
+    use vla_tools::prune::surgery::top_indices;
+    use vla_tools::prune::taylor::{grad_sample, taylor_scores_on, TaylorVariant};
+
+    let g = gpu();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("model");
+    write_tiny(&dir, 0, Variant::Dense).unwrap();
+    let (_, spec, ck) = open_checkpoint(&dir).unwrap();
+    let tok = PromptTokenizer::load(&dir).unwrap();
+    let pre = PreprocessorConfig::load(&dir).unwrap();
+    let items = [("put the eggplant in the basket", 5u64, [31872u32, 31900, 31744, 31999, 31800, 31850, 31744]), ("open the top drawer", 9, [31750, 31761, 31990, 31801, 31877, 31765, 31999])];
+    let mc = OpenVla::load(&Cpu, &ck, &spec).unwrap();
+    let mg = OpenVla::load(g, &ck, &spec).unwrap();
+    let mut ws = mc.workspace(&Cpu, 64, 8).unwrap();
+    let d = spec.llm.hidden;
+    let batch: Vec<_> = items
+        .iter()
+        .map(|(ins, seed, t)| {
+            let px = pixel_values(&vla_tools::sample::example_frame(320, 240, *seed), &pre).unwrap();
+            let prompt = tok.prompt_ids(ins).unwrap();
+            let x = mc.decoder_input(&Cpu, &mut ws, &px, &prompt, t).unwrap();
+            grad_sample(x, d, prompt.len(), mc.num_patches(), t)
+        })
+        .collect();
+    let (sc, lc) = taylor_scores_on(&Cpu, &mc, &batch, TaylorVariant::ParamFirst).unwrap();
+    let (sg, lg) = taylor_scores_on(g, &mg, &batch, TaylorVariant::ParamFirst).unwrap();
+    eprintln!("taylor pass: loss gpu {lg:.6} cpu {lc:.6}");
+    assert!((lg - lc).abs() < 1e-2 * lc, "loss gpu {lg} vs cpu {lc}");
+    for (l, (a, b)) in sg.iter().zip(&sc).enumerate() {
+        for (what, x, y) in [("heads", &a.heads, &b.heads), ("channels", &a.channels, &b.channels), ("channel_signed", &a.channel_signed, &b.channel_signed)] {
+            let xf: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+            let cos = cosine(&xf, y);
+            let m = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let e = x.iter().zip(y).fold(0.0f64, |e, (p, q)| e.max((p - q).abs())) / m;
+            eprintln!("layer {l} {what}: cosine {cos:.6}, max error {e:.2e} of the largest");
+            assert!(cos >= 0.999 && e < 5e-2, "layer {l} {what}: cosine {cos}, max error {e}");
+        }
+        let half = a.channels.len() / 2;
+        let (ta, tb) = (top_indices(&a.channels, half), top_indices(&b.channels, half));
+        let same = ta.iter().filter(|i| tb.contains(i)).count();
+        assert!(same * 10 >= half * 9, "layer {l}: top-half channels agree in {same} of {half}");
+    }
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -12,7 +12,6 @@ use std::path::{Path, PathBuf};
 use half::bf16;
 use serde_json::{json, Value};
 use vla_runtime::policy::open_checkpoint;
-use vla_runtime::rng::Rng;
 use vla_runtime::{Device, Policy};
 use vla_tools::prune::calib::{self, CalibSet};
 use vla_tools::prune::dwip::{dwip, DwipOptions};
@@ -20,27 +19,13 @@ use vla_tools::prune::plan_recipe;
 use vla_tools::prune::recipe::Recipe;
 use vla_tools::tiny::{write_tiny, Variant};
 
-const TASKS: [&str; 3] = ["put the bowl on the plate", "open the top drawer", "pick up the black bowl"];
-
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
 /// A calibration set of `n` frames (PNG example frames, 3 tasks, random actions).
 fn calib_set(dir: &Path, n: usize) -> CalibSet {
-    std::fs::create_dir_all(dir.join("frames")).unwrap();
-    let mut rng = Rng::new(5);
-    let mut lines = String::new();
-    for i in 0..8 {
-        let name = format!("frames/f{i}.png");
-        vla_tools::sample::example_frame(64, 48, i as u64).save_png(dir.join(&name)).unwrap();
-        let mut a: Vec<f64> = (0..6).map(|_| rng.unit() * 1.2 - 0.6).collect();
-        a.push(if rng.unit() < 0.5 { 0.0 } else { 1.0 });
-        lines.push_str(&json!({"image": name, "instruction": TASKS[i % 3], "action": a}).to_string());
-        lines.push('\n');
-    }
-    let m = dir.join("manifest.jsonl");
-    std::fs::write(&m, lines).unwrap();
+    let m = vla_tools::sample::write_manifest(dir, 8, 64, 48, 5).unwrap();
     let frames = calib::read_manifest(&m, false).unwrap();
     calib::build(&frames, n, 0, 1, json!({"kind": "jsonl"})).unwrap()
 }

@@ -132,3 +132,32 @@ fn dlp_rejects_an_unknown_device_before_any_work() {
     assert!(err.contains("gpu7"), "{err}");
     assert!(!tmp.path().join("out").exists());
 }
+
+/// `wp` and `dwip` check `--device` before reading anything; without the `cuda` feature, `cuda`
+/// is refused with the reason.
+#[test]
+fn wp_and_dwip_check_the_device_before_any_work() {
+    let tmp = tempfile::tempdir().unwrap();
+    let recipe = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/recipes/tiny-demo.toml");
+    for (args, want) in [
+        (vec!["wp", "--ratio", "0.3", "--device", "tpu"], "tpu"),
+        (vec!["dwip", "--device", "gpu7", "--recipe", recipe.to_str().unwrap()], "gpu7"),
+        #[cfg(not(feature = "cuda"))]
+        (vec!["dwip", "--device", "cuda", "--recipe", recipe.to_str().unwrap()], "--features cuda"),
+    ] {
+        let out = vla_prune()
+            .args(&args)
+            .arg("--model")
+            .arg(tmp.path().join("no-model"))
+            .arg("--calib")
+            .arg(tmp.path().join("no-calib.json"))
+            .arg("--out")
+            .arg(tmp.path().join("out"))
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(want), "{args:?}: {err}");
+        assert!(!tmp.path().join("out").exists());
+    }
+}

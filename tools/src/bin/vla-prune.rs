@@ -439,6 +439,7 @@ fn run(cli: Cli) -> Result<()> {
             quiet,
         } => {
             let device: vla_runtime::Device = device.parse()?;
+            vla_tools::prune::check_device(device)?;
             let c = CalibSet::load(&cpath)?;
             let t0 = Instant::now();
             let prep = proxy::prepare(&model, &c, &c.samples)?;
@@ -508,6 +509,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Wp { model, calib: cpath, out, ratio, round_mlp_to, protected, device, json, quiet } => {
             let device: vla_runtime::Device = device.parse()?;
+            vla_tools::prune::check_device(device)?;
             let c = CalibSet::load(&cpath)?;
             let t0 = Instant::now();
             let samples: Vec<CalibSample> = proxy::prepare(&model, &c, &c.samples)?
@@ -605,6 +607,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Dwip { recipe, model, calib: cpath, out, shard_bytes, device, json, quiet } => {
             let device: vla_runtime::Device = device.parse()?;
+            vla_tools::prune::check_device(device)?;
             let r = Recipe::load(&recipe)?;
             let c = CalibSet::load(&cpath)?;
             let o = dwip::DwipOptions { progress: !(quiet || json), shard_bytes, calib_path: Some(cpath.clone()), device };

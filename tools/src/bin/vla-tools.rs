@@ -38,6 +38,22 @@ enum Cmd {
         #[arg(long)]
         shard_bytes: Option<usize>,
     },
+    /// Write a calibration manifest of procedural example frames (PNG) with instructions and random
+    /// 7-D actions, for `vla-prune calib` when no demonstrations exist (synthetic-weight runs).
+    MakeManifest {
+        /// Folder for `manifest.jsonl` and `frames/`.
+        #[arg(long)]
+        out: PathBuf,
+        /// Number of frames.
+        #[arg(long, default_value_t = 40)]
+        n: usize,
+        #[arg(long, default_value_t = 320)]
+        width: u32,
+        #[arg(long, default_value_t = 240)]
+        height: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -54,6 +70,10 @@ fn run(cli: Cli) -> Result<()> {
             };
             synthetic::write_synthetic(&config, &out, seed, shard, true)?;
             println!("wrote {}", out.display());
+        }
+        Cmd::MakeManifest { out, n, width, height, seed } => {
+            let m = vla_tools::sample::write_manifest(&out, n, width, height, seed)?;
+            println!("wrote {} ({n} frames)", m.display());
         }
     }
     Ok(())

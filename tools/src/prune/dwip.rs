@@ -280,6 +280,7 @@ fn bar(progress: bool) -> ProgressBar {
 pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &DwipOptions) -> Result<DwipOutcome> {
     let t0 = Instant::now();
     check_recipe(recipe).map_err(|e| Error::Usage(e.to_string()))?;
+    crate::prune::check_device(opts.device)?;
     let (_, spec0, ck0) = open_checkpoint(model)?;
     let base_total = ck0.num_params();
     drop(ck0);

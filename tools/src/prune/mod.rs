@@ -34,6 +34,16 @@ pub(crate) fn no_cuda(n: usize) -> crate::error::Error {
     vla_runtime::Error::Backend { backend: "cuda", msg: format!("cuda:{n} requested, but vla-tools was built without `--features cuda`") }
         .into()
 }
+
+/// Refuses a device this build cannot drive (commands call it before reading any input).
+pub fn check_device(device: vla_runtime::Device) -> Result<()> {
+    #[cfg(not(feature = "cuda"))]
+    if let vla_runtime::Device::Cuda(n) = device {
+        return Err(no_cuda(n));
+    }
+    let _ = device;
+    Ok(())
+}
 use std::path::{Path, PathBuf};
 
 use serde_json::{json, Value};

@@ -272,3 +272,107 @@ impl Backward for Cpu {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::{Backend, Layout};
+    use crate::rng::Rng;
+
+    fn vec(rng: &mut Rng, n: usize, scale: f32) -> Vec<f32> {
+        (0..n).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect()
+    }
+
+    /// `Σ dout ⊙ attention(q, k, v)` in f64 arithmetic of the f32 op.
+    fn objective(q: &[f32], k: &[f32], v: &[f32], dout: &[f32], s: AttentionShape) -> f64 {
+        let (qw, kw) = (s.num_heads * s.head_dim, s.num_kv_heads * s.head_dim);
+        let mut out = vec![0.0f32; s.q_rows * qw];
+        Cpu.attention(&q.to_vec(), Layout::rows(qw, 0), &k.to_vec(), Layout::rows(kw, 0), &v.to_vec(), Layout::rows(kw, 0), s, &mut out).unwrap();
+        out.iter().zip(dout).map(|(a, b)| *a as f64 * *b as f64).sum()
+    }
+
+    /// The attention gradients equal central differences of `Σ dout ⊙ out` (GQA, queries after a
+    /// prefix, and no mask), for a sample of elements of q, k and v.
+    #[test]
+    fn attention_backward_matches_central_differences() {
+        let mut rng = Rng::new(3);
+        for (nq, nk, heads, kvh, hd, causal) in [(6, 6, 4, 2, 8, Some(0)), (3, 9, 2, 1, 4, Some(6)), (4, 5, 2, 2, 4, None)] {
+            let s = AttentionShape { q_rows: nq, kv_rows: nk, num_heads: heads, num_kv_heads: kvh, head_dim: hd, causal_offset: causal, scale: 0.7 };
+            let (qw, kw) = (heads * hd, kvh * hd);
+            let (q, k, v, dout) = (vec(&mut rng, nq * qw, 1.0), vec(&mut rng, nk * kw, 1.0), vec(&mut rng, nk * kw, 1.0), vec(&mut rng, nq * qw, 1.0));
+            let mut out = vec![0.0f32; nq * qw];
+            Cpu.attention(&q, Layout::rows(qw, 0), &k, Layout::rows(kw, 0), &v, Layout::rows(kw, 0), s, &mut out).unwrap();
+            let (mut dq, mut dk, mut dv) = (vec![f32::NAN; nq * qw], vec![f32::NAN; nk * kw], vec![f32::NAN; nk * kw]);
+            Cpu.attention_backward(&q, &k, &v, &out, &dout, s, &mut dq, &mut dk, &mut dv).unwrap();
+            let h = 1e-2f32;
+            let mut worst = 0.0f64;
+            for which in 0..3 {
+                let (base, grad) = match which {
+                    0 => (&q, &dq),
+                    1 => (&k, &dk),
+                    _ => (&v, &dv),
+                };
+                for i in (0..base.len()).step_by(3) {
+                    let mut p = base.clone();
+                    p[i] += h;
+                    let mut m = base.clone();
+                    m[i] -= h;
+                    let (fp, fm) = match which {
+                        0 => (objective(&p, &k, &v, &dout, s), objective(&m, &k, &v, &dout, s)),
+                        1 => (objective(&q, &p, &v, &dout, s), objective(&q, &m, &v, &dout, s)),
+                        _ => (objective(&q, &k, &p, &dout, s), objective(&q, &k, &m, &dout, s)),
+                    };
+                    let fd = (fp - fm) / (2.0 * h as f64);
+                    let e = (fd - grad[i] as f64).abs();
+                    worst = worst.max(e);
+                    assert!(e < 2e-3 * (1.0 + fd.abs()), "{s:?} tensor {which} element {i}: backward {} vs finite difference {fd}", grad[i]);
+                }
+            }
+            assert!(worst.is_finite());
+        }
+    }
+
+    /// RMSNorm's backward and SwiGLU's backward against central differences; RoPE's backward is the
+    /// inverse rotation.
+    #[test]
+    fn norm_swiglu_rope_backward_match_their_forward() {
+        let mut rng = Rng::new(4);
+        let (rows, dim) = (3, 10);
+        let (x, w, dy) = (vec(&mut rng, rows * dim, 2.0), vec(&mut rng, dim, 1.0), vec(&mut rng, rows * dim, 1.0));
+        let f = |x: &[f32]| -> f64 {
+            let mut y = vec![0.0f32; rows * dim];
+            Cpu.rms_norm(&x.to_vec(), 0, rows, dim, &w, 1e-5, &mut y).unwrap();
+            y.iter().zip(&dy).map(|(a, b)| *a as f64 * *b as f64).sum()
+        };
+        let mut dx = vec(&mut rng, rows * dim, 1.0);
+        let dx0 = dx.clone();
+        Cpu.rms_norm_backward(&x, rows, dim, &w, 1e-5, &dy, &mut dx).unwrap();
+        for i in 0..x.len() {
+            let (mut p, mut m) = (x.clone(), x.clone());
+            p[i] += 1e-2;
+            m[i] -= 1e-2;
+            let fd = (f(&p) - f(&m)) / 2e-2;
+            let got = (dx[i] - dx0[i]) as f64;
+            assert!((fd - got).abs() < 1e-3 * (1.0 + fd.abs()), "rms_norm element {i}: {got} vs {fd}");
+        }
+        let n = 50;
+        let (a, b, dh) = (vec(&mut rng, n, 4.0), vec(&mut rng, n, 2.0), vec(&mut rng, n, 1.0));
+        let (mut da, mut db) = (vec![f32::NAN; n], vec![f32::NAN; n]);
+        Cpu.swiglu_backward(&a, &b, &dh, n, &mut da, &mut db).unwrap();
+        let silu = |x: f64| x / (1.0 + (-x).exp());
+        for i in 0..n {
+            let (x, y, e) = (a[i] as f64, b[i] as f64, 1e-4);
+            let fda = dh[i] as f64 * y * (silu(x + e) - silu(x - e)) / (2.0 * e);
+            assert!((fda - da[i] as f64).abs() < 1e-4 * (1.0 + fda.abs()), "swiglu da {i}");
+            assert!((dh[i] as f64 * silu(x) - db[i] as f64).abs() < 1e-5 * (1.0 + db[i].abs() as f64), "swiglu db {i}");
+        }
+        let (heads, hd) = (2, 8);
+        let x0 = vec(&mut rng, 5 * heads * hd, 1.0);
+        let mut x = x0.clone();
+        Cpu.rope(&mut x, 0, 5, heads, hd, 3, 10000.0).unwrap();
+        Cpu.rope_backward(&mut x, 5, heads, hd, 3, 10000.0).unwrap();
+        for (a, b) in x.iter().zip(&x0) {
+            assert!((a - b).abs() < 1e-5, "rope then its backward: {a} vs {b}");
+        }
+    }
+}

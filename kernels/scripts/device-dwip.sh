@@ -1,0 +1,29 @@
+#!/bin/bash
+# One device call: `vla-prune dwip` (DLP 30 % + WP 32 % to 4.3 B, 30 calibration samples) on
+# OpenVLA-7B-shaped synthetic weights written to the device's disk, with the peak GPU memory (sampled
+# by nvidia-smi every 200 ms) and the peak host memory (/usr/bin/time), then one action from the
+# pruned checkpoint on the GPU. Expects .device-bin/{vla,vla-tools,vla-prune} (release, --features
+# cuda). Results in $OUT: summary.txt, dwip.json, dwip.log, gpu-mem.csv.
+export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
+export VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
+B=.device-bin; S=$OUT/summary.txt; W=${VLA_DWIP_WORK:-/tmp/dwip}
+mkdir -p $W
+(date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) | tee $S
+echo "== synthetic 7B weights" >> $S
+/usr/bin/time -f "make-synthetic %e s, peak RSS %M kB" $B/vla-tools make-synthetic --config configs/openvla-7b.json --out $W/synth7b 2>> $S >/dev/null; echo "rc $?" >> $S
+echo "== calibration set (30 + 8 held out)" >> $S
+$B/vla-tools make-manifest --out $W/frames --n 40 >> $S 2>&1
+$B/vla-prune calib --manifest $W/frames/manifest.jsonl --out $W/calib.json --n 30 --heldout 8 >> $S 2>&1; echo "rc $?" >> $S
+echo "== dwip (table4-dlp30-wp32)" >> $S
+nvidia-smi --query-gpu=timestamp,memory.used --format=csv,noheader,nounits -lms 200 > $OUT/gpu-mem.csv &
+SMI=$!
+/usr/bin/time -f "dwip %e s wall, peak RSS %M kB" timeout ${T_DWIP:-900} $B/vla-prune dwip --recipe configs/recipes/table4-dlp30-wp32.toml \
+  --model $W/synth7b --calib $W/calib.json --out $W/pruned --device cuda --json > $OUT/dwip.json 2> $OUT/dwip.log
+echo "dwip rc $?" >> $S
+kill $SMI
+tail -2 $OUT/dwip.log >> $S
+awk -F', ' 'NR == 1 || $2 > m { m = $2 } END { print "peak GPU memory used " m " MiB (whole device, sampled every 200 ms)" }' $OUT/gpu-mem.csv >> $S
+python3 -c "import json,sys; d=json.load(open('$OUT/dwip.json')); print('planned', d.get('planned_parameters'), 'written', d.get('total_parameters'), 'seconds', d.get('seconds'))" >> $S 2>&1
+echo "== pruned checkpoint on the GPU" >> $S
+timeout 120 $B/vla run --model $W/pruned --image tests/golden/images/scene_224.png --instruction "open the top drawer" --device cuda --json >> $S 2>&1; echo "rc $?" >> $S
+cat $S
