@@ -198,12 +198,23 @@ fn a_recipe_the_pipeline_cannot_run_writes_nothing() {
     write_tiny(&model, 0, Variant::Dense).unwrap();
     let c = calib_set(tmp.path(), 2);
     let text = std::fs::read_to_string(repo().join("configs/recipes/tiny-demo.toml")).unwrap();
-    let bad = text.replace("round_mlp_to = 8", "round_mlp_to = 8\niterative_steps = 4");
+    let bad = text.replace("round_mlp_to = 8", "round_mlp_to = 8\nimportance = \"param_mix\"");
     let recipe = Recipe::parse(&bad, Path::new("configs/recipes/bad.toml")).unwrap();
     let out = tmp.path().join("never");
     let e = dwip(&recipe, &model, &c, &out, &quiet()).unwrap_err().to_string();
-    assert!(e.contains("width.iterative_steps") && e.contains("bad.toml"), "{e}");
+    assert!(e.contains("width.importance") && e.contains("bad.toml"), "{e}");
     assert!(!out.exists());
+    // Iterative WP runs: two steps, both recorded, same parameter count as one shot.
+    let two = Recipe::parse(&text.replace("round_mlp_to = 8", "round_mlp_to = 8\niterative_steps = 2"), Path::new("two.toml")).unwrap();
+    let one = Recipe::parse(&text, Path::new("one.toml")).unwrap();
+    let (o2, o1) = (tmp.path().join("two"), tmp.path().join("one"));
+    let r2 = dwip(&two, &model, &c, &o2, &quiet()).unwrap();
+    let r1 = dwip(&one, &model, &c, &o1, &quiet()).unwrap();
+    assert_eq!(r2.total_parameters, r1.total_parameters);
+    let raw: Value = serde_json::from_str(&std::fs::read_to_string(o2.join("config.json")).unwrap()).unwrap();
+    let w = &raw["dwip"]["decisions"]["width"];
+    assert_eq!(w["iterative_steps"], 2);
+    assert_eq!(w["step_losses"].as_array().map(|a| a.len()), Some(2));
     // A depth-only target that the depth stage cannot reach is refused before writing too.
     let depth_only = "[[depth]]\nmethod = \"dlp\"\ntarget_params = 9.0e6\nprotected = [0, -1]\ntau = 0.0\n";
     let recipe = Recipe::parse(depth_only, Path::new("configs/recipes/depth-only.toml")).unwrap();

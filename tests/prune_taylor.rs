@@ -350,3 +350,31 @@ fn backend_taylor_pass_matches_the_f64_reference() {
     }
     eprintln!("backend Taylor pass vs f64 reference: worst relative error {worst:.2e}");
 }
+
+/// Iterative WP (T = 3 steps, §6.6) reaches the one-shot widths and parameter count, scores the
+/// survivors again at every step (one loss per step, each on a smaller model), keeps only groups
+/// that were still there, and writes a model the runtime runs.
+#[test]
+fn iterative_wp_reaches_the_one_shot_widths() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tiny(tmp.path());
+    let cal = calib(&dir);
+    let wopts = WriteOptions { progress: false, ..WriteOptions::default() };
+    let one = WpOptions { ratio: 0.6, ..WpOptions::default() };
+    let (o1, r1) = width_prune(Device::Cpu, &dir, &tmp.path().join("wp1"), &cal, &one, &wopts).unwrap();
+    let three = WpOptions { steps: 3, ..one.clone() };
+    let (o3, r3) = width_prune(Device::Cpu, &dir, &tmp.path().join("wp3"), &cal, &three, &wopts).unwrap();
+    assert_eq!(r3.step_losses.len(), 3);
+    assert_eq!(r3.step_losses[0], r1.loss);
+    assert!(r3.step_losses.iter().all(|l| l.is_finite() && *l > 0.0));
+    assert_ne!(r3.step_losses[1], r3.step_losses[0], "step 2 scores a pruned model");
+    for i in 0..r1.kept_heads.len() {
+        assert_eq!(r3.kept_heads[i].len(), r1.kept_heads[i].len(), "layer {i} heads");
+        assert_eq!(r3.kept_channels[i].len(), r1.kept_channels[i].len(), "layer {i} channels");
+        assert!(r3.kept_channels[i].windows(2).all(|w| w[0] < w[1]), "layer {i}: ascending");
+    }
+    assert_eq!(o3.total_parameters, o1.total_parameters);
+    assert_eq!(r3.planned_params, o3.total_parameters);
+    let frame = example_frame(320, 240, 5);
+    Policy::load(tmp.path().join("wp3"), Device::Cpu).unwrap().predict(&frame, "open the top drawer").unwrap();
+}

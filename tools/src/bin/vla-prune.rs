@@ -177,6 +177,9 @@ enum Cmd {
         round_mlp_to: usize,
         #[arg(long, default_value = "0,1,-1")]
         protected: String,
+        /// Pruning steps: each re-scores the surviving groups and prunes to ratio·t/steps (1 = one shot).
+        #[arg(long, default_value_t = 1)]
+        steps: usize,
         /// Where the forward and backward passes run: cpu or cuda[:N] (`cuda` needs a build with
         /// `--features cuda`).
         #[arg(long, default_value = "cpu")]
@@ -507,7 +510,7 @@ fn run(cli: Cli) -> Result<()> {
                 println!("\nwrote {}", oc.out.display());
             }
         }
-        Cmd::Wp { model, calib: cpath, out, ratio, round_mlp_to, protected, device, json, quiet } => {
+        Cmd::Wp { model, calib: cpath, out, ratio, round_mlp_to, protected, steps, device, json, quiet } => {
             let device: vla_runtime::Device = device.parse()?;
             vla_tools::prune::check_device(device)?;
             let c = CalibSet::load(&cpath)?;
@@ -516,12 +519,16 @@ fn run(cli: Cli) -> Result<()> {
                 .into_iter()
                 .map(|p| CalibSample { pixels: p.pixels, prompt: p.prompt, targets: p.targets })
                 .collect();
-            let opts = WpOptions { ratio, round_mlp_to, protected: Protected::parse(&protected)?, ..WpOptions::default() };
+            if steps == 0 {
+                return Err(Error::Usage("--steps must be at least 1".into()));
+            }
+            let opts = WpOptions { ratio, round_mlp_to, protected: Protected::parse(&protected)?, steps, ..WpOptions::default() };
             let wopts = WriteOptions { progress: !(quiet || json), ..WriteOptions::default() };
             let (oc, r) = width_prune(device, &model, &out, &samples, &opts, &wopts)?;
             if json {
                 let v = json!({"out": oc.out, "decoder_layers": oc.decoder_layers, "total_parameters": oc.total_parameters,
-                    "loss": r.loss, "similarities": r.similarities, "ratios": r.ratios, "seconds": t0.elapsed().as_secs_f64()});
+                    "loss": r.loss, "step_losses": r.step_losses, "similarities": r.similarities, "ratios": r.ratios,
+                    "seconds": t0.elapsed().as_secs_f64()});
                 println!("{v}");
             } else {
                 print!("{}", oc.report.markdown());

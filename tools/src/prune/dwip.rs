@@ -37,8 +37,8 @@
 //!
 //! [`check_recipe`] returns a [`RecipeError`] for what the pipeline cannot run: no stage at all, a
 //! `drop` depth stage (no selection method), `hidden_positions = "all"`, the second-order Taylor
-//! variants, group reductions other than `sum`, iterative WP (`iterative_steps > 1`), and DLP stages
-//! that disagree on `merge_norms`.
+//! variants, group reductions other than `sum`, and DLP stages that disagree on `merge_norms`.
+//! Iterative WP (`iterative_steps = T > 1`) runs [`taylor::wp_decide_dir`]'s T steps.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -47,12 +47,9 @@ use std::time::Instant;
 use serde::Serialize;
 use serde_json::{json, Value};
 use tracing::{info, warn};
-use vla_runtime::backend::cpu::Cpu;
 use vla_runtime::config::{LayerSpec, ModelSpec};
 use vla_runtime::model::teacher::Positions;
-use vla_runtime::model::OpenVla;
 use vla_runtime::policy::open_checkpoint;
-use vla_runtime::Device;
 
 use crate::error::{Error, Result};
 use crate::prune::calib::CalibSet;
@@ -129,13 +126,6 @@ pub fn check_recipe(r: &Recipe) -> std::result::Result<(), RecipeError> {
                 "width.reduction".into(),
                 &format!("{:?}", serde_json::to_value(w.reduction).unwrap_or_default()),
                 "only the group reduction \"sum\" is implemented",
-            ));
-        }
-        if w.iterative_steps != 1 {
-            return Err(unsupported(
-                "width.iterative_steps".into(),
-                &w.iterative_steps.to_string(),
-                "iterative WP (re-scoring after partial removal, §6.6) is not implemented: use 1 (one shot)",
             ));
         }
     }
@@ -470,24 +460,14 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
             round_mlp_to: w.round_mlp_to,
             protected: w.protected.clone(),
             variant,
+            steps: w.iterative_steps,
         };
         let samples: Vec<CalibSample> = prep_cal
             .iter()
             .map(|p| CalibSample { pixels: p.pixels.clone(), prompt: p.prompt.clone(), targets: p.targets.clone() })
             .collect();
         let tw = Instant::now();
-        let (_, spec_w, ck) = open_checkpoint(&cur_dir)?;
-        let r = match opts.device {
-            Device::Cpu => taylor::wp_decide(&Cpu, &OpenVla::load(&Cpu, &ck, &spec_w)?, &spec_w, &samples, &wopts)?,
-            #[cfg(feature = "cuda")]
-            Device::Cuda(n) => {
-                let be = vla_runtime::backend::cuda::Cuda::new(n)?;
-                taylor::wp_decide(&be, &OpenVla::load(&be, &ck, &spec_w)?, &spec_w, &samples, &wopts)?
-            }
-            #[cfg(not(feature = "cuda"))]
-            Device::Cuda(n) => return Err(crate::prune::no_cuda(n)),
-        };
-        drop(ck);
+        let r = taylor::wp_decide_dir(opts.device, &cur_dir, &samples, &wopts)?;
         info!(s = tw.elapsed().as_secs_f64(), params = r.planned_params, "dwip: width stage decided");
         let prot = w.protected.resolve(nd)?;
         let mut per_layer = Vec::with_capacity(nd);
@@ -519,7 +499,8 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
             "beta": w.beta,
             "r_max": w.r_max,
             "round_mlp_to": w.round_mlp_to,
-            "iterative_steps": 1,
+            "iterative_steps": w.iterative_steps,
+            "step_losses": r.step_losses,
             "protected": w.protected.0,
             "similarities": r.similarities,
             "per_layer_ratio": r.ratios,
@@ -667,8 +648,7 @@ mod tests {
         let e = check_recipe(&parse("[width]\ntarget_params = 4.3e9\nimportance = \"param_mix\"\n")).unwrap_err();
         assert!(matches!(&e, RecipeError::Unsupported { field, .. } if field == "width.importance"), "{e}");
         assert!(e.to_string().contains("x.toml"), "{e}");
-        let e = check_recipe(&parse("[width]\nratio = 0.5\niterative_steps = 4\n")).unwrap_err();
-        assert!(matches!(&e, RecipeError::Unsupported { field, .. } if field == "width.iterative_steps"), "{e}");
+        assert!(check_recipe(&parse("[width]\nratio = 0.5\niterative_steps = 4\n")).is_ok(), "iterative WP runs");
         let e = check_recipe(&parse(
             "[[depth]]\nmethod = \"dlp\"\nratio = 0.1\nmerge_norms = false\n[[depth]]\nmethod = \"dlp\"\nratio = 0.1\n",
         ))
@@ -678,7 +658,15 @@ mod tests {
         assert!(matches!(&e, RecipeError::Unsupported { field, .. } if field == "depth[0].hidden_positions"), "{e}");
         // The shipped DWIP recipes run.
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/recipes");
-        for f in ["dwip-4.3b.toml", "tiny-demo.toml", "table4-dlp30-wp32.toml", "table4-talp15-dlp15-wp32.toml", "table4-talp30-dlp30.toml"] {
+        for f in [
+            "dwip-4.3b.toml",
+            "tiny-demo.toml",
+            "table4-dlp30-wp32.toml",
+            "table4-talp15-dlp15-wp32.toml",
+            "table4-talp30-dlp30.toml",
+            "table3-wp50.toml",
+            "table4-wp55.toml",
+        ] {
             check_recipe(&Recipe::load(&dir.join(f)).unwrap()).unwrap_or_else(|e| panic!("{f}: {e}"));
         }
     }

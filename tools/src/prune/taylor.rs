@@ -44,6 +44,7 @@ use vla_runtime::Device;
 use crate::error::{Error, Result};
 use crate::prune::grad::{Decoder, LayerGrads, LayerWeights, Real, Sample};
 use crate::prune::plan::{self, Allocation, Protected, PruneSpec, WidthAmount, WidthStage, PAPER_TOKENS};
+use crate::prune::depth::TempDir;
 use crate::prune::surgery::{self, OutLayer, SurgeryPlan, Term, WriteOptions};
 
 /// How the element saliences `W ⊙ G` are reduced to a group score (§6.3).
@@ -256,6 +257,8 @@ pub struct WpOptions {
     pub round_mlp_to: usize,
     pub protected: Protected,
     pub variant: TaylorVariant,
+    /// Pruning steps T (§6.6; 1 = one shot).
+    pub steps: usize,
 }
 
 impl Default for WpOptions {
@@ -267,6 +270,7 @@ impl Default for WpOptions {
             round_mlp_to: 64,
             protected: Protected::paper(),
             variant: TaylorVariant::default(),
+            steps: 1,
         }
     }
 }
@@ -276,7 +280,11 @@ impl Default for WpOptions {
 pub struct WpResult {
     pub similarities: Vec<f64>,
     pub ratios: Vec<f64>,
+    /// Calibration loss of the input model.
     pub loss: f64,
+    /// Calibration loss at the start of each step (the model the step scores).
+    pub step_losses: Vec<f64>,
+    /// Group scores of the last step, indexed by the groups of the model that step scored.
     pub scores: Vec<LayerScores>,
     /// Per layer: kept query heads and kept channels (ascending).
     pub kept_heads: Vec<Vec<usize>>,
@@ -287,9 +295,16 @@ pub struct WpResult {
     pub planned_params: usize,
 }
 
-/// Scores, allocation and kept groups of WP on a model loaded on the backend `be` (the forward and
-/// backward passes run there: CPU for tests, CUDA for OpenVLA-7B).
-pub fn wp_decide<B: Backward>(be: &B, model: &OpenVla<B>, spec: &ModelSpec, samples: &[CalibSample], opts: &WpOptions) -> Result<WpResult> {
+/// Per-layer similarities (mean over samples of the per-token input/output cosine, §2.7; only when
+/// `with_similarities`), the Taylor scores and the calibration loss of a model on the backend `be`.
+fn measure<B: Backward>(
+    be: &B,
+    model: &OpenVla<B>,
+    spec: &ModelSpec,
+    samples: &[CalibSample],
+    variant: TaylorVariant,
+    with_similarities: bool,
+) -> Result<(Vec<f64>, Vec<LayerScores>, f64)> {
     if samples.is_empty() {
         return Err(Error::Usage("WP needs at least one calibration sample".into()));
     }
@@ -297,22 +312,30 @@ pub fn wp_decide<B: Backward>(be: &B, model: &OpenVla<B>, spec: &ModelSpec, samp
     let max_text = samples.iter().map(|s| s.prompt.len()).max().unwrap_or(1);
     let max_new = samples.iter().map(|s| s.targets.len()).max().unwrap_or(1).max(1);
     let mut ws = model.workspace(be, max_text, max_new)?;
-    // §2.7: per-layer similarity, mean over samples of the per-token mean cosine.
     let mut sims = vec![0.0; n];
     let mut batch: Vec<GradSample> = Vec::with_capacity(samples.len());
     let t0 = Instant::now();
     for s in samples {
-        let tf = model.teacher_forced(be, &mut ws, &s.pixels, &s.prompt, &s.targets, Positions::Last, None, true)?;
-        sims.iter_mut().zip(&tf.layer_cosine).for_each(|(a, b)| *a += b / samples.len() as f64);
+        if with_similarities {
+            let tf = model.teacher_forced(be, &mut ws, &s.pixels, &s.prompt, &s.targets, Positions::Last, None, true)?;
+            sims.iter_mut().zip(&tf.layer_cosine).for_each(|(a, b)| *a += b / samples.len() as f64);
+        }
         let x = model.decoder_input(be, &mut ws, &s.pixels, &s.prompt, &s.targets)?;
         batch.push(grad_sample(x, spec.llm.hidden, s.prompt.len(), model.num_patches(), &s.targets));
     }
     drop(ws);
     info!(ms = t0.elapsed().as_secs_f64() * 1e3, "wp: similarities and decoder inputs");
     let t1 = Instant::now();
-    let (scores, loss) = taylor_scores_on(be, model, &batch, opts.variant)?;
+    let (scores, loss) = taylor_scores_on(be, model, &batch, variant)?;
     info!(ms = t1.elapsed().as_secs_f64() * 1e3, loss, backend = be.name(), "wp: Taylor scores");
-    drop(batch);
+    Ok((sims, scores, loss))
+}
+
+/// Scores, allocation and kept groups of one-shot WP on a model loaded on the backend `be` (the
+/// forward and backward passes run there: CPU for tests, CUDA for OpenVLA-7B).
+pub fn wp_decide<B: Backward>(be: &B, model: &OpenVla<B>, spec: &ModelSpec, samples: &[CalibSample], opts: &WpOptions) -> Result<WpResult> {
+    let n = spec.llm.layers.len();
+    let (sims, scores, loss) = measure(be, model, spec, samples, opts.variant, true)?;
     let stage = WidthStage {
         amount: opts.amount.unwrap_or(WidthAmount::Ratio(opts.ratio)),
         allocation: opts.allocation,
@@ -336,12 +359,99 @@ pub fn wp_decide<B: Backward>(be: &B, model: &OpenVla<B>, spec: &ModelSpec, samp
         similarities: sims,
         ratios,
         loss,
+        step_losses: vec![loss],
         scores,
         kept_heads,
         kept_channels,
         decision: p.width.clone(),
         planned_params: p.pruned.total_params,
     })
+}
+
+/// [`measure`] on the model directory `dir`, loaded on `device`.
+fn measure_dir(device: Device, dir: &Path, samples: &[CalibSample], variant: TaylorVariant) -> Result<(Vec<LayerScores>, f64)> {
+    let (_, spec, ck) = open_checkpoint(dir)?;
+    let (_, scores, loss) = match device {
+        Device::Cpu => measure(&Cpu, &OpenVla::load(&Cpu, &ck, &spec)?, &spec, samples, variant, false)?,
+        #[cfg(feature = "cuda")]
+        Device::Cuda(n) => {
+            let be = vla_runtime::backend::cuda::Cuda::new(n)?;
+            measure(&be, &OpenVla::load(&be, &ck, &spec)?, &spec, samples, variant, false)?
+        }
+        #[cfg(not(feature = "cuda"))]
+        Device::Cuda(n) => return Err(crate::prune::no_cuda(n)),
+    };
+    Ok((scores, loss))
+}
+
+/// WP of `opts.steps` steps (§6.6) on the model directory `input`, every pass on `device`. Step 1
+/// measures the similarities, allocates the per-layer ratios r_i (for a parameter target: solved
+/// once, as in one shot) and scores the groups; step t keeps, in each layer, the best-scoring of the
+/// groups still there down to the widths of ratio r_i·t/T (relative to the original widths, rounded
+/// as in one shot), and steps t < T write that model to a temporary directory so the next step
+/// scores the survivors on it. The last step reaches exactly the one-shot widths, so the plan's
+/// parameter count holds for any T. Kept indices are those of `input`, ascending.
+pub fn wp_decide_dir(device: Device, input: &Path, samples: &[CalibSample], opts: &WpOptions) -> Result<WpResult> {
+    let (_, spec, ck) = open_checkpoint(input)?;
+    let mut r = match device {
+        Device::Cpu => wp_decide(&Cpu, &OpenVla::load(&Cpu, &ck, &spec)?, &spec, samples, opts)?,
+        #[cfg(feature = "cuda")]
+        Device::Cuda(n) => {
+            let be = vla_runtime::backend::cuda::Cuda::new(n)?;
+            wp_decide(&be, &OpenVla::load(&be, &ck, &spec)?, &spec, samples, opts)?
+        }
+        #[cfg(not(feature = "cuda"))]
+        Device::Cuda(n) => return Err(crate::prune::no_cuda(n)),
+    };
+    drop(ck);
+    let steps = opts.steps.max(1);
+    if steps == 1 {
+        return Ok(r);
+    }
+    let layers = &spec.llm.layers;
+    let hd = spec.llm.head_dim;
+    // Surviving KV units and channels of every layer, in `input`'s numbering.
+    let mut units: Vec<Vec<usize>> = layers.iter().map(|l| (0..l.num_kv_heads).collect()).collect();
+    let mut channels: Vec<Vec<usize>> = layers.iter().map(|l| (0..l.intermediate).collect()).collect();
+    let mut scores = r.scores.clone();
+    let mut step_model: Option<TempDir> = None;
+    for t in 1..=steps {
+        if let Some(dir) = &step_model {
+            let (sc, loss) = measure_dir(device, &dir.0.join("ckpt"), samples, opts.variant)?;
+            info!(step = t, steps, loss, "wp: step scores");
+            r.step_losses.push(loss);
+            scores = sc;
+        }
+        let frac: Vec<f64> = r.ratios.iter().map(|x| x * t as f64 / steps as f64).collect();
+        let widths = plan::apply_ratios(layers, hd, &frac, opts.round_mlp_to);
+        for i in 0..layers.len() {
+            let keep_u = widths[i].num_kv_heads.min(units[i].len());
+            let keep_c = widths[i].intermediate.min(channels[i].len());
+            let mut u: Vec<usize> = surgery::top_indices(&scores[i].heads, keep_u).into_iter().map(|p| units[i][p]).collect();
+            let mut c: Vec<usize> = surgery::top_indices(&scores[i].channels, keep_c).into_iter().map(|p| channels[i][p]).collect();
+            u.sort_unstable();
+            c.sort_unstable();
+            units[i] = u;
+            channels[i] = c;
+        }
+        r.kept_heads = (0..layers.len())
+            .map(|i| {
+                let group = layers[i].num_heads.checked_div(layers[i].num_kv_heads).unwrap_or(1);
+                units[i].iter().flat_map(|u| u * group..(u + 1) * group).collect()
+            })
+            .collect();
+        r.kept_channels = channels.clone();
+        if t < steps {
+            let tmp = TempDir::new("wp-step")?;
+            let sp = wp_surgery(&spec, &r, &opts.protected)?;
+            let rec = json!({"mode": "iterative WP step", "step": t, "steps": steps});
+            let quiet = WriteOptions { progress: false, ..WriteOptions::default() };
+            surgery::write_pruned(input, &tmp.0.join("ckpt"), &sp, rec, Value::Null, &quiet)?;
+            step_model = Some(tmp); // the previous step's model is removed here
+        }
+    }
+    r.scores = scores;
+    Ok(r)
 }
 
 /// The surgery of a WP result on a model of architecture `spec` (no depth change).
@@ -373,18 +483,8 @@ pub fn width_prune(
     opts: &WpOptions,
     wopts: &WriteOptions,
 ) -> Result<(surgery::Outcome, WpResult)> {
-    let (_, spec, ck) = open_checkpoint(input)?;
-    let r = match device {
-        Device::Cpu => wp_decide(&Cpu, &OpenVla::load(&Cpu, &ck, &spec)?, &spec, samples, opts)?,
-        #[cfg(feature = "cuda")]
-        Device::Cuda(n) => {
-            let be = vla_runtime::backend::cuda::Cuda::new(n)?;
-            wp_decide(&be, &OpenVla::load(&be, &ck, &spec)?, &spec, samples, opts)?
-        }
-        #[cfg(not(feature = "cuda"))]
-        Device::Cuda(n) => return Err(crate::prune::no_cuda(n)),
-    };
-    drop(ck);
+    let (_, spec, _) = open_checkpoint(input)?;
+    let r = wp_decide_dir(device, input, samples, opts)?;
     let sp = wp_surgery(&spec, &r, &opts.protected)?;
     let decisions: Vec<Value> = (0..spec.llm.layers.len())
         .map(|i| json!({"layer": i, "heads": r.kept_heads[i].len(), "channels": r.kept_channels[i].len(), "ratio": r.ratios[i], "similarity": r.similarities[i]}))
