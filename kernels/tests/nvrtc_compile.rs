@@ -3,7 +3,7 @@
 //! (`pip install nvidia-cuda-nvrtc==13.0.*`); point `VLA_NVRTC_LIB` at it or activate its venv
 //! (`VIRTUAL_ENV`). Not finding libnvrtc is a failure, not a skip.
 //!
-//!     VLA_NVRTC_LIB=/work/nvrtc-venv/lib/python3.11/site-packages/nvidia/cu13/lib \
+//!     VLA_NVRTC_LIB=$VENV/lib/python3.11/site-packages/nvidia/cu13/lib \
 //!         cargo test -p vla-kernels --features cuda --release -- --nocapture
 #![cfg(feature = "cuda")]
 

@@ -14,7 +14,7 @@ training code does and which gives `<PAD>` the id 32000. The directory receives:
 
 Needs transformers 4.40.1 (the version OpenVLA pins), sentencepiece and protobuf, e.g.
 
-    /work/refenv/bin/python tools/reference/convert_llama_tokenizer.py \
+    $REFENV/bin/python tools/reference/convert_llama_tokenizer.py \
         --model /tmp/llama2-tokenizer.model --out /tmp/llama2-tok
 
 The real LLaMA-2 tokenizer files must not be committed to this repository; write them somewhere
