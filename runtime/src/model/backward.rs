@@ -141,12 +141,16 @@ impl<B: Backward> Llama<B> {
         Ok(loss / total as f64)
     }
 
-    fn acts(&self, be: &B, rows: usize) -> Result<Acts<B>> {
+    /// The widest q, k/v and MLP widths over the layers (at least 1: buffers are never empty).
+    fn max_widths(&self) -> (usize, usize, usize) {
         let s = &self.spec;
-        let (d, hd) = (s.hidden, s.head_dim);
-        let max_q = s.layers.iter().map(|l| l.num_heads * hd).max().unwrap_or(0).max(1);
-        let max_kv = s.layers.iter().map(|l| l.num_kv_heads * hd).max().unwrap_or(0).max(1);
-        let max_f = s.layers.iter().map(|l| l.intermediate).max().unwrap_or(0).max(1);
+        let widest = |f: &dyn Fn(&crate::config::LayerSpec) -> usize| s.layers.iter().map(f).max().unwrap_or(0).max(1);
+        (widest(&|l| l.num_heads * s.head_dim), widest(&|l| l.num_kv_heads * s.head_dim), widest(&|l| l.intermediate))
+    }
+
+    fn acts(&self, be: &B, rows: usize) -> Result<Acts<B>> {
+        let d = self.spec.hidden;
+        let (max_q, max_kv, max_f) = self.max_widths();
         Ok(Acts {
             n1: be.alloc(rows * d)?,
             q: be.alloc(rows * max_q)?,
@@ -162,11 +166,8 @@ impl<B: Backward> Llama<B> {
     }
 
     fn grads(&self, be: &B, rows: usize) -> Result<Grads<B>> {
-        let s = &self.spec;
-        let (d, hd) = (s.hidden, s.head_dim);
-        let max_q = s.layers.iter().map(|l| l.num_heads * hd).max().unwrap_or(0).max(1);
-        let max_kv = s.layers.iter().map(|l| l.num_kv_heads * hd).max().unwrap_or(0).max(1);
-        let max_f = s.layers.iter().map(|l| l.intermediate).max().unwrap_or(0).max(1);
+        let d = self.spec.hidden;
+        let (max_q, max_kv, max_f) = self.max_widths();
         Ok(Grads {
             dn: be.alloc(rows * d)?,
             dq: be.alloc(rows * max_q)?,

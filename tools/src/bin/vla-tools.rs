@@ -16,6 +16,8 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+// The subcommands are `make-*` on purpose: each writes a model or data folder.
+#[allow(clippy::enum_variant_names)]
 enum Cmd {
     /// Write the tiny test model (real layout, CI-sized dims).
     MakeTiny {
