@@ -211,6 +211,33 @@ fn linear_bf16_rounding_stays_within_bf16_tolerance() {
     assert_close(&g.read(&og, 0, rows * n).unwrap(), &want, 1e-2, "linear, f32 reference (bf16 activation rounding)");
 }
 
+/// Every GEMM tile, forced, on shapes with ragged M/N/K edges and with split-K, plain and dual
+/// (a backend of its own, so the forced tile never leaks into other tests).
+#[test]
+fn every_gemm_tile_matches_cpu() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let mut rng = Rng::new(6);
+    let cpu = Cpu;
+    for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES {
+        g.force_gemm_tile(Some(tile.plain)).unwrap();
+        for &(rows, n, k) in &[(300, 256, 344), (261, 1024, 4096), (17, 216, 64), (278, 520, 1024)] {
+            check_linear(&g, &mut rng, rows, n, k, true, Activation::Gelu, true, true, true);
+            check_linear(&g, &mut rng, rows, n, k, false, Activation::None, false, false, false);
+        }
+        let (rows, f, k) = (280, 344, 256);
+        let x = rng.vec(rows * k, 1.0);
+        let (gw, uw) = (rng.vec_bf16(f * k, 0.06), rng.vec_bf16(f * k, 0.06));
+        let xr: Vec<f32> = x.iter().map(|&v| bf(v)).collect();
+        let mut want = vec![0.0; rows * f];
+        cpu.gate_up_silu(&xr, rows, &cpu.matrix_from_f32(&gw, f, k).unwrap(), &cpu.matrix_from_f32(&uw, f, k).unwrap(), &mut want).unwrap();
+        let mut og = poisoned(&g, rows * f);
+        g.gate_up_silu(&upload(&g, &x), rows, &g.matrix_from_f32(&gw, f, k).unwrap(), &g.matrix_from_f32(&uw, f, k).unwrap(), &mut og).unwrap();
+        assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("{} dual rows {rows} F {f} K {k}", tile.plain));
+    }
+    assert!(g.force_gemm_tile(Some("gemm_1x1")).is_err());
+}
+
 #[test]
 fn gate_up_silu_matches_cpu() {
     let g = gpu();
@@ -954,13 +981,14 @@ mod timing {
                     _ => &tower_fc2,
                 }
             };
-            let ours = time_ms(g, 3, 20, &mut |j| {
+            let mut run = |j: usize| {
                 if i == 1 {
                     g.gate_up_silu(&xa, m, &layers[j % nl].gate, &layers[j % nl].up, &mut cbuf).unwrap()
                 } else {
                     g.linear(&xa, Layout::rows(k_, 0), m, mat(j), None, Activation::None, None, false, &mut cbuf, Layout::rows(n_, 0)).unwrap()
                 }
-            });
+            };
+            let ours = time_ms(g, 3, 20, &mut run);
             let reps = if i == 1 { 2 } else { 1 };
             let cublas = time_ms(g, 3, 20, &mut |j| {
                 for r in 0..reps {
@@ -991,6 +1019,15 @@ mod timing {
                 flops / cublas / 1e9,
                 100.0 * cublas / ours
             ));
+            // The tile sweep: every tile forced on this shape (split-K still chosen per tile).
+            let mut sweep = Vec::new();
+            for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES {
+                g.force_gemm_tile(Some(tile.plain)).unwrap();
+                let tm = time_ms(g, 2, 10, &mut run);
+                sweep.push(format!("{} {:.0} %", tile.plain.trim_start_matches("gemm_"), 100.0 * cublas / tm));
+            }
+            g.force_gemm_tile(None).unwrap();
+            line(format!("    each tile, % of cuBLAS: {}", sweep.join(", ")));
         }
         // Attention: prefill (causal, 32 × 128) and the DINOv2 tower (16 × 64, fused qkv rows).
         let qkv = upload(g, &rng.vec(261 * 3 * 1024, 1.0));

@@ -177,11 +177,18 @@ VLA_GEMM(gemm_128x128, 128, 128, 64, 64, false)
 VLA_GEMM(gemm_96x128, 96, 128, 48, 64, false)
 VLA_GEMM(gemm_64x128, 64, 128, 32, 64, false)
 VLA_GEMM(gemm_64x64, 64, 64, 32, 32, false)
+// 8 warps per block (two blocks per SM at 128×128): more warps in flight to hide the
+// ldmatrix → mma latency that one 4-warp block per SM leaves exposed. Candidates of the tile sweep
+// (`Cuda::force_gemm_tile`), outside the cost model until a GPU run measures them.
+VLA_GEMM(gemm_w8_128x128, 128, 128, 64, 32, false)
+VLA_GEMM(gemm_w8_128x256, 128, 256, 64, 64, false)
 // SiLU(x·Gᵀ) ⊙ (x·Uᵀ): BN/2 output columns per block.
 VLA_GEMM(gemm_dual_128x128, 128, 128, 64, 64, true)
 VLA_GEMM(gemm_dual_96x128, 96, 128, 48, 64, true)
 VLA_GEMM(gemm_dual_64x128, 64, 128, 32, 64, true)
 VLA_GEMM(gemm_dual_64x64, 64, 64, 32, 32, true)
+VLA_GEMM(gemm_dual_w8_128x128, 128, 128, 64, 32, true)
+VLA_GEMM(gemm_dual_w8_128x256, 128, 256, 64, 64, true)
 
 // Sums the split-K partials and applies the epilogue. One thread per output element.
 struct ReduceParams {

@@ -59,18 +59,11 @@ fn guarded<T>(what: &str, f: impl FnOnce() -> std::result::Result<T, cudarc::dri
 
 /// Dynamic shared memory each kernel may need beyond the default 48 KB.
 fn smem_needs() -> Vec<(&'static str, usize)> {
-    vec![
-        ("gemm_128x128", super::gemm_smem(128, 128)),
-        ("gemm_96x128", super::gemm_smem(96, 128)),
-        ("gemm_64x128", super::gemm_smem(64, 128)),
-        ("gemm_64x64", super::gemm_smem(64, 64)),
-        ("gemm_dual_128x128", super::gemm_smem(128, 128)),
-        ("gemm_dual_96x128", super::gemm_smem(96, 128)),
-        ("gemm_dual_64x128", super::gemm_smem(64, 128)),
-        ("gemm_dual_64x64", super::gemm_smem(64, 64)),
-        ("attn_prefill_d256", super::attn_prefill_smem(256)),
-        ("attn_decode", 48 * 1024),
-    ]
+    let mut v: Vec<(&'static str, usize)> =
+        super::tiles::GEMM_TILES.iter().flat_map(|t| [(t.plain, t.smem()), (t.dual, t.smem())]).collect();
+    v.push(("attn_prefill_d256", super::attn_prefill_smem(256)));
+    v.push(("attn_decode", 48 * 1024));
+    v
 }
 
 pub(super) fn open(ordinal: usize) -> Result<Opened> {

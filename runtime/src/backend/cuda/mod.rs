@@ -15,9 +15,10 @@ mod backward;
 mod device;
 pub mod floor;
 pub mod params;
+pub mod tiles;
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 use cudarc::driver::sys::{CUgraphInstantiate_flags, CUstreamCaptureMode};
@@ -37,12 +38,6 @@ use crate::error::{Error, Result};
 
 pub(crate) fn err(msg: impl Into<String>) -> Error {
     Error::Backend { backend: "cuda", msg: msg.into() }
-}
-
-/// Dynamic shared memory of a GEMM tile configuration (4 stages of BM×40 and BN×40 bf16 tiles;
-/// see gemm.cu).
-pub(crate) const fn gemm_smem(bm: usize, bn: usize) -> usize {
-    4 * (bm + bn) * 40 * 2
 }
 
 /// Dynamic shared memory of the prefill attention kernel for head dim `hd` (Q, K, V tiles).
@@ -122,6 +117,8 @@ pub struct Cuda {
     /// Recorded decode graphs by key, most recent last.
     graphs: Mutex<Vec<(u64, Graph)>>,
     capturing: AtomicBool,
+    /// Index into [`tiles::GEMM_TILES`] of a forced GEMM tile (`usize::MAX`: the cost model).
+    gemm_force: AtomicUsize,
 }
 
 struct Scratch<T> {
@@ -179,7 +176,7 @@ impl Cuda {
         let live = o.stream.alloc_zeros::<f32>(SCRATCH_FLOATS).map_err(|e| err(format!("allocating attention scratch: {e}")))?;
         let a16 = o.stream.alloc_zeros::<u16>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
         let partial = o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
-        Ok(Cuda {
+        let c = Cuda {
             ctx: o.ctx,
             stream: o.stream,
             funcs: o.funcs,
@@ -190,7 +187,13 @@ impl Cuda {
             partial: Mutex::new(Scratch { live: partial, retired: Vec::new() }),
             graphs: Mutex::new(Vec::new()),
             capturing: AtomicBool::new(false),
-        })
+            gemm_force: AtomicUsize::new(usize::MAX),
+        };
+        // An experiment knob: every tensor-core product on one tile (see `tiles`).
+        if let Ok(t) = std::env::var("VLA_GEMM_TILE") {
+            c.force_gemm_tile(Some(&t))?;
+        }
+        Ok(c)
     }
 
     pub fn info(&self) -> &DeviceInfo {
@@ -344,45 +347,28 @@ impl Cuda {
         Ok(CudaMat { rows, cols, ld: cols, data })
     }
 
-    /// Picks the tile configuration and split-K factor with the lowest estimated time for an
-    /// `m × n_out × k` product: waves of output tiles over the SMs (padding at the M and N edges
-    /// counted), a per-configuration efficiency (smaller warp tiles feed the tensor cores worse),
-    /// and, for split-K, the partial-sum traffic and the reduce launch.
-    fn pick_gemm(&self, m: usize, n_out: usize, k: usize, dual: bool) -> (&'static str, usize, usize, usize) {
-        const CANDS: [(&str, &str, usize, usize, f64); 4] = [
-            ("gemm_128x128", "gemm_dual_128x128", 128, 128, 1.0),
-            ("gemm_96x128", "gemm_dual_96x128", 96, 128, 0.97),
-            ("gemm_64x128", "gemm_dual_64x128", 64, 128, 0.9),
-            ("gemm_64x64", "gemm_dual_64x64", 64, 64, 0.7),
-        ];
-        // Rough H100-class rates; only their ratio to each other matters for the choice.
-        const SM_RATE: f64 = 3.0e12; // tensor FLOP/s of one SM with mma.sync
-        const BW: f64 = 2.5e12; // bytes/s for the split-K partials
-        let sms = self.info.sms.max(1);
+    /// The GEMM tile and split-K factor for an `m × n_out × k` product ([`tiles::pick`]; the forced
+    /// tile when one is set).
+    fn pick_gemm(&self, m: usize, n_out: usize, k: usize, dual: bool) -> (tiles::GemmTile, usize) {
+        let forced = self.gemm_force.load(Ordering::Relaxed);
+        let only = (forced < tiles::GEMM_TILES.len()).then_some(forced);
         let smem_max = self.info.smem_optin.max(48 * 1024);
-        let mut best = (CANDS[3].0, CANDS[3].2, CANDS[3].3, 1usize);
-        let mut best_t = f64::INFINITY;
-        for &(plain, dual_name, bm, bn, eff) in &CANDS {
-            if gemm_smem(bm, bn) > smem_max {
-                continue;
-            }
-            let bn_out = if dual { bn / 2 } else { bn };
-            let tiles = m.div_ceil(bm) * n_out.div_ceil(bn_out);
-            let max_split = if dual || k < 1024 { 1 } else { (k / 512).min(8) };
-            for splits in 1..=max_split {
-                let ks = k.div_ceil(splits).div_ceil(32) * 32;
-                let waves = (tiles * splits).div_ceil(sms);
-                let mut t = waves as f64 * 2.0 * (bm * bn * ks) as f64 / (SM_RATE * eff);
-                if splits > 1 {
-                    t += (2 * splits * m * n_out * 4) as f64 / BW + 2e-6;
-                }
-                if t < best_t * 0.98 {
-                    best_t = t;
-                    best = (if dual { dual_name } else { plain }, bm, bn, splits);
-                }
-            }
-        }
-        best
+        let (i, splits) = tiles::pick(m, n_out, k, dual, self.info.sms, smem_max, only);
+        (tiles::GEMM_TILES[i], splits)
+    }
+
+    /// Makes every tensor-core product use the tile whose plain kernel is `name` (`None`: back to
+    /// the cost model). For timing and testing each tile; errors for an unknown name.
+    pub fn force_gemm_tile(&self, name: Option<&str>) -> Result<()> {
+        let i = match name {
+            None => usize::MAX,
+            Some(n) => tiles::tile_index(n).ok_or_else(|| {
+                let names: Vec<&str> = tiles::GEMM_TILES.iter().map(|t| t.plain).collect();
+                err(format!("unknown GEMM tile `{n}` (tiles: {})", names.join(", ")))
+            })?,
+        };
+        self.gemm_force.store(i, Ordering::Relaxed);
+        Ok(())
     }
 
     /// `add_block` / `set_rows`: a `rows × cols` window of `x` combined with a dense parameter block.
@@ -459,9 +445,10 @@ impl Cuda {
         let a16 = self.grow(&self.a16, rows * lda, "GEMM activation scratch")?;
         let conv = ToBf16Params { s: x, d: a16, rows: ri, cols: ki, lds: ldx, ldd: i32_of(lda, "K")? };
         self.launch("to_bf16", (grid1d(rows * lda / 8, 256), 1, 1), 256, 0, conv)?;
-        let (name, bm, bn, splits) = self.pick_gemm(rows, n, k, dual);
+        let (tile, splits) = self.pick_gemm(rows, n, k, dual);
+        let (bm, bn) = (tile.bm, tile.bn);
+        let name = if dual { tile.dual } else { tile.plain };
         let bn_out = if dual { bn / 2 } else { bn };
-        let threads = 128;
         let k_split = k.div_ceil(splits).div_ceil(32) * 32;
         let splits = k.div_ceil(k_split.max(1)).max(1);
         let grid = (n.div_ceil(bn_out) as u32, rows.div_ceil(bm) as u32, splits as u32);
@@ -485,7 +472,7 @@ impl Cuda {
             k_split: i32_of(k_split.max(32), "K split")?,
             pad: 0,
         };
-        self.launch(name, grid, threads, gemm_smem(bm, bn), p)?;
+        self.launch(name, grid, tile.threads(), tile.smem(), p)?;
         if splits > 1 {
             let r = ReduceParams { partial, c: out, ep, m: ri, n: ni, ldc: ldy, splits: splits as i32 };
             self.launch("splitk_reduce", (grid1d(rows * n, 256), 1, 1), 256, 0, r)?;

@@ -1,0 +1,22 @@
+#!/bin/bash
+# Builds, on the development machine, everything the device scripts run, into .device-bin/ (ignored by
+# git; name it in the device tool's `carry`): the GPU test binary, vla, vla-bench, vla-tools and
+# vla-prune (release, --features cuda, debug info stripped), and the device scripts themselves.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+cargo build --release --locked --features cuda -p vla-tools --bin vla --bin vla-bench --bin vla-tools --bin vla-prune
+test_bin=$(cargo test --release --locked --features cuda --no-run --test cuda_backend --message-format=json 2>/dev/null |
+    python3 -c 'import json,sys
+for l in sys.stdin:
+    m = json.loads(l)
+    if m.get("reason") == "compiler-artifact" and m.get("target", {}).get("name") == "cuda_backend" and m.get("executable"):
+        print(m["executable"])')
+mkdir -p .device-bin
+objcopy --strip-debug "$test_bin" .device-bin/cuda_backend
+for b in vla vla-bench vla-tools vla-prune; do
+    objcopy --strip-debug "target/release/$b" ".device-bin/$b"
+done
+cp kernels/scripts/device-all.sh .device-bin/all.sh
+cp kernels/scripts/device-dwip.sh .device-bin/dwip.sh
+cp kernels/scripts/device-run.sh .device-bin/run.sh
+du -sh .device-bin/*

@@ -1,0 +1,112 @@
+//! The tensor-core GEMM's tile configurations (`kernels/cu/gemm.cu`) and the choice among them.
+//!
+//! The cost model picks, per product shape, the tile and split-K factor with the lowest estimated
+//! time: waves of output tiles over the SMs (padding at the M and N edges counted), a per-tile
+//! efficiency (smaller warp tiles feed the tensor cores worse), and, for split-K, the partial-sum
+//! traffic and the reduce launch. Tiles with `modelled = false` are built and tested but chosen only
+//! when forced ([`super::Cuda::force_gemm_tile`], or `VLA_GEMM_TILE=name` at start), so a GPU run can
+//! time every tile on every shape before one enters the model.
+
+/// One tile configuration.
+#[derive(Debug, Clone, Copy)]
+pub struct GemmTile {
+    /// Kernel of the plain product, and of the SiLU·mul dual product.
+    pub plain: &'static str,
+    pub dual: &'static str,
+    pub bm: usize,
+    pub bn: usize,
+    pub warps: usize,
+    /// Relative tensor-core efficiency in the cost model.
+    pub eff: f64,
+    /// Whether the cost model considers it.
+    pub modelled: bool,
+}
+
+impl GemmTile {
+    pub const fn threads(&self) -> u32 {
+        (self.warps * 32) as u32
+    }
+    /// Dynamic shared memory: 4 stages of BM×40 and BN×40 bf16 tiles.
+    pub const fn smem(&self) -> usize {
+        4 * (self.bm + self.bn) * 40 * 2
+    }
+}
+
+const fn tile(plain: &'static str, dual: &'static str, bm: usize, bn: usize, warps: usize, eff: f64, modelled: bool) -> GemmTile {
+    GemmTile { plain, dual, bm, bn, warps, eff, modelled }
+}
+
+/// Every tile, largest first.
+pub const GEMM_TILES: &[GemmTile] = &[
+    tile("gemm_128x128", "gemm_dual_128x128", 128, 128, 4, 1.0, true),
+    tile("gemm_96x128", "gemm_dual_96x128", 96, 128, 4, 0.97, true),
+    tile("gemm_64x128", "gemm_dual_64x128", 64, 128, 4, 0.9, true),
+    tile("gemm_64x64", "gemm_dual_64x64", 64, 64, 4, 0.7, true),
+    tile("gemm_w8_128x256", "gemm_dual_w8_128x256", 128, 256, 8, 1.0, false),
+    tile("gemm_w8_128x128", "gemm_dual_w8_128x128", 128, 128, 8, 1.0, false),
+];
+
+/// The tile named `name` (its plain kernel's name), as an index into [`GEMM_TILES`].
+pub fn tile_index(name: &str) -> Option<usize> {
+    GEMM_TILES.iter().position(|t| t.plain == name)
+}
+
+/// The best (tile index, split-K factor) for an `m × n_out × k` product on `sms` SMs with
+/// `smem_max` bytes of shared memory per block; only tile `only` when given.
+pub fn pick(m: usize, n_out: usize, k: usize, dual: bool, sms: usize, smem_max: usize, only: Option<usize>) -> (usize, usize) {
+    // Rough H100-class rates; only their ratio to each other matters for the choice.
+    const SM_RATE: f64 = 3.0e12; // tensor FLOP/s of one SM with mma.sync
+    const BW: f64 = 2.5e12; // bytes/s for the split-K partials
+    let sms = sms.max(1);
+    let mut best = (3, 1usize);
+    let mut best_t = f64::INFINITY;
+    for (i, t) in GEMM_TILES.iter().enumerate() {
+        let allowed = match only {
+            Some(o) => o == i,
+            None => t.modelled,
+        };
+        if !allowed || t.smem() > smem_max {
+            continue;
+        }
+        let bn_out = if dual { t.bn / 2 } else { t.bn };
+        let tiles = m.div_ceil(t.bm) * n_out.div_ceil(bn_out);
+        let max_split = if dual || k < 1024 { 1 } else { (k / 512).min(8) };
+        for splits in 1..=max_split {
+            let ks = k.div_ceil(splits).div_ceil(32) * 32;
+            let waves = (tiles * splits).div_ceil(sms);
+            let mut est = waves as f64 * 2.0 * (t.bm * t.bn * ks) as f64 / (SM_RATE * t.eff);
+            if splits > 1 {
+                est += (2 * splits * m * n_out * 4) as f64 / BW + 2e-6;
+            }
+            if est < best_t * 0.98 {
+                best_t = est;
+                best = (i, splits);
+            }
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_tile_kernel_is_in_the_gemm_source() {
+        for t in GEMM_TILES {
+            assert!(vla_kernels::GEMM.kernels.contains(&t.plain) && vla_kernels::GEMM.kernels.contains(&t.dual), "{t:?}");
+        }
+        assert_eq!(GEMM_TILES.iter().filter(|t| t.modelled).count(), 4);
+    }
+
+    #[test]
+    fn the_model_uses_modelled_tiles_and_a_forced_tile_is_kept() {
+        let (i, _) = pick(280, 4096, 4096, false, 132, 227 * 1024, None);
+        assert!(GEMM_TILES[i].modelled);
+        let w8 = tile_index("gemm_w8_128x128").unwrap();
+        assert_eq!(pick(280, 4096, 4096, false, 132, 227 * 1024, Some(w8)).0, w8);
+        // A forced tile that does not fit the shared memory falls back to the smallest.
+        let big = tile_index("gemm_w8_128x256").unwrap();
+        assert_eq!(pick(280, 4096, 4096, false, 132, 99 * 1024, Some(big)).0, 3);
+    }
+}
