@@ -4,16 +4,22 @@
 # by nvidia-smi every 200 ms) and the peak host memory (/usr/bin/time), then one action from the
 # pruned checkpoint on the GPU. Expects .device-bin/{vla,vla-tools,vla-prune} (release, --features
 # cuda). Results in $OUT: summary.txt, dwip.json, dwip.log, gpu-mem.csv.
+# A device call runs at most 10 minutes: `dwip.sh prepare` (weights and calibration set, ~4 min)
+# and `dwip.sh run` (the pruning and the action) can go in two back-to-back calls; no argument runs both.
+PHASE=${1:-all}
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
 B=.device-bin; S=$OUT/summary.txt; W=${VLA_DWIP_WORK:-/tmp/dwip}
 mkdir -p $W
 (date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) | tee $S
+if [ "$PHASE" != run ]; then
 echo "== synthetic 7B weights" >> $S
 /usr/bin/time -f "make-synthetic %e s, peak RSS %M kB" $B/vla-tools make-synthetic --config configs/openvla-7b.json --out $W/synth7b 2>> $S >/dev/null; echo "rc $?" >> $S
 echo "== calibration set (30 + 8 held out)" >> $S
 $B/vla-tools make-manifest --out $W/frames --n 40 >> $S 2>&1
 $B/vla-prune calib --manifest $W/frames/manifest.jsonl --out $W/calib.json --n 30 --heldout 8 >> $S 2>&1; echo "rc $?" >> $S
+fi
+[ "$PHASE" = prepare ] && { cat $S; exit 0; }
 echo "== dwip (table4-dlp30-wp32)" >> $S
 nvidia-smi --query-gpu=timestamp,memory.used --format=csv,noheader,nounits -lms 200 > $OUT/gpu-mem.csv &
 SMI=$!
