@@ -727,6 +727,35 @@ fn taylor_pass_matches_cpu() {
     }
 }
 
+/// The depth stages' teacher-forced evaluator (DLP's h_L, TALP's proxy) on the GPU against the CPU:
+/// the final hidden states of every frame to cosine ≥ 0.999, token accuracy within one of 7 tokens
+/// (bf16 products may flip a near-tie).
+#[test]
+fn proxy_evaluator_matches_cpu() {
+    use vla_runtime::model::teacher::Positions;
+    use vla_tools::prune::{calib, proxy};
+    gpu();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("model");
+    write_tiny(&dir, 0, Variant::Dense).unwrap();
+    let m = vla_tools::sample::write_manifest(tmp.path(), 6, 96, 72, 3).unwrap();
+    let c = calib::build(&calib::read_manifest(&m, false).unwrap(), 6, 0, 0, serde_json::json!({"kind": "jsonl"})).unwrap();
+    let prep = proxy::prepare(&dir, &c, &c.samples).unwrap();
+    let mut ec = proxy::evaluator_on(Device::Cpu, &dir, &c, &prep, Positions::Action(7)).unwrap();
+    let mut eg = proxy::evaluator_on(Device::Cuda(0), &dir, &c, &prep, Positions::Action(7)).unwrap();
+    let skip = [false, true, false, false];
+    for mask in [None, Some(&skip[..])] {
+        let (rc, rg) = (ec.run_all(&prep, mask).unwrap(), eg.run_all(&prep, mask).unwrap());
+        for (i, (a, b)) in rc.iter().zip(&rg).enumerate() {
+            let want: Vec<f64> = a.hidden.iter().map(|&v| v as f64).collect();
+            let cos = cosine(&b.hidden, &want);
+            eprintln!("evaluator frame {i} skip {:?}: cosine {cos:.6}, acc gpu {} cpu {}", mask.is_some(), b.metrics.acc, a.metrics.acc);
+            assert!(cos >= 0.999, "frame {i}: hidden cosine {cos}");
+            assert!((a.metrics.acc - b.metrics.acc).abs() <= 1.0 / 7.0 + 1e-9, "frame {i}: token accuracy {} vs {}", b.metrics.acc, a.metrics.acc);
+        }
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Timings with OpenVLA-7B shapes (random bf16 weights made on the GPU). Not a pass/fail test:
 // `cargo test --release --features cuda --test cuda_backend -- --ignored --nocapture openvla7b`;

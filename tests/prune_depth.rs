@@ -12,6 +12,7 @@ use vla_runtime::backend::cpu::Cpu;
 use vla_runtime::model::teacher::Positions;
 use vla_runtime::policy::open_checkpoint;
 use vla_runtime::rng::Rng;
+use vla_runtime::Device;
 use vla_tools::prune::calib::{self, ActionTokenizer, CalibSet};
 use vla_tools::prune::depth::{self, DepthTarget, DlpOptions, EvalInput, ExternalMetric, ProxyMetric, TalpOptions};
 use vla_tools::prune::proxy::{self, Evaluator};
@@ -308,7 +309,7 @@ fn talp_with_the_proxy_writes_a_loadable_checkpoint() {
     let c = calib_set(tmp.path(), 2, 3);
     let prep = proxy::prepare(&dir, &c, c.eval_frames().0).unwrap();
     let ev = Evaluator::for_frames(&dir, &c, &prep, Positions::Action(7)).unwrap();
-    let mut m = ProxyMetric { ev, prep: &prep };
+    let mut m = ProxyMetric { ev: Box::new(ev), prep: &prep };
     let o = TalpOptions { target: DepthTarget::Remove(2), protected: [0, 1, 7].into_iter().collect(), iterative: true };
     let r = depth::talp(8, &mut m, &o, &ProgressBar::hidden()).unwrap();
     assert_eq!(r.removed.len(), 2);
@@ -409,7 +410,7 @@ fn dlp_in_memory_suffix_search_matches_the_checkpoint_path() {
     assert!(r.decisions.iter().any(|d| d.accepted) && r.decisions.iter().any(|d| !d.accepted), "mixed run: {:?}", decision_keys(&r));
 
     // Against an external reference (the dwip pipeline's use), both paths agree too.
-    let reference = depth::reference_hidden(&dir, &c, &prep, Positions::Action(7)).unwrap();
+    let reference = depth::reference_hidden(Device::Cpu, &dir, &c, &prep, Positions::Action(7)).unwrap();
     let a = depth::dlp_against_checkpoints(&dir, &c, &prep, mixed, &hidden, Some(&reference)).unwrap();
     let b = depth::dlp_against(&dir, &c, &prep, mixed, &hidden, Some(&reference)).unwrap();
     assert_same_dlp(&a, &b, "external reference");
@@ -427,7 +428,7 @@ fn dlp_suffix_pass_equals_a_full_pass() {
     let mut e = depth::DlpEngine::new(&Cpu, &dir, &prep, pos, true, &eo, true).unwrap();
     eprintln!("engine setup (load, {} decoder inputs, reference pass): {:.3} s", prep.len(), t0.elapsed().as_secs_f64());
     // The reference is the evaluator's full teacher-forced pass.
-    let reference = depth::reference_hidden(&dir, &c, &prep, pos).unwrap();
+    let reference = depth::reference_hidden(Device::Cpu, &dir, &c, &prep, pos).unwrap();
     let r = e.reference.clone().unwrap();
     assert_eq!(r.len(), prep.len());
     for (a, b) in reference.iter().zip(&r) {

@@ -41,7 +41,7 @@ use vla_tools::prune::depth::{
 use vla_tools::prune::plan::{
     Allocation, AllocatorKind, Protected, WidthAmount, WidthStage, DEFAULT_TOLERANCE, PAPER_TOKENS,
 };
-use vla_tools::prune::proxy::{self, Evaluator};
+use vla_tools::prune::proxy;
 use vla_tools::prune::recipe::{Recipe, DEFAULT_ROUND_MLP_TO};
 use vla_tools::prune::skip;
 use vla_tools::prune::dwip;
@@ -118,6 +118,9 @@ enum Cmd {
         /// Use the calibration frames instead of the held-out ones.
         #[arg(long)]
         use_calib: bool,
+        /// Where the teacher-forced passes run: cpu or cuda[:N] (`cuda` needs `--features cuda`).
+        #[arg(long, default_value = "cpu")]
+        device: String,
         #[arg(long)]
         json: bool,
         #[arg(long)]
@@ -213,6 +216,9 @@ enum Cmd {
         /// Re-score the remaining layers after each removal.
         #[arg(long)]
         iterative: bool,
+        /// Where the built-in proxy's passes run: cpu or cuda[:N] (`cuda` needs `--features cuda`).
+        #[arg(long, default_value = "cpu")]
+        device: String,
         #[arg(long)]
         json: bool,
         #[arg(long)]
@@ -235,8 +241,8 @@ enum Cmd {
         /// Largest shard in bytes (default: one file, or 7 GB shards when the input is sharded).
         #[arg(long)]
         shard_bytes: Option<usize>,
-        /// Where DLP's candidate passes and WP's forward and backward passes run: cpu or cuda[:N]
-        /// (`cuda` needs a build with `--features cuda`; TALP's proxy runs on the CPU).
+        /// Where the passes run (DLP's candidates, TALP's proxy, WP's forward and backward): cpu or
+        /// cuda[:N] (`cuda` needs a build with `--features cuda`).
         #[arg(long, default_value = "cpu")]
         device: String,
         /// Print one JSON summary on stdout instead of the report.
@@ -380,13 +386,15 @@ fn run(cli: Cli) -> Result<()> {
                 );
             }
         }
-        Cmd::SkipLayers { model, calib: cpath, out_json, png, use_calib, json, quiet } => {
+        Cmd::SkipLayers { model, calib: cpath, out_json, png, use_calib, device, json, quiet } => {
+            let device: vla_runtime::Device = device.parse()?;
+            vla_tools::prune::check_device(device)?;
             let c = CalibSet::load(&cpath)?;
             let (frames, heldout) = if use_calib { (&c.samples[..], false) } else { c.eval_frames() };
             let t0 = Instant::now();
             let prep = proxy::prepare(&model, &c, frames)?;
-            let mut ev = Evaluator::for_frames(&model, &c, &prep, Positions::Action(7))?;
-            let study = skip::skip_study(&mut ev, &prep, heldout, &bar(quiet || json))?;
+            let mut ev = proxy::evaluator_on(device, &model, &c, &prep, Positions::Action(7))?;
+            let study = skip::skip_study(ev.as_mut(), &prep, heldout, &bar(quiet || json))?;
             let mut v = serde_json::to_value(&study).map_err(|e| Error::Usage(e.to_string()))?;
             v["model"] = json!(model.display().to_string());
             v["calib"] = json!(cpath.display().to_string());
@@ -545,9 +553,12 @@ fn run(cli: Cli) -> Result<()> {
             evaluator,
             evaluator_input,
             iterative,
+            device,
             json,
             quiet,
         } => {
+            let device: vla_runtime::Device = device.parse()?;
+            vla_tools::prune::check_device(device)?;
             let t0 = Instant::now();
             let (_, spec, _) = open_checkpoint(&model)?;
             let n = spec.llm.layers.len();
@@ -574,7 +585,7 @@ fn run(cli: Cli) -> Result<()> {
                         .as_ref()
                         .ok_or_else(|| Error::Usage("the built-in proxy needs --calib (or give --evaluator)".into()))?;
                     prep = proxy::prepare(&model, c, c.eval_frames().0)?;
-                    let ev = Evaluator::for_frames(&model, c, &prep, Positions::Action(7))?;
+                    let ev = proxy::evaluator_on(device, &model, c, &prep, Positions::Action(7))?;
                     Box::new(ProxyMetric { ev, prep: &prep })
                 }
             };

@@ -92,7 +92,7 @@ use vla_runtime::schema::LLM;
 
 use crate::error::{io, Error, Result};
 use crate::prune::calib::CalibSet;
-use crate::prune::proxy::{cosine, mean_cosine, Evaluator, FrameResult, Metrics, Prepared};
+use crate::prune::proxy::{cosine, mean_cosine, Evaluator, FrameEval, FrameResult, Metrics, Prepared};
 use crate::prune::surgery::{self, DepthEdit, OutLayer, Outcome, SurgeryPlan, Term, WriteOptions};
 
 /// A temporary directory (removed on drop).
@@ -215,9 +215,9 @@ pub fn dlp(input: &Path, calib: &CalibSet, prep: &[Prepared], o: &DlpOptions, ba
 }
 
 /// The final hidden states (at `positions`) of the model directory `dir` on the frames `prep`: DLP's
-/// reference h_L.
-pub fn reference_hidden(dir: &Path, calib: &CalibSet, prep: &[Prepared], positions: Positions) -> Result<Vec<FrameResult>> {
-    Evaluator::for_frames(dir, calib, prep, positions)?.run_all(prep, None)
+/// reference h_L, computed on `device`.
+pub fn reference_hidden(device: vla_runtime::Device, dir: &Path, calib: &CalibSet, prep: &[Prepared], positions: Positions) -> Result<Vec<FrameResult>> {
+    crate::prune::proxy::evaluator_on(device, dir, calib, prep, positions)?.run_all(prep, None)
 }
 
 /// DLP with the candidates compared against `reference` (the h_L of an earlier model, e.g. the
@@ -847,7 +847,7 @@ pub trait TaskMetric {
 
 /// The offline proxy (§5.3) on prepared held-out frames.
 pub struct ProxyMetric<'a> {
-    pub ev: Evaluator,
+    pub ev: Box<dyn FrameEval>,
     pub prep: &'a [Prepared],
 }
 

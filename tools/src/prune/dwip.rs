@@ -57,7 +57,7 @@ use crate::prune::depth::{self, DepthTarget, DlpOptions, EvalInput, ExternalMetr
 use crate::prune::plan::{
     self, DepthAmount, DepthMethod, DepthStage, PruneSpec, WidthAmount, DEFAULT_TOLERANCE, PAPER_TOKENS,
 };
-use crate::prune::proxy::{self, Evaluator, FrameResult, Prepared};
+use crate::prune::proxy::{self, FrameResult, Prepared};
 use crate::prune::recipe::{HiddenPositions, Importance, Recipe, Reduction, TalpMetric, TalpVariant};
 use crate::prune::report::Report;
 use crate::prune::surgery::{self, OutLayer, SurgeryPlan, Term, WriteOptions};
@@ -135,7 +135,7 @@ pub fn check_recipe(r: &Recipe) -> std::result::Result<(), RecipeError> {
 /// How the pipeline runs and writes.
 #[derive(Debug, Clone, Default)]
 pub struct DwipOptions {
-    /// Where DLP's candidate passes and WP's forward and backward passes run.
+    /// Where every pass runs: DLP's candidates and reference, TALP's proxy, WP's forward and backward.
     pub device: vla_runtime::Device,
     /// Progress bars on stderr.
     pub progress: bool,
@@ -339,7 +339,7 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
                     // device); afterwards it comes from the original model, once per position set.
                     let untouched = cur_dir == model;
                     if !untouched && !references.iter().any(|(p, _)| *p == positions) {
-                        references.push((positions, depth::reference_hidden(model, calib, &prep_cal, positions)?));
+                        references.push((positions, depth::reference_hidden(opts.device, model, calib, &prep_cal, positions)?));
                     }
                     let reference = references.iter().find(|(p, _)| *p == positions).map(|r| &r.1[..]);
                     let o = DlpOptions {
@@ -388,7 +388,7 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
                             return Err(Error::Usage(format!("depth[{si}]: metric \"external\" needs `evaluator`")))
                         }
                         (TalpMetric::Proxy, _) => {
-                            let ev = Evaluator::for_frames(&cur_dir, calib, &prep_eval, Positions::Action(7))?;
+                            let ev = proxy::evaluator_on(opts.device, &cur_dir, calib, &prep_eval, Positions::Action(7))?;
                             let mut m = ProxyMetric { ev, prep: &prep_eval };
                             let metric: &mut dyn TaskMetric = &mut m;
                             depth::talp(n, metric, &o, &bar(opts.progress))?

@@ -1,4 +1,4 @@
-//! Teacher-forced evaluation of a model on calibration / held-out frames (CPU backend): the final
+//! Teacher-forced evaluation of a model on calibration / held-out frames (any backend): the final
 //! hidden states at the action positions (DLP's h_L, spec §2.6) and the offline demonstration proxy
 //! of §5.3 (token accuracy and L1 error of the de-tokenised argmax actions in the normalised space,
 //! arm dims 0–5 and the gripper dim separately), all under teacher forcing with the ground-truth tokens.
@@ -8,11 +8,13 @@ use std::path::Path;
 use serde::Serialize;
 use vla_runtime::action::ActionDecoder;
 use vla_runtime::backend::cpu::Cpu;
+use vla_runtime::backend::Backend;
 use vla_runtime::image::{libero_eval_transform, pixel_values, PreprocessorConfig, RgbImage};
 use vla_runtime::model::teacher::{Positions, TeacherOutput};
 use vla_runtime::model::{OpenVla, Workspace};
 use vla_runtime::policy::open_checkpoint;
 use vla_runtime::prompt::PromptTokenizer;
+use vla_runtime::Device;
 
 use crate::error::{Error, Result};
 use crate::prune::calib::{ActionTokenizer, CalibSet, Frame};
@@ -101,12 +103,37 @@ pub fn cosine(a: &[f32], b: &[f32]) -> f64 {
     ab / (aa.sqrt() * bb.sqrt())
 }
 
-/// A loaded model (CPU) and its workspace.
-pub struct Evaluator {
-    pub model: OpenVla<Cpu>,
-    ws: Workspace<Cpu>,
+/// A model loaded on a backend (the CPU by default) and its workspace.
+pub struct Evaluator<B: Backend = Cpu> {
+    be: B,
+    pub model: OpenVla<B>,
+    ws: Workspace<B>,
     decoder: ActionDecoder,
     pub positions: Positions,
+}
+
+/// What the depth stages need of an [`Evaluator`], whatever its backend.
+pub trait FrameEval {
+    fn num_layers(&self) -> usize;
+    /// The teacher-forced pass of one frame (see [`Evaluator::run`]).
+    fn run(&mut self, p: &Prepared, skip: Option<&[bool]>, layer_cosine: bool) -> Result<(FrameResult, TeacherOutput)>;
+    /// Every frame, in order.
+    fn run_all(&mut self, prep: &[Prepared], skip: Option<&[bool]>) -> Result<Vec<FrameResult>> {
+        prep.iter().map(|p| self.run(p, skip, false).map(|r| r.0)).collect()
+    }
+}
+
+/// An evaluator of the model directory `dir` for the frames `prep` on `device`.
+pub fn evaluator_on(device: Device, dir: &Path, calib: &CalibSet, prep: &[Prepared], positions: Positions) -> Result<Box<dyn FrameEval>> {
+    let max_text = prep.iter().map(|p| p.prompt.len()).max().unwrap_or(1);
+    let key = calib.unnorm_key.as_deref();
+    Ok(match device {
+        Device::Cpu => Box::new(Evaluator::load_on(Cpu, dir, key, max_text, positions)?),
+        #[cfg(feature = "cuda")]
+        Device::Cuda(n) => Box::new(Evaluator::load_on(vla_runtime::backend::cuda::Cuda::new(n)?, dir, key, max_text, positions)?),
+        #[cfg(not(feature = "cuda"))]
+        Device::Cuda(n) => return Err(crate::prune::no_cuda(n)),
+    })
 }
 
 /// One frame's teacher-forced result.
@@ -117,20 +144,27 @@ pub struct FrameResult {
     pub metrics: Metrics,
 }
 
-impl Evaluator {
-    /// Loads `dir`; prompts up to `max_text` tokens.
+impl Evaluator<Cpu> {
+    /// Loads `dir` on the CPU; prompts up to `max_text` tokens.
     pub fn load(dir: &Path, unnorm_key: Option<&str>, max_text: usize, positions: Positions) -> Result<Self> {
-        let (cfg, spec, ck) = open_checkpoint(dir)?;
-        let decoder = ActionDecoder::new(&cfg.norm_stats, unnorm_key, spec.n_action_bins, spec.base_vocab)?;
-        let model = OpenVla::load(&Cpu, &ck, &spec)?;
-        let ws = model.workspace(&Cpu, max_text.max(1), decoder.dim())?;
-        Ok(Evaluator { model, ws, decoder, positions })
+        Self::load_on(Cpu, dir, unnorm_key, max_text, positions)
     }
 
-    /// For the frames `prep`.
+    /// For the frames `prep`, on the CPU.
     pub fn for_frames(dir: &Path, calib: &CalibSet, prep: &[Prepared], positions: Positions) -> Result<Self> {
         let max_text = prep.iter().map(|p| p.prompt.len()).max().unwrap_or(1);
         Self::load(dir, calib.unnorm_key.as_deref(), max_text, positions)
+    }
+}
+
+impl<B: Backend> Evaluator<B> {
+    /// Loads `dir` on the backend `be`; prompts up to `max_text` tokens.
+    pub fn load_on(be: B, dir: &Path, unnorm_key: Option<&str>, max_text: usize, positions: Positions) -> Result<Self> {
+        let (cfg, spec, ck) = open_checkpoint(dir)?;
+        let decoder = ActionDecoder::new(&cfg.norm_stats, unnorm_key, spec.n_action_bins, spec.base_vocab)?;
+        let model = OpenVla::load(&be, &ck, &spec)?;
+        let ws = model.workspace(&be, max_text.max(1), decoder.dim())?;
+        Ok(Evaluator { be, model, ws, decoder, positions })
     }
 
     pub fn num_layers(&self) -> usize {
@@ -147,7 +181,7 @@ impl Evaluator {
     ) -> Result<(FrameResult, TeacherOutput)> {
         let n = self.decoder.dim();
         let out = self.model.teacher_forced(
-            &Cpu,
+            &self.be,
             &mut self.ws,
             &p.pixels,
             &p.prompt,
@@ -184,6 +218,15 @@ impl Evaluator {
     /// Every frame, in order.
     pub fn run_all(&mut self, prep: &[Prepared], skip: Option<&[bool]>) -> Result<Vec<FrameResult>> {
         prep.iter().map(|p| self.run(p, skip, false).map(|r| r.0)).collect()
+    }
+}
+
+impl<B: Backend> FrameEval for Evaluator<B> {
+    fn num_layers(&self) -> usize {
+        Evaluator::num_layers(self)
+    }
+    fn run(&mut self, p: &Prepared, skip: Option<&[bool]>, layer_cosine: bool) -> Result<(FrameResult, TeacherOutput)> {
+        Evaluator::run(self, p, skip, layer_cosine)
     }
 }
 

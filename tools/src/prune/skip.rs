@@ -12,7 +12,7 @@ use serde::Serialize;
 use tracing::{info, warn};
 
 use crate::error::{Error, Result};
-use crate::prune::proxy::{cosine, Evaluator, FrameResult, Metrics, Prepared};
+use crate::prune::proxy::{cosine, FrameEval, FrameResult, Metrics, Prepared};
 
 /// One layer's row of the study.
 #[derive(Debug, Clone, Serialize)]
@@ -50,7 +50,7 @@ pub struct SkipStudy {
 }
 
 /// Runs the study on `prep` (`tasks` per frame in `prep[i].task`).
-pub fn skip_study(ev: &mut Evaluator, prep: &[Prepared], heldout: bool, bar: &ProgressBar) -> Result<SkipStudy> {
+pub fn skip_study(ev: &mut dyn FrameEval, prep: &[Prepared], heldout: bool, bar: &ProgressBar) -> Result<SkipStudy> {
     let n = ev.num_layers();
     let tasks = tasks_of_prepared(prep);
     let base = ev.run_all(prep, None)?;
