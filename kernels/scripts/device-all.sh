@@ -1,14 +1,20 @@
 #!/bin/bash
 # One device call: GPU tests, 7B op timings, vla-bench table3, the HF peer (sdpa). Results in $OUT.
+# A call runs at most 10 minutes: `all.sh tests` (GPU tests, one action) and `all.sh bench` (table3, the
+# HF peer, per-op timings) fit one call each; no argument runs both.
+PHASE=${1:-all}
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
 B=.device-bin; S=$OUT/summary.txt
 (date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) | tee $S
+if [ "$PHASE" != bench ]; then
 echo "== tests" >> $S
 timeout ${T_TESTS:-300} $B/cuda_backend --test-threads=1 --nocapture > $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
-grep -E "^test |test result|panicked|gpu tokens" $OUT/tests.log | head -40 >> $S
+grep -E "^test |test result|panicked|gpu tokens" $OUT/tests.log | head -60 >> $S
 echo "== vla run" >> $S
 (timeout 30 $B/vla demo --cache /tmp/vc >/dev/null 2>&1; timeout 30 $B/vla run --model /tmp/vc/tiny-seed0 --image tests/golden/images/scene_224.png --instruction "open the top drawer of the cabinet" --device cuda --json; echo "rc $?") 2>&1 | tail -3 >> $S
+fi
+if [ "$PHASE" != tests ]; then
 echo "== table3" >> $S
 timeout ${T_T3:-150} $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown $OUT/t3.md --plot $OUT/t3.png > /tmp/t3.log 2>&1; echo "table3 rc $?" >> $S
 tail -5 /tmp/t3.log >> $S
@@ -17,5 +23,6 @@ timeout ${T_HF:-120} python3 benches/peers/hf_openvla.py --modes sdpa --budget-s
 tail -12 $OUT/peer.log >> $S
 echo "== timing" >> $S
 VLA_BENCH_OUT=$OUT/timing.md timeout ${T_TIMING:-100} $B/cuda_backend --ignored --nocapture openvla7b > /tmp/timing.log 2>&1; echo "timing rc $?" >> $S
-grep -vE "^$|running|^test " /tmp/timing.log | tail -40 >> $S
+grep -vE "^$|running|^test " /tmp/timing.log | tail -60 >> $S
+fi
 cat $S | tail -70
