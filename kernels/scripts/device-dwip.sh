@@ -12,6 +12,8 @@ export VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
 B=.device-bin; S=$OUT/summary.txt; W=${VLA_DWIP_WORK:-/tmp/dwip}
 mkdir -p $W
 (date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) | tee $S
+# `run` on a fresh machine (the previous one went back, and its disk with it) prepares first.
+[ "$PHASE" = run ] && [ ! -f $W/calib.json ] && { echo "no prepared data on this machine: preparing first" >> $S; PHASE=all; }
 if [ "$PHASE" != run ]; then
 echo "== synthetic 7B weights" >> $S
 /usr/bin/time -f "make-synthetic %e s, peak RSS %M kB" $B/vla-tools make-synthetic --config configs/openvla-7b.json --out $W/synth7b 2>> $S >/dev/null; echo "rc $?" >> $S
