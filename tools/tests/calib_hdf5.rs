@@ -15,6 +15,9 @@ fn prune() -> Command {
 
 fn run(args: &[&str], extra: &[&Path]) -> Output {
     let mut c = prune();
+    // The files were written by this process a moment ago; a CI run once saw the reader's lock
+    // refused (errno 11) right after the writer closed them. Reading needs no lock.
+    c.env("HDF5_USE_FILE_LOCKING", "FALSE");
     c.args(args);
     for p in extra {
         c.arg(p);

@@ -348,7 +348,17 @@ mod libero_h5 {
     fn h5(path: &Path, what: &str) -> impl FnOnce(hdf5::Error) -> Error {
         let p = path.display().to_string();
         let what = what.to_string();
-        move |e| Error::Usage(format!("{p}: {what}: {e}"))
+        move |e| {
+            let e = e.to_string();
+            // HDF5 locks the files it opens; locks fail on some network file systems, or while
+            // another process writes the file.
+            let hint = if e.contains("lock") {
+                " (if no other process is writing it, HDF5_USE_FILE_LOCKING=FALSE turns HDF5's file locks off)"
+            } else {
+                ""
+            };
+            Error::Usage(format!("{p}: {what}: {e}{hint}"))
+        }
     }
 
     fn read_string(a: &hdf5::Attribute) -> Option<String> {
