@@ -15,8 +15,7 @@ fn prune() -> Command {
 
 fn run(args: &[&str], extra: &[&Path]) -> Output {
     let mut c = prune();
-    // The files were written by this process a moment ago; a CI run once saw the reader's lock
-    // refused (errno 11) right after the writer closed them. Reading needs no lock.
+    // See `no_file_locks`: reading needs no lock.
     c.env("HDF5_USE_FILE_LOCKING", "FALSE");
     c.args(args);
     for p in extra {
@@ -106,8 +105,17 @@ mod with_hdf5 {
         Demo { pixels, actions, t }
     }
 
+    /// HDF5 file locks off in this process, before its first HDF5 call (every test writes a file
+    /// first): tests running in parallel threads saw a freshly written and closed file refuse its
+    /// reader's lock (errno 11), in-process and in the CLI.
+    fn no_file_locks() {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| std::env::set_var("HDF5_USE_FILE_LOCKING", "FALSE"));
+    }
+
     /// A LIBERO-layout file: `data/demo_<i>/{obs/agentview_rgb, actions}`, `data.problem_info` if given.
     fn write_libero(path: &Path, demos: &[Demo], problem_info: Option<&str>, with_actions: bool) {
+        no_file_locks();
         let f = hdf5::File::create(path).unwrap();
         let data = f.create_group("data").unwrap();
         if let Some(li) = problem_info {
