@@ -246,13 +246,7 @@ pub fn dlp_on_device(
     reference: Option<&[FrameResult]>,
 ) -> Result<DlpResult> {
     let eo = DlpEngineOptions::default();
-    match device {
-        vla_runtime::Device::Cpu => dlp_on(&Cpu, input, prep, o, bar, reference, &eo),
-        #[cfg(feature = "cuda")]
-        vla_runtime::Device::Cuda(n) => dlp_on(&vla_runtime::backend::cuda::Cuda::new(n)?, input, prep, o, bar, reference, &eo),
-        #[cfg(not(feature = "cuda"))]
-        vla_runtime::Device::Cuda(n) => Err(crate::prune::no_cuda(n)),
-    }
+    crate::prune::on_backend!(device, |be| dlp_on(&be, input, prep, o, bar, reference, &eo))
 }
 
 /// [`dlp_against`] on any backend, with explicit cache settings.

@@ -28,6 +28,28 @@ pub mod taylor;
 /// The progress bar type the long steps take (re-exported so callers need no `indicatif` dependency).
 pub use indicatif::ProgressBar;
 
+/// Evaluates `$body` with `$be` bound to the backend `$device` names: the CPU, or a fresh CUDA
+/// backend on GPU `N` (in a build without the `cuda` feature, `cuda:N` returns [`no_cuda`]'s error
+/// from the enclosing function). `$be` is owned; bodies borrow it or move it.
+macro_rules! on_backend {
+    ($device:expr, |$be:ident| $body:expr) => {
+        match $device {
+            vla_runtime::Device::Cpu => {
+                let $be = vla_runtime::backend::cpu::Cpu;
+                $body
+            }
+            #[cfg(feature = "cuda")]
+            vla_runtime::Device::Cuda(n) => {
+                let $be = vla_runtime::backend::cuda::Cuda::new(n)?;
+                $body
+            }
+            #[cfg(not(feature = "cuda"))]
+            vla_runtime::Device::Cuda(n) => return Err($crate::prune::no_cuda(n)),
+        }
+    };
+}
+pub(crate) use on_backend;
+
 /// The error for `cuda:N` in a build without the `cuda` feature.
 #[cfg(not(feature = "cuda"))]
 pub(crate) fn no_cuda(n: usize) -> crate::error::Error {

@@ -127,13 +127,7 @@ pub trait FrameEval {
 pub fn evaluator_on(device: Device, dir: &Path, calib: &CalibSet, prep: &[Prepared], positions: Positions) -> Result<Box<dyn FrameEval>> {
     let max_text = prep.iter().map(|p| p.prompt.len()).max().unwrap_or(1);
     let key = calib.unnorm_key.as_deref();
-    Ok(match device {
-        Device::Cpu => Box::new(Evaluator::load_on(Cpu, dir, key, max_text, positions)?),
-        #[cfg(feature = "cuda")]
-        Device::Cuda(n) => Box::new(Evaluator::load_on(vla_runtime::backend::cuda::Cuda::new(n)?, dir, key, max_text, positions)?),
-        #[cfg(not(feature = "cuda"))]
-        Device::Cuda(n) => return Err(crate::prune::no_cuda(n)),
-    })
+    Ok(crate::prune::on_backend!(device, |be| Box::new(Evaluator::load_on(be, dir, key, max_text, positions)?) as Box<dyn FrameEval>))
 }
 
 /// One frame's teacher-forced result.

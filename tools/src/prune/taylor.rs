@@ -33,7 +33,6 @@ use serde::Serialize;
 use serde_json::{json, Value};
 use tracing::info;
 use vla_runtime::backend::backward::{Backward, Salience};
-use vla_runtime::backend::cpu::Cpu;
 use vla_runtime::config::{LayerSpec, ModelSpec};
 use vla_runtime::model::backward::{GradSample, LayerSalience};
 use vla_runtime::model::teacher::Positions;
@@ -45,6 +44,7 @@ use crate::error::{Error, Result};
 use crate::prune::grad::{Decoder, LayerGrads, LayerWeights, Real, Sample};
 use crate::prune::plan::{self, Allocation, Protected, PruneSpec, WidthAmount, WidthStage, PAPER_TOKENS};
 use crate::prune::depth::TempDir;
+use crate::prune::on_backend;
 use crate::prune::surgery::{self, OutLayer, SurgeryPlan, Term, WriteOptions};
 
 /// How the element saliences `W ⊙ G` are reduced to a group score (§6.3).
@@ -371,16 +371,7 @@ pub fn wp_decide<B: Backward>(be: &B, model: &OpenVla<B>, spec: &ModelSpec, samp
 /// [`measure`] on the model directory `dir`, loaded on `device`.
 fn measure_dir(device: Device, dir: &Path, samples: &[CalibSample], variant: TaylorVariant) -> Result<(Vec<LayerScores>, f64)> {
     let (_, spec, ck) = open_checkpoint(dir)?;
-    let (_, scores, loss) = match device {
-        Device::Cpu => measure(&Cpu, &OpenVla::load(&Cpu, &ck, &spec)?, &spec, samples, variant, false)?,
-        #[cfg(feature = "cuda")]
-        Device::Cuda(n) => {
-            let be = vla_runtime::backend::cuda::Cuda::new(n)?;
-            measure(&be, &OpenVla::load(&be, &ck, &spec)?, &spec, samples, variant, false)?
-        }
-        #[cfg(not(feature = "cuda"))]
-        Device::Cuda(n) => return Err(crate::prune::no_cuda(n)),
-    };
+    let (_, scores, loss) = on_backend!(device, |be| measure(&be, &OpenVla::load(&be, &ck, &spec)?, &spec, samples, variant, false)?);
     Ok((scores, loss))
 }
 
@@ -393,16 +384,7 @@ fn measure_dir(device: Device, dir: &Path, samples: &[CalibSample], variant: Tay
 /// parameter count holds for any T. Kept indices are those of `input`, ascending.
 pub fn wp_decide_dir(device: Device, input: &Path, samples: &[CalibSample], opts: &WpOptions) -> Result<WpResult> {
     let (_, spec, ck) = open_checkpoint(input)?;
-    let mut r = match device {
-        Device::Cpu => wp_decide(&Cpu, &OpenVla::load(&Cpu, &ck, &spec)?, &spec, samples, opts)?,
-        #[cfg(feature = "cuda")]
-        Device::Cuda(n) => {
-            let be = vla_runtime::backend::cuda::Cuda::new(n)?;
-            wp_decide(&be, &OpenVla::load(&be, &ck, &spec)?, &spec, samples, opts)?
-        }
-        #[cfg(not(feature = "cuda"))]
-        Device::Cuda(n) => return Err(crate::prune::no_cuda(n)),
-    };
+    let mut r = on_backend!(device, |be| wp_decide(&be, &OpenVla::load(&be, &ck, &spec)?, &spec, samples, opts)?);
     drop(ck);
     let steps = opts.steps.max(1);
     if steps == 1 {
