@@ -23,14 +23,20 @@ $B/vla-prune calib --manifest $W/frames/manifest.jsonl --out $W/calib.json --n 3
 fi
 [ "$PHASE" = prepare ] && { cat $S; exit 0; }
 echo "== dwip (table4-dlp30-wp32)" >> $S
+# --fallback-best: random weights have no redundant layers, so no merge keeps the cosine above the
+# recipe's τ = 0.9 (the first run stopped after 5 of 10 merges); each pass then merges its best pair.
 nvidia-smi --query-gpu=timestamp,memory.used --format=csv,noheader,nounits -lms 200 > $OUT/gpu-mem.csv &
 SMI=$!
+# Per process too: other work may share the GPU (the device call runs the GPU tests beside it).
+nvidia-smi --query-compute-apps=pid,process_name,used_memory --format=csv,noheader,nounits -lms 200 > $OUT/gpu-proc-mem.csv &
+SMI2=$!
 /usr/bin/time -f "dwip %e s wall, peak RSS %M kB" timeout ${T_DWIP:-900} $B/vla-prune dwip --recipe configs/recipes/table4-dlp30-wp32.toml \
-  --model $W/synth7b --calib $W/calib.json --out $W/pruned --device cuda --json > $OUT/dwip.json 2> $OUT/dwip.log
+  --model $W/synth7b --calib $W/calib.json --out $W/pruned --device cuda --fallback-best --json > $OUT/dwip.json 2> $OUT/dwip.log
 echo "dwip rc $?" >> $S
-kill $SMI
+kill $SMI $SMI2
 tail -2 $OUT/dwip.log >> $S
 awk -F', ' 'NR == 1 || $2 > m { m = $2 } END { print "peak GPU memory used " m " MiB (whole device, sampled every 200 ms)" }' $OUT/gpu-mem.csv >> $S
+awk -F', ' '$2 ~ /vla-prune/ && $3 + 0 > m { m = $3 + 0 } END { print "peak GPU memory of vla-prune " m " MiB (its own allocations, sampled every 200 ms)" }' $OUT/gpu-proc-mem.csv >> $S
 python3 -c "import json,sys; d=json.load(open('$OUT/dwip.json')); print('planned', d.get('planned_parameters'), 'written', d.get('total_parameters'), 'seconds', d.get('seconds'))" >> $S 2>&1
 echo "== pruned checkpoint on the GPU" >> $S
 timeout 120 $B/vla run --model $W/pruned --image tests/golden/images/scene_224.png --instruction "open the top drawer" --device cuda --json >> $S 2>&1; echo "rc $?" >> $S

@@ -161,3 +161,51 @@ fn wp_and_dwip_check_the_device_before_any_work() {
         assert!(!tmp.path().join("out").exists());
     }
 }
+
+/// `dwip --fallback-best`: with τ = 1 no merge of the random tiny model is accepted, so DLP stops
+/// short of its depth; the flag makes every pass apply its best candidate instead (how the 7B run
+/// on synthetic weights reaches its target).
+#[test]
+fn dwip_fallback_best_reaches_the_depth_tau_alone_refuses() {
+    let tmp = tempfile::tempdir().unwrap();
+    let model = tmp.path().join("tiny");
+    let tools = || Command::new(env!("CARGO_BIN_EXE_vla-tools"));
+    assert!(tools().args(["make-tiny", "--out"]).arg(&model).status().unwrap().success());
+    assert!(tools().args(["make-manifest", "--n", "3", "--out"]).arg(tmp.path().join("frames")).status().unwrap().success());
+    let calib = tmp.path().join("calib.json");
+    assert!(vla_prune()
+        .args(["calib", "--n", "2", "--heldout", "1", "--manifest"])
+        .arg(tmp.path().join("frames/manifest.jsonl"))
+        .arg("--out")
+        .arg(&calib)
+        .status()
+        .unwrap()
+        .success());
+    let recipe = tmp.path().join("strict.toml");
+    std::fs::write(
+        &recipe,
+        "name = \"strict\"\n[[depth]]\nmethod = \"dlp\"\nlayers = 1\nprotected = [0, -1]\ntau = 1.0\nalpha = 0.5\n",
+    )
+    .unwrap();
+    let removed = |extra: &[&str], out: &str| -> (u64, serde_json::Value) {
+        let text = stdout_of(
+            vla_prune()
+                .args(["dwip", "--json", "--recipe"])
+                .arg(&recipe)
+                .arg("--model")
+                .arg(&model)
+                .arg("--calib")
+                .arg(&calib)
+                .arg("--out")
+                .arg(tmp.path().join(out))
+                .args(extra),
+        );
+        let v: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
+        (v["depth"][0]["removed"].as_u64().unwrap(), v)
+    };
+    let (strict, _) = removed(&[], "strict-out");
+    assert_eq!(strict, 0, "τ = 1 accepted a merge of random layers");
+    let (fallback, v) = removed(&["--fallback-best"], "fallback-out");
+    assert_eq!(fallback, 1, "{v}");
+    assert_eq!(v["decoder_layers"], 3, "{v}");
+}

@@ -12,7 +12,7 @@
 //! vla-prune talp --model DIR --calib calib.json --out DIR [--ratio 0.3 | --remove K]
 //!                [--evaluator 'CMD' [--evaluator-input mask|checkpoint]] [--iterative]
 //! vla-prune wp   --model DIR --calib calib.json --out DIR --ratio 0.3 [--round-mlp-to 64]
-//! vla-prune dwip --recipe configs/recipes/NAME.toml --model DIR --calib calib.json --out DIR [--json]
+//! vla-prune dwip --recipe configs/recipes/NAME.toml --model DIR --calib calib.json --out DIR [--device cuda] [--fallback-best] [--json]
 //! ```
 //!
 //! `dwip` is the whole pipeline of a recipe (`vla_tools::prune::dwip`): its depth stages (DLP / TALP, each
@@ -42,6 +42,7 @@ use vla_tools::prune::plan::{
     Allocation, AllocatorKind, Protected, WidthAmount, WidthStage, DEFAULT_TOLERANCE, PAPER_TOKENS,
 };
 use vla_tools::prune::proxy;
+use vla_tools::prune::plan::DepthMethod;
 use vla_tools::prune::recipe::{Recipe, DEFAULT_ROUND_MLP_TO};
 use vla_tools::prune::skip;
 use vla_tools::prune::dwip;
@@ -245,6 +246,11 @@ enum Cmd {
         /// cuda[:N] (`cuda` needs a build with `--features cuda`).
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// Every DLP stage applies a pass's best candidate when none reaches τ (the recipe's
+        /// `fallback_best = true`): for weights without the trained model's redundant layers, such
+        /// as `vla-tools make-synthetic` checkpoints, where no merge keeps the cosine above τ.
+        #[arg(long)]
+        fallback_best: bool,
         /// Print one JSON summary on stdout instead of the report.
         #[arg(long)]
         json: bool,
@@ -623,10 +629,16 @@ fn run(cli: Cli) -> Result<()> {
                 println!("\nwrote {}", oc.out.display());
             }
         }
-        Cmd::Dwip { recipe, model, calib: cpath, out, shard_bytes, device, json, quiet } => {
+        Cmd::Dwip { recipe, model, calib: cpath, out, shard_bytes, device, fallback_best, json, quiet } => {
             let device: vla_runtime::Device = device.parse()?;
             vla_tools::prune::check_device(device)?;
-            let r = Recipe::load(&recipe)?;
+            let mut r = Recipe::load(&recipe)?;
+            if fallback_best {
+                // Recorded in the output's recipe copy, so the checkpoint says how it was made.
+                for d in r.depth.iter_mut().filter(|d| d.method == DepthMethod::Dlp) {
+                    d.fallback_best = Some(true);
+                }
+            }
             let c = CalibSet::load(&cpath)?;
             let o = dwip::DwipOptions { progress: !(quiet || json), shard_bytes, calib_path: Some(cpath.clone()), device };
             let res = dwip::dwip(&r, &model, &c, &out, &o)?;
