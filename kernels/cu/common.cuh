@@ -75,6 +75,10 @@ VLA_DEVICE u32 smem_u32(const void* p) { return (u32)__cvta_generic_to_shared(p)
 VLA_DEVICE void cp_async16(void* smem, const void* gmem, int src_bytes) {
     asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(smem_u32(smem)), "l"(gmem), "r"(src_bytes));
 }
+// The same with the shared address already converted (address arithmetic stays in 32 bits).
+VLA_DEVICE void cp_async16_u32(u32 smem, const void* gmem, int src_bytes) {
+    asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(smem), "l"(gmem), "r"(src_bytes));
+}
 VLA_DEVICE void cp_async4(void* smem, const void* gmem, int src_bytes) {
     asm volatile("cp.async.ca.shared.global [%0], [%1], 4, %2;\n" ::"r"(smem_u32(smem)), "l"(gmem), "r"(src_bytes));
 }
@@ -97,7 +101,9 @@ VLA_DEVICE void ldmatrix_x4_trans(u32& r0, u32& r1, u32& r2, u32& r3, const void
 
 // D = A(16x16 bf16, row) * B(16x8 bf16, col) + D, f32 accumulators.
 VLA_DEVICE void mma_bf16_16816(float* d, const u32* a, u32 b0, u32 b1) {
-    asm volatile(
+    // Not volatile: a pure register operation, which the compiler may then schedule between the
+    // next fragment loads.
+    asm(
         "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, "
         "{%0,%1,%2,%3};\n"
         : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])

@@ -2,8 +2,8 @@
 // A: bf16 activations [M][lda] (the host converts the f32 activations once per product with
 // `to_bf16`, which is also where the reference rounds activations to bf16); W: bf16 weights
 // [N][ldw]. Both row strides are multiples of 8 and zero padded past K, so every tile row is
-// 16-byte aligned. mma.sync m16n8k16 bf16 -> f32 with ldmatrix fragments, a 4-stage cp.async
-// pipeline, any M and N. Fused epilogue: bias, exact GELU, per-channel scale (LayerScale), residual
+// 16-byte aligned. mma.sync m16n8k16 bf16 -> f32 with ldmatrix fragments, 64-deep K tiles in a
+// 3-stage cp.async pipeline, any M and N. Fused epilogue: bias, exact GELU, per-channel scale (LayerScale), residual
 // add; or, in the DUAL variant, SiLU(x·Gᵀ) ⊙ (x·Uᵀ) for the LLaMA MLP. Split-K (gridDim.z > 1)
 // writes raw partial sums to `partial` ([z][M][N]); `splitk_reduce` then sums and applies the epilogue.
 
@@ -15,18 +15,26 @@ struct GemmParams {
     float* partial;    // split-K partial sums, or null
     Epilogue ep;
     int M, N, K, lda, ldw, ldc;
-    int k_split;       // K range of one split (a multiple of 32)
+    int k_split;       // K range of one split (a multiple of 64, the K tile)
     int pad;
 };
 
 template <int BM, int BN, int WM, int WN, int STAGES, bool DUAL>
 __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
-    constexpr int BK = 32;
-    constexpr int SS = BK + 8;  // bf16 row stride of both tiles: conflict-free ldmatrix
+    constexpr int BK = 64;
+    constexpr int SS = BK + 8;  // bf16 row stride of both tiles (144 B): conflict-free ldmatrix
     constexpr int WARPS_N = BN / WN;
     constexpr int THREADS = (BM / WM) * WARPS_N * 32;
     constexpr int MI = WM / 16, NI = WN / 8;
+    // Each thread copies 16-byte chunks at one fixed k offset of the tile, in rows `ROWSTEP` apart:
+    // its global addresses are one base pointer plus constants, so the copy loop has no division,
+    // no per-chunk address arithmetic beyond an add, and no branches.
+    constexpr int CPR = BK / 8;              // chunks per tile row
+    constexpr int ROWSTEP = THREADS / CPR;   // rows between a thread's chunks
+    constexpr int A_CHUNKS = BM / ROWSTEP, B_CHUNKS = BN / ROWSTEP;
     static_assert(NI % 2 == 0, "ldmatrix.x4 loads two n-tiles");
+    static_assert(BM % ROWSTEP == 0 && BN % ROWSTEP == 0, "whole chunks per thread");
+    static_assert(!DUAL || ROWSTEP % 16 == 0, "DUAL: a thread stays on gate or up rows");
     bf16_t* As = reinterpret_cast<bf16_t*>(smem);
     bf16_t* Bs = As + STAGES * BM * SS;
 
@@ -39,43 +47,33 @@ __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
     const int ke = min(p.K, kb + p.k_split);
     const int ktiles = ke > kb ? (ke - kb + BK - 1) / BK : 0;
 
+    const int crow = tid / CPR, kc = (tid % CPR) * 8;
+    // A: rows m0 + crow + i·ROWSTEP.
+    const bf16_t* a_src = p.A + (size_t)min(m0 + crow, p.M - 1) * p.lda + kb + kc;
+    const int a_rows_ok = p.M - m0 - crow;  // chunk i is inside M when i·ROWSTEP < a_rows_ok
+    // B: tile row r = crow + i·ROWSTEP -> weight row gn (DUAL: groups of 8 rows alternate gate, up).
+    const bf16_t* wmat = (DUAL && ((crow >> 3) & 1)) ? p.W2 : p.W;
+    const int gn0 = DUAL ? n0 + (crow >> 4) * 8 + (crow & 7) : n0 + crow;
+    constexpr int GN_STEP = DUAL ? ROWSTEP / 2 : ROWSTEP;
+    const bf16_t* b_src = wmat + (size_t)min(gn0, p.N - 1) * p.ldw + kb + kc;
+    const int b_rows_ok = p.N - gn0;
+    const u32 as_dst = smem_u32(As + crow * SS + kc);
+    const u32 bs_dst = smem_u32(Bs + crow * SS + kc);
+
     auto load_tile = [&](int stage, int kt) {
-        const int k0 = kb + kt * BK;
-        bf16_t* as = As + stage * BM * SS;
+        const int kofs = kt * BK;
+        const bool k_ok = kb + kofs + kc < ke;
 #pragma unroll
-        for (int c = tid; c < BM * BK / 8; c += THREADS) {
-            const int r = c / (BK / 8), kc = (c % (BK / 8)) * 8;
-            const int gm = m0 + r, gk = k0 + kc;
-            const bf16_t* src = p.A;
-            int bytes = 0;
-            if (gm < p.M && gk < ke) {
-                src = p.A + (size_t)gm * p.lda + gk;
-                bytes = 16;
-            }
-            cp_async16(as + r * SS + kc, src, bytes);
+        for (int i = 0; i < A_CHUNKS; ++i) {
+            const bool ok = k_ok && i * ROWSTEP < a_rows_ok;
+            const bf16_t* src = ok ? a_src + (size_t)i * ROWSTEP * p.lda + kofs : p.A;
+            cp_async16_u32(as_dst + 2 * (stage * BM * SS + i * ROWSTEP * SS), src, ok ? 16 : 0);
         }
-        bf16_t* bs = Bs + stage * BN * SS;
 #pragma unroll
-        for (int c = tid; c < BN * BK / 8; c += THREADS) {
-            const int r = c / (BK / 8), kc = (c % (BK / 8)) * 8;
-            const int gk = k0 + kc;
-            int gn;
-            const bf16_t* w;
-            if (DUAL) {
-                // Rows alternate in groups of 8: gate cols, then the same up cols.
-                w = ((r >> 3) & 1) ? p.W2 : p.W;
-                gn = n0 + (r >> 4) * 8 + (r & 7);
-            } else {
-                w = p.W;
-                gn = n0 + r;
-            }
-            const bf16_t* src = p.W;
-            int bytes = 0;
-            if (gn < p.N && gk < ke) {
-                src = w + (size_t)gn * p.ldw + gk;
-                bytes = 16;
-            }
-            cp_async16(bs + r * SS + kc, src, bytes);
+        for (int i = 0; i < B_CHUNKS; ++i) {
+            const bool ok = k_ok && i * GN_STEP < b_rows_ok;
+            const bf16_t* src = ok ? b_src + (size_t)i * GN_STEP * p.ldw + kofs : p.W;
+            cp_async16_u32(bs_dst + 2 * (stage * BN * SS + i * ROWSTEP * SS), src, ok ? 16 : 0);
         }
     };
 
@@ -93,15 +91,18 @@ __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
         cp_async_commit();
     }
 
+    int rd = 0, wr = STAGES - 1;  // stage read this iteration, stage loaded this iteration
     for (int kt = 0; kt < ktiles; ++kt) {
         cp_async_wait<STAGES - 2>();
         __syncthreads();
         const int nk = kt + STAGES - 1;
-        if (nk < ktiles) load_tile(nk % STAGES, nk);
+        if (nk < ktiles) load_tile(wr, nk);
         cp_async_commit();
+        wr = wr == STAGES - 1 ? 0 : wr + 1;
 
-        const bf16_t* as = As + (kt % STAGES) * BM * SS;
-        const bf16_t* bs = Bs + (kt % STAGES) * BN * SS;
+        const bf16_t* as = As + rd * BM * SS;
+        const bf16_t* bs = Bs + rd * BN * SS;
+        rd = rd == STAGES - 1 ? 0 : rd + 1;
 #pragma unroll
         for (int kk = 0; kk < BK / 16; ++kk) {
             u32 af[MI][4];
@@ -166,7 +167,7 @@ __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
 #define VLA_GEMM(name, BM, BN, WM, WN, DUAL)                                                         \
     extern "C" __global__ void __launch_bounds__((BM / WM) * (BN / WN) * 32) name(GemmParams p) {   \
         extern __shared__ __align__(16) char smem[];                                                 \
-        gemm_body<BM, BN, WM, WN, 4, DUAL>(p, smem);                                                 \
+        gemm_body<BM, BN, WM, WN, 3, DUAL>(p, smem);                                                 \
     }
 
 // Tile configurations (BM x BN, warp tile WM x WN), all 4 warps: large warp tiles keep the

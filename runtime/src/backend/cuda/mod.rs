@@ -449,7 +449,7 @@ impl Cuda {
         let (bm, bn) = (tile.bm, tile.bn);
         let name = if dual { tile.dual } else { tile.plain };
         let bn_out = if dual { bn / 2 } else { bn };
-        let k_split = k.div_ceil(splits).div_ceil(32) * 32;
+        let k_split = k.div_ceil(splits).div_ceil(tiles::K_TILE) * tiles::K_TILE;
         let splits = k.div_ceil(k_split.max(1)).max(1);
         let grid = (n.div_ceil(bn_out) as u32, rows.div_ceil(bm) as u32, splits as u32);
         if grid.1 > 65535 {
@@ -469,7 +469,7 @@ impl Cuda {
             lda: lda as i32,
             ldw,
             ldc: ldy,
-            k_split: i32_of(k_split.max(32), "K split")?,
+            k_split: i32_of(k_split.max(tiles::K_TILE), "K split")?,
             pad: 0,
         };
         self.launch(name, grid, tile.threads(), tile.smem(), p)?;

@@ -7,6 +7,11 @@
 //! when forced ([`super::Cuda::force_gemm_tile`], or `VLA_GEMM_TILE=name` at start), so a GPU run can
 //! time every tile on every shape before one enters the model.
 
+/// K depth of one shared-memory tile (`BK` in `gemm.cu`): split-K ranges are multiples of it.
+pub const K_TILE: usize = 64;
+/// Pipeline stages of the GEMM (`gemm_body<…, 3, …>` in `gemm.cu`).
+pub const STAGES: usize = 3;
+
 /// One tile configuration.
 #[derive(Debug, Clone, Copy)]
 pub struct GemmTile {
@@ -26,9 +31,10 @@ impl GemmTile {
     pub const fn threads(&self) -> u32 {
         (self.warps * 32) as u32
     }
-    /// Dynamic shared memory: 4 stages of BM×40 and BN×40 bf16 tiles.
+    /// Dynamic shared memory: [`STAGES`] stages of BM×72 and BN×72 bf16 tiles (K tile 64, 8 bf16
+    /// of padding per row).
     pub const fn smem(&self) -> usize {
-        4 * (self.bm + self.bn) * 40 * 2
+        STAGES * (self.bm + self.bn) * (K_TILE + 8) * 2
     }
 }
 
@@ -72,7 +78,7 @@ pub fn pick(m: usize, n_out: usize, k: usize, dual: bool, sms: usize, smem_max: 
         let tiles = m.div_ceil(t.bm) * n_out.div_ceil(bn_out);
         let max_split = if dual || k < 1024 { 1 } else { (k / 512).min(8) };
         for splits in 1..=max_split {
-            let ks = k.div_ceil(splits).div_ceil(32) * 32;
+            let ks = k.div_ceil(splits).div_ceil(K_TILE) * K_TILE;
             let waves = (tiles * splits).div_ceil(sms);
             let mut est = waves as f64 * 2.0 * (t.bm * t.bn * ks) as f64 / (SM_RATE * t.eff);
             if splits > 1 {
