@@ -19,6 +19,49 @@ struct GemmParams {
     int pad;
 };
 
+// Writes a thread's accumulators (the m16n8 fragment layout, which mma.sync and wgmma share):
+// acc[i][j] covers rows row0 + i·rstep + g (+ 8) and the n-tile j of the thread's columns, which
+// start at tile column `cb` (n0: the block's first output column). Fused epilogue, split-K partials
+// or, in DUAL, SiLU(gate) ⊙ up from the interleaved 8-column groups.
+template <int MI, int NI, bool DUAL>
+VLA_DEVICE void gemm_store(const GemmParams& p, float (&acc)[MI][NI][4], int row0, int rstep, int n0, int cb) {
+    const int lane = threadIdx.x & 31, g = lane >> 2, t = lane & 3;
+#pragma unroll
+    for (int i = 0; i < MI; ++i) {
+#pragma unroll
+        for (int h = 0; h < 2; ++h) {
+            const int row = row0 + i * rstep + g + h * 8;
+            if (row >= p.M) continue;
+#pragma unroll
+            for (int j = 0; j < NI; ++j) {
+                if (DUAL) {
+                    if (j & 1) continue;
+                    float* crow = p.C + (size_t)row * p.ldc;
+                    const int col = n0 + ((cb + j * 8) >> 4) * 8 + 2 * t;
+#pragma unroll
+                    for (int e = 0; e < 2; ++e) {
+                        if (col + e < p.N) crow[col + e] = silu(acc[i][j][2 * h + e]) * acc[i][j + 1][2 * h + e];
+                    }
+                } else {
+                    const int col = n0 + cb + j * 8 + 2 * t;
+                    if (p.partial) {
+                        float* prow = p.partial + ((size_t)blockIdx.z * p.M + row) * p.N;
+#pragma unroll
+                        for (int e = 0; e < 2; ++e)
+                            if (col + e < p.N) prow[col + e] = acc[i][j][2 * h + e];
+                    } else {
+                        float* crow = p.C + (size_t)row * p.ldc;
+#pragma unroll
+                        for (int e = 0; e < 2; ++e) {
+                            if (col + e < p.N) store_out(p.ep, crow + col + e, apply_epilogue(p.ep, acc[i][j][2 * h + e], col + e));
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
 template <int BM, int BN, int WM, int WN, int STAGES, bool DUAL>
 __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
     constexpr int BK = 64;
@@ -40,7 +83,6 @@ __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
 
     const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
     const int wm = warp / WARPS_N, wn = warp % WARPS_N;
-    const int g = lane >> 2, t = lane & 3;
     const int m0 = blockIdx.y * BM;
     const int n0 = blockIdx.x * (DUAL ? BN / 2 : BN);
     const int kb = blockIdx.z * p.k_split;
@@ -127,41 +169,7 @@ __device__ __forceinline__ void gemm_body(const GemmParams& p, char* smem) {
     }
     cp_async_wait<0>();
 
-    // Epilogue straight from the accumulators.
-#pragma unroll
-    for (int i = 0; i < MI; ++i) {
-#pragma unroll
-        for (int h = 0; h < 2; ++h) {
-            const int row = m0 + wm * WM + i * 16 + g + h * 8;
-            if (row >= p.M) continue;
-#pragma unroll
-            for (int j = 0; j < NI; ++j) {
-                if (DUAL) {
-                    if (j & 1) continue;
-                    float* crow = p.C + (size_t)row * p.ldc;
-                    const int col = n0 + ((wn * WN + j * 8) >> 4) * 8 + 2 * t;
-#pragma unroll
-                    for (int e = 0; e < 2; ++e) {
-                        if (col + e < p.N) crow[col + e] = silu(acc[i][j][2 * h + e]) * acc[i][j + 1][2 * h + e];
-                    }
-                } else {
-                    const int col = n0 + wn * WN + j * 8 + 2 * t;
-                    if (p.partial) {
-                        float* prow = p.partial + ((size_t)blockIdx.z * p.M + row) * p.N;
-#pragma unroll
-                        for (int e = 0; e < 2; ++e)
-                            if (col + e < p.N) prow[col + e] = acc[i][j][2 * h + e];
-                    } else {
-                        float* crow = p.C + (size_t)row * p.ldc;
-#pragma unroll
-                        for (int e = 0; e < 2; ++e) {
-                            if (col + e < p.N) store_out(p.ep, crow + col + e, apply_epilogue(p.ep, acc[i][j][2 * h + e], col + e));
-                        }
-                    }
-                }
-            }
-        }
-    }
+    gemm_store<MI, NI, DUAL>(p, acc, m0 + wm * WM, 16, n0, wn * WN);
 }
 
 #define VLA_GEMM(name, BM, BN, WM, WN, DUAL)                                                         \

@@ -110,6 +110,18 @@ pub const EMBEDDING: Source = Source { name: "embedding", code: include_str!("..
 pub const PATCHIFY: Source = Source { name: "patchify", code: include_str!("../cu/patchify.cu"), kernels: &["patchify"] };
 pub const ARGMAX: Source = Source { name: "argmax", code: include_str!("../cu/argmax.cu"), kernels: &["argmax"] };
 
+/// The Hopper GEMM (`wgmma`), compiled for `sm_90a` only (the architecture-specific target its
+/// instructions need) and loaded on sm_90 devices next to [`SOURCES`]. Its text is `gemm.cu` followed
+/// by `gemm_sm90.cu`, which reuses the parameter block and the epilogue.
+pub const GEMM_SM90: Source = Source {
+    name: "gemm_sm90",
+    code: concat!(include_str!("../cu/gemm.cu"), "\n", include_str!("../cu/gemm_sm90.cu")),
+    kernels: &["gemm_wg_128x128", "gemm_wg_64x128", "gemm_dual_wg_128x128", "gemm_dual_wg_64x128"],
+};
+
+/// Sources for `sm_90a` (compiled and loaded only on a device of compute capability 9.0).
+pub const SM90A_SOURCES: &[Source] = &[GEMM_SM90];
+
 /// Every source, in a fixed order.
 pub const SOURCES: &[Source] =
     &[GEMM, GEMV, ATTENTION, ATTENTION_BACKWARD, LINEAR_BACKWARD, NORM, ROPE, ELEMENTWISE, COPY, EMBEDDING, PATCHIFY, ARGMAX];

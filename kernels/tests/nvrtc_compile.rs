@@ -8,7 +8,7 @@
 #![cfg(feature = "cuda")]
 
 use vla_kernels::nvrtc::{self, CompileOptions};
-use vla_kernels::{SOURCES, TARGET_ARCHS};
+use vla_kernels::{SM90A_SOURCES, SOURCES, TARGET_ARCHS};
 
 #[test]
 fn every_source_compiles_for_every_target() {
@@ -21,30 +21,32 @@ fn every_source_compiles_for_every_target() {
     let opts = CompileOptions { ptxas_verbose: true, line_info: false, cache_dir: None };
     let mut failures = Vec::new();
     let mut rows = Vec::new();
-    for arch in TARGET_ARCHS {
-        for src in SOURCES {
-            let t0 = std::time::Instant::now();
-            match nvrtc::compile(src, arch, &opts) {
-                Ok(c) => {
-                    let infos = nvrtc::parse_ptxas(&c.log);
-                    for k in src.kernels {
-                        if !infos.iter().any(|i| i.name == *k) {
-                            failures.push(format!("{arch} {}: kernel {k} missing from the ptxas report", src.name));
-                        }
+    let jobs = TARGET_ARCHS
+        .iter()
+        .flat_map(|a| SOURCES.iter().map(move |s| (*a, s)))
+        .chain(SM90A_SOURCES.iter().map(|s| ("sm_90a", s)));
+    for (arch, src) in jobs {
+        let t0 = std::time::Instant::now();
+        match nvrtc::compile(src, arch, &opts) {
+            Ok(c) => {
+                let infos = nvrtc::parse_ptxas(&c.log);
+                for k in src.kernels {
+                    if !infos.iter().any(|i| i.name == *k) {
+                        failures.push(format!("{arch} {}: kernel {k} missing from the ptxas report", src.name));
                     }
-                    for i in &infos {
-                        rows.push(format!(
-                            "{arch:6} {:12} {:22} regs {:3}  stack {:4} B  spill st/ld {:4}/{:4} B  smem {:5} B",
-                            src.name, i.name, i.registers, i.stack_bytes, i.spill_stores, i.spill_loads, i.smem_bytes
-                        ));
-                        if i.spill_stores > 0 || i.spill_loads > 0 {
-                            eprintln!("warning: {arch} {} spills {}/{} bytes", i.name, i.spill_stores, i.spill_loads);
-                        }
-                    }
-                    eprintln!("{arch} {:12} {:6} bytes CUBIN in {:.2} s", src.name, c.cubin.len(), t0.elapsed().as_secs_f64());
                 }
-                Err(e) => failures.push(format!("{arch} {}: {e}", src.name)),
+                for i in &infos {
+                    rows.push(format!(
+                        "{arch:6} {:12} {:22} regs {:3}  stack {:4} B  spill st/ld {:4}/{:4} B  smem {:5} B",
+                        src.name, i.name, i.registers, i.stack_bytes, i.spill_stores, i.spill_loads, i.smem_bytes
+                    ));
+                    if i.spill_stores > 0 || i.spill_loads > 0 {
+                        eprintln!("warning: {arch} {} spills {}/{} bytes", i.name, i.spill_stores, i.spill_loads);
+                    }
+                }
+                eprintln!("{arch} {:12} {:6} bytes CUBIN in {:.2} s", src.name, c.cubin.len(), t0.elapsed().as_secs_f64());
             }
+            Err(e) => failures.push(format!("{arch} {}: {e}", src.name)),
         }
     }
     eprintln!("\n{}", rows.join("\n"));

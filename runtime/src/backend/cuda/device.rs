@@ -32,6 +32,8 @@ pub struct DeviceInfo {
     pub cached_modules: usize,
     /// Kernel modules (source files) loaded.
     pub modules: usize,
+    /// Whether the sm_90a modules (the Hopper GEMM) are loaded.
+    pub sm90a: bool,
     pub compile_ms: f64,
 }
 
@@ -57,10 +59,14 @@ fn guarded<T>(what: &str, f: impl FnOnce() -> std::result::Result<T, cudarc::dri
     }
 }
 
-/// Dynamic shared memory each kernel may need beyond the default 48 KB.
-fn smem_needs() -> Vec<(&'static str, usize)> {
-    let mut v: Vec<(&'static str, usize)> =
-        super::tiles::GEMM_TILES.iter().flat_map(|t| [(t.plain, t.smem()), (t.dual, t.smem())]).collect();
+/// Dynamic shared memory each kernel may need beyond the default 48 KB (`sm90a`: with the Hopper
+/// tiles).
+fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
+    let mut v: Vec<(&'static str, usize)> = super::tiles::GEMM_TILES
+        .iter()
+        .filter(|t| sm90a || !t.sm90a)
+        .flat_map(|t| [(t.plain, t.smem()), (t.dual, t.smem())])
+        .collect();
     v.push(("attn_prefill_d256", super::attn_prefill_smem(256)));
     v.push(("attn_decode", 48 * 1024));
     v
@@ -103,12 +109,19 @@ pub(super) fn open(ordinal: usize) -> Result<Opened> {
     let nvrtc_from = nvrtc::load_nvrtc().map_err(|e| err(format!("NVRTC: {e}")))?;
     let opts = CompileOptions { ptxas_verbose: true, line_info: true, cache_dir: nvrtc::default_cache_dir() };
     let t0 = Instant::now();
+    // Every source for the device's architecture; on Hopper also the sm_90a ones (wgmma).
+    let sm90a = arch == "sm_90";
+    let jobs: Vec<(&vla_kernels::Source, String)> = vla_kernels::SOURCES
+        .iter()
+        .map(|s| (s, arch.clone()))
+        .chain(vla_kernels::SM90A_SOURCES.iter().filter(|_| sm90a).map(|s| (s, "sm_90a".to_string())))
+        .collect();
     // Compile the sources in parallel (NVRTC programs are independent).
     let compiled: Vec<std::result::Result<nvrtc::Compiled, String>> = std::thread::scope(|s| {
-        let handles: Vec<_> = vla_kernels::SOURCES
+        let handles: Vec<_> = jobs
             .iter()
-            .map(|src| {
-                let (arch, opts) = (&arch, &opts);
+            .map(|(src, arch)| {
+                let opts = &opts;
                 s.spawn(move || nvrtc::compile(src, arch, opts).map_err(|e| e.to_string()))
             })
             .collect();
@@ -117,7 +130,7 @@ pub(super) fn open(ordinal: usize) -> Result<Opened> {
     let compile_ms = t0.elapsed().as_secs_f64() * 1e3;
     let mut funcs = HashMap::new();
     let mut cached = 0;
-    for (src, c) in vla_kernels::SOURCES.iter().zip(compiled) {
+    for ((src, arch), c) in jobs.iter().zip(compiled) {
         let c = c.map_err(|e| err(format!("compiling kernels for {arch}: {e}")))?;
         cached += c.cached as usize;
         for k in nvrtc::parse_ptxas(&c.log) {
@@ -129,7 +142,7 @@ pub(super) fn open(ordinal: usize) -> Result<Opened> {
             funcs.insert(*k, f);
         }
     }
-    for (k, need) in smem_needs() {
+    for (k, need) in smem_needs(sm90a) {
         if need > 48 * 1024 {
             let f = funcs.get(k).ok_or_else(|| err(format!("kernel {k} missing")))?;
             let v = need.min(smem_optin) as i32;
@@ -147,7 +160,8 @@ pub(super) fn open(ordinal: usize) -> Result<Opened> {
         total_mem,
         nvrtc: nvrtc_from,
         cached_modules: cached,
-        modules: vla_kernels::SOURCES.len(),
+        modules: jobs.len(),
+        sm90a,
         compile_ms,
     };
     info!(device = %info.name, arch = %info.arch, sms, cached, ms = compile_ms, "CUDA backend ready");

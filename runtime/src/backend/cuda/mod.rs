@@ -353,7 +353,7 @@ impl Cuda {
         let forced = self.gemm_force.load(Ordering::Relaxed);
         let only = (forced < tiles::GEMM_TILES.len()).then_some(forced);
         let smem_max = self.info.smem_optin.max(48 * 1024);
-        let (i, splits) = tiles::pick(m, n_out, k, dual, self.info.sms, smem_max, only);
+        let (i, splits) = tiles::pick(m, n_out, k, dual, self.info.sms, smem_max, self.info.sm90a, only);
         (tiles::GEMM_TILES[i], splits)
     }
 

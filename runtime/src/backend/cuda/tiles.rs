@@ -7,10 +7,9 @@
 //! when forced ([`super::Cuda::force_gemm_tile`], or `VLA_GEMM_TILE=name` at start), so a GPU run can
 //! time every tile on every shape before one enters the model.
 
-/// K depth of one shared-memory tile (`BK` in `gemm.cu`): split-K ranges are multiples of it.
+/// K depth of one shared-memory tile (`BK` in `gemm.cu` and `gemm_sm90.cu`): split-K ranges are
+/// multiples of it.
 pub const K_TILE: usize = 64;
-/// Pipeline stages of the GEMM (`gemm_body<…, 3, …>` in `gemm.cu`).
-pub const STAGES: usize = 3;
 
 /// One tile configuration.
 #[derive(Debug, Clone, Copy)]
@@ -21,35 +20,47 @@ pub struct GemmTile {
     pub bm: usize,
     pub bn: usize,
     pub warps: usize,
+    /// Pipeline stages, and bf16 elements of padding per shared-memory row.
+    pub stages: usize,
+    pub pad: usize,
     /// Relative tensor-core efficiency in the cost model.
     pub eff: f64,
     /// Whether the cost model considers it.
     pub modelled: bool,
+    /// Hopper only (`wgmma`, `gemm_sm90.cu`, compiled for sm_90a).
+    pub sm90a: bool,
 }
 
 impl GemmTile {
     pub const fn threads(&self) -> u32 {
         (self.warps * 32) as u32
     }
-    /// Dynamic shared memory: [`STAGES`] stages of BM×72 and BN×72 bf16 tiles (K tile 64, 8 bf16
-    /// of padding per row).
+    /// Dynamic shared memory: `stages` × (BM + BN) rows of K_TILE + pad bf16.
     pub const fn smem(&self) -> usize {
-        STAGES * (self.bm + self.bn) * (K_TILE + 8) * 2
+        self.stages * (self.bm + self.bn) * (K_TILE + self.pad) * 2
     }
 }
 
-const fn tile(plain: &'static str, dual: &'static str, bm: usize, bn: usize, warps: usize, eff: f64, modelled: bool) -> GemmTile {
-    GemmTile { plain, dual, bm, bn, warps, eff, modelled }
+/// An mma.sync tile of `gemm.cu` (3 stages, rows padded by 8 bf16 for conflict-free ldmatrix).
+const fn mma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, warps: usize, eff: f64, modelled: bool) -> GemmTile {
+    GemmTile { plain, dual, bm, bn, warps, stages: 3, pad: 8, eff, modelled, sm90a: false }
+}
+
+/// A wgmma tile of `gemm_sm90.cu` (one warpgroup, unpadded core-matrix layout).
+const fn wg(plain: &'static str, dual: &'static str, bm: usize, stages: usize, eff: f64, modelled: bool) -> GemmTile {
+    GemmTile { plain, dual, bm, bn: 128, warps: 4, stages, pad: 0, eff, modelled, sm90a: true }
 }
 
 /// Every tile, largest first.
 pub const GEMM_TILES: &[GemmTile] = &[
-    tile("gemm_128x128", "gemm_dual_128x128", 128, 128, 4, 1.0, true),
-    tile("gemm_96x128", "gemm_dual_96x128", 96, 128, 4, 0.97, true),
-    tile("gemm_64x128", "gemm_dual_64x128", 64, 128, 4, 0.9, true),
-    tile("gemm_64x64", "gemm_dual_64x64", 64, 64, 4, 0.7, true),
-    tile("gemm_w8_128x256", "gemm_dual_w8_128x256", 128, 256, 8, 1.0, false),
-    tile("gemm_w8_128x128", "gemm_dual_w8_128x128", 128, 128, 8, 1.0, false),
+    mma("gemm_128x128", "gemm_dual_128x128", 128, 128, 4, 1.0, true),
+    mma("gemm_96x128", "gemm_dual_96x128", 96, 128, 4, 0.97, true),
+    mma("gemm_64x128", "gemm_dual_64x128", 64, 128, 4, 0.9, true),
+    mma("gemm_64x64", "gemm_dual_64x64", 64, 64, 4, 0.7, true),
+    mma("gemm_w8_128x256", "gemm_dual_w8_128x256", 128, 256, 8, 1.0, false),
+    mma("gemm_w8_128x128", "gemm_dual_w8_128x128", 128, 128, 8, 1.0, false),
+    wg("gemm_wg_128x128", "gemm_dual_wg_128x128", 128, 3, 1.0, false),
+    wg("gemm_wg_64x128", "gemm_dual_wg_64x128", 64, 4, 1.0, false),
 ];
 
 /// The tile named `name` (its plain kernel's name), as an index into [`GEMM_TILES`].
@@ -58,8 +69,19 @@ pub fn tile_index(name: &str) -> Option<usize> {
 }
 
 /// The best (tile index, split-K factor) for an `m × n_out × k` product on `sms` SMs with
-/// `smem_max` bytes of shared memory per block; only tile `only` when given.
-pub fn pick(m: usize, n_out: usize, k: usize, dual: bool, sms: usize, smem_max: usize, only: Option<usize>) -> (usize, usize) {
+/// `smem_max` bytes of shared memory per block (`sm90a`: the Hopper tiles are loaded); only tile
+/// `only` when given (and available: else the smallest tile).
+#[allow(clippy::too_many_arguments)]
+pub fn pick(
+    m: usize,
+    n_out: usize,
+    k: usize,
+    dual: bool,
+    sms: usize,
+    smem_max: usize,
+    sm90a: bool,
+    only: Option<usize>,
+) -> (usize, usize) {
     // Rough H100-class rates; only their ratio to each other matters for the choice.
     const SM_RATE: f64 = 3.0e12; // tensor FLOP/s of one SM with mma.sync
     const BW: f64 = 2.5e12; // bytes/s for the split-K partials
@@ -71,7 +93,7 @@ pub fn pick(m: usize, n_out: usize, k: usize, dual: bool, sms: usize, smem_max: 
             Some(o) => o == i,
             None => t.modelled,
         };
-        if !allowed || t.smem() > smem_max {
+        if !allowed || t.smem() > smem_max || (t.sm90a && !sm90a) {
             continue;
         }
         let bn_out = if dual { t.bn / 2 } else { t.bn };
@@ -100,19 +122,24 @@ mod tests {
     #[test]
     fn every_tile_kernel_is_in_the_gemm_source() {
         for t in GEMM_TILES {
-            assert!(vla_kernels::GEMM.kernels.contains(&t.plain) && vla_kernels::GEMM.kernels.contains(&t.dual), "{t:?}");
+            let src = if t.sm90a { &vla_kernels::GEMM_SM90 } else { &vla_kernels::GEMM };
+            assert!(src.kernels.contains(&t.plain) && src.kernels.contains(&t.dual), "{t:?}");
         }
         assert_eq!(GEMM_TILES.iter().filter(|t| t.modelled).count(), 4);
     }
 
     #[test]
     fn the_model_uses_modelled_tiles_and_a_forced_tile_is_kept() {
-        let (i, _) = pick(280, 4096, 4096, false, 132, 227 * 1024, None);
+        let (i, _) = pick(280, 4096, 4096, false, 132, 227 * 1024, true, None);
         assert!(GEMM_TILES[i].modelled);
         let w8 = tile_index("gemm_w8_128x128").unwrap();
-        assert_eq!(pick(280, 4096, 4096, false, 132, 227 * 1024, Some(w8)).0, w8);
+        assert_eq!(pick(280, 4096, 4096, false, 132, 227 * 1024, true, Some(w8)).0, w8);
         // A forced tile that does not fit the shared memory falls back to the smallest.
         let big = tile_index("gemm_w8_128x256").unwrap();
-        assert_eq!(pick(280, 4096, 4096, false, 132, 99 * 1024, Some(big)).0, 3);
+        assert_eq!(pick(280, 4096, 4096, false, 132, 99 * 1024, true, Some(big)).0, 3);
+        // A Hopper tile is only taken where its module is loaded.
+        let wg = tile_index("gemm_wg_128x128").unwrap();
+        assert_eq!(pick(280, 4096, 4096, false, 132, 227 * 1024, true, Some(wg)).0, wg);
+        assert_eq!(pick(280, 4096, 4096, false, 132, 227 * 1024, false, Some(wg)).0, 3);
     }
 }
