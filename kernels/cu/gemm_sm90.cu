@@ -80,31 +80,40 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
 #pragma unroll
             for (int e = 0; e < 4; ++e) acc[h][j][e] = 0.0f;
 
+    // Stages in two halves of HALF tiles: while the MMAs run on one half, the copies fill the
+    // other. The proxy fence waits for every copy the thread has in flight, so it runs once per
+    // half, when the next half's copies have had a whole half of MMAs to land (a per-tile fence
+    // would drain the pipeline every tile).
+    constexpr int HALF = STAGES / 2;
+    static_assert(STAGES % 2 == 0, "two halves");
 #pragma unroll
-    for (int s = 0; s < STAGES - 1; ++s) {
-        if (s < ktiles) load_tile(s, s);
-        cp_async_commit();
-    }
-    int rd = 0, wr = STAGES - 1;
-    for (int kt = 0; kt < ktiles; ++kt) {
-        cp_async_wait<STAGES - 2>();
+    for (int t = 0; t < HALF; ++t)
+        if (t < ktiles) load_tile(t, t);
+    cp_async_commit();
+    for (int b = 0; b * HALF < ktiles; ++b) {
+        cp_async_wait<0>();
         fence_proxy_async();
         __syncthreads();
-        // The stage written now was read by the previous iteration's MMAs, all finished (wait 0)
-        // before every thread passed the barrier above.
-        const int nk = kt + STAGES - 1;
-        if (nk < ktiles) load_tile(wr, nk);
+        // The other half was read by the previous batch's MMAs, all finished (wait 0) before every
+        // thread passed the barrier above.
+        const int cur = (b & 1) * HALF, nxt = HALF - cur;
+#pragma unroll
+        for (int t = 0; t < HALF; ++t) {
+            const int nk = (b + 1) * HALF + t;
+            if (nk < ktiles) load_tile(nxt + t, nk);
+        }
         cp_async_commit();
-        wr = wr == STAGES - 1 ? 0 : wr + 1;
-
-        const u32 a_st = As + rd * A_BYTES, b_st = Bs + rd * B_BYTES;
-        rd = rd == STAGES - 1 ? 0 : rd + 1;
         wg_fence();
 #pragma unroll
-        for (int s = 0; s < BK / 16; ++s) {
-            const u64 db = wg_desc(b_st + s * 256);
+        for (int t = 0; t < HALF; ++t) {
+            if (b * HALF + t >= ktiles) break;
+            const u32 a_st = As + (cur + t) * A_BYTES, b_st = Bs + (cur + t) * B_BYTES;
 #pragma unroll
-            for (int h = 0; h < MT; ++h) wgmma_m64n128k16(&acc[h][0][0], wg_desc(a_st + h * 8192 + s * 256), db);
+            for (int s = 0; s < BK / 16; ++s) {
+                const u64 db = wg_desc(b_st + s * 256);
+#pragma unroll
+                for (int h = 0; h < MT; ++h) wgmma_m64n128k16(&acc[h][0][0], wg_desc(a_st + h * 8192 + s * 256), db);
+            }
         }
         wg_commit();
         wg_wait0();
@@ -119,7 +128,7 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
         gemm_wg_body<BM, STAGES, DUAL>(p, smem);                              \
     }
 
-VLA_GEMM_WG(gemm_wg_128x128, 128, 3, false)
+VLA_GEMM_WG(gemm_wg_128x128, 128, 4, false)
 VLA_GEMM_WG(gemm_wg_64x128, 64, 4, false)
-VLA_GEMM_WG(gemm_dual_wg_128x128, 128, 3, true)
+VLA_GEMM_WG(gemm_dual_wg_128x128, 128, 4, true)
 VLA_GEMM_WG(gemm_dual_wg_64x128, 64, 4, true)

@@ -42,7 +42,7 @@ pub fn random_matrix_any(g: &Cuda, rows: usize, cols: usize, seed: u64, scale: f
 }
 
 /// Median device time (seconds) of `f`, after `warm` untimed calls; `f` gets the repetition index.
-fn time_s(g: &Cuda, warm: usize, reps: usize, f: &mut dyn FnMut(usize) -> Result<()>) -> Result<f64> {
+pub(super) fn time_s(g: &Cuda, warm: usize, reps: usize, f: &mut dyn FnMut(usize) -> Result<()>) -> Result<f64> {
     let ctx = g.context();
     for i in 0..warm {
         f(i)?;

@@ -26,6 +26,7 @@ use cudarc::driver::{
     CudaContext, CudaFunction, CudaGraph, CudaSlice, CudaStream, DevicePtr, DeviceRepr, LaunchConfig, PushKernelArg,
 };
 use half::bf16;
+use tracing::debug;
 
 /// The cudarc this backend is built on (benchmarks and tests use its events, graphs and cuBLAS).
 pub use cudarc;
@@ -119,7 +120,17 @@ pub struct Cuda {
     capturing: AtomicBool,
     /// Index into [`tiles::GEMM_TILES`] of a forced GEMM tile (`usize::MAX`: the cost model).
     gemm_force: AtomicUsize,
+    /// Measured GEMM choices (tile index, split-K) by (rows, N out, K, dual): each shape is timed
+    /// on every tile the first time it runs outside graph recording (`VLA_GEMM_AUTOTUNE=0`: the
+    /// cost model only).
+    gemm_tuned: Mutex<HashMap<GemmShape, (usize, usize)>>,
+    gemm_autotune: bool,
+    /// Output of the tuning runs (a product's real output may be accumulated into).
+    tune_out: Mutex<Scratch<f32>>,
 }
+
+/// A product's shape for the tuning table: rows, output columns, K, whether dual (SiLU·mul).
+type GemmShape = (usize, usize, usize, bool);
 
 struct Scratch<T> {
     live: CudaSlice<T>,
@@ -176,6 +187,7 @@ impl Cuda {
         let live = o.stream.alloc_zeros::<f32>(SCRATCH_FLOATS).map_err(|e| err(format!("allocating attention scratch: {e}")))?;
         let a16 = o.stream.alloc_zeros::<u16>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
         let partial = o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
+        let tune_out = o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
         let c = Cuda {
             ctx: o.ctx,
             stream: o.stream,
@@ -188,6 +200,9 @@ impl Cuda {
             graphs: Mutex::new(Vec::new()),
             capturing: AtomicBool::new(false),
             gemm_force: AtomicUsize::new(usize::MAX),
+            gemm_tuned: Mutex::new(HashMap::new()),
+            gemm_autotune: std::env::var("VLA_GEMM_AUTOTUNE").map(|v| v != "0").unwrap_or(true),
+            tune_out: Mutex::new(Scratch { live: tune_out, retired: Vec::new() }),
         };
         // An experiment knob: every tensor-core product on one tile (see `tiles`).
         if let Ok(t) = std::env::var("VLA_GEMM_TILE") {
@@ -349,12 +364,47 @@ impl Cuda {
 
     /// The GEMM tile and split-K factor for an `m × n_out × k` product ([`tiles::pick`]; the forced
     /// tile when one is set).
-    fn pick_gemm(&self, m: usize, n_out: usize, k: usize, dual: bool) -> (tiles::GemmTile, usize) {
-        let forced = self.gemm_force.load(Ordering::Relaxed);
-        let only = (forced < tiles::GEMM_TILES.len()).then_some(forced);
+    fn pick_gemm(&self, m: usize, n_out: usize, k: usize, dual: bool, only: Option<usize>) -> (usize, usize) {
         let smem_max = self.info.smem_optin.max(48 * 1024);
-        let (i, splits) = tiles::pick(m, n_out, k, dual, self.info.sms, smem_max, self.info.sm90a, only);
-        (tiles::GEMM_TILES[i], splits)
+        tiles::pick(m, n_out, k, dual, self.info.sms, smem_max, self.info.sm90a, only)
+    }
+
+    /// The tile and split-K of a product: the forced tile; else the measured choice for this
+    /// shape, timing every available tile (at its modelled split-K) through `run` the first time
+    /// the shape is seen outside graph recording; else the cost model.
+    fn choose_gemm(
+        &self,
+        m: usize,
+        n_out: usize,
+        k: usize,
+        dual: bool,
+        run: &mut dyn FnMut(usize, usize) -> Result<()>,
+    ) -> Result<(usize, usize)> {
+        let forced = self.gemm_force.load(Ordering::Relaxed);
+        if forced < tiles::GEMM_TILES.len() {
+            return Ok(self.pick_gemm(m, n_out, k, dual, Some(forced)));
+        }
+        let key = (m, n_out, k, dual);
+        if let Some(c) = self.gemm_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.get(&key) {
+            return Ok(*c);
+        }
+        if !self.gemm_autotune || self.capturing.load(Ordering::Acquire) {
+            return Ok(self.pick_gemm(m, n_out, k, dual, None));
+        }
+        let mut cands: Vec<(usize, usize)> = (0..tiles::GEMM_TILES.len()).map(|i| self.pick_gemm(m, n_out, k, dual, Some(i))).collect();
+        cands.dedup();
+        let mut best = (self.pick_gemm(m, n_out, k, dual, None), f64::INFINITY);
+        for &(i, splits) in &cands {
+            // Three launches per sample keep the host's launch cost off the device clock.
+            let t = floor::time_s(self, 1, 3, &mut |_| (0..3).try_for_each(|_| run(i, splits)))?;
+            if t < best.1 {
+                best = ((i, splits), t);
+            }
+        }
+        let ((i, splits), t) = best;
+        debug!(m, n_out, k, dual, tile = tiles::GEMM_TILES[i].plain, splits, us = t / 3.0 * 1e6, "GEMM tuned");
+        self.gemm_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.insert(key, (i, splits));
+        Ok((i, splits))
     }
 
     /// Makes every tensor-core product use the tile whose plain kernel is `name` (`None`: back to
@@ -424,8 +474,6 @@ impl Cuda {
         let dual = w2.is_some();
         let w2p = w2.map(|m| ptr(&m.data, &self.stream)).unwrap_or(0);
         let wp = ptr(&w.data, &self.stream);
-        let (ri, ni, ki) = (i32_of(rows, "rows")?, i32_of(n, "N")?, i32_of(k, "K")?);
-        let (ldx, ldw, ldy) = (i32_of(xl.stride, "input stride")?, i32_of(w.ld, "weight stride")?, i32_of(ldo, "output stride")?);
         if rows <= GEMV_MAX_ROWS {
             let name = match (dual, rows == 1, gemv_x_aligned(xl, rows)) {
                 (false, true, true) => "gemv_r1",
@@ -443,9 +491,43 @@ impl Cuda {
         // activations are rounded to bf16, as the reference rounds them before every product).
         let lda = k.div_ceil(8).max(1) * 8;
         let a16 = self.grow(&self.a16, rows * lda, "GEMM activation scratch")?;
-        let conv = ToBf16Params { s: x, d: a16, rows: ri, cols: ki, lds: ldx, ldd: i32_of(lda, "K")? };
+        let conv = ToBf16Params {
+            s: x,
+            d: a16,
+            rows: i32_of(rows, "rows")?,
+            cols: i32_of(k, "K")?,
+            lds: i32_of(xl.stride, "input stride")?,
+            ldd: i32_of(lda, "K")?,
+        };
         self.launch("to_bf16", (grid1d(rows * lda / 8, 256), 1, 1), 256, 0, conv)?;
-        let (tile, splits) = self.pick_gemm(rows, n, k, dual);
+        let (ti, splits) = self.choose_gemm(rows, n, k, dual, &mut |ti, splits| {
+            let tune = self.grow(&self.tune_out, rows * n, "GEMM tuning output")?;
+            self.launch_gemm(ti, splits, a16, lda, wp, w.ld, w2p, tune, n, Epilogue::default(), rows, n, k, dual)
+        })?;
+        self.launch_gemm(ti, splits, a16, lda, wp, w.ld, w2p, out, ldo, ep, rows, n, k, dual)
+    }
+
+    /// One tensor-core product on tile `ti` with `splits` K ranges (bf16 activations at `a16`, row
+    /// stride `lda`), and its split-K reduce.
+    #[allow(clippy::too_many_arguments)]
+    fn launch_gemm(
+        &self,
+        ti: usize,
+        splits: usize,
+        a16: u64,
+        lda: usize,
+        wp: u64,
+        ldw: usize,
+        w2p: u64,
+        out: u64,
+        ldo: usize,
+        ep: Epilogue,
+        rows: usize,
+        n: usize,
+        k: usize,
+        dual: bool,
+    ) -> Result<()> {
+        let tile = tiles::GEMM_TILES[ti];
         let (bm, bn) = (tile.bm, tile.bn);
         let name = if dual { tile.dual } else { tile.plain };
         let bn_out = if dual { bn / 2 } else { bn };
@@ -456,6 +538,8 @@ impl Cuda {
             return Err(err(format!("GEMM with {rows} rows exceeds the grid limit")));
         }
         let partial = if splits > 1 { self.grow(&self.partial, splits * rows * n, "split-K scratch")? } else { 0 };
+        let (ri, ni, ki) = (i32_of(rows, "rows")?, i32_of(n, "N")?, i32_of(k, "K")?);
+        let ldy = i32_of(ldo, "output stride")?;
         let p = GemmParams {
             a: a16,
             w: wp,
@@ -466,8 +550,8 @@ impl Cuda {
             m: ri,
             n: ni,
             k: ki,
-            lda: lda as i32,
-            ldw,
+            lda: i32_of(lda, "K")?,
+            ldw: i32_of(ldw, "weight stride")?,
             ldc: ldy,
             k_split: i32_of(k_split.max(tiles::K_TILE), "K split")?,
             pad: 0,

@@ -59,7 +59,7 @@ pub const GEMM_TILES: &[GemmTile] = &[
     mma("gemm_64x64", "gemm_dual_64x64", 64, 64, 4, 0.7, true),
     mma("gemm_w8_128x256", "gemm_dual_w8_128x256", 128, 256, 8, 1.0, false),
     mma("gemm_w8_128x128", "gemm_dual_w8_128x128", 128, 128, 8, 1.0, false),
-    wg("gemm_wg_128x128", "gemm_dual_wg_128x128", 128, 3, 1.0, false),
+    wg("gemm_wg_128x128", "gemm_dual_wg_128x128", 128, 4, 1.0, false),
     wg("gemm_wg_64x128", "gemm_dual_wg_64x128", 64, 4, 1.0, false),
 ];
 
