@@ -391,6 +391,9 @@ fn attention_matches_cpu() {
     check_attention(g, &mut rng, 1, 290, 32, 32, 128, Some(289), false);
     check_attention(g, &mut rng, 1, 2048, 32, 32, 128, Some(2047), false);
     check_attention(g, &mut rng, 1, 100, 8, 2, 64, Some(99), false);
+    // Decode with head dims outside the warp kernel's (the block kernel).
+    check_attention(g, &mut rng, 1, 150, 4, 4, 40, Some(149), false);
+    check_attention(g, &mut rng, 1, 64, 2, 2, 256, Some(63), false);
     check_attention(g, &mut rng, 40, 40, 8, 2, 64, Some(0), false);
     check_attention(g, &mut rng, 33, 33, 3, 3, 40, None, false);
     check_attention(g, &mut rng, 20, 20, 2, 2, 256, Some(0), false);

@@ -2,7 +2,8 @@
 // integer head groups). Prefill and the towers: the tensor-core flash kernel (`attn_tc_*`, head dims
 // up to 128); wider heads: an f32 flash-style kernel, one block per (16 query rows, head), key tiles
 // of 32 in shared memory, 4 query rows per warp. Decode (one query row): split over the keys
-// (flash-decoding), one block per (head, split), and a combine kernel, in f32 with the precise expf.
+// (flash-decoding), one block per (head, split), and a combine kernel, in f32 with the precise expf;
+// head dims 32, 64 and 128 take the warp-parallel attn_decode_w* kernels.
 
 struct AttnParams {
     const float* Q;
@@ -393,6 +394,108 @@ extern "C" __global__ void __launch_bounds__(128) attn_decode(AttnParams p) {
         p.part_ml[((size_t)h * p.splits + s) * 2 + 1] = n > 0 ? sum : 0.0f;
     }
 }
+
+// One query row (decode), head dim 32·DPL (≤ 128): grid (heads, splits), 4 warps per block, each warp
+// an online softmax over every 4th group of 4 keys of the block's chunk, lane l holding dims
+// l, l + 32, ... (every load a coalesced 128-byte row piece, 8·DPL loads in flight per lane); the
+// warps merge in shared memory. Same outputs as attn_decode: O when splits = 1, else the split's
+// unnormalized sum and (max, denominator) for attn_combine.
+template <int DPL>
+VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
+    constexpr int KU = 4, NW = 4, HD = DPL * 32;
+    __shared__ float wm[NW], wl[NW];
+    __shared__ float wacc[NW][HD];
+    const int h = blockIdx.x, s = blockIdx.y, kvh = h / (p.heads / p.kv_heads);
+    const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
+    const int vis = p.causal ? min(p.kv_rows, p.causal_off + 1) : p.kv_rows;
+    const int jb = s * p.chunk, je = min(vis, jb + p.chunk);
+    float q[DPL], acc[DPL];
+#pragma unroll
+    for (int d = 0; d < DPL; ++d) {
+        q[d] = p.Q[h * HD + d * 32 + lane];
+        acc[d] = 0.0f;
+    }
+    float m = -VLA_INF, l = 0.0f;
+    for (int j0 = jb + warp * KU; j0 < je; j0 += NW * KU) {
+        float kv[KU][DPL], vv[KU][DPL];
+#pragma unroll
+        for (int u = 0; u < KU; ++u) {
+            const bool ok = j0 + u < je;
+            const float* kr = p.K + (size_t)(j0 + u) * p.ldk + kvh * HD + lane;
+            const float* vr = p.V + (size_t)(j0 + u) * p.ldv + kvh * HD + lane;
+#pragma unroll
+            for (int d = 0; d < DPL; ++d) {
+                kv[u][d] = ok ? kr[d * 32] : 0.0f;
+                vv[u][d] = ok ? vr[d * 32] : 0.0f;
+            }
+        }
+        float sc[KU];
+#pragma unroll
+        for (int u = 0; u < KU; ++u) {
+            float a = 0.0f;
+#pragma unroll
+            for (int d = 0; d < DPL; ++d) a = fmaf(q[d], kv[u][d], a);
+            sc[u] = a;
+        }
+#pragma unroll
+        for (int u = 0; u < KU; ++u) sc[u] = warp_sum(sc[u]) * p.scale;
+        float mx = m;
+#pragma unroll
+        for (int u = 0; u < KU; ++u)
+            if (j0 + u < je) mx = fmaxf(mx, sc[u]);
+        const float corr = expf(m - mx);  // j0 < je: mx is finite; m = -inf gives 0
+        l *= corr;
+#pragma unroll
+        for (int d = 0; d < DPL; ++d) acc[d] *= corr;
+#pragma unroll
+        for (int u = 0; u < KU; ++u) {
+            if (j0 + u < je) {
+                const float e = expf(sc[u] - mx);
+                l += e;
+#pragma unroll
+                for (int d = 0; d < DPL; ++d) acc[d] = fmaf(e, vv[u][d], acc[d]);
+            }
+        }
+        m = mx;
+    }
+    if (lane == 0) {
+        wm[warp] = m;
+        wl[warp] = l;
+    }
+#pragma unroll
+    for (int d = 0; d < DPL; ++d) wacc[warp][d * 32 + lane] = acc[d];
+    __syncthreads();
+    if (tid < HD) {
+        float M = -VLA_INF;
+#pragma unroll
+        for (int w = 0; w < NW; ++w)
+            if (wl[w] > 0.0f) M = fmaxf(M, wm[w]);
+        float den = 0.0f, num = 0.0f;
+#pragma unroll
+        for (int w = 0; w < NW; ++w) {
+            if (wl[w] > 0.0f) {
+                const float e = expf(wm[w] - M);
+                den = fmaf(e, wl[w], den);
+                num = fmaf(e, wacc[w][tid], num);
+            }
+        }
+        if (p.splits == 1) {
+            p.O[h * HD + tid] = num / den;
+        } else {
+            p.part_o[((size_t)h * p.splits + s) * HD + tid] = num;
+            if (tid == 0) {
+                p.part_ml[((size_t)h * p.splits + s) * 2] = den > 0.0f ? M : -VLA_INF;
+                p.part_ml[((size_t)h * p.splits + s) * 2 + 1] = den;
+            }
+        }
+    }
+}
+
+#define VLA_ATTN_DECODE_WARP(name, DPL) \
+    extern "C" __global__ void __launch_bounds__(128) name(AttnParams p) { attn_decode_warp_body<DPL>(p); }
+VLA_ATTN_DECODE_WARP(attn_decode_w32, 1)
+VLA_ATTN_DECODE_WARP(attn_decode_w64, 2)
+VLA_ATTN_DECODE_WARP(attn_decode_w128, 4)
 
 // Merges the decode splits of each head. Grid (heads), 128 threads.
 extern "C" __global__ void __launch_bounds__(128) attn_combine(AttnParams p) {

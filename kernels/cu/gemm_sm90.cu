@@ -5,13 +5,15 @@
 //
 // One warpgroup (128 threads) per block computes BM × 128 (BM = 64 or 128: one or two m64 row
 // tiles). The operands sit in shared memory in the canonical K-major layout without swizzle: 8 × 8
-// core matrices of 128 contiguous bytes, the next core matrix along K 128 B on (LBO), the next 8
-// rows 1024 B on (SBO, a 64-deep K tile holds 8 core matrices per 8 rows). cp.async fills them
+// core matrices of 128 contiguous bytes, the next core matrix along K LBO bytes on, the next 8 rows
+// SBO bytes on (a 64-deep K tile holds 8 core matrices per 8 rows). cp.async fills them
 // (each warp writes 512 contiguous bytes per copy: no bank conflicts); `fence.proxy.async` makes
 // those writes visible to the tensor cores' async proxy before the barrier.
 
-VLA_DEVICE u64 wg_desc(u32 saddr) {
-    return (u64)((saddr & 0x3FFFF) >> 4) | ((u64)(128 >> 4) << 16) | ((u64)(1024 >> 4) << 32);
+// Descriptor of a K-major, unswizzled operand: core matrices `lbo` bytes apart along K and `sbo`
+// bytes apart along M/N.
+VLA_DEVICE u64 wg_desc(u32 saddr, u32 lbo, u32 sbo) {
+    return (u64)((saddr & 0x3FFFF) >> 4) | ((u64)(lbo >> 4) << 16) | ((u64)(sbo >> 4) << 32);
 }
 VLA_DEVICE void wg_fence() { asm volatile("wgmma.fence.sync.aligned;\n" ::: "memory"); }
 VLA_DEVICE void wg_commit() { asm volatile("wgmma.commit_group.sync.aligned;\n" ::: "memory"); }
@@ -27,11 +29,15 @@ VLA_DEVICE void wgmma_m64n128k16(float* d, u64 da, u64 db) {
         : "l"(da), "l"(db));
 }
 
-template <int BM, int STAGES, bool DUAL>
+// STAGGER: core matrices 144 B apart along K and 8-row groups 1168 B apart (both 16 B past a multiple
+// of 128 B), so the same row of different core matrices falls in different banks; else the dense
+// 128 B / 1024 B layout.
+template <int BM, int STAGES, bool DUAL, bool STAGGER>
 VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
     constexpr int BN = 128, BK = 64;  // 128 threads: one warpgroup
     constexpr int MT = BM / 64;                       // m64 row tiles
-    constexpr int A_BYTES = BM * BK * 2, B_BYTES = BN * BK * 2;
+    constexpr u32 LBO = STAGGER ? 144 : 128, SBO = STAGGER ? 1168 : 1024;
+    constexpr int A_BYTES = BM / 8 * SBO, B_BYTES = BN / 8 * SBO;
     constexpr int ROWSTEP = 16;                        // rows between a thread's chunks
     constexpr int A_CHUNKS = BM / ROWSTEP, B_CHUNKS = BN / ROWSTEP;
     static_assert(BM % 64 == 0, "m64 row tiles");
@@ -44,7 +50,7 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
 
     // Copy mapping: tile row r0 + i·16 (r0 = 8·(tid / 64) + tid % 8), 16-byte chunk kc = (tid / 8) % 8.
     const int r0 = (tid >> 6) * 8 + (tid & 7), kc = (tid >> 3) & 7;
-    const u32 soff = (r0 >> 3) * 1024 + kc * 128 + (r0 & 7) * 16;  // chunk i: + i · 2048
+    const u32 soff = (r0 >> 3) * SBO + kc * LBO + (r0 & 7) * 16;  // chunk i (16 rows on): + 2 · SBO
     const bf16_t* a_src = p.A + (size_t)min(m0 + r0, p.M - 1) * p.lda + kb + kc * 8;
     const int a_rows_ok = p.M - m0 - r0;
     // DUAL: tile rows alternate in groups of 8 between gate (W) and up (W2) rows.
@@ -62,13 +68,13 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
         for (int i = 0; i < A_CHUNKS; ++i) {
             const bool ok = k_ok && i * ROWSTEP < a_rows_ok;
             const bf16_t* src = ok ? a_src + (size_t)i * ROWSTEP * p.lda + kofs : p.A;
-            cp_async16_u32(As + stage * A_BYTES + soff + i * 2048, src, ok ? 16 : 0);
+            cp_async16_u32(As + stage * A_BYTES + soff + i * 2 * SBO, src, ok ? 16 : 0);
         }
 #pragma unroll
         for (int i = 0; i < B_CHUNKS; ++i) {
             const bool ok = k_ok && i * GN_STEP < b_rows_ok;
             const bf16_t* src = ok ? b_src + (size_t)i * GN_STEP * p.ldw + kofs : p.W;
-            cp_async16_u32(Bs + stage * B_BYTES + soff + i * 2048, src, ok ? 16 : 0);
+            cp_async16_u32(Bs + stage * B_BYTES + soff + i * 2 * SBO, src, ok ? 16 : 0);
         }
     };
 
@@ -110,9 +116,10 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
             const u32 a_st = As + (cur + t) * A_BYTES, b_st = Bs + (cur + t) * B_BYTES;
 #pragma unroll
             for (int s = 0; s < BK / 16; ++s) {
-                const u64 db = wg_desc(b_st + s * 256);
+                const u64 db = wg_desc(b_st + s * 2 * LBO, LBO, SBO);
 #pragma unroll
-                for (int h = 0; h < MT; ++h) wgmma_m64n128k16(&acc[h][0][0], wg_desc(a_st + h * 8192 + s * 256), db);
+                for (int h = 0; h < MT; ++h)
+                    wgmma_m64n128k16(&acc[h][0][0], wg_desc(a_st + h * 8 * SBO + s * 2 * LBO, LBO, SBO), db);
             }
         }
         wg_commit();
@@ -122,13 +129,17 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
     gemm_store<MT, 16, DUAL>(p, acc, m0 + warp * 16, 64, n0, 0);
 }
 
-#define VLA_GEMM_WG(name, BM, STAGES, DUAL)                                   \
+#define VLA_GEMM_WG(name, BM, STAGES, DUAL, STAGGER)                          \
     extern "C" __global__ void __launch_bounds__(128) name(GemmParams p) {    \
         extern __shared__ __align__(128) char smem[];                         \
-        gemm_wg_body<BM, STAGES, DUAL>(p, smem);                              \
+        gemm_wg_body<BM, STAGES, DUAL, STAGGER>(p, smem);                     \
     }
 
-VLA_GEMM_WG(gemm_wg_128x128, 128, 4, false)
-VLA_GEMM_WG(gemm_wg_64x128, 64, 4, false)
-VLA_GEMM_WG(gemm_dual_wg_128x128, 128, 4, true)
-VLA_GEMM_WG(gemm_dual_wg_64x128, 64, 4, true)
+VLA_GEMM_WG(gemm_wg_128x128, 128, 4, false, false)
+VLA_GEMM_WG(gemm_wg_64x128, 64, 4, false, false)
+VLA_GEMM_WG(gemm_dual_wg_128x128, 128, 4, true, false)
+VLA_GEMM_WG(gemm_dual_wg_64x128, 64, 4, true, false)
+VLA_GEMM_WG(gemm_wgs_128x128, 128, 4, false, true)
+VLA_GEMM_WG(gemm_wgs_64x128, 64, 4, false, true)
+VLA_GEMM_WG(gemm_dual_wgs_128x128, 128, 4, true, true)
+VLA_GEMM_WG(gemm_dual_wgs_64x128, 64, 4, true, true)

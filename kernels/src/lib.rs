@@ -83,6 +83,9 @@ pub const ATTENTION: Source = Source {
         "attn_tc_d96",
         "attn_tc_d128",
         "attn_decode",
+        "attn_decode_w32",
+        "attn_decode_w64",
+        "attn_decode_w128",
         "attn_combine",
     ],
 };
@@ -116,7 +119,16 @@ pub const ARGMAX: Source = Source { name: "argmax", code: include_str!("../cu/ar
 pub const GEMM_SM90: Source = Source {
     name: "gemm_sm90",
     code: concat!(include_str!("../cu/gemm.cu"), "\n", include_str!("../cu/gemm_sm90.cu")),
-    kernels: &["gemm_wg_128x128", "gemm_wg_64x128", "gemm_dual_wg_128x128", "gemm_dual_wg_64x128"],
+    kernels: &[
+        "gemm_wg_128x128",
+        "gemm_wg_64x128",
+        "gemm_dual_wg_128x128",
+        "gemm_dual_wg_64x128",
+        "gemm_wgs_128x128",
+        "gemm_wgs_64x128",
+        "gemm_dual_wgs_128x128",
+        "gemm_dual_wgs_64x128",
+    ],
 };
 
 /// Sources for `sm_90a` (compiled and loaded only on a device of compute capability 9.0).

@@ -888,10 +888,20 @@ impl Backend for Cuda {
                 Some(o) => o + 1,
                 None => s.kv_rows,
             };
-            let max_chunk = (48 * 1024 / 4) - hd;
-            // About 16 keys per block (short dependency chains, many blocks), at most 64 splits.
+            // The warp-parallel kernel for the usual head dims (any chunk); else the block kernel,
+            // whose chunk of scores must fit its shared memory.
+            let warp_kernel = match hd {
+                32 => Some("attn_decode_w32"),
+                64 => Some("attn_decode_w64"),
+                128 => Some("attn_decode_w128"),
+                _ => None,
+            };
+            let max_chunk = if warp_kernel.is_some() { usize::MAX } else { (48 * 1024 / 4) - hd };
+            // Enough blocks to fill the GPU twice, at most 64 splits, and about 64 keys per block
+            // for the warp kernel (16 per warp), 16 for the block kernel (short dependency chains).
+            let keys = if warp_kernel.is_some() { 64 } else { 16 };
             let want = (2 * self.info.sms).div_ceil(s.num_heads).max(1);
-            let mut splits = want.max(vis.div_ceil(16)).min(64).min(vis).max(1);
+            let mut splits = want.max(vis.div_ceil(keys)).min(64).min(vis).max(1);
             splits = splits.max(vis.div_ceil(max_chunk));
             let chunk = vis.div_ceil(splits);
             let splits = vis.div_ceil(chunk);
@@ -903,7 +913,10 @@ impl Backend for Cuda {
                 p.part_o = base;
                 p.part_ml = base + 4 * n_o as u64;
             }
-            self.launch("attn_decode", (s.num_heads as u32, splits as u32, 1), 128, (hd + chunk) * 4, p)?;
+            match warp_kernel {
+                Some(k) => self.launch(k, (s.num_heads as u32, splits as u32, 1), 128, 0, p)?,
+                None => self.launch("attn_decode", (s.num_heads as u32, splits as u32, 1), 128, (hd + chunk) * 4, p)?,
+            }
             if splits > 1 {
                 self.launch("attn_combine", (s.num_heads as u32, 1, 1), 128, 0, p)?;
             }

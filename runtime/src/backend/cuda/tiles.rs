@@ -23,9 +23,10 @@ pub struct GemmTile {
     pub bm: usize,
     pub bn: usize,
     pub warps: usize,
-    /// Pipeline stages, and bf16 elements of padding per shared-memory row.
+    /// Pipeline stages, and shared-memory bytes per tile row of one stage (K_TILE bf16 plus the
+    /// layout's padding).
     pub stages: usize,
-    pub pad: usize,
+    pub row_bytes: usize,
     /// Relative tensor-core efficiency in the cost model.
     pub eff: f64,
     /// Whether the cost model considers it.
@@ -38,20 +39,22 @@ impl GemmTile {
     pub const fn threads(&self) -> u32 {
         (self.warps * 32) as u32
     }
-    /// Dynamic shared memory: `stages` × (BM + BN) rows of K_TILE + pad bf16.
+    /// Dynamic shared memory: `stages` × (BM + BN) rows of `row_bytes`.
     pub const fn smem(&self) -> usize {
-        self.stages * (self.bm + self.bn) * (K_TILE + self.pad) * 2
+        self.stages * (self.bm + self.bn) * self.row_bytes
     }
 }
 
 /// An mma.sync tile of `gemm.cu` (3 stages, rows padded by 8 bf16 for conflict-free ldmatrix).
 const fn mma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, warps: usize, eff: f64, modelled: bool) -> GemmTile {
-    GemmTile { plain, dual, bm, bn, warps, stages: 3, pad: 8, eff, modelled, sm90a: false }
+    GemmTile { plain, dual, bm, bn, warps, stages: 3, row_bytes: (K_TILE + 8) * 2, eff, modelled, sm90a: false }
 }
 
-/// A wgmma tile of `gemm_sm90.cu` (one warpgroup, unpadded core-matrix layout).
-const fn wg(plain: &'static str, dual: &'static str, bm: usize, stages: usize, eff: f64, modelled: bool) -> GemmTile {
-    GemmTile { plain, dual, bm, bn: 128, warps: 4, stages, pad: 0, eff, modelled, sm90a: true }
+/// A wgmma tile of `gemm_sm90.cu` (one warpgroup; core matrices dense, or `stagger`ed: 8-row
+/// groups of 1168 B instead of 1024 B).
+const fn wg(plain: &'static str, dual: &'static str, bm: usize, stagger: bool, eff: f64, modelled: bool) -> GemmTile {
+    let row_bytes = if stagger { 1168 / 8 } else { K_TILE * 2 };
+    GemmTile { plain, dual, bm, bn: 128, warps: 4, stages: 4, row_bytes, eff, modelled, sm90a: true }
 }
 
 /// Every tile, largest first.
@@ -62,8 +65,10 @@ pub const GEMM_TILES: &[GemmTile] = &[
     mma("gemm_64x64", "gemm_dual_64x64", 64, 64, 4, 0.7, true),
     mma("gemm_w8_128x256", "gemm_dual_w8_128x256", 128, 256, 8, 1.0, false),
     mma("gemm_w8_128x128", "gemm_dual_w8_128x128", 128, 128, 8, 1.0, false),
-    wg("gemm_wg_128x128", "gemm_dual_wg_128x128", 128, 4, 1.0, false),
-    wg("gemm_wg_64x128", "gemm_dual_wg_64x128", 64, 4, 1.0, false),
+    wg("gemm_wg_128x128", "gemm_dual_wg_128x128", 128, false, 1.0, false),
+    wg("gemm_wg_64x128", "gemm_dual_wg_64x128", 64, false, 1.0, false),
+    wg("gemm_wgs_128x128", "gemm_dual_wgs_128x128", 128, true, 1.0, false),
+    wg("gemm_wgs_64x128", "gemm_dual_wgs_64x128", 64, true, 1.0, false),
 ];
 
 /// The tile named `name` (its plain kernel's name), as an index into [`GEMM_TILES`].
