@@ -4,16 +4,18 @@
 // any M and N, K tiles of 64, split-K partials, the fused epilogue, the DUAL SiLU·mul.
 //
 // One warpgroup (128 threads) per block computes BM × 128 (BM = 64 or 128: one or two m64 row
-// tiles). The operands sit in shared memory in the canonical K-major layout without swizzle: 8 × 8
-// core matrices of 128 contiguous bytes, the next core matrix along K LBO bytes on, the next 8 rows
-// SBO bytes on (a 64-deep K tile holds 8 core matrices per 8 rows). cp.async fills them
+// tiles). The operands sit in shared memory in a canonical K-major layout: dense 8 × 8 core matrices
+// (`gemm_wg_*`) or 128-byte swizzled rows (`gemm_wgs_*`); see wg_desc. cp.async fills them
 // (each warp writes 512 contiguous bytes per copy: no bank conflicts); `fence.proxy.async` makes
 // those writes visible to the tensor cores' async proxy before the barrier.
 
-// Descriptor of a K-major, unswizzled operand: core matrices `lbo` bytes apart along K and `sbo`
-// bytes apart along M/N.
-VLA_DEVICE u64 wg_desc(u32 saddr, u32 lbo, u32 sbo) {
-    return (u64)((saddr & 0x3FFFF) >> 4) | ((u64)(lbo >> 4) << 16) | ((u64)(sbo >> 4) << 32);
+// Descriptor of a K-major operand. Dense (SW128 false): core matrices 128 B apart along K (LBO),
+// 8-row groups 1024 B apart (SBO). SW128: rows of 128 B, 8-row atoms of 1024 B (SBO) in which the
+// 16-byte chunk c of row r sits at chunk c ^ r (the 128-byte swizzle; LBO unused, 1 by convention).
+template <bool SW128>
+VLA_DEVICE u64 wg_desc(u32 saddr) {
+    const u64 lbo = SW128 ? 1 : 128 >> 4;
+    return (u64)((saddr & 0x3FFFF) >> 4) | (lbo << 16) | ((u64)(1024 >> 4) << 32) | ((u64)(SW128 ? 1 : 0) << 62);
 }
 VLA_DEVICE void wg_fence() { asm volatile("wgmma.fence.sync.aligned;\n" ::: "memory"); }
 VLA_DEVICE void wg_commit() { asm volatile("wgmma.commit_group.sync.aligned;\n" ::: "memory"); }
@@ -29,15 +31,14 @@ VLA_DEVICE void wgmma_m64n128k16(float* d, u64 da, u64 db) {
         : "l"(da), "l"(db));
 }
 
-// STAGGER: core matrices 144 B apart along K and 8-row groups 1168 B apart (both 16 B past a multiple
-// of 128 B), so the same row of different core matrices falls in different banks; else the dense
-// 128 B / 1024 B layout.
-template <int BM, int STAGES, bool DUAL, bool STAGGER>
+// SW128: operands in the 128-byte swizzled layout (the one TMA and cuBLAS use); else the dense
+// core-matrix layout.
+template <int BM, int STAGES, bool DUAL, bool SW128>
 VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
     constexpr int BN = 128, BK = 64;  // 128 threads: one warpgroup
     constexpr int MT = BM / 64;                       // m64 row tiles
-    constexpr u32 LBO = STAGGER ? 144 : 128, SBO = STAGGER ? 1168 : 1024;
-    constexpr int A_BYTES = BM / 8 * SBO, B_BYTES = BN / 8 * SBO;
+    constexpr int A_BYTES = BM * BK * 2, B_BYTES = BN * BK * 2;
+    constexpr u32 KSTEP = SW128 ? 32 : 256;  // bytes from one k16 slice to the next
     constexpr int ROWSTEP = 16;                        // rows between a thread's chunks
     constexpr int A_CHUNKS = BM / ROWSTEP, B_CHUNKS = BN / ROWSTEP;
     static_assert(BM % 64 == 0, "m64 row tiles");
@@ -50,7 +51,9 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
 
     // Copy mapping: tile row r0 + i·16 (r0 = 8·(tid / 64) + tid % 8), 16-byte chunk kc = (tid / 8) % 8.
     const int r0 = (tid >> 6) * 8 + (tid & 7), kc = (tid >> 3) & 7;
-    const u32 soff = (r0 >> 3) * SBO + kc * LBO + (r0 & 7) * 16;  // chunk i (16 rows on): + 2 · SBO
+    // Chunk i (16 rows on) lands 2048 B further in both layouts.
+    const u32 soff = SW128 ? (r0 >> 3) * 1024 + (r0 & 7) * 128 + ((kc ^ (r0 & 7)) * 16)
+                           : (r0 >> 3) * 1024 + kc * 128 + (r0 & 7) * 16;
     const bf16_t* a_src = p.A + (size_t)min(m0 + r0, p.M - 1) * p.lda + kb + kc * 8;
     const int a_rows_ok = p.M - m0 - r0;
     // DUAL: tile rows alternate in groups of 8 between gate (W) and up (W2) rows.
@@ -68,13 +71,13 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
         for (int i = 0; i < A_CHUNKS; ++i) {
             const bool ok = k_ok && i * ROWSTEP < a_rows_ok;
             const bf16_t* src = ok ? a_src + (size_t)i * ROWSTEP * p.lda + kofs : p.A;
-            cp_async16_u32(As + stage * A_BYTES + soff + i * 2 * SBO, src, ok ? 16 : 0);
+            cp_async16_u32(As + stage * A_BYTES + soff + i * 2048, src, ok ? 16 : 0);
         }
 #pragma unroll
         for (int i = 0; i < B_CHUNKS; ++i) {
             const bool ok = k_ok && i * GN_STEP < b_rows_ok;
             const bf16_t* src = ok ? b_src + (size_t)i * GN_STEP * p.ldw + kofs : p.W;
-            cp_async16_u32(Bs + stage * B_BYTES + soff + i * 2 * SBO, src, ok ? 16 : 0);
+            cp_async16_u32(Bs + stage * B_BYTES + soff + i * 2048, src, ok ? 16 : 0);
         }
     };
 
@@ -116,10 +119,10 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
             const u32 a_st = As + (cur + t) * A_BYTES, b_st = Bs + (cur + t) * B_BYTES;
 #pragma unroll
             for (int s = 0; s < BK / 16; ++s) {
-                const u64 db = wg_desc(b_st + s * 2 * LBO, LBO, SBO);
+                const u64 db = wg_desc<SW128>(b_st + s * KSTEP);
 #pragma unroll
                 for (int h = 0; h < MT; ++h)
-                    wgmma_m64n128k16(&acc[h][0][0], wg_desc(a_st + h * 8 * SBO + s * 2 * LBO, LBO, SBO), db);
+                    wgmma_m64n128k16(&acc[h][0][0], wg_desc<SW128>(a_st + h * 8192 + s * KSTEP), db);
             }
         }
         wg_commit();
@@ -129,10 +132,11 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
     gemm_store<MT, 16, DUAL>(p, acc, m0 + warp * 16, 64, n0, 0);
 }
 
-#define VLA_GEMM_WG(name, BM, STAGES, DUAL, STAGGER)                          \
+// Every stage is a multiple of 1024 B, so with a 1024-aligned base every swizzle atom is aligned.
+#define VLA_GEMM_WG(name, BM, STAGES, DUAL, SW128)                            \
     extern "C" __global__ void __launch_bounds__(128) name(GemmParams p) {    \
-        extern __shared__ __align__(128) char smem[];                         \
-        gemm_wg_body<BM, STAGES, DUAL, STAGGER>(p, smem);                     \
+        extern __shared__ __align__(1024) char smem[];                        \
+        gemm_wg_body<BM, STAGES, DUAL, SW128>(p, smem);                       \
     }
 
 VLA_GEMM_WG(gemm_wg_128x128, 128, 4, false, false)

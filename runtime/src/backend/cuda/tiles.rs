@@ -50,11 +50,10 @@ const fn mma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, warp
     GemmTile { plain, dual, bm, bn, warps, stages: 3, row_bytes: (K_TILE + 8) * 2, eff, modelled, sm90a: false }
 }
 
-/// A wgmma tile of `gemm_sm90.cu` (one warpgroup; core matrices dense, or `stagger`ed: 8-row
-/// groups of 1168 B instead of 1024 B).
-const fn wg(plain: &'static str, dual: &'static str, bm: usize, stagger: bool, eff: f64, modelled: bool) -> GemmTile {
-    let row_bytes = if stagger { 1168 / 8 } else { K_TILE * 2 };
-    GemmTile { plain, dual, bm, bn: 128, warps: 4, stages: 4, row_bytes, eff, modelled, sm90a: true }
+/// A wgmma tile of `gemm_sm90.cu` (one warpgroup, 4 stages; the dense core-matrix layout and the
+/// 128-byte swizzle both take 128 B per tile row).
+const fn wg(plain: &'static str, dual: &'static str, bm: usize, eff: f64, modelled: bool) -> GemmTile {
+    GemmTile { plain, dual, bm, bn: 128, warps: 4, stages: 4, row_bytes: K_TILE * 2, eff, modelled, sm90a: true }
 }
 
 /// Every tile, largest first.
@@ -65,10 +64,10 @@ pub const GEMM_TILES: &[GemmTile] = &[
     mma("gemm_64x64", "gemm_dual_64x64", 64, 64, 4, 0.7, true),
     mma("gemm_w8_128x256", "gemm_dual_w8_128x256", 128, 256, 8, 1.0, false),
     mma("gemm_w8_128x128", "gemm_dual_w8_128x128", 128, 128, 8, 1.0, false),
-    wg("gemm_wg_128x128", "gemm_dual_wg_128x128", 128, false, 1.0, false),
-    wg("gemm_wg_64x128", "gemm_dual_wg_64x128", 64, false, 1.0, false),
-    wg("gemm_wgs_128x128", "gemm_dual_wgs_128x128", 128, true, 1.0, false),
-    wg("gemm_wgs_64x128", "gemm_dual_wgs_64x128", 64, true, 1.0, false),
+    wg("gemm_wg_128x128", "gemm_dual_wg_128x128", 128, 1.0, false),
+    wg("gemm_wg_64x128", "gemm_dual_wg_64x128", 64, 1.0, false),
+    wg("gemm_wgs_128x128", "gemm_dual_wgs_128x128", 128, 1.0, false),
+    wg("gemm_wgs_64x128", "gemm_dual_wgs_64x128", 64, 1.0, false),
 ];
 
 /// The tile named `name` (its plain kernel's name), as an index into [`GEMM_TILES`].
