@@ -4,18 +4,16 @@
 // any M and N, K tiles of 64, split-K partials, the fused epilogue, the DUAL SiLU·mul.
 //
 // One warpgroup (128 threads) per block computes BM × 128 (BM = 64 or 128: one or two m64 row
-// tiles). The operands sit in shared memory in a canonical K-major layout: dense 8 × 8 core matrices
-// (`gemm_wg_*`) or 128-byte swizzled rows (`gemm_wgs_*`); see wg_desc. cp.async fills them
-// (each warp writes 512 contiguous bytes per copy: no bank conflicts); `fence.proxy.async` makes
+// tiles). The operands sit in shared memory in the 128-byte swizzled K-major layout (see wg_desc; the
+// unswizzled core-matrix layout measured at half the speed, docs/performance.md, run 8). cp.async
+// fills them (a warp's copy touches every bank four times: no conflicts); `fence.proxy.async` makes
 // those writes visible to the tensor cores' async proxy before the barrier.
 
-// Descriptor of a K-major operand. Dense (SW128 false): core matrices 128 B apart along K (LBO),
-// 8-row groups 1024 B apart (SBO). SW128: rows of 128 B, 8-row atoms of 1024 B (SBO) in which the
-// 16-byte chunk c of row r sits at chunk c ^ r (the 128-byte swizzle; LBO unused, 1 by convention).
-template <bool SW128>
+// Descriptor of a K-major operand in the 128-byte swizzle: rows of 128 B (64 bf16), 8-row atoms of
+// 1024 B (SBO) in which the 16-byte chunk c of row r sits at chunk c ^ r; LBO unused (1 by convention),
+// swizzle mode 1 in bits 62–63.
 VLA_DEVICE u64 wg_desc(u32 saddr) {
-    const u64 lbo = SW128 ? 1 : 128 >> 4;
-    return (u64)((saddr & 0x3FFFF) >> 4) | (lbo << 16) | ((u64)(1024 >> 4) << 32) | ((u64)(SW128 ? 1 : 0) << 62);
+    return (u64)((saddr & 0x3FFFF) >> 4) | (1ull << 16) | ((u64)(1024 >> 4) << 32) | (1ull << 62);
 }
 VLA_DEVICE void wg_fence() { asm volatile("wgmma.fence.sync.aligned;\n" ::: "memory"); }
 VLA_DEVICE void wg_commit() { asm volatile("wgmma.commit_group.sync.aligned;\n" ::: "memory"); }
@@ -31,14 +29,12 @@ VLA_DEVICE void wgmma_m64n128k16(float* d, u64 da, u64 db) {
         : "l"(da), "l"(db));
 }
 
-// SW128: operands in the 128-byte swizzled layout (the one TMA and cuBLAS use); else the dense
-// core-matrix layout.
-template <int BM, int STAGES, bool DUAL, bool SW128>
+template <int BM, int STAGES, bool DUAL>
 VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
     constexpr int BN = 128, BK = 64;  // 128 threads: one warpgroup
     constexpr int MT = BM / 64;                       // m64 row tiles
     constexpr int A_BYTES = BM * BK * 2, B_BYTES = BN * BK * 2;
-    constexpr u32 KSTEP = SW128 ? 32 : 256;  // bytes from one k16 slice to the next
+    constexpr u32 KSTEP = 32;  // bytes from one k16 slice to the next (inside the swizzled row)
     constexpr int ROWSTEP = 16;                        // rows between a thread's chunks
     constexpr int A_CHUNKS = BM / ROWSTEP, B_CHUNKS = BN / ROWSTEP;
     static_assert(BM % 64 == 0, "m64 row tiles");
@@ -52,8 +48,7 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
     // Copy mapping: tile row r0 + i·16 (r0 = 8·(tid / 64) + tid % 8), 16-byte chunk kc = (tid / 8) % 8.
     const int r0 = (tid >> 6) * 8 + (tid & 7), kc = (tid >> 3) & 7;
     // Chunk i (16 rows on) lands 2048 B further in both layouts.
-    const u32 soff = SW128 ? (r0 >> 3) * 1024 + (r0 & 7) * 128 + ((kc ^ (r0 & 7)) * 16)
-                           : (r0 >> 3) * 1024 + kc * 128 + (r0 & 7) * 16;
+    const u32 soff = (r0 >> 3) * 1024 + (r0 & 7) * 128 + ((kc ^ (r0 & 7)) * 16);
     const bf16_t* a_src = p.A + (size_t)min(m0 + r0, p.M - 1) * p.lda + kb + kc * 8;
     const int a_rows_ok = p.M - m0 - r0;
     // DUAL: tile rows alternate in groups of 8 between gate (W) and up (W2) rows.
@@ -119,10 +114,10 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
             const u32 a_st = As + (cur + t) * A_BYTES, b_st = Bs + (cur + t) * B_BYTES;
 #pragma unroll
             for (int s = 0; s < BK / 16; ++s) {
-                const u64 db = wg_desc<SW128>(b_st + s * KSTEP);
+                const u64 db = wg_desc(b_st + s * KSTEP);
 #pragma unroll
                 for (int h = 0; h < MT; ++h)
-                    wgmma_m64n128k16(&acc[h][0][0], wg_desc<SW128>(a_st + h * 8192 + s * KSTEP), db);
+                    wgmma_m64n128k16(&acc[h][0][0], wg_desc(a_st + h * 8192 + s * KSTEP), db);
             }
         }
         wg_commit();
@@ -133,17 +128,13 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
 }
 
 // Every stage is a multiple of 1024 B, so with a 1024-aligned base every swizzle atom is aligned.
-#define VLA_GEMM_WG(name, BM, STAGES, DUAL, SW128)                            \
+#define VLA_GEMM_WG(name, BM, STAGES, DUAL)                                   \
     extern "C" __global__ void __launch_bounds__(128) name(GemmParams p) {    \
         extern __shared__ __align__(1024) char smem[];                        \
-        gemm_wg_body<BM, STAGES, DUAL, SW128>(p, smem);                       \
+        gemm_wg_body<BM, STAGES, DUAL>(p, smem);                              \
     }
 
-VLA_GEMM_WG(gemm_wg_128x128, 128, 4, false, false)
-VLA_GEMM_WG(gemm_wg_64x128, 64, 4, false, false)
-VLA_GEMM_WG(gemm_dual_wg_128x128, 128, 4, true, false)
-VLA_GEMM_WG(gemm_dual_wg_64x128, 64, 4, true, false)
-VLA_GEMM_WG(gemm_wgs_128x128, 128, 4, false, true)
-VLA_GEMM_WG(gemm_wgs_64x128, 64, 4, false, true)
-VLA_GEMM_WG(gemm_dual_wgs_128x128, 128, 4, true, true)
-VLA_GEMM_WG(gemm_dual_wgs_64x128, 64, 4, true, true)
+VLA_GEMM_WG(gemm_wgs_128x128, 128, 4, false)
+VLA_GEMM_WG(gemm_wgs_64x128, 64, 4, false)
+VLA_GEMM_WG(gemm_dual_wgs_128x128, 128, 4, true)
+VLA_GEMM_WG(gemm_dual_wgs_64x128, 64, 4, true)

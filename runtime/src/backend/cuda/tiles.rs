@@ -50,8 +50,7 @@ const fn mma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, warp
     GemmTile { plain, dual, bm, bn, warps, stages: 3, row_bytes: (K_TILE + 8) * 2, eff, modelled, sm90a: false }
 }
 
-/// A wgmma tile of `gemm_sm90.cu` (one warpgroup, 4 stages; the dense core-matrix layout and the
-/// 128-byte swizzle both take 128 B per tile row).
+/// A wgmma tile of `gemm_sm90.cu` (one warpgroup, 4 stages, 128-byte swizzled rows of 128 B).
 const fn wg(plain: &'static str, dual: &'static str, bm: usize, eff: f64, modelled: bool) -> GemmTile {
     GemmTile { plain, dual, bm, bn: 128, warps: 4, stages: 4, row_bytes: K_TILE * 2, eff, modelled, sm90a: true }
 }
@@ -64,8 +63,6 @@ pub const GEMM_TILES: &[GemmTile] = &[
     mma("gemm_64x64", "gemm_dual_64x64", 64, 64, 4, 0.7, true),
     mma("gemm_w8_128x256", "gemm_dual_w8_128x256", 128, 256, 8, 1.0, false),
     mma("gemm_w8_128x128", "gemm_dual_w8_128x128", 128, 128, 8, 1.0, false),
-    wg("gemm_wg_128x128", "gemm_dual_wg_128x128", 128, 1.0, false),
-    wg("gemm_wg_64x128", "gemm_dual_wg_64x128", 64, 1.0, false),
     wg("gemm_wgs_128x128", "gemm_dual_wgs_128x128", 128, 1.0, false),
     wg("gemm_wgs_64x128", "gemm_dual_wgs_64x128", 64, 1.0, false),
 ];
@@ -145,7 +142,7 @@ mod tests {
         let big = tile_index("gemm_w8_128x256").unwrap();
         assert_eq!(pick(280, 4096, 4096, false, 132, 99 * 1024, true, Some(big)).0, 3);
         // A Hopper tile is only taken where its module is loaded.
-        let wg = tile_index("gemm_wg_128x128").unwrap();
+        let wg = tile_index("gemm_wgs_128x128").unwrap();
         assert_eq!(pick(280, 4096, 4096, false, 132, 227 * 1024, true, Some(wg)).0, wg);
         assert_eq!(pick(280, 4096, 4096, false, 132, 227 * 1024, false, Some(wg)).0, 3);
     }
