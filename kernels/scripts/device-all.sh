@@ -1,7 +1,8 @@
 #!/bin/bash
-# One device call: GPU tests, 7B op timings, vla-bench table3, the HF peer (sdpa). Results in $OUT.
-# A call runs at most 10 minutes: `all.sh tests` (GPU tests, one action) and `all.sh bench` (table3, the
-# HF peer, per-op timings) fit one call each; no argument runs both.
+# One device call: GPU tests, 7B op timings, vla-bench table3 and table4, the HF peer (sdpa). Results
+# in $OUT (at most 8 files come back: the table4 plot is rendered later from t4.json, `vla-bench render`).
+# A call runs at most 10 minutes: `all.sh tests` (GPU tests, one action) and `all.sh bench` (table3,
+# table4, the HF peer, per-op timings) fit one call each; no argument runs both.
 PHASE=${1:-all}
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
@@ -18,9 +19,12 @@ if [ "$PHASE" != tests ]; then
 echo "== table3" >> $S
 timeout ${T_T3:-150} $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown $OUT/t3.md --plot $OUT/t3.png > /tmp/t3.log 2>&1; echo "table3 rc $?" >> $S
 tail -5 /tmp/t3.log >> $S
+echo "== table4" >> $S
+timeout ${T_T4:-120} $B/vla-bench table4 --device cuda:0 --json $OUT/t4.json --markdown $OUT/t4.md > /tmp/t4.log 2>&1; echo "table4 rc $?" >> $S
+tail -3 /tmp/t4.log >> $S
 echo "== hf peer" >> $S
-timeout ${T_HF:-120} python3 benches/peers/hf_openvla.py --modes sdpa --budget-s 90 --json $OUT/hf.json > $OUT/peer.log 2>&1; echo "peer rc $?" >> $S
-tail -12 $OUT/peer.log >> $S
+timeout ${T_HF:-120} python3 benches/peers/hf_openvla.py --modes sdpa --budget-s 90 --json $OUT/hf.json > /tmp/peer.log 2>&1; echo "peer rc $?" >> $S
+tail -12 /tmp/peer.log >> $S
 echo "== timing" >> $S
 VLA_BENCH_OUT=$OUT/timing.md timeout ${T_TIMING:-100} $B/cuda_backend --ignored --nocapture openvla7b > /tmp/timing.log 2>&1; echo "timing rc $?" >> $S
 grep -vE "^$|running|^test " /tmp/timing.log | tail -60 >> $S
