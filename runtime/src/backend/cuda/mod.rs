@@ -120,16 +120,17 @@ pub struct Cuda {
     capturing: AtomicBool,
     /// Index into [`tiles::GEMM_TILES`] of a forced GEMM tile (`usize::MAX`: the cost model).
     gemm_force: AtomicUsize,
-    /// Measured GEMM choices (tile index, split-K) by (rows, N out, K, dual): each shape is timed
-    /// on every tile the first time it runs outside graph recording (`VLA_GEMM_AUTOTUNE=0`: the
-    /// cost model only).
+    /// Measured GEMM choices (tile index, split-K) by [`GemmShape`]: each shape is timed on every
+    /// tile the first time it runs outside graph recording (`VLA_GEMM_AUTOTUNE=0`: the cost model
+    /// only).
     gemm_tuned: Mutex<HashMap<GemmShape, (usize, usize)>>,
     gemm_autotune: bool,
     /// Output of the tuning runs (a product's real output may be accumulated into).
     tune_out: Mutex<Scratch<f32>>,
 }
 
-/// A product's shape for the tuning table: rows, output columns, K, whether dual (SiLU·mul).
+/// A product's shape for the tuning table: row bucket (rows / 32, rounded up), output columns, K,
+/// whether dual (SiLU·mul).
 type GemmShape = (usize, usize, usize, bool);
 
 struct Scratch<T> {
@@ -384,7 +385,9 @@ impl Cuda {
         if forced < tiles::GEMM_TILES.len() {
             return Ok(self.pick_gemm(m, n_out, k, dual, Some(forced)));
         }
-        let key = (m, n_out, k, dual);
+        // Rows in buckets of 32: prompts of nearby lengths share one measurement, so a new
+        // instruction length rarely costs a tuning pass (the choice hardly moves within a bucket).
+        let key = (m.div_ceil(32), n_out, k, dual);
         if let Some(c) = self.gemm_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.get(&key) {
             return Ok(*c);
         }

@@ -1,13 +1,13 @@
 //! The tensor-core GEMM's tile configurations (`kernels/cu/gemm.cu`, and `gemm_sm90.cu` on Hopper)
 //! and the cost model among them.
 //!
-//! The backend normally measures: the first time a product shape runs outside graph recording, it
-//! times every available tile (each at the split-K [`pick`] gives it) and keeps the fastest
-//! (`Cuda::choose_gemm`). The cost model decides when tuning is off (`VLA_GEMM_AUTOTUNE=0`) or a
-//! shape first appears while a graph is recorded: it picks the tile and split-K factor with the
-//! lowest estimated time: waves of output tiles over the SMs (padding at the M and N edges counted),
-//! a per-tile efficiency (smaller warp tiles feed the tensor cores worse), and, for split-K, the
-//! partial-sum traffic and the reduce launch. Tiles with `modelled = false` stay outside the model
+//! The backend normally measures: the first time a product shape (rows in buckets of 32) runs
+//! outside graph recording, it times every available tile (each at the split-K [`pick`] gives it)
+//! and keeps the fastest (`Cuda::choose_gemm`). The cost model decides when tuning is off
+//! (`VLA_GEMM_AUTOTUNE=0`) or a shape first appears while a graph is recorded: it picks the tile and
+//! split-K factor with the lowest estimated time: waves of output tiles over the SMs (padding at the
+//! M and N edges counted), a per-tile efficiency (smaller warp tiles feed the tensor cores worse),
+//! and, for split-K, the partial-sum traffic and the reduce launch. Tiles with `modelled = false` stay outside the model
 //! (the tuner and [`super::Cuda::force_gemm_tile`] / `VLA_GEMM_TILE=name` still use them).
 
 /// K depth of one shared-memory tile (`BK` in `gemm.cu` and `gemm_sm90.cu`): split-K ranges are
