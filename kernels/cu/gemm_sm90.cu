@@ -47,7 +47,7 @@ VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
 
     // Copy mapping: tile row r0 + i·16 (r0 = 8·(tid / 64) + tid % 8), 16-byte chunk kc = (tid / 8) % 8.
     const int r0 = (tid >> 6) * 8 + (tid & 7), kc = (tid >> 3) & 7;
-    // Chunk i (16 rows on) lands 2048 B further in both layouts.
+    // Chunk i (16 rows, two 1024-byte atoms on) lands 2048 B further.
     const u32 soff = (r0 >> 3) * 1024 + (r0 & 7) * 128 + ((kc ^ (r0 & 7)) * 16);
     const bf16_t* a_src = p.A + (size_t)min(m0 + r0, p.M - 1) * p.lda + kb + kc * 8;
     const int a_rows_ok = p.M - m0 - r0;
