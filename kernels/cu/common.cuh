@@ -72,10 +72,7 @@ VLA_DEVICE void store_out(const Epilogue& e, float* p, float v) {
 VLA_DEVICE u32 smem_u32(const void* p) { return (u32)__cvta_generic_to_shared(p); }
 
 // 16-byte global -> shared copy; `src_bytes` < 16 zero-fills the rest (0 = all zeros).
-VLA_DEVICE void cp_async16(void* smem, const void* gmem, int src_bytes) {
-    asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(smem_u32(smem)), "l"(gmem), "r"(src_bytes));
-}
-// The same with the shared address already converted (address arithmetic stays in 32 bits).
+// The shared address comes already converted, so address arithmetic stays in 32 bits.
 VLA_DEVICE void cp_async16_u32(u32 smem, const void* gmem, int src_bytes) {
     asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(smem), "l"(gmem), "r"(src_bytes));
 }

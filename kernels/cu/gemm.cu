@@ -3,8 +3,8 @@
 // `to_bf16`, which is also where the reference rounds activations to bf16); W: bf16 weights
 // [N][ldw]. Both row strides are multiples of 8 and zero padded past K, so every tile row is
 // 16-byte aligned. mma.sync m16n8k16 bf16 -> f32 with ldmatrix fragments, 64-deep K tiles in a
-// 3-stage cp.async pipeline, any M and N. Fused epilogue: bias, exact GELU, per-channel scale (LayerScale), residual
-// add; or, in the DUAL variant, SiLU(x·Gᵀ) ⊙ (x·Uᵀ) for the LLaMA MLP. Split-K (gridDim.z > 1)
+// 3-stage cp.async pipeline, any M and N. Fused epilogue: bias, exact GELU, per-channel scale
+// (LayerScale), residual add; or, in the DUAL variant, SiLU(x·Gᵀ) ⊙ (x·Uᵀ) for the LLaMA MLP. Split-K (gridDim.z > 1)
 // writes raw partial sums to `partial` ([z][M][N]); `splitk_reduce` then sums and applies the epilogue.
 
 struct GemmParams {

@@ -39,10 +39,9 @@ use vla_tools::prune::depth::{
     self, DepthTarget, DlpOptions, EvalInput, ExternalMetric, ProxyMetric, TalpOptions, TaskMetric,
 };
 use vla_tools::prune::plan::{
-    Allocation, AllocatorKind, Protected, WidthAmount, WidthStage, DEFAULT_TOLERANCE, PAPER_TOKENS,
+    Allocation, AllocatorKind, DepthMethod, Protected, WidthAmount, WidthStage, DEFAULT_TOLERANCE, PAPER_TOKENS,
 };
 use vla_tools::prune::proxy;
-use vla_tools::prune::plan::DepthMethod;
 use vla_tools::prune::recipe::{Recipe, DEFAULT_ROUND_MLP_TO};
 use vla_tools::prune::skip;
 use vla_tools::prune::dwip;

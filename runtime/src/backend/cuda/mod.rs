@@ -363,8 +363,8 @@ impl Cuda {
         Ok(CudaMat { rows, cols, ld: cols, data })
     }
 
-    /// The GEMM tile and split-K factor for an `m × n_out × k` product ([`tiles::pick`]; the forced
-    /// tile when one is set).
+    /// The cost model's tile and split-K factor for an `m × n_out × k` product ([`tiles::pick`]),
+    /// among every modelled tile or only tile `only`.
     fn pick_gemm(&self, m: usize, n_out: usize, k: usize, dual: bool, only: Option<usize>) -> (usize, usize) {
         let smem_max = self.info.smem_optin.max(48 * 1024);
         tiles::pick(m, n_out, k, dual, self.info.sms, smem_max, self.info.sm90a, only)
@@ -395,6 +395,8 @@ impl Cuda {
             return Ok(self.pick_gemm(m, n_out, k, dual, None));
         }
         let mut cands: Vec<(usize, usize)> = (0..tiles::GEMM_TILES.len()).map(|i| self.pick_gemm(m, n_out, k, dual, Some(i))).collect();
+        // Tiles this device lacks all map to the same fallback: time each choice once.
+        cands.sort_unstable();
         cands.dedup();
         let mut best = (self.pick_gemm(m, n_out, k, dual, None), f64::INFINITY);
         for &(i, splits) in &cands {

@@ -7,8 +7,9 @@
 //! (`VLA_GEMM_AUTOTUNE=0`) or a shape first appears while a graph is recorded: it picks the tile and
 //! split-K factor with the lowest estimated time: waves of output tiles over the SMs (padding at the
 //! M and N edges counted), a per-tile efficiency (smaller warp tiles feed the tensor cores worse),
-//! and, for split-K, the partial-sum traffic and the reduce launch. Tiles with `modelled = false` stay outside the model
-//! (the tuner and [`super::Cuda::force_gemm_tile`] / `VLA_GEMM_TILE=name` still use them).
+//! and, for split-K, the partial-sum traffic and the reduce launch. Tiles with `modelled = false`
+//! stay outside the model (the tuner and [`super::Cuda::force_gemm_tile`] / `VLA_GEMM_TILE=name`
+//! still use them).
 
 /// K depth of one shared-memory tile (`BK` in `gemm.cu` and `gemm_sm90.cu`): split-K ranges are
 /// multiples of it.
