@@ -29,6 +29,24 @@ VLA_DEVICE void wgmma_m64n128k16(float* d, u64 da, u64 db) {
         : "l"(da), "l"(db));
 }
 
+// d[0..47] += A(64 × 16) · B(16 × 96), both K-major in shared memory.
+VLA_DEVICE void wgmma_m64n96k16(float* d, u64 da, u64 db) {
+    asm volatile(
+        "{\n.reg .pred p;\nsetp.ne.b32 p, 1, 0;\n"
+        "wgmma.mma_async.sync.aligned.m64n96k16.f32.bf16.bf16 {%0, %1, %2, %3, %4, %5, %6, %7, %8, %9, %10, %11, %12, %13, %14, %15, %16, %17, %18, %19, %20, %21, %22, %23, %24, %25, %26, %27, %28, %29, %30, %31, %32, %33, %34, %35, %36, %37, %38, %39, %40, %41, %42, %43, %44, %45, %46, %47}, %48, %49, p, 1, 1, 0, 0;\n}\n"
+        : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3]), "+f"(d[4]), "+f"(d[5]), "+f"(d[6]), "+f"(d[7]), "+f"(d[8]), "+f"(d[9]), "+f"(d[10]), "+f"(d[11]), "+f"(d[12]), "+f"(d[13]), "+f"(d[14]), "+f"(d[15]), "+f"(d[16]), "+f"(d[17]), "+f"(d[18]), "+f"(d[19]), "+f"(d[20]), "+f"(d[21]), "+f"(d[22]), "+f"(d[23]), "+f"(d[24]), "+f"(d[25]), "+f"(d[26]), "+f"(d[27]), "+f"(d[28]), "+f"(d[29]), "+f"(d[30]), "+f"(d[31]), "+f"(d[32]), "+f"(d[33]), "+f"(d[34]), "+f"(d[35]), "+f"(d[36]), "+f"(d[37]), "+f"(d[38]), "+f"(d[39]), "+f"(d[40]), "+f"(d[41]), "+f"(d[42]), "+f"(d[43]), "+f"(d[44]), "+f"(d[45]), "+f"(d[46]), "+f"(d[47])
+        : "l"(da), "l"(db));
+}
+
+// d[0..127] += A(64 × 16) · B(16 × 256), both K-major in shared memory.
+VLA_DEVICE void wgmma_m64n256k16(float* d, u64 da, u64 db) {
+    asm volatile(
+        "{\n.reg .pred p;\nsetp.ne.b32 p, 1, 0;\n"
+        "wgmma.mma_async.sync.aligned.m64n256k16.f32.bf16.bf16 {%0, %1, %2, %3, %4, %5, %6, %7, %8, %9, %10, %11, %12, %13, %14, %15, %16, %17, %18, %19, %20, %21, %22, %23, %24, %25, %26, %27, %28, %29, %30, %31, %32, %33, %34, %35, %36, %37, %38, %39, %40, %41, %42, %43, %44, %45, %46, %47, %48, %49, %50, %51, %52, %53, %54, %55, %56, %57, %58, %59, %60, %61, %62, %63, %64, %65, %66, %67, %68, %69, %70, %71, %72, %73, %74, %75, %76, %77, %78, %79, %80, %81, %82, %83, %84, %85, %86, %87, %88, %89, %90, %91, %92, %93, %94, %95, %96, %97, %98, %99, %100, %101, %102, %103, %104, %105, %106, %107, %108, %109, %110, %111, %112, %113, %114, %115, %116, %117, %118, %119, %120, %121, %122, %123, %124, %125, %126, %127}, %128, %129, p, 1, 1, 0, 0;\n}\n"
+        : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3]), "+f"(d[4]), "+f"(d[5]), "+f"(d[6]), "+f"(d[7]), "+f"(d[8]), "+f"(d[9]), "+f"(d[10]), "+f"(d[11]), "+f"(d[12]), "+f"(d[13]), "+f"(d[14]), "+f"(d[15]), "+f"(d[16]), "+f"(d[17]), "+f"(d[18]), "+f"(d[19]), "+f"(d[20]), "+f"(d[21]), "+f"(d[22]), "+f"(d[23]), "+f"(d[24]), "+f"(d[25]), "+f"(d[26]), "+f"(d[27]), "+f"(d[28]), "+f"(d[29]), "+f"(d[30]), "+f"(d[31]), "+f"(d[32]), "+f"(d[33]), "+f"(d[34]), "+f"(d[35]), "+f"(d[36]), "+f"(d[37]), "+f"(d[38]), "+f"(d[39]), "+f"(d[40]), "+f"(d[41]), "+f"(d[42]), "+f"(d[43]), "+f"(d[44]), "+f"(d[45]), "+f"(d[46]), "+f"(d[47]), "+f"(d[48]), "+f"(d[49]), "+f"(d[50]), "+f"(d[51]), "+f"(d[52]), "+f"(d[53]), "+f"(d[54]), "+f"(d[55]), "+f"(d[56]), "+f"(d[57]), "+f"(d[58]), "+f"(d[59]), "+f"(d[60]), "+f"(d[61]), "+f"(d[62]), "+f"(d[63]), "+f"(d[64]), "+f"(d[65]), "+f"(d[66]), "+f"(d[67]), "+f"(d[68]), "+f"(d[69]), "+f"(d[70]), "+f"(d[71]), "+f"(d[72]), "+f"(d[73]), "+f"(d[74]), "+f"(d[75]), "+f"(d[76]), "+f"(d[77]), "+f"(d[78]), "+f"(d[79]), "+f"(d[80]), "+f"(d[81]), "+f"(d[82]), "+f"(d[83]), "+f"(d[84]), "+f"(d[85]), "+f"(d[86]), "+f"(d[87]), "+f"(d[88]), "+f"(d[89]), "+f"(d[90]), "+f"(d[91]), "+f"(d[92]), "+f"(d[93]), "+f"(d[94]), "+f"(d[95]), "+f"(d[96]), "+f"(d[97]), "+f"(d[98]), "+f"(d[99]), "+f"(d[100]), "+f"(d[101]), "+f"(d[102]), "+f"(d[103]), "+f"(d[104]), "+f"(d[105]), "+f"(d[106]), "+f"(d[107]), "+f"(d[108]), "+f"(d[109]), "+f"(d[110]), "+f"(d[111]), "+f"(d[112]), "+f"(d[113]), "+f"(d[114]), "+f"(d[115]), "+f"(d[116]), "+f"(d[117]), "+f"(d[118]), "+f"(d[119]), "+f"(d[120]), "+f"(d[121]), "+f"(d[122]), "+f"(d[123]), "+f"(d[124]), "+f"(d[125]), "+f"(d[126]), "+f"(d[127])
+        : "l"(da), "l"(db));
+}
+
 template <int BM, int STAGES, bool DUAL>
 VLA_DEVICE void gemm_wg_body(const GemmParams& p, char* smem) {
     constexpr int BN = 128, BK = 64;  // 128 threads: one warpgroup
@@ -138,3 +156,179 @@ VLA_GEMM_WG(gemm_wgs_128x128, 128, 4, false)
 VLA_GEMM_WG(gemm_wgs_64x128, 64, 4, false)
 VLA_GEMM_WG(gemm_dual_wgs_128x128, 128, 4, true)
 VLA_GEMM_WG(gemm_dual_wgs_64x128, 64, 4, true)
+
+// ---------------------------------------------------------------------------------------------
+// TMA tiles: the operands are brought in by the Tensor Memory Accelerator (one thread issues a
+// 2-D box copy per operand and stage, swizzled by the copy engine into the same 128-byte layout),
+// and an mbarrier pipeline replaces cp.async + proxy fence + __syncthreads: `full[s]` completes when
+// stage s's bytes have landed, `empty[s]` when both consumer warpgroups' MMAs that read it are done.
+// Block: warps 0–7 are two consumer warpgroups, warp 8 the producer (288 threads: up to 224
+// registers each, enough for a 64 × 256 f32 accumulator per consumer thread). Each consumer keeps
+// one batch of MMAs in flight (`wgmma.wait_group 1`) while it waits for the next stage.
+//
+// BM = 128: the consumers take the two m64 row halves, each over all BN columns; BM = 64: both take
+// the 64 rows, each over half of the columns (less padding at M = 261 or 280). Row tiles vary
+// fastest in the grid (blockIdx.x), so the blocks that read one weight tile run together and the
+// weights come from HBM once. Ragged M, N and K are zero-filled by the copy engine (the tensor maps
+// carry the real extents); split-K ranges are multiples of 64, so no box crosses into the next.
+
+// A CUtensorMap (opaque, 128 bytes; CUDA 13 aligns it to 128).
+struct __align__(128) TensorMap {
+    unsigned long long v[16];
+};
+
+// `a`: A [M][K] in boxes of 64 (K) × BM rows; `w`, `w2`: W [N][K] (DUAL: gate and up) in boxes of
+// 64 × (BN, or a DUAL consumer's half of its columns) rows.
+struct __align__(128) TmaGemmParams {
+    TensorMap a, w, w2;
+    GemmParams g;
+};
+
+VLA_DEVICE void mbar_init(u32 bar, u32 count) {
+    asm volatile("mbarrier.init.shared::cta.b64 [%0], %1;\n" ::"r"(bar), "r"(count) : "memory");
+}
+VLA_DEVICE void mbar_expect_tx(u32 bar, u32 bytes) {
+    asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;\n" ::"r"(bar), "r"(bytes) : "memory");
+}
+VLA_DEVICE void mbar_arrive(u32 bar) {
+    asm volatile("mbarrier.arrive.shared::cta.b64 _, [%0];\n" ::"r"(bar) : "memory");
+}
+VLA_DEVICE void mbar_wait(u32 bar, u32 parity) {
+    asm volatile(
+        "{\n.reg .pred done;\nWAIT:\n"
+        "mbarrier.try_wait.parity.shared::cta.b64 done, [%0], %1;\n"
+        "@!done bra WAIT;\n}\n" ::"r"(bar),
+        "r"(parity)
+        : "memory");
+}
+VLA_DEVICE void tma_load_2d(u32 dst, const TensorMap* map, int c0, int c1, u32 bar) {
+    asm volatile(
+        "cp.async.bulk.tensor.2d.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1, {%2, %3}], [%4];\n" ::"r"(dst),
+        "l"(reinterpret_cast<u64>(map)), "r"(c0), "r"(c1), "r"(bar)
+        : "memory");
+}
+VLA_DEVICE void wg_wait1() { asm volatile("wgmma.wait_group.sync.aligned 1;\n" ::: "memory"); }
+
+template <int NC>
+VLA_DEVICE void wgmma_k16(float* d, u64 da, u64 db) {
+    if constexpr (NC == 96) wgmma_m64n96k16(d, da, db);
+    else if constexpr (NC == 128) wgmma_m64n128k16(d, da, db);
+    else wgmma_m64n256k16(d, da, db);
+}
+
+template <int BM, int BN, int STAGES, bool DUAL>
+VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
+    constexpr int BK = 64;
+    constexpr bool MSPLIT = BM == 128;
+    constexpr int NC = MSPLIT ? BN : BN / 2;  // one consumer's columns (the wgmma N)
+    constexpr int NI = NC / 8;
+    constexpr int A_BYTES = BM * BK * 2, B_BYTES = BN * BK * 2, STAGE = A_BYTES + B_BYTES;
+    static_assert(BM == 64 || BM == 128, "one m64 tile per consumer, or one shared");
+    static_assert(NC == 96 || NC == 128 || NC == 256, "wgmma widths instantiated");
+    static_assert(!DUAL || (NC / 2) % 8 == 0, "DUAL halves start on a swizzle atom");
+    const GemmParams& p = P.g;
+    const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
+    const int m0 = blockIdx.x * BM;
+    const int nb = blockIdx.y * (DUAL ? BN / 2 : BN);
+    const int kb = blockIdx.z * p.k_split;
+    const int ke = min(p.K, kb + p.k_split);
+    const int ktiles = ke > kb ? (ke - kb + BK - 1) / BK : 0;
+    // The swizzle is a function of address bits 4–9: stages start on 1024-byte boundaries.
+    const u32 base = (smem_u32(smem) + 1023u) & ~1023u;
+    const u32 full = base + STAGES * STAGE, empty = full + STAGES * 8;
+
+    if (tid == 256) {
+#pragma unroll
+        for (int s = 0; s < STAGES; ++s) {
+            mbar_init(full + 8 * s, 1);
+            mbar_init(empty + 8 * s, 8);  // lane 0 of each consumer warp
+        }
+        asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+    }
+    __syncthreads();
+
+    if (warp == 8) {
+        if (lane != 0) return;
+        for (int kt = 0; kt < ktiles; ++kt) {
+            const int s = kt % STAGES;
+            if (kt >= STAGES) mbar_wait(empty + 8 * s, ((kt / STAGES) - 1) & 1);
+            const u32 st = base + s * STAGE, bar = full + 8 * s;
+            const int k = kb + kt * BK;
+            mbar_expect_tx(bar, STAGE);
+            tma_load_2d(st, &P.a, k, m0, bar);
+            if (!DUAL) {
+                tma_load_2d(st + A_BYTES, &P.w, k, nb, bar);
+            } else {
+                // Per consumer column range: its gate rows, then its up rows.
+#pragma unroll
+                for (int q = 0; q < BN / NC; ++q) {
+                    const u32 d = st + A_BYTES + q * NC * 128;
+                    tma_load_2d(d, &P.w, k, nb + q * NC / 2, bar);
+                    tma_load_2d(d + NC / 2 * 128, &P.w2, k, nb + q * NC / 2, bar);
+                }
+            }
+        }
+        return;
+    }
+
+    const int c = warp >> 2;  // consumer warpgroup
+    const u32 a_off = MSPLIT ? c * 64 * 128 : 0;
+    const u32 b_off = A_BYTES + (MSPLIT ? 0 : c * NC * 128);
+    float acc[NI][4];
+#pragma unroll
+    for (int j = 0; j < NI; ++j)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
+
+    for (int kt = 0; kt < ktiles; ++kt) {
+        const int s = kt % STAGES;
+        mbar_wait(full + 8 * s, (kt / STAGES) & 1);
+        const u32 st = base + s * STAGE;
+        wg_fence();
+#pragma unroll
+        for (int ks = 0; ks < BK / 16; ++ks)
+            wgmma_k16<NC>(&acc[0][0], wg_desc(st + a_off + ks * 32), wg_desc(st + b_off + ks * 32));
+        wg_commit();
+        // The previous stage's MMAs are done: hand its buffers back to the producer.
+        wg_wait1();
+        if (kt > 0 && lane == 0) mbar_arrive(empty + 8 * ((kt - 1) % STAGES));
+    }
+    wg_wait0();
+
+    const int row0 = m0 + (MSPLIT ? c * 64 : 0) + (warp & 3) * 16;
+    if (DUAL) {
+        // gemm_store pairs gate and up in alternating 8-column groups; here a consumer's gate
+        // columns come first, then its up columns.
+        float out[1][NI][4];
+#pragma unroll
+        for (int j = 0; j < NI / 2; ++j)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) {
+                out[0][2 * j][e] = acc[j][e];
+                out[0][2 * j + 1][e] = acc[j + NI / 2][e];
+            }
+        gemm_store<1, NI, true>(p, out, row0, 64, nb + (MSPLIT ? 0 : c * NC / 2), 0);
+    } else {
+        float (&out)[1][NI][4] = *reinterpret_cast<float (*)[1][NI][4]>(&acc);
+        gemm_store<1, NI, false>(p, out, row0, 64, nb + (MSPLIT ? 0 : c * NC), 0);
+    }
+}
+
+// Dynamic shared memory: STAGES × (BM + BN) × 128 B, the 2 × STAGES barriers, and up to 1 KB to
+// align the base (tiles.rs: `GemmTile::smem`).
+#define VLA_GEMM_TMA(name, BM, BN, STAGES, DUAL)                                      \
+    extern "C" __global__ void __launch_bounds__(288, 1) name(const __grid_constant__ TmaGemmParams p) { \
+        extern __shared__ __align__(1024) char smem[];                                \
+        gemm_tma_body<BM, BN, STAGES, DUAL>(p, smem);                                 \
+    }
+
+VLA_GEMM_TMA(gemm_tma_128x256, 128, 256, 4, false)
+VLA_GEMM_TMA(gemm_tma_128x128, 128, 128, 6, false)
+VLA_GEMM_TMA(gemm_tma_128x96, 128, 96, 7, false)
+VLA_GEMM_TMA(gemm_tma_64x256, 64, 256, 5, false)
+VLA_GEMM_TMA(gemm_tma_64x192, 64, 192, 6, false)
+VLA_GEMM_TMA(gemm_dual_tma_128x256, 128, 256, 4, true)
+VLA_GEMM_TMA(gemm_dual_tma_128x128, 128, 128, 6, true)
+VLA_GEMM_TMA(gemm_dual_tma_128x96, 128, 96, 7, true)
+VLA_GEMM_TMA(gemm_dual_tma_64x256, 64, 256, 5, true)
+VLA_GEMM_TMA(gemm_dual_tma_64x192, 64, 192, 6, true)

@@ -124,6 +124,16 @@ pub const GEMM_SM90: Source = Source {
         "gemm_wgs_64x128",
         "gemm_dual_wgs_128x128",
         "gemm_dual_wgs_64x128",
+        "gemm_tma_128x256",
+        "gemm_tma_128x128",
+        "gemm_tma_128x96",
+        "gemm_tma_64x256",
+        "gemm_tma_64x192",
+        "gemm_dual_tma_128x256",
+        "gemm_dual_tma_128x128",
+        "gemm_dual_tma_128x96",
+        "gemm_dual_tma_64x256",
+        "gemm_dual_tma_64x192",
     ],
 };
 

@@ -157,6 +157,43 @@ fn ptr<T>(s: &CudaSlice<T>, st: &CudaStream) -> u64 {
     p
 }
 
+/// The tensor map of a row-major bf16 `rows × cols` matrix at `addr` (row stride `ld` elements) for
+/// boxes of 64 columns × `box_rows` rows in the 128-byte swizzle (the TMA GEMM tiles). Boxes reaching
+/// past the edges read zeros.
+fn tensor_map(addr: u64, rows: usize, cols: usize, ld: usize, box_rows: usize) -> Result<TensorMap> {
+    use cudarc::driver::sys::{
+        cuTensorMapEncodeTiled, CUresult, CUtensorMap, CUtensorMapDataType, CUtensorMapFloatOOBfill, CUtensorMapInterleave,
+        CUtensorMapL2promotion, CUtensorMapSwizzle,
+    };
+    let dims = [cols as u64, rows as u64];
+    let strides = [(ld * 2) as u64];
+    let boxes = [tiles::K_TILE as u32, box_rows as u32];
+    let unit = [1u32, 1];
+    let mut map = CUtensorMap { opaque: [0; 16] };
+    // SAFETY: every array holds the rank (2) entries the call reads (strides: rank − 1), and `map`
+    // is a properly aligned CUtensorMap the call writes; the address is only encoded, not accessed.
+    let r = unsafe {
+        cuTensorMapEncodeTiled(
+            &mut map,
+            CUtensorMapDataType::CU_TENSOR_MAP_DATA_TYPE_BFLOAT16,
+            2,
+            addr as *mut std::ffi::c_void,
+            dims.as_ptr(),
+            strides.as_ptr(),
+            boxes.as_ptr(),
+            unit.as_ptr(),
+            CUtensorMapInterleave::CU_TENSOR_MAP_INTERLEAVE_NONE,
+            CUtensorMapSwizzle::CU_TENSOR_MAP_SWIZZLE_128B,
+            CUtensorMapL2promotion::CU_TENSOR_MAP_L2_PROMOTION_L2_256B,
+            CUtensorMapFloatOOBfill::CU_TENSOR_MAP_FLOAT_OOB_FILL_NONE,
+        )
+    };
+    if r != CUresult::CUDA_SUCCESS {
+        return Err(err(format!("tensor map of a {rows}×{cols} bf16 matrix (stride {ld}, box {box_rows} rows): {r:?}")));
+    }
+    Ok(TensorMap(map.opaque))
+}
+
 fn i32_of(v: usize, what: &str) -> Result<i32> {
     i32::try_from(v).map_err(|_| err(format!("{what} = {v} does not fit the kernels' 32-bit indices")))
 }
@@ -532,15 +569,22 @@ impl Cuda {
         k: usize,
         dual: bool,
     ) -> Result<()> {
-        let tile = tiles::GEMM_TILES[ti];
+        let mut tile = tiles::GEMM_TILES[ti];
+        // The copy engine needs 16-byte aligned rows and bases; the weight views here always are
+        // (K is a multiple of 8), so this fallback is a guard, not a path.
+        if tile.tma && !(wp % 16 == 0 && w2p % 16 == 0 && ldw % 8 == 0 && a16 % 16 == 0 && lda % 8 == 0) {
+            debug!(tile = tile.plain, "operands not 16-byte aligned for TMA: the mma.sync 64×64 tile instead");
+            tile = tiles::GEMM_TILES[3];
+        }
         let (bm, bn) = (tile.bm, tile.bn);
         let name = if dual { tile.dual } else { tile.plain };
         let bn_out = if dual { bn / 2 } else { bn };
         let k_split = k.div_ceil(splits).div_ceil(tiles::K_TILE) * tiles::K_TILE;
         let splits = k.div_ceil(k_split.max(1)).max(1);
-        let grid = (n.div_ceil(bn_out) as u32, rows.div_ceil(bm) as u32, splits as u32);
+        let (row_tiles, col_tiles) = (rows.div_ceil(bm) as u32, n.div_ceil(bn_out) as u32);
+        let grid = if tile.tma { (row_tiles, col_tiles, splits as u32) } else { (col_tiles, row_tiles, splits as u32) };
         if grid.1 > 65535 {
-            return Err(err(format!("GEMM with {rows} rows exceeds the grid limit")));
+            return Err(err(format!("GEMM of {rows} rows and {n} columns exceeds the grid limit")));
         }
         let partial = if splits > 1 { self.grow(&self.partial, splits * rows * n, "split-K scratch")? } else { 0 };
         let (ri, ni, ki) = (i32_of(rows, "rows")?, i32_of(n, "N")?, i32_of(k, "K")?);
@@ -561,7 +605,18 @@ impl Cuda {
             k_split: i32_of(k_split.max(tiles::K_TILE), "K split")?,
             pad: 0,
         };
-        self.launch(name, grid, tile.threads(), tile.smem(), p)?;
+        if tile.tma {
+            let w_box = tile.w_box_rows(dual);
+            let tp = TmaGemmParams {
+                a: tensor_map(a16, rows, k, lda, bm)?,
+                w: tensor_map(wp, n, k, ldw, w_box)?,
+                w2: if dual { tensor_map(w2p, n, k, ldw, w_box)? } else { TensorMap::default() },
+                g: p,
+            };
+            self.launch(name, grid, tile.threads(), tile.smem(), tp)?;
+        } else {
+            self.launch(name, grid, tile.threads(), tile.smem(), p)?;
+        }
         if splits > 1 {
             let r = ReduceParams { partial, c: out, ep, m: ri, n: ni, ldc: ldy, splits: splits as i32 };
             self.launch("splitk_reduce", (grid1d(rows * n, 256), 1, 1), 256, 0, r)?;

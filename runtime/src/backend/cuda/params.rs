@@ -31,6 +31,21 @@ pub struct GemmParams {
     pub pad: i32,
 }
 
+/// `TmaGemmParams` of `gemm_sm90.cu`: the tensor maps (opaque `CUtensorMap`s, 128-byte aligned)
+/// of A, W and W2 (the dual product's up projection; unused otherwise), then the GEMM's own block.
+#[repr(C, align(128))]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TmaGemmParams {
+    pub a: TensorMap,
+    pub w: TensorMap,
+    pub w2: TensorMap,
+    pub g: GemmParams,
+}
+
+#[repr(C, align(128))]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TensorMap(pub [u64; 16]);
+
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct ReduceParams {
@@ -283,6 +298,7 @@ pub struct SwigluBackParams {
 // SAFETY: plain-old-data `#[repr(C)]` structs of integers, floats and device addresses, laid out as
 // the CUDA structs they mirror (checked by the size test below).
 unsafe impl DeviceRepr for GemmParams {}
+unsafe impl DeviceRepr for TmaGemmParams {}
 unsafe impl DeviceRepr for ReduceParams {}
 unsafe impl DeviceRepr for ToBf16Params {}
 unsafe impl DeviceRepr for GemvParams {}
@@ -313,6 +329,8 @@ mod tests {
     fn layouts_match_the_cuda_structs() {
         assert_eq!(size_of::<Epilogue>(), 24);
         assert_eq!(size_of::<GemmParams>(), 96);
+        assert_eq!(size_of::<TmaGemmParams>(), 512);
+        assert_eq!(std::mem::offset_of!(TmaGemmParams, g), 384);
         assert_eq!(size_of::<ReduceParams>(), 56);
         assert_eq!(size_of::<ToBf16Params>(), 32);
         assert_eq!(size_of::<GemvParams>(), 80);

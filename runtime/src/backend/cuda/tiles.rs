@@ -34,26 +34,52 @@ pub struct GemmTile {
     pub modelled: bool,
     /// Hopper only (`wgmma`, `gemm_sm90.cu`, compiled for sm_90a).
     pub sm90a: bool,
+    /// Operands loaded by the Tensor Memory Accelerator (`gemm_tma_*`): the kernel takes
+    /// `TmaGemmParams` (tensor maps of A and W), its row tiles vary fastest in the grid, and its
+    /// shared memory holds the stage barriers and the 1 KB alignment slack as well.
+    pub tma: bool,
 }
 
 impl GemmTile {
     pub const fn threads(&self) -> u32 {
         (self.warps * 32) as u32
     }
-    /// Dynamic shared memory: `stages` × (BM + BN) rows of `row_bytes`.
+    /// Dynamic shared memory: `stages` × (BM + BN) rows of `row_bytes` (TMA tiles: plus two
+    /// 8-byte barriers per stage and 1 KB to align the base).
     pub const fn smem(&self) -> usize {
-        self.stages * (self.bm + self.bn) * self.row_bytes
+        let tiles = self.stages * (self.bm + self.bn) * self.row_bytes;
+        if self.tma {
+            tiles + 16 * self.stages + 1024
+        } else {
+            tiles
+        }
+    }
+    /// TMA tiles: rows of one weight box (`gemm_tma_body`: the whole BN, or in the dual product a
+    /// consumer's gate or up half; a consumer owns all BN columns at BM = 128, half at BM = 64).
+    pub const fn w_box_rows(&self, dual: bool) -> usize {
+        let per_consumer = if self.bm == 128 { self.bn } else { self.bn / 2 };
+        if dual {
+            per_consumer / 2
+        } else {
+            self.bn
+        }
     }
 }
 
 /// An mma.sync tile of `gemm.cu` (3 stages, rows padded by 8 bf16 for conflict-free ldmatrix).
 const fn mma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, warps: usize, eff: f64, modelled: bool) -> GemmTile {
-    GemmTile { plain, dual, bm, bn, warps, stages: 3, row_bytes: (K_TILE + 8) * 2, eff, modelled, sm90a: false }
+    GemmTile { plain, dual, bm, bn, warps, stages: 3, row_bytes: (K_TILE + 8) * 2, eff, modelled, sm90a: false, tma: false }
 }
 
 /// A wgmma tile of `gemm_sm90.cu` (one warpgroup, 4 stages, 128-byte swizzled rows of 128 B).
 const fn wg(plain: &'static str, dual: &'static str, bm: usize, eff: f64, modelled: bool) -> GemmTile {
-    GemmTile { plain, dual, bm, bn: 128, warps: 4, stages: 4, row_bytes: K_TILE * 2, eff, modelled, sm90a: true }
+    GemmTile { plain, dual, bm, bn: 128, warps: 4, stages: 4, row_bytes: K_TILE * 2, eff, modelled, sm90a: true, tma: false }
+}
+
+/// A TMA tile of `gemm_sm90.cu` (two consumer warpgroups and a producer warp, swizzled rows of
+/// 128 B, `stages` deep).
+const fn tma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, stages: usize) -> GemmTile {
+    GemmTile { plain, dual, bm, bn, warps: 9, stages, row_bytes: K_TILE * 2, eff: 1.0, modelled: false, sm90a: true, tma: true }
 }
 
 /// Every tile, largest first.
@@ -66,6 +92,11 @@ pub const GEMM_TILES: &[GemmTile] = &[
     mma("gemm_w8_128x128", "gemm_dual_w8_128x128", 128, 128, 8, 1.0, false),
     wg("gemm_wgs_128x128", "gemm_dual_wgs_128x128", 128, 1.0, false),
     wg("gemm_wgs_64x128", "gemm_dual_wgs_64x128", 64, 1.0, false),
+    tma("gemm_tma_128x256", "gemm_dual_tma_128x256", 128, 256, 4),
+    tma("gemm_tma_128x128", "gemm_dual_tma_128x128", 128, 128, 6),
+    tma("gemm_tma_128x96", "gemm_dual_tma_128x96", 128, 96, 7),
+    tma("gemm_tma_64x256", "gemm_dual_tma_64x256", 64, 256, 5),
+    tma("gemm_tma_64x192", "gemm_dual_tma_64x192", 64, 192, 6),
 ];
 
 /// The tile named `name` (its plain kernel's name), as an index into [`GEMM_TILES`].
