@@ -12,6 +12,7 @@ struct AttnParams {
     float* O;        // dense rows of heads * hd
     float* part_o;   // decode splits: [heads][splits][hd]
     float* part_ml;  // decode splits: [heads][splits][2] = (max, sum)
+    unsigned int* ticket;  // warp decode kernels: per-head count of finished splits (0 between launches), or null
     int q_rows, kv_rows, heads, kv_heads, hd;
     int ldq, ldk, ldv, ldo;
     int causal, causal_off;  // causal: query row i sees keys 0 ..= causal_off + i
@@ -489,6 +490,20 @@ VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
             }
         }
     }
+    if (p.splits == 1 || !p.ticket) return;
+    // The head's last split to finish merges all of them (no second launch): each block publishes
+    // its partial before taking a ticket; the last one resets the count for the next launch.
+    __shared__ bool last;
+    __threadfence();
+    __syncthreads();
+    if (tid == 0) {
+        last = atomicAdd(p.ticket + h, 1u) == (unsigned)p.splits - 1;
+        if (last) p.ticket[h] = 0;
+    }
+    __syncthreads();
+    if (!last) return;
+    __threadfence();
+    attn_combine_head(p, h);
 }
 
 #define VLA_ATTN_DECODE_WARP(name, DPL) \
@@ -497,23 +512,27 @@ VLA_ATTN_DECODE_WARP(attn_decode_w32, 1)
 VLA_ATTN_DECODE_WARP(attn_decode_w64, 2)
 VLA_ATTN_DECODE_WARP(attn_decode_w128, 4)
 
-// Merges the decode splits of each head. Grid (heads), 128 threads.
-extern "C" __global__ void __launch_bounds__(128) attn_combine(AttnParams p) {
-    const int h = blockIdx.x, hd = p.hd;
+// Merges the decode splits of head h (the block's threads over the head dims). The partials may
+// come from other blocks of the same launch: read through L2 (__ldcg), never a stale L1 line.
+VLA_DEVICE void attn_combine_head(const AttnParams& p, int h) {
+    const int hd = p.hd;
     const float* ml = p.part_ml + (size_t)h * p.splits * 2;
     float M = -VLA_INF;
     for (int s = 0; s < p.splits; ++s)
-        if (ml[2 * s + 1] > 0.0f) M = fmaxf(M, ml[2 * s]);
+        if (__ldcg(ml + 2 * s + 1) > 0.0f) M = fmaxf(M, __ldcg(ml + 2 * s));
     float den = 0.0f;
     for (int s = 0; s < p.splits; ++s)
-        if (ml[2 * s + 1] > 0.0f) den += expf(ml[2 * s] - M) * ml[2 * s + 1];
+        if (__ldcg(ml + 2 * s + 1) > 0.0f) den += expf(__ldcg(ml + 2 * s) - M) * __ldcg(ml + 2 * s + 1);
     for (int d = threadIdx.x; d < hd; d += blockDim.x) {
         float num = 0.0f;
         for (int s = 0; s < p.splits; ++s)
-            if (ml[2 * s + 1] > 0.0f) num += expf(ml[2 * s] - M) * p.part_o[((size_t)h * p.splits + s) * hd + d];
+            if (__ldcg(ml + 2 * s + 1) > 0.0f) num += expf(__ldcg(ml + 2 * s) - M) * __ldcg(p.part_o + ((size_t)h * p.splits + s) * hd + d);
         p.O[h * hd + d] = num / den;
     }
 }
 
+// Merges the decode splits of each head (the block decode kernel's second launch). Grid (heads).
+extern "C" __global__ void __launch_bounds__(128) attn_combine(AttnParams p) { attn_combine_head(p, blockIdx.x); }
+
 // Layout shared with runtime/src/backend/cuda/params.rs.
-static_assert(sizeof(AttnParams) == 104, "AttnParams layout");
+static_assert(sizeof(AttnParams) == 112, "AttnParams layout");

@@ -127,7 +127,13 @@ pub struct Cuda {
     gemm_autotune: bool,
     /// Output of the tuning runs (a product's real output may be accumulated into).
     tune_out: Mutex<Scratch<f32>>,
+    /// Per-head split counters of the warp decode attention ([`ATTN_TICKETS`] heads; each launch
+    /// leaves them at zero).
+    attn_tickets: CudaSlice<u32>,
 }
+
+/// Heads the decode attention's fused split merge covers (more heads: a separate merge launch).
+const ATTN_TICKETS: usize = 1024;
 
 /// A product's shape for the tuning table: row bucket (rows / 32, rounded up), output columns, K,
 /// whether dual (SiLU·mul).
@@ -226,6 +232,7 @@ impl Cuda {
         let a16 = o.stream.alloc_zeros::<u16>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
         let partial = o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
         let tune_out = o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
+        let attn_tickets = o.stream.alloc_zeros::<u32>(ATTN_TICKETS).map_err(|e| err(format!("allocating attention counters: {e}")))?;
         let c = Cuda {
             ctx: o.ctx,
             stream: o.stream,
@@ -241,6 +248,7 @@ impl Cuda {
             gemm_tuned: Mutex::new(HashMap::new()),
             gemm_autotune: std::env::var("VLA_GEMM_AUTOTUNE").map(|v| v != "0").unwrap_or(true),
             tune_out: Mutex::new(Scratch { live: tune_out, retired: Vec::new() }),
+            attn_tickets,
         };
         // An experiment knob: every tensor-core product on one tile (see `tiles`).
         if let Ok(t) = std::env::var("VLA_GEMM_TILE") {
@@ -927,6 +935,7 @@ impl Backend for Cuda {
             o: ptr(&out.data, &self.stream),
             part_o: 0,
             part_ml: 0,
+            ticket: 0,
             q_rows: i32_of(s.q_rows, "q rows")?,
             kv_rows: i32_of(s.kv_rows, "kv rows")?,
             heads: i32_of(s.num_heads, "heads")?,
@@ -973,11 +982,17 @@ impl Backend for Cuda {
                 p.part_o = base;
                 p.part_ml = base + 4 * n_o as u64;
             }
+            // The warp kernels merge the splits in the last block of each head; the block kernel
+            // (and more heads than counters) takes a second launch.
+            let fused = warp_kernel.is_some() && s.num_heads <= ATTN_TICKETS;
+            if fused {
+                p.ticket = ptr(&self.attn_tickets, &self.stream);
+            }
             match warp_kernel {
                 Some(k) => self.launch(k, (s.num_heads as u32, splits as u32, 1), 128, 0, p)?,
                 None => self.launch("attn_decode", (s.num_heads as u32, splits as u32, 1), 128, (hd + chunk) * 4, p)?,
             }
-            if splits > 1 {
+            if splits > 1 && !fused {
                 self.launch("attn_combine", (s.num_heads as u32, 1, 1), 128, 0, p)?;
             }
             return Ok(());

@@ -102,6 +102,8 @@ pub struct AttnParams {
     pub o: u64,
     pub part_o: u64,
     pub part_ml: u64,
+    /// Per-head split counters of the warp decode kernels (zero between launches), or 0.
+    pub ticket: u64,
     pub q_rows: i32,
     pub kv_rows: i32,
     pub heads: i32,
@@ -335,7 +337,7 @@ mod tests {
         assert_eq!(size_of::<ToBf16Params>(), 32);
         assert_eq!(size_of::<GemvParams>(), 80);
         assert_eq!(size_of::<Gemv3Params>(), 256);
-        assert_eq!(size_of::<AttnParams>(), 104);
+        assert_eq!(size_of::<AttnParams>(), 112);
         assert_eq!(size_of::<NormParams>(), 48);
         assert_eq!(size_of::<RopeParams>(), 40);
         assert_eq!(size_of::<BlockParams>(), 32);
