@@ -396,6 +396,25 @@ extern "C" __global__ void __launch_bounds__(128) attn_decode(AttnParams p) {
     }
 }
 
+// Merges the decode splits of head h (the block's threads over the head dims). The partials may
+// come from other blocks of the same launch: read through L2 (__ldcg), never a stale L1 line.
+VLA_DEVICE void attn_combine_head(const AttnParams& p, int h) {
+    const int hd = p.hd;
+    const float* ml = p.part_ml + (size_t)h * p.splits * 2;
+    float M = -VLA_INF;
+    for (int s = 0; s < p.splits; ++s)
+        if (__ldcg(ml + 2 * s + 1) > 0.0f) M = fmaxf(M, __ldcg(ml + 2 * s));
+    float den = 0.0f;
+    for (int s = 0; s < p.splits; ++s)
+        if (__ldcg(ml + 2 * s + 1) > 0.0f) den += expf(__ldcg(ml + 2 * s) - M) * __ldcg(ml + 2 * s + 1);
+    for (int d = threadIdx.x; d < hd; d += blockDim.x) {
+        float num = 0.0f;
+        for (int s = 0; s < p.splits; ++s)
+            if (__ldcg(ml + 2 * s + 1) > 0.0f) num += expf(__ldcg(ml + 2 * s) - M) * __ldcg(p.part_o + ((size_t)h * p.splits + s) * hd + d);
+        p.O[h * hd + d] = num / den;
+    }
+}
+
 // One query row (decode), head dim 32·DPL (≤ 128): grid (heads, splits), 4 warps per block, each warp
 // an online softmax over every 4th group of 4 keys of the block's chunk, lane l holding dims
 // l, l + 32, ... (every load a coalesced 128-byte row piece, 8·DPL loads in flight per lane); the
@@ -511,25 +530,6 @@ VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
 VLA_ATTN_DECODE_WARP(attn_decode_w32, 1)
 VLA_ATTN_DECODE_WARP(attn_decode_w64, 2)
 VLA_ATTN_DECODE_WARP(attn_decode_w128, 4)
-
-// Merges the decode splits of head h (the block's threads over the head dims). The partials may
-// come from other blocks of the same launch: read through L2 (__ldcg), never a stale L1 line.
-VLA_DEVICE void attn_combine_head(const AttnParams& p, int h) {
-    const int hd = p.hd;
-    const float* ml = p.part_ml + (size_t)h * p.splits * 2;
-    float M = -VLA_INF;
-    for (int s = 0; s < p.splits; ++s)
-        if (__ldcg(ml + 2 * s + 1) > 0.0f) M = fmaxf(M, __ldcg(ml + 2 * s));
-    float den = 0.0f;
-    for (int s = 0; s < p.splits; ++s)
-        if (__ldcg(ml + 2 * s + 1) > 0.0f) den += expf(__ldcg(ml + 2 * s) - M) * __ldcg(ml + 2 * s + 1);
-    for (int d = threadIdx.x; d < hd; d += blockDim.x) {
-        float num = 0.0f;
-        for (int s = 0; s < p.splits; ++s)
-            if (__ldcg(ml + 2 * s + 1) > 0.0f) num += expf(__ldcg(ml + 2 * s) - M) * __ldcg(p.part_o + ((size_t)h * p.splits + s) * hd + d);
-        p.O[h * hd + d] = num / den;
-    }
-}
 
 // Merges the decode splits of each head (the block decode kernel's second launch). Grid (heads).
 extern "C" __global__ void __launch_bounds__(128) attn_combine(AttnParams p) { attn_combine_head(p, blockIdx.x); }
