@@ -422,6 +422,7 @@ VLA_DEVICE void attn_combine_head(const AttnParams& p, int h) {
 // unnormalized sum and (max, denominator) for attn_combine.
 template <int DPL>
 VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
+    pdl_trigger();  // the output projection after it starts its weight prefetch
     constexpr int KU = 4, NW = 4, HD = DPL * 32;
     __shared__ float wm[NW], wl[NW];
     __shared__ float wacc[NW][HD];

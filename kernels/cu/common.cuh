@@ -68,6 +68,22 @@ VLA_DEVICE void store_out(const Epilogue& e, float* p, float v) {
     if (e.residual) *p += v; else *p = v;
 }
 
+// ---- Programmatic dependent launch (Hopper; no-ops before sm_90) ----
+// A kernel launched with programmatic stream serialization may start while the kernel before it
+// still runs; `pdl_wait` blocks until that kernel has finished and its writes are visible, so
+// whatever precedes it must not read the predecessor's outputs. `pdl_trigger` lets the next
+// kernel's blocks be scheduled once every block of this one has started.
+VLA_DEVICE void pdl_wait() {
+#if __CUDA_ARCH__ >= 900
+    asm volatile("griddepcontrol.wait;\n" ::: "memory");
+#endif
+}
+VLA_DEVICE void pdl_trigger() {
+#if __CUDA_ARCH__ >= 900
+    asm volatile("griddepcontrol.launch_dependents;\n" ::: "memory");
+#endif
+}
+
 // ---- Ampere+ asynchronous copies and tensor-core primitives (inline PTX) ----
 VLA_DEVICE u32 smem_u32(const void* p) { return (u32)__cvta_generic_to_shared(p); }
 

@@ -53,6 +53,14 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
     if (n >= p.N) return;
     const bf16_t* w = p.W + (size_t)n * p.ldw;
     const bf16_t* w2 = DUAL ? p.W2 + (size_t)n * p.ldw : nullptr;
+    // Launched programmatically on Hopper: the weights do not depend on the previous kernel, so
+    // the warp starts pulling its row into L2 while that kernel finishes, then waits for x.
+    pdl_trigger();
+    for (int k = lane * 64; k < p.K; k += 32 * 64) {
+        asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w + k));
+        if (DUAL) asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w2 + k));
+    }
+    pdl_wait();
     float acc[R], acc2[R];
 #pragma unroll
     for (int r = 0; r < R; ++r) acc[r] = acc2[r] = 0.0f;

@@ -11,6 +11,7 @@ struct NormParams {
 };
 
 extern "C" __global__ void __launch_bounds__(256) rms_norm(NormParams p) {
+    pdl_trigger();  // the decode products after it start their weight prefetch
     __shared__ float red[32];
     const float* x = p.X + (size_t)blockIdx.x * p.dim;
     float* y = p.Y + (size_t)blockIdx.x * p.dim;

@@ -130,6 +130,8 @@ pub struct Cuda {
     /// Per-head split counters of the warp decode attention ([`ATTN_TICKETS`] heads; each launch
     /// leaves them at zero).
     attn_tickets: CudaSlice<u32>,
+    /// Decode products launched programmatically on Hopper (`VLA_PDL=0`: plain launches).
+    pdl: bool,
 }
 
 /// Heads the decode attention's fused split merge covers (more heads: a separate merge launch).
@@ -249,6 +251,7 @@ impl Cuda {
             gemm_autotune: std::env::var("VLA_GEMM_AUTOTUNE").map(|v| v != "0").unwrap_or(true),
             tune_out: Mutex::new(Scratch { live: tune_out, retired: Vec::new() }),
             attn_tickets,
+            pdl: std::env::var("VLA_PDL").map(|v| v != "0").unwrap_or(true),
         };
         // An experiment knob: every tensor-core product on one tile (see `tiles`).
         if let Ok(t) = std::env::var("VLA_GEMM_TILE") {
@@ -346,6 +349,45 @@ impl Cuda {
         // SAFETY: every kernel takes exactly one parameter struct, mirrored in `params`; the host
         // checked that each pointer + extent lies inside its allocation before building `p`.
         unsafe { b.launch(cfg) }.map(|_| ()).map_err(|e| err(format!("{k}: launch {grid:?}×{block}: {e}")))
+    }
+
+    /// [`Self::launch`] with programmatic stream serialization on Hopper: the kernel may start
+    /// while the previous one finishes (it must `pdl_wait` before reading that kernel's outputs:
+    /// the GEMV family, which prefetches its weights first). Elsewhere a plain launch.
+    fn launch_early<P: DeviceRepr>(&self, k: &'static str, grid: (u32, u32, u32), block: u32, p: P) -> Result<()> {
+        use cudarc::driver::sys::{cuLaunchKernelEx, CUlaunchAttribute, CUlaunchAttributeID, CUlaunchAttributeValue, CUlaunchConfig, CUresult};
+        if !self.info.sm90a || !self.pdl {
+            return self.launch(k, grid, block, 0, p);
+        }
+        let f = self.funcs.get(k).ok_or_else(|| err(format!("kernel {k} is not loaded")))?;
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        let mut value = CUlaunchAttributeValue { pad: [0; 64] };
+        value.programmaticStreamSerializationAllowed = 1;
+        let mut attr = CUlaunchAttribute {
+            id: CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION,
+            pad: [0; 4],
+            value,
+        };
+        let cfg = CUlaunchConfig {
+            gridDimX: grid.0,
+            gridDimY: grid.1,
+            gridDimZ: grid.2,
+            blockDimX: block,
+            blockDimY: 1,
+            blockDimZ: 1,
+            sharedMemBytes: 0,
+            hStream: self.stream.cu_stream(),
+            attrs: &mut attr,
+            numAttrs: 1,
+        };
+        let mut args = [&p as *const P as *mut std::ffi::c_void];
+        // SAFETY: as in `launch` (one parameter struct mirrored in `params`, pointers checked), and
+        // `cfg`, `attr` and `p` outlive the call, which copies them.
+        let r = unsafe { cuLaunchKernelEx(&cfg, f.cu_function(), args.as_mut_ptr(), std::ptr::null_mut()) };
+        if r != CUresult::CUDA_SUCCESS {
+            return Err(err(format!("{k}: launch {grid:?}×{block}: {r:?}")));
+        }
+        Ok(())
     }
 
     fn check_device_errors(&self) -> Result<()> {
@@ -535,7 +577,7 @@ impl Cuda {
                 (true, _, false) => "gemv_dual_r8_xs",
             };
             let p = self.gemv_params(x, xl, rows, w, w2p, ep, out, ldo)?;
-            return self.launch(name, (n.div_ceil(8) as u32, 1, 1), 256, 0, p);
+            return self.launch_early(name, (n.div_ceil(8) as u32, 1, 1), 256, p);
         }
         // Tensor cores: the activation operand as bf16 rows padded to a multiple of 8 (this is where
         // activations are rounded to bf16, as the reference rounds them before every product).
@@ -805,7 +847,7 @@ impl Backend for Cuda {
         }
         let total: i32 = p.blocks.iter().sum();
         let name = if rows == 1 { "gemv3_r1" } else { "gemv3_r8" };
-        self.launch(name, (total as u32, 1, 1), 256, 0, p)
+        self.launch_early(name, (total as u32, 1, 1), 256, p)
     }
 
     fn gate_up_silu(&self, x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &mut CudaBuf) -> Result<()> {
