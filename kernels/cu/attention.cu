@@ -174,6 +174,49 @@ VLA_DEVICE void tile_to_bf16(bf16_t* dst, const float* src, int ld, int r0, int 
     }
 }
 
+// One 4-column chunk of tile row r (zeros past `valid` rows or `hd` columns).
+VLA_DEVICE float4 load_chunk4(const float* src, int ld, int r0, int r, int d, int valid, int hd, bool vec4) {
+    float4 x = make_float4(0.0f, 0.0f, 0.0f, 0.0f);
+    if (r < valid) {
+        const float* sp = src + (size_t)(r0 + r) * ld + d;
+        if (vec4 && d + 4 <= hd) {
+            x = *reinterpret_cast<const float4*>(sp);
+        } else {
+            if (d < hd) x.x = sp[0];
+            if (d + 1 < hd) x.y = sp[1];
+            if (d + 2 < hd) x.z = sp[2];
+            if (d + 3 < hd) x.w = sp[3];
+        }
+    }
+    return x;
+}
+
+// The K and V tiles of one key block together, in batches whose loads are all issued before any is
+// converted (K and V interleaved): two memory latencies per tile pair instead of one per four
+// chunks of each, which is what bounded the prefill attention.
+template <int DP>
+VLA_DEVICE void kv_tiles_to_bf16(bf16_t* kd, bf16_t* vd, const float* ks, const float* vs, int ldk, int ldv, int r0, int valid, int hd, bool vk, bool vv) {
+    // The batch loop stays rolled: unrolled, head dim 128 spills.
+    constexpr int SS = DP + 8, CPR = DP / 4, N = 64 * CPR / 128, B = N / 2;
+    static_assert(N % B == 0, "whole batches");
+#pragma unroll 1
+    for (int b0 = 0; b0 < N; b0 += B) {
+        float4 kx[B], vx[B];
+#pragma unroll
+        for (int u = 0; u < B; ++u) {
+            const int c = threadIdx.x + (b0 + u) * 128, r = c / CPR, d = (c % CPR) * 4;
+            kx[u] = load_chunk4(ks, ldk, r0, r, d, valid, hd, vk);
+            vx[u] = load_chunk4(vs, ldv, r0, r, d, valid, hd, vv);
+        }
+#pragma unroll
+        for (int u = 0; u < B; ++u) {
+            const int c = threadIdx.x + (b0 + u) * 128, r = c / CPR, d = (c % CPR) * 4;
+            *reinterpret_cast<uint2*>(kd + r * SS + d) = make_uint2(pack_bf16x2(kx[u].x, kx[u].y), pack_bf16x2(kx[u].z, kx[u].w));
+            *reinterpret_cast<uint2*>(vd + r * SS + d) = make_uint2(pack_bf16x2(vx[u].x, vx[u].y), pack_bf16x2(vx[u].z, vx[u].w));
+        }
+    }
+}
+
 VLA_DEVICE bool aligned16(const float* p, int ld) { return (((unsigned long long)p | ((unsigned long long)ld * 4)) & 15) == 0; }
 
 template <int DP>
@@ -216,8 +259,7 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     for (int j0 = 0; j0 < kv_end; j0 += BKV) {
         __syncthreads();  // the previous tile (or the Q tile) is consumed
         const int valid = min(BKV, kv_end - j0);
-        tile_to_bf16<DP>(Ks, kb, p.ldk, j0, valid, hd, vk);
-        tile_to_bf16<DP>(Vs, vb, p.ldv, j0, valid, hd, vv);
+        kv_tiles_to_bf16<DP>(Ks, Vs, kb, vb, p.ldk, p.ldv, j0, valid, hd, vk, vv);
         __syncthreads();
         if (j0 >= warp_vis) continue;  // every key of this tile is masked for this warp's rows
 
