@@ -54,11 +54,13 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
     const bf16_t* w = p.W + (size_t)n * p.ldw;
     const bf16_t* w2 = DUAL ? p.W2 + (size_t)n * p.ldw : nullptr;
     // Launched programmatically on Hopper: the weights do not depend on the previous kernel, so
-    // the warp starts pulling its row into L2 while that kernel finishes, then waits for x.
+    // the warp pulls the part of its row its first loads read (2 KB) into L2 while that kernel
+    // finishes, then waits for x. (Prefetching whole rows overflowed L2 with the rows of every
+    // early block: decode ran 25 % slower on an H200.)
     pdl_trigger();
-    for (int k = lane * 64; k < p.K; k += 32 * 64) {
-        asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w + k));
-        if (DUAL) asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w2 + k));
+    if (lane < 16 && lane * 64 < p.K) {
+        asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w + lane * 64));
+        if (DUAL) asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w2 + lane * 64));
     }
     pdl_wait();
     float acc[R], acc2[R];
