@@ -120,10 +120,6 @@ pub const GEMM_SM90: Source = Source {
     name: "gemm_sm90",
     code: concat!(include_str!("../cu/gemm.cu"), "\n", include_str!("../cu/gemm_sm90.cu")),
     kernels: &[
-        "gemm_wgs_128x128",
-        "gemm_wgs_64x128",
-        "gemm_dual_wgs_128x128",
-        "gemm_dual_wgs_64x128",
         "gemm_tma_128x256",
         "gemm_tma_128x128",
         "gemm_tma_128x96",

@@ -64,7 +64,7 @@ fn guarded<T>(what: &str, f: impl FnOnce() -> std::result::Result<T, cudarc::dri
 fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
     let mut v: Vec<(&'static str, usize)> = super::tiles::GEMM_TILES
         .iter()
-        .filter(|t| sm90a || !t.sm90a)
+        .filter(|t| sm90a || !t.tma)
         .flat_map(|t| [(t.plain, t.smem()), (t.dual, t.smem())])
         .collect();
     v.push(("attn_prefill_d256", super::attn_prefill_smem(256)));

@@ -32,11 +32,10 @@ pub struct GemmTile {
     pub eff: f64,
     /// Whether the cost model considers it.
     pub modelled: bool,
-    /// Hopper only (`wgmma`, `gemm_sm90.cu`, compiled for sm_90a).
-    pub sm90a: bool,
-    /// Operands loaded by the Tensor Memory Accelerator (`gemm_tma_*`): the kernel takes
-    /// `TmaGemmParams` (tensor maps of A and W), its row tiles vary fastest in the grid, and its
-    /// shared memory holds the stage barriers and the 1 KB alignment slack as well.
+    /// Hopper only (`gemm_tma_*` of `gemm_sm90.cu`, compiled for sm_90a): operands loaded by the
+    /// Tensor Memory Accelerator into `wgmma` tiles. The kernel takes `TmaGemmParams` (tensor maps
+    /// of A and W), its row tiles vary fastest in the grid, and its shared memory holds the stage
+    /// barriers and the 1 KB alignment slack as well.
     pub tma: bool,
 }
 
@@ -68,18 +67,14 @@ impl GemmTile {
 
 /// An mma.sync tile of `gemm.cu` (3 stages, rows padded by 8 bf16 for conflict-free ldmatrix).
 const fn mma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, warps: usize, eff: f64, modelled: bool) -> GemmTile {
-    GemmTile { plain, dual, bm, bn, warps, stages: 3, row_bytes: (K_TILE + 8) * 2, eff, modelled, sm90a: false, tma: false }
-}
-
-/// A wgmma tile of `gemm_sm90.cu` (one warpgroup, 4 stages, 128-byte swizzled rows of 128 B).
-const fn wg(plain: &'static str, dual: &'static str, bm: usize, eff: f64, modelled: bool) -> GemmTile {
-    GemmTile { plain, dual, bm, bn: 128, warps: 4, stages: 4, row_bytes: K_TILE * 2, eff, modelled, sm90a: true, tma: false }
+    GemmTile { plain, dual, bm, bn, warps, stages: 3, row_bytes: (K_TILE + 8) * 2, eff, modelled, tma: false }
 }
 
 /// A TMA tile of `gemm_sm90.cu` (two consumer warpgroups and a producer warp, swizzled rows of
-/// 128 B, `stages` deep).
+/// 128 B, `stages` deep). In the cost model at twice the best mma.sync tile's efficiency (run 9 on
+/// an H200: 1.5–2.3× at the prefill and tower shapes).
 const fn tma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, stages: usize) -> GemmTile {
-    GemmTile { plain, dual, bm, bn, warps: 9, stages, row_bytes: K_TILE * 2, eff: 1.0, modelled: false, sm90a: true, tma: true }
+    GemmTile { plain, dual, bm, bn, warps: 9, stages, row_bytes: K_TILE * 2, eff: 2.0, modelled: true, tma: true }
 }
 
 /// Every tile, largest first.
@@ -90,8 +85,6 @@ pub const GEMM_TILES: &[GemmTile] = &[
     mma("gemm_64x64", "gemm_dual_64x64", 64, 64, 4, 0.7, true),
     mma("gemm_w8_128x256", "gemm_dual_w8_128x256", 128, 256, 8, 1.0, false),
     mma("gemm_w8_128x128", "gemm_dual_w8_128x128", 128, 128, 8, 1.0, false),
-    wg("gemm_wgs_128x128", "gemm_dual_wgs_128x128", 128, 1.0, false),
-    wg("gemm_wgs_64x128", "gemm_dual_wgs_64x128", 64, 1.0, false),
     tma("gemm_tma_128x256", "gemm_dual_tma_128x256", 128, 256, 4),
     tma("gemm_tma_128x128", "gemm_dual_tma_128x128", 128, 128, 6),
     tma("gemm_tma_128x96", "gemm_dual_tma_128x96", 128, 96, 7),
@@ -129,7 +122,7 @@ pub fn pick(
             Some(o) => o == i,
             None => t.modelled,
         };
-        if !allowed || t.smem() > smem_max || (t.sm90a && !sm90a) {
+        if !allowed || t.smem() > smem_max || (t.tma && !sm90a) {
             continue;
         }
         let bn_out = if dual { t.bn / 2 } else { t.bn };
@@ -158,24 +151,26 @@ mod tests {
     #[test]
     fn every_tile_kernel_is_in_the_gemm_source() {
         for t in GEMM_TILES {
-            let src = if t.sm90a { &vla_kernels::GEMM_SM90 } else { &vla_kernels::GEMM };
+            let src = if t.tma { &vla_kernels::GEMM_SM90 } else { &vla_kernels::GEMM };
             assert!(src.kernels.contains(&t.plain) && src.kernels.contains(&t.dual), "{t:?}");
         }
-        assert_eq!(GEMM_TILES.iter().filter(|t| t.modelled).count(), 4);
+        assert_eq!(GEMM_TILES.iter().filter(|t| t.modelled).count(), 9);
     }
 
     #[test]
     fn the_model_uses_modelled_tiles_and_a_forced_tile_is_kept() {
         let (i, _) = pick(280, 4096, 4096, false, 132, 227 * 1024, true, None);
-        assert!(GEMM_TILES[i].modelled);
+        assert!(GEMM_TILES[i].modelled && GEMM_TILES[i].tma, "Hopper: a TMA tile");
+        let (i, _) = pick(280, 4096, 4096, false, 132, 227 * 1024, false, None);
+        assert!(GEMM_TILES[i].modelled && !GEMM_TILES[i].tma, "elsewhere: an mma.sync tile");
         let w8 = tile_index("gemm_w8_128x128").unwrap();
         assert_eq!(pick(280, 4096, 4096, false, 132, 227 * 1024, true, Some(w8)).0, w8);
         // A forced tile that does not fit the shared memory falls back to the smallest.
         let big = tile_index("gemm_w8_128x256").unwrap();
         assert_eq!(pick(280, 4096, 4096, false, 132, 99 * 1024, true, Some(big)).0, 3);
         // A Hopper tile is only taken where its module is loaded.
-        let wg = tile_index("gemm_wgs_128x128").unwrap();
-        assert_eq!(pick(280, 4096, 4096, false, 132, 227 * 1024, true, Some(wg)).0, wg);
-        assert_eq!(pick(280, 4096, 4096, false, 132, 227 * 1024, false, Some(wg)).0, 3);
+        let tma = tile_index("gemm_tma_128x128").unwrap();
+        assert_eq!(pick(280, 4096, 4096, false, 132, 227 * 1024, true, Some(tma)).0, tma);
+        assert_eq!(pick(280, 4096, 4096, false, 132, 227 * 1024, false, Some(tma)).0, 3);
     }
 }
