@@ -130,7 +130,8 @@ pub struct Cuda {
     /// Per-head split counters of the warp decode attention ([`ATTN_TICKETS`] heads; each launch
     /// leaves them at zero).
     attn_tickets: CudaSlice<u32>,
-    /// Decode products launched programmatically on Hopper (`VLA_PDL=0`: plain launches).
+    /// Decode products launched programmatically on Hopper: opt-in (`VLA_PDL=1`) until a device
+    /// run measures the bounded prefetch against plain launches (docs/performance.md, run 9).
     pdl: bool,
 }
 
@@ -251,7 +252,7 @@ impl Cuda {
             gemm_autotune: std::env::var("VLA_GEMM_AUTOTUNE").map(|v| v != "0").unwrap_or(true),
             tune_out: Mutex::new(Scratch { live: tune_out, retired: Vec::new() }),
             attn_tickets,
-            pdl: std::env::var("VLA_PDL").map(|v| v != "0").unwrap_or(true),
+            pdl: std::env::var("VLA_PDL").map(|v| v == "1").unwrap_or(false),
         };
         // An experiment knob: every tensor-core product on one tile (see `tiles`).
         if let Ok(t) = std::env::var("VLA_GEMM_TILE") {
@@ -351,9 +352,9 @@ impl Cuda {
         unsafe { b.launch(cfg) }.map(|_| ()).map_err(|e| err(format!("{k}: launch {grid:?}×{block}: {e}")))
     }
 
-    /// [`Self::launch`] with programmatic stream serialization on Hopper: the kernel may start
-    /// while the previous one finishes (it must `pdl_wait` before reading that kernel's outputs:
-    /// the GEMV family, which prefetches its weights first). Elsewhere a plain launch.
+    /// [`Self::launch`] with programmatic stream serialization on Hopper when `VLA_PDL=1`: the
+    /// kernel may start while the previous one finishes (it must `pdl_wait` before reading that
+    /// kernel's outputs: the GEMV family, which prefetches its weights first). Else a plain launch.
     fn launch_early<P: DeviceRepr>(&self, k: &'static str, grid: (u32, u32, u32), block: u32, p: P) -> Result<()> {
         use cudarc::driver::sys::{cuLaunchKernelEx, CUlaunchAttribute, CUlaunchAttributeID, CUlaunchAttributeValue, CUlaunchConfig, CUresult};
         if !self.info.sm90a || !self.pdl {
