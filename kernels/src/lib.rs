@@ -10,7 +10,7 @@
 pub mod nvrtc;
 
 /// The prelude prepended to every source: bf16 helpers, warp/block reductions, the fused linear
-/// epilogue, and the PTX wrappers (cp.async, ldmatrix, mma.sync).
+/// epilogue, and the PTX wrappers (programmatic launch, cp.async, ldmatrix, mma.sync).
 pub const COMMON: &str = include_str!("../cu/common.cuh");
 
 /// One kernel source file.
@@ -113,7 +113,7 @@ pub const EMBEDDING: Source = Source { name: "embedding", code: include_str!("..
 pub const PATCHIFY: Source = Source { name: "patchify", code: include_str!("../cu/patchify.cu"), kernels: &["patchify"] };
 pub const ARGMAX: Source = Source { name: "argmax", code: include_str!("../cu/argmax.cu"), kernels: &["argmax"] };
 
-/// The Hopper GEMM (`wgmma`), compiled for `sm_90a` only (the architecture-specific target its
+/// The Hopper GEMM (TMA + `wgmma`), compiled for `sm_90a` only (the architecture-specific target its
 /// instructions need) and loaded on sm_90 devices next to [`SOURCES`]. Its text is `gemm.cu` followed
 /// by `gemm_sm90.cu`, which reuses the parameter block and the epilogue.
 pub const GEMM_SM90: Source = Source {
