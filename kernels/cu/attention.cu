@@ -2,8 +2,9 @@
 // integer head groups). Prefill and the towers: the tensor-core flash kernel (`attn_tc_*`, head dims
 // up to 128); wider heads: an f32 flash-style kernel, one block per (16 query rows, head), key tiles
 // of 32 in shared memory, 4 query rows per warp. Decode (one query row): split over the keys
-// (flash-decoding), one block per (head, split), and a combine kernel, in f32 with the precise expf;
-// head dims 32, 64 and 128 take the warp-parallel attn_decode_w* kernels.
+// (flash-decoding), one block per (head, split), in f32 with the precise expf; head dims 32, 64 and
+// 128 take the warp-parallel attn_decode_w* kernels, whose last block per head merges the splits,
+// other head dims a combine kernel.
 
 struct AttnParams {
     const float* Q;
@@ -460,8 +461,8 @@ VLA_DEVICE void attn_combine_head(const AttnParams& p, int h) {
 // One query row (decode), head dim 32·DPL (≤ 128): grid (heads, splits), 4 warps per block, each warp
 // an online softmax over every 4th group of 4 keys of the block's chunk, lane l holding dims
 // l, l + 32, ... (every load a coalesced 128-byte row piece, 8·DPL loads in flight per lane); the
-// warps merge in shared memory. Same outputs as attn_decode: O when splits = 1, else the split's
-// unnormalized sum and (max, denominator) for attn_combine.
+// warps merge in shared memory. O when splits = 1; else each split's unnormalized sum and (max,
+// denominator), merged into O by the head's last block (`ticket` set) or by attn_combine.
 template <int DPL>
 VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
     pdl_trigger();  // the output projection after it starts its weight prefetch
