@@ -148,33 +148,6 @@ VLA_ATTN(attn_prefill_d256, 8)
 // The S accumulators of two adjacent key n-tiles are exactly the A fragment of P for P·V, so P never
 // leaves registers. DP is the head dim padded to a multiple of 16 (zeros beyond hd).
 
-// Rows [r0, r0 + valid) of a head's f32 columns [0, hd) -> 64 bf16 rows of stride SS (zero padded).
-template <int DP>
-VLA_DEVICE void tile_to_bf16(bf16_t* dst, const float* src, int ld, int r0, int valid, int hd, bool vec4) {
-    constexpr int SS = DP + 8, CPR = DP / 4;
-#pragma unroll 4
-    for (int c = threadIdx.x; c < 64 * CPR; c += 128) {
-        const int r = c / CPR, d = (c % CPR) * 4;
-        float v0 = 0.0f, v1 = 0.0f, v2 = 0.0f, v3 = 0.0f;
-        if (r < valid) {
-            const float* sp = src + (size_t)(r0 + r) * ld + d;
-            if (vec4 && d + 4 <= hd) {
-                const float4 x = *reinterpret_cast<const float4*>(sp);
-                v0 = x.x; v1 = x.y; v2 = x.z; v3 = x.w;
-            } else {
-                if (d < hd) v0 = sp[0];
-                if (d + 1 < hd) v1 = sp[1];
-                if (d + 2 < hd) v2 = sp[2];
-                if (d + 3 < hd) v3 = sp[3];
-            }
-        }
-        uint2 o;
-        o.x = pack_bf16x2(v0, v1);
-        o.y = pack_bf16x2(v2, v3);
-        *reinterpret_cast<uint2*>(dst + r * SS + d) = o;
-    }
-}
-
 // One 4-column chunk of tile row r (zeros past `valid` rows or `hd` columns).
 VLA_DEVICE float4 load_chunk4(const float* src, int ld, int r0, int r, int d, int valid, int hd, bool vec4) {
     float4 x = make_float4(0.0f, 0.0f, 0.0f, 0.0f);
@@ -190,6 +163,18 @@ VLA_DEVICE float4 load_chunk4(const float* src, int ld, int r0, int r, int d, in
         }
     }
     return x;
+}
+
+// Rows [r0, r0 + valid) of a head's f32 columns [0, hd) -> 64 bf16 rows of stride SS (zero padded).
+template <int DP>
+VLA_DEVICE void tile_to_bf16(bf16_t* dst, const float* src, int ld, int r0, int valid, int hd, bool vec4) {
+    constexpr int SS = DP + 8, CPR = DP / 4;
+#pragma unroll 4
+    for (int c = threadIdx.x; c < 64 * CPR; c += 128) {
+        const int r = c / CPR, d = (c % CPR) * 4;
+        const float4 x = load_chunk4(src, ld, r0, r, d, valid, hd, vec4);
+        *reinterpret_cast<uint2*>(dst + r * SS + d) = make_uint2(pack_bf16x2(x.x, x.y), pack_bf16x2(x.z, x.w));
+    }
 }
 
 // The K and V tiles of one key block together, in batches whose loads are all issued before any is

@@ -342,8 +342,12 @@ impl Cuda {
         self.launch(kernel, (grid1d(total, 256), 1, 1), 256, 0, p)
     }
 
+    fn func(&self, k: &str) -> Result<&CudaFunction> {
+        self.funcs.get(k).ok_or_else(|| err(format!("kernel {k} is not loaded")))
+    }
+
     fn launch<P: DeviceRepr>(&self, k: &'static str, grid: (u32, u32, u32), block: u32, smem: usize, p: P) -> Result<()> {
-        let f = self.funcs.get(k).ok_or_else(|| err(format!("kernel {k} is not loaded")))?;
+        let f = self.func(k)?;
         let mut b = self.stream.launch_builder(f);
         b.arg(&p);
         let cfg = LaunchConfig { grid_dim: grid, block_dim: (block, 1, 1), shared_mem_bytes: smem as u32 };
@@ -360,7 +364,7 @@ impl Cuda {
         if !self.info.sm90a || !self.pdl {
             return self.launch(k, grid, block, 0, p);
         }
-        let f = self.funcs.get(k).ok_or_else(|| err(format!("kernel {k} is not loaded")))?;
+        let f = self.func(k)?;
         self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
         let mut value = CUlaunchAttributeValue { pad: [0; 64] };
         value.programmaticStreamSerializationAllowed = 1;
