@@ -106,6 +106,16 @@ fn assert_close(got: &[f32], want: &[f32], tol: f64, what: &str) {
     eprintln!("{what}: rel err {e:.2e}");
 }
 
+/// Bit-for-bit equality (ops whose GPU arithmetic is the CPU's, rounding included).
+fn assert_bits(got: &[f32], want: &[f32], what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    let bad: Vec<usize> = (0..got.len()).filter(|&i| got[i].to_bits() != want[i].to_bits()).collect();
+    if let Some(&i) = bad.first() {
+        panic!("{what}: {} of {} elements differ, first {i}: {} vs {} (want)", bad.len(), got.len(), got[i], want[i]);
+    }
+    eprintln!("{what}: bit-identical");
+}
+
 // ---------------------------------------------------------------------------------------------
 
 #[allow(clippy::too_many_arguments)]
@@ -256,6 +266,84 @@ fn gate_up_silu_matches_cpu() {
     }
 }
 
+/// RMSNorm folded into the decode products (`rms_linear3`, `rms_gate_up_silu`) vs the CPU's norm
+/// then products: decode rows (one launch, `normed` left unwritten), a ragged K, prefill rows
+/// (separate norm: `normed` written).
+#[test]
+fn rms_fused_products_match_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(32);
+    for &(rows, k, f, widths) in &[(1usize, 4096usize, 11008usize, [4096usize, 4096, 4096]), (3, 264, 344, [96, 64, 64]), (1, 200, 200, [128, 72, 72]), (12, 128, 256, [128, 64, 64])] {
+        check_rms_fused(g, &mut rng, rows, k, f, widths);
+    }
+}
+
+/// The one-row GEMV with 8 chunks in flight per lane (`set_gemv_u8`): plain, three products,
+/// the norm folded in; row lengths of full rounds, a partial last round, and a ragged K.
+#[test]
+fn gemv_u8_variant_matches_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(33);
+    g.set_gemv_u8(true);
+    for &(n, k) in &[(4096, 4096), (200, 344), (128, 11008), (96, 588), (72, 2056)] {
+        check_linear(g, &mut rng, 1, n, k, false, Activation::None, false, false, false);
+        check_linear(g, &mut rng, 1, n, k, true, Activation::None, true, true, false);
+    }
+    for &(k, f, widths) in &[(4096usize, 11008usize, [4096usize, 4096, 4096]), (200, 200, [128, 72, 72]), (2312, 344, [96, 64, 64])] {
+        check_rms_fused(g, &mut rng, 1, k, f, widths);
+    }
+    g.set_gemv_u8(false);
+}
+
+fn check_rms_fused(g: &Cuda, rng: &mut Rng, rows: usize, k: usize, f: usize, widths: [usize; 3]) {
+    let cpu = Cpu;
+    let x: Vec<f32> = rng.vec(rows * k, 2.0).iter().map(|v| v + 0.25).collect();
+    let nw = rng.vec(k, 1.0);
+    let eps = 1e-5;
+    let (xg, nwg) = (upload(g, &x), g.vector(&nw).unwrap());
+    // The CPU: the norm, then the products (inputs rounded to bf16 where the GPU takes the GEMM).
+    let mut normed = vec![0.0; rows * k];
+    cpu.rms_norm(&x, 0, rows, k, &nw, eps, &mut normed).unwrap();
+    let nr: Vec<f32> = if rows > 8 { normed.iter().map(|&v| bf(v)).collect() } else { normed.clone() };
+    let tol = 2e-5 * (k as f64).sqrt();
+
+    let ws: Vec<Vec<f32>> = widths.iter().map(|&n| rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt())).collect();
+    let wc: Vec<_> = ws.iter().zip(widths).map(|(w, n)| cpu.matrix_from_f32(w, n, k).unwrap()).collect();
+    let wg: Vec<_> = ws.iter().zip(widths).map(|(w, n)| g.matrix_from_f32(w, n, k).unwrap()).collect();
+    let pos0 = 3;
+    let ls = [Layout::rows(widths[0], 0), Layout::rows(widths[1], pos0), Layout::rows(widths[2], pos0)];
+    let lens: Vec<usize> = widths.iter().zip(&ls).map(|(&n, l)| (l.offset / n + rows) * n).collect();
+    let mut want: Vec<Vec<f32>> = lens.iter().map(|&l| rng.vec(l, 1.0)).collect();
+    let mut got: Vec<CudaBuf> = want.iter().map(|w| upload(g, w)).collect();
+    for (b, (&n, l)) in got.iter_mut().zip(widths.iter().zip(ls)) {
+        g.write(b, l.offset, &vec![f32::NAN; rows * n]).unwrap();
+    }
+    let [w0, w1, w2] = &mut want[..] else { unreachable!() };
+    cpu.linear3(&nr, Layout::rows(k, 0), rows, [&wc[0], &wc[1], &wc[2]], [(w0, ls[0]), (w1, ls[1]), (w2, ls[2])]).unwrap();
+    let mut ng = poisoned(g, rows * k);
+    let [g0, g1, g2] = &mut got[..] else { unreachable!() };
+    g.rms_linear3(&xg, rows, k, (&nwg, eps), &mut ng, [&wg[0], &wg[1], &wg[2]], [(g0, ls[0]), (g1, ls[1]), (g2, ls[2])]).unwrap();
+    for (i, b) in got.iter().enumerate() {
+        assert_close(&g.read(b, 0, lens[i]).unwrap(), &want[i], tol, &format!("rms_linear3 rows {rows} k {k} product {i}"));
+    }
+    let fused = rows <= 8;
+    let ngot = g.read(&ng, 0, rows * k).unwrap();
+    if fused {
+        assert!(ngot.iter().all(|v| v.is_nan()), "rms_linear3 rows {rows}: the fused path wrote the normed rows");
+    } else {
+        assert_close(&ngot, &normed, 1e-5, &format!("rms_linear3 rows {rows}: normed rows"));
+    }
+
+    let gw = rng.vec_bf16(f * k, 1.0 / (k as f32).sqrt());
+    let uw = rng.vec_bf16(f * k, 1.0 / (k as f32).sqrt());
+    let mut want = vec![0.0; rows * f];
+    cpu.gate_up_silu(&nr, rows, &cpu.matrix_from_f32(&gw, f, k).unwrap(), &cpu.matrix_from_f32(&uw, f, k).unwrap(), &mut want).unwrap();
+    let mut og = poisoned(g, rows * f);
+    let (gg, ug) = (g.matrix_from_f32(&gw, f, k).unwrap(), g.matrix_from_f32(&uw, f, k).unwrap());
+    g.rms_gate_up_silu(&xg, rows, k, (&nwg, eps), &mut ng, &gg, &ug, &mut og).unwrap();
+    assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("rms_gate_up_silu rows {rows} F {f} K {k}"));
+}
+
 #[test]
 fn norms_match_cpu() {
     let g = gpu();
@@ -291,8 +379,90 @@ fn rope_matches_cpu() {
         cpu.rope(&mut want, row0, rows, heads, hd, pos0, 10000.0).unwrap();
         let mut xg = upload(g, &x);
         g.rope(&mut xg, row0, rows, heads, hd, pos0, 10000.0).unwrap();
-        assert_close(&g.read(&xg, 0, x.len()).unwrap(), &want, 1e-5, &format!("rope rows {row0}+{rows} heads {heads} hd {hd} pos {pos0}"));
+        // Same table angles and no FMA contraction: bit-identical, untouched rows included.
+        assert_bits(
+            &g.read(&xg, 0, x.len()).unwrap(),
+            &want,
+            &format!("rope rows {row0}+{rows} heads {heads} hd {hd} pos {pos0}"),
+        );
     }
+}
+
+/// `rope_qk` (queries and keys in one launch) against the CPU's two `rope` calls: different buffers
+/// and row offsets, GQA, the head dims of OpenVLA-7B (128), 64, the tiny model (32) and odd pair
+/// counts, positions in the thousands (the table grows past its first 1024 and 2048 positions).
+/// Rows outside the rotated ranges are poisoned (NaN) and must come back with the same bits.
+#[test]
+fn rope_qk_matches_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(24);
+    let cpu = Cpu;
+    // (q buffer rows, q row0, k buffer rows, k row0, rows, heads, kv heads, head dim, pos0, theta)
+    for &(nq, q0, nk, k0, rows, heads, kvh, hd, pos0, theta) in &[
+        (1, 0, 4096, 3000, 1, 32, 32, 128, 3000, 10000.0), // OpenVLA-7B decode
+        (300, 0, 300, 0, 280, 32, 32, 128, 0, 10000.0),    // its prefill
+        (8, 2, 2100, 2047, 5, 32, 8, 128, 2047, 10000.0),  // GQA, across 2048 positions
+        (278, 0, 290, 3, 278, 12, 4, 64, 3, 500000.0),
+        (280, 0, 300, 0, 280, 4, 4, 32, 0, 10000.0), // the tiny model's prefill and decode
+        (1, 0, 300, 287, 1, 4, 4, 32, 287, 10000.0),
+        (9, 1, 5010, 4999, 7, 3, 1, 80, 4999, 10000.0),
+        (4, 0, 6, 1, 3, 1, 3, 34, 1234, 10000.0), // 17 pairs, more kv heads than heads
+        (3, 0, 3, 0, 3, 2, 0, 2, 9, 10000.0),     // no kv heads, one pair
+    ] {
+        let what = format!("rope_qk rows {rows} heads {heads}/{kvh} hd {hd} pos {pos0} q@{q0} k@{k0} theta {theta}");
+        let (qw, kw) = (heads * hd, kvh * hd);
+        let fill = |rng: &mut Rng, total: usize, row0: usize, width: usize| {
+            let mut v = vec![f32::from_bits(NAN_BITS); total * width];
+            v[row0 * width..(row0 + rows) * width].copy_from_slice(&rng.vec(rows * width, 2.0));
+            v
+        };
+        let (q, k) = (fill(&mut rng, nq, q0, qw), fill(&mut rng, nk, k0, kw));
+        let (mut wq, mut wk) = (q.clone(), k.clone());
+        cpu.rope(&mut wq, q0, rows, heads, hd, pos0, theta).unwrap();
+        cpu.rope(&mut wk, k0, rows, kvh, hd, pos0, theta).unwrap();
+        let (mut qg, mut kg) = (upload(g, &q), upload(g, &k));
+        g.rope_qk(&mut qg, q0, &mut kg, k0, rows, heads, kvh, hd, pos0, theta).unwrap();
+        assert_bits(&g.read(&qg, 0, q.len()).unwrap(), &wq, &format!("{what} q"));
+        assert_bits(&g.read(&kg, 0, k.len()).unwrap(), &wk, &format!("{what} k"));
+    }
+    // A buffer too short for the rows is refused, not overrun.
+    let (mut qg, mut kg) = (poisoned(g, 2 * 64), poisoned(g, 2 * 64));
+    assert!(g.rope_qk(&mut qg, 0, &mut kg, 1, 2, 1, 1, 64, 0, 10000.0).is_err());
+}
+
+/// The RoPE table grows outside graph recording only: inside the table a recorded `rope_qk`
+/// replays to the eager result; past it, recording is refused with an error. Its own backend (own
+/// stream), so no other test's launches land in the graph.
+#[test]
+fn rope_table_does_not_grow_while_recording() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let mut rng = Rng::new(25);
+    let (heads, kvh, hd, theta) = (4, 2, 64, 10000.0);
+    let (q, k) = (rng.vec(heads * hd, 1.0), rng.vec(kvh * hd, 1.0));
+    let (mut qg, mut kg) = (upload(&g, &q), upload(&g, &k));
+    // Eager: the table now covers 1024 positions.
+    g.rope_qk(&mut qg, 0, &mut kg, 0, 1, heads, kvh, hd, 10, theta).unwrap();
+    if !g.graph_begin(0x0707).unwrap() {
+        eprintln!("graphs are off (VLA_CUDA_GRAPHS): nothing to record");
+        return;
+    }
+    let inside = g.rope_qk(&mut qg, 0, &mut kg, 0, 1, heads, kvh, hd, 1000, theta);
+    let past = g.rope_qk(&mut qg, 0, &mut kg, 0, 1, heads, kvh, hd, 5000, theta);
+    g.graph_end(0x0707).unwrap();
+    inside.unwrap();
+    let e = past.expect_err("the table grew while recording").to_string();
+    assert!(e.contains("while recording"), "{e}");
+    assert!(g.graph_replay(0x0707).unwrap());
+    let (mut wq, mut wk) = (q.clone(), k.clone());
+    for pos in [10, 1000] {
+        Cpu.rope(&mut wq, 0, 1, heads, hd, pos, theta).unwrap();
+        Cpu.rope(&mut wk, 0, 1, kvh, hd, pos, theta).unwrap();
+    }
+    assert_bits(&g.read(&qg, 0, q.len()).unwrap(), &wq, "recorded rope_qk q");
+    assert_bits(&g.read(&kg, 0, k.len()).unwrap(), &wk, "recorded rope_qk k");
+    // Outside recording it grows.
+    g.rope_qk(&mut qg, 0, &mut kg, 0, 1, heads, kvh, hd, 5000, theta).unwrap();
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -882,19 +1052,17 @@ mod timing {
         let mut ids_out = g.alloc_ids(8).unwrap();
 
         let mut layers = layers;
-        // One forward over `rows` rows at `pos0`, exactly as model/llama.rs runs it.
+        // One forward over `rows` rows at `pos0`, exactly as model/llama.rs runs it (`gemv_only`:
+        // the same products on the normed rows in `a`, nothing else).
         let mut forward = |rows: usize, pos0: usize, layers: &mut Vec<Layer>, h: &mut CudaBuf, gemv_only: bool| {
             let dense = Layout::rows(d, 0);
             for l in layers.iter_mut() {
-                if !gemv_only {
-                    g.rms_norm(h, 0, rows, d, &norm, 1e-6, &mut a).unwrap();
-                }
-                g.linear(&a, dense, rows, &l.q, None, Activation::None, None, false, &mut q, dense).unwrap();
-                g.linear(&a, dense, rows, &l.k, None, Activation::None, None, false, &mut l.kc, Layout::rows(d, pos0)).unwrap();
-                g.linear(&a, dense, rows, &l.v, None, Activation::None, None, false, &mut l.vc, Layout::rows(d, pos0)).unwrap();
-                if !gemv_only {
-                    g.rope(&mut q, 0, rows, heads, hd, pos0, 10000.0).unwrap();
-                    g.rope(&mut l.kc, pos0, rows, heads, hd, pos0, 10000.0).unwrap();
+                let outs = [(&mut q, dense), (&mut l.kc, Layout::rows(d, pos0)), (&mut l.vc, Layout::rows(d, pos0))];
+                if gemv_only {
+                    g.linear3(&a, dense, rows, [&l.q, &l.k, &l.v], outs).unwrap();
+                } else {
+                    g.rms_linear3(h, rows, d, (&norm, 1e-6), &mut a, [&l.q, &l.k, &l.v], outs).unwrap();
+                    g.rope_qk(&mut q, 0, &mut l.kc, pos0, rows, heads, heads, hd, pos0, 10000.0).unwrap();
                     let shape = AttentionShape {
                         q_rows: rows,
                         kv_rows: pos0 + rows,
@@ -907,10 +1075,11 @@ mod timing {
                     g.attention(&q, dense, &l.kc, dense, &l.vc, dense, shape, &mut o).unwrap();
                 }
                 g.linear(&o, dense, rows, &l.o, None, Activation::None, None, true, h, dense).unwrap();
-                if !gemv_only {
-                    g.rms_norm(h, 0, rows, d, &norm, 1e-6, &mut a).unwrap();
+                if gemv_only {
+                    g.gate_up_silu(&a, rows, &l.gate, &l.up, &mut mlp).unwrap();
+                } else {
+                    g.rms_gate_up_silu(h, rows, d, (&norm, 1e-6), &mut a, &l.gate, &l.up, &mut mlp).unwrap();
                 }
-                g.gate_up_silu(&a, rows, &l.gate, &l.up, &mut mlp).unwrap();
                 g.linear(&mlp, Layout::rows(f, 0), rows, &l.down, None, Activation::None, None, true, h, dense).unwrap();
             }
             if !gemv_only {
@@ -938,7 +1107,7 @@ mod timing {
         ));
         let t_gemv = time_ms(g, 3, 20, &mut |_| forward(1, t, &mut layers, &mut h, true));
         line(format!(
-            "7B decode products only (7 GEMV × 32 + lm_head, {:.2} GB): {t_gemv:.3} ms = {:.0} GB/s = {:.1} % of copy bandwidth",
+            "7B decode products only (4 GEMV launches × 32 + lm_head, {:.2} GB): {t_gemv:.3} ms = {:.0} GB/s = {:.1} % of copy bandwidth",
             bytes_step / 1e9,
             bytes_step / t_gemv / 1e6,
             100.0 * bytes_step / t_gemv / 1e6 / copy_bw
@@ -978,6 +1147,14 @@ mod timing {
             let bytes = 2.0 * (n_ * k_) as f64 * if pick == 1 { 2.0 } else { 1.0 };
             line(format!("  GEMV {name}: {:.1} µs = {:.0} GB/s ({:.1} % of copy)", tm * 1e3, bytes / tm / 1e6, 100.0 * bytes / tm / 1e6 / copy_bw));
         }
+        // The decoder's q, k and v in one launch with the RMSNorm folded in, as a decode step runs them.
+        let tm = time_ms(g, 3, 32, &mut |i| {
+            let l = &mut layers[i % nl];
+            let outs = [(&mut q, Layout::rows(d, 0)), (&mut l.kc, Layout::rows(d, t)), (&mut l.vc, Layout::rows(d, t))];
+            g.rms_linear3(&h, 1, d, (&norm, 1e-6), &mut a, [&l.q, &l.k, &l.v], outs).unwrap()
+        });
+        let bytes = 2.0 * (3 * d * d) as f64;
+        line(format!("  GEMV RMSNorm + q|k|v (one launch) 3×4096×4096: {:.1} µs = {:.0} GB/s ({:.1} % of copy)", tm * 1e3, bytes / tm / 1e6, 100.0 * bytes / tm / 1e6 / copy_bw));
         let tm = time_ms(g, 3, 20, &mut |_| {
             g.linear(&x, Layout::rows(d, 0), 1, &lm_head, None, Activation::None, None, false, &mut logits, Layout::rows(vocab, 0)).unwrap()
         });

@@ -443,39 +443,53 @@ VLA_DEVICE void attn_combine_head(const AttnParams& p, int h) {
     }
 }
 
+// DPL consecutive floats (one 4-, 8- or 16-byte load; the host checks the alignment).
+template <int DPL>
+VLA_DEVICE void ld_dpl(const float* p, float* v) {
+    if (DPL == 4) {
+        const float4 a = __ldg(reinterpret_cast<const float4*>(p));
+        v[0] = a.x; v[1] = a.y; v[2] = a.z; v[3] = a.w;
+    } else if (DPL == 2) {
+        const float2 a = __ldg(reinterpret_cast<const float2*>(p));
+        v[0] = a.x; v[1] = a.y;
+    } else {
+#pragma unroll
+        for (int d = 0; d < DPL; ++d) v[d] = __ldg(p + d);
+    }
+}
+
 // One query row (decode), head dim 32·DPL (≤ 128): grid (heads, splits), 4 warps per block, each warp
-// an online softmax over every 4th group of 4 keys of the block's chunk, lane l holding dims
-// l, l + 32, ... (every load a coalesced 128-byte row piece, 8·DPL loads in flight per lane); the
-// warps merge in shared memory. O when splits = 1; else each split's unnormalized sum and (max,
-// denominator), merged into O by the head's last block (`ticket` set) or by attn_combine.
+// an online softmax over every 4th group of 8 keys of the block's chunk, lane l holding dims
+// DPL·l .. DPL·l + DPL - 1 (one vector load per key row and lane, a warp reads whole rows; 16 loads
+// in flight per lane, the chunk of 32 keys of a typical split in one round); the warps merge in
+// shared memory. O when splits = 1; else each split's unnormalized sum and (max, denominator),
+// merged into O by the head's last block (`ticket` set) or by attn_combine.
 template <int DPL>
 VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
     pdl_trigger();  // the output projection after it starts its weight prefetch
-    constexpr int KU = 4, NW = 4, HD = DPL * 32;
+    constexpr int KU = 8, NW = 4, HD = DPL * 32;
     __shared__ float wm[NW], wl[NW];
     __shared__ float wacc[NW][HD];
     const int h = blockIdx.x, s = blockIdx.y, kvh = h / (p.heads / p.kv_heads);
     const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
     const int vis = p.causal ? min(p.kv_rows, p.causal_off + 1) : p.kv_rows;
     const int jb = s * p.chunk, je = min(vis, jb + p.chunk);
+    const int d0 = lane * DPL;
     float q[DPL], acc[DPL];
+    ld_dpl<DPL>(p.Q + h * HD + d0, q);
 #pragma unroll
-    for (int d = 0; d < DPL; ++d) {
-        q[d] = p.Q[h * HD + d * 32 + lane];
-        acc[d] = 0.0f;
-    }
+    for (int d = 0; d < DPL; ++d) acc[d] = 0.0f;
     float m = -VLA_INF, l = 0.0f;
     for (int j0 = jb + warp * KU; j0 < je; j0 += NW * KU) {
         float kv[KU][DPL], vv[KU][DPL];
 #pragma unroll
         for (int u = 0; u < KU; ++u) {
-            const bool ok = j0 + u < je;
-            const float* kr = p.K + (size_t)(j0 + u) * p.ldk + kvh * HD + lane;
-            const float* vr = p.V + (size_t)(j0 + u) * p.ldv + kvh * HD + lane;
+            if (j0 + u < je) {
+                ld_dpl<DPL>(p.K + (size_t)(j0 + u) * p.ldk + kvh * HD + d0, kv[u]);
+                ld_dpl<DPL>(p.V + (size_t)(j0 + u) * p.ldv + kvh * HD + d0, vv[u]);
+            } else {
 #pragma unroll
-            for (int d = 0; d < DPL; ++d) {
-                kv[u][d] = ok ? kr[d * 32] : 0.0f;
-                vv[u][d] = ok ? vr[d * 32] : 0.0f;
+                for (int d = 0; d < DPL; ++d) kv[u][d] = vv[u][d] = 0.0f;
             }
         }
         float sc[KU];
@@ -512,7 +526,7 @@ VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
         wl[warp] = l;
     }
 #pragma unroll
-    for (int d = 0; d < DPL; ++d) wacc[warp][d * 32 + lane] = acc[d];
+    for (int d = 0; d < DPL; ++d) wacc[warp][d0 + d] = acc[d];
     __syncthreads();
     if (tid < HD) {
         float M = -VLA_INF;

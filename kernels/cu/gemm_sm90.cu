@@ -33,6 +33,15 @@ VLA_DEVICE void wgmma_m64n96k16(float* d, u64 da, u64 db) {
         : "l"(da), "l"(db));
 }
 
+// d[0..95] += A(64 × 16) · B(16 × 192), both K-major in shared memory.
+VLA_DEVICE void wgmma_m64n192k16(float* d, u64 da, u64 db) {
+    asm volatile(
+        "{\n.reg .pred p;\nsetp.ne.b32 p, 1, 0;\n"
+        "wgmma.mma_async.sync.aligned.m64n192k16.f32.bf16.bf16 {%0, %1, %2, %3, %4, %5, %6, %7, %8, %9, %10, %11, %12, %13, %14, %15, %16, %17, %18, %19, %20, %21, %22, %23, %24, %25, %26, %27, %28, %29, %30, %31, %32, %33, %34, %35, %36, %37, %38, %39, %40, %41, %42, %43, %44, %45, %46, %47, %48, %49, %50, %51, %52, %53, %54, %55, %56, %57, %58, %59, %60, %61, %62, %63, %64, %65, %66, %67, %68, %69, %70, %71, %72, %73, %74, %75, %76, %77, %78, %79, %80, %81, %82, %83, %84, %85, %86, %87, %88, %89, %90, %91, %92, %93, %94, %95}, %96, %97, p, 1, 1, 0, 0;\n}\n"
+        : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3]), "+f"(d[4]), "+f"(d[5]), "+f"(d[6]), "+f"(d[7]), "+f"(d[8]), "+f"(d[9]), "+f"(d[10]), "+f"(d[11]), "+f"(d[12]), "+f"(d[13]), "+f"(d[14]), "+f"(d[15]), "+f"(d[16]), "+f"(d[17]), "+f"(d[18]), "+f"(d[19]), "+f"(d[20]), "+f"(d[21]), "+f"(d[22]), "+f"(d[23]), "+f"(d[24]), "+f"(d[25]), "+f"(d[26]), "+f"(d[27]), "+f"(d[28]), "+f"(d[29]), "+f"(d[30]), "+f"(d[31]), "+f"(d[32]), "+f"(d[33]), "+f"(d[34]), "+f"(d[35]), "+f"(d[36]), "+f"(d[37]), "+f"(d[38]), "+f"(d[39]), "+f"(d[40]), "+f"(d[41]), "+f"(d[42]), "+f"(d[43]), "+f"(d[44]), "+f"(d[45]), "+f"(d[46]), "+f"(d[47]), "+f"(d[48]), "+f"(d[49]), "+f"(d[50]), "+f"(d[51]), "+f"(d[52]), "+f"(d[53]), "+f"(d[54]), "+f"(d[55]), "+f"(d[56]), "+f"(d[57]), "+f"(d[58]), "+f"(d[59]), "+f"(d[60]), "+f"(d[61]), "+f"(d[62]), "+f"(d[63]), "+f"(d[64]), "+f"(d[65]), "+f"(d[66]), "+f"(d[67]), "+f"(d[68]), "+f"(d[69]), "+f"(d[70]), "+f"(d[71]), "+f"(d[72]), "+f"(d[73]), "+f"(d[74]), "+f"(d[75]), "+f"(d[76]), "+f"(d[77]), "+f"(d[78]), "+f"(d[79]), "+f"(d[80]), "+f"(d[81]), "+f"(d[82]), "+f"(d[83]), "+f"(d[84]), "+f"(d[85]), "+f"(d[86]), "+f"(d[87]), "+f"(d[88]), "+f"(d[89]), "+f"(d[90]), "+f"(d[91]), "+f"(d[92]), "+f"(d[93]), "+f"(d[94]), "+f"(d[95])
+        : "l"(da), "l"(db));
+}
+
 // d[0..127] += A(64 × 16) · B(16 × 256), both K-major in shared memory.
 VLA_DEVICE void wgmma_m64n256k16(float* d, u64 da, u64 db) {
     asm volatile(
@@ -99,6 +108,7 @@ template <int NC>
 VLA_DEVICE void wgmma_k16(float* d, u64 da, u64 db) {
     if constexpr (NC == 96) wgmma_m64n96k16(d, da, db);
     else if constexpr (NC == 128) wgmma_m64n128k16(d, da, db);
+    else if constexpr (NC == 192) wgmma_m64n192k16(d, da, db);
     else wgmma_m64n256k16(d, da, db);
 }
 
@@ -110,7 +120,7 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
     constexpr int NI = NC / 8;
     constexpr int A_BYTES = BM * BK * 2, B_BYTES = BN * BK * 2, STAGE = A_BYTES + B_BYTES;
     static_assert(BM == 64 || BM == 128, "one m64 tile per consumer, or one shared");
-    static_assert(NC == 96 || NC == 128 || NC == 256, "wgmma widths instantiated");
+    static_assert(NC == 96 || NC == 128 || NC == 192 || NC == 256, "wgmma widths instantiated");
     static_assert(!DUAL || (NC / 2) % 8 == 0, "DUAL halves start on a swizzle atom");
     const GemmParams& p = P.g;
     const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
@@ -210,11 +220,13 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
 
 VLA_GEMM_TMA(gemm_tma_128x256, 128, 256, 4, false)
 VLA_GEMM_TMA(gemm_tma_128x128, 128, 128, 6, false)
+VLA_GEMM_TMA(gemm_tma_128x192, 128, 192, 5, false)
 VLA_GEMM_TMA(gemm_tma_128x96, 128, 96, 7, false)
 VLA_GEMM_TMA(gemm_tma_64x256, 64, 256, 5, false)
 VLA_GEMM_TMA(gemm_tma_64x192, 64, 192, 6, false)
 VLA_GEMM_TMA(gemm_dual_tma_128x256, 128, 256, 4, true)
 VLA_GEMM_TMA(gemm_dual_tma_128x128, 128, 128, 6, true)
+VLA_GEMM_TMA(gemm_dual_tma_128x192, 128, 192, 5, true)
 VLA_GEMM_TMA(gemm_dual_tma_128x96, 128, 96, 7, true)
 VLA_GEMM_TMA(gemm_dual_tma_64x256, 64, 256, 5, true)
 VLA_GEMM_TMA(gemm_dual_tma_64x192, 64, 192, 6, true)

@@ -1,7 +1,10 @@
 // Few-row GEMV for decode (rows <= 8): y[r, n] = sum_k x[r, k] * W[n, k], f32 x, bf16 W [N][ldw].
-// One warp per output column n: each lane streams 16-byte chunks of the weight row (4 in flight),
+// One warp per output column n: each lane streams 16-byte chunks of the weight row (8 in flight),
 // x is read through L1 (it is small and shared by every warp). Blocks of 8 warps, so N / 8 blocks:
 // 512 for a 4096-wide layer. The fused epilogue matches the GEMM's; DUAL computes SiLU(gate)·up.
+// NORM (decode): x is the raw residual row and the product is of its RMSNorm, nw ⊙ x / rms(x):
+// every warp reads the whole row anyway, so it sums the squares along the way and scales its dot
+// product by 1 / rms at the end, which saves the norm's launch and its output pass.
 
 struct GemvParams {
     const float* X;    // row r at X + r * ldx
@@ -10,6 +13,9 @@ struct GemvParams {
     float* Y;          // row r at Y + r * ldy
     Epilogue ep;
     int rows, N, K, ldx, ldw, ldy;
+    const float* NW;   // NORM: the RMSNorm weights [K]
+    float eps;         // NORM: the RMSNorm epsilon
+    int pad;
 };
 
 VLA_DEVICE uint4 ld_stream16(const bf16_t* p) {
@@ -45,9 +51,54 @@ VLA_DEVICE float dot8(const uint4& w, const float* x) {
     return s;
 }
 
-template <int R, bool DUAL, bool XVEC>
+// x ⊙ nw for NORM (sq += x² first), else x.
+template <bool NORM>
+VLA_DEVICE void norm_x8(const float* nw, float* xv, float& sq) {
+    if (NORM) {
+        float g[8];
+        load_x8<true>(nw, g);
+#pragma unroll
+        for (int e = 0; e < 8; ++e) {
+            sq = fmaf(xv[e], xv[e], sq);
+            xv[e] *= g[e];
+        }
+    }
+}
+
+// One round of a lane: its chunks k, k + 256, ... (the first `nc` of U), every load issued
+// before any is used.
+template <int R, int U, bool DUAL, bool XVEC, bool NORM>
+VLA_DEVICE void gemv_round(const GemvParams& p, const bf16_t* w, const bf16_t* w2, int k, int nc,
+                           float* acc, float* acc2, float* sq) {
+    uint4 wv[U], wv2[U];
+#pragma unroll
+    for (int u = 0; u < U; ++u) {
+        if (u < nc) {
+            wv[u] = ld_stream16(w + k + u * 256);
+            if (DUAL) wv2[u] = ld_stream16(w2 + k + u * 256);
+        }
+    }
+#pragma unroll
+    for (int r = 0; r < R; ++r) {
+        if (r < p.rows) {
+#pragma unroll
+            for (int u = 0; u < U; ++u) {
+                if (u < nc) {
+                    float xv[8];
+                    load_x8<XVEC>(p.X + (size_t)r * p.ldx + k + u * 256, xv);
+                    norm_x8<NORM>(p.NW + k + u * 256, xv, sq[r]);
+                    acc[r] += dot8(wv[u], xv);
+                    if (DUAL) acc2[r] += dot8(wv2[u], xv);
+                }
+            }
+        }
+    }
+}
+
+// U: 16-byte chunks in flight per lane and matrix. 4 by default; the `_u8` kernels (one row, one
+// matrix) take 8, a 4096-wide row in two rounds. Which is faster is measured (VLA_GEMV_U8).
+template <int R, int U, bool DUAL, bool XVEC, bool NORM>
 VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
-    constexpr int U = 4;  // 16-byte chunks in flight per lane
     const int lane = threadIdx.x & 31;
     const int n = block * (blockDim.x >> 5) + (threadIdx.x >> 5);
     if (n >= p.N) return;
@@ -63,46 +114,16 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
         if (DUAL) asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w2 + lane * 64));
     }
     pdl_wait();
-    float acc[R], acc2[R];
+    float acc[R], acc2[R], sq[R];
 #pragma unroll
-    for (int r = 0; r < R; ++r) acc[r] = acc2[r] = 0.0f;
+    for (int r = 0; r < R; ++r) acc[r] = acc2[r] = sq[r] = 0.0f;
 
+    // Full rounds of U chunks, then the rest of the row (fewer than U chunks) as one predicated
+    // round: a pruned width costs at most one more round, not one per leftover chunk.
     const int K8 = p.K & ~7;
     int k = lane * 8;
-    for (; k + (U - 1) * 256 < K8; k += U * 256) {
-        uint4 wv[U], wv2[U];
-#pragma unroll
-        for (int u = 0; u < U; ++u) {
-            wv[u] = ld_stream16(w + k + u * 256);
-            if (DUAL) wv2[u] = ld_stream16(w2 + k + u * 256);
-        }
-#pragma unroll
-        for (int r = 0; r < R; ++r) {
-            if (r < p.rows) {
-#pragma unroll
-                for (int u = 0; u < U; ++u) {
-                    float xv[8];
-                    load_x8<XVEC>(p.X + (size_t)r * p.ldx + k + u * 256, xv);
-                    acc[r] += dot8(wv[u], xv);
-                    if (DUAL) acc2[r] += dot8(wv2[u], xv);
-                }
-            }
-        }
-    }
-    for (; k < K8; k += 256) {
-        const uint4 wv = ld_stream16(w + k);
-        uint4 wv2;
-        if (DUAL) wv2 = ld_stream16(w2 + k);
-#pragma unroll
-        for (int r = 0; r < R; ++r) {
-            if (r < p.rows) {
-                float xv[8];
-                load_x8<XVEC>(p.X + (size_t)r * p.ldx + k, xv);
-                acc[r] += dot8(wv, xv);
-                if (DUAL) acc2[r] += dot8(wv2, xv);
-            }
-        }
-    }
+    for (; k + (U - 1) * 256 < K8; k += U * 256) gemv_round<R, U, DUAL, XVEC, NORM>(p, w, w2, k, U, acc, acc2, sq);
+    if (k < K8) gemv_round<R, U, DUAL, XVEC, NORM>(p, w, w2, k, (K8 - k + 255) / 256, acc, acc2, sq);
     // K not a multiple of 8: the last few columns one by one.
     for (int kk = K8 + lane; kk < p.K; kk += 32) {
         const float wf = bf16_to_f32(w[kk]);
@@ -110,7 +131,11 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
 #pragma unroll
         for (int r = 0; r < R; ++r) {
             if (r < p.rows) {
-                const float xv = p.X[(size_t)r * p.ldx + kk];
+                float xv = p.X[(size_t)r * p.ldx + kk];
+                if (NORM) {
+                    sq[r] = fmaf(xv, xv, sq[r]);
+                    xv *= p.NW[kk];
+                }
                 acc[r] = fmaf(wf, xv, acc[r]);
                 if (DUAL) acc2[r] = fmaf(wf2, xv, acc2[r]);
             }
@@ -119,8 +144,10 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
 #pragma unroll
     for (int r = 0; r < R; ++r) {
         if (r < p.rows) {
-            const float s = warp_sum(acc[r]);
-            const float s2 = DUAL ? warp_sum(acc2[r]) : 0.0f;
+            // The norm's scale as rms_norm computes it, applied to the finished dot products.
+            const float inv = NORM ? 1.0f / sqrtf(warp_sum(sq[r]) / (float)p.K + p.eps) : 1.0f;
+            const float s = warp_sum(acc[r]) * inv;
+            const float s2 = DUAL ? warp_sum(acc2[r]) * inv : 0.0f;
             if (lane == 0) {
                 float* y = p.Y + (size_t)r * p.ldy + n;
                 if (DUAL) *y = silu(s) * s2;
@@ -130,16 +157,21 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
     }
 }
 
-#define VLA_GEMV(name, R, DUAL, XVEC) \
-    extern "C" __global__ void __launch_bounds__(256) name(GemvParams p) { gemv_body<R, DUAL, XVEC>(p, blockIdx.x); }
+#define VLA_GEMV(name, R, U, DUAL, XVEC, NORM)                                 \
+    extern "C" __global__ void __launch_bounds__(256) name(GemvParams p) { \
+        gemv_body<R, U, DUAL, XVEC, NORM>(p, blockIdx.x);                          \
+    }
 
-VLA_GEMV(gemv_r1, 1, false, true)
-VLA_GEMV(gemv_r8, 8, false, true)
-VLA_GEMV(gemv_r1_xs, 1, false, false)
-VLA_GEMV(gemv_r8_xs, 8, false, false)
-VLA_GEMV(gemv_dual_r1, 1, true, true)
-VLA_GEMV(gemv_dual_r8, 8, true, true)
-VLA_GEMV(gemv_dual_r8_xs, 8, true, false)
+VLA_GEMV(gemv_r1, 1, 4, false, true, false)
+VLA_GEMV(gemv_r1_u8, 1, 8, false, true, false)
+VLA_GEMV(gemv_r8, 8, 4, false, true, false)
+VLA_GEMV(gemv_r1_xs, 1, 4, false, false, false)
+VLA_GEMV(gemv_r8_xs, 8, 4, false, false, false)
+VLA_GEMV(gemv_dual_r1, 1, 4, true, true, false)
+VLA_GEMV(gemv_dual_r8, 8, 4, true, true, false)
+VLA_GEMV(gemv_dual_r8_xs, 8, 4, true, false, false)
+VLA_GEMV(gemv_dual_r1_rn, 1, 4, true, true, true)
+VLA_GEMV(gemv_dual_r8_rn, 8, 4, true, true, true)
 
 // Three products of one input in one launch (decode's q, k, v): the blocks are split between the
 // matrices in order, `blocks[i]` each, so the tail of one overlaps the start of the next.
@@ -149,19 +181,25 @@ struct Gemv3Params {
     int pad;
 };
 
-template <int R>
+template <int R, int U, bool NORM>
 VLA_DEVICE void gemv3_body(const Gemv3Params& p) {
     int b = blockIdx.x, i = 0;
     while (i < 2 && b >= p.blocks[i]) {
         b -= p.blocks[i];
         ++i;
     }
-    gemv_body<R, false, true>(p.m[i], b);
+    gemv_body<R, U, false, true, NORM>(p.m[i], b);
 }
 
-extern "C" __global__ void __launch_bounds__(256) gemv3_r1(Gemv3Params p) { gemv3_body<1>(p); }
-extern "C" __global__ void __launch_bounds__(256) gemv3_r8(Gemv3Params p) { gemv3_body<8>(p); }
+#define VLA_GEMV3(name, R, U, NORM) \
+    extern "C" __global__ void __launch_bounds__(256) name(Gemv3Params p) { gemv3_body<R, U, NORM>(p); }
+VLA_GEMV3(gemv3_r1, 1, 4, false)
+VLA_GEMV3(gemv3_r1_u8, 1, 8, false)
+VLA_GEMV3(gemv3_r8, 8, 4, false)
+VLA_GEMV3(gemv3_r1_rn, 1, 4, true)
+VLA_GEMV3(gemv3_r1_rn_u8, 1, 8, true)
+VLA_GEMV3(gemv3_r8_rn, 8, 4, true)
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
-static_assert(sizeof(Gemv3Params) == 256, "Gemv3Params layout");
-static_assert(sizeof(GemvParams) == 80, "GemvParams layout");
+static_assert(sizeof(Gemv3Params) == 304, "Gemv3Params layout");
+static_assert(sizeof(GemvParams) == 96, "GemvParams layout");

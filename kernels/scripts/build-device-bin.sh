@@ -19,4 +19,5 @@ done
 cp kernels/scripts/device-all.sh .device-bin/all.sh
 cp kernels/scripts/device-dwip.sh .device-bin/dwip.sh
 cp kernels/scripts/device-run.sh .device-bin/run.sh
+cp kernels/scripts/device-session.sh .device-bin/session.sh
 du -sh .device-bin/*

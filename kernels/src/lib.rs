@@ -62,14 +62,21 @@ pub const GEMV: Source = Source {
     code: include_str!("../cu/gemv.cu"),
     kernels: &[
         "gemv_r1",
+        "gemv_r1_u8",
         "gemv_r8",
         "gemv_r1_xs",
         "gemv_r8_xs",
         "gemv_dual_r1",
         "gemv_dual_r8",
         "gemv_dual_r8_xs",
+        "gemv_dual_r1_rn",
+        "gemv_dual_r8_rn",
         "gemv3_r1",
+        "gemv3_r1_u8",
         "gemv3_r8",
+        "gemv3_r1_rn",
+        "gemv3_r1_rn_u8",
+        "gemv3_r8_rn",
     ],
 };
 pub const ATTENTION: Source = Source {
@@ -101,7 +108,7 @@ pub const LINEAR_BACKWARD: Source = Source {
 };
 pub const NORM: Source =
     Source { name: "norm", code: include_str!("../cu/norm.cu"), kernels: &["rms_norm", "layer_norm", "rms_norm_backward"] };
-pub const ROPE: Source = Source { name: "rope", code: include_str!("../cu/rope.cu"), kernels: &["rope", "rope_inverse"] };
+pub const ROPE: Source = Source { name: "rope", code: include_str!("../cu/rope.cu"), kernels: &["rope", "rope_qk", "rope_inverse"] };
 pub const ELEMENTWISE: Source = Source {
     name: "elementwise",
     code: include_str!("../cu/elementwise.cu"),
@@ -122,11 +129,13 @@ pub const GEMM_SM90: Source = Source {
     kernels: &[
         "gemm_tma_128x256",
         "gemm_tma_128x128",
+        "gemm_tma_128x192",
         "gemm_tma_128x96",
         "gemm_tma_64x256",
         "gemm_tma_64x192",
         "gemm_dual_tma_128x256",
         "gemm_dual_tma_128x128",
+        "gemm_dual_tma_128x192",
         "gemm_dual_tma_128x96",
         "gemm_dual_tma_64x256",
         "gemm_dual_tma_64x192",

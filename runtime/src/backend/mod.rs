@@ -10,6 +10,7 @@ pub mod cpu;
 #[cfg(feature = "cuda")]
 pub mod cuda;
 pub mod floor;
+pub mod rope;
 
 use crate::checkpoint::TensorRef;
 use crate::error::Result;
@@ -129,6 +130,41 @@ pub trait Backend {
     /// SwiGLU: `out = SiLU(x·Gᵀ) ⊙ (x·Uᵀ)`, dense rows.
     fn gate_up_silu(&self, x: &Self::Buf, rows: usize, gate: &Self::Mat, up: &Self::Mat, out: &mut Self::Buf) -> Result<()>;
 
+    /// [`Backend::rms_norm`] of dense rows `0..rows` of `x` (`dim` wide) into `normed`, then
+    /// [`Backend::linear3`] of the normalized rows. A backend may fold the norm into the products
+    /// (the CUDA decode GEMV does), leaving `normed` unwritten.
+    #[allow(clippy::too_many_arguments)]
+    fn rms_linear3(
+        &self,
+        x: &Self::Buf,
+        rows: usize,
+        dim: usize,
+        norm: (&Self::Vector, f32),
+        normed: &mut Self::Buf,
+        ws: [&Self::Mat; 3],
+        outs: [(&mut Self::Buf, Layout); 3],
+    ) -> Result<()> {
+        self.rms_norm(x, 0, rows, dim, norm.0, norm.1, normed)?;
+        self.linear3(normed, Layout::rows(dim, 0), rows, ws, outs)
+    }
+
+    /// [`Backend::rms_norm`] then [`Backend::gate_up_silu`], fusable the same way.
+    #[allow(clippy::too_many_arguments)]
+    fn rms_gate_up_silu(
+        &self,
+        x: &Self::Buf,
+        rows: usize,
+        dim: usize,
+        norm: (&Self::Vector, f32),
+        normed: &mut Self::Buf,
+        gate: &Self::Mat,
+        up: &Self::Mat,
+        out: &mut Self::Buf,
+    ) -> Result<()> {
+        self.rms_norm(x, 0, rows, dim, norm.0, norm.1, normed)?;
+        self.gate_up_silu(normed, rows, gate, up, out)
+    }
+
     /// LayerNorm over dense rows of `dim`.
     #[allow(clippy::too_many_arguments)]
     fn layer_norm(
@@ -168,6 +204,27 @@ pub trait Backend {
         pos0: usize,
         theta: f32,
     ) -> Result<()>;
+
+    /// [`Backend::rope`] on a layer's queries (`heads` heads, dense from row `q_row0` of `q`) and
+    /// keys (`kv_heads` heads, dense from row `k_row0` of `k`), both at positions `pos0..pos0+rows`.
+    /// The default runs `rope` twice; the CUDA backend rotates both in one launch (decode is launch-bound).
+    #[allow(clippy::too_many_arguments)]
+    fn rope_qk(
+        &self,
+        q: &mut Self::Buf,
+        q_row0: usize,
+        k: &mut Self::Buf,
+        k_row0: usize,
+        rows: usize,
+        heads: usize,
+        kv_heads: usize,
+        head_dim: usize,
+        pos0: usize,
+        theta: f32,
+    ) -> Result<()> {
+        self.rope(q, q_row0, rows, heads, head_dim, pos0, theta)?;
+        self.rope(k, k_row0, rows, kv_heads, head_dim, pos0, theta)
+    }
 
     /// Softmax attention; heads are contiguous `head_dim` blocks of each row. Output: dense rows of
     /// `num_heads × head_dim`.

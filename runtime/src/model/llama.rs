@@ -226,17 +226,18 @@ impl<B: Backend> Llama<B> {
         let (qw, kw, f) = (l.spec.num_heads * hd, l.spec.num_kv_heads * hd, l.spec.intermediate);
         let dense = Layout::rows(d, 0);
         if qw > 0 {
-            be.rms_norm(&st.h, 0, rows, d, &l.input_norm, eps, &mut st.a)?;
-            be.linear3(
-                &st.a,
-                dense,
+            be.rms_linear3(
+                &st.h,
                 rows,
+                d,
+                (&l.input_norm, eps),
+                &mut st.a,
                 [&l.q, &l.k, &l.v],
                 [(&mut st.q, Layout::rows(qw, 0)), (&mut st.k_cache[i], Layout::rows(kw, pos0)), (&mut st.v_cache[i], Layout::rows(kw, pos0))],
             )?;
             let theta = s.rope_theta as f32;
-            be.rope(&mut st.q, 0, rows, l.spec.num_heads, hd, pos0, theta)?;
-            be.rope(&mut st.k_cache[i], pos0, rows, l.spec.num_kv_heads, hd, pos0, theta)?;
+            let (nh, nkv) = (l.spec.num_heads, l.spec.num_kv_heads);
+            be.rope_qk(&mut st.q, 0, &mut st.k_cache[i], pos0, rows, nh, nkv, hd, pos0, theta)?;
             let shape = AttentionShape {
                 q_rows: rows,
                 kv_rows: pos0 + rows,
@@ -259,8 +260,7 @@ impl<B: Backend> Llama<B> {
             be.linear(&st.o, Layout::rows(qw, 0), rows, &l.o, None, Activation::None, None, true, &mut st.h, dense)?;
         }
         if f > 0 {
-            be.rms_norm(&st.h, 0, rows, d, &l.post_norm, eps, &mut st.a)?;
-            be.gate_up_silu(&st.a, rows, &l.gate, &l.up, &mut st.mlp)?;
+            be.rms_gate_up_silu(&st.h, rows, d, (&l.post_norm, eps), &mut st.a, &l.gate, &l.up, &mut st.mlp)?;
             be.linear(&st.mlp, Layout::rows(f, 0), rows, &l.down, None, Activation::None, None, true, &mut st.h, dense)?;
         }
         Ok(())

@@ -10,7 +10,8 @@
 //! * **phases**: `OpenVla::generate_phased` (the device synchronized at every phase boundary, decode
 //!   steps launched eagerly), medians per phase over `runs` further runs;
 //! * **floor** of one action: Σ reference-GEMM time of every product of the towers, the projector and
-//!   the prefill (cached by shape), plus the bytes that must be read once per decode step (every
+//!   the prefill (cached by shape; each the faster of the exact shape and the shape padded to
+//!   multiples of 64, because the reference is slow at some pruned widths), plus the bytes that must be read once per decode step (every
 //!   linear weight of the decoder, `lm_head`, the KV cache at that step's context) and the one-row
 //!   `lm_head` product of the prefill, at the measured copy bandwidth. Attention FLOPs, norms, RoPE,
 //!   activations and launch gaps are not in the floor.
@@ -262,7 +263,14 @@ impl<'p> FloorCache<'p> {
         if let Some(t) = self.gemm.get(&g) {
             return Ok(*t);
         }
-        let t = self.probe.gemm_seconds(g.m, g.n, g.k)?;
+        let mut t = self.probe.gemm_seconds(g.m, g.n, g.k)?;
+        // At some pruned widths the reference library drops to slow kernels (run 9 on an H200:
+        // 30 % width's prefill "floor" was 3.2× the original's). The same product padded to the
+        // next multiple of 64 is more work, so its time is still a floor: keep the faster.
+        let (np, kp) = (g.n.next_multiple_of(64), g.k.next_multiple_of(64));
+        if (np, kp) != (g.n, g.k) {
+            t = t.min(self.probe.gemm_seconds(g.m, np, kp)?);
+        }
         tracing::debug!(m = g.m, n = g.n, k = g.k, us = t * 1e6, "floor: reference GEMM");
         self.gemm.insert(g, t);
         Ok(t)

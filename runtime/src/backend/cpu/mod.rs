@@ -7,6 +7,7 @@ use std::sync::Arc;
 use half::bf16;
 use rayon::prelude::*;
 
+use super::rope::RopeFreqs;
 use super::{extent, Activation, AttentionShape, Backend, Layout};
 use crate::checkpoint::{Dtype, TensorRef};
 use crate::error::{Error, Result};
@@ -213,14 +214,12 @@ fn dense<'a>(x: &'a [f32], l: Layout, rows: usize, cols: usize, tmp: &'a mut Vec
 fn rotate(x: &mut [f32], row0: usize, rows: usize, heads: usize, head_dim: usize, pos0: usize, theta: f32, sign: f32) -> Result<()> {
     let width = heads * head_dim;
     check(x.len(), (row0 + rows) * width, "rope")?;
-    let half = head_dim / 2;
-    // As transformers 4.40.1 computes them: inv_freq and angles in f32.
-    let inv_freq: Vec<f32> = (0..half).map(|i| 1.0 / theta.powf((2 * i) as f32 / head_dim as f32)).collect();
+    // The angles every backend shares (the CUDA table holds the same values).
+    let freqs = RopeFreqs::new(head_dim, theta);
+    let half = freqs.half();
     x[row0 * width..(row0 + rows) * width].par_chunks_mut(width.max(1)).enumerate().for_each(|(r, row)| {
-        let pos = (pos0 + r) as f32;
         for i in 0..half {
-            let a = pos * inv_freq[i];
-            let (s, c) = a.sin_cos();
+            let (c, s) = freqs.cos_sin(pos0 + r, i);
             let s = sign * s;
             for h in 0..heads {
                 let base = h * head_dim;

@@ -150,7 +150,7 @@ impl Backward for Cuda {
     }
 
     fn rope_backward(&self, x: &mut CudaBuf, rows: usize, heads: usize, head_dim: usize, pos0: usize, theta: f32) -> Result<()> {
-        self.rope_kernel("rope_inverse", x, 0, rows, heads, head_dim, pos0, theta)
+        self.rope_kernel("rope_inverse", x, 0, heads, None, rows, head_dim, pos0, theta)
     }
 
     fn attention_backward(

@@ -9,7 +9,8 @@
 //!
 //! Every buffer comes from [`Backend::alloc`] (the model plans them at load); the ops themselves
 //! never allocate, except the attention split scratch, which grows once to the largest decode shape
-//! seen (stream-ordered, before any graph capture).
+//! seen, and the RoPE (cos, sin) tables, made at the first use of a (theta, head dim) and grown when a
+//! call needs more positions (both stream-ordered, before any graph capture).
 
 mod backward;
 mod device;
@@ -33,6 +34,7 @@ pub use cudarc;
 pub use device::DeviceInfo;
 use params::*;
 
+use super::rope::RopeFreqs;
 use super::{extent, Activation, AttentionShape, Backend, Layout};
 use crate::checkpoint::{Dtype, TensorRef};
 use crate::error::{Error, Result};
@@ -133,7 +135,17 @@ pub struct Cuda {
     /// Decode products launched programmatically on Hopper: opt-in (`VLA_PDL=1`) until a device
     /// run measures the bounded prefetch against plain launches (docs/performance.md, run 9).
     pdl: bool,
+    /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4
+    /// (`VLA_GEMV_U8=1`, or [`Cuda::set_gemv_u8`]), until a device run says which is faster.
+    gemv_u8: AtomicBool,
+    /// RoPE (cos, sin) tables by (theta bits, head dim): `float2` `[pos][head_dim / 2]`, from
+    /// [`RopeFreqs::table`]. Grown (never rewritten) outside graph recording; replaced tables are
+    /// kept alive because recorded graphs point at them.
+    rope_tables: Mutex<HashMap<(u32, usize), Scratch<f32>>>,
 }
+
+/// Positions a RoPE table covers at least (a decode context is rarely longer: it then grows once).
+const ROPE_TABLE_MIN: usize = 1024;
 
 /// Heads the decode attention's fused split merge covers (more heads: a separate merge launch).
 const ATTN_TICKETS: usize = 1024;
@@ -253,6 +265,8 @@ impl Cuda {
             tune_out: Mutex::new(Scratch { live: tune_out, retired: Vec::new() }),
             attn_tickets,
             pdl: std::env::var("VLA_PDL").map(|v| v == "1").unwrap_or(false),
+            gemv_u8: AtomicBool::new(std::env::var("VLA_GEMV_U8").is_ok_and(|v| v == "1")),
+            rope_tables: Mutex::new(HashMap::new()),
         };
         // An experiment knob: every tensor-core product on one tile (see `tiles`).
         if let Ok(t) = std::env::var("VLA_GEMM_TILE") {
@@ -307,37 +321,85 @@ impl Cuda {
         Ok(CudaMat { rows, cols, ld, data: dev })
     }
 
-    /// RoPE (`rope`) or its inverse (`rope_inverse`) in place on rows `row0..row0+rows`.
+    /// The device address of the RoPE table of (`theta`, `head_dim`) covering positions
+    /// `0..positions`, grown to the next power of two (at least [`ROPE_TABLE_MIN`] positions) when
+    /// short. A table is never rewritten: a larger one replaces it and the old one stays alive.
+    fn rope_table(&self, theta: f32, head_dim: usize, positions: usize) -> Result<u64> {
+        let per_pos = head_dim / 2 * 2;
+        let mut tables = self.rope_tables.lock().map_err(|_| err("RoPE table lock poisoned"))?;
+        let have = tables.get(&(theta.to_bits(), head_dim)).map_or(0, |t| t.live.len() / per_pos);
+        if have < positions {
+            if self.capturing.load(Ordering::Acquire) {
+                return Err(err(format!(
+                    "RoPE table (theta {theta}, head_dim {head_dim}) holds {have} positions, {positions} needed, while \
+                     recording a graph: run the same shape once outside recording first"
+                )));
+            }
+            let n = positions.next_power_of_two().max(ROPE_TABLE_MIN);
+            let host = RopeFreqs::new(head_dim, theta).table(n);
+            self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+            let live = self
+                .stream
+                .clone_htod(&host)
+                .map_err(|e| err(format!("uploading the RoPE table (head_dim {head_dim}, {n} positions): {e}")))?;
+            match tables.get_mut(&(theta.to_bits(), head_dim)) {
+                Some(t) => t.retired.push(std::mem::replace(&mut t.live, live)),
+                None => {
+                    tables.insert((theta.to_bits(), head_dim), Scratch { live, retired: Vec::new() });
+                }
+            }
+        }
+        let t = tables.get(&(theta.to_bits(), head_dim)).ok_or_else(|| err("RoPE table missing after upload"))?;
+        Ok(ptr(&t.live, &self.stream))
+    }
+
+    /// RoPE (`rope`, `rope_qk`) or its inverse (`rope_inverse`) in place: `heads` heads on dense rows
+    /// `row0..row0+rows` of `x` and, for `rope_qk`, `y.2` heads on rows from `y.1` of `y.0`, all at
+    /// positions `pos0..pos0+rows`.
     #[allow(clippy::too_many_arguments)]
     fn rope_kernel(
         &self,
         kernel: &'static str,
         x: &mut CudaBuf,
         row0: usize,
-        rows: usize,
         heads: usize,
+        y: Option<(&mut CudaBuf, usize, usize)>,
+        rows: usize,
         head_dim: usize,
         pos0: usize,
         theta: f32,
     ) -> Result<()> {
         let width = heads * head_dim;
-        check(x.len, (row0 + rows) * width, "rope")?;
-        let total = rows * heads * (head_dim / 2);
+        check(x.len, (row0 + rows) * width, kernel)?;
+        let (y, heads_y) = match y {
+            Some((y, y_row0, heads_y)) => {
+                let width_y = heads_y * head_dim;
+                check(y.len, (y_row0 + rows) * width_y, kernel)?;
+                (ptr(&y.data, &self.stream) + 4 * (y_row0 * width_y) as u64, heads_y)
+            }
+            None => (0, 0),
+        };
+        let total = rows * (heads + heads_y) * (head_dim / 2);
         if total == 0 {
             return Ok(());
         }
+        i32_of(total, "rope elements")?;
+        let cs = self.rope_table(theta, head_dim, pos0 + rows)?;
         let p = RopeParams {
             x: ptr(&x.data, &self.stream) + 4 * (row0 * width) as u64,
-            pos_dev: 0,
+            y,
+            cs,
             rows: i32_of(rows, "rows")?,
             heads: i32_of(heads, "heads")?,
+            heads_y: i32_of(heads_y, "kv heads")?,
             hd: i32_of(head_dim, "head_dim")?,
-            ld: i32_of(width, "width")?,
+            ldx: i32_of(width, "width")?,
+            ldy: i32_of(heads_y * head_dim, "kv width")?,
             pos0: {
                 i32_of(pos0 + rows, "position")?;
                 pos0 as i32
             },
-            theta,
+            pad: 0,
         };
         self.launch(kernel, (grid1d(total, 256), 1, 1), 256, 0, p)
     }
@@ -518,6 +580,12 @@ impl Cuda {
         Ok(())
     }
 
+    /// Chooses the one-row GEMV variant (8 chunks in flight per lane when `on`, else 4), for
+    /// timing and testing both.
+    pub fn set_gemv_u8(&self, on: bool) {
+        self.gemv_u8.store(on, Ordering::Relaxed);
+    }
+
     /// `add_block` / `set_rows`: a `rows × cols` window of `x` combined with a dense parameter block.
     fn block_op(&self, kernel: &'static str, x: &mut CudaBuf, xl: Layout, rows: usize, cols: usize, p: &CudaVector) -> Result<()> {
         check(x.len, extent(xl, rows, cols), kernel)?;
@@ -552,7 +620,15 @@ impl Cuda {
             ldx: i32_of(xl.stride, "input stride")?,
             ldw: i32_of(w.ld, "weight stride")?,
             ldy: i32_of(ldo, "output stride")?,
+            nw: 0,
+            eps: 0.0,
+            pad: 0,
         })
+    }
+
+    /// Whether the decode GEMV can fold an RMSNorm of `rows` dense rows of `dim` into its products.
+    fn gemv_fuses_norm(rows: usize, dim: usize, norm: &CudaVector) -> bool {
+        (1..=GEMV_MAX_ROWS).contains(&rows) && gemv_x_aligned(Layout::rows(dim, 0), rows) && norm.len == dim
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -573,6 +649,7 @@ impl Cuda {
         let wp = ptr(&w.data, &self.stream);
         if rows <= GEMV_MAX_ROWS {
             let name = match (dual, rows == 1, gemv_x_aligned(xl, rows)) {
+                (false, true, true) if self.gemv_u8.load(Ordering::Relaxed) => "gemv_r1_u8",
                 (false, true, true) => "gemv_r1",
                 (false, true, false) => "gemv_r1_xs",
                 (false, false, true) => "gemv_r8",
@@ -851,8 +928,87 @@ impl Backend for Cuda {
             p.blocks[i] = i32_of(w.rows.div_ceil(8), "blocks")?;
         }
         let total: i32 = p.blocks.iter().sum();
-        let name = if rows == 1 { "gemv3_r1" } else { "gemv3_r8" };
+        let name = match (rows, self.gemv_u8.load(Ordering::Relaxed)) {
+            (1, true) => "gemv3_r1_u8",
+            (1, false) => "gemv3_r1",
+            _ => "gemv3_r8",
+        };
         self.launch_early(name, (total as u32, 1, 1), 256, p)
+    }
+
+    fn rms_linear3(
+        &self,
+        x: &CudaBuf,
+        rows: usize,
+        dim: usize,
+        norm: (&CudaVector, f32),
+        normed: &mut CudaBuf,
+        ws: [&CudaMat; 3],
+        outs: [(&mut CudaBuf, Layout); 3],
+    ) -> Result<()> {
+        if !Self::gemv_fuses_norm(rows, dim, norm.0) || ws.iter().any(|w| w.cols != dim || w.rows == 0) {
+            self.rms_norm(x, 0, rows, dim, norm.0, norm.1, normed)?;
+            return self.linear3(normed, Layout::rows(dim, 0), rows, ws, outs);
+        }
+        check(x.len, rows * dim, "rms_linear3 input")?;
+        let xp = ptr(&x.data, &self.stream);
+        let mut p = Gemv3Params::default();
+        for (i, (w, (out, ol))) in ws.iter().zip(outs).enumerate() {
+            check(out.len, extent(ol, rows, w.rows), "rms_linear3 output")?;
+            let y = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
+            p.m[i] = GemvParams {
+                nw: ptr(&norm.0.data, &self.stream),
+                eps: norm.1,
+                ..self.gemv_params(xp, Layout::rows(dim, 0), rows, w, 0, Epilogue::default(), y, ol.stride)?
+            };
+            p.blocks[i] = i32_of(w.rows.div_ceil(8), "blocks")?;
+        }
+        let total: i32 = p.blocks.iter().sum();
+        let name = match (rows, self.gemv_u8.load(Ordering::Relaxed)) {
+            (1, true) => "gemv3_r1_rn_u8",
+            (1, false) => "gemv3_r1_rn",
+            _ => "gemv3_r8_rn",
+        };
+        self.launch_early(name, (total as u32, 1, 1), 256, p)
+    }
+
+    fn rms_gate_up_silu(
+        &self,
+        x: &CudaBuf,
+        rows: usize,
+        dim: usize,
+        norm: (&CudaVector, f32),
+        normed: &mut CudaBuf,
+        gate: &CudaMat,
+        up: &CudaMat,
+        out: &mut CudaBuf,
+    ) -> Result<()> {
+        let (f, k) = (gate.rows, gate.cols);
+        if !Self::gemv_fuses_norm(rows, dim, norm.0) || k != dim || f == 0 {
+            self.rms_norm(x, 0, rows, dim, norm.0, norm.1, normed)?;
+            return self.gate_up_silu(normed, rows, gate, up, out);
+        }
+        if up.rows != f || up.cols != k || up.ld != gate.ld {
+            return Err(err("rms_gate_up_silu: gate and up shapes differ"));
+        }
+        check(x.len, rows * k, "rms_gate_up input")?;
+        check(out.len, rows * f, "rms_gate_up output")?;
+        let p = GemvParams {
+            nw: ptr(&norm.0.data, &self.stream),
+            eps: norm.1,
+            ..self.gemv_params(
+                ptr(&x.data, &self.stream),
+                Layout::rows(k, 0),
+                rows,
+                gate,
+                ptr(&up.data, &self.stream),
+                Epilogue::default(),
+                ptr(&out.data, &self.stream),
+                f,
+            )?
+        };
+        let name = if rows == 1 { "gemv_dual_r1_rn" } else { "gemv_dual_r8_rn" };
+        self.launch_early(name, (f.div_ceil(8) as u32, 1, 1), 256, p)
     }
 
     fn gate_up_silu(&self, x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &mut CudaBuf) -> Result<()> {
@@ -927,6 +1083,22 @@ impl Backend for Cuda {
         self.launch("rms_norm", (rows as u32, 1, 1), 256, 0, p)
     }
 
+    fn rope_qk(
+        &self,
+        q: &mut CudaBuf,
+        q_row0: usize,
+        k: &mut CudaBuf,
+        k_row0: usize,
+        rows: usize,
+        heads: usize,
+        kv_heads: usize,
+        head_dim: usize,
+        pos0: usize,
+        theta: f32,
+    ) -> Result<()> {
+        self.rope_kernel("rope_qk", q, q_row0, heads, Some((k, k_row0, kv_heads)), rows, head_dim, pos0, theta)
+    }
+
     fn rope(
         &self,
         x: &mut CudaBuf,
@@ -937,7 +1109,7 @@ impl Backend for Cuda {
         pos0: usize,
         theta: f32,
     ) -> Result<()> {
-        self.rope_kernel("rope", x, row0, rows, heads, head_dim, pos0, theta)
+        self.rope_kernel("rope", x, row0, heads, None, rows, head_dim, pos0, theta)
     }
 
     fn attention(
@@ -1004,14 +1176,18 @@ impl Backend for Cuda {
                 Some(o) => o + 1,
                 None => s.kv_rows,
             };
-            // The warp-parallel kernel for the usual head dims (any chunk); else the block kernel,
-            // whose chunk of scores must fit its shared memory.
+            // The warp-parallel kernel for the usual head dims (any chunk; its rows are read in
+            // vectors of hd / 32 floats, so every row start must be aligned to that); else the
+            // block kernel, whose chunk of scores must fit its shared memory.
+            let vec = (hd / 32).max(1);
+            let aligned = [ql.offset, ql.stride, kl.offset, kl.stride, vl.offset, vl.stride].iter().all(|&o| o % vec == 0);
             let warp_kernel = match hd {
                 32 => Some("attn_decode_w32"),
                 64 => Some("attn_decode_w64"),
                 128 => Some("attn_decode_w128"),
                 _ => None,
-            };
+            }
+            .filter(|_| aligned);
             let max_chunk = if warp_kernel.is_some() { usize::MAX } else { (48 * 1024 / 4) - hd };
             // Enough blocks to fill the GPU twice, at most 64 splits, and about 64 keys per block
             // for the warp kernel (16 per warp), 16 for the block kernel (short dependency chains).

@@ -83,6 +83,10 @@ pub struct GemvParams {
     pub ldx: i32,
     pub ldw: i32,
     pub ldy: i32,
+    /// The `_rn` kernels: RMSNorm weights applied to x first (0 otherwise).
+    pub nw: u64,
+    pub eps: f32,
+    pub pad: i32,
 }
 
 #[repr(C)]
@@ -136,13 +140,18 @@ pub struct NormParams {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct RopeParams {
     pub x: u64,
-    pub pos_dev: u64,
+    /// `rope_qk`'s second tensor (0 otherwise).
+    pub y: u64,
+    /// The (cos, sin) table, `float2` `[pos][hd / 2]`.
+    pub cs: u64,
     pub rows: i32,
     pub heads: i32,
+    pub heads_y: i32,
     pub hd: i32,
-    pub ld: i32,
+    pub ldx: i32,
+    pub ldy: i32,
     pub pos0: i32,
-    pub theta: f32,
+    pub pad: i32,
 }
 
 #[repr(C)]
@@ -335,11 +344,11 @@ mod tests {
         assert_eq!(std::mem::offset_of!(TmaGemmParams, g), 384);
         assert_eq!(size_of::<ReduceParams>(), 56);
         assert_eq!(size_of::<ToBf16Params>(), 32);
-        assert_eq!(size_of::<GemvParams>(), 80);
-        assert_eq!(size_of::<Gemv3Params>(), 256);
+        assert_eq!(size_of::<GemvParams>(), 96);
+        assert_eq!(size_of::<Gemv3Params>(), 304);
         assert_eq!(size_of::<AttnParams>(), 112);
         assert_eq!(size_of::<NormParams>(), 48);
-        assert_eq!(size_of::<RopeParams>(), 40);
+        assert_eq!(size_of::<RopeParams>(), 56);
         assert_eq!(size_of::<BlockParams>(), 32);
         assert_eq!(size_of::<CopyParams>(), 32);
         assert_eq!(size_of::<FillParams>(), 24);

@@ -86,6 +86,7 @@ pub const GEMM_TILES: &[GemmTile] = &[
     mma("gemm_w8_128x256", "gemm_dual_w8_128x256", 128, 256, 8, 1.0, false),
     mma("gemm_w8_128x128", "gemm_dual_w8_128x128", 128, 128, 8, 1.0, false),
     tma("gemm_tma_128x256", "gemm_dual_tma_128x256", 128, 256, 4),
+    tma("gemm_tma_128x192", "gemm_dual_tma_128x192", 128, 192, 5),
     tma("gemm_tma_128x128", "gemm_dual_tma_128x128", 128, 128, 6),
     tma("gemm_tma_128x96", "gemm_dual_tma_128x96", 128, 96, 7),
     tma("gemm_tma_64x256", "gemm_dual_tma_64x256", 64, 256, 5),

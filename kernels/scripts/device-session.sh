@@ -1,0 +1,46 @@
+#!/bin/bash
+# One device call for a whole session's checks, bounded by time (LIMIT seconds, default 570): the
+# GPU tests; the 7B timings under each launch/GEMV variant (VLA_PDL, VLA_GEMV_U8); table4 and
+# table3 under the fastest variant; the HF peer; memcheck of the test binary with what time is left.
+# Results in $OUT (at most 8 files come back). Expects .device-bin/ from build-device-bin.sh.
+T0=$(date +%s); left() { echo $(( ${LIMIT:-570} - ($(date +%s) - T0) )); }
+export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
+export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
+B=.device-bin; S=$OUT/summary.txt
+(date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) > $S
+echo "== tests (left $(left))" >> $S
+timeout 200 $B/cuda_backend --test-threads=1 --nocapture > $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
+grep -E "test result|panicked|FAILED|gpu tokens" $OUT/tests.log | head -20 >> $S
+best=""; best_ms=1e9
+for v in "0 0" "0 1" "1 0" "1 1"; do
+  set -- $v
+  echo "== timing VLA_PDL=$1 VLA_GEMV_U8=$2 (left $(left))" >> $S
+  VLA_PDL=$1 VLA_GEMV_U8=$2 VLA_BENCH_OUT=/tmp/timing-$1$2.md timeout 100 $B/cuda_backend --ignored --nocapture openvla7b > /tmp/timing$1$2.log 2>&1; echo "rc $?" >> $S
+  grep -E "decode|GEMV" /tmp/timing$1$2.log >> $S
+  ms=$(grep -oE "CUDA graph replay\): [0-9.]+" /tmp/timing$1$2.log | grep -oE "[0-9.]+$")
+  [ -n "$ms" ] && awk "BEGIN{exit !($ms < $best_ms)}" && { best_ms=$ms; best="$1 $2"; }
+done
+cp /tmp/timing-00.md $OUT/timing.md 2>/dev/null
+set -- ${best:-0 0}; export VLA_PDL=$1 VLA_GEMV_U8=$2
+echo "== fastest: VLA_PDL=$1 VLA_GEMV_U8=$2 ($best_ms ms per graph step); tables with it" >> $S
+echo "== table4 (left $(left))" >> $S
+timeout 150 $B/vla-bench table4 --device cuda:0 --json $OUT/t4.json --markdown /tmp/t4.md > /tmp/t4.log 2>&1; echo "table4 rc $?" >> $S
+cat /tmp/t4.md >> $S 2>/dev/null; tail -4 /tmp/t4.log >> $S
+echo "== table3 (left $(left))" >> $S
+timeout 150 $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown /tmp/t3.md > /tmp/t3.log 2>&1; echo "table3 rc $?" >> $S
+cat /tmp/t3.md >> $S 2>/dev/null; tail -3 /tmp/t3.log >> $S
+echo "== vla run (left $(left))" >> $S
+(timeout 30 $B/vla demo --cache /tmp/vc >/dev/null 2>&1; timeout 30 $B/vla run --model /tmp/vc/tiny-seed0 --image tests/golden/images/scene_224.png --instruction "open the top drawer of the cabinet" --device cuda --json; echo "rc $?") 2>&1 | tail -3 >> $S
+L=$(left); echo "== hf peer (left $L)" >> $S
+if [ $L -gt 150 ]; then
+  timeout $((L - 90)) python3 benches/peers/hf_openvla.py --modes sdpa,static-compile --no-meta-check --budget-s $((L - 150)) --json $OUT/hf.json > /tmp/peer.log 2>&1; echo "peer rc $?" >> $S
+  tail -12 /tmp/peer.log >> $S
+fi
+L=$(left); echo "== memcheck (left $L)" >> $S
+if [ $L -gt 40 ]; then
+  timeout $((L - 15)) compute-sanitizer --tool memcheck --error-exitcode 9 $B/cuda_backend --test-threads=1 --skip openvla7b > /tmp/memcheck.log 2>&1; echo "memcheck rc $?" >> $S
+  grep -E "ERROR SUMMARY|test result|^test .* ok$|Invalid" /tmp/memcheck.log | tail -40 > $OUT/memcheck.txt
+  tail -3 /tmp/memcheck.log >> $S
+fi
+echo "end (left $(left))" >> $S
+tail -c 8000 $S
