@@ -32,8 +32,10 @@ cat /tmp/t3.md >> $S 2>/dev/null; tail -3 /tmp/t3.log >> $S
 echo "== vla run (left $(left))" >> $S
 (timeout 30 $B/vla demo --cache /tmp/vc >/dev/null 2>&1; timeout 30 $B/vla run --model /tmp/vc/tiny-seed0 --image tests/golden/images/scene_224.png --instruction "open the top drawer of the cabinet" --device cuda --json; echo "rc $?") 2>&1 | tail -3 >> $S
 L=$(left); echo "== hf peer (left $L)" >> $S
-if [ $L -gt 150 ]; then
-  timeout $((L - 90)) python3 benches/peers/hf_openvla.py --modes sdpa,static-compile --no-meta-check --budget-s $((L - 150)) --json $OUT/hf.json > /tmp/peer.log 2>&1; echo "peer rc $?" >> $S
+# static-compile (minutes of torch.compile) only when there is time for it and for memcheck after.
+MODES=sdpa; [ $L -gt 420 ] && MODES=sdpa,static-compile
+if [ $L -gt 100 ]; then
+  timeout $((L - 60)) python3 benches/peers/hf_openvla.py --modes $MODES --no-meta-check --budget-s $((L - 240)) --json $OUT/hf.json > /tmp/peer.log 2>&1; echo "peer rc $?" >> $S
   tail -12 /tmp/peer.log >> $S
 fi
 L=$(left); echo "== memcheck (left $L)" >> $S
