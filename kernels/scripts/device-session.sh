@@ -35,7 +35,7 @@ L=$(left); echo "== hf peer (left $L)" >> $S
 # static-compile (minutes of torch.compile) only when there is time for it and for memcheck after.
 MODES=sdpa; [ $L -gt 420 ] && MODES=sdpa,static-compile
 if [ $L -gt 100 ]; then
-  timeout $((L - 60)) python3 benches/peers/hf_openvla.py --modes $MODES --no-meta-check --budget-s $((L - 240)) --json $OUT/hf.json > /tmp/peer.log 2>&1; echo "peer rc $?" >> $S
+  timeout $((L - 60)) python3 benches/peers/hf_openvla.py --modes $MODES --no-meta-check --budget-s $(( L > 300 ? L - 240 : 60 )) --json $OUT/hf.json > /tmp/peer.log 2>&1; echo "peer rc $?" >> $S
   tail -12 /tmp/peer.log >> $S
 fi
 L=$(left); echo "== memcheck (left $L)" >> $S
