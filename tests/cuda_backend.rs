@@ -326,13 +326,10 @@ fn check_rms_fused(g: &Cuda, rng: &mut Rng, rows: usize, k: usize, f: usize, wid
     for (i, b) in got.iter().enumerate() {
         assert_close(&g.read(b, 0, lens[i]).unwrap(), &want[i], tol, &format!("rms_linear3 rows {rows} k {k} product {i}"));
     }
-    let fused = rows <= 8;
+    // Decode rows fold the norm into the GEMV, prefill rows write it as the GEMM's bf16 operand:
+    // neither writes the f32 normed rows.
     let ngot = g.read(&ng, 0, rows * k).unwrap();
-    if fused {
-        assert!(ngot.iter().all(|v| v.is_nan()), "rms_linear3 rows {rows}: the fused path wrote the normed rows");
-    } else {
-        assert_close(&ngot, &normed, 1e-5, &format!("rms_linear3 rows {rows}: normed rows"));
-    }
+    assert!(ngot.iter().all(|v| v.is_nan()), "rms_linear3 rows {rows}: the fused path wrote the normed rows");
 
     let gw = rng.vec_bf16(f * k, 1.0 / (k as f32).sqrt());
     let uw = rng.vec_bf16(f * k, 1.0 / (k as f32).sqrt());
@@ -342,6 +339,34 @@ fn check_rms_fused(g: &Cuda, rng: &mut Rng, rows: usize, k: usize, f: usize, wid
     let (gg, ug) = (g.matrix_from_f32(&gw, f, k).unwrap(), g.matrix_from_f32(&uw, f, k).unwrap());
     g.rms_gate_up_silu(&xg, rows, k, (&nwg, eps), &mut ng, &gg, &ug, &mut og).unwrap();
     assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("rms_gate_up_silu rows {rows} F {f} K {k}"));
+}
+
+/// LayerNorm written straight into the GEMM operand, then the product (the towers' qkv and fc1):
+/// tower rows, a pruned width, K not a multiple of 8 (zero padded operand rows).
+#[test]
+fn layer_norm_linear_matches_cpu() {
+    let g = gpu();
+    let cpu = Cpu;
+    let mut rng = Rng::new(34);
+    for &(rows, k, n, act) in &[(261usize, 1024usize, 3072usize, Activation::None), (256, 144, 432, Activation::Gelu), (17, 588, 200, Activation::None), (3, 128, 64, Activation::Gelu)] {
+        let x: Vec<f32> = rng.vec(rows * k, 2.0).iter().map(|v| v + 0.25).collect();
+        let (nw, nb) = (rng.vec(k, 1.0), rng.vec(k, 0.5));
+        let w = rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt());
+        let bias = rng.vec(n, 0.5);
+        let mut normed = vec![0.0; rows * k];
+        cpu.layer_norm(&x, rows, k, &nw, &nb, 1e-6, &mut normed).unwrap();
+        let nr: Vec<f32> = if rows > 8 { normed.iter().map(|&v| bf(v)).collect() } else { normed };
+        let mut want = vec![0.0; rows * n];
+        let wc = cpu.matrix_from_f32(&w, n, k).unwrap();
+        cpu.linear(&nr, Layout::rows(k, 0), rows, &wc, Some(&bias), act, None, false, &mut want, Layout::rows(n, 0)).unwrap();
+        let mut og = poisoned(g, rows * n);
+        let mut ng = poisoned(g, rows * k);
+        let (nwg, nbg, bg) = (g.vector(&nw).unwrap(), g.vector(&nb).unwrap(), g.vector(&bias).unwrap());
+        let wg = g.matrix_from_f32(&w, n, k).unwrap();
+        g.layer_norm_linear(&upload(g, &x), rows, k, (&nwg, &nbg, 1e-6), &mut ng, &wg, Some(&bg), act, &mut og, Layout::rows(n, 0)).unwrap();
+        let tol = 2e-5 * (k as f64).sqrt().max(1.0) + if rows > 8 { 1e-4 } else { 0.0 };
+        assert_close(&g.read(&og, 0, rows * n).unwrap(), &want, tol, &format!("layer_norm_linear rows {rows} K {k} N {n} {act:?}"));
+    }
 }
 
 #[test]

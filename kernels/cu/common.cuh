@@ -23,6 +23,8 @@ VLA_DEVICE u32 pack_bf16x2(float lo, float hi) {
     return r;
 }
 
+VLA_DEVICE bf16_t f32_to_bf16(float v) { return (bf16_t)(pack_bf16x2(v, 0.0f) & 0xffffu); }
+
 VLA_DEVICE float gelu_erf(float x) { return 0.5f * x * (1.0f + erff(x * 0.70710678118654752440f)); }
 VLA_DEVICE float silu(float x) { return x / (1.0f + expf(-x)); }
 

@@ -5,27 +5,42 @@ struct NormParams {
     const float* X;  // input row r at X + r * dim
     const float* W;
     const float* B;  // LayerNorm bias
-    float* Y;        // output row r at Y + r * dim
+    float* Y;        // output row r at Y + r * dim; the _bf16 kernels: bf16 row r at Y + r * ld16
     int rows, dim;
     float eps;
+    int ld16;        // _bf16 kernels: output row stride (a multiple of 8 ≥ dim, zero padded)
 };
 
-extern "C" __global__ void __launch_bounds__(256) rms_norm(NormParams p) {
+// The _bf16 kernels write the normalized rows as the GEMM's bf16 operand (the rounding the
+// reference applies before every product), saving the f32 pass and the conversion launch.
+VLA_DEVICE void store_norm_row(const NormParams& p, int j, float v, bool b16) {
+    if (b16) reinterpret_cast<bf16_t*>(p.Y)[(size_t)blockIdx.x * p.ld16 + j] = f32_to_bf16(v);
+    else p.Y[(size_t)blockIdx.x * p.dim + j] = v;
+}
+
+VLA_DEVICE void zero_pad_row(const NormParams& p, bool b16) {
+    if (b16)
+        for (int j = p.dim + threadIdx.x; j < p.ld16; j += blockDim.x)
+            reinterpret_cast<bf16_t*>(p.Y)[(size_t)blockIdx.x * p.ld16 + j] = f32_to_bf16(0.0f);
+}
+
+template <bool B16>
+VLA_DEVICE void rms_norm_body(const NormParams& p) {
     pdl_trigger();  // the decode products after it start their weight prefetch
     __shared__ float red[32];
     const float* x = p.X + (size_t)blockIdx.x * p.dim;
-    float* y = p.Y + (size_t)blockIdx.x * p.dim;
     float ss = 0.0f;
     for (int j = threadIdx.x; j < p.dim; j += blockDim.x) ss = fmaf(x[j], x[j], ss);
     ss = block_sum(ss, red);
     const float inv = 1.0f / sqrtf(ss / (float)p.dim + p.eps);
-    for (int j = threadIdx.x; j < p.dim; j += blockDim.x) y[j] = p.W[j] * (x[j] * inv);
+    for (int j = threadIdx.x; j < p.dim; j += blockDim.x) store_norm_row(p, j, p.W[j] * (x[j] * inv), B16);
+    zero_pad_row(p, B16);
 }
 
-extern "C" __global__ void __launch_bounds__(256) layer_norm(NormParams p) {
+template <bool B16>
+VLA_DEVICE void layer_norm_body(const NormParams& p) {
     __shared__ float red[32];
     const float* x = p.X + (size_t)blockIdx.x * p.dim;
-    float* y = p.Y + (size_t)blockIdx.x * p.dim;
     float s = 0.0f;
     for (int j = threadIdx.x; j < p.dim; j += blockDim.x) s += x[j];
     const float mean = block_sum(s, red) / (float)p.dim;
@@ -36,8 +51,14 @@ extern "C" __global__ void __launch_bounds__(256) layer_norm(NormParams p) {
     }
     const float var = block_sum(v, red) / (float)p.dim;
     const float inv = 1.0f / sqrtf(var + p.eps);
-    for (int j = threadIdx.x; j < p.dim; j += blockDim.x) y[j] = ((x[j] - mean) * inv) * p.W[j] + p.B[j];
+    for (int j = threadIdx.x; j < p.dim; j += blockDim.x) store_norm_row(p, j, ((x[j] - mean) * inv) * p.W[j] + p.B[j], B16);
+    zero_pad_row(p, B16);
 }
+
+extern "C" __global__ void __launch_bounds__(256) rms_norm(NormParams p) { rms_norm_body<false>(p); }
+extern "C" __global__ void __launch_bounds__(256) rms_norm_bf16(NormParams p) { rms_norm_body<true>(p); }
+extern "C" __global__ void __launch_bounds__(256) layer_norm(NormParams p) { layer_norm_body<false>(p); }
+extern "C" __global__ void __launch_bounds__(256) layer_norm_bf16(NormParams p) { layer_norm_body<true>(p); }
 
 struct NormBackParams {
     const float* X;   // forward input, dense rows × dim

@@ -107,7 +107,7 @@ pub const LINEAR_BACKWARD: Source = Source {
     kernels: &["mm_grad_input", "mm_grad_weight", "salience_rows", "salience_cols"],
 };
 pub const NORM: Source =
-    Source { name: "norm", code: include_str!("../cu/norm.cu"), kernels: &["rms_norm", "layer_norm", "rms_norm_backward"] };
+    Source { name: "norm", code: include_str!("../cu/norm.cu"), kernels: &["rms_norm", "rms_norm_bf16", "layer_norm", "layer_norm_bf16", "rms_norm_backward"] };
 pub const ROPE: Source = Source { name: "rope", code: include_str!("../cu/rope.cu"), kernels: &["rope", "rope_qk", "rope_inverse"] };
 pub const ELEMENTWISE: Source = Source {
     name: "elementwise",

@@ -148,6 +148,27 @@ pub trait Backend {
         self.linear3(normed, Layout::rows(dim, 0), rows, ws, outs)
     }
 
+    /// [`Backend::layer_norm`] of dense rows `0..rows` of `x` into `normed`, then a
+    /// [`Backend::linear`] of them (no scale, no residual) into `out`. A backend may feed the norm
+    /// straight into the product (the CUDA GEMM operand), leaving `normed` unwritten.
+    #[allow(clippy::too_many_arguments)]
+    fn layer_norm_linear(
+        &self,
+        x: &Self::Buf,
+        rows: usize,
+        dim: usize,
+        norm: (&Self::Vector, &Self::Vector, f32),
+        normed: &mut Self::Buf,
+        w: &Self::Mat,
+        bias: Option<&Self::Vector>,
+        act: Activation,
+        out: &mut Self::Buf,
+        ol: Layout,
+    ) -> Result<()> {
+        self.layer_norm(x, rows, dim, norm.0, norm.1, norm.2, normed)?;
+        self.linear(normed, Layout::rows(dim, 0), rows, w, bias, act, None, false, out, ol)
+    }
+
     /// [`Backend::rms_norm`] then [`Backend::gate_up_silu`], fusable the same way.
     #[allow(clippy::too_many_arguments)]
     fn rms_gate_up_silu(

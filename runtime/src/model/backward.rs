@@ -215,8 +215,7 @@ impl<B: Backward> Llama<B> {
                 [(&mut a.q, Layout::rows(qw, 0)), (&mut a.k, Layout::rows(kw, 0)), (&mut a.v, Layout::rows(kw, 0))],
             )?;
             let theta = s.rope_theta as f32;
-            be.rope(&mut a.q, 0, rows, ls.num_heads, hd, 0, theta)?;
-            be.rope(&mut a.k, 0, rows, ls.num_kv_heads, hd, 0, theta)?;
+            be.rope_qk(&mut a.q, 0, &mut a.k, 0, rows, ls.num_heads, ls.num_kv_heads, hd, 0, theta)?;
             let shape = self.attn_shape(l, rows);
             be.attention(&a.q, Layout::rows(qw, 0), &a.k, Layout::rows(kw, 0), &a.v, Layout::rows(kw, 0), shape, &mut a.attn)?;
             be.linear(&a.attn, Layout::rows(qw, 0), rows, &layer.o, None, Activation::None, None, true, &mut a.mid, dense)?;

@@ -129,8 +129,8 @@ impl<B: Backend> Tower<B> {
             scale: 1.0 / (hd as f32).sqrt(),
         };
         for b in &self.blocks {
-            be.layer_norm(&s.h, n, d, &b.norm1.0, &b.norm1.1, eps, &mut s.a)?;
-            be.linear(&s.a, dense, n, &b.qkv.0, Some(&b.qkv.1), Activation::None, None, false, &mut s.qkv, Layout::rows(3 * d, 0))?;
+            let norm1 = (&b.norm1.0, &b.norm1.1, eps);
+            be.layer_norm_linear(&s.h, n, d, norm1, &mut s.a, &b.qkv.0, Some(&b.qkv.1), Activation::None, &mut s.qkv, Layout::rows(3 * d, 0))?;
             be.attention(
                 &s.qkv,
                 Layout::cols(0, 3 * d),
@@ -142,8 +142,9 @@ impl<B: Backend> Tower<B> {
                 &mut s.o,
             )?;
             be.linear(&s.o, dense, n, &b.proj.0, Some(&b.proj.1), Activation::None, b.ls1.as_ref(), true, &mut s.h, dense)?;
-            be.layer_norm(&s.h, n, d, &b.norm2.0, &b.norm2.1, eps, &mut s.a)?;
-            be.linear(&s.a, dense, n, &b.fc1.0, Some(&b.fc1.1), Activation::Gelu, None, false, &mut s.mlp, Layout::rows(c.mlp_hidden_dim, 0))?;
+            let norm2 = (&b.norm2.0, &b.norm2.1, eps);
+            let mlp_l = Layout::rows(c.mlp_hidden_dim, 0);
+            be.layer_norm_linear(&s.h, n, d, norm2, &mut s.a, &b.fc1.0, Some(&b.fc1.1), Activation::Gelu, &mut s.mlp, mlp_l)?;
             be.linear(&s.mlp, Layout::rows(c.mlp_hidden_dim, 0), n, &b.fc2.0, Some(&b.fc2.1), Activation::None, b.ls2.as_ref(), true, &mut s.h, dense)?;
         }
         be.copy(&s.h, Layout::rows(d, pre), np, d, out, Layout::cols(col0, out_stride))

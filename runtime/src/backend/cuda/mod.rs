@@ -226,6 +226,11 @@ fn check(len: usize, need: usize, what: &str) -> Result<()> {
     Ok(())
 }
 
+/// Row stride of the tensor cores' bf16 activation operand for K columns (16-byte rows).
+fn a16_stride(k: usize) -> usize {
+    k.div_ceil(8).max(1) * 8
+}
+
 /// The GEMV's 16-byte input loads need 4-float alignment of every input row.
 fn gemv_x_aligned(xl: Layout, rows: usize) -> bool {
     xl.offset % 4 == 0 && (rows == 1 || xl.stride % 4 == 0)
@@ -645,9 +650,8 @@ impl Cuda {
     ) -> Result<()> {
         let (n, k) = (w.rows, w.cols);
         let dual = w2.is_some();
-        let w2p = w2.map(|m| ptr(&m.data, &self.stream)).unwrap_or(0);
-        let wp = ptr(&w.data, &self.stream);
         if rows <= GEMV_MAX_ROWS {
+            let w2p = w2.map(|m| ptr(&m.data, &self.stream)).unwrap_or(0);
             let name = match (dual, rows == 1, gemv_x_aligned(xl, rows)) {
                 (false, true, true) if self.gemv_u8.load(Ordering::Relaxed) => "gemv_r1_u8",
                 (false, true, true) => "gemv_r1",
@@ -661,9 +665,15 @@ impl Cuda {
             let p = self.gemv_params(x, xl, rows, w, w2p, ep, out, ldo)?;
             return self.launch_early(name, (n.div_ceil(8) as u32, 1, 1), 256, p);
         }
-        // Tensor cores: the activation operand as bf16 rows padded to a multiple of 8 (this is where
-        // activations are rounded to bf16, as the reference rounds them before every product).
-        let lda = k.div_ceil(8).max(1) * 8;
+        let (a16, lda) = self.to_a16(x, xl, rows, k)?;
+        self.gemm_a16(a16, lda, rows, w, w2, ep, out, ldo)
+    }
+
+    /// The tensor cores' activation operand: `rows × k` of `x` as bf16 rows padded with zeros to a
+    /// multiple of 8 (this is where activations are rounded to bf16, as the reference rounds them
+    /// before every product), in the shared scratch. Returns its address and row stride.
+    fn to_a16(&self, x: u64, xl: Layout, rows: usize, k: usize) -> Result<(u64, usize)> {
+        let lda = a16_stride(k);
         let a16 = self.grow(&self.a16, rows * lda, "GEMM activation scratch")?;
         let conv = ToBf16Params {
             s: x,
@@ -674,6 +684,53 @@ impl Cuda {
             ldd: i32_of(lda, "K")?,
         };
         self.launch("to_bf16", (grid1d(rows * lda / 8, 256), 1, 1), 256, 0, conv)?;
+        Ok((a16, lda))
+    }
+
+    /// A normalization of `rows` dense rows of `x` (`rms_norm_bf16`, or `layer_norm_bf16` with the
+    /// bias `b`) written straight into the tensor cores' operand, as [`Self::to_a16`] leaves it.
+    fn norm_to_a16(&self, kernel: &'static str, x: &CudaBuf, rows: usize, dim: usize, w: &CudaVector, b: Option<&CudaVector>, eps: f32) -> Result<(u64, usize)> {
+        check(x.len, rows * dim, kernel)?;
+        check(w.len, dim, "norm weight")?;
+        if let Some(b) = b {
+            check(b.len, dim, "norm bias")?;
+        }
+        let lda = a16_stride(dim);
+        let a16 = self.grow(&self.a16, rows * lda, "GEMM activation scratch")?;
+        let p = NormParams {
+            x: ptr(&x.data, &self.stream),
+            w: ptr(&w.data, &self.stream),
+            b: b.map(|b| ptr(&b.data, &self.stream)).unwrap_or(0),
+            y: a16,
+            rows: i32_of(rows, "rows")?,
+            dim: i32_of(dim, "dim")?,
+            eps,
+            ld16: i32_of(lda, "dim")?,
+        };
+        self.launch(kernel, (rows as u32, 1, 1), 256, 0, p)?;
+        Ok((a16, lda))
+    }
+
+    /// Three plain products of one bf16 operand (`linear3` on the tensor cores).
+    fn gemm3_a16(&self, a16: u64, lda: usize, rows: usize, ws: [&CudaMat; 3], outs: [(&mut CudaBuf, Layout); 3]) -> Result<()> {
+        for (w, (out, ol)) in ws.into_iter().zip(outs) {
+            check(out.len, extent(ol, rows, w.rows), "linear3 output")?;
+            if w.rows > 0 {
+                let y = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
+                self.gemm_a16(a16, lda, rows, w, None, Epilogue::default(), y, ol.stride)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// A tensor-core product of the bf16 operand at `a16` (from [`Self::to_a16`]): the tuned tile
+    /// and split, then the product into `out`.
+    #[allow(clippy::too_many_arguments)]
+    fn gemm_a16(&self, a16: u64, lda: usize, rows: usize, w: &CudaMat, w2: Option<&CudaMat>, ep: Epilogue, out: u64, ldo: usize) -> Result<()> {
+        let (n, k) = (w.rows, w.cols);
+        let dual = w2.is_some();
+        let w2p = w2.map(|m| ptr(&m.data, &self.stream)).unwrap_or(0);
+        let wp = ptr(&w.data, &self.stream);
         let (ti, splits) = self.choose_gemm(rows, n, k, dual, &mut |ti, splits| {
             let tune = self.grow(&self.tune_out, rows * n, "GEMM tuning output")?;
             self.launch_gemm(ti, splits, a16, lda, wp, w.ld, w2p, tune, n, Epilogue::default(), rows, n, k, dual)
@@ -914,6 +971,12 @@ impl Backend for Cuda {
 
     fn linear3(&self, x: &CudaBuf, xl: Layout, rows: usize, ws: [&CudaMat; 3], outs: [(&mut CudaBuf, Layout); 3]) -> Result<()> {
         let k = ws[0].cols;
+        if rows > GEMV_MAX_ROWS && ws.iter().all(|w| w.cols == k) {
+            // One bf16 operand for the three products.
+            check(x.len, extent(xl, rows, k), "linear3 input")?;
+            let (a16, lda) = self.to_a16(ptr(&x.data, &self.stream) + 4 * xl.offset as u64, xl, rows, k)?;
+            return self.gemm3_a16(a16, lda, rows, ws, outs);
+        }
         let one_launch = (1..=GEMV_MAX_ROWS).contains(&rows) && gemv_x_aligned(xl, rows) && ws.iter().all(|w| w.cols == k && w.rows > 0);
         if !one_launch {
             return super::linear3_each(self, x, xl, rows, ws, outs);
@@ -946,6 +1009,11 @@ impl Backend for Cuda {
         ws: [&CudaMat; 3],
         outs: [(&mut CudaBuf, Layout); 3],
     ) -> Result<()> {
+        if rows > GEMV_MAX_ROWS && ws.iter().all(|w| w.cols == dim) {
+            // Prefill: the norm writes the products' bf16 operand directly.
+            let (a16, lda) = self.norm_to_a16("rms_norm_bf16", x, rows, dim, norm.0, None, norm.1)?;
+            return self.gemm3_a16(a16, lda, rows, ws, outs);
+        }
         if !Self::gemv_fuses_norm(rows, dim, norm.0) || ws.iter().any(|w| w.cols != dim || w.rows == 0) {
             self.rms_norm(x, 0, rows, dim, norm.0, norm.1, normed)?;
             return self.linear3(normed, Layout::rows(dim, 0), rows, ws, outs);
@@ -972,6 +1040,39 @@ impl Backend for Cuda {
         self.launch_early(name, (total as u32, 1, 1), 256, p)
     }
 
+    fn layer_norm_linear(
+        &self,
+        x: &CudaBuf,
+        rows: usize,
+        dim: usize,
+        norm: (&CudaVector, &CudaVector, f32),
+        normed: &mut CudaBuf,
+        w: &CudaMat,
+        bias: Option<&CudaVector>,
+        act: Activation,
+        out: &mut CudaBuf,
+        ol: Layout,
+    ) -> Result<()> {
+        let n = w.rows;
+        if rows <= GEMV_MAX_ROWS || w.cols != dim || n == 0 {
+            self.layer_norm(x, rows, dim, norm.0, norm.1, norm.2, normed)?;
+            return self.linear(normed, Layout::rows(dim, 0), rows, w, bias, act, None, false, out, ol);
+        }
+        check(out.len, extent(ol, rows, n), "layer_norm_linear output")?;
+        if bias.is_some_and(|b| b.len != n) {
+            return Err(err(format!("layer_norm_linear: bias length differs from {n} outputs")));
+        }
+        let (a16, lda) = self.norm_to_a16("layer_norm_bf16", x, rows, dim, norm.0, Some(norm.1), norm.2)?;
+        let ep = Epilogue {
+            bias: bias.map(|b| ptr(&b.data, &self.stream)).unwrap_or(0),
+            scale: 0,
+            act: (act == Activation::Gelu) as i32,
+            residual: 0,
+        };
+        let op = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
+        self.gemm_a16(a16, lda, rows, w, None, ep, op, ol.stride)
+    }
+
     fn rms_gate_up_silu(
         &self,
         x: &CudaBuf,
@@ -984,7 +1085,7 @@ impl Backend for Cuda {
         out: &mut CudaBuf,
     ) -> Result<()> {
         let (f, k) = (gate.rows, gate.cols);
-        if !Self::gemv_fuses_norm(rows, dim, norm.0) || k != dim || f == 0 {
+        if k != dim || f == 0 || !(rows > GEMV_MAX_ROWS || Self::gemv_fuses_norm(rows, dim, norm.0)) {
             self.rms_norm(x, 0, rows, dim, norm.0, norm.1, normed)?;
             return self.gate_up_silu(normed, rows, gate, up, out);
         }
@@ -993,6 +1094,10 @@ impl Backend for Cuda {
         }
         check(x.len, rows * k, "rms_gate_up input")?;
         check(out.len, rows * f, "rms_gate_up output")?;
+        if rows > GEMV_MAX_ROWS {
+            let (a16, lda) = self.norm_to_a16("rms_norm_bf16", x, rows, dim, norm.0, None, norm.1)?;
+            return self.gemm_a16(a16, lda, rows, gate, Some(up), Epilogue::default(), ptr(&out.data, &self.stream), f);
+        }
         let p = GemvParams {
             nw: ptr(&norm.0.data, &self.stream),
             eps: norm.1,
@@ -1051,6 +1156,7 @@ impl Backend for Cuda {
             rows: i32_of(rows, "rows")?,
             dim: i32_of(dim, "dim")?,
             eps,
+            ld16: 0,
         };
         self.launch("layer_norm", (rows as u32, 1, 1), 256, 0, p)
     }
@@ -1079,6 +1185,7 @@ impl Backend for Cuda {
             rows: i32_of(rows, "rows")?,
             dim: i32_of(dim, "dim")?,
             eps,
+            ld16: 0,
         };
         self.launch("rms_norm", (rows as u32, 1, 1), 256, 0, p)
     }

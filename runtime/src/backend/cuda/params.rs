@@ -134,6 +134,8 @@ pub struct NormParams {
     pub rows: i32,
     pub dim: i32,
     pub eps: f32,
+    /// `_bf16` kernels: the bf16 output's row stride.
+    pub ld16: i32,
 }
 
 #[repr(C)]
