@@ -12,10 +12,11 @@ echo "== tests (left $(left))" >> $S
 timeout 200 $B/cuda_backend --test-threads=1 --nocapture > $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
 grep -E "test result|panicked|FAILED|gpu tokens" $OUT/tests.log | head -20 >> $S
 best=""; best_ms=1e9
-for v in "0 0" "0 1" "1 0" "1 1"; do
+for v in "0 0" "1 0" "0 1" "1 1"; do
+  [ "$v" = "1 1" ] && [ $(left) -lt 400 ] && continue  # the combination only when time allows
   set -- $v
   echo "== timing VLA_PDL=$1 VLA_GEMV_U8=$2 (left $(left))" >> $S
-  VLA_PDL=$1 VLA_GEMV_U8=$2 VLA_BENCH_OUT=/tmp/timing-$1$2.md timeout 100 $B/cuda_backend --ignored --nocapture openvla7b > /tmp/timing$1$2.log 2>&1; echo "rc $?" >> $S
+  VLA_PDL=$1 VLA_GEMV_U8=$2 VLA_BENCH_OUT=/tmp/timing-$1$2.md timeout 60 $B/cuda_backend --ignored --nocapture openvla7b > /tmp/timing$1$2.log 2>&1; echo "rc $?" >> $S
   grep -E "decode|GEMV" /tmp/timing$1$2.log >> $S
   ms=$(grep -oE "CUDA graph replay\): [0-9.]+" /tmp/timing$1$2.log | grep -oE "[0-9.]+$")
   [ -n "$ms" ] && awk "BEGIN{exit !($ms < $best_ms)}" && { best_ms=$ms; best="$1 $2"; }
@@ -32,6 +33,7 @@ cat /tmp/t3.md >> $S 2>/dev/null; tail -3 /tmp/t3.log >> $S
 echo "== vla run (left $(left))" >> $S
 (timeout 30 $B/vla demo --cache /tmp/vc >/dev/null 2>&1; timeout 30 $B/vla run --model /tmp/vc/tiny-seed0 --image tests/golden/images/scene_224.png --instruction "open the top drawer of the cabinet" --device cuda --json; echo "rc $?") 2>&1 | tail -3 >> $S
 L=$(left); echo "== hf peer (left $L)" >> $S
+[ $L -lt 200 ] && L=0  # memcheck first when time is short
 # static-compile (minutes of torch.compile) only when there is time for it and for memcheck after.
 MODES=sdpa; [ $L -gt 420 ] && MODES=sdpa,static-compile
 if [ $L -gt 100 ]; then
