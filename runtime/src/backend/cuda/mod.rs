@@ -711,6 +711,39 @@ impl Cuda {
         Ok((a16, lda))
     }
 
+    /// Three one-row products of one input in one launch (the decoder's q, k, v), with the input's
+    /// RMSNorm folded in when `norm` is given; the blocks go to the matrices in order.
+    fn gemv3(
+        &self,
+        xp: u64,
+        xl: Layout,
+        rows: usize,
+        ws: [&CudaMat; 3],
+        outs: [(&mut CudaBuf, Layout); 3],
+        norm: Option<(&CudaVector, f32)>,
+    ) -> Result<()> {
+        let mut p = Gemv3Params::default();
+        for (i, (w, (out, ol))) in ws.iter().zip(outs).enumerate() {
+            check(out.len, extent(ol, rows, w.rows), "linear3 output")?;
+            let y = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
+            p.m[i] = self.gemv_params(xp, xl, rows, w, 0, Epilogue::default(), y, ol.stride)?;
+            if let Some((nw, eps)) = norm {
+                (p.m[i].nw, p.m[i].eps) = (ptr(&nw.data, &self.stream), eps);
+            }
+            p.blocks[i] = i32_of(w.rows.div_ceil(8), "blocks")?;
+        }
+        let total: i32 = p.blocks.iter().sum();
+        let name = match (rows, norm.is_some(), self.gemv_u8.load(Ordering::Relaxed)) {
+            (1, false, true) => "gemv3_r1_u8",
+            (1, false, false) => "gemv3_r1",
+            (_, false, _) => "gemv3_r8",
+            (1, true, true) => "gemv3_r1_rn_u8",
+            (1, true, false) => "gemv3_r1_rn",
+            (_, true, _) => "gemv3_r8_rn",
+        };
+        self.launch_early(name, (total as u32, 1, 1), 256, p)
+    }
+
     /// Three plain products of one bf16 operand (`linear3` on the tensor cores).
     fn gemm3_a16(&self, a16: u64, lda: usize, rows: usize, ws: [&CudaMat; 3], outs: [(&mut CudaBuf, Layout); 3]) -> Result<()> {
         for (w, (out, ol)) in ws.into_iter().zip(outs) {
@@ -982,21 +1015,7 @@ impl Backend for Cuda {
             return super::linear3_each(self, x, xl, rows, ws, outs);
         }
         check(x.len, extent(xl, rows, k), "linear3 input")?;
-        let xp = ptr(&x.data, &self.stream) + 4 * xl.offset as u64;
-        let mut p = Gemv3Params::default();
-        for (i, (w, (out, ol))) in ws.iter().zip(outs).enumerate() {
-            check(out.len, extent(ol, rows, w.rows), "linear3 output")?;
-            let y = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
-            p.m[i] = self.gemv_params(xp, xl, rows, w, 0, Epilogue::default(), y, ol.stride)?;
-            p.blocks[i] = i32_of(w.rows.div_ceil(8), "blocks")?;
-        }
-        let total: i32 = p.blocks.iter().sum();
-        let name = match (rows, self.gemv_u8.load(Ordering::Relaxed)) {
-            (1, true) => "gemv3_r1_u8",
-            (1, false) => "gemv3_r1",
-            _ => "gemv3_r8",
-        };
-        self.launch_early(name, (total as u32, 1, 1), 256, p)
+        self.gemv3(ptr(&x.data, &self.stream) + 4 * xl.offset as u64, xl, rows, ws, outs, None)
     }
 
     fn rms_linear3(
@@ -1019,25 +1038,7 @@ impl Backend for Cuda {
             return self.linear3(normed, Layout::rows(dim, 0), rows, ws, outs);
         }
         check(x.len, rows * dim, "rms_linear3 input")?;
-        let xp = ptr(&x.data, &self.stream);
-        let mut p = Gemv3Params::default();
-        for (i, (w, (out, ol))) in ws.iter().zip(outs).enumerate() {
-            check(out.len, extent(ol, rows, w.rows), "rms_linear3 output")?;
-            let y = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
-            p.m[i] = GemvParams {
-                nw: ptr(&norm.0.data, &self.stream),
-                eps: norm.1,
-                ..self.gemv_params(xp, Layout::rows(dim, 0), rows, w, 0, Epilogue::default(), y, ol.stride)?
-            };
-            p.blocks[i] = i32_of(w.rows.div_ceil(8), "blocks")?;
-        }
-        let total: i32 = p.blocks.iter().sum();
-        let name = match (rows, self.gemv_u8.load(Ordering::Relaxed)) {
-            (1, true) => "gemv3_r1_rn_u8",
-            (1, false) => "gemv3_r1_rn",
-            _ => "gemv3_r8_rn",
-        };
-        self.launch_early(name, (total as u32, 1, 1), 256, p)
+        self.gemv3(ptr(&x.data, &self.stream), Layout::rows(dim, 0), rows, ws, outs, Some(norm))
     }
 
     fn layer_norm_linear(
