@@ -97,7 +97,7 @@ VLA_DEVICE void gemv_round(const GemvParams& p, const bf16_t* w, const bf16_t* w
 
 // U: 16-byte chunks in flight per lane and matrix. 4 by default; the `_u8` kernels (one row, one
 // matrix) take 8, a 4096-wide row in two rounds. Which is faster is measured (VLA_GEMV_U8).
-template <int R, int U, bool DUAL, bool XVEC, bool NORM>
+template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool REST_ROUND>
 VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
     const int lane = threadIdx.x & 31;
     const int n = block * (blockDim.x >> 5) + (threadIdx.x >> 5);
@@ -118,12 +118,19 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
 #pragma unroll
     for (int r = 0; r < R; ++r) acc[r] = acc2[r] = sq[r] = 0.0f;
 
-    // Full rounds of U chunks, then the rest of the row (fewer than U chunks) as one predicated
-    // round: a pruned width costs at most one more round, not one per leftover chunk.
+    // Full rounds of U chunks, then the rest of the row (fewer than U chunks): with REST_ROUND as
+    // one predicated round, so a pruned K (o and down) costs at most one more round, not one per
+    // leftover chunk; else chunk by chunk. The products of the hidden state (q|k|v, gate|up) have
+    // K = hidden, a multiple of 1024 in every LLaMA, and keep the predicated round's registers
+    // (an occupancy step) out.
     const int K8 = p.K & ~7;
     int k = lane * 8;
     for (; k + (U - 1) * 256 < K8; k += U * 256) gemv_round<R, U, DUAL, XVEC, NORM>(p, w, w2, k, U, acc, acc2, sq);
-    if (k < K8) gemv_round<R, U, DUAL, XVEC, NORM>(p, w, w2, k, (K8 - k + 255) / 256, acc, acc2, sq);
+    if (!REST_ROUND) {
+        for (; k < K8; k += 256) gemv_round<R, 1, DUAL, XVEC, NORM>(p, w, w2, k, 1, acc, acc2, sq);
+    } else if (k < K8) {
+        gemv_round<R, U, DUAL, XVEC, NORM>(p, w, w2, k, (K8 - k + 255) / 256, acc, acc2, sq);
+    }
     // K not a multiple of 8: the last few columns one by one.
     for (int kk = K8 + lane; kk < p.K; kk += 32) {
         const float wf = bf16_to_f32(w[kk]);
@@ -159,7 +166,7 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
 
 #define VLA_GEMV(name, R, U, DUAL, XVEC, NORM)                                 \
     extern "C" __global__ void __launch_bounds__(256) name(GemvParams p) { \
-        gemv_body<R, U, DUAL, XVEC, NORM>(p, blockIdx.x);                          \
+        gemv_body<R, U, DUAL, XVEC, NORM, !DUAL>(p, blockIdx.x);                   \
     }
 
 VLA_GEMV(gemv_r1, 1, 4, false, true, false)
@@ -188,7 +195,7 @@ VLA_DEVICE void gemv3_body(const Gemv3Params& p) {
         b -= p.blocks[i];
         ++i;
     }
-    gemv_body<R, U, false, true, NORM>(p.m[i], b);
+    gemv_body<R, U, false, true, NORM, false>(p.m[i], b);
 }
 
 #define VLA_GEMV3(name, R, U, NORM) \
