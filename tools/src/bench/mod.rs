@@ -638,3 +638,44 @@ pub fn table_jobs(table: Table, dir: &Path, base: &Base) -> Result<Vec<Job>> {
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A reference GEMM that is slow at shapes that are not multiples of 64 (as cuBLAS is at some
+    /// pruned widths): 1 ns per 2·m·n·k FLOP, times 50 when unaligned.
+    struct SlowUnaligned(Vec<(usize, usize, usize)>);
+    impl FloorProbe for SlowUnaligned {
+        fn gemm_reference(&self) -> String {
+            "test GEMM".into()
+        }
+        fn copy_reference(&self) -> String {
+            "test copy".into()
+        }
+        fn copy_bandwidth(&mut self) -> vla_runtime::Result<CopyBandwidth> {
+            Ok(CopyBandwidth { bytes_per_s: 1e12, bytes: 1 << 20, median_s: 1e-6, reps: 1 })
+        }
+        fn gemm_seconds(&mut self, m: usize, n: usize, k: usize) -> vla_runtime::Result<f64> {
+            self.0.push((m, n, k));
+            let t = 2.0 * (m * n * k) as f64 * 1e-9;
+            Ok(if n % 64 == 0 && k % 64 == 0 { t } else { 50.0 * t })
+        }
+    }
+
+    #[test]
+    fn floor_gemm_takes_the_padded_shape_where_the_reference_is_slow() {
+        let mut probe = SlowUnaligned(Vec::new());
+        let mut cache = FloorCache::new(&mut probe);
+        // Aligned: one measurement, as is.
+        let t = cache.gemm_s(GemmShape { m: 280, n: 4096, k: 4096 }).unwrap();
+        assert_eq!(t, 2.0 * (280 * 4096 * 4096usize) as f64 * 1e-9);
+        // A pruned width: the padded shape (more work, 50× faster here) bounds it.
+        let t = cache.gemm_s(GemmShape { m: 280, n: 7704, k: 4096 }).unwrap();
+        assert_eq!(t, 2.0 * (280 * 7744 * 4096usize) as f64 * 1e-9);
+        // Cached: no new measurement.
+        cache.gemm_s(GemmShape { m: 280, n: 7704, k: 4096 }).unwrap();
+        drop(cache);
+        assert_eq!(probe.0, vec![(280, 4096, 4096), (280, 7704, 4096), (280, 7744, 4096)]);
+    }
+}
