@@ -1,5 +1,6 @@
 // Few-row GEMV for decode (rows <= 8): y[r, n] = sum_k x[r, k] * W[n, k], f32 x, bf16 W [N][ldw].
-// One warp per output column n: each lane streams 16-byte chunks of the weight row (8 in flight),
+// One warp per output column n: each lane streams 16-byte chunks of the weight row (4 per matrix in
+// flight, 8 in the `_u8` kernels),
 // x is read through L1 (it is small and shared by every warp). Blocks of 8 warps, so N / 8 blocks:
 // 512 for a 4096-wide layer. The fused epilogue matches the GEMM's; DUAL computes SiLU(gate)·up.
 // NORM (decode): x is the raw residual row and the product is of its RMSNorm, nw ⊙ x / rms(x):
