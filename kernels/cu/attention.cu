@@ -203,6 +203,37 @@ VLA_DEVICE void kv_tiles_to_bf16(bf16_t* kd, bf16_t* vd, const float* ks, const 
     }
 }
 
+// The whole K and V tiles of one key block in registers (head dims ≤ 64: 2 × 8 float4 per thread at
+// most), so the next block's loads fly while the current block's MMAs run; kv_store_bf16 then
+// writes them to shared memory.
+template <int DP>
+struct KvRegs {
+    static constexpr int N = 64 * (DP / 4) / 128;
+    float4 k[N], v[N];
+};
+
+template <int DP>
+VLA_DEVICE void kv_load(KvRegs<DP>& t, const float* ks, const float* vs, int ldk, int ldv, int r0, int valid, int hd, bool vk, bool vv) {
+    constexpr int CPR = DP / 4;
+#pragma unroll
+    for (int u = 0; u < KvRegs<DP>::N; ++u) {
+        const int c = threadIdx.x + u * 128, r = c / CPR, d = (c % CPR) * 4;
+        t.k[u] = load_chunk4(ks, ldk, r0, r, d, valid, hd, vk);
+        t.v[u] = load_chunk4(vs, ldv, r0, r, d, valid, hd, vv);
+    }
+}
+
+template <int DP>
+VLA_DEVICE void kv_store_bf16(bf16_t* kd, bf16_t* vd, const KvRegs<DP>& t) {
+    constexpr int SS = DP + 8, CPR = DP / 4;
+#pragma unroll
+    for (int u = 0; u < KvRegs<DP>::N; ++u) {
+        const int c = threadIdx.x + u * 128, r = c / CPR, d = (c % CPR) * 4;
+        *reinterpret_cast<uint2*>(kd + r * SS + d) = make_uint2(pack_bf16x2(t.k[u].x, t.k[u].y), pack_bf16x2(t.k[u].z, t.k[u].w));
+        *reinterpret_cast<uint2*>(vd + r * SS + d) = make_uint2(pack_bf16x2(t.v[u].x, t.v[u].y), pack_bf16x2(t.v[u].z, t.v[u].w));
+    }
+}
+
 VLA_DEVICE bool aligned16(const float* p, int ld) { return (((unsigned long long)p | ((unsigned long long)ld * 4)) & 15) == 0; }
 
 template <int DP>
@@ -242,11 +273,25 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     const int warp_vis = p.causal ? min(kv_end, p.causal_off + i0 + warp * 16 + 16) : kv_end;
     const float sl2 = p.scale * 1.44269504088896341f;
 
+    // Head dims ≤ 64 (DINOv2, the tiny model) prefetch the next key block into registers during
+    // this one's MMAs (255 registers: the tower grids are under one block per SM anyway); wider
+    // heads would spill, and load each block after the previous.
+    constexpr bool PREFETCH = DP <= 64;
+    KvRegs<PREFETCH ? DP : 32> next;
+    if constexpr (PREFETCH) {
+        if (kv_end > 0) kv_load<DP>(next, kb, vb, p.ldk, p.ldv, 0, min(BKV, kv_end), hd, vk, vv);
+    }
     for (int j0 = 0; j0 < kv_end; j0 += BKV) {
         __syncthreads();  // the previous tile (or the Q tile) is consumed
-        const int valid = min(BKV, kv_end - j0);
-        kv_tiles_to_bf16<DP>(Ks, Vs, kb, vb, p.ldk, p.ldv, j0, valid, hd, vk, vv);
+        if constexpr (PREFETCH) {
+            kv_store_bf16<DP>(Ks, Vs, next);
+        } else {
+            kv_tiles_to_bf16<DP>(Ks, Vs, kb, vb, p.ldk, p.ldv, j0, min(BKV, kv_end - j0), hd, vk, vv);
+        }
         __syncthreads();
+        if constexpr (PREFETCH) {
+            if (j0 + BKV < kv_end) kv_load<DP>(next, kb, vb, p.ldk, p.ldv, j0 + BKV, min(BKV, kv_end - j0 - BKV), hd, vk, vv);
+        }
         if (j0 >= warp_vis) continue;  // every key of this tile is masked for this warp's rows
 
         float s[ST][4];
