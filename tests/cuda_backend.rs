@@ -468,10 +468,7 @@ fn rope_table_does_not_grow_while_recording() {
     let (mut qg, mut kg) = (upload(&g, &q), upload(&g, &k));
     // Eager: the table now covers 1024 positions.
     g.rope_qk(&mut qg, 0, &mut kg, 0, 1, heads, kvh, hd, 10, theta).unwrap();
-    if !g.graph_begin(0x0707).unwrap() {
-        eprintln!("graphs are off (VLA_CUDA_GRAPHS): nothing to record");
-        return;
-    }
+    assert!(g.graph_begin(0x0707).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
     let inside = g.rope_qk(&mut qg, 0, &mut kg, 0, 1, heads, kvh, hd, 1000, theta);
     let past = g.rope_qk(&mut qg, 0, &mut kg, 0, 1, heads, kvh, hd, 5000, theta);
     g.graph_end(0x0707).unwrap();
