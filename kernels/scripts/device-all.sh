@@ -2,23 +2,13 @@
 # One device call: GPU tests, 7B op timings, vla-bench table3 and table4, the HF peer (sdpa). Results
 # in $OUT (at most 8 files come back: the table4 plot is rendered later from t4.json, `vla-bench render`).
 # A call runs at most 10 minutes: `all.sh tests` (GPU tests, one action) and `all.sh bench` (table3,
-# table4, the HF peer, per-op timings) fit one call each; no argument runs both. `all.sh pdl` (about a
-# minute) times the decode with and without programmatic launch (VLA_PDL=0/1) in one call.
+# table4, the HF peer, per-op timings) fit one call each; no argument runs both. device-session.sh
+# does a whole session's checks in one call, the launch variants included.
 PHASE=${1:-all}
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
 B=.device-bin; S=$OUT/summary.txt
 (date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) | tee $S
-if [ "$PHASE" = pdl ]; then
-    for m in 0 1; do
-        echo "== VLA_PDL=$m" >> $S
-        VLA_PDL=$m VLA_BENCH_OUT=$OUT/timing-pdl$m.md timeout ${T_TIMING:-100} $B/cuda_backend --ignored --nocapture openvla7b > /tmp/timing$m.log 2>&1
-        echo "timing rc $?" >> $S
-        grep -E "decode|GEMV" /tmp/timing$m.log >> $S
-    done
-    cat $S
-    exit 0
-fi
 if [ "$PHASE" != bench ]; then
 echo "== tests" >> $S
 timeout ${T_TESTS:-300} $B/cuda_backend --test-threads=1 --nocapture > $OUT/tests.log 2>&1; echo "tests rc $?" >> $S

@@ -226,6 +226,16 @@ fn check(len: usize, need: usize, what: &str) -> Result<()> {
     Ok(())
 }
 
+/// The shapes of a SwiGLU product: gate and up alike, `rows` dense input and output rows.
+fn check_gate_up(x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &CudaBuf, what: &str) -> Result<()> {
+    let (f, k) = (gate.rows, gate.cols);
+    if up.rows != f || up.cols != k || up.ld != gate.ld {
+        return Err(err(format!("{what}: gate and up shapes differ")));
+    }
+    check(x.len, rows * k, &format!("{what} input"))?;
+    check(out.len, rows * f, &format!("{what} output"))
+}
+
 /// Row stride of the tensor cores' bf16 activation operand for K columns (16-byte rows).
 fn a16_stride(k: usize) -> usize {
     k.div_ceil(8).max(1) * 8
@@ -585,6 +595,17 @@ impl Cuda {
         Ok(())
     }
 
+    /// The fused epilogue of a product: optional bias and per-channel scale, the activation, and
+    /// whether the result is added to the output.
+    fn epilogue(&self, bias: Option<&CudaVector>, scale: Option<&CudaVector>, act: Activation, residual: bool) -> Epilogue {
+        Epilogue {
+            bias: bias.map(|b| ptr(&b.data, &self.stream)).unwrap_or(0),
+            scale: scale.map(|s| ptr(&s.data, &self.stream)).unwrap_or(0),
+            act: (act == Activation::Gelu) as i32,
+            residual: residual as i32,
+        }
+    }
+
     /// Chooses the one-row GEMV variant (8 chunks in flight per lane when `on`, else 4), for
     /// timing and testing both.
     pub fn set_gemv_u8(&self, on: bool) {
@@ -687,9 +708,10 @@ impl Cuda {
         Ok((a16, lda))
     }
 
-    /// A normalization of `rows` dense rows of `x` (`rms_norm_bf16`, or `layer_norm_bf16` with the
-    /// bias `b`) written straight into the tensor cores' operand, as [`Self::to_a16`] leaves it.
-    fn norm_to_a16(&self, kernel: &'static str, x: &CudaBuf, rows: usize, dim: usize, w: &CudaVector, b: Option<&CudaVector>, eps: f32) -> Result<(u64, usize)> {
+    /// A normalization of `rows` dense rows of `x` (RMSNorm, or LayerNorm with the bias `b`)
+    /// written straight into the tensor cores' operand, as [`Self::to_a16`] leaves it.
+    fn norm_to_a16(&self, x: &CudaBuf, rows: usize, dim: usize, w: &CudaVector, b: Option<&CudaVector>, eps: f32) -> Result<(u64, usize)> {
+        let kernel = if b.is_some() { "layer_norm_bf16" } else { "rms_norm_bf16" };
         check(x.len, rows * dim, kernel)?;
         check(w.len, dim, "norm weight")?;
         if let Some(b) = b {
@@ -991,12 +1013,7 @@ impl Backend for Cuda {
         if rows == 0 || n == 0 {
             return Ok(());
         }
-        let ep = Epilogue {
-            bias: bias.map(|b| ptr(&b.data, &self.stream)).unwrap_or(0),
-            scale: scale.map(|s| ptr(&s.data, &self.stream)).unwrap_or(0),
-            act: (act == Activation::Gelu) as i32,
-            residual: residual as i32,
-        };
+        let ep = self.epilogue(bias, scale, act, residual);
         let xp = ptr(&x.data, &self.stream) + 4 * xl.offset as u64;
         let op = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
         self.product(xp, xl, rows, w, None, ep, op, ol.stride)
@@ -1030,7 +1047,7 @@ impl Backend for Cuda {
     ) -> Result<()> {
         if rows > GEMV_MAX_ROWS && ws.iter().all(|w| w.cols == dim) {
             // Prefill: the norm writes the products' bf16 operand directly.
-            let (a16, lda) = self.norm_to_a16("rms_norm_bf16", x, rows, dim, norm.0, None, norm.1)?;
+            let (a16, lda) = self.norm_to_a16(x, rows, dim, norm.0, None, norm.1)?;
             return self.gemm3_a16(a16, lda, rows, ws, outs);
         }
         if !Self::gemv_fuses_norm(rows, dim, norm.0) || ws.iter().any(|w| w.cols != dim || w.rows == 0) {
@@ -1063,13 +1080,8 @@ impl Backend for Cuda {
         if bias.is_some_and(|b| b.len != n) {
             return Err(err(format!("layer_norm_linear: bias length differs from {n} outputs")));
         }
-        let (a16, lda) = self.norm_to_a16("layer_norm_bf16", x, rows, dim, norm.0, Some(norm.1), norm.2)?;
-        let ep = Epilogue {
-            bias: bias.map(|b| ptr(&b.data, &self.stream)).unwrap_or(0),
-            scale: 0,
-            act: (act == Activation::Gelu) as i32,
-            residual: 0,
-        };
+        let (a16, lda) = self.norm_to_a16(x, rows, dim, norm.0, Some(norm.1), norm.2)?;
+        let ep = self.epilogue(bias, None, act, false);
         let op = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
         self.gemm_a16(a16, lda, rows, w, None, ep, op, ol.stride)
     }
@@ -1090,13 +1102,9 @@ impl Backend for Cuda {
             self.rms_norm(x, 0, rows, dim, norm.0, norm.1, normed)?;
             return self.gate_up_silu(normed, rows, gate, up, out);
         }
-        if up.rows != f || up.cols != k || up.ld != gate.ld {
-            return Err(err("rms_gate_up_silu: gate and up shapes differ"));
-        }
-        check(x.len, rows * k, "rms_gate_up input")?;
-        check(out.len, rows * f, "rms_gate_up output")?;
+        check_gate_up(x, rows, gate, up, out, "rms_gate_up_silu")?;
         if rows > GEMV_MAX_ROWS {
-            let (a16, lda) = self.norm_to_a16("rms_norm_bf16", x, rows, dim, norm.0, None, norm.1)?;
+            let (a16, lda) = self.norm_to_a16(x, rows, dim, norm.0, None, norm.1)?;
             return self.gemm_a16(a16, lda, rows, gate, Some(up), Epilogue::default(), ptr(&out.data, &self.stream), f);
         }
         let p = GemvParams {
@@ -1119,11 +1127,7 @@ impl Backend for Cuda {
 
     fn gate_up_silu(&self, x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &mut CudaBuf) -> Result<()> {
         let (f, k) = (gate.rows, gate.cols);
-        if up.rows != f || up.cols != k || up.ld != gate.ld {
-            return Err(err("gate_up_silu: gate and up shapes differ"));
-        }
-        check(x.len, rows * k, "gate_up input")?;
-        check(out.len, rows * f, "gate_up output")?;
+        check_gate_up(x, rows, gate, up, out, "gate_up_silu")?;
         if rows == 0 || f == 0 {
             return Ok(());
         }
