@@ -5,7 +5,7 @@ use std::fmt::Write as _;
 use serde::{Deserialize, Serialize};
 use vla_runtime::backend::floor::CopyBandwidth;
 
-use super::{BenchOptions, GemmShape, RowResult};
+use super::{BenchOptions, GemmShape, RowResult, Series};
 
 /// Everything one run measured.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -213,6 +213,37 @@ pub fn markdown(r: &BenchReport) -> String {
             f.distinct_gemm_shapes
         );
     }
+    let ours: Vec<_> = r.rows.iter().map(|x| (x.label.as_str(), x.series, x.counts.params as f64, x.speedup)).collect();
+    let cmp = width_vs_depth(&ours);
+    if !cmp.is_empty() {
+        let _ = writeln!(s, "\n### Width against depth at equal parameters\n");
+        let _ = writeln!(
+            s,
+            "Each width row's speed-up, against the depth series' speed-up interpolated (linearly in parameters, \
+             the original row included) at the same parameter count. Latency that follows bytes gives a ratio near 1.\n"
+        );
+        let _ = writeln!(s, "| row | params (B) | width speed-up | depth speed-up at equal params | ratio | paper ratio |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|");
+        let paper: Vec<_> = r
+            .rows
+            .iter()
+            .filter_map(|x| x.paper.as_ref().map(|p| (x.label.as_str(), x.series, p.params_b * 1e9, Some(p.speedup))))
+            .collect();
+        let paper = width_vs_depth(&paper);
+        for c in &cmp {
+            let pr = paper.iter().find(|p| p.label == c.label).map(|p| format!("{:.3}", p.ratio));
+            let _ = writeln!(
+                s,
+                "| {} | {:.3} | {:.2}x | {:.2}x | {:.3} | {} |",
+                c.label,
+                c.params / 1e9,
+                c.width_speedup,
+                c.depth_speedup,
+                c.ratio,
+                pr.unwrap_or_else(|| "–".into())
+            );
+        }
+    }
     if !r.tiny_shapes {
         let _ = writeln!(s, "\n### Projection to other cards (ms)\n");
         let _ = writeln!(
@@ -241,4 +272,75 @@ pub fn markdown(r: &BenchReport) -> String {
         let _ = writeln!(s, "- {n}");
     }
     s
+}
+
+/// One width row set against the depth series at its parameter count.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WidthVsDepth {
+    pub label: String,
+    pub params: f64,
+    pub width_speedup: f64,
+    /// The depth series' speed-up interpolated at `params`.
+    pub depth_speedup: f64,
+    /// width_speedup / depth_speedup.
+    pub ratio: f64,
+}
+
+/// Sets every width row against the depth series (original row included) at equal parameters,
+/// interpolating the depth speed-up linearly between the two depth rows that bracket it. Each point
+/// is (label, series, parameters, speed-up); width rows outside the depth series' range, or without
+/// a speed-up, are left out.
+pub fn width_vs_depth(points: &[(&str, Series, f64, Option<f64>)]) -> Vec<WidthVsDepth> {
+    let mut depth: Vec<(f64, f64)> = points
+        .iter()
+        .filter(|x| matches!(x.1, Series::Original | Series::Depth))
+        .filter_map(|&(_, _, p, v)| Some((p, v?)))
+        .filter(|(p, v)| p.is_finite() && v.is_finite())
+        .collect();
+    depth.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let at = |p: f64| -> Option<f64> {
+        depth.windows(2).find(|w| w[0].0 <= p && p <= w[1].0).map(|w| {
+            let (a, b) = (w[0], w[1]);
+            if b.0 == a.0 {
+                a.1
+            } else {
+                a.1 + (b.1 - a.1) * (p - a.0) / (b.0 - a.0)
+            }
+        })
+    };
+    points
+        .iter()
+        .filter(|x| x.1 == Series::Width)
+        .filter_map(|&(label, _, p, w)| {
+            let (w, d) = (w?, at(p)?);
+            Some(WidthVsDepth { label: label.to_string(), params: p, width_speedup: w, depth_speedup: d, ratio: w / d })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn width_rows_meet_the_depth_series_at_their_parameter_count() {
+        let pts = [
+            ("original", Series::Original, 7.0, Some(1.0)),
+            ("depth 50", Series::Depth, 4.0, Some(1.8)),
+            ("depth 30", Series::Depth, 5.5, Some(1.4)),
+            ("width 50", Series::Width, 4.6, Some(1.5)),
+            // Below every depth row: no bracket, left out.
+            ("width 90", Series::Width, 1.0, Some(4.0)),
+            // No speed-up measured: left out.
+            ("width 70", Series::Width, 5.0, None),
+            ("combined", Series::Combined, 4.3, Some(1.7)),
+        ];
+        let c = width_vs_depth(&pts);
+        assert_eq!(c.len(), 1, "{c:?}");
+        assert_eq!(c[0].label, "width 50");
+        // 4.6 lies 0.4 of the way from 4.0 (1.8) to 5.5 (1.4).
+        let d = 1.8 + (1.4 - 1.8) * (0.6 / 1.5);
+        assert!((c[0].depth_speedup - d).abs() < 1e-12, "{c:?}");
+        assert!((c[0].ratio - 1.5 / d).abs() < 1e-12);
+    }
 }
