@@ -1001,6 +1001,37 @@ mod timing {
         down: CudaMat,
         kc: CudaBuf,
         vc: CudaBuf,
+        /// Query (= KV) heads and MLP width of this layer (pruned layers have fewer).
+        heads: usize,
+        f: usize,
+    }
+
+    /// `n` decoder layers of `heads` heads and MLP width `f` (hidden 4096, head dim 128), random
+    /// weights made on the GPU, KV caches of `max_seq` rows filled with 0.01.
+    fn make_layers(g: &Cuda, n: usize, heads: usize, f: usize, max_seq: usize, seed0: u64) -> Vec<Layer> {
+        let (d, qd, s) = (4096usize, heads * 128, 0.02f32);
+        (0..n)
+            .map(|i| {
+                let seed = seed0 + 1000 * i as u64;
+                let mut kc = g.alloc(max_seq * qd).unwrap();
+                let mut vc = g.alloc(max_seq * qd).unwrap();
+                g.fill_bits(&mut kc, 0x3c23_d70a).unwrap(); // 0.01: not zeros
+                g.fill_bits(&mut vc, 0x3c23_d70a).unwrap();
+                Layer {
+                    q: g.random_matrix(qd, d, seed + 1, s).unwrap(),
+                    k: g.random_matrix(qd, d, seed + 2, s).unwrap(),
+                    v: g.random_matrix(qd, d, seed + 3, s).unwrap(),
+                    o: g.random_matrix(d, qd, seed + 4, s).unwrap(),
+                    gate: g.random_matrix(f, d, seed + 5, s).unwrap(),
+                    up: g.random_matrix(f, d, seed + 6, s).unwrap(),
+                    down: g.random_matrix(d, f, seed + 7, s).unwrap(),
+                    kc,
+                    vc,
+                    heads,
+                    f,
+                }
+            })
+            .collect()
     }
 
     #[test]
@@ -1035,26 +1066,7 @@ mod timing {
         // A 7B decoder with random weights.
         let t0 = std::time::Instant::now();
         let s = 0.02f32;
-        let layers: Vec<Layer> = (0..nl)
-            .map(|i| {
-                let seed = 1000 * i as u64;
-                let mut kc = g.alloc(max_seq * d).unwrap();
-                let mut vc = g.alloc(max_seq * d).unwrap();
-                g.fill_bits(&mut kc, 0x3c23_d70a).unwrap(); // 0.01: not zeros
-                g.fill_bits(&mut vc, 0x3c23_d70a).unwrap();
-                Layer {
-                    q: g.random_matrix(d, d, seed + 1, s).unwrap(),
-                    k: g.random_matrix(d, d, seed + 2, s).unwrap(),
-                    v: g.random_matrix(d, d, seed + 3, s).unwrap(),
-                    o: g.random_matrix(d, d, seed + 4, s).unwrap(),
-                    gate: g.random_matrix(f, d, seed + 5, s).unwrap(),
-                    up: g.random_matrix(f, d, seed + 6, s).unwrap(),
-                    down: g.random_matrix(d, f, seed + 7, s).unwrap(),
-                    kc,
-                    vc,
-                }
-            })
-            .collect();
+        let layers = make_layers(g, nl, heads, f, max_seq, 0);
         let lm_head = g.random_matrix(vocab, d, 99, s).unwrap();
         let embed = g.random_matrix(vocab, d, 98, s).unwrap();
         let norm = g.vector(&vec![1.0f32; d]).unwrap();
@@ -1076,10 +1088,13 @@ mod timing {
         let mut layers = layers;
         // One forward over `rows` rows at `pos0`, exactly as model/llama.rs runs it (`gemv_only`:
         // the same products on the normed rows in `a`, nothing else).
-        let mut forward = |rows: usize, pos0: usize, layers: &mut Vec<Layer>, h: &mut CudaBuf, gemv_only: bool| {
+        // `head`: the final norm, lm_head and argmax after the layers.
+        let mut forward_layers = |rows: usize, pos0: usize, layers: &mut Vec<Layer>, h: &mut CudaBuf, gemv_only: bool, head: bool| {
             let dense = Layout::rows(d, 0);
             for l in layers.iter_mut() {
-                let outs = [(&mut q, dense), (&mut l.kc, Layout::rows(d, pos0)), (&mut l.vc, Layout::rows(d, pos0))];
+                let (heads, f) = (l.heads, l.f);
+                let qdense = Layout::rows(heads * hd, 0);
+                let outs = [(&mut q, qdense), (&mut l.kc, Layout::rows(heads * hd, pos0)), (&mut l.vc, Layout::rows(heads * hd, pos0))];
                 if gemv_only {
                     g.linear3(&a, dense, rows, [&l.q, &l.k, &l.v], outs).unwrap();
                 } else {
@@ -1094,15 +1109,18 @@ mod timing {
                         causal_offset: Some(pos0),
                         scale: 1.0 / (hd as f32).sqrt(),
                     };
-                    g.attention(&q, dense, &l.kc, dense, &l.vc, dense, shape, &mut o).unwrap();
+                    g.attention(&q, qdense, &l.kc, qdense, &l.vc, qdense, shape, &mut o).unwrap();
                 }
-                g.linear(&o, dense, rows, &l.o, None, Activation::None, None, true, h, dense).unwrap();
+                g.linear(&o, qdense, rows, &l.o, None, Activation::None, None, true, h, dense).unwrap();
                 if gemv_only {
                     g.gate_up_silu(&a, rows, &l.gate, &l.up, &mut mlp).unwrap();
                 } else {
                     g.rms_gate_up_silu(h, rows, d, (&norm, 1e-6), &mut a, &l.gate, &l.up, &mut mlp).unwrap();
                 }
                 g.linear(&mlp, Layout::rows(f, 0), rows, &l.down, None, Activation::None, None, true, h, dense).unwrap();
+            }
+            if !head {
+                return;
             }
             if !gemv_only {
                 g.rms_norm(h, rows - 1, 1, d, &norm, 1e-6, &mut y).unwrap();
@@ -1111,6 +1129,9 @@ mod timing {
             if !gemv_only {
                 g.argmax(&logits, vocab, &mut ids_out, 0).unwrap();
             }
+        };
+        let mut forward = |rows: usize, pos0: usize, layers: &mut Vec<Layer>, h: &mut CudaBuf, gemv_only: bool| {
+            forward_layers(rows, pos0, layers, h, gemv_only, true)
         };
         let bytes_step = 2.0 * (nl * (4 * d * d + 3 * d * f) + vocab * d) as f64;
 
@@ -1150,6 +1171,31 @@ mod timing {
             6.0 * t_graph
         ));
 
+        // Pruned layers (Table III's width 50 % and 70 %: heads 16 and 10, MLP 5504 and 3302), 8 of
+        // each (> L2), one decode step of those layers alone recorded as a graph: what a layer
+        // costs when its products are small, against its bytes at copy bandwidth.
+        for (name, ph, pf) in [("width 50 %", 16usize, 5504usize), ("width 70 %", 10, 3302)] {
+            let mut small = make_layers(g, 8, ph, pf, max_seq, 5000);
+            let bytes = 2.0 * 8.0 * (4 * ph * hd * d + 3 * d * pf) as f64;
+            g.synchronize().unwrap();
+            forward_layers(1, t, &mut small, &mut h, false, false);
+            g.synchronize().unwrap();
+            st.begin_capture(CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL).unwrap();
+            forward_layers(1, t, &mut small, &mut h, false, false);
+            let graph = st.end_capture(CUgraphInstantiate_flags(0)).unwrap().unwrap();
+            graph.upload().unwrap();
+            let tg = time_ms(g, 3, 20, &mut |_| graph.launch().unwrap());
+            let tp = time_ms(g, 3, 20, &mut |_| forward_layers(1, t, &mut small, &mut h, true, false));
+            line(format!(
+                "pruned decode layer, {name} ({ph} heads, MLP {pf}, {:.1} MB): graph {:.1} µs/layer = {:.1} % of copy; products only (eager) {:.1} µs/layer = {:.1} % of copy",
+                bytes / 8.0 / 1e6,
+                tg * 1e3 / 8.0,
+                100.0 * bytes / tg / 1e6 / copy_bw,
+                tp * 1e3 / 8.0,
+                100.0 * bytes / tp / 1e6 / copy_bw
+            ));
+        }
+
         // Per-shape GEMV bandwidth, rotating over the 32 layers (each matrix > L2 on its own pass).
         let x = upload(g, &rng.vec(f, 1.0));
         let mut yv = g.alloc(2 * f).unwrap();
@@ -1183,6 +1229,10 @@ mod timing {
         let bytes = 2.0 * (vocab * d) as f64;
         line(format!("  GEMV lm_head 32064×4096: {:.1} µs = {:.0} GB/s ({:.1} % of copy)", tm * 1e3, bytes / tm / 1e6, 100.0 * bytes / tm / 1e6 / copy_bw));
 
+        // `VLA_TIMING_DECODE_ONLY=1`: stop here (the launch-variant runs of device-session.sh).
+        if std::env::var("VLA_TIMING_DECODE_ONLY").is_ok_and(|v| v == "1") {
+            return;
+        }
         // Prefill-shape GEMMs (M = 280) and tower GEMMs (M = 261): ours vs cuBLAS bf16.
         let blas = CudaBlas::new(st.clone()).unwrap();
         let xa = upload(g, &rng.vec(t * f, 1.0));

@@ -16,7 +16,9 @@ for v in "0 0" "1 0" "0 1" "1 1"; do
   [ "$v" = "1 1" ] && [ $(left) -lt 400 ] && continue  # the combination only when time allows
   set -- $v
   echo "== timing VLA_PDL=$1 VLA_GEMV_U8=$2 (left $(left))" >> $S
-  VLA_PDL=$1 VLA_GEMV_U8=$2 VLA_BENCH_OUT=/tmp/timing-$1$2.md timeout 60 $B/cuda_backend --ignored --nocapture openvla7b > /tmp/timing$1$2.log 2>&1; echo "rc $?" >> $S
+  # The first run times everything (GEMM tile sweep included); the others only what they change.
+  q=1; [ "$v" = "0 0" ] && q=0
+  VLA_TIMING_DECODE_ONLY=$q VLA_PDL=$1 VLA_GEMV_U8=$2 VLA_BENCH_OUT=/tmp/timing-$1$2.md timeout 90 $B/cuda_backend --ignored --nocapture openvla7b > /tmp/timing$1$2.log 2>&1; echo "rc $?" >> $S
   grep -E "decode|GEMV" /tmp/timing$1$2.log >> $S
   ms=$(grep -oE "CUDA graph replay\): [0-9.]+" /tmp/timing$1$2.log | grep -oE "[0-9.]+$")
   [ -n "$ms" ] && awk "BEGIN{exit !($ms < $best_ms)}" && { best_ms=$ms; best="$1 $2"; }
