@@ -9,7 +9,8 @@ export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
 B=.device-bin; S=$OUT/summary.txt
 (date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) > $S
 echo "== tests (left $(left))" >> $S
-timeout 200 $B/cuda_backend --test-threads=1 --nocapture > $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
+TT=$(left); TT=$(( TT > 220 ? 200 : TT - 20 ))
+timeout $TT $B/cuda_backend --test-threads=1 --nocapture > $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
 grep -E "test result|panicked|FAILED|gpu tokens" $OUT/tests.log | head -20 >> $S
 best=""; best_ms=1e9
 for v in "0 0" "1 0" "0 1" "1 1"; do
