@@ -16,6 +16,7 @@ best=""; best_ms=1e9
 for v in "0 0" "1 0" "0 1" "1 1"; do
   [ "$v" = "1 1" ] && [ $(left) -lt 400 ] && continue  # the combination only when time allows
   [ "$v" != "0 0" ] && [ $(left) -lt 330 ] && continue  # keep time for table3
+  [ $(left) -lt 100 ] && continue
   set -- $v
   echo "== timing VLA_PDL=$1 VLA_GEMV_U8=$2 (left $(left))" >> $S
   # The first run times everything (GEMM tile sweep included); the others only what they change.
@@ -29,7 +30,7 @@ cp /tmp/timing-00.md $OUT/timing.md 2>/dev/null
 set -- ${best:-0 0}; export VLA_PDL=$1 VLA_GEMV_U8=$2
 echo "== fastest: VLA_PDL=$1 VLA_GEMV_U8=$2 ($best_ms ms per graph step); tables with it" >> $S
 echo "== table3 (left $(left))" >> $S
-timeout 150 $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown /tmp/t3.md > /tmp/t3.log 2>&1; echo "table3 rc $?" >> $S
+[ $(left) -gt 160 ] && timeout 150 $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown /tmp/t3.md > /tmp/t3.log 2>&1; echo "table3 rc $?" >> $S
 cat /tmp/t3.md >> $S 2>/dev/null; tail -3 /tmp/t3.log >> $S
 [ $(left) -gt 170 ] && {
 echo "== table4 (left $(left))" >> $S
@@ -37,7 +38,7 @@ timeout 150 $B/vla-bench table4 --device cuda:0 --json $OUT/t4.json --markdown /
 cat /tmp/t4.md >> $S 2>/dev/null; tail -4 /tmp/t4.log >> $S
 }
 echo "== vla run (left $(left))" >> $S
-(timeout 30 $B/vla demo --cache /tmp/vc >/dev/null 2>&1; timeout 30 $B/vla run --model /tmp/vc/tiny-seed0 --image tests/golden/images/scene_224.png --instruction "open the top drawer of the cabinet" --device cuda --json; echo "rc $?") 2>&1 | tail -3 >> $S
+[ $(left) -gt 60 ] && (timeout 30 $B/vla demo --cache /tmp/vc >/dev/null 2>&1; timeout 30 $B/vla run --model /tmp/vc/tiny-seed0 --image tests/golden/images/scene_224.png --instruction "open the top drawer of the cabinet" --device cuda --json; echo "rc $?") 2>&1 | tail -3 >> $S
 L=$(left); echo "== hf peer (left $L)" >> $S
 [ $L -lt 200 ] && L=0  # memcheck first when time is short
 # static-compile (minutes of torch.compile) only when there is time for it and for memcheck after.
