@@ -267,13 +267,14 @@ fn gate_up_silu_matches_cpu() {
 }
 
 /// RMSNorm folded into the decode products (`rms_linear3`, `rms_gate_up_silu`) vs the CPU's norm
-/// then products: decode rows (one launch, `normed` left unwritten), a ragged K, prefill rows
-/// (separate norm: `normed` written).
+/// then products: decode rows (one launch, `normed` left unwritten), ragged K (203: the scalar
+/// tail of a row that is not a multiple of 8), prefill rows (the norm written as the GEMM's bf16
+/// operand: `normed` left unwritten too).
 #[test]
 fn rms_fused_products_match_cpu() {
     let g = gpu();
     let mut rng = Rng::new(32);
-    for &(rows, k, f, widths) in &[(1usize, 4096usize, 11008usize, [4096usize, 4096, 4096]), (3, 264, 344, [96, 64, 64]), (1, 200, 200, [128, 72, 72]), (12, 128, 256, [128, 64, 64])] {
+    for &(rows, k, f, widths) in &[(1usize, 4096usize, 11008usize, [4096usize, 4096, 4096]), (3, 264, 344, [96, 64, 64]), (1, 200, 200, [128, 72, 72]), (1, 203, 200, [128, 72, 72]), (12, 128, 256, [128, 64, 64])] {
         check_rms_fused(g, &mut rng, rows, k, f, widths);
     }
 }
@@ -289,7 +290,7 @@ fn gemv_u8_variant_matches_cpu() {
         check_linear(g, &mut rng, 1, n, k, false, Activation::None, false, false, false);
         check_linear(g, &mut rng, 1, n, k, true, Activation::None, true, true, false);
     }
-    for &(k, f, widths) in &[(4096usize, 11008usize, [4096usize, 4096, 4096]), (200, 200, [128, 72, 72]), (2312, 344, [96, 64, 64])] {
+    for &(k, f, widths) in &[(4096usize, 11008usize, [4096usize, 4096, 4096]), (200, 200, [128, 72, 72]), (203, 200, [128, 72, 72]), (2312, 344, [96, 64, 64])] {
         check_rms_fused(g, &mut rng, 1, k, f, widths);
     }
     g.set_gemv_u8(false);

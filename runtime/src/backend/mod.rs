@@ -132,7 +132,8 @@ pub trait Backend {
 
     /// [`Backend::rms_norm`] of dense rows `0..rows` of `x` (`dim` wide) into `normed`, then
     /// [`Backend::linear3`] of the normalized rows. A backend may fold the norm into the products
-    /// (the CUDA decode GEMV does), leaving `normed` unwritten.
+    /// (CUDA: into the decode GEMV, or straight into the GEMM's bf16 operand), leaving `normed`
+    /// unwritten.
     #[allow(clippy::too_many_arguments)]
     fn rms_linear3(
         &self,

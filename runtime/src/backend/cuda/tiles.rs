@@ -155,7 +155,7 @@ mod tests {
             let src = if t.tma { &vla_kernels::GEMM_SM90 } else { &vla_kernels::GEMM };
             assert!(src.kernels.contains(&t.plain) && src.kernels.contains(&t.dual), "{t:?}");
         }
-        assert_eq!(GEMM_TILES.iter().filter(|t| t.modelled).count(), 9);
+        assert_eq!(GEMM_TILES.iter().filter(|t| t.modelled).count(), 10);
     }
 
     #[test]
