@@ -1300,7 +1300,9 @@ impl Backend for Cuda {
                 _ => None,
             }
             .filter(|_| aligned);
-            let max_chunk = if warp_kernel.is_some() { usize::MAX } else { (48 * 1024 / 4) - hd };
+            // The block kernel keeps its chunk's scores and q in dynamic shared memory, next to a
+            // static 32-float reduction buffer, within the default 48 KB.
+            let max_chunk = if warp_kernel.is_some() { usize::MAX } else { (48 * 1024 - 128) / 4 - hd };
             // Enough blocks to fill the GPU twice, at most 64 splits, and about 64 keys per block
             // for the warp kernel (16 per warp), 16 for the block kernel (short dependency chains).
             let keys = if warp_kernel.is_some() { 64 } else { 16 };
