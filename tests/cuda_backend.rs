@@ -590,6 +590,20 @@ fn attention_matches_cpu() {
     check_attention(g, &mut rng, 40, 40, 8, 2, 64, Some(0), false);
     check_attention(g, &mut rng, 33, 33, 3, 3, 40, None, false);
     check_attention(g, &mut rng, 20, 20, 2, 2, 256, Some(0), false);
+    // Decode over K/V rows at an odd stride (not vector-aligned): the warp kernels hand over to
+    // the block kernel.
+    let (heads, hd, kv) = (2usize, 128usize, 77usize);
+    let (qw, w) = (heads * hd, 2 * heads * hd + 1);
+    let kvb: Vec<f32> = rng.vec(kv * w, 2.0).into_iter().map(bf).collect();
+    let q: Vec<f32> = rng.vec(qw, 2.0).into_iter().map(bf).collect();
+    let shape = AttentionShape { q_rows: 1, kv_rows: kv, num_heads: heads, num_kv_heads: heads, head_dim: hd, causal_offset: Some(kv - 1), scale: 0.088 };
+    let (ql, kl, vl) = (Layout::rows(qw, 0), Layout::cols(0, w), Layout::cols(qw, w));
+    let mut want = vec![0.0; qw];
+    Cpu.attention(&q, ql, &kvb, kl, &kvb, vl, shape, &mut want).unwrap();
+    let mut og = poisoned(g, qw);
+    let kvg = upload(g, &kvb);
+    g.attention(&upload(g, &q), ql, &kvg, kl, &kvg, vl, shape, &mut og).unwrap();
+    assert_close(&g.read(&og, 0, qw).unwrap(), &want, 1e-5, "decode attention, K/V stride not vector-aligned");
 }
 
 #[test]
