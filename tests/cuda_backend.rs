@@ -1025,6 +1025,8 @@ mod timing {
     /// weights made on the GPU, KV caches of `max_seq` rows filled with 0.01.
     fn make_layers(g: &Cuda, n: usize, heads: usize, f: usize, max_seq: usize, seed0: u64) -> Vec<Layer> {
         let (d, qd, s) = (4096usize, heads * 128, 0.02f32);
+        // Any column count (pruned MLP widths such as 3302 are not multiples of 8).
+        let mat = |r: usize, c: usize, seed: u64| vla_runtime::backend::cuda::floor::random_matrix_any(g, r, c, seed, s).unwrap();
         (0..n)
             .map(|i| {
                 let seed = seed0 + 1000 * i as u64;
@@ -1033,13 +1035,13 @@ mod timing {
                 g.fill_bits(&mut kc, 0x3c23_d70a).unwrap(); // 0.01: not zeros
                 g.fill_bits(&mut vc, 0x3c23_d70a).unwrap();
                 Layer {
-                    q: g.random_matrix(qd, d, seed + 1, s).unwrap(),
-                    k: g.random_matrix(qd, d, seed + 2, s).unwrap(),
-                    v: g.random_matrix(qd, d, seed + 3, s).unwrap(),
-                    o: g.random_matrix(d, qd, seed + 4, s).unwrap(),
-                    gate: g.random_matrix(f, d, seed + 5, s).unwrap(),
-                    up: g.random_matrix(f, d, seed + 6, s).unwrap(),
-                    down: g.random_matrix(d, f, seed + 7, s).unwrap(),
+                    q: mat(qd, d, seed + 1),
+                    k: mat(qd, d, seed + 2),
+                    v: mat(qd, d, seed + 3),
+                    o: mat(d, qd, seed + 4),
+                    gate: mat(f, d, seed + 5),
+                    up: mat(f, d, seed + 6),
+                    down: mat(d, f, seed + 7),
                     kc,
                     vc,
                     heads,
