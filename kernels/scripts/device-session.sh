@@ -29,9 +29,11 @@ done
 cp /tmp/timing-00.md $OUT/timing.md 2>/dev/null
 set -- ${best:-0 0}; export VLA_PDL=$1 VLA_GEMV_U8=$2
 echo "== fastest: VLA_PDL=$1 VLA_GEMV_U8=$2 ($best_ms ms per graph step); tables with it" >> $S
+[ $(left) -gt 160 ] && {
 echo "== table3 (left $(left))" >> $S
-[ $(left) -gt 160 ] && timeout 150 $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown /tmp/t3.md > /tmp/t3.log 2>&1; echo "table3 rc $?" >> $S
+timeout 150 $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown /tmp/t3.md > /tmp/t3.log 2>&1; echo "table3 rc $?" >> $S
 cat /tmp/t3.md >> $S 2>/dev/null; tail -3 /tmp/t3.log >> $S
+}
 [ $(left) -gt 170 ] && {
 echo "== table4 (left $(left))" >> $S
 timeout 150 $B/vla-bench table4 --device cuda:0 --json $OUT/t4.json --markdown /tmp/t4.md > /tmp/t4.log 2>&1; echo "table4 rc $?" >> $S
