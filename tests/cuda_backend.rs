@@ -1006,6 +1006,18 @@ mod timing {
         median(v)
     }
 
+    /// `f` run once (warm-up: tuner, tables), then recorded on the stream as a CUDA graph, uploaded.
+    fn record(g: &Cuda, f: &mut dyn FnMut()) -> vla_runtime::backend::cuda::cudarc::driver::CudaGraph {
+        f();
+        g.synchronize().unwrap();
+        let st = g.stream();
+        st.begin_capture(CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL).unwrap();
+        f();
+        let graph = st.end_capture(CUgraphInstantiate_flags(0)).unwrap().unwrap();
+        graph.upload().unwrap();
+        graph
+    }
+
     struct Layer {
         q: CudaMat,
         k: CudaMat,
@@ -1173,14 +1185,10 @@ mod timing {
             100.0 * bytes_step / t_gemv / 1e6 / copy_bw
         ));
         // The same decode step recorded as a CUDA graph and replayed.
-        g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
-        forward(1, t, &mut layers, &mut h, false);
-        g.synchronize().unwrap();
-        st.begin_capture(CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL).unwrap();
-        g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
-        forward(1, t, &mut layers, &mut h, false);
-        let graph = st.end_capture(CUgraphInstantiate_flags(0)).unwrap().unwrap();
-        graph.upload().unwrap();
+        let graph = record(g, &mut || {
+            g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
+            forward(1, t, &mut layers, &mut h, false);
+        });
         let t_graph = time_ms(g, 3, 20, &mut |_| graph.launch().unwrap());
         line(format!(
             "7B decode step (CUDA graph replay): {t_graph:.3} ms = {:.1} % of copy bandwidth; 6 steps {:.2} ms",
@@ -1195,12 +1203,7 @@ mod timing {
             let mut small = make_layers(g, 8, ph, pf, max_seq, 5000);
             let bytes = 2.0 * 8.0 * (4 * ph * hd * d + 3 * d * pf) as f64;
             g.synchronize().unwrap();
-            forward_layers(1, t, &mut small, &mut h, false, false);
-            g.synchronize().unwrap();
-            st.begin_capture(CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL).unwrap();
-            forward_layers(1, t, &mut small, &mut h, false, false);
-            let graph = st.end_capture(CUgraphInstantiate_flags(0)).unwrap().unwrap();
-            graph.upload().unwrap();
+            let graph = record(g, &mut || forward_layers(1, t, &mut small, &mut h, false, false));
             let tg = time_ms(g, 3, 20, &mut |_| graph.launch().unwrap());
             let tp = time_ms(g, 3, 20, &mut |_| forward_layers(1, t, &mut small, &mut h, true, false));
             line(format!(
