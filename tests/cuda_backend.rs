@@ -17,7 +17,7 @@ use serde_json::Value;
 use vla_runtime::backend::cpu::Cpu;
 use vla_runtime::backend::cuda::{Cuda, CudaBuf};
 use vla_runtime::backend::backward::Backward;
-use vla_runtime::backend::{Activation, AttentionShape, Backend, Layout};
+use vla_runtime::backend::{Activation, AttentionShape, Backend, Layout, RopeSpec};
 use vla_runtime::image::RgbImage;
 use vla_runtime::{Device, Policy};
 use vla_tools::tiny::{write_tiny, Variant};
@@ -456,6 +456,96 @@ fn rope_qk_matches_cpu() {
     assert!(g.rope_qk(&mut qg, 0, &mut kg, 1, 2, 1, 1, 64, 0, 10000.0).is_err());
 }
 
+/// The decoder layer's first half, norm + q|k|v + RoPE (`rms_qkv_rope`): decode rows rotate inside
+/// the GEMV (each warp computes a rotation pair), and must agree with the CPU's two steps and with
+/// the GPU's own unfused steps; other row counts take the two steps. Heads of OpenVLA-7B, of a
+/// width-pruned layer at a position past the table's first 2048, GQA, 17 pairs per head, a ragged
+/// K, the `_u8` GEMV, a few rows (the 8-row kernel), prefill rows. Cache rows outside the step's
+/// positions must keep their bits.
+#[test]
+fn rms_qkv_rope_matches_cpu() {
+    let g = gpu();
+    let mut rng = Rng::new(34);
+    let cpu = Cpu;
+    // (rows, K, heads, kv heads, head dim, pos0, u8)
+    for &(rows, k, heads, kvh, hd, pos0, u8) in &[
+        (1usize, 4096usize, 32usize, 32usize, 128usize, 300usize, false),
+        (1, 4096, 32, 32, 128, 281, true),
+        (1, 4096, 10, 10, 128, 2047, false),
+        (1, 203, 3, 1, 64, 5, false),
+        (1, 256, 1, 3, 34, 1234, false),
+        (1, 2312, 4, 2, 32, 40, true),
+        (3, 264, 4, 4, 32, 17, false),
+        (12, 128, 4, 4, 32, 0, false),
+    ] {
+        let what = format!("rms_qkv_rope rows {rows} K {k} heads {heads}/{kvh} hd {hd} pos {pos0} u8 {u8}");
+        g.set_gemv_u8(u8);
+        let (qw, kw) = (heads * hd, kvh * hd);
+        let x: Vec<f32> = rng.vec(rows * k, 2.0).iter().map(|v| v + 0.25).collect();
+        let nw = rng.vec(k, 1.0);
+        let eps = 1e-5;
+        let ws: Vec<Vec<f32>> = [qw, kw, kw].iter().map(|&n| rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt())).collect();
+        let wc: Vec<_> = ws.iter().zip([qw, kw, kw]).map(|(w, n)| cpu.matrix_from_f32(w, n, k).unwrap()).collect();
+        let wg: Vec<_> = ws.iter().zip([qw, kw, kw]).map(|(w, n)| g.matrix_from_f32(w, n, k).unwrap()).collect();
+        let ls = [Layout::rows(qw, 0), Layout::rows(kw, pos0), Layout::rows(kw, pos0)];
+        let lens = [rows * qw, (pos0 + rows + 2) * kw, (pos0 + rows + 2) * kw];
+        // Random outside the step's rows, NaN inside: what the products must write.
+        let mut bufs: Vec<Vec<f32>> = lens.iter().map(|&l| rng.vec(l, 1.0)).collect();
+        for (b, (l, w)) in bufs.iter_mut().zip(ls.iter().zip([qw, kw, kw])) {
+            b[l.offset..l.offset + rows * w].fill(f32::NAN);
+        }
+        let spec = RopeSpec { heads, kv_heads: kvh, head_dim: hd, pos0, theta: 10000.0 };
+
+        // The CPU's two steps (inputs rounded to bf16 where the GPU takes the GEMM).
+        let mut want = bufs.clone();
+        let mut normed = vec![0.0; rows * k];
+        cpu.rms_norm(&x, 0, rows, k, &nw, eps, &mut normed).unwrap();
+        if rows > 8 {
+            normed.iter_mut().for_each(|v| *v = bf(*v));
+        }
+        let [w0, w1, w2] = &mut want[..] else { unreachable!() };
+        cpu.linear3(&normed, Layout::rows(k, 0), rows, [&wc[0], &wc[1], &wc[2]], [(&mut *w0, ls[0]), (&mut *w1, ls[1]), (w2, ls[2])]).unwrap();
+        cpu.rope_qk(w0, 0, w1, pos0, rows, heads, kvh, hd, pos0, spec.theta).unwrap();
+
+        let (xg, nwg) = (upload(g, &x), g.vector(&nw).unwrap());
+        let run = |fused: bool| -> Vec<Vec<f32>> {
+            let mut got: Vec<CudaBuf> = bufs.iter().map(|b| upload(g, b)).collect();
+            let mut ng = poisoned(g, rows * k);
+            let [g0, g1, g2] = &mut got[..] else { unreachable!() };
+            let outs = [(&mut *g0, ls[0]), (&mut *g1, ls[1]), (&mut *g2, ls[2])];
+            if fused {
+                g.rms_qkv_rope(&xg, rows, k, (&nwg, eps), &mut ng, [&wg[0], &wg[1], &wg[2]], outs, spec).unwrap();
+                let nrm = g.read(&ng, 0, rows * k).unwrap();
+                assert!(nrm.iter().all(|v| v.is_nan()), "{what}: the fused path wrote the normed rows");
+            } else {
+                g.rms_linear3(&xg, rows, k, (&nwg, eps), &mut ng, [&wg[0], &wg[1], &wg[2]], outs).unwrap();
+                g.rope_qk(g0, 0, g1, pos0, rows, heads, kvh, hd, pos0, spec.theta).unwrap();
+            }
+            got.iter().zip(lens).map(|(b, l)| g.read(b, 0, l).unwrap()).collect()
+        };
+        let (fused, steps) = (run(true), run(false));
+        let tol = 2e-5 * (k as f64).sqrt();
+        for (i, name) in ["q", "k", "v"].iter().enumerate() {
+            let (l, w) = (ls[i], [qw, kw, kw][i]);
+            let step = l.offset..l.offset + rows * w;
+            assert_close(&fused[i][step.clone()], &want[i][step.clone()], tol, &format!("{what} {name} vs CPU"));
+            assert_close(&fused[i][step.clone()], &steps[i][step.clone()], 1e-6, &format!("{what} {name} vs the GPU's two steps"));
+            let keep = |v: &[f32]| -> Vec<f32> { v.iter().enumerate().filter(|(j, _)| !step.contains(j)).map(|(_, &x)| x).collect() };
+            assert_bits(&keep(&fused[i]), &keep(&bufs[i]), &format!("{what} {name} outside the step's rows"));
+        }
+    }
+    g.set_gemv_u8(false);
+    // Rows that are not whole heads are refused, not rotated across a head's end.
+    let (xg, nwg) = (upload(g, &rng.vec(64, 1.0)), g.vector(&rng.vec(64, 1.0)).unwrap());
+    let wg: Vec<_> = (0..3).map(|_| g.matrix_from_f32(&rng.vec_bf16(64 * 64, 0.1), 64, 64).unwrap()).collect();
+    let mut bs: Vec<CudaBuf> = (0..3).map(|_| poisoned(g, 128)).collect();
+    let mut ng = poisoned(g, 64);
+    let [b0, b1, b2] = &mut bs[..] else { unreachable!() };
+    let spec = RopeSpec { heads: 2, kv_heads: 2, head_dim: 32, pos0: 0, theta: 10000.0 };
+    let outs = [(b0, Layout::cols(0, 128)), (b1, Layout::rows(64, 0)), (b2, Layout::rows(64, 0))];
+    assert!(g.rms_qkv_rope(&xg, 1, 64, (&nwg, 1e-5), &mut ng, [&wg[0], &wg[1], &wg[2]], outs, spec).is_err());
+}
+
 /// The RoPE table grows outside graph recording only: inside the table a recorded `rope_qk`
 /// replays to the eager result; past it, recording is refused with an error. Its own backend (own
 /// stream), so no other test's launches land in the graph.
@@ -486,6 +576,193 @@ fn rope_table_does_not_grow_while_recording() {
     assert_bits(&g.read(&kg, 0, k.len()).unwrap(), &wk, "recorded rope_qk k");
     // Outside recording it grows.
     g.rope_qk(&mut qg, 0, &mut kg, 0, 1, heads, kvh, hd, 5000, theta).unwrap();
+}
+
+/// `fork_join` (the vision towers' overlap): two chains of two tensor-core products on disjoint
+/// buffers, eagerly (the second on the side stream after the first) and recorded as one graph
+/// (both streams in it) replayed on fresh inputs with the outputs poisoned after recording: every
+/// output matches the CPU. Its own backend, so no other test's launches land in the graph; a
+/// second fresh backend refuses to make its side stream while recording.
+#[test]
+fn fork_join_matches_cpu_eager_and_recorded() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let cpu = Cpu;
+    let mut rng = Rng::new(35);
+    // (rows, K, N, M) of each chain: DINOv2's and SigLIP's widths at their token counts.
+    let shapes = [(261usize, 1024usize, 4096usize, 1024usize), (256, 1152, 1152, 4304)];
+    let mats: Vec<_> = shapes
+        .iter()
+        .map(|&(_, k, n, m)| {
+            let (w1, w2) = (rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt()), rng.vec_bf16(m * n, 1.0 / (n as f32).sqrt()));
+            ((g.matrix_from_f32(&w1, n, k).unwrap(), g.matrix_from_f32(&w2, m, n).unwrap()), (cpu.matrix_from_f32(&w1, n, k).unwrap(), cpu.matrix_from_f32(&w2, m, n).unwrap()))
+        })
+        .collect();
+    let mut xs: Vec<CudaBuf> = shapes.iter().map(|&(r, k, _, _)| poisoned(&g, r * k)).collect();
+    let mut ys: Vec<CudaBuf> = shapes.iter().map(|&(r, _, n, _)| poisoned(&g, r * n)).collect();
+    let mut zs: Vec<CudaBuf> = shapes.iter().map(|&(r, _, _, m)| poisoned(&g, r * m)).collect();
+    let chain = |be: &Cuda, i: usize, x: &CudaBuf, y: &mut CudaBuf, z: &mut CudaBuf| -> vla_runtime::Result<()> {
+        let ((w1, w2), _) = &mats[i];
+        let (r, k, n, m) = shapes[i];
+        be.linear(x, Layout::rows(k, 0), r, w1, None, Activation::None, None, false, y, Layout::rows(n, 0))?;
+        be.linear(y, Layout::rows(n, 0), r, w2, None, Activation::None, None, false, z, Layout::rows(m, 0))
+    };
+    let run = |g: &Cuda, xs: &[CudaBuf], ys: &mut [CudaBuf], zs: &mut [CudaBuf]| {
+        let ([y0, y1], [z0, z1]) = (ys, zs) else { unreachable!() };
+        g.fork_join(&mut |be| chain(be, 0, &xs[0], y0, z0), &mut |be| chain(be, 1, &xs[1], y1, z1))
+    };
+    // Fresh inputs, the outputs poisoned; then `go`; then every output against the CPU.
+    type Go<'a> = &'a mut dyn FnMut(&mut [CudaBuf], &mut [CudaBuf], &mut [CudaBuf]);
+    let mut check = |what: &str, xs: &mut [CudaBuf], ys: &mut [CudaBuf], zs: &mut [CudaBuf], go: Go| {
+        let inputs: Vec<Vec<f32>> = shapes.iter().map(|&(r, k, _, _)| rng.vec(r * k, 1.0)).collect();
+        for (b, x) in xs.iter_mut().zip(&inputs) {
+            g.write(b, 0, x).unwrap();
+        }
+        go(xs, ys, zs);
+        for (i, &(r, k, n, m)) in shapes.iter().enumerate() {
+            let (_, (w1, w2)) = &mats[i];
+            let xr: Vec<f32> = inputs[i].iter().map(|&v| bf(v)).collect();
+            let mut want_y = vec![0.0; r * n];
+            cpu.linear(&xr, Layout::rows(k, 0), r, w1, None, Activation::None, None, false, &mut want_y, Layout::rows(n, 0)).unwrap();
+            let got_y = g.read(&ys[i], 0, r * n).unwrap();
+            assert_close(&got_y, &want_y, 2e-5 * (k as f64).sqrt(), &format!("fork_join {what} chain {i} first product"));
+            // The second product against the CPU on the GPU's own first output (rounded as its operand).
+            let yr: Vec<f32> = got_y.iter().map(|&v| bf(v)).collect();
+            let mut want_z = vec![0.0; r * m];
+            cpu.linear(&yr, Layout::rows(n, 0), r, w2, None, Activation::None, None, false, &mut want_z, Layout::rows(m, 0)).unwrap();
+            assert_close(&g.read(&zs[i], 0, r * m).unwrap(), &want_z, 2e-5 * (n as f64).sqrt(), &format!("fork_join {what} chain {i} second product"));
+        }
+    };
+    check("eager", &mut xs, &mut ys, &mut zs, &mut |xs, ys, zs| run(&g, xs, ys, zs).unwrap());
+    assert!(g.graph_begin(0x0f0f).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
+    let recorded = run(&g, &xs, &mut ys, &mut zs);
+    g.graph_end(0x0f0f).unwrap();
+    recorded.unwrap();
+    check("recorded", &mut xs, &mut ys, &mut zs, &mut |_, ys, zs| {
+        for b in ys.iter_mut().chain(zs.iter_mut()) {
+            g.fill_bits(b, NAN_BITS).unwrap();
+        }
+        assert!(g.graph_replay(0x0f0f).unwrap());
+    });
+
+    let fresh = Cuda::new(0).unwrap();
+    assert!(fresh.graph_begin(0x0f10).unwrap());
+    let e = fresh.fork_join(&mut |_| Ok(()), &mut |_| Ok(())).expect_err("a side stream was made while recording").to_string();
+    let _ = fresh.graph_end(0x0f10);
+    assert!(e.contains("outside graph recording"), "{e}");
+}
+
+/// One decode layer's weights and KV cache on a backend (`decode_chain`).
+struct ChainLayer<B: Backend> {
+    norm1: B::Vector,
+    norm2: B::Vector,
+    m: Vec<B::Mat>, // q, k, v, o, gate, up, down
+    kc: B::Buf,
+    vc: B::Buf,
+}
+
+/// (d, heads, kv heads, head dim, MLP, cache rows) of the chain.
+const CHAIN: (usize, usize, usize, usize, usize, usize) = (512, 4, 2, 128, 1380, 64);
+
+fn chain_layers<B: Backend>(be: &B, seed: &[(Vec<f32>, Vec<f32>, Vec<Vec<f32>>, Vec<f32>, Vec<f32>)]) -> Vec<ChainLayer<B>> {
+    let (d, heads, kvh, hd, f, _) = CHAIN;
+    let shapes = [(heads * hd, d), (kvh * hd, d), (kvh * hd, d), (d, heads * hd), (f, d), (f, d), (d, f)];
+    seed.iter()
+        .map(|(n1, n2, ms, kc, vc)| {
+            let mut kb = be.alloc(kc.len()).unwrap();
+            be.write(&mut kb, 0, kc).unwrap();
+            let mut vb = be.alloc(vc.len()).unwrap();
+            be.write(&mut vb, 0, vc).unwrap();
+            ChainLayer {
+                norm1: be.vector(n1).unwrap(),
+                norm2: be.vector(n2).unwrap(),
+                m: ms.iter().zip(shapes).map(|(w, (r, c))| be.matrix_from_f32(w, r, c).unwrap()).collect(),
+                kc: kb,
+                vc: vb,
+            }
+        })
+        .collect()
+}
+
+/// Decode steps at positions `pos0..pos0 + steps` through every layer, as model/llama.rs runs a
+/// layer (norm + q|k|v + RoPE, attention, o + residual, norm + gate|up, down + residual), on `h`.
+fn decode_chain<B: Backend>(be: &B, layers: &mut [ChainLayer<B>], h: &mut B::Buf, scratch: &mut [B::Buf; 4], pos0: usize, steps: usize) {
+    let (d, heads, kvh, hd, f, _) = CHAIN;
+    let [a, q, o, mlp] = scratch;
+    for pos in pos0..pos0 + steps {
+        for l in layers.iter_mut() {
+            let (qw, kw) = (heads * hd, kvh * hd);
+            let outs = [(&mut *q, Layout::rows(qw, 0)), (&mut l.kc, Layout::rows(kw, pos)), (&mut l.vc, Layout::rows(kw, pos))];
+            let rope = RopeSpec { heads, kv_heads: kvh, head_dim: hd, pos0: pos, theta: 10000.0 };
+            be.rms_qkv_rope(h, 1, d, (&l.norm1, 1e-5), a, [&l.m[0], &l.m[1], &l.m[2]], outs, rope).unwrap();
+            let shape = AttentionShape { q_rows: 1, kv_rows: pos + 1, num_heads: heads, num_kv_heads: kvh, head_dim: hd, causal_offset: Some(pos), scale: 1.0 / (hd as f32).sqrt() };
+            be.attention(q, Layout::rows(qw, 0), &l.kc, Layout::rows(kw, 0), &l.vc, Layout::rows(kw, 0), shape, o).unwrap();
+            be.linear(o, Layout::rows(qw, 0), 1, &l.m[3], None, Activation::None, None, true, h, Layout::rows(d, 0)).unwrap();
+            be.rms_gate_up_silu(h, 1, d, (&l.norm2, 1e-5), a, &l.m[4], &l.m[5], mlp).unwrap();
+            be.linear(mlp, Layout::rows(f, 0), 1, &l.m[6], None, Activation::None, None, true, h, Layout::rows(d, 0)).unwrap();
+        }
+    }
+}
+
+/// Programmatic dependent launch (`set_pdl`, Hopper) changes only when a kernel may start, never
+/// what it computes: three decode steps through three layers give the same bits with it off and
+/// on, eagerly and recorded as a graph, and match the CPU. A kernel that read its predecessor's
+/// output before `pdl_wait` would read stale values and break the bit equality.
+#[test]
+fn pdl_decode_chain_matches_plain_and_cpu() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let mut rng = Rng::new(36);
+    let (d, heads, kvh, hd, f, rows) = CHAIN;
+    let (pos0, steps) = (37, 3);
+    let shapes = [(heads * hd, d), (kvh * hd, d), (kvh * hd, d), (d, heads * hd), (f, d), (f, d), (d, f)];
+    let seed: Vec<_> = (0..3)
+        .map(|_| {
+            let ms: Vec<Vec<f32>> = shapes.iter().map(|&(r, c)| rng.vec_bf16(r * c, 1.0 / (c as f32).sqrt())).collect();
+            (rng.vec(d, 1.0), rng.vec(d, 1.0), ms, rng.vec(rows * kvh * hd, 1.0), rng.vec(rows * kvh * hd, 1.0))
+        })
+        .collect();
+    let h0: Vec<f32> = rng.vec(d, 2.0).iter().map(|v| v + 0.25).collect();
+    let widths = [d, heads * hd, heads * hd, f];
+
+    let cpu = Cpu;
+    let mut cl = chain_layers(&cpu, &seed);
+    let mut ch = h0.clone();
+    let mut cs = widths.map(|w| vec![0.0f32; w]);
+    decode_chain(&cpu, &mut cl, &mut ch, &mut cs, pos0, steps);
+
+    let mut gl = chain_layers(&g, &seed);
+    let mut gh = upload(&g, &h0);
+    let mut gs = widths.map(|w| poisoned(&g, w));
+    let run = |g: &Cuda, gl: &mut Vec<ChainLayer<Cuda>>, gh: &mut CudaBuf, gs: &mut [CudaBuf; 4], go: &mut dyn FnMut(&mut Vec<ChainLayer<Cuda>>, &mut CudaBuf, &mut [CudaBuf; 4])| {
+        // The same starting state every time: h and the cache rows the steps write.
+        g.write(gh, 0, &h0).unwrap();
+        for (l, (_, _, _, kc, vc)) in gl.iter_mut().zip(&seed) {
+            g.write(&mut l.kc, 0, kc).unwrap();
+            g.write(&mut l.vc, 0, vc).unwrap();
+        }
+        go(gl, gh, gs);
+        let kv: Vec<f32> = gl.iter().flat_map(|l| [g.read(&l.kc, 0, rows * kvh * hd).unwrap(), g.read(&l.vc, 0, rows * kvh * hd).unwrap()].concat()).collect();
+        (g.read(gh, 0, d).unwrap(), kv)
+    };
+    g.set_pdl(false);
+    let plain = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps));
+    assert_close(&plain.0, &ch, 1e-4, "decode chain, plain launches vs CPU");
+    let ckv: Vec<f32> = cl.iter().flat_map(|l| [l.kc.clone(), l.vc.clone()].concat()).collect();
+    assert_close(&plain.1, &ckv, 1e-4, "decode chain KV cache, plain launches vs CPU");
+    g.set_pdl(true);
+    let early = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps));
+    assert_bits(&early.0, &plain.0, "decode chain h, programmatic launches vs plain");
+    assert_bits(&early.1, &plain.1, "decode chain KV cache, programmatic launches vs plain");
+    let recorded = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
+        assert!(g.graph_begin(0x0d0d).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
+        decode_chain(&g, gl, gh, gs, pos0, steps);
+        g.graph_end(0x0d0d).unwrap();
+        // Recording ran nothing: the replay starts from the state `run` just wrote.
+        assert!(g.graph_replay(0x0d0d).unwrap());
+    });
+    assert_bits(&recorded.0, &plain.0, "decode chain h, programmatic launches recorded vs plain");
+    assert_bits(&recorded.1, &plain.1, "decode chain KV cache, programmatic launches recorded vs plain");
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -975,7 +1252,7 @@ mod timing {
     use super::*;
     use vla_runtime::backend::cuda::cudarc::cublas::{CudaBlas, Gemm, GemmConfig};
     use vla_runtime::backend::cuda::cudarc::cublas::sys::cublasOperation_t;
-    use vla_runtime::backend::cuda::cudarc::driver::sys::{CUevent_flags, CUgraphInstantiate_flags, CUstreamCaptureMode};
+    use vla_runtime::backend::cuda::cudarc::driver::sys::CUevent_flags;
     use vla_runtime::backend::cuda::CudaMat;
 
     fn median(mut v: Vec<f64>) -> f64 {
@@ -1006,16 +1283,20 @@ mod timing {
         median(v)
     }
 
-    /// `f` run once (warm-up: tuner, tables), then recorded on the stream as a CUDA graph, uploaded.
-    fn record(g: &Cuda, f: &mut dyn FnMut()) -> vla_runtime::backend::cuda::cudarc::driver::CudaGraph {
+    /// `f` run once (warm-up: tuner, tables), then recorded as the backend's graph `key` (through
+    /// `graph_begin`, so what the backend overlaps on its second stream is overlapped in the graph
+    /// too, as in a recorded action); replay with `replay(g, key)`.
+    fn record(g: &Cuda, key: u64, f: &mut dyn FnMut()) -> u64 {
         f();
         g.synchronize().unwrap();
-        let st = g.stream();
-        st.begin_capture(CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL).unwrap();
+        assert!(g.graph_begin(key).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): the timing needs it on");
         f();
-        let graph = st.end_capture(CUgraphInstantiate_flags(0)).unwrap().unwrap();
-        graph.upload().unwrap();
-        graph
+        g.graph_end(key).unwrap();
+        key
+    }
+
+    fn replay(g: &Cuda, key: u64) {
+        assert!(g.graph_replay(key).unwrap(), "graph {key:#x} is missing");
     }
 
     struct Layer {
@@ -1127,8 +1408,8 @@ mod timing {
                 if gemv_only {
                     g.linear3(&a, dense, rows, [&l.q, &l.k, &l.v], outs).unwrap();
                 } else {
-                    g.rms_linear3(h, rows, d, (&norm, 1e-6), &mut a, [&l.q, &l.k, &l.v], outs).unwrap();
-                    g.rope_qk(&mut q, 0, &mut l.kc, pos0, rows, heads, heads, hd, pos0, 10000.0).unwrap();
+                    let rope = RopeSpec { heads, kv_heads: heads, head_dim: hd, pos0, theta: 10000.0 };
+                    g.rms_qkv_rope(h, rows, d, (&norm, 1e-6), &mut a, [&l.q, &l.k, &l.v], outs, rope).unwrap();
                     let shape = AttentionShape {
                         q_rows: rows,
                         kv_rows: pos0 + rows,
@@ -1167,6 +1448,13 @@ mod timing {
         let t_prefill = time_ms(g, 2, 10, &mut |_| forward(t, 0, &mut layers, &mut h, false));
         let prefill_flops = 2.0 * t as f64 * (nl * (4 * d * d + 3 * d * f)) as f64 + 4.0 * (d * nl) as f64 * (t * (t + 1) / 2) as f64;
         line(format!("7B prefill T={t}: {t_prefill:.2} ms ({:.0} TFLOP/s)", prefill_flops / t_prefill / 1e9));
+        // Recorded, the q, k and v products overlap on the backend's two streams.
+        let graph = record(g, 0x7b02, &mut || forward(t, 0, &mut layers, &mut h, false));
+        let t_prefill_graph = time_ms(g, 2, 10, &mut |_| replay(g, graph));
+        line(format!(
+            "7B prefill T={t} (CUDA graph replay, q|k|v on two streams): {t_prefill_graph:.2} ms ({:.0} TFLOP/s)",
+            prefill_flops / t_prefill_graph / 1e9
+        ));
         let t_dec = time_ms(g, 3, 20, &mut |_| {
             g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
             forward(1, t, &mut layers, &mut h, false)
@@ -1185,11 +1473,11 @@ mod timing {
             100.0 * bytes_step / t_gemv / 1e6 / copy_bw
         ));
         // The same decode step recorded as a CUDA graph and replayed.
-        let graph = record(g, &mut || {
+        let graph = record(g, 0x7b01, &mut || {
             g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
             forward(1, t, &mut layers, &mut h, false);
         });
-        let t_graph = time_ms(g, 3, 20, &mut |_| graph.launch().unwrap());
+        let t_graph = time_ms(g, 3, 20, &mut |_| replay(g, graph));
         line(format!(
             "7B decode step (CUDA graph replay): {t_graph:.3} ms = {:.1} % of copy bandwidth; 6 steps {:.2} ms",
             100.0 * bytes_step / t_graph / 1e6 / copy_bw,
@@ -1203,8 +1491,8 @@ mod timing {
             let mut small = make_layers(g, 8, ph, pf, max_seq, 5000);
             let bytes = 2.0 * 8.0 * (4 * ph * hd * d + 3 * d * pf) as f64;
             g.synchronize().unwrap();
-            let graph = record(g, &mut || forward_layers(1, t, &mut small, &mut h, false, false));
-            let tg = time_ms(g, 3, 20, &mut |_| graph.launch().unwrap());
+            let graph = record(g, 0x7b10 + ph as u64, &mut || forward_layers(1, t, &mut small, &mut h, false, false));
+            let tg = time_ms(g, 3, 20, &mut |_| replay(g, graph));
             let tp = time_ms(g, 3, 20, &mut |_| forward_layers(1, t, &mut small, &mut h, true, false));
             line(format!(
                 "pruned decode layer, {name} ({ph} heads, MLP {pf}, {:.1} MB): graph {:.1} µs/layer = {:.1} % of copy; products only (eager) {:.1} µs/layer = {:.1} % of copy",
@@ -1243,6 +1531,14 @@ mod timing {
         });
         let bytes = 2.0 * (3 * d * d) as f64;
         line(format!("  GEMV RMSNorm + q|k|v (one launch) 3×4096×4096: {:.1} µs = {:.0} GB/s ({:.1} % of copy)", tm * 1e3, bytes / tm / 1e6, 100.0 * bytes / tm / 1e6 / copy_bw));
+        // The same with q and k stored rotated (what a decode step runs).
+        let tm = time_ms(g, 3, 32, &mut |i| {
+            let l = &mut layers[i % nl];
+            let outs = [(&mut q, Layout::rows(d, 0)), (&mut l.kc, Layout::rows(d, t)), (&mut l.vc, Layout::rows(d, t))];
+            let rope = RopeSpec { heads, kv_heads: heads, head_dim: hd, pos0: t, theta: 10000.0 };
+            g.rms_qkv_rope(&h, 1, d, (&norm, 1e-6), &mut a, [&l.q, &l.k, &l.v], outs, rope).unwrap()
+        });
+        line(format!("  GEMV RMSNorm + q|k|v + RoPE (one launch) 3×4096×4096: {:.1} µs = {:.0} GB/s ({:.1} % of copy)", tm * 1e3, bytes / tm / 1e6, 100.0 * bytes / tm / 1e6 / copy_bw));
         let tm = time_ms(g, 3, 20, &mut |_| {
             g.linear(&x, Layout::rows(d, 0), 1, &lm_head, None, Activation::None, None, false, &mut logits, Layout::rows(vocab, 0)).unwrap()
         });

@@ -512,6 +512,7 @@ VLA_DEVICE void ld_dpl(const float* p, float* v) {
 template <int DPL>
 VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
     pdl_trigger();  // the output projection after it starts its weight prefetch
+    pdl_wait();     // launched programmatically on Hopper: q, k and v come from the kernel before
     constexpr int KU = 8, NW = 4, HD = DPL * 32;
     __shared__ float wm[NW], wl[NW];
     __shared__ float wacc[NW][HD];

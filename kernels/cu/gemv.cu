@@ -6,6 +6,9 @@
 // NORM (decode): x is the raw residual row and the product is of its RMSNorm, nw ⊙ x / rms(x):
 // every warp reads the whole row anyway, so it sums the squares along the way and scales its dot
 // product by 1 / rms at the end, which saves the norm's launch and its output pass.
+// ROPE (decode's q and k in gemv3): each warp computes the two rows of one rotation pair, n and
+// n + hd/2 of a head, the way DUAL computes gate and up, and stores them rotated: one launch and
+// one pass over q and k fewer than a separate `rope_qk`.
 
 struct GemvParams {
     const float* X;    // row r at X + r * ldx
@@ -98,13 +101,23 @@ VLA_DEVICE void gemv_round(const GemvParams& p, const bf16_t* w, const bf16_t* w
 
 // U: 16-byte chunks in flight per lane and matrix. 4 by default; the `_u8` kernels (one row, one
 // matrix) take 8, a 4096-wide row in two rounds. Which is faster is measured (VLA_GEMV_U8).
-template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool REST_ROUND>
-VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
+// ROPE's table and positions: (cos, sin) of position pos0 + r, pair i at cs[(pos0 + r) * hd/2 + i].
+struct RopeArgs {
+    const float2* cs;
+    int hd, pos0;
+};
+
+template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool REST_ROUND, bool ROPE = false>
+VLA_DEVICE void gemv_body(const GemvParams& p, int block, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
+    static_assert(!ROPE || DUAL, "ROPE computes its pairs on the DUAL path");
     const int lane = threadIdx.x & 31;
-    const int n = block * (blockDim.x >> 5) + (threadIdx.x >> 5);
-    if (n >= p.N) return;
+    const int warp = block * (blockDim.x >> 5) + (threadIdx.x >> 5);
+    // ROPE: warp w takes pair w % (hd/2) of head w / (hd/2); its second row is half a head on.
+    const int half = ROPE ? ra.hd >> 1 : 0;
+    const int n = ROPE ? (warp / half) * ra.hd + warp % half : warp;
+    if (ROPE ? warp >= (p.N >> 1) : n >= p.N) return;
     const bf16_t* w = p.W + (size_t)n * p.ldw;
-    const bf16_t* w2 = DUAL ? p.W2 + (size_t)n * p.ldw : nullptr;
+    const bf16_t* w2 = ROPE ? w + (size_t)half * p.ldw : DUAL ? p.W2 + (size_t)n * p.ldw : nullptr;
     // Launched programmatically on Hopper: the weights do not depend on the previous kernel, so
     // the warp pulls the part of its row its first loads read (2 KB) into L2 while that kernel
     // finishes, then waits for x. (Prefetching whole rows overflowed L2 with the rows of every
@@ -158,7 +171,12 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block) {
             const float s2 = DUAL ? warp_sum(acc2[r]) * inv : 0.0f;
             if (lane == 0) {
                 float* y = p.Y + (size_t)r * p.ldy + n;
-                if (DUAL) *y = silu(s) * s2;
+                if (ROPE) {
+                    // Explicitly rounded, as `rope` and the CPU reference rotate: the same bits.
+                    const float2 cs = ra.cs[(size_t)(ra.pos0 + r) * half + (n % ra.hd)];
+                    y[0] = __fsub_rn(__fmul_rn(s, cs.x), __fmul_rn(s2, cs.y));
+                    y[half] = __fadd_rn(__fmul_rn(s2, cs.x), __fmul_rn(s, cs.y));
+                } else if (DUAL) *y = silu(s) * s2;
                 else store_out(p.ep, y, apply_epilogue(p.ep, s, n));
             }
         }
@@ -182,11 +200,13 @@ VLA_GEMV(gemv_dual_r1_rn, 1, 4, true, true, true)
 VLA_GEMV(gemv_dual_r8_rn, 8, 4, true, true, true)
 
 // Three products of one input in one launch (decode's q, k, v): the blocks are split between the
-// matrices in order, `blocks[i]` each, so the tail of one overlaps the start of the next.
+// matrices in order, `blocks[i]` each, so the tail of one overlaps the start of the next. Matrices
+// with bit i of `rope` set (q and k) are heads of `hd` rows rotated at positions pos0 + r.
 struct Gemv3Params {
     GemvParams m[3];
+    const float2* cs;  // rope: the (cos, sin) table
     int blocks[3];
-    int pad;
+    int rope, hd, pos0;
 };
 
 template <int R, int U, bool NORM>
@@ -196,7 +216,9 @@ VLA_DEVICE void gemv3_body(const Gemv3Params& p) {
         b -= p.blocks[i];
         ++i;
     }
-    gemv_body<R, U, false, true, NORM, false>(p.m[i], b);
+    // Rotated matrices take 4 chunks in flight whatever U is: they stream two rows per warp.
+    if ((p.rope >> i) & 1) gemv_body<R, 4, true, true, NORM, false, true>(p.m[i], b, RopeArgs{p.cs, p.hd, p.pos0});
+    else gemv_body<R, U, false, true, NORM, false>(p.m[i], b);
 }
 
 #define VLA_GEMV3(name, R, U, NORM) \
@@ -209,5 +231,5 @@ VLA_GEMV3(gemv3_r1_rn_u8, 1, 8, true)
 VLA_GEMV3(gemv3_r8_rn, 8, 4, true)
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
-static_assert(sizeof(Gemv3Params) == 304, "Gemv3Params layout");
+static_assert(sizeof(Gemv3Params) == 320, "Gemv3Params layout");
 static_assert(sizeof(GemvParams) == 96, "GemvParams layout");

@@ -12,11 +12,19 @@ echo "== tests (left $(left))" >> $S
 TT=$(left); TT=$(( TT > 220 ? 200 : TT - 20 ))
 timeout $TT $B/cuda_backend --test-threads=1 --nocapture > $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
 grep -E "test result|panicked|FAILED|gpu tokens" $OUT/tests.log | head -20 >> $S
+# Features new since the last device run stay off for the timings if their test did not run or
+# panicked (with --nocapture the test's output splits its "... ok" line; a panic names the test).
+passed() { grep -q "^test $1 \.\.\. " $OUT/tests.log && ! grep -q "'$1' .*panicked" $OUT/tests.log; }
+passed fork_join_matches_cpu_eager_and_recorded || export VLA_STREAMS=1
+passed rms_qkv_rope_matches_cpu || export VLA_ROPE_IN_GEMV=0
+NO_PDL=0; passed pdl_decode_chain_matches_plain_and_cpu || NO_PDL=1
+echo "knobs: VLA_STREAMS=${VLA_STREAMS:-2} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} (PDL variants skipped: $NO_PDL)" >> $S
 best=""; best_ms=1e9
 for v in "0 0" "1 0" "0 1" "1 1"; do
   [ "$v" = "1 1" ] && [ $(left) -lt 400 ] && continue  # the combination only when time allows
   [ "$v" != "0 0" ] && [ $(left) -lt 330 ] && continue  # keep time for table3
   [ $(left) -lt 100 ] && continue
+  [ $NO_PDL = 1 ] && [ "${v%% *}" = 1 ] && continue
   set -- $v
   echo "== timing VLA_PDL=$1 VLA_GEMV_U8=$2 (left $(left))" >> $S
   # The first run times everything (GEMM tile sweep included); the others only what they change.

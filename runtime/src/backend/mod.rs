@@ -42,6 +42,17 @@ impl Layout {
     }
 }
 
+/// The rotary embedding of a decoder layer's queries and keys: `heads` and `kv_heads` heads of
+/// `head_dim`, at positions `pos0..pos0+rows`.
+#[derive(Debug, Clone, Copy)]
+pub struct RopeSpec {
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+    pub pos0: usize,
+    pub theta: f32,
+}
+
 /// Shape of one attention call.
 #[derive(Debug, Clone, Copy)]
 pub struct AttentionShape {
@@ -147,6 +158,33 @@ pub trait Backend {
     ) -> Result<()> {
         self.rms_norm(x, 0, rows, dim, norm.0, norm.1, normed)?;
         self.linear3(normed, Layout::rows(dim, 0), rows, ws, outs)
+    }
+
+    /// [`Backend::rms_linear3`] into a layer's queries, keys and values, then [`Backend::rope_qk`]
+    /// of the queries and keys. q and k are whole dense rows (`Layout::rows`) of `heads × head_dim`
+    /// and `kv_heads × head_dim`. A backend may rotate inside the products (CUDA: the decode GEMV
+    /// stores each rotation pair rotated).
+    #[allow(clippy::too_many_arguments)]
+    fn rms_qkv_rope(
+        &self,
+        x: &Self::Buf,
+        rows: usize,
+        dim: usize,
+        norm: (&Self::Vector, f32),
+        normed: &mut Self::Buf,
+        ws: [&Self::Mat; 3],
+        outs: [(&mut Self::Buf, Layout); 3],
+        rope: RopeSpec,
+    ) -> Result<()> {
+        rms_qkv_rope_each(self, x, rows, dim, norm, normed, ws, outs, rope)
+    }
+
+    /// Runs `a`, then `b` (only if `a` succeeded); neither may touch the other's outputs, because
+    /// a backend may run them at the same time (CUDA: `b` on a second stream, overlapping `a` in
+    /// recorded graphs: each vision tower fills only part of the GPU).
+    fn fork_join(&self, a: &mut dyn FnMut(&Self) -> Result<()>, b: &mut dyn FnMut(&Self) -> Result<()>) -> Result<()> {
+        a(self)?;
+        b(self)
     }
 
     /// [`Backend::layer_norm`] of dense rows `0..rows` of `x` into `normed`, then a
@@ -308,6 +346,37 @@ pub(crate) fn extent(l: Layout, rows: usize, cols: usize) -> usize {
     } else {
         l.offset + (rows - 1) * l.stride + cols
     }
+}
+
+/// [`Backend::rms_qkv_rope`] as its two steps.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn rms_qkv_rope_each<B: Backend + ?Sized>(
+    be: &B,
+    x: &B::Buf,
+    rows: usize,
+    dim: usize,
+    norm: (&B::Vector, f32),
+    normed: &mut B::Buf,
+    ws: [&B::Mat; 3],
+    outs: [(&mut B::Buf, Layout); 3],
+    rope: RopeSpec,
+) -> Result<()> {
+    let [(q, ql), (k, kl), (v, vl)] = outs;
+    let (q0, k0) = (rope_row0(ql, rope.heads, rope.head_dim, "q")?, rope_row0(kl, rope.kv_heads, rope.head_dim, "k")?);
+    be.rms_linear3(x, rows, dim, norm, normed, ws, [(&mut *q, ql), (&mut *k, kl), (v, vl)])?;
+    be.rope_qk(q, q0, k, k0, rows, rope.heads, rope.kv_heads, rope.head_dim, rope.pos0, rope.theta)
+}
+
+/// The first row of a rotated tensor's layout, which must be whole dense rows of `heads × head_dim`.
+pub(crate) fn rope_row0(l: Layout, heads: usize, head_dim: usize, what: &str) -> Result<usize> {
+    let width = heads * head_dim;
+    if l.stride != width || !l.offset.is_multiple_of(width.max(1)) {
+        return Err(crate::error::Error::Input(format!(
+            "rotated {what}: rows must be dense {heads} × {head_dim} = {width} wide from a row start (offset {}, stride {})",
+            l.offset, l.stride
+        )));
+    }
+    Ok(l.offset.checked_div(width).unwrap_or(0))
 }
 
 /// [`Backend::linear3`] as three plain [`Backend::linear`]s (the default, and a backend's fallback).

@@ -2,7 +2,7 @@
 //! and MLP channels (a DWIP-pruned checkpoint), and a layer with zero heads or zero channels keeps
 //! only its residual path. The KV cache is sized per layer by that layer's KV heads.
 
-use crate::backend::{Activation, AttentionShape, Backend, Layout};
+use crate::backend::{Activation, AttentionShape, Backend, Layout, RopeSpec};
 use crate::config::{LayerSpec, LlmSpec};
 use crate::error::{Error, Result};
 use crate::model::weights::Weights;
@@ -226,7 +226,7 @@ impl<B: Backend> Llama<B> {
         let (qw, kw, f) = (l.spec.num_heads * hd, l.spec.num_kv_heads * hd, l.spec.intermediate);
         let dense = Layout::rows(d, 0);
         if qw > 0 {
-            be.rms_linear3(
+            be.rms_qkv_rope(
                 &st.h,
                 rows,
                 d,
@@ -234,10 +234,8 @@ impl<B: Backend> Llama<B> {
                 &mut st.a,
                 [&l.q, &l.k, &l.v],
                 [(&mut st.q, Layout::rows(qw, 0)), (&mut st.k_cache[i], Layout::rows(kw, pos0)), (&mut st.v_cache[i], Layout::rows(kw, pos0))],
+                RopeSpec { heads: l.spec.num_heads, kv_heads: l.spec.num_kv_heads, head_dim: hd, pos0, theta: s.rope_theta as f32 },
             )?;
-            let theta = s.rope_theta as f32;
-            let (nh, nkv) = (l.spec.num_heads, l.spec.num_kv_heads);
-            be.rope_qk(&mut st.q, 0, &mut st.k_cache[i], pos0, rows, nh, nkv, hd, pos0, theta)?;
             let shape = AttentionShape {
                 q_rows: rows,
                 kv_rows: pos0 + rows,

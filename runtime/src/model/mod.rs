@@ -189,12 +189,23 @@ impl<B: Backend> OpenVla<B> {
     /// The towers and the projector over the pixels already in `ws.pixels`.
     fn image_embeddings_observed(&self, be: &B, ws: &mut Workspace<B>, mut clock: Option<&mut PhaseClock>) -> Result<bool> {
         let vision_dim = self.spec.projector.dims[0];
+        let overlap = clock.is_none() && self.towers.len() > 1;
+        if overlap {
+            // The first tower alongside the others (the backend may overlap them), then the features.
+            let (t0, rest) = self.towers.split_at(1);
+            let (s0, srest) = ws.towers.split_at_mut(1);
+            let pixels = &ws.pixels;
+            be.fork_join(&mut |be| t0[0].forward_hidden(be, pixels, 0, &mut s0[0]), &mut |be| {
+                rest.iter().zip(srest.iter_mut()).enumerate().try_for_each(|(i, (t, s))| t.forward_hidden(be, pixels, 3 * (i + 1), s))
+            })?;
+        }
         let mut col = 0;
-        let mut c0 = 0;
         for (i, (t, s)) in self.towers.iter().zip(ws.towers.iter_mut()).enumerate() {
-            t.forward(be, &ws.pixels, c0, s, &mut ws.features, col, vision_dim)?;
+            if !overlap {
+                t.forward_hidden(be, &ws.pixels, 3 * i, s)?;
+            }
+            t.write_features(be, s, &mut ws.features, col, vision_dim)?;
             col += t.cfg.embed_dim;
-            c0 += 3;
             mark(&mut clock, be, Phase::Tower(i))?;
         }
         let in_a = self.projector.forward(be, &ws.features, self.num_patches(), &mut ws.proj_a, &mut ws.proj_b)?;

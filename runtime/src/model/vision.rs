@@ -92,19 +92,16 @@ impl<B: Backend> Tower<B> {
         })
     }
 
-    /// Runs the tower on channels `c0..c0+3` of `pixels` and writes the patch features into columns
-    /// `col0..col0+embed_dim` of `out` (rows of `out_stride`).
-    #[allow(clippy::too_many_arguments)]
-    pub fn forward(
-        &self,
-        be: &B,
-        pixels: &B::Buf,
-        c0: usize,
-        s: &mut TowerScratch<B>,
-        out: &mut B::Buf,
-        col0: usize,
-        out_stride: usize,
-    ) -> Result<()> {
+    /// The patch features of the last [`Tower::forward_hidden`] into columns `col0..col0+embed_dim`
+    /// of `out` (rows of `out_stride`).
+    pub fn write_features(&self, be: &B, s: &TowerScratch<B>, out: &mut B::Buf, col0: usize, out_stride: usize) -> Result<()> {
+        let c = &self.cfg;
+        let d = c.embed_dim;
+        be.copy(&s.h, Layout::rows(d, c.num_prefix_tokens()), c.num_patches(), d, out, Layout::cols(col0, out_stride))
+    }
+
+    /// The tower on channels `c0..c0+3` of `pixels`, its output rows left in the scratch.
+    pub fn forward_hidden(&self, be: &B, pixels: &B::Buf, c0: usize, s: &mut TowerScratch<B>) -> Result<()> {
         let c = &self.cfg;
         let (d, np, pre) = (c.embed_dim, c.num_patches(), c.num_prefix_tokens());
         let n = np + pre;
@@ -147,6 +144,6 @@ impl<B: Backend> Tower<B> {
             be.layer_norm_linear(&s.h, n, d, norm2, &mut s.a, &b.fc1.0, Some(&b.fc1.1), Activation::Gelu, &mut s.mlp, mlp_l)?;
             be.linear(&s.mlp, Layout::rows(c.mlp_hidden_dim, 0), n, &b.fc2.0, Some(&b.fc2.1), Activation::None, b.ls2.as_ref(), true, &mut s.h, dense)?;
         }
-        be.copy(&s.h, Layout::rows(d, pre), np, d, out, Layout::cols(col0, out_stride))
+        Ok(())
     }
 }

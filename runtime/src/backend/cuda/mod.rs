@@ -24,7 +24,7 @@ use std::sync::{Arc, Mutex};
 
 use cudarc::driver::sys::{CUgraphInstantiate_flags, CUstreamCaptureMode};
 use cudarc::driver::{
-    CudaContext, CudaFunction, CudaGraph, CudaSlice, CudaStream, DevicePtr, DeviceRepr, LaunchConfig, PushKernelArg,
+    CudaContext, CudaEvent, CudaFunction, CudaGraph, CudaSlice, CudaStream, DevicePtr, DeviceRepr, LaunchConfig, PushKernelArg,
 };
 use half::bf16;
 use tracing::debug;
@@ -35,7 +35,7 @@ pub use device::DeviceInfo;
 use params::*;
 
 use super::rope::RopeFreqs;
-use super::{extent, Activation, AttentionShape, Backend, Layout};
+use super::{extent, Activation, AttentionShape, Backend, Layout, RopeSpec};
 use crate::checkpoint::{Dtype, TensorRef};
 use crate::error::{Error, Result};
 
@@ -134,7 +134,7 @@ pub struct Cuda {
     attn_tickets: CudaSlice<u32>,
     /// Decode products launched programmatically on Hopper: opt-in (`VLA_PDL=1`) until a device
     /// run measures the bounded prefetch against plain launches (docs/performance.md, run 9).
-    pdl: bool,
+    pdl: AtomicBool,
     /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4
     /// (`VLA_GEMV_U8=1`, or [`Cuda::set_gemv_u8`]), until a device run says which is faster.
     gemv_u8: AtomicBool,
@@ -142,6 +142,19 @@ pub struct Cuda {
     /// [`RopeFreqs::table`]. Grown (never rewritten) outside graph recording; replaced tables are
     /// kept alive because recorded graphs point at them.
     rope_tables: Mutex<HashMap<(u32, usize), Scratch<f32>>>,
+    /// The second stream of [`Backend::fork_join`], made at the first fork; `VLA_STREAMS=1` keeps
+    /// everything on one stream.
+    side: Mutex<Option<Arc<Side>>>,
+    two_streams: bool,
+    /// Decode q and k stored rotated by their GEMV (`VLA_ROPE_IN_GEMV=0`: a separate `rope_qk`).
+    rope_in_gemv: bool,
+}
+
+/// A second stream's backend and the two events that order it against the first stream.
+struct Side {
+    be: Cuda,
+    fork: CudaEvent,
+    join: CudaEvent,
 }
 
 /// Positions a RoPE table covers at least (a decode context is rarely longer: it then grows once).
@@ -256,14 +269,23 @@ impl Cuda {
     /// from the disk cache) every kernel for the GPU's architecture. Errors if there is no driver, no
     /// GPU, no such ordinal, no NVRTC, or a kernel does not compile.
     pub fn new(ordinal: usize) -> Result<Cuda> {
-        let o = device::open(ordinal)?;
+        let c = Cuda::on_stream(device::open(ordinal)?)?;
+        // An experiment knob: every tensor-core product on one tile (see `tiles`).
+        if let Ok(t) = std::env::var("VLA_GEMM_TILE") {
+            c.force_gemm_tile(Some(&t))?;
+        }
+        Ok(c)
+    }
+
+    /// A backend on the opened context and stream, with its own scratch buffers.
+    fn on_stream(o: device::Opened) -> Result<Cuda> {
         let err_flag = o.stream.alloc_zeros::<u32>(1).map_err(|e| err(format!("allocating the error flag: {e}")))?;
         let live = o.stream.alloc_zeros::<f32>(SCRATCH_FLOATS).map_err(|e| err(format!("allocating attention scratch: {e}")))?;
         let a16 = o.stream.alloc_zeros::<u16>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
         let partial = o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
         let tune_out = o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
         let attn_tickets = o.stream.alloc_zeros::<u32>(ATTN_TICKETS).map_err(|e| err(format!("allocating attention counters: {e}")))?;
-        let c = Cuda {
+        Ok(Cuda {
             ctx: o.ctx,
             stream: o.stream,
             funcs: o.funcs,
@@ -279,15 +301,40 @@ impl Cuda {
             gemm_autotune: std::env::var("VLA_GEMM_AUTOTUNE").map(|v| v != "0").unwrap_or(true),
             tune_out: Mutex::new(Scratch { live: tune_out, retired: Vec::new() }),
             attn_tickets,
-            pdl: std::env::var("VLA_PDL").map(|v| v == "1").unwrap_or(false),
+            pdl: AtomicBool::new(std::env::var("VLA_PDL").is_ok_and(|v| v == "1")),
             gemv_u8: AtomicBool::new(std::env::var("VLA_GEMV_U8").is_ok_and(|v| v == "1")),
             rope_tables: Mutex::new(HashMap::new()),
-        };
-        // An experiment knob: every tensor-core product on one tile (see `tiles`).
-        if let Ok(t) = std::env::var("VLA_GEMM_TILE") {
-            c.force_gemm_tile(Some(&t))?;
+            side: Mutex::new(None),
+            two_streams: std::env::var("VLA_STREAMS").map(|v| v != "1").unwrap_or(true),
+            rope_in_gemv: std::env::var("VLA_ROPE_IN_GEMV").map(|v| v != "0").unwrap_or(true),
+        })
+    }
+
+    /// The second stream of [`Backend::fork_join`]: a backend of its own (scratch, tuning table) on
+    /// the same context and kernels, made at the first fork, which runs outside graph recording.
+    fn side(&self) -> Result<Arc<Side>> {
+        let mut side = self.side.lock().map_err(|_| err("side stream lock poisoned"))?;
+        if let Some(s) = side.as_ref() {
+            return Ok(s.clone());
         }
-        Ok(c)
+        if self.capturing.load(Ordering::Acquire) {
+            return Err(err("fork_join: the second stream is made outside graph recording: run the same work once eagerly first"));
+        }
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        let stream = self.ctx.new_stream().map_err(|e| err(format!("creating the second stream: {e}")))?;
+        let event = || {
+            self.ctx
+                .new_event(Some(cudarc::driver::sys::CUevent_flags::CU_EVENT_DISABLE_TIMING))
+                .map_err(|e| err(format!("creating a stream event: {e}")))
+        };
+        let (fork, join) = (event()?, event()?);
+        let be = Cuda::on_stream(device::Opened { ctx: self.ctx.clone(), stream, funcs: self.funcs.clone(), info: self.info.clone() })?;
+        be.gemm_force.store(self.gemm_force.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.gemv_u8.store(self.gemv_u8.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.pdl.store(self.pdl.load(Ordering::Relaxed), Ordering::Relaxed);
+        let s = Arc::new(Side { be, fork, join });
+        *side = Some(s.clone());
+        Ok(s)
     }
 
     pub fn info(&self) -> &DeviceInfo {
@@ -438,7 +485,7 @@ impl Cuda {
     /// kernel's outputs: the GEMV family, which prefetches its weights first). Else a plain launch.
     fn launch_early<P: DeviceRepr>(&self, k: &'static str, grid: (u32, u32, u32), block: u32, p: P) -> Result<()> {
         use cudarc::driver::sys::{cuLaunchKernelEx, CUlaunchAttribute, CUlaunchAttributeID, CUlaunchAttributeValue, CUlaunchConfig, CUresult};
-        if !self.info.sm90a || !self.pdl {
+        if !self.info.sm90a || !self.pdl.load(Ordering::Relaxed) {
             return self.launch(k, grid, block, 0, p);
         }
         let f = self.func(k)?;
@@ -612,6 +659,12 @@ impl Cuda {
         self.gemv_u8.store(on, Ordering::Relaxed);
     }
 
+    /// Turns programmatic dependent launch of the decode kernels on or off (Hopper; elsewhere
+    /// they always launch plainly), for timing and testing both; the default is `VLA_PDL`.
+    pub fn set_pdl(&self, on: bool) {
+        self.pdl.store(on, Ordering::Relaxed);
+    }
+
     /// `add_block` / `set_rows`: a `rows × cols` window of `x` combined with a dense parameter block.
     fn block_op(&self, kernel: &'static str, x: &mut CudaBuf, xl: Layout, rows: usize, cols: usize, p: &CudaVector) -> Result<()> {
         check(x.len, extent(xl, rows, cols), kernel)?;
@@ -734,7 +787,9 @@ impl Cuda {
     }
 
     /// Three one-row products of one input in one launch (the decoder's q, k, v), with the input's
-    /// RMSNorm folded in when `norm` is given; the blocks go to the matrices in order.
+    /// RMSNorm folded in when `norm` is given and the first two stored rotated when `rope` is (the
+    /// caller has checked that they are whole heads); the blocks go to the matrices in order.
+    #[allow(clippy::too_many_arguments)]
     fn gemv3(
         &self,
         xp: u64,
@@ -743,8 +798,16 @@ impl Cuda {
         ws: [&CudaMat; 3],
         outs: [(&mut CudaBuf, Layout); 3],
         norm: Option<(&CudaVector, f32)>,
+        rope: Option<RopeSpec>,
     ) -> Result<()> {
         let mut p = Gemv3Params::default();
+        if let Some(r) = rope {
+            p.cs = self.rope_table(r.theta, r.head_dim, r.pos0 + rows)?;
+            p.rope = 0b011;
+            p.hd = i32_of(r.head_dim, "head_dim")?;
+            i32_of(r.pos0 + rows, "position")?;
+            p.pos0 = r.pos0 as i32;
+        }
         for (i, (w, (out, ol))) in ws.iter().zip(outs).enumerate() {
             check(out.len, extent(ol, rows, w.rows), "linear3 output")?;
             let y = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
@@ -752,7 +815,9 @@ impl Cuda {
             if let Some((nw, eps)) = norm {
                 (p.m[i].nw, p.m[i].eps) = (ptr(&nw.data, &self.stream), eps);
             }
-            p.blocks[i] = i32_of(w.rows.div_ceil(8), "blocks")?;
+            // A rotated matrix's warps compute two rows each.
+            let warps = if (p.rope >> i) & 1 == 1 { w.rows / 2 } else { w.rows };
+            p.blocks[i] = i32_of(warps.div_ceil(8), "blocks")?;
         }
         let total: i32 = p.blocks.iter().sum();
         let name = match (rows, norm.is_some(), self.gemv_u8.load(Ordering::Relaxed)) {
@@ -766,16 +831,25 @@ impl Cuda {
         self.launch_early(name, (total as u32, 1, 1), 256, p)
     }
 
-    /// Three plain products of one bf16 operand (`linear3` on the tensor cores).
+    /// Three plain products of one bf16 operand (`linear3` on the tensor cores, the prefill's q, k
+    /// and v): the first on this stream, the other two beside it through [`Backend::fork_join`],
+    /// because at prefill lengths each fills only part of the GPU, the more so at pruned widths.
     fn gemm3_a16(&self, a16: u64, lda: usize, rows: usize, ws: [&CudaMat; 3], outs: [(&mut CudaBuf, Layout); 3]) -> Result<()> {
-        for (w, (out, ol)) in ws.into_iter().zip(outs) {
-            check(out.len, extent(ol, rows, w.rows), "linear3 output")?;
-            if w.rows > 0 {
-                let y = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
-                self.gemm_a16(a16, lda, rows, w, None, Epilogue::default(), y, ol.stride)?;
-            }
+        for (w, (out, ol)) in ws.iter().zip(&outs) {
+            check(out.len, extent(*ol, rows, w.rows), "linear3 output")?;
         }
-        Ok(())
+        let one = |be: &Cuda, w: &CudaMat, out: &mut CudaBuf, ol: Layout| -> Result<()> {
+            if w.rows == 0 {
+                return Ok(());
+            }
+            let y = ptr(&out.data, &be.stream) + 4 * ol.offset as u64;
+            be.gemm_a16(a16, lda, rows, w, None, Epilogue::default(), y, ol.stride)
+        };
+        let [(o0, l0), (o1, l1), (o2, l2)] = outs;
+        self.fork_join(&mut |be| one(be, ws[0], o0, l0), &mut |be| {
+            one(be, ws[1], o1, l1)?;
+            one(be, ws[2], o2, l2)
+        })
     }
 
     /// A tensor-core product of the bf16 operand at `a16` (from [`Self::to_a16`]): the tuned tile
@@ -1032,7 +1106,7 @@ impl Backend for Cuda {
             return super::linear3_each(self, x, xl, rows, ws, outs);
         }
         check(x.len, extent(xl, rows, k), "linear3 input")?;
-        self.gemv3(ptr(&x.data, &self.stream) + 4 * xl.offset as u64, xl, rows, ws, outs, None)
+        self.gemv3(ptr(&x.data, &self.stream) + 4 * xl.offset as u64, xl, rows, ws, outs, None, None)
     }
 
     fn rms_linear3(
@@ -1055,7 +1129,35 @@ impl Backend for Cuda {
             return self.linear3(normed, Layout::rows(dim, 0), rows, ws, outs);
         }
         check(x.len, rows * dim, "rms_linear3 input")?;
-        self.gemv3(ptr(&x.data, &self.stream), Layout::rows(dim, 0), rows, ws, outs, Some(norm))
+        self.gemv3(ptr(&x.data, &self.stream), Layout::rows(dim, 0), rows, ws, outs, Some(norm), None)
+    }
+
+    fn rms_qkv_rope(
+        &self,
+        x: &CudaBuf,
+        rows: usize,
+        dim: usize,
+        norm: (&CudaVector, f32),
+        normed: &mut CudaBuf,
+        ws: [&CudaMat; 3],
+        outs: [(&mut CudaBuf, Layout); 3],
+        rope: RopeSpec,
+    ) -> Result<()> {
+        let hd = rope.head_dim;
+        let fused = self.rope_in_gemv
+            && Self::gemv_fuses_norm(rows, dim, norm.0)
+            && ws.iter().all(|w| w.cols == dim && w.rows > 0)
+            && hd > 0
+            && hd.is_multiple_of(2)
+            && ws[0].rows == rope.heads * hd
+            && ws[1].rows == rope.kv_heads * hd;
+        if !fused {
+            return super::rms_qkv_rope_each(self, x, rows, dim, norm, normed, ws, outs, rope);
+        }
+        super::rope_row0(outs[0].1, rope.heads, hd, "q")?;
+        super::rope_row0(outs[1].1, rope.kv_heads, hd, "k")?;
+        check(x.len, rows * dim, "rms_qkv_rope input")?;
+        self.gemv3(ptr(&x.data, &self.stream), Layout::rows(dim, 0), rows, ws, outs, Some(norm), Some(rope))
     }
 
     fn layer_norm_linear(
@@ -1326,7 +1428,7 @@ impl Backend for Cuda {
                 p.ticket = ptr(&self.attn_tickets, &self.stream);
             }
             match warp_kernel {
-                Some(k) => self.launch(k, (s.num_heads as u32, splits as u32, 1), 128, 0, p)?,
+                Some(k) => self.launch_early(k, (s.num_heads as u32, splits as u32, 1), 128, p)?,
                 None => self.launch("attn_decode", (s.num_heads as u32, splits as u32, 1), 128, (hd + chunk) * 4, p)?,
             }
             if splits > 1 && !fused {
@@ -1443,6 +1545,30 @@ impl Backend for Cuda {
             }
             None => Ok(false),
         }
+    }
+
+    fn fork_join(&self, a: &mut dyn FnMut(&Self) -> Result<()>, b: &mut dyn FnMut(&Self) -> Result<()>) -> Result<()> {
+        if !self.two_streams {
+            a(self)?;
+            return b(self);
+        }
+        let side = self.side()?;
+        let capturing = self.capturing.load(Ordering::Acquire);
+        // Eagerly the side stream starts when `a` is done: each runs alone, so the GEMM tuner times
+        // its shapes undisturbed. While recording it starts with `a`, and the replays overlap them.
+        if !capturing {
+            a(self)?;
+        }
+        side.fork.record(&self.stream).map_err(|e| err(format!("fork_join: recording the fork: {e}")))?;
+        side.be.stream.wait(&side.fork).map_err(|e| err(format!("fork_join: waiting for the fork: {e}")))?;
+        let ra = if capturing { a(self) } else { Ok(()) };
+        side.be.capturing.store(capturing, Ordering::Release);
+        let rb = if ra.is_ok() { b(&side.be) } else { Ok(()) };
+        side.be.capturing.store(false, Ordering::Release);
+        // Always joined: a recording must not end with the side stream still in it.
+        side.join.record(&side.be.stream).map_err(|e| err(format!("fork_join: recording the join: {e}")))?;
+        self.stream.wait(&side.join).map_err(|e| err(format!("fork_join: waiting for the join: {e}")))?;
+        ra.and(rb)
     }
 
     fn graph_begin(&self, _key: u64) -> Result<bool> {

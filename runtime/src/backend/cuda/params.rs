@@ -93,8 +93,13 @@ pub struct GemvParams {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Gemv3Params {
     pub m: [GemvParams; 3],
+    /// The RoPE (cos, sin) table when `rope` is not 0.
+    pub cs: u64,
     pub blocks: [i32; 3],
-    pub pad: i32,
+    /// Bit i: matrix i's rows are heads of `hd`, stored rotated at positions `pos0 + r`.
+    pub rope: i32,
+    pub hd: i32,
+    pub pos0: i32,
 }
 
 #[repr(C)]
@@ -347,7 +352,7 @@ mod tests {
         assert_eq!(size_of::<ReduceParams>(), 56);
         assert_eq!(size_of::<ToBf16Params>(), 32);
         assert_eq!(size_of::<GemvParams>(), 96);
-        assert_eq!(size_of::<Gemv3Params>(), 304);
+        assert_eq!(size_of::<Gemv3Params>(), 320);
         assert_eq!(size_of::<AttnParams>(), 112);
         assert_eq!(size_of::<NormParams>(), 48);
         assert_eq!(size_of::<RopeParams>(), 56);
