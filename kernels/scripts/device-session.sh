@@ -3,11 +3,17 @@
 # GPU tests; the 7B timings under each launch/GEMV variant (VLA_PDL, VLA_GEMV_U8); table4 and
 # table3 under the fastest variant; the HF peer; memcheck of the test binary with what time is left.
 # Results in $OUT (at most 8 files come back). Expects .device-bin/ from build-device-bin.sh.
+# PHASES (comma list, default all: tests,timing,table3,table4,run,peer,memcheck) picks phases, so a
+# second call on the still-warm machine can do what the first had no time for, e.g.
+#   PHASES=table4,peer,memcheck VLA_PDL=1 VLA_GEMV_U8=0 PEER_MODES=static-compile LIMIT=560 bash .device-bin/session.sh
+# (without the timing phase the launch variant is the one given, VLA_PDL / VLA_GEMV_U8).
 T0=$(date +%s); left() { echo $(( ${LIMIT:-570} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
 B=.device-bin; S=$OUT/summary.txt
+on() { [[ ",${PHASES:-tests,timing,table3,table4,run,peer,memcheck}," == *",$1,"* ]]; }
 (date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) > $S
+if on tests; then
 echo "== tests (left $(left))" >> $S
 TT=$(left); TT=$(( TT > 220 ? 200 : TT - 20 ))
 timeout $TT $B/cuda_backend --test-threads=1 --nocapture > $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
@@ -18,13 +24,15 @@ passed() { grep -q "^test $1 \.\.\. " $OUT/tests.log && ! grep -q "'$1' .*panick
 passed fork_join_matches_cpu_eager_and_recorded || export VLA_STREAMS=1
 passed rms_qkv_rope_matches_cpu || export VLA_ROPE_IN_GEMV=0
 NO_PDL=0; passed pdl_decode_chain_matches_plain_and_cpu || NO_PDL=1
-echo "knobs: VLA_STREAMS=${VLA_STREAMS:-2} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} (PDL variants skipped: $NO_PDL)" >> $S
+fi
+echo "knobs: VLA_STREAMS=${VLA_STREAMS:-2} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} (PDL variants skipped: ${NO_PDL:-not tested})" >> $S
+if on timing; then
 best=""; best_ms=1e9
 for v in "0 0" "1 0" "0 1" "1 1"; do
   [ "$v" = "1 1" ] && [ $(left) -lt 400 ] && continue  # the combination only when time allows
   [ "$v" != "0 0" ] && [ $(left) -lt 330 ] && continue  # keep time for table3
   [ $(left) -lt 100 ] && continue
-  [ $NO_PDL = 1 ] && [ "${v%% *}" = 1 ] && continue
+  [ "${NO_PDL:-0}" = 1 ] && [ "${v%% *}" = 1 ] && continue
   set -- $v
   echo "== timing VLA_PDL=$1 VLA_GEMV_U8=$2 (left $(left))" >> $S
   # The first run times everything (GEMM tile sweep included); the others only what they change.
@@ -37,27 +45,29 @@ done
 cp /tmp/timing-00.md $OUT/timing.md 2>/dev/null
 set -- ${best:-0 0}; export VLA_PDL=$1 VLA_GEMV_U8=$2
 echo "== fastest: VLA_PDL=$1 VLA_GEMV_U8=$2 ($best_ms ms per graph step); tables with it" >> $S
-[ $(left) -gt 160 ] && {
+else echo "== launch variant as given: VLA_PDL=${VLA_PDL:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0}" >> $S
+fi
+on table3 && [ $(left) -gt 160 ] && {
 echo "== table3 (left $(left))" >> $S
 timeout 150 $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown /tmp/t3.md > /tmp/t3.log 2>&1; echo "table3 rc $?" >> $S
 cat /tmp/t3.md >> $S 2>/dev/null; tail -3 /tmp/t3.log >> $S
 }
-[ $(left) -gt 170 ] && {
+on table4 && [ $(left) -gt 170 ] && {
 echo "== table4 (left $(left))" >> $S
 timeout 150 $B/vla-bench table4 --device cuda:0 --json $OUT/t4.json --markdown /tmp/t4.md > /tmp/t4.log 2>&1; echo "table4 rc $?" >> $S
 cat /tmp/t4.md >> $S 2>/dev/null; tail -4 /tmp/t4.log >> $S
 }
-echo "== vla run (left $(left))" >> $S
-[ $(left) -gt 60 ] && (timeout 30 $B/vla demo --cache /tmp/vc >/dev/null 2>&1; timeout 30 $B/vla run --model /tmp/vc/tiny-seed0 --image tests/golden/images/scene_224.png --instruction "open the top drawer of the cabinet" --device cuda --json; echo "rc $?") 2>&1 | tail -3 >> $S
-L=$(left); echo "== hf peer (left $L)" >> $S
-[ $L -lt 200 ] && L=0  # memcheck first when time is short
+on run && echo "== vla run (left $(left))" >> $S
+on run && [ $(left) -gt 60 ] && (timeout 30 $B/vla demo --cache /tmp/vc >/dev/null 2>&1; timeout 30 $B/vla run --model /tmp/vc/tiny-seed0 --image tests/golden/images/scene_224.png --instruction "open the top drawer of the cabinet" --device cuda --json; echo "rc $?") 2>&1 | tail -3 >> $S
+L=$(left); on peer || L=0; echo "== hf peer (left $L)" >> $S
+[ $L -lt 200 ] && on memcheck && L=0  # memcheck first when time is short
 # static-compile (minutes of torch.compile) only when there is time for it and for memcheck after.
-MODES=sdpa; [ $L -gt 420 ] && MODES=sdpa,static-compile
+MODES=sdpa; [ $L -gt 420 ] && MODES=sdpa,static-compile; MODES=${PEER_MODES:-$MODES}
 if [ $L -gt 100 ]; then
   timeout $((L - 60)) python3 benches/peers/hf_openvla.py --modes $MODES --no-meta-check --budget-s $(( L > 300 ? L - 240 : 60 )) --json $OUT/hf.json > /tmp/peer.log 2>&1; echo "peer rc $?" >> $S
   tail -12 /tmp/peer.log >> $S
 fi
-L=$(left); echo "== memcheck (left $L)" >> $S
+L=$(left); on memcheck || L=0; echo "== memcheck (left $L)" >> $S
 if [ $L -gt 40 ]; then
   timeout $((L - 15)) compute-sanitizer --tool memcheck --error-exitcode 9 $B/cuda_backend --test-threads=1 --skip openvla7b > /tmp/memcheck.log 2>&1; echo "memcheck rc $?" >> $S
   grep -E "ERROR SUMMARY|test result|^test .* ok$|Invalid" /tmp/memcheck.log | tail -40 > $OUT/memcheck.txt
