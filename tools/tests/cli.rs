@@ -1,5 +1,5 @@
 //! The command lines, run as a user would: `vla inspect`, `vla run --json`, `vla demo` (with its DWIP part),
-//! `vla-tools make-tiny`, `vla-prune dwip` (a recipe it cannot run).
+//! `vla-tools make-tiny`, `vla-prune dwip` (a recipe it cannot run), `vla run --device cuda` without a GPU.
 
 use std::path::Path;
 use std::process::Command;
@@ -85,6 +85,40 @@ fn run_json_prints_exactly_one_object_and_demo_runs() {
             .unwrap();
     assert_eq!(again["pruned"]["cached"], true);
     assert_eq!(again["pruned"]["tokens"], p["tokens"]);
+}
+
+/// `vla run --device cuda` where there is no usable GPU (CI, a laptop) is a clear error with a
+/// non-zero exit, never a panic; without the `cuda` feature it names the feature. Where a GPU is
+/// there (a `--features cuda` build on the device machine) the run must succeed instead.
+#[test]
+fn run_on_a_missing_gpu_is_a_clean_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let model = tmp.path().join("tiny");
+    let st = Command::new(env!("CARGO_BIN_EXE_vla-tools")).args(["make-tiny", "--out"]).arg(&model).status().unwrap();
+    assert!(st.success());
+    let image = repo().join("tests/golden/images/scene_256.png");
+    for dev in ["cuda", "cuda:4096"] {
+        let out = vla()
+            .args(["run", "--json", "--device", dev, "--instruction", "open the drawer", "--model"])
+            .arg(&model)
+            .arg("--image")
+            .arg(&image)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{dev}: {err}");
+        if out.status.success() {
+            // Only a real GPU may succeed, and only at ordinal 0.
+            assert!(cfg!(feature = "cuda") && dev == "cuda", "{dev} succeeded: {err}");
+            let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+            assert_eq!(v["tokens"].as_array().map(Vec::len), Some(7));
+            continue;
+        }
+        assert_eq!(out.status.code(), Some(1), "{dev}: {err}");
+        assert!(out.stdout.is_empty(), "{dev}: an error prints no action");
+        let want = if cfg!(feature = "cuda") { if dev == "cuda" { "cuda:0" } else { "cuda:4096" } } else { "--features cuda" };
+        assert!(err.contains(want), "{dev}: {err}");
+    }
 }
 
 fn vla_prune() -> Command {
