@@ -229,7 +229,9 @@ fn every_gemm_tile_matches_cpu() {
     let g = Cuda::new(0).unwrap();
     let mut rng = Rng::new(6);
     let cpu = Cpu;
-    for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES {
+    // The cluster tiles have their own test (`cluster_gemm_tiles_match_cpu`), which the device
+    // script runs apart, bounded in time: their barriers span blocks.
+    for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.cluster == 1) {
         g.force_gemm_tile(Some(tile.plain)).unwrap();
         for &(rows, n, k) in &[(300, 256, 344), (261, 1024, 4096), (17, 216, 64), (278, 520, 1024)] {
             check_linear(&g, &mut rng, rows, n, k, true, Activation::Gelu, true, true, true);
@@ -246,6 +248,52 @@ fn every_gemm_tile_matches_cpu() {
         assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("{} dual rows {rows} F {f} K {k}", tile.plain));
     }
     assert!(g.force_gemm_tile(Some("gemm_1x1")).is_err());
+}
+
+/// The cluster tiles (Hopper; elsewhere forcing one falls back to an mma.sync tile): each block
+/// of a cluster loads a share of every weight box and the copy engine multicasts it. Row counts
+/// that leave whole blocks of a cluster past M (17, 300 with clusters of 2), ragged N and K (the
+/// last boxes zero-filled), split-K (K = 4096), strided windows, the fused epilogue, the dual
+/// product; and bit equality with the same tile without a cluster (same MMAs in the same order),
+/// which a share landing in the wrong rows would break.
+#[test]
+fn cluster_gemm_tiles_match_cpu() {
+    use vla_runtime::backend::cuda::tiles::GEMM_TILES;
+    gpu();
+    // Its own backend: forcing tiles must not reach the other tests' shared one.
+    let g = &Cuda::new(0).unwrap();
+    let mut rng = Rng::new(61);
+    let cpu = Cpu;
+    for tile in GEMM_TILES.iter().filter(|t| t.cluster > 1) {
+        g.force_gemm_tile(Some(tile.plain)).unwrap();
+        for &(rows, n, k) in &[(300, 256, 344), (261, 1024, 4096), (17, 216, 64), (278, 520, 1024), (280, 4096, 512)] {
+            check_linear(g, &mut rng, rows, n, k, true, Activation::Gelu, true, true, true);
+            check_linear(g, &mut rng, rows, n, k, false, Activation::None, false, false, false);
+        }
+        for &(rows, f, k) in &[(280, 344, 256), (261, 1000, 1024)] {
+            let x = rng.vec(rows * k, 1.0);
+            let (gw, uw) = (rng.vec_bf16(f * k, 0.06), rng.vec_bf16(f * k, 0.06));
+            let xr: Vec<f32> = x.iter().map(|&v| bf(v)).collect();
+            let mut want = vec![0.0; rows * f];
+            cpu.gate_up_silu(&xr, rows, &cpu.matrix_from_f32(&gw, f, k).unwrap(), &cpu.matrix_from_f32(&uw, f, k).unwrap(), &mut want).unwrap();
+            let mut og = poisoned(g, rows * f);
+            g.gate_up_silu(&upload(g, &x), rows, &g.matrix_from_f32(&gw, f, k).unwrap(), &g.matrix_from_f32(&uw, f, k).unwrap(), &mut og).unwrap();
+            assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("{} dual rows {rows} F {f} K {k}", tile.plain));
+        }
+        // The same tile without a cluster: the same bits (no split-K at K = 512).
+        let base = tile.plain.rsplit_once("_c").map(|(b, _)| b).unwrap();
+        let (rows, n, k) = (280, 776, 512);
+        let (x, w) = (upload(g, &rng.vec(rows * k, 1.0)), g.matrix_from_f32(&rng.vec_bf16(n * k, 0.05), n, k).unwrap());
+        let mut outs = Vec::new();
+        for t in [tile.plain, base] {
+            g.force_gemm_tile(Some(t)).unwrap();
+            let mut o = poisoned(g, rows * n);
+            g.linear(&x, Layout::rows(k, 0), rows, &w, None, Activation::None, None, false, &mut o, Layout::rows(n, 0)).unwrap();
+            outs.push(g.read(&o, 0, rows * n).unwrap());
+        }
+        assert!(outs[0].iter().zip(&outs[1]).all(|(a, b)| a.to_bits() == b.to_bits()), "{} vs {base}: bits differ", tile.plain);
+    }
+    g.force_gemm_tile(None).unwrap();
 }
 
 #[test]
@@ -1618,7 +1666,7 @@ mod timing {
             ));
             // The tile sweep: every tile forced on this shape (split-K still chosen per tile).
             let mut sweep = Vec::new();
-            for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES {
+            for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.cluster == 1 || g.cluster_tiles()) {
                 g.force_gemm_tile(Some(tile.plain)).unwrap();
                 let tm = time_ms(g, 2, 10, &mut run);
                 sweep.push(format!("{} {:.0} %", tile.plain.trim_start_matches("gemm_"), 100.0 * cublas / tm));

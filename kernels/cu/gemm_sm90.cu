@@ -104,6 +104,54 @@ VLA_DEVICE void tma_load_2d(u32 dst, const TensorMap* map, int c0, int c1, u32 b
 }
 VLA_DEVICE void wg_wait1() { asm volatile("wgmma.wait_group.sync.aligned 1;\n" ::: "memory"); }
 
+// Clusters (the `_c2` / `_c3` tiles): CM blocks along M share each weight tile. Each loads 1/CM of
+// its rows and the copy engine multicasts them into every block of the cluster, so a weight tile
+// crosses L2 once per cluster instead of once per row tile (at M = 280 three times with 128-row
+// tiles; by run 9's figures the prefill products are bound by that L2 traffic, not by the MMAs).
+VLA_DEVICE u32 cluster_rank() {
+    u32 r;
+    asm volatile("mov.u32 %0, %%cluster_ctarank;\n" : "=r"(r));
+    return r;
+}
+// Every thread of every block of the cluster (not .aligned: the producer warp arrives diverged).
+VLA_DEVICE void cluster_sync() { asm volatile("barrier.cluster.arrive.release;\nbarrier.cluster.wait.acquire;\n" ::: "memory"); }
+// Arrive on the barrier at offset `bar` of the cluster's block `cta`.
+VLA_DEVICE void mbar_arrive_cluster(u32 bar, u32 cta) {
+    asm volatile(
+        "{\n.reg .b32 ra;\nmapa.shared::cluster.u32 ra, %0, %1;\n"
+        "mbarrier.arrive.release.cluster.shared::cluster.b64 _, [ra];\n}\n" ::"r"(bar),
+        "r"(cta)
+        : "memory");
+}
+// A box copied into the same offset `dst` of every block in `mask`, completing bytes on each one's
+// barrier at offset `bar`.
+VLA_DEVICE void tma_load_2d_multicast(u32 dst, const TensorMap* map, int c0, int c1, u32 bar, unsigned short mask) {
+    asm volatile(
+        "cp.async.bulk.tensor.2d.shared::cluster.global.mbarrier::complete_tx::bytes.multicast::cluster [%0], [%1, {%2, %3}], [%4], %5;\n" ::"r"(dst),
+        "l"(reinterpret_cast<u64>(map)), "r"(c0), "r"(c1), "r"(bar), "h"(mask)
+        : "memory");
+}
+// mbar_wait at cluster scope (the arrivals come from other blocks too), bounded: a protocol error
+// traps after 4 s (a launch error the host reports) instead of hanging the GPU.
+VLA_DEVICE void mbar_wait_cluster(u32 bar, u32 parity) {
+    u64 t0 = 0;
+    for (u32 i = 0;; ++i) {
+        u32 done;
+        asm volatile(
+            "{\n.reg .pred p;\nmbarrier.try_wait.parity.acquire.cluster.shared::cta.b64 p, [%1], %2;\nselp.u32 %0, 1, 0, p;\n}\n"
+            : "=r"(done)
+            : "r"(bar), "r"(parity)
+            : "memory");
+        if (done) return;
+        if ((i & 1023) == 0) {
+            u64 t;
+            asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
+            if (i == 0) t0 = t;
+            else if (t - t0 > 4000000000ull) __trap();
+        }
+    }
+}
+
 template <int NC>
 VLA_DEVICE void wgmma_k16(float* d, u64 da, u64 db) {
     if constexpr (NC == 96) wgmma_m64n96k16(d, da, db);
@@ -112,7 +160,7 @@ VLA_DEVICE void wgmma_k16(float* d, u64 da, u64 db) {
     else wgmma_m64n256k16(d, da, db);
 }
 
-template <int BM, int BN, int STAGES, bool DUAL>
+template <int BM, int BN, int STAGES, bool DUAL, int CM = 1>
 VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
     constexpr int BK = 64;
     constexpr bool MSPLIT = BM == 128;
@@ -122,6 +170,10 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
     static_assert(BM == 64 || BM == 128, "one m64 tile per consumer, or one shared");
     static_assert(NC == 96 || NC == 128 || NC == 192 || NC == 256, "wgmma widths instantiated");
     static_assert(!DUAL || (NC / 2) % 8 == 0, "DUAL halves start on a swizzle atom");
+    // Rows of one weight box: the block's share of a tile (or of a consumer's gate or up half).
+    constexpr int WROWS = (DUAL ? NC / 2 : BN) / CM;
+    static_assert(CM == 1 || (MSPLIT && WROWS % 8 == 0 && WROWS * CM == (DUAL ? NC / 2 : BN)),
+                  "cluster shares start on a swizzle atom");
     const GemmParams& p = P.g;
     const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
     const int m0 = blockIdx.x * BM;
@@ -137,33 +189,49 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
 #pragma unroll
         for (int s = 0; s < STAGES; ++s) {
             mbar_init(full + 8 * s, 1);
-            mbar_init(empty + 8 * s, 8);  // lane 0 of each consumer warp
+            mbar_init(empty + 8 * s, 8 * CM);  // lane 0 of each consumer warp of the cluster
         }
         asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
     }
     __syncthreads();
+    // A cluster's blocks write each other's stages and barriers: all initialized first.
+    if constexpr (CM > 1) cluster_sync();
 
     if (warp == 8) {
-        if (lane != 0) return;
-        for (int kt = 0; kt < ktiles; ++kt) {
-            const int s = kt % STAGES;
-            if (kt >= STAGES) mbar_wait(empty + 8 * s, ((kt / STAGES) - 1) & 1);
-            const u32 st = base + s * STAGE, bar = full + 8 * s;
-            const int k = kb + kt * BK;
-            mbar_expect_tx(bar, STAGE);
-            tma_load_2d(st, &P.a, k, m0, bar);
-            if (!DUAL) {
-                tma_load_2d(st + A_BYTES, &P.w, k, nb, bar);
-            } else {
-                // Per consumer column range: its gate rows, then its up rows.
+        if (lane == 0) {
+            // This block's share of each weight box (CM = 1: all of it, copied to itself alone).
+            const u32 r = CM > 1 ? cluster_rank() : 0;
+            const u32 share = r * WROWS * 128;
+            for (int kt = 0; kt < ktiles; ++kt) {
+                const int s = kt % STAGES;
+                if (kt >= STAGES) {
+                    if constexpr (CM > 1) mbar_wait_cluster(empty + 8 * s, ((kt / STAGES) - 1) & 1);
+                    else mbar_wait(empty + 8 * s, ((kt / STAGES) - 1) & 1);
+                }
+                const u32 st = base + s * STAGE, bar = full + 8 * s;
+                const int k = kb + kt * BK;
+                // All STAGE bytes land here, the weight shares from every block of the cluster.
+                mbar_expect_tx(bar, STAGE);
+                tma_load_2d(st, &P.a, k, m0, bar);
+                auto load_w = [&](u32 d, const TensorMap* map, int row) {
+                    if constexpr (CM > 1) tma_load_2d_multicast(d + share, map, k, row + r * WROWS, bar, (1u << CM) - 1);
+                    else tma_load_2d(d, map, k, row, bar);
+                };
+                if (!DUAL) {
+                    load_w(st + A_BYTES, &P.w, nb);
+                } else {
+                    // Per consumer column range: its gate rows, then its up rows.
 #pragma unroll
-                for (int q = 0; q < BN / NC; ++q) {
-                    const u32 d = st + A_BYTES + q * NC * 128;
-                    tma_load_2d(d, &P.w, k, nb + q * NC / 2, bar);
-                    tma_load_2d(d + NC / 2 * 128, &P.w2, k, nb + q * NC / 2, bar);
+                    for (int q = 0; q < BN / NC; ++q) {
+                        const u32 d = st + A_BYTES + q * NC * 128;
+                        load_w(d, &P.w, nb + q * NC / 2);
+                        load_w(d + NC / 2 * 128, &P.w2, nb + q * NC / 2);
+                    }
                 }
             }
         }
+        // No block may leave while the cluster's others can still reach its shared memory.
+        if constexpr (CM > 1) cluster_sync();
         return;
     }
 
@@ -178,7 +246,8 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
 
     for (int kt = 0; kt < ktiles; ++kt) {
         const int s = kt % STAGES;
-        mbar_wait(full + 8 * s, (kt / STAGES) & 1);
+        if constexpr (CM > 1) mbar_wait_cluster(full + 8 * s, (kt / STAGES) & 1);
+        else mbar_wait(full + 8 * s, (kt / STAGES) & 1);
         const u32 st = base + s * STAGE;
         wg_fence();
 #pragma unroll
@@ -187,7 +256,16 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
         wg_commit();
         // The previous stage's MMAs are done: hand its buffers back to the producer.
         wg_wait1();
-        if (kt > 0 && lane == 0) mbar_arrive(empty + 8 * ((kt - 1) % STAGES));
+        // (In a cluster, to every block's producer: each writes a share of the stage everywhere.)
+        if (kt > 0 && lane == 0) {
+            const u32 e = empty + 8 * ((kt - 1) % STAGES);
+            if constexpr (CM > 1) {
+#pragma unroll
+                for (int b = 0; b < CM; ++b) mbar_arrive_cluster(e, b);
+            } else {
+                mbar_arrive(e);
+            }
+        }
     }
     wg_wait0();
 
@@ -208,15 +286,17 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
         float (&out)[1][NI][4] = *reinterpret_cast<float (*)[1][NI][4]>(&acc);
         gemm_store<1, NI, false>(p, out, row0, 64, nb + (MSPLIT ? 0 : c * NC), 0);
     }
+    if constexpr (CM > 1) cluster_sync();
 }
 
 // Dynamic shared memory: STAGES × (BM + BN) × 128 B, the 2 × STAGES barriers, and up to 1 KB to
 // align the base (tiles.rs: `GemmTile::smem`).
-#define VLA_GEMM_TMA(name, BM, BN, STAGES, DUAL)                                      \
+#define VLA_GEMM_TMA_C(name, BM, BN, STAGES, DUAL, CM)                                \
     extern "C" __global__ void __launch_bounds__(288, 1) name(const __grid_constant__ TmaGemmParams p) { \
         extern __shared__ __align__(1024) char smem[];                                \
-        gemm_tma_body<BM, BN, STAGES, DUAL>(p, smem);                                 \
+        gemm_tma_body<BM, BN, STAGES, DUAL, CM>(p, smem);                             \
     }
+#define VLA_GEMM_TMA(name, BM, BN, STAGES, DUAL) VLA_GEMM_TMA_C(name, BM, BN, STAGES, DUAL, 1)
 
 VLA_GEMM_TMA(gemm_tma_128x256, 128, 256, 4, false)
 VLA_GEMM_TMA(gemm_tma_128x128, 128, 128, 6, false)
@@ -230,3 +310,11 @@ VLA_GEMM_TMA(gemm_dual_tma_128x192, 128, 192, 5, true)
 VLA_GEMM_TMA(gemm_dual_tma_128x96, 128, 96, 7, true)
 VLA_GEMM_TMA(gemm_dual_tma_64x256, 64, 256, 5, true)
 VLA_GEMM_TMA(gemm_dual_tma_64x192, 64, 192, 6, true)
+// Cluster tiles (launched with a cluster of 2 or 3 blocks along M, the grid's row tiles rounded up
+// to a multiple of it): M = 129–256 and 257–384, the prefill's 280 rows and the towers' 261.
+VLA_GEMM_TMA_C(gemm_tma_128x192_c2, 128, 192, 5, false, 2)
+VLA_GEMM_TMA_C(gemm_tma_128x192_c3, 128, 192, 5, false, 3)
+VLA_GEMM_TMA_C(gemm_tma_128x96_c3, 128, 96, 7, false, 3)
+VLA_GEMM_TMA_C(gemm_dual_tma_128x192_c2, 128, 192, 5, true, 2)
+VLA_GEMM_TMA_C(gemm_dual_tma_128x192_c3, 128, 192, 5, true, 3)
+VLA_GEMM_TMA_C(gemm_dual_tma_128x96_c3, 128, 96, 7, true, 3)

@@ -16,8 +16,12 @@ on() { [[ ",${PHASES:-tests,timing,table3,table4,run,peer,memcheck}," == *",$1,"
 if on tests; then
 echo "== tests (left $(left))" >> $S
 TT=$(left); TT=$(( TT > 220 ? 200 : TT - 20 ))
-timeout $TT $B/cuda_backend --test-threads=1 --nocapture > $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
+timeout $TT $B/cuda_backend --test-threads=1 --nocapture --skip cluster_gemm_tiles_match_cpu > $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
 grep -E "test result|panicked|FAILED|gpu tokens" $OUT/tests.log | head -20 >> $S
+# The cluster GEMM tiles apart and bounded (their barriers span blocks; a stuck one traps in 4 s):
+# they join the measured tile choice only if they pass.
+timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact cluster_gemm_tiles_match_cpu >> $OUT/tests.log 2>&1; rc=$?
+echo "cluster tiles rc $rc" >> $S; [ $rc = 0 ] && export VLA_GEMM_CLUSTER=1
 # Features new since the last device run stay off for the timings if their test did not run or
 # panicked (with --nocapture the test's output splits its "... ok" line; a panic names the test).
 passed() { grep -q "^test $1 \.\.\. " $OUT/tests.log && ! grep -q "'$1' .*panicked" $OUT/tests.log; }
@@ -25,7 +29,7 @@ passed fork_join_matches_cpu_eager_and_recorded || export VLA_STREAMS=1
 passed rms_qkv_rope_matches_cpu || export VLA_ROPE_IN_GEMV=0
 NO_PDL=0; passed pdl_decode_chain_matches_plain_and_cpu || NO_PDL=1
 fi
-echo "knobs: VLA_STREAMS=${VLA_STREAMS:-2} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} (PDL variants skipped: ${NO_PDL:-not tested})" >> $S
+echo "knobs: VLA_STREAMS=${VLA_STREAMS:-2} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} (PDL variants skipped: ${NO_PDL:-not tested})" >> $S
 if on timing; then
 best=""; best_ms=1e9
 for v in "0 0" "1 0" "0 1" "1 1"; do
@@ -69,7 +73,8 @@ if [ $L -gt 100 ]; then
 fi
 L=$(left); on memcheck || L=0; echo "== memcheck (left $L)" >> $S
 if [ $L -gt 40 ]; then
-  timeout $((L - 15)) compute-sanitizer --tool memcheck --error-exitcode 9 $B/cuda_backend --test-threads=1 --skip openvla7b > /tmp/memcheck.log 2>&1; echo "memcheck rc $?" >> $S
+  MC_SKIP="--skip openvla7b"; [ "${VLA_GEMM_CLUSTER:-0}" = 1 ] || MC_SKIP="$MC_SKIP --skip cluster_gemm_tiles_match_cpu"
+  timeout $((L - 15)) compute-sanitizer --tool memcheck --error-exitcode 9 $B/cuda_backend --test-threads=1 $MC_SKIP > /tmp/memcheck.log 2>&1; echo "memcheck rc $?" >> $S
   grep -E "ERROR SUMMARY|test result|^test .* ok$|Invalid" /tmp/memcheck.log | tail -40 > $OUT/memcheck.txt
   tail -3 /tmp/memcheck.log >> $S
 fi

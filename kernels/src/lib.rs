@@ -139,6 +139,12 @@ pub const GEMM_SM90: Source = Source {
         "gemm_dual_tma_128x96",
         "gemm_dual_tma_64x256",
         "gemm_dual_tma_64x192",
+        "gemm_tma_128x192_c2",
+        "gemm_tma_128x192_c3",
+        "gemm_tma_128x96_c3",
+        "gemm_dual_tma_128x192_c2",
+        "gemm_dual_tma_128x192_c3",
+        "gemm_dual_tma_128x96_c3",
     ],
 };
 

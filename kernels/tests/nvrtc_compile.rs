@@ -5,6 +5,9 @@
 //!
 //!     VLA_NVRTC_LIB=$VENV/lib/python3.11/site-packages/nvidia/cu13/lib \
 //!         cargo test -p vla-kernels --features cuda --release -- --nocapture
+//!
+//! While working on one file, `VLA_KERNEL_SOURCES=gemm_sm90,gemv` compiles only those sources (CI
+//! leaves it unset).
 #![cfg(feature = "cuda")]
 
 use vla_kernels::nvrtc::{self, CompileOptions};
@@ -21,10 +24,13 @@ fn every_source_compiles_for_every_target() {
     let opts = CompileOptions { ptxas_verbose: true, line_info: false, cache_dir: None };
     let mut failures = Vec::new();
     let mut rows = Vec::new();
+    let only = std::env::var("VLA_KERNEL_SOURCES").ok();
+    let wanted = |name: &str| only.as_deref().is_none_or(|o| o.split(',').any(|n| n == name));
     let jobs = TARGET_ARCHS
         .iter()
         .flat_map(|a| SOURCES.iter().map(move |s| (*a, s)))
-        .chain(SM90A_SOURCES.iter().map(|s| ("sm_90a", s)));
+        .chain(SM90A_SOURCES.iter().map(|s| ("sm_90a", s)))
+        .filter(|(_, s)| wanted(s.name));
     for (arch, src) in jobs {
         let t0 = std::time::Instant::now();
         match nvrtc::compile(src, arch, &opts) {

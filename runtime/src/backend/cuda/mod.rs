@@ -22,7 +22,7 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
-use cudarc::driver::sys::{CUgraphInstantiate_flags, CUstreamCaptureMode};
+use cudarc::driver::sys::{CUgraphInstantiate_flags, CUlaunchAttributeID, CUlaunchAttributeValue, CUstreamCaptureMode};
 use cudarc::driver::{
     CudaContext, CudaEvent, CudaFunction, CudaGraph, CudaSlice, CudaStream, DevicePtr, DeviceRepr, LaunchConfig, PushKernelArg,
 };
@@ -138,6 +138,9 @@ pub struct Cuda {
     /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4
     /// (`VLA_GEMV_U8=1`, or [`Cuda::set_gemv_u8`]), until a device run says which is faster.
     gemv_u8: AtomicBool,
+    /// The cluster GEMM tiles (`tiles::GemmTile::cluster`) join the measured choice
+    /// (`VLA_GEMM_CLUSTER=1`, or [`Cuda::set_cluster_tiles`]); forcing one works regardless.
+    gemm_cluster: AtomicBool,
     /// RoPE (cos, sin) tables by (theta bits, head dim): `float2` `[pos][head_dim / 2]`, from
     /// [`RopeFreqs::table`]. Grown (never rewritten) outside graph recording; replaced tables are
     /// kept alive because recorded graphs point at them.
@@ -303,6 +306,7 @@ impl Cuda {
             attn_tickets,
             pdl: AtomicBool::new(std::env::var("VLA_PDL").is_ok_and(|v| v == "1")),
             gemv_u8: AtomicBool::new(std::env::var("VLA_GEMV_U8").is_ok_and(|v| v == "1")),
+            gemm_cluster: AtomicBool::new(std::env::var("VLA_GEMM_CLUSTER").is_ok_and(|v| v == "1")),
             rope_tables: Mutex::new(HashMap::new()),
             side: Mutex::new(None),
             two_streams: std::env::var("VLA_STREAMS").map(|v| v != "1").unwrap_or(true),
@@ -332,6 +336,7 @@ impl Cuda {
         be.gemm_force.store(self.gemm_force.load(Ordering::Relaxed), Ordering::Relaxed);
         be.gemv_u8.store(self.gemv_u8.load(Ordering::Relaxed), Ordering::Relaxed);
         be.pdl.store(self.pdl.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.gemm_cluster.store(self.gemm_cluster.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
         *side = Some(s.clone());
         Ok(s)
@@ -484,19 +489,39 @@ impl Cuda {
     /// kernel may start while the previous one finishes (it must `pdl_wait` before reading that
     /// kernel's outputs: the GEMV family, which prefetches its weights first). Else a plain launch.
     fn launch_early<P: DeviceRepr>(&self, k: &'static str, grid: (u32, u32, u32), block: u32, p: P) -> Result<()> {
-        use cudarc::driver::sys::{cuLaunchKernelEx, CUlaunchAttribute, CUlaunchAttributeID, CUlaunchAttributeValue, CUlaunchConfig, CUresult};
         if !self.info.sm90a || !self.pdl.load(Ordering::Relaxed) {
             return self.launch(k, grid, block, 0, p);
         }
-        let f = self.func(k)?;
-        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
         let mut value = CUlaunchAttributeValue { pad: [0; 64] };
         value.programmaticStreamSerializationAllowed = 1;
-        let mut attr = CUlaunchAttribute {
-            id: CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION,
-            pad: [0; 4],
-            value,
-        };
+        self.launch_with(k, grid, block, 0, p, CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION, value)
+    }
+
+    /// [`Self::launch`] in clusters of `cluster` blocks along x (the grid's x a multiple of it).
+    fn launch_cluster<P: DeviceRepr>(&self, k: &'static str, grid: (u32, u32, u32), block: u32, smem: usize, cluster: u32, p: P) -> Result<()> {
+        let mut value = CUlaunchAttributeValue { pad: [0; 64] };
+        value.clusterDim.x = cluster;
+        value.clusterDim.y = 1;
+        value.clusterDim.z = 1;
+        self.launch_with(k, grid, block, smem, p, CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION, value)
+    }
+
+    /// One launch through `cuLaunchKernelEx` with one launch attribute.
+    #[allow(clippy::too_many_arguments)]
+    fn launch_with<P: DeviceRepr>(
+        &self,
+        k: &'static str,
+        grid: (u32, u32, u32),
+        block: u32,
+        smem: usize,
+        p: P,
+        id: CUlaunchAttributeID,
+        value: CUlaunchAttributeValue,
+    ) -> Result<()> {
+        use cudarc::driver::sys::{cuLaunchKernelEx, CUlaunchAttribute, CUlaunchConfig, CUresult};
+        let f = self.func(k)?;
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        let mut attr = CUlaunchAttribute { id, pad: [0; 4], value };
         let cfg = CUlaunchConfig {
             gridDimX: grid.0,
             gridDimY: grid.1,
@@ -504,7 +529,7 @@ impl Cuda {
             blockDimX: block,
             blockDimY: 1,
             blockDimZ: 1,
-            sharedMemBytes: 0,
+            sharedMemBytes: smem as u32,
             hStream: self.stream.cu_stream(),
             attrs: &mut attr,
             numAttrs: 1,
@@ -514,7 +539,7 @@ impl Cuda {
         // `cfg`, `attr` and `p` outlive the call, which copies them.
         let r = unsafe { cuLaunchKernelEx(&cfg, f.cu_function(), args.as_mut_ptr(), std::ptr::null_mut()) };
         if r != CUresult::CUDA_SUCCESS {
-            return Err(err(format!("{k}: launch {grid:?}×{block}: {r:?}")));
+            return Err(err(format!("{k}: launch {grid:?}×{block} ({id:?}): {r:?}")));
         }
         Ok(())
     }
@@ -610,14 +635,26 @@ impl Cuda {
         if !self.gemm_autotune || self.capturing.load(Ordering::Acquire) {
             return Ok(self.pick_gemm(m, n_out, k, dual, None));
         }
-        let mut cands: Vec<(usize, usize)> = (0..tiles::GEMM_TILES.len()).map(|i| self.pick_gemm(m, n_out, k, dual, Some(i))).collect();
+        let clusters = self.gemm_cluster.load(Ordering::Relaxed);
+        let mut cands: Vec<(usize, usize)> = (0..tiles::GEMM_TILES.len())
+            .filter(|&i| clusters || tiles::GEMM_TILES[i].cluster == 1)
+            .map(|i| self.pick_gemm(m, n_out, k, dual, Some(i)))
+            .collect();
         // Tiles this device lacks all map to the same fallback: time each choice once.
         cands.sort_unstable();
         cands.dedup();
         let mut best = (self.pick_gemm(m, n_out, k, dual, None), f64::INFINITY);
         for &(i, splits) in &cands {
             // Three launches per sample keep the host's launch cost off the device clock.
-            let t = floor::time_s(self, 1, 3, &mut |_| (0..3).try_for_each(|_| run(i, splits)))?;
+            let t = match floor::time_s(self, 1, 3, &mut |_| (0..3).try_for_each(|_| run(i, splits))) {
+                Ok(t) => t,
+                // A cluster shape the device cannot schedule is refused at launch: not a candidate.
+                Err(e) if tiles::GEMM_TILES[i].cluster > 1 => {
+                    debug!(tile = tiles::GEMM_TILES[i].plain, error = %e, "GEMM cluster tile refused");
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
             if t < best.1 {
                 best = ((i, splits), t);
             }
@@ -657,6 +694,15 @@ impl Cuda {
     /// timing and testing both.
     pub fn set_gemv_u8(&self, on: bool) {
         self.gemv_u8.store(on, Ordering::Relaxed);
+    }
+
+    /// Lets the measured GEMM choice consider the cluster tiles (Hopper), for timing and testing.
+    pub fn set_cluster_tiles(&self, on: bool) {
+        self.gemm_cluster.store(on, Ordering::Relaxed);
+    }
+    /// Whether the measured GEMM choice considers the cluster tiles.
+    pub fn cluster_tiles(&self) -> bool {
+        self.gemm_cluster.load(Ordering::Relaxed)
     }
 
     /// Turns programmatic dependent launch of the decode kernels on or off (Hopper; elsewhere
@@ -899,7 +945,7 @@ impl Cuda {
         let bn_out = if dual { bn / 2 } else { bn };
         let k_split = k.div_ceil(splits).div_ceil(tiles::K_TILE) * tiles::K_TILE;
         let splits = k.div_ceil(k_split.max(1)).max(1);
-        let (row_tiles, col_tiles) = (rows.div_ceil(bm) as u32, n.div_ceil(bn_out) as u32);
+        let (row_tiles, col_tiles) = (tile.row_tiles(rows) as u32, n.div_ceil(bn_out) as u32);
         let grid = if tile.tma { (row_tiles, col_tiles, splits as u32) } else { (col_tiles, row_tiles, splits as u32) };
         if grid.1 > 65535 {
             return Err(err(format!("GEMM of {rows} rows and {n} columns exceeds the grid limit")));
@@ -931,7 +977,11 @@ impl Cuda {
                 w2: if dual { tensor_map(w2p, n, k, ldw, w_box)? } else { TensorMap::default() },
                 g: p,
             };
-            self.launch(name, grid, tile.threads(), tile.smem(), tp)?;
+            if tile.cluster > 1 {
+                self.launch_cluster(name, grid, tile.threads(), tile.smem(), tile.cluster as u32, tp)?;
+            } else {
+                self.launch(name, grid, tile.threads(), tile.smem(), tp)?;
+            }
         } else {
             self.launch(name, grid, tile.threads(), tile.smem(), p)?;
         }

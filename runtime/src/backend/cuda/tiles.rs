@@ -37,6 +37,11 @@ pub struct GemmTile {
     /// of A and W), its row tiles vary fastest in the grid, and its shared memory holds the stage
     /// barriers and the 1 KB alignment slack as well.
     pub tma: bool,
+    /// TMA tiles launched as clusters of this many blocks along M (1: no cluster): each block loads
+    /// 1/cluster of every weight box and the copy engine multicasts it to the cluster's blocks, so
+    /// a weight tile crosses L2 once per cluster. The grid's row tiles round up to a multiple.
+    /// Opt-in (`VLA_GEMM_CLUSTER=1`, [`super::Cuda::set_cluster_tiles`]) until measured on a GPU.
+    pub cluster: usize,
 }
 
 impl GemmTile {
@@ -55,26 +60,33 @@ impl GemmTile {
     }
     /// TMA tiles: rows of one weight box (`gemm_tma_body`: the whole BN, or in the dual product a
     /// consumer's gate or up half; a consumer owns all BN columns at BM = 128, half at BM = 64).
+    /// In a cluster, one block's share of them.
     pub const fn w_box_rows(&self, dual: bool) -> usize {
         let per_consumer = if self.bm == 128 { self.bn } else { self.bn / 2 };
-        if dual {
-            per_consumer / 2
-        } else {
-            self.bn
-        }
+        let rows = if dual { per_consumer / 2 } else { self.bn };
+        rows / self.cluster
+    }
+    /// Row tiles of the grid for `m` rows (a multiple of the cluster).
+    pub const fn row_tiles(&self, m: usize) -> usize {
+        m.div_ceil(self.bm).div_ceil(self.cluster) * self.cluster
     }
 }
 
 /// An mma.sync tile of `gemm.cu` (3 stages, rows padded by 8 bf16 for conflict-free ldmatrix).
 const fn mma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, warps: usize, eff: f64, modelled: bool) -> GemmTile {
-    GemmTile { plain, dual, bm, bn, warps, stages: 3, row_bytes: (K_TILE + 8) * 2, eff, modelled, tma: false }
+    GemmTile { plain, dual, bm, bn, warps, stages: 3, row_bytes: (K_TILE + 8) * 2, eff, modelled, tma: false, cluster: 1 }
 }
 
 /// A TMA tile of `gemm_sm90.cu` (two consumer warpgroups and a producer warp, swizzled rows of
 /// 128 B, `stages` deep). In the cost model at twice the best mma.sync tile's efficiency (run 9 on
 /// an H200: 1.5–2.3× at the prefill and tower shapes).
 const fn tma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, stages: usize) -> GemmTile {
-    GemmTile { plain, dual, bm, bn, warps: 9, stages, row_bytes: K_TILE * 2, eff: 2.0, modelled: true, tma: true }
+    GemmTile { plain, dual, bm, bn, warps: 9, stages, row_bytes: K_TILE * 2, eff: 2.0, modelled: true, tma: true, cluster: 1 }
+}
+
+/// A TMA tile launched as clusters of `cluster` blocks along M; outside the cost model.
+const fn tma_cluster(plain: &'static str, dual: &'static str, bm: usize, bn: usize, stages: usize, cluster: usize) -> GemmTile {
+    GemmTile { modelled: false, cluster, ..tma(plain, dual, bm, bn, stages) }
 }
 
 /// Every tile, largest first.
@@ -91,6 +103,9 @@ pub const GEMM_TILES: &[GemmTile] = &[
     tma("gemm_tma_128x96", "gemm_dual_tma_128x96", 128, 96, 7),
     tma("gemm_tma_64x256", "gemm_dual_tma_64x256", 64, 256, 5),
     tma("gemm_tma_64x192", "gemm_dual_tma_64x192", 64, 192, 6),
+    tma_cluster("gemm_tma_128x192_c2", "gemm_dual_tma_128x192_c2", 128, 192, 5, 2),
+    tma_cluster("gemm_tma_128x192_c3", "gemm_dual_tma_128x192_c3", 128, 192, 5, 3),
+    tma_cluster("gemm_tma_128x96_c3", "gemm_dual_tma_128x96_c3", 128, 96, 7, 3),
 ];
 
 /// The tile named `name` (its plain kernel's name), as an index into [`GEMM_TILES`].
@@ -127,7 +142,7 @@ pub fn pick(
             continue;
         }
         let bn_out = if dual { t.bn / 2 } else { t.bn };
-        let tiles = m.div_ceil(t.bm) * n_out.div_ceil(bn_out);
+        let tiles = t.row_tiles(m) * n_out.div_ceil(bn_out);
         let max_split = if dual || k < 1024 { 1 } else { (k / 512).min(8) };
         for splits in 1..=max_split {
             let ks = k.div_ceil(splits).div_ceil(K_TILE) * K_TILE;
@@ -156,6 +171,24 @@ mod tests {
             assert!(src.kernels.contains(&t.plain) && src.kernels.contains(&t.dual), "{t:?}");
         }
         assert_eq!(GEMM_TILES.iter().filter(|t| t.modelled).count(), 10);
+    }
+
+    #[test]
+    fn cluster_tiles_split_their_weight_boxes_on_swizzle_atoms() {
+        let clustered: Vec<_> = GEMM_TILES.iter().filter(|t| t.cluster > 1).collect();
+        assert_eq!(clustered.len(), 3);
+        for t in clustered {
+            // `gemm_tma_body`: BM = 128 (each consumer all BN columns), shares of whole 8-row atoms.
+            assert!(t.tma && !t.modelled && t.bm == 128, "{t:?}");
+            for dual in [false, true] {
+                let share = t.w_box_rows(dual);
+                assert!(share % 8 == 0 && share * t.cluster == if dual { t.bn / 2 } else { t.bn }, "{t:?} dual {dual}");
+            }
+            assert_eq!(t.row_tiles(280) % t.cluster, 0);
+            assert!(t.row_tiles(280) * t.bm >= 280 && t.row_tiles(1) == t.cluster);
+        }
+        let c3 = &GEMM_TILES[tile_index("gemm_tma_128x192_c3").unwrap()];
+        assert_eq!((c3.row_tiles(261), c3.row_tiles(385), c3.w_box_rows(false), c3.w_box_rows(true)), (3, 6, 64, 32));
     }
 
     #[test]
