@@ -254,8 +254,8 @@ fn every_gemm_tile_matches_cpu() {
 /// of a cluster loads a share of every weight box and the copy engine multicasts it. Row counts
 /// that leave whole blocks of a cluster past M (17, 300 with clusters of 2), ragged N and K (the
 /// last boxes zero-filled), split-K (K = 4096), strided windows, the fused epilogue, the dual
-/// product; and bit equality with the same tile without a cluster (same MMAs in the same order),
-/// which a share landing in the wrong rows would break.
+/// product; and bit equality with the same tile without a cluster where one exists (same MMAs in
+/// the same order), which a share landing in the wrong rows would break.
 #[test]
 fn cluster_gemm_tiles_match_cpu() {
     use vla_runtime::backend::cuda::tiles::GEMM_TILES;
@@ -280,8 +280,11 @@ fn cluster_gemm_tiles_match_cpu() {
             g.gate_up_silu(&upload(g, &x), rows, &g.matrix_from_f32(&gw, f, k).unwrap(), &g.matrix_from_f32(&uw, f, k).unwrap(), &mut og).unwrap();
             assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("{} dual rows {rows} F {f} K {k}", tile.plain));
         }
-        // The same tile without a cluster: the same bits (no split-K at K = 512).
+        // The same tile without a cluster, where there is one: the same bits (no split-K at K = 512).
         let base = tile.plain.rsplit_once("_c").map(|(b, _)| b).unwrap();
+        if vla_runtime::backend::cuda::tiles::tile_index(base).is_none() {
+            continue;
+        }
         let (rows, n, k) = (280, 776, 512);
         let (x, w) = (upload(g, &rng.vec(rows * k, 1.0)), g.matrix_from_f32(&rng.vec_bf16(n * k, 0.05), n, k).unwrap());
         let mut outs = Vec::new();

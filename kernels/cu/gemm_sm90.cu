@@ -24,6 +24,15 @@ VLA_DEVICE void wgmma_m64n128k16(float* d, u64 da, u64 db) {
         : "l"(da), "l"(db));
 }
 
+// d[0..39] += A(64 × 16) · B(16 × 80), both K-major in shared memory.
+VLA_DEVICE void wgmma_m64n80k16(float* d, u64 da, u64 db) {
+    asm volatile(
+        "{\n.reg .pred p;\nsetp.ne.b32 p, 1, 0;\n"
+        "wgmma.mma_async.sync.aligned.m64n80k16.f32.bf16.bf16 {%0, %1, %2, %3, %4, %5, %6, %7, %8, %9, %10, %11, %12, %13, %14, %15, %16, %17, %18, %19, %20, %21, %22, %23, %24, %25, %26, %27, %28, %29, %30, %31, %32, %33, %34, %35, %36, %37, %38, %39}, %40, %41, p, 1, 1, 0, 0;\n}\n"
+        : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3]), "+f"(d[4]), "+f"(d[5]), "+f"(d[6]), "+f"(d[7]), "+f"(d[8]), "+f"(d[9]), "+f"(d[10]), "+f"(d[11]), "+f"(d[12]), "+f"(d[13]), "+f"(d[14]), "+f"(d[15]), "+f"(d[16]), "+f"(d[17]), "+f"(d[18]), "+f"(d[19]), "+f"(d[20]), "+f"(d[21]), "+f"(d[22]), "+f"(d[23]), "+f"(d[24]), "+f"(d[25]), "+f"(d[26]), "+f"(d[27]), "+f"(d[28]), "+f"(d[29]), "+f"(d[30]), "+f"(d[31]), "+f"(d[32]), "+f"(d[33]), "+f"(d[34]), "+f"(d[35]), "+f"(d[36]), "+f"(d[37]), "+f"(d[38]), "+f"(d[39])
+        : "l"(da), "l"(db));
+}
+
 // d[0..47] += A(64 × 16) · B(16 × 96), both K-major in shared memory.
 VLA_DEVICE void wgmma_m64n96k16(float* d, u64 da, u64 db) {
     asm volatile(
@@ -154,7 +163,8 @@ VLA_DEVICE void mbar_wait_cluster(u32 bar, u32 parity) {
 
 template <int NC>
 VLA_DEVICE void wgmma_k16(float* d, u64 da, u64 db) {
-    if constexpr (NC == 96) wgmma_m64n96k16(d, da, db);
+    if constexpr (NC == 80) wgmma_m64n80k16(d, da, db);
+    else if constexpr (NC == 96) wgmma_m64n96k16(d, da, db);
     else if constexpr (NC == 128) wgmma_m64n128k16(d, da, db);
     else if constexpr (NC == 192) wgmma_m64n192k16(d, da, db);
     else wgmma_m64n256k16(d, da, db);
@@ -168,12 +178,11 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
     constexpr int NI = NC / 8;
     constexpr int A_BYTES = BM * BK * 2, B_BYTES = BN * BK * 2, STAGE = A_BYTES + B_BYTES;
     static_assert(BM == 64 || BM == 128, "one m64 tile per consumer, or one shared");
-    static_assert(NC == 96 || NC == 128 || NC == 192 || NC == 256, "wgmma widths instantiated");
+    static_assert(NC == 80 || NC == 96 || NC == 128 || NC == 192 || NC == 256, "wgmma widths instantiated");
     static_assert(!DUAL || (NC / 2) % 8 == 0, "DUAL halves start on a swizzle atom");
     // Rows of one weight box: the block's share of a tile (or of a consumer's gate or up half).
     constexpr int WROWS = (DUAL ? NC / 2 : BN) / CM;
-    static_assert(CM == 1 || (MSPLIT && WROWS % 8 == 0 && WROWS * CM == (DUAL ? NC / 2 : BN)),
-                  "cluster shares start on a swizzle atom");
+    static_assert(CM == 1 || (WROWS % 8 == 0 && WROWS * CM == (DUAL ? NC / 2 : BN)), "cluster shares start on a swizzle atom");
     const GemmParams& p = P.g;
     const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
     const int m0 = blockIdx.x * BM;
@@ -310,11 +319,15 @@ VLA_GEMM_TMA(gemm_dual_tma_128x192, 128, 192, 5, true)
 VLA_GEMM_TMA(gemm_dual_tma_128x96, 128, 96, 7, true)
 VLA_GEMM_TMA(gemm_dual_tma_64x256, 64, 256, 5, true)
 VLA_GEMM_TMA(gemm_dual_tma_64x192, 64, 192, 6, true)
-// Cluster tiles (launched with a cluster of 2 or 3 blocks along M, the grid's row tiles rounded up
-// to a multiple of it): M = 129–256 and 257–384, the prefill's 280 rows and the towers' 261.
+// Cluster tiles (launched with a cluster of 2, 3 or 5 blocks along M, the grid's row tiles rounded
+// up to a multiple of it): M = 129–256 and 257–384 on 128-row tiles; 64 × 160 in fives covers the
+// prefill's 280 rows and the towers' 261 with 320 (less padding than 384), and at N = 4096 its 26
+// column tiles make 130 blocks, which fill 132 SMs without split-K.
 VLA_GEMM_TMA_C(gemm_tma_128x192_c2, 128, 192, 5, false, 2)
 VLA_GEMM_TMA_C(gemm_tma_128x192_c3, 128, 192, 5, false, 3)
 VLA_GEMM_TMA_C(gemm_tma_128x96_c3, 128, 96, 7, false, 3)
 VLA_GEMM_TMA_C(gemm_dual_tma_128x192_c2, 128, 192, 5, true, 2)
 VLA_GEMM_TMA_C(gemm_dual_tma_128x192_c3, 128, 192, 5, true, 3)
 VLA_GEMM_TMA_C(gemm_dual_tma_128x96_c3, 128, 96, 7, true, 3)
+VLA_GEMM_TMA_C(gemm_tma_64x160_c5, 64, 160, 7, false, 5)
+VLA_GEMM_TMA_C(gemm_dual_tma_64x160_c5, 64, 160, 7, true, 5)

@@ -106,6 +106,7 @@ pub const GEMM_TILES: &[GemmTile] = &[
     tma_cluster("gemm_tma_128x192_c2", "gemm_dual_tma_128x192_c2", 128, 192, 5, 2),
     tma_cluster("gemm_tma_128x192_c3", "gemm_dual_tma_128x192_c3", 128, 192, 5, 3),
     tma_cluster("gemm_tma_128x96_c3", "gemm_dual_tma_128x96_c3", 128, 96, 7, 3),
+    tma_cluster("gemm_tma_64x160_c5", "gemm_dual_tma_64x160_c5", 64, 160, 7, 5),
 ];
 
 /// The tile named `name` (its plain kernel's name), as an index into [`GEMM_TILES`].
@@ -176,19 +177,23 @@ mod tests {
     #[test]
     fn cluster_tiles_split_their_weight_boxes_on_swizzle_atoms() {
         let clustered: Vec<_> = GEMM_TILES.iter().filter(|t| t.cluster > 1).collect();
-        assert_eq!(clustered.len(), 3);
+        assert_eq!(clustered.len(), 4);
         for t in clustered {
-            // `gemm_tma_body`: BM = 128 (each consumer all BN columns), shares of whole 8-row atoms.
-            assert!(t.tma && !t.modelled && t.bm == 128, "{t:?}");
+            // `gemm_tma_body`: shares of whole 8-row swizzle atoms, of the whole tile (plain) or of a
+            // consumer's gate or up half (dual; a consumer has all BN columns at BM = 128, half at 64).
+            assert!(t.tma && !t.modelled, "{t:?}");
+            let consumer = if t.bm == 128 { t.bn } else { t.bn / 2 };
             for dual in [false, true] {
                 let share = t.w_box_rows(dual);
-                assert!(share % 8 == 0 && share * t.cluster == if dual { t.bn / 2 } else { t.bn }, "{t:?} dual {dual}");
+                assert!(share % 8 == 0 && share * t.cluster == if dual { consumer / 2 } else { t.bn }, "{t:?} dual {dual}");
             }
             assert_eq!(t.row_tiles(280) % t.cluster, 0);
             assert!(t.row_tiles(280) * t.bm >= 280 && t.row_tiles(1) == t.cluster);
         }
         let c3 = &GEMM_TILES[tile_index("gemm_tma_128x192_c3").unwrap()];
         assert_eq!((c3.row_tiles(261), c3.row_tiles(385), c3.w_box_rows(false), c3.w_box_rows(true)), (3, 6, 64, 32));
+        let c5 = &GEMM_TILES[tile_index("gemm_tma_64x160_c5").unwrap()];
+        assert_eq!((c5.row_tiles(280), c5.row_tiles(17), c5.w_box_rows(false), c5.w_box_rows(true)), (5, 5, 32, 8));
     }
 
     #[test]
