@@ -30,7 +30,13 @@ fn planned_params(recipe: &str) -> u64 {
 fn table3_on_cpu_gives_seven_sane_rows_and_a_png() {
     let tmp = tempfile::tempdir().unwrap();
     let png = tmp.path().join("t3.png");
-    let out = bench()
+    let mut cmd = bench();
+    // The report records the engine knobs it ran with (here one, whatever the caller's environment).
+    for k in vla_runtime::backend::ENGINE_KNOBS {
+        cmd.env_remove(k);
+    }
+    let out = cmd
+        .env("VLA_STREAMS", "1")
         .args(["table3", "--device", "cpu", "--runs", "3", "--warmup", "1", "--json", "-", "--recipes"])
         .arg(repo().join("configs/recipes"))
         .arg("--plot")
@@ -42,6 +48,7 @@ fn table3_on_cpu_gives_seven_sane_rows_and_a_png() {
     assert!(stderr.contains("tiny"), "the output must say these are tiny shapes: {stderr}");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stdout is one JSON document");
     assert_eq!(v["tiny_shapes"], true);
+    assert_eq!(v["knobs"], serde_json::json!(["VLA_STREAMS=1"]));
     assert!(v["copy_bandwidth"]["bytes_per_s"].as_f64().unwrap() > 0.0);
     let rows = v["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 7, "{rows:?}");

@@ -22,6 +22,10 @@ pub struct BenchReport {
     pub gemm_reference: String,
     /// Every reference GEMM measured: (shape, µs).
     pub gemm_floor_us: Vec<(GemmShape, f64)>,
+    /// The engine knobs set for the run (`vla_runtime::backend::ENGINE_KNOBS`, `NAME=value`);
+    /// empty: the defaults. `None` in reports written before they were recorded.
+    #[serde(default)]
+    pub knobs: Option<Vec<String>>,
     pub rows: Vec<RowResult>,
     pub notes: Vec<String>,
 }
@@ -97,12 +101,17 @@ pub fn markdown(r: &BenchReport) -> String {
     let _ = writeln!(s, "## {}\n", r.title);
     let _ = writeln!(
         s,
-        "Device: {}. Weights: {}. Copy bandwidth: {:.1} GB/s ({}, bytes read + written). GEMM floor: {}.{}\n",
+        "Device: {}. Weights: {}. Copy bandwidth: {:.1} GB/s ({}, bytes read + written). GEMM floor: {}. Knobs: {}.{}\n",
         r.device,
         r.weights,
         r.copy_bandwidth.bytes_per_s / 1e9,
         r.copy_reference,
         r.gemm_reference,
+        match &r.knobs {
+            None => "not recorded".to_string(),
+            Some(k) if k.is_empty() => "defaults".to_string(),
+            Some(k) => k.join(" "),
+        },
         if r.tiny_shapes { " **Tiny shapes** (see notes)." } else { "" }
     );
     let paper = r.rows.iter().any(|x| x.paper.is_some());

@@ -326,6 +326,7 @@ fn run(cli: Cli) -> Result<()> {
         copy_bandwidth: fs.copy,
         gemm_reference: fs.gemm_reference,
         gemm_floor_us: fs.gemm_us,
+        knobs: Some(vla_runtime::backend::engine_knobs()),
         rows,
     };
     let json = serde_json::to_string_pretty(&report).map_err(|e| Error::Usage(e.to_string()))?;
