@@ -14,6 +14,14 @@ fn stdout_of(cmd: &mut Command) -> String {
     String::from_utf8(out.stdout).expect("utf-8 stdout")
 }
 
+/// The tiny model written by `vla-tools make-tiny` into `dir/tiny`.
+fn make_tiny(dir: &Path) -> std::path::PathBuf {
+    let model = dir.join("tiny");
+    let st = Command::new(env!("CARGO_BIN_EXE_vla-tools")).args(["make-tiny", "--out"]).arg(&model).status().unwrap();
+    assert!(st.success());
+    model
+}
+
 fn repo() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root")
 }
@@ -37,9 +45,7 @@ fn inspect_openvla_7b_config_counts_every_parameter() {
 #[test]
 fn run_json_prints_exactly_one_object_and_demo_runs() {
     let tmp = tempfile::tempdir().unwrap();
-    let model = tmp.path().join("tiny");
-    let st = Command::new(env!("CARGO_BIN_EXE_vla-tools")).args(["make-tiny", "--out"]).arg(&model).status().unwrap();
-    assert!(st.success());
+    let model = make_tiny(tmp.path());
     let image = repo().join("tests/golden/images/scene_256.png");
     let out = stdout_of(
         vla().args(["run", "--json", "--instruction", "open the top drawer of the cabinet", "--model"]).arg(&model).arg("--image").arg(&image),
@@ -93,9 +99,7 @@ fn run_json_prints_exactly_one_object_and_demo_runs() {
 #[test]
 fn run_on_a_missing_gpu_is_a_clean_error() {
     let tmp = tempfile::tempdir().unwrap();
-    let model = tmp.path().join("tiny");
-    let st = Command::new(env!("CARGO_BIN_EXE_vla-tools")).args(["make-tiny", "--out"]).arg(&model).status().unwrap();
-    assert!(st.success());
+    let model = make_tiny(tmp.path());
     let image = repo().join("tests/golden/images/scene_256.png");
     for dev in ["cuda", "cuda:4096"] {
         let out = vla()
