@@ -891,6 +891,44 @@ fn linear3_matches_cpu() {
     }
 }
 
+/// The tensor-core attention split over the keys (`set_attn_split`): each split's unnormalized
+/// rows and (max, sum) merged by `attn_tc_merge`. The prefill (causal, so the early query tiles'
+/// later splits see no key), the towers (fused qkv rows, head dims 64 and 72), GQA, a few rows
+/// after a cached prefix, key counts that are not a multiple of the 64-key tile; against the CPU
+/// (the same tolerance as unsplit) and against the unsplit kernel. Its own backend.
+#[test]
+fn attention_split_matches_cpu() {
+    gpu();
+    let g = &Cuda::new(0).unwrap();
+    g.set_attn_split(true);
+    let mut rng = Rng::new(62);
+    for &(q_rows, kv_rows, heads, kvh, hd, causal, fused) in &[
+        (280usize, 280usize, 32usize, 32usize, 128usize, Some(0usize), false),
+        (261, 261, 16, 16, 64, None, true),
+        (256, 256, 16, 16, 72, None, true),
+        (278, 278, 8, 2, 64, Some(0), false),
+        (17, 300, 4, 4, 32, Some(283), false),
+        (65, 65, 3, 3, 32, None, false),
+    ] {
+        check_attention(g, &mut rng, q_rows, kv_rows, heads, kvh, hd, causal, fused);
+    }
+    // Split and unsplit on the same inputs: equal up to the probabilities' bf16 rounding, which
+    // each split does against its own running maximum.
+    let (q_rows, heads, hd) = (280, 32, 128);
+    let w = heads * hd;
+    let (q, k, v) = (rng.vec(q_rows * w, 2.0), rng.vec(q_rows * w, 2.0), rng.vec(q_rows * w, 1.0));
+    let (qg, kg, vg) = (upload(g, &q), upload(g, &k), upload(g, &v));
+    let shape = AttentionShape { q_rows, kv_rows: q_rows, num_heads: heads, num_kv_heads: heads, head_dim: hd, causal_offset: Some(0), scale: 0.088 };
+    let mut outs = Vec::new();
+    for split in [true, false] {
+        g.set_attn_split(split);
+        let mut o = poisoned(g, q_rows * w);
+        g.attention(&qg, Layout::rows(w, 0), &kg, Layout::rows(w, 0), &vg, Layout::rows(w, 0), shape, &mut o).unwrap();
+        outs.push(g.read(&o, 0, q_rows * w).unwrap());
+    }
+    assert_close(&outs[0], &outs[1], 4e-3, "attention split vs unsplit");
+}
+
 #[test]
 fn attention_matches_cpu() {
     let g = gpu();
@@ -1680,17 +1718,28 @@ mod timing {
         // Attention: prefill (causal, 32 × 128) and the DINOv2 tower (16 × 64, fused qkv rows).
         let qkv = upload(g, &rng.vec(261 * 3 * 1024, 1.0));
         let mut ob = g.alloc(t * d).unwrap();
-        let tpa = time_ms(g, 3, 20, &mut |j| {
-            let l = &layers[j % nl];
-            let shape = AttentionShape { q_rows: t, kv_rows: t, num_heads: heads, num_kv_heads: heads, head_dim: hd, causal_offset: Some(0), scale: 0.088 };
-            g.attention(&q, Layout::rows(d, 0), &l.kc, Layout::rows(d, 0), &l.vc, Layout::rows(d, 0), shape, &mut ob).unwrap()
-        });
-        line(format!("  attention prefill T={t} 32×128 causal: {:.1} µs ({:.1} TFLOP/s)", tpa * 1e3, 2.0 * 2.0 * (heads * hd) as f64 * (t * (t + 1) / 2) as f64 / tpa / 1e9));
-        let tta = time_ms(g, 3, 20, &mut |_| {
-            let shape = AttentionShape { q_rows: 261, kv_rows: 261, num_heads: 16, num_kv_heads: 16, head_dim: 64, causal_offset: None, scale: 0.125 };
-            g.attention(&qkv, Layout::cols(0, 3072), &qkv, Layout::cols(1024, 3072), &qkv, Layout::cols(2048, 3072), shape, &mut ob).unwrap()
-        });
-        line(format!("  attention DINOv2 261 16×64: {:.1} µs ({:.1} TFLOP/s)", tta * 1e3, 4.0 * 1024.0 * 261.0 * 261.0 / tta / 1e9));
+        // Unsplit and split over the keys (`VLA_ATTN_SPLIT`), whatever the environment chose.
+        let split_default = std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1");
+        for split in [false, true] {
+            g.set_attn_split(split);
+            let how = if split { "split over the keys" } else { "one block per query tile" };
+            let tpa = time_ms(g, 3, 20, &mut |j| {
+                let l = &layers[j % nl];
+                let shape = AttentionShape { q_rows: t, kv_rows: t, num_heads: heads, num_kv_heads: heads, head_dim: hd, causal_offset: Some(0), scale: 0.088 };
+                g.attention(&q, Layout::rows(d, 0), &l.kc, Layout::rows(d, 0), &l.vc, Layout::rows(d, 0), shape, &mut ob).unwrap()
+            });
+            line(format!(
+                "  attention prefill T={t} 32×128 causal, {how}: {:.1} µs ({:.1} TFLOP/s)",
+                tpa * 1e3,
+                2.0 * 2.0 * (heads * hd) as f64 * (t * (t + 1) / 2) as f64 / tpa / 1e9
+            ));
+            let tta = time_ms(g, 3, 20, &mut |_| {
+                let shape = AttentionShape { q_rows: 261, kv_rows: 261, num_heads: 16, num_kv_heads: 16, head_dim: 64, causal_offset: None, scale: 0.125 };
+                g.attention(&qkv, Layout::cols(0, 3072), &qkv, Layout::cols(1024, 3072), &qkv, Layout::cols(2048, 3072), shape, &mut ob).unwrap()
+            });
+            line(format!("  attention DINOv2 261 16×64, {how}: {:.1} µs ({:.1} TFLOP/s)", tta * 1e3, 4.0 * 1024.0 * 261.0 * 261.0 / tta / 1e9));
+        }
+        g.set_attn_split(split_default);
         let tda = time_ms(g, 3, 20, &mut |j| {
             let l = &layers[j % nl];
             let shape = AttentionShape { q_rows: 1, kv_rows: t + 1, num_heads: heads, num_kv_heads: heads, head_dim: hd, causal_offset: Some(t), scale: 0.088 };

@@ -11,8 +11,8 @@ struct AttnParams {
     const float* K;
     const float* V;
     float* O;        // dense rows of heads * hd
-    float* part_o;   // decode splits: [heads][splits][hd]
-    float* part_ml;  // decode splits: [heads][splits][2] = (max, sum)
+    float* part_o;   // decode splits: [heads][splits][hd]; attn_tc key splits: [splits][q_rows][heads][hd]
+    float* part_ml;  // decode splits: [heads][splits][2] = (max, sum); attn_tc: [splits][q_rows][heads][2]
     unsigned int* ticket;  // warp decode kernels: per-head count of finished splits (0 between launches), or null
     int q_rows, kv_rows, heads, kv_heads, hd;
     int ldq, ldk, ldv, ldo;
@@ -265,7 +265,11 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     for (int n = 0; n < NT; ++n) o[n][0] = o[n][1] = o[n][2] = o[n][3] = 0.0f;
     float mrow[2] = {-VLA_INF, -VLA_INF}, lrow[2] = {0.0f, 0.0f};
     const int last = min(i0 + BQ, p.q_rows) - 1;
-    const int kv_end = p.causal ? min(p.kv_rows, p.causal_off + last + 1) : p.kv_rows;
+    // Key splits (blockIdx.z, `chunk` keys each, a multiple of BKV): this block's keys only; its
+    // unnormalized rows and their (max, sum) go to the partials, which attn_tc_merge combines.
+    const int kv_lo = p.splits > 1 ? blockIdx.z * p.chunk : 0;
+    const int kv_hi = p.splits > 1 ? min(p.kv_rows, kv_lo + p.chunk) : p.kv_rows;
+    const int kv_end = p.causal ? min(kv_hi, p.causal_off + last + 1) : kv_hi;
     const int r0 = i0 + warp * 16 + g;
     // Keys j < vis[r] are visible to this thread's rows r0 and r0 + 8.
     const int vis0 = p.causal ? min(kv_end, p.causal_off + r0 + 1) : kv_end;
@@ -279,9 +283,9 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     constexpr bool PREFETCH = DP <= 64;
     KvRegs<PREFETCH ? DP : 32> next;
     if constexpr (PREFETCH) {
-        if (kv_end > 0) kv_load<DP>(next, kb, vb, p.ldk, p.ldv, 0, min(BKV, kv_end), hd, vk, vv);
+        if (kv_end > kv_lo) kv_load<DP>(next, kb, vb, p.ldk, p.ldv, kv_lo, min(BKV, kv_end - kv_lo), hd, vk, vv);
     }
-    for (int j0 = 0; j0 < kv_end; j0 += BKV) {
+    for (int j0 = kv_lo; j0 < kv_end; j0 += BKV) {
         __syncthreads();  // the previous tile (or the Q tile) is consumed
         if constexpr (PREFETCH) {
             kv_store_bf16<DP>(Ks, Vs, next);
@@ -365,19 +369,51 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
         float l = lrow[r];
         l += __shfl_xor_sync(0xffffffffu, l, 1);
         l += __shfl_xor_sync(0xffffffffu, l, 2);
-        inv[r] = l > 0.0f ? 1.0f / l : 0.0f;
+        lrow[r] = l;
+        inv[r] = p.splits > 1 ? 1.0f : l > 0.0f ? 1.0f / l : 0.0f;
     }
 #pragma unroll
     for (int hh = 0; hh < 2; ++hh) {
         const int i = r0 + 8 * hh;
         if (i >= p.q_rows) continue;
         float* orow = p.O + (size_t)i * p.ldo + h * hd;
+        if (p.splits > 1) {
+            // Partial row (row i, head h) of this split; the max in the exp2 domain of the scores.
+            const size_t pr = ((size_t)blockIdx.z * p.q_rows + i) * p.heads + h;
+            orow = p.part_o + pr * hd;
+            if (t == 0) {
+                p.part_ml[2 * pr] = mrow[hh];
+                p.part_ml[2 * pr + 1] = lrow[hh];
+            }
+        }
 #pragma unroll
         for (int n = 0; n < NT; ++n) {
             const int c = n * 8 + 2 * t;
             if (c < hd) orow[c] = o[n][2 * hh] * inv[hh];
             if (c + 1 < hd) orow[c + 1] = o[n][2 * hh + 1] * inv[hh];
         }
+    }
+}
+
+// Combines attn_tc's key splits: row i, head h is Σ_s 2^(m_s − M) o_s / Σ_s 2^(m_s − M) l_s, M the
+// largest split max; splits that saw no visible key (m_s = −∞) are skipped.
+extern "C" __global__ void __launch_bounds__(256) attn_tc_merge(AttnParams p) {
+    const size_t rows_heads = (size_t)p.q_rows * p.heads, total = rows_heads * p.hd;
+    for (size_t e = (size_t)blockIdx.x * 256 + threadIdx.x; e < total; e += (size_t)gridDim.x * 256) {
+        const size_t rh = e / p.hd;  // row * heads + head
+        const int c = (int)(e % p.hd), h = (int)(rh % p.heads), i = (int)(rh / p.heads);
+        float m = -VLA_INF;
+        for (int s = 0; s < p.splits; ++s) m = fmaxf(m, p.part_ml[2 * (s * rows_heads + rh)]);
+        float num = 0.0f, den = 0.0f;
+        for (int s = 0; s < p.splits; ++s) {
+            const size_t pr = s * rows_heads + rh;
+            const float ms = p.part_ml[2 * pr];
+            if (ms == -VLA_INF) continue;
+            const float w = exp2f(ms - m);
+            den += w * p.part_ml[2 * pr + 1];
+            num += w * p.part_o[pr * p.hd + c];
+        }
+        p.O[(size_t)i * p.ldo + h * p.hd + c] = den > 0.0f ? num / den : 0.0f;
     }
 }
 

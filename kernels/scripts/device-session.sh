@@ -28,6 +28,7 @@ passed() { grep -q "^test $1 \.\.\. " $OUT/tests.log && ! grep -q "'$1' .*panick
 passed fork_join_matches_cpu_eager_and_recorded || export VLA_STREAMS=1
 passed rms_qkv_rope_matches_cpu || export VLA_ROPE_IN_GEMV=0
 NO_PDL=0; passed pdl_decode_chain_matches_plain_and_cpu || NO_PDL=1
+passed attention_split_matches_cpu && ATTN_SPLIT_OK=1
 fi
 echo "knobs: VLA_STREAMS=${VLA_STREAMS:-2} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} (PDL variants skipped: ${NO_PDL:-not tested})" >> $S
 if on timing; then
@@ -47,6 +48,11 @@ for v in "0 0" "1 0" "0 1" "1 1"; do
   [ -n "$ms" ] && awk "BEGIN{exit !($ms < $best_ms)}" && { best_ms=$ms; best="$1 $2"; }
 done
 cp /tmp/timing-00.md $OUT/timing.md 2>/dev/null
+# The key-split attention for the tables when its test passed and the 7B timing found it faster.
+us() { grep -oE "attention prefill .*, $1: [0-9.]+" /tmp/timing00.log | grep -oE "[0-9.]+$"; }
+a=$(us "one block per query tile"); b=$(us "split over the keys")
+[ "${ATTN_SPLIT_OK:-0}" = 1 ] && [ -n "$a" ] && [ -n "$b" ] && awk "BEGIN{exit !($b < $a)}" && export VLA_ATTN_SPLIT=1
+echo "attention prefill µs: unsplit ${a:-?}, split ${b:-?} -> VLA_ATTN_SPLIT=${VLA_ATTN_SPLIT:-0}" >> $S
 set -- ${best:-0 0}; export VLA_PDL=$1 VLA_GEMV_U8=$2
 echo "== fastest: VLA_PDL=$1 VLA_GEMV_U8=$2 ($best_ms ms per graph step); tables with it" >> $S
 else echo "== launch variant as given: VLA_PDL=${VLA_PDL:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0}" >> $S

@@ -94,6 +94,7 @@ pub const ATTENTION: Source = Source {
         "attn_decode_w64",
         "attn_decode_w128",
         "attn_combine",
+        "attn_tc_merge",
     ],
 };
 pub const ATTENTION_BACKWARD: Source = Source {

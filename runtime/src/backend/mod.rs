@@ -18,7 +18,7 @@ use crate::error::Result;
 /// The environment variables that change how the CUDA backend computes or launches (see the
 /// README's performance section), so a benchmark can record the ones a run was made with.
 pub const ENGINE_KNOBS: &[&str] =
-    &["VLA_PDL", "VLA_GEMV_U8", "VLA_GEMM_CLUSTER", "VLA_STREAMS", "VLA_ROPE_IN_GEMV", "VLA_GEMM_TILE", "VLA_GEMM_AUTOTUNE", "VLA_CUDA_GRAPHS"];
+    &["VLA_PDL", "VLA_GEMV_U8", "VLA_GEMM_CLUSTER", "VLA_ATTN_SPLIT", "VLA_STREAMS", "VLA_ROPE_IN_GEMV", "VLA_GEMM_TILE", "VLA_GEMM_AUTOTUNE", "VLA_CUDA_GRAPHS"];
 
 /// The [`ENGINE_KNOBS`] set in this process, as `NAME=value`.
 pub fn engine_knobs() -> Vec<String> {

@@ -141,6 +141,9 @@ pub struct Cuda {
     /// The cluster GEMM tiles (`tiles::GemmTile::cluster`) join the measured choice
     /// (`VLA_GEMM_CLUSTER=1`, or [`Cuda::set_cluster_tiles`]); forcing one works regardless.
     gemm_cluster: AtomicBool,
+    /// Prefill and tower attention split over the keys when its (query tile, head) blocks are too
+    /// few to fill the GPU, then merged (`VLA_ATTN_SPLIT=1`, or [`Cuda::set_attn_split`]).
+    attn_split: AtomicBool,
     /// RoPE (cos, sin) tables by (theta bits, head dim): `float2` `[pos][head_dim / 2]`, from
     /// [`RopeFreqs::table`]. Grown (never rewritten) outside graph recording; replaced tables are
     /// kept alive because recorded graphs point at them.
@@ -307,6 +310,7 @@ impl Cuda {
             pdl: AtomicBool::new(std::env::var("VLA_PDL").is_ok_and(|v| v == "1")),
             gemv_u8: AtomicBool::new(std::env::var("VLA_GEMV_U8").is_ok_and(|v| v == "1")),
             gemm_cluster: AtomicBool::new(std::env::var("VLA_GEMM_CLUSTER").is_ok_and(|v| v == "1")),
+            attn_split: AtomicBool::new(std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1")),
             rope_tables: Mutex::new(HashMap::new()),
             side: Mutex::new(None),
             two_streams: std::env::var("VLA_STREAMS").map(|v| v != "1").unwrap_or(true),
@@ -337,6 +341,7 @@ impl Cuda {
         be.gemv_u8.store(self.gemv_u8.load(Ordering::Relaxed), Ordering::Relaxed);
         be.pdl.store(self.pdl.load(Ordering::Relaxed), Ordering::Relaxed);
         be.gemm_cluster.store(self.gemm_cluster.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.attn_split.store(self.attn_split.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
         *side = Some(s.clone());
         Ok(s)
@@ -703,6 +708,12 @@ impl Cuda {
     /// Whether the measured GEMM choice considers the cluster tiles.
     pub fn cluster_tiles(&self) -> bool {
         self.gemm_cluster.load(Ordering::Relaxed)
+    }
+
+    /// Splits the tensor-core attention over the keys where its blocks are few, for timing and
+    /// testing both ways.
+    pub fn set_attn_split(&self, on: bool) {
+        self.attn_split.store(on, Ordering::Relaxed);
     }
 
     /// Turns programmatic dependent launch of the decode kernels on or off (Hopper; elsewhere
@@ -1489,8 +1500,30 @@ impl Backend for Cuda {
         // Tensor cores for head dims up to 128 (every OpenVLA and tiny-model shape): the head dim
         // is padded to the next instantiated width.
         if let Some(&(name, dp)) = ATTN_TC.iter().find(|&&(_, dp)| hd <= dp) {
-            let grid = (s.q_rows.div_ceil(64) as u32, s.num_heads as u32, 1);
-            return self.launch(name, grid, 128, attn_tc_smem(dp), p);
+            let q_tiles = s.q_rows.div_ceil(64);
+            let blocks = q_tiles * s.num_heads;
+            let key_tiles = s.kv_rows.div_ceil(64);
+            // Too few blocks for the GPU (the prefill: 5 query tiles × 32 heads; DINOv2 5 × 16):
+            // each block walks its keys one tile after another, so split them (whole 64-key tiles)
+            // until there are about 4 blocks per SM, and merge.
+            let target = 4 * self.info.sms;
+            let mut splits = 1;
+            if self.attn_split.load(Ordering::Relaxed) && key_tiles > 1 && blocks < target {
+                let chunk = s.kv_rows.div_ceil(target.div_ceil(blocks).min(key_tiles)).div_ceil(64) * 64;
+                splits = s.kv_rows.div_ceil(chunk);
+                if splits > 1 {
+                    let n_o = splits * s.q_rows * qw;
+                    let base = self.scratch_ptr(n_o + 2 * splits * s.q_rows * s.num_heads)?;
+                    (p.part_o, p.part_ml) = (base, base + 4 * n_o as u64);
+                    p.splits = i32_of(splits, "splits")?;
+                    p.chunk = i32_of(chunk, "chunk")?;
+                }
+            }
+            self.launch(name, (q_tiles as u32, s.num_heads as u32, splits as u32), 128, attn_tc_smem(dp), p)?;
+            if splits > 1 {
+                self.launch("attn_tc_merge", (grid1d(s.q_rows * qw, 256), 1, 1), 256, 0, p)?;
+            }
+            return Ok(());
         }
         // Wider heads (up to 256): the f32 CUDA-core kernel.
         let name = "attn_prefill_d256";
