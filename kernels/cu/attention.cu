@@ -385,6 +385,9 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
                 p.part_ml[2 * pr] = mrow[hh];
                 p.part_ml[2 * pr + 1] = lrow[hh];
             }
+            // A row that saw no key in this split (causal: the early rows' later splits): the
+            // merge skips it by its max, so its partial row is not written.
+            if (mrow[hh] == -VLA_INF) continue;
         }
 #pragma unroll
         for (int n = 0; n < NT; ++n) {
