@@ -24,15 +24,6 @@ VLA_DEVICE void wgmma_m64n128k16(float* d, u64 da, u64 db) {
         : "l"(da), "l"(db));
 }
 
-// d[0..39] += A(64 × 16) · B(16 × 80), both K-major in shared memory.
-VLA_DEVICE void wgmma_m64n80k16(float* d, u64 da, u64 db) {
-    asm volatile(
-        "{\n.reg .pred p;\nsetp.ne.b32 p, 1, 0;\n"
-        "wgmma.mma_async.sync.aligned.m64n80k16.f32.bf16.bf16 {%0, %1, %2, %3, %4, %5, %6, %7, %8, %9, %10, %11, %12, %13, %14, %15, %16, %17, %18, %19, %20, %21, %22, %23, %24, %25, %26, %27, %28, %29, %30, %31, %32, %33, %34, %35, %36, %37, %38, %39}, %40, %41, p, 1, 1, 0, 0;\n}\n"
-        : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3]), "+f"(d[4]), "+f"(d[5]), "+f"(d[6]), "+f"(d[7]), "+f"(d[8]), "+f"(d[9]), "+f"(d[10]), "+f"(d[11]), "+f"(d[12]), "+f"(d[13]), "+f"(d[14]), "+f"(d[15]), "+f"(d[16]), "+f"(d[17]), "+f"(d[18]), "+f"(d[19]), "+f"(d[20]), "+f"(d[21]), "+f"(d[22]), "+f"(d[23]), "+f"(d[24]), "+f"(d[25]), "+f"(d[26]), "+f"(d[27]), "+f"(d[28]), "+f"(d[29]), "+f"(d[30]), "+f"(d[31]), "+f"(d[32]), "+f"(d[33]), "+f"(d[34]), "+f"(d[35]), "+f"(d[36]), "+f"(d[37]), "+f"(d[38]), "+f"(d[39])
-        : "l"(da), "l"(db));
-}
-
 // d[0..47] += A(64 × 16) · B(16 × 96), both K-major in shared memory.
 VLA_DEVICE void wgmma_m64n96k16(float* d, u64 da, u64 db) {
     asm volatile(
@@ -82,9 +73,10 @@ struct __align__(128) TensorMap {
 };
 
 // `a`: A [M][K] in boxes of 64 (K) × BM rows; `w`, `w2`: W [N][K] (DUAL: gate and up) in boxes of
-// 64 × (BN, or a DUAL consumer's half of its columns) rows.
+// 64 × (BN, or a DUAL consumer's half of its columns) rows; in a cluster, of one block's share of
+// them, and `wl`, `w2l` of the last block's (larger) share.
 struct __align__(128) TmaGemmParams {
-    TensorMap a, w, w2;
+    TensorMap a, w, w2, wl, w2l;
     GemmParams g;
 };
 
@@ -163,8 +155,7 @@ VLA_DEVICE void mbar_wait_cluster(u32 bar, u32 parity) {
 
 template <int NC>
 VLA_DEVICE void wgmma_k16(float* d, u64 da, u64 db) {
-    if constexpr (NC == 80) wgmma_m64n80k16(d, da, db);
-    else if constexpr (NC == 96) wgmma_m64n96k16(d, da, db);
+    if constexpr (NC == 96) wgmma_m64n96k16(d, da, db);
     else if constexpr (NC == 128) wgmma_m64n128k16(d, da, db);
     else if constexpr (NC == 192) wgmma_m64n192k16(d, da, db);
     else wgmma_m64n256k16(d, da, db);
@@ -178,11 +169,14 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
     constexpr int NI = NC / 8;
     constexpr int A_BYTES = BM * BK * 2, B_BYTES = BN * BK * 2, STAGE = A_BYTES + B_BYTES;
     static_assert(BM == 64 || BM == 128, "one m64 tile per consumer, or one shared");
-    static_assert(NC == 80 || NC == 96 || NC == 128 || NC == 192 || NC == 256, "wgmma widths instantiated");
+    static_assert(NC == 96 || NC == 128 || NC == 192 || NC == 256, "wgmma widths instantiated");
     static_assert(!DUAL || (NC / 2) % 8 == 0, "DUAL halves start on a swizzle atom");
-    // Rows of one weight box: the block's share of a tile (or of a consumer's gate or up half).
-    constexpr int WROWS = (DUAL ? NC / 2 : BN) / CM;
-    static_assert(CM == 1 || (WROWS % 8 == 0 && WROWS * CM == (DUAL ? NC / 2 : BN)), "cluster shares start on a swizzle atom");
+    // Rows of one weight box (a tile, or a consumer's gate or up half), and in a cluster each
+    // block's share of them in whole 8-row swizzle atoms, the last block taking the rest.
+    constexpr int WR = DUAL ? NC / 2 : BN;
+    constexpr int WS = CM > 1 ? (WR / CM) & ~7 : WR;
+    constexpr int WLAST = WR - (CM - 1) * WS;
+    static_assert(WS >= 8 && WLAST >= WS && WLAST % 8 == 0, "cluster shares of whole swizzle atoms");
     const GemmParams& p = P.g;
     const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
     const int m0 = blockIdx.x * BM;
@@ -210,7 +204,8 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
         if (lane == 0) {
             // This block's share of each weight box (CM = 1: all of it, copied to itself alone).
             const u32 r = CM > 1 ? cluster_rank() : 0;
-            const u32 share = r * WROWS * 128;
+            const bool last_share = CM > 1 && r == CM - 1;
+            const u32 share = r * WS * 128;
             for (int kt = 0; kt < ktiles; ++kt) {
                 const int s = kt % STAGES;
                 if (kt >= STAGES) {
@@ -222,19 +217,20 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
                 // All STAGE bytes land here, the weight shares from every block of the cluster.
                 mbar_expect_tx(bar, STAGE);
                 tma_load_2d(st, &P.a, k, m0, bar);
-                auto load_w = [&](u32 d, const TensorMap* map, int row) {
-                    if constexpr (CM > 1) tma_load_2d_multicast(d + share, map, k, row + r * WROWS, bar, (1u << CM) - 1);
+                auto load_w = [&](u32 d, const TensorMap* map, const TensorMap* map_last, int row) {
+                    if constexpr (CM > 1)
+                        tma_load_2d_multicast(d + share, last_share ? map_last : map, k, row + r * WS, bar, (1u << CM) - 1);
                     else tma_load_2d(d, map, k, row, bar);
                 };
                 if (!DUAL) {
-                    load_w(st + A_BYTES, &P.w, nb);
+                    load_w(st + A_BYTES, &P.w, &P.wl, nb);
                 } else {
                     // Per consumer column range: its gate rows, then its up rows.
 #pragma unroll
                     for (int q = 0; q < BN / NC; ++q) {
                         const u32 d = st + A_BYTES + q * NC * 128;
-                        load_w(d, &P.w, nb + q * NC / 2);
-                        load_w(d + NC / 2 * 128, &P.w2, nb + q * NC / 2);
+                        load_w(d, &P.w, &P.wl, nb + q * NC / 2);
+                        load_w(d + NC / 2 * 128, &P.w2, &P.w2l, nb + q * NC / 2);
                     }
                 }
             }
@@ -320,14 +316,17 @@ VLA_GEMM_TMA(gemm_dual_tma_128x96, 128, 96, 7, true)
 VLA_GEMM_TMA(gemm_dual_tma_64x256, 64, 256, 5, true)
 VLA_GEMM_TMA(gemm_dual_tma_64x192, 64, 192, 6, true)
 // Cluster tiles (launched with a cluster of 2, 3 or 5 blocks along M, the grid's row tiles rounded
-// up to a multiple of it): M = 129–256 and 257–384 on 128-row tiles; 64 × 160 in fives covers the
-// prefill's 280 rows and the towers' 261 with 320 (less padding than 384), and at N = 4096 its 26
-// column tiles make 130 blocks, which fill 132 SMs without split-K.
+// up to a multiple of it): M = 129–256 and 257–384 on 128-row tiles; 64 × 192 in fives covers the
+// prefill's 280 rows and the towers' 261 with 320 (less padding than 384). At N = 4096 its 22
+// clusters fit one wave: an H100 holds 24 clusters of five such blocks (eight GPCs of 16–18 SMs).
 VLA_GEMM_TMA_C(gemm_tma_128x192_c2, 128, 192, 5, false, 2)
 VLA_GEMM_TMA_C(gemm_tma_128x192_c3, 128, 192, 5, false, 3)
 VLA_GEMM_TMA_C(gemm_tma_128x96_c3, 128, 96, 7, false, 3)
 VLA_GEMM_TMA_C(gemm_dual_tma_128x192_c2, 128, 192, 5, true, 2)
 VLA_GEMM_TMA_C(gemm_dual_tma_128x192_c3, 128, 192, 5, true, 3)
 VLA_GEMM_TMA_C(gemm_dual_tma_128x96_c3, 128, 96, 7, true, 3)
-VLA_GEMM_TMA_C(gemm_tma_64x160_c5, 64, 160, 7, false, 5)
-VLA_GEMM_TMA_C(gemm_dual_tma_64x160_c5, 64, 160, 7, true, 5)
+VLA_GEMM_TMA_C(gemm_tma_64x192_c5, 64, 192, 6, false, 5)
+VLA_GEMM_TMA_C(gemm_dual_tma_64x192_c5, 64, 192, 6, true, 5)
+
+// Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(TmaGemmParams) == 768, "TmaGemmParams layout");

@@ -146,8 +146,8 @@ pub const GEMM_SM90: Source = Source {
         "gemm_dual_tma_128x192_c2",
         "gemm_dual_tma_128x192_c3",
         "gemm_dual_tma_128x96_c3",
-        "gemm_tma_64x160_c5",
-        "gemm_dual_tma_64x160_c5",
+        "gemm_tma_64x192_c5",
+        "gemm_dual_tma_64x192_c5",
     ],
 };
 

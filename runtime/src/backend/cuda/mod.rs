@@ -144,6 +144,8 @@ pub struct Cuda {
     /// Prefill and tower attention split over the keys when its (query tile, head) blocks are too
     /// few to fill the GPU, then merged (`VLA_ATTN_SPLIT=1`, or [`Cuda::set_attn_split`]).
     attn_split: AtomicBool,
+    /// Blocks of each cluster GEMM tile that run at once ([`Cuda::gemm_slots`]), by tile index.
+    cluster_slots: Mutex<HashMap<usize, usize>>,
     /// RoPE (cos, sin) tables by (theta bits, head dim): `float2` `[pos][head_dim / 2]`, from
     /// [`RopeFreqs::table`]. Grown (never rewritten) outside graph recording; replaced tables are
     /// kept alive because recorded graphs point at them.
@@ -311,6 +313,7 @@ impl Cuda {
             gemv_u8: AtomicBool::new(std::env::var("VLA_GEMV_U8").is_ok_and(|v| v == "1")),
             gemm_cluster: AtomicBool::new(std::env::var("VLA_GEMM_CLUSTER").is_ok_and(|v| v == "1")),
             attn_split: AtomicBool::new(std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1")),
+            cluster_slots: Mutex::new(HashMap::new()),
             rope_tables: Mutex::new(HashMap::new()),
             side: Mutex::new(None),
             two_streams: std::env::var("VLA_STREAMS").map(|v| v != "1").unwrap_or(true),
@@ -613,7 +616,51 @@ impl Cuda {
     /// among every modelled tile or only tile `only`.
     fn pick_gemm(&self, m: usize, n_out: usize, k: usize, dual: bool, only: Option<usize>) -> (usize, usize) {
         let smem_max = self.info.smem_optin.max(48 * 1024);
-        tiles::pick(m, n_out, k, dual, self.info.sms, smem_max, self.info.sm90a, only)
+        let slots = only.map_or(self.info.sms, |i| self.gemm_slots(i));
+        tiles::pick(m, n_out, k, dual, slots, smem_max, self.info.sm90a, only)
+    }
+
+    /// How many blocks of tile `ti` run at once, for the cost model's waves: the SMs; for a cluster
+    /// tile, the clusters the device holds at once times the cluster (a cluster's blocks share a
+    /// GPC, so a GPC of 16 SMs holds three clusters of five one-block-per-SM tiles, not 3.2).
+    fn gemm_slots(&self, ti: usize) -> usize {
+        use cudarc::driver::sys::{cuOccupancyMaxActiveClusters, CUlaunchAttribute, CUlaunchConfig, CUresult};
+        let t = &tiles::GEMM_TILES[ti];
+        if t.cluster <= 1 || !self.info.sm90a {
+            return self.info.sms;
+        }
+        let Ok(mut cache) = self.cluster_slots.lock() else { return self.info.sms };
+        if let Some(&n) = cache.get(&ti) {
+            return n;
+        }
+        let Ok(f) = self.func(t.plain) else { return self.info.sms };
+        if self.ctx.bind_to_thread().is_err() {
+            return self.info.sms;
+        }
+        let mut value = CUlaunchAttributeValue { pad: [0; 64] };
+        value.clusterDim.x = t.cluster as u32;
+        value.clusterDim.y = 1;
+        value.clusterDim.z = 1;
+        let mut attr = CUlaunchAttribute { id: CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION, pad: [0; 4], value };
+        let cfg = CUlaunchConfig {
+            gridDimX: t.cluster as u32,
+            gridDimY: 1,
+            gridDimZ: 1,
+            blockDimX: t.threads(),
+            blockDimY: 1,
+            blockDimZ: 1,
+            sharedMemBytes: t.smem() as u32,
+            hStream: self.stream.cu_stream(),
+            attrs: &mut attr,
+            numAttrs: 1,
+        };
+        let mut clusters = 0i32;
+        // SAFETY: `cfg` and `attr` outlive the call, which only reads them and writes `clusters`.
+        let r = unsafe { cuOccupancyMaxActiveClusters(&mut clusters, f.cu_function(), &cfg) };
+        let n = if r == CUresult::CUDA_SUCCESS && clusters > 0 { clusters as usize * t.cluster } else { self.info.sms };
+        debug!(tile = t.plain, clusters, slots = n, "cluster occupancy");
+        cache.insert(ti, n);
+        n
     }
 
     /// The tile and split-K of a product: the forced tile; else the measured choice for this
@@ -981,11 +1028,15 @@ impl Cuda {
             pad: 0,
         };
         if tile.tma {
-            let w_box = tile.w_box_rows(dual);
+            let (w_box, w_last) = (tile.w_box_rows(dual), tile.w_box_rows_last(dual));
+            let clustered = tile.cluster > 1;
+            let map = |addr: u64, on: bool, box_rows: usize| if on { tensor_map(addr, n, k, ldw, box_rows) } else { Ok(TensorMap::default()) };
             let tp = TmaGemmParams {
                 a: tensor_map(a16, rows, k, lda, bm)?,
                 w: tensor_map(wp, n, k, ldw, w_box)?,
-                w2: if dual { tensor_map(w2p, n, k, ldw, w_box)? } else { TensorMap::default() },
+                w2: map(w2p, dual, w_box)?,
+                wl: map(wp, clustered, w_last)?,
+                w2l: map(w2p, clustered && dual, w_last)?,
                 g: p,
             };
             if tile.cluster > 1 {

@@ -32,13 +32,16 @@ pub struct GemmParams {
 }
 
 /// `TmaGemmParams` of `gemm_sm90.cu`: the tensor maps (opaque `CUtensorMap`s, 128-byte aligned)
-/// of A, W and W2 (the dual product's up projection; unused otherwise), then the GEMM's own block.
+/// of A, W and W2 (the dual product's up projection; unused otherwise), of the last block's share
+/// of W and W2 (cluster tiles; unused otherwise), then the GEMM's own block.
 #[repr(C, align(128))]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct TmaGemmParams {
     pub a: TensorMap,
     pub w: TensorMap,
     pub w2: TensorMap,
+    pub wl: TensorMap,
+    pub w2l: TensorMap,
     pub g: GemmParams,
 }
 
@@ -347,8 +350,8 @@ mod tests {
     fn layouts_match_the_cuda_structs() {
         assert_eq!(size_of::<Epilogue>(), 24);
         assert_eq!(size_of::<GemmParams>(), 96);
-        assert_eq!(size_of::<TmaGemmParams>(), 512);
-        assert_eq!(std::mem::offset_of!(TmaGemmParams, g), 384);
+        assert_eq!(size_of::<TmaGemmParams>(), 768);
+        assert_eq!(std::mem::offset_of!(TmaGemmParams, g), 640);
         assert_eq!(size_of::<ReduceParams>(), 56);
         assert_eq!(size_of::<ToBf16Params>(), 32);
         assert_eq!(size_of::<GemvParams>(), 96);

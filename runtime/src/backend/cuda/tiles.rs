@@ -60,11 +60,27 @@ impl GemmTile {
     }
     /// TMA tiles: rows of one weight box (`gemm_tma_body`: the whole BN, or in the dual product a
     /// consumer's gate or up half; a consumer owns all BN columns at BM = 128, half at BM = 64).
-    /// In a cluster, one block's share of them.
+    /// In a cluster, one block's share of them: whole 8-row swizzle atoms, the last block taking
+    /// the rest ([`Self::w_box_rows_last`]).
     pub const fn w_box_rows(&self, dual: bool) -> usize {
+        let rows = self.w_tile_rows(dual);
+        if self.cluster > 1 {
+            rows / self.cluster / 8 * 8
+        } else {
+            rows
+        }
+    }
+    /// The last block of a cluster's share of a weight box (without a cluster: all of it).
+    pub const fn w_box_rows_last(&self, dual: bool) -> usize {
+        self.w_tile_rows(dual) - (self.cluster - 1) * self.w_box_rows(dual)
+    }
+    const fn w_tile_rows(&self, dual: bool) -> usize {
         let per_consumer = if self.bm == 128 { self.bn } else { self.bn / 2 };
-        let rows = if dual { per_consumer / 2 } else { self.bn };
-        rows / self.cluster
+        if dual {
+            per_consumer / 2
+        } else {
+            self.bn
+        }
     }
     /// Row tiles of the grid for `m` rows (a multiple of the cluster).
     pub const fn row_tiles(&self, m: usize) -> usize {
@@ -106,7 +122,7 @@ pub const GEMM_TILES: &[GemmTile] = &[
     tma_cluster("gemm_tma_128x192_c2", "gemm_dual_tma_128x192_c2", 128, 192, 5, 2),
     tma_cluster("gemm_tma_128x192_c3", "gemm_dual_tma_128x192_c3", 128, 192, 5, 3),
     tma_cluster("gemm_tma_128x96_c3", "gemm_dual_tma_128x96_c3", 128, 96, 7, 3),
-    tma_cluster("gemm_tma_64x160_c5", "gemm_dual_tma_64x160_c5", 64, 160, 7, 5),
+    tma_cluster("gemm_tma_64x192_c5", "gemm_dual_tma_64x192_c5", 64, 192, 6, 5),
 ];
 
 /// The tile named `name` (its plain kernel's name), as an index into [`GEMM_TILES`].
@@ -184,16 +200,21 @@ mod tests {
             assert!(t.tma && !t.modelled, "{t:?}");
             let consumer = if t.bm == 128 { t.bn } else { t.bn / 2 };
             for dual in [false, true] {
-                let share = t.w_box_rows(dual);
-                assert!(share % 8 == 0 && share * t.cluster == if dual { consumer / 2 } else { t.bn }, "{t:?} dual {dual}");
+                let (share, last) = (t.w_box_rows(dual), t.w_box_rows_last(dual));
+                let whole = if dual { consumer / 2 } else { t.bn };
+                assert!(share >= 8 && share % 8 == 0 && last >= share && last % 8 == 0, "{t:?} dual {dual}");
+                assert_eq!(share * (t.cluster - 1) + last, whole, "{t:?} dual {dual}");
             }
             assert_eq!(t.row_tiles(280) % t.cluster, 0);
             assert!(t.row_tiles(280) * t.bm >= 280 && t.row_tiles(1) == t.cluster);
         }
         let c3 = &GEMM_TILES[tile_index("gemm_tma_128x192_c3").unwrap()];
         assert_eq!((c3.row_tiles(261), c3.row_tiles(385), c3.w_box_rows(false), c3.w_box_rows(true)), (3, 6, 64, 32));
-        let c5 = &GEMM_TILES[tile_index("gemm_tma_64x160_c5").unwrap()];
-        assert_eq!((c5.row_tiles(280), c5.row_tiles(17), c5.w_box_rows(false), c5.w_box_rows(true)), (5, 5, 32, 8));
+        let c5 = &GEMM_TILES[tile_index("gemm_tma_64x192_c5").unwrap()];
+        assert_eq!((c5.row_tiles(280), c5.row_tiles(17), c5.w_box_rows(false), c5.w_box_rows_last(false)), (5, 5, 32, 64));
+        assert_eq!((c5.w_box_rows(true), c5.w_box_rows_last(true)), (8, 16));
+        let plain = &GEMM_TILES[tile_index("gemm_tma_64x192").unwrap()];
+        assert_eq!((plain.w_box_rows(true), plain.w_box_rows_last(true)), (48, 48));
     }
 
     #[test]
