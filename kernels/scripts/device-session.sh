@@ -5,8 +5,9 @@
 # Results in $OUT (at most 8 files come back). Expects .device-bin/ from build-device-bin.sh.
 # PHASES (comma list, default all: tests,timing,table3,table4,run,peer,memcheck) picks phases, so a
 # second call on the still-warm machine can do what the first had no time for, e.g.
-#   PHASES=table4,peer,memcheck VLA_PDL=1 VLA_GEMV_U8=0 PEER_MODES=static-compile LIMIT=560 bash .device-bin/session.sh
-# (without the timing phase the launch variant is the one given, VLA_PDL / VLA_GEMV_U8).
+#   PHASES=table4,peer,memcheck VLA_PDL=1 VLA_GEMV_U8=0 VLA_GEMM_CLUSTER=1 VLA_ATTN_SPLIT=1 \
+#     PEER_MODES=static-compile LIMIT=560 bash .device-bin/session.sh
+# (without the tests and timing phases the knobs are the ones given).
 T0=$(date +%s); left() { echo $(( ${LIMIT:-570} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
