@@ -54,7 +54,7 @@ mod st {
     /// `8 + header` is a multiple of `align`; `align = 1` adds no padding).
     pub fn write_raw_aligned(path: &Path, header: &Map<String, Value>, data: &[u8], align: usize) {
         let mut h = serde_json::to_vec(header).unwrap();
-        while (8 + h.len()) % align != 0 {
+        while !(8 + h.len()).is_multiple_of(align) {
             h.push(b' ');
         }
         let mut out = Vec::with_capacity(8 + h.len() + data.len());
@@ -366,7 +366,7 @@ fn truncated_shard_names_file_and_tensor() {
     let hit: Vec<&String> =
         h.iter().filter(|(k, v)| *k != "__metadata__" && st::offsets(v).1 > data_len).map(|(k, _)| k).collect();
     assert!(!hit.is_empty());
-    let e = open_err(&path.parent().unwrap().to_path_buf());
+    let e = open_err(path.parent().unwrap());
     assert_mentions(&e, &["truncated", "model.safetensors"]);
     assert!(hit.iter().any(|n| e.contains(&format!("`{n}`"))), "error names none of {hit:?}: {e}");
 
@@ -419,7 +419,7 @@ fn lying_header_offsets_disagree_with_shape() {
     let mut h = h0.clone();
     let other = "projector.fc2.bias";
     let (ob, _) = st::offsets(&h0[other]);
-    let n = (e0 - b0) as usize;
+    let n = e0 - b0;
     // Make fc2.weight start where fc2.bias starts (so it overlaps it or its neighbours).
     let start = if ob + n <= len { ob } else { ob - n };
     h.get_mut(FC2).unwrap()["data_offsets"] = json!([start, start + n]);

@@ -146,8 +146,8 @@ fn gradients_match_central_differences() {
     dec.backward(&batch, |l, _, g| grads[l] = Some(g.clone())).unwrap();
     let h = 1e-4;
     let mut worst: f64 = 0.0;
-    for l in 0..n_layers {
-        let g = grads[l].as_ref().unwrap();
+    for (l, g) in grads.iter().enumerate() {
+        let g = g.as_ref().unwrap();
         for t in LayerTensor::ALL {
             let gt = g.tensor(t);
             // The entry with the largest gradient and two random ones.
@@ -230,8 +230,8 @@ fn taylor_scores_match_removal_direction_derivative() {
         }
     }
     let mut checked = 0;
-    for l in 0..dec.layers.len() {
-        let sc = &scores[l];
+    assert_eq!(scores.len(), dec.layers.len());
+    for (l, sc) in scores.iter().enumerate() {
         // param_first scores are Σ|W⊙G| ≥ |Σ W⊙G|.
         for (a, s) in sc.heads.iter().zip(&sc.head_signed).chain(sc.channels.iter().zip(&sc.channel_signed)) {
             assert!(*a >= s.abs() - 1e-15);

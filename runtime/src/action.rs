@@ -81,7 +81,7 @@ impl ActionDecoder {
             .enumerate()
             .map(|(j, &t)| {
                 let n = self.normalized(t);
-                let masked = self.stats.mask.as_ref().map_or(true, |m| m[j]);
+                let masked = self.stats.mask.as_ref().is_none_or(|m| m[j]);
                 if masked {
                     let (lo, hi) = (self.stats.q01[j], self.stats.q99[j]);
                     0.5 * (n + 1.0) * (hi - lo) + lo

@@ -404,14 +404,14 @@ impl OpenVlaConfig {
         if tc.tie_word_embeddings {
             return Err(bad("text_config.tie_word_embeddings = true is not supported".into()));
         }
-        if tc.num_attention_heads == 0 || tc.hidden_size % tc.num_attention_heads != 0 {
+        if tc.num_attention_heads == 0 || !tc.hidden_size.is_multiple_of(tc.num_attention_heads) {
             return Err(bad(format!(
                 "text_config.hidden_size {} is not a multiple of num_attention_heads {}",
                 tc.hidden_size, tc.num_attention_heads
             )));
         }
         let head_dim = tc.hidden_size / tc.num_attention_heads;
-        if head_dim % 2 != 0 {
+        if !head_dim.is_multiple_of(2) {
             return Err(bad(format!("head dim {head_dim} must be even for RoPE")));
         }
         let kv = tc.num_key_value_heads.unwrap_or(tc.num_attention_heads);
@@ -456,7 +456,7 @@ impl OpenVlaConfig {
                     .collect::<Result<Vec<_>>>()?
             }
         };
-        if kv == 0 || tc.num_attention_heads % kv != 0 {
+        if kv == 0 || !tc.num_attention_heads.is_multiple_of(kv) {
             return Err(bad(format!(
                 "num_attention_heads {} is not a multiple of num_key_value_heads {kv}",
                 tc.num_attention_heads

@@ -659,7 +659,7 @@ mod tests {
         fn gemm_seconds(&mut self, m: usize, n: usize, k: usize) -> vla_runtime::Result<f64> {
             self.0.push((m, n, k));
             let t = 2.0 * (m * n * k) as f64 * 1e-9;
-            Ok(if n % 64 == 0 && k % 64 == 0 { t } else { 50.0 * t })
+            Ok(if n.is_multiple_of(64) && k.is_multiple_of(64) { t } else { 50.0 * t })
         }
     }
 

@@ -58,7 +58,7 @@ pub fn write_plot(r: &BenchReport, path: &Path) -> Result<()> {
         }
         mesh.draw().map_err(err)?;
     }
-    let series: [(&str, &Vec<(f64, f64)>, RGBColor, bool); 4] = [
+    let series = [
         ("depth pruning", &depth, RGBColor(31, 119, 180), true),
         ("width pruning", &width, RGBColor(214, 39, 40), true),
         ("depth + width / other", &combined, RGBColor(44, 160, 44), false),

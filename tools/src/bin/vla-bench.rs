@@ -98,7 +98,8 @@ enum Cmd {
 }
 
 enum What {
-    One(Job),
+    // Boxed: a Job holds a whole model spec, a Table one byte.
+    One(Box<Job>),
     Table(Table),
 }
 
@@ -245,12 +246,12 @@ fn run(cli: Cli) -> Result<()> {
         return render(&cli, report);
     }
     let what = match (&cli.cmd, &cli.synthetic, &cli.model) {
-        (Some(Cmd::Synthetic { config }), None, None) => What::One(job_from_config(config)?),
-        (Some(Cmd::Model { dir }), None, None) => What::One(job_from_model(dir)?),
+        (Some(Cmd::Synthetic { config }), None, None) => What::One(Box::new(job_from_config(config)?)),
+        (Some(Cmd::Model { dir }), None, None) => What::One(Box::new(job_from_model(dir)?)),
         (Some(Cmd::Table3), None, None) => What::Table(Table::III),
         (Some(Cmd::Table4), None, None) => What::Table(Table::IV),
-        (None, Some(c), None) => What::One(job_from_config(c)?),
-        (None, None, Some(d)) => What::One(job_from_model(d)?),
+        (None, Some(c), None) => What::One(Box::new(job_from_config(c)?)),
+        (None, None, Some(d)) => What::One(Box::new(job_from_model(d)?)),
         (None, None, None) => {
             return Err(Error::Usage(
                 "nothing to measure: give `synthetic CONFIG`, `table3`, `table4`, --synthetic CONFIG or --model DIR \
@@ -268,7 +269,7 @@ fn run(cli: Cli) -> Result<()> {
     let (jobs, tiny, title) = match what {
         What::One(j) => {
             let t = format!("vla-bench: {}", j.name);
-            (vec![j], false, t)
+            (vec![*j], false, t)
         }
         What::Table(t) => {
             let dir = bench::recipes_dir(cli.recipes.as_deref())?;

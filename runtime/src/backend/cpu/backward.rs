@@ -165,7 +165,7 @@ impl Backward for Cpu {
         dv: &mut Vec<f32>,
     ) -> Result<()> {
         let hd = s.head_dim;
-        if s.num_kv_heads == 0 || s.num_heads % s.num_kv_heads != 0 {
+        if s.num_kv_heads == 0 || !s.num_heads.is_multiple_of(s.num_kv_heads) {
             return Err(err(format!("attention_backward: {} heads over {} kv heads", s.num_heads, s.num_kv_heads)));
         }
         let (nq, nk) = (s.q_rows, s.kv_rows);

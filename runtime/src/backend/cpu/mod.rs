@@ -97,7 +97,6 @@ impl Cpu {
             let nb = j1 - j0;
             wbuf.resize(nb * k, 0.0);
             w.rows_f32(j0, j1, wbuf);
-            let yp = yp;
             // SAFETY: blocks write disjoint column ranges j0..j1 of y; every pointer stays inside
             // y (rows × n), x (rows × k) and wbuf (nb × k).
             unsafe {
@@ -105,7 +104,7 @@ impl Cpu {
                     rows,
                     nb,
                     k,
-                    yp.0.add(j0),
+                    yp.get().add(j0),
                     1,
                     n as isize,
                     false,
@@ -137,7 +136,6 @@ impl Cpu {
         let blocks = n.div_ceil(BLOCK_N);
         (0..blocks).into_par_iter().for_each_init(Vec::new, |wbuf: &mut Vec<f32>, b| {
             let (j0, j1) = (b * BLOCK_N, ((b + 1) * BLOCK_N).min(n));
-            let yp = yp;
             for j in j0..j1 {
                 for r in 0..rows {
                     let xr = &x[r * k..(r + 1) * k];
@@ -150,7 +148,7 @@ impl Cpu {
                         }
                     };
                     // SAFETY: element (r, j) is written by exactly one task (the one owning j).
-                    unsafe { *yp.0.add(r * n + j) = acc };
+                    unsafe { *yp.get().add(r * n + j) = acc };
                 }
             }
         });
@@ -162,6 +160,12 @@ struct SendPtr(*mut f32);
 // SAFETY: used only to hand disjoint output ranges to rayon tasks.
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
+impl SendPtr {
+    /// Through a method, so closures capture the (Sync) wrapper rather than its raw-pointer field.
+    fn get(&self) -> *mut f32 {
+        self.0
+    }
+}
 
 /// Dot product with 8 independent f32 accumulators (vectorises; fixed order, so deterministic).
 #[inline]
@@ -244,7 +248,7 @@ impl Backend for Cpu {
 
     fn matrix(&self, t: &TensorRef) -> Result<CpuMat> {
         let rows = t.shape.first().copied().unwrap_or(1);
-        let cols = if rows == 0 { t.shape.iter().skip(1).product() } else { t.numel() / rows };
+        let cols = t.numel().checked_div(rows).unwrap_or_else(|| t.shape.iter().skip(1).product());
         let data = match t.dtype {
             Dtype::BF16 | Dtype::F32 => MatData::Mapped(t.clone()),
             // f16 is rare in OpenVLA checkpoints: convert once.
@@ -435,7 +439,7 @@ impl Backend for Cpu {
         out: &mut Vec<f32>,
     ) -> Result<()> {
         let hd = s.head_dim;
-        if s.num_kv_heads == 0 || s.num_heads % s.num_kv_heads != 0 {
+        if s.num_kv_heads == 0 || !s.num_heads.is_multiple_of(s.num_kv_heads) {
             return Err(err(format!("attention: {} heads over {} kv heads", s.num_heads, s.num_kv_heads)));
         }
         let group = s.num_heads / s.num_kv_heads;

@@ -264,7 +264,7 @@ fn a16_stride(k: usize) -> usize {
 
 /// The GEMV's 16-byte input loads need 4-float alignment of every input row.
 fn gemv_x_aligned(xl: Layout, rows: usize) -> bool {
-    xl.offset % 4 == 0 && (rows == 1 || xl.stride % 4 == 0)
+    xl.offset.is_multiple_of(4) && (rows == 1 || xl.stride.is_multiple_of(4))
 }
 
 
@@ -600,7 +600,7 @@ impl Cuda {
     /// A `rows × cols` bf16 matrix of uniform random values in `[-scale, scale)`, generated on the
     /// device (benchmarks with real model shapes; `cols` must be a multiple of 8).
     pub fn random_matrix(&self, rows: usize, cols: usize, seed: u64, scale: f32) -> Result<CudaMat> {
-        if cols % 8 != 0 {
+        if !cols.is_multiple_of(8) {
             return Err(err(format!("random_matrix: {cols} columns is not a multiple of 8")));
         }
         self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
@@ -994,7 +994,7 @@ impl Cuda {
         let mut tile = tiles::GEMM_TILES[ti];
         // The copy engine needs 16-byte aligned rows and bases; the weight views here always are
         // (K is a multiple of 8), so this fallback is a guard, not a path.
-        if tile.tma && !(wp % 16 == 0 && w2p % 16 == 0 && ldw % 8 == 0 && a16 % 16 == 0 && lda % 8 == 0) {
+        if tile.tma && !(wp.is_multiple_of(16) && w2p.is_multiple_of(16) && ldw.is_multiple_of(8) && a16.is_multiple_of(16) && lda.is_multiple_of(8)) {
             debug!(tile = tile.plain, "operands not 16-byte aligned for TMA: the mma.sync 64×64 tile instead");
             tile = tiles::GEMM_TILES[3];
         }
@@ -1075,7 +1075,7 @@ impl Backend for Cuda {
 
     fn matrix(&self, t: &TensorRef) -> Result<CudaMat> {
         let rows = t.shape.first().copied().unwrap_or(1);
-        let cols = if rows == 0 { t.shape.iter().skip(1).product() } else { t.numel() / rows };
+        let cols = t.numel().checked_div(rows).unwrap_or_else(|| t.shape.iter().skip(1).product());
         match t.dtype {
             Dtype::BF16 => match t.as_bf16() {
                 Some(s) => self.matrix_from_bf16(bytemuck::cast_slice::<bf16, u16>(s), rows, cols),
@@ -1450,7 +1450,7 @@ impl Backend for Cuda {
         out: &mut CudaBuf,
     ) -> Result<()> {
         let hd = s.head_dim;
-        if s.num_kv_heads == 0 || s.num_heads % s.num_kv_heads != 0 {
+        if s.num_kv_heads == 0 || !s.num_heads.is_multiple_of(s.num_kv_heads) {
             return Err(err(format!("attention: {} heads over {} kv heads", s.num_heads, s.num_kv_heads)));
         }
         let qw = s.num_heads * hd;
