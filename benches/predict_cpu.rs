@@ -14,7 +14,9 @@ fn bench_predict(c: &mut Criterion) {
     let frame224 = sample::example_frame(224, 224, 0);
     let instruction = "pick up the black bowl and place it on the plate";
     c.bench_function("tiny_predict_cpu_640x480", |b| b.iter(|| policy.predict(&frame, instruction).expect("predict")));
-    c.bench_function("tiny_predict_cpu_224x224", |b| b.iter(|| policy.predict(&frame224, instruction).expect("predict")));
+    c.bench_function("tiny_predict_cpu_224x224", |b| {
+        b.iter(|| policy.predict(&frame224, instruction).expect("predict"))
+    });
 }
 
 criterion_group! {

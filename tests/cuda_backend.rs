@@ -14,9 +14,9 @@ use std::sync::OnceLock;
 
 use half::bf16;
 use serde_json::Value;
+use vla_runtime::backend::backward::Backward;
 use vla_runtime::backend::cpu::Cpu;
 use vla_runtime::backend::cuda::{Cuda, CudaBuf};
-use vla_runtime::backend::backward::Backward;
 use vla_runtime::backend::{Activation, AttentionShape, Backend, Layout, RopeSpec};
 use vla_runtime::image::RgbImage;
 use vla_runtime::{Device, Policy};
@@ -50,7 +50,10 @@ fn gpu() -> &'static Cuda {
 struct Rng(u64);
 impl Rng {
     fn new(seed: u64) -> Rng {
-        let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0);
         Rng(seed ^ t)
     }
     fn next(&mut self) -> u64 {
@@ -133,8 +136,16 @@ fn check_linear(
 ) {
     let cpu = Cpu;
     // Input window: dense, or columns of a wider matrix at an odd offset.
-    let (xl, x_len) = if strided { (Layout { offset: 3, stride: k + 5 }, 3 + rows * (k + 5)) } else { (Layout::rows(k, 0), rows * k) };
-    let (ol, o_len) = if strided { (Layout { offset: 2, stride: n + 3 }, 2 + rows * (n + 3)) } else { (Layout::rows(n, 0), rows * n) };
+    let (xl, x_len) = if strided {
+        (Layout { offset: 3, stride: k + 5 }, 3 + rows * (k + 5))
+    } else {
+        (Layout::rows(k, 0), rows * k)
+    };
+    let (ol, o_len) = if strided {
+        (Layout { offset: 2, stride: n + 3 }, 2 + rows * (n + 3))
+    } else {
+        (Layout::rows(n, 0), rows * n)
+    };
     let x = rng.vec(x_len, 1.0);
     let w = rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt());
     let b = rng.vec(n, 0.5);
@@ -156,7 +167,11 @@ fn check_linear(
     if !residual {
         // Elements outside the window must stay untouched: give them known values.
         for r in 0..=rows {
-            let (a, e) = if r == 0 { (0, ol.offset) } else { (ol.offset + (r - 1) * ol.stride + n, (ol.offset + r * ol.stride).min(o_len)) };
+            let (a, e) = if r == 0 {
+                (0, ol.offset)
+            } else {
+                (ol.offset + (r - 1) * ol.stride + n, (ol.offset + r * ol.stride).min(o_len))
+            };
             if e > a {
                 g.write(&mut og, a, &o0[a..e]).unwrap();
             }
@@ -169,7 +184,9 @@ fn check_linear(
         &got,
         &want,
         tol,
-        &format!("linear rows {rows} N {n} K {k} bias {bias} {act:?} scale {scale} residual {residual} strided {strided}"),
+        &format!(
+            "linear rows {rows} N {n} K {k} bias {bias} {act:?} scale {scale} residual {residual} strided {strided}"
+        ),
     );
 }
 
@@ -213,11 +230,33 @@ fn linear_bf16_rounding_stays_within_bf16_tolerance() {
     let x = rng.vec(rows * k, 1.0);
     let w = rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt());
     let mut want = vec![0.0; rows * n];
-    cpu.linear(&x, Layout::rows(k, 0), rows, &cpu.matrix_from_f32(&w, n, k).unwrap(), None, Activation::None, None, false, &mut want, Layout::rows(n, 0))
-        .unwrap();
+    cpu.linear(
+        &x,
+        Layout::rows(k, 0),
+        rows,
+        &cpu.matrix_from_f32(&w, n, k).unwrap(),
+        None,
+        Activation::None,
+        None,
+        false,
+        &mut want,
+        Layout::rows(n, 0),
+    )
+    .unwrap();
     let mut og = poisoned(g, rows * n);
-    g.linear(&upload(g, &x), Layout::rows(k, 0), rows, &g.matrix_from_f32(&w, n, k).unwrap(), None, Activation::None, None, false, &mut og, Layout::rows(n, 0))
-        .unwrap();
+    g.linear(
+        &upload(g, &x),
+        Layout::rows(k, 0),
+        rows,
+        &g.matrix_from_f32(&w, n, k).unwrap(),
+        None,
+        Activation::None,
+        None,
+        false,
+        &mut og,
+        Layout::rows(n, 0),
+    )
+    .unwrap();
     assert_close(&g.read(&og, 0, rows * n).unwrap(), &want, 1e-2, "linear, f32 reference (bf16 activation rounding)");
 }
 
@@ -242,10 +281,29 @@ fn every_gemm_tile_matches_cpu() {
         let (gw, uw) = (rng.vec_bf16(f * k, 0.06), rng.vec_bf16(f * k, 0.06));
         let xr: Vec<f32> = x.iter().map(|&v| bf(v)).collect();
         let mut want = vec![0.0; rows * f];
-        cpu.gate_up_silu(&xr, rows, &cpu.matrix_from_f32(&gw, f, k).unwrap(), &cpu.matrix_from_f32(&uw, f, k).unwrap(), &mut want).unwrap();
+        cpu.gate_up_silu(
+            &xr,
+            rows,
+            &cpu.matrix_from_f32(&gw, f, k).unwrap(),
+            &cpu.matrix_from_f32(&uw, f, k).unwrap(),
+            &mut want,
+        )
+        .unwrap();
         let mut og = poisoned(&g, rows * f);
-        g.gate_up_silu(&upload(&g, &x), rows, &g.matrix_from_f32(&gw, f, k).unwrap(), &g.matrix_from_f32(&uw, f, k).unwrap(), &mut og).unwrap();
-        assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("{} dual rows {rows} F {f} K {k}", tile.plain));
+        g.gate_up_silu(
+            &upload(&g, &x),
+            rows,
+            &g.matrix_from_f32(&gw, f, k).unwrap(),
+            &g.matrix_from_f32(&uw, f, k).unwrap(),
+            &mut og,
+        )
+        .unwrap();
+        assert_close(
+            &g.read(&og, 0, rows * f).unwrap(),
+            &want,
+            1e-4,
+            &format!("{} dual rows {rows} F {f} K {k}", tile.plain),
+        );
     }
     assert!(g.force_gemm_tile(Some("gemm_1x1")).is_err());
 }
@@ -275,10 +333,29 @@ fn cluster_gemm_tiles_match_cpu() {
             let (gw, uw) = (rng.vec_bf16(f * k, 0.06), rng.vec_bf16(f * k, 0.06));
             let xr: Vec<f32> = x.iter().map(|&v| bf(v)).collect();
             let mut want = vec![0.0; rows * f];
-            cpu.gate_up_silu(&xr, rows, &cpu.matrix_from_f32(&gw, f, k).unwrap(), &cpu.matrix_from_f32(&uw, f, k).unwrap(), &mut want).unwrap();
+            cpu.gate_up_silu(
+                &xr,
+                rows,
+                &cpu.matrix_from_f32(&gw, f, k).unwrap(),
+                &cpu.matrix_from_f32(&uw, f, k).unwrap(),
+                &mut want,
+            )
+            .unwrap();
             let mut og = poisoned(g, rows * f);
-            g.gate_up_silu(&upload(g, &x), rows, &g.matrix_from_f32(&gw, f, k).unwrap(), &g.matrix_from_f32(&uw, f, k).unwrap(), &mut og).unwrap();
-            assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("{} dual rows {rows} F {f} K {k}", tile.plain));
+            g.gate_up_silu(
+                &upload(g, &x),
+                rows,
+                &g.matrix_from_f32(&gw, f, k).unwrap(),
+                &g.matrix_from_f32(&uw, f, k).unwrap(),
+                &mut og,
+            )
+            .unwrap();
+            assert_close(
+                &g.read(&og, 0, rows * f).unwrap(),
+                &want,
+                1e-4,
+                &format!("{} dual rows {rows} F {f} K {k}", tile.plain),
+            );
         }
         // The same tile without a cluster, where there is one: the same bits (no split-K at K = 512).
         let base = tile.plain.rsplit_once("_c").map(|(b, _)| b).unwrap();
@@ -291,10 +368,15 @@ fn cluster_gemm_tiles_match_cpu() {
         for t in [tile.plain, base] {
             g.force_gemm_tile(Some(t)).unwrap();
             let mut o = poisoned(g, rows * n);
-            g.linear(&x, Layout::rows(k, 0), rows, &w, None, Activation::None, None, false, &mut o, Layout::rows(n, 0)).unwrap();
+            g.linear(&x, Layout::rows(k, 0), rows, &w, None, Activation::None, None, false, &mut o, Layout::rows(n, 0))
+                .unwrap();
             outs.push(g.read(&o, 0, rows * n).unwrap());
         }
-        assert!(outs[0].iter().zip(&outs[1]).all(|(a, b)| a.to_bits() == b.to_bits()), "{} vs {base}: bits differ", tile.plain);
+        assert!(
+            outs[0].iter().zip(&outs[1]).all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{} vs {base}: bits differ",
+            tile.plain
+        );
     }
     g.force_gemm_tile(None).unwrap();
 }
@@ -304,15 +386,31 @@ fn gate_up_silu_matches_cpu() {
     let g = gpu();
     let mut rng = Rng::new(3);
     let cpu = Cpu;
-    for &(rows, f, k) in &[(1, 344, 128), (1, 200, 128), (5, 256, 128), (9, 344, 128), (280, 344, 128), (64, 200, 200), (33, 1000, 256)] {
+    for &(rows, f, k) in
+        &[(1, 344, 128), (1, 200, 128), (5, 256, 128), (9, 344, 128), (280, 344, 128), (64, 200, 200), (33, 1000, 256)]
+    {
         let x = rng.vec(rows * k, 1.0);
         let gw = rng.vec_bf16(f * k, 1.0 / (k as f32).sqrt());
         let uw = rng.vec_bf16(f * k, 1.0 / (k as f32).sqrt());
         let xr: Vec<f32> = if rows > 8 { x.iter().map(|&v| bf(v)).collect() } else { x.clone() };
         let mut want = vec![0.0; rows * f];
-        cpu.gate_up_silu(&xr, rows, &cpu.matrix_from_f32(&gw, f, k).unwrap(), &cpu.matrix_from_f32(&uw, f, k).unwrap(), &mut want).unwrap();
+        cpu.gate_up_silu(
+            &xr,
+            rows,
+            &cpu.matrix_from_f32(&gw, f, k).unwrap(),
+            &cpu.matrix_from_f32(&uw, f, k).unwrap(),
+            &mut want,
+        )
+        .unwrap();
         let mut og = poisoned(g, rows * f);
-        g.gate_up_silu(&upload(g, &x), rows, &g.matrix_from_f32(&gw, f, k).unwrap(), &g.matrix_from_f32(&uw, f, k).unwrap(), &mut og).unwrap();
+        g.gate_up_silu(
+            &upload(g, &x),
+            rows,
+            &g.matrix_from_f32(&gw, f, k).unwrap(),
+            &g.matrix_from_f32(&uw, f, k).unwrap(),
+            &mut og,
+        )
+        .unwrap();
         assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("gate_up_silu rows {rows} F {f} K {k}"));
     }
 }
@@ -325,7 +423,13 @@ fn gate_up_silu_matches_cpu() {
 fn rms_fused_products_match_cpu() {
     let g = gpu();
     let mut rng = Rng::new(32);
-    for &(rows, k, f, widths) in &[(1usize, 4096usize, 11008usize, [4096usize, 4096, 4096]), (3, 264, 344, [96, 64, 64]), (1, 200, 200, [128, 72, 72]), (1, 203, 200, [128, 72, 72]), (12, 128, 256, [128, 64, 64])] {
+    for &(rows, k, f, widths) in &[
+        (1usize, 4096usize, 11008usize, [4096usize, 4096, 4096]),
+        (3, 264, 344, [96, 64, 64]),
+        (1, 200, 200, [128, 72, 72]),
+        (1, 203, 200, [128, 72, 72]),
+        (12, 128, 256, [128, 64, 64]),
+    ] {
         check_rms_fused(g, &mut rng, rows, k, f, widths);
     }
 }
@@ -341,7 +445,12 @@ fn gemv_u8_variant_matches_cpu() {
         check_linear(g, &mut rng, 1, n, k, false, Activation::None, false, false, false);
         check_linear(g, &mut rng, 1, n, k, true, Activation::None, true, true, false);
     }
-    for &(k, f, widths) in &[(4096usize, 11008usize, [4096usize, 4096, 4096]), (200, 200, [128, 72, 72]), (203, 200, [128, 72, 72]), (2312, 344, [96, 64, 64])] {
+    for &(k, f, widths) in &[
+        (4096usize, 11008usize, [4096usize, 4096, 4096]),
+        (200, 200, [128, 72, 72]),
+        (203, 200, [128, 72, 72]),
+        (2312, 344, [96, 64, 64]),
+    ] {
         check_rms_fused(g, &mut rng, 1, k, f, widths);
     }
     g.set_gemv_u8(false);
@@ -371,12 +480,27 @@ fn check_rms_fused(g: &Cuda, rng: &mut Rng, rows: usize, k: usize, f: usize, wid
         g.write(b, l.offset, &vec![f32::NAN; rows * n]).unwrap();
     }
     let [w0, w1, w2] = &mut want[..] else { unreachable!() };
-    cpu.linear3(&nr, Layout::rows(k, 0), rows, [&wc[0], &wc[1], &wc[2]], [(w0, ls[0]), (w1, ls[1]), (w2, ls[2])]).unwrap();
+    cpu.linear3(&nr, Layout::rows(k, 0), rows, [&wc[0], &wc[1], &wc[2]], [(w0, ls[0]), (w1, ls[1]), (w2, ls[2])])
+        .unwrap();
     let mut ng = poisoned(g, rows * k);
     let [g0, g1, g2] = &mut got[..] else { unreachable!() };
-    g.rms_linear3(&xg, rows, k, (&nwg, eps), &mut ng, [&wg[0], &wg[1], &wg[2]], [(g0, ls[0]), (g1, ls[1]), (g2, ls[2])]).unwrap();
+    g.rms_linear3(
+        &xg,
+        rows,
+        k,
+        (&nwg, eps),
+        &mut ng,
+        [&wg[0], &wg[1], &wg[2]],
+        [(g0, ls[0]), (g1, ls[1]), (g2, ls[2])],
+    )
+    .unwrap();
     for (i, b) in got.iter().enumerate() {
-        assert_close(&g.read(b, 0, lens[i]).unwrap(), &want[i], tol, &format!("rms_linear3 rows {rows} k {k} product {i}"));
+        assert_close(
+            &g.read(b, 0, lens[i]).unwrap(),
+            &want[i],
+            tol,
+            &format!("rms_linear3 rows {rows} k {k} product {i}"),
+        );
     }
     // Decode rows fold the norm into the GEMV, prefill rows write it as the GEMM's bf16 operand:
     // neither writes the f32 normed rows.
@@ -386,7 +510,14 @@ fn check_rms_fused(g: &Cuda, rng: &mut Rng, rows: usize, k: usize, f: usize, wid
     let gw = rng.vec_bf16(f * k, 1.0 / (k as f32).sqrt());
     let uw = rng.vec_bf16(f * k, 1.0 / (k as f32).sqrt());
     let mut want = vec![0.0; rows * f];
-    cpu.gate_up_silu(&nr, rows, &cpu.matrix_from_f32(&gw, f, k).unwrap(), &cpu.matrix_from_f32(&uw, f, k).unwrap(), &mut want).unwrap();
+    cpu.gate_up_silu(
+        &nr,
+        rows,
+        &cpu.matrix_from_f32(&gw, f, k).unwrap(),
+        &cpu.matrix_from_f32(&uw, f, k).unwrap(),
+        &mut want,
+    )
+    .unwrap();
     let mut og = poisoned(g, rows * f);
     let (gg, ug) = (g.matrix_from_f32(&gw, f, k).unwrap(), g.matrix_from_f32(&uw, f, k).unwrap());
     g.rms_gate_up_silu(&xg, rows, k, (&nwg, eps), &mut ng, &gg, &ug, &mut og).unwrap();
@@ -400,7 +531,12 @@ fn layer_norm_linear_matches_cpu() {
     let g = gpu();
     let cpu = Cpu;
     let mut rng = Rng::new(34);
-    for &(rows, k, n, act) in &[(261usize, 1024usize, 3072usize, Activation::None), (256, 144, 432, Activation::Gelu), (17, 588, 200, Activation::None), (3, 128, 64, Activation::Gelu)] {
+    for &(rows, k, n, act) in &[
+        (261usize, 1024usize, 3072usize, Activation::None),
+        (256, 144, 432, Activation::Gelu),
+        (17, 588, 200, Activation::None),
+        (3, 128, 64, Activation::Gelu),
+    ] {
         let x: Vec<f32> = rng.vec(rows * k, 2.0).iter().map(|v| v + 0.25).collect();
         let (nw, nb) = (rng.vec(k, 1.0), rng.vec(k, 0.5));
         let w = rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt());
@@ -410,14 +546,32 @@ fn layer_norm_linear_matches_cpu() {
         let nr: Vec<f32> = if rows > 8 { normed.iter().map(|&v| bf(v)).collect() } else { normed };
         let mut want = vec![0.0; rows * n];
         let wc = cpu.matrix_from_f32(&w, n, k).unwrap();
-        cpu.linear(&nr, Layout::rows(k, 0), rows, &wc, Some(&bias), act, None, false, &mut want, Layout::rows(n, 0)).unwrap();
+        cpu.linear(&nr, Layout::rows(k, 0), rows, &wc, Some(&bias), act, None, false, &mut want, Layout::rows(n, 0))
+            .unwrap();
         let mut og = poisoned(g, rows * n);
         let mut ng = poisoned(g, rows * k);
         let (nwg, nbg, bg) = (g.vector(&nw).unwrap(), g.vector(&nb).unwrap(), g.vector(&bias).unwrap());
         let wg = g.matrix_from_f32(&w, n, k).unwrap();
-        g.layer_norm_linear(&upload(g, &x), rows, k, (&nwg, &nbg, 1e-6), &mut ng, &wg, Some(&bg), act, &mut og, Layout::rows(n, 0)).unwrap();
+        g.layer_norm_linear(
+            &upload(g, &x),
+            rows,
+            k,
+            (&nwg, &nbg, 1e-6),
+            &mut ng,
+            &wg,
+            Some(&bg),
+            act,
+            &mut og,
+            Layout::rows(n, 0),
+        )
+        .unwrap();
         let tol = 2e-5 * (k as f64).sqrt().max(1.0) + if rows > 8 { 1e-4 } else { 0.0 };
-        assert_close(&g.read(&og, 0, rows * n).unwrap(), &want, tol, &format!("layer_norm_linear rows {rows} K {k} N {n} {act:?}"));
+        assert_close(
+            &g.read(&og, 0, rows * n).unwrap(),
+            &want,
+            tol,
+            &format!("layer_norm_linear rows {rows} K {k} N {n} {act:?}"),
+        );
     }
 }
 
@@ -450,7 +604,9 @@ fn rope_matches_cpu() {
     let g = gpu();
     let mut rng = Rng::new(5);
     let cpu = Cpu;
-    for &(total, row0, rows, heads, hd, pos0) in &[(30, 2, 20, 4, 32, 7), (300, 0, 278, 2, 128, 0), (400, 290, 1, 32, 128, 290), (10, 9, 1, 3, 32, 2047)] {
+    for &(total, row0, rows, heads, hd, pos0) in
+        &[(30, 2, 20, 4, 32, 7), (300, 0, 278, 2, 128, 0), (400, 290, 1, 32, 128, 290), (10, 9, 1, 3, 32, 2047)]
+    {
         let x = rng.vec(total * heads * hd, 1.0);
         let mut want = x.clone();
         cpu.rope(&mut want, row0, rows, heads, hd, pos0, 10000.0).unwrap();
@@ -555,7 +711,14 @@ fn rms_qkv_rope_matches_cpu() {
             normed.iter_mut().for_each(|v| *v = bf(*v));
         }
         let [w0, w1, w2] = &mut want[..] else { unreachable!() };
-        cpu.linear3(&normed, Layout::rows(k, 0), rows, [&wc[0], &wc[1], &wc[2]], [(&mut *w0, ls[0]), (&mut *w1, ls[1]), (w2, ls[2])]).unwrap();
+        cpu.linear3(
+            &normed,
+            Layout::rows(k, 0),
+            rows,
+            [&wc[0], &wc[1], &wc[2]],
+            [(&mut *w0, ls[0]), (&mut *w1, ls[1]), (w2, ls[2])],
+        )
+        .unwrap();
         cpu.rope_qk(w0, 0, w1, pos0, rows, heads, kvh, hd, pos0, spec.theta).unwrap();
 
         let (xg, nwg) = (upload(g, &x), g.vector(&nw).unwrap());
@@ -580,8 +743,15 @@ fn rms_qkv_rope_matches_cpu() {
             let (l, w) = (ls[i], [qw, kw, kw][i]);
             let step = l.offset..l.offset + rows * w;
             assert_close(&fused[i][step.clone()], &want[i][step.clone()], tol, &format!("{what} {name} vs CPU"));
-            assert_close(&fused[i][step.clone()], &steps[i][step.clone()], 1e-6, &format!("{what} {name} vs the GPU's two steps"));
-            let keep = |v: &[f32]| -> Vec<f32> { v.iter().enumerate().filter(|(j, _)| !step.contains(j)).map(|(_, &x)| x).collect() };
+            assert_close(
+                &fused[i][step.clone()],
+                &steps[i][step.clone()],
+                1e-6,
+                &format!("{what} {name} vs the GPU's two steps"),
+            );
+            let keep = |v: &[f32]| -> Vec<f32> {
+                v.iter().enumerate().filter(|(j, _)| !step.contains(j)).map(|(_, &x)| x).collect()
+            };
             assert_bits(&keep(&fused[i]), &keep(&bufs[i]), &format!("{what} {name} outside the step's rows"));
         }
     }
@@ -646,7 +816,10 @@ fn fork_join_matches_cpu_eager_and_recorded() {
         .iter()
         .map(|&(_, k, n, m)| {
             let (w1, w2) = (rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt()), rng.vec_bf16(m * n, 1.0 / (n as f32).sqrt()));
-            ((g.matrix_from_f32(&w1, n, k).unwrap(), g.matrix_from_f32(&w2, m, n).unwrap()), (cpu.matrix_from_f32(&w1, n, k).unwrap(), cpu.matrix_from_f32(&w2, m, n).unwrap()))
+            (
+                (g.matrix_from_f32(&w1, n, k).unwrap(), g.matrix_from_f32(&w2, m, n).unwrap()),
+                (cpu.matrix_from_f32(&w1, n, k).unwrap(), cpu.matrix_from_f32(&w2, m, n).unwrap()),
+            )
         })
         .collect();
     let mut xs: Vec<CudaBuf> = shapes.iter().map(|&(r, k, _, _)| poisoned(&g, r * k)).collect();
@@ -674,14 +847,48 @@ fn fork_join_matches_cpu_eager_and_recorded() {
             let (_, (w1, w2)) = &mats[i];
             let xr: Vec<f32> = inputs[i].iter().map(|&v| bf(v)).collect();
             let mut want_y = vec![0.0; r * n];
-            cpu.linear(&xr, Layout::rows(k, 0), r, w1, None, Activation::None, None, false, &mut want_y, Layout::rows(n, 0)).unwrap();
+            cpu.linear(
+                &xr,
+                Layout::rows(k, 0),
+                r,
+                w1,
+                None,
+                Activation::None,
+                None,
+                false,
+                &mut want_y,
+                Layout::rows(n, 0),
+            )
+            .unwrap();
             let got_y = g.read(&ys[i], 0, r * n).unwrap();
-            assert_close(&got_y, &want_y, 2e-5 * (k as f64).sqrt(), &format!("fork_join {what} chain {i} first product"));
+            assert_close(
+                &got_y,
+                &want_y,
+                2e-5 * (k as f64).sqrt(),
+                &format!("fork_join {what} chain {i} first product"),
+            );
             // The second product against the CPU on the GPU's own first output (rounded as its operand).
             let yr: Vec<f32> = got_y.iter().map(|&v| bf(v)).collect();
             let mut want_z = vec![0.0; r * m];
-            cpu.linear(&yr, Layout::rows(n, 0), r, w2, None, Activation::None, None, false, &mut want_z, Layout::rows(m, 0)).unwrap();
-            assert_close(&g.read(&zs[i], 0, r * m).unwrap(), &want_z, 2e-5 * (n as f64).sqrt(), &format!("fork_join {what} chain {i} second product"));
+            cpu.linear(
+                &yr,
+                Layout::rows(n, 0),
+                r,
+                w2,
+                None,
+                Activation::None,
+                None,
+                false,
+                &mut want_z,
+                Layout::rows(m, 0),
+            )
+            .unwrap();
+            assert_close(
+                &g.read(&zs[i], 0, r * m).unwrap(),
+                &want_z,
+                2e-5 * (n as f64).sqrt(),
+                &format!("fork_join {what} chain {i} second product"),
+            );
         }
     };
     check("eager", &mut xs, &mut ys, &mut zs, &mut |xs, ys, zs| run(&g, xs, ys, zs).unwrap());
@@ -698,7 +905,10 @@ fn fork_join_matches_cpu_eager_and_recorded() {
 
     let fresh = Cuda::new(0).unwrap();
     assert!(fresh.graph_begin(0x0f10).unwrap());
-    let e = fresh.fork_join(&mut |_| Ok(()), &mut |_| Ok(())).expect_err("a side stream was made while recording").to_string();
+    let e = fresh
+        .fork_join(&mut |_| Ok(()), &mut |_| Ok(()))
+        .expect_err("a side stream was made while recording")
+        .to_string();
     let _ = fresh.graph_end(0x0f10);
     assert!(e.contains("outside graph recording"), "{e}");
 }
@@ -715,7 +925,10 @@ struct ChainLayer<B: Backend> {
 /// (d, heads, kv heads, head dim, MLP, cache rows) of the chain.
 const CHAIN: (usize, usize, usize, usize, usize, usize) = (512, 4, 2, 128, 1380, 64);
 
-fn chain_layers<B: Backend>(be: &B, seed: &[(Vec<f32>, Vec<f32>, Vec<Vec<f32>>, Vec<f32>, Vec<f32>)]) -> Vec<ChainLayer<B>> {
+fn chain_layers<B: Backend>(
+    be: &B,
+    seed: &[(Vec<f32>, Vec<f32>, Vec<Vec<f32>>, Vec<f32>, Vec<f32>)],
+) -> Vec<ChainLayer<B>> {
     let (d, heads, kvh, hd, f, _) = CHAIN;
     let shapes = [(heads * hd, d), (kvh * hd, d), (kvh * hd, d), (d, heads * hd), (f, d), (f, d), (d, f)];
     seed.iter()
@@ -737,20 +950,42 @@ fn chain_layers<B: Backend>(be: &B, seed: &[(Vec<f32>, Vec<f32>, Vec<Vec<f32>>, 
 
 /// Decode steps at positions `pos0..pos0 + steps` through every layer, as model/llama.rs runs a
 /// layer (norm + q|k|v + RoPE, attention, o + residual, norm + gate|up, down + residual), on `h`.
-fn decode_chain<B: Backend>(be: &B, layers: &mut [ChainLayer<B>], h: &mut B::Buf, scratch: &mut [B::Buf; 4], pos0: usize, steps: usize) {
+fn decode_chain<B: Backend>(
+    be: &B,
+    layers: &mut [ChainLayer<B>],
+    h: &mut B::Buf,
+    scratch: &mut [B::Buf; 4],
+    pos0: usize,
+    steps: usize,
+) {
     let (d, heads, kvh, hd, f, _) = CHAIN;
     let [a, q, o, mlp] = scratch;
     for pos in pos0..pos0 + steps {
         for l in layers.iter_mut() {
             let (qw, kw) = (heads * hd, kvh * hd);
-            let outs = [(&mut *q, Layout::rows(qw, 0)), (&mut l.kc, Layout::rows(kw, pos)), (&mut l.vc, Layout::rows(kw, pos))];
+            let outs = [
+                (&mut *q, Layout::rows(qw, 0)),
+                (&mut l.kc, Layout::rows(kw, pos)),
+                (&mut l.vc, Layout::rows(kw, pos)),
+            ];
             let rope = RopeSpec { heads, kv_heads: kvh, head_dim: hd, pos0: pos, theta: 10000.0 };
             be.rms_qkv_rope(h, 1, d, (&l.norm1, 1e-5), a, [&l.m[0], &l.m[1], &l.m[2]], outs, rope).unwrap();
-            let shape = AttentionShape { q_rows: 1, kv_rows: pos + 1, num_heads: heads, num_kv_heads: kvh, head_dim: hd, causal_offset: Some(pos), scale: 1.0 / (hd as f32).sqrt() };
-            be.attention(q, Layout::rows(qw, 0), &l.kc, Layout::rows(kw, 0), &l.vc, Layout::rows(kw, 0), shape, o).unwrap();
-            be.linear(o, Layout::rows(qw, 0), 1, &l.m[3], None, Activation::None, None, true, h, Layout::rows(d, 0)).unwrap();
+            let shape = AttentionShape {
+                q_rows: 1,
+                kv_rows: pos + 1,
+                num_heads: heads,
+                num_kv_heads: kvh,
+                head_dim: hd,
+                causal_offset: Some(pos),
+                scale: 1.0 / (hd as f32).sqrt(),
+            };
+            be.attention(q, Layout::rows(qw, 0), &l.kc, Layout::rows(kw, 0), &l.vc, Layout::rows(kw, 0), shape, o)
+                .unwrap();
+            be.linear(o, Layout::rows(qw, 0), 1, &l.m[3], None, Activation::None, None, true, h, Layout::rows(d, 0))
+                .unwrap();
             be.rms_gate_up_silu(h, 1, d, (&l.norm2, 1e-5), a, &l.m[4], &l.m[5], mlp).unwrap();
-            be.linear(mlp, Layout::rows(f, 0), 1, &l.m[6], None, Activation::None, None, true, h, Layout::rows(d, 0)).unwrap();
+            be.linear(mlp, Layout::rows(f, 0), 1, &l.m[6], None, Activation::None, None, true, h, Layout::rows(d, 0))
+                .unwrap();
         }
     }
 }
@@ -785,7 +1020,11 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     let mut gl = chain_layers(&g, &seed);
     let mut gh = upload(&g, &h0);
     let mut gs = widths.map(|w| poisoned(&g, w));
-    let run = |g: &Cuda, gl: &mut Vec<ChainLayer<Cuda>>, gh: &mut CudaBuf, gs: &mut [CudaBuf; 4], go: &mut dyn FnMut(&mut Vec<ChainLayer<Cuda>>, &mut CudaBuf, &mut [CudaBuf; 4])| {
+    let run = |g: &Cuda,
+               gl: &mut Vec<ChainLayer<Cuda>>,
+               gh: &mut CudaBuf,
+               gs: &mut [CudaBuf; 4],
+               go: &mut dyn FnMut(&mut Vec<ChainLayer<Cuda>>, &mut CudaBuf, &mut [CudaBuf; 4])| {
         // The same starting state every time: h and the cache rows the steps write.
         g.write(gh, 0, &h0).unwrap();
         for (l, (_, _, _, kc, vc)) in gl.iter_mut().zip(&seed) {
@@ -793,7 +1032,12 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
             g.write(&mut l.vc, 0, vc).unwrap();
         }
         go(gl, gh, gs);
-        let kv: Vec<f32> = gl.iter().flat_map(|l| [g.read(&l.kc, 0, rows * kvh * hd).unwrap(), g.read(&l.vc, 0, rows * kvh * hd).unwrap()].concat()).collect();
+        let kv: Vec<f32> = gl
+            .iter()
+            .flat_map(|l| {
+                [g.read(&l.kc, 0, rows * kvh * hd).unwrap(), g.read(&l.vc, 0, rows * kvh * hd).unwrap()].concat()
+            })
+            .collect();
         (g.read(gh, 0, d).unwrap(), kv)
     };
     g.set_pdl(false);
@@ -817,11 +1061,29 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn check_attention(g: &Cuda, rng: &mut Rng, q_rows: usize, kv_rows: usize, heads: usize, kv_heads: usize, hd: usize, causal: Option<usize>, fused: bool) {
+fn check_attention(
+    g: &Cuda,
+    rng: &mut Rng,
+    q_rows: usize,
+    kv_rows: usize,
+    heads: usize,
+    kv_heads: usize,
+    hd: usize,
+    causal: Option<usize>,
+    fused: bool,
+) {
     let cpu = Cpu;
     let (qw, kw) = (heads * hd, kv_heads * hd);
     let scale = 1.0 / (hd as f32).sqrt();
-    let shape = AttentionShape { q_rows, kv_rows, num_heads: heads, num_kv_heads: kv_heads, head_dim: hd, causal_offset: causal, scale };
+    let shape = AttentionShape {
+        q_rows,
+        kv_rows,
+        num_heads: heads,
+        num_kv_heads: kv_heads,
+        head_dim: hd,
+        causal_offset: causal,
+        scale,
+    };
     let want_len = q_rows * qw;
     let mut want = vec![0.0; want_len];
     let mut og = poisoned(g, want_len);
@@ -864,7 +1126,12 @@ fn linear3_matches_cpu() {
     let g = gpu();
     let cpu = Cpu;
     let mut rng = Rng::new(31);
-    for &(rows, k, widths) in &[(1usize, 512usize, [384usize, 128, 128]), (3, 264, [96, 64, 64]), (1, 4096, [4096, 4096, 4096]), (12, 128, [128, 64, 64])] {
+    for &(rows, k, widths) in &[
+        (1usize, 512usize, [384usize, 128, 128]),
+        (3, 264, [96, 64, 64]),
+        (1, 4096, [4096, 4096, 4096]),
+        (12, 128, [128, 64, 64]),
+    ] {
         let x = rng.vec(rows * k, 1.0);
         let xg = upload(g, &x);
         let ws: Vec<Vec<f32>> = widths.iter().map(|&n| rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt())).collect();
@@ -877,16 +1144,23 @@ fn linear3_matches_cpu() {
         let xr: Vec<f32> = if rows > 8 { x.iter().map(|&v| bf(v)).collect() } else { x.clone() };
         let [w0, w1, w2] = &mut want[..] else { unreachable!() };
         let ls = [Layout::rows(widths[0], 0), Layout::rows(widths[1], pos0), Layout::rows(widths[2], pos0)];
-        cpu.linear3(&xr, Layout::rows(k, 0), rows, [&wc[0], &wc[1], &wc[2]], [(w0, ls[0]), (w1, ls[1]), (w2, ls[2])]).unwrap();
+        cpu.linear3(&xr, Layout::rows(k, 0), rows, [&wc[0], &wc[1], &wc[2]], [(w0, ls[0]), (w1, ls[1]), (w2, ls[2])])
+            .unwrap();
         let [g0, g1, g2] = &mut got[..] else { unreachable!() };
         // Poison the rows the products write; the rows before them keep known values.
         for (b, (&n, l)) in [&mut *g0, &mut *g1, &mut *g2].into_iter().zip(widths.iter().zip(ls)) {
             g.write(b, l.offset, &vec![f32::NAN; rows * n]).unwrap();
         }
-        g.linear3(&xg, Layout::rows(k, 0), rows, [&wg[0], &wg[1], &wg[2]], [(g0, ls[0]), (g1, ls[1]), (g2, ls[2])]).unwrap();
+        g.linear3(&xg, Layout::rows(k, 0), rows, [&wg[0], &wg[1], &wg[2]], [(g0, ls[0]), (g1, ls[1]), (g2, ls[2])])
+            .unwrap();
         for (i, b) in got.iter().enumerate() {
             let tol = 2e-5 * (k as f64).sqrt();
-            assert_close(&g.read(b, 0, lens[i]).unwrap(), &want[i], tol, &format!("linear3 rows {rows} k {k} product {i} n {}", widths[i]));
+            assert_close(
+                &g.read(b, 0, lens[i]).unwrap(),
+                &want[i],
+                tol,
+                &format!("linear3 rows {rows} k {k} product {i} n {}", widths[i]),
+            );
         }
     }
 }
@@ -918,7 +1192,15 @@ fn attention_split_matches_cpu() {
     let w = heads * hd;
     let (q, k, v) = (rng.vec(q_rows * w, 2.0), rng.vec(q_rows * w, 2.0), rng.vec(q_rows * w, 1.0));
     let (qg, kg, vg) = (upload(g, &q), upload(g, &k), upload(g, &v));
-    let shape = AttentionShape { q_rows, kv_rows: q_rows, num_heads: heads, num_kv_heads: heads, head_dim: hd, causal_offset: Some(0), scale: 0.088 };
+    let shape = AttentionShape {
+        q_rows,
+        kv_rows: q_rows,
+        num_heads: heads,
+        num_kv_heads: heads,
+        head_dim: hd,
+        causal_offset: Some(0),
+        scale: 0.088,
+    };
     let mut outs = Vec::new();
     for split in [true, false] {
         g.set_attn_split(split);
@@ -962,7 +1244,15 @@ fn attention_matches_cpu() {
     let (qw, w) = (heads * hd, 2 * heads * hd + 1);
     let kvb: Vec<f32> = rng.vec(kv * w, 2.0).into_iter().map(bf).collect();
     let q: Vec<f32> = rng.vec(qw, 2.0).into_iter().map(bf).collect();
-    let shape = AttentionShape { q_rows: 1, kv_rows: kv, num_heads: heads, num_kv_heads: heads, head_dim: hd, causal_offset: Some(kv - 1), scale: 0.088 };
+    let shape = AttentionShape {
+        q_rows: 1,
+        kv_rows: kv,
+        num_heads: heads,
+        num_kv_heads: heads,
+        head_dim: hd,
+        causal_offset: Some(kv - 1),
+        scale: 0.088,
+    };
     let (ql, kl, vl) = (Layout::rows(qw, 0), Layout::cols(0, w), Layout::cols(qw, w));
     let mut want = vec![0.0; qw];
     Cpu.attention(&q, ql, &kvb, kl, &kvb, vl, shape, &mut want).unwrap();
@@ -1015,7 +1305,8 @@ fn embed_and_argmax_match_cpu() {
     let table = rng.vec_bf16(vocab * d, 1.0);
     let tc = cpu.matrix_from_f32(&table, vocab, d).unwrap();
     let tg = g.matrix_from_f32(&table, vocab, d).unwrap();
-    let ids: Vec<u32> = (0..20).map(|i| if i == 3 { vocab as u32 - 1 } else { (rng.next() % vocab as u64) as u32 }).collect();
+    let ids: Vec<u32> =
+        (0..20).map(|i| if i == 3 { vocab as u32 - 1 } else { (rng.next() % vocab as u64) as u32 }).collect();
     let mut idc = cpu.alloc_ids(32).unwrap();
     let mut idg = g.alloc_ids(32).unwrap();
     cpu.write_ids(&mut idc, 4, &ids).unwrap();
@@ -1104,7 +1395,8 @@ fn check_policy(variant: Variant, file: &str) {
         let instr = case["instruction"].as_str().unwrap();
         let pg = gpu_policy.predict_detailed(&img, instr, true).unwrap();
         let pc = cpu_policy.predict_detailed(&img, instr, true).unwrap();
-        let want: Vec<u32> = case["f32"]["tokens"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect();
+        let want: Vec<u32> =
+            case["f32"]["tokens"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect();
         let href: Vec<f64> = case["f32"]["hidden"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
         let cos = cosine(&pg.generation.hidden, &href);
         let cos_cpu = cosine(&pc.generation.hidden, &href);
@@ -1158,7 +1450,12 @@ fn linear_backward_and_weight_grad_match_cpu() {
             let mut og = if accumulate { upload(g, &o0) } else { poisoned(g, rows * k) };
             g.linear_backward(&dyg, rows, &wg, accumulate, &mut og).unwrap();
             let tol = 2e-6 * (n as f64).sqrt().max(1.0);
-            assert_close(&g.read(&og, 0, rows * k).unwrap(), &want, tol, &format!("linear_backward rows {rows} n {n} k {k} accumulate {accumulate}"));
+            assert_close(
+                &g.read(&og, 0, rows * k).unwrap(),
+                &want,
+                tol,
+                &format!("linear_backward rows {rows} n {n} k {k} accumulate {accumulate}"),
+            );
         }
         // Weight gradient, accumulated twice into random values (two samples of a batch).
         let x = rng.vec(rows * k, 1.0);
@@ -1174,7 +1471,12 @@ fn linear_backward_and_weight_grad_match_cpu() {
         // Saliences of W ⊙ G.
         let sc = cpu.salience(&wc, &want).unwrap();
         let sg = g.salience(&wg, &gg).unwrap();
-        for (what, a, b) in [("row_sum", &sg.row_sum, &sc.row_sum), ("row_abs", &sg.row_abs, &sc.row_abs), ("col_sum", &sg.col_sum, &sc.col_sum), ("col_abs", &sg.col_abs, &sc.col_abs)] {
+        for (what, a, b) in [
+            ("row_sum", &sg.row_sum, &sc.row_sum),
+            ("row_abs", &sg.row_abs, &sc.row_abs),
+            ("col_sum", &sg.col_sum, &sc.col_sum),
+            ("col_abs", &sg.col_abs, &sc.col_abs),
+        ] {
             let a: Vec<f32> = a.iter().map(|&x| x as f32).collect();
             let b: Vec<f32> = b.iter().map(|&x| x as f32).collect();
             assert_close(&a, &b, 1e-4, &format!("salience {what} {n}×{k}"));
@@ -1195,7 +1497,8 @@ fn norm_rope_swiglu_backward_match_cpu() {
         let mut want = dx0.clone();
         cpu.rms_norm_backward(&x, rows, dim, &w, 1e-6, &dy, &mut want).unwrap();
         let mut dxg = upload(g, &dx0);
-        g.rms_norm_backward(&upload(g, &x), rows, dim, &g.vector(&w).unwrap(), 1e-6, &upload(g, &dy), &mut dxg).unwrap();
+        g.rms_norm_backward(&upload(g, &x), rows, dim, &g.vector(&w).unwrap(), 1e-6, &upload(g, &dy), &mut dxg)
+            .unwrap();
         assert_close(&g.read(&dxg, 0, rows * dim).unwrap(), &want, 1e-5, &format!("rms_norm_backward {rows}×{dim}"));
     }
     for &(rows, heads, hd, pos0) in &[(280, 32, 128, 0), (20, 3, 32, 7)] {
@@ -1204,7 +1507,12 @@ fn norm_rope_swiglu_backward_match_cpu() {
         cpu.rope_backward(&mut want, rows, heads, hd, pos0, 10000.0).unwrap();
         let mut xg = upload(g, &x);
         g.rope_backward(&mut xg, rows, heads, hd, pos0, 10000.0).unwrap();
-        assert_close(&g.read(&xg, 0, x.len()).unwrap(), &want, 1e-5, &format!("rope_backward rows {rows} heads {heads} hd {hd}"));
+        assert_close(
+            &g.read(&xg, 0, x.len()).unwrap(),
+            &want,
+            1e-5,
+            &format!("rope_backward rows {rows} heads {heads} hd {hd}"),
+        );
     }
     let n = 280 * 344 + 5;
     let (a, b, dh) = (rng.vec(n, 4.0), rng.vec(n, 2.0), rng.vec(n, 1.0));
@@ -1231,11 +1539,20 @@ fn attention_backward_matches_cpu() {
         (17, 23, 2, 1, 96, None),
     ] {
         let (qw, kw) = (heads * hd, kvh * hd);
-        let shape = AttentionShape { q_rows: nq, kv_rows: nk, num_heads: heads, num_kv_heads: kvh, head_dim: hd, causal_offset: causal, scale: 1.0 / (hd as f32).sqrt() };
+        let shape = AttentionShape {
+            q_rows: nq,
+            kv_rows: nk,
+            num_heads: heads,
+            num_kv_heads: kvh,
+            head_dim: hd,
+            causal_offset: causal,
+            scale: 1.0 / (hd as f32).sqrt(),
+        };
         let (q, k, v) = (rng.vec(nq * qw, 2.0), rng.vec(nk * kw, 2.0), rng.vec(nk * kw, 1.0));
         let dout = rng.vec(nq * qw, 1.0);
         let mut out = vec![0.0; nq * qw];
-        cpu.attention(&q, Layout::rows(qw, 0), &k, Layout::rows(kw, 0), &v, Layout::rows(kw, 0), shape, &mut out).unwrap();
+        cpu.attention(&q, Layout::rows(qw, 0), &k, Layout::rows(kw, 0), &v, Layout::rows(kw, 0), shape, &mut out)
+            .unwrap();
         let (mut dq, mut dk, mut dv) = (vec![0.0; nq * qw], vec![0.0; nk * kw], vec![0.0; nk * kw]);
         cpu.attention_backward(&q, &k, &v, &out, &dout, shape, &mut dq, &mut dk, &mut dv).unwrap();
         let (mut dqg, mut dkg, mut dvg) = (poisoned(g, nq * qw), poisoned(g, nk * kw), poisoned(g, nk * kw));
@@ -1269,7 +1586,10 @@ fn taylor_pass_matches_cpu() {
     let (_, spec, ck) = open_checkpoint(&dir).unwrap();
     let tok = PromptTokenizer::load(&dir).unwrap();
     let pre = PreprocessorConfig::load(&dir).unwrap();
-    let items = [("put the eggplant in the basket", 5u64, [31872u32, 31900, 31744, 31999, 31800, 31850, 31744]), ("open the top drawer", 9, [31750, 31761, 31990, 31801, 31877, 31765, 31999])];
+    let items = [
+        ("put the eggplant in the basket", 5u64, [31872u32, 31900, 31744, 31999, 31800, 31850, 31744]),
+        ("open the top drawer", 9, [31750, 31761, 31990, 31801, 31877, 31765, 31999]),
+    ];
     let mc = OpenVla::load(&Cpu, &ck, &spec).unwrap();
     let mg = OpenVla::load(g, &ck, &spec).unwrap();
     let mut ws = mc.workspace(&Cpu, 64, 8).unwrap();
@@ -1288,7 +1608,11 @@ fn taylor_pass_matches_cpu() {
     eprintln!("taylor pass: loss gpu {lg:.6} cpu {lc:.6}");
     assert!((lg - lc).abs() < 1e-2 * lc, "loss gpu {lg} vs cpu {lc}");
     for (l, (a, b)) in sg.iter().zip(&sc).enumerate() {
-        for (what, x, y) in [("heads", &a.heads, &b.heads), ("channels", &a.channels, &b.channels), ("channel_signed", &a.channel_signed, &b.channel_signed)] {
+        for (what, x, y) in [
+            ("heads", &a.heads, &b.heads),
+            ("channels", &a.channels, &b.channels),
+            ("channel_signed", &a.channel_signed, &b.channel_signed),
+        ] {
             let xf: Vec<f32> = x.iter().map(|&v| v as f32).collect();
             let cos = cosine(&xf, y);
             let m = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -1315,7 +1639,8 @@ fn proxy_evaluator_matches_cpu() {
     let dir = tmp.path().join("model");
     write_tiny(&dir, 0, Variant::Dense).unwrap();
     let m = vla_tools::sample::write_manifest(tmp.path(), 6, 96, 72, 3).unwrap();
-    let c = calib::build(&calib::read_manifest(&m, false).unwrap(), 6, 0, 0, serde_json::json!({"kind": "jsonl"})).unwrap();
+    let c =
+        calib::build(&calib::read_manifest(&m, false).unwrap(), 6, 0, 0, serde_json::json!({"kind": "jsonl"})).unwrap();
     let prep = proxy::prepare(&dir, &c, &c.samples).unwrap();
     let mut ec = proxy::evaluator_on(Device::Cpu, &dir, &c, &prep, Positions::Action(7)).unwrap();
     let mut eg = proxy::evaluator_on(Device::Cuda(0), &dir, &c, &prep, Positions::Action(7)).unwrap();
@@ -1325,9 +1650,19 @@ fn proxy_evaluator_matches_cpu() {
         for (i, (a, b)) in rc.iter().zip(&rg).enumerate() {
             let want: Vec<f64> = a.hidden.iter().map(|&v| v as f64).collect();
             let cos = cosine(&b.hidden, &want);
-            eprintln!("evaluator frame {i} skip {:?}: cosine {cos:.6}, acc gpu {} cpu {}", mask.is_some(), b.metrics.acc, a.metrics.acc);
+            eprintln!(
+                "evaluator frame {i} skip {:?}: cosine {cos:.6}, acc gpu {} cpu {}",
+                mask.is_some(),
+                b.metrics.acc,
+                a.metrics.acc
+            );
             assert!(cos >= 0.999, "frame {i}: hidden cosine {cos}");
-            assert!((a.metrics.acc - b.metrics.acc).abs() <= 1.0 / 7.0 + 1e-9, "frame {i}: token accuracy {} vs {}", b.metrics.acc, a.metrics.acc);
+            assert!(
+                (a.metrics.acc - b.metrics.acc).abs() <= 1.0 / 7.0 + 1e-9,
+                "frame {i}: token accuracy {} vs {}",
+                b.metrics.acc,
+                a.metrics.acc
+            );
         }
     }
 }
@@ -1339,8 +1674,8 @@ fn proxy_evaluator_matches_cpu() {
 
 mod timing {
     use super::*;
-    use vla_runtime::backend::cuda::cudarc::cublas::{CudaBlas, Gemm, GemmConfig};
     use vla_runtime::backend::cuda::cudarc::cublas::sys::cublasOperation_t;
+    use vla_runtime::backend::cuda::cudarc::cublas::{CudaBlas, Gemm, GemmConfig};
     use vla_runtime::backend::cuda::cudarc::driver::sys::CUevent_flags;
     use vla_runtime::backend::cuda::CudaMat;
 
@@ -1408,7 +1743,9 @@ mod timing {
     fn make_layers(g: &Cuda, n: usize, heads: usize, f: usize, max_seq: usize, seed0: u64) -> Vec<Layer> {
         let (d, qd, s) = (4096usize, heads * 128, 0.02f32);
         // Any column count (pruned MLP widths such as 3302 are not multiples of 8).
-        let mat = |r: usize, c: usize, seed: u64| vla_runtime::backend::cuda::floor::random_matrix_any(g, r, c, seed, s).unwrap();
+        let mat = |r: usize, c: usize, seed: u64| {
+            vla_runtime::backend::cuda::floor::random_matrix_any(g, r, c, seed, s).unwrap()
+        };
         (0..n)
             .map(|i| {
                 let seed = seed0 + 1000 * i as u64;
@@ -1454,10 +1791,13 @@ mod timing {
         let mut dst = g.alloc(n).unwrap();
         let (sp, dp) = (g.buf_ptr(&src), g.buf_ptr(&dst));
         let t_copy = time_ms(g, 3, 20, &mut |_| unsafe {
-            vla_runtime::backend::cuda::cudarc::driver::result::memcpy_dtod_async(dp, sp, 4 * n, st.cu_stream()).unwrap();
+            vla_runtime::backend::cuda::cudarc::driver::result::memcpy_dtod_async(dp, sp, 4 * n, st.cu_stream())
+                .unwrap();
         });
         let copy_bw = 8.0 * n as f64 / t_copy / 1e6;
-        let t_copy2 = time_ms(g, 3, 20, &mut |_| g.copy(&src, Layout::rows(4096, 0), n / 4096, 4096, &mut dst, Layout::rows(4096, 0)).unwrap());
+        let t_copy2 = time_ms(g, 3, 20, &mut |_| {
+            g.copy(&src, Layout::rows(4096, 0), n / 4096, 4096, &mut dst, Layout::rows(4096, 0)).unwrap()
+        });
         line(format!("device copy 1 GiB (cuMemcpyDtoD): {t_copy:.3} ms = {copy_bw:.0} GB/s (read + write); copy2d kernel {:.0} GB/s", 8.0 * n as f64 / t_copy2 / 1e6));
         drop(src);
         drop(dst);
@@ -1488,12 +1828,21 @@ mod timing {
         // One forward over `rows` rows at `pos0`, exactly as model/llama.rs runs it (`gemv_only`:
         // the same products on the normed rows in `a`, nothing else).
         // `head`: the final norm, lm_head and argmax after the layers.
-        let mut forward_layers = |rows: usize, pos0: usize, layers: &mut Vec<Layer>, h: &mut CudaBuf, gemv_only: bool, head: bool| {
+        let mut forward_layers = |rows: usize,
+                                  pos0: usize,
+                                  layers: &mut Vec<Layer>,
+                                  h: &mut CudaBuf,
+                                  gemv_only: bool,
+                                  head: bool| {
             let dense = Layout::rows(d, 0);
             for l in layers.iter_mut() {
                 let (heads, f) = (l.heads, l.f);
                 let qdense = Layout::rows(heads * hd, 0);
-                let outs = [(&mut q, qdense), (&mut l.kc, Layout::rows(heads * hd, pos0)), (&mut l.vc, Layout::rows(heads * hd, pos0))];
+                let outs = [
+                    (&mut q, qdense),
+                    (&mut l.kc, Layout::rows(heads * hd, pos0)),
+                    (&mut l.vc, Layout::rows(heads * hd, pos0)),
+                ];
                 if gemv_only {
                     g.linear3(&a, dense, rows, [&l.q, &l.k, &l.v], outs).unwrap();
                 } else {
@@ -1516,7 +1865,8 @@ mod timing {
                 } else {
                     g.rms_gate_up_silu(h, rows, d, (&norm, 1e-6), &mut a, &l.gate, &l.up, &mut mlp).unwrap();
                 }
-                g.linear(&mlp, Layout::rows(f, 0), rows, &l.down, None, Activation::None, None, true, h, dense).unwrap();
+                g.linear(&mlp, Layout::rows(f, 0), rows, &l.down, None, Activation::None, None, true, h, dense)
+                    .unwrap();
             }
             if !head {
                 return;
@@ -1524,7 +1874,8 @@ mod timing {
             if !gemv_only {
                 g.rms_norm(h, rows - 1, 1, d, &norm, 1e-6, &mut y).unwrap();
             }
-            g.linear(&y, dense, 1, &lm_head, None, Activation::None, None, false, &mut logits, Layout::rows(vocab, 0)).unwrap();
+            g.linear(&y, dense, 1, &lm_head, None, Activation::None, None, false, &mut logits, Layout::rows(vocab, 0))
+                .unwrap();
             if !gemv_only {
                 g.argmax(&logits, vocab, &mut ids_out, 0).unwrap();
             }
@@ -1535,7 +1886,8 @@ mod timing {
         let bytes_step = 2.0 * (nl * (4 * d * d + 3 * d * f) + vocab * d) as f64;
 
         let t_prefill = time_ms(g, 2, 10, &mut |_| forward(t, 0, &mut layers, &mut h, false));
-        let prefill_flops = 2.0 * t as f64 * (nl * (4 * d * d + 3 * d * f)) as f64 + 4.0 * (d * nl) as f64 * (t * (t + 1) / 2) as f64;
+        let prefill_flops =
+            2.0 * t as f64 * (nl * (4 * d * d + 3 * d * f)) as f64 + 4.0 * (d * nl) as f64 * (t * (t + 1) / 2) as f64;
         line(format!("7B prefill T={t}: {t_prefill:.2} ms ({:.0} TFLOP/s)", prefill_flops / t_prefill / 1e9));
         // Recorded, the q, k and v products overlap on the backend's two streams.
         let graph = record(g, 0x7b02, &mut || forward(t, 0, &mut layers, &mut h, false));
@@ -1604,13 +1956,44 @@ mod timing {
             let tm = time_ms(g, 3, 32, &mut |i| {
                 let l = &layers[i % nl];
                 match pick {
-                    0 => g.linear(&x, Layout::rows(k_, 0), 1, &l.q, None, Activation::None, None, false, &mut yv, Layout::rows(n_, 0)).unwrap(),
+                    0 => g
+                        .linear(
+                            &x,
+                            Layout::rows(k_, 0),
+                            1,
+                            &l.q,
+                            None,
+                            Activation::None,
+                            None,
+                            false,
+                            &mut yv,
+                            Layout::rows(n_, 0),
+                        )
+                        .unwrap(),
                     1 => g.gate_up_silu(&x, 1, &l.gate, &l.up, &mut yv).unwrap(),
-                    _ => g.linear(&x, Layout::rows(k_, 0), 1, &l.down, None, Activation::None, None, false, &mut yv, Layout::rows(n_, 0)).unwrap(),
+                    _ => g
+                        .linear(
+                            &x,
+                            Layout::rows(k_, 0),
+                            1,
+                            &l.down,
+                            None,
+                            Activation::None,
+                            None,
+                            false,
+                            &mut yv,
+                            Layout::rows(n_, 0),
+                        )
+                        .unwrap(),
                 }
             });
             let bytes = 2.0 * (n_ * k_) as f64 * if pick == 1 { 2.0 } else { 1.0 };
-            line(format!("  GEMV {name}: {:.1} µs = {:.0} GB/s ({:.1} % of copy)", tm * 1e3, bytes / tm / 1e6, 100.0 * bytes / tm / 1e6 / copy_bw));
+            line(format!(
+                "  GEMV {name}: {:.1} µs = {:.0} GB/s ({:.1} % of copy)",
+                tm * 1e3,
+                bytes / tm / 1e6,
+                100.0 * bytes / tm / 1e6 / copy_bw
+            ));
         }
         // The decoder's q, k and v in one launch with the RMSNorm folded in, as a decode step runs them.
         let tm = time_ms(g, 3, 32, &mut |i| {
@@ -1619,7 +2002,12 @@ mod timing {
             g.rms_linear3(&h, 1, d, (&norm, 1e-6), &mut a, [&l.q, &l.k, &l.v], outs).unwrap()
         });
         let bytes = 2.0 * (3 * d * d) as f64;
-        line(format!("  GEMV RMSNorm + q|k|v (one launch) 3×4096×4096: {:.1} µs = {:.0} GB/s ({:.1} % of copy)", tm * 1e3, bytes / tm / 1e6, 100.0 * bytes / tm / 1e6 / copy_bw));
+        line(format!(
+            "  GEMV RMSNorm + q|k|v (one launch) 3×4096×4096: {:.1} µs = {:.0} GB/s ({:.1} % of copy)",
+            tm * 1e3,
+            bytes / tm / 1e6,
+            100.0 * bytes / tm / 1e6 / copy_bw
+        ));
         // The same with q and k stored rotated (what a decode step runs).
         let tm = time_ms(g, 3, 32, &mut |i| {
             let l = &mut layers[i % nl];
@@ -1627,12 +2015,34 @@ mod timing {
             let rope = RopeSpec { heads, kv_heads: heads, head_dim: hd, pos0: t, theta: 10000.0 };
             g.rms_qkv_rope(&h, 1, d, (&norm, 1e-6), &mut a, [&l.q, &l.k, &l.v], outs, rope).unwrap()
         });
-        line(format!("  GEMV RMSNorm + q|k|v + RoPE (one launch) 3×4096×4096: {:.1} µs = {:.0} GB/s ({:.1} % of copy)", tm * 1e3, bytes / tm / 1e6, 100.0 * bytes / tm / 1e6 / copy_bw));
+        line(format!(
+            "  GEMV RMSNorm + q|k|v + RoPE (one launch) 3×4096×4096: {:.1} µs = {:.0} GB/s ({:.1} % of copy)",
+            tm * 1e3,
+            bytes / tm / 1e6,
+            100.0 * bytes / tm / 1e6 / copy_bw
+        ));
         let tm = time_ms(g, 3, 20, &mut |_| {
-            g.linear(&x, Layout::rows(d, 0), 1, &lm_head, None, Activation::None, None, false, &mut logits, Layout::rows(vocab, 0)).unwrap()
+            g.linear(
+                &x,
+                Layout::rows(d, 0),
+                1,
+                &lm_head,
+                None,
+                Activation::None,
+                None,
+                false,
+                &mut logits,
+                Layout::rows(vocab, 0),
+            )
+            .unwrap()
         });
         let bytes = 2.0 * (vocab * d) as f64;
-        line(format!("  GEMV lm_head 32064×4096: {:.1} µs = {:.0} GB/s ({:.1} % of copy)", tm * 1e3, bytes / tm / 1e6, 100.0 * bytes / tm / 1e6 / copy_bw));
+        line(format!(
+            "  GEMV lm_head 32064×4096: {:.1} µs = {:.0} GB/s ({:.1} % of copy)",
+            tm * 1e3,
+            bytes / tm / 1e6,
+            100.0 * bytes / tm / 1e6 / copy_bw
+        ));
 
         // `VLA_TIMING_DECODE_ONLY=1`: stop here (the launch-variant runs of device-session.sh).
         if std::env::var("VLA_TIMING_DECODE_ONLY").is_ok_and(|v| v == "1") {
@@ -1671,7 +2081,19 @@ mod timing {
                 if i == 1 {
                     g.gate_up_silu(&xa, m, &layers[j % nl].gate, &layers[j % nl].up, &mut cbuf).unwrap()
                 } else {
-                    g.linear(&xa, Layout::rows(k_, 0), m, mat(j), None, Activation::None, None, false, &mut cbuf, Layout::rows(n_, 0)).unwrap()
+                    g.linear(
+                        &xa,
+                        Layout::rows(k_, 0),
+                        m,
+                        mat(j),
+                        None,
+                        Activation::None,
+                        None,
+                        false,
+                        &mut cbuf,
+                        Layout::rows(n_, 0),
+                    )
+                    .unwrap()
                 }
             };
             let ours = time_ms(g, 3, 20, &mut run);
@@ -1707,7 +2129,9 @@ mod timing {
             ));
             // The tile sweep: every tile forced on this shape (split-K still chosen per tile).
             let mut sweep = Vec::new();
-            for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.cluster == 1 || g.cluster_tiles()) {
+            for tile in
+                vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.cluster == 1 || g.cluster_tiles())
+            {
                 g.force_gemm_tile(Some(tile.plain)).unwrap();
                 let tm = time_ms(g, 2, 10, &mut run);
                 sweep.push(format!("{} {:.0} %", tile.plain.trim_start_matches("gemm_"), 100.0 * cublas / tm));
@@ -1725,8 +2149,26 @@ mod timing {
             let how = if split { "split over the keys" } else { "one block per query tile" };
             let tpa = time_ms(g, 3, 20, &mut |j| {
                 let l = &layers[j % nl];
-                let shape = AttentionShape { q_rows: t, kv_rows: t, num_heads: heads, num_kv_heads: heads, head_dim: hd, causal_offset: Some(0), scale: 0.088 };
-                g.attention(&q, Layout::rows(d, 0), &l.kc, Layout::rows(d, 0), &l.vc, Layout::rows(d, 0), shape, &mut ob).unwrap()
+                let shape = AttentionShape {
+                    q_rows: t,
+                    kv_rows: t,
+                    num_heads: heads,
+                    num_kv_heads: heads,
+                    head_dim: hd,
+                    causal_offset: Some(0),
+                    scale: 0.088,
+                };
+                g.attention(
+                    &q,
+                    Layout::rows(d, 0),
+                    &l.kc,
+                    Layout::rows(d, 0),
+                    &l.vc,
+                    Layout::rows(d, 0),
+                    shape,
+                    &mut ob,
+                )
+                .unwrap()
             });
             line(format!(
                 "  attention prefill T={t} 32×128 causal, {how}: {:.1} µs ({:.1} TFLOP/s)",
@@ -1734,19 +2176,55 @@ mod timing {
                 2.0 * 2.0 * (heads * hd) as f64 * (t * (t + 1) / 2) as f64 / tpa / 1e9
             ));
             let tta = time_ms(g, 3, 20, &mut |_| {
-                let shape = AttentionShape { q_rows: 261, kv_rows: 261, num_heads: 16, num_kv_heads: 16, head_dim: 64, causal_offset: None, scale: 0.125 };
-                g.attention(&qkv, Layout::cols(0, 3072), &qkv, Layout::cols(1024, 3072), &qkv, Layout::cols(2048, 3072), shape, &mut ob).unwrap()
+                let shape = AttentionShape {
+                    q_rows: 261,
+                    kv_rows: 261,
+                    num_heads: 16,
+                    num_kv_heads: 16,
+                    head_dim: 64,
+                    causal_offset: None,
+                    scale: 0.125,
+                };
+                g.attention(
+                    &qkv,
+                    Layout::cols(0, 3072),
+                    &qkv,
+                    Layout::cols(1024, 3072),
+                    &qkv,
+                    Layout::cols(2048, 3072),
+                    shape,
+                    &mut ob,
+                )
+                .unwrap()
             });
-            line(format!("  attention DINOv2 261 16×64, {how}: {:.1} µs ({:.1} TFLOP/s)", tta * 1e3, 4.0 * 1024.0 * 261.0 * 261.0 / tta / 1e9));
+            line(format!(
+                "  attention DINOv2 261 16×64, {how}: {:.1} µs ({:.1} TFLOP/s)",
+                tta * 1e3,
+                4.0 * 1024.0 * 261.0 * 261.0 / tta / 1e9
+            ));
         }
         g.set_attn_split(split_default);
         let tda = time_ms(g, 3, 20, &mut |j| {
             let l = &layers[j % nl];
-            let shape = AttentionShape { q_rows: 1, kv_rows: t + 1, num_heads: heads, num_kv_heads: heads, head_dim: hd, causal_offset: Some(t), scale: 0.088 };
-            g.attention(&q, Layout::rows(d, 0), &l.kc, Layout::rows(d, 0), &l.vc, Layout::rows(d, 0), shape, &mut ob).unwrap()
+            let shape = AttentionShape {
+                q_rows: 1,
+                kv_rows: t + 1,
+                num_heads: heads,
+                num_kv_heads: heads,
+                head_dim: hd,
+                causal_offset: Some(t),
+                scale: 0.088,
+            };
+            g.attention(&q, Layout::rows(d, 0), &l.kc, Layout::rows(d, 0), &l.vc, Layout::rows(d, 0), shape, &mut ob)
+                .unwrap()
         });
         let kv_bytes = 2.0 * 4.0 * ((t + 1) * d) as f64;
-        line(format!("  attention decode ctx {} 32×128 (f32 KV): {:.1} µs = {:.0} GB/s", t + 1, tda * 1e3, kv_bytes / tda / 1e6));
+        line(format!(
+            "  attention decode ctx {} 32×128 (f32 KV): {:.1} µs = {:.0} GB/s",
+            t + 1,
+            tda * 1e3,
+            kv_bytes / tda / 1e6
+        ));
         if let Some(p) = std::env::var_os("VLA_BENCH_OUT") {
             std::fs::write(p, out.join("\n") + "\n").unwrap();
         }

@@ -52,7 +52,8 @@ fn check_variant(variant: Variant, file: &str) {
     for (i, case) in cases.iter().enumerate() {
         let img = RgbImage::open(golden_dir().join(case["image"].as_str().unwrap())).unwrap();
         let p = policy.predict_detailed(&img, case["instruction"].as_str().unwrap(), true).unwrap();
-        let want_ids: Vec<u32> = case["prompt_ids"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect();
+        let want_ids: Vec<u32> =
+            case["prompt_ids"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect();
         assert_eq!(p.prompt_ids, want_ids, "{file} case {i}: prompt ids");
 
         // Pixel statistics per channel (6 = 2 towers × RGB).
@@ -69,7 +70,8 @@ fn check_variant(variant: Variant, file: &str) {
         }
 
         let f32_ref = &case["f32"];
-        let want_tokens: Vec<u32> = f32_ref["tokens"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect();
+        let want_tokens: Vec<u32> =
+            f32_ref["tokens"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect();
         assert_eq!(p.action.tokens, want_tokens, "{file} case {i}: tokens");
         for (a, b) in p.action.values.iter().zip(floats(&f32_ref["actions"])) {
             assert!((a - b).abs() <= 1e-5, "{file} case {i}: action {a} vs {b}");

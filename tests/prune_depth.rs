@@ -394,20 +394,32 @@ fn dlp_in_memory_suffix_search_matches_the_checkpoint_path() {
         let t2 = std::time::Instant::now();
         t_old += (t1 - t0).as_secs_f64();
         t_new += (t2 - t1).as_secs_f64();
-        eprintln!("{what}: {} candidates, checkpoints {:.3} s, in memory {:.3} s", old.decisions.len(), (t1 - t0).as_secs_f64(), (t2 - t1).as_secs_f64());
+        eprintln!(
+            "{what}: {} candidates, checkpoints {:.3} s, in memory {:.3} s",
+            old.decisions.len(),
+            (t1 - t0).as_secs_f64(),
+            (t2 - t1).as_secs_f64()
+        );
         assert_same_dlp(&old, &new, what);
         // Every cache stride gives exactly the same numbers.
         for stride in [1, 2, 100] {
             let eo = depth::DlpEngineOptions { checkpoint_stride: Some(stride) };
             let s = depth::dlp_on(&Cpu, &dir, &prep, o, &hidden, None, &eo).unwrap();
             assert_same_dlp(&new, &s, &format!("{what}, stride {stride}"));
-            assert!(new.decisions.iter().zip(&s.decisions).all(|(a, b)| a.cos == b.cos), "{what}, stride {stride}: bit-identical");
+            assert!(
+                new.decisions.iter().zip(&s.decisions).all(|(a, b)| a.cos == b.cos),
+                "{what}, stride {stride}: bit-identical"
+            );
         }
     }
     eprintln!("DLP on the 8-layer tiny model, {} frames, {} runs: checkpoint path {t_old:.3} s, in-memory suffix path {t_new:.3} s", prep.len(), cases.len());
     let mixed = &cases[2].1;
     let r = depth::dlp(&dir, &c, &prep, mixed, &hidden).unwrap();
-    assert!(r.decisions.iter().any(|d| d.accepted) && r.decisions.iter().any(|d| !d.accepted), "mixed run: {:?}", decision_keys(&r));
+    assert!(
+        r.decisions.iter().any(|d| d.accepted) && r.decisions.iter().any(|d| !d.accepted),
+        "mixed run: {:?}",
+        decision_keys(&r)
+    );
 
     // Against an external reference (the dwip pipeline's use), both paths agree too.
     let reference = depth::reference_hidden(Device::Cpu, &dir, &c, &prep, Positions::Action(7)).unwrap();
@@ -426,7 +438,11 @@ fn dlp_suffix_pass_equals_a_full_pass() {
     let eo = depth::DlpEngineOptions { checkpoint_stride: Some(3) };
     let t0 = std::time::Instant::now();
     let mut e = depth::DlpEngine::new(&Cpu, &dir, &prep, pos, true, &eo, true).unwrap();
-    eprintln!("engine setup (load, {} decoder inputs, reference pass): {:.3} s", prep.len(), t0.elapsed().as_secs_f64());
+    eprintln!(
+        "engine setup (load, {} decoder inputs, reference pass): {:.3} s",
+        prep.len(),
+        t0.elapsed().as_secs_f64()
+    );
     // The reference is the evaluator's full teacher-forced pass.
     let reference = depth::reference_hidden(Device::Cpu, &dir, &c, &prep, pos).unwrap();
     let r = e.reference.clone().unwrap();
@@ -439,7 +455,8 @@ fn dlp_suffix_pass_equals_a_full_pass() {
     let protected: BTreeSet<usize> = [0, 1, 7].into_iter().collect();
     let full_of = |edit: &DepthEdit, tag: &str| -> Vec<Vec<f32>> {
         let out = tmp.path().join(tag);
-        write_pruned(&dir, &out, &depth::plan_of(edit, true), json!({}), Value::Null, &WriteOptions::default()).unwrap();
+        write_pruned(&dir, &out, &depth::plan_of(edit, true), json!({}), Value::Null, &WriteOptions::default())
+            .unwrap();
         let mut ev = Evaluator::for_frames(&out, &c, &prep, pos).unwrap();
         ev.run_all(&prep, None).unwrap().into_iter().map(|f| f.hidden).collect()
     };

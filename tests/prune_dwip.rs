@@ -131,7 +131,8 @@ fn tiny_demo_recipe_prunes_depth_then_width_to_the_target() {
     let dcfg = cfg_out.dwip.as_ref().unwrap();
     let src: Vec<(usize, f64)> = dcfg.layers[1].source.iter().map(|s| (s.layer, s.coef)).collect();
     assert_eq!(src, vec![(1, 0.5), (2, 0.5)]);
-    let side: Value = serde_json::from_str(&std::fs::read_to_string(out.join("dwip_kept_indices.json")).unwrap()).unwrap();
+    let side: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("dwip_kept_indices.json")).unwrap()).unwrap();
     assert_eq!(side["layers"]["dwip.layers.1.kept_heads"], json!(kept_heads));
     assert_eq!(side["layers"]["dwip.layers.1.kept_channels"], json!(kept_ch));
 
@@ -151,7 +152,8 @@ fn tiny_demo_recipe_prunes_depth_then_width_to_the_target() {
     let down = merged_of("mlp.down_proj.weight");
     let f = spec_in.llm.layers[1].intermediate;
     let down_out = f32s(ck_out.get(&format!("{l}.1.mlp.down_proj.weight")).unwrap());
-    let want: Vec<f32> = (0..hidden).flat_map(|r| kept_ch.iter().map(move |&c| (r, c))).map(|(r, c)| down[r * f + c]).collect();
+    let want: Vec<f32> =
+        (0..hidden).flat_map(|r| kept_ch.iter().map(move |&c| (r, c))).map(|(r, c)| down[r * f + c]).collect();
     assert_eq!(down_out, want);
     // Protected layer 2 of the output is the original layer 3, byte for byte.
     assert_eq!(
@@ -205,7 +207,11 @@ fn a_recipe_the_pipeline_cannot_run_writes_nothing() {
     assert!(e.contains("width.importance") && e.contains("bad.toml"), "{e}");
     assert!(!out.exists());
     // Iterative WP runs: two steps, both recorded, same parameter count as one shot.
-    let two = Recipe::parse(&text.replace("round_mlp_to = 8", "round_mlp_to = 8\niterative_steps = 2"), Path::new("two.toml")).unwrap();
+    let two = Recipe::parse(
+        &text.replace("round_mlp_to = 8", "round_mlp_to = 8\niterative_steps = 2"),
+        Path::new("two.toml"),
+    )
+    .unwrap();
     let one = Recipe::parse(&text, Path::new("one.toml")).unwrap();
     let (o2, o1) = (tmp.path().join("two"), tmp.path().join("one"));
     let r2 = dwip(&two, &model, &c, &o2, &quiet()).unwrap();

@@ -20,8 +20,8 @@ const DIR_ENV: &str = "VLA_LLAMA2_TOKENIZER_DIR";
 
 /// OpenVLA's ids for "put the eggplant in the basket" (BOS, prompt, then the appended 29871).
 const EGGPLANT_IDS: [u32; 22] = [
-    1, 512, 29901, 1724, 3158, 881, 278, 19964, 2125, 304, 1925, 278, 19710, 24389, 297, 278, 25972, 29973,
-    13, 3744, 29901, 29871,
+    1, 512, 29901, 1724, 3158, 881, 278, 19964, 2125, 304, 1925, 278, 19710, 24389, 297, 278, 25972, 29973, 13, 3744,
+    29901, 29871,
 ];
 
 const LIBERO_SPATIAL_INSTRUCTION: &str =
@@ -31,8 +31,8 @@ const LIBERO_SPATIAL_INSTRUCTION: &str =
 /// `LlamaTokenizerFast`) on the converted files, plus 29871. SentencePiece itself
 /// (`sentencepiece` 0.2, `[1] + sp.encode(prompt) + [29871]`) gives the same 35 ids.
 const LIBERO_SPATIAL_IDS_PYTHON: [u32; 35] = [
-    1, 512, 29901, 1724, 3158, 881, 278, 19964, 2125, 304, 5839, 701, 278, 4628, 12580, 29880, 1546, 278,
-    15284, 322, 278, 364, 420, 9089, 322, 2058, 372, 373, 278, 15284, 29973, 13, 3744, 29901, 29871,
+    1, 512, 29901, 1724, 3158, 881, 278, 19964, 2125, 304, 5839, 701, 278, 4628, 12580, 29880, 1546, 278, 15284, 322,
+    278, 364, 420, 9089, 322, 2058, 372, 373, 278, 15284, 29973, 13, 3744, 29901, 29871,
 ];
 
 const HOW_TO_MAKE: &str = "make one with tools/reference/convert_llama_tokenizer.py";
@@ -83,9 +83,7 @@ fn eggplant_prompt_matches_openvla() {
     let tok = load();
     assert_eq!(tok.get_vocab_size(false), 32000);
     assert_eq!(tok.get_vocab_size(true), 32001);
-    for (piece, id) in
-        [("<unk>", 0), ("<s>", 1), ("</s>", 2), ("<0x0A>", 13), ("\u{2581}", 29871), ("<PAD>", 32000)]
-    {
+    for (piece, id) in [("<unk>", 0), ("<s>", 1), ("</s>", 2), ("<0x0A>", 13), ("\u{2581}", 29871), ("<PAD>", 32000)] {
         assert_eq!(tok.token_to_id(piece), Some(id), "{piece:?}");
     }
     let ids = openvla_ids(&tok, "put the eggplant in the basket");
@@ -141,10 +139,9 @@ fn tiny_tokenizer_has_the_real_layout() {
         assert_eq!(mine_vocab[&p], real_vocab[&p], "{p}");
     }
 
-    for (name, text) in [
-        ("special_tokens_map.json", tiny::special_tokens_map_json()),
-        ("added_tokens.json", tiny::added_tokens_json()),
-    ] {
+    for (name, text) in
+        [("special_tokens_map.json", tiny::special_tokens_map_json()), ("added_tokens.json", tiny::added_tokens_json())]
+    {
         let mine: serde_json::Value = serde_json::from_str(&text).unwrap();
         assert_eq!(mine, read_json(name), "{name}");
     }

@@ -49,10 +49,14 @@ fn teacher_forcing_reproduces_generation_and_skips_change_it() {
     assert_eq!(x.len(), tf.seq_len * d);
 
     let none = vec![false; spec.llm.layers.len()];
-    let same = model.teacher_forced(&be, &mut ws, &pixels, &ids, &gen.tokens, Positions::Action(7), Some(&none), false).unwrap();
+    let same = model
+        .teacher_forced(&be, &mut ws, &pixels, &ids, &gen.tokens, Positions::Action(7), Some(&none), false)
+        .unwrap();
     assert_eq!(same.hidden, tf.hidden);
     let mut skip = none.clone();
     skip[1] = true;
-    let skipped = model.teacher_forced(&be, &mut ws, &pixels, &ids, &gen.tokens, Positions::Action(7), Some(&skip), false).unwrap();
+    let skipped = model
+        .teacher_forced(&be, &mut ws, &pixels, &ids, &gen.tokens, Positions::Action(7), Some(&skip), false)
+        .unwrap();
     assert!(cosine(&skipped.hidden, &tf.hidden) < 0.9999, "skipping a layer must change the hidden states");
 }

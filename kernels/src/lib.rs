@@ -107,9 +107,13 @@ pub const LINEAR_BACKWARD: Source = Source {
     code: include_str!("../cu/linear_backward.cu"),
     kernels: &["mm_grad_input", "mm_grad_weight", "salience_rows", "salience_cols"],
 };
-pub const NORM: Source =
-    Source { name: "norm", code: include_str!("../cu/norm.cu"), kernels: &["rms_norm", "rms_norm_bf16", "layer_norm", "layer_norm_bf16", "rms_norm_backward"] };
-pub const ROPE: Source = Source { name: "rope", code: include_str!("../cu/rope.cu"), kernels: &["rope", "rope_qk", "rope_inverse"] };
+pub const NORM: Source = Source {
+    name: "norm",
+    code: include_str!("../cu/norm.cu"),
+    kernels: &["rms_norm", "rms_norm_bf16", "layer_norm", "layer_norm_bf16", "rms_norm_backward"],
+};
+pub const ROPE: Source =
+    Source { name: "rope", code: include_str!("../cu/rope.cu"), kernels: &["rope", "rope_qk", "rope_inverse"] };
 pub const ELEMENTWISE: Source = Source {
     name: "elementwise",
     code: include_str!("../cu/elementwise.cu"),
@@ -117,8 +121,10 @@ pub const ELEMENTWISE: Source = Source {
 };
 pub const COPY: Source =
     Source { name: "copy", code: include_str!("../cu/copy.cu"), kernels: &["copy2d", "fill_u32", "fill_random_bf16"] };
-pub const EMBEDDING: Source = Source { name: "embedding", code: include_str!("../cu/embedding.cu"), kernels: &["embed"] };
-pub const PATCHIFY: Source = Source { name: "patchify", code: include_str!("../cu/patchify.cu"), kernels: &["patchify"] };
+pub const EMBEDDING: Source =
+    Source { name: "embedding", code: include_str!("../cu/embedding.cu"), kernels: &["embed"] };
+pub const PATCHIFY: Source =
+    Source { name: "patchify", code: include_str!("../cu/patchify.cu"), kernels: &["patchify"] };
 pub const ARGMAX: Source = Source { name: "argmax", code: include_str!("../cu/argmax.cu"), kernels: &["argmax"] };
 
 /// The Hopper GEMM (TMA + `wgmma`), compiled for `sm_90a` only (the architecture-specific target its
@@ -155,8 +161,20 @@ pub const GEMM_SM90: Source = Source {
 pub const SM90A_SOURCES: &[Source] = &[GEMM_SM90];
 
 /// Every source, in a fixed order.
-pub const SOURCES: &[Source] =
-    &[GEMM, GEMV, ATTENTION, ATTENTION_BACKWARD, LINEAR_BACKWARD, NORM, ROPE, ELEMENTWISE, COPY, EMBEDDING, PATCHIFY, ARGMAX];
+pub const SOURCES: &[Source] = &[
+    GEMM,
+    GEMV,
+    ATTENTION,
+    ATTENTION_BACKWARD,
+    LINEAR_BACKWARD,
+    NORM,
+    ROPE,
+    ELEMENTWISE,
+    COPY,
+    EMBEDDING,
+    PATCHIFY,
+    ARGMAX,
+];
 
 /// The architectures the project targets (Ampere A100/A10, Jetson Orin, Ada RTX 4090, Hopper).
 pub const TARGET_ARCHS: &[&str] = &["sm_80", "sm_86", "sm_87", "sm_89", "sm_90"];

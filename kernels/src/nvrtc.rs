@@ -78,7 +78,9 @@ fn candidate_dirs() -> Vec<PathBuf> {
     for var in ["CUDA_PATH", "CUDA_HOME", "CUDA_ROOT"] {
         if let Some(p) = std::env::var_os(var) {
             let p = PathBuf::from(p);
-            for sub in ["lib64", "lib", "targets/x86_64-linux/lib", "targets/sbsa-linux/lib", "targets/aarch64-linux/lib"] {
+            for sub in
+                ["lib64", "lib", "targets/x86_64-linux/lib", "targets/sbsa-linux/lib", "targets/aarch64-linux/lib"]
+            {
                 v.push(p.join(sub));
             }
         }
@@ -141,7 +143,8 @@ pub fn load_nvrtc() -> Result<String, KernelError> {
             if let Some(p) = std::env::var_os("VLA_NVRTC_LIB") {
                 let p = PathBuf::from(p);
                 let r = if p.is_dir() {
-                    load_from_dir(&p).unwrap_or_else(|| Err(format!("{}: no libnvrtc.so.* in this folder", p.display())))
+                    load_from_dir(&p)
+                        .unwrap_or_else(|| Err(format!("{}: no libnvrtc.so.* in this folder", p.display())))
                 } else {
                     match p.parent().map(load_from_dir) {
                         Some(Some(Ok(_))) | Some(None) | None => open_global(&p).map(|_| p.display().to_string()),
@@ -190,9 +193,13 @@ pub fn supported_archs() -> Result<Vec<i32>, KernelError> {
     let mut n = 0;
     // SAFETY: libnvrtc is loaded; the buffer has room for `n` entries.
     unsafe {
-        sys::nvrtcGetNumSupportedArchs(&mut n).result().map_err(|e| kerr(format!("nvrtcGetNumSupportedArchs: {e:?}")))?;
+        sys::nvrtcGetNumSupportedArchs(&mut n)
+            .result()
+            .map_err(|e| kerr(format!("nvrtcGetNumSupportedArchs: {e:?}")))?;
         let mut v = vec![0i32; n.max(0) as usize];
-        sys::nvrtcGetSupportedArchs(v.as_mut_ptr()).result().map_err(|e| kerr(format!("nvrtcGetSupportedArchs: {e:?}")))?;
+        sys::nvrtcGetSupportedArchs(v.as_mut_ptr())
+            .result()
+            .map_err(|e| kerr(format!("nvrtcGetSupportedArchs: {e:?}")))?;
         Ok(v)
     }
 }
@@ -262,7 +269,8 @@ pub fn compile(src: &Source, arch: &str, o: &CompileOptions) -> Result<Compiled,
     let (va, vb) = version()?;
     let text = src.full_text();
     let opts = options(arch, o);
-    let key = fnv1a64(&[text.as_bytes(), opts.join(" ").as_bytes(), arch.as_bytes(), format!("nvrtc {va}.{vb}").as_bytes()]);
+    let key =
+        fnv1a64(&[text.as_bytes(), opts.join(" ").as_bytes(), arch.as_bytes(), format!("nvrtc {va}.{vb}").as_bytes()]);
     let stem = format!("{}-{arch}-{key:016x}", src.name);
     if let Some(dir) = &o.cache_dir {
         let cubin = dir.join(format!("{stem}.cubin"));

@@ -50,7 +50,12 @@ fn every_source_compiles_for_every_target() {
                         eprintln!("warning: {arch} {} spills {}/{} bytes", i.name, i.spill_stores, i.spill_loads);
                     }
                 }
-                eprintln!("{arch} {:12} {:6} bytes CUBIN in {:.2} s", src.name, c.cubin.len(), t0.elapsed().as_secs_f64());
+                eprintln!(
+                    "{arch} {:12} {:6} bytes CUBIN in {:.2} s",
+                    src.name,
+                    c.cubin.len(),
+                    t0.elapsed().as_secs_f64()
+                );
             }
             Err(e) => failures.push(format!("{arch} {}: {e}", src.name)),
         }

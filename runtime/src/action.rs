@@ -29,17 +29,27 @@ pub struct ActionDecoder {
 
 impl ActionDecoder {
     /// Picks the statistics for `unnorm_key`; a missing key is only allowed when there is exactly one.
-    pub fn new(norm_stats: &BTreeMap<String, DatasetStats>, unnorm_key: Option<&str>, n_bins: usize, base_vocab: usize) -> Result<Self> {
+    pub fn new(
+        norm_stats: &BTreeMap<String, DatasetStats>,
+        unnorm_key: Option<&str>,
+        n_bins: usize,
+        base_vocab: usize,
+    ) -> Result<Self> {
         let keys: Vec<&str> = norm_stats.keys().map(String::as_str).collect();
         let key = match unnorm_key {
             Some(k) => {
                 if !norm_stats.contains_key(k) {
-                    return Err(Error::Stats(format!("unnorm_key `{k}` is not in the statistics; available keys: {}", keys.join(", "))));
+                    return Err(Error::Stats(format!(
+                        "unnorm_key `{k}` is not in the statistics; available keys: {}",
+                        keys.join(", ")
+                    )));
                 }
                 k.to_string()
             }
             None if keys.len() == 1 => keys[0].to_string(),
-            None if keys.is_empty() => return Err(Error::Stats("the model has no action statistics (norm_stats)".into())),
+            None if keys.is_empty() => {
+                return Err(Error::Stats("the model has no action statistics (norm_stats)".into()))
+            }
             None => {
                 return Err(Error::Stats(format!(
                     "the model holds statistics for {} datasets; choose one with unnorm_key: {}",
@@ -51,7 +61,9 @@ impl ActionDecoder {
         let stats = norm_stats[&key].action.clone();
         let dim = stats.q01.len();
         if dim == 0 || stats.q99.len() != dim || stats.mask.as_ref().is_some_and(|m| m.len() != dim) {
-            return Err(Error::Stats(format!("statistics `{key}`: q01, q99 and mask must have the same non-zero length")));
+            return Err(Error::Stats(format!(
+                "statistics `{key}`: q01, q99 and mask must have the same non-zero length"
+            )));
         }
         if n_bins < 2 || base_vocab < n_bins {
             return Err(Error::Stats(format!("{n_bins} bins do not fit a base vocabulary of {base_vocab}")));
@@ -98,7 +110,13 @@ impl ActionDecoder {
 pub fn libero_gripper(action: &mut Action) {
     if let Some(g) = action.values.last_mut() {
         let s = 2.0 * *g - 1.0;
-        *g = -(if s > 0.0 { 1.0 } else if s < 0.0 { -1.0 } else { 0.0 });
+        *g = -(if s > 0.0 {
+            1.0
+        } else if s < 0.0 {
+            -1.0
+        } else {
+            0.0
+        });
     }
 }
 

@@ -156,8 +156,8 @@ impl Checkpoint {
         let mut shards = Vec::new();
         if index_path.exists() {
             let text = std::fs::read_to_string(&index_path).map_err(|e| Error::io(&index_path, e))?;
-            let index: Index = serde_json::from_str(&text)
-                .map_err(|source| Error::Json { path: index_path.clone(), source })?;
+            let index: Index =
+                serde_json::from_str(&text).map_err(|source| Error::Json { path: index_path.clone(), source })?;
             let mut by_file: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
             for (name, file) in &index.weight_map {
                 by_file.entry(file.as_str()).or_default().push(name.as_str());
@@ -226,7 +226,8 @@ impl Checkpoint {
         }
         if self.tensors.len() != expected.len() {
             let known: std::collections::HashSet<&str> = expected.iter().map(|e| e.name.as_str()).collect();
-            let mut extra: Vec<&TensorRef> = self.tensors.values().filter(|t| !known.contains(t.name.as_str())).collect();
+            let mut extra: Vec<&TensorRef> =
+                self.tensors.values().filter(|t| !known.contains(t.name.as_str())).collect();
             extra.sort_by(|a, b| a.name.cmp(&b.name));
             if let Some(t) = extra.first() {
                 return Err(Error::UnexpectedTensor { file: t.file().to_path_buf(), tensor: t.name.clone() });
@@ -237,9 +238,7 @@ impl Checkpoint {
 
     /// A tensor by name; `MissingTensor` when absent.
     pub fn get(&self, name: &str) -> Result<&TensorRef> {
-        self.tensors
-            .get(name)
-            .ok_or_else(|| Error::MissingTensor { dir: self.dir.clone(), tensor: name.to_string() })
+        self.tensors.get(name).ok_or_else(|| Error::MissingTensor { dir: self.dir.clone(), tensor: name.to_string() })
     }
 
     /// Total number of stored parameters.
@@ -308,10 +307,7 @@ fn open_shard(path: &Path) -> Result<(Arc<Shard>, HashMap<String, TensorRef>)> {
             ));
         }
         spans.push((b, e, name.clone()));
-        out.insert(
-            name.clone(),
-            TensorRef { name, dtype, shape: info.shape, shard: shard.clone(), begin: b, end: e },
-        );
+        out.insert(name.clone(), TensorRef { name, dtype, shape: info.shape, shard: shard.clone(), begin: b, end: e });
     }
     spans.sort();
     for w in spans.windows(2) {

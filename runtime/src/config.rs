@@ -417,7 +417,11 @@ impl OpenVlaConfig {
         let kv = tc.num_key_value_heads.unwrap_or(tc.num_attention_heads);
         let layers = match &self.dwip {
             None => vec![
-                LayerSpec { num_heads: tc.num_attention_heads, num_kv_heads: kv, intermediate: tc.intermediate_size };
+                LayerSpec {
+                    num_heads: tc.num_attention_heads,
+                    num_kv_heads: kv,
+                    intermediate: tc.intermediate_size
+                };
                 tc.num_hidden_layers
             ],
             Some(d) => {

@@ -32,12 +32,7 @@ pub enum Error {
     Safetensors { file: PathBuf, msg: String },
 
     #[error("{file}: tensor `{tensor}`: expected shape {expected:?}, found {found:?}")]
-    ShapeMismatch {
-        file: PathBuf,
-        tensor: String,
-        expected: Vec<usize>,
-        found: Vec<usize>,
-    },
+    ShapeMismatch { file: PathBuf, tensor: String, expected: Vec<usize>, found: Vec<usize> },
 
     #[error("{file}: tensor `{tensor}`: unsupported dtype {found} (expected BF16, F16 or F32)")]
     DtypeUnsupported { file: PathBuf, tensor: String, found: String },

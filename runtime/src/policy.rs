@@ -149,7 +149,8 @@ impl Policy {
         let tokenizer = PromptTokenizer::load(dir)?;
         let preprocessor = PreprocessorConfig::load(dir)?;
         let (config, spec, ck) = open_checkpoint(dir)?;
-        let decoder = ActionDecoder::new(&config.norm_stats, options.unnorm_key.as_deref(), spec.n_action_bins, spec.base_vocab)?;
+        let decoder =
+            ActionDecoder::new(&config.norm_stats, options.unnorm_key.as_deref(), spec.n_action_bins, spec.base_vocab)?;
         let n_new = decoder.dim();
         let engine: Box<dyn Engine> = match device {
             Device::Cpu => {

@@ -14,7 +14,10 @@ impl Rng {
     /// on every run; the seed is printed so a failure can be replayed.
     pub fn from_env_or_time(tag: &str) -> Self {
         let seed = std::env::var("VLA_TEST_SEED").ok().and_then(|s| s.parse::<u64>().ok()).unwrap_or_else(|| {
-            let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
+            let t = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_nanos() as u64)
+                .unwrap_or(0);
             t ^ (std::process::id() as u64).rotate_left(32)
         });
         eprintln!("[{tag}] VLA_TEST_SEED={seed}");

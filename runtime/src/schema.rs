@@ -147,8 +147,18 @@ pub fn model_tensors(spec: &ModelSpec) -> Vec<TensorSpec> {
     for (i, w) in spec.projector.dims.windows(2).enumerate() {
         let n = i + 1;
         let used = true;
-        out.push(TensorSpec { name: format!("projector.fc{n}.weight"), shape: vec![w[1], w[0]], module: Module::Projector, used });
-        out.push(TensorSpec { name: format!("projector.fc{n}.bias"), shape: vec![w[1]], module: Module::Projector, used });
+        out.push(TensorSpec {
+            name: format!("projector.fc{n}.weight"),
+            shape: vec![w[1], w[0]],
+            module: Module::Projector,
+            used,
+        });
+        out.push(TensorSpec {
+            name: format!("projector.fc{n}.bias"),
+            shape: vec![w[1]],
+            module: Module::Projector,
+            used,
+        });
     }
     let llm = &spec.llm;
     out.push(TensorSpec {
@@ -160,7 +170,12 @@ pub fn model_tensors(spec: &ModelSpec) -> Vec<TensorSpec> {
     for (i, l) in llm.layers.iter().enumerate() {
         out.extend(layer_tensors(i, l, llm.hidden, llm.head_dim));
     }
-    out.push(TensorSpec { name: format!("{LLM}.norm.weight"), shape: vec![llm.hidden], module: Module::FinalNorm, used: true });
+    out.push(TensorSpec {
+        name: format!("{LLM}.norm.weight"),
+        shape: vec![llm.hidden],
+        module: Module::FinalNorm,
+        used: true,
+    });
     out.push(TensorSpec {
         name: "language_model.lm_head.weight".into(),
         shape: vec![llm.vocab, llm.hidden],
@@ -213,7 +228,10 @@ mod tests {
         assert_eq!(get(Module::FusedFeaturizer), (427_680_704, 397_200_544));
         assert_eq!(get(Module::Projector).0, 71_385_600);
         assert_eq!(get(Module::Layer(0)).0, 202_383_360);
-        assert_eq!(t.iter().filter(|t| t.name.starts_with(FEATURIZER) && !t.name.starts_with(FUSED_FEATURIZER)).count(), 343);
+        assert_eq!(
+            t.iter().filter(|t| t.name.starts_with(FEATURIZER) && !t.name.starts_with(FUSED_FEATURIZER)).count(),
+            343
+        );
         assert_eq!(t.iter().filter(|t| t.name.starts_with(FUSED_FEATURIZER)).count(), 342);
     }
 }

@@ -28,7 +28,8 @@ pub fn init_rule(t: &TensorSpec) -> (f32, f32) {
         (1.0, 0.1)
     } else if n.ends_with(".bias") {
         (0.0, 0.02)
-    } else if n.ends_with("pos_embed") || n.ends_with("cls_token") || n.ends_with("reg_token") || n.ends_with("latent") {
+    } else if n.ends_with("pos_embed") || n.ends_with("cls_token") || n.ends_with("reg_token") || n.ends_with("latent")
+    {
         (0.0, 0.5)
     } else if n.ends_with("embed_tokens.weight") {
         (0.0, 1.0)

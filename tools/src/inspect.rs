@@ -68,10 +68,14 @@ pub fn commas(n: usize) -> String {
 }
 
 pub fn render(r: &Report) -> String {
-    let mut s = format!("{}\n\n{:<40} {:>8} {:>16} {:>16}  widths (heads/kv/mlp)\n", r.source, "module", "tensors", "params", "used");
+    let mut s = format!(
+        "{}\n\n{:<40} {:>8} {:>16} {:>16}  widths (heads/kv/mlp)\n",
+        r.source, "module", "tensors", "params", "used"
+    );
     for m in &r.modules {
         let w = m.widths.map(|(h, kv, f)| format!("{h}/{kv}/{f}")).unwrap_or_default();
-        s += &format!("{:<40} {:>8} {:>16} {:>16}  {w}\n", m.module, m.tensors, commas(m.params), commas(m.params_used));
+        s +=
+            &format!("{:<40} {:>8} {:>16} {:>16}  {w}\n", m.module, m.tensors, commas(m.params), commas(m.params_used));
     }
     s += &format!(
         "\ntotal: {} parameters ({} used at inference), {:.2} GB in bf16, {} decoder layers\n",

@@ -17,7 +17,13 @@ use crate::writer::{write_weights, StagedDir};
 pub const HF_SHARD_BYTES: usize = 7_000_000_000;
 
 /// Writes a synthetic checkpoint for `config_path` into `out`.
-pub fn write_synthetic(config_path: &Path, out: &Path, seed: u64, shard_bytes: Option<usize>, progress: bool) -> Result<()> {
+pub fn write_synthetic(
+    config_path: &Path,
+    out: &Path,
+    seed: u64,
+    shard_bytes: Option<usize>,
+    progress: bool,
+) -> Result<()> {
     let cfg = OpenVlaConfig::load(config_path)?;
     let spec = cfg.spec(config_path)?;
     let tensors = model_tensors(&spec);

@@ -73,7 +73,13 @@ pub fn plan_shards(tensors: &[TensorSpec], max_shard_bytes: Option<usize>) -> Ve
 
 /// Writes the weights of `tensors` into `dir` (which must exist). With one shard the file is
 /// `model.safetensors`; with more, `model-0000i-of-0000n.safetensors` plus the index.
-pub fn write_weights(dir: &Path, tensors: &[TensorSpec], src: &dyn TensorSource, max_shard_bytes: Option<usize>, progress: bool) -> Result<()> {
+pub fn write_weights(
+    dir: &Path,
+    tensors: &[TensorSpec],
+    src: &dyn TensorSource,
+    max_shard_bytes: Option<usize>,
+    progress: bool,
+) -> Result<()> {
     let shards = plan_shards(tensors, max_shard_bytes);
     let total: usize = tensors.iter().map(|t| t.numel() * 2).sum();
     let bar = if progress { ProgressBar::new(total as u64) } else { ProgressBar::hidden() };
@@ -85,12 +91,17 @@ pub fn write_weights(dir: &Path, tensors: &[TensorSpec], src: &dyn TensorSource,
     let n = shards.len();
     let mut weight_map = BTreeMap::new();
     for (i, shard) in shards.iter().enumerate() {
-        let name = if n == 1 { "model.safetensors".to_string() } else { format!("model-{:05}-of-{:05}.safetensors", i + 1, n) };
+        let name = if n == 1 {
+            "model.safetensors".to_string()
+        } else {
+            format!("model-{:05}-of-{:05}.safetensors", i + 1, n)
+        };
         let path = dir.join(&name);
         let views: Vec<(String, Lazy)> =
             shard.iter().map(|t| (t.name.clone(), Lazy { spec: t, src, bar: &bar })).collect();
         let meta = Some([("format".to_string(), "pt".to_string())].into_iter().collect());
-        safetensors::serialize_to_file(views, meta, &path).map_err(|e| Error::Write { path: path.clone(), msg: e.to_string() })?;
+        safetensors::serialize_to_file(views, meta, &path)
+            .map_err(|e| Error::Write { path: path.clone(), msg: e.to_string() })?;
         set_readable(&path)?;
         for t in shard {
             weight_map.insert(t.name.clone(), name.clone());

@@ -4,10 +4,10 @@
 use std::path::Path;
 use std::process::Command;
 
+use vla_runtime::config::OpenVlaConfig;
 use vla_tools::bench::{resolve_targets, tiny_base_spec};
 use vla_tools::prune::plan;
 use vla_tools::prune::recipe::Recipe;
-use vla_runtime::config::OpenVlaConfig;
 
 fn bench() -> Command {
     Command::new(env!("CARGO_BIN_EXE_vla-bench"))
@@ -55,7 +55,15 @@ fn table3_on_cpu_gives_seven_sane_rows_and_a_png() {
     let names: Vec<&str> = rows.iter().map(|r| r["name"].as_str().unwrap()).collect();
     assert_eq!(
         names,
-        ["table3-original", "table3-wp30", "table3-wp50", "table3-wp70", "table3-depth30", "table3-depth50", "table3-depth70"]
+        [
+            "table3-original",
+            "table3-wp30",
+            "table3-wp50",
+            "table3-wp70",
+            "table3-depth30",
+            "table3-depth50",
+            "table3-depth70"
+        ]
     );
     let params: Vec<u64> = rows.iter().map(|r| r["params"].as_u64().unwrap()).collect();
     for (n, p) in names.iter().zip(&params) {
@@ -77,7 +85,9 @@ fn table3_on_cpu_gives_seven_sane_rows_and_a_png() {
         assert!(floor > 0.0, "{name}: floor {floor}");
         let f = r["fraction_of_floor"].as_f64().unwrap();
         assert!(f > 0.0 && f < 1.5, "{name}: fraction of floor {f}");
-        assert!(r["flops_128"].as_u64().unwrap() > 0 && r["flops_seq"].as_u64().unwrap() > r["flops_128"].as_u64().unwrap());
+        assert!(
+            r["flops_128"].as_u64().unwrap() > 0 && r["flops_seq"].as_u64().unwrap() > r["flops_128"].as_u64().unwrap()
+        );
         assert_eq!(r["phases"]["decode_ms"].as_array().unwrap().len(), 6);
         assert!(r["phases"]["prefill_ms"].as_f64().unwrap() > 0.0);
         assert!(r["speedup"].as_f64().unwrap() > 0.0);

@@ -31,7 +31,8 @@ fn inspect_openvla_7b_config_counts_every_parameter() {
     let cfg = repo().join("configs/openvla-7b.json");
     let text = stdout_of(vla().args(["inspect", "--config"]).arg(&cfg));
     assert!(text.contains("7,541,237,184"), "{text}");
-    let v: serde_json::Value = serde_json::from_str(&stdout_of(vla().args(["inspect", "--json", "--config"]).arg(&cfg))).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_str(&stdout_of(vla().args(["inspect", "--json", "--config"]).arg(&cfg))).unwrap();
     assert_eq!(v["total_params"], 7_541_237_184u64);
     assert_eq!(v["decoder_layers"], 32);
     let m = v["modules"].as_array().unwrap();
@@ -48,7 +49,11 @@ fn run_json_prints_exactly_one_object_and_demo_runs() {
     let model = make_tiny(tmp.path());
     let image = repo().join("tests/golden/images/scene_256.png");
     let out = stdout_of(
-        vla().args(["run", "--json", "--instruction", "open the top drawer of the cabinet", "--model"]).arg(&model).arg("--image").arg(&image),
+        vla()
+            .args(["run", "--json", "--instruction", "open the top drawer of the cabinet", "--model"])
+            .arg(&model)
+            .arg("--image")
+            .arg(&image),
     );
     assert_eq!(out.trim().lines().count(), 1, "{out}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
@@ -79,8 +84,11 @@ fn run_json_prints_exactly_one_object_and_demo_runs() {
     assert_eq!(p["tokens"].as_array().unwrap().len(), 7);
     assert_eq!(p["action"].as_array().unwrap().len(), 7);
     assert_eq!((p["original_decoder_layers"].as_u64(), p["decoder_layers"].as_u64()), (Some(4), Some(3)));
-    let (n0, n1, t) =
-        (p["original_parameters"].as_f64().unwrap(), p["parameters"].as_f64().unwrap(), p["target_params"].as_f64().unwrap());
+    let (n0, n1, t) = (
+        p["original_parameters"].as_f64().unwrap(),
+        p["parameters"].as_f64().unwrap(),
+        p["target_params"].as_f64().unwrap(),
+    );
     assert!(n1 < n0 && ((n1 - t) / t).abs() <= 0.005, "{p}");
     assert!(p["time_per_action_ms"].as_f64().unwrap() > 0.0);
     let pruned_dir = std::path::PathBuf::from(p["model"].as_str().unwrap());
@@ -120,7 +128,15 @@ fn run_on_a_missing_gpu_is_a_clean_error() {
         }
         assert_eq!(out.status.code(), Some(1), "{dev}: {err}");
         assert!(out.stdout.is_empty(), "{dev}: an error prints no action");
-        let want = if cfg!(feature = "cuda") { if dev == "cuda" { "cuda:0" } else { "cuda:4096" } } else { "--features cuda" };
+        let want = if cfg!(feature = "cuda") {
+            if dev == "cuda" {
+                "cuda:0"
+            } else {
+                "cuda:4096"
+            }
+        } else {
+            "--features cuda"
+        };
         assert!(err.contains(want), "{dev}: {err}");
     }
 }
@@ -135,7 +151,11 @@ fn dwip_refuses_a_recipe_it_cannot_run() {
     let recipe = tmp.path().join("empty.toml");
     std::fs::write(&recipe, "name = \"empty\"\n").unwrap();
     let calib = tmp.path().join("calib.json");
-    std::fs::write(&calib, r#"{"schema": "vla-prune-calib/1", "seed": 0, "n": 0, "source": {}, "samples": [], "heldout": []}"#).unwrap();
+    std::fs::write(
+        &calib,
+        r#"{"schema": "vla-prune-calib/1", "seed": 0, "n": 0, "source": {}, "samples": [], "heldout": []}"#,
+    )
+    .unwrap();
     let out = vla_prune()
         .args(["dwip", "--recipe"])
         .arg(&recipe)
@@ -209,7 +229,12 @@ fn dwip_fallback_best_reaches_the_depth_tau_alone_refuses() {
     let model = tmp.path().join("tiny");
     let tools = || Command::new(env!("CARGO_BIN_EXE_vla-tools"));
     assert!(tools().args(["make-tiny", "--out"]).arg(&model).status().unwrap().success());
-    assert!(tools().args(["make-manifest", "--n", "3", "--out"]).arg(tmp.path().join("frames")).status().unwrap().success());
+    assert!(tools()
+        .args(["make-manifest", "--n", "3", "--out"])
+        .arg(tmp.path().join("frames"))
+        .status()
+        .unwrap()
+        .success());
     let calib = tmp.path().join("calib.json");
     assert!(vla_prune()
         .args(["calib", "--n", "2", "--heldout", "1", "--manifest"])

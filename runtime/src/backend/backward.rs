@@ -22,11 +22,26 @@ pub struct Salience {
 pub trait Backward: Backend {
     /// `out = dy·W` or, with `accumulate`, `out += dy·W`: the input gradient of `y = x·Wᵀ`
     /// (`dy`: `rows × W.rows`, `out`: `rows × W.cols`).
-    fn linear_backward(&self, dy: &Self::Buf, rows: usize, w: &Self::Mat, accumulate: bool, out: &mut Self::Buf) -> Result<()>;
+    fn linear_backward(
+        &self,
+        dy: &Self::Buf,
+        rows: usize,
+        w: &Self::Mat,
+        accumulate: bool,
+        out: &mut Self::Buf,
+    ) -> Result<()>;
 
     /// `g += dyᵀ·x`, the weight gradient of `y = x·Wᵀ` summed over `rows` (`dy`: `rows × n`,
     /// `x`: `rows × k`, `g`: `n × k`).
-    fn weight_grad(&self, dy: &Self::Buf, x: &Self::Buf, rows: usize, n: usize, k: usize, g: &mut Self::Buf) -> Result<()>;
+    fn weight_grad(
+        &self,
+        dy: &Self::Buf,
+        x: &Self::Buf,
+        rows: usize,
+        n: usize,
+        k: usize,
+        g: &mut Self::Buf,
+    ) -> Result<()>;
 
     /// The reductions of `W ⊙ G` for a matrix and its gradient (`g`: `W.rows × W.cols`).
     fn salience(&self, w: &Self::Mat, g: &Self::Buf) -> Result<Salience>;
@@ -46,7 +61,15 @@ pub trait Backward: Backend {
 
     /// The transpose of [`Backend::rope`] (rotation by the negative angle), in place on `rows`
     /// dense rows from row 0, the first at position `pos0`.
-    fn rope_backward(&self, x: &mut Self::Buf, rows: usize, heads: usize, head_dim: usize, pos0: usize, theta: f32) -> Result<()>;
+    fn rope_backward(
+        &self,
+        x: &mut Self::Buf,
+        rows: usize,
+        heads: usize,
+        head_dim: usize,
+        pos0: usize,
+        theta: f32,
+    ) -> Result<()>;
 
     /// Gradients of [`Backend::attention`] on dense rows: given its inputs, its output `out` and
     /// the output gradient `dout`, writes `dq` (`q_rows × heads·hd`), `dk` and `dv`
@@ -66,5 +89,13 @@ pub trait Backward: Backend {
     ) -> Result<()>;
 
     /// SwiGLU backward over `n` elements: with `h = SiLU(a) ⊙ b` and `dh`, writes `da` and `db`.
-    fn swiglu_backward(&self, a: &Self::Buf, b: &Self::Buf, dh: &Self::Buf, n: usize, da: &mut Self::Buf, db: &mut Self::Buf) -> Result<()>;
+    fn swiglu_backward(
+        &self,
+        a: &Self::Buf,
+        b: &Self::Buf,
+        dh: &Self::Buf,
+        n: usize,
+        da: &mut Self::Buf,
+        db: &mut Self::Buf,
+    ) -> Result<()>;
 }

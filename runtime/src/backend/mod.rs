@@ -17,8 +17,17 @@ use crate::error::Result;
 
 /// The environment variables that change how the CUDA backend computes or launches (see the
 /// README's performance section), so a benchmark can record the ones a run was made with.
-pub const ENGINE_KNOBS: &[&str] =
-    &["VLA_PDL", "VLA_GEMV_U8", "VLA_GEMM_CLUSTER", "VLA_ATTN_SPLIT", "VLA_STREAMS", "VLA_ROPE_IN_GEMV", "VLA_GEMM_TILE", "VLA_GEMM_AUTOTUNE", "VLA_CUDA_GRAPHS"];
+pub const ENGINE_KNOBS: &[&str] = &[
+    "VLA_PDL",
+    "VLA_GEMV_U8",
+    "VLA_GEMM_CLUSTER",
+    "VLA_ATTN_SPLIT",
+    "VLA_STREAMS",
+    "VLA_ROPE_IN_GEMV",
+    "VLA_GEMM_TILE",
+    "VLA_GEMM_AUTOTUNE",
+    "VLA_CUDA_GRAPHS",
+];
 
 /// The [`ENGINE_KNOBS`] set in this process, as `NAME=value`.
 pub fn engine_knobs() -> Vec<String> {
@@ -144,12 +153,26 @@ pub trait Backend {
 
     /// Three plain products of one input, `outs[i] = x·Wᵢᵀ` (the decoder's q, k and v). A backend
     /// may run them as one launch; the default runs three [`Backend::linear`]s.
-    fn linear3(&self, x: &Self::Buf, xl: Layout, rows: usize, ws: [&Self::Mat; 3], outs: [(&mut Self::Buf, Layout); 3]) -> Result<()> {
+    fn linear3(
+        &self,
+        x: &Self::Buf,
+        xl: Layout,
+        rows: usize,
+        ws: [&Self::Mat; 3],
+        outs: [(&mut Self::Buf, Layout); 3],
+    ) -> Result<()> {
         linear3_each(self, x, xl, rows, ws, outs)
     }
 
     /// SwiGLU: `out = SiLU(x·Gᵀ) ⊙ (x·Uᵀ)`, dense rows.
-    fn gate_up_silu(&self, x: &Self::Buf, rows: usize, gate: &Self::Mat, up: &Self::Mat, out: &mut Self::Buf) -> Result<()>;
+    fn gate_up_silu(
+        &self,
+        x: &Self::Buf,
+        rows: usize,
+        gate: &Self::Mat,
+        up: &Self::Mat,
+        out: &mut Self::Buf,
+    ) -> Result<()>;
 
     /// [`Backend::rms_norm`] of dense rows `0..rows` of `x` (`dim` wide) into `normed`, then
     /// [`Backend::linear3`] of the normalized rows. A backend may fold the norm into the products
@@ -312,7 +335,15 @@ pub trait Backend {
     ) -> Result<()>;
 
     /// Copies a `rows × cols` block between strided windows.
-    fn copy(&self, src: &Self::Buf, sl: Layout, rows: usize, cols: usize, dst: &mut Self::Buf, dl: Layout) -> Result<()>;
+    fn copy(
+        &self,
+        src: &Self::Buf,
+        sl: Layout,
+        rows: usize,
+        cols: usize,
+        dst: &mut Self::Buf,
+        dl: Layout,
+    ) -> Result<()>;
 
     /// Adds a parameter block (`rows × cols`, e.g. position embeddings) into `x`.
     fn add_block(&self, x: &mut Self::Buf, xl: Layout, rows: usize, cols: usize, p: &Self::Vector) -> Result<()>;
@@ -322,10 +353,26 @@ pub trait Backend {
 
     /// Cuts `channels` channels of a CHW image (from channel `c0`) into `patch × patch` patches,
     /// row-major over the patch grid, each flattened in (c, ky, kx) order.
-    fn patchify(&self, pixels: &Self::Buf, c0: usize, channels: usize, size: usize, patch: usize, out: &mut Self::Buf) -> Result<()>;
+    fn patchify(
+        &self,
+        pixels: &Self::Buf,
+        c0: usize,
+        channels: usize,
+        size: usize,
+        patch: usize,
+        out: &mut Self::Buf,
+    ) -> Result<()>;
 
     /// Gathers rows of `table` for the ids `ids[i0..i0+n]` into dense rows of `out` starting at `row0`.
-    fn embed(&self, table: &Self::Mat, ids: &Self::Ids, i0: usize, n: usize, out: &mut Self::Buf, row0: usize) -> Result<()>;
+    fn embed(
+        &self,
+        table: &Self::Mat,
+        ids: &Self::Ids,
+        i0: usize,
+        n: usize,
+        out: &mut Self::Buf,
+        row0: usize,
+    ) -> Result<()>;
 
     /// `ids[slot] = argmax(logits[0..n])`, ties to the lowest id, on the device.
     fn argmax(&self, logits: &Self::Buf, n: usize, ids: &mut Self::Ids, slot: usize) -> Result<()>;

@@ -77,7 +77,12 @@ impl<B: Backward> Llama<B> {
     /// Runs the forward of every sample (keeping each layer's input), the loss and its gradient,
     /// then walks the layers from the top, handing `sink` each layer's saliences as soon as the
     /// whole batch has gone through it. Returns the mean cross-entropy over every scored position.
-    pub fn taylor_pass(&self, be: &B, batch: &[GradSample], mut sink: impl FnMut(usize, LayerSalience) -> Result<()>) -> Result<f64> {
+    pub fn taylor_pass(
+        &self,
+        be: &B,
+        batch: &[GradSample],
+        mut sink: impl FnMut(usize, LayerSalience) -> Result<()>,
+    ) -> Result<f64> {
         let s = &self.spec;
         let d = s.hidden;
         let total: usize = batch.iter().map(|b| b.targets.len()).sum();
@@ -89,7 +94,12 @@ impl<B: Backward> Llama<B> {
                 return Err(Error::Input(format!("sample {i}: {} values for {} rows of {d}", b.x.len(), b.rows)));
             }
             if b.first + b.targets.len() > b.rows {
-                return Err(Error::Input(format!("sample {i}: targets at {}..{} beyond its {} rows", b.first, b.first + b.targets.len(), b.rows)));
+                return Err(Error::Input(format!(
+                    "sample {i}: targets at {}..{} beyond its {} rows",
+                    b.first,
+                    b.first + b.targets.len(),
+                    b.rows
+                )));
             }
             if let Some(t) = b.targets.iter().find(|&&t| t as usize >= s.vocab) {
                 return Err(Error::Input(format!("sample {i}: target id {t} outside the vocabulary of {}", s.vocab)));
@@ -217,8 +227,28 @@ impl<B: Backward> Llama<B> {
             let theta = s.rope_theta as f32;
             be.rope_qk(&mut a.q, 0, &mut a.k, 0, rows, ls.num_heads, ls.num_kv_heads, hd, 0, theta)?;
             let shape = self.attn_shape(l, rows);
-            be.attention(&a.q, Layout::rows(qw, 0), &a.k, Layout::rows(kw, 0), &a.v, Layout::rows(kw, 0), shape, &mut a.attn)?;
-            be.linear(&a.attn, Layout::rows(qw, 0), rows, &layer.o, None, Activation::None, None, true, &mut a.mid, dense)?;
+            be.attention(
+                &a.q,
+                Layout::rows(qw, 0),
+                &a.k,
+                Layout::rows(kw, 0),
+                &a.v,
+                Layout::rows(kw, 0),
+                shape,
+                &mut a.attn,
+            )?;
+            be.linear(
+                &a.attn,
+                Layout::rows(qw, 0),
+                rows,
+                &layer.o,
+                None,
+                Activation::None,
+                None,
+                true,
+                &mut a.mid,
+                dense,
+            )?;
         }
         be.copy(&a.mid, dense, rows, d, out, dense)?;
         if f > 0 {
@@ -248,7 +278,14 @@ impl<B: Backward> Llama<B> {
 
     /// Final norm, logits and cross-entropy at the scored rows of the last layer's output `xf`; the
     /// loss summed over them, and the gradient of the batch-mean loss with respect to `xf`.
-    fn head_backward(&self, be: &B, xf: &B::Buf, b: &GradSample, total: usize, tmp: &mut B::Buf) -> Result<(f64, B::Buf)> {
+    fn head_backward(
+        &self,
+        be: &B,
+        xf: &B::Buf,
+        b: &GradSample,
+        total: usize,
+        tmp: &mut B::Buf,
+    ) -> Result<(f64, B::Buf)> {
         let s = &self.spec;
         let (d, vocab, n) = (s.hidden, s.vocab, b.targets.len());
         let eps = s.rms_eps as f32;
@@ -261,7 +298,18 @@ impl<B: Backward> Llama<B> {
         let mut y = be.alloc(n * d)?;
         be.rms_norm(&xs, 0, n, d, &self.final_norm, eps, &mut y)?;
         let mut logits = be.alloc(n * vocab)?;
-        be.linear(&y, Layout::rows(d, 0), n, &self.lm_head, None, Activation::None, None, false, &mut logits, Layout::rows(vocab, 0))?;
+        be.linear(
+            &y,
+            Layout::rows(d, 0),
+            n,
+            &self.lm_head,
+            None,
+            Activation::None,
+            None,
+            false,
+            &mut logits,
+            Layout::rows(vocab, 0),
+        )?;
         let mut lg = be.read(&logits, 0, n * vocab)?;
         let mut loss = 0.0f64;
         for (row, &t) in lg.chunks_mut(vocab).zip(&b.targets) {
@@ -287,7 +335,17 @@ impl<B: Backward> Llama<B> {
     /// Backward of layer `l` on one sample: `dres` holds the gradient at the layer's output and
     /// becomes the gradient at its input; the weight gradients are added into `lg`.
     #[allow(clippy::too_many_arguments)]
-    fn layer_backward(&self, be: &B, l: usize, x: &B::Buf, rows: usize, a: &Acts<B>, g: &mut Grads<B>, lg: &mut LayerGrad<B>, dres: &mut B::Buf) -> Result<()> {
+    fn layer_backward(
+        &self,
+        be: &B,
+        l: usize,
+        x: &B::Buf,
+        rows: usize,
+        a: &Acts<B>,
+        g: &mut Grads<B>,
+        lg: &mut LayerGrad<B>,
+        dres: &mut B::Buf,
+    ) -> Result<()> {
         let s = &self.spec;
         let (d, hd) = (s.hidden, s.head_dim);
         let eps = s.rms_eps as f32;
@@ -326,7 +384,9 @@ impl<B: Backward> Llama<B> {
     fn layer_salience(&self, be: &B, l: usize, lg: &LayerGrad<B>) -> Result<LayerSalience> {
         let layer = &self.layers[l];
         let (heads, mlp) = (layer.spec.num_heads > 0, layer.spec.intermediate > 0);
-        let sal = |on: bool, w: &B::Mat, g: &B::Buf| -> Result<Option<Salience>> { on.then(|| be.salience(w, g)).transpose() };
+        let sal = |on: bool, w: &B::Mat, g: &B::Buf| -> Result<Option<Salience>> {
+            on.then(|| be.salience(w, g)).transpose()
+        };
         Ok(LayerSalience {
             q: sal(heads, &layer.q, &lg.q)?,
             k: sal(heads, &layer.k, &lg.k)?,

@@ -139,7 +139,10 @@ impl<B: Backend> Llama<B> {
         ];
         for (name, v, n) in shapes {
             if v.len() != n {
-                return Err(Error::Input(format!("host layer: {name} has {} values, the layer's widths need {n}", v.len())));
+                return Err(Error::Input(format!(
+                    "host layer: {name} has {} values, the layer's widths need {n}",
+                    v.len()
+                )));
             }
         }
         Ok(Layer {
@@ -233,8 +236,18 @@ impl<B: Backend> Llama<B> {
                 (&l.input_norm, eps),
                 &mut st.a,
                 [&l.q, &l.k, &l.v],
-                [(&mut st.q, Layout::rows(qw, 0)), (&mut st.k_cache[i], Layout::rows(kw, pos0)), (&mut st.v_cache[i], Layout::rows(kw, pos0))],
-                RopeSpec { heads: l.spec.num_heads, kv_heads: l.spec.num_kv_heads, head_dim: hd, pos0, theta: s.rope_theta as f32 },
+                [
+                    (&mut st.q, Layout::rows(qw, 0)),
+                    (&mut st.k_cache[i], Layout::rows(kw, pos0)),
+                    (&mut st.v_cache[i], Layout::rows(kw, pos0)),
+                ],
+                RopeSpec {
+                    heads: l.spec.num_heads,
+                    kv_heads: l.spec.num_kv_heads,
+                    head_dim: hd,
+                    pos0,
+                    theta: s.rope_theta as f32,
+                },
             )?;
             let shape = AttentionShape {
                 q_rows: rows,
@@ -259,7 +272,18 @@ impl<B: Backend> Llama<B> {
         }
         if f > 0 {
             be.rms_gate_up_silu(&st.h, rows, d, (&l.post_norm, eps), &mut st.a, &l.gate, &l.up, &mut st.mlp)?;
-            be.linear(&st.mlp, Layout::rows(f, 0), rows, &l.down, None, Activation::None, None, true, &mut st.h, dense)?;
+            be.linear(
+                &st.mlp,
+                Layout::rows(f, 0),
+                rows,
+                &l.down,
+                None,
+                Activation::None,
+                None,
+                true,
+                &mut st.h,
+                dense,
+            )?;
         }
         Ok(())
     }
@@ -268,6 +292,17 @@ impl<B: Backend> Llama<B> {
     pub fn head(&self, be: &B, st: &mut LlmState<B>, row: usize) -> Result<()> {
         let d = self.spec.hidden;
         be.rms_norm(&st.h, row, 1, d, &self.final_norm, self.spec.rms_eps as f32, &mut st.y)?;
-        be.linear(&st.y, Layout::rows(d, 0), 1, &self.lm_head, None, Activation::None, None, false, &mut st.logits, Layout::rows(self.spec.vocab, 0))
+        be.linear(
+            &st.y,
+            Layout::rows(d, 0),
+            1,
+            &self.lm_head,
+            None,
+            Activation::None,
+            None,
+            false,
+            &mut st.logits,
+            Layout::rows(self.spec.vocab, 0),
+        )
     }
 }

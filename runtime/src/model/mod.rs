@@ -187,7 +187,12 @@ impl<B: Backend> OpenVla<B> {
     }
 
     /// The towers and the projector over the pixels already in `ws.pixels`.
-    fn image_embeddings_observed(&self, be: &B, ws: &mut Workspace<B>, mut clock: Option<&mut PhaseClock>) -> Result<bool> {
+    fn image_embeddings_observed(
+        &self,
+        be: &B,
+        ws: &mut Workspace<B>,
+        mut clock: Option<&mut PhaseClock>,
+    ) -> Result<bool> {
         let vision_dim = self.spec.projector.dims[0];
         let overlap = clock.is_none() && self.towers.len() > 1;
         if overlap {
@@ -196,7 +201,10 @@ impl<B: Backend> OpenVla<B> {
             let (s0, srest) = ws.towers.split_at_mut(1);
             let pixels = &ws.pixels;
             be.fork_join(&mut |be| t0[0].forward_hidden(be, pixels, 0, &mut s0[0]), &mut |be| {
-                rest.iter().zip(srest.iter_mut()).enumerate().try_for_each(|(i, (t, s))| t.forward_hidden(be, pixels, 3 * (i + 1), s))
+                rest.iter()
+                    .zip(srest.iter_mut())
+                    .enumerate()
+                    .try_for_each(|(i, (t, s))| t.forward_hidden(be, pixels, 3 * (i + 1), s))
             })?;
         }
         let mut col = 0;
@@ -247,7 +255,10 @@ impl<B: Backend> OpenVla<B> {
                     recorded?;
                     ended?;
                     if !be.graph_replay(key)? {
-                        return Err(Error::Backend { backend: be.name(), msg: "recorded action graph is missing".into() });
+                        return Err(Error::Backend {
+                            backend: be.name(),
+                            msg: "recorded action graph is missing".into(),
+                        });
                     }
                 } else {
                     self.action(be, ws, base, n, None)?;
@@ -264,7 +275,14 @@ impl<B: Backend> OpenVla<B> {
     /// One action from the inputs already in the workspace: image embeddings, prefill, the first
     /// token and the decode steps, all on the device; with `hidden`, each deciding position's
     /// final-norm hidden state is read back too.
-    fn action(&self, be: &B, ws: &mut Workspace<B>, base: usize, n: usize, mut hidden: Option<&mut Vec<f32>>) -> Result<()> {
+    fn action(
+        &self,
+        be: &B,
+        ws: &mut Workspace<B>,
+        base: usize,
+        n: usize,
+        mut hidden: Option<&mut Vec<f32>>,
+    ) -> Result<()> {
         let in_a = self.image_embeddings_observed(be, ws, None)?;
         let t = self.prefill(be, ws, base, in_a)?;
         if let Some(h) = hidden.as_deref_mut() {

@@ -45,7 +45,14 @@ fn cosine(a: &[f32], b: &[f32]) -> f64 {
 impl<B: Backend> OpenVla<B> {
     /// Writes the decoder input `[BOS, image, prompt[1..], targets[..n-1]]` into the residual stream
     /// and returns its length.
-    fn assemble(&self, be: &B, ws: &mut Workspace<B>, pixels: &[f32], prompt: &[u32], targets: &[u32]) -> Result<usize> {
+    fn assemble(
+        &self,
+        be: &B,
+        ws: &mut Workspace<B>,
+        pixels: &[f32],
+        prompt: &[u32],
+        targets: &[u32],
+    ) -> Result<usize> {
         if prompt.is_empty() || prompt.len() > ws.max_text {
             return Err(Error::Input(format!("prompt of {} tokens (1..={} allowed)", prompt.len(), ws.max_text)));
         }
@@ -55,7 +62,8 @@ impl<B: Backend> OpenVla<B> {
         let d = self.spec.llm.hidden;
         let np = self.num_patches();
         let in_a = self.image_embeddings(be, ws, pixels)?;
-        let fed: Vec<u32> = prompt.iter().chain(targets.iter().take(targets.len().saturating_sub(1))).copied().collect();
+        let fed: Vec<u32> =
+            prompt.iter().chain(targets.iter().take(targets.len().saturating_sub(1))).copied().collect();
         be.write_ids(&mut ws.ids, 0, &fed)?;
         let st = &mut ws.llm;
         be.embed(&self.llm.embed, &ws.ids, 0, 1, &mut st.h, 0)?;
@@ -67,7 +75,14 @@ impl<B: Backend> OpenVla<B> {
 
     /// The decoder input rows (`T × hidden`) of a teacher-forced pass, for tools that run their own
     /// decoder (the gradient pass of width pruning).
-    pub fn decoder_input(&self, be: &B, ws: &mut Workspace<B>, pixels: &[f32], prompt: &[u32], targets: &[u32]) -> Result<Vec<f32>> {
+    pub fn decoder_input(
+        &self,
+        be: &B,
+        ws: &mut Workspace<B>,
+        pixels: &[f32],
+        prompt: &[u32],
+        targets: &[u32],
+    ) -> Result<Vec<f32>> {
         let t = self.assemble(be, ws, pixels, prompt, targets)?;
         be.read(&ws.llm.h, 0, t * self.spec.llm.hidden)
     }
@@ -92,7 +107,15 @@ impl<B: Backend> OpenVla<B> {
     /// `first..` run, and the final-norm hidden states of `rows` are returned (`rows × hidden`, no
     /// logits). With `first = 0` and `h` = [`decoder_input`](Self::decoder_input) this is exactly
     /// the hidden-state part of [`teacher_forced`](Self::teacher_forced).
-    pub fn teacher_suffix(&self, be: &B, ws: &mut Workspace<B>, h: &[f32], t: usize, first: usize, rows: &[usize]) -> Result<Vec<f32>> {
+    pub fn teacher_suffix(
+        &self,
+        be: &B,
+        ws: &mut Workspace<B>,
+        h: &[f32],
+        t: usize,
+        first: usize,
+        rows: &[usize],
+    ) -> Result<Vec<f32>> {
         let d = self.spec.llm.hidden;
         self.run_layers(be, ws, h, t, first..self.llm.layers.len(), &mut |_, _| Ok(()))?;
         let st = &mut ws.llm;
@@ -170,7 +193,8 @@ impl<B: Backend> OpenVla<B> {
             self.llm.layer_forward(be, st, i, t, 0)?;
             if layer_cosine {
                 let after = be.read(&st.h, 0, t * d)?;
-                let mean = (0..t).map(|r| cosine(&before[r * d..(r + 1) * d], &after[r * d..(r + 1) * d])).sum::<f64>() / t as f64;
+                let mean = (0..t).map(|r| cosine(&before[r * d..(r + 1) * d], &after[r * d..(r + 1) * d])).sum::<f64>()
+                    / t as f64;
                 cos.push(mean);
             }
         }

@@ -40,7 +40,8 @@ pub struct TowerScratch<B: Backend> {
 impl<B: Backend> Tower<B> {
     pub fn load<W: Weights + ?Sized>(be: &B, w: &W, cfg: &TowerConfig, prefix: &str) -> Result<Self> {
         let d = cfg.embed_dim;
-        let vec = |n: &str, shape: &[usize]| -> Result<B::Vector> { be.vector(&w.values(&format!("{prefix}.{n}"), shape)?) };
+        let vec =
+            |n: &str, shape: &[usize]| -> Result<B::Vector> { be.vector(&w.values(&format!("{prefix}.{n}"), shape)?) };
         let mat = |n: &str, shape: &[usize]| -> Result<B::Mat> { w.matrix(be, &format!("{prefix}.{n}"), shape) };
         let lin = |n: &str, out: usize, inp: usize| -> Result<(B::Mat, B::Vector)> {
             Ok((mat(&format!("{n}.weight"), &[out, inp])?, vec(&format!("{n}.bias"), &[out])?))
@@ -94,7 +95,14 @@ impl<B: Backend> Tower<B> {
 
     /// The patch features of the last [`Tower::forward_hidden`] into columns `col0..col0+embed_dim`
     /// of `out` (rows of `out_stride`).
-    pub fn write_features(&self, be: &B, s: &TowerScratch<B>, out: &mut B::Buf, col0: usize, out_stride: usize) -> Result<()> {
+    pub fn write_features(
+        &self,
+        be: &B,
+        s: &TowerScratch<B>,
+        out: &mut B::Buf,
+        col0: usize,
+        out_stride: usize,
+    ) -> Result<()> {
         let c = &self.cfg;
         let d = c.embed_dim;
         be.copy(&s.h, Layout::rows(d, c.num_prefix_tokens()), c.num_patches(), d, out, Layout::cols(col0, out_stride))
@@ -109,7 +117,18 @@ impl<B: Backend> Tower<B> {
         let pl = 3 * c.patch_size * c.patch_size;
         be.patchify(pixels, c0, 3, c.image_size, c.patch_size, &mut s.patches)?;
         let hl = Layout::rows(d, pre);
-        be.linear(&s.patches, Layout::rows(pl, 0), np, &self.patch_w, Some(&self.patch_b), Activation::None, None, false, &mut s.h, hl)?;
+        be.linear(
+            &s.patches,
+            Layout::rows(pl, 0),
+            np,
+            &self.patch_w,
+            Some(&self.patch_b),
+            Activation::None,
+            None,
+            false,
+            &mut s.h,
+            hl,
+        )?;
         be.add_block(&mut s.h, hl, np, d, &self.pos)?;
         if let Some(p) = &self.prefix {
             be.set_rows(&mut s.h, Layout::rows(d, 0), pre, d, p)?;
@@ -127,7 +146,18 @@ impl<B: Backend> Tower<B> {
         };
         for b in &self.blocks {
             let norm1 = (&b.norm1.0, &b.norm1.1, eps);
-            be.layer_norm_linear(&s.h, n, d, norm1, &mut s.a, &b.qkv.0, Some(&b.qkv.1), Activation::None, &mut s.qkv, Layout::rows(3 * d, 0))?;
+            be.layer_norm_linear(
+                &s.h,
+                n,
+                d,
+                norm1,
+                &mut s.a,
+                &b.qkv.0,
+                Some(&b.qkv.1),
+                Activation::None,
+                &mut s.qkv,
+                Layout::rows(3 * d, 0),
+            )?;
             be.attention(
                 &s.qkv,
                 Layout::cols(0, 3 * d),
@@ -138,11 +168,44 @@ impl<B: Backend> Tower<B> {
                 shape,
                 &mut s.o,
             )?;
-            be.linear(&s.o, dense, n, &b.proj.0, Some(&b.proj.1), Activation::None, b.ls1.as_ref(), true, &mut s.h, dense)?;
+            be.linear(
+                &s.o,
+                dense,
+                n,
+                &b.proj.0,
+                Some(&b.proj.1),
+                Activation::None,
+                b.ls1.as_ref(),
+                true,
+                &mut s.h,
+                dense,
+            )?;
             let norm2 = (&b.norm2.0, &b.norm2.1, eps);
             let mlp_l = Layout::rows(c.mlp_hidden_dim, 0);
-            be.layer_norm_linear(&s.h, n, d, norm2, &mut s.a, &b.fc1.0, Some(&b.fc1.1), Activation::Gelu, &mut s.mlp, mlp_l)?;
-            be.linear(&s.mlp, Layout::rows(c.mlp_hidden_dim, 0), n, &b.fc2.0, Some(&b.fc2.1), Activation::None, b.ls2.as_ref(), true, &mut s.h, dense)?;
+            be.layer_norm_linear(
+                &s.h,
+                n,
+                d,
+                norm2,
+                &mut s.a,
+                &b.fc1.0,
+                Some(&b.fc1.1),
+                Activation::Gelu,
+                &mut s.mlp,
+                mlp_l,
+            )?;
+            be.linear(
+                &s.mlp,
+                Layout::rows(c.mlp_hidden_dim, 0),
+                n,
+                &b.fc2.0,
+                Some(&b.fc2.1),
+                Activation::None,
+                b.ls2.as_ref(),
+                true,
+                &mut s.h,
+                dense,
+            )?;
         }
         Ok(())
     }

@@ -48,16 +48,18 @@ const ROWS: &[(&str, &str, &str, f64, f64, Option<f64>, Option<f64>, Option<f64>
 
 /// The paper's figures for the row `recipe` reproduces.
 pub fn figures(recipe: &str) -> Option<Figures> {
-    ROWS.iter().find(|r| r.0 == recipe).map(|&(_, table, row, params_b, latency_ms, hz, tflops, speedup, tsr)| Figures {
-        table: table.into(),
-        row: row.into(),
-        params_b,
-        latency_ms,
-        hz: hz.unwrap_or(1e3 / latency_ms),
-        tflops,
-        speedup: speedup.unwrap_or(ORIGINAL_MS / latency_ms),
-        tsr_long: tsr,
-        derived: hz.is_none(),
+    ROWS.iter().find(|r| r.0 == recipe).map(|&(_, table, row, params_b, latency_ms, hz, tflops, speedup, tsr)| {
+        Figures {
+            table: table.into(),
+            row: row.into(),
+            params_b,
+            latency_ms,
+            hz: hz.unwrap_or(1e3 / latency_ms),
+            tflops,
+            speedup: speedup.unwrap_or(ORIGINAL_MS / latency_ms),
+            tsr_long: tsr,
+            derived: hz.is_none(),
+        }
     })
 }
 

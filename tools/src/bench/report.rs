@@ -86,7 +86,8 @@ pub struct Card {
 /// RTX 4090 (Ada datasheet: 165.2 TFLOP/s bf16 dense with f32 accumulate, 1008 GB/s) and Jetson AGX
 /// Orin 64 GB (204.8 GB/s; about 42.5 TFLOP/s dense fp16/bf16 tensor, a quarter of the GPU's 170
 /// sparse INT8 TOPS).
-pub const CARDS: &[Card] = &[Card { name: "RTX 4090", tflops: 165.2, gb_s: 1008.0 }, Card { name: "AGX Orin", tflops: 42.5, gb_s: 204.8 }];
+pub const CARDS: &[Card] =
+    &[Card { name: "RTX 4090", tflops: 165.2, gb_s: 1008.0 }, Card { name: "AGX Orin", tflops: 42.5, gb_s: 204.8 }];
 
 /// (floor on `c`, projected latency on `c`) of one row, in ms.
 pub fn project(x: &RowResult, c: &Card) -> (f64, f64) {
@@ -168,7 +169,10 @@ pub fn markdown(r: &BenchReport) -> String {
         let _ = writeln!(s);
     }
     if r.rows.iter().any(|x| x.paper.as_ref().is_some_and(|p| p.derived)) {
-        let _ = writeln!(s, "\n\\* derived from the paper's latency (1000 / ms, 338.3 / ms): Table IV prints latency only.");
+        let _ = writeln!(
+            s,
+            "\n\\* derived from the paper's latency (1000 / ms, 338.3 / ms): Table IV prints latency only."
+        );
     }
 
     let _ = writeln!(s, "\n### Phases (medians, ms; synchronized at every boundary, eager decode)\n");
@@ -231,7 +235,8 @@ pub fn markdown(r: &BenchReport) -> String {
             "Each width row's speed-up, against the depth series' speed-up interpolated (linearly in parameters, \
              the original row included) at the same parameter count. Latency that follows bytes gives a ratio near 1.\n"
         );
-        let _ = writeln!(s, "| row | params (B) | width speed-up | depth speed-up at equal params | ratio | paper ratio |");
+        let _ =
+            writeln!(s, "| row | params (B) | width speed-up | depth speed-up at equal params | ratio | paper ratio |");
         let _ = writeln!(s, "|---|---|---|---|---|---|");
         let paper: Vec<_> = r
             .rows
@@ -260,7 +265,11 @@ pub fn markdown(r: &BenchReport) -> String {
             "Floor on the card from its datasheet rates (GEMM FLOPs / tensor rate + bytes read / memory bandwidth), \
              divided by the fraction of the floor this run reached: what the same kernels would give if they reach \
              the same fraction there. Rates: {}.\n",
-            CARDS.iter().map(|c| format!("{} {} TFLOP/s, {} GB/s", c.name, c.tflops, c.gb_s)).collect::<Vec<_>>().join("; ")
+            CARDS
+                .iter()
+                .map(|c| format!("{} {} TFLOP/s, {} GB/s", c.name, c.tflops, c.gb_s))
+                .collect::<Vec<_>>()
+                .join("; ")
         );
         let _ = write!(s, "| row |");
         for c in CARDS {

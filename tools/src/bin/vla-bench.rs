@@ -21,11 +21,15 @@ use vla_runtime::model::Synthetic;
 use vla_runtime::policy::open_checkpoint;
 use vla_runtime::Device;
 use vla_tools::bench::report::{markdown, standard_notes, BenchReport};
-use vla_tools::bench::{self, BenchOptions, Base, FloorCache, Job, RowResult, Series, Table};
+use vla_tools::bench::{self, Base, BenchOptions, FloorCache, Job, RowResult, Series, Table};
 use vla_tools::{Error, Result};
 
 #[derive(Parser)]
-#[command(name = "vla-bench", version, about = "Latency of (pruned) OpenVLA configurations against this machine's floor")]
+#[command(
+    name = "vla-bench",
+    version,
+    about = "Latency of (pruned) OpenVLA configurations against this machine's floor"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Option<Cmd>,
@@ -86,9 +90,7 @@ enum Cmd {
     /// Every row of the paper's Table IV (the 4.3 B budget), after the original.
     Table4,
     /// A real model directory (same as `--model DIR`).
-    Model {
-        dir: PathBuf,
-    },
+    Model { dir: PathBuf },
     /// Re-renders an earlier run's `--json` report as markdown (stdout or --markdown) and, with
     /// --plot, as a PNG (e.g. on a machine with a TrueType font when the GPU machine had none).
     Render {
@@ -124,7 +126,14 @@ fn job_from_model(dir: &Path) -> Result<Job> {
     }
     let (_, spec, _) = open_checkpoint(dir)?;
     let name = dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "model".into());
-    Ok(Job { name: name.clone(), label: name, series: Series::Single, spec, paper: None, model_dir: Some(dir.to_path_buf()) })
+    Ok(Job {
+        name: name.clone(),
+        label: name,
+        series: Series::Single,
+        spec,
+        paper: None,
+        model_dir: Some(dir.to_path_buf()),
+    })
 }
 
 /// Measures every job on one backend; `synthetic_weight_bytes` is what a synthetic weight element
@@ -145,11 +154,8 @@ fn run_jobs<B: Backend>(
         let r = match &job.model_dir {
             Some(dir) => {
                 let (_, _, ck) = open_checkpoint(dir)?;
-                let wb = if cuda {
-                    2
-                } else {
-                    ck.get("language_model.lm_head.weight").map(|t| t.dtype.size()).unwrap_or(2)
-                };
+                let wb =
+                    if cuda { 2 } else { ck.get("language_model.lm_head.weight").map(|t| t.dtype.size()).unwrap_or(2) };
                 bench::measure(be, &mut fc, job, &ck, &format!("checkpoint {}", dir.display()), wb, o)?
             }
             None => {
@@ -245,22 +251,21 @@ fn run(cli: Cli) -> Result<()> {
     if let Some(Cmd::Render { report }) = &cli.cmd {
         return render(&cli, report);
     }
-    let what = match (&cli.cmd, &cli.synthetic, &cli.model) {
-        (Some(Cmd::Synthetic { config }), None, None) => What::One(Box::new(job_from_config(config)?)),
-        (Some(Cmd::Model { dir }), None, None) => What::One(Box::new(job_from_model(dir)?)),
-        (Some(Cmd::Table3), None, None) => What::Table(Table::III),
-        (Some(Cmd::Table4), None, None) => What::Table(Table::IV),
-        (None, Some(c), None) => What::One(Box::new(job_from_config(c)?)),
-        (None, None, Some(d)) => What::One(Box::new(job_from_model(d)?)),
-        (None, None, None) => {
-            return Err(Error::Usage(
+    let what =
+        match (&cli.cmd, &cli.synthetic, &cli.model) {
+            (Some(Cmd::Synthetic { config }), None, None) => What::One(Box::new(job_from_config(config)?)),
+            (Some(Cmd::Model { dir }), None, None) => What::One(Box::new(job_from_model(dir)?)),
+            (Some(Cmd::Table3), None, None) => What::Table(Table::III),
+            (Some(Cmd::Table4), None, None) => What::Table(Table::IV),
+            (None, Some(c), None) => What::One(Box::new(job_from_config(c)?)),
+            (None, None, Some(d)) => What::One(Box::new(job_from_model(d)?)),
+            (None, None, None) => return Err(Error::Usage(
                 "nothing to measure: give `synthetic CONFIG`, `table3`, `table4`, --synthetic CONFIG or --model DIR \
                  (see --help)"
                     .into(),
-            ))
-        }
-        _ => return Err(Error::Usage("give one of: a subcommand, --synthetic CONFIG, --model DIR".into())),
-    };
+            )),
+            _ => return Err(Error::Usage("give one of: a subcommand, --synthetic CONFIG, --model DIR".into())),
+        };
     let o = BenchOptions { runs: cli.runs, warmup: cli.warmup, prompt_tokens: cli.prompt_tokens, seed: cli.seed };
     if o.runs == 0 {
         return Err(Error::Usage("--runs must be at least 1".into()));

@@ -38,16 +38,16 @@ use vla_tools::prune::calib::{self, CalibSet};
 use vla_tools::prune::depth::{
     self, DepthTarget, DlpOptions, EvalInput, ExternalMetric, ProxyMetric, TalpOptions, TaskMetric,
 };
+use vla_tools::prune::dwip;
 use vla_tools::prune::plan::{
     Allocation, AllocatorKind, DepthMethod, Protected, WidthAmount, WidthStage, DEFAULT_TOLERANCE, PAPER_TOKENS,
 };
 use vla_tools::prune::proxy;
 use vla_tools::prune::recipe::{Recipe, DEFAULT_ROUND_MLP_TO};
 use vla_tools::prune::skip;
-use vla_tools::prune::dwip;
-use vla_tools::prune::taylor::{width_prune, CalibSample, WpOptions};
 use vla_tools::prune::surgery::DepthEdit;
 use vla_tools::prune::surgery::{parse_layer_list, ApplyOptions, DepthOp, WriteOptions};
+use vla_tools::prune::taylor::{width_prune, CalibSample, WpOptions};
 use vla_tools::prune::{apply, apply_options_from_recipe, plan_json, plan_recipe};
 use vla_tools::{Error, Result};
 
@@ -535,7 +535,13 @@ fn run(cli: Cli) -> Result<()> {
             if steps == 0 {
                 return Err(Error::Usage("--steps must be at least 1".into()));
             }
-            let opts = WpOptions { ratio, round_mlp_to, protected: Protected::parse(&protected)?, steps, ..WpOptions::default() };
+            let opts = WpOptions {
+                ratio,
+                round_mlp_to,
+                protected: Protected::parse(&protected)?,
+                steps,
+                ..WpOptions::default()
+            };
             let wopts = WriteOptions { progress: !(quiet || json), ..WriteOptions::default() };
             let (oc, r) = width_prune(device, &model, &out, &samples, &opts, &wopts)?;
             if json {
@@ -639,7 +645,8 @@ fn run(cli: Cli) -> Result<()> {
                 }
             }
             let c = CalibSet::load(&cpath)?;
-            let o = dwip::DwipOptions { progress: !(quiet || json), shard_bytes, calib_path: Some(cpath.clone()), device };
+            let o =
+                dwip::DwipOptions { progress: !(quiet || json), shard_bytes, calib_path: Some(cpath.clone()), device };
             let res = dwip::dwip(&r, &model, &c, &out, &o)?;
             if json {
                 let mut v = serde_json::to_value(&res).map_err(|e| Error::Usage(e.to_string()))?;

@@ -140,7 +140,8 @@ fn demo_dwip(
         // Calibration: example frames and the unpruned model's own actions (self-distillation).
         let cdir = cache.join("tiny-seed0-calib");
         std::fs::create_dir_all(&cdir).map_err(|e| Error::Usage(format!("{}: {e}", cdir.display())))?;
-        let tasks = ["pick up the black bowl and place it on the plate", "open the top drawer", "put the bowl on the stove"];
+        let tasks =
+            ["pick up the black bowl and place it on the plate", "open the top drawer", "put the bowl on the stove"];
         let mut frames = Vec::new();
         for i in 0..recipe.calibration.n {
             let img = sample::example_frame(160, 120, 100 + i as u64);
@@ -158,7 +159,13 @@ fn demo_dwip(
                 t: None,
             });
         }
-        let c = calib::build(&frames, recipe.calibration.n, 0, recipe.calibration.seed, json!({"kind": "vla demo: the tiny model's own actions on example frames"}))?;
+        let c = calib::build(
+            &frames,
+            recipe.calibration.n,
+            0,
+            recipe.calibration.seed,
+            json!({"kind": "vla demo: the tiny model's own actions on example frames"}),
+        )?;
         let r = dwip::dwip(&recipe, model, &c, &out, &dwip::DwipOptions::default())?;
         std::fs::write(&stamp, TINY_RECIPE).map_err(|e| Error::Usage(format!("{}: {e}", stamp.display())))?;
         made = Some(r);
@@ -268,7 +275,13 @@ fn run(cli: Cli) -> Result<()> {
             }
             let pruned = demo_dwip(&cache_root, &dir, &mut policy, &frame, instruction, &a, json)?;
             if json {
-                print_action(&policy, &a.tokens, &a.values, true, json!({"model": dir, "load_ms": load_ms, "pruned": pruned}));
+                print_action(
+                    &policy,
+                    &a.tokens,
+                    &a.values,
+                    true,
+                    json!({"model": dir, "load_ms": load_ms, "pruned": pruned}),
+                );
             }
         }
     }
@@ -286,4 +299,3 @@ fn main() -> ExitCode {
         }
     }
 }
-

@@ -76,9 +76,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use indicatif::ProgressBar;
+use rayon::prelude::*;
 use serde::Serialize;
 use serde_json::{json, Value};
-use rayon::prelude::*;
 use tracing::info;
 use vla_runtime::backend::cpu::Cpu;
 use vla_runtime::backend::Backend;
@@ -216,7 +216,13 @@ pub fn dlp(input: &Path, calib: &CalibSet, prep: &[Prepared], o: &DlpOptions, ba
 
 /// The final hidden states (at `positions`) of the model directory `dir` on the frames `prep`: DLP's
 /// reference h_L, computed on `device`.
-pub fn reference_hidden(device: vla_runtime::Device, dir: &Path, calib: &CalibSet, prep: &[Prepared], positions: Positions) -> Result<Vec<FrameResult>> {
+pub fn reference_hidden(
+    device: vla_runtime::Device,
+    dir: &Path,
+    calib: &CalibSet,
+    prep: &[Prepared],
+    positions: Positions,
+) -> Result<Vec<FrameResult>> {
     crate::prune::proxy::evaluator_on(device, dir, calib, prep, positions)?.run_all(prep, None)
 }
 
@@ -265,7 +271,11 @@ pub fn dlp_on<B: Backend>(
     let reference: Vec<Vec<f32>> = match reference {
         Some(r) if r.len() == prep.len() => r.iter().map(|f| f.hidden.clone()).collect(),
         Some(r) => {
-            return Err(Error::Usage(format!("DLP reference has {} frames, the calibration set {}", r.len(), prep.len())))
+            return Err(Error::Usage(format!(
+                "DLP reference has {} frames, the calibration set {}",
+                r.len(),
+                prep.len()
+            )))
         }
         None => engine.reference.take().unwrap_or_default(),
     };
@@ -311,7 +321,11 @@ pub fn dlp_against_checkpoints(
     let reference: Vec<FrameResult> = match reference {
         Some(r) if r.len() == prep.len() => r.to_vec(),
         Some(r) => {
-            return Err(Error::Usage(format!("DLP reference has {} frames, the calibration set {}", r.len(), prep.len())))
+            return Err(Error::Usage(format!(
+                "DLP reference has {} frames, the calibration set {}",
+                r.len(),
+                prep.len()
+            )))
         }
         None => base.run_all(prep, None)?,
     };
@@ -417,8 +431,26 @@ fn search(n: usize, o: &DlpOptions, bar: &ProgressBar, scorer: &mut dyn Candidat
             let s = scorer.score(&edit, pos, &cand)?;
             scored += 1;
             let ok = s >= o.tau;
-            info!(pass, lower = lo, upper = up, position = pos, cos = s, accepted = ok, ms = t0.elapsed().as_secs_f64() * 1e3, scored, "dlp candidate");
-            decisions.push(DlpDecision { pass, lower: lo, upper: up, position: pos, cos: s, accepted: ok, fallback: false });
+            info!(
+                pass,
+                lower = lo,
+                upper = up,
+                position = pos,
+                cos = s,
+                accepted = ok,
+                ms = t0.elapsed().as_secs_f64() * 1e3,
+                scored,
+                "dlp candidate"
+            );
+            decisions.push(DlpDecision {
+                pass,
+                lower: lo,
+                upper: up,
+                position: pos,
+                cos: s,
+                accepted: ok,
+                fallback: false,
+            });
             if best.as_ref().is_none_or(|b| s > b.0) {
                 best = Some((s, lo, up, pos, cand.clone()));
             }
@@ -441,7 +473,15 @@ fn search(n: usize, o: &DlpOptions, bar: &ProgressBar, scorer: &mut dyn Candidat
             match (o.fallback_best, best) {
                 (true, Some((s, lo, up, bpos, cand))) => {
                     info!(pass, lower = lo, upper = up, cos = s, "dlp fallback: best candidate of the pass");
-                    decisions.push(DlpDecision { pass, lower: lo, upper: up, position: bpos, cos: s, accepted: true, fallback: true });
+                    decisions.push(DlpDecision {
+                        pass,
+                        lower: lo,
+                        upper: up,
+                        position: bpos,
+                        cos: s,
+                        accepted: true,
+                        fallback: true,
+                    });
                     scorer.accept(&edit, bpos, &cand)?;
                     edit = cand;
                     removed += 1;
@@ -710,8 +750,10 @@ impl<'b, B: Backend> DlpEngine<'b, B> {
         // Segment boundaries of other segments go; checkpoints and boundary 0 stay.
         self.cache.retain(|&b, _| b % kk == 0 || (b >= seg && b < seg + kk));
         let from = *self.cache.range(..=j).next_back().map(|x| x.0).unwrap_or(&0);
-        let mut fresh: BTreeMap<usize, Vec<Vec<f32>>> =
-            (from + 1..=j).filter(|b| b % kk == 0 || *b >= seg).map(|b| (b, Vec::with_capacity(self.frames.len()))).collect();
+        let mut fresh: BTreeMap<usize, Vec<Vec<f32>>> = (from + 1..=j)
+            .filter(|b| b % kk == 0 || *b >= seg)
+            .map(|b| (b, Vec::with_capacity(self.frames.len())))
+            .collect();
         let d = self.spec_in.llm.hidden;
         let (be, model, ws, cache) = (self.be, &self.model, &mut self.ws, &self.cache);
         for (i, f) in self.frames.iter().enumerate() {

@@ -53,7 +53,9 @@ use vla_runtime::policy::open_checkpoint;
 
 use crate::error::{Error, Result};
 use crate::prune::calib::CalibSet;
-use crate::prune::depth::{self, DepthTarget, DlpOptions, EvalInput, ExternalMetric, ProxyMetric, TalpOptions, TaskMetric, TempDir};
+use crate::prune::depth::{
+    self, DepthTarget, DlpOptions, EvalInput, ExternalMetric, ProxyMetric, TalpOptions, TaskMetric, TempDir,
+};
 use crate::prune::plan::{
     self, DepthAmount, DepthMethod, DepthStage, PruneSpec, WidthAmount, DEFAULT_TOLERANCE, PAPER_TOKENS,
 };
@@ -71,7 +73,9 @@ pub enum RecipeError {
     NoStages { recipe: String },
     #[error("{recipe}: `{field}` = {value}: {why}")]
     Unsupported { recipe: String, field: String, value: String, why: String },
-    #[error("{recipe}: the DLP stages disagree on `merge_norms`; one output checkpoint has one rule for the norm gains")]
+    #[error(
+        "{recipe}: the DLP stages disagree on `merge_norms`; one output checkpoint has one rule for the norm gains"
+    )]
     MixedMergeNorms { recipe: String },
 }
 
@@ -113,13 +117,11 @@ pub fn check_recipe(r: &Recipe) -> std::result::Result<(), RecipeError> {
     if let Some(w) = &r.width {
         match w.importance {
             Importance::ParamFirst | Importance::Vectorize => {}
-            other => {
-                return Err(unsupported(
-                    "width.importance".into(),
-                    &format!("{:?}", serde_json::to_value(other).unwrap_or_default()),
-                    "the second-order variants (diagonal Fisher) are not implemented: use \"param_first\" or \"vectorize\"",
-                ))
-            }
+            other => return Err(unsupported(
+                "width.importance".into(),
+                &format!("{:?}", serde_json::to_value(other).unwrap_or_default()),
+                "the second-order variants (diagonal Fisher) are not implemented: use \"param_first\" or \"vectorize\"",
+            )),
         }
         if w.reduction != Reduction::Sum {
             return Err(unsupported(
@@ -249,7 +251,14 @@ fn write_intermediate(input: &Path, groups: &[Vec<Term>], merge_norms: bool) -> 
         layers: groups.iter().map(|g| OutLayer { terms: g.clone(), ..OutLayer::default() }).collect(),
         merge_norms,
     };
-    surgery::write_pruned(input, &dir, &sp, json!({"mode": "dwip intermediate"}), Value::Null, &WriteOptions::default())?;
+    surgery::write_pruned(
+        input,
+        &dir,
+        &sp,
+        json!({"mode": "dwip intermediate"}),
+        Value::Null,
+        &WriteOptions::default(),
+    )?;
     Ok((tmp, dir))
 }
 
@@ -286,14 +295,18 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
     };
     let merge_norms = recipe.depth.iter().find_map(|d| d.merge_norms).unwrap_or(true);
     if calib.samples.len() != recipe.calibration.n {
-        warn!(file = calib.samples.len(), recipe = recipe.calibration.n, "calibration set size differs from the recipe's");
+        warn!(
+            file = calib.samples.len(),
+            recipe = recipe.calibration.n,
+            "calibration set size differs from the recipe's"
+        );
     }
 
     // Frames, prepared once (the tokenizer, preprocessor and statistics are the same in every stage).
     let needs_cal = recipe.width.is_some() || recipe.depth.iter().any(|d| d.method == DepthMethod::Dlp);
-    let prep_cal: Vec<Prepared> =
-        if needs_cal { proxy::prepare(model, calib, &calib.samples)? } else { Vec::new() };
-    let needs_eval = recipe.depth.iter().any(|d| d.method == DepthMethod::Talp && d.metric != Some(TalpMetric::External));
+    let prep_cal: Vec<Prepared> = if needs_cal { proxy::prepare(model, calib, &calib.samples)? } else { Vec::new() };
+    let needs_eval =
+        recipe.depth.iter().any(|d| d.method == DepthMethod::Talp && d.metric != Some(TalpMetric::External));
     let (eval_frames, eval_heldout) = calib.eval_frames();
     let prep_eval: Vec<Prepared> = if needs_eval { proxy::prepare(model, calib, eval_frames)? } else { Vec::new() };
     let mut references: Vec<(Positions, Vec<FrameResult>)> = Vec::new();
@@ -339,7 +352,10 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
                     // device); afterwards it comes from the original model, once per position set.
                     let untouched = cur_dir == model;
                     if !untouched && !references.iter().any(|(p, _)| *p == positions) {
-                        references.push((positions, depth::reference_hidden(opts.device, model, calib, &prep_cal, positions)?));
+                        references.push((
+                            positions,
+                            depth::reference_hidden(opts.device, model, calib, &prep_cal, positions)?,
+                        ));
                     }
                     let reference = references.iter().find(|(p, _)| *p == positions).map(|r| &r.1[..]);
                     let o = DlpOptions {
@@ -351,7 +367,14 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
                         positions,
                         fallback_best: d.fallback_best.unwrap_or(false),
                     };
-                    let r = depth::dlp_on_device(opts.device, &cur_dir, &prep_cal, &o, &bar(opts.progress), if untouched { None } else { reference })?;
+                    let r = depth::dlp_on_device(
+                        opts.device,
+                        &cur_dir,
+                        &prep_cal,
+                        &o,
+                        &bar(opts.progress),
+                        if untouched { None } else { reference },
+                    )?;
                     if !r.reached_target {
                         warn!(stage = si, removed = r.removed, target = k, reason = %r.stop_reason, "dlp stopped short");
                     }
@@ -388,7 +411,8 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
                             return Err(Error::Usage(format!("depth[{si}]: metric \"external\" needs `evaluator`")))
                         }
                         (TalpMetric::Proxy, _) => {
-                            let ev = proxy::evaluator_on(opts.device, &cur_dir, calib, &prep_eval, Positions::Action(7))?;
+                            let ev =
+                                proxy::evaluator_on(opts.device, &cur_dir, calib, &prep_eval, Positions::Action(7))?;
                             let mut m = ProxyMetric { ev, prep: &prep_eval };
                             let metric: &mut dyn TaskMetric = &mut m;
                             depth::talp(n, metric, &o, &bar(opts.progress))?
@@ -440,13 +464,16 @@ pub fn dwip(recipe: &Recipe, model: &Path, calib: &CalibSet, out: &Path, opts: &
     // Width.
     let dspec = depth_spec(&spec0, &groups);
     let nd = dspec.llm.layers.len();
-    let mut layers: Vec<OutLayer> = groups.iter().map(|g| OutLayer { terms: g.clone(), ..OutLayer::default() }).collect();
+    let mut layers: Vec<OutLayer> =
+        groups.iter().map(|g| OutLayer { terms: g.clone(), ..OutLayer::default() }).collect();
     let mut width_record = None;
     let planned;
     if let Some(w) = &recipe.width {
         let amount = match (w.ratio, w.target_params) {
             (Some(r), _) => WidthAmount::Ratio(r),
-            (_, Some(t)) => WidthAmount::TargetParams { target: t, tolerance: w.tolerance.unwrap_or(DEFAULT_TOLERANCE) },
+            (_, Some(t)) => {
+                WidthAmount::TargetParams { target: t, tolerance: w.tolerance.unwrap_or(DEFAULT_TOLERANCE) }
+            }
             _ => unreachable!("validated by the recipe parser"),
         };
         let variant = match w.importance {
@@ -654,7 +681,8 @@ mod tests {
         ))
         .unwrap_err();
         assert!(matches!(e, RecipeError::MixedMergeNorms { .. }));
-        let e = check_recipe(&parse("[[depth]]\nmethod = \"dlp\"\nratio = 0.1\nhidden_positions = \"all\"\n")).unwrap_err();
+        let e =
+            check_recipe(&parse("[[depth]]\nmethod = \"dlp\"\nratio = 0.1\nhidden_positions = \"all\"\n")).unwrap_err();
         assert!(matches!(&e, RecipeError::Unsupported { field, .. } if field == "depth[0].hidden_positions"), "{e}");
         // The shipped DWIP recipes run.
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/recipes");
@@ -675,7 +703,11 @@ mod tests {
     fn the_depth_threshold_is_capped_by_the_target_on_openvla_7b() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/openvla-7b.json");
         let spec = vla_runtime::config::OpenVlaConfig::load(&path).unwrap().spec(&path).unwrap();
-        let st = DepthStage { method: DepthMethod::Dlp, amount: DepthAmount::Ratio(0.3), protected: plan::Protected::paper() };
+        let st = DepthStage {
+            method: DepthMethod::Dlp,
+            amount: DepthAmount::Ratio(0.3),
+            protected: plan::Protected::paper(),
+        };
         let t = Some((4.3e9, DEFAULT_TOLERANCE));
         // 4.3 B needs 16 layers (4.303 B): DLP 30 % (10 layers) is the threshold, WP closes the rest.
         assert_eq!(capped_depth(&spec, &st, 10, t, true).unwrap(), 10);

@@ -53,8 +53,11 @@ pub(crate) use on_backend;
 /// The error for `cuda:N` in a build without the `cuda` feature.
 #[cfg(not(feature = "cuda"))]
 pub(crate) fn no_cuda(n: usize) -> crate::error::Error {
-    vla_runtime::Error::Backend { backend: "cuda", msg: format!("cuda:{n} requested, but vla-tools was built without `--features cuda`") }
-        .into()
+    vla_runtime::Error::Backend {
+        backend: "cuda",
+        msg: format!("cuda:{n} requested, but vla-tools was built without `--features cuda`"),
+    }
+    .into()
 }
 
 /// Refuses a device this build cannot drive (commands call it before reading any input).

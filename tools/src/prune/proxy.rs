@@ -124,10 +124,17 @@ pub trait FrameEval {
 }
 
 /// An evaluator of the model directory `dir` for the frames `prep` on `device`.
-pub fn evaluator_on(device: Device, dir: &Path, calib: &CalibSet, prep: &[Prepared], positions: Positions) -> Result<Box<dyn FrameEval>> {
+pub fn evaluator_on(
+    device: Device,
+    dir: &Path,
+    calib: &CalibSet,
+    prep: &[Prepared],
+    positions: Positions,
+) -> Result<Box<dyn FrameEval>> {
     let max_text = prep.iter().map(|p| p.prompt.len()).max().unwrap_or(1);
     let key = calib.unnorm_key.as_deref();
-    Ok(crate::prune::on_backend!(device, |be| Box::new(Evaluator::load_on(be, dir, key, max_text, positions)?) as Box<dyn FrameEval>))
+    Ok(crate::prune::on_backend!(device, |be| Box::new(Evaluator::load_on(be, dir, key, max_text, positions)?)
+        as Box<dyn FrameEval>))
 }
 
 /// One frame's teacher-forced result.

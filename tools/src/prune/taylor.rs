@@ -41,10 +41,10 @@ use vla_runtime::policy::open_checkpoint;
 use vla_runtime::Device;
 
 use crate::error::{Error, Result};
-use crate::prune::grad::{Decoder, LayerGrads, LayerWeights, Real, Sample};
-use crate::prune::plan::{self, Allocation, Protected, PruneSpec, WidthAmount, WidthStage, PAPER_TOKENS};
 use crate::prune::depth::TempDir;
+use crate::prune::grad::{Decoder, LayerGrads, LayerWeights, Real, Sample};
 use crate::prune::on_backend;
+use crate::prune::plan::{self, Allocation, Protected, PruneSpec, WidthAmount, WidthStage, PAPER_TOKENS};
 use crate::prune::surgery::{self, OutLayer, SurgeryPlan, Term, WriteOptions};
 
 /// How the element saliences `W ⊙ G` are reduced to a group score (§6.3).
@@ -91,7 +91,12 @@ impl LayerScores {
 
 /// The row and column reductions of `W ⊙ G` (`rows × cols`) on the host, in f64.
 fn salience_of<R: Real>(w: &[R], g: &[R], rows: usize, cols: usize) -> Salience {
-    let mut out = Salience { row_sum: vec![0.0; rows], row_abs: vec![0.0; rows], col_sum: vec![0.0; cols], col_abs: vec![0.0; cols] };
+    let mut out = Salience {
+        row_sum: vec![0.0; rows],
+        row_abs: vec![0.0; rows],
+        col_sum: vec![0.0; cols],
+        col_abs: vec![0.0; cols],
+    };
     for r in 0..rows {
         for c in 0..cols {
             let x = w[r * cols + c].to_f64() * g[r * cols + c].to_f64();
@@ -129,7 +134,12 @@ pub fn layer_scores<R: Real>(
 
 /// The group scores of one layer from the saliences of its matrices: a head group owns rows of q,
 /// k, v and columns of o; a channel owns a row of gate and up and a column of down.
-pub fn scores_from_salience(spec: LayerSpec, head_dim: usize, s: &LayerSalience, variant: TaylorVariant) -> LayerScores {
+pub fn scores_from_salience(
+    spec: LayerSpec,
+    head_dim: usize,
+    s: &LayerSalience,
+    variant: TaylorVariant,
+) -> LayerScores {
     let (nh, nkv, f) = (spec.num_heads, spec.num_kv_heads, spec.intermediate);
     let group = nh.checked_div(nkv).unwrap_or(1);
     let unit_q = group * head_dim;
@@ -317,7 +327,8 @@ fn measure<B: Backward>(
     let t0 = Instant::now();
     for s in samples {
         if with_similarities {
-            let tf = model.teacher_forced(be, &mut ws, &s.pixels, &s.prompt, &s.targets, Positions::Last, None, true)?;
+            let tf =
+                model.teacher_forced(be, &mut ws, &s.pixels, &s.prompt, &s.targets, Positions::Last, None, true)?;
             sims.iter_mut().zip(&tf.layer_cosine).for_each(|(a, b)| *a += b / samples.len() as f64);
         }
         let x = model.decoder_input(be, &mut ws, &s.pixels, &s.prompt, &s.targets)?;
@@ -333,7 +344,13 @@ fn measure<B: Backward>(
 
 /// Scores, allocation and kept groups of one-shot WP on a model loaded on the backend `be` (the
 /// forward and backward passes run there: CPU for tests, CUDA for OpenVLA-7B).
-pub fn wp_decide<B: Backward>(be: &B, model: &OpenVla<B>, spec: &ModelSpec, samples: &[CalibSample], opts: &WpOptions) -> Result<WpResult> {
+pub fn wp_decide<B: Backward>(
+    be: &B,
+    model: &OpenVla<B>,
+    spec: &ModelSpec,
+    samples: &[CalibSample],
+    opts: &WpOptions,
+) -> Result<WpResult> {
     let n = spec.llm.layers.len();
     let (sims, scores, loss) = measure(be, model, spec, samples, opts.variant, true)?;
     let stage = WidthStage {
@@ -369,9 +386,15 @@ pub fn wp_decide<B: Backward>(be: &B, model: &OpenVla<B>, spec: &ModelSpec, samp
 }
 
 /// [`measure`] on the model directory `dir`, loaded on `device`.
-fn measure_dir(device: Device, dir: &Path, samples: &[CalibSample], variant: TaylorVariant) -> Result<(Vec<LayerScores>, f64)> {
+fn measure_dir(
+    device: Device,
+    dir: &Path,
+    samples: &[CalibSample],
+    variant: TaylorVariant,
+) -> Result<(Vec<LayerScores>, f64)> {
     let (_, spec, ck) = open_checkpoint(dir)?;
-    let (_, scores, loss) = on_backend!(device, |be| measure(&be, &OpenVla::load(&be, &ck, &spec)?, &spec, samples, variant, false)?);
+    let (_, scores, loss) =
+        on_backend!(device, |be| measure(&be, &OpenVla::load(&be, &ck, &spec)?, &spec, samples, variant, false)?);
     Ok((scores, loss))
 }
 
@@ -409,8 +432,10 @@ pub fn wp_decide_dir(device: Device, input: &Path, samples: &[CalibSample], opts
         for i in 0..layers.len() {
             let keep_u = widths[i].num_kv_heads.min(units[i].len());
             let keep_c = widths[i].intermediate.min(channels[i].len());
-            let mut u: Vec<usize> = surgery::top_indices(&scores[i].heads, keep_u).into_iter().map(|p| units[i][p]).collect();
-            let mut c: Vec<usize> = surgery::top_indices(&scores[i].channels, keep_c).into_iter().map(|p| channels[i][p]).collect();
+            let mut u: Vec<usize> =
+                surgery::top_indices(&scores[i].heads, keep_u).into_iter().map(|p| units[i][p]).collect();
+            let mut c: Vec<usize> =
+                surgery::top_indices(&scores[i].channels, keep_c).into_iter().map(|p| channels[i][p]).collect();
             u.sort_unstable();
             c.sort_unstable();
             units[i] = u;

@@ -197,13 +197,17 @@ fn pruned_weights(seed: u64) -> Result<HashMap<String, Vec<bf16>>> {
     let mut dense = dense_weights(seed)?;
     let hd = TINY_HIDDEN / TINY_HEADS;
     let d = TINY_HIDDEN;
-    let mut out: HashMap<String, Vec<bf16>> =
-        dense.iter().filter(|(k, _)| !k.starts_with(&format!("{LLM}.layers."))).map(|(k, v)| (k.clone(), v.clone())).collect();
+    let mut out: HashMap<String, Vec<bf16>> = dense
+        .iter()
+        .filter(|(k, _)| !k.starts_with(&format!("{LLM}.layers.")))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
     for (i, (src, heads, f)) in PRUNED.iter().enumerate() {
         let s = format!("{LLM}.layers.{src}");
         let o = format!("{LLM}.layers.{i}");
         let head_rows: Vec<usize> = heads.iter().flat_map(|h| h * hd..(h + 1) * hd).collect();
-        let mut get = |n: &str| dense.remove(&format!("{s}.{n}")).ok_or_else(|| Error::Usage(format!("tiny: no {s}.{n}")));
+        let mut get =
+            |n: &str| dense.remove(&format!("{s}.{n}")).ok_or_else(|| Error::Usage(format!("tiny: no {s}.{n}")));
         for n in ["self_attn.q_proj.weight", "self_attn.k_proj.weight", "self_attn.v_proj.weight"] {
             let w = get(n)?;
             out.insert(format!("{o}.{n}"), take_rows(&w, d, head_rows.iter().copied()));
@@ -236,7 +240,12 @@ pub fn write_tiny(out: &Path, seed: u64, variant: Variant) -> Result<()> {
     for t in &tensors {
         match weights.get(&t.name) {
             Some(v) if v.len() == t.numel() => {}
-            _ => return Err(Error::Usage(format!("tiny generator: tensor {} has no data of shape {:?}", t.name, t.shape))),
+            _ => {
+                return Err(Error::Usage(format!(
+                    "tiny generator: tensor {} has no data of shape {:?}",
+                    t.name, t.shape
+                )))
+            }
         }
     }
     let stage = StagedDir::new(out)?;
@@ -261,7 +270,10 @@ pub fn write_model_files(dir: &Path, cfg: &OpenVlaConfig, tokenizer_seed: u64) -
         &dir.join("processor_config.json"),
         &json!({"auto_map": {"AutoProcessor": "processing_prismatic.PrismaticProcessor"}, "processor_class": "PrismaticProcessor"}),
     )?;
-    write_json(&dir.join("dataset_statistics.json"), &serde_json::to_value(&cfg.norm_stats).map_err(|e| Error::Usage(e.to_string()))?)?;
+    write_json(
+        &dir.join("dataset_statistics.json"),
+        &serde_json::to_value(&cfg.norm_stats).map_err(|e| Error::Usage(e.to_string()))?,
+    )?;
     tokenizer::write_tokenizer_dir(dir, tokenizer_seed).map_err(io(dir))?;
     Ok(())
 }

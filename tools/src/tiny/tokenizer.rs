@@ -208,8 +208,8 @@ const SENTENCES: &[&str] = &[
 const VERBS: &[&str] = &["pick up", "grasp", "lift", "move", "push", "put", "place", "take"];
 const COLOURS: &[&str] = &["black", "white", "red", "green", "blue", "yellow", "orange", "purple"];
 const OBJECTS: &[&str] = &[
-    "bowl", "plate", "cup", "mug", "spoon", "fork", "knife", "bottle", "can", "block", "sponge", "towel",
-    "cloth", "pot", "pan", "lid", "apple", "banana", "carrot", "eggplant", "book", "box",
+    "bowl", "plate", "cup", "mug", "spoon", "fork", "knife", "bottle", "can", "block", "sponge", "towel", "cloth",
+    "pot", "pan", "lid", "apple", "banana", "carrot", "eggplant", "book", "box",
 ];
 const RELATIONS: &[&str] = &[
     "on",
@@ -511,10 +511,7 @@ fn tokenizer_json_tree(vocab: &TinyVocab, format: MergesFormat) -> J {
     ]);
     let post_processor = obj(vec![
         ("type", s("TemplateProcessing")),
-        (
-            "single",
-            J::A(vec![template_piece("SpecialToken", BOS_TOKEN, 0), template_piece("Sequence", "A", 0)]),
-        ),
+        ("single", J::A(vec![template_piece("SpecialToken", BOS_TOKEN, 0), template_piece("Sequence", "A", 0)])),
         (
             "pair",
             J::A(vec![
@@ -620,10 +617,7 @@ fn added_token_decoder_entry(content: &str) -> J {
 /// (`tokenizer_class: "LlamaTokenizer"`, BOS added, no EOS, `legacy: false`, `<PAD>` padding on the right).
 pub fn tokenizer_config_json() -> String {
     let decoder = J::O(
-        SPECIAL_TOKENS
-            .iter()
-            .map(|&(id, content)| (id.to_string(), added_token_decoder_entry(content)))
-            .collect(),
+        SPECIAL_TOKENS.iter().map(|&(id, content)| (id.to_string(), added_token_decoder_entry(content))).collect(),
     );
     pretty_file(&obj(vec![
         ("add_bos_token", J::Bool(true)),
@@ -706,9 +700,7 @@ mod tests {
         let t = tok0();
         assert_eq!(t.get_vocab_size(false), VOCAB_SIZE);
         assert_eq!(t.get_vocab_size(true), VOCAB_SIZE_WITH_PAD);
-        for (id, piece) in
-            [(UNK_ID, UNK_TOKEN), (BOS_ID, BOS_TOKEN), (EOS_ID, EOS_TOKEN), (PAD_ID, PAD_TOKEN)]
-        {
+        for (id, piece) in [(UNK_ID, UNK_TOKEN), (BOS_ID, BOS_TOKEN), (EOS_ID, EOS_TOKEN), (PAD_ID, PAD_TOKEN)] {
             assert_eq!(t.token_to_id(piece), Some(id), "{piece}");
             assert_eq!(t.id_to_token(id).as_deref(), Some(piece));
         }
@@ -762,12 +754,8 @@ mod tests {
         }
         // The JSON lists the same merges, as "a b" strings.
         let json = llama_style_tokenizer_value(0);
-        let listed: Vec<String> = json["model"]["merges"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|m| m.as_str().unwrap().to_string())
-            .collect();
+        let listed: Vec<String> =
+            json["model"]["merges"].as_array().unwrap().iter().map(|m| m.as_str().unwrap().to_string()).collect();
         let expected: Vec<String> = v.merges.iter().map(|(a, b)| format!("{a} {b}")).collect();
         assert_eq!(listed, expected);
         // Every merged piece is reachable: the BPE model turns its text into that single piece.
@@ -930,9 +918,7 @@ mod tests {
         let texts = [
             PROMPT.to_string(),
             openvla_prompt("put the eggplant in the basket"),
-            openvla_prompt(
-                "pick up the black bowl between the plate and the ramekin and place it on the plate",
-            ),
+            openvla_prompt("pick up the black bowl between the plate and the ramekin and place it on the plate"),
             "wörld 🙂".to_string(),
             "  two  spaces, tabs\tand\nnewlines 123 ÆØÅ 漢字".to_string(),
         ];

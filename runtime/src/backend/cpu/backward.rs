@@ -20,7 +20,19 @@ impl CpuMat {
 /// `dst (m×n, row-major) = [dst +] lhs·rhs` where element (i, t) of lhs is `lhs[i·lrs + t·lcs]`
 /// and element (t, j) of rhs is `rhs[t·rrs + j·rcs]`.
 #[allow(clippy::too_many_arguments)]
-fn gemm_into(dst: &mut [f32], m: usize, n: usize, k: usize, accumulate: bool, lhs: &[f32], lrs: usize, lcs: usize, rhs: &[f32], rrs: usize, rcs: usize) {
+fn gemm_into(
+    dst: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+    lhs: &[f32],
+    lrs: usize,
+    lcs: usize,
+    rhs: &[f32],
+    rrs: usize,
+    rcs: usize,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -58,7 +70,14 @@ fn gemm_into(dst: &mut [f32], m: usize, n: usize, k: usize, accumulate: bool, lh
 }
 
 impl Backward for Cpu {
-    fn linear_backward(&self, dy: &Vec<f32>, rows: usize, w: &CpuMat, accumulate: bool, out: &mut Vec<f32>) -> Result<()> {
+    fn linear_backward(
+        &self,
+        dy: &Vec<f32>,
+        rows: usize,
+        w: &CpuMat,
+        accumulate: bool,
+        out: &mut Vec<f32>,
+    ) -> Result<()> {
         let (n, k) = (w.rows, w.cols);
         check(dy.len(), rows * n, "linear_backward dy")?;
         check(out.len(), rows * k, "linear_backward output")?;
@@ -67,7 +86,15 @@ impl Backward for Cpu {
         Ok(())
     }
 
-    fn weight_grad(&self, dy: &Vec<f32>, x: &Vec<f32>, rows: usize, n: usize, k: usize, g: &mut Vec<f32>) -> Result<()> {
+    fn weight_grad(
+        &self,
+        dy: &Vec<f32>,
+        x: &Vec<f32>,
+        rows: usize,
+        n: usize,
+        k: usize,
+        g: &mut Vec<f32>,
+    ) -> Result<()> {
         check(dy.len(), rows * n, "weight_grad dy")?;
         check(x.len(), rows * k, "weight_grad x")?;
         check(g.len(), n * k, "weight_grad gradient")?;
@@ -100,10 +127,8 @@ impl Backward for Cpu {
             }
         });
         const BLOCK: usize = 64;
-        let (cs, ca) = (0..rows.div_ceil(BLOCK))
-            .into_par_iter()
-            .map(|b| cols_of(b * BLOCK, ((b + 1) * BLOCK).min(rows)))
-            .reduce(
+        let (cs, ca) =
+            (0..rows.div_ceil(BLOCK)).into_par_iter().map(|b| cols_of(b * BLOCK, ((b + 1) * BLOCK).min(rows))).reduce(
                 || (vec![0.0; cols], vec![0.0; cols]),
                 |(mut s, mut a), (s2, a2)| {
                     s.iter_mut().zip(&s2).for_each(|(x, y)| *x += y);
@@ -148,7 +173,15 @@ impl Backward for Cpu {
         Ok(())
     }
 
-    fn rope_backward(&self, x: &mut Vec<f32>, rows: usize, heads: usize, head_dim: usize, pos0: usize, theta: f32) -> Result<()> {
+    fn rope_backward(
+        &self,
+        x: &mut Vec<f32>,
+        rows: usize,
+        heads: usize,
+        head_dim: usize,
+        pos0: usize,
+        theta: f32,
+    ) -> Result<()> {
         rotate(x, 0, rows, heads, head_dim, pos0, theta, -1.0)
     }
 
@@ -235,11 +268,8 @@ impl Backward for Cpu {
             }
         }
         // Pass 2, per key row: dv = Σ_i P·dO and dk = scale·Σ_i dS·q over the query heads of each KV head.
-        dk[..nk * kw]
-            .par_chunks_mut(kw.max(1))
-            .zip(dv[..nk * kw].par_chunks_mut(kw.max(1)))
-            .enumerate()
-            .for_each(|(j, (dkr, dvr))| {
+        dk[..nk * kw].par_chunks_mut(kw.max(1)).zip(dv[..nk * kw].par_chunks_mut(kw.max(1))).enumerate().for_each(
+            |(j, (dkr, dvr))| {
                 dkr.iter_mut().chain(dvr.iter_mut()).for_each(|x| *x = 0.0);
                 for h in 0..s.num_heads {
                     let kvh = h / group;
@@ -255,11 +285,20 @@ impl Backward for Cpu {
                         }
                     }
                 }
-            });
+            },
+        );
         Ok(())
     }
 
-    fn swiglu_backward(&self, a: &Vec<f32>, b: &Vec<f32>, dh: &Vec<f32>, n: usize, da: &mut Vec<f32>, db: &mut Vec<f32>) -> Result<()> {
+    fn swiglu_backward(
+        &self,
+        a: &Vec<f32>,
+        b: &Vec<f32>,
+        dh: &Vec<f32>,
+        n: usize,
+        da: &mut Vec<f32>,
+        db: &mut Vec<f32>,
+    ) -> Result<()> {
         for (len, what) in [(a.len(), "a"), (b.len(), "b"), (dh.len(), "dh"), (da.len(), "da"), (db.len(), "db")] {
             check(len, n, &format!("swiglu_backward {what}"))?;
         }
@@ -287,7 +326,17 @@ mod tests {
     fn objective(q: &[f32], k: &[f32], v: &[f32], dout: &[f32], s: AttentionShape) -> f64 {
         let (qw, kw) = (s.num_heads * s.head_dim, s.num_kv_heads * s.head_dim);
         let mut out = vec![0.0f32; s.q_rows * qw];
-        Cpu.attention(&q.to_vec(), Layout::rows(qw, 0), &k.to_vec(), Layout::rows(kw, 0), &v.to_vec(), Layout::rows(kw, 0), s, &mut out).unwrap();
+        Cpu.attention(
+            &q.to_vec(),
+            Layout::rows(qw, 0),
+            &k.to_vec(),
+            Layout::rows(kw, 0),
+            &v.to_vec(),
+            Layout::rows(kw, 0),
+            s,
+            &mut out,
+        )
+        .unwrap();
         out.iter().zip(dout).map(|(a, b)| *a as f64 * *b as f64).sum()
     }
 
@@ -296,12 +345,28 @@ mod tests {
     #[test]
     fn attention_backward_matches_central_differences() {
         let mut rng = Rng::new(3);
-        for (nq, nk, heads, kvh, hd, causal) in [(6, 6, 4, 2, 8, Some(0)), (3, 9, 2, 1, 4, Some(6)), (4, 5, 2, 2, 4, None)] {
-            let s = AttentionShape { q_rows: nq, kv_rows: nk, num_heads: heads, num_kv_heads: kvh, head_dim: hd, causal_offset: causal, scale: 0.7 };
+        for (nq, nk, heads, kvh, hd, causal) in
+            [(6, 6, 4, 2, 8, Some(0)), (3, 9, 2, 1, 4, Some(6)), (4, 5, 2, 2, 4, None)]
+        {
+            let s = AttentionShape {
+                q_rows: nq,
+                kv_rows: nk,
+                num_heads: heads,
+                num_kv_heads: kvh,
+                head_dim: hd,
+                causal_offset: causal,
+                scale: 0.7,
+            };
             let (qw, kw) = (heads * hd, kvh * hd);
-            let (q, k, v, dout) = (vec(&mut rng, nq * qw, 1.0), vec(&mut rng, nk * kw, 1.0), vec(&mut rng, nk * kw, 1.0), vec(&mut rng, nq * qw, 1.0));
+            let (q, k, v, dout) = (
+                vec(&mut rng, nq * qw, 1.0),
+                vec(&mut rng, nk * kw, 1.0),
+                vec(&mut rng, nk * kw, 1.0),
+                vec(&mut rng, nq * qw, 1.0),
+            );
             let mut out = vec![0.0f32; nq * qw];
-            Cpu.attention(&q, Layout::rows(qw, 0), &k, Layout::rows(kw, 0), &v, Layout::rows(kw, 0), s, &mut out).unwrap();
+            Cpu.attention(&q, Layout::rows(qw, 0), &k, Layout::rows(kw, 0), &v, Layout::rows(kw, 0), s, &mut out)
+                .unwrap();
             let (mut dq, mut dk, mut dv) = (vec![f32::NAN; nq * qw], vec![f32::NAN; nk * kw], vec![f32::NAN; nk * kw]);
             Cpu.attention_backward(&q, &k, &v, &out, &dout, s, &mut dq, &mut dk, &mut dv).unwrap();
             let h = 1e-2f32;
@@ -325,7 +390,11 @@ mod tests {
                     let fd = (fp - fm) / (2.0 * h as f64);
                     let e = (fd - grad[i] as f64).abs();
                     worst = worst.max(e);
-                    assert!(e < 2e-3 * (1.0 + fd.abs()), "{s:?} tensor {which} element {i}: backward {} vs finite difference {fd}", grad[i]);
+                    assert!(
+                        e < 2e-3 * (1.0 + fd.abs()),
+                        "{s:?} tensor {which} element {i}: backward {} vs finite difference {fd}",
+                        grad[i]
+                    );
                 }
             }
             assert!(worst.is_finite());

@@ -53,7 +53,6 @@ fn check(len: usize, need: usize, what: &str) -> Result<()> {
     Ok(())
 }
 
-
 #[inline]
 fn bf16_to_f32(b: bf16) -> f32 {
     f32::from_bits((b.to_bits() as u32) << 16)
@@ -215,7 +214,16 @@ fn dense<'a>(x: &'a [f32], l: Layout, rows: usize, cols: usize, tmp: &'a mut Vec
 /// Rotate-half RoPE on rows `row0..row0+rows` by `sign` times the angle (`-1`: the inverse, which is
 /// the transpose, for the backward pass).
 #[allow(clippy::too_many_arguments)]
-fn rotate(x: &mut [f32], row0: usize, rows: usize, heads: usize, head_dim: usize, pos0: usize, theta: f32, sign: f32) -> Result<()> {
+fn rotate(
+    x: &mut [f32],
+    row0: usize,
+    rows: usize,
+    heads: usize,
+    head_dim: usize,
+    pos0: usize,
+    theta: f32,
+    sign: f32,
+) -> Result<()> {
     let width = heads * head_dim;
     check(x.len(), (row0 + rows) * width, "rope")?;
     // The angles every backend shares (the CUDA table holds the same values).
@@ -361,10 +369,7 @@ impl Backend for Cpu {
         let mut u = vec![0.0f32; rows * f];
         self.matmul(&x[..rows * k], rows, gate, &mut g);
         self.matmul(&x[..rows * k], rows, up, &mut u);
-        out[..rows * f]
-            .par_iter_mut()
-            .zip(g.par_iter().zip(u.par_iter()))
-            .for_each(|(o, (g, u))| *o = silu(*g) * u);
+        out[..rows * f].par_iter_mut().zip(g.par_iter().zip(u.par_iter())).for_each(|(o, (g, u))| *o = silu(*g) * u);
         Ok(())
     }
 
@@ -517,7 +522,15 @@ impl Backend for Cpu {
         Ok(())
     }
 
-    fn patchify(&self, pixels: &Vec<f32>, c0: usize, channels: usize, size: usize, patch: usize, out: &mut Vec<f32>) -> Result<()> {
+    fn patchify(
+        &self,
+        pixels: &Vec<f32>,
+        c0: usize,
+        channels: usize,
+        size: usize,
+        patch: usize,
+        out: &mut Vec<f32>,
+    ) -> Result<()> {
         let g = size / patch;
         let pl = channels * patch * patch;
         check(pixels.len(), (c0 + channels) * size * size, "patchify input")?;
@@ -536,7 +549,15 @@ impl Backend for Cpu {
         Ok(())
     }
 
-    fn embed(&self, table: &CpuMat, ids: &Vec<u32>, i0: usize, n: usize, out: &mut Vec<f32>, row0: usize) -> Result<()> {
+    fn embed(
+        &self,
+        table: &CpuMat,
+        ids: &Vec<u32>,
+        i0: usize,
+        n: usize,
+        out: &mut Vec<f32>,
+        row0: usize,
+    ) -> Result<()> {
         let d = table.cols;
         check(out.len(), (row0 + n) * d, "embed output")?;
         if i0 + n > ids.len() {
@@ -599,13 +620,28 @@ mod tests {
             let mat = be.matrix_from_f32(&w, n, k).unwrap();
             let base = rand(rows * n, seed ^ 5);
             let mut out = base.clone();
-            be.linear(&x, Layout::rows(k, 0), rows, &mat, Some(&bias), Activation::Gelu, Some(&scale), true, &mut out, Layout::rows(n, 0))
-                .unwrap();
+            be.linear(
+                &x,
+                Layout::rows(k, 0),
+                rows,
+                &mat,
+                Some(&bias),
+                Activation::Gelu,
+                Some(&scale),
+                true,
+                &mut out,
+                Layout::rows(n, 0),
+            )
+            .unwrap();
             let want = naive_linear(&x, rows, &w, n, k);
             for i in 0..rows * n {
                 let j = i % n;
                 let e = base[i] as f64 + gelu((want[i] + bias[j] as f64) as f32) as f64 * scale[j] as f64;
-                assert!((out[i] as f64 - e).abs() < 1e-4, "rows {rows} n {n} k {k} at {i}: {} vs {e} (seed {seed})", out[i]);
+                assert!(
+                    (out[i] as f64 - e).abs() < 1e-4,
+                    "rows {rows} n {n} k {k} at {i}: {} vs {e} (seed {seed})",
+                    out[i]
+                );
             }
         }
     }
@@ -618,15 +654,27 @@ mod tests {
         let k = rand(kv_rows * kv_heads * hd, 12);
         let v = rand(kv_rows * kv_heads * hd, 13);
         let mut out = vec![f32::NAN; q_rows * heads * hd];
-        let shape = AttentionShape { q_rows, kv_rows, num_heads: heads, num_kv_heads: kv_heads, head_dim: hd, causal_offset: Some(p), scale: 0.3 };
+        let shape = AttentionShape {
+            q_rows,
+            kv_rows,
+            num_heads: heads,
+            num_kv_heads: kv_heads,
+            head_dim: hd,
+            causal_offset: Some(p),
+            scale: 0.3,
+        };
         let (qw, kw) = (heads * hd, kv_heads * hd);
-        be.attention(&q, Layout::rows(qw, 0), &k, Layout::rows(kw, 0), &v, Layout::rows(kw, 0), shape, &mut out).unwrap();
+        be.attention(&q, Layout::rows(qw, 0), &k, Layout::rows(kw, 0), &v, Layout::rows(kw, 0), shape, &mut out)
+            .unwrap();
         for i in 0..q_rows {
             for h in 0..heads {
                 let g = h / (heads / kv_heads);
                 let vis = p + i + 1;
                 let s: Vec<f64> = (0..vis)
-                    .map(|j| (0..hd).map(|d| q[i * qw + h * hd + d] as f64 * k[j * kw + g * hd + d] as f64).sum::<f64>() * 0.3)
+                    .map(|j| {
+                        (0..hd).map(|d| q[i * qw + h * hd + d] as f64 * k[j * kw + g * hd + d] as f64).sum::<f64>()
+                            * 0.3
+                    })
                     .collect();
                 let m = s.iter().cloned().fold(f64::MIN, f64::max);
                 let z: f64 = s.iter().map(|x| (x - m).exp()).sum();

@@ -28,7 +28,14 @@ impl Cuda {
 }
 
 impl Backward for Cuda {
-    fn linear_backward(&self, dy: &CudaBuf, rows: usize, w: &CudaMat, accumulate: bool, out: &mut CudaBuf) -> Result<()> {
+    fn linear_backward(
+        &self,
+        dy: &CudaBuf,
+        rows: usize,
+        w: &CudaMat,
+        accumulate: bool,
+        out: &mut CudaBuf,
+    ) -> Result<()> {
         let (n, k) = (w.rows, w.cols);
         check(dy.len, rows * n, "linear_backward dy")?;
         check(out.len, rows * k, "linear_backward output")?;
@@ -89,7 +96,12 @@ impl Backward for Cuda {
         let (rows, cols) = (w.rows, w.cols);
         check(g.len, rows * cols, "salience gradient")?;
         if rows == 0 || cols == 0 {
-            return Ok(Salience { row_sum: vec![0.0; rows], row_abs: vec![0.0; rows], col_sum: vec![0.0; cols], col_abs: vec![0.0; cols] });
+            return Ok(Salience {
+                row_sum: vec![0.0; rows],
+                row_abs: vec![0.0; rows],
+                col_sum: vec![0.0; cols],
+                col_abs: vec![0.0; cols],
+            });
         }
         // [row_sum | row_abs | col_sum | col_abs], zeroed (the column kernel adds into it).
         let sums = CudaBuf { data: self.alloc_f32(2 * (rows + cols))?, len: 2 * (rows + cols) };
@@ -149,7 +161,15 @@ impl Backward for Cuda {
         self.launch("rms_norm_backward", (rows as u32, 1, 1), 256, 0, p)
     }
 
-    fn rope_backward(&self, x: &mut CudaBuf, rows: usize, heads: usize, head_dim: usize, pos0: usize, theta: f32) -> Result<()> {
+    fn rope_backward(
+        &self,
+        x: &mut CudaBuf,
+        rows: usize,
+        heads: usize,
+        head_dim: usize,
+        pos0: usize,
+        theta: f32,
+    ) -> Result<()> {
         self.rope_kernel("rope_inverse", x, 0, heads, None, rows, head_dim, pos0, theta)
     }
 
@@ -223,7 +243,15 @@ impl Backward for Cuda {
         Ok(())
     }
 
-    fn swiglu_backward(&self, a: &CudaBuf, b: &CudaBuf, dh: &CudaBuf, n: usize, da: &mut CudaBuf, db: &mut CudaBuf) -> Result<()> {
+    fn swiglu_backward(
+        &self,
+        a: &CudaBuf,
+        b: &CudaBuf,
+        dh: &CudaBuf,
+        n: usize,
+        da: &mut CudaBuf,
+        db: &mut CudaBuf,
+    ) -> Result<()> {
         for (len, what) in [(a.len, "a"), (b.len, "b"), (dh.len, "dh"), (da.len, "da"), (db.len, "db")] {
             check(len, n, &format!("swiglu_backward {what}"))?;
         }

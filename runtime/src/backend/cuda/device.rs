@@ -85,7 +85,10 @@ pub(super) fn open(ordinal: usize) -> Result<Opened> {
         return Err(err(format!("cuda:{ordinal}: the driver reports no CUDA device")));
     }
     if ordinal >= count as usize {
-        return Err(err(format!("cuda:{ordinal} requested, but the driver reports {count} device(s) (cuda:0..{})", count - 1)));
+        return Err(err(format!(
+            "cuda:{ordinal} requested, but the driver reports {count} device(s) (cuda:0..{})",
+            count - 1
+        )));
     }
     let ctx = guarded(&format!("cuda:{ordinal}: creating the context"), || CudaContext::new(ordinal))?;
     // One stream, ordered by hand: no per-slice event bookkeeping (keeps launches and graph capture lean).
@@ -100,10 +103,11 @@ pub(super) fn open(ordinal: usize) -> Result<Opened> {
         )));
     }
     let arch = format!("sm_{maj}{min}");
-    let sms = guarded("SM count", || ctx.attribute(CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT))? as usize;
-    let smem_optin =
-        guarded("shared memory", || ctx.attribute(CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MAX_SHARED_MEMORY_PER_BLOCK_OPTIN))?
-            as usize;
+    let sms =
+        guarded("SM count", || ctx.attribute(CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT))? as usize;
+    let smem_optin = guarded("shared memory", || {
+        ctx.attribute(CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MAX_SHARED_MEMORY_PER_BLOCK_OPTIN)
+    })? as usize;
     let total_mem = guarded("memory size", || ctx.total_mem())?;
 
     let nvrtc_from = nvrtc::load_nvrtc().map_err(|e| err(format!("NVRTC: {e}")))?;
@@ -136,7 +140,8 @@ pub(super) fn open(ordinal: usize) -> Result<Opened> {
         for k in nvrtc::parse_ptxas(&c.log) {
             debug!(kernel = %k.name, regs = k.registers, spill_st = k.spill_stores, spill_ld = k.spill_loads, stack = k.stack_bytes, "ptxas");
         }
-        let module = guarded(&format!("loading module {} ({arch})", src.name), || ctx.load_module(Ptx::from_binary(c.cubin)))?;
+        let module =
+            guarded(&format!("loading module {} ({arch})", src.name), || ctx.load_module(Ptx::from_binary(c.cubin)))?;
         for k in src.kernels {
             let f = guarded(&format!("kernel {k}"), || module.load_function(k))?;
             funcs.insert(*k, f);

@@ -32,7 +32,14 @@ pub fn random_matrix_any(g: &Cuda, rows: usize, cols: usize, seed: u64, scale: f
         // SAFETY: the allocation holds rows × ld bf16 values; the 2D set covers columns cols..ld of
         // every row (pitch ld·2 bytes).
         let r = unsafe {
-            cudarc::driver::sys::cuMemsetD2D16Async(p + 2 * cols as u64, 2 * ld, 0, ld - cols, rows, g.stream().cu_stream())
+            cudarc::driver::sys::cuMemsetD2D16Async(
+                p + 2 * cols as u64,
+                2 * ld,
+                0,
+                ld - cols,
+                rows,
+                g.stream().cu_stream(),
+            )
         };
         if r != cudarc::driver::sys::CUresult::CUDA_SUCCESS {
             return Err(err(format!("zeroing the row padding of a {rows}×{cols} matrix: {r:?}")));
@@ -47,7 +54,8 @@ pub(super) fn time_s(g: &Cuda, warm: usize, reps: usize, f: &mut dyn FnMut(usize
     for i in 0..warm {
         f(i)?;
     }
-    let ev = || ctx.new_event(Some(CUevent_flags::CU_EVENT_DEFAULT)).map_err(|e| err(format!("creating an event: {e}")));
+    let ev =
+        || ctx.new_event(Some(CUevent_flags::CU_EVENT_DEFAULT)).map_err(|e| err(format!("creating an event: {e}")));
     let mut v = Vec::new();
     for i in 0..reps {
         let (e0, e1) = (ev()?, ev()?);
@@ -116,7 +124,8 @@ impl FloorProbe for CudaFloor<'_> {
         let copies = (256usize << 20).div_ceil(w_bytes).clamp(1, 8);
         let ws: Vec<CudaMat> = (0..copies).map(|i| self.random(n * k, 7 + i as u64)).collect::<Result<_>>()?;
         let a = self.random(m * k, 3)?;
-        let mut c = g.stream().alloc_zeros::<bf16>(m * n).map_err(|e| err(format!("allocating {m}×{n} outputs: {e}")))?;
+        let mut c =
+            g.stream().alloc_zeros::<bf16>(m * n).map_err(|e| err(format!("allocating {m}×{n} outputs: {e}")))?;
         // SAFETY: `transmute` reinterprets the u16 bits as bf16 over at most the allocated length.
         let av = unsafe { a.raw().transmute::<bf16>(m * k) }.ok_or_else(|| err("GEMM operand view"))?;
         let blas = &self.blas;

@@ -24,7 +24,8 @@ use std::sync::{Arc, Mutex};
 
 use cudarc::driver::sys::{CUgraphInstantiate_flags, CUlaunchAttributeID, CUlaunchAttributeValue, CUstreamCaptureMode};
 use cudarc::driver::{
-    CudaContext, CudaEvent, CudaFunction, CudaGraph, CudaSlice, CudaStream, DevicePtr, DeviceRepr, LaunchConfig, PushKernelArg,
+    CudaContext, CudaEvent, CudaFunction, CudaGraph, CudaSlice, CudaStream, DevicePtr, DeviceRepr, LaunchConfig,
+    PushKernelArg,
 };
 use half::bf16;
 use tracing::debug;
@@ -204,8 +205,8 @@ fn ptr<T>(s: &CudaSlice<T>, st: &CudaStream) -> u64 {
 /// past the edges read zeros.
 fn tensor_map(addr: u64, rows: usize, cols: usize, ld: usize, box_rows: usize) -> Result<TensorMap> {
     use cudarc::driver::sys::{
-        cuTensorMapEncodeTiled, CUresult, CUtensorMap, CUtensorMapDataType, CUtensorMapFloatOOBfill, CUtensorMapInterleave,
-        CUtensorMapL2promotion, CUtensorMapSwizzle,
+        cuTensorMapEncodeTiled, CUresult, CUtensorMap, CUtensorMapDataType, CUtensorMapFloatOOBfill,
+        CUtensorMapInterleave, CUtensorMapL2promotion, CUtensorMapSwizzle,
     };
     let dims = [cols as u64, rows as u64];
     let strides = [(ld * 2) as u64];
@@ -231,7 +232,9 @@ fn tensor_map(addr: u64, rows: usize, cols: usize, ld: usize, box_rows: usize) -
         )
     };
     if r != CUresult::CUDA_SUCCESS {
-        return Err(err(format!("tensor map of a {rows}×{cols} bf16 matrix (stride {ld}, box {box_rows} rows): {r:?}")));
+        return Err(err(format!(
+            "tensor map of a {rows}×{cols} bf16 matrix (stride {ld}, box {box_rows} rows): {r:?}"
+        )));
     }
     Ok(TensorMap(map.opaque))
 }
@@ -267,7 +270,6 @@ fn gemv_x_aligned(xl: Layout, rows: usize) -> bool {
     xl.offset.is_multiple_of(4) && (rows == 1 || xl.stride.is_multiple_of(4))
 }
 
-
 fn grid1d(total: usize, block: usize) -> u32 {
     total.div_ceil(block).clamp(1, 1 << 16) as u32
 }
@@ -288,11 +290,18 @@ impl Cuda {
     /// A backend on the opened context and stream, with its own scratch buffers.
     fn on_stream(o: device::Opened) -> Result<Cuda> {
         let err_flag = o.stream.alloc_zeros::<u32>(1).map_err(|e| err(format!("allocating the error flag: {e}")))?;
-        let live = o.stream.alloc_zeros::<f32>(SCRATCH_FLOATS).map_err(|e| err(format!("allocating attention scratch: {e}")))?;
+        let live = o
+            .stream
+            .alloc_zeros::<f32>(SCRATCH_FLOATS)
+            .map_err(|e| err(format!("allocating attention scratch: {e}")))?;
         let a16 = o.stream.alloc_zeros::<u16>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
         let partial = o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
-        let tune_out = o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
-        let attn_tickets = o.stream.alloc_zeros::<u32>(ATTN_TICKETS).map_err(|e| err(format!("allocating attention counters: {e}")))?;
+        let tune_out =
+            o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
+        let attn_tickets = o
+            .stream
+            .alloc_zeros::<u32>(ATTN_TICKETS)
+            .map_err(|e| err(format!("allocating attention counters: {e}")))?;
         Ok(Cuda {
             ctx: o.ctx,
             stream: o.stream,
@@ -329,7 +338,9 @@ impl Cuda {
             return Ok(s.clone());
         }
         if self.capturing.load(Ordering::Acquire) {
-            return Err(err("fork_join: the second stream is made outside graph recording: run the same work once eagerly first"));
+            return Err(err(
+                "fork_join: the second stream is made outside graph recording: run the same work once eagerly first",
+            ));
         }
         self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
         let stream = self.ctx.new_stream().map_err(|e| err(format!("creating the second stream: {e}")))?;
@@ -339,7 +350,12 @@ impl Cuda {
                 .map_err(|e| err(format!("creating a stream event: {e}")))
         };
         let (fork, join) = (event()?, event()?);
-        let be = Cuda::on_stream(device::Opened { ctx: self.ctx.clone(), stream, funcs: self.funcs.clone(), info: self.info.clone() })?;
+        let be = Cuda::on_stream(device::Opened {
+            ctx: self.ctx.clone(),
+            stream,
+            funcs: self.funcs.clone(),
+            info: self.info.clone(),
+        })?;
         be.gemm_force.store(self.gemm_force.load(Ordering::Relaxed), Ordering::Relaxed);
         be.gemv_u8.store(self.gemv_u8.load(Ordering::Relaxed), Ordering::Relaxed);
         be.pdl.store(self.pdl.load(Ordering::Relaxed), Ordering::Relaxed);
@@ -483,7 +499,14 @@ impl Cuda {
         self.funcs.get(k).ok_or_else(|| err(format!("kernel {k} is not loaded")))
     }
 
-    fn launch<P: DeviceRepr>(&self, k: &'static str, grid: (u32, u32, u32), block: u32, smem: usize, p: P) -> Result<()> {
+    fn launch<P: DeviceRepr>(
+        &self,
+        k: &'static str,
+        grid: (u32, u32, u32),
+        block: u32,
+        smem: usize,
+        p: P,
+    ) -> Result<()> {
         let f = self.func(k)?;
         let mut b = self.stream.launch_builder(f);
         b.arg(&p);
@@ -502,11 +525,27 @@ impl Cuda {
         }
         let mut value = CUlaunchAttributeValue { pad: [0; 64] };
         value.programmaticStreamSerializationAllowed = 1;
-        self.launch_with(k, grid, block, 0, p, CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION, value)
+        self.launch_with(
+            k,
+            grid,
+            block,
+            0,
+            p,
+            CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION,
+            value,
+        )
     }
 
     /// [`Self::launch`] in clusters of `cluster` blocks along x (the grid's x a multiple of it).
-    fn launch_cluster<P: DeviceRepr>(&self, k: &'static str, grid: (u32, u32, u32), block: u32, smem: usize, cluster: u32, p: P) -> Result<()> {
+    fn launch_cluster<P: DeviceRepr>(
+        &self,
+        k: &'static str,
+        grid: (u32, u32, u32),
+        block: u32,
+        smem: usize,
+        cluster: u32,
+        p: P,
+    ) -> Result<()> {
         let mut value = CUlaunchAttributeValue { pad: [0; 64] };
         value.clusterDim.x = cluster;
         value.clusterDim.y = 1;
@@ -555,15 +594,29 @@ impl Cuda {
     fn check_device_errors(&self) -> Result<()> {
         let mut f = [0u32];
         // SAFETY: `f` has room for the 1-element flag; synchronised right after.
-        unsafe { cudarc::driver::result::memcpy_dtoh_async(&mut f, ptr(&self.err_flag, &self.stream), self.stream.cu_stream()) }
-            .map_err(|e| err(format!("reading the error flag: {e}")))?;
+        unsafe {
+            cudarc::driver::result::memcpy_dtoh_async(
+                &mut f,
+                ptr(&self.err_flag, &self.stream),
+                self.stream.cu_stream(),
+            )
+        }
+        .map_err(|e| err(format!("reading the error flag: {e}")))?;
         self.synchronize()?;
         if f[0] != 0 {
             let z = [0u32];
             // SAFETY: 4 bytes into the 1-element flag.
-            unsafe { cudarc::driver::result::memcpy_htod_async(ptr(&self.err_flag, &self.stream), &z, self.stream.cu_stream()) }
-                .map_err(|e| err(format!("clearing the error flag: {e}")))?;
-            return Err(Error::Input("a token id outside the vocabulary reached the embedding (detected on the GPU)".into()));
+            unsafe {
+                cudarc::driver::result::memcpy_htod_async(
+                    ptr(&self.err_flag, &self.stream),
+                    &z,
+                    self.stream.cu_stream(),
+                )
+            }
+            .map_err(|e| err(format!("clearing the error flag: {e}")))?;
+            return Err(Error::Input(
+                "a token id outside the vocabulary reached the embedding (detected on the GPU)".into(),
+            ));
         }
         Ok(())
     }
@@ -575,11 +628,19 @@ impl Cuda {
 
     /// A scratch buffer of at least `need` elements (grown outside graph recording; replaced
     /// buffers stay alive because recorded graphs may point at them).
-    fn grow<T: DeviceRepr + cudarc::driver::ValidAsZeroBits>(&self, m: &Mutex<Scratch<T>>, need: usize, what: &str) -> Result<u64> {
+    fn grow<T: DeviceRepr + cudarc::driver::ValidAsZeroBits>(
+        &self,
+        m: &Mutex<Scratch<T>>,
+        need: usize,
+        what: &str,
+    ) -> Result<u64> {
         let mut g = m.lock().map_err(|_| err(format!("{what} lock poisoned")))?;
         if g.live.len() < need {
             if self.capturing.load(Ordering::Acquire) {
-                return Err(err(format!("{what} of {} elements too small ({need}) while recording a graph", g.live.len())));
+                return Err(err(format!(
+                    "{what} of {} elements too small ({need}) while recording a graph",
+                    g.live.len()
+                )));
             }
             self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
             let new = self
@@ -641,7 +702,8 @@ impl Cuda {
         value.clusterDim.x = t.cluster as u32;
         value.clusterDim.y = 1;
         value.clusterDim.z = 1;
-        let mut attr = CUlaunchAttribute { id: CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION, pad: [0; 4], value };
+        let mut attr =
+            CUlaunchAttribute { id: CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION, pad: [0; 4], value };
         let cfg = CUlaunchConfig {
             gridDimX: t.cluster as u32,
             gridDimY: 1,
@@ -733,7 +795,13 @@ impl Cuda {
 
     /// The fused epilogue of a product: optional bias and per-channel scale, the activation, and
     /// whether the result is added to the output.
-    fn epilogue(&self, bias: Option<&CudaVector>, scale: Option<&CudaVector>, act: Activation, residual: bool) -> Epilogue {
+    fn epilogue(
+        &self,
+        bias: Option<&CudaVector>,
+        scale: Option<&CudaVector>,
+        act: Activation,
+        residual: bool,
+    ) -> Epilogue {
         Epilogue {
             bias: bias.map(|b| ptr(&b.data, &self.stream)).unwrap_or(0),
             scale: scale.map(|s| ptr(&s.data, &self.stream)).unwrap_or(0),
@@ -770,7 +838,15 @@ impl Cuda {
     }
 
     /// `add_block` / `set_rows`: a `rows × cols` window of `x` combined with a dense parameter block.
-    fn block_op(&self, kernel: &'static str, x: &mut CudaBuf, xl: Layout, rows: usize, cols: usize, p: &CudaVector) -> Result<()> {
+    fn block_op(
+        &self,
+        kernel: &'static str,
+        x: &mut CudaBuf,
+        xl: Layout,
+        rows: usize,
+        cols: usize,
+        p: &CudaVector,
+    ) -> Result<()> {
         check(x.len, extent(xl, rows, cols), kernel)?;
         if p.len < rows * cols {
             return Err(err(format!("{kernel} parameter: needs {} elements, buffer holds {}", rows * cols, p.len)));
@@ -790,7 +866,17 @@ impl Cuda {
 
     /// The GEMV parameters of `out = x·Wᵀ` (x and out as device addresses of their first element).
     #[allow(clippy::too_many_arguments)]
-    fn gemv_params(&self, x: u64, xl: Layout, rows: usize, w: &CudaMat, w2: u64, ep: Epilogue, out: u64, ldo: usize) -> Result<GemvParams> {
+    fn gemv_params(
+        &self,
+        x: u64,
+        xl: Layout,
+        rows: usize,
+        w: &CudaMat,
+        w2: u64,
+        ep: Epilogue,
+        out: u64,
+        ldo: usize,
+    ) -> Result<GemvParams> {
         Ok(GemvParams {
             x,
             w: ptr(&w.data, &self.stream),
@@ -867,7 +953,15 @@ impl Cuda {
 
     /// A normalization of `rows` dense rows of `x` (RMSNorm, or LayerNorm with the bias `b`)
     /// written straight into the tensor cores' operand, as [`Self::to_a16`] leaves it.
-    fn norm_to_a16(&self, x: &CudaBuf, rows: usize, dim: usize, w: &CudaVector, b: Option<&CudaVector>, eps: f32) -> Result<(u64, usize)> {
+    fn norm_to_a16(
+        &self,
+        x: &CudaBuf,
+        rows: usize,
+        dim: usize,
+        w: &CudaVector,
+        b: Option<&CudaVector>,
+        eps: f32,
+    ) -> Result<(u64, usize)> {
         let kernel = if b.is_some() { "layer_norm_bf16" } else { "rms_norm_bf16" };
         check(x.len, rows * dim, kernel)?;
         check(w.len, dim, "norm weight")?;
@@ -938,7 +1032,14 @@ impl Cuda {
     /// Three plain products of one bf16 operand (`linear3` on the tensor cores, the prefill's q, k
     /// and v): the first on this stream, the other two beside it through [`Backend::fork_join`],
     /// because at prefill lengths each fills only part of the GPU, the more so at pruned widths.
-    fn gemm3_a16(&self, a16: u64, lda: usize, rows: usize, ws: [&CudaMat; 3], outs: [(&mut CudaBuf, Layout); 3]) -> Result<()> {
+    fn gemm3_a16(
+        &self,
+        a16: u64,
+        lda: usize,
+        rows: usize,
+        ws: [&CudaMat; 3],
+        outs: [(&mut CudaBuf, Layout); 3],
+    ) -> Result<()> {
         for (w, (out, ol)) in ws.iter().zip(&outs) {
             check(out.len, extent(*ol, rows, w.rows), "linear3 output")?;
         }
@@ -959,7 +1060,17 @@ impl Cuda {
     /// A tensor-core product of the bf16 operand at `a16` (from [`Self::to_a16`]): the tuned tile
     /// and split, then the product into `out`.
     #[allow(clippy::too_many_arguments)]
-    fn gemm_a16(&self, a16: u64, lda: usize, rows: usize, w: &CudaMat, w2: Option<&CudaMat>, ep: Epilogue, out: u64, ldo: usize) -> Result<()> {
+    fn gemm_a16(
+        &self,
+        a16: u64,
+        lda: usize,
+        rows: usize,
+        w: &CudaMat,
+        w2: Option<&CudaMat>,
+        ep: Epilogue,
+        out: u64,
+        ldo: usize,
+    ) -> Result<()> {
         let (n, k) = (w.rows, w.cols);
         let dual = w2.is_some();
         let w2p = w2.map(|m| ptr(&m.data, &self.stream)).unwrap_or(0);
@@ -994,7 +1105,13 @@ impl Cuda {
         let mut tile = tiles::GEMM_TILES[ti];
         // The copy engine needs 16-byte aligned rows and bases; the weight views here always are
         // (K is a multiple of 8), so this fallback is a guard, not a path.
-        if tile.tma && !(wp.is_multiple_of(16) && w2p.is_multiple_of(16) && ldw.is_multiple_of(8) && a16.is_multiple_of(16) && lda.is_multiple_of(8)) {
+        if tile.tma
+            && !(wp.is_multiple_of(16)
+                && w2p.is_multiple_of(16)
+                && ldw.is_multiple_of(8)
+                && a16.is_multiple_of(16)
+                && lda.is_multiple_of(8))
+        {
             debug!(tile = tile.plain, "operands not 16-byte aligned for TMA: the mma.sync 64×64 tile instead");
             tile = tiles::GEMM_TILES[3];
         }
@@ -1030,7 +1147,13 @@ impl Cuda {
         if tile.tma {
             let (w_box, w_last) = (tile.w_box_rows(dual), tile.w_box_rows_last(dual));
             let clustered = tile.cluster > 1;
-            let map = |addr: u64, on: bool, box_rows: usize| if on { tensor_map(addr, n, k, ldw, box_rows) } else { Ok(TensorMap::default()) };
+            let map = |addr: u64, on: bool, box_rows: usize| {
+                if on {
+                    tensor_map(addr, n, k, ldw, box_rows)
+                } else {
+                    Ok(TensorMap::default())
+                }
+            };
             let tp = TmaGemmParams {
                 a: tensor_map(a16, rows, k, lda, bm)?,
                 w: tensor_map(wp, n, k, ldw, w_box)?,
@@ -1125,7 +1248,11 @@ impl Backend for Cuda {
         // SAFETY: the destination range was checked against the allocation; a pageable source is
         // staged by the driver before the call returns.
         unsafe {
-            cudarc::driver::result::memcpy_htod_async(ptr(&dst.data, &self.stream) + 4 * offset as u64, data, self.stream.cu_stream())
+            cudarc::driver::result::memcpy_htod_async(
+                ptr(&dst.data, &self.stream) + 4 * offset as u64,
+                data,
+                self.stream.cu_stream(),
+            )
         }
         .map_err(|e| err(format!("write of {} floats: {e}", data.len())))
     }
@@ -1137,7 +1264,11 @@ impl Backend for Cuda {
             self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
             // SAFETY: checked range; synchronised before `out` is used.
             unsafe {
-                cudarc::driver::result::memcpy_dtoh_async(&mut out, ptr(&src.data, &self.stream) + 4 * offset as u64, self.stream.cu_stream())
+                cudarc::driver::result::memcpy_dtoh_async(
+                    &mut out,
+                    ptr(&src.data, &self.stream) + 4 * offset as u64,
+                    self.stream.cu_stream(),
+                )
             }
             .map_err(|e| err(format!("read of {len} floats: {e}")))?;
         }
@@ -1155,7 +1286,11 @@ impl Backend for Cuda {
         self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
         // SAFETY: checked range; pageable source staged before return.
         unsafe {
-            cudarc::driver::result::memcpy_htod_async(ptr(&dst.data, &self.stream) + 4 * offset as u64, ids, self.stream.cu_stream())
+            cudarc::driver::result::memcpy_htod_async(
+                ptr(&dst.data, &self.stream) + 4 * offset as u64,
+                ids,
+                self.stream.cu_stream(),
+            )
         }
         .map_err(|e| err(format!("write_ids: {e}")))
     }
@@ -1169,7 +1304,11 @@ impl Backend for Cuda {
             self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
             // SAFETY: checked range; synchronised before `out` is used.
             unsafe {
-                cudarc::driver::result::memcpy_dtoh_async(&mut out, ptr(&src.data, &self.stream) + 4 * offset as u64, self.stream.cu_stream())
+                cudarc::driver::result::memcpy_dtoh_async(
+                    &mut out,
+                    ptr(&src.data, &self.stream) + 4 * offset as u64,
+                    self.stream.cu_stream(),
+                )
             }
             .map_err(|e| err(format!("read_ids: {e}")))?;
         }
@@ -1205,7 +1344,14 @@ impl Backend for Cuda {
         self.product(xp, xl, rows, w, None, ep, op, ol.stride)
     }
 
-    fn linear3(&self, x: &CudaBuf, xl: Layout, rows: usize, ws: [&CudaMat; 3], outs: [(&mut CudaBuf, Layout); 3]) -> Result<()> {
+    fn linear3(
+        &self,
+        x: &CudaBuf,
+        xl: Layout,
+        rows: usize,
+        ws: [&CudaMat; 3],
+        outs: [(&mut CudaBuf, Layout); 3],
+    ) -> Result<()> {
         let k = ws[0].cols;
         if rows > GEMV_MAX_ROWS && ws.iter().all(|w| w.cols == k) {
             // One bf16 operand for the three products.
@@ -1213,7 +1359,9 @@ impl Backend for Cuda {
             let (a16, lda) = self.to_a16(ptr(&x.data, &self.stream) + 4 * xl.offset as u64, xl, rows, k)?;
             return self.gemm3_a16(a16, lda, rows, ws, outs);
         }
-        let one_launch = (1..=GEMV_MAX_ROWS).contains(&rows) && gemv_x_aligned(xl, rows) && ws.iter().all(|w| w.cols == k && w.rows > 0);
+        let one_launch = (1..=GEMV_MAX_ROWS).contains(&rows)
+            && gemv_x_aligned(xl, rows)
+            && ws.iter().all(|w| w.cols == k && w.rows > 0);
         if !one_launch {
             return super::linear3_each(self, x, xl, rows, ws, outs);
         }
@@ -1506,7 +1654,8 @@ impl Backend for Cuda {
             // vectors of hd / 32 floats, so every row start must be aligned to that); else the
             // block kernel, whose chunk of scores must fit its shared memory.
             let vec = (hd / 32).max(1);
-            let aligned = [ql.offset, ql.stride, kl.offset, kl.stride, vl.offset, vl.stride].iter().all(|&o| o % vec == 0);
+            let aligned =
+                [ql.offset, ql.stride, kl.offset, kl.stride, vl.offset, vl.stride].iter().all(|&o| o % vec == 0);
             let warp_kernel = match hd {
                 32 => Some("attn_decode_w32"),
                 64 => Some("attn_decode_w64"),
@@ -1611,7 +1760,15 @@ impl Backend for Cuda {
         self.block_op("set_rows", x, xl, rows, cols, p)
     }
 
-    fn patchify(&self, pixels: &CudaBuf, c0: usize, channels: usize, size: usize, patch: usize, out: &mut CudaBuf) -> Result<()> {
+    fn patchify(
+        &self,
+        pixels: &CudaBuf,
+        c0: usize,
+        channels: usize,
+        size: usize,
+        patch: usize,
+        out: &mut CudaBuf,
+    ) -> Result<()> {
         if patch == 0 {
             return Err(err("patchify: patch size 0"));
         }
@@ -1723,7 +1880,9 @@ impl Backend for Cuda {
     fn graph_end(&self, key: u64) -> Result<()> {
         let ended = self.stream.end_capture(CUgraphInstantiate_flags(0));
         self.capturing.store(false, Ordering::Release);
-        let graph = ended.map_err(|e| err(format!("ending graph capture: {e}")))?.ok_or_else(|| err("graph capture recorded nothing"))?;
+        let graph = ended
+            .map_err(|e| err(format!("ending graph capture: {e}")))?
+            .ok_or_else(|| err("graph capture recorded nothing"))?;
         graph.upload().map_err(|e| err(format!("uploading the decode graph: {e}")))?;
         let mut g = self.graphs.lock().map_err(|_| err("graph table lock poisoned"))?;
         g.retain(|(k, _)| *k != key);

@@ -89,19 +89,58 @@ impl GemmTile {
 }
 
 /// An mma.sync tile of `gemm.cu` (3 stages, rows padded by 8 bf16 for conflict-free ldmatrix).
-const fn mma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, warps: usize, eff: f64, modelled: bool) -> GemmTile {
-    GemmTile { plain, dual, bm, bn, warps, stages: 3, row_bytes: (K_TILE + 8) * 2, eff, modelled, tma: false, cluster: 1 }
+const fn mma(
+    plain: &'static str,
+    dual: &'static str,
+    bm: usize,
+    bn: usize,
+    warps: usize,
+    eff: f64,
+    modelled: bool,
+) -> GemmTile {
+    GemmTile {
+        plain,
+        dual,
+        bm,
+        bn,
+        warps,
+        stages: 3,
+        row_bytes: (K_TILE + 8) * 2,
+        eff,
+        modelled,
+        tma: false,
+        cluster: 1,
+    }
 }
 
 /// A TMA tile of `gemm_sm90.cu` (two consumer warpgroups and a producer warp, swizzled rows of
 /// 128 B, `stages` deep). In the cost model at twice the best mma.sync tile's efficiency (run 9 on
 /// an H200: 1.5–2.3× at the prefill and tower shapes).
 const fn tma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, stages: usize) -> GemmTile {
-    GemmTile { plain, dual, bm, bn, warps: 9, stages, row_bytes: K_TILE * 2, eff: 2.0, modelled: true, tma: true, cluster: 1 }
+    GemmTile {
+        plain,
+        dual,
+        bm,
+        bn,
+        warps: 9,
+        stages,
+        row_bytes: K_TILE * 2,
+        eff: 2.0,
+        modelled: true,
+        tma: true,
+        cluster: 1,
+    }
 }
 
 /// A TMA tile launched as clusters of `cluster` blocks along M; outside the cost model.
-const fn tma_cluster(plain: &'static str, dual: &'static str, bm: usize, bn: usize, stages: usize, cluster: usize) -> GemmTile {
+const fn tma_cluster(
+    plain: &'static str,
+    dual: &'static str,
+    bm: usize,
+    bn: usize,
+    stages: usize,
+    cluster: usize,
+) -> GemmTile {
     GemmTile { modelled: false, cluster, ..tma(plain, dual, bm, bn, stages) }
 }
 
@@ -211,7 +250,10 @@ mod tests {
         let c3 = &GEMM_TILES[tile_index("gemm_tma_128x192_c3").unwrap()];
         assert_eq!((c3.row_tiles(261), c3.row_tiles(385), c3.w_box_rows(false), c3.w_box_rows(true)), (3, 6, 64, 32));
         let c5 = &GEMM_TILES[tile_index("gemm_tma_64x192_c5").unwrap()];
-        assert_eq!((c5.row_tiles(280), c5.row_tiles(17), c5.w_box_rows(false), c5.w_box_rows_last(false)), (5, 5, 32, 64));
+        assert_eq!(
+            (c5.row_tiles(280), c5.row_tiles(17), c5.w_box_rows(false), c5.w_box_rows_last(false)),
+            (5, 5, 32, 64)
+        );
         assert_eq!((c5.w_box_rows(true), c5.w_box_rows_last(true)), (8, 16));
         let plain = &GEMM_TILES[tile_index("gemm_tma_64x192").unwrap()];
         assert_eq!((plain.w_box_rows(true), plain.w_box_rows_last(true)), (48, 48));
