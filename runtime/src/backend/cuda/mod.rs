@@ -621,6 +621,50 @@ impl Cuda {
         Ok(())
     }
 
+    /// Host → device: `data` into elements `offset..` of `dst` (`len` of them usable).
+    fn upload<T: DeviceRepr>(
+        &self,
+        dst: &CudaSlice<T>,
+        len: usize,
+        offset: usize,
+        data: &[T],
+        what: &str,
+    ) -> Result<()> {
+        check(len, offset + data.len(), what)?;
+        if data.is_empty() {
+            return Ok(());
+        }
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        let at = ptr(dst, &self.stream) + (std::mem::size_of::<T>() * offset) as u64;
+        // SAFETY: the destination range was checked against the allocation; a pageable source is
+        // staged by the driver before the call returns.
+        unsafe { cudarc::driver::result::memcpy_htod_async(at, data, self.stream.cu_stream()) }
+            .map_err(|e| err(format!("{what}: copy of {} elements: {e}", data.len())))
+    }
+
+    /// Device → host: elements `offset..offset + n` of `src` (`len` of them usable), after the
+    /// stream's work so far.
+    fn download<T: DeviceRepr + Default + Clone>(
+        &self,
+        src: &CudaSlice<T>,
+        len: usize,
+        offset: usize,
+        n: usize,
+        what: &str,
+    ) -> Result<Vec<T>> {
+        check(len, offset + n, what)?;
+        let mut out = vec![T::default(); n];
+        if n > 0 {
+            self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+            let at = ptr(src, &self.stream) + (std::mem::size_of::<T>() * offset) as u64;
+            // SAFETY: checked range; check_device_errors synchronises before `out` is used.
+            unsafe { cudarc::driver::result::memcpy_dtoh_async(&mut out, at, self.stream.cu_stream()) }
+                .map_err(|e| err(format!("{what}: copy of {n} elements: {e}")))?;
+        }
+        self.check_device_errors()?;
+        Ok(out)
+    }
+
     fn alloc_f32(&self, len: usize) -> Result<CudaSlice<f32>> {
         self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
         self.stream.alloc_zeros::<f32>(len.max(1)).map_err(|e| err(format!("allocating {len} floats: {e}")))
@@ -1240,80 +1284,19 @@ impl Backend for Cuda {
     }
 
     fn write(&self, dst: &mut CudaBuf, offset: usize, data: &[f32]) -> Result<()> {
-        check(dst.len, offset + data.len(), "write")?;
-        if data.is_empty() {
-            return Ok(());
-        }
-        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
-        // SAFETY: the destination range was checked against the allocation; a pageable source is
-        // staged by the driver before the call returns.
-        unsafe {
-            cudarc::driver::result::memcpy_htod_async(
-                ptr(&dst.data, &self.stream) + 4 * offset as u64,
-                data,
-                self.stream.cu_stream(),
-            )
-        }
-        .map_err(|e| err(format!("write of {} floats: {e}", data.len())))
+        self.upload(&dst.data, dst.len, offset, data, "write")
     }
 
     fn read(&self, src: &CudaBuf, offset: usize, len: usize) -> Result<Vec<f32>> {
-        check(src.len, offset + len, "read")?;
-        let mut out = vec![0.0f32; len];
-        if len > 0 {
-            self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
-            // SAFETY: checked range; synchronised before `out` is used.
-            unsafe {
-                cudarc::driver::result::memcpy_dtoh_async(
-                    &mut out,
-                    ptr(&src.data, &self.stream) + 4 * offset as u64,
-                    self.stream.cu_stream(),
-                )
-            }
-            .map_err(|e| err(format!("read of {len} floats: {e}")))?;
-        }
-        self.check_device_errors()?;
-        Ok(out)
+        self.download(&src.data, src.len, offset, len, "read")
     }
 
     fn write_ids(&self, dst: &mut CudaIds, offset: usize, ids: &[u32]) -> Result<()> {
-        if offset + ids.len() > dst.len {
-            return Err(err(format!("write_ids: {} ids at {offset} exceed {}", ids.len(), dst.len)));
-        }
-        if ids.is_empty() {
-            return Ok(());
-        }
-        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
-        // SAFETY: checked range; pageable source staged before return.
-        unsafe {
-            cudarc::driver::result::memcpy_htod_async(
-                ptr(&dst.data, &self.stream) + 4 * offset as u64,
-                ids,
-                self.stream.cu_stream(),
-            )
-        }
-        .map_err(|e| err(format!("write_ids: {e}")))
+        self.upload(&dst.data, dst.len, offset, ids, "write_ids")
     }
 
     fn read_ids(&self, src: &CudaIds, offset: usize, len: usize) -> Result<Vec<u32>> {
-        if offset + len > src.len {
-            return Err(err(format!("read_ids: {len} ids at {offset} exceed {}", src.len)));
-        }
-        let mut out = vec![0u32; len];
-        if len > 0 {
-            self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
-            // SAFETY: checked range; synchronised before `out` is used.
-            unsafe {
-                cudarc::driver::result::memcpy_dtoh_async(
-                    &mut out,
-                    ptr(&src.data, &self.stream) + 4 * offset as u64,
-                    self.stream.cu_stream(),
-                )
-            }
-            .map_err(|e| err(format!("read_ids: {e}")))?;
-        }
-        self.check_device_errors()?;
-        Ok(out)
+        self.download(&src.data, src.len, offset, len, "read_ids")
     }
 
     fn linear(
