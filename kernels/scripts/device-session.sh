@@ -11,6 +11,8 @@
 T0=$(date +%s); left() { echo $(( ${LIMIT:-570} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
+# Scratch logs (what does not come back in $OUT), apart for each call.
+W=$(mktemp -d)
 B=.device-bin; S=$OUT/summary.txt
 on() { [[ ",${PHASES:-tests,timing,table3,table4,run,peer,memcheck}," == *",$1,"* ]]; }
 (date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) > $S
@@ -43,14 +45,14 @@ for v in "0 0" "1 0" "0 1" "1 1"; do
   echo "== timing VLA_PDL=$1 VLA_GEMV_U8=$2 (left $(left))" >> $S
   # The first run times everything (GEMM tile sweep included); the others only what they change.
   q=1; [ "$v" = "0 0" ] && q=0
-  VLA_TIMING_DECODE_ONLY=$q VLA_PDL=$1 VLA_GEMV_U8=$2 VLA_BENCH_OUT=/tmp/timing-$1$2.md timeout 90 $B/cuda_backend --ignored --nocapture openvla7b > /tmp/timing$1$2.log 2>&1; echo "rc $?" >> $S
-  grep -E "decode|GEMV" /tmp/timing$1$2.log >> $S
-  ms=$(grep -oE "CUDA graph replay\): [0-9.]+" /tmp/timing$1$2.log | grep -oE "[0-9.]+$")
+  VLA_TIMING_DECODE_ONLY=$q VLA_PDL=$1 VLA_GEMV_U8=$2 VLA_BENCH_OUT=$W/timing-$1$2.md timeout 90 $B/cuda_backend --ignored --nocapture openvla7b > $W/timing$1$2.log 2>&1; echo "rc $?" >> $S
+  grep -E "decode|GEMV" $W/timing$1$2.log >> $S
+  ms=$(grep -oE "CUDA graph replay\): [0-9.]+" $W/timing$1$2.log | grep -oE "[0-9.]+$")
   [ -n "$ms" ] && awk "BEGIN{exit !($ms < $best_ms)}" && { best_ms=$ms; best="$1 $2"; }
 done
-cp /tmp/timing-00.md $OUT/timing.md 2>/dev/null
+cp $W/timing-00.md $OUT/timing.md 2>/dev/null
 # The key-split attention for the tables when its test passed and the 7B timing found it faster.
-us() { grep -oE "attention prefill .*, $1: [0-9.]+" /tmp/timing00.log | grep -oE "[0-9.]+$"; }
+us() { grep -oE "attention prefill .*, $1: [0-9.]+" $W/timing00.log | grep -oE "[0-9.]+$"; }
 a=$(us "one block per query tile"); b=$(us "split over the keys")
 [ "${ATTN_SPLIT_OK:-0}" = 1 ] && [ -n "$a" ] && [ -n "$b" ] && awk "BEGIN{exit !($b < $a)}" && export VLA_ATTN_SPLIT=1
 echo "attention prefill µs: unsplit ${a:-?}, split ${b:-?} -> VLA_ATTN_SPLIT=${VLA_ATTN_SPLIT:-0}" >> $S
@@ -60,30 +62,30 @@ else echo "== launch variant as given: VLA_PDL=${VLA_PDL:-0} VLA_GEMV_U8=${VLA_G
 fi
 on table3 && [ $(left) -gt 160 ] && {
 echo "== table3 (left $(left))" >> $S
-timeout 150 $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown /tmp/t3.md > /tmp/t3.log 2>&1; echo "table3 rc $?" >> $S
-cat /tmp/t3.md >> $S 2>/dev/null; tail -3 /tmp/t3.log >> $S
+timeout 150 $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown $W/t3.md > $W/t3.log 2>&1; echo "table3 rc $?" >> $S
+cat $W/t3.md >> $S 2>/dev/null; tail -3 $W/t3.log >> $S
 }
 on table4 && [ $(left) -gt 170 ] && {
 echo "== table4 (left $(left))" >> $S
-timeout 150 $B/vla-bench table4 --device cuda:0 --json $OUT/t4.json --markdown /tmp/t4.md > /tmp/t4.log 2>&1; echo "table4 rc $?" >> $S
-cat /tmp/t4.md >> $S 2>/dev/null; tail -4 /tmp/t4.log >> $S
+timeout 150 $B/vla-bench table4 --device cuda:0 --json $OUT/t4.json --markdown $W/t4.md > $W/t4.log 2>&1; echo "table4 rc $?" >> $S
+cat $W/t4.md >> $S 2>/dev/null; tail -4 $W/t4.log >> $S
 }
 on run && echo "== vla run (left $(left))" >> $S
-on run && [ $(left) -gt 60 ] && (timeout 30 $B/vla demo --cache /tmp/vc >/dev/null 2>&1; timeout 30 $B/vla run --model /tmp/vc/tiny-seed0 --image tests/golden/images/scene_224.png --instruction "open the top drawer of the cabinet" --device cuda --json; echo "rc $?") 2>&1 | tail -3 >> $S
+on run && [ $(left) -gt 60 ] && (timeout 30 $B/vla demo --cache $W/vc >/dev/null 2>&1; timeout 30 $B/vla run --model $W/vc/tiny-seed0 --image tests/golden/images/scene_224.png --instruction "open the top drawer of the cabinet" --device cuda --json; echo "rc $?") 2>&1 | tail -3 >> $S
 L=$(left); on peer || L=0; echo "== hf peer (left $L)" >> $S
 [ $L -lt 200 ] && on memcheck && L=0  # memcheck first when time is short
 # static-compile (minutes of torch.compile) only when there is time for it and for memcheck after.
 MODES=sdpa; [ $L -gt 420 ] && MODES=sdpa,static-compile; MODES=${PEER_MODES:-$MODES}
 if [ $L -gt 100 ]; then
-  timeout $((L - 60)) python3 benches/peers/hf_openvla.py --modes $MODES --no-meta-check --budget-s $(( L > 300 ? L - 240 : 60 )) --json $OUT/hf.json > /tmp/peer.log 2>&1; echo "peer rc $?" >> $S
-  tail -12 /tmp/peer.log >> $S
+  timeout $((L - 60)) python3 benches/peers/hf_openvla.py --modes $MODES --no-meta-check --budget-s $(( L > 300 ? L - 240 : 60 )) --json $OUT/hf.json > $W/peer.log 2>&1; echo "peer rc $?" >> $S
+  tail -12 $W/peer.log >> $S
 fi
 L=$(left); on memcheck || L=0; echo "== memcheck (left $L)" >> $S
 if [ $L -gt 40 ]; then
   MC_SKIP="--skip openvla7b"; [ "${VLA_GEMM_CLUSTER:-0}" = 1 ] || MC_SKIP="$MC_SKIP --skip cluster_gemm_tiles_match_cpu"
-  timeout $((L - 15)) compute-sanitizer --tool memcheck --error-exitcode 9 $B/cuda_backend --test-threads=1 $MC_SKIP > /tmp/memcheck.log 2>&1; echo "memcheck rc $?" >> $S
-  grep -E "ERROR SUMMARY|test result|^test .* ok$|Invalid" /tmp/memcheck.log | tail -40 > $OUT/memcheck.txt
-  tail -3 /tmp/memcheck.log >> $S
+  timeout $((L - 15)) compute-sanitizer --tool memcheck --error-exitcode 9 $B/cuda_backend --test-threads=1 $MC_SKIP > $W/memcheck.log 2>&1; echo "memcheck rc $?" >> $S
+  grep -E "ERROR SUMMARY|test result|^test .* ok$|Invalid" $W/memcheck.log | tail -40 > $OUT/memcheck.txt
+  tail -3 $W/memcheck.log >> $S
 fi
 echo "end (left $(left))" >> $S
 tail -c 8000 $S
