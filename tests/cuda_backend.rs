@@ -925,10 +925,13 @@ struct ChainLayer<B: Backend> {
 /// (d, heads, kv heads, head dim, MLP, cache rows) of the chain.
 const CHAIN: (usize, usize, usize, usize, usize, usize) = (512, 4, 2, 128, 1380, 64);
 
-fn chain_layers<B: Backend>(
-    be: &B,
-    seed: &[(Vec<f32>, Vec<f32>, Vec<Vec<f32>>, Vec<f32>, Vec<f32>)],
-) -> Vec<ChainLayer<B>> {
+/// One chain layer's host values: input norm, post norm, the seven matrices, K and V cache rows.
+type ChainSeed = (Vec<f32>, Vec<f32>, Vec<Vec<f32>>, Vec<f32>, Vec<f32>);
+
+/// One way of running the chain's decode steps on the GPU layers, state and outputs.
+type ChainRun<'a> = dyn FnMut(&mut Vec<ChainLayer<Cuda>>, &mut CudaBuf, &mut [CudaBuf; 4]) + 'a;
+
+fn chain_layers<B: Backend>(be: &B, seed: &[ChainSeed]) -> Vec<ChainLayer<B>> {
     let (d, heads, kvh, hd, f, _) = CHAIN;
     let shapes = [(heads * hd, d), (kvh * hd, d), (kvh * hd, d), (d, heads * hd), (f, d), (f, d), (d, f)];
     seed.iter()
@@ -1020,11 +1023,7 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     let mut gl = chain_layers(&g, &seed);
     let mut gh = upload(&g, &h0);
     let mut gs = widths.map(|w| poisoned(&g, w));
-    let run = |g: &Cuda,
-               gl: &mut Vec<ChainLayer<Cuda>>,
-               gh: &mut CudaBuf,
-               gs: &mut [CudaBuf; 4],
-               go: &mut dyn FnMut(&mut Vec<ChainLayer<Cuda>>, &mut CudaBuf, &mut [CudaBuf; 4])| {
+    let run = |g: &Cuda, gl: &mut Vec<ChainLayer<Cuda>>, gh: &mut CudaBuf, gs: &mut [CudaBuf; 4], go: &mut ChainRun| {
         // The same starting state every time: h and the cache rows the steps write.
         g.write(gh, 0, &h0).unwrap();
         for (l, (_, _, _, kc, vc)) in gl.iter_mut().zip(&seed) {
