@@ -1389,6 +1389,9 @@ fn check_policy(variant: Variant, file: &str) {
     write_tiny(&dir, 0, variant).unwrap();
     let mut gpu_policy = Policy::load(&dir, Device::Cuda(0)).unwrap();
     let mut cpu_policy = Policy::load(&dir, Device::Cpu).unwrap();
+    // Warmed up on the first case's instruction: that case's predicts below replay the graph the
+    // warm-up recorded on a gray frame, and must still give the frame's own tokens.
+    gpu_policy.warm_up(golden["cases"][0]["instruction"].as_str().unwrap()).unwrap();
     for (i, case) in golden["cases"].as_array().unwrap().iter().enumerate() {
         let img = RgbImage::open(golden_dir().join(case["image"].as_str().unwrap())).unwrap();
         let instr = case["instruction"].as_str().unwrap();
@@ -1408,7 +1411,8 @@ fn check_policy(variant: Variant, file: &str) {
         assert!(cos >= 0.999, "{file} case {i}: final hidden state cosine {cos} < 0.999");
         // predict without hidden states (the deployed path) gives the same action.
         // The first call of a prompt length runs eagerly, the second records the whole action as a
-        // graph and replays it, the third only replays: all three give the same tokens.
+        // graph and replays it, the third only replays (after the warm-up, case 0's all replay):
+        // all three give the same tokens.
         for call in 0..3 {
             let a = gpu_policy.predict(&img, instr).unwrap();
             assert_eq!(a.tokens, pg.action.tokens, "{file} case {i}: predict call {call} vs predict_detailed");

@@ -49,6 +49,9 @@ fn check_variant(variant: Variant, file: &str) {
     let mut policy = Policy::load(&dir, Device::Cpu).unwrap();
     let cases = golden["cases"].as_array().unwrap();
     assert!(cases.len() >= 3);
+    // A warm-up leaves nothing behind that changes an action (every case below must still match).
+    let took = policy.warm_up(cases[0]["instruction"].as_str().unwrap()).unwrap();
+    assert!(took.as_nanos() > 0 && policy.last_timings().total_ms == 0.0);
     for (i, case) in cases.iter().enumerate() {
         let img = RgbImage::open(golden_dir().join(case["image"].as_str().unwrap())).unwrap();
         let p = policy.predict_detailed(&img, case["instruction"].as_str().unwrap(), true).unwrap();

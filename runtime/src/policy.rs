@@ -1,7 +1,7 @@
 //! The public entry point: a loaded policy that turns (image, instruction) into an action.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tracing::{debug, info};
 
@@ -231,6 +231,24 @@ impl Policy {
         };
         debug!(tokens = ?generation.tokens, ms = self.last.total_ms, "predicted");
         Ok(Prediction { action, prompt_ids, pixel_values, generation })
+    }
+
+    /// Runs two actions on a gray frame with `instruction`, so that a control loop's first real
+    /// frame runs at full speed: the first compiles the kernels (or loads them from the disk cache)
+    /// and tunes each product's GEMM tile; the second records the action for this prompt length as
+    /// a CUDA graph where the backend records graphs. A prompt of another token length still runs
+    /// eagerly once and is recorded on its second action. Returns how long the warm-up took; the
+    /// warm-up's actions are not kept (`last_timings` is reset).
+    pub fn warm_up(&mut self, instruction: &str) -> Result<Duration> {
+        let t0 = Instant::now();
+        let frame = RgbImage::filled(224, 224, [128, 128, 128])?;
+        for _ in 0..2 {
+            self.predict(&frame, instruction)?;
+        }
+        let took = t0.elapsed();
+        self.last = Timings::default();
+        info!(ms = took.as_secs_f64() * 1e3, "policy warmed up");
+        Ok(took)
     }
 
     /// Timings of the last prediction.

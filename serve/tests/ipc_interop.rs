@@ -184,8 +184,13 @@ struct ServerProc {
 }
 
 impl ServerProc {
-    fn start(iso: &Isolation, watchdog_ms: u64) -> Self {
-        let mut child = Command::new(SERVER)
+    /// `warm_up`: the server's `--warm-up` instruction.
+    fn start(iso: &Isolation, watchdog_ms: u64, warm_up: Option<&str>) -> Self {
+        let mut cmd = Command::new(SERVER);
+        if let Some(instruction) = warm_up {
+            cmd.args(["--warm-up", instruction]);
+        }
+        let mut child = cmd
             .arg("--model-dir")
             .arg(&iso.model)
             .args(["--device", "cpu", "--service-prefix", &iso.service_prefix, "--iox-prefix", &iso.iox_prefix])
@@ -493,7 +498,7 @@ fn round_trip_benchmark(iso: &Isolation, manifest: &Path, b224: &Base, client: &
 fn benchmark_only() {
     isolated("benchmark_only", |iso| {
         let (manifest, bases) = write_manifest(iso);
-        let _server = ServerProc::start(iso, 500);
+        let _server = ServerProc::start(iso, 500, None);
         let client = IpcClient::open(&iso.service_prefix, Some(&iso.iox_prefix), Some(&iso.iox_root)).unwrap();
         let n = std::env::var("VLA_IPC_BENCH_N").ok().and_then(|v| v.parse().ok()).unwrap_or(500);
         round_trip_benchmark(iso, &manifest, &bases[0], &client, n);
@@ -505,9 +510,9 @@ fn request_response_against_python_iceoryx2() {
     isolated("request_response_against_python_iceoryx2", |iso| {
         check_version_and_layout(iso);
         let (manifest, bases) = write_manifest(iso);
-        let mut server = ServerProc::start(iso, 500);
+        let mut server = ServerProc::start(iso, 500, Some("pick up the black bowl"));
 
-        // 1. Every encoding, exact actions; every malformed case answered with its status.
+        // 1. Every encoding, exact actions (after a warm-up, which must change none of them); every malformed case answered with its status.
         let results = iso.dir.path().join("client.json");
         let mut c = iso.peer("client", Some(&manifest));
         c.arg("--out").arg(&results);
@@ -620,7 +625,7 @@ fn stream_against_python_iceoryx2() {
         let (manifest, _bases) = write_manifest(iso);
         // The watchdog must exceed one inference even on a loaded machine (the fail-safe turns a
         // late result into a stop; that rule has its own check below).
-        let server = ServerProc::start(iso, 2000);
+        let server = ServerProc::start(iso, 2000, None);
         let mut c = iso.peer("stream", Some(&manifest));
         c.args(["--watchdog-ms", "2000", "--deadline-s", "120"]);
         let (ok, out) = run_bounded(c, Duration::from_secs(150), "peer stream");
@@ -633,7 +638,7 @@ fn stream_against_python_iceoryx2() {
         assert!(stats.contains("frame_errors=1"), "{stats}");
 
         // A watchdog shorter than one inference: no late action may reach the arm.
-        let server = ServerProc::start(iso, 20);
+        let server = ServerProc::start(iso, 20, None);
         let mut c = iso.peer("stream-stale", Some(&manifest));
         c.args(["--deadline-s", "60"]);
         let (ok, out) = run_bounded(c, Duration::from_secs(90), "peer stream-stale");

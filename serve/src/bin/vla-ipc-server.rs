@@ -28,6 +28,11 @@ struct Args {
     /// LIBERO eval-time image transform and gripper post-processing.
     #[arg(long)]
     libero: bool,
+    /// Before serving, run two actions on a gray frame with this instruction (kernels compiled,
+    /// GEMM tiles tuned, on CUDA the action graph recorded for its prompt length), so the first
+    /// request is served at full speed.
+    #[arg(long, value_name = "INSTRUCTION")]
+    warm_up: Option<String>,
     /// Service names are <prefix>/policy, <prefix>/frames, <prefix>/actions.
     #[arg(long, default_value = "vla")]
     service_prefix: String,
@@ -82,6 +87,12 @@ fn main() -> ExitCode {
             return ExitCode::from(1);
         }
     };
+    if let Some(instruction) = args.warm_up.as_deref().filter(|s| !s.is_empty()) {
+        if let Err(e) = policy.warm_up(instruction) {
+            eprintln!("vla-ipc-server: the warm-up failed: {e}");
+            return ExitCode::from(1);
+        }
+    }
     let opts = IpcOptions {
         service_prefix: args.service_prefix.clone(),
         iox_prefix: args.iox_prefix.clone().or_else(|| std::env::var("VLA_IOX2_PREFIX").ok().filter(|s| !s.is_empty())),

@@ -74,11 +74,15 @@ pub struct RunOptions {
     pub record_inference_times: bool,
 }
 
-/// Loads the policy the parameters name.
+/// Loads the policy the parameters name, and warms it up when they give a warm-up instruction.
 pub fn load_policy(p: &NodeParams) -> Result<Policy, NodeError> {
     let device: Device = p.device.parse()?;
     let options = PolicyOptions { unnorm_key: p.unnorm_key.clone(), ..PolicyOptions::default() }.libero(p.libero);
-    Ok(Policy::load_with(&p.model_dir, device, options)?)
+    let mut policy = Policy::load_with(&p.model_dir, device, options)?;
+    if let Some(instruction) = &p.warm_up_instruction {
+        policy.warm_up(instruction)?;
+    }
+    Ok(policy)
 }
 
 struct Frame {

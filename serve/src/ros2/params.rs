@@ -44,6 +44,9 @@ pub struct NodeParams {
     /// A zero twist follows an action not replaced within this time (`None`: off).
     pub action_timeout: Option<Duration>,
     pub domain_id: u16,
+    /// Instruction of the warm-up [`load_policy`](super::load_policy) runs before the node
+    /// subscribes (`None`: no warm-up).
+    pub warm_up_instruction: Option<String>,
 }
 
 /// Parameters as they appear in a file or on the command line: every one optional.
@@ -104,6 +107,11 @@ pub struct ParamOverrides {
     /// ROS domain id [default: $ROS_DOMAIN_ID, else 0].
     #[arg(long)]
     pub domain_id: Option<u16>,
+    /// Before subscribing, run two actions on a gray frame with this instruction (kernels
+    /// compiled, GEMM tiles tuned, on CUDA the action graph recorded for its prompt length), so
+    /// the first frame is acted on at full speed [default: none].
+    #[arg(long)]
+    pub warm_up_instruction: Option<String>,
 }
 
 impl ParamOverrides {
@@ -153,7 +161,8 @@ impl ParamOverrides {
             velocity_scale,
             watchdog_timeout,
             action_timeout,
-            domain_id
+            domain_id,
+            warm_up_instruction
         )
     }
 
@@ -213,6 +222,7 @@ impl ParamOverrides {
             watchdog_timeout,
             action_timeout,
             domain_id,
+            warm_up_instruction: self.warm_up_instruction.filter(|s| !s.trim().is_empty()),
         };
         for (name, topic) in [
             ("image_topic", &p.image_topic),
@@ -375,6 +385,7 @@ vla_policy:
     frame_id: 'panda_link0'
     libero: true
     domain_id: 7
+    warm_up_instruction: "pick up the black bowl"
 "#;
         let o = ParamOverrides::from_value(parse_yaml_subset(text).unwrap()).unwrap();
         assert_eq!(o.model_dir.as_deref(), Some(Path::new("/models/openvla-7b")));
@@ -388,6 +399,7 @@ vla_policy:
         assert_eq!(p.control_period, Duration::from_millis(250));
         assert_eq!(p.twist_topic, "/servo_node/delta_twist_cmds");
         assert_eq!(p.domain_id, 7);
+        assert_eq!(p.warm_up_instruction.as_deref(), Some("pick up the black bowl"));
     }
 
     #[test]
@@ -402,6 +414,13 @@ vla_policy:
         let p = ParamOverrides { model_dir: Some("m".into()), ..Default::default() }.resolve(Some("9")).unwrap();
         assert_eq!(p.domain_id, 9);
         assert_eq!(p.action_timeout, None);
+        assert_eq!(p.warm_up_instruction, None);
+        let blank = ParamOverrides {
+            model_dir: Some("m".into()),
+            warm_up_instruction: Some("  ".into()),
+            ..Default::default()
+        };
+        assert_eq!(blank.resolve(None).unwrap().warm_up_instruction, None, "blank: no warm-up");
     }
 
     #[test]
