@@ -76,6 +76,11 @@ vla_status vla_policy_load(const char *model_dir, const char *device, const char
 vla_status vla_policy_predict(vla_policy *policy, const uint8_t *rgb, uint32_t width, uint32_t height,
                               uint32_t stride, int encoding, const char *instruction, vla_action *out);
 
+/* Runs two actions on a gray frame with `instruction` (kernels compiled, GEMM tiles tuned, on CUDA
+ * the action graph recorded for this prompt length), so that a control loop's first frame runs at
+ * full speed. ms_out_or_null: if not NULL, receives the warm-up's wall time in milliseconds. */
+vla_status vla_policy_warm_up(vla_policy *policy, const char *instruction, double *ms_out_or_null);
+
 /* Frees a policy; NULL is a no-op. */
 void vla_policy_free(vla_policy *policy);
 

@@ -253,6 +253,42 @@ pub unsafe extern "C" fn vla_policy_predict(
     })
 }
 
+/// Runs two actions on a gray frame with `instruction` (kernels compiled, GEMM tiles tuned, on
+/// CUDA the action graph recorded for this prompt length), so that a control loop's first frame
+/// runs at full speed. `ms_out_or_null`, if not NULL, receives the warm-up's wall time in ms.
+///
+/// # Safety
+/// `policy` from [`vla_policy_load`] and not yet freed, `instruction` NUL-terminated,
+/// `ms_out_or_null` NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn vla_policy_warm_up(
+    policy: *mut vla_policy,
+    instruction: *const c_char,
+    ms_out_or_null: *mut f64,
+) -> c_int {
+    guard(|| {
+        if !ms_out_or_null.is_null() {
+            *ms_out_or_null = 0.0;
+        }
+        if policy.is_null() {
+            return Err(null("policy"));
+        }
+        let instruction = str_arg(instruction, "instruction").map_err(|(s, m)| {
+            (if s == vla_status::VLA_ERR_INVALID_ARGUMENT { vla_status::VLA_ERR_INSTRUCTION } else { s }, m)
+        })?;
+        let p = &*policy;
+        let mut guard = p.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let took = guard.warm_up(instruction).map_err(|e| match e {
+            Error::Input(_) => (vla_status::VLA_ERR_INSTRUCTION, e.to_string()),
+            _ => (vla_status::VLA_ERR_INFERENCE, e.to_string()),
+        })?;
+        if !ms_out_or_null.is_null() {
+            *ms_out_or_null = took.as_secs_f64() * 1e3;
+        }
+        Ok(())
+    })
+}
+
 /// Frees a policy; NULL is a no-op.
 ///
 /// # Safety

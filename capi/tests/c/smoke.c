@@ -98,6 +98,16 @@ int main(int argc, char **argv) {
     rc = vla_policy_load(model, NULL, "libero_spatial", &pol2);
     CHECK(rc == VLA_OK && pol2 != NULL, "load(device=NULL, unnorm_key) failed: %s", vla_last_error());
 
+    /* --- warm-up: errors, then one that changes no action below --- */
+    double warm_ms = -1.0;
+    expect_error("warm_up(policy=NULL)", vla_policy_warm_up(NULL, instruction, &warm_ms), VLA_ERR_NULL_POINTER);
+    CHECK(warm_ms == 0.0, "warm_up: *ms_out not reset on failure");
+    expect_error("warm_up(instruction=NULL)", vla_policy_warm_up(pol, NULL, NULL), VLA_ERR_NULL_POINTER);
+    expect_error("warm_up(instruction=\"\")", vla_policy_warm_up(pol, "", NULL), VLA_ERR_INSTRUCTION);
+    rc = vla_policy_warm_up(pol, instruction, &warm_ms);
+    CHECK(rc == VLA_OK && warm_ms > 0.0, "warm_up: %s %s (%.3f ms)", vla_status_name(rc), vla_last_error(), warm_ms);
+    printf("warm_up %.1f ms\n", warm_ms);
+
     /* --- predictions: packed RGB, and BGRA with row padding, must both give the expected action --- */
     size_t row3 = (size_t)w * 3, stride4 = (size_t)w * 4 + 16;
     uint8_t *rgb = malloc(row3 * h), *bgra = malloc(stride4 * h);
