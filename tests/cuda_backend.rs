@@ -260,6 +260,34 @@ fn linear_bf16_rounding_stays_within_bf16_tolerance() {
     assert_close(&g.read(&og, 0, rows * n).unwrap(), &want, 1e-2, "linear, f32 reference (bf16 activation rounding)");
 }
 
+/// The dual product (SiLU(gate) ⊙ up) on the tile `g` has been forced to, against the CPU on the
+/// same bf16-rounded input.
+fn check_dual_tile(g: &Cuda, rng: &mut Rng, tile: &str, rows: usize, f: usize, k: usize) {
+    let cpu = Cpu;
+    let x = rng.vec(rows * k, 1.0);
+    let (gw, uw) = (rng.vec_bf16(f * k, 0.06), rng.vec_bf16(f * k, 0.06));
+    let xr: Vec<f32> = x.iter().map(|&v| bf(v)).collect();
+    let mut want = vec![0.0; rows * f];
+    cpu.gate_up_silu(
+        &xr,
+        rows,
+        &cpu.matrix_from_f32(&gw, f, k).unwrap(),
+        &cpu.matrix_from_f32(&uw, f, k).unwrap(),
+        &mut want,
+    )
+    .unwrap();
+    let mut og = poisoned(g, rows * f);
+    g.gate_up_silu(
+        &upload(g, &x),
+        rows,
+        &g.matrix_from_f32(&gw, f, k).unwrap(),
+        &g.matrix_from_f32(&uw, f, k).unwrap(),
+        &mut og,
+    )
+    .unwrap();
+    assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("{tile} dual rows {rows} F {f} K {k}"));
+}
+
 /// Every GEMM tile, forced, on shapes with ragged M/N/K edges and with split-K, plain and dual
 /// (a backend of its own, so the forced tile never leaks into other tests).
 #[test]
@@ -267,7 +295,6 @@ fn every_gemm_tile_matches_cpu() {
     gpu();
     let g = Cuda::new(0).unwrap();
     let mut rng = Rng::new(6);
-    let cpu = Cpu;
     // The cluster tiles have their own test (`cluster_gemm_tiles_match_cpu`), which the device
     // script runs apart, bounded in time: their barriers span blocks.
     for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.cluster == 1) {
@@ -276,34 +303,7 @@ fn every_gemm_tile_matches_cpu() {
             check_linear(&g, &mut rng, rows, n, k, true, Activation::Gelu, true, true, true);
             check_linear(&g, &mut rng, rows, n, k, false, Activation::None, false, false, false);
         }
-        let (rows, f, k) = (280, 344, 256);
-        let x = rng.vec(rows * k, 1.0);
-        let (gw, uw) = (rng.vec_bf16(f * k, 0.06), rng.vec_bf16(f * k, 0.06));
-        let xr: Vec<f32> = x.iter().map(|&v| bf(v)).collect();
-        let mut want = vec![0.0; rows * f];
-        cpu.gate_up_silu(
-            &xr,
-            rows,
-            &cpu.matrix_from_f32(&gw, f, k).unwrap(),
-            &cpu.matrix_from_f32(&uw, f, k).unwrap(),
-            &mut want,
-        )
-        .unwrap();
-        let mut og = poisoned(&g, rows * f);
-        g.gate_up_silu(
-            &upload(&g, &x),
-            rows,
-            &g.matrix_from_f32(&gw, f, k).unwrap(),
-            &g.matrix_from_f32(&uw, f, k).unwrap(),
-            &mut og,
-        )
-        .unwrap();
-        assert_close(
-            &g.read(&og, 0, rows * f).unwrap(),
-            &want,
-            1e-4,
-            &format!("{} dual rows {rows} F {f} K {k}", tile.plain),
-        );
+        check_dual_tile(&g, &mut rng, tile.plain, 280, 344, 256);
     }
     assert!(g.force_gemm_tile(Some("gemm_1x1")).is_err());
 }
@@ -321,7 +321,6 @@ fn cluster_gemm_tiles_match_cpu() {
     // Its own backend: forcing tiles must not reach the other tests' shared one.
     let g = &Cuda::new(0).unwrap();
     let mut rng = Rng::new(61);
-    let cpu = Cpu;
     for tile in GEMM_TILES.iter().filter(|t| t.cluster > 1) {
         g.force_gemm_tile(Some(tile.plain)).unwrap();
         for &(rows, n, k) in &[(300, 256, 344), (261, 1024, 4096), (17, 216, 64), (278, 520, 1024), (280, 4096, 512)] {
@@ -329,33 +328,7 @@ fn cluster_gemm_tiles_match_cpu() {
             check_linear(g, &mut rng, rows, n, k, false, Activation::None, false, false, false);
         }
         for &(rows, f, k) in &[(280, 344, 256), (261, 1000, 1024)] {
-            let x = rng.vec(rows * k, 1.0);
-            let (gw, uw) = (rng.vec_bf16(f * k, 0.06), rng.vec_bf16(f * k, 0.06));
-            let xr: Vec<f32> = x.iter().map(|&v| bf(v)).collect();
-            let mut want = vec![0.0; rows * f];
-            cpu.gate_up_silu(
-                &xr,
-                rows,
-                &cpu.matrix_from_f32(&gw, f, k).unwrap(),
-                &cpu.matrix_from_f32(&uw, f, k).unwrap(),
-                &mut want,
-            )
-            .unwrap();
-            let mut og = poisoned(g, rows * f);
-            g.gate_up_silu(
-                &upload(g, &x),
-                rows,
-                &g.matrix_from_f32(&gw, f, k).unwrap(),
-                &g.matrix_from_f32(&uw, f, k).unwrap(),
-                &mut og,
-            )
-            .unwrap();
-            assert_close(
-                &g.read(&og, 0, rows * f).unwrap(),
-                &want,
-                1e-4,
-                &format!("{} dual rows {rows} F {f} K {k}", tile.plain),
-            );
+            check_dual_tile(g, &mut rng, tile.plain, rows, f, k);
         }
         // The same tile without a cluster, where there is one: the same bits (no split-K at K = 512).
         let base = tile.plain.rsplit_once("_c").map(|(b, _)| b).unwrap();
