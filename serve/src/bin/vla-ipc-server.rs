@@ -87,7 +87,7 @@ fn main() -> ExitCode {
             return ExitCode::from(1);
         }
     };
-    if let Some(instruction) = args.warm_up.as_deref().filter(|s| !s.is_empty()) {
+    if let Some(instruction) = args.warm_up.as_deref().filter(|s| !s.trim().is_empty()) {
         if let Err(e) = policy.warm_up(instruction) {
             eprintln!("vla-ipc-server: the warm-up failed: {e}");
             return ExitCode::from(1);
