@@ -13,7 +13,7 @@ pub mod floor;
 pub mod rope;
 
 use crate::checkpoint::TensorRef;
-use crate::error::Result;
+use crate::error::{Error, Result};
 
 /// The environment variables that change how the CUDA backend computes or launches (see the
 /// README's performance section), so a benchmark can record the ones a run was made with.
@@ -85,6 +85,18 @@ pub struct AttentionShape {
     /// `Some(p)`: causal, query row `i` sits at position `p + i` and sees keys `0..=p + i`.
     pub causal_offset: Option<usize>,
     pub scale: f32,
+}
+
+impl AttentionShape {
+    /// Query heads per key/value head (grouped-query attention), or an error of `backend`'s `op`
+    /// when the heads do not group evenly.
+    pub fn group(&self, backend: &'static str, op: &str) -> Result<usize> {
+        if self.num_kv_heads == 0 || !self.num_heads.is_multiple_of(self.num_kv_heads) {
+            let msg = format!("{op}: {} heads over {} kv heads", self.num_heads, self.num_kv_heads);
+            return Err(Error::Backend { backend, msg });
+        }
+        Ok(self.num_heads / self.num_kv_heads)
+    }
 }
 
 /// Operations of one device. `Buf` holds activations (f32 on the CPU), `Mat` a weight matrix
@@ -449,4 +461,26 @@ pub(crate) fn linear3_each<B: Backend + ?Sized>(
         be.linear(x, xl, rows, w, None, Activation::None, None, false, out, ol)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shape(num_heads: usize, num_kv_heads: usize) -> AttentionShape {
+        AttentionShape { q_rows: 1, kv_rows: 1, num_heads, num_kv_heads, head_dim: 8, causal_offset: None, scale: 1.0 }
+    }
+
+    #[test]
+    fn heads_group_evenly_or_the_op_says_why() {
+        assert_eq!(shape(32, 32).group("cpu", "attention").unwrap(), 1);
+        assert_eq!(shape(12, 4).group("cpu", "attention").unwrap(), 3);
+        for (h, kv) in [(12, 5), (4, 0), (3, 6)] {
+            let e = shape(h, kv).group("cuda", "attention_backward").unwrap_err().to_string();
+            assert!(
+                e.contains("cuda") && e.contains(&format!("attention_backward: {h} heads over {kv} kv heads")),
+                "{e}"
+            );
+        }
+    }
 }

@@ -198,14 +198,11 @@ impl Backward for Cpu {
         dv: &mut Vec<f32>,
     ) -> Result<()> {
         let hd = s.head_dim;
-        if s.num_kv_heads == 0 || !s.num_heads.is_multiple_of(s.num_kv_heads) {
-            return Err(err(format!("attention_backward: {} heads over {} kv heads", s.num_heads, s.num_kv_heads)));
-        }
+        let group = s.group("cpu", "attention_backward")?;
         let (nq, nk) = (s.q_rows, s.kv_rows);
         if s.causal_offset.is_some_and(|p| p + nq > nk) {
             return Err(err("attention_backward: causal queries beyond the keys"));
         }
-        let group = s.num_heads / s.num_kv_heads;
         let (qw, kw) = (s.num_heads * hd, s.num_kv_heads * hd);
         check(q.len(), nq * qw, "attention_backward q")?;
         check(out.len(), nq * qw, "attention_backward out")?;

@@ -444,10 +444,7 @@ impl Backend for Cpu {
         out: &mut Vec<f32>,
     ) -> Result<()> {
         let hd = s.head_dim;
-        if s.num_kv_heads == 0 || !s.num_heads.is_multiple_of(s.num_kv_heads) {
-            return Err(err(format!("attention: {} heads over {} kv heads", s.num_heads, s.num_kv_heads)));
-        }
-        let group = s.num_heads / s.num_kv_heads;
+        let group = s.group("cpu", "attention")?;
         let qw = s.num_heads * hd;
         let kw = s.num_kv_heads * hd;
         check(q.len(), extent(ql, s.q_rows, qw), "attention q")?;

@@ -186,9 +186,7 @@ impl Backward for Cuda {
         dv: &mut CudaBuf,
     ) -> Result<()> {
         let hd = s.head_dim;
-        if s.num_kv_heads == 0 || !s.num_heads.is_multiple_of(s.num_kv_heads) {
-            return Err(err(format!("attention_backward: {} heads over {} kv heads", s.num_heads, s.num_kv_heads)));
-        }
+        s.group("cuda", "attention_backward")?;
         if hd > ATTN_BWD_MAX_HD {
             return Err(err(format!("attention_backward: head dim {hd} above the kernels' {ATTN_BWD_MAX_HD}")));
         }

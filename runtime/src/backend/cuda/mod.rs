@@ -1581,9 +1581,7 @@ impl Backend for Cuda {
         out: &mut CudaBuf,
     ) -> Result<()> {
         let hd = s.head_dim;
-        if s.num_kv_heads == 0 || !s.num_heads.is_multiple_of(s.num_kv_heads) {
-            return Err(err(format!("attention: {} heads over {} kv heads", s.num_heads, s.num_kv_heads)));
-        }
+        s.group("cuda", "attention")?;
         let qw = s.num_heads * hd;
         let kw = s.num_kv_heads * hd;
         check(q.len, extent(ql, s.q_rows, qw), "attention q")?;
