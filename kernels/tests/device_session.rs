@@ -256,3 +256,20 @@ fn a_short_limit_keeps_the_tests_one_timing_and_memcheck() {
     assert!(s.calls_of("python3").is_empty(), "memcheck goes before the peer when time is short");
     assert_eq!(s.calls_of("compute-sanitizer").len(), 1);
 }
+
+#[test]
+fn tests_and_timing_only_when_little_device_time_is_left() {
+    let s = run_session(
+        "tests-timing",
+        &[("PHASES", "tests,timing"), ("LIMIT", "200"), ("STUB_MS_00", "5.93"), ("STUB_MS_10", "1.00")],
+    );
+    s.assert_summary("tests rc 0");
+    s.assert_summary("cluster tiles rc 0");
+    let timings: Vec<&str> = s.calls_of("cuda_backend").into_iter().filter(|c| c.contains("--ignored")).collect();
+    assert_eq!(timings.len(), 1, "only the plain variant fits: {timings:#?}");
+    s.assert_summary("fastest: VLA_PDL=0 VLA_GEMV_U8=0");
+    for other in ["vla-bench", "vla", "python3", "compute-sanitizer"] {
+        assert!(s.calls_of(other).is_empty(), "{other} outside PHASES: {:#?}", s.calls);
+    }
+    s.assert_out(&["summary.txt", "tests.log", "timing.md"]);
+}
