@@ -8,8 +8,8 @@
 //!   kernel stretched by in/out on downscale, weights normalised in f32, rows gathered first into an f32
 //!   intermediate, then columns) and rounds half to even and clamps like the eval script. It is written
 //!   from a description of TF's kernel, uses the platform `sinf`, and cannot reproduce TF's exact
-//!   summation / contraction, so it is **not bit-exact** against TF (measured against TF 2.22.0 CPU:
-//!   0 to 3 bytes of a 224x224x3 output one level off; gathering columns first instead was just as
+//!   summation / contraction, so it is **not bit-exact** against TF (measured against TF 2.22.0 and
+//!   2.15.0 CPU: 0 to 3 bytes of a 224x224x3 output one level off; gathering columns first instead was just as
 //!   close, so the pass order could not be confirmed from outputs);
 //! * the JPEG encode/decode that the eval script applies before resizing is **not reproduced**;
 //! * [`tf_center_crop_and_resize`] reproduces TF's CPU `crop_and_resize` bilinear arithmetic in f32
@@ -410,7 +410,8 @@ mod tests {
     }
 }
 
-/// Opt-in parity check against TensorFlow (not run by default: TF is a large install). Run with
+/// Parity check against TensorFlow, ignored by a plain `cargo test` (TF is a 1.3 GB install); `.ci/run`
+/// sets up `tensorflow-cpu==2.15.0` in a venv of its own and runs it. By hand:
 /// `VLA_REF_TF_PYTHON=/path/to/python-with-tensorflow cargo test -p vla-runtime image_libero_tf -- --ignored`.
 #[cfg(test)]
 mod tf_parity {
@@ -443,7 +444,7 @@ print(tf.__version__)
 "#;
 
     #[test]
-    #[ignore = "needs VLA_REF_TF_PYTHON (a Python with tensorflow)"]
+    #[ignore = "needs VLA_REF_TF_PYTHON, a Python with tensorflow-cpu 2.15.0: .ci/run sets one up and runs it"]
     fn image_libero_tf_parity() {
         let py = std::env::var("VLA_REF_TF_PYTHON").expect("set VLA_REF_TF_PYTHON to a Python with tensorflow");
         let mut rng = Rng::from_env_or_time("image_libero_tf_parity");
