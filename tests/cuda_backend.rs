@@ -263,29 +263,43 @@ fn linear_bf16_rounding_stays_within_bf16_tolerance() {
 /// The dual product (SiLU(gate) ⊙ up) on the tile `g` has been forced to, against the CPU on the
 /// same bf16-rounded input.
 fn check_dual_tile(g: &Cuda, rng: &mut Rng, tile: &str, rows: usize, f: usize, k: usize) {
-    let cpu = Cpu;
     let x = rng.vec(rows * k, 1.0);
     let (gw, uw) = (rng.vec_bf16(f * k, 0.06), rng.vec_bf16(f * k, 0.06));
     let xr: Vec<f32> = x.iter().map(|&v| bf(v)).collect();
+    check_gate_up(g, (rows, f, k), &x, &xr, &gw, &uw, &format!("{tile} dual rows {rows} F {f} K {k}"));
+}
+
+/// SiLU(gate) ⊙ up of `x` (`rows × k`) on the GPU against the CPU's of `xr` (`x` as the GPU
+/// rounds it, where it does), weights `f × k`.
+fn check_gate_up(
+    g: &Cuda,
+    (rows, f, k): (usize, usize, usize),
+    x: &[f32],
+    xr: &[f32],
+    gw: &[f32],
+    uw: &[f32],
+    what: &str,
+) {
+    let cpu = Cpu;
     let mut want = vec![0.0; rows * f];
     cpu.gate_up_silu(
-        &xr,
+        &xr.to_vec(),
         rows,
-        &cpu.matrix_from_f32(&gw, f, k).unwrap(),
-        &cpu.matrix_from_f32(&uw, f, k).unwrap(),
+        &cpu.matrix_from_f32(gw, f, k).unwrap(),
+        &cpu.matrix_from_f32(uw, f, k).unwrap(),
         &mut want,
     )
     .unwrap();
     let mut og = poisoned(g, rows * f);
     g.gate_up_silu(
-        &upload(g, &x),
+        &upload(g, x),
         rows,
-        &g.matrix_from_f32(&gw, f, k).unwrap(),
-        &g.matrix_from_f32(&uw, f, k).unwrap(),
+        &g.matrix_from_f32(gw, f, k).unwrap(),
+        &g.matrix_from_f32(uw, f, k).unwrap(),
         &mut og,
     )
     .unwrap();
-    assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("{tile} dual rows {rows} F {f} K {k}"));
+    assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, what);
 }
 
 /// Every GEMM tile, forced, on shapes with ragged M/N/K edges and with split-K, plain and dual
@@ -358,7 +372,6 @@ fn cluster_gemm_tiles_match_cpu() {
 fn gate_up_silu_matches_cpu() {
     let g = gpu();
     let mut rng = Rng::new(3);
-    let cpu = Cpu;
     for &(rows, f, k) in
         &[(1, 344, 128), (1, 200, 128), (5, 256, 128), (9, 344, 128), (280, 344, 128), (64, 200, 200), (33, 1000, 256)]
     {
@@ -366,25 +379,7 @@ fn gate_up_silu_matches_cpu() {
         let gw = rng.vec_bf16(f * k, 1.0 / (k as f32).sqrt());
         let uw = rng.vec_bf16(f * k, 1.0 / (k as f32).sqrt());
         let xr: Vec<f32> = if rows > 8 { x.iter().map(|&v| bf(v)).collect() } else { x.clone() };
-        let mut want = vec![0.0; rows * f];
-        cpu.gate_up_silu(
-            &xr,
-            rows,
-            &cpu.matrix_from_f32(&gw, f, k).unwrap(),
-            &cpu.matrix_from_f32(&uw, f, k).unwrap(),
-            &mut want,
-        )
-        .unwrap();
-        let mut og = poisoned(g, rows * f);
-        g.gate_up_silu(
-            &upload(g, &x),
-            rows,
-            &g.matrix_from_f32(&gw, f, k).unwrap(),
-            &g.matrix_from_f32(&uw, f, k).unwrap(),
-            &mut og,
-        )
-        .unwrap();
-        assert_close(&g.read(&og, 0, rows * f).unwrap(), &want, 1e-4, &format!("gate_up_silu rows {rows} F {f} K {k}"));
+        check_gate_up(g, (rows, f, k), &x, &xr, &gw, &uw, &format!("gate_up_silu rows {rows} F {f} K {k}"));
     }
 }
 

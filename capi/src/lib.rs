@@ -25,7 +25,7 @@
 use std::cell::RefCell;
 use std::ffi::{c_char, c_int, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::Mutex;
+use std::sync::{Mutex, MutexGuard};
 
 use vla_runtime::image::{PixelFormat, RgbImage};
 use vla_runtime::{Device, Error, Policy, PolicyOptions};
@@ -174,6 +174,25 @@ pub unsafe extern "C" fn vla_policy_load(
     })
 }
 
+/// The instruction argument: NULL is a null pointer, anything else that is not UTF-8 a bad
+/// instruction.
+///
+/// # Safety
+/// `p` NULL or NUL-terminated.
+unsafe fn instruction_arg<'a>(p: *const c_char) -> Result<&'a str, Failure> {
+    str_arg(p, "instruction").map_err(|(s, m)| {
+        (if s == vla_status::VLA_ERR_INVALID_ARGUMENT { vla_status::VLA_ERR_INSTRUCTION } else { s }, m)
+    })
+}
+
+/// The policy behind a handle; a panic in an earlier call does not lock it out.
+///
+/// # Safety
+/// `policy` non-NULL, from [`vla_policy_load`] and not yet freed.
+unsafe fn lock<'a>(policy: *mut vla_policy) -> MutexGuard<'a, Policy> {
+    (*policy).inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// Predicts one action. `rgb` holds `height` rows of `width` pixels in `encoding`, rows `stride`
 /// bytes apart (0: tightly packed); the buffer must hold at least `stride * (height - 1) +
 /// width * bytes_per_pixel` bytes. `instruction` is UTF-8. On failure `*out` is zeroed.
@@ -204,9 +223,7 @@ pub unsafe extern "C" fn vla_policy_predict(
         if rgb.is_null() {
             return Err(null("rgb"));
         }
-        let instruction = str_arg(instruction, "instruction").map_err(|(s, m)| {
-            (if s == vla_status::VLA_ERR_INVALID_ARGUMENT { vla_status::VLA_ERR_INSTRUCTION } else { s }, m)
-        })?;
+        let instruction = instruction_arg(instruction)?;
         let format = pixel_format(encoding).ok_or_else(|| {
             (
                 vla_status::VLA_ERR_BAD_ENCODING,
@@ -230,9 +247,8 @@ pub unsafe extern "C" fn vla_policy_predict(
         let len = stride * (height as usize - 1) + row;
         let data = std::slice::from_raw_parts(rgb, len);
         let image = RgbImage::from_raw(width, height, format, stride, data).map_err(|e| image_err(e.to_string()))?;
-        let p = &*policy;
-        let mut guard = p.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-        let action = guard.predict(&image, instruction).map_err(|e| match e {
+        let mut policy = lock(policy);
+        let action = policy.predict(&image, instruction).map_err(|e| match e {
             Error::Image(_) => (vla_status::VLA_ERR_IMAGE, e.to_string()),
             Error::Input(_) => (vla_status::VLA_ERR_INSTRUCTION, e.to_string()),
             _ => (vla_status::VLA_ERR_INFERENCE, e.to_string()),
@@ -273,12 +289,9 @@ pub unsafe extern "C" fn vla_policy_warm_up(
         if policy.is_null() {
             return Err(null("policy"));
         }
-        let instruction = str_arg(instruction, "instruction").map_err(|(s, m)| {
-            (if s == vla_status::VLA_ERR_INVALID_ARGUMENT { vla_status::VLA_ERR_INSTRUCTION } else { s }, m)
-        })?;
-        let p = &*policy;
-        let mut guard = p.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-        let took = guard.warm_up(instruction).map_err(|e| match e {
+        let instruction = instruction_arg(instruction)?;
+        let mut policy = lock(policy);
+        let took = policy.warm_up(instruction).map_err(|e| match e {
             Error::Input(_) => (vla_status::VLA_ERR_INSTRUCTION, e.to_string()),
             _ => (vla_status::VLA_ERR_INFERENCE, e.to_string()),
         })?;

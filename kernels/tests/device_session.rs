@@ -74,6 +74,11 @@ impl Session {
         self.calls.iter().map(String::as_str).filter(|c| c.starts_with(&format!("{stub} "))).collect()
     }
 
+    /// The 7B timing runs of the GPU test binary.
+    fn timings(&self) -> Vec<&str> {
+        self.calls_of("cuda_backend").into_iter().filter(|c| c.contains("--ignored")).collect()
+    }
+
     fn assert_summary(&self, needle: &str) {
         assert!(self.summary.contains(needle), "summary.txt lacks {needle:?}:\n{}", self.summary);
     }
@@ -159,7 +164,7 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     s.assert_summary("attention prefill µs: unsplit 29.3, split 21.0 -> VLA_ATTN_SPLIT=1");
 
     // Every launch variant timed, all with the cluster tiles that passed their test.
-    let timings: Vec<&str> = s.calls_of("cuda_backend").into_iter().filter(|c| c.contains("--ignored")).collect();
+    let timings = s.timings();
     assert_eq!(timings.len(), 4, "{timings:#?}");
     for (pdl, u8) in [("0", "0"), ("1", "0"), ("0", "1"), ("1", "1")] {
         let want = format!("PDL={pdl} U8={u8} CLUSTER=1 ");
@@ -205,7 +210,7 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
     s.assert_summary("fastest: VLA_PDL=0 VLA_GEMV_U8=1 (5.20 ms per graph step)");
     // The split is faster, but its test panicked.
     s.assert_summary("-> VLA_ATTN_SPLIT=0");
-    let timings: Vec<&str> = s.calls_of("cuda_backend").into_iter().filter(|c| c.contains("--ignored")).collect();
+    let timings = s.timings();
     assert_eq!(timings.len(), 2, "{timings:#?}");
     assert!(timings.iter().all(|c| c.contains("PDL=0 ") && c.contains("CLUSTER= ") && c.contains("ROPE=0 ")));
     for t in s.calls_of("vla-bench") {
@@ -249,7 +254,7 @@ fn a_second_call_runs_only_its_phases_with_the_knobs_given() {
 fn a_short_limit_keeps_the_tests_one_timing_and_memcheck() {
     let s = run_session("short", &[("LIMIT", "150"), ("STUB_MS_00", "5.93"), ("STUB_MS_10", "1.00")]);
     s.assert_summary("tests rc 0");
-    let timings: Vec<&str> = s.calls_of("cuda_backend").into_iter().filter(|c| c.contains("--ignored")).collect();
+    let timings = s.timings();
     assert_eq!(timings.len(), 1, "only the plain variant fits: {timings:#?}");
     s.assert_summary("fastest: VLA_PDL=0 VLA_GEMV_U8=0");
     assert!(s.calls_of("vla-bench").is_empty(), "no time for a table");
@@ -265,7 +270,7 @@ fn tests_and_timing_only_when_little_device_time_is_left() {
     );
     s.assert_summary("tests rc 0");
     s.assert_summary("cluster tiles rc 0");
-    let timings: Vec<&str> = s.calls_of("cuda_backend").into_iter().filter(|c| c.contains("--ignored")).collect();
+    let timings = s.timings();
     assert_eq!(timings.len(), 1, "only the plain variant fits: {timings:#?}");
     s.assert_summary("fastest: VLA_PDL=0 VLA_GEMV_U8=0");
     for other in ["vla-bench", "vla", "python3", "compute-sanitizer"] {

@@ -512,7 +512,8 @@ fn request_response_against_python_iceoryx2() {
         let (manifest, bases) = write_manifest(iso);
         let mut server = ServerProc::start(iso, 500, Some("pick up the black bowl"));
 
-        // 1. Every encoding, exact actions (after a warm-up, which must change none of them); every malformed case answered with its status.
+        // 1. Every encoding, exact actions (after a warm-up, which must change none of them); every
+        // malformed case answered with its status.
         let results = iso.dir.path().join("client.json");
         let mut c = iso.peer("client", Some(&manifest));
         c.arg("--out").arg(&results);
