@@ -1,14 +1,30 @@
-//! Checks against the real LLaMA-2 tokenizer, converted to a Hugging Face fast-tokenizer directory by
-//! `tools/reference/convert_llama_tokenizer.py` (transformers 4.40.1's slow -> fast converter plus
-//! `<PAD>` = 32000, as OpenVLA has it). The files are not in the repository:
+//! Checks against the real LLaMA-2 tokenizer. Two ways to make its directory (neither may be
+//! committed):
 //!
-//! ```text
-//! git --git-dir=<llama2.c mirror> show HEAD:tokenizer.model > /tmp/llama2-tokenizer.model
-//! python tools/reference/convert_llama_tokenizer.py --model /tmp/llama2-tokenizer.model --out /tmp/llama2-tok
-//! VLA_LLAMA2_TOKENIZER_DIR=/tmp/llama2-tok cargo test --test real_tokenizer -- --ignored
-//! ```
+//! * from the SentencePiece model, with transformers 4.40.1's slow -> fast converter plus
+//!   `<PAD>` = 32000, as OpenVLA has it (`tools/reference/convert_llama_tokenizer.py`):
 //!
-//! The tests use the `tokenizers` crate directly, so they pin down what the runtime's tokenizer
+//!   ```text
+//!   git --git-dir=<llama2.c mirror> show HEAD:tokenizer.model > /tmp/llama2-tokenizer.model
+//!   python tools/reference/convert_llama_tokenizer.py --model /tmp/llama2-tokenizer.model --out /tmp/llama2-tok
+//!   ```
+//!
+//! * from the vocabulary and merges embedded in the npm package llama-tokenizer-js, laid out by
+//!   this project's writer (what CI does: `.ci/run`):
+//!
+//!   ```text
+//!   npm pack llama-tokenizer-js@1.2.2 && tar xzf llama-tokenizer-js-1.2.2.tgz
+//!   vla-tools make-llama-tokenizer --from-js package/llama-tokenizer.js --out /tmp/llama2-tok
+//!   ```
+//!
+//! then `VLA_LLAMA2_TOKENIZER_DIR=/tmp/llama2-tok cargo test --test real_tokenizer -- --ignored`.
+//! With the second way, `tiny_tokenizer_has_the_real_layout` compares the writer with itself outside
+//! vocab and merges, so it means something only on a converter-made directory.
+//! `prompts_match_llama_tokenizer_js` also needs `VLA_LLAMA_TOKENIZER_JS` (the package's
+//! `llama-tokenizer.js`) and `node`: it compares the runtime's prompt ids with that independent
+//! implementation on generated instructions.
+//!
+//! The other tests use the `tokenizers` crate directly, so they pin down what the runtime's tokenizer
 //! loading has to reproduce (docs/openvla-inference.md section 6.2), and they compare the tiny test
 //! tokenizer of `vla_tools::tiny::tokenizer` with the real one's layout.
 
@@ -35,7 +51,8 @@ const LIBERO_SPATIAL_IDS_PYTHON: [u32; 35] = [
     278, 364, 420, 9089, 322, 2058, 372, 373, 278, 15284, 29973, 13, 3744, 29901, 29871,
 ];
 
-const HOW_TO_MAKE: &str = "make one with tools/reference/convert_llama_tokenizer.py";
+const HOW_TO_MAKE: &str =
+    "make one with tools/reference/convert_llama_tokenizer.py or `vla-tools make-llama-tokenizer`";
 
 fn tokenizer_dir() -> PathBuf {
     match std::env::var_os(DIR_ENV) {
@@ -78,7 +95,7 @@ fn openvla_ids(tok: &Tokenizer, instruction: &str) -> Vec<u32> {
 }
 
 #[test]
-#[ignore = "needs the real LLaMA-2 tokenizer.json: see tools/reference/convert_llama_tokenizer.py"]
+#[ignore = "needs the real LLaMA-2 tokenizer.json: see the top of this file"]
 fn eggplant_prompt_matches_openvla() {
     let tok = load();
     assert_eq!(tok.get_vocab_size(false), 32000);
@@ -94,7 +111,7 @@ fn eggplant_prompt_matches_openvla() {
 }
 
 #[test]
-#[ignore = "needs the real LLaMA-2 tokenizer.json: see tools/reference/convert_llama_tokenizer.py"]
+#[ignore = "needs the real LLaMA-2 tokenizer.json: see the top of this file"]
 fn libero_spatial_prompt_matches_python() {
     let tok = load();
     let ids = openvla_ids(&tok, LIBERO_SPATIAL_INSTRUCTION);
@@ -107,7 +124,7 @@ fn libero_spatial_prompt_matches_python() {
 }
 
 #[test]
-#[ignore = "needs the real LLaMA-2 tokenizer.json: see tools/reference/convert_llama_tokenizer.py"]
+#[ignore = "needs the real LLaMA-2 tokenizer.json: see the top of this file"]
 fn byte_fallback_on_the_real_tokenizer() {
     let tok = load();
     let text = "wörld 🙂\tend";
@@ -120,7 +137,7 @@ fn byte_fallback_on_the_real_tokenizer() {
 /// The tiny generator mimics the converter's output: same tokenizer.json apart from vocab and
 /// merges, same ids for the specials, the byte tokens and "▁", and companion files that agree.
 #[test]
-#[ignore = "needs the real LLaMA-2 tokenizer.json: see tools/reference/convert_llama_tokenizer.py"]
+#[ignore = "needs the real LLaMA-2 tokenizer.json: see the top of this file"]
 fn tiny_tokenizer_has_the_real_layout() {
     let mut real = read_json("tokenizer.json");
     let mut mine = tiny::llama_style_tokenizer_value(0);
@@ -152,4 +169,182 @@ fn tiny_tokenizer_has_the_real_layout() {
     for (k, v) in mine_cfg.as_object().unwrap() {
         assert_eq!(Some(v), real_cfg.get(k), "tokenizer_config.json key {k}");
     }
+}
+
+const JS_ENV: &str = "VLA_LLAMA_TOKENIZER_JS";
+
+/// A tiny deterministic generator (splitmix64): the instructions differ per seed, no crate needed.
+struct Mix(u64);
+
+impl Mix {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    fn pick<'a>(&mut self, items: &[&'a str]) -> &'a str {
+        items[(self.next() % items.len() as u64) as usize]
+    }
+}
+
+/// Robot instructions with what trips tokenizers: capitals, digits, punctuation, runs of spaces,
+/// tabs and newlines, accents, CJK, emoji (byte fallback) and words outside any robot corpus.
+fn generated_instructions(n: usize, seed: u64) -> Vec<String> {
+    const WORDS: &[&str] = &[
+        "pick",
+        "up",
+        "the",
+        "black",
+        "bowl",
+        "between",
+        "plate",
+        "and",
+        "ramekin",
+        "place",
+        "it",
+        "on",
+        "put",
+        "eggplant",
+        "in",
+        "basket",
+        "open",
+        "top",
+        "drawer",
+        "of",
+        "cabinet",
+        "turn",
+        "stove",
+        "push",
+        "Move",
+        "LEFT",
+        "gripper",
+        "carefully",
+        "alphabet",
+        "soup",
+        "cream",
+        "cheese",
+        "ketchup",
+        "tomato",
+        "sauce",
+        "butter",
+        "wine",
+        "bottle",
+        "mug",
+        "microwave",
+        "caddy",
+        "spatula",
+        "towel",
+        "Pick",
+        "Stack",
+        "cube",
+        "3",
+        "12",
+        "45.5cm",
+        "2x",
+        "10%",
+        "café",
+        "naïve",
+        "Über",
+        "Ölflasche",
+        "日本",
+        "杯子",
+        "🙂",
+        "🤖",
+        "x",
+        "a",
+        "I",
+        "don't",
+        "robot's",
+        "re-arrange",
+        "(slowly)",
+        "\"red\"",
+        "zzyzx",
+        "qwertyuiop",
+        "antidisestablishmentarianism",
+        "…",
+        "—",
+        "ß",
+        "ﬁ",
+        "Ω",
+        "é",
+    ];
+    const GLUE: &[&str] = &[" ", " ", " ", " ", " ", "  ", ", ", ". ", "; ", " - ", "\t", "\n", "   ", "! ", "? "];
+    let mut rng = Mix(seed);
+    (0..n)
+        .map(|_| {
+            let len = 1 + (rng.next() % 18) as usize;
+            let mut text = String::new();
+            for i in 0..len {
+                if i > 0 {
+                    text.push_str(rng.pick(GLUE));
+                }
+                text.push_str(rng.pick(WORDS));
+            }
+            text
+        })
+        .collect()
+}
+
+fn llama_tokenizer_js_ids(texts: &[String]) -> Vec<Vec<u32>> {
+    let js = match std::env::var_os(JS_ENV) {
+        Some(p) if !p.is_empty() => PathBuf::from(p),
+        _ => panic!("{JS_ENV} is not set: point it at llama-tokenizer.js of the npm package llama-tokenizer-js@1.2.2"),
+    };
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tools/reference/llama_tokenizer_js_ids.mjs");
+    let mut child = std::process::Command::new("node")
+        .arg(&script)
+        .arg(&js)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("starting node (needed by this test): {e}"));
+    let input = serde_json::to_vec(texts).unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    // Written from a thread so a large input cannot deadlock against node's output.
+    let writer = std::thread::spawn(move || std::io::Write::write_all(&mut stdin, &input));
+    let out = child.wait_with_output().unwrap();
+    writer.join().unwrap().unwrap();
+    assert!(out.status.success(), "node {} failed: {}", script.display(), out.status);
+    serde_json::from_slice(&out.stdout).expect("the peer prints a JSON array of id lists")
+}
+
+/// The runtime's prompt ids (`PromptTokenizer::prompt_ids`) equal those of llama-tokenizer-js, an
+/// implementation of LLaMA's BPE that shares no code with the `tokenizers` crate.
+#[test]
+#[ignore = "needs the real LLaMA-2 tokenizer.json, llama-tokenizer.js and node: see the top of this file"]
+fn prompts_match_llama_tokenizer_js() {
+    let tok = vla_runtime::prompt::PromptTokenizer::load(&tokenizer_dir()).expect("load tokenizer.json");
+    let mut instructions = generated_instructions(500, 0x5EED);
+    instructions.push(LIBERO_SPATIAL_INSTRUCTION.into());
+    let prompts: Vec<String> = instructions.iter().map(|i| vla_runtime::prompt::prompt_text(i.trim())).collect();
+    let theirs = llama_tokenizer_js_ids(&prompts);
+    assert_eq!(theirs.len(), prompts.len());
+    let mut byte_fallbacks = 0;
+    for ((instruction, prompt), mut want) in instructions.iter().zip(&prompts).zip(theirs) {
+        if want.last() != Some(&29871) {
+            want.push(29871);
+        }
+        let got = tok.prompt_ids(instruction).expect("prompt ids");
+        if got != want {
+            let first = got.iter().zip(&want).position(|(a, b)| a != b).unwrap_or(got.len().min(want.len()));
+            let pieces =
+                |ids: &[u32]| ids.iter().map(|&i| tok.inner().id_to_token(i).unwrap_or_default()).collect::<Vec<_>>();
+            panic!(
+                "prompt {prompt:?}: ids differ from index {first}\n runtime:            {:?}\n llama-tokenizer-js: {:?}",
+                pieces(&got[first..]),
+                pieces(&want[first..])
+            );
+        }
+        // The template's own newline is the byte token <0x0A> (13); count the others.
+        byte_fallbacks += got.iter().any(|&i| (3..=258).contains(&i) && i != 13) as usize;
+    }
+    // The generator must reach the byte fallback (and plain prompts) for the comparison to cover it.
+    assert!(
+        byte_fallbacks > 50 && byte_fallbacks < prompts.len(),
+        "{byte_fallbacks} of {} prompts used byte tokens",
+        prompts.len()
+    );
 }

@@ -16,6 +16,8 @@ pub enum Error {
     },
     #[error("{path}: writing safetensors: {msg}")]
     Write { path: PathBuf, msg: String },
+    #[error("{path}: {msg}")]
+    Vocab { path: PathBuf, msg: String },
     #[error("{0}")]
     Usage(String),
 }

@@ -6,6 +6,7 @@ pub mod bench;
 pub mod error;
 pub mod init;
 pub mod inspect;
+pub mod llama_vocab;
 pub mod logging;
 pub mod prune;
 pub mod sample;

@@ -1,5 +1,6 @@
 //! The command lines, run as a user would: `vla inspect`, `vla run --json`, `vla demo` (with its DWIP part),
-//! `vla-tools make-tiny`, `vla-prune dwip` (a recipe it cannot run), `vla run --device cuda` without a GPU.
+//! `vla-tools make-tiny` and `make-llama-tokenizer`, `vla-prune dwip` (a recipe it cannot run),
+//! `vla run --device cuda` without a GPU.
 
 use std::path::Path;
 use std::process::Command;
@@ -138,6 +139,29 @@ fn run_on_a_missing_gpu_is_a_clean_error() {
             "--features cuda"
         };
         assert!(err.contains(want), "{dev}: {err}");
+    }
+}
+
+/// `vla-tools make-llama-tokenizer` on a missing or foreign file: a clear error naming the file (and
+/// the constant it looked for), exit 1, no panic, nothing written.
+#[test]
+fn make_llama_tokenizer_rejects_a_foreign_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let foreign = tmp.path().join("other.js");
+    std::fs::write(&foreign, "export default {}\n").unwrap();
+    let out_dir = tmp.path().join("tok");
+    for (input, want) in [(tmp.path().join("missing.js"), "missing.js"), (foreign, "llama_vocab_base64")] {
+        let out = Command::new(env!("CARGO_BIN_EXE_vla-tools"))
+            .args(["make-llama-tokenizer", "--from-js"])
+            .arg(&input)
+            .arg("--out")
+            .arg(&out_dir)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert!(!err.contains("panicked") && err.contains(want), "{err}");
+        assert!(!out_dir.exists(), "nothing is written on an error");
     }
 }
 

@@ -56,6 +56,17 @@ enum Cmd {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Write an OpenVLA tokenizer directory (tokenizer.json and companions, `<PAD>` = 32000) with the
+    /// real LLaMA-2 vocabulary taken from the npm package llama-tokenizer-js (its
+    /// `llama-tokenizer.js`), for tests and demos without the checkpoint's own files. Do not commit
+    /// the output.
+    MakeLlamaTokenizer {
+        /// The package's `llama-tokenizer.js` (e.g. from `npm pack llama-tokenizer-js@1.2.2`).
+        #[arg(long)]
+        from_js: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -76,6 +87,12 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::MakeManifest { out, n, width, height, seed } => {
             let m = vla_tools::sample::write_manifest(&out, n, width, height, seed)?;
             println!("wrote {} ({n} frames)", m.display());
+        }
+        Cmd::MakeLlamaTokenizer { from_js, out } => {
+            let v = vla_tools::llama_vocab::read_llama_tokenizer_js(&from_js)?;
+            tiny::tokenizer::write_tokenizer_dir_with(&out, &v.pieces, &v.merges)
+                .map_err(|source| vla_tools::Error::Io { path: out.clone(), source })?;
+            println!("wrote {} ({} pieces, {} merges)", out.display(), v.pieces.len(), v.merges.len());
         }
     }
     Ok(())

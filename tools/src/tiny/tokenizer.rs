@@ -480,7 +480,7 @@ fn template_piece(kind: &str, id: &str, type_id: u64) -> J {
     obj(vec![(kind, obj(vec![("id", s(id)), ("type_id", J::U(type_id))]))])
 }
 
-fn tokenizer_json_tree(vocab: &TinyVocab, format: MergesFormat) -> J {
+fn tokenizer_json_tree(pieces: &[String], merges: &[(String, String)], format: MergesFormat) -> J {
     let added_tokens = SPECIAL_TOKENS
         .iter()
         .map(|&(id, content)| {
@@ -549,10 +549,9 @@ fn tokenizer_json_tree(vocab: &TinyVocab, format: MergesFormat) -> J {
             ]),
         ),
     ]);
-    let vocab_map = J::O(vocab.pieces.iter().enumerate().map(|(i, p)| (p.clone(), J::U(i as u64))).collect());
+    let vocab_map = J::O(pieces.iter().enumerate().map(|(i, p)| (p.clone(), J::U(i as u64))).collect());
     let merges = J::A(
-        vocab
-            .merges
+        merges
             .iter()
             .map(|(a, b)| match format {
                 MergesFormat::Strings => J::S(format!("{a} {b}")),
@@ -593,7 +592,8 @@ pub fn llama_style_tokenizer_json(seed: u64) -> String {
 
 /// The tokenizer.json for `seed` with the chosen merges format.
 pub fn llama_style_tokenizer_json_with(seed: u64, format: MergesFormat) -> String {
-    pretty(&tokenizer_json_tree(&build_vocab(seed), format))
+    let vocab = build_vocab(seed);
+    pretty(&tokenizer_json_tree(&vocab.pieces, &vocab.merges, format))
 }
 
 /// The tokenizer.json for `seed` as a `serde_json::Value` (object keys sorted; the string form keeps
@@ -664,8 +664,16 @@ pub fn added_tokens_json() -> String {
 /// `added_tokens.json` into `dir` (created if missing): a directory `AutoTokenizer.from_pretrained`
 /// loads as a `LlamaTokenizerFast`.
 pub fn write_tokenizer_dir(dir: &Path, seed: u64) -> std::io::Result<()> {
+    let vocab = build_vocab(seed);
+    write_tokenizer_dir_with(dir, &vocab.pieces, &vocab.merges)
+}
+
+/// [`write_tokenizer_dir`] with a vocabulary of the caller's (`pieces[id]`, merges in rank order), e.g.
+/// the real LLaMA-2 one from [`crate::llama_vocab`].
+pub fn write_tokenizer_dir_with(dir: &Path, pieces: &[String], merges: &[(String, String)]) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
-    std::fs::write(dir.join("tokenizer.json"), llama_style_tokenizer_json(seed))?;
+    let json = pretty(&tokenizer_json_tree(pieces, merges, MergesFormat::Strings));
+    std::fs::write(dir.join("tokenizer.json"), json)?;
     std::fs::write(dir.join("tokenizer_config.json"), tokenizer_config_json())?;
     std::fs::write(dir.join("special_tokens_map.json"), special_tokens_map_json())?;
     std::fs::write(dir.join("added_tokens.json"), added_tokens_json())?;
