@@ -30,6 +30,7 @@
 
 use std::path::PathBuf;
 use tokenizers::Tokenizer;
+use vla_runtime::rng::Rng;
 use vla_tools::tiny::tokenizer as tiny;
 
 const DIR_ENV: &str = "VLA_LLAMA2_TOKENIZER_DIR";
@@ -173,115 +174,30 @@ fn tiny_tokenizer_has_the_real_layout() {
 
 const JS_ENV: &str = "VLA_LLAMA_TOKENIZER_JS";
 
-/// A tiny deterministic generator (splitmix64): the instructions differ per seed, no crate needed.
-struct Mix(u64);
-
-impl Mix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    fn pick<'a>(&mut self, items: &[&'a str]) -> &'a str {
-        items[(self.next() % items.len() as u64) as usize]
-    }
-}
-
 /// Robot instructions with what trips tokenizers: capitals, digits, punctuation, runs of spaces,
 /// tabs and newlines, accents, CJK, emoji (byte fallback) and words outside any robot corpus.
-fn generated_instructions(n: usize, seed: u64) -> Vec<String> {
-    const WORDS: &[&str] = &[
-        "pick",
-        "up",
-        "the",
-        "black",
-        "bowl",
-        "between",
-        "plate",
-        "and",
-        "ramekin",
-        "place",
-        "it",
-        "on",
-        "put",
-        "eggplant",
-        "in",
-        "basket",
-        "open",
-        "top",
-        "drawer",
-        "of",
-        "cabinet",
-        "turn",
-        "stove",
-        "push",
-        "Move",
-        "LEFT",
-        "gripper",
-        "carefully",
-        "alphabet",
-        "soup",
-        "cream",
-        "cheese",
-        "ketchup",
-        "tomato",
-        "sauce",
-        "butter",
-        "wine",
-        "bottle",
-        "mug",
-        "microwave",
-        "caddy",
-        "spatula",
-        "towel",
-        "Pick",
-        "Stack",
-        "cube",
-        "3",
-        "12",
-        "45.5cm",
-        "2x",
-        "10%",
-        "café",
-        "naïve",
-        "Über",
-        "Ölflasche",
-        "日本",
-        "杯子",
-        "🙂",
-        "🤖",
-        "x",
-        "a",
-        "I",
-        "don't",
-        "robot's",
-        "re-arrange",
-        "(slowly)",
-        "\"red\"",
-        "zzyzx",
-        "qwertyuiop",
-        "antidisestablishmentarianism",
-        "…",
-        "—",
-        "ß",
-        "ﬁ",
-        "Ω",
-        "é",
-    ];
+fn generated_instructions(n: usize, rng: &mut Rng) -> Vec<String> {
+    // Split at spaces: no word holds one.
+    const WORDS: &str =
+        "pick up the black bowl between plate and ramekin place it on put eggplant in basket open top drawer \
+         of cabinet turn stove push Move LEFT gripper carefully alphabet soup cream cheese ketchup tomato \
+         sauce butter wine bottle mug microwave caddy spatula towel Pick Stack cube 3 12 45.5cm 2x 10% café \
+         naïve Über Ölflasche 日本 杯子 🙂 🤖 x a I don't robot's re-arrange (slowly) \"red\" zzyzx qwertyuiop \
+         antidisestablishmentarianism … — ß ﬁ Ω é";
+    let words: Vec<&str> = WORDS.split_whitespace().collect();
     const GLUE: &[&str] = &[" ", " ", " ", " ", " ", "  ", ", ", ". ", "; ", " - ", "\t", "\n", "   ", "! ", "? "];
-    let mut rng = Mix(seed);
+    fn pick<'a>(rng: &mut Rng, items: &[&'a str]) -> &'a str {
+        items[rng.range(0, items.len() as u32 - 1) as usize]
+    }
     (0..n)
         .map(|_| {
-            let len = 1 + (rng.next() % 18) as usize;
+            let len = rng.range(1, 18) as usize;
             let mut text = String::new();
             for i in 0..len {
                 if i > 0 {
-                    text.push_str(rng.pick(GLUE));
+                    text.push_str(pick(rng, GLUE));
                 }
-                text.push_str(rng.pick(WORDS));
+                text.push_str(pick(rng, &words));
             }
             text
         })
@@ -317,7 +233,8 @@ fn llama_tokenizer_js_ids(texts: &[String]) -> Vec<Vec<u32>> {
 #[ignore = "needs the real LLaMA-2 tokenizer.json, llama-tokenizer.js and node: see the top of this file"]
 fn prompts_match_llama_tokenizer_js() {
     let tok = vla_runtime::prompt::PromptTokenizer::load(&tokenizer_dir()).expect("load tokenizer.json");
-    let mut instructions = generated_instructions(500, 0x5EED);
+    // Fresh instructions each run (the seed is printed; VLA_TEST_SEED replays it).
+    let mut instructions = generated_instructions(500, &mut Rng::from_env_or_time("real_tokenizer"));
     instructions.push(LIBERO_SPATIAL_INSTRUCTION.into());
     let prompts: Vec<String> = instructions.iter().map(|i| vla_runtime::prompt::prompt_text(i.trim())).collect();
     let theirs = llama_tokenizer_js_ids(&prompts);
