@@ -44,7 +44,8 @@ impl std::str::FromStr for Device {
 pub struct PolicyOptions {
     /// Dataset whose statistics un-normalize the action; required when the model holds several.
     pub unnorm_key: Option<String>,
-    /// Apply the LIBERO eval-time image transform (180° rotation, 90 %-area center crop).
+    /// Apply the LIBERO eval-time image transform (180° rotation, JPEG round trip with feature `jpeg`,
+    /// resize to 224, 90 %-area center crop).
     pub libero_image: bool,
     /// Apply LIBERO's gripper post-processing (binarize to ±1, −1 = open).
     pub libero_gripper: bool,
@@ -211,7 +212,7 @@ impl Policy {
         let prompt_ids = self.tokenizer.prompt_ids(instruction)?;
         let frame;
         let img = if self.options.libero_image {
-            frame = image::libero_eval_transform(image);
+            frame = image::libero_eval_transform(image)?;
             &frame
         } else {
             image

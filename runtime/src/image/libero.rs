@@ -11,12 +11,14 @@
 //!   summation / contraction, so it is **not bit-exact** against TF (measured against TF 2.22.0 and
 //!   2.15.0 CPU: 0 to 3 bytes of a 224x224x3 output one level off; gathering columns first instead was just as
 //!   close, so the pass order could not be confirmed from outputs);
-//! * the JPEG encode/decode that the eval script applies before resizing is **not reproduced**;
+//! * the JPEG encode/decode that the eval script applies before resizing is exact with cargo feature
+//!   `jpeg` ([`super::tf_jpeg_round_trip`]) and skipped without it;
 //! * [`tf_center_crop_and_resize`] reproduces TF's CPU `crop_and_resize` bilinear arithmetic in f32
 //!   step by step, plus TF's `convert_image_dtype` rules (u8 -> f32 is `v * (1/255)`, f32 -> u8 is
 //!   `x * 255.5` then a saturating, truncating cast).
 
 use super::RgbImage;
+use crate::error::Result;
 
 /// Side of the image the LIBERO policies see.
 pub const LIBERO_SIZE: u32 = 224;
@@ -232,18 +234,38 @@ pub fn libero_center_crop(img: &RgbImage) -> RgbImage {
     tf_center_crop_and_resize(img, LIBERO_CROP_SCALE, LIBERO_SIZE, LIBERO_SIZE)
 }
 
-/// The full LIBERO eval-time transform of a raw `agentview_image` frame: rotate 180°, resize to
-/// 224x224 with TF-style Lanczos-3 when not already 224x224 (approximate; the eval's JPEG round trip
-/// is not reproduced), then the 90%-area centre crop. The result goes to [`super::pixel_values`],
-/// whose resize is then a no-op.
-pub fn libero_eval_transform(img: &RgbImage) -> RgbImage {
-    let rotated = rotate_180(img);
+/// The full LIBERO eval-time transform of a raw `agentview_image` frame: rotate 180°, the JPEG round
+/// trip (with feature `jpeg`; skipped without it, with a warning the first time), resize to 224x224
+/// with TF-style Lanczos-3 when not already 224x224 (approximate), then the 90%-area centre crop. The
+/// result goes to [`super::pixel_values`], whose resize is then a no-op.
+pub fn libero_eval_transform(img: &RgbImage) -> Result<RgbImage> {
+    let rotated = eval_jpeg(rotate_180(img))?;
     let sized = if (rotated.width, rotated.height) == (LIBERO_SIZE, LIBERO_SIZE) {
         rotated
     } else {
         resize_lanczos3_tf(&rotated, LIBERO_SIZE, LIBERO_SIZE)
     };
-    libero_center_crop(&sized)
+    Ok(libero_center_crop(&sized))
+}
+
+/// Whether [`libero_eval_transform`] reproduces the eval script's JPEG round trip (feature `jpeg`).
+pub const LIBERO_JPEG_ROUND_TRIP: bool = cfg!(feature = "jpeg");
+
+#[cfg(feature = "jpeg")]
+fn eval_jpeg(img: RgbImage) -> Result<RgbImage> {
+    super::tf_jpeg_round_trip(&img)
+}
+
+#[cfg(not(feature = "jpeg"))]
+fn eval_jpeg(img: RgbImage) -> Result<RgbImage> {
+    static WARNED: std::sync::Once = std::sync::Once::new();
+    WARNED.call_once(|| {
+        tracing::warn!(
+            "LIBERO image transform without the eval's JPEG round trip (build with feature `jpeg` for it): \
+             frames differ from the Python eval's by the JPEG artifacts"
+        )
+    });
+    Ok(img)
 }
 
 #[cfg(test)]
@@ -399,20 +421,24 @@ mod tests {
     #[test]
     fn image_libero_eval_transform_pipeline() {
         let mut rng = Rng::from_env_or_time("image_libero_pipeline");
-        // 224 input: no resize, so the transform is exactly crop(rotate(img)).
+        // 224 input: no resize, so the transform is exactly crop(jpeg(rotate(img))).
         let img = random_image(&mut rng, 224, 224);
-        assert_eq!(libero_eval_transform(&img), libero_center_crop(&rotate_180(&img)));
-        // 256 input (the LIBERO camera): rotate, Lanczos to 224, crop.
+        let jpeg_of_rotated = eval_jpeg(rotate_180(&img)).unwrap();
+        assert_eq!(jpeg_of_rotated != rotate_180(&img), LIBERO_JPEG_ROUND_TRIP);
+        assert_eq!(libero_eval_transform(&img).unwrap(), libero_center_crop(&jpeg_of_rotated));
+        // 256 input (the LIBERO camera): rotate, JPEG, Lanczos to 224, crop.
         let img = random_image(&mut rng, 256, 256);
-        let out = libero_eval_transform(&img);
-        assert_eq!(out, libero_center_crop(&resize_lanczos3_tf(&rotate_180(&img), 224, 224)));
+        let out = libero_eval_transform(&img).unwrap();
+        let want = libero_center_crop(&resize_lanczos3_tf(&eval_jpeg(rotate_180(&img)).unwrap(), 224, 224));
+        assert_eq!(out, want);
         assert_eq!((out.width, out.height), (224, 224));
     }
 }
 
 /// Parity check against TensorFlow, ignored by a plain `cargo test` (TF is a 1.3 GB install); `.ci/run`
-/// sets up `tensorflow-cpu==2.15.0` in a venv of its own and runs it. By hand:
-/// `VLA_REF_TF_PYTHON=/path/to/python-with-tensorflow cargo test -p vla-runtime image_libero_tf -- --ignored`.
+/// sets up `tensorflow-cpu==2.15.0` in a venv of its own and runs it, with feature `jpeg` so the JPEG
+/// round trip is compared too. By hand:
+/// `VLA_REF_TF_PYTHON=/path/to/python-with-tensorflow cargo test -p vla-runtime --features jpeg image_libero_tf -- --ignored`.
 #[cfg(test)]
 mod tf_parity {
     use super::*;
@@ -428,7 +454,9 @@ with open(sys.argv[1]) as f:
     cases = json.load(f)
 for c in cases:
     img = np.fromfile(c["src"], dtype=np.uint8).reshape(c["h"], c["w"], 3)
-    if c["op"] == "resize":
+    if c["op"] == "jpeg":  # the eval script's round trip, with TF's defaults
+        out = tf.io.decode_image(tf.image.encode_jpeg(img), expand_animations=False, dtype=tf.uint8)
+    elif c["op"] == "resize":
         out = tf.image.resize(img, (c["oh"], c["ow"]), method="lanczos3", antialias=True)
         out = tf.cast(tf.clip_by_value(tf.round(out), 0, 255), tf.uint8)
     else:  # the eval script's centre crop
@@ -457,6 +485,12 @@ print(tf.__version__)
         for _ in 0..3 {
             cases.push(("crop", random_image(&mut rng, 224, 224), 224, 224));
         }
+        if LIBERO_JPEG_ROUND_TRIP {
+            cases.push(("jpeg", random_image(&mut rng, 256, 256), 256, 256));
+            cases.push(("jpeg", random_image(&mut rng, 256, 256), 256, 256));
+            let (w, h) = (rng.range(1, 300), rng.range(1, 300));
+            cases.push(("jpeg", random_image(&mut rng, w, h), w, h));
+        }
         let mut manifest = Vec::new();
         for (i, (op, img, ow, oh)) in cases.iter().enumerate() {
             let src = dir.path().join(format!("in{i}.rgb"));
@@ -474,7 +508,11 @@ print(tf.__version__)
         let mut bad = Vec::new();
         for (i, (op, img, ow, oh)) in cases.iter().enumerate() {
             let want = std::fs::read(dir.path().join(format!("out{i}.rgb"))).unwrap();
-            let got = if *op == "resize" { resize_lanczos3_tf(img, *ow, *oh) } else { libero_center_crop(img) };
+            let got = match *op {
+                "resize" => resize_lanczos3_tf(img, *ow, *oh),
+                "jpeg" => eval_jpeg(img.clone()).unwrap(),
+                _ => libero_center_crop(img),
+            };
             assert_eq!(got.data.len(), want.len());
             let ndiff = got.data.iter().zip(&want).filter(|(a, b)| a != b).count();
             let maxd = got.data.iter().zip(&want).map(|(&a, &b)| (a as i32 - b as i32).abs()).max().unwrap_or(0);
@@ -485,8 +523,8 @@ print(tf.__version__)
                 want.len()
             );
             eprintln!("{line}");
-            // Crop: expected bit-exact. Resize: approximate, at most one level and rarely.
-            if (*op == "crop" && ndiff > 0) || maxd > 1 || ndiff * 1000 > want.len() {
+            // Crop and JPEG: expected bit-exact. Resize: approximate, at most one level and rarely.
+            if (*op != "resize" && ndiff > 0) || maxd > 1 || ndiff * 1000 > want.len() {
                 bad.push(line);
             }
         }

@@ -18,8 +18,10 @@
 //!   `image_libero_tf_parity` against TF 2.22.0 CPU: 0 to 3 of 150,528 bytes one level off per random
 //!   image, never more.)
 //! * The eval script's JPEG encode/decode round trip before that resize (`tf.image.encode_jpeg` /
-//!   `decode_image`) is **not reproduced** at all; feed frames that already went through it if you need
-//!   parity with the Python eval.
+//!   `decode_image`) is reproduced bit for bit by [`tf_jpeg_round_trip`] (libjpeg-turbo through cargo
+//!   feature `jpeg`; exact against tensorflow-cpu 2.15.0 in `image_libero_tf_parity`). Without the
+//!   feature [`libero_eval_transform`] skips it (and says so once): feed frames that already went
+//!   through it if you need parity with the Python eval.
 //! * The 90%-area centre crop (`tf.image.crop_and_resize`, bilinear, plus TF's `convert_image_dtype`
 //!   rules) follows TF's kernel in f32 operation by operation. It matched TF 2.22.0 CPU bit for bit on
 //!   random 224x224 images in that opt-in test, but another TF build could contract differently.
@@ -27,13 +29,17 @@
 //! Layout conventions: [`RgbImage`] is HWC, row-major, RGB8, tightly packed. Pixel values are CHW f32,
 //! one 3-channel block per vision tower, towers stacked along the channel axis (6x224x224 for OpenVLA).
 
+#[cfg(feature = "jpeg")]
+mod jpeg;
 mod libero;
 mod pil_resize;
 mod preprocess;
 
+#[cfg(feature = "jpeg")]
+pub use jpeg::{tf_jpeg_round_trip, TF_JPEG_QUALITY};
 pub use libero::{
     libero_center_crop, libero_eval_transform, resize_lanczos3_tf, rotate_180, tf_center_crop_and_resize,
-    LIBERO_CROP_SCALE, LIBERO_SIZE,
+    LIBERO_CROP_SCALE, LIBERO_JPEG_ROUND_TRIP, LIBERO_SIZE,
 };
 pub use pil_resize::{resize_bicubic_pil, resize_pil, PassOrder, PilFilter};
 pub use preprocess::{

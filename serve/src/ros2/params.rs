@@ -27,8 +27,8 @@ pub struct NodeParams {
     /// `cpu`, `cuda` or `cuda:N`.
     pub device: String,
     pub unnorm_key: Option<String>,
-    /// Apply OpenVLA's LIBERO evaluation transforms (180° image rotation + center crop, binarized
-    /// gripper).
+    /// Apply OpenVLA's LIBERO evaluation transforms (180° image rotation, JPEG round trip with feature
+    /// `jpeg`, center crop; binarized gripper).
     pub libero: bool,
     pub image_topic: String,
     pub instruction_topic: String,

@@ -38,7 +38,8 @@ enum Cmd {
         /// Dataset whose statistics un-normalize the action (required if the model has several).
         #[arg(long)]
         unnorm_key: Option<String>,
-        /// LIBERO eval conventions: 180° rotation + center crop of the image, ±1 gripper.
+        /// LIBERO eval conventions: 180° rotation, JPEG round trip (with feature `jpeg`), resize and
+        /// center crop of the image, ±1 gripper.
         #[arg(long)]
         libero: bool,
         /// cpu, cuda or cuda:N.

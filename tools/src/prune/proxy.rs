@@ -49,7 +49,7 @@ pub fn prepare(dir: &Path, calib: &CalibSet, frames: &[Frame]) -> Result<Vec<Pre
                 )));
             }
             let img = RgbImage::open(&f.image)?;
-            let img = if calib.libero_image { libero_eval_transform(&img) } else { img };
+            let img = if calib.libero_image { libero_eval_transform(&img)? } else { img };
             Ok(Prepared {
                 pixels: pixel_values(&img, &pre)?,
                 prompt: tok.prompt_ids(&f.instruction)?,
