@@ -452,21 +452,29 @@ import numpy as np
 import tensorflow as tf
 with open(sys.argv[1]) as f:
     cases = json.load(f)
+def jpeg(img):  # the eval script's round trip, with TF's defaults
+    return tf.io.decode_image(tf.image.encode_jpeg(img), expand_animations=False, dtype=tf.uint8)
+def resize(img, oh, ow):
+    out = tf.image.resize(img, (oh, ow), method="lanczos3", antialias=True)
+    return tf.cast(tf.clip_by_value(tf.round(out), 0, 255), tf.uint8)
+def crop(img):  # the eval script's centre crop
+    x = tf.image.convert_image_dtype(tf.convert_to_tensor(img), tf.float32)
+    s = tf.reshape(tf.clip_by_value(tf.sqrt(0.9), 0, 1), shape=(1,))
+    off = (1 - s) / 2
+    boxes = tf.stack([off, off, off + s, off + s], axis=1)
+    x = tf.image.crop_and_resize(x[None], boxes, tf.range(1), (224, 224))[0]
+    x = tf.clip_by_value(x, 0, 1)
+    return tf.image.convert_image_dtype(x, tf.uint8, saturate=True)
 for c in cases:
     img = np.fromfile(c["src"], dtype=np.uint8).reshape(c["h"], c["w"], 3)
-    if c["op"] == "jpeg":  # the eval script's round trip, with TF's defaults
-        out = tf.io.decode_image(tf.image.encode_jpeg(img), expand_animations=False, dtype=tf.uint8)
+    if c["op"] == "jpeg":
+        out = jpeg(img)
     elif c["op"] == "resize":
-        out = tf.image.resize(img, (c["oh"], c["ow"]), method="lanczos3", antialias=True)
-        out = tf.cast(tf.clip_by_value(tf.round(out), 0, 255), tf.uint8)
-    else:  # the eval script's centre crop
-        x = tf.image.convert_image_dtype(tf.convert_to_tensor(img), tf.float32)
-        s = tf.reshape(tf.clip_by_value(tf.sqrt(0.9), 0, 1), shape=(1,))
-        off = (1 - s) / 2
-        boxes = tf.stack([off, off, off + s, off + s], axis=1)
-        x = tf.image.crop_and_resize(x[None], boxes, tf.range(1), (224, 224))[0]
-        x = tf.clip_by_value(x, 0, 1)
-        out = tf.image.convert_image_dtype(x, tf.uint8, saturate=True)
+        out = resize(img, c["oh"], c["ow"])
+    elif c["op"] == "eval":  # the whole transform of a 256x256 agentview frame
+        out = crop(resize(jpeg(np.ascontiguousarray(img[::-1, ::-1])), 224, 224))
+    else:
+        out = crop(img)
     np.asarray(out, dtype=np.uint8).tofile(c["dst"])
 print(tf.__version__)
 "#;
@@ -490,6 +498,7 @@ print(tf.__version__)
             cases.push(("jpeg", random_image(&mut rng, 256, 256), 256, 256));
             let (w, h) = (rng.range(1, 300), rng.range(1, 300));
             cases.push(("jpeg", random_image(&mut rng, w, h), w, h));
+            cases.push(("eval", random_image(&mut rng, 256, 256), 224, 224));
         }
         let mut manifest = Vec::new();
         for (i, (op, img, ow, oh)) in cases.iter().enumerate() {
@@ -511,6 +520,7 @@ print(tf.__version__)
             let got = match *op {
                 "resize" => resize_lanczos3_tf(img, *ow, *oh),
                 "jpeg" => eval_jpeg(img.clone()).unwrap(),
+                "eval" => libero_eval_transform(img).unwrap(),
                 _ => libero_center_crop(img),
             };
             assert_eq!(got.data.len(), want.len());
@@ -523,8 +533,10 @@ print(tf.__version__)
                 want.len()
             );
             eprintln!("{line}");
-            // Crop and JPEG: expected bit-exact. Resize: approximate, at most one level and rarely.
-            if (*op != "resize" && ndiff > 0) || maxd > 1 || ndiff * 1000 > want.len() {
+            // Crop and JPEG: expected bit-exact. Resize, and the whole transform after it: approximate,
+            // at most one level and rarely.
+            let exact = *op == "crop" || *op == "jpeg";
+            if (exact && ndiff > 0) || maxd > 1 || ndiff * 1000 > want.len() {
                 bad.push(line);
             }
         }
