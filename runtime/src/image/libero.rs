@@ -1,6 +1,6 @@
 //! The LIBERO evaluation-time image transform of OpenVLA's `experiments/robot/libero` scripts
-//! (spec §3.3): rotate 180°, [JPEG round trip: not reproduced], TF Lanczos-3 resize to 224x224, then the
-//! 90%-area centre crop done with `tf.image.crop_and_resize`.
+//! (spec §3.3): rotate 180°, the JPEG round trip (feature `jpeg`), TF Lanczos-3 resize to 224x224,
+//! then the 90%-area centre crop done with `tf.image.crop_and_resize`.
 //!
 //! Exactness:
 //! * the rotation is exact;
@@ -12,7 +12,7 @@
 //!   2.15.0 CPU: 0 to 3 bytes of a 224x224x3 output one level off; gathering columns first instead was just as
 //!   close, so the pass order could not be confirmed from outputs);
 //! * the JPEG encode/decode that the eval script applies before resizing is exact with cargo feature
-//!   `jpeg` ([`super::tf_jpeg_round_trip`]) and skipped without it;
+//!   `jpeg` (`super::tf_jpeg_round_trip`; bit-exact against TF 2.15.0) and skipped without it;
 //! * [`tf_center_crop_and_resize`] reproduces TF's CPU `crop_and_resize` bilinear arithmetic in f32
 //!   step by step, plus TF's `convert_image_dtype` rules (u8 -> f32 is `v * (1/255)`, f32 -> u8 is
 //!   `x * 255.5` then a saturating, truncating cast).

@@ -14,17 +14,18 @@
 //! * [`libero_eval_transform`]'s resize (only when the frame is not already 224x224): a
 //!   re-implementation of TF's `scale_and_translate` Lanczos-3 with antialias in f32. The float
 //!   summation order, `sinf` and compiler contraction can differ from TF's build, so a pixel can land one
-//!   level off after rounding: it is **not bit-exact** against TF. (Measured once with the opt-in test
-//!   `image_libero_tf_parity` against TF 2.22.0 CPU: 0 to 3 of 150,528 bytes one level off per random
-//!   image, never more.)
-//! * The eval script's JPEG encode/decode round trip before that resize (`tf.image.encode_jpeg` /
-//!   `decode_image`) is reproduced bit for bit by [`tf_jpeg_round_trip`] (libjpeg-turbo through cargo
-//!   feature `jpeg`; exact against tensorflow-cpu 2.15.0 in `image_libero_tf_parity`). Without the
+//!   level off after rounding: it is **not bit-exact** against TF. (CI's `image_libero_tf_parity`
+//!   against tensorflow-cpu 2.15.0, as against 2.22.0 before: 0 to 3 of 150,528 bytes one level off
+//!   per random image, never more.)
+//!
+//! What is **exact** against TF (that test, each CI run):
+//! * the eval script's JPEG encode/decode round trip before that resize (`tf.image.encode_jpeg` /
+//!   `decode_image`), by `tf_jpeg_round_trip` (libjpeg-turbo, cargo feature `jpeg`). Without the
 //!   feature [`libero_eval_transform`] skips it (and says so once): feed frames that already went
-//!   through it if you need parity with the Python eval.
-//! * The 90%-area centre crop (`tf.image.crop_and_resize`, bilinear, plus TF's `convert_image_dtype`
-//!   rules) follows TF's kernel in f32 operation by operation. It matched TF 2.22.0 CPU bit for bit on
-//!   random 224x224 images in that opt-in test, but another TF build could contract differently.
+//!   through it if you need parity with the Python eval;
+//! * the 90%-area centre crop (`tf.image.crop_and_resize`, bilinear, plus TF's `convert_image_dtype`
+//!   rules), which follows TF's kernel in f32 operation by operation; another TF build could contract
+//!   differently.
 //!
 //! Layout conventions: [`RgbImage`] is HWC, row-major, RGB8, tightly packed. Pixel values are CHW f32,
 //! one 3-channel block per vision tower, towers stacked along the channel axis (6x224x224 for OpenVLA).
