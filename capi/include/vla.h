@@ -69,6 +69,16 @@ typedef struct vla_policy vla_policy;
 vla_status vla_policy_load(const char *model_dir, const char *device, const char *unnorm_key_or_null,
                            vla_policy **out);
 
+/* vla_policy_load_with_flags flag: OpenVLA's LIBERO eval conventions (180° rotation, JPEG round trip
+ * when the library was built with cargo feature `jpeg`, TF Lanczos resize and center crop of the
+ * frame; gripper binarized to ±1, -1 = open). A static library built with `jpeg` also needs
+ * -lturbojpeg. */
+#define VLA_LOAD_LIBERO 1u
+
+/* vla_policy_load with flags: 0 or VLA_LOAD_LIBERO; an unknown bit is VLA_ERR_INVALID_ARGUMENT. */
+vla_status vla_policy_load_with_flags(const char *model_dir, const char *device, const char *unnorm_key_or_null,
+                                      uint32_t flags, vla_policy **out);
+
 /* Predicts one action for one frame and one instruction (UTF-8, NUL-terminated).
  * rgb: height rows of width pixels in `encoding`, rows `stride` bytes apart (0: tightly packed);
  * the buffer must hold at least stride * (height - 1) + width * bytes_per_pixel bytes.

@@ -137,6 +137,11 @@ fn pixel_format(code: c_int) -> Option<PixelFormat> {
     })
 }
 
+/// `vla_policy_load_with_flags` flag: OpenVLA's LIBERO eval conventions (the image transform, with
+/// the JPEG round trip when built with feature `jpeg`, and the ±1 gripper).
+pub const VLA_LOAD_LIBERO: u32 = 1;
+const KNOWN_LOAD_FLAGS: u32 = VLA_LOAD_LIBERO;
+
 /// Loads a model directory. `device`: `"cpu"`, `"cuda"`, `"cuda:N"` (NULL means `"cpu"`);
 /// `unnorm_key_or_null`: the dataset statistics to un-normalize with (NULL: the model's only one).
 ///
@@ -149,11 +154,32 @@ pub unsafe extern "C" fn vla_policy_load(
     unnorm_key_or_null: *const c_char,
     out: *mut *mut vla_policy,
 ) -> c_int {
+    vla_policy_load_with_flags(model_dir, device, unnorm_key_or_null, 0, out)
+}
+
+/// [`vla_policy_load`] with `flags`: 0 or [`VLA_LOAD_LIBERO`]; an unknown bit is an invalid argument.
+///
+/// # Safety
+/// As [`vla_policy_load`].
+#[no_mangle]
+pub unsafe extern "C" fn vla_policy_load_with_flags(
+    model_dir: *const c_char,
+    device: *const c_char,
+    unnorm_key_or_null: *const c_char,
+    flags: u32,
+    out: *mut *mut vla_policy,
+) -> c_int {
     guard(|| {
         if out.is_null() {
             return Err(null("out (vla_policy**)"));
         }
         *out = std::ptr::null_mut();
+        if flags & !KNOWN_LOAD_FLAGS != 0 {
+            return Err((
+                vla_status::VLA_ERR_INVALID_ARGUMENT,
+                format!("flags {flags:#x}: unknown bits {:#x} (known: VLA_LOAD_LIBERO = 1)", flags & !KNOWN_LOAD_FLAGS),
+            ));
+        }
         let dir = str_arg(model_dir, "model_dir")?;
         let device: Device = if device.is_null() {
             Device::Cpu
@@ -167,7 +193,7 @@ pub unsafe extern "C" fn vla_policy_load(
         } else {
             Some(str_arg(unnorm_key_or_null, "unnorm_key")?.to_string())
         };
-        let options = PolicyOptions { unnorm_key, ..PolicyOptions::default() };
+        let options = PolicyOptions { unnorm_key, ..PolicyOptions::default() }.libero(flags & VLA_LOAD_LIBERO != 0);
         let policy = Policy::load_with(dir, device, options).map_err(|e| (vla_status::VLA_ERR_LOAD, e.to_string()))?;
         *out = Box::into_raw(Box::new(vla_policy { inner: Mutex::new(policy) }));
         Ok(())

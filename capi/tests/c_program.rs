@@ -1,7 +1,8 @@
 //! Compiles `tests/c/smoke.c` with the system C compiler against the built library, twice (the
 //! `staticlib` and the `cdylib` with an rpath), and runs it on the tiny model: it must load,
-//! predict exactly what `Policy::predict` gives, and answer every bad call (NULL pointers, bad
-//! path, bad device, bad encoding, bad image, bad instruction) with its status and a message.
+//! predict exactly what `Policy::predict` gives (plain and with `VLA_LOAD_LIBERO`), and answer
+//! every bad call (NULL pointers, bad path, bad device, bad flags, bad encoding, bad image, bad
+//! instruction) with its status and a message.
 //!
 //! The C compiler is `$CC`, else `cc`.
 
@@ -10,7 +11,7 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use vla_runtime::image::RgbImage;
-use vla_runtime::{Device, Policy};
+use vla_runtime::{Action, Device, Policy, PolicyOptions};
 
 const INSTRUCTION: &str = "put the bowl on the plate";
 
@@ -92,9 +93,23 @@ fn compile(out: &Path, link: &[String]) {
     );
 }
 
-fn run_smoke(exe: &Path, model: &Path, w: u32, h: u32, values: &str, tokens: &str, what: &str) {
+/// An action as the smoke program's two arguments: values and tokens, comma-separated.
+fn action_args(a: &Action) -> [String; 2] {
+    [
+        a.values.iter().map(|v| format!("{:?}", *v as f32)).collect::<Vec<_>>().join(","),
+        a.tokens.iter().map(u32::to_string).collect::<Vec<_>>().join(","),
+    ]
+}
+
+fn run_smoke(exe: &Path, model: &Path, w: u32, h: u32, plain: &[String; 2], libero: &[String; 2], what: &str) {
     let o = run_bounded(
-        Command::new(exe).arg(model).arg(w.to_string()).arg(h.to_string()).args([values, tokens, INSTRUCTION]),
+        Command::new(exe)
+            .arg(model)
+            .arg(w.to_string())
+            .arg(h.to_string())
+            .args(&plain[..])
+            .arg(INSTRUCTION)
+            .args(&libero[..]),
         Duration::from_secs(120),
         what,
     );
@@ -112,18 +127,27 @@ fn c_program_against_static_and_shared_library() {
     let mut policy = Policy::load(&model, Device::Cpu).unwrap();
     let a = policy.predict(&picture(w, h), INSTRUCTION).unwrap();
     assert_eq!(a.values.len(), 7);
-    let values = a.values.iter().map(|v| format!("{:?}", *v as f32)).collect::<Vec<_>>().join(",");
-    let tokens = a.tokens.iter().map(u32::to_string).collect::<Vec<_>>().join(",");
-    println!("expected values {values} tokens {tokens}");
+    let mut libero = Policy::load_with(&model, Device::Cpu, PolicyOptions::default().libero(true)).unwrap();
+    let b = libero.predict(&picture(w, h), INSTRUCTION).unwrap();
+    // The LIBERO gripper is ±1; the plain one is a de-normalised value, so the C side's check that
+    // the flag took effect can fail.
+    assert!(b.values[6].abs() == 1.0 && a.values[6].abs() != 1.0, "plain {a:?}, libero {b:?}");
+    let (plain, libero) = (action_args(&a), action_args(&b));
+    println!("expected {plain:?}, with the LIBERO options {libero:?}");
 
     let stat = find_lib("libvla_capi.a");
     let exe_static = dir.path().join("smoke_static");
-    compile(&exe_static, &[stat.display().to_string(), "-lpthread".into(), "-ldl".into(), "-lm".into(), "-lrt".into()]);
-    run_smoke(&exe_static, &model, w, h, &values, &tokens, "smoke (staticlib)");
+    let mut link = vec![stat.display().to_string(), "-lpthread".into(), "-ldl".into(), "-lm".into(), "-lrt".into()];
+    if cfg!(feature = "jpeg") {
+        // The static library does not carry its system dependencies.
+        link.push("-lturbojpeg".into());
+    }
+    compile(&exe_static, &link);
+    run_smoke(&exe_static, &model, w, h, &plain, &libero, "smoke (staticlib)");
 
     let shared = find_lib("libvla_capi.so");
     let libdir = shared.parent().unwrap().display().to_string();
     let exe_shared = dir.path().join("smoke_shared");
     compile(&exe_shared, &[format!("-L{libdir}"), format!("-Wl,-rpath,{libdir}"), "-lvla_capi".into()]);
-    run_smoke(&exe_shared, &model, w, h, &values, &tokens, "smoke (cdylib)");
+    run_smoke(&exe_shared, &model, w, h, &plain, &libero, "smoke (cdylib)");
 }

@@ -1,8 +1,9 @@
 /* C smoke test of libvla_capi, compiled and run by capi/tests/c_program.rs.
  *
- * usage: smoke MODEL_DIR WIDTH HEIGHT "v0,...,v6" "t0,...,t6" INSTRUCTION
+ * usage: smoke MODEL_DIR WIDTH HEIGHT "v0,...,v6" "t0,...,t6" INSTRUCTION "lv0,...,lv6" "lt0,...,lt6"
  * The expected values and tokens come from the Rust test's Policy::predict on the same picture
- * (pixel() below, reproduced in Rust). Prints one line per check; exits 0 iff all passed. */
+ * (pixel() below, reproduced in Rust), plain and with the LIBERO options (the last two). Prints one
+ * line per check; exits 0 iff all passed. */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -62,8 +63,9 @@ static void print_action(const char *what, const vla_action *a) {
 }
 
 int main(int argc, char **argv) {
-    if (argc != 7) {
-        fprintf(stderr, "usage: %s MODEL_DIR WIDTH HEIGHT VALUES TOKENS INSTRUCTION\n", argv[0]);
+    if (argc != 9) {
+        fprintf(stderr, "usage: %s MODEL_DIR WIDTH HEIGHT VALUES TOKENS INSTRUCTION LIBERO_VALUES LIBERO_TOKENS\n",
+                argv[0]);
         return 2;
     }
     const char *model = argv[1];
@@ -75,6 +77,12 @@ int main(int argc, char **argv) {
     p = argv[5];
     for (int i = 0; i < VLA_ACTION_DIM; i++) et[i] = (uint32_t)strtoul(p, &p, 10), p += (*p == ',');
     const char *instruction = argv[6];
+    float libero_ev[VLA_ACTION_DIM];
+    uint32_t libero_et[VLA_ACTION_DIM];
+    p = argv[7];
+    for (int i = 0; i < VLA_ACTION_DIM; i++) libero_ev[i] = strtof(p, &p), p += (*p == ',');
+    p = argv[8];
+    for (int i = 0; i < VLA_ACTION_DIM; i++) libero_et[i] = (uint32_t)strtoul(p, &p, 10), p += (*p == ',');
     printf("vla_version %s\n", vla_version());
 
     /* --- load errors --- */
@@ -133,6 +141,28 @@ int main(int argc, char **argv) {
     poison(&a);
     rc = vla_policy_predict(pol2, rgb, w, h, 0, VLA_ENCODING_RGB8, instruction, &a);
     CHECK(rc == VLA_OK && matches(&a, ev, et), "second policy (explicit unnorm key) differs");
+
+    /* --- load flags: 0 is the plain load, VLA_LOAD_LIBERO gives Policy::predict's LIBERO action --- */
+    vla_policy *pol3 = NULL;
+    expect_error("load_with_flags(flags=0x80)", vla_policy_load_with_flags(model, "cpu", NULL, 0x80u, &pol3),
+                 VLA_ERR_INVALID_ARGUMENT);
+    CHECK(pol3 == NULL, "load_with_flags(bad flags): *out not NULL");
+    rc = vla_policy_load_with_flags(model, "cpu", NULL, 0, &pol3);
+    poison(&a);
+    CHECK(rc == VLA_OK && vla_policy_predict(pol3, rgb, w, h, 0, VLA_ENCODING_RGB8, instruction, &a) == VLA_OK &&
+              matches(&a, ev, et),
+          "load_with_flags(0) differs from load: %s", vla_last_error());
+    vla_policy_free(pol3);
+    pol3 = NULL;
+    rc = vla_policy_load_with_flags(model, "cpu", NULL, VLA_LOAD_LIBERO, &pol3);
+    CHECK(rc == VLA_OK && pol3 != NULL, "load_with_flags(VLA_LOAD_LIBERO): %s", vla_last_error());
+    poison(&a);
+    rc = vla_policy_predict(pol3, rgb, w, h, 0, VLA_ENCODING_RGB8, instruction, &a);
+    print_action("libero", &a);
+    CHECK(rc == VLA_OK && matches(&a, libero_ev, libero_et), "VLA_LOAD_LIBERO action differs from Policy::predict's: %s",
+          vla_last_error());
+    CHECK(a.values[6] == 1.0f || a.values[6] == -1.0f, "VLA_LOAD_LIBERO gripper %g is not +-1", a.values[6]);
+    vla_policy_free(pol3);
 
     /* --- predict errors: each returns its status, zeroes *out, and leaves the policy usable --- */
     char *long_instr = malloc(100 * 1000 + 1);
