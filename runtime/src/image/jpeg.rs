@@ -220,7 +220,7 @@ mod tests {
             // Deterministic: the same input gives the same output.
             assert_eq!(tf_jpeg_round_trip(&img).unwrap().data, out.data);
         }
-        // Noise survives with bounded error too.
+        // Noise, the hardest input for JPEG, also comes back at its size.
         let noise = random_image(&mut rng, 64, 48);
         assert_eq!(tf_jpeg_round_trip(&noise).unwrap().data.len(), noise.data.len());
     }
