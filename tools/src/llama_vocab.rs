@@ -36,13 +36,12 @@ fn parse_llama_tokenizer_js(src: &str) -> Result<LlamaVocab, String> {
     let vocab_bytes = decode_constant(src, VOCAB_CONST)?;
     let vocab_text = String::from_utf8(vocab_bytes).map_err(|e| format!("{VOCAB_CONST}: not UTF-8: {e}"))?;
     let pieces: Vec<String> = vocab_text.split('\n').map(str::to_owned).collect();
-    check_pieces(&pieces)?;
+    let by_piece = check_pieces(&pieces)?;
 
     let merge_bytes = decode_constant(src, MERGES_CONST)?;
     if merge_bytes.len() % 4 != 0 {
         return Err(format!("{MERGES_CONST}: {} bytes, not a whole number of u16 pairs", merge_bytes.len()));
     }
-    let by_piece: HashMap<&str, usize> = pieces.iter().enumerate().map(|(i, p)| (p.as_str(), i)).collect();
     let piece = |id: u16, rank: usize| {
         pieces.get(id as usize).ok_or_else(|| format!("merge {rank}: id {id} is outside the vocabulary"))
     };
@@ -61,8 +60,9 @@ fn parse_llama_tokenizer_js(src: &str) -> Result<LlamaVocab, String> {
     Ok(LlamaVocab { pieces, merges })
 }
 
-/// The ids the runtime and the tokenizer layout rely on: specials, byte tokens, the lone "▁".
-fn check_pieces(pieces: &[String]) -> Result<(), String> {
+/// The ids the runtime and the tokenizer layout rely on: specials, byte tokens, the lone "▁"; no
+/// piece twice. Returns each piece's id.
+fn check_pieces(pieces: &[String]) -> Result<HashMap<&str, usize>, String> {
     if pieces.len() != VOCAB_SIZE {
         return Err(format!("{VOCAB_CONST}: {} pieces, expected {VOCAB_SIZE}", pieces.len()));
     }
@@ -84,7 +84,7 @@ fn check_pieces(pieces: &[String]) -> Result<(), String> {
             return Err(format!("{VOCAB_CONST}: pieces {first} and {id} are both {p:?}"));
         }
     }
-    Ok(())
+    Ok(seen)
 }
 
 /// The bytes of `const NAME = "<base64>"`.
