@@ -58,7 +58,7 @@ a=$(us "one block per query tile"); b=$(us "split over the keys")
 echo "attention prefill µs: unsplit ${a:-?}, split ${b:-?} -> VLA_ATTN_SPLIT=${VLA_ATTN_SPLIT:-0}" >> $S
 set -- ${best:-0 0}; export VLA_PDL=$1 VLA_GEMV_U8=$2
 echo "== fastest: VLA_PDL=$1 VLA_GEMV_U8=$2 ($best_ms ms per graph step); tables with it" >> $S
-else echo "== launch variant as given: VLA_PDL=${VLA_PDL:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0}" >> $S
+else echo "== launch variant as given: VLA_PDL=${VLA_PDL:-1} VLA_GEMV_U8=${VLA_GEMV_U8:-0}" >> $S
 fi
 on table3 && [ $(left) -gt 160 ] && {
 echo "== table3 (left $(left))" >> $S

@@ -133,17 +133,20 @@ pub struct Cuda {
     /// Per-head split counters of the warp decode attention ([`ATTN_TICKETS`] heads; each launch
     /// leaves them at zero).
     attn_tickets: CudaSlice<u32>,
-    /// Decode products launched programmatically on Hopper: opt-in (`VLA_PDL=1`) until a device
-    /// run measures the bounded prefetch against plain launches (docs/performance.md, run 9).
+    /// Decode products and attention launched programmatically on Hopper (`VLA_PDL=0`: plain
+    /// launches). Run 10 (H100): graph decode step 5.34 ms against 5.44 ms plain.
     pdl: AtomicBool,
     /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4
-    /// (`VLA_GEMV_U8=1`, or [`Cuda::set_gemv_u8`]), until a device run says which is faster.
+    /// (`VLA_GEMV_U8=1`, or [`Cuda::set_gemv_u8`]); run 10 (H100) found it slower (5.46 ms per graph
+    /// decode step with PDL, 5.34 ms without it).
     gemv_u8: AtomicBool,
     /// The cluster GEMM tiles (`tiles::GemmTile::cluster`) join the measured choice
-    /// (`VLA_GEMM_CLUSTER=1`, or [`Cuda::set_cluster_tiles`]); forcing one works regardless.
+    /// (`VLA_GEMM_CLUSTER=1`, or [`Cuda::set_cluster_tiles`]); forcing one works regardless. Run 10
+    /// (H100): 7–33 % of cuBLAS at the 7B shapes, below a plain TMA tile at every one.
     gemm_cluster: AtomicBool,
     /// Prefill and tower attention split over the keys when its (query tile, head) blocks are too
-    /// few to fill the GPU, then merged (`VLA_ATTN_SPLIT=1`, or [`Cuda::set_attn_split`]).
+    /// few to fill the GPU, then merged (`VLA_ATTN_SPLIT=1`, or [`Cuda::set_attn_split`]). Run 10
+    /// (H100): slower (prefill 42.1 µs per layer against 28.0 µs, DINOv2 24.0 against 17.8 µs).
     attn_split: AtomicBool,
     /// Blocks of each cluster GEMM tile that run at once ([`Cuda::gemm_slots`]), by tile index.
     cluster_slots: Mutex<HashMap<usize, usize>>,
@@ -318,7 +321,7 @@ impl Cuda {
             gemm_autotune: std::env::var("VLA_GEMM_AUTOTUNE").map(|v| v != "0").unwrap_or(true),
             tune_out: Mutex::new(Scratch { live: tune_out, retired: Vec::new() }),
             attn_tickets,
-            pdl: AtomicBool::new(std::env::var("VLA_PDL").is_ok_and(|v| v == "1")),
+            pdl: AtomicBool::new(std::env::var("VLA_PDL").map(|v| v != "0").unwrap_or(true)),
             gemv_u8: AtomicBool::new(std::env::var("VLA_GEMV_U8").is_ok_and(|v| v == "1")),
             gemm_cluster: AtomicBool::new(std::env::var("VLA_GEMM_CLUSTER").is_ok_and(|v| v == "1")),
             attn_split: AtomicBool::new(std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1")),
@@ -516,7 +519,7 @@ impl Cuda {
         unsafe { b.launch(cfg) }.map(|_| ()).map_err(|e| err(format!("{k}: launch {grid:?}×{block}: {e}")))
     }
 
-    /// [`Self::launch`] with programmatic stream serialization on Hopper when `VLA_PDL=1`: the
+    /// [`Self::launch`] with programmatic stream serialization on Hopper (unless `VLA_PDL=0`): the
     /// kernel may start while the previous one finishes (it must `pdl_wait` before reading that
     /// kernel's outputs: the GEMV family, which prefetches its weights first). Else a plain launch.
     fn launch_early<P: DeviceRepr>(&self, k: &'static str, grid: (u32, u32, u32), block: u32, p: P) -> Result<()> {
@@ -876,7 +879,7 @@ impl Cuda {
     }
 
     /// Turns programmatic dependent launch of the decode kernels on or off (Hopper; elsewhere
-    /// they always launch plainly), for timing and testing both; the default is `VLA_PDL`.
+    /// they always launch plainly), for timing and testing both; the default is on unless `VLA_PDL=0`.
     pub fn set_pdl(&self, on: bool) {
         self.pdl.store(on, Ordering::Relaxed);
     }

@@ -1,0 +1,38 @@
+#!/bin/bash
+# Per-kernel durations and DRAM traffic of the decode steps, from Nsight Compute, for the full
+# OpenVLA-7B and for uniform width-pruned variants of it (synthetic weights, one action each):
+# which decode kernels fall short of the copy bandwidth, and by how much. Expects .device-bin/ from
+# build-device-bin.sh; writes $OUT/ncu-<name>.csv (raw) and $OUT/profile.md (the summary).
+# PROFILE (comma list of full, w50, w70; default all) picks the configurations; LIMIT bounds the time.
+# ncu runs each kernel alone with cold caches (--cache-control all) and without programmatic
+# launch overlap, so its durations are each kernel's own, without launch gaps.
+T0=$(date +%s); left() { echo $(( ${LIMIT:-300} - ($(date +%s) - T0) )); }
+export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
+export VLA_KERNEL_CACHE=/tmp/vla-kernels VLA_CUDA_GRAPHS=0 VLA_GEMM_AUTOTUNE=0
+B=.device-bin; W=$(mktemp -d)
+# Uniform width variants of the 7B config: every layer keeps `heads` heads and `f` MLP channels.
+python3 - "$W" <<'EOF'
+import json, sys
+d = json.load(open("configs/openvla-7b.json"))
+json.dump(d, open(f"{sys.argv[1]}/full.json", "w"))
+for name, heads, f in [("w50", 16, 5504), ("w70", 10, 3302)]:
+    e = json.loads(json.dumps(d))
+    e["text_config"]["num_hidden_layers"] = 32
+    e["dwip"] = {"schema_version": 1, "head_dim": 128, "hidden_size": 4096, "num_hidden_layers": 32,
+                 "layers": [{"index": i, "num_attention_heads": heads, "num_key_value_heads": heads,
+                             "intermediate_size": f, "protected": False,
+                             "source": [{"layer": i, "coef": 1.0}]} for i in range(32)]}
+    json.dump(e, open(f"{sys.argv[1]}/{name}.json", "w"))
+EOF
+M=gpu__time_duration.sum,dram__bytes_read.sum,dram__bytes_write.sum,launch__grid_size,launch__block_size,launch__registers_per_thread,sm__warps_active.avg.pct_of_peak_sustained_active
+for c in $(echo "${PROFILE:-full,w50,w70}" | tr , ' '); do
+  [ $(left) -lt 60 ] && { echo "== $c skipped (left $(left))"; continue; }
+  echo "== $c (left $(left))"
+  # Two decode steps of the first action (about 165 kernels each); the prefill's kernels do not match.
+  timeout $(( $(left) - 20 )) ncu --clock-control none --cache-control all --csv --page raw --metrics $M \
+    --kernel-name regex:'^(gemv|attn_decode|attn_combine|argmax|embed|rms_norm)' --launch-count 330 \
+    --log-file $OUT/ncu-$c.csv $B/vla-bench synthetic $W/$c.json --device cuda:0 --runs 1 --warmup 0 > $W/$c.log 2>&1
+  echo "ncu rc $?"; tail -2 $W/$c.log
+done
+python3 kernels/scripts/ncu_summary.py $OUT/ncu-*.csv > $OUT/profile.md; echo "summary rc $?"
+cat $OUT/profile.md
