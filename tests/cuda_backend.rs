@@ -1197,6 +1197,8 @@ fn attention_matches_cpu() {
     check_attention(g, &mut rng, 1, 5, 2, 2, 32, Some(4), false);
     check_attention(g, &mut rng, 1, 283, 4, 4, 32, Some(282), false);
     check_attention(g, &mut rng, 1, 290, 32, 32, 128, Some(289), false);
+    // A width-pruned layer's 10 heads: 27 splits merged by the head's last block.
+    check_attention(g, &mut rng, 1, 281, 10, 10, 128, Some(280), false);
     check_attention(g, &mut rng, 1, 2048, 32, 32, 128, Some(2047), false);
     check_attention(g, &mut rng, 1, 100, 8, 2, 64, Some(99), false);
     // Decode with head dims outside the warp kernel's (the block kernel).

@@ -6,8 +6,10 @@ import csv
 import os
 import sys
 
-SCALE = {"nsecond": 1e-3, "usecond": 1.0, "msecond": 1e3, "second": 1e6,
-         "byte": 1e-6, "Kbyte": 1e-3, "Mbyte": 1.0, "Gbyte": 1e3}
+# Units to µs and MB (ncu writes either spelling, depending on the version).
+SCALE = {"ns": 1e-3, "us": 1.0, "ms": 1e3, "s": 1e6, "nsecond": 1e-3, "usecond": 1.0, "msecond": 1e3,
+         "second": 1e6, "byte": 1e-6, "KB": 1e-3, "MB": 1.0, "GB": 1e3, "Kbyte": 1e-3, "Mbyte": 1.0,
+         "Gbyte": 1e3}
 
 
 def rows(path):
