@@ -28,7 +28,8 @@ M=gpu__time_duration.sum,dram__bytes_read.sum,dram__bytes_write.sum,launch__grid
 for c in $(echo "${PROFILE:-full,w50,w70}" | tr , ' '); do
   [ $(left) -lt 60 ] && { echo "== $c skipped (left $(left))"; continue; }
   echo "== $c (left $(left))"
-  # Two decode steps of the first action (about 165 kernels each); the prefill's kernels do not match.
+  # The first 330 matching launches: the prompt's embedding and the prefill's 64 norms, then about
+  # 1.6 decode steps of the first action (about 165 launches each). GEMM and tower kernels do not match.
   timeout $(( $(left) - 20 )) ncu --clock-control none --cache-control all --csv --page raw --metrics $M \
     --kernel-name regex:'^(gemv|attn_decode|attn_combine|argmax|embed|rms_norm)' --launch-count 330 \
     --log-file $OUT/ncu-$c.csv $B/vla-bench synthetic $W/$c.json --device cuda:0 --runs 1 --warmup 0 > $W/$c.log 2>&1
