@@ -137,8 +137,8 @@ pub struct Cuda {
     /// launches). Run 10 (H100): graph decode step 5.34 ms against 5.44 ms plain.
     pdl: AtomicBool,
     /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4
-    /// (`VLA_GEMV_U8=1`, or [`Cuda::set_gemv_u8`]); run 10 (H100) found it slower (5.46 ms per graph
-    /// decode step with PDL, 5.34 ms without it).
+    /// (`VLA_GEMV_U8=1`, or [`Cuda::set_gemv_u8`]); slower in run 10 (H100, PDL on: 5.46 ms per
+    /// graph decode step, against 5.34 ms with 4 in flight).
     gemv_u8: AtomicBool,
     /// The cluster GEMM tiles (`tiles::GemmTile::cluster`) join the measured choice
     /// (`VLA_GEMM_CLUSTER=1`, or [`Cuda::set_cluster_tiles`]); forcing one works regardless. Run 10
