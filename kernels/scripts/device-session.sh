@@ -5,8 +5,8 @@
 # Results in $OUT (at most 8 files come back). Expects .device-bin/ from build-device-bin.sh.
 # PHASES (comma list, default all: tests,timing,table3,table4,run,peer,memcheck) picks phases, so a
 # second call on the still-warm machine can do what the first had no time for, e.g.
-#   PHASES=table4,peer,memcheck VLA_PDL=1 VLA_GEMV_U8=0 VLA_GEMM_CLUSTER=1 VLA_ATTN_SPLIT=1 \
-#     PEER_MODES=static-compile LIMIT=560 bash .device-bin/session.sh
+#   PHASES=table4,peer,memcheck VLA_PDL=1 VLA_GEMV_U8=0 PEER_MODES=static-compile LIMIT=560 \
+#     bash .device-bin/session.sh
 # (without the tests and timing phases the knobs are the ones given).
 T0=$(date +%s); left() { echo $(( ${LIMIT:-570} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
@@ -22,9 +22,10 @@ TT=$(left); TT=$(( TT > 220 ? 200 : TT - 20 ))
 timeout $TT $B/cuda_backend --test-threads=1 --nocapture --skip cluster_gemm_tiles_match_cpu > $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
 grep -E "test result|panicked|FAILED|gpu tokens" $OUT/tests.log | head -20 >> $S
 # The cluster GEMM tiles apart and bounded (their barriers span blocks; a stuck one traps in 4 s):
-# they join the measured tile choice only if they pass.
+# memcheck covers them if they passed. They stay out of the tile choice unless VLA_GEMM_CLUSTER=1 is
+# given (run 10: slower than the plain TMA tiles at every shape; the 7B timing's sweep still times them).
 timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact cluster_gemm_tiles_match_cpu >> $OUT/tests.log 2>&1; rc=$?
-echo "cluster tiles rc $rc" >> $S; [ $rc = 0 ] && export VLA_GEMM_CLUSTER=1
+echo "cluster tiles rc $rc" >> $S; [ $rc = 0 ] && CLUSTER_OK=1
 # Features new since the last device run stay off for the timings if their test did not run or
 # panicked (with --nocapture the test's output splits its "... ok" line; a panic names the test).
 passed() { grep -q "^test $1 \.\.\. " $OUT/tests.log && ! grep -q "'$1' .*panicked" $OUT/tests.log; }
@@ -82,7 +83,7 @@ if [ $L -gt 100 ]; then
 fi
 L=$(left); on memcheck || L=0; echo "== memcheck (left $L)" >> $S
 if [ $L -gt 40 ]; then
-  MC_SKIP="--skip openvla7b"; [ "${VLA_GEMM_CLUSTER:-0}" = 1 ] || MC_SKIP="$MC_SKIP --skip cluster_gemm_tiles_match_cpu"
+  MC_SKIP="--skip openvla7b"; [ "${CLUSTER_OK:-0}" = 1 ] || [ "${VLA_GEMM_CLUSTER:-0}" = 1 ] || MC_SKIP="$MC_SKIP --skip cluster_gemm_tiles_match_cpu"
   timeout $((L - 15)) compute-sanitizer --tool memcheck --error-exitcode 9 $B/cuda_backend --test-threads=1 $MC_SKIP > $W/memcheck.log 2>&1; echo "memcheck rc $?" >> $S
   grep -E "ERROR SUMMARY|test result|^test .* ok$|Invalid" $W/memcheck.log | tail -40 > $OUT/memcheck.txt
   tail -3 $W/memcheck.log >> $S

@@ -159,15 +159,16 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     s.assert_summary("NVIDIA H100 80GB HBM3");
     s.assert_summary("tests rc 0");
     s.assert_summary("cluster tiles rc 0");
-    s.assert_summary("knobs: VLA_STREAMS=2 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=1 (PDL variants skipped: 0)");
+    s.assert_summary("knobs: VLA_STREAMS=2 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 (PDL variants skipped: 0)");
     s.assert_summary("fastest: VLA_PDL=1 VLA_GEMV_U8=0 (5.10 ms per graph step)");
     s.assert_summary("attention prefill µs: unsplit 29.3, split 21.0 -> VLA_ATTN_SPLIT=1");
 
-    // Every launch variant timed, all with the cluster tiles that passed their test.
+    // Every launch variant timed; the cluster tiles passed their test but stay out of the tile
+    // choice unless asked for.
     let timings = s.timings();
     assert_eq!(timings.len(), 4, "{timings:#?}");
     for (pdl, u8) in [("0", "0"), ("1", "0"), ("0", "1"), ("1", "1")] {
-        let want = format!("PDL={pdl} U8={u8} CLUSTER=1 ");
+        let want = format!("PDL={pdl} U8={u8} CLUSTER= ");
         assert!(timings.iter().any(|c| c.contains(&want)), "no timing with {want}: {timings:#?}");
     }
     // Both tables with the fastest variant and every new path that passed.
@@ -175,9 +176,10 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     assert_eq!(tables.len(), 2, "{tables:#?}");
     assert!(tables[0].starts_with("vla-bench table3 --device cuda:0") && tables[1].starts_with("vla-bench table4"));
     for t in &tables {
-        assert!(t.ends_with("| PDL=1 U8=0 CLUSTER=1 SPLIT=1 ROPE= STREAMS="), "{t}");
+        assert!(t.ends_with("| PDL=1 U8=0 CLUSTER= SPLIT=1 ROPE= STREAMS="), "{t}");
     }
-    // The peer with both modes while time allows, then memcheck over the cluster tiles too.
+    // The peer with both modes while time allows, then memcheck over the cluster tiles too (they
+    // passed).
     let peer = s.calls_of("python3");
     assert_eq!(peer.len(), 1);
     assert!(peer[0].contains("--modes sdpa,static-compile"), "{}", peer[0]);
