@@ -514,55 +514,38 @@ VLA_DEVICE void attn_combine_head(const AttnParams& p, int h) {
     const int hd = p.hd, tid = threadIdx.x;
     const float* ml = p.part_ml + (size_t)h * p.splits * 2;
     const float* po = p.part_o + (size_t)h * p.splits * hd;
-    // Up to one split per thread (the host caps the warp kernels at 64): every split's (max,
-    // denominator) is loaded at once and its weight computed once, then each dim sums over the
-    // splits with 8 loads in flight. A loop that loads and uses one split at a time made a chain
-    // of dependent L2 reads as long as the splits (27 for a 10-head layer at ctx 281). Same sums
-    // in the same order as that loop, so the same bits.
-    constexpr int CS = 128;
-    __shared__ float se[CS], sl[CS], red[32];
-    if (p.splits <= CS && (int)blockDim.x >= p.splits) {
-        float m = -VLA_INF, l = 0.0f;
-        if (tid < p.splits) {
-            m = __ldcg(ml + 2 * tid);
-            l = __ldcg(ml + 2 * tid + 1);
-        }
-        const float M = block_max(l > 0.0f ? m : -VLA_INF, red);
-        if (tid < p.splits) {
-            se[tid] = l > 0.0f ? expf(m - M) : 0.0f;
-            sl[tid] = l;
-        }
-        __syncthreads();
-        float den = 0.0f;
-        for (int s = 0; s < p.splits; ++s)
-            if (sl[s] > 0.0f) den += se[s] * sl[s];
-        for (int d = tid; d < hd; d += blockDim.x) {
-            float num = 0.0f;
-            int s = 0;
-            for (; s + 8 <= p.splits; s += 8) {
-                float o[8];
-#pragma unroll
-                for (int u = 0; u < 8; ++u) o[u] = __ldcg(po + (size_t)(s + u) * hd + d);
-#pragma unroll
-                for (int u = 0; u < 8; ++u)
-                    if (sl[s + u] > 0.0f) num += se[s + u] * o[u];
-            }
-            for (; s < p.splits; ++s)
-                if (sl[s] > 0.0f) num += se[s] * __ldcg(po + (size_t)s * hd + d);
-            p.O[h * hd + d] = num / den;
-        }
-        return;
+    // One split per thread (the host allows at most 128 splits, the warp kernels 64): every
+    // split's (max, denominator) is loaded at once and its weight computed once, then each dim
+    // sums over the splits with 8 loads in flight. A loop that loaded and used one split at a time
+    // made a chain of dependent L2 reads as long as the splits (27 for a 10-head layer at ctx 281).
+    __shared__ float se[128], sl[128], red[32];
+    float m = -VLA_INF, l = 0.0f;
+    if (tid < p.splits) {
+        m = __ldcg(ml + 2 * tid);
+        l = __ldcg(ml + 2 * tid + 1);
     }
-    float M = -VLA_INF;
-    for (int s = 0; s < p.splits; ++s)
-        if (__ldcg(ml + 2 * s + 1) > 0.0f) M = fmaxf(M, __ldcg(ml + 2 * s));
+    const float M = block_max(l > 0.0f ? m : -VLA_INF, red);
+    if (tid < p.splits) {
+        se[tid] = l > 0.0f ? expf(m - M) : 0.0f;
+        sl[tid] = l;
+    }
+    __syncthreads();
     float den = 0.0f;
     for (int s = 0; s < p.splits; ++s)
-        if (__ldcg(ml + 2 * s + 1) > 0.0f) den += expf(__ldcg(ml + 2 * s) - M) * __ldcg(ml + 2 * s + 1);
+        if (sl[s] > 0.0f) den += se[s] * sl[s];
     for (int d = tid; d < hd; d += blockDim.x) {
         float num = 0.0f;
-        for (int s = 0; s < p.splits; ++s)
-            if (__ldcg(ml + 2 * s + 1) > 0.0f) num += expf(__ldcg(ml + 2 * s) - M) * __ldcg(po + (size_t)s * hd + d);
+        int s = 0;
+        for (; s + 8 <= p.splits; s += 8) {
+            float o[8];
+#pragma unroll
+            for (int u = 0; u < 8; ++u) o[u] = __ldcg(po + (size_t)(s + u) * hd + d);
+#pragma unroll
+            for (int u = 0; u < 8; ++u)
+                if (sl[s + u] > 0.0f) num += se[s + u] * o[u];
+        }
+        for (; s < p.splits; ++s)
+            if (sl[s] > 0.0f) num += se[s] * __ldcg(po + (size_t)s * hd + d);
         p.O[h * hd + d] = num / den;
     }
 }

@@ -174,6 +174,9 @@ const ROPE_TABLE_MIN: usize = 1024;
 
 /// Heads the decode attention's fused split merge covers (more heads: a separate merge launch).
 const ATTN_TICKETS: usize = 1024;
+/// Most decode-attention splits of one head: `attn_combine_head` gives each split one of its 128
+/// threads.
+const ATTN_MAX_SPLITS: usize = 128;
 
 /// A product's shape for the tuning table: row bucket (rows / 32, rounded up), output columns, K,
 /// whether dual (SiLU·mul).
@@ -1658,6 +1661,13 @@ impl Backend for Cuda {
             splits = splits.max(vis.div_ceil(max_chunk));
             let chunk = vis.div_ceil(splits);
             let splits = vis.div_ceil(chunk);
+            if splits > ATTN_MAX_SPLITS {
+                // Only the block kernel gets here, at more than a million keys (its chunk must fit
+                // its shared memory).
+                return Err(err(format!(
+                    "attention: {vis} keys at head dim {hd} need {splits} splits, more than {ATTN_MAX_SPLITS}"
+                )));
+            }
             p.splits = i32_of(splits, "splits")?;
             p.chunk = i32_of(chunk, "chunk")?;
             if splits > 1 {
