@@ -952,11 +952,8 @@ fn decode_chain<B: Backend>(
             };
             be.attention(q, Layout::rows(qw, 0), &l.kc, Layout::rows(kw, 0), &l.vc, Layout::rows(kw, 0), shape, o)
                 .unwrap();
-            be.linear(o, Layout::rows(qw, 0), 1, &l.m[3], None, Activation::None, None, true, h, Layout::rows(d, 0))
-                .unwrap();
-            be.rms_gate_up_silu(h, 1, d, (&l.norm2, 1e-5), a, &l.m[4], &l.m[5], mlp).unwrap();
-            be.linear(mlp, Layout::rows(f, 0), 1, &l.m[6], None, Activation::None, None, true, h, Layout::rows(d, 0))
-                .unwrap();
+            let mlp_ws = [&l.m[4], &l.m[5], &l.m[6]];
+            be.attn_out_mlp(o, 1, (qw, d, f), &l.m[3], (&l.norm2, 1e-5), a, mlp_ws, mlp, h).unwrap();
         }
     }
 }
@@ -1008,10 +1005,21 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
         (g.read(gh, 0, d).unwrap(), kv)
     };
     g.set_pdl(false);
+    g.set_decode_chain(false);
     let plain = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps));
     assert_close(&plain.0, &ch, 1e-4, "decode chain, plain launches vs CPU");
     let ckv: Vec<f32> = cl.iter().flat_map(|l| [l.kc.clone(), l.vc.clone()].concat()).collect();
     assert_close(&plain.1, &ckv, 1e-4, "decode chain KV cache, plain launches vs CPU");
+    // o, gate|up and down in one launch (`gemv_chain_r1`): the same bits as three, with the grid
+    // the GPU holds and with 7 blocks, each then taking several 8-warp blocks of every phase.
+    g.set_decode_chain(true);
+    for blocks in [0, 7] {
+        g.set_chain_grid(blocks);
+        let one = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps));
+        assert_bits(&one.0, &plain.0, &format!("decode chain h, one launch ({blocks} blocks, 0: occupancy) vs three"));
+        assert_bits(&one.1, &plain.1, "decode chain KV cache, one launch vs three");
+    }
+    g.set_chain_grid(0);
     g.set_pdl(true);
     let early = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps));
     assert_bits(&early.0, &plain.0, "decode chain h, programmatic launches vs plain");
@@ -1832,14 +1840,15 @@ mod timing {
                     };
                     g.attention(&q, qdense, &l.kc, qdense, &l.vc, qdense, shape, &mut o).unwrap();
                 }
-                g.linear(&o, qdense, rows, &l.o, None, Activation::None, None, true, h, dense).unwrap();
                 if gemv_only {
+                    g.linear(&o, qdense, rows, &l.o, None, Activation::None, None, true, h, dense).unwrap();
                     g.gate_up_silu(&a, rows, &l.gate, &l.up, &mut mlp).unwrap();
+                    g.linear(&mlp, Layout::rows(f, 0), rows, &l.down, None, Activation::None, None, true, h, dense)
+                        .unwrap();
                 } else {
-                    g.rms_gate_up_silu(h, rows, d, (&norm, 1e-6), &mut a, &l.gate, &l.up, &mut mlp).unwrap();
+                    let ws = [&l.gate, &l.up, &l.down];
+                    g.attn_out_mlp(&o, rows, (heads * hd, d, f), &l.o, (&norm, 1e-6), &mut a, ws, &mut mlp, h).unwrap();
                 }
-                g.linear(&mlp, Layout::rows(f, 0), rows, &l.down, None, Activation::None, None, true, h, dense)
-                    .unwrap();
             }
             if !head {
                 return;

@@ -30,16 +30,23 @@ VLA_DEVICE uint4 ld_stream16(const bf16_t* p) {
     return v;
 }
 
-template <bool XVEC>
+// COH (the decode chain): x was written earlier in the same launch by other blocks, so it is read
+// with plain loads, which the barrier's fences keep coherent, not through the read-only path.
+template <bool XVEC, bool COH = false>
 VLA_DEVICE void load_x8(const float* x, float* v) {
-    if (XVEC) {
+    if (XVEC && COH) {
+        const float4 a = *reinterpret_cast<const float4*>(x);
+        const float4 b = *reinterpret_cast<const float4*>(x + 4);
+        v[0] = a.x; v[1] = a.y; v[2] = a.z; v[3] = a.w;
+        v[4] = b.x; v[5] = b.y; v[6] = b.z; v[7] = b.w;
+    } else if (XVEC) {
         const float4 a = __ldg(reinterpret_cast<const float4*>(x));
         const float4 b = __ldg(reinterpret_cast<const float4*>(x + 4));
         v[0] = a.x; v[1] = a.y; v[2] = a.z; v[3] = a.w;
         v[4] = b.x; v[5] = b.y; v[6] = b.z; v[7] = b.w;
     } else {
 #pragma unroll
-        for (int e = 0; e < 8; ++e) v[e] = __ldg(x + e);
+        for (int e = 0; e < 8; ++e) v[e] = COH ? x[e] : __ldg(x + e);
     }
 }
 
@@ -71,7 +78,7 @@ VLA_DEVICE void norm_x8(const float* nw, float* xv, float& sq) {
 
 // One round of a lane: its chunks k, k + 256, ... (the first `nc` of U), every load issued
 // before any is used.
-template <int R, int U, bool DUAL, bool XVEC, bool NORM>
+template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool COH>
 VLA_DEVICE void gemv_round(const GemvParams& p, const bf16_t* w, const bf16_t* w2, int k, int nc,
                            float* acc, float* acc2, float* sq) {
     uint4 wv[U], wv2[U];
@@ -89,7 +96,7 @@ VLA_DEVICE void gemv_round(const GemvParams& p, const bf16_t* w, const bf16_t* w
             for (int u = 0; u < U; ++u) {
                 if (u < nc) {
                     float xv[8];
-                    load_x8<XVEC>(p.X + (size_t)r * p.ldx + k + u * 256, xv);
+                    load_x8<XVEC, COH>(p.X + (size_t)r * p.ldx + k + u * 256, xv);
                     norm_x8<NORM>(p.NW + k + u * 256, xv, sq[r]);
                     acc[r] += dot8(wv[u], xv);
                     if (DUAL) acc2[r] += dot8(wv2[u], xv);
@@ -107,27 +114,53 @@ struct RopeArgs {
     int hd, pos0;
 };
 
-template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool REST_ROUND, bool ROPE = false>
-VLA_DEVICE void gemv_body(const GemvParams& p, int block, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
-    static_assert(!ROPE || DUAL, "ROPE computes its pairs on the DUAL path");
-    const int lane = threadIdx.x & 31;
+// The output row n of this warp of block `block` (of the launch, or of a chain phase), and its
+// weight rows (w2: DUAL's second matrix, or ROPE's partner row); false when the warp has none.
+template <bool DUAL, bool ROPE>
+VLA_DEVICE bool gemv_row(const GemvParams& p, int block, const RopeArgs& ra, int& n, const bf16_t*& w,
+                         const bf16_t*& w2) {
     const int warp = block * (blockDim.x >> 5) + (threadIdx.x >> 5);
     // ROPE: warp w takes pair w % (hd/2) of head w / (hd/2); its second row is half a head on.
     const int half = ROPE ? ra.hd >> 1 : 0;
-    const int n = ROPE ? (warp / half) * ra.hd + warp % half : warp;
-    if (ROPE ? warp >= (p.N >> 1) : n >= p.N) return;
-    const bf16_t* w = p.W + (size_t)n * p.ldw;
-    const bf16_t* w2 = ROPE ? w + (size_t)half * p.ldw : DUAL ? p.W2 + (size_t)n * p.ldw : nullptr;
-    // Launched programmatically on Hopper: the weights do not depend on the previous kernel, so
-    // the warp pulls the part of its row its first loads read (2 KB) into L2 while that kernel
-    // finishes, then waits for x. (Prefetching whole rows overflowed L2 with the rows of every
-    // early block: decode ran 25 % slower on an H200.)
-    pdl_trigger();
+    n = ROPE ? (warp / half) * ra.hd + warp % half : warp;
+    if (ROPE ? warp >= (p.N >> 1) : n >= p.N) return false;
+    w = p.W + (size_t)n * p.ldw;
+    w2 = ROPE ? w + (size_t)half * p.ldw : DUAL ? p.W2 + (size_t)n * p.ldw : nullptr;
+    return true;
+}
+
+// Pulls the part of the warp's weight rows its first loads read (2 KB each) into L2: the weights
+// do not depend on the kernel or phase before, so this runs while that one finishes.
+// (Prefetching whole rows overflowed L2 with the rows of every early block: decode ran 25 %
+// slower on an H200.)
+template <bool DUAL, bool ROPE>
+VLA_DEVICE void gemv_prefetch(const GemvParams& p, int block, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
+    const int lane = threadIdx.x & 31;
+    int n;
+    const bf16_t *w, *w2;
+    if (!gemv_row<DUAL, ROPE>(p, block, ra, n, w, w2)) return;
     if (lane < 16 && lane * 64 < p.K) {
         asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w + lane * 64));
         if (DUAL) asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w2 + lane * 64));
     }
-    pdl_wait();
+}
+
+// CHAIN: a phase of the decode chain (x written earlier in the same launch, read coherently; the
+// chain prefetches and waits itself). Else a kernel of its own, launched programmatically on
+// Hopper: it prefetches, lets the next kernel start, then waits for x.
+template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool REST_ROUND, bool ROPE = false, bool CHAIN = false>
+VLA_DEVICE void gemv_body(const GemvParams& p, int block, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
+    static_assert(!ROPE || DUAL, "ROPE computes its pairs on the DUAL path");
+    const int lane = threadIdx.x & 31;
+    const int half = ROPE ? ra.hd >> 1 : 0;
+    int n;
+    const bf16_t *w, *w2;
+    if (!CHAIN) {
+        pdl_trigger();
+        gemv_prefetch<DUAL, ROPE>(p, block, ra);
+        pdl_wait();
+    }
+    if (!gemv_row<DUAL, ROPE>(p, block, ra, n, w, w2)) return;
     float acc[R], acc2[R], sq[R];
 #pragma unroll
     for (int r = 0; r < R; ++r) acc[r] = acc2[r] = sq[r] = 0.0f;
@@ -139,11 +172,11 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block, RopeArgs ra = RopeArgs
     // (an occupancy step) out.
     const int K8 = p.K & ~7;
     int k = lane * 8;
-    for (; k + (U - 1) * 256 < K8; k += U * 256) gemv_round<R, U, DUAL, XVEC, NORM>(p, w, w2, k, U, acc, acc2, sq);
+    for (; k + (U - 1) * 256 < K8; k += U * 256) gemv_round<R, U, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, U, acc, acc2, sq);
     if (!REST_ROUND) {
-        for (; k < K8; k += 256) gemv_round<R, 1, DUAL, XVEC, NORM>(p, w, w2, k, 1, acc, acc2, sq);
+        for (; k < K8; k += 256) gemv_round<R, 1, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, 1, acc, acc2, sq);
     } else if (k < K8) {
-        gemv_round<R, U, DUAL, XVEC, NORM>(p, w, w2, k, (K8 - k + 255) / 256, acc, acc2, sq);
+        gemv_round<R, U, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, (K8 - k + 255) / 256, acc, acc2, sq);
     }
     // K not a multiple of 8: the last few columns one by one.
     for (int kk = K8 + lane; kk < p.K; kk += 32) {
@@ -230,6 +263,76 @@ VLA_GEMV3(gemv3_r1_rn, 1, 4, true)
 VLA_GEMV3(gemv3_r1_rn_u8, 1, 8, true)
 VLA_GEMV3(gemv3_r8_rn, 8, 4, true)
 
+// ---- The decode chain: a layer's products after its attention in one launch ----
+// o (+ residual into h), then RMSNorm + gate|up + SiLU·mul, then down (+ residual into h), for one
+// row. Between separate launches each product pays a ramp and a tail, which a narrow pruned
+// layer's short products cannot hide (run 10, H100: a width-70 % layer's four products at 69 % of
+// copy bandwidth, against 103 % for the 131 MB lm_head). Here a grid barrier stands in for two of
+// the kernel boundaries, and before each barrier every block pulls the first loads of its share
+// of the next product into L2, so memory stays busy while the slowest block finishes. The phases
+// are the stand-alone kernels' bodies (gemv_r1, gemv_dual_r1_rn, gemv_r1), so the bits are theirs.
+// Each block takes the phase's 8-warp blocks b, b + gridDim.x, ...; the whole grid must be resident
+// at once (the host sizes it by the occupancy and launches it cooperatively where it can).
+struct ChainParams {
+    GemvParams m[3];  // o, gate|up (W2 = up, NW = the post-attention norm), down
+    unsigned* bar;    // [0]: arrivals (0 between barriers), [1]: generation
+    int pad[2];
+};
+
+// Every block of the grid arrives, then all leave; memory written before is visible after. The
+// last to arrive resets the count before it bumps the generation, so the count is 0 again for the
+// next barrier and the next launch. Bounded: a block that never arrives (a grid the GPU could not
+// hold at once) traps after 4 s, a launch error the host reports, instead of hanging the GPU.
+VLA_DEVICE void grid_barrier(unsigned* bar) {
+    __syncthreads();
+    if (threadIdx.x == 0) {
+        volatile unsigned* gen = bar + 1;
+        const unsigned g = *gen;  // read before arriving: it cannot move until this block arrives
+        __threadfence();
+        if (atomicAdd(bar, 1u) == gridDim.x - 1) {
+            atomicExch(bar, 0u);
+            __threadfence();
+            atomicAdd(bar + 1, 1u);
+        } else {
+            u64 t0 = 0;
+            for (u32 i = 0; *gen == g; ++i) {
+                __nanosleep(32);
+                if ((i & 1023) == 0) {
+                    u64 t;
+                    asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
+                    if (i == 0) t0 = t;
+                    else if (t - t0 > 4000000000ull) __trap();
+                }
+            }
+        }
+        __threadfence();
+    }
+    __syncthreads();
+}
+
+VLA_DEVICE int gemv_blocks(const GemvParams& p) { return (p.N + 7) >> 3; }
+
+// At most 64 registers, so that 4 blocks fit a multiprocessor and a 4096-wide product's 512
+// 8-warp blocks run in one round on 132 multiprocessors (unbounded, the union of the three
+// phases takes 80, and 3 blocks: a second round for a quarter of them); sm_80 and sm_90 spill
+// 8 and 16 bytes for it.
+extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_r1(ChainParams p) {
+    pdl_trigger();
+    gemv_prefetch<false, false>(p.m[0], blockIdx.x);
+    pdl_wait();  // the attention output comes from the kernel before
+    for (int b = blockIdx.x; b < gemv_blocks(p.m[0]); b += gridDim.x)
+        gemv_body<1, 4, false, true, false, true, false, true>(p.m[0], b);
+    gemv_prefetch<true, false>(p.m[1], blockIdx.x);
+    grid_barrier(p.bar);
+    for (int b = blockIdx.x; b < gemv_blocks(p.m[1]); b += gridDim.x)
+        gemv_body<1, 4, true, true, true, false, false, true>(p.m[1], b);
+    gemv_prefetch<false, false>(p.m[2], blockIdx.x);
+    grid_barrier(p.bar);
+    for (int b = blockIdx.x; b < gemv_blocks(p.m[2]); b += gridDim.x)
+        gemv_body<1, 4, false, true, false, true, false, true>(p.m[2], b);
+}
+
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(Gemv3Params) == 320, "Gemv3Params layout");
 static_assert(sizeof(GemvParams) == 96, "GemvParams layout");
+static_assert(sizeof(ChainParams) == 304, "ChainParams layout");

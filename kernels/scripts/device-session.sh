@@ -1,11 +1,11 @@
 #!/bin/bash
 # One device call for a whole session's checks, bounded by time (LIMIT seconds, default 570): the
-# GPU tests; the 7B timings under each launch/GEMV variant (VLA_PDL, VLA_GEMV_U8); table4 and
+# GPU tests; the 7B timings under each launch variant (VLA_PDL, VLA_DECODE_CHAIN); table4 and
 # table3 under the fastest variant; the HF peer; memcheck of the test binary with what time is left.
 # Results in $OUT (at most 8 files come back). Expects .device-bin/ from build-device-bin.sh.
 # PHASES (comma list, default all: tests,timing,table3,table4,run,peer,memcheck) picks phases, so a
 # second call on the still-warm machine can do what the first had no time for, e.g.
-#   PHASES=table4,peer,memcheck VLA_PDL=1 VLA_GEMV_U8=0 PEER_MODES=static-compile LIMIT=560 \
+#   PHASES=table4,peer,memcheck VLA_PDL=1 VLA_DECODE_CHAIN=1 PEER_MODES=static-compile LIMIT=560 \
 #     bash .device-bin/session.sh
 # (without the tests and timing phases the knobs are the ones given).
 T0=$(date +%s); left() { echo $(( ${LIMIT:-570} - ($(date +%s) - T0) )); }
@@ -18,8 +18,12 @@ on() { [[ ",${PHASES:-tests,timing,table3,table4,run,peer,memcheck}," == *",$1,"
 (date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) > $S
 if on tests; then
 echo "== tests (left $(left))" >> $S
+# The decode chain's test first and bounded (its grid barrier spans blocks; a stuck one traps in 4 s):
+# the chain stays off for everything after it unless the test passed.
+timeout 40 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain_matches_plain_and_cpu > $OUT/tests.log 2>&1; rc=$?
+echo "decode chain test rc $rc" >> $S; [ $rc = 0 ] || export VLA_DECODE_CHAIN=0
 TT=$(left); TT=$(( TT > 220 ? 200 : TT - 20 ))
-timeout $TT $B/cuda_backend --test-threads=1 --nocapture --skip cluster_gemm_tiles_match_cpu > $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
+timeout $TT $B/cuda_backend --test-threads=1 --nocapture --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
 grep -E "test result|panicked|FAILED|gpu tokens" $OUT/tests.log | head -20 >> $S
 # The cluster GEMM tiles apart and bounded (their barriers span blocks; a stuck one traps in 4 s):
 # memcheck covers them if they passed. They stay out of the tile choice unless VLA_GEMM_CLUSTER=1 is
@@ -34,32 +38,32 @@ passed rms_qkv_rope_matches_cpu || export VLA_ROPE_IN_GEMV=0
 NO_PDL=0; passed pdl_decode_chain_matches_plain_and_cpu || NO_PDL=1
 passed attention_split_matches_cpu && ATTN_SPLIT_OK=1
 fi
-echo "knobs: VLA_STREAMS=${VLA_STREAMS:-2} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} (PDL variants skipped: ${NO_PDL:-not tested})" >> $S
+echo "knobs: VLA_STREAMS=${VLA_STREAMS:-2} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0} (PDL variants skipped: ${NO_PDL:-not tested}; chain: ${VLA_DECODE_CHAIN:-1})" >> $S
 if on timing; then
-best=""; best_ms=1e9
-for v in "0 0" "1 0" "0 1" "1 1"; do
-  [ "$v" = "1 1" ] && [ $(left) -lt 400 ] && continue  # the combination only when time allows
-  [ "$v" != "0 0" ] && [ $(left) -lt 330 ] && continue  # keep time for table3
+best=""; best_ms=1e9; first=""
+for v in "1 1" "1 0" "0 1" "0 0"; do
+  [ -n "$first" ] && [ $(left) -lt 330 ] && continue  # keep time for table3
   [ $(left) -lt 100 ] && continue
   [ "${NO_PDL:-0}" = 1 ] && [ "${v%% *}" = 1 ] && continue
+  [ "${VLA_DECODE_CHAIN:-1}" = 0 ] && [ "${v##* }" = 1 ] && continue
   set -- $v
-  echo "== timing VLA_PDL=$1 VLA_GEMV_U8=$2 (left $(left))" >> $S
+  echo "== timing VLA_PDL=$1 VLA_DECODE_CHAIN=$2 (left $(left))" >> $S
   # The first run times everything (GEMM tile sweep included); the others only what they change.
-  q=1; [ "$v" = "0 0" ] && q=0
-  VLA_TIMING_DECODE_ONLY=$q VLA_PDL=$1 VLA_GEMV_U8=$2 VLA_BENCH_OUT=$W/timing-$1$2.md timeout 90 $B/cuda_backend --ignored --nocapture openvla7b > $W/timing$1$2.log 2>&1; echo "rc $?" >> $S
+  q=1; [ -z "$first" ] && q=0 && first="$1$2"
+  VLA_TIMING_DECODE_ONLY=$q VLA_PDL=$1 VLA_DECODE_CHAIN=$2 VLA_BENCH_OUT=$W/timing-$1$2.md timeout 90 $B/cuda_backend --ignored --nocapture openvla7b > $W/timing$1$2.log 2>&1; echo "rc $?" >> $S
   grep -E "decode|GEMV" $W/timing$1$2.log >> $S
   ms=$(grep -oE "CUDA graph replay\): [0-9.]+" $W/timing$1$2.log | grep -oE "[0-9.]+$")
   [ -n "$ms" ] && awk "BEGIN{exit !($ms < $best_ms)}" && { best_ms=$ms; best="$1 $2"; }
 done
-cp $W/timing-00.md $OUT/timing.md 2>/dev/null
+cp $W/timing-$first.md $OUT/timing.md 2>/dev/null
 # The key-split attention for the tables when its test passed and the 7B timing found it faster.
-us() { grep -oE "attention prefill .*, $1: [0-9.]+" $W/timing00.log | grep -oE "[0-9.]+$"; }
+us() { grep -oE "attention prefill .*, $1: [0-9.]+" $W/timing$first.log | grep -oE "[0-9.]+$"; }
 a=$(us "one block per query tile"); b=$(us "split over the keys")
 [ "${ATTN_SPLIT_OK:-0}" = 1 ] && [ -n "$a" ] && [ -n "$b" ] && awk "BEGIN{exit !($b < $a)}" && export VLA_ATTN_SPLIT=1
 echo "attention prefill µs: unsplit ${a:-?}, split ${b:-?} -> VLA_ATTN_SPLIT=${VLA_ATTN_SPLIT:-0}" >> $S
-set -- ${best:-0 0}; export VLA_PDL=$1 VLA_GEMV_U8=$2
-echo "== fastest: VLA_PDL=$1 VLA_GEMV_U8=$2 ($best_ms ms per graph step); tables with it" >> $S
-else echo "== launch variant as given: VLA_PDL=${VLA_PDL:-1} VLA_GEMV_U8=${VLA_GEMV_U8:-0}" >> $S
+set -- ${best:-0 0}; export VLA_PDL=$1 VLA_DECODE_CHAIN=$2
+echo "== fastest: VLA_PDL=$1 VLA_DECODE_CHAIN=$2 ($best_ms ms per graph step); tables with it" >> $S
+else echo "== launch variant as given: VLA_PDL=${VLA_PDL:-1} VLA_DECODE_CHAIN=${VLA_DECODE_CHAIN:-1}" >> $S
 fi
 on table3 && [ $(left) -gt 160 ] && {
 echo "== table3 (left $(left))" >> $S

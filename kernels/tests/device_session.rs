@@ -15,31 +15,36 @@ use std::process::Command;
 const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/device-session.sh");
 
 /// Every stub logs its name, its arguments and the knobs it saw.
-const LOG_LINE: &str = r##"echo "$(basename "$0") $* | PDL=${VLA_PDL-} U8=${VLA_GEMV_U8-} CLUSTER=${VLA_GEMM_CLUSTER-} SPLIT=${VLA_ATTN_SPLIT-} ROPE=${VLA_ROPE_IN_GEMV-} STREAMS=${VLA_STREAMS-}" >> "$STUB_LOG""##;
+const LOG_LINE: &str = r##"echo "$(basename "$0") $* | PDL=${VLA_PDL-} CHAIN=${VLA_DECODE_CHAIN-} U8=${VLA_GEMV_U8-} CLUSTER=${VLA_GEMM_CLUSTER-} SPLIT=${VLA_ATTN_SPLIT-} ROPE=${VLA_ROPE_IN_GEMV-} STREAMS=${VLA_STREAMS-}" >> "$STUB_LOG""##;
 
 /// The GPU test binary: the cluster test run apart (`STUB_CLUSTER_RC`), the 7B timing (graph step
-/// `STUB_MS_<pdl><u8>` ms, prefill attention `STUB_ATTN_ONE` / `STUB_ATTN_SPLIT` µs), or the
-/// tests, of which those named in `STUB_PANIC` panic the way libtest reports it.
+/// `STUB_MS_<pdl><chain>` ms, prefill attention `STUB_ATTN_ONE` / `STUB_ATTN_SPLIT` µs), or the
+/// tests (one with `--exact`, the others less those given `--skip`), of which those named in
+/// `STUB_PANIC` panic the way libtest reports it.
 const CUDA_BACKEND: &str = r##"
+rc=0
+one() {
+  if [[ ",${STUB_PANIC:-}," == *",$1,"* ]]; then
+    echo "test $1 ... "; echo "thread '$1' panicked at tests/cuda_backend.rs:1:1:"; echo "FAILED"; rc=101
+  else
+    echo "test $1 ... ok"
+  fi
+}
 case " $* " in
   *" --exact cluster_gemm_tiles_match_cpu "*) exit "${STUB_CLUSTER_RC:-0}" ;;
+  *" --exact pdl_decode_chain_matches_plain_and_cpu "*) one pdl_decode_chain_matches_plain_and_cpu; exit $rc ;;
   *" --ignored "*)
-    v="STUB_MS_${VLA_PDL}${VLA_GEMV_U8}"
+    v="STUB_MS_${VLA_PDL}${VLA_DECODE_CHAIN}"
     echo "7B decode step (CUDA graph replay): ${!v:-9.9} ms = 70.0 % of copy bandwidth; 6 steps 59.40 ms"
     echo "  attention prefill T=280 32×128 causal, one block per query tile: ${STUB_ATTN_ONE} µs (22.0 TFLOP/s)"
     echo "  attention prefill T=280 32×128 causal, split over the keys: ${STUB_ATTN_SPLIT} µs (30.0 TFLOP/s)"
     [ -n "${VLA_BENCH_OUT:-}" ] && echo "# 7B timing" > "$VLA_BENCH_OUT"
     exit 0 ;;
 esac
-rc=0
 for t in fork_join_matches_cpu_eager_and_recorded rms_qkv_rope_matches_cpu pdl_decode_chain_matches_plain_and_cpu attention_split_matches_cpu; do
-  if [[ ",${STUB_PANIC:-}," == *",$t,"* ]]; then
-    echo "test $t ... "; echo "thread '$t' panicked at tests/cuda_backend.rs:1:1:"; echo "FAILED"; rc=101
-  else
-    echo "test $t ... ok"
-  fi
+  [[ " $* " == *" --skip $t "* ]] || one $t
 done
-echo "test result: ok. 4 passed; 0 failed"
+echo "test result: ok. 3 passed; 0 failed"
 exit $rc
 "##;
 
@@ -122,6 +127,7 @@ fn run_session(name: &str, env: &[(&str, &str)]) -> Session {
     cmd.arg("120").arg("bash").arg(SCRIPT).current_dir(&dir);
     for k in [
         "VLA_PDL",
+        "VLA_DECODE_CHAIN",
         "VLA_GEMV_U8",
         "VLA_GEMM_CLUSTER",
         "VLA_ATTN_SPLIT",
@@ -159,16 +165,19 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     s.assert_summary("NVIDIA H100 80GB HBM3");
     s.assert_summary("tests rc 0");
     s.assert_summary("cluster tiles rc 0");
-    s.assert_summary("knobs: VLA_STREAMS=2 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 (PDL variants skipped: 0)");
-    s.assert_summary("fastest: VLA_PDL=1 VLA_GEMV_U8=0 (5.10 ms per graph step)");
+    s.assert_summary("decode chain test rc 0");
+    s.assert_summary(
+        "knobs: VLA_STREAMS=2 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 0; chain: 1)",
+    );
+    s.assert_summary("fastest: VLA_PDL=1 VLA_DECODE_CHAIN=0 (5.10 ms per graph step)");
     s.assert_summary("attention prefill µs: unsplit 29.3, split 21.0 -> VLA_ATTN_SPLIT=1");
 
     // Every launch variant timed; the cluster tiles passed their test but stay out of the tile
     // choice unless asked for.
     let timings = s.timings();
     assert_eq!(timings.len(), 4, "{timings:#?}");
-    for (pdl, u8) in [("0", "0"), ("1", "0"), ("0", "1"), ("1", "1")] {
-        let want = format!("PDL={pdl} U8={u8} CLUSTER= ");
+    for (pdl, chain) in [("0", "0"), ("1", "0"), ("0", "1"), ("1", "1")] {
+        let want = format!("PDL={pdl} CHAIN={chain} U8= CLUSTER= ");
         assert!(timings.iter().any(|c| c.contains(&want)), "no timing with {want}: {timings:#?}");
     }
     // Both tables with the fastest variant and every new path that passed.
@@ -176,7 +185,7 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     assert_eq!(tables.len(), 2, "{tables:#?}");
     assert!(tables[0].starts_with("vla-bench table3 --device cuda:0") && tables[1].starts_with("vla-bench table4"));
     for t in &tables {
-        assert!(t.ends_with("| PDL=1 U8=0 CLUSTER= SPLIT=1 ROPE= STREAMS="), "{t}");
+        assert!(t.ends_with("| PDL=1 CHAIN=0 U8= CLUSTER= SPLIT=1 ROPE= STREAMS="), "{t}");
     }
     // The peer with both modes while time allows, then memcheck over the cluster tiles too (they
     // passed).
@@ -203,20 +212,32 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
             ("STUB_MS_00", "5.93"),
             ("STUB_MS_01", "5.20"),
             ("STUB_MS_10", "1.00"),
+            ("STUB_MS_11", "1.00"),
         ],
     );
     s.assert_summary("tests rc 101");
     s.assert_summary("cluster tiles rc 101");
-    s.assert_summary("knobs: VLA_STREAMS=2 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 (PDL variants skipped: 1)");
-    // PDL's test failed: its variants are not timed, however fast they would be.
-    s.assert_summary("fastest: VLA_PDL=0 VLA_GEMV_U8=1 (5.20 ms per graph step)");
+    s.assert_summary("decode chain test rc 101");
+    s.assert_summary(
+        "knobs: VLA_STREAMS=2 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 1; chain: 0)",
+    );
+    // The PDL and chain test failed: their variants are not timed, however fast they would be.
+    s.assert_summary("fastest: VLA_PDL=0 VLA_DECODE_CHAIN=0 (5.93 ms per graph step)");
     // The split is faster, but its test panicked.
     s.assert_summary("-> VLA_ATTN_SPLIT=0");
     let timings = s.timings();
-    assert_eq!(timings.len(), 2, "{timings:#?}");
-    assert!(timings.iter().all(|c| c.contains("PDL=0 ") && c.contains("CLUSTER= ") && c.contains("ROPE=0 ")));
+    assert_eq!(timings.len(), 1, "{timings:#?}");
+    assert!(
+        timings[0].contains("PDL=0 CHAIN=0 ") && timings[0].contains("CLUSTER= ") && timings[0].contains("ROPE=0 ")
+    );
+    // The rest of the tests ran with the chain off, and without its test a second time.
+    let tests: Vec<_> = s.calls_of("cuda_backend").into_iter().filter(|c| c.contains("--skip cluster")).collect();
+    assert!(
+        tests.len() == 1 && tests[0].contains("--skip pdl_decode_chain") && tests[0].contains("CHAIN=0 "),
+        "{tests:#?}"
+    );
     for t in s.calls_of("vla-bench") {
-        assert!(t.ends_with("| PDL=0 U8=1 CLUSTER= SPLIT= ROPE=0 STREAMS="), "{t}");
+        assert!(t.ends_with("| PDL=0 CHAIN=0 U8= CLUSTER= SPLIT= ROPE=0 STREAMS="), "{t}");
     }
     let mc = s.calls_of("compute-sanitizer");
     assert!(mc.len() == 1 && mc[0].contains("--skip cluster_gemm_tiles_match_cpu"), "{mc:#?}");
@@ -229,6 +250,7 @@ fn a_second_call_runs_only_its_phases_with_the_knobs_given() {
         &[
             ("PHASES", "table4,peer,memcheck"),
             ("VLA_PDL", "1"),
+            ("VLA_DECODE_CHAIN", "0"),
             ("VLA_GEMV_U8", "1"),
             ("VLA_GEMM_CLUSTER", "1"),
             ("VLA_ATTN_SPLIT", "1"),
@@ -238,12 +260,12 @@ fn a_second_call_runs_only_its_phases_with_the_knobs_given() {
     );
     assert!(s.calls_of("cuda_backend").is_empty(), "no tests or timings: {:#?}", s.calls);
     assert!(s.calls_of("vla").is_empty());
-    s.assert_summary("launch variant as given: VLA_PDL=1 VLA_GEMV_U8=1");
+    s.assert_summary("launch variant as given: VLA_PDL=1 VLA_DECODE_CHAIN=0");
     let tables = s.calls_of("vla-bench");
     assert_eq!(tables.len(), 1, "{tables:#?}");
     assert!(
         tables[0].starts_with("vla-bench table4")
-            && tables[0].ends_with("| PDL=1 U8=1 CLUSTER=1 SPLIT=1 ROPE= STREAMS=")
+            && tables[0].ends_with("| PDL=1 CHAIN=0 U8=1 CLUSTER=1 SPLIT=1 ROPE= STREAMS=")
     );
     let peer = s.calls_of("python3");
     assert!(peer.len() == 1 && peer[0].contains("--modes static-compile "), "{peer:#?}");
@@ -254,11 +276,11 @@ fn a_second_call_runs_only_its_phases_with_the_knobs_given() {
 
 #[test]
 fn a_short_limit_keeps_the_tests_one_timing_and_memcheck() {
-    let s = run_session("short", &[("LIMIT", "150"), ("STUB_MS_00", "5.93"), ("STUB_MS_10", "1.00")]);
+    let s = run_session("short", &[("LIMIT", "150"), ("STUB_MS_11", "5.93"), ("STUB_MS_10", "1.00")]);
     s.assert_summary("tests rc 0");
     let timings = s.timings();
-    assert_eq!(timings.len(), 1, "only the plain variant fits: {timings:#?}");
-    s.assert_summary("fastest: VLA_PDL=0 VLA_GEMV_U8=0");
+    assert_eq!(timings.len(), 1, "only the default variant fits: {timings:#?}");
+    s.assert_summary("fastest: VLA_PDL=1 VLA_DECODE_CHAIN=1 (5.93 ms");
     assert!(s.calls_of("vla-bench").is_empty(), "no time for a table");
     assert!(s.calls_of("python3").is_empty(), "memcheck goes before the peer when time is short");
     assert_eq!(s.calls_of("compute-sanitizer").len(), 1);
@@ -268,13 +290,13 @@ fn a_short_limit_keeps_the_tests_one_timing_and_memcheck() {
 fn tests_and_timing_only_when_little_device_time_is_left() {
     let s = run_session(
         "tests-timing",
-        &[("PHASES", "tests,timing"), ("LIMIT", "200"), ("STUB_MS_00", "5.93"), ("STUB_MS_10", "1.00")],
+        &[("PHASES", "tests,timing"), ("LIMIT", "200"), ("STUB_MS_11", "5.93"), ("STUB_MS_10", "1.00")],
     );
     s.assert_summary("tests rc 0");
     s.assert_summary("cluster tiles rc 0");
     let timings = s.timings();
-    assert_eq!(timings.len(), 1, "only the plain variant fits: {timings:#?}");
-    s.assert_summary("fastest: VLA_PDL=0 VLA_GEMV_U8=0");
+    assert_eq!(timings.len(), 1, "only the default variant fits: {timings:#?}");
+    s.assert_summary("fastest: VLA_PDL=1 VLA_DECODE_CHAIN=1 (5.93 ms");
     for other in ["vla-bench", "vla", "python3", "compute-sanitizer"] {
         assert!(s.calls_of(other).is_empty(), "{other} outside PHASES: {:#?}", s.calls);
     }

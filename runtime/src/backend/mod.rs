@@ -270,6 +270,26 @@ pub trait Backend {
         self.gate_up_silu(normed, rows, gate, up, out)
     }
 
+    /// The rest of a decoder layer after its attention, on dense rows: `h += attn·Oᵀ` (attn `qw`
+    /// wide, h `dim` wide), then `h += (SiLU(n·Gᵀ) ⊙ (n·Uᵀ))·Dᵀ` with `n` the RMSNorm of the new
+    /// `h` (into `normed`) and the SwiGLU activations (`f` wide) into `mlp`. A backend may run it
+    /// as one launch (CUDA, one row: the decode chain), leaving `normed` unwritten.
+    #[allow(clippy::too_many_arguments)]
+    fn attn_out_mlp(
+        &self,
+        attn: &Self::Buf,
+        rows: usize,
+        (qw, dim, f): (usize, usize, usize),
+        o: &Self::Mat,
+        norm: (&Self::Vector, f32),
+        normed: &mut Self::Buf,
+        [gate, up, down]: [&Self::Mat; 3],
+        mlp: &mut Self::Buf,
+        h: &mut Self::Buf,
+    ) -> Result<()> {
+        attn_out_mlp_each(self, attn, rows, (qw, dim, f), o, norm, normed, [gate, up, down], mlp, h)
+    }
+
     /// LayerNorm over dense rows of `dim`.
     #[allow(clippy::too_many_arguments)]
     fn layer_norm(
@@ -415,6 +435,26 @@ pub(crate) fn extent(l: Layout, rows: usize, cols: usize) -> usize {
     } else {
         l.offset + (rows - 1) * l.stride + cols
     }
+}
+
+/// [`Backend::attn_out_mlp`] as its three steps.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn attn_out_mlp_each<B: Backend + ?Sized>(
+    be: &B,
+    attn: &B::Buf,
+    rows: usize,
+    (qw, dim, f): (usize, usize, usize),
+    o: &B::Mat,
+    norm: (&B::Vector, f32),
+    normed: &mut B::Buf,
+    [gate, up, down]: [&B::Mat; 3],
+    mlp: &mut B::Buf,
+    h: &mut B::Buf,
+) -> Result<()> {
+    let dense = Layout::rows(dim, 0);
+    be.linear(attn, Layout::rows(qw, 0), rows, o, None, Activation::None, None, true, h, dense)?;
+    be.rms_gate_up_silu(h, rows, dim, norm, normed, gate, up, mlp)?;
+    be.linear(mlp, Layout::rows(f, 0), rows, down, None, Activation::None, None, true, h, dense)
 }
 
 /// [`Backend::rms_qkv_rope`] as its two steps.

@@ -268,6 +268,20 @@ impl<B: Backend> Llama<B> {
                 shape,
                 &mut st.o,
             )?;
+            if f > 0 {
+                // The output projection and the MLP: one launch per decode step on CUDA.
+                return be.attn_out_mlp(
+                    &st.o,
+                    rows,
+                    (qw, d, f),
+                    &l.o,
+                    (&l.post_norm, eps),
+                    &mut st.a,
+                    [&l.gate, &l.up, &l.down],
+                    &mut st.mlp,
+                    &mut st.h,
+                );
+            }
             be.linear(&st.o, Layout::rows(qw, 0), rows, &l.o, None, Activation::None, None, true, &mut st.h, dense)?;
         }
         if f > 0 {

@@ -160,6 +160,16 @@ pub struct Cuda {
     two_streams: bool,
     /// Decode q and k stored rotated by their GEMV (`VLA_ROPE_IN_GEMV=0`: a separate `rope_qk`).
     rope_in_gemv: bool,
+    /// A one-row layer's o, RMSNorm + gate|up and down in one launch, `gemv_chain_r1`
+    /// (`VLA_DECODE_CHAIN=0`, or [`Cuda::set_decode_chain`]: three launches).
+    decode_chain: AtomicBool,
+    /// The chain's grid barrier (arrivals, generation), one per stream.
+    chain_bar: CudaSlice<u32>,
+    /// The chain's grid, every block resident at once (0 until the first chain).
+    chain_grid: AtomicUsize,
+    /// Whether the chain launches cooperatively: 0 untried, 1 yes, 2 refused (then plainly,
+    /// relying on its grid fitting the GPU).
+    chain_coop: AtomicUsize,
 }
 
 /// A second stream's backend and the two events that order it against the first stream.
@@ -276,6 +286,13 @@ fn gemv_x_aligned(xl: Layout, rows: usize) -> bool {
     xl.offset.is_multiple_of(4) && (rows == 1 || xl.stride.is_multiple_of(4))
 }
 
+/// The launch attribute of programmatic dependent launch.
+fn pdl_attribute() -> (CUlaunchAttributeID, CUlaunchAttributeValue) {
+    let mut value = CUlaunchAttributeValue { pad: [0; 64] };
+    value.programmaticStreamSerializationAllowed = 1;
+    (CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION, value)
+}
+
 fn grid1d(total: usize, block: usize) -> u32 {
     total.div_ceil(block).clamp(1, 1 << 16) as u32
 }
@@ -308,6 +325,8 @@ impl Cuda {
             .stream
             .alloc_zeros::<u32>(ATTN_TICKETS)
             .map_err(|e| err(format!("allocating attention counters: {e}")))?;
+        let chain_bar =
+            o.stream.alloc_zeros::<u32>(2).map_err(|e| err(format!("allocating the decode chain barrier: {e}")))?;
         Ok(Cuda {
             ctx: o.ctx,
             stream: o.stream,
@@ -333,6 +352,10 @@ impl Cuda {
             side: Mutex::new(None),
             two_streams: std::env::var("VLA_STREAMS").map(|v| v != "1").unwrap_or(true),
             rope_in_gemv: std::env::var("VLA_ROPE_IN_GEMV").map(|v| v != "0").unwrap_or(true),
+            decode_chain: AtomicBool::new(std::env::var("VLA_DECODE_CHAIN").map(|v| v != "0").unwrap_or(true)),
+            chain_bar,
+            chain_grid: AtomicUsize::new(0),
+            chain_coop: AtomicUsize::new(0),
         })
     }
 
@@ -367,6 +390,7 @@ impl Cuda {
         be.pdl.store(self.pdl.load(Ordering::Relaxed), Ordering::Relaxed);
         be.gemm_cluster.store(self.gemm_cluster.load(Ordering::Relaxed), Ordering::Relaxed);
         be.attn_split.store(self.attn_split.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.decode_chain.store(self.decode_chain.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
         *side = Some(s.clone());
         Ok(s)
@@ -529,17 +553,72 @@ impl Cuda {
         if !self.info.sm90a || !self.pdl.load(Ordering::Relaxed) {
             return self.launch(k, grid, block, 0, p);
         }
-        let mut value = CUlaunchAttributeValue { pad: [0; 64] };
-        value.programmaticStreamSerializationAllowed = 1;
-        self.launch_with(
-            k,
-            grid,
-            block,
-            0,
-            p,
-            CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION,
-            value,
-        )
+        self.launch_with(k, grid, block, 0, p, &[pdl_attribute()])
+    }
+
+    /// The decode chain's grid: as many blocks as the GPU holds at once (its grid barrier needs
+    /// every block resident), measured once by the driver's occupancy calculator.
+    fn chain_grid(&self) -> Result<u32> {
+        let g = self.chain_grid.load(Ordering::Relaxed);
+        if g > 0 {
+            return Ok(g as u32);
+        }
+        let per_sm = self
+            .func("gemv_chain_r1")?
+            .occupancy_max_active_blocks_per_multiprocessor(256, 0, None)
+            .map_err(|e| err(format!("gemv_chain_r1: occupancy: {e}")))?;
+        if per_sm == 0 {
+            return Err(err("gemv_chain_r1: no block fits a multiprocessor"));
+        }
+        let g = per_sm as usize * self.info.sms.max(1);
+        debug!(per_sm, grid = g, "decode chain grid");
+        self.chain_grid.store(g, Ordering::Relaxed);
+        Ok(g as u32)
+    }
+
+    /// Launches the decode chain: cooperatively (the driver then guarantees that its blocks are
+    /// resident together) and programmatically on Hopper. A driver that refuses the pair at the
+    /// first, eager launch gets plain (or programmatic) launches from then on, whose grid, sized
+    /// by the occupancy, still fits the GPU.
+    fn launch_chain(&self, grid: u32, p: ChainParams) -> Result<()> {
+        let mut attrs = Vec::with_capacity(2);
+        if self.info.sm90a && self.pdl.load(Ordering::Relaxed) {
+            attrs.push(pdl_attribute());
+        }
+        let coop = self.chain_coop.load(Ordering::Relaxed);
+        if coop != 2 {
+            let mut value = CUlaunchAttributeValue { pad: [0; 64] };
+            value.cooperative = 1;
+            attrs.push((CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_COOPERATIVE, value));
+        }
+        let r = self.launch_with("gemv_chain_r1", (grid, 1, 1), 256, 0, p, &attrs);
+        match r {
+            Err(e) if coop == 0 && !self.capturing.load(Ordering::Acquire) => {
+                debug!(error = %e, "the decode chain launches without the cooperative attribute");
+                self.chain_coop.store(2, Ordering::Relaxed);
+                attrs.pop();
+                self.launch_with("gemv_chain_r1", (grid, 1, 1), 256, 0, p, &attrs)
+            }
+            Ok(()) => {
+                if coop == 0 {
+                    self.chain_coop.store(1, Ordering::Relaxed);
+                }
+                Ok(())
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Turns the decode chain on or off (off: three launches per layer), for timing and testing
+    /// both; the default is on unless `VLA_DECODE_CHAIN=0`.
+    pub fn set_decode_chain(&self, on: bool) {
+        self.decode_chain.store(on, Ordering::Relaxed);
+    }
+
+    /// Sets the decode chain's grid to `blocks` (0: as many as the GPU holds at once), for
+    /// testing a grid with several blocks of each phase per block.
+    pub fn set_chain_grid(&self, blocks: usize) {
+        self.chain_grid.store(blocks, Ordering::Relaxed);
     }
 
     /// [`Self::launch`] in clusters of `cluster` blocks along x (the grid's x a multiple of it).
@@ -556,11 +635,17 @@ impl Cuda {
         value.clusterDim.x = cluster;
         value.clusterDim.y = 1;
         value.clusterDim.z = 1;
-        self.launch_with(k, grid, block, smem, p, CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION, value)
+        self.launch_with(
+            k,
+            grid,
+            block,
+            smem,
+            p,
+            &[(CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION, value)],
+        )
     }
 
-    /// One launch through `cuLaunchKernelEx` with one launch attribute.
-    #[allow(clippy::too_many_arguments)]
+    /// One launch through `cuLaunchKernelEx` with the launch attributes `attrs`.
     fn launch_with<P: DeviceRepr>(
         &self,
         k: &'static str,
@@ -568,13 +653,14 @@ impl Cuda {
         block: u32,
         smem: usize,
         p: P,
-        id: CUlaunchAttributeID,
-        value: CUlaunchAttributeValue,
+        attrs: &[(CUlaunchAttributeID, CUlaunchAttributeValue)],
     ) -> Result<()> {
         use cudarc::driver::sys::{cuLaunchKernelEx, CUlaunchAttribute, CUlaunchConfig, CUresult};
         let f = self.func(k)?;
         self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
-        let mut attr = CUlaunchAttribute { id, pad: [0; 4], value };
+        let mut attr: Vec<CUlaunchAttribute> =
+            attrs.iter().map(|&(id, value)| CUlaunchAttribute { id, pad: [0; 4], value }).collect();
+        let ids: Vec<CUlaunchAttributeID> = attrs.iter().map(|a| a.0).collect();
         let cfg = CUlaunchConfig {
             gridDimX: grid.0,
             gridDimY: grid.1,
@@ -584,15 +670,15 @@ impl Cuda {
             blockDimZ: 1,
             sharedMemBytes: smem as u32,
             hStream: self.stream.cu_stream(),
-            attrs: &mut attr,
-            numAttrs: 1,
+            attrs: attr.as_mut_ptr(),
+            numAttrs: attr.len() as u32,
         };
         let mut args = [&p as *const P as *mut std::ffi::c_void];
         // SAFETY: as in `launch` (one parameter struct mirrored in `params`, pointers checked), and
         // `cfg`, `attr` and `p` outlive the call, which copies them.
         let r = unsafe { cuLaunchKernelEx(&cfg, f.cu_function(), args.as_mut_ptr(), std::ptr::null_mut()) };
         if r != CUresult::CUDA_SUCCESS {
-            return Err(err(format!("{k}: launch {grid:?}×{block} ({id:?}): {r:?}")));
+            return Err(err(format!("{k}: launch {grid:?}×{block} ({ids:?}): {r:?}")));
         }
         Ok(())
     }
@@ -1474,6 +1560,62 @@ impl Backend for Cuda {
         };
         let name = if rows == 1 { "gemv_dual_r1_rn" } else { "gemv_dual_r8_rn" };
         self.launch_early(name, (f.div_ceil(8) as u32, 1, 1), 256, p)
+    }
+
+    fn attn_out_mlp(
+        &self,
+        attn: &CudaBuf,
+        rows: usize,
+        (qw, dim, f): (usize, usize, usize),
+        o: &CudaMat,
+        norm: (&CudaVector, f32),
+        normed: &mut CudaBuf,
+        [gate, up, down]: [&CudaMat; 3],
+        mlp: &mut CudaBuf,
+        h: &mut CudaBuf,
+    ) -> Result<()> {
+        let shapes = (o.rows, o.cols, gate.rows, gate.cols, down.rows, down.cols) == (dim, qw, f, dim, dim, f);
+        let chain = rows == 1
+            && qw > 0
+            && f > 0
+            && shapes
+            && self.decode_chain.load(Ordering::Relaxed)
+            && Self::gemv_fuses_norm(rows, dim, norm.0);
+        if !chain {
+            return super::attn_out_mlp_each(self, attn, rows, (qw, dim, f), o, norm, normed, [gate, up, down], mlp, h);
+        }
+        check(attn.len, qw, "attn_out_mlp attention rows")?;
+        check(h.len, dim, "attn_out_mlp hidden state")?;
+        check_gate_up(h, rows, gate, up, mlp, "attn_out_mlp")?;
+        let (ap, hp, mp) = (ptr(&attn.data, &self.stream), ptr(&h.data, &self.stream), ptr(&mlp.data, &self.stream));
+        let residual = self.epilogue(None, None, Activation::None, true);
+        let gu = GemvParams {
+            nw: ptr(&norm.0.data, &self.stream),
+            eps: norm.1,
+            ..self.gemv_params(
+                hp,
+                Layout::rows(dim, 0),
+                1,
+                gate,
+                ptr(&up.data, &self.stream),
+                Epilogue::default(),
+                mp,
+                f,
+            )?
+        };
+        let p = ChainParams {
+            m: [
+                self.gemv_params(ap, Layout::rows(qw, 0), 1, o, 0, residual, hp, dim)?,
+                gu,
+                self.gemv_params(mp, Layout::rows(f, 0), 1, down, 0, residual, hp, dim)?,
+            ],
+            bar: ptr(&self.chain_bar, &self.stream),
+            pad: [0; 2],
+        };
+        // No more blocks than the widest phase has 8-warp blocks.
+        let widest = dim.max(f).div_ceil(8);
+        let grid = self.chain_grid()?.min(u32::try_from(widest).unwrap_or(u32::MAX));
+        self.launch_chain(grid, p)
     }
 
     fn gate_up_silu(&self, x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &mut CudaBuf) -> Result<()> {

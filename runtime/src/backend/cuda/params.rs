@@ -105,6 +105,16 @@ pub struct Gemv3Params {
     pub pos0: i32,
 }
 
+/// `gemv_chain_r1`: o, gate|up (RMSNorm folded in), down, with a grid barrier between them.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ChainParams {
+    pub m: [GemvParams; 3],
+    /// Two u32: the barrier's arrivals (0 between barriers) and its generation.
+    pub bar: u64,
+    pub pad: [i32; 2],
+}
+
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct AttnParams {
@@ -324,6 +334,7 @@ unsafe impl DeviceRepr for ReduceParams {}
 unsafe impl DeviceRepr for ToBf16Params {}
 unsafe impl DeviceRepr for GemvParams {}
 unsafe impl DeviceRepr for Gemv3Params {}
+unsafe impl DeviceRepr for ChainParams {}
 unsafe impl DeviceRepr for AttnParams {}
 unsafe impl DeviceRepr for NormParams {}
 unsafe impl DeviceRepr for RopeParams {}
@@ -356,6 +367,7 @@ mod tests {
         assert_eq!(size_of::<ToBf16Params>(), 32);
         assert_eq!(size_of::<GemvParams>(), 96);
         assert_eq!(size_of::<Gemv3Params>(), 320);
+        assert_eq!(size_of::<ChainParams>(), 304);
         assert_eq!(size_of::<AttnParams>(), 112);
         assert_eq!(size_of::<NormParams>(), 48);
         assert_eq!(size_of::<RopeParams>(), 56);
