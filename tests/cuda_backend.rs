@@ -1808,13 +1808,16 @@ mod timing {
         let mut layers = layers;
         // One forward over `rows` rows at `pos0`, exactly as model/llama.rs runs it (`gemv_only`:
         // the same products on the normed rows in `a`, nothing else).
-        // `head`: the final norm, lm_head and argmax after the layers.
-        let mut forward_layers = |rows: usize,
-                                  pos0: usize,
-                                  layers: &mut Vec<Layer>,
-                                  h: &mut CudaBuf,
-                                  gemv_only: bool,
-                                  head: bool| {
+        // `head`: the final norm, lm_head and argmax after the layers. `parts` (not `gemv_only`):
+        // bit 0 the norm + q|k|v + RoPE, bit 1 the attention, bit 2 the rest (o and the MLP), so
+        // a layer's parts can be timed apart (7: the whole layer).
+        let mut forward_parts = |rows: usize,
+                                 pos0: usize,
+                                 layers: &mut Vec<Layer>,
+                                 h: &mut CudaBuf,
+                                 gemv_only: bool,
+                                 head: bool,
+                                 parts: u8| {
             let dense = Layout::rows(d, 0);
             for l in layers.iter_mut() {
                 let (heads, f) = (l.heads, l.f);
@@ -1828,7 +1831,9 @@ mod timing {
                     g.linear3(&a, dense, rows, [&l.q, &l.k, &l.v], outs).unwrap();
                 } else {
                     let rope = RopeSpec { heads, kv_heads: heads, head_dim: hd, pos0, theta: 10000.0 };
-                    g.rms_qkv_rope(h, rows, d, (&norm, 1e-6), &mut a, [&l.q, &l.k, &l.v], outs, rope).unwrap();
+                    if parts & 1 != 0 {
+                        g.rms_qkv_rope(h, rows, d, (&norm, 1e-6), &mut a, [&l.q, &l.k, &l.v], outs, rope).unwrap();
+                    }
                     let shape = AttentionShape {
                         q_rows: rows,
                         kv_rows: pos0 + rows,
@@ -1838,14 +1843,16 @@ mod timing {
                         causal_offset: Some(pos0),
                         scale: 1.0 / (hd as f32).sqrt(),
                     };
-                    g.attention(&q, qdense, &l.kc, qdense, &l.vc, qdense, shape, &mut o).unwrap();
+                    if parts & 2 != 0 {
+                        g.attention(&q, qdense, &l.kc, qdense, &l.vc, qdense, shape, &mut o).unwrap();
+                    }
                 }
                 if gemv_only {
                     g.linear(&o, qdense, rows, &l.o, None, Activation::None, None, true, h, dense).unwrap();
                     g.gate_up_silu(&a, rows, &l.gate, &l.up, &mut mlp).unwrap();
                     g.linear(&mlp, Layout::rows(f, 0), rows, &l.down, None, Activation::None, None, true, h, dense)
                         .unwrap();
-                } else {
+                } else if parts & 4 != 0 {
                     let ws = [&l.gate, &l.up, &l.down];
                     g.attn_out_mlp(&o, rows, (heads * hd, d, f), &l.o, (&norm, 1e-6), &mut a, ws, &mut mlp, h).unwrap();
                 }
@@ -1862,6 +1869,10 @@ mod timing {
                 g.argmax(&logits, vocab, &mut ids_out, 0).unwrap();
             }
         };
+        let mut forward_layers =
+            |rows: usize, pos0: usize, layers: &mut Vec<Layer>, h: &mut CudaBuf, gemv_only: bool, head: bool| {
+                forward_parts(rows, pos0, layers, h, gemv_only, head, 7)
+            };
         let mut forward = |rows: usize, pos0: usize, layers: &mut Vec<Layer>, h: &mut CudaBuf, gemv_only: bool| {
             forward_layers(rows, pos0, layers, h, gemv_only, true)
         };
@@ -1914,9 +1925,9 @@ mod timing {
             let mut small = make_layers(g, 8, ph, pf, max_seq, 5000);
             let bytes = 2.0 * 8.0 * (4 * ph * hd * d + 3 * d * pf) as f64;
             g.synchronize().unwrap();
-            let graph = record(g, 0x7b10 + ph as u64, &mut || forward_layers(1, t, &mut small, &mut h, false, false));
+            let graph = record(g, 0x7b10 + ph as u64, &mut || forward_parts(1, t, &mut small, &mut h, false, false, 7));
             let tg = time_ms(g, 3, 20, &mut |_| replay(g, graph));
-            let tp = time_ms(g, 3, 20, &mut |_| forward_layers(1, t, &mut small, &mut h, true, false));
+            let tp = time_ms(g, 3, 20, &mut |_| forward_parts(1, t, &mut small, &mut h, true, false, 7));
             line(format!(
                 "pruned decode layer, {name} ({ph} heads, MLP {pf}, {:.1} MB): graph {:.1} µs/layer = {:.1} % of copy; products only (eager) {:.1} µs/layer = {:.1} % of copy",
                 bytes / 8.0 / 1e6,
@@ -1925,6 +1936,29 @@ mod timing {
                 tp * 1e3 / 8.0,
                 100.0 * bytes / tp / 1e6 / copy_bw
             ));
+            // The layer's parts alone, each recorded as a graph over the 8 layers: what each costs
+            // in place, against its bytes (the differences to the whole layer: what overlaps).
+            let qkv_mb = 2.0 * (3 * ph * hd * d) as f64 / 1e6;
+            let rest_mb = bytes / 8.0 / 1e6 - qkv_mb;
+            let mut cells = Vec::new();
+            for (part, mask, mb) in [
+                ("norm + q|k|v + RoPE", 1u8, qkv_mb),
+                ("+ attention", 3, qkv_mb),
+                ("attention", 2, 0.0),
+                ("o + norm + gate|up + down", 4, rest_mb),
+                ("attention + o + MLP", 6, rest_mb),
+            ] {
+                let key = 0x7c00 + 16 * ph as u64 + mask as u64;
+                let graph = record(g, key, &mut || forward_parts(1, t, &mut small, &mut h, false, false, mask));
+                let us = time_ms(g, 3, 20, &mut |_| replay(g, graph)) * 1e3 / 8.0;
+                let pct = if mb > 0.0 {
+                    format!(" ({:.1} % of copy)", 100.0 * mb / us / copy_bw * 1e3)
+                } else {
+                    String::new()
+                };
+                cells.push(format!("{part} {us:.1} µs{pct}"));
+            }
+            line(format!("  {name} layer parts (graph, per layer): {}", cells.join("; ")));
         }
 
         // Per-shape GEMV bandwidth, rotating over the 32 layers (each matrix > L2 on its own pass).

@@ -232,8 +232,9 @@ pub fn markdown(r: &BenchReport) -> String {
         let _ = writeln!(s, "\n### Width against depth at equal parameters\n");
         let _ = writeln!(
             s,
-            "Each width row's speed-up, against the depth series' speed-up interpolated (linearly in parameters, \
-             the original row included) at the same parameter count. Latency that follows bytes gives a ratio near 1.\n"
+            "Each width row's speed-up, against the depth series' at the same parameter count: its latency \
+             interpolated linearly in parameters (the original row included), as latency that follows bytes is \
+             linear in them. Such latency gives a ratio of 1.\n"
         );
         let _ =
             writeln!(s, "| row | params (B) | width speed-up | depth speed-up at equal params | ratio | paper ratio |");
@@ -298,32 +299,32 @@ pub struct WidthVsDepth {
     pub label: String,
     pub params: f64,
     pub width_speedup: f64,
-    /// The depth series' speed-up interpolated at `params`.
+    /// The depth series' speed-up at `params` (its latency interpolated linearly).
     pub depth_speedup: f64,
     /// width_speedup / depth_speedup.
     pub ratio: f64,
 }
 
 /// Sets every width row against the depth series (original row included) at equal parameters,
-/// interpolating the depth speed-up linearly between the two depth rows that bracket it. Each point
-/// is (label, series, parameters, speed-up); width rows outside the depth series' range, or without
-/// a speed-up, are left out.
+/// interpolating the depth latency (1 / speed-up) linearly between the two depth rows that bracket
+/// it: latency that follows bytes is linear in parameters, a speed-up is not (interpolating the
+/// speed-up itself would put the depth series above its own line between rows, and a width row
+/// whose latency follows bytes exactly below 1). Each point is (label, series, parameters,
+/// speed-up); width rows outside the depth series' range, or without a speed-up, are left out.
 pub fn width_vs_depth(points: &[(&str, Series, f64, Option<f64>)]) -> Vec<WidthVsDepth> {
     let mut depth: Vec<(f64, f64)> = points
         .iter()
         .filter(|x| matches!(x.1, Series::Original | Series::Depth))
         .filter_map(|&(_, _, p, v)| Some((p, v?)))
-        .filter(|(p, v)| p.is_finite() && v.is_finite())
+        .filter(|(p, v)| p.is_finite() && v.is_finite() && *v > 0.0)
+        .map(|(p, v)| (p, 1.0 / v))
         .collect();
     depth.sort_by(|a, b| a.0.total_cmp(&b.0));
     let at = |p: f64| -> Option<f64> {
         depth.windows(2).find(|w| w[0].0 <= p && p <= w[1].0).map(|w| {
             let (a, b) = (w[0], w[1]);
-            if b.0 == a.0 {
-                a.1
-            } else {
-                a.1 + (b.1 - a.1) * (p - a.0) / (b.0 - a.0)
-            }
+            let latency = if b.0 == a.0 { a.1 } else { a.1 + (b.1 - a.1) * (p - a.0) / (b.0 - a.0) };
+            1.0 / latency
         })
     };
     points
@@ -356,9 +357,28 @@ mod tests {
         let c = width_vs_depth(&pts);
         assert_eq!(c.len(), 1, "{c:?}");
         assert_eq!(c[0].label, "width 50");
-        // 4.6 lies 0.4 of the way from 4.0 (1.8) to 5.5 (1.4).
-        let d = 1.8 + (1.4 - 1.8) * (0.6 / 1.5);
+        // 4.6 lies 0.4 of the way from 4.0 (latency 1 / 1.8) to 5.5 (1 / 1.4).
+        let d = 1.0 / (1.0 / 1.8 + (1.0 / 1.4 - 1.0 / 1.8) * (0.6 / 1.5));
         assert!((c[0].depth_speedup - d).abs() < 1e-12, "{c:?}");
         assert!((c[0].ratio - 1.5 / d).abs() < 1e-12);
+    }
+
+    #[test]
+    fn latency_linear_in_parameters_gives_a_ratio_of_one() {
+        // Latency = fixed part + per-parameter part, for every row of both series.
+        let ms = |p: f64| 10.0 + 5.0 * p;
+        let s = |p: f64| Some(ms(7.0) / ms(p));
+        let pts = [
+            ("original", Series::Original, 7.0, s(7.0)),
+            ("depth 30", Series::Depth, 5.0, s(5.0)),
+            ("depth 70", Series::Depth, 2.0, s(2.0)),
+            ("width 50", Series::Width, 3.3, s(3.3)),
+            ("width 30", Series::Width, 6.1, s(6.1)),
+        ];
+        let c = width_vs_depth(&pts);
+        assert_eq!(c.len(), 2, "{c:?}");
+        for x in &c {
+            assert!((x.ratio - 1.0).abs() < 1e-12, "{x:?}");
+        }
     }
 }
