@@ -77,9 +77,11 @@ VLA_DEVICE void norm_x8(const float* nw, float* xv, float& sq) {
 }
 
 // One round of a lane: its chunks k, k + 256, ... (the first `nc` of U), every load issued
-// before any is used: gemv_load, then gemv_use.
-template <int U, bool DUAL>
-VLA_DEVICE void gemv_load(const bf16_t* w, const bf16_t* w2, int k, int nc, uint4* wv, uint4* wv2) {
+// before any is used.
+template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool COH>
+VLA_DEVICE void gemv_round(const GemvParams& p, const bf16_t* w, const bf16_t* w2, int k, int nc,
+                           float* acc, float* acc2, float* sq) {
+    uint4 wv[U], wv2[U];
 #pragma unroll
     for (int u = 0; u < U; ++u) {
         if (u < nc) {
@@ -87,11 +89,6 @@ VLA_DEVICE void gemv_load(const bf16_t* w, const bf16_t* w2, int k, int nc, uint
             if (DUAL) wv2[u] = ld_stream16(w2 + k + u * 256);
         }
     }
-}
-
-template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool COH>
-VLA_DEVICE void gemv_use(const GemvParams& p, const uint4* wv, const uint4* wv2, int k, int nc, float* acc,
-                         float* acc2, float* sq) {
 #pragma unroll
     for (int r = 0; r < R; ++r) {
         if (r < p.rows) {
@@ -107,14 +104,6 @@ VLA_DEVICE void gemv_use(const GemvParams& p, const uint4* wv, const uint4* wv2,
             }
         }
     }
-}
-
-template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool COH>
-VLA_DEVICE void gemv_round(const GemvParams& p, const bf16_t* w, const bf16_t* w2, int k, int nc,
-                           float* acc, float* acc2, float* sq) {
-    uint4 wv[U], wv2[U];
-    gemv_load<U, DUAL>(w, w2, k, nc, wv, wv2);
-    gemv_use<R, U, DUAL, XVEC, NORM, COH>(p, wv, wv2, k, nc, acc, acc2, sq);
 }
 
 // U: 16-byte chunks in flight per lane and matrix. 4 by default; the `_u8` kernels (one row, one
@@ -156,62 +145,33 @@ VLA_DEVICE void gemv_prefetch(const GemvParams& p, int block, RopeArgs ra = Rope
     }
 }
 
-struct NoWait {
-    VLA_DEVICE void operator()() const {}
-};
-
-// CHAIN: a phase of the decode chain (x written earlier in the same launch, read coherently): the
-// warp loads its first round of weights, then calls `wait` (every thread of the block, also the
-// warps without a row: it may be a grid barrier) for what x depends on, then computes. Else a
-// kernel of its own, launched programmatically on Hopper: it prefetches into L2, lets the next
-// kernel start, then waits for x.
-template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool REST_ROUND, bool ROPE = false, bool CHAIN = false,
-          class Wait = NoWait>
-VLA_DEVICE void gemv_body(const GemvParams& p, int block, RopeArgs ra = RopeArgs{nullptr, 0, 0}, Wait wait = {}) {
+// CHAIN: a phase of the decode chain (x written earlier in the same launch, read coherently; the
+// chain prefetches and waits itself). Else a kernel of its own, launched programmatically on
+// Hopper: it prefetches, lets the next kernel start, then waits for x.
+template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool REST_ROUND, bool ROPE = false, bool CHAIN = false>
+VLA_DEVICE void gemv_body(const GemvParams& p, int block, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
     static_assert(!ROPE || DUAL, "ROPE computes its pairs on the DUAL path");
     const int lane = threadIdx.x & 31;
     const int half = ROPE ? ra.hd >> 1 : 0;
     int n;
     const bf16_t *w, *w2;
-    const int K8 = p.K & ~7;
-    int k = lane * 8;
-    uint4 wv[U], wv2[U];
-    int nc0 = 0;
-    bool has;
-    if (CHAIN) {
-        has = gemv_row<DUAL, ROPE>(p, block, ra, n, w, w2);
-        // The weights do not depend on what `wait` waits for: their first round is on its way.
-        // Every lane loads U chunks (those past its row, or of a warp without one, re-read the
-        // matrix's first chunk and go unused), so the registers stay registers across the wait.
-        if (has && k < K8) nc0 = min(U, (K8 - k + 255) / 256);
-#pragma unroll
-        for (int u = 0; u < U; ++u) {
-            const bool in = u < nc0;
-            wv[u] = ld_stream16(in ? w + k + u * 256 : p.W);
-            if (DUAL) wv2[u] = ld_stream16(in ? w2 + k + u * 256 : p.W);
-        }
-        wait();
-    } else {
+    if (!CHAIN) {
         pdl_trigger();
         gemv_prefetch<DUAL, ROPE>(p, block, ra);
         pdl_wait();
-        has = gemv_row<DUAL, ROPE>(p, block, ra, n, w, w2);
     }
-    if (!has) return;
+    if (!gemv_row<DUAL, ROPE>(p, block, ra, n, w, w2)) return;
     float acc[R], acc2[R], sq[R];
 #pragma unroll
     for (int r = 0; r < R; ++r) acc[r] = acc2[r] = sq[r] = 0.0f;
-    if (CHAIN) {
-        // The same chunks in the same order as the rounds below: the same sums.
-        gemv_use<R, U, DUAL, XVEC, NORM, CHAIN>(p, wv, wv2, k, nc0, acc, acc2, sq);
-        k += U * 256;
-    }
 
     // Full rounds of U chunks, then the rest of the row (fewer than U chunks): with REST_ROUND as
     // one predicated round, so a pruned K (o and down) costs at most one more round, not one per
     // leftover chunk; else chunk by chunk. The products of the hidden state (q|k|v, gate|up) have
     // K = hidden, a multiple of 1024 in every LLaMA, and keep the predicated round's registers
     // (an occupancy step) out.
+    const int K8 = p.K & ~7;
+    int k = lane * 8;
     for (; k + (U - 1) * 256 < K8; k += U * 256) gemv_round<R, U, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, U, acc, acc2, sq);
     if (!REST_ROUND) {
         for (; k < K8; k += 256) gemv_round<R, 1, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, 1, acc, acc2, sq);
@@ -308,10 +268,9 @@ VLA_GEMV3(gemv3_r8_rn, 8, 4, true)
 // row. Between separate launches each product pays a ramp and a tail, which a narrow pruned
 // layer's short products cannot hide (run 10, H100: a width-70 % layer's four products at 69 % of
 // copy bandwidth, against 103 % for the 131 MB lm_head). Here a grid barrier stands in for two of
-// the kernel boundaries, and before each wait (for the attention kernel, then each barrier) every
-// warp issues its first round of the next product's weight loads into registers, so memory stays
-// busy while the slowest block finishes. The phases are the stand-alone kernels' bodies (gemv_r1,
-// gemv_dual_r1_rn, gemv_r1) with the same sums in the same order, so the bits are theirs.
+// the kernel boundaries, and before each barrier every block pulls the first loads of its share
+// of the next product into L2, so memory stays busy while the slowest block finishes. The phases
+// are the stand-alone kernels' bodies (gemv_r1, gemv_dual_r1_rn, gemv_r1), so the bits are theirs.
 // Each block takes the phase's 8-warp blocks b, b + gridDim.x, ...; the whole grid must be resident
 // at once (the host sizes it by the occupancy and launches it cooperatively where it can).
 struct ChainParams {
@@ -353,34 +312,24 @@ VLA_DEVICE void grid_barrier(unsigned* bar) {
 
 VLA_DEVICE int gemv_blocks(const GemvParams& p) { return (p.N + 7) >> 3; }
 
-struct PdlWait {
-    VLA_DEVICE void operator()() const { pdl_wait(); }
-};
-struct BarrierWait {
-    unsigned* bar;
-    VLA_DEVICE void operator()() const { grid_barrier(bar); }
-};
-
-// One phase: the product's 8-warp blocks b, b + gridDim.x, ...; the first one's first round of
-// weights is loaded before `first` (the wait for the attention kernel, or the barrier after the
-// previous phase), so it streams while the slowest block of the previous phase finishes.
-template <bool DUAL, bool NORM, class Wait>
-VLA_DEVICE void chain_phase(const GemvParams& m, Wait first) {
-    int b = blockIdx.x;
-    gemv_body<1, 4, DUAL, true, NORM, !DUAL, false, true>(m, b, RopeArgs{nullptr, 0, 0}, first);
-    for (b += gridDim.x; b < gemv_blocks(m); b += gridDim.x)
-        gemv_body<1, 4, DUAL, true, NORM, !DUAL, false, true>(m, b);
-}
-
-// 3 blocks a multiprocessor (80 registers: gate|up's first round, 32 registers, is held across a
-// barrier; capped at 64 for 4 blocks, it spilled 84-104 bytes). On 132 multiprocessors a
-// 4096-wide product's 512 8-warp blocks then take two turns on a quarter of the blocks; the
-// others meanwhile load their first round of the next phase.
-extern "C" __global__ void __launch_bounds__(256, 3) gemv_chain_r1(ChainParams p) {
+// At most 64 registers, so that 4 blocks fit a multiprocessor and a 4096-wide product's 512
+// 8-warp blocks run in one round on 132 multiprocessors (unbounded, the union of the three
+// phases takes 80, and 3 blocks: a second round for a quarter of them); sm_80 and sm_90 spill
+// 8 and 16 bytes for it.
+extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_r1(ChainParams p) {
     pdl_trigger();
-    chain_phase<false, false>(p.m[0], PdlWait{});
-    chain_phase<true, true>(p.m[1], BarrierWait{p.bar});
-    chain_phase<false, false>(p.m[2], BarrierWait{p.bar});
+    gemv_prefetch<false, false>(p.m[0], blockIdx.x);
+    pdl_wait();  // the attention output comes from the kernel before
+    for (int b = blockIdx.x; b < gemv_blocks(p.m[0]); b += gridDim.x)
+        gemv_body<1, 4, false, true, false, true, false, true>(p.m[0], b);
+    gemv_prefetch<true, false>(p.m[1], blockIdx.x);
+    grid_barrier(p.bar);
+    for (int b = blockIdx.x; b < gemv_blocks(p.m[1]); b += gridDim.x)
+        gemv_body<1, 4, true, true, true, false, false, true>(p.m[1], b);
+    gemv_prefetch<false, false>(p.m[2], blockIdx.x);
+    grid_barrier(p.bar);
+    for (int b = blockIdx.x; b < gemv_blocks(p.m[2]); b += gridDim.x)
+        gemv_body<1, 4, false, true, false, true, false, true>(p.m[2], b);
 }
 
 // Layout shared with runtime/src/backend/cuda/params.rs.

@@ -21,4 +21,5 @@ cp kernels/scripts/device-dwip.sh .device-bin/dwip.sh
 cp kernels/scripts/device-run.sh .device-bin/run.sh
 cp kernels/scripts/device-session.sh .device-bin/session.sh
 cp kernels/scripts/device-profile.sh .device-bin/profile.sh
+cp kernels/scripts/device-variants.sh .device-bin/variants.sh
 du -sh .device-bin/*
