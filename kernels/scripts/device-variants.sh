@@ -3,7 +3,7 @@
 # PDL on): for each, the 7B decode timing (decode part only) and `vla-bench table3`, so each
 # variant's effect on every row is read from one machine. The GPU tests run first; a variant whose
 # path failed its test is left out. Results in $OUT/summary.txt (+ t3-<chain><u8>.json).
-#   VARIANTS="1:0 0:0 0:r1 0:1 1:r1" LIMIT=400 bash .device-bin/variants.sh
+#   VARIANTS="1:0 0:0 0:1" LIMIT=400 bash .device-bin/variants.sh
 T0=$(date +%s); left() { echo $(( ${LIMIT:-400} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
@@ -14,7 +14,7 @@ echo "decode chain test rc $rc" >> $S; CHAIN_OK=0; [ $rc = 0 ] && CHAIN_OK=1
 TT=$(left); TT=$(( TT > 200 ? 120 : TT / 2 ))
 timeout $TT $B/cuda_backend --test-threads=1 --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
 grep -E "test result|panicked|FAILED" $OUT/tests.log | head -10 >> $S
-for v in ${VARIANTS:-1:0 0:0 0:r1 0:1 1:r1}; do
+for v in ${VARIANTS:-1:0 0:0 0:1}; do
   c=${v%%:*}; u=${v##*:}
   [ "$c" = 1 ] && [ $CHAIN_OK = 0 ] && continue
   [ $(left) -lt 40 ] && break

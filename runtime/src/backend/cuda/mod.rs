@@ -136,11 +136,11 @@ pub struct Cuda {
     /// Decode products and attention launched programmatically on Hopper (`VLA_PDL=0`: plain
     /// launches). Run 10 (H100): graph decode step 5.34 ms against 5.44 ms plain.
     pdl: AtomicBool,
-    /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4: none,
-    /// [`U8_R1`] (`VLA_GEMV_U8=r1`) or [`U8_ALL`] (`VLA_GEMV_U8=1`, or [`Cuda::set_gemv_u8`]).
-    /// All of them was slower in run 10 (H100, PDL on: 5.46 ms per graph decode step, against 5.34
-    /// ms with 4 in flight), but faster on a width-70 % layer (72.9 µs against 78.0).
-    gemv_u8: AtomicUsize,
+    /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4
+    /// (`VLA_GEMV_U8=1`, or [`Cuda::set_gemv_u8`]); slower in run 10 (H100, PDL on: 5.46 ms per
+    /// graph decode step, against 5.34 ms with 4 in flight), and with the decode chain no faster
+    /// on any `vla-bench table3` row (H200, 2026-12-21), so off by default.
+    gemv_u8: AtomicBool,
     /// The cluster GEMM tiles (`tiles::GemmTile::cluster`) join the measured choice
     /// (`VLA_GEMM_CLUSTER=1`, or [`Cuda::set_cluster_tiles`]); forcing one works regardless. Run 10
     /// (H100): 7–33 % of cuBLAS at the 7B shapes, below a plain TMA tile at every one.
@@ -287,11 +287,6 @@ fn gemv_x_aligned(xl: Layout, rows: usize) -> bool {
     xl.offset.is_multiple_of(4) && (rows == 1 || xl.stride.is_multiple_of(4))
 }
 
-/// `Cuda::gemv_u8`: the single-matrix one-row products (o, down, lm_head) on the `_u8` GEMV
-/// (`VLA_GEMV_U8=r1`), or those and the q|k|v launch (`VLA_GEMV_U8=1`).
-const U8_R1: usize = 1;
-const U8_ALL: usize = 2;
-
 /// The launch attribute of programmatic dependent launch.
 fn pdl_attribute() -> (CUlaunchAttributeID, CUlaunchAttributeValue) {
     let mut value = CUlaunchAttributeValue { pad: [0; 64] };
@@ -350,11 +345,7 @@ impl Cuda {
             tune_out: Mutex::new(Scratch { live: tune_out, retired: Vec::new() }),
             attn_tickets,
             pdl: AtomicBool::new(std::env::var("VLA_PDL").map(|v| v != "0").unwrap_or(true)),
-            gemv_u8: AtomicUsize::new(match std::env::var("VLA_GEMV_U8").as_deref() {
-                Ok("1" | "all") => U8_ALL,
-                Ok("r1") => U8_R1,
-                _ => 0,
-            }),
+            gemv_u8: AtomicBool::new(std::env::var("VLA_GEMV_U8").is_ok_and(|v| v == "1")),
             gemm_cluster: AtomicBool::new(std::env::var("VLA_GEMM_CLUSTER").is_ok_and(|v| v == "1")),
             attn_split: AtomicBool::new(std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1")),
             cluster_slots: Mutex::new(HashMap::new()),
@@ -959,7 +950,7 @@ impl Cuda {
     /// Chooses the one-row GEMV variant (8 chunks in flight per lane when `on`, else 4), for
     /// timing and testing both.
     pub fn set_gemv_u8(&self, on: bool) {
-        self.gemv_u8.store(if on { U8_ALL } else { 0 }, Ordering::Relaxed);
+        self.gemv_u8.store(on, Ordering::Relaxed);
     }
 
     /// Lets the measured GEMM choice consider the cluster tiles (Hopper), for timing and testing.
@@ -1063,7 +1054,7 @@ impl Cuda {
         if rows <= GEMV_MAX_ROWS {
             let w2p = w2.map(|m| ptr(&m.data, &self.stream)).unwrap_or(0);
             let name = match (dual, rows == 1, gemv_x_aligned(xl, rows)) {
-                (false, true, true) if self.gemv_u8.load(Ordering::Relaxed) >= U8_R1 => "gemv_r1_u8",
+                (false, true, true) if self.gemv_u8.load(Ordering::Relaxed) => "gemv_r1_u8",
                 (false, true, true) => "gemv_r1",
                 (false, true, false) => "gemv_r1_xs",
                 (false, false, true) => "gemv_r8",
@@ -1164,7 +1155,7 @@ impl Cuda {
             p.blocks[i] = i32_of(warps.div_ceil(8), "blocks")?;
         }
         let total: i32 = p.blocks.iter().sum();
-        let name = match (rows, norm.is_some(), self.gemv_u8.load(Ordering::Relaxed) == U8_ALL) {
+        let name = match (rows, norm.is_some(), self.gemv_u8.load(Ordering::Relaxed)) {
             (1, false, true) => "gemv3_r1_u8",
             (1, false, false) => "gemv3_r1",
             (_, false, _) => "gemv3_r8",
