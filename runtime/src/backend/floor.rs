@@ -139,7 +139,6 @@ impl FloorProbe for CpuFloor {
             v.push(t0.elapsed().as_secs_f64());
         }
         std::hint::black_box(&c);
-        // The fastest, as the CUDA floor takes it (a floor is the best the machine does).
-        Ok(v.into_iter().fold(f64::INFINITY, f64::min))
+        Ok(median(&v))
     }
 }

@@ -41,9 +41,8 @@ pub fn standard_notes(o: &BenchOptions, tiny: bool) -> Vec<String> {
         "phases: OpenVla::generate_phased (device synchronized at every boundary, decode steps launched eagerly, \
          no graph replay), medians of the same number of runs"
             .into(),
-        "floor = Σ reference-GEMM time (the fastest of its timings) of every product of the towers, projector and \
-         prefill (each the faster of its exact shape and the shape padded to multiples of 64, where the reference is \
-         slow at a pruned width) + \
+        "floor = Σ reference-GEMM time of every product of the towers, projector and prefill (each the faster of \
+         its exact shape and the shape padded to multiples of 64, where the reference is slow at a pruned width) + \
          (bytes of every \
          decoder linear weight + lm_head + the f32 KV cache at that step's context, per decode step, and lm_head once \
          for the prefill's last row) / copy bandwidth. Attention FLOPs, norms, RoPE, activations, embedding and \

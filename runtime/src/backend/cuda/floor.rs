@@ -1,11 +1,13 @@
 //! The CUDA floor (see [`crate::backend::floor`]): device copy bandwidth and cuBLAS bf16 GEMM times,
 //! timed with CUDA events on the backend's stream exactly as `tests/cuda_backend.rs` (`mod timing`)
 //! does: a 1 GiB `cuMemcpyDtoD` (bytes read + written), median of 20 after 3 warm-up copies; a
-//! cuBLAS bf16 GEMM `C = A·Wᵀ` per shape, the fastest of 20 after 3 warm-up products, with the
-//! weight rotated over enough copies (up to 8) that they do not all sit in L2, as a model's layers
-//! do not. The fastest, not the median: a floor is the best the card does, and the medians of the
-//! same shapes moved by up to 20 % between runs a minute apart (H200, 2026-12-21: the floor of the
-//! full model from 31.2 to 33.5 ms), which moved every "% of floor" with them.
+//! cuBLAS bf16 GEMM `C = A·Wᵀ` per shape, median of 20 after 3 warm-up products, with the weight
+//! rotated over enough copies (up to 8) that they do not all sit in L2, as a model's layers do not.
+//! The medians are not steady from run to run: on one H200 (2026-12-21) the full model's floor
+//! came out between 31.2 and 33.5 ms in five runs a minute apart, mostly through the towers' and
+//! the prefill's GEMMs; the fastest of the 20 sat 25–35 % below the median, so one GEMM between two
+//! events is a noisy sample. Timing a batch of back-to-back products per sample, as the 7B timing
+//! test does, is the next thing to try.
 //!
 //! Also [`random_matrix_any`]: the device-generated random matrix for any column count (the
 //! inherent [`Cuda::random_matrix`] needs a multiple of 8), which `Backend::random_matrix` uses.
@@ -53,11 +55,6 @@ pub fn random_matrix_any(g: &Cuda, rows: usize, cols: usize, seed: u64, scale: f
 
 /// Median device time (seconds) of `f`, after `warm` untimed calls; `f` gets the repetition index.
 pub(super) fn time_s(g: &Cuda, warm: usize, reps: usize, f: &mut dyn FnMut(usize) -> Result<()>) -> Result<f64> {
-    Ok(median(&samples_s(g, warm, reps, f)?))
-}
-
-/// The device time (seconds) of each of `reps` calls of `f`, after `warm` untimed calls.
-fn samples_s(g: &Cuda, warm: usize, reps: usize, f: &mut dyn FnMut(usize) -> Result<()>) -> Result<Vec<f64>> {
     let ctx = g.context();
     for i in 0..warm {
         f(i)?;
@@ -73,7 +70,7 @@ fn samples_s(g: &Cuda, warm: usize, reps: usize, f: &mut dyn FnMut(usize) -> Res
         v.push(e0.elapsed_ms(&e1).map_err(|e| err(format!("event time: {e}")))? as f64 * 1e-3);
     }
     g.synchronize()?;
-    Ok(v)
+    Ok(median(&v))
 }
 
 /// The floor of one GPU: copy bandwidth and cuBLAS bf16 GEMMs on the backend's stream.
@@ -137,7 +134,7 @@ impl FloorProbe for CudaFloor<'_> {
         // SAFETY: `transmute` reinterprets the u16 bits as bf16 over at most the allocated length.
         let av = unsafe { a.raw().transmute::<bf16>(m * k) }.ok_or_else(|| err("GEMM operand view"))?;
         let blas = &self.blas;
-        let t = samples_s(g, 3, 20, &mut |i| {
+        let t = time_s(g, 3, 20, &mut |i| {
             let w = &ws[i % copies];
             let wv = unsafe { w.raw().transmute::<bf16>(n * k) }.ok_or_else(|| err("GEMM weight view"))?;
             // Column-major view: C'[n×m] = W'[k×n]ᵀ · A'[k×m], i.e. C = A·Wᵀ in row-major terms.
@@ -156,6 +153,6 @@ impl FloorProbe for CudaFloor<'_> {
             // SAFETY: W is n×k, A is m×k, C is m×n, dense, as the config says.
             unsafe { blas.gemm(cfg, &wv, &av, &mut c) }.map_err(|e| err(format!("cuBLAS GEMM {m}×{n}×{k}: {e}")))
         })?;
-        Ok(t.into_iter().fold(f64::INFINITY, f64::min))
+        Ok(t)
     }
 }
