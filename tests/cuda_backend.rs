@@ -2059,6 +2059,25 @@ mod timing {
             bytes / tm / 1e6,
             100.0 * bytes / tm / 1e6 / copy_bw
         ));
+        // One-row products of N rows: where the per-launch cost and the single-wave products of
+        // narrow layers leave the streaming rate (each size rotated over enough copies that they
+        // do not sit in L2).
+        for k_ in [1280usize, 4096] {
+            let mut cells = Vec::new();
+            for n_ in [1024usize, 2048, 4096, 8192, 16384, 32768] {
+                let bytes = 2.0 * (n_ * k_) as f64;
+                let copies = ((256e6 / bytes).ceil() as usize).clamp(1, 32);
+                let ws: Vec<CudaMat> =
+                    (0..copies).map(|i| g.random_matrix(n_, k_, 700 + i as u64, s).unwrap()).collect();
+                let mut yv = g.alloc(n_).unwrap();
+                let tm = time_ms(g, 3, 32, &mut |i| {
+                    let (xl, yl) = (Layout::rows(k_, 0), Layout::rows(n_, 0));
+                    g.linear(&x, xl, 1, &ws[i % copies], None, Activation::None, None, false, &mut yv, yl).unwrap()
+                });
+                cells.push(format!("{n_} rows {:.1} µs ({:.1} %)", tm * 1e3, 100.0 * bytes / tm / 1e6 / copy_bw));
+            }
+            line(format!("  GEMV rows sweep, K = {k_} (% of copy): {}", cells.join("; ")));
+        }
 
         // `VLA_TIMING_DECODE_ONLY=1`: stop here (the launch-variant runs of device-session.sh).
         if std::env::var("VLA_TIMING_DECODE_ONLY").is_ok_and(|v| v == "1") {
