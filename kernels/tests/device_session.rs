@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/device-session.sh");
+const VARIANTS_SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/device-variants.sh");
 
 /// Every stub logs its name, its arguments and the knobs it saw.
 const LOG_LINE: &str = r##"echo "$(basename "$0") $* | PDL=${VLA_PDL-} CHAIN=${VLA_DECODE_CHAIN-} U8=${VLA_GEMV_U8-} CLUSTER=${VLA_GEMM_CLUSTER-} SPLIT=${VLA_ATTN_SPLIT-} ROPE=${VLA_ROPE_IN_GEMV-} STREAMS=${VLA_STREAMS-}" >> "$STUB_LOG""##;
@@ -106,8 +107,13 @@ fn stub(path: &Path, body: &str) {
     fs::set_permissions(path, fs::Permissions::from_mode(0o755)).unwrap();
 }
 
-/// Runs the script in a fresh folder with the stubs, `env` on top of a clean set of knobs.
+/// Runs the session script in a fresh folder with the stubs, `env` on top of a clean set of knobs.
 fn run_session(name: &str, env: &[(&str, &str)]) -> Session {
+    run_script(SCRIPT, name, env)
+}
+
+/// Runs `script` in a fresh folder with the stubs, `env` on top of a clean set of knobs.
+fn run_script(script: &str, name: &str, env: &[(&str, &str)]) -> Session {
     let dir = std::env::temp_dir().join(format!("vla-device-session-{name}-{}", std::process::id()));
     let _ = fs::remove_dir_all(&dir);
     for sub in [".device-bin", "stub", "out", "tmp"] {
@@ -124,7 +130,7 @@ fn run_session(name: &str, env: &[(&str, &str)]) -> Session {
     let log = dir.join("calls.log");
 
     let mut cmd = Command::new("timeout");
-    cmd.arg("120").arg("bash").arg(SCRIPT).current_dir(&dir);
+    cmd.arg("120").arg("bash").arg(script).current_dir(&dir);
     for k in [
         "VLA_PDL",
         "VLA_DECODE_CHAIN",
@@ -301,4 +307,31 @@ fn tests_and_timing_only_when_little_device_time_is_left() {
         assert!(s.calls_of(other).is_empty(), "{other} outside PHASES: {:#?}", s.calls);
     }
     s.assert_out(&["summary.txt", "tests.log", "timing.md"]);
+}
+
+#[test]
+fn variants_are_timed_and_tabled_side_by_side_and_a_failed_chain_is_left_out() {
+    let s = run_script(VARIANTS_SCRIPT, "variants", &[("VARIANTS", "1:0 0:0 0:1")]);
+    s.assert_summary("decode chain test rc 0");
+    let timings = s.timings();
+    assert_eq!(timings.len(), 3, "{timings:#?}");
+    let tables = s.calls_of("vla-bench");
+    assert_eq!(tables.len(), 3, "{tables:#?}");
+    for (t, (c, u)) in timings.iter().zip([("1", "0"), ("0", "0"), ("0", "1")]) {
+        assert!(t.contains(&format!("CHAIN={c} U8={u} ")), "{t}");
+    }
+    for (t, (c, u)) in tables.iter().zip([("1", "0"), ("0", "0"), ("0", "1")]) {
+        assert!(t.starts_with("vla-bench table3") && t.contains(&format!("CHAIN={c} U8={u} ")), "{t}");
+    }
+    s.assert_out(&["summary.txt", "tests.log", "t3-10.json", "t3-00.json", "t3-01.json"]);
+
+    let s = run_script(
+        VARIANTS_SCRIPT,
+        "variants-fail",
+        &[("VARIANTS", "1:0 0:0"), ("STUB_PANIC", "pdl_decode_chain_matches_plain_and_cpu")],
+    );
+    s.assert_summary("decode chain test rc 101");
+    let timings = s.timings();
+    assert!(timings.len() == 1 && timings[0].contains("CHAIN=0 "), "{timings:#?}");
+    assert_eq!(s.calls_of("vla-bench").len(), 1);
 }
