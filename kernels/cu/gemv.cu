@@ -160,6 +160,8 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block, RopeArgs ra = RopeArgs
         gemv_prefetch<DUAL, ROPE>(p, block, ra);
         pdl_wait();
     }
+    // The row again rather than kept from the prefetch: holding it across the wait took 8 more
+    // registers in gemv_r1 and gemv_dual_r1_rn (an occupancy step each).
     if (!gemv_row<DUAL, ROPE>(p, block, ra, n, w, w2)) return;
     float acc[R], acc2[R], sq[R];
 #pragma unroll

@@ -582,23 +582,20 @@ impl Cuda {
     /// first, eager launch gets plain (or programmatic) launches from then on, whose grid, sized
     /// by the occupancy, still fits the GPU.
     fn launch_chain(&self, grid: u32, p: ChainParams) -> Result<()> {
-        let mut attrs = Vec::with_capacity(2);
-        if self.info.sm90a && self.pdl.load(Ordering::Relaxed) {
-            attrs.push(pdl_attribute());
-        }
+        let mut coop_value = CUlaunchAttributeValue { pad: [0; 64] };
+        coop_value.cooperative = 1;
+        // PDL first, so that dropping the last attribute drops the cooperative one.
+        let all = [pdl_attribute(), (CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_COOPERATIVE, coop_value)];
+        let attrs = if self.info.sm90a && self.pdl.load(Ordering::Relaxed) { &all[..] } else { &all[1..] };
         let coop = self.chain_coop.load(Ordering::Relaxed);
-        if coop != 2 {
-            let mut value = CUlaunchAttributeValue { pad: [0; 64] };
-            value.cooperative = 1;
-            attrs.push((CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_COOPERATIVE, value));
-        }
-        let r = self.launch_with("gemv_chain_r1", (grid, 1, 1), 256, 0, p, &attrs);
+        let without_coop = &attrs[..attrs.len() - 1];
+        let r =
+            self.launch_with("gemv_chain_r1", (grid, 1, 1), 256, 0, p, if coop == 2 { without_coop } else { attrs });
         match r {
             Err(e) if coop == 0 && !self.capturing.load(Ordering::Acquire) => {
                 debug!(error = %e, "the decode chain launches without the cooperative attribute");
                 self.chain_coop.store(2, Ordering::Relaxed);
-                attrs.pop();
-                self.launch_with("gemv_chain_r1", (grid, 1, 1), 256, 0, p, &attrs)
+                self.launch_with("gemv_chain_r1", (grid, 1, 1), 256, 0, p, without_coop)
             }
             Ok(()) => {
                 if coop == 0 {
@@ -659,9 +656,17 @@ impl Cuda {
         use cudarc::driver::sys::{cuLaunchKernelEx, CUlaunchAttribute, CUlaunchConfig, CUresult};
         let f = self.func(k)?;
         self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
-        let mut attr: Vec<CUlaunchAttribute> =
-            attrs.iter().map(|&(id, value)| CUlaunchAttribute { id, pad: [0; 4], value }).collect();
-        let ids: Vec<CUlaunchAttributeID> = attrs.iter().map(|a| a.0).collect();
+        // On the stack: this is every programmatic decode launch's path.
+        const MAX_ATTRS: usize = 2;
+        if attrs.len() > MAX_ATTRS {
+            return Err(err(format!("{k}: {} launch attributes, at most {MAX_ATTRS}", attrs.len())));
+        }
+        let ignore = CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_IGNORE;
+        let mut attr =
+            [CUlaunchAttribute { id: ignore, pad: [0; 4], value: CUlaunchAttributeValue { pad: [0; 64] } }; MAX_ATTRS];
+        for (a, &(id, value)) in attr.iter_mut().zip(attrs) {
+            *a = CUlaunchAttribute { id, pad: [0; 4], value };
+        }
         let cfg = CUlaunchConfig {
             gridDimX: grid.0,
             gridDimY: grid.1,
@@ -672,13 +677,14 @@ impl Cuda {
             sharedMemBytes: smem as u32,
             hStream: self.stream.cu_stream(),
             attrs: attr.as_mut_ptr(),
-            numAttrs: attr.len() as u32,
+            numAttrs: attrs.len() as u32,
         };
         let mut args = [&p as *const P as *mut std::ffi::c_void];
         // SAFETY: as in `launch` (one parameter struct mirrored in `params`, pointers checked), and
         // `cfg`, `attr` and `p` outlive the call, which copies them.
         let r = unsafe { cuLaunchKernelEx(&cfg, f.cu_function(), args.as_mut_ptr(), std::ptr::null_mut()) };
         if r != CUresult::CUDA_SUCCESS {
+            let ids: Vec<CUlaunchAttributeID> = attrs.iter().map(|a| a.0).collect();
             return Err(err(format!("{k}: launch {grid:?}×{block} ({ids:?}): {r:?}")));
         }
         Ok(())
