@@ -1186,6 +1186,61 @@ fn attention_split_matches_cpu() {
     assert_close(&outs[0], &outs[1], 4e-3, "attention split vs unsplit");
 }
 
+/// The tensor-core attention with one key group per block (`set_attn_groups(false)`; the default
+/// two groups are what `attention_matches_cpu` runs) and the two against each other: the causal
+/// prefill (the last query tile's keys split between the groups, the early tiles' second group
+/// with no key at all), the towers' head dims 64 and 72 on fused qkv rows, GQA, a cached prefix,
+/// key counts that are not a multiple of the 64-key tile, and key splits with two groups. Its own
+/// backend.
+#[test]
+fn attention_groups_match_cpu() {
+    gpu();
+    let g = &Cuda::new(0).unwrap();
+    let mut rng = Rng::new(63);
+    let cases = [
+        (280usize, 280usize, 32usize, 32usize, 128usize, Some(0usize), false),
+        (261, 261, 16, 16, 64, None, true),
+        (256, 256, 16, 16, 72, None, true),
+        (278, 278, 8, 2, 64, Some(0), false),
+        (17, 300, 4, 4, 32, Some(283), false),
+        (65, 65, 3, 3, 96, None, false),
+        (70, 70, 2, 2, 80, Some(0), false),
+    ];
+    for two in [false, true] {
+        g.set_attn_groups(two);
+        for split in [false, true] {
+            g.set_attn_split(split);
+            for &(q_rows, kv_rows, heads, kvh, hd, causal, fused) in &cases {
+                check_attention(g, &mut rng, q_rows, kv_rows, heads, kvh, hd, causal, fused);
+            }
+        }
+    }
+    g.set_attn_split(false);
+    // One group and two on the same inputs: equal up to the probabilities' bf16 rounding, which
+    // each group does against its own running maximum.
+    let (q_rows, heads, hd) = (280, 32, 128);
+    let w = heads * hd;
+    let (q, k, v) = (rng.vec(q_rows * w, 2.0), rng.vec(q_rows * w, 2.0), rng.vec(q_rows * w, 1.0));
+    let (qg, kg, vg) = (upload(g, &q), upload(g, &k), upload(g, &v));
+    let shape = AttentionShape {
+        q_rows,
+        kv_rows: q_rows,
+        num_heads: heads,
+        num_kv_heads: heads,
+        head_dim: hd,
+        causal_offset: Some(0),
+        scale: 0.088,
+    };
+    let mut outs = Vec::new();
+    for two in [true, false] {
+        g.set_attn_groups(two);
+        let mut o = poisoned(g, q_rows * w);
+        g.attention(&qg, Layout::rows(w, 0), &kg, Layout::rows(w, 0), &vg, Layout::rows(w, 0), shape, &mut o).unwrap();
+        outs.push(g.read(&o, 0, q_rows * w).unwrap());
+    }
+    assert_close(&outs[0], &outs[1], 4e-3, "attention two key groups vs one");
+}
+
 #[test]
 fn attention_matches_cpu() {
     let g = gpu();
@@ -2177,11 +2232,18 @@ mod timing {
         // Attention: prefill (causal, 32 × 128) and the DINOv2 tower (16 × 64, fused qkv rows).
         let qkv = upload(g, &rng.vec(261 * 3 * 1024, 1.0));
         let mut ob = g.alloc(t * d).unwrap();
-        // Unsplit and split over the keys (`VLA_ATTN_SPLIT`), whatever the environment chose.
+        // Unsplit and split over the keys (`VLA_ATTN_SPLIT`), with two key groups per block and
+        // with one (`VLA_ATTN_GROUPS`), whatever the environment chose.
         let split_default = std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1");
-        for split in [false, true] {
+        let groups_default = std::env::var("VLA_ATTN_GROUPS").map(|v| v != "1").unwrap_or(true);
+        for (split, two) in [(false, true), (false, false), (true, true)] {
             g.set_attn_split(split);
-            let how = if split { "split over the keys" } else { "one block per query tile" };
+            g.set_attn_groups(two);
+            let how = match (split, two) {
+                (false, true) => "one block per query tile",
+                (false, false) => "one block per query tile, one key group",
+                _ => "split over the keys",
+            };
             let tpa = time_ms(g, 3, 20, &mut |j| {
                 let l = &layers[j % nl];
                 let shape = AttentionShape {
@@ -2239,6 +2301,7 @@ mod timing {
             ));
         }
         g.set_attn_split(split_default);
+        g.set_attn_groups(groups_default);
         let tda = time_ms(g, 3, 20, &mut |j| {
             let l = &layers[j % nl];
             let shape = AttentionShape {

@@ -165,15 +165,26 @@ VLA_DEVICE float4 load_chunk4(const float* src, int ld, int r0, int r, int d, in
     return x;
 }
 
-// Rows [r0, r0 + valid) of a head's f32 columns [0, hd) -> 64 bf16 rows of stride SS (zero padded).
-template <int DP>
+// Rows [r0, r0 + valid) of a head's f32 columns [0, hd) -> 64 bf16 rows of stride SS (zero padded),
+// by the block's NTHR threads, 8 loads per thread issued before any is stored: a 128-wide tile in
+// one memory latency with 256 threads (two key groups), two with 128.
+template <int DP, int NTHR>
 VLA_DEVICE void tile_to_bf16(bf16_t* dst, const float* src, int ld, int r0, int valid, int hd, bool vec4) {
-    constexpr int SS = DP + 8, CPR = DP / 4;
-#pragma unroll 4
-    for (int c = threadIdx.x; c < 64 * CPR; c += 128) {
-        const int r = c / CPR, d = (c % CPR) * 4;
-        const float4 x = load_chunk4(src, ld, r0, r, d, valid, hd, vec4);
-        *reinterpret_cast<uint2*>(dst + r * SS + d) = make_uint2(pack_bf16x2(x.x, x.y), pack_bf16x2(x.z, x.w));
+    constexpr int SS = DP + 8, CPR = DP / 4, B = 8;
+#pragma unroll 1
+    for (int c0 = threadIdx.x; c0 < 64 * CPR; c0 += B * NTHR) {
+        float4 x[B];
+#pragma unroll
+        for (int u = 0; u < B; ++u) {
+            const int c = c0 + u * NTHR, r = c / CPR, d = (c % CPR) * 4;
+            x[u] = c < 64 * CPR ? load_chunk4(src, ld, r0, r, d, valid, hd, vec4) : make_float4(0.0f, 0.0f, 0.0f, 0.0f);
+        }
+#pragma unroll
+        for (int u = 0; u < B; ++u) {
+            const int c = c0 + u * NTHR, r = c / CPR, d = (c % CPR) * 4;
+            if (c < 64 * CPR)
+                *reinterpret_cast<uint2*>(dst + r * SS + d) = make_uint2(pack_bf16x2(x[u].x, x[u].y), pack_bf16x2(x[u].z, x[u].w));
+        }
     }
 }
 
@@ -181,7 +192,7 @@ VLA_DEVICE void tile_to_bf16(bf16_t* dst, const float* src, int ld, int r0, int 
 // converted (K and V interleaved): two memory latencies per tile pair instead of one per four
 // chunks of each, which is what bounded the prefill attention.
 template <int DP>
-VLA_DEVICE void kv_tiles_to_bf16(bf16_t* kd, bf16_t* vd, const float* ks, const float* vs, int ldk, int ldv, int r0, int valid, int hd, bool vk, bool vv) {
+VLA_DEVICE void kv_tiles_to_bf16(bf16_t* kd, bf16_t* vd, const float* ks, const float* vs, int ldk, int ldv, int r0, int valid, int hd, bool vk, bool vv, int gt) {
     // The batch loop stays rolled: unrolled, head dim 128 spills.
     constexpr int SS = DP + 8, CPR = DP / 4, N = 64 * CPR / 128, B = N / 2;
     static_assert(N % B == 0, "whole batches");
@@ -190,13 +201,13 @@ VLA_DEVICE void kv_tiles_to_bf16(bf16_t* kd, bf16_t* vd, const float* ks, const 
         float4 kx[B], vx[B];
 #pragma unroll
         for (int u = 0; u < B; ++u) {
-            const int c = threadIdx.x + (b0 + u) * 128, r = c / CPR, d = (c % CPR) * 4;
+            const int c = gt + (b0 + u) * 128, r = c / CPR, d = (c % CPR) * 4;
             kx[u] = load_chunk4(ks, ldk, r0, r, d, valid, hd, vk);
             vx[u] = load_chunk4(vs, ldv, r0, r, d, valid, hd, vv);
         }
 #pragma unroll
         for (int u = 0; u < B; ++u) {
-            const int c = threadIdx.x + (b0 + u) * 128, r = c / CPR, d = (c % CPR) * 4;
+            const int c = gt + (b0 + u) * 128, r = c / CPR, d = (c % CPR) * 4;
             *reinterpret_cast<uint2*>(kd + r * SS + d) = make_uint2(pack_bf16x2(kx[u].x, kx[u].y), pack_bf16x2(kx[u].z, kx[u].w));
             *reinterpret_cast<uint2*>(vd + r * SS + d) = make_uint2(pack_bf16x2(vx[u].x, vx[u].y), pack_bf16x2(vx[u].z, vx[u].w));
         }
@@ -213,22 +224,22 @@ struct KvRegs {
 };
 
 template <int DP>
-VLA_DEVICE void kv_load(KvRegs<DP>& t, const float* ks, const float* vs, int ldk, int ldv, int r0, int valid, int hd, bool vk, bool vv) {
+VLA_DEVICE void kv_load(KvRegs<DP>& t, const float* ks, const float* vs, int ldk, int ldv, int r0, int valid, int hd, bool vk, bool vv, int gt) {
     constexpr int CPR = DP / 4;
 #pragma unroll
     for (int u = 0; u < KvRegs<DP>::N; ++u) {
-        const int c = threadIdx.x + u * 128, r = c / CPR, d = (c % CPR) * 4;
+        const int c = gt + u * 128, r = c / CPR, d = (c % CPR) * 4;
         t.k[u] = load_chunk4(ks, ldk, r0, r, d, valid, hd, vk);
         t.v[u] = load_chunk4(vs, ldv, r0, r, d, valid, hd, vv);
     }
 }
 
 template <int DP>
-VLA_DEVICE void kv_store_bf16(bf16_t* kd, bf16_t* vd, const KvRegs<DP>& t) {
+VLA_DEVICE void kv_store_bf16(bf16_t* kd, bf16_t* vd, const KvRegs<DP>& t, int gt) {
     constexpr int SS = DP + 8, CPR = DP / 4;
 #pragma unroll
     for (int u = 0; u < KvRegs<DP>::N; ++u) {
-        const int c = threadIdx.x + u * 128, r = c / CPR, d = (c % CPR) * 4;
+        const int c = gt + u * 128, r = c / CPR, d = (c % CPR) * 4;
         *reinterpret_cast<uint2*>(kd + r * SS + d) = make_uint2(pack_bf16x2(t.k[u].x, t.k[u].y), pack_bf16x2(t.k[u].z, t.k[u].w));
         *reinterpret_cast<uint2*>(vd + r * SS + d) = make_uint2(pack_bf16x2(t.v[u].x, t.v[u].y), pack_bf16x2(t.v[u].z, t.v[u].w));
     }
@@ -236,16 +247,28 @@ VLA_DEVICE void kv_store_bf16(bf16_t* kd, bf16_t* vd, const KvRegs<DP>& t) {
 
 VLA_DEVICE bool aligned16(const float* p, int ld) { return (((unsigned long long)p | ((unsigned long long)ld * 4)) & 15) == 0; }
 
-template <int DP>
+// G key groups of 4 warps (G = 2: 256 threads): every group owns the same 64 query rows and takes
+// every G-th key tile into its own K and V buffers, synchronizing on its own named barrier, and the
+// groups' online softmaxes are merged at the end. A block walks its keys one tile after another, so
+// the last causal query tile (or any tower tile) waited for 5 tiles in a row; two groups halve that
+// chain and each hides the other's loads.
+template <int DP, int G>
 VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     constexpr int BQ = 64, BKV = 64, SS = DP + 8;  // SS*2 bytes is an odd multiple of 16: conflict-free ldmatrix
-    constexpr int KT = DP / 16, NT = DP / 8, ST = BKV / 8;
-    bf16_t* Ks = sm;              // [BKV][SS]; holds the Q tile before the loop
-    bf16_t* Vs = sm + BKV * SS;   // [BKV][SS]
+    constexpr int KT = DP / 16, NT = DP / 8, ST = BKV / 8, TILES = 2 * BKV * SS;
+    static_assert(G == 1 || G == 2, "one or two key groups");
+    const int grp = G > 1 ? threadIdx.x >> 7 : 0, gt = threadIdx.x & 127;
+    bf16_t* Ks = sm + grp * TILES;  // [BKV][SS]; group 0's holds the Q tile before the loop
+    bf16_t* Vs = Ks + BKV * SS;     // [BKV][SS]
     const int hd = p.hd;
     const int h = blockIdx.y, kvh = h / (p.heads / p.kv_heads);
     const int i0 = blockIdx.x * BQ;
-    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, g = lane >> 2, t = lane & 3;
+    const int lane = threadIdx.x & 31, warp = gt >> 5, g = lane >> 2, t = lane & 3;
+    // The group's 128 threads (named barrier 1 + grp; barrier 0 is __syncthreads).
+    auto group_sync = [&]() {
+        if constexpr (G == 1) __syncthreads();
+        else asm volatile("bar.sync %0, 128;\n" ::"r"(1 + grp) : "memory");
+    };
     const float* qb = p.Q + h * hd;
     const float* kb = p.K + kvh * hd;
     const float* vb = p.V + kvh * hd;
@@ -253,12 +276,13 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     const bool vk = (hd & 3) == 0 && aligned16(kb, p.ldk);
     const bool vv = (hd & 3) == 0 && aligned16(vb, p.ldv);
 
-    tile_to_bf16<DP>(Ks, qb, p.ldq, i0, min(BQ, p.q_rows - i0), hd, vq);
+    tile_to_bf16<DP, 128 * G>(sm, qb, p.ldq, i0, min(BQ, p.q_rows - i0), hd, vq);
     __syncthreads();
     u32 qf[KT][4];
 #pragma unroll
     for (int kk = 0; kk < KT; ++kk)
-        ldmatrix_x4(qf[kk][0], qf[kk][1], qf[kk][2], qf[kk][3], Ks + (warp * 16 + (lane & 15)) * SS + kk * 16 + (lane >> 4) * 8);
+        ldmatrix_x4(qf[kk][0], qf[kk][1], qf[kk][2], qf[kk][3], sm + (warp * 16 + (lane & 15)) * SS + kk * 16 + (lane >> 4) * 8);
+    if constexpr (G > 1) __syncthreads();  // group 0 overwrites the Q tile with its first keys
 
     float o[NT][4];
 #pragma unroll
@@ -282,19 +306,21 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     // heads would spill, and load each block after the previous.
     constexpr bool PREFETCH = DP <= 64;
     KvRegs<PREFETCH ? DP : 32> next;
+    const int first = kv_lo + grp * BKV;
     if constexpr (PREFETCH) {
-        if (kv_end > kv_lo) kv_load<DP>(next, kb, vb, p.ldk, p.ldv, kv_lo, min(BKV, kv_end - kv_lo), hd, vk, vv);
+        if (kv_end > first) kv_load<DP>(next, kb, vb, p.ldk, p.ldv, first, min(BKV, kv_end - first), hd, vk, vv, gt);
     }
-    for (int j0 = kv_lo; j0 < kv_end; j0 += BKV) {
-        __syncthreads();  // the previous tile (or the Q tile) is consumed
+    for (int j0 = first; j0 < kv_end; j0 += G * BKV) {
+        group_sync();  // the previous tile (or the Q tile) is consumed
         if constexpr (PREFETCH) {
-            kv_store_bf16<DP>(Ks, Vs, next);
+            kv_store_bf16<DP>(Ks, Vs, next, gt);
         } else {
-            kv_tiles_to_bf16<DP>(Ks, Vs, kb, vb, p.ldk, p.ldv, j0, min(BKV, kv_end - j0), hd, vk, vv);
+            kv_tiles_to_bf16<DP>(Ks, Vs, kb, vb, p.ldk, p.ldv, j0, min(BKV, kv_end - j0), hd, vk, vv, gt);
         }
-        __syncthreads();
+        group_sync();
         if constexpr (PREFETCH) {
-            if (j0 + BKV < kv_end) kv_load<DP>(next, kb, vb, p.ldk, p.ldv, j0 + BKV, min(BKV, kv_end - j0 - BKV), hd, vk, vv);
+            const int jn = j0 + G * BKV;
+            if (jn < kv_end) kv_load<DP>(next, kb, vb, p.ldk, p.ldv, jn, min(BKV, kv_end - jn), hd, vk, vv, gt);
         }
         if (j0 >= warp_vis) continue;  // every key of this tile is masked for this warp's rows
 
@@ -363,6 +389,40 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
             }
         }
     }
+    if constexpr (G > 1) {
+        // Group 1 hands its rows' (o, max, per-lane sum) to group 0 through its own buffers, thread
+        // by thread (the same rows and columns), stored column-major: conflict-free. Exactly fits:
+        // 128 × (DP / 2 + 4) floats = 2 × 64 × SS bf16.
+        float* xs = reinterpret_cast<float*>(sm + TILES);
+        __syncthreads();  // every group is done with its tiles
+        if (grp == 1) {
+#pragma unroll
+            for (int n = 0; n < NT; ++n)
+#pragma unroll
+                for (int e = 0; e < 4; ++e) xs[(n * 4 + e) * 128 + gt] = o[n][e];
+#pragma unroll
+            for (int r = 0; r < 2; ++r) {
+                xs[(NT * 4 + r) * 128 + gt] = mrow[r];
+                xs[(NT * 4 + 2 + r) * 128 + gt] = lrow[r];
+            }
+        }
+        __syncthreads();
+        if (grp == 1) return;
+        float c0[2], c1[2];
+#pragma unroll
+        for (int r = 0; r < 2; ++r) {
+            const float m1 = xs[(NT * 4 + r) * 128 + gt], l1 = xs[(NT * 4 + 2 + r) * 128 + gt];
+            const float M = fmaxf(mrow[r], m1);
+            c0[r] = mrow[r] == -VLA_INF ? 0.0f : exp2f(mrow[r] - M);
+            c1[r] = m1 == -VLA_INF ? 0.0f : exp2f(m1 - M);
+            lrow[r] = lrow[r] * c0[r] + l1 * c1[r];
+            mrow[r] = M;
+        }
+#pragma unroll
+        for (int n = 0; n < NT; ++n)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) o[n][e] = o[n][e] * c0[e >> 1] + xs[(n * 4 + e) * 128 + gt] * c1[e >> 1];
+    }
     float inv[2];
 #pragma unroll
     for (int r = 0; r < 2; ++r) {
@@ -420,17 +480,22 @@ extern "C" __global__ void __launch_bounds__(256) attn_tc_merge(AttnParams p) {
     }
 }
 
-#define VLA_ATTN_TC(name, DP)                                                  \
-    extern "C" __global__ void __launch_bounds__(128) name(AttnParams p) {    \
-        extern __shared__ __align__(16) bf16_t sm_tc[];                        \
-        attn_tc_body<DP>(p, sm_tc);                                            \
+#define VLA_ATTN_TC(name, DP, G)                                                     \
+    extern "C" __global__ void __launch_bounds__(128 * G) name(AttnParams p) {       \
+        extern __shared__ __align__(16) bf16_t sm_tc[];                              \
+        attn_tc_body<DP, G>(p, sm_tc);                                               \
     }
 
-VLA_ATTN_TC(attn_tc_d32, 32)
-VLA_ATTN_TC(attn_tc_d64, 64)
-VLA_ATTN_TC(attn_tc_d80, 80)
-VLA_ATTN_TC(attn_tc_d96, 96)
-VLA_ATTN_TC(attn_tc_d128, 128)
+VLA_ATTN_TC(attn_tc_d32, 32, 1)
+VLA_ATTN_TC(attn_tc_d64, 64, 1)
+VLA_ATTN_TC(attn_tc_d80, 80, 1)
+VLA_ATTN_TC(attn_tc_d96, 96, 1)
+VLA_ATTN_TC(attn_tc_d128, 128, 1)
+VLA_ATTN_TC(attn_tc2_d32, 32, 2)
+VLA_ATTN_TC(attn_tc2_d64, 64, 2)
+VLA_ATTN_TC(attn_tc2_d80, 80, 2)
+VLA_ATTN_TC(attn_tc2_d96, 96, 2)
+VLA_ATTN_TC(attn_tc2_d128, 128, 2)
 
 VLA_DEVICE float block_max(float v, float* sh) {
     const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nw = blockDim.x >> 5;

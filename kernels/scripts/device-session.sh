@@ -37,8 +37,9 @@ passed fork_join_matches_cpu_eager_and_recorded || export VLA_STREAMS=1
 passed rms_qkv_rope_matches_cpu || export VLA_ROPE_IN_GEMV=0
 NO_PDL=0; passed pdl_decode_chain_matches_plain_and_cpu || NO_PDL=1
 passed attention_split_matches_cpu && ATTN_SPLIT_OK=1
+passed attention_groups_match_cpu || export VLA_ATTN_GROUPS=1
 fi
-echo "knobs: VLA_STREAMS=${VLA_STREAMS:-2} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0} (PDL variants skipped: ${NO_PDL:-not tested}; chain: ${VLA_DECODE_CHAIN:-1})" >> $S
+echo "knobs: VLA_ATTN_GROUPS=${VLA_ATTN_GROUPS:-2} VLA_STREAMS=${VLA_STREAMS:-2} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0} (PDL variants skipped: ${NO_PDL:-not tested}; chain: ${VLA_DECODE_CHAIN:-1})" >> $S
 if on timing; then
 best=""; best_ms=1e9; first=""
 for v in "1 1" "1 0" "0 1" "0 0"; do
@@ -61,6 +62,10 @@ us() { grep -oE "attention prefill .*, $1: [0-9.]+" $W/timing$first.log | grep -
 a=$(us "one block per query tile"); b=$(us "split over the keys")
 [ "${ATTN_SPLIT_OK:-0}" = 1 ] && [ -n "$a" ] && [ -n "$b" ] && awk "BEGIN{exit !($b < $a)}" && export VLA_ATTN_SPLIT=1
 echo "attention prefill µs: unsplit ${a:-?}, split ${b:-?} -> VLA_ATTN_SPLIT=${VLA_ATTN_SPLIT:-0}" >> $S
+# One key group per block instead of two when the 7B timing found it faster.
+c=$(us "one block per query tile, one key group")
+[ -n "$a" ] && [ -n "$c" ] && awk "BEGIN{exit !($c < $a)}" && export VLA_ATTN_GROUPS=1
+echo "attention prefill µs: two key groups ${a:-?}, one ${c:-?} -> VLA_ATTN_GROUPS=${VLA_ATTN_GROUPS:-2}" >> $S
 set -- ${best:-0 0}; export VLA_PDL=$1 VLA_DECODE_CHAIN=$2
 echo "== fastest: VLA_PDL=$1 VLA_DECODE_CHAIN=$2 ($best_ms ms per graph step); tables with it" >> $S
 else echo "== launch variant as given: VLA_PDL=${VLA_PDL:-1} VLA_DECODE_CHAIN=${VLA_DECODE_CHAIN:-1}" >> $S

@@ -19,7 +19,8 @@ const VARIANTS_SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/devi
 const LOG_LINE: &str = r##"echo "$(basename "$0") $* | PDL=${VLA_PDL-} CHAIN=${VLA_DECODE_CHAIN-} U8=${VLA_GEMV_U8-} CLUSTER=${VLA_GEMM_CLUSTER-} SPLIT=${VLA_ATTN_SPLIT-} ROPE=${VLA_ROPE_IN_GEMV-} STREAMS=${VLA_STREAMS-}" >> "$STUB_LOG""##;
 
 /// The GPU test binary: the cluster test run apart (`STUB_CLUSTER_RC`), the 7B timing (graph step
-/// `STUB_MS_<pdl><chain>` ms, prefill attention `STUB_ATTN_ONE` / `STUB_ATTN_SPLIT` µs), or the
+/// `STUB_MS_<pdl><chain>` ms, prefill attention `STUB_ATTN_ONE` / `STUB_ATTN_SPLIT` /
+/// `STUB_ATTN_ONE_GROUP` µs), or the
 /// tests (one with `--exact`, the others less those given `--skip`), of which those named in
 /// `STUB_PANIC` panic the way libtest reports it.
 const CUDA_BACKEND: &str = r##"
@@ -39,10 +40,11 @@ case " $* " in
     echo "7B decode step (CUDA graph replay): ${!v:-9.9} ms = 70.0 % of copy bandwidth; 6 steps 59.40 ms"
     echo "  attention prefill T=280 32×128 causal, one block per query tile: ${STUB_ATTN_ONE} µs (22.0 TFLOP/s)"
     echo "  attention prefill T=280 32×128 causal, split over the keys: ${STUB_ATTN_SPLIT} µs (30.0 TFLOP/s)"
+    echo "  attention prefill T=280 32×128 causal, one block per query tile, one key group: ${STUB_ATTN_ONE_GROUP:-} µs (20.0 TFLOP/s)"
     [ -n "${VLA_BENCH_OUT:-}" ] && echo "# 7B timing" > "$VLA_BENCH_OUT"
     exit 0 ;;
 esac
-for t in fork_join_matches_cpu_eager_and_recorded rms_qkv_rope_matches_cpu pdl_decode_chain_matches_plain_and_cpu attention_split_matches_cpu; do
+for t in fork_join_matches_cpu_eager_and_recorded rms_qkv_rope_matches_cpu pdl_decode_chain_matches_plain_and_cpu attention_split_matches_cpu attention_groups_match_cpu; do
   [[ " $* " == *" --skip $t "* ]] || one $t
 done
 echo "test result: ok. 3 passed; 0 failed"
@@ -137,6 +139,7 @@ fn run_script(script: &str, name: &str, env: &[(&str, &str)]) -> Session {
         "VLA_GEMV_U8",
         "VLA_GEMM_CLUSTER",
         "VLA_ATTN_SPLIT",
+        "VLA_ATTN_GROUPS",
         "VLA_ROPE_IN_GEMV",
         "VLA_STREAMS",
         "PHASES",
@@ -151,6 +154,7 @@ fn run_script(script: &str, name: &str, env: &[(&str, &str)]) -> Session {
         .env("STUB_LOG", &log)
         .env("STUB_ATTN_ONE", "29.3")
         .env("STUB_ATTN_SPLIT", "21.0")
+        .env("STUB_ATTN_ONE_GROUP", "35.0")
         .env("LIMIT", "570");
     for (k, v) in env {
         cmd.env(k, v);
@@ -173,10 +177,11 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     s.assert_summary("cluster tiles rc 0");
     s.assert_summary("decode chain test rc 0");
     s.assert_summary(
-        "knobs: VLA_STREAMS=2 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 0; chain: 1)",
+        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=2 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 0; chain: 1)",
     );
     s.assert_summary("fastest: VLA_PDL=1 VLA_DECODE_CHAIN=0 (5.10 ms per graph step)");
     s.assert_summary("attention prefill µs: unsplit 29.3, split 21.0 -> VLA_ATTN_SPLIT=1");
+    s.assert_summary("attention prefill µs: two key groups 29.3, one 35.0 -> VLA_ATTN_GROUPS=2");
 
     // Every launch variant timed; the cluster tiles passed their test but stay out of the tile
     // choice unless asked for.
@@ -212,7 +217,7 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
         &[
             (
                 "STUB_PANIC",
-                "rms_qkv_rope_matches_cpu,pdl_decode_chain_matches_plain_and_cpu,attention_split_matches_cpu",
+                "rms_qkv_rope_matches_cpu,pdl_decode_chain_matches_plain_and_cpu,attention_split_matches_cpu,attention_groups_match_cpu",
             ),
             ("STUB_CLUSTER_RC", "101"),
             ("STUB_MS_00", "5.93"),
@@ -225,7 +230,7 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
     s.assert_summary("cluster tiles rc 101");
     s.assert_summary("decode chain test rc 101");
     s.assert_summary(
-        "knobs: VLA_STREAMS=2 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 1; chain: 0)",
+        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=2 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 1; chain: 0)",
     );
     // The PDL and chain test failed: their variants are not timed, however fast they would be.
     s.assert_summary("fastest: VLA_PDL=0 VLA_DECODE_CHAIN=0 (5.93 ms per graph step)");

@@ -53,8 +53,12 @@ pub(crate) const fn attn_prefill_smem(hd: usize) -> usize {
 const ATTN_TC: &[(&str, usize)] =
     &[("attn_tc_d32", 32), ("attn_tc_d64", 64), ("attn_tc_d80", 80), ("attn_tc_d96", 96), ("attn_tc_d128", 128)];
 
-/// Dynamic shared memory of the tensor-core attention kernel: K and V tiles of 64 bf16 rows of
-/// `dp + 8` (the Q tile reuses the K tile before the key loop).
+/// The same with two key groups per block (each its own K and V tiles: twice the shared memory).
+pub(crate) const ATTN_TC2: &[(&str, usize)] =
+    &[("attn_tc2_d32", 32), ("attn_tc2_d64", 64), ("attn_tc2_d80", 80), ("attn_tc2_d96", 96), ("attn_tc2_d128", 128)];
+
+/// Dynamic shared memory of the tensor-core attention kernel (per key group): K and V tiles of
+/// 64 bf16 rows of `dp + 8` (the Q tile reuses group 0's K tile before the key loop).
 pub(crate) const fn attn_tc_smem(dp: usize) -> usize {
     2 * 64 * (dp + 8) * 2
 }
@@ -149,6 +153,10 @@ pub struct Cuda {
     /// few to fill the GPU, then merged (`VLA_ATTN_SPLIT=1`, or [`Cuda::set_attn_split`]). Run 10
     /// (H100): slower (prefill 42.1 µs per layer against 28.0 µs, DINOv2 24.0 against 17.8 µs).
     attn_split: AtomicBool,
+    /// The tensor-core attention with two key groups of 4 warps per block (`attn_tc2_*`, each
+    /// group every other key tile, merged at the end), which halves the chain of key tiles a block
+    /// walks; `VLA_ATTN_GROUPS=1` (or [`Cuda::set_attn_groups`]) takes the one-group kernel.
+    attn_two_groups: AtomicBool,
     /// Blocks of each cluster GEMM tile that run at once ([`Cuda::gemm_slots`]), by tile index.
     cluster_slots: Mutex<HashMap<usize, usize>>,
     /// RoPE (cos, sin) tables by (theta bits, head dim): `float2` `[pos][head_dim / 2]`, from
@@ -348,6 +356,7 @@ impl Cuda {
             gemv_u8: AtomicBool::new(std::env::var("VLA_GEMV_U8").is_ok_and(|v| v == "1")),
             gemm_cluster: AtomicBool::new(std::env::var("VLA_GEMM_CLUSTER").is_ok_and(|v| v == "1")),
             attn_split: AtomicBool::new(std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1")),
+            attn_two_groups: AtomicBool::new(std::env::var("VLA_ATTN_GROUPS").map(|v| v != "1").unwrap_or(true)),
             cluster_slots: Mutex::new(HashMap::new()),
             rope_tables: Mutex::new(HashMap::new()),
             side: Mutex::new(None),
@@ -391,6 +400,7 @@ impl Cuda {
         be.pdl.store(self.pdl.load(Ordering::Relaxed), Ordering::Relaxed);
         be.gemm_cluster.store(self.gemm_cluster.load(Ordering::Relaxed), Ordering::Relaxed);
         be.attn_split.store(self.attn_split.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.attn_two_groups.store(self.attn_two_groups.load(Ordering::Relaxed), Ordering::Relaxed);
         be.decode_chain.store(self.decode_chain.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
         *side = Some(s.clone());
@@ -972,6 +982,12 @@ impl Cuda {
     /// testing both ways.
     pub fn set_attn_split(&self, on: bool) {
         self.attn_split.store(on, Ordering::Relaxed);
+    }
+
+    /// Runs the tensor-core attention with two key groups per block (`attn_tc2_*`, the default)
+    /// or one, for timing and testing both.
+    pub fn set_attn_groups(&self, two: bool) {
+        self.attn_two_groups.store(two, Ordering::Relaxed);
     }
 
     /// Turns programmatic dependent launch of the decode kernels on or off (Hopper; elsewhere
@@ -1862,7 +1878,12 @@ impl Backend for Cuda {
                     p.chunk = i32_of(chunk, "chunk")?;
                 }
             }
-            self.launch(name, (q_tiles as u32, s.num_heads as u32, splits as u32), 128, attn_tc_smem(dp), p)?;
+            let (name, groups) = if self.attn_two_groups.load(Ordering::Relaxed) {
+                (ATTN_TC2.iter().find(|&&(_, d)| d == dp).map_or(name, |&(n, _)| n), 2usize)
+            } else {
+                (name, 1)
+            };
+            self.launch(name, (q_tiles as u32, s.num_heads as u32, splits as u32), 128 * groups as u32, groups * attn_tc_smem(dp), p)?;
             if splits > 1 {
                 self.launch("attn_tc_merge", (grid1d(s.q_rows * qw, 256), 1, 1), 256, 0, p)?;
             }
