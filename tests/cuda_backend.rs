@@ -17,7 +17,7 @@ use serde_json::Value;
 use vla_runtime::backend::backward::Backward;
 use vla_runtime::backend::cpu::Cpu;
 use vla_runtime::backend::cuda::{Cuda, CudaBuf};
-use vla_runtime::backend::{Activation, AttentionShape, Backend, Layout, RopeSpec};
+use vla_runtime::backend::{Activation, AttentionShape, Backend, Layout, NextQkv, RopeSpec};
 use vla_runtime::image::RgbImage;
 use vla_runtime::{Device, Policy};
 use vla_tools::tiny::{write_tiny, Variant};
@@ -920,7 +920,9 @@ fn chain_layers<B: Backend>(be: &B, seed: &[ChainSeed]) -> Vec<ChainLayer<B>> {
 }
 
 /// Decode steps at positions `pos0..pos0 + steps` through every layer, as model/llama.rs runs a
-/// layer (norm + q|k|v + RoPE, attention, o + residual, norm + gate|up, down + residual), on `h`.
+/// layer (norm + q|k|v + RoPE, attention, o + residual, norm + gate|up, down + residual), on `h`;
+/// with `fuse_next`, each layer's rest and the next layer's norm + q|k|v + RoPE in one call
+/// (`attn_out_mlp_qkv`), as the model's forward does.
 fn decode_chain<B: Backend>(
     be: &B,
     layers: &mut [ChainLayer<B>],
@@ -928,19 +930,25 @@ fn decode_chain<B: Backend>(
     scratch: &mut [B::Buf; 4],
     pos0: usize,
     steps: usize,
+    fuse_next: bool,
 ) {
     let (d, heads, kvh, hd, f, _) = CHAIN;
+    let (qw, kw) = (heads * hd, kvh * hd);
     let [a, q, o, mlp] = scratch;
     for pos in pos0..pos0 + steps {
-        for l in layers.iter_mut() {
-            let (qw, kw) = (heads * hd, kvh * hd);
-            let outs = [
-                (&mut *q, Layout::rows(qw, 0)),
-                (&mut l.kc, Layout::rows(kw, pos)),
-                (&mut l.vc, Layout::rows(kw, pos)),
-            ];
-            let rope = RopeSpec { heads, kv_heads: kvh, head_dim: hd, pos0: pos, theta: 10000.0 };
-            be.rms_qkv_rope(h, 1, d, (&l.norm1, 1e-5), a, [&l.m[0], &l.m[1], &l.m[2]], outs, rope).unwrap();
+        let rope = RopeSpec { heads, kv_heads: kvh, head_dim: hd, pos0: pos, theta: 10000.0 };
+        let mut qkv_done = false;
+        for i in 0..layers.len() {
+            let (cur, rest) = layers.split_at_mut(i + 1);
+            let l = &mut cur[i];
+            if !qkv_done {
+                let outs = [
+                    (&mut *q, Layout::rows(qw, 0)),
+                    (&mut l.kc, Layout::rows(kw, pos)),
+                    (&mut l.vc, Layout::rows(kw, pos)),
+                ];
+                be.rms_qkv_rope(h, 1, d, (&l.norm1, 1e-5), a, [&l.m[0], &l.m[1], &l.m[2]], outs, rope).unwrap();
+            }
             let shape = AttentionShape {
                 q_rows: 1,
                 kv_rows: pos + 1,
@@ -953,7 +961,23 @@ fn decode_chain<B: Backend>(
             be.attention(q, Layout::rows(qw, 0), &l.kc, Layout::rows(kw, 0), &l.vc, Layout::rows(kw, 0), shape, o)
                 .unwrap();
             let mlp_ws = [&l.m[4], &l.m[5], &l.m[6]];
-            be.attn_out_mlp(o, 1, (qw, d, f), &l.m[3], (&l.norm2, 1e-5), a, mlp_ws, mlp, h).unwrap();
+            qkv_done = fuse_next && !rest.is_empty();
+            if qkv_done {
+                let n = &mut rest[0];
+                let next = NextQkv {
+                    norm: (&n.norm1, 1e-5),
+                    ws: [&n.m[0], &n.m[1], &n.m[2]],
+                    outs: [
+                        (&mut *q, Layout::rows(qw, 0)),
+                        (&mut n.kc, Layout::rows(kw, pos)),
+                        (&mut n.vc, Layout::rows(kw, pos)),
+                    ],
+                    rope,
+                };
+                be.attn_out_mlp_qkv(o, 1, (qw, d, f), &l.m[3], (&l.norm2, 1e-5), a, mlp_ws, mlp, h, next).unwrap();
+            } else {
+                be.attn_out_mlp(o, 1, (qw, d, f), &l.m[3], (&l.norm2, 1e-5), a, mlp_ws, mlp, h).unwrap();
+            }
         }
     }
 }
@@ -983,7 +1007,7 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     let mut cl = chain_layers(&cpu, &seed);
     let mut ch = h0.clone();
     let mut cs = widths.map(|w| vec![0.0f32; w]);
-    decode_chain(&cpu, &mut cl, &mut ch, &mut cs, pos0, steps);
+    decode_chain(&cpu, &mut cl, &mut ch, &mut cs, pos0, steps, false);
 
     let mut gl = chain_layers(&g, &seed);
     let mut gh = upload(&g, &h0);
@@ -1006,27 +1030,34 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     };
     g.set_pdl(false);
     g.set_decode_chain(false);
-    let plain = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps));
+    let plain = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
     assert_close(&plain.0, &ch, 1e-4, "decode chain, plain launches vs CPU");
     let ckv: Vec<f32> = cl.iter().flat_map(|l| [l.kc.clone(), l.vc.clone()].concat()).collect();
     assert_close(&plain.1, &ckv, 1e-4, "decode chain KV cache, plain launches vs CPU");
     // o, gate|up and down in one launch (`gemv_chain_r1`): the same bits as three, with the grid
     // the GPU holds and with 7 blocks, each then taking several 8-warp blocks of every phase.
+    // And with the next layer's norm + q|k|v + RoPE as a fourth phase (`gemv_chain_qkv_r1`), off
+    // (`set_chain_qkv(false)`: its own launch) and on.
     g.set_decode_chain(true);
-    for blocks in [0, 7] {
-        g.set_chain_grid(blocks);
-        let one = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps));
-        assert_bits(&one.0, &plain.0, &format!("decode chain h, one launch ({blocks} blocks, 0: occupancy) vs three"));
-        assert_bits(&one.1, &plain.1, "decode chain KV cache, one launch vs three");
+    for qkv in [false, true] {
+        g.set_chain_qkv(qkv);
+        for blocks in [0, 7] {
+            g.set_chain_grid(blocks);
+            let one =
+                run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
+            let what = format!("one launch ({blocks} blocks, 0: occupancy; next q|k|v in it: {qkv}) vs three");
+            assert_bits(&one.0, &plain.0, &format!("decode chain h, {what}"));
+            assert_bits(&one.1, &plain.1, &format!("decode chain KV cache, {what}"));
+        }
     }
     g.set_chain_grid(0);
     g.set_pdl(true);
-    let early = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps));
+    let early = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
     assert_bits(&early.0, &plain.0, "decode chain h, programmatic launches vs plain");
     assert_bits(&early.1, &plain.1, "decode chain KV cache, programmatic launches vs plain");
     let recorded = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
         assert!(g.graph_begin(0x0d0d).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
-        decode_chain(&g, gl, gh, gs, pos0, steps);
+        decode_chain(&g, gl, gh, gs, pos0, steps, true);
         g.graph_end(0x0d0d).unwrap();
         // Recording ran nothing: the replay starts from the state `run` just wrote.
         assert!(g.graph_replay(0x0d0d).unwrap());
@@ -1874,7 +1905,13 @@ mod timing {
                                  head: bool,
                                  parts: u8| {
             let dense = Layout::rows(d, 0);
-            for l in layers.iter_mut() {
+            // The whole layer (parts 7) runs each layer's rest with the next layer's q|k|v, as
+            // model/llama.rs does (one launch on CUDA: the decode chain's fourth phase).
+            let fuse = parts == 7 && !gemv_only;
+            let mut qkv_done = false;
+            for i in 0..layers.len() {
+                let (cur, rest) = layers.split_at_mut(i + 1);
+                let l = &mut cur[i];
                 let (heads, f) = (l.heads, l.f);
                 let qdense = Layout::rows(heads * hd, 0);
                 let outs = [
@@ -1886,7 +1923,7 @@ mod timing {
                     g.linear3(&a, dense, rows, [&l.q, &l.k, &l.v], outs).unwrap();
                 } else {
                     let rope = RopeSpec { heads, kv_heads: heads, head_dim: hd, pos0, theta: 10000.0 };
-                    if parts & 1 != 0 {
+                    if parts & 1 != 0 && !qkv_done {
                         g.rms_qkv_rope(h, rows, d, (&norm, 1e-6), &mut a, [&l.q, &l.k, &l.v], outs, rope).unwrap();
                     }
                     let shape = AttentionShape {
@@ -1909,7 +1946,25 @@ mod timing {
                         .unwrap();
                 } else if parts & 4 != 0 {
                     let ws = [&l.gate, &l.up, &l.down];
-                    g.attn_out_mlp(&o, rows, (heads * hd, d, f), &l.o, (&norm, 1e-6), &mut a, ws, &mut mlp, h).unwrap();
+                    let dims = (heads * hd, d, f);
+                    qkv_done = fuse && !rest.is_empty();
+                    if qkv_done {
+                        let n = &mut rest[0];
+                        let nq = Layout::rows(n.heads * hd, 0);
+                        let next = NextQkv {
+                            norm: (&norm, 1e-6),
+                            ws: [&n.q, &n.k, &n.v],
+                            outs: [
+                                (&mut q, nq),
+                                (&mut n.kc, Layout::rows(n.heads * hd, pos0)),
+                                (&mut n.vc, Layout::rows(n.heads * hd, pos0)),
+                            ],
+                            rope: RopeSpec { heads: n.heads, kv_heads: n.heads, head_dim: hd, pos0, theta: 10000.0 },
+                        };
+                        g.attn_out_mlp_qkv(&o, rows, dims, &l.o, (&norm, 1e-6), &mut a, ws, &mut mlp, h, next).unwrap();
+                    } else {
+                        g.attn_out_mlp(&o, rows, dims, &l.o, (&norm, 1e-6), &mut a, ws, &mut mlp, h).unwrap();
+                    }
                 }
             }
             if !head {
@@ -1972,6 +2027,19 @@ mod timing {
             100.0 * bytes_step / t_graph / 1e6 / copy_bw,
             6.0 * t_graph
         ));
+        // The decode chain without its fourth phase (each layer's q|k|v its own launch again).
+        let qkv_default = std::env::var("VLA_CHAIN_QKV").map(|v| v != "0").unwrap_or(true);
+        g.set_chain_qkv(!qkv_default);
+        let graph = record(g, 0x7b03, &mut || {
+            g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
+            forward(1, t, &mut layers, &mut h, false);
+        });
+        let t_other = time_ms(g, 3, 20, &mut |_| replay(g, graph));
+        g.set_chain_qkv(qkv_default);
+        line(format!(
+            "7B decode step (CUDA graph replay, the next layer's q|k|v in the chain: {}): {t_other:.3} ms",
+            if qkv_default { "no" } else { "yes" }
+        ));
 
         // Pruned layers (Table III's width 50 % and 70 %: heads 16 and 10, MLP 5504 and 3302), 8 of
         // each (> L2), one decode step of those layers alone recorded as a graph: what a layer
@@ -1982,12 +2050,18 @@ mod timing {
             g.synchronize().unwrap();
             let graph = record(g, 0x7b10 + ph as u64, &mut || forward_parts(1, t, &mut small, &mut h, false, false, 7));
             let tg = time_ms(g, 3, 20, &mut |_| replay(g, graph));
+            g.set_chain_qkv(!qkv_default);
+            let graph = record(g, 0x7b20 + ph as u64, &mut || forward_parts(1, t, &mut small, &mut h, false, false, 7));
+            let tg_other = time_ms(g, 3, 20, &mut |_| replay(g, graph));
+            g.set_chain_qkv(qkv_default);
             let tp = time_ms(g, 3, 20, &mut |_| forward_parts(1, t, &mut small, &mut h, true, false, 7));
             line(format!(
-                "pruned decode layer, {name} ({ph} heads, MLP {pf}, {:.1} MB): graph {:.1} µs/layer = {:.1} % of copy; products only (eager) {:.1} µs/layer = {:.1} % of copy",
+                "pruned decode layer, {name} ({ph} heads, MLP {pf}, {:.1} MB): graph {:.1} µs/layer = {:.1} % of copy ({:.1} µs with the next q|k|v {}); products only (eager) {:.1} µs/layer = {:.1} % of copy",
                 bytes / 8.0 / 1e6,
                 tg * 1e3 / 8.0,
                 100.0 * bytes / tg / 1e6 / copy_bw,
+                tg_other * 1e3 / 8.0,
+                if qkv_default { "apart" } else { "in the chain" },
                 tp * 1e3 / 8.0,
                 100.0 * bytes / tp / 1e6 / copy_bw
             ));

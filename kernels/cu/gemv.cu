@@ -244,20 +244,34 @@ struct Gemv3Params {
     int rope, hd, pos0;
 };
 
-template <int R, int U, bool NORM>
-VLA_DEVICE void gemv3_body(const Gemv3Params& p) {
-    int b = blockIdx.x, i = 0;
+// Block b of a gemv3 launch (or chain phase) -> its matrix i and its block within that matrix.
+VLA_DEVICE int gemv3_matrix(const Gemv3Params& p, int& b) {
+    int i = 0;
     while (i < 2 && b >= p.blocks[i]) {
         b -= p.blocks[i];
         ++i;
     }
-    // Rotated matrices take 4 chunks in flight whatever U is: they stream two rows per warp.
-    if ((p.rope >> i) & 1) gemv_body<R, 4, true, true, NORM, false, true>(p.m[i], b, RopeArgs{p.cs, p.hd, p.pos0});
-    else gemv_body<R, U, false, true, NORM, false>(p.m[i], b);
+    return i;
 }
 
+template <int R, int U, bool NORM, bool CHAIN = false>
+VLA_DEVICE void gemv3_body(const Gemv3Params& p, int b) {
+    const int i = gemv3_matrix(p, b);
+    // Rotated matrices take 4 chunks in flight whatever U is: they stream two rows per warp.
+    if ((p.rope >> i) & 1) gemv_body<R, 4, true, true, NORM, false, true, CHAIN>(p.m[i], b, RopeArgs{p.cs, p.hd, p.pos0});
+    else gemv_body<R, U, false, true, NORM, false, false, CHAIN>(p.m[i], b);
+}
+
+VLA_DEVICE void gemv3_prefetch(const Gemv3Params& p, int b) {
+    const int i = gemv3_matrix(p, b);
+    if ((p.rope >> i) & 1) gemv_prefetch<true, true>(p.m[i], b, RopeArgs{p.cs, p.hd, p.pos0});
+    else gemv_prefetch<false, false>(p.m[i], b);
+}
+
+VLA_DEVICE int gemv3_blocks(const Gemv3Params& p) { return p.blocks[0] + p.blocks[1] + p.blocks[2]; }
+
 #define VLA_GEMV3(name, R, U, NORM) \
-    extern "C" __global__ void __launch_bounds__(256) name(Gemv3Params p) { gemv3_body<R, U, NORM>(p); }
+    extern "C" __global__ void __launch_bounds__(256) name(Gemv3Params p) { gemv3_body<R, U, NORM>(p, blockIdx.x); }
 VLA_GEMV3(gemv3_r1, 1, 4, false)
 VLA_GEMV3(gemv3_r1_u8, 1, 8, false)
 VLA_GEMV3(gemv3_r8, 8, 4, false)
@@ -314,11 +328,15 @@ VLA_DEVICE void grid_barrier(unsigned* bar) {
 
 VLA_DEVICE int gemv_blocks(const GemvParams& p) { return (p.N + 7) >> 3; }
 
-// At most 64 registers, so that 4 blocks fit a multiprocessor and a 4096-wide product's 512
-// 8-warp blocks run in one round on 132 multiprocessors (unbounded, the union of the three
-// phases takes 80, and 3 blocks: a second round for a quarter of them); sm_80 and sm_90 spill
-// 8 and 16 bytes for it.
-extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_r1(ChainParams p) {
+// The chain with the next layer's RMSNorm + q|k|v + RoPE (gemv3_r1_rn's body) as a fourth phase,
+// on the h the down product has just written: one kernel boundary fewer per layer.
+struct ChainQkvParams {
+    ChainParams c;
+    Gemv3Params qkv;
+};
+
+template <bool QKV>
+VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv) {
     pdl_trigger();
     gemv_prefetch<false, false>(p.m[0], blockIdx.x);
     pdl_wait();  // the attention output comes from the kernel before
@@ -332,9 +350,24 @@ extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_r1(ChainParams p
     grid_barrier(p.bar);
     for (int b = blockIdx.x; b < gemv_blocks(p.m[2]); b += gridDim.x)
         gemv_body<1, 4, false, true, false, true, false, true>(p.m[2], b);
+    if constexpr (QKV) {
+        if (blockIdx.x < gemv3_blocks(*qkv)) gemv3_prefetch(*qkv, blockIdx.x);
+        grid_barrier(p.bar);
+        for (int b = blockIdx.x; b < gemv3_blocks(*qkv); b += gridDim.x) gemv3_body<1, 4, true, true>(*qkv, b);
+    }
+}
+
+// At most 64 registers, so that 4 blocks fit a multiprocessor and a 4096-wide product's 512
+// 8-warp blocks run in one round on 132 multiprocessors (unbounded, the union of the three
+// phases takes 80, and 3 blocks: a second round for a quarter of them); sm_80 and sm_90 spill
+// 8 and 16 bytes for it.
+extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_r1(ChainParams p) { gemv_chain_body<false>(p, nullptr); }
+extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_r1(const __grid_constant__ ChainQkvParams p) {
+    gemv_chain_body<true>(p.c, &p.qkv);
 }
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(Gemv3Params) == 320, "Gemv3Params layout");
 static_assert(sizeof(GemvParams) == 96, "GemvParams layout");
 static_assert(sizeof(ChainParams) == 304, "ChainParams layout");
+static_assert(sizeof(ChainQkvParams) == 624, "ChainQkvParams layout");

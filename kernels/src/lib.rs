@@ -78,6 +78,7 @@ pub const GEMV: Source = Source {
         "gemv3_r1_rn_u8",
         "gemv3_r8_rn",
         "gemv_chain_r1",
+        "gemv_chain_qkv_r1",
     ],
 };
 pub const ATTENTION: Source = Source {

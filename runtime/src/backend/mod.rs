@@ -72,6 +72,16 @@ pub struct RopeSpec {
     pub theta: f32,
 }
 
+/// The next decoder layer's RMSNorm + q|k|v + RoPE ([`Backend::rms_qkv_rope`] of the hidden
+/// state), handed to [`Backend::attn_out_mlp_qkv`] so that a backend may run it with the layer
+/// before.
+pub struct NextQkv<'a, B: Backend + ?Sized> {
+    pub norm: (&'a B::Vector, f32),
+    pub ws: [&'a B::Mat; 3],
+    pub outs: [(&'a mut B::Buf, Layout); 3],
+    pub rope: RopeSpec,
+}
+
 /// Shape of one attention call.
 #[derive(Debug, Clone, Copy)]
 pub struct AttentionShape {
@@ -288,6 +298,27 @@ pub trait Backend {
         h: &mut Self::Buf,
     ) -> Result<()> {
         attn_out_mlp_each(self, attn, rows, (qw, dim, f), o, norm, normed, [gate, up, down], mlp, h)
+    }
+
+    /// [`Backend::attn_out_mlp`], then the next layer's [`Backend::rms_qkv_rope`] of the new `h`
+    /// (`normed` again its scratch). A backend may run both as one launch (CUDA, one row: the
+    /// decode chain with a fourth phase).
+    #[allow(clippy::too_many_arguments)]
+    fn attn_out_mlp_qkv(
+        &self,
+        attn: &Self::Buf,
+        rows: usize,
+        (qw, dim, f): (usize, usize, usize),
+        o: &Self::Mat,
+        norm: (&Self::Vector, f32),
+        normed: &mut Self::Buf,
+        mats: [&Self::Mat; 3],
+        mlp: &mut Self::Buf,
+        h: &mut Self::Buf,
+        next: NextQkv<'_, Self>,
+    ) -> Result<()> {
+        self.attn_out_mlp(attn, rows, (qw, dim, f), o, norm, normed, mats, mlp, h)?;
+        self.rms_qkv_rope(h, rows, dim, next.norm, normed, next.ws, next.outs, next.rope)
     }
 
     /// LayerNorm over dense rows of `dim`.

@@ -2,7 +2,7 @@
 //! and MLP channels (a DWIP-pruned checkpoint), and a layer with zero heads or zero channels keeps
 //! only its residual path. The KV cache is sized per layer by that layer's KV heads.
 
-use crate::backend::{Activation, AttentionShape, Backend, Layout, RopeSpec};
+use crate::backend::{Activation, AttentionShape, Backend, Layout, NextQkv, RopeSpec};
 use crate::config::{LayerSpec, LlmSpec};
 use crate::error::{Error, Result};
 use crate::model::weights::Weights;
@@ -214,14 +214,80 @@ impl<B: Backend> Llama<B> {
                 st.max_seq
             )));
         }
+        // Each layer's rest may run the next layer's q|k|v with it (the CUDA decode chain).
+        let mut qkv_done = false;
         for i in 0..self.layers.len() {
-            self.layer_forward(be, st, i, rows, pos0)?;
+            if !qkv_done {
+                self.layer_qkv(be, st, i, rows, pos0)?;
+            }
+            qkv_done = self.layer_rest(be, st, i, rows, pos0, i + 1 < self.layers.len())?;
         }
         self.head(be, st, rows - 1)
     }
 
     /// One decoder layer (public so tools can run layers one at a time).
     pub fn layer_forward(&self, be: &B, st: &mut LlmState<B>, i: usize, rows: usize, pos0: usize) -> Result<()> {
+        self.layer_qkv(be, st, i, rows, pos0)?;
+        self.layer_rest(be, st, i, rows, pos0, false).map(|_| ())
+    }
+
+    /// Layer i's RMSNorm + q|k|v + RoPE of `st.h` into `st.q` and its cache rows at `pos0`.
+    fn layer_qkv(&self, be: &B, st: &mut LlmState<B>, i: usize, rows: usize, pos0: usize) -> Result<()> {
+        let l = &self.layers[i];
+        if l.spec.num_heads == 0 {
+            return Ok(());
+        }
+        let (ws, outs, rope) = self.qkv_args(i, &mut st.q, &mut st.k_cache[i], &mut st.v_cache[i], pos0);
+        be.rms_qkv_rope(
+            &st.h,
+            rows,
+            self.spec.hidden,
+            (&l.input_norm, self.spec.rms_eps as f32),
+            &mut st.a,
+            ws,
+            outs,
+            rope,
+        )
+    }
+
+    /// Layer i's q|k|v matrices, outputs (`q`, and the cache rows at `pos0`) and rotation.
+    #[allow(clippy::type_complexity)]
+    fn qkv_args<'a>(
+        &'a self,
+        i: usize,
+        q: &'a mut B::Buf,
+        kc: &'a mut B::Buf,
+        vc: &'a mut B::Buf,
+        pos0: usize,
+    ) -> ([&'a B::Mat; 3], [(&'a mut B::Buf, Layout); 3], RopeSpec) {
+        let hd = self.spec.head_dim;
+        let l = &self.layers[i];
+        let (qw, kw) = (l.spec.num_heads * hd, l.spec.num_kv_heads * hd);
+        let rope = RopeSpec {
+            heads: l.spec.num_heads,
+            kv_heads: l.spec.num_kv_heads,
+            head_dim: hd,
+            pos0,
+            theta: self.spec.rope_theta as f32,
+        };
+        (
+            [&l.q, &l.k, &l.v],
+            [(q, Layout::rows(qw, 0)), (kc, Layout::rows(kw, pos0)), (vc, Layout::rows(kw, pos0))],
+            rope,
+        )
+    }
+
+    /// Layer i after its q|k|v: the attention, the output projection and the MLP; with `fuse_next`,
+    /// layer i + 1's q|k|v too where the backend can run it in the same call. Returns whether it did.
+    fn layer_rest(
+        &self,
+        be: &B,
+        st: &mut LlmState<B>,
+        i: usize,
+        rows: usize,
+        pos0: usize,
+        fuse_next: bool,
+    ) -> Result<bool> {
         let s = &self.spec;
         let (d, hd) = (s.hidden, s.head_dim);
         let eps = s.rms_eps as f32;
@@ -229,26 +295,6 @@ impl<B: Backend> Llama<B> {
         let (qw, kw, f) = (l.spec.num_heads * hd, l.spec.num_kv_heads * hd, l.spec.intermediate);
         let dense = Layout::rows(d, 0);
         if qw > 0 {
-            be.rms_qkv_rope(
-                &st.h,
-                rows,
-                d,
-                (&l.input_norm, eps),
-                &mut st.a,
-                [&l.q, &l.k, &l.v],
-                [
-                    (&mut st.q, Layout::rows(qw, 0)),
-                    (&mut st.k_cache[i], Layout::rows(kw, pos0)),
-                    (&mut st.v_cache[i], Layout::rows(kw, pos0)),
-                ],
-                RopeSpec {
-                    heads: l.spec.num_heads,
-                    kv_heads: l.spec.num_kv_heads,
-                    head_dim: hd,
-                    pos0,
-                    theta: s.rope_theta as f32,
-                },
-            )?;
             let shape = AttentionShape {
                 q_rows: rows,
                 kv_rows: pos0 + rows,
@@ -269,18 +315,41 @@ impl<B: Backend> Llama<B> {
                 &mut st.o,
             )?;
             if f > 0 {
-                // The output projection and the MLP: one launch per decode step on CUDA.
-                return be.attn_out_mlp(
+                // The output projection and the MLP (and the next layer's q|k|v): one launch per
+                // decode step on CUDA.
+                let mats = [&l.gate, &l.up, &l.down];
+                let next = fuse_next.then(|| &self.layers[i + 1]).filter(|n| n.spec.num_heads > 0);
+                let Some(n) = next else {
+                    be.attn_out_mlp(
+                        &st.o,
+                        rows,
+                        (qw, d, f),
+                        &l.o,
+                        (&l.post_norm, eps),
+                        &mut st.a,
+                        mats,
+                        &mut st.mlp,
+                        &mut st.h,
+                    )?;
+                    return Ok(false);
+                };
+                let (kc, vc) = (&mut st.k_cache[i + 1], &mut st.v_cache[i + 1]);
+                let (ws, outs, rope) = self.qkv_args(i + 1, &mut st.q, kc, vc, pos0);
+                let next = NextQkv { norm: (&n.input_norm, eps), ws, outs, rope };
+                let dims = (qw, d, f);
+                be.attn_out_mlp_qkv(
                     &st.o,
                     rows,
-                    (qw, d, f),
+                    dims,
                     &l.o,
                     (&l.post_norm, eps),
                     &mut st.a,
-                    [&l.gate, &l.up, &l.down],
+                    mats,
                     &mut st.mlp,
                     &mut st.h,
-                );
+                    next,
+                )?;
+                return Ok(true);
             }
             be.linear(&st.o, Layout::rows(qw, 0), rows, &l.o, None, Activation::None, None, true, &mut st.h, dense)?;
         }
@@ -299,7 +368,7 @@ impl<B: Backend> Llama<B> {
                 dense,
             )?;
         }
-        Ok(())
+        Ok(false)
     }
 
     /// Final norm of row `row` into `st.y`, and its logits into `st.logits`.

@@ -36,7 +36,7 @@ pub use device::DeviceInfo;
 use params::*;
 
 use super::rope::RopeFreqs;
-use super::{extent, Activation, AttentionShape, Backend, Layout, RopeSpec};
+use super::{extent, Activation, AttentionShape, Backend, Layout, NextQkv, RopeSpec};
 use crate::checkpoint::{Dtype, TensorRef};
 use crate::error::{Error, Result};
 
@@ -163,6 +163,10 @@ pub struct Cuda {
     /// [`RopeFreqs::table`]. Grown (never rewritten) outside graph recording; replaced tables are
     /// kept alive because recorded graphs point at them.
     rope_tables: Mutex<HashMap<(u32, usize), Scratch<f32>>>,
+    /// The decode chain's fourth phase: the next layer's RMSNorm + q|k|v + RoPE
+    /// ([`Backend::attn_out_mlp_qkv`], `gemv_chain_qkv_r1`); `VLA_CHAIN_QKV=0` (or
+    /// [`Cuda::set_chain_qkv`]) runs it as its own launch.
+    chain_qkv: AtomicBool,
     /// The second stream of [`Backend::fork_join`], made at the first fork; `VLA_STREAMS=1` keeps
     /// everything on one stream.
     side: Mutex<Option<Arc<Side>>>,
@@ -363,6 +367,7 @@ impl Cuda {
             two_streams: std::env::var("VLA_STREAMS").map(|v| v != "1").unwrap_or(true),
             rope_in_gemv: std::env::var("VLA_ROPE_IN_GEMV").map(|v| v != "0").unwrap_or(true),
             decode_chain: AtomicBool::new(std::env::var("VLA_DECODE_CHAIN").map(|v| v != "0").unwrap_or(true)),
+            chain_qkv: AtomicBool::new(std::env::var("VLA_CHAIN_QKV").map(|v| v != "0").unwrap_or(true)),
             chain_bar,
             chain_grid: AtomicUsize::new(0),
             chain_coop: AtomicUsize::new(0),
@@ -402,6 +407,7 @@ impl Cuda {
         be.attn_split.store(self.attn_split.load(Ordering::Relaxed), Ordering::Relaxed);
         be.attn_two_groups.store(self.attn_two_groups.load(Ordering::Relaxed), Ordering::Relaxed);
         be.decode_chain.store(self.decode_chain.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.chain_qkv.store(self.chain_qkv.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
         *side = Some(s.clone());
         Ok(s)
@@ -574,12 +580,17 @@ impl Cuda {
         if g > 0 {
             return Ok(g as u32);
         }
-        let per_sm = self
-            .func("gemv_chain_r1")?
-            .occupancy_max_active_blocks_per_multiprocessor(256, 0, None)
-            .map_err(|e| err(format!("gemv_chain_r1: occupancy: {e}")))?;
-        if per_sm == 0 {
-            return Err(err("gemv_chain_r1: no block fits a multiprocessor"));
+        // Both chain kernels (the same bound: 64 registers, 4 blocks), so one grid serves either.
+        let mut per_sm = u32::MAX;
+        for k in ["gemv_chain_r1", "gemv_chain_qkv_r1"] {
+            let n = self
+                .func(k)?
+                .occupancy_max_active_blocks_per_multiprocessor(256, 0, None)
+                .map_err(|e| err(format!("{k}: occupancy: {e}")))?;
+            if n == 0 {
+                return Err(err(format!("{k}: no block fits a multiprocessor")));
+            }
+            per_sm = per_sm.min(n);
         }
         let g = per_sm as usize * self.info.sms.max(1);
         debug!(per_sm, grid = g, "decode chain grid");
@@ -591,7 +602,9 @@ impl Cuda {
     /// resident together) and programmatically on Hopper. A driver that refuses the pair at the
     /// first, eager launch gets plain (or programmatic) launches from then on, whose grid, sized
     /// by the occupancy, still fits the GPU.
-    fn launch_chain(&self, grid: u32, p: ChainParams) -> Result<()> {
+    /// The grid: [`Self::chain_grid`], or fewer blocks where the widest phase has fewer 8-warp blocks.
+    fn launch_chain<P: DeviceRepr + Copy>(&self, k: &'static str, widest: usize, p: P) -> Result<()> {
+        let grid = self.chain_grid()?.min(u32::try_from(widest).unwrap_or(u32::MAX));
         let mut coop_value = CUlaunchAttributeValue { pad: [0; 64] };
         coop_value.cooperative = 1;
         // PDL first, so that dropping the last attribute drops the cooperative one.
@@ -599,13 +612,12 @@ impl Cuda {
         let attrs = if self.info.sm90a && self.pdl.load(Ordering::Relaxed) { &all[..] } else { &all[1..] };
         let coop = self.chain_coop.load(Ordering::Relaxed);
         let without_coop = &attrs[..attrs.len() - 1];
-        let r =
-            self.launch_with("gemv_chain_r1", (grid, 1, 1), 256, 0, p, if coop == 2 { without_coop } else { attrs });
+        let r = self.launch_with(k, (grid, 1, 1), 256, 0, p, if coop == 2 { without_coop } else { attrs });
         match r {
             Err(e) if coop == 0 && !self.capturing.load(Ordering::Acquire) => {
                 debug!(error = %e, "the decode chain launches without the cooperative attribute");
                 self.chain_coop.store(2, Ordering::Relaxed);
-                self.launch_with("gemv_chain_r1", (grid, 1, 1), 256, 0, p, without_coop)
+                self.launch_with(k, (grid, 1, 1), 256, 0, p, without_coop)
             }
             Ok(()) => {
                 if coop == 0 {
@@ -621,6 +633,81 @@ impl Cuda {
     /// both; the default is on unless `VLA_DECODE_CHAIN=0`.
     pub fn set_decode_chain(&self, on: bool) {
         self.decode_chain.store(on, Ordering::Relaxed);
+    }
+
+    /// Turns the decode chain's fourth phase (the next layer's norm + q|k|v + RoPE) on or off, for
+    /// timing and testing both; the default is on unless `VLA_CHAIN_QKV=0`.
+    pub fn set_chain_qkv(&self, on: bool) {
+        self.chain_qkv.store(on, Ordering::Relaxed);
+    }
+
+    /// Whether [`Backend::rms_qkv_rope`] runs as one GEMV launch with the norm and the rotation
+    /// folded in (`gemv3_r1_rn`): one row, whole heads, matrices as wide as the input.
+    fn qkv_in_gemv(&self, rows: usize, dim: usize, norm: &CudaVector, ws: [&CudaMat; 3], rope: RopeSpec) -> bool {
+        let hd = rope.head_dim;
+        self.rope_in_gemv
+            && Self::gemv_fuses_norm(rows, dim, norm)
+            && ws.iter().all(|w| w.cols == dim && w.rows > 0)
+            && hd > 0
+            && hd.is_multiple_of(2)
+            && ws[0].rows == rope.heads * hd
+            && ws[1].rows == rope.kv_heads * hd
+    }
+
+    /// The decode chain's parameters for [`Backend::attn_out_mlp`] and the widest phase's 8-warp
+    /// blocks, or None where the chain does not apply (more rows, pruned-away parts, other
+    /// shapes, the chain off).
+    #[allow(clippy::too_many_arguments)]
+    fn chain_params(
+        &self,
+        attn: &CudaBuf,
+        rows: usize,
+        (qw, dim, f): (usize, usize, usize),
+        o: &CudaMat,
+        norm: (&CudaVector, f32),
+        [gate, up, down]: [&CudaMat; 3],
+        mlp: &mut CudaBuf,
+        h: &mut CudaBuf,
+    ) -> Result<Option<(ChainParams, usize)>> {
+        let shapes = (o.rows, o.cols, gate.rows, gate.cols, down.rows, down.cols) == (dim, qw, f, dim, dim, f);
+        let chain = rows == 1
+            && qw > 0
+            && f > 0
+            && shapes
+            && self.decode_chain.load(Ordering::Relaxed)
+            && Self::gemv_fuses_norm(rows, dim, norm.0);
+        if !chain {
+            return Ok(None);
+        }
+        check(attn.len, qw, "attn_out_mlp attention rows")?;
+        check(h.len, dim, "attn_out_mlp hidden state")?;
+        check_gate_up(h, rows, gate, up, mlp, "attn_out_mlp")?;
+        let (ap, hp, mp) = (ptr(&attn.data, &self.stream), ptr(&h.data, &self.stream), ptr(&mlp.data, &self.stream));
+        let residual = self.epilogue(None, None, Activation::None, true);
+        let gu = GemvParams {
+            nw: ptr(&norm.0.data, &self.stream),
+            eps: norm.1,
+            ..self.gemv_params(
+                hp,
+                Layout::rows(dim, 0),
+                1,
+                gate,
+                ptr(&up.data, &self.stream),
+                Epilogue::default(),
+                mp,
+                f,
+            )?
+        };
+        let p = ChainParams {
+            m: [
+                self.gemv_params(ap, Layout::rows(qw, 0), 1, o, 0, residual, hp, dim)?,
+                gu,
+                self.gemv_params(mp, Layout::rows(f, 0), 1, down, 0, residual, hp, dim)?,
+            ],
+            bar: ptr(&self.chain_bar, &self.stream),
+            pad: [0; 2],
+        };
+        Ok(Some((p, dim.max(f).div_ceil(8))))
     }
 
     /// Sets the decode chain's grid to `blocks` (0: as many as the GPU holds at once), for
@@ -1157,6 +1244,31 @@ impl Cuda {
         norm: Option<(&CudaVector, f32)>,
         rope: Option<RopeSpec>,
     ) -> Result<()> {
+        let p = self.gemv3_params(xp, xl, rows, ws, outs, norm, rope)?;
+        let total: i32 = p.blocks.iter().sum();
+        let name = match (rows, norm.is_some(), self.gemv_u8.load(Ordering::Relaxed)) {
+            (1, false, true) => "gemv3_r1_u8",
+            (1, false, false) => "gemv3_r1",
+            (_, false, _) => "gemv3_r8",
+            (1, true, true) => "gemv3_r1_rn_u8",
+            (1, true, false) => "gemv3_r1_rn",
+            (_, true, _) => "gemv3_r8_rn",
+        };
+        self.launch_early(name, (total as u32, 1, 1), 256, p)
+    }
+
+    /// [`Self::gemv3`]'s parameters (also the decode chain's fourth phase).
+    #[allow(clippy::too_many_arguments)]
+    fn gemv3_params(
+        &self,
+        xp: u64,
+        xl: Layout,
+        rows: usize,
+        ws: [&CudaMat; 3],
+        outs: [(&mut CudaBuf, Layout); 3],
+        norm: Option<(&CudaVector, f32)>,
+        rope: Option<RopeSpec>,
+    ) -> Result<Gemv3Params> {
         let mut p = Gemv3Params::default();
         if let Some(r) = rope {
             p.cs = self.rope_table(r.theta, r.head_dim, r.pos0 + rows)?;
@@ -1176,16 +1288,7 @@ impl Cuda {
             let warps = if (p.rope >> i) & 1 == 1 { w.rows / 2 } else { w.rows };
             p.blocks[i] = i32_of(warps.div_ceil(8), "blocks")?;
         }
-        let total: i32 = p.blocks.iter().sum();
-        let name = match (rows, norm.is_some(), self.gemv_u8.load(Ordering::Relaxed)) {
-            (1, false, true) => "gemv3_r1_u8",
-            (1, false, false) => "gemv3_r1",
-            (_, false, _) => "gemv3_r8",
-            (1, true, true) => "gemv3_r1_rn_u8",
-            (1, true, false) => "gemv3_r1_rn",
-            (_, true, _) => "gemv3_r8_rn",
-        };
-        self.launch_early(name, (total as u32, 1, 1), 256, p)
+        Ok(p)
     }
 
     /// Three plain products of one bf16 operand (`linear3` on the tensor cores, the prefill's q, k
@@ -1501,19 +1604,11 @@ impl Backend for Cuda {
         outs: [(&mut CudaBuf, Layout); 3],
         rope: RopeSpec,
     ) -> Result<()> {
-        let hd = rope.head_dim;
-        let fused = self.rope_in_gemv
-            && Self::gemv_fuses_norm(rows, dim, norm.0)
-            && ws.iter().all(|w| w.cols == dim && w.rows > 0)
-            && hd > 0
-            && hd.is_multiple_of(2)
-            && ws[0].rows == rope.heads * hd
-            && ws[1].rows == rope.kv_heads * hd;
-        if !fused {
+        if !self.qkv_in_gemv(rows, dim, norm.0, ws, rope) {
             return super::rms_qkv_rope_each(self, x, rows, dim, norm, normed, ws, outs, rope);
         }
-        super::rope_row0(outs[0].1, rope.heads, hd, "q")?;
-        super::rope_row0(outs[1].1, rope.kv_heads, hd, "k")?;
+        super::rope_row0(outs[0].1, rope.heads, rope.head_dim, "q")?;
+        super::rope_row0(outs[1].1, rope.kv_heads, rope.head_dim, "k")?;
         check(x.len, rows * dim, "rms_qkv_rope input")?;
         self.gemv3(ptr(&x.data, &self.stream), Layout::rows(dim, 0), rows, ws, outs, Some(norm), Some(rope))
     }
@@ -1597,48 +1692,38 @@ impl Backend for Cuda {
         mlp: &mut CudaBuf,
         h: &mut CudaBuf,
     ) -> Result<()> {
-        let shapes = (o.rows, o.cols, gate.rows, gate.cols, down.rows, down.cols) == (dim, qw, f, dim, dim, f);
-        let chain = rows == 1
-            && qw > 0
-            && f > 0
-            && shapes
-            && self.decode_chain.load(Ordering::Relaxed)
-            && Self::gemv_fuses_norm(rows, dim, norm.0);
-        if !chain {
-            return super::attn_out_mlp_each(self, attn, rows, (qw, dim, f), o, norm, normed, [gate, up, down], mlp, h);
+        match self.chain_params(attn, rows, (qw, dim, f), o, norm, [gate, up, down], mlp, h)? {
+            Some((p, widest)) => self.launch_chain("gemv_chain_r1", widest, p),
+            None => super::attn_out_mlp_each(self, attn, rows, (qw, dim, f), o, norm, normed, [gate, up, down], mlp, h),
         }
-        check(attn.len, qw, "attn_out_mlp attention rows")?;
-        check(h.len, dim, "attn_out_mlp hidden state")?;
-        check_gate_up(h, rows, gate, up, mlp, "attn_out_mlp")?;
-        let (ap, hp, mp) = (ptr(&attn.data, &self.stream), ptr(&h.data, &self.stream), ptr(&mlp.data, &self.stream));
-        let residual = self.epilogue(None, None, Activation::None, true);
-        let gu = GemvParams {
-            nw: ptr(&norm.0.data, &self.stream),
-            eps: norm.1,
-            ..self.gemv_params(
-                hp,
-                Layout::rows(dim, 0),
-                1,
-                gate,
-                ptr(&up.data, &self.stream),
-                Epilogue::default(),
-                mp,
-                f,
-            )?
+    }
+
+    fn attn_out_mlp_qkv(
+        &self,
+        attn: &CudaBuf,
+        rows: usize,
+        (qw, dim, f): (usize, usize, usize),
+        o: &CudaMat,
+        norm: (&CudaVector, f32),
+        normed: &mut CudaBuf,
+        mats: [&CudaMat; 3],
+        mlp: &mut CudaBuf,
+        h: &mut CudaBuf,
+        next: NextQkv<'_, Self>,
+    ) -> Result<()> {
+        let NextQkv { norm: next_norm, ws, outs, rope } = next;
+        let fused = self.chain_qkv.load(Ordering::Relaxed) && self.qkv_in_gemv(rows, dim, next_norm.0, ws, rope);
+        let chain = if fused { self.chain_params(attn, rows, (qw, dim, f), o, norm, mats, mlp, h)? } else { None };
+        let Some((c, widest)) = chain else {
+            self.attn_out_mlp(attn, rows, (qw, dim, f), o, norm, normed, mats, mlp, h)?;
+            return self.rms_qkv_rope(h, rows, dim, next_norm, normed, ws, outs, rope);
         };
-        let p = ChainParams {
-            m: [
-                self.gemv_params(ap, Layout::rows(qw, 0), 1, o, 0, residual, hp, dim)?,
-                gu,
-                self.gemv_params(mp, Layout::rows(f, 0), 1, down, 0, residual, hp, dim)?,
-            ],
-            bar: ptr(&self.chain_bar, &self.stream),
-            pad: [0; 2],
-        };
-        // No more blocks than the widest phase has 8-warp blocks.
-        let widest = dim.max(f).div_ceil(8);
-        let grid = self.chain_grid()?.min(u32::try_from(widest).unwrap_or(u32::MAX));
-        self.launch_chain(grid, p)
+        super::rope_row0(outs[0].1, rope.heads, rope.head_dim, "q")?;
+        super::rope_row0(outs[1].1, rope.kv_heads, rope.head_dim, "k")?;
+        let hp = ptr(&h.data, &self.stream);
+        let qkv = self.gemv3_params(hp, Layout::rows(dim, 0), 1, ws, outs, Some(next_norm), Some(rope))?;
+        let widest = widest.max(qkv.blocks.iter().map(|&b| b as usize).sum());
+        self.launch_chain("gemv_chain_qkv_r1", widest, ChainQkvParams { c, qkv })
     }
 
     fn gate_up_silu(&self, x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &mut CudaBuf) -> Result<()> {
@@ -1883,7 +1968,13 @@ impl Backend for Cuda {
             } else {
                 (name, 1)
             };
-            self.launch(name, (q_tiles as u32, s.num_heads as u32, splits as u32), 128 * groups as u32, groups * attn_tc_smem(dp), p)?;
+            self.launch(
+                name,
+                (q_tiles as u32, s.num_heads as u32, splits as u32),
+                128 * groups as u32,
+                groups * attn_tc_smem(dp),
+                p,
+            )?;
             if splits > 1 {
                 self.launch("attn_tc_merge", (grid1d(s.q_rows * qw, 256), 1, 1), 256, 0, p)?;
             }

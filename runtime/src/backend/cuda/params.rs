@@ -115,6 +115,15 @@ pub struct ChainParams {
     pub pad: [i32; 2],
 }
 
+/// `gemv_chain_qkv_r1`: the chain, then the next layer's RMSNorm + q|k|v + RoPE after a fourth
+/// barrier.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ChainQkvParams {
+    pub c: ChainParams,
+    pub qkv: Gemv3Params,
+}
+
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct AttnParams {
@@ -335,6 +344,7 @@ unsafe impl DeviceRepr for ToBf16Params {}
 unsafe impl DeviceRepr for GemvParams {}
 unsafe impl DeviceRepr for Gemv3Params {}
 unsafe impl DeviceRepr for ChainParams {}
+unsafe impl DeviceRepr for ChainQkvParams {}
 unsafe impl DeviceRepr for AttnParams {}
 unsafe impl DeviceRepr for NormParams {}
 unsafe impl DeviceRepr for RopeParams {}
@@ -368,6 +378,7 @@ mod tests {
         assert_eq!(size_of::<GemvParams>(), 96);
         assert_eq!(size_of::<Gemv3Params>(), 320);
         assert_eq!(size_of::<ChainParams>(), 304);
+        assert_eq!(size_of::<ChainQkvParams>(), 624);
         assert_eq!(size_of::<AttnParams>(), 112);
         assert_eq!(size_of::<NormParams>(), 48);
         assert_eq!(size_of::<RopeParams>(), 56);
