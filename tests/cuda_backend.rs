@@ -1171,6 +1171,59 @@ fn linear3_matches_cpu() {
     }
 }
 
+/// The prefill's q, k and v products (`linear3`, more than 8 rows: one bf16 operand, three
+/// tensor-core products) on three streams (`VLA_STREAMS`, default 3: k and v on the second stream's
+/// own side stream): eagerly (which makes the streams), then recorded as a graph and replayed,
+/// each time against the CPU, with the outputs poisoned before.
+#[test]
+fn linear3_on_three_streams_eager_and_recorded_matches_cpu() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let cpu = Cpu;
+    let mut rng = Rng::new(37);
+    let (rows, k, widths) = (280usize, 512usize, [384usize, 128, 128]);
+    let ws: Vec<Vec<f32>> = widths.iter().map(|&n| rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt())).collect();
+    let wc: Vec<_> = ws.iter().zip(widths).map(|(w, n)| cpu.matrix_from_f32(w, n, k).unwrap()).collect();
+    let wg: Vec<_> = ws.iter().zip(widths).map(|(w, n)| g.matrix_from_f32(w, n, k).unwrap()).collect();
+    let mut xg = g.alloc(rows * k).unwrap();
+    let mut outs: Vec<CudaBuf> = widths.iter().map(|&n| g.alloc(rows * n).unwrap()).collect();
+    for step in ["eager", "recorded"] {
+        let x = rng.vec(rows * k, 1.0);
+        g.write(&mut xg, 0, &x).unwrap();
+        for (b, &n) in outs.iter_mut().zip(&widths) {
+            g.write(b, 0, &vec![f32::NAN; rows * n]).unwrap();
+        }
+        let [o0, o1, o2] = &mut outs[..] else { unreachable!() };
+        let ls = widths.map(|n| Layout::rows(n, 0));
+        let mut go = || {
+            g.linear3(&xg, Layout::rows(k, 0), rows, [&wg[0], &wg[1], &wg[2]], [(o0, ls[0]), (o1, ls[1]), (o2, ls[2])])
+                .unwrap()
+        };
+        if step == "eager" {
+            go();
+        } else {
+            assert!(g.graph_begin(0x0e3e).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
+            go();
+            g.graph_end(0x0e3e).unwrap();
+            assert!(g.graph_replay(0x0e3e).unwrap());
+        }
+        let xr: Vec<f32> = x.iter().map(|&v| bf(v)).collect();
+        let mut want: Vec<Vec<f32>> = widths.iter().map(|&n| vec![0.0; rows * n]).collect();
+        let [w0, w1, w2] = &mut want[..] else { unreachable!() };
+        cpu.linear3(&xr, Layout::rows(k, 0), rows, [&wc[0], &wc[1], &wc[2]], [(w0, ls[0]), (w1, ls[1]), (w2, ls[2])])
+            .unwrap();
+        for (i, b) in outs.iter().enumerate() {
+            let tol = 2e-5 * (k as f64).sqrt();
+            assert_close(
+                &g.read(b, 0, rows * widths[i]).unwrap(),
+                &want[i],
+                tol,
+                &format!("linear3 {step}, product {i}"),
+            );
+        }
+    }
+}
+
 /// The tensor-core attention split over the keys (`set_attn_split`): each split's unnormalized
 /// rows and (max, sum) merged by `attn_tc_merge`. The prefill (causal, so the early query tiles'
 /// later splits see no key), the towers (fused qkv rows, head dims 64 and 72), GQA, a few rows

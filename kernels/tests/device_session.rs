@@ -177,7 +177,7 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     s.assert_summary("cluster tiles rc 0");
     s.assert_summary("decode chain test rc 0");
     s.assert_summary(
-        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=2 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 0; chain: 1)",
+        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=3 VLA_CHAIN_QKV=1 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 0; chain: 1)",
     );
     s.assert_summary("fastest: VLA_PDL=1 VLA_DECODE_CHAIN=0 (5.10 ms per graph step)");
     s.assert_summary("attention prefill µs: unsplit 29.3, split 21.0 -> VLA_ATTN_SPLIT=1");
@@ -230,7 +230,7 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
     s.assert_summary("cluster tiles rc 101");
     s.assert_summary("decode chain test rc 101");
     s.assert_summary(
-        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=2 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 1; chain: 0)",
+        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=3 VLA_CHAIN_QKV=1 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 1; chain: 0)",
     );
     // The PDL and chain test failed: their variants are not timed, however fast they would be.
     s.assert_summary("fastest: VLA_PDL=0 VLA_DECODE_CHAIN=0 (5.93 ms per graph step)");

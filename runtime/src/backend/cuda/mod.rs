@@ -167,10 +167,11 @@ pub struct Cuda {
     /// ([`Backend::attn_out_mlp_qkv`], `gemv_chain_qkv_r1`); `VLA_CHAIN_QKV=0` (or
     /// [`Cuda::set_chain_qkv`]) runs it as its own launch.
     chain_qkv: AtomicBool,
-    /// The second stream of [`Backend::fork_join`], made at the first fork; `VLA_STREAMS=1` keeps
-    /// everything on one stream.
+    /// The second stream of [`Backend::fork_join`], made at the first fork.
     side: Mutex<Option<Arc<Side>>>,
-    two_streams: bool,
+    /// Streams the prefill's q, k and v products may take (`VLA_STREAMS`, 1–3, default 3: k and v
+    /// on the second stream's own side stream); 1 keeps everything on one stream.
+    streams: usize,
     /// Decode q and k stored rotated by their GEMV (`VLA_ROPE_IN_GEMV=0`: a separate `rope_qk`).
     rope_in_gemv: bool,
     /// A one-row layer's o, RMSNorm + gate|up and down in one launch, `gemv_chain_r1`
@@ -364,7 +365,7 @@ impl Cuda {
             cluster_slots: Mutex::new(HashMap::new()),
             rope_tables: Mutex::new(HashMap::new()),
             side: Mutex::new(None),
-            two_streams: std::env::var("VLA_STREAMS").map(|v| v != "1").unwrap_or(true),
+            streams: std::env::var("VLA_STREAMS").ok().and_then(|v| v.parse().ok()).unwrap_or(3usize).clamp(1, 3),
             rope_in_gemv: std::env::var("VLA_ROPE_IN_GEMV").map(|v| v != "0").unwrap_or(true),
             decode_chain: AtomicBool::new(std::env::var("VLA_DECODE_CHAIN").map(|v| v != "0").unwrap_or(true)),
             chain_qkv: AtomicBool::new(std::env::var("VLA_CHAIN_QKV").map(|v| v != "0").unwrap_or(true)),
@@ -1313,9 +1314,16 @@ impl Cuda {
             be.gemm_a16(a16, lda, rows, w, None, Epilogue::default(), y, ol.stride)
         };
         let [(o0, l0), (o1, l1), (o2, l2)] = outs;
+        // k and v on a third stream each where allowed (the second stream's own side stream):
+        // a pruned layer's three products are a third of a wave each.
+        let three = self.streams >= 3;
         self.fork_join(&mut |be| one(be, ws[0], o0, l0), &mut |be| {
-            one(be, ws[1], o1, l1)?;
-            one(be, ws[2], o2, l2)
+            if three {
+                be.fork_join(&mut |be| one(be, ws[1], &mut *o1, l1), &mut |be| one(be, ws[2], &mut *o2, l2))
+            } else {
+                one(be, ws[1], &mut *o1, l1)?;
+                one(be, ws[2], &mut *o2, l2)
+            }
         })
     }
 
@@ -2094,7 +2102,7 @@ impl Backend for Cuda {
     }
 
     fn fork_join(&self, a: &mut dyn FnMut(&Self) -> Result<()>, b: &mut dyn FnMut(&Self) -> Result<()>) -> Result<()> {
-        if !self.two_streams {
+        if self.streams < 2 {
             a(self)?;
             return b(self);
         }
