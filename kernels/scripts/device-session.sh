@@ -34,6 +34,7 @@ echo "cluster tiles rc $rc" >> $S; [ $rc = 0 ] && CLUSTER_OK=1
 # panicked (with --nocapture the test's output splits its "... ok" line; a panic names the test).
 passed() { grep -q "^test $1 \.\.\. " $OUT/tests.log && ! grep -q "'$1' .*panicked" $OUT/tests.log; }
 passed fork_join_matches_cpu_eager_and_recorded || export VLA_STREAMS=1
+[ "${VLA_STREAMS:-3}" = 3 ] && { passed linear3_on_three_streams_eager_and_recorded_matches_cpu || export VLA_STREAMS=2; }
 passed rms_qkv_rope_matches_cpu || export VLA_ROPE_IN_GEMV=0
 NO_PDL=0; passed pdl_decode_chain_matches_plain_and_cpu || NO_PDL=1
 passed attention_split_matches_cpu && ATTN_SPLIT_OK=1
