@@ -2141,6 +2141,24 @@ mod timing {
                 cells.push(format!("{part} {us:.1} µs{pct}"));
             }
             line(format!("  {name} layer parts (graph, per layer): {}", cells.join("; ")));
+            // The same layers' prefill (T rows from position 0), whole and in parts, against the
+            // layer's GEMM FLOPs: where a narrow layer's prefill time goes.
+            let flops = 2.0 * t as f64 * (4 * ph * hd * d + 3 * d * pf) as f64;
+            let mut cells = Vec::new();
+            for (part, mask) in
+                [("whole", 7u8), ("norm + q|k|v + RoPE", 1), ("attention", 2), ("o + norm + gate|up + down", 4)]
+            {
+                let key = 0x7d00 + 16 * ph as u64 + mask as u64;
+                let graph = record(g, key, &mut || forward_parts(t, 0, &mut small, &mut h, false, false, mask));
+                let us = time_ms(g, 2, 10, &mut |_| replay(g, graph)) * 1e3 / 8.0;
+                let rate = if mask == 7 {
+                    format!(" ({:.0} TFLOP/s of the layer's products)", flops / us / 1e6)
+                } else {
+                    String::new()
+                };
+                cells.push(format!("{part} {us:.1} µs{rate}"));
+            }
+            line(format!("  {name} prefill T={t} (graph, per layer): {}", cells.join("; ")));
         }
 
         // Per-shape GEMV bandwidth, rotating over the 32 layers (each matrix > L2 on its own pass).
