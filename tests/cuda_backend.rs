@@ -2279,6 +2279,79 @@ mod timing {
             line(format!("  GEMV rows sweep, K = {k_} (% of copy): {}", cells.join("; ")));
         }
 
+        // Attention: prefill (causal, 32 × 128) and the DINOv2 tower (16 × 64, fused qkv rows).
+        let qkv = upload(g, &rng.vec(261 * 3 * 1024, 1.0));
+        let mut ob = g.alloc(t * d).unwrap();
+        // Unsplit and split over the keys (`VLA_ATTN_SPLIT`), with two key groups per block and
+        // with one (`VLA_ATTN_GROUPS`), whatever the environment chose.
+        let split_default = std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1");
+        let groups_default = std::env::var("VLA_ATTN_GROUPS").map(|v| v != "1").unwrap_or(true);
+        for (split, two) in [(false, true), (false, false), (true, true)] {
+            g.set_attn_split(split);
+            g.set_attn_groups(two);
+            let how = match (split, two) {
+                (false, true) => "one block per query tile",
+                (false, false) => "one block per query tile, one key group",
+                _ => "split over the keys",
+            };
+            let tpa = time_ms(g, 3, 20, &mut |j| {
+                let l = &layers[j % nl];
+                let shape = AttentionShape {
+                    q_rows: t,
+                    kv_rows: t,
+                    num_heads: heads,
+                    num_kv_heads: heads,
+                    head_dim: hd,
+                    causal_offset: Some(0),
+                    scale: 0.088,
+                };
+                g.attention(
+                    &q,
+                    Layout::rows(d, 0),
+                    &l.kc,
+                    Layout::rows(d, 0),
+                    &l.vc,
+                    Layout::rows(d, 0),
+                    shape,
+                    &mut ob,
+                )
+                .unwrap()
+            });
+            line(format!(
+                "  attention prefill T={t} 32×128 causal, {how}: {:.1} µs ({:.1} TFLOP/s)",
+                tpa * 1e3,
+                2.0 * 2.0 * (heads * hd) as f64 * (t * (t + 1) / 2) as f64 / tpa / 1e9
+            ));
+            let tta = time_ms(g, 3, 20, &mut |_| {
+                let shape = AttentionShape {
+                    q_rows: 261,
+                    kv_rows: 261,
+                    num_heads: 16,
+                    num_kv_heads: 16,
+                    head_dim: 64,
+                    causal_offset: None,
+                    scale: 0.125,
+                };
+                g.attention(
+                    &qkv,
+                    Layout::cols(0, 3072),
+                    &qkv,
+                    Layout::cols(1024, 3072),
+                    &qkv,
+                    Layout::cols(2048, 3072),
+                    shape,
+                    &mut ob,
+                )
+                .unwrap()
+            });
+            line(format!(
+                "  attention DINOv2 261 16×64, {how}: {:.1} µs ({:.1} TFLOP/s)",
+                tta * 1e3,
+                4.0 * 1024.0 * 261.0 * 261.0 / tta / 1e9
+            ));
+        }
+        g.set_attn_split(split_default);
+        g.set_attn_groups(groups_default);
         // `VLA_TIMING_DECODE_ONLY=1`: stop here (the launch-variant runs of device-session.sh).
         if std::env::var("VLA_TIMING_DECODE_ONLY").is_ok_and(|v| v == "1") {
             return;
@@ -2374,79 +2447,6 @@ mod timing {
             g.force_gemm_tile(None).unwrap();
             line(format!("    each tile, % of cuBLAS: {}", sweep.join(", ")));
         }
-        // Attention: prefill (causal, 32 × 128) and the DINOv2 tower (16 × 64, fused qkv rows).
-        let qkv = upload(g, &rng.vec(261 * 3 * 1024, 1.0));
-        let mut ob = g.alloc(t * d).unwrap();
-        // Unsplit and split over the keys (`VLA_ATTN_SPLIT`), with two key groups per block and
-        // with one (`VLA_ATTN_GROUPS`), whatever the environment chose.
-        let split_default = std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1");
-        let groups_default = std::env::var("VLA_ATTN_GROUPS").map(|v| v != "1").unwrap_or(true);
-        for (split, two) in [(false, true), (false, false), (true, true)] {
-            g.set_attn_split(split);
-            g.set_attn_groups(two);
-            let how = match (split, two) {
-                (false, true) => "one block per query tile",
-                (false, false) => "one block per query tile, one key group",
-                _ => "split over the keys",
-            };
-            let tpa = time_ms(g, 3, 20, &mut |j| {
-                let l = &layers[j % nl];
-                let shape = AttentionShape {
-                    q_rows: t,
-                    kv_rows: t,
-                    num_heads: heads,
-                    num_kv_heads: heads,
-                    head_dim: hd,
-                    causal_offset: Some(0),
-                    scale: 0.088,
-                };
-                g.attention(
-                    &q,
-                    Layout::rows(d, 0),
-                    &l.kc,
-                    Layout::rows(d, 0),
-                    &l.vc,
-                    Layout::rows(d, 0),
-                    shape,
-                    &mut ob,
-                )
-                .unwrap()
-            });
-            line(format!(
-                "  attention prefill T={t} 32×128 causal, {how}: {:.1} µs ({:.1} TFLOP/s)",
-                tpa * 1e3,
-                2.0 * 2.0 * (heads * hd) as f64 * (t * (t + 1) / 2) as f64 / tpa / 1e9
-            ));
-            let tta = time_ms(g, 3, 20, &mut |_| {
-                let shape = AttentionShape {
-                    q_rows: 261,
-                    kv_rows: 261,
-                    num_heads: 16,
-                    num_kv_heads: 16,
-                    head_dim: 64,
-                    causal_offset: None,
-                    scale: 0.125,
-                };
-                g.attention(
-                    &qkv,
-                    Layout::cols(0, 3072),
-                    &qkv,
-                    Layout::cols(1024, 3072),
-                    &qkv,
-                    Layout::cols(2048, 3072),
-                    shape,
-                    &mut ob,
-                )
-                .unwrap()
-            });
-            line(format!(
-                "  attention DINOv2 261 16×64, {how}: {:.1} µs ({:.1} TFLOP/s)",
-                tta * 1e3,
-                4.0 * 1024.0 * 261.0 * 261.0 / tta / 1e9
-            ));
-        }
-        g.set_attn_split(split_default);
-        g.set_attn_groups(groups_default);
         let tda = time_ms(g, 3, 20, &mut |j| {
             let l = &layers[j % nl];
             let shape = AttentionShape {
