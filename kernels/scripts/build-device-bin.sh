@@ -22,4 +22,5 @@ cp kernels/scripts/device-run.sh .device-bin/run.sh
 cp kernels/scripts/device-session.sh .device-bin/session.sh
 cp kernels/scripts/device-profile.sh .device-bin/profile.sh
 cp kernels/scripts/device-variants.sh .device-bin/variants.sh
+cp kernels/scripts/device-short.sh .device-bin/short.sh
 du -sh .device-bin/*

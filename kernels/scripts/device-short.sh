@@ -1,0 +1,19 @@
+#!/bin/bash
+# A short call for little device time (LIMIT seconds, default 330): the GPU tests (a new path that
+# fails its test stays off for the rest), `vla-bench table3`, then the 7B timing up to its decode-only
+# stop with what is left. Results in $OUT. Expects .device-bin/ from build-device-bin.sh.
+T0=$(date +%s); left() { echo $(( ${LIMIT:-330} - ($(date +%s) - T0) )); }
+B=.device-bin; S=$OUT/summary.txt
+export LD_LIBRARY_PATH=/usr/local/cuda/lib64 VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
+(date -u; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader) > $S
+timeout 40 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain_matches_plain_and_cpu > $OUT/tests.log 2>&1; rc=$?
+echo "decode chain test rc $rc" >> $S; [ $rc = 0 ] || export VLA_DECODE_CHAIN=0
+timeout ${TT:-150} $B/cuda_backend --test-threads=1 --nocapture --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu --skip openvla7b >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
+grep -E "test result|panicked|FAILED|gpu tokens" $OUT/tests.log | head -20 >> $S
+passed() { grep -q "^test $1 \.\.\. " $OUT/tests.log && ! grep -q "'$1' .*panicked" $OUT/tests.log; }
+passed attention_groups_match_cpu || export VLA_ATTN_GROUPS=1
+passed linear3_on_three_streams_eager_and_recorded_matches_cpu || export VLA_STREAMS=2
+echo "knobs: GROUPS=${VLA_ATTN_GROUPS:-2} STREAMS=${VLA_STREAMS:-3} CHAIN=${VLA_DECODE_CHAIN:-1} (left $(left))" >> $S
+[ $(left) -gt 100 ] && { timeout $(( $(left) - 10 )) $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown $OUT/t3.md > $OUT/t3.log 2>&1; echo "table3 rc $?" >> $S; }
+[ $(left) -gt 50 ] && { VLA_TIMING_DECODE_ONLY=1 VLA_BENCH_OUT=$OUT/timing.md timeout $(( $(left) - 5 )) $B/cuda_backend --ignored --nocapture openvla7b > $OUT/timing.log 2>&1; echo "timing rc $?" >> $S; }
+echo "end (left $(left))" >> $S; cat $S; cat $OUT/t3.md 2>/dev/null | head -30; grep -E "decode|GEMV|attention" $OUT/timing.log 2>/dev/null | head -20
