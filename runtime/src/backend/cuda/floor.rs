@@ -6,8 +6,9 @@
 //! The medians are not steady from run to run: on one H200 (2026-12-21) the full model's floor
 //! came out between 31.2 and 33.5 ms in five runs a minute apart, mostly through the towers' and
 //! the prefill's GEMMs; the fastest of the 20 sat 25–35 % below the median, so one GEMM between two
-//! events is a noisy sample. Timing a batch of back-to-back products per sample, as the 7B timing
-//! test does, is the next thing to try.
+//! events is a noisy sample. `VLA_FLOOR_BATCH=N` times N back-to-back products per sample (the
+//! weights still rotating) and divides, as the 7B timing test does; not yet run on a GPU, so the
+//! default stays 1.
 //!
 //! Also [`random_matrix_any`]: the device-generated random matrix for any column count (the
 //! inherent [`Cuda::random_matrix`] needs a multiple of 8), which `Backend::random_matrix` uses.
@@ -79,13 +80,17 @@ pub struct CudaFloor<'a> {
     blas: CudaBlas,
     /// Bytes per copy (default 1 GiB).
     pub copy_bytes: usize,
+    /// Reference GEMMs per timed sample, back to back on rotating weights (`VLA_FLOOR_BATCH`,
+    /// default 1: one product between two events); the sample's time is divided by it.
+    pub gemm_batch: usize,
 }
 
 impl<'a> CudaFloor<'a> {
     pub fn new(g: &'a Cuda) -> Result<Self> {
         g.context().bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
         let blas = CudaBlas::new(g.stream().clone()).map_err(|e| err(format!("creating a cuBLAS handle: {e}")))?;
-        Ok(CudaFloor { g, blas, copy_bytes: 1 << 30 })
+        let gemm_batch = std::env::var("VLA_FLOOR_BATCH").ok().and_then(|v| v.parse().ok()).unwrap_or(1usize).max(1);
+        Ok(CudaFloor { g, blas, copy_bytes: 1 << 30, gemm_batch })
     }
 
     /// A bf16 device buffer of at least `n` random values (a 1-row random matrix).
@@ -96,7 +101,11 @@ impl<'a> CudaFloor<'a> {
 
 impl FloorProbe for CudaFloor<'_> {
     fn gemm_reference(&self) -> String {
-        "cuBLAS bf16 GEMM (f32 accumulation, tensor cores)".into()
+        let batch = match self.gemm_batch {
+            1 => String::new(),
+            b => format!(", {b} back to back per timed sample"),
+        };
+        format!("cuBLAS bf16 GEMM (f32 accumulation, tensor cores{batch})")
     }
 
     fn copy_reference(&self) -> String {
@@ -133,9 +142,8 @@ impl FloorProbe for CudaFloor<'_> {
             g.stream().alloc_zeros::<bf16>(m * n).map_err(|e| err(format!("allocating {m}×{n} outputs: {e}")))?;
         // SAFETY: `transmute` reinterprets the u16 bits as bf16 over at most the allocated length.
         let av = unsafe { a.raw().transmute::<bf16>(m * k) }.ok_or_else(|| err("GEMM operand view"))?;
-        let blas = &self.blas;
-        let t = time_s(g, 3, 20, &mut |i| {
-            let w = &ws[i % copies];
+        let (blas, batch) = (&self.blas, self.gemm_batch);
+        let mut gemm = |w: &CudaMat| -> Result<()> {
             let wv = unsafe { w.raw().transmute::<bf16>(n * k) }.ok_or_else(|| err("GEMM weight view"))?;
             // Column-major view: C'[n×m] = W'[k×n]ᵀ · A'[k×m], i.e. C = A·Wᵀ in row-major terms.
             let cfg = GemmConfig {
@@ -152,7 +160,8 @@ impl FloorProbe for CudaFloor<'_> {
             };
             // SAFETY: W is n×k, A is m×k, C is m×n, dense, as the config says.
             unsafe { blas.gemm(cfg, &wv, &av, &mut c) }.map_err(|e| err(format!("cuBLAS GEMM {m}×{n}×{k}: {e}")))
-        })?;
-        Ok(t)
+        };
+        let t = time_s(g, 3, 20, &mut |i| (0..batch).try_for_each(|j| gemm(&ws[(i * batch + j) % copies])))?;
+        Ok(t / batch as f64)
     }
 }
