@@ -1314,8 +1314,8 @@ impl Cuda {
             be.gemm_a16(a16, lda, rows, w, None, Epilogue::default(), y, ol.stride)
         };
         let [(o0, l0), (o1, l1), (o2, l2)] = outs;
-        // k and v on a third stream each where allowed (the second stream's own side stream):
-        // a pruned layer's three products are a third of a wave each.
+        // q here, k on the second stream and, where allowed, v on a third (the second stream's
+        // own side stream): a pruned layer's three products are each a fraction of a wave.
         let three = self.streams >= 3;
         self.fork_join(&mut |be| one(be, ws[0], o0, l0), &mut |be| {
             if three {
