@@ -1247,27 +1247,8 @@ fn attention_split_matches_cpu() {
     }
     // Split and unsplit on the same inputs: equal up to the probabilities' bf16 rounding, which
     // each split does against its own running maximum.
-    let (q_rows, heads, hd) = (280, 32, 128);
-    let w = heads * hd;
-    let (q, k, v) = (rng.vec(q_rows * w, 2.0), rng.vec(q_rows * w, 2.0), rng.vec(q_rows * w, 1.0));
-    let (qg, kg, vg) = (upload(g, &q), upload(g, &k), upload(g, &v));
-    let shape = AttentionShape {
-        q_rows,
-        kv_rows: q_rows,
-        num_heads: heads,
-        num_kv_heads: heads,
-        head_dim: hd,
-        causal_offset: Some(0),
-        scale: 0.088,
-    };
-    let mut outs = Vec::new();
-    for split in [true, false] {
-        g.set_attn_split(split);
-        let mut o = poisoned(g, q_rows * w);
-        g.attention(&qg, Layout::rows(w, 0), &kg, Layout::rows(w, 0), &vg, Layout::rows(w, 0), shape, &mut o).unwrap();
-        outs.push(g.read(&o, 0, q_rows * w).unwrap());
-    }
-    assert_close(&outs[0], &outs[1], 4e-3, "attention split vs unsplit");
+    let [split, unsplit] = prefill_attention_two_ways(g, &mut rng, &|on| g.set_attn_split(on));
+    assert_close(&split, &unsplit, 4e-3, "attention split vs unsplit");
 }
 
 /// The tensor-core attention with one key group per block (`set_attn_groups(false)`; the default
@@ -1302,6 +1283,13 @@ fn attention_groups_match_cpu() {
     g.set_attn_split(false);
     // One group and two on the same inputs: equal up to the probabilities' bf16 rounding, which
     // each group does against its own running maximum.
+    let [two, one] = prefill_attention_two_ways(g, &mut rng, &|on| g.set_attn_groups(on));
+    assert_close(&two, &one, 4e-3, "attention two key groups vs one");
+}
+
+/// The prefill's attention (280 rows, 32 heads of 128, causal) on the same fresh inputs with a
+/// knob on (`set(true)`) and then off: both outputs, each into a poisoned buffer.
+fn prefill_attention_two_ways(g: &Cuda, rng: &mut Rng, set: &dyn Fn(bool)) -> [Vec<f32>; 2] {
     let (q_rows, heads, hd) = (280, 32, 128);
     let w = heads * hd;
     let (q, k, v) = (rng.vec(q_rows * w, 2.0), rng.vec(q_rows * w, 2.0), rng.vec(q_rows * w, 1.0));
@@ -1315,14 +1303,12 @@ fn attention_groups_match_cpu() {
         causal_offset: Some(0),
         scale: 0.088,
     };
-    let mut outs = Vec::new();
-    for two in [true, false] {
-        g.set_attn_groups(two);
+    [true, false].map(|on| {
+        set(on);
         let mut o = poisoned(g, q_rows * w);
         g.attention(&qg, Layout::rows(w, 0), &kg, Layout::rows(w, 0), &vg, Layout::rows(w, 0), shape, &mut o).unwrap();
-        outs.push(g.read(&o, 0, q_rows * w).unwrap());
-    }
-    assert_close(&outs[0], &outs[1], 4e-3, "attention two key groups vs one");
+        g.read(&o, 0, q_rows * w).unwrap()
+    })
 }
 
 #[test]
