@@ -49,13 +49,15 @@ pub(crate) const fn attn_prefill_smem(hd: usize) -> usize {
     (16 * hd + 32 * (hd + 1) + 32 * hd) * 4
 }
 
-/// The tensor-core attention kernels and the (padded) head dim each handles.
-const ATTN_TC: &[(&str, usize)] =
-    &[("attn_tc_d32", 32), ("attn_tc_d64", 64), ("attn_tc_d80", 80), ("attn_tc_d96", 96), ("attn_tc_d128", 128)];
-
-/// The same with two key groups per block (each its own K and V tiles: twice the shared memory).
-pub(crate) const ATTN_TC2: &[(&str, usize)] =
-    &[("attn_tc2_d32", 32), ("attn_tc2_d64", 64), ("attn_tc2_d80", 80), ("attn_tc2_d96", 96), ("attn_tc2_d128", 128)];
+/// The tensor-core attention kernels by the (padded) head dim each handles: one key group per
+/// block, and two (`attn_tc2_*`: each group its own K and V tiles, twice the shared memory).
+pub(crate) const ATTN_TC: &[(&str, &str, usize)] = &[
+    ("attn_tc_d32", "attn_tc2_d32", 32),
+    ("attn_tc_d64", "attn_tc2_d64", 64),
+    ("attn_tc_d80", "attn_tc2_d80", 80),
+    ("attn_tc_d96", "attn_tc2_d96", 96),
+    ("attn_tc_d128", "attn_tc2_d128", 128),
+];
 
 /// Dynamic shared memory of the tensor-core attention kernel (per key group): K and V tiles of
 /// 64 bf16 rows of `dp + 8` (the Q tile reuses group 0's K tile before the key loop).
@@ -1232,8 +1234,8 @@ impl Cuda {
     }
 
     /// Three one-row products of one input in one launch (the decoder's q, k, v), with the input's
-    /// RMSNorm folded in when `norm` is given and the first two stored rotated when `rope` is (the
-    /// caller has checked that they are whole heads); the blocks go to the matrices in order.
+    /// RMSNorm folded in when `norm` is given and the first two stored rotated when `rope` is (whole
+    /// heads, checked here); the blocks go to the matrices in order.
     #[allow(clippy::too_many_arguments)]
     fn gemv3(
         &self,
@@ -1272,6 +1274,9 @@ impl Cuda {
     ) -> Result<Gemv3Params> {
         let mut p = Gemv3Params::default();
         if let Some(r) = rope {
+            // The rotated products' rows must be whole heads from a row start.
+            super::rope_row0(outs[0].1, r.heads, r.head_dim, "q")?;
+            super::rope_row0(outs[1].1, r.kv_heads, r.head_dim, "k")?;
             p.cs = self.rope_table(r.theta, r.head_dim, r.pos0 + rows)?;
             p.rope = 0b011;
             p.hd = i32_of(r.head_dim, "head_dim")?;
@@ -1615,8 +1620,6 @@ impl Backend for Cuda {
         if !self.qkv_in_gemv(rows, dim, norm.0, ws, rope) {
             return super::rms_qkv_rope_each(self, x, rows, dim, norm, normed, ws, outs, rope);
         }
-        super::rope_row0(outs[0].1, rope.heads, rope.head_dim, "q")?;
-        super::rope_row0(outs[1].1, rope.kv_heads, rope.head_dim, "k")?;
         check(x.len, rows * dim, "rms_qkv_rope input")?;
         self.gemv3(ptr(&x.data, &self.stream), Layout::rows(dim, 0), rows, ws, outs, Some(norm), Some(rope))
     }
@@ -1726,8 +1729,6 @@ impl Backend for Cuda {
             self.attn_out_mlp(attn, rows, (qw, dim, f), o, norm, normed, mats, mlp, h)?;
             return self.rms_qkv_rope(h, rows, dim, next_norm, normed, ws, outs, rope);
         };
-        super::rope_row0(outs[0].1, rope.heads, rope.head_dim, "q")?;
-        super::rope_row0(outs[1].1, rope.kv_heads, rope.head_dim, "k")?;
         let hp = ptr(&h.data, &self.stream);
         let qkv = self.gemv3_params(hp, Layout::rows(dim, 0), 1, ws, outs, Some(next_norm), Some(rope))?;
         let widest = widest.max(qkv.blocks.iter().map(|&b| b as usize).sum());
@@ -1951,7 +1952,7 @@ impl Backend for Cuda {
         }
         // Tensor cores for head dims up to 128 (every OpenVLA and tiny-model shape): the head dim
         // is padded to the next instantiated width.
-        if let Some(&(name, dp)) = ATTN_TC.iter().find(|&&(_, dp)| hd <= dp) {
+        if let Some(&(one, two, dp)) = ATTN_TC.iter().find(|&&(_, _, dp)| hd <= dp) {
             let q_tiles = s.q_rows.div_ceil(64);
             let blocks = q_tiles * s.num_heads;
             let key_tiles = s.kv_rows.div_ceil(64);
@@ -1971,11 +1972,7 @@ impl Backend for Cuda {
                     p.chunk = i32_of(chunk, "chunk")?;
                 }
             }
-            let (name, groups) = if self.attn_two_groups.load(Ordering::Relaxed) {
-                (ATTN_TC2.iter().find(|&&(_, d)| d == dp).map_or(name, |&(n, _)| n), 2usize)
-            } else {
-                (name, 1)
-            };
+            let (name, groups) = if self.attn_two_groups.load(Ordering::Relaxed) { (two, 2) } else { (one, 1) };
             self.launch(
                 name,
                 (q_tiles as u32, s.num_heads as u32, splits as u32),
