@@ -2031,11 +2031,18 @@ mod timing {
         let prefill_flops =
             2.0 * t as f64 * (nl * (4 * d * d + 3 * d * f)) as f64 + 4.0 * (d * nl) as f64 * (t * (t + 1) / 2) as f64;
         line(format!("7B prefill T={t}: {t_prefill:.2} ms ({:.0} TFLOP/s)", prefill_flops / t_prefill / 1e9));
-        // Recorded, the q, k and v products overlap on the backend's two streams.
+        // Recorded, the q, k and v products overlap on the backend's streams (VLA_STREAMS, default 3).
         let graph = record(g, 0x7b02, &mut || forward(t, 0, &mut layers, &mut h, false));
         let t_prefill_graph = time_ms(g, 2, 10, &mut |_| replay(g, graph));
+        // And with q on one stream, k then v on the second (VLA_STREAMS=2), on the same machine.
+        let streams = g.streams();
+        let other = if streams == 2 { 3 } else { 2 };
+        g.set_streams(other);
+        let graph = record(g, 0x7b08, &mut || forward(t, 0, &mut layers, &mut h, false));
+        let t_prefill_other = time_ms(g, 2, 10, &mut |_| replay(g, graph));
+        g.set_streams(streams);
         line(format!(
-            "7B prefill T={t} (CUDA graph replay, q|k|v on two streams): {t_prefill_graph:.2} ms ({:.0} TFLOP/s)",
+            "7B prefill T={t} (CUDA graph replay, q|k|v on {streams} streams): {t_prefill_graph:.2} ms ({:.0} TFLOP/s); on {other} streams {t_prefill_other:.2} ms",
             prefill_flops / t_prefill_graph / 1e9
         ));
         let t_dec = time_ms(g, 3, 20, &mut |_| {
@@ -2066,8 +2073,9 @@ mod timing {
             100.0 * bytes_step / t_graph / 1e6 / copy_bw,
             6.0 * t_graph
         ));
-        // The decode chain without its fourth phase (each layer's q|k|v its own launch again).
-        let qkv_default = std::env::var("VLA_CHAIN_QKV").map(|v| v != "0").unwrap_or(true);
+        // The decode chain with its fourth phase (the next layer's q|k|v) the other way round from
+        // this run's setting (VLA_CHAIN_QKV, off by default).
+        let qkv_default = g.chain_qkv();
         g.set_chain_qkv(!qkv_default);
         let graph = record(g, 0x7b03, &mut || {
             g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
@@ -2078,6 +2086,24 @@ mod timing {
         line(format!(
             "7B decode step (CUDA graph replay, the next layer's q|k|v in the chain: {}): {t_other:.3} ms",
             if qkv_default { "no" } else { "yes" }
+        ));
+        // How much of each next row the chain pulls into L2 before a barrier (bytes; the default
+        // first, restored after).
+        let pf_default = g.chain_prefetch();
+        let pf_sweep = [0usize, 256, 512, 2048];
+        let mut cells = Vec::new();
+        for (i, &pf) in pf_sweep.iter().enumerate() {
+            g.set_chain_prefetch(pf);
+            let graph = record(g, 0x7b04 + i as u64, &mut || {
+                g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
+                forward(1, t, &mut layers, &mut h, false);
+            });
+            cells.push(format!("{pf} B {:.3} ms", time_ms(g, 3, 20, &mut |_| replay(g, graph))));
+        }
+        g.set_chain_prefetch(pf_default);
+        line(format!(
+            "7B decode step (CUDA graph replay) by the chain's prefetch per next row: {pf_default} B (this run's) {t_graph:.3} ms, {}",
+            cells.join(", ")
         ));
 
         // Pruned layers (Table III's width 50 % and 70 %: heads 16 and 10, MLP 5504 and 3302), 8 of
@@ -2093,14 +2119,24 @@ mod timing {
             let graph = record(g, 0x7b20 + ph as u64, &mut || forward_parts(1, t, &mut small, &mut h, false, false, 7));
             let tg_other = time_ms(g, 3, 20, &mut |_| replay(g, graph));
             g.set_chain_qkv(qkv_default);
+            let mut pf_cells = Vec::new();
+            for (i, &pf) in pf_sweep.iter().enumerate() {
+                g.set_chain_prefetch(pf);
+                let graph = record(g, 0x7b30 + 4 * ph as u64 + i as u64, &mut || {
+                    forward_parts(1, t, &mut small, &mut h, false, false, 7)
+                });
+                pf_cells.push(format!("{pf} B {:.1} µs", time_ms(g, 3, 20, &mut |_| replay(g, graph)) * 1e3 / 8.0));
+            }
+            g.set_chain_prefetch(pf_default);
             let tp = time_ms(g, 3, 20, &mut |_| forward_parts(1, t, &mut small, &mut h, true, false, 7));
             line(format!(
-                "pruned decode layer, {name} ({ph} heads, MLP {pf}, {:.1} MB): graph {:.1} µs/layer = {:.1} % of copy ({:.1} µs with the next q|k|v {}); products only (eager) {:.1} µs/layer = {:.1} % of copy",
+                "pruned decode layer, {name} ({ph} heads, MLP {pf}, {:.1} MB): graph {:.1} µs/layer = {:.1} % of copy ({:.1} µs with the next q|k|v {}; the chain's prefetch per next row {pf_default} B, else {}); products only (eager) {:.1} µs/layer = {:.1} % of copy",
                 bytes / 8.0 / 1e6,
                 tg * 1e3 / 8.0,
                 100.0 * bytes / tg / 1e6 / copy_bw,
                 tg_other * 1e3 / 8.0,
                 if qkv_default { "apart" } else { "in the chain" },
+                pf_cells.join(", "),
                 tp * 1e3 / 8.0,
                 100.0 * bytes / tp / 1e6 / copy_bw
             ));

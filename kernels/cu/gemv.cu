@@ -129,19 +129,20 @@ VLA_DEVICE bool gemv_row(const GemvParams& p, int block, const RopeArgs& ra, int
     return true;
 }
 
-// Pulls the part of the warp's weight rows its first loads read (2 KB each) into L2: the weights
-// do not depend on the kernel or phase before, so this runs while that one finishes.
-// (Prefetching whole rows overflowed L2 with the rows of every early block: decode ran 25 %
-// slower on an H200.)
+// Pulls the first `lines` 128-byte lines of the warp's weight rows (16: the 2 KB its first loads
+// read) into L2: the weights do not depend on the kernel or phase before, so this runs while that
+// one finishes. (Prefetching whole rows in the stand-alone kernels overflowed L2 with the rows of
+// every early block: decode ran 25 % slower on an H200. The chain's phases take `lines` from the
+// host, VLA_CHAIN_PREFETCH, so the timing can sweep it.)
 template <bool DUAL, bool ROPE>
-VLA_DEVICE void gemv_prefetch(const GemvParams& p, int block, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
+VLA_DEVICE void gemv_prefetch(const GemvParams& p, int block, int lines = 16, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
     const int lane = threadIdx.x & 31;
     int n;
     const bf16_t *w, *w2;
     if (!gemv_row<DUAL, ROPE>(p, block, ra, n, w, w2)) return;
-    if (lane < 16 && lane * 64 < p.K) {
-        asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w + lane * 64));
-        if (DUAL) asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w2 + lane * 64));
+    for (int l = lane; l < lines && l * 64 < p.K; l += 32) {
+        asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w + l * 64));
+        if (DUAL) asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w2 + l * 64));
     }
 }
 
@@ -157,7 +158,7 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block, RopeArgs ra = RopeArgs
     const bf16_t *w, *w2;
     if (!CHAIN) {
         pdl_trigger();
-        gemv_prefetch<DUAL, ROPE>(p, block, ra);
+        gemv_prefetch<DUAL, ROPE>(p, block, 16, ra);
         pdl_wait();
     }
     // The row again rather than kept from the prefetch: holding it across the wait took 8 more
@@ -262,10 +263,10 @@ VLA_DEVICE void gemv3_body(const Gemv3Params& p, int b) {
     else gemv_body<R, U, false, true, NORM, false, false, CHAIN>(p.m[i], b);
 }
 
-VLA_DEVICE void gemv3_prefetch(const Gemv3Params& p, int b) {
+VLA_DEVICE void gemv3_prefetch(const Gemv3Params& p, int b, int lines) {
     const int i = gemv3_matrix(p, b);
-    if ((p.rope >> i) & 1) gemv_prefetch<true, true>(p.m[i], b, RopeArgs{p.cs, p.hd, p.pos0});
-    else gemv_prefetch<false, false>(p.m[i], b);
+    if ((p.rope >> i) & 1) gemv_prefetch<true, true>(p.m[i], b, lines, RopeArgs{p.cs, p.hd, p.pos0});
+    else gemv_prefetch<false, false>(p.m[i], b, lines);
 }
 
 VLA_DEVICE int gemv3_blocks(const Gemv3Params& p) { return p.blocks[0] + p.blocks[1] + p.blocks[2]; }
@@ -292,7 +293,8 @@ VLA_GEMV3(gemv3_r8_rn, 8, 4, true)
 struct ChainParams {
     GemvParams m[3];  // o, gate|up (W2 = up, NW = the post-attention norm), down
     unsigned* bar;    // [0]: arrivals (0 between barriers), [1]: generation
-    int pad[2];
+    int pf_lines;     // 128-byte lines of each next row pulled into L2 before a barrier
+    int pad;
 };
 
 // Every block of the grid arrives, then all leave; memory written before is visible after. The
@@ -338,20 +340,20 @@ struct ChainQkvParams {
 template <bool QKV>
 VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv) {
     pdl_trigger();
-    gemv_prefetch<false, false>(p.m[0], blockIdx.x);
+    gemv_prefetch<false, false>(p.m[0], blockIdx.x, p.pf_lines);
     pdl_wait();  // the attention output comes from the kernel before
     for (int b = blockIdx.x; b < gemv_blocks(p.m[0]); b += gridDim.x)
         gemv_body<1, 4, false, true, false, true, false, true>(p.m[0], b);
-    gemv_prefetch<true, false>(p.m[1], blockIdx.x);
+    gemv_prefetch<true, false>(p.m[1], blockIdx.x, p.pf_lines);
     grid_barrier(p.bar);
     for (int b = blockIdx.x; b < gemv_blocks(p.m[1]); b += gridDim.x)
         gemv_body<1, 4, true, true, true, false, false, true>(p.m[1], b);
-    gemv_prefetch<false, false>(p.m[2], blockIdx.x);
+    gemv_prefetch<false, false>(p.m[2], blockIdx.x, p.pf_lines);
     grid_barrier(p.bar);
     for (int b = blockIdx.x; b < gemv_blocks(p.m[2]); b += gridDim.x)
         gemv_body<1, 4, false, true, false, true, false, true>(p.m[2], b);
     if constexpr (QKV) {
-        if (blockIdx.x < gemv3_blocks(*qkv)) gemv3_prefetch(*qkv, blockIdx.x);
+        if (blockIdx.x < gemv3_blocks(*qkv)) gemv3_prefetch(*qkv, blockIdx.x, p.pf_lines);
         grid_barrier(p.bar);
         for (int b = blockIdx.x; b < gemv3_blocks(*qkv); b += gridDim.x) gemv3_body<1, 4, true, true>(*qkv, b);
     }

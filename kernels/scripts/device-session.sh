@@ -3,10 +3,11 @@
 # GPU tests; the 7B timings under each launch variant (VLA_PDL, VLA_DECODE_CHAIN); table4 and
 # table3 under the fastest variant; the HF peer; memcheck of the test binary with what time is left.
 # Results in $OUT (at most 8 files come back). Expects .device-bin/ from build-device-bin.sh.
-# PHASES (comma list, default all: tests,timing,table3,table4,run,peer,memcheck) picks phases, so a
+# PHASES (comma list, default all: tests,timing,table3,table4,floor8,run,peer,memcheck) picks phases, so a
 # second call on the still-warm machine can do what the first had no time for, e.g.
 #   PHASES=table4,peer,memcheck VLA_PDL=1 VLA_DECODE_CHAIN=1 PEER_MODES=static-compile LIMIT=560 \
 #     bash .device-bin/session.sh
+# PEER_VARIANTS passes --compile-variants to the peer (torch.compile modes, tried in order).
 # (without the tests and timing phases the knobs are the ones given).
 T0=$(date +%s); left() { echo $(( ${LIMIT:-570} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
@@ -14,7 +15,7 @@ export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
 # Scratch logs (what does not come back in $OUT), apart for each call.
 W=$(mktemp -d)
 B=.device-bin; S=$OUT/summary.txt
-on() { [[ ",${PHASES:-tests,timing,table3,table4,run,peer,memcheck}," == *",$1,"* ]]; }
+on() { [[ ",${PHASES:-tests,timing,table3,table4,floor8,run,peer,memcheck}," == *",$1,"* ]]; }
 (date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) > $S
 if on tests; then
 echo "== tests (left $(left))" >> $S
@@ -40,7 +41,7 @@ NO_PDL=0; passed pdl_decode_chain_matches_plain_and_cpu || NO_PDL=1
 passed attention_split_matches_cpu && ATTN_SPLIT_OK=1
 passed attention_groups_match_cpu || export VLA_ATTN_GROUPS=1
 fi
-echo "knobs: VLA_ATTN_GROUPS=${VLA_ATTN_GROUPS:-2} VLA_STREAMS=${VLA_STREAMS:-3} VLA_CHAIN_QKV=${VLA_CHAIN_QKV:-1} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0} (PDL variants skipped: ${NO_PDL:-not tested}; chain: ${VLA_DECODE_CHAIN:-1})" >> $S
+echo "knobs: VLA_ATTN_GROUPS=${VLA_ATTN_GROUPS:-2} VLA_STREAMS=${VLA_STREAMS:-3} VLA_CHAIN_QKV=${VLA_CHAIN_QKV:-0} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0} (PDL variants skipped: ${NO_PDL:-not tested}; chain: ${VLA_DECODE_CHAIN:-1})" >> $S
 if on timing; then
 best=""; best_ms=1e9; first=""
 for v in "1 1" "1 0" "0 1" "0 0"; do
@@ -81,6 +82,13 @@ echo "== table4 (left $(left))" >> $S
 timeout 150 $B/vla-bench table4 --device cuda:0 --json $OUT/t4.json --markdown $W/t4.md > $W/t4.log 2>&1; echo "table4 rc $?" >> $S
 cat $W/t4.md >> $S 2>/dev/null; tail -4 $W/t4.log >> $S
 }
+# table3 again with 8 back-to-back reference GEMMs per floor sample (VLA_FLOOR_BATCH): how much of
+# the floor, and of its noise, is one product between two events.
+on floor8 && [ $(left) -gt 200 ] && {
+echo "== table3, VLA_FLOOR_BATCH=8 (left $(left))" >> $S
+VLA_FLOOR_BATCH=8 timeout 150 $B/vla-bench table3 --device cuda:0 --json $OUT/t3-floor8.json --markdown $W/t3f.md > $W/t3f.log 2>&1; echo "table3 floor8 rc $?" >> $S
+cat $W/t3f.md >> $S 2>/dev/null
+}
 on run && echo "== vla run (left $(left))" >> $S
 on run && [ $(left) -gt 60 ] && (timeout 30 $B/vla demo --cache $W/vc >/dev/null 2>&1; timeout 30 $B/vla run --model $W/vc/tiny-seed0 --image tests/golden/images/scene_224.png --instruction "open the top drawer of the cabinet" --device cuda --json; echo "rc $?") 2>&1 | tail -3 >> $S
 L=$(left); on peer || L=0; echo "== hf peer (left $L)" >> $S
@@ -88,7 +96,7 @@ L=$(left); on peer || L=0; echo "== hf peer (left $L)" >> $S
 # static-compile (minutes of torch.compile) only when there is time for it and for memcheck after.
 MODES=sdpa; [ $L -gt 420 ] && MODES=sdpa,static-compile; MODES=${PEER_MODES:-$MODES}
 if [ $L -gt 100 ]; then
-  timeout $((L - 60)) python3 benches/peers/hf_openvla.py --modes $MODES --no-meta-check --budget-s $(( L > 300 ? L - 240 : 60 )) --json $OUT/hf.json > $W/peer.log 2>&1; echo "peer rc $?" >> $S
+  timeout $((L - 60)) python3 benches/peers/hf_openvla.py --modes $MODES ${PEER_VARIANTS:+--compile-variants $PEER_VARIANTS} --no-meta-check --budget-s $(( L > 300 ? L - 240 : 60 )) --json $OUT/hf.json > $W/peer.log 2>&1; echo "peer rc $?" >> $S
   tail -12 $W/peer.log >> $S
 fi
 L=$(left); on memcheck || L=0; echo "== memcheck (left $L)" >> $S

@@ -144,6 +144,7 @@ fn run_script(script: &str, name: &str, env: &[(&str, &str)]) -> Session {
         "VLA_STREAMS",
         "PHASES",
         "PEER_MODES",
+        "PEER_VARIANTS",
     ] {
         cmd.env_remove(k);
     }
@@ -177,7 +178,7 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     s.assert_summary("cluster tiles rc 0");
     s.assert_summary("decode chain test rc 0");
     s.assert_summary(
-        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=3 VLA_CHAIN_QKV=1 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 0; chain: 1)",
+        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=3 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 0; chain: 1)",
     );
     s.assert_summary("fastest: VLA_PDL=1 VLA_DECODE_CHAIN=0 (5.10 ms per graph step)");
     s.assert_summary("attention prefill µs: unsplit 29.3, split 21.0 -> VLA_ATTN_SPLIT=1");
@@ -191,10 +192,12 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
         let want = format!("PDL={pdl} CHAIN={chain} U8= CLUSTER= ");
         assert!(timings.iter().any(|c| c.contains(&want)), "no timing with {want}: {timings:#?}");
     }
-    // Both tables with the fastest variant and every new path that passed.
+    // Both tables with the fastest variant and every new path that passed, then table3 with the
+    // batched floor.
     let tables = s.calls_of("vla-bench");
-    assert_eq!(tables.len(), 2, "{tables:#?}");
+    assert_eq!(tables.len(), 3, "{tables:#?}");
     assert!(tables[0].starts_with("vla-bench table3 --device cuda:0") && tables[1].starts_with("vla-bench table4"));
+    assert!(tables[2].starts_with("vla-bench table3") && tables[2].contains("t3-floor8.json"), "{}", tables[2]);
     for t in &tables {
         assert!(t.ends_with("| PDL=1 CHAIN=0 U8= CLUSTER= SPLIT=1 ROPE= STREAMS="), "{t}");
     }
@@ -207,7 +210,16 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     assert_eq!(mc.len(), 1);
     assert!(mc[0].contains("--skip openvla7b") && !mc[0].contains("--skip cluster_gemm_tiles_match_cpu"), "{}", mc[0]);
     assert_eq!(s.calls_of("vla").len(), 2, "vla demo, then vla run");
-    s.assert_out(&["summary.txt", "tests.log", "timing.md", "t3.json", "t4.json", "hf.json", "memcheck.txt"]);
+    s.assert_out(&[
+        "summary.txt",
+        "tests.log",
+        "timing.md",
+        "t3.json",
+        "t4.json",
+        "t3-floor8.json",
+        "hf.json",
+        "memcheck.txt",
+    ]);
 }
 
 #[test]
@@ -230,7 +242,7 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
     s.assert_summary("cluster tiles rc 101");
     s.assert_summary("decode chain test rc 101");
     s.assert_summary(
-        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=3 VLA_CHAIN_QKV=1 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 1; chain: 0)",
+        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=3 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 1; chain: 0)",
     );
     // The PDL and chain test failed: their variants are not timed, however fast they would be.
     s.assert_summary("fastest: VLA_PDL=0 VLA_DECODE_CHAIN=0 (5.93 ms per graph step)");

@@ -166,14 +166,18 @@ pub struct Cuda {
     /// kept alive because recorded graphs point at them.
     rope_tables: Mutex<HashMap<(u32, usize), Scratch<f32>>>,
     /// The decode chain's fourth phase: the next layer's RMSNorm + q|k|v + RoPE
-    /// ([`Backend::attn_out_mlp_qkv`], `gemv_chain_qkv_r1`); `VLA_CHAIN_QKV=0` (or
-    /// [`Cuda::set_chain_qkv`]) runs it as its own launch.
+    /// ([`Backend::attn_out_mlp_qkv`], `gemv_chain_qkv_r1`), only with `VLA_CHAIN_QKV=1` (or
+    /// [`Cuda::set_chain_qkv`]): run 12 (H100) found it slower at width 50 % and 70 % than the
+    /// q|k|v's own launch.
     chain_qkv: AtomicBool,
+    /// 128-byte lines of each of the next phase's rows the decode chain pulls into L2 before a
+    /// barrier (`VLA_CHAIN_PREFETCH` in bytes, default 1024, or [`Cuda::set_chain_prefetch`]).
+    chain_prefetch: AtomicUsize,
     /// The second stream of [`Backend::fork_join`], made at the first fork.
     side: Mutex<Option<Arc<Side>>>,
     /// Streams the prefill's q, k and v products may take (`VLA_STREAMS`, 1–3, default 3: k and v
     /// on the second stream's own side stream); 1 keeps everything on one stream.
-    streams: usize,
+    streams: AtomicUsize,
     /// Decode q and k stored rotated by their GEMV (`VLA_ROPE_IN_GEMV=0`: a separate `rope_qk`).
     rope_in_gemv: bool,
     /// A one-row layer's o, RMSNorm + gate|up and down in one launch, `gemv_chain_r1`
@@ -275,6 +279,16 @@ fn i32_of(v: usize, what: &str) -> Result<i32> {
     i32::try_from(v).map_err(|_| err(format!("{what} = {v} does not fit the kernels' 32-bit indices")))
 }
 
+/// Bytes of each next row the decode chain pulls into L2 before a barrier, by default. Run 12
+/// (H100, graph replay): 1024 B took a 7B decode step from 5.12 to 5.02 ms and a width-70 % layer
+/// from 65.3 to 62.3 µs against 2048 B (4096 and 8192 B were slower still: 5.27 and 5.50 ms).
+pub const CHAIN_PREFETCH_BYTES: usize = 1024;
+
+/// Bytes of each row the decode chain prefetches -> 128-byte lines (0: no prefetch).
+fn prefetch_lines(bytes: usize) -> usize {
+    bytes.div_ceil(128)
+}
+
 fn check(len: usize, need: usize, what: &str) -> Result<()> {
     if need > len {
         return Err(err(format!("{what}: needs {need} elements, buffer holds {len}")));
@@ -367,10 +381,15 @@ impl Cuda {
             cluster_slots: Mutex::new(HashMap::new()),
             rope_tables: Mutex::new(HashMap::new()),
             side: Mutex::new(None),
-            streams: std::env::var("VLA_STREAMS").ok().and_then(|v| v.parse().ok()).unwrap_or(3usize).clamp(1, 3),
+            streams: AtomicUsize::new(
+                std::env::var("VLA_STREAMS").ok().and_then(|v| v.parse().ok()).unwrap_or(3usize).clamp(1, 3),
+            ),
             rope_in_gemv: std::env::var("VLA_ROPE_IN_GEMV").map(|v| v != "0").unwrap_or(true),
             decode_chain: AtomicBool::new(std::env::var("VLA_DECODE_CHAIN").map(|v| v != "0").unwrap_or(true)),
-            chain_qkv: AtomicBool::new(std::env::var("VLA_CHAIN_QKV").map(|v| v != "0").unwrap_or(true)),
+            chain_qkv: AtomicBool::new(std::env::var("VLA_CHAIN_QKV").is_ok_and(|v| v == "1")),
+            chain_prefetch: AtomicUsize::new(prefetch_lines(
+                std::env::var("VLA_CHAIN_PREFETCH").ok().and_then(|v| v.parse().ok()).unwrap_or(CHAIN_PREFETCH_BYTES),
+            )),
             chain_bar,
             chain_grid: AtomicUsize::new(0),
             chain_coop: AtomicUsize::new(0),
@@ -411,6 +430,8 @@ impl Cuda {
         be.attn_two_groups.store(self.attn_two_groups.load(Ordering::Relaxed), Ordering::Relaxed);
         be.decode_chain.store(self.decode_chain.load(Ordering::Relaxed), Ordering::Relaxed);
         be.chain_qkv.store(self.chain_qkv.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.chain_prefetch.store(self.chain_prefetch.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.streams.store(self.streams.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
         *side = Some(s.clone());
         Ok(s)
@@ -639,9 +660,38 @@ impl Cuda {
     }
 
     /// Turns the decode chain's fourth phase (the next layer's norm + q|k|v + RoPE) on or off, for
-    /// timing and testing both; the default is on unless `VLA_CHAIN_QKV=0`.
+    /// timing and testing both; the default is off unless `VLA_CHAIN_QKV=1`.
     pub fn set_chain_qkv(&self, on: bool) {
         self.chain_qkv.store(on, Ordering::Relaxed);
+    }
+
+    /// Whether the decode chain runs the next layer's q|k|v as its fourth phase.
+    pub fn chain_qkv(&self) -> bool {
+        self.chain_qkv.load(Ordering::Relaxed)
+    }
+
+    /// Sets how many streams the prefill's q, k and v products may take (1–3, as `VLA_STREAMS`),
+    /// for timing them side by side. Graphs recorded before keep the streams they were recorded
+    /// with.
+    pub fn set_streams(&self, n: usize) {
+        self.streams.store(n.clamp(1, 3), Ordering::Relaxed);
+    }
+
+    /// Streams the prefill's q, k and v products may take (1–3).
+    pub fn streams(&self) -> usize {
+        self.streams.load(Ordering::Relaxed)
+    }
+
+    /// Sets how much of each of its next rows the decode chain pulls into L2 before a barrier, in
+    /// bytes (rounded up to 128-byte lines, 0 for none; [`CHAIN_PREFETCH_BYTES`] by default or
+    /// `VLA_CHAIN_PREFETCH`), for timing.
+    pub fn set_chain_prefetch(&self, bytes: usize) {
+        self.chain_prefetch.store(prefetch_lines(bytes), Ordering::Relaxed);
+    }
+
+    /// Bytes of each next row the decode chain prefetches (whole 128-byte lines).
+    pub fn chain_prefetch(&self) -> usize {
+        128 * self.chain_prefetch.load(Ordering::Relaxed)
     }
 
     /// Whether [`Backend::rms_qkv_rope`] runs as one GEMV launch with the norm and the rotation
@@ -708,7 +758,8 @@ impl Cuda {
                 self.gemv_params(mp, Layout::rows(f, 0), 1, down, 0, residual, hp, dim)?,
             ],
             bar: ptr(&self.chain_bar, &self.stream),
-            pad: [0; 2],
+            pf_lines: i32::try_from(self.chain_prefetch.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
+            pad: 0,
         };
         Ok(Some((p, dim.max(f).div_ceil(8))))
     }
@@ -1321,7 +1372,7 @@ impl Cuda {
         let [(o0, l0), (o1, l1), (o2, l2)] = outs;
         // q here, k on the second stream and, where allowed, v on a third (the second stream's
         // own side stream): a pruned layer's three products are each a fraction of a wave.
-        let three = self.streams >= 3;
+        let three = self.streams.load(Ordering::Relaxed) >= 3;
         self.fork_join(&mut |be| one(be, ws[0], o0, l0), &mut |be| {
             if three {
                 be.fork_join(&mut |be| one(be, ws[1], &mut *o1, l1), &mut |be| one(be, ws[2], &mut *o2, l2))
@@ -2099,7 +2150,7 @@ impl Backend for Cuda {
     }
 
     fn fork_join(&self, a: &mut dyn FnMut(&Self) -> Result<()>, b: &mut dyn FnMut(&Self) -> Result<()>) -> Result<()> {
-        if self.streams < 2 {
+        if self.streams.load(Ordering::Relaxed) < 2 {
             a(self)?;
             return b(self);
         }

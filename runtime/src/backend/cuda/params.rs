@@ -112,7 +112,9 @@ pub struct ChainParams {
     pub m: [GemvParams; 3],
     /// Two u32: the barrier's arrivals (0 between barriers) and its generation.
     pub bar: u64,
-    pub pad: [i32; 2],
+    /// 128-byte lines of each next row pulled into L2 before a barrier.
+    pub pf_lines: i32,
+    pub pad: i32,
 }
 
 /// `gemv_chain_qkv_r1`: the chain, then the next layer's RMSNorm + q|k|v + RoPE after a fourth
