@@ -706,6 +706,11 @@ fn rms_qkv_rope_matches_cpu() {
             got.iter().zip(lens).map(|(b, l)| g.read(b, 0, l).unwrap()).collect()
         };
         let (fused, steps) = (run(true), run(false));
+        // The balanced task order (its own grid, warps looping over several tasks at 32 heads):
+        // the same bits.
+        g.set_gemv_balance(true);
+        let balanced = run(true);
+        g.set_gemv_balance(false);
         let tol = 2e-5 * (k as f64).sqrt();
         for (i, name) in ["q", "k", "v"].iter().enumerate() {
             let (l, w) = (ls[i], [qw, kw, kw][i]);
@@ -721,6 +726,7 @@ fn rms_qkv_rope_matches_cpu() {
                 v.iter().enumerate().filter(|(j, _)| !step.contains(j)).map(|(_, &x)| x).collect()
             };
             assert_bits(&keep(&fused[i]), &keep(&bufs[i]), &format!("{what} {name} outside the step's rows"));
+            assert_bits(&balanced[i], &fused[i], &format!("{what} {name}, balanced task order vs consecutive"));
         }
     }
     g.set_gemv_u8(false);
@@ -1035,21 +1041,29 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     let ckv: Vec<f32> = cl.iter().flat_map(|l| [l.kc.clone(), l.vc.clone()].concat()).collect();
     assert_close(&plain.1, &ckv, 1e-4, "decode chain KV cache, plain launches vs CPU");
     // o, gate|up and down in one launch (`gemv_chain_r1`): the same bits as three, with the grid
-    // the GPU holds and with 7 blocks, each then taking several 8-warp blocks of every phase.
-    // And with the next layer's norm + q|k|v + RoPE as a fourth phase (`gemv_chain_qkv_r1`), off
-    // (`set_chain_qkv(false)`: its own launch) and on.
+    // the GPU holds and with 7 blocks, each then taking several tasks of every phase. And with the
+    // next layer's norm + q|k|v + RoPE as a fourth phase (`gemv_chain_qkv_r1`), off
+    // (`set_chain_qkv(false)`: its own launch) and on; each in the consecutive and the balanced
+    // task order (`set_gemv_balance`, also the q|k|v GEMV's).
     g.set_decode_chain(true);
-    for qkv in [false, true] {
-        g.set_chain_qkv(qkv);
-        for blocks in [0, 7] {
-            g.set_chain_grid(blocks);
-            let one =
-                run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
-            let what = format!("one launch ({blocks} blocks, 0: occupancy; next q|k|v in it: {qkv}) vs three");
-            assert_bits(&one.0, &plain.0, &format!("decode chain h, {what}"));
-            assert_bits(&one.1, &plain.1, &format!("decode chain KV cache, {what}"));
+    for balanced in [false, true] {
+        g.set_gemv_balance(balanced);
+        for qkv in [false, true] {
+            g.set_chain_qkv(qkv);
+            for blocks in [0, 7] {
+                g.set_chain_grid(blocks);
+                let one = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
+                    decode_chain(&g, gl, gh, gs, pos0, steps, true)
+                });
+                let what = format!(
+                    "one launch ({blocks} blocks, 0: occupancy; next q|k|v in it: {qkv}; balanced: {balanced}) vs three"
+                );
+                assert_bits(&one.0, &plain.0, &format!("decode chain h, {what}"));
+                assert_bits(&one.1, &plain.1, &format!("decode chain KV cache, {what}"));
+            }
         }
     }
+    g.set_gemv_balance(false);
     g.set_chain_grid(0);
     g.set_pdl(true);
     let early = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
@@ -2105,6 +2119,22 @@ mod timing {
             "7B decode step (CUDA graph replay) by the chain's prefetch per next row: {pf_default} B (this run's) {t_graph:.3} ms, {}",
             cells.join(", ")
         ));
+        // The chain's and the q|k|v GEMV's task order the other way round from this run's
+        // (VLA_GEMV_BALANCE, off by default).
+        let bal_default = g.gemv_balance();
+        let bal_name = |on: bool| if on { "balanced" } else { "consecutive" };
+        g.set_gemv_balance(!bal_default);
+        let graph = record(g, 0x7b09, &mut || {
+            g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
+            forward(1, t, &mut layers, &mut h, false);
+        });
+        let t_bal = time_ms(g, 3, 20, &mut |_| replay(g, graph));
+        g.set_gemv_balance(bal_default);
+        line(format!(
+            "7B decode step (CUDA graph replay) by task order: {} (this run's) {t_graph:.3} ms, {} {t_bal:.3} ms",
+            bal_name(bal_default),
+            bal_name(!bal_default)
+        ));
 
         // Pruned layers (Table III's width 50 % and 70 %: heads 16 and 10, MLP 5504 and 3302), 8 of
         // each (> L2), one decode step of those layers alone recorded as a graph: what a layer
@@ -2128,14 +2158,20 @@ mod timing {
                 pf_cells.push(format!("{pf} B {:.1} µs", time_ms(g, 3, 20, &mut |_| replay(g, graph)) * 1e3 / 8.0));
             }
             g.set_chain_prefetch(pf_default);
+            g.set_gemv_balance(!bal_default);
+            let graph = record(g, 0x7b40 + ph as u64, &mut || forward_parts(1, t, &mut small, &mut h, false, false, 7));
+            let tg_bal = time_ms(g, 3, 20, &mut |_| replay(g, graph));
+            g.set_gemv_balance(bal_default);
             let tp = time_ms(g, 3, 20, &mut |_| forward_parts(1, t, &mut small, &mut h, true, false, 7));
             line(format!(
-                "pruned decode layer, {name} ({ph} heads, MLP {pf}, {:.1} MB): graph {:.1} µs/layer = {:.1} % of copy ({:.1} µs with the next q|k|v {}; the chain's prefetch per next row {pf_default} B, else {}); products only (eager) {:.1} µs/layer = {:.1} % of copy",
+                "pruned decode layer, {name} ({ph} heads, MLP {pf}, {:.1} MB): graph {:.1} µs/layer = {:.1} % of copy ({:.1} µs with the next q|k|v {}; {:.1} µs in the {} task order; the chain's prefetch per next row {pf_default} B, else {}); products only (eager) {:.1} µs/layer = {:.1} % of copy",
                 bytes / 8.0 / 1e6,
                 tg * 1e3 / 8.0,
                 100.0 * bytes / tg / 1e6 / copy_bw,
                 tg_other * 1e3 / 8.0,
                 if qkv_default { "apart" } else { "in the chain" },
+                tg_bal * 1e3 / 8.0,
+                bal_name(!bal_default),
                 pf_cells.join(", "),
                 tp * 1e3 / 8.0,
                 100.0 * bytes / tp / 1e6 / copy_bw

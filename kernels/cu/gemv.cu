@@ -114,16 +114,32 @@ struct RopeArgs {
     int hd, pos0;
 };
 
-// The output row n of this warp of block `block` (of the launch, or of a chain phase), and its
-// weight rows (w2: DUAL's second matrix, or ROPE's partner row); false when the warp has none.
+// A warp's work is a task: one output row, or ROPE's rotation pair. A stand-alone launch gives warp
+// w of block b task 8b + w. A loop over a phase or a persistent grid of G blocks (`gemv_tasks`)
+// gives warp w of block b its tasks t0, t0 + 8G, t0 + 16G, ..., from t0 = 8b + w (consecutive: a
+// block's warps read neighbouring rows) or, balanced, t0 = wG + b: block b then takes tasks b,
+// b + G, b + 2G, ..., the same number to within one in every block. With consecutive tasks, a phase
+// smaller than the grid leaves its last blocks idle and puts up to a whole block of rows more on
+// some multiprocessors (a width-70 % layer's gate|up: 413 busy blocks of 512; its q|k|v: 320).
+VLA_DEVICE int gemv_task0(bool balanced) {
+    const int w = threadIdx.x >> 5;
+    return balanced ? w * gridDim.x + blockIdx.x : blockIdx.x * 8 + w;
+}
+#define gemv_tasks(t, n, balanced) for (int t = gemv_task0(balanced); t < (n); t += 8 * gridDim.x)
+
+// Tasks of one matrix: rows, or ROPE's pairs.
+template <bool ROPE>
+VLA_DEVICE int gemv_ntasks(const GemvParams& p) { return ROPE ? p.N >> 1 : p.N; }
+
+// The output row n of task `task` and its weight rows (w2: DUAL's second matrix, or ROPE's partner
+// row); false past the last task.
 template <bool DUAL, bool ROPE>
-VLA_DEVICE bool gemv_row(const GemvParams& p, int block, const RopeArgs& ra, int& n, const bf16_t*& w,
+VLA_DEVICE bool gemv_row(const GemvParams& p, int task, const RopeArgs& ra, int& n, const bf16_t*& w,
                          const bf16_t*& w2) {
-    const int warp = block * (blockDim.x >> 5) + (threadIdx.x >> 5);
-    // ROPE: warp w takes pair w % (hd/2) of head w / (hd/2); its second row is half a head on.
+    // ROPE: task t takes pair t % (hd/2) of head t / (hd/2); its second row is half a head on.
     const int half = ROPE ? ra.hd >> 1 : 0;
-    n = ROPE ? (warp / half) * ra.hd + warp % half : warp;
-    if (ROPE ? warp >= (p.N >> 1) : n >= p.N) return false;
+    if (task >= gemv_ntasks<ROPE>(p)) return false;
+    n = ROPE ? (task / half) * ra.hd + task % half : task;
     w = p.W + (size_t)n * p.ldw;
     w2 = ROPE ? w + (size_t)half * p.ldw : DUAL ? p.W2 + (size_t)n * p.ldw : nullptr;
     return true;
@@ -135,11 +151,11 @@ VLA_DEVICE bool gemv_row(const GemvParams& p, int block, const RopeArgs& ra, int
 // every early block: decode ran 25 % slower on an H200. The chain's phases take `lines` from the
 // host, VLA_CHAIN_PREFETCH, so the timing can sweep it.)
 template <bool DUAL, bool ROPE>
-VLA_DEVICE void gemv_prefetch(const GemvParams& p, int block, int lines = 16, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
+VLA_DEVICE void gemv_prefetch(const GemvParams& p, int task, int lines = 16, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
     const int lane = threadIdx.x & 31;
     int n;
     const bf16_t *w, *w2;
-    if (!gemv_row<DUAL, ROPE>(p, block, ra, n, w, w2)) return;
+    if (!gemv_row<DUAL, ROPE>(p, task, ra, n, w, w2)) return;
     for (int l = lane; l < lines && l * 64 < p.K; l += 32) {
         asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w + l * 64));
         if (DUAL) asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w2 + l * 64));
@@ -147,23 +163,26 @@ VLA_DEVICE void gemv_prefetch(const GemvParams& p, int block, int lines = 16, Ro
 }
 
 // CHAIN: a phase of the decode chain (x written earlier in the same launch, read coherently; the
-// chain prefetches and waits itself). Else a kernel of its own, launched programmatically on
-// Hopper: it prefetches, lets the next kernel start, then waits for x.
-template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool REST_ROUND, bool ROPE = false, bool CHAIN = false>
-VLA_DEVICE void gemv_body(const GemvParams& p, int block, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
+// chain prefetches and waits itself). Else, with SELF, a kernel of its own, launched
+// programmatically on Hopper: it prefetches, lets the next kernel start, then waits for x; without
+// SELF, one task of a kernel that did that already.
+template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool REST_ROUND, bool ROPE = false, bool CHAIN = false,
+          bool SELF = !CHAIN>
+VLA_DEVICE void gemv_body(const GemvParams& p, int task, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
     static_assert(!ROPE || DUAL, "ROPE computes its pairs on the DUAL path");
+    static_assert(!(CHAIN && SELF), "a chain phase does not wait on its own");
     const int lane = threadIdx.x & 31;
     const int half = ROPE ? ra.hd >> 1 : 0;
     int n;
     const bf16_t *w, *w2;
-    if (!CHAIN) {
+    if (SELF) {
         pdl_trigger();
-        gemv_prefetch<DUAL, ROPE>(p, block, 16, ra);
+        gemv_prefetch<DUAL, ROPE>(p, task, 16, ra);
         pdl_wait();
     }
     // The row again rather than kept from the prefetch: holding it across the wait took 8 more
     // registers in gemv_r1 and gemv_dual_r1_rn (an occupancy step each).
-    if (!gemv_row<DUAL, ROPE>(p, block, ra, n, w, w2)) return;
+    if (!gemv_row<DUAL, ROPE>(p, task, ra, n, w, w2)) return;
     float acc[R], acc2[R], sq[R];
 #pragma unroll
     for (int r = 0; r < R; ++r) acc[r] = acc2[r] = sq[r] = 0.0f;
@@ -221,7 +240,7 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int block, RopeArgs ra = RopeArgs
 
 #define VLA_GEMV(name, R, U, DUAL, XVEC, NORM)                                 \
     extern "C" __global__ void __launch_bounds__(256) name(GemvParams p) { \
-        gemv_body<R, U, DUAL, XVEC, NORM, !DUAL>(p, blockIdx.x);                   \
+        gemv_body<R, U, DUAL, XVEC, NORM, !DUAL>(p, gemv_task0(false));            \
     }
 
 VLA_GEMV(gemv_r1, 1, 4, false, true, false)
@@ -235,44 +254,61 @@ VLA_GEMV(gemv_dual_r8_xs, 8, 4, true, false, false)
 VLA_GEMV(gemv_dual_r1_rn, 1, 4, true, true, true)
 VLA_GEMV(gemv_dual_r8_rn, 8, 4, true, true, true)
 
-// Three products of one input in one launch (decode's q, k, v): the blocks are split between the
-// matrices in order, `blocks[i]` each, so the tail of one overlaps the start of the next. Matrices
-// with bit i of `rope` set (q and k) are heads of `hd` rows rotated at positions pos0 + r.
+// Three products of one input in one launch (decode's q, k, v): the tasks are the matrices' in
+// order, `tasks[i]` each, so the tail of one overlaps the start of the next. Matrices with bit i of
+// `rope` set (q and k) are heads of `hd` rows rotated at positions pos0 + r. The grid may hold
+// fewer warps than tasks (balanced: a whole number of blocks per multiprocessor); then each warp
+// loops over its tasks (`gemv_tasks`).
 struct Gemv3Params {
     GemvParams m[3];
     const float2* cs;  // rope: the (cos, sin) table
-    int blocks[3];
+    int tasks[3];
     int rope, hd, pos0;
+    int balanced;  // the balanced task order
+    int pad;
 };
 
-// Block b of a gemv3 launch (or chain phase) -> its matrix i and its block within that matrix.
-VLA_DEVICE int gemv3_matrix(const Gemv3Params& p, int& b) {
+// Task t of a gemv3 launch (or chain phase) -> its matrix i and its task within that matrix.
+VLA_DEVICE int gemv3_matrix(const Gemv3Params& p, int& t) {
     int i = 0;
-    while (i < 2 && b >= p.blocks[i]) {
-        b -= p.blocks[i];
+    while (i < 2 && t >= p.tasks[i]) {
+        t -= p.tasks[i];
         ++i;
     }
     return i;
 }
 
-template <int R, int U, bool NORM, bool CHAIN = false>
-VLA_DEVICE void gemv3_body(const Gemv3Params& p, int b) {
-    const int i = gemv3_matrix(p, b);
+VLA_DEVICE int gemv3_ntasks(const Gemv3Params& p) { return p.tasks[0] + p.tasks[1] + p.tasks[2]; }
+
+// One task (the kernel or the chain has waited for x already).
+template <int R, int U, bool NORM, bool CHAIN>
+VLA_DEVICE void gemv3_task(const Gemv3Params& p, int t) {
+    const int i = gemv3_matrix(p, t);
     // Rotated matrices take 4 chunks in flight whatever U is: they stream two rows per warp.
-    if ((p.rope >> i) & 1) gemv_body<R, 4, true, true, NORM, false, true, CHAIN>(p.m[i], b, RopeArgs{p.cs, p.hd, p.pos0});
-    else gemv_body<R, U, false, true, NORM, false, false, CHAIN>(p.m[i], b);
+    if ((p.rope >> i) & 1)
+        gemv_body<R, 4, true, true, NORM, false, true, CHAIN, false>(p.m[i], t, RopeArgs{p.cs, p.hd, p.pos0});
+    else gemv_body<R, U, false, true, NORM, false, false, CHAIN, false>(p.m[i], t);
 }
 
-VLA_DEVICE void gemv3_prefetch(const Gemv3Params& p, int b, int lines) {
-    const int i = gemv3_matrix(p, b);
-    if ((p.rope >> i) & 1) gemv_prefetch<true, true>(p.m[i], b, lines, RopeArgs{p.cs, p.hd, p.pos0});
-    else gemv_prefetch<false, false>(p.m[i], b, lines);
+VLA_DEVICE void gemv3_prefetch(const Gemv3Params& p, int t, int lines) {
+    if (t >= gemv3_ntasks(p)) return;
+    const int i = gemv3_matrix(p, t);
+    if ((p.rope >> i) & 1) gemv_prefetch<true, true>(p.m[i], t, lines, RopeArgs{p.cs, p.hd, p.pos0});
+    else gemv_prefetch<false, false>(p.m[i], t, lines);
 }
 
-VLA_DEVICE int gemv3_blocks(const Gemv3Params& p) { return p.blocks[0] + p.blocks[1] + p.blocks[2]; }
+// A kernel of its own (launched programmatically on Hopper): prefetch the first task's rows, let
+// the next kernel start, wait for x, then every task of this warp.
+template <int R, int U, bool NORM>
+VLA_DEVICE void gemv3_body(const Gemv3Params& p) {
+    pdl_trigger();
+    gemv3_prefetch(p, gemv_task0(p.balanced), 16);
+    pdl_wait();
+    gemv_tasks(t, gemv3_ntasks(p), p.balanced) gemv3_task<R, U, NORM, false>(p, t);
+}
 
 #define VLA_GEMV3(name, R, U, NORM) \
-    extern "C" __global__ void __launch_bounds__(256) name(Gemv3Params p) { gemv3_body<R, U, NORM>(p, blockIdx.x); }
+    extern "C" __global__ void __launch_bounds__(256) name(Gemv3Params p) { gemv3_body<R, U, NORM>(p); }
 VLA_GEMV3(gemv3_r1, 1, 4, false)
 VLA_GEMV3(gemv3_r1_u8, 1, 8, false)
 VLA_GEMV3(gemv3_r8, 8, 4, false)
@@ -294,7 +330,7 @@ struct ChainParams {
     GemvParams m[3];  // o, gate|up (W2 = up, NW = the post-attention norm), down
     unsigned* bar;    // [0]: arrivals (0 between barriers), [1]: generation
     int pf_lines;     // 128-byte lines of each next row pulled into L2 before a barrier
-    int pad;
+    int balanced;     // the balanced task order (gemv_task0)
 };
 
 // Every block of the grid arrives, then all leave; memory written before is visible after. The
@@ -328,8 +364,6 @@ VLA_DEVICE void grid_barrier(unsigned* bar) {
     __syncthreads();
 }
 
-VLA_DEVICE int gemv_blocks(const GemvParams& p) { return (p.N + 7) >> 3; }
-
 // The chain with the next layer's RMSNorm + q|k|v + RoPE (gemv3_r1_rn's body) as a fourth phase,
 // on the h the down product has just written: one kernel boundary fewer per layer.
 struct ChainQkvParams {
@@ -339,37 +373,36 @@ struct ChainQkvParams {
 
 template <bool QKV>
 VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv) {
+    const bool bal = p.balanced;
+    const int t0 = gemv_task0(bal);
     pdl_trigger();
-    gemv_prefetch<false, false>(p.m[0], blockIdx.x, p.pf_lines);
+    gemv_prefetch<false, false>(p.m[0], t0, p.pf_lines);
     pdl_wait();  // the attention output comes from the kernel before
-    for (int b = blockIdx.x; b < gemv_blocks(p.m[0]); b += gridDim.x)
-        gemv_body<1, 4, false, true, false, true, false, true>(p.m[0], b);
-    gemv_prefetch<true, false>(p.m[1], blockIdx.x, p.pf_lines);
+    gemv_tasks(t, p.m[0].N, bal) gemv_body<1, 4, false, true, false, true, false, true>(p.m[0], t);
+    gemv_prefetch<true, false>(p.m[1], t0, p.pf_lines);
     grid_barrier(p.bar);
-    for (int b = blockIdx.x; b < gemv_blocks(p.m[1]); b += gridDim.x)
-        gemv_body<1, 4, true, true, true, false, false, true>(p.m[1], b);
-    gemv_prefetch<false, false>(p.m[2], blockIdx.x, p.pf_lines);
+    gemv_tasks(t, p.m[1].N, bal) gemv_body<1, 4, true, true, true, false, false, true>(p.m[1], t);
+    gemv_prefetch<false, false>(p.m[2], t0, p.pf_lines);
     grid_barrier(p.bar);
-    for (int b = blockIdx.x; b < gemv_blocks(p.m[2]); b += gridDim.x)
-        gemv_body<1, 4, false, true, false, true, false, true>(p.m[2], b);
+    gemv_tasks(t, p.m[2].N, bal) gemv_body<1, 4, false, true, false, true, false, true>(p.m[2], t);
     if constexpr (QKV) {
-        if (blockIdx.x < gemv3_blocks(*qkv)) gemv3_prefetch(*qkv, blockIdx.x, p.pf_lines);
+        gemv3_prefetch(*qkv, t0, p.pf_lines);
         grid_barrier(p.bar);
-        for (int b = blockIdx.x; b < gemv3_blocks(*qkv); b += gridDim.x) gemv3_body<1, 4, true, true>(*qkv, b);
+        gemv_tasks(t, gemv3_ntasks(*qkv), bal) gemv3_task<1, 4, true, true>(*qkv, t);
     }
 }
 
 // At most 64 registers, so that 4 blocks fit a multiprocessor and a 4096-wide product's 512
 // 8-warp blocks run in one round on 132 multiprocessors (unbounded, the union of the three
-// phases takes 80, and 3 blocks: a second round for a quarter of them); sm_80 and sm_90 spill
-// 8 and 16 bytes for it.
+// phases takes 80, and 3 blocks: a second round for a quarter of them); sm_90 spills 12 bytes
+// for it (NVRTC 13.0; the chain with the q|k|v phase: 16 to 24 bytes on every target).
 extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_r1(ChainParams p) { gemv_chain_body<false>(p, nullptr); }
 extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_r1(const __grid_constant__ ChainQkvParams p) {
     gemv_chain_body<true>(p.c, &p.qkv);
 }
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
-static_assert(sizeof(Gemv3Params) == 320, "Gemv3Params layout");
+static_assert(sizeof(Gemv3Params) == 328, "Gemv3Params layout");
 static_assert(sizeof(GemvParams) == 96, "GemvParams layout");
 static_assert(sizeof(ChainParams) == 304, "ChainParams layout");
-static_assert(sizeof(ChainQkvParams) == 624, "ChainQkvParams layout");
+static_assert(sizeof(ChainQkvParams) == 632, "ChainQkvParams layout");

@@ -40,8 +40,9 @@ passed rms_qkv_rope_matches_cpu || export VLA_ROPE_IN_GEMV=0
 NO_PDL=0; passed pdl_decode_chain_matches_plain_and_cpu || NO_PDL=1
 passed attention_split_matches_cpu && ATTN_SPLIT_OK=1
 passed attention_groups_match_cpu || export VLA_ATTN_GROUPS=1
+passed rms_qkv_rope_matches_cpu && passed pdl_decode_chain_matches_plain_and_cpu && BAL_OK=1
 fi
-echo "knobs: VLA_ATTN_GROUPS=${VLA_ATTN_GROUPS:-2} VLA_STREAMS=${VLA_STREAMS:-3} VLA_CHAIN_QKV=${VLA_CHAIN_QKV:-0} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0} (PDL variants skipped: ${NO_PDL:-not tested}; chain: ${VLA_DECODE_CHAIN:-1})" >> $S
+echo "knobs: VLA_ATTN_GROUPS=${VLA_ATTN_GROUPS:-2} VLA_STREAMS=${VLA_STREAMS:-3} VLA_CHAIN_QKV=${VLA_CHAIN_QKV:-0} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0} VLA_GEMV_BALANCE=${VLA_GEMV_BALANCE:-0} (PDL variants skipped: ${NO_PDL:-not tested}; chain: ${VLA_DECODE_CHAIN:-1})" >> $S
 if on timing; then
 best=""; best_ms=1e9; first=""
 for v in "1 1" "1 0" "0 1" "0 0"; do
@@ -68,6 +69,17 @@ echo "attention prefill µs: unsplit ${a:-?}, split ${b:-?} -> VLA_ATTN_SPLIT=${
 c=$(us "one block per query tile, one key group")
 [ -n "$a" ] && [ -n "$c" ] && awk "BEGIN{exit !($c < $a)}" && export VLA_ATTN_GROUPS=1
 echo "attention prefill µs: two key groups ${a:-?}, one ${c:-?} -> VLA_ATTN_GROUPS=${VLA_ATTN_GROUPS:-2}" >> $S
+# The balanced task order of the decode GEMVs (VLA_GEMV_BALANCE, off by default) for the tables
+# when its tests passed and the first timing found it faster on the width-70 % layer and no slower
+# (within 0.2 %) on the 7B step.
+if [ -z "${VLA_GEMV_BALANCE:-}" ]; then
+  set -- $(grep -oE "by task order: consecutive \(this run's\) [0-9.]+ ms, balanced [0-9.]+" $W/timing$first.log | grep -oE "[0-9.]+")
+  s7=${1:-}; b7=${2:-}
+  set -- $(grep -E "^pruned decode layer, width 70 %" $W/timing$first.log | sed -nE 's/.*: graph ([0-9.]+) µs\/layer.*; ([0-9.]+) µs in the balanced task order.*/\1 \2/p')
+  s70=${1:-}; b70=${2:-}
+  [ "${BAL_OK:-0}" = 1 ] && [ -n "$b7" ] && [ -n "$b70" ] && awk "BEGIN{exit !($b70 < $s70 && $b7 <= 1.002 * $s7)}" && export VLA_GEMV_BALANCE=1
+  echo "decode task order: 7B step ${s7:-?} ms, balanced ${b7:-?}; width-70 % layer ${s70:-?} µs, balanced ${b70:-?} -> VLA_GEMV_BALANCE=${VLA_GEMV_BALANCE:-0}" >> $S
+fi
 set -- ${best:-0 0}; export VLA_PDL=$1 VLA_DECODE_CHAIN=$2
 echo "== fastest: VLA_PDL=$1 VLA_DECODE_CHAIN=$2 ($best_ms ms per graph step); tables with it" >> $S
 else echo "== launch variant as given: VLA_PDL=${VLA_PDL:-1} VLA_DECODE_CHAIN=${VLA_DECODE_CHAIN:-1}" >> $S

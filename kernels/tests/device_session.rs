@@ -16,11 +16,12 @@ const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/device-sessio
 const VARIANTS_SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/device-variants.sh");
 
 /// Every stub logs its name, its arguments and the knobs it saw.
-const LOG_LINE: &str = r##"echo "$(basename "$0") $* | PDL=${VLA_PDL-} CHAIN=${VLA_DECODE_CHAIN-} U8=${VLA_GEMV_U8-} CLUSTER=${VLA_GEMM_CLUSTER-} SPLIT=${VLA_ATTN_SPLIT-} ROPE=${VLA_ROPE_IN_GEMV-} STREAMS=${VLA_STREAMS-}" >> "$STUB_LOG""##;
+const LOG_LINE: &str = r##"echo "$(basename "$0") $* | PDL=${VLA_PDL-} CHAIN=${VLA_DECODE_CHAIN-} U8=${VLA_GEMV_U8-} CLUSTER=${VLA_GEMM_CLUSTER-} SPLIT=${VLA_ATTN_SPLIT-} ROPE=${VLA_ROPE_IN_GEMV-} STREAMS=${VLA_STREAMS-} BAL=${VLA_GEMV_BALANCE-}" >> "$STUB_LOG""##;
 
 /// The GPU test binary: the cluster test run apart (`STUB_CLUSTER_RC`), the 7B timing (graph step
 /// `STUB_MS_<pdl><chain>` ms, prefill attention `STUB_ATTN_ONE` / `STUB_ATTN_SPLIT` /
-/// `STUB_ATTN_ONE_GROUP` µs), or the
+/// `STUB_ATTN_ONE_GROUP` µs, the other decode task order's 7B step `STUB_BAL_MS` ms and
+/// width-70 % layer `STUB_W70` / `STUB_W70_BAL` µs), or the
 /// tests (one with `--exact`, the others less those given `--skip`), of which those named in
 /// `STUB_PANIC` panic the way libtest reports it.
 const CUDA_BACKEND: &str = r##"
@@ -41,6 +42,8 @@ case " $* " in
     echo "  attention prefill T=280 32×128 causal, one block per query tile: ${STUB_ATTN_ONE} µs (22.0 TFLOP/s)"
     echo "  attention prefill T=280 32×128 causal, split over the keys: ${STUB_ATTN_SPLIT} µs (30.0 TFLOP/s)"
     echo "  attention prefill T=280 32×128 causal, one block per query tile, one key group: ${STUB_ATTN_ONE_GROUP:-} µs (20.0 TFLOP/s)"
+    echo "7B decode step (CUDA graph replay) by task order: consecutive (this run's) ${!v:-9.9} ms, balanced ${STUB_BAL_MS:-9.9} ms"
+    echo "pruned decode layer, width 70 % (10 heads, MLP 3302, 123.1 MB): graph ${STUB_W70:-61.4} µs/layer = 66.2 % of copy (62.3 µs with the next q|k|v in the chain; ${STUB_W70_BAL:-70.0} µs in the balanced task order; the chain's prefetch per next row 1024 B, else 0 B 62.0 µs); products only (eager) 56.9 µs/layer = 71.5 % of copy"
     [ -n "${VLA_BENCH_OUT:-}" ] && echo "# 7B timing" > "$VLA_BENCH_OUT"
     exit 0 ;;
 esac
@@ -142,6 +145,7 @@ fn run_script(script: &str, name: &str, env: &[(&str, &str)]) -> Session {
         "VLA_ATTN_GROUPS",
         "VLA_ROPE_IN_GEMV",
         "VLA_STREAMS",
+        "VLA_GEMV_BALANCE",
         "PHASES",
         "PEER_MODES",
         "PEER_VARIANTS",
@@ -171,16 +175,27 @@ fn run_script(script: &str, name: &str, env: &[(&str, &str)]) -> Session {
 fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     let s = run_session(
         "pass",
-        &[("STUB_MS_00", "5.93"), ("STUB_MS_10", "5.10"), ("STUB_MS_01", "5.60"), ("STUB_MS_11", "5.30")],
+        &[
+            ("STUB_MS_00", "5.93"),
+            ("STUB_MS_10", "5.10"),
+            ("STUB_MS_01", "5.60"),
+            ("STUB_MS_11", "5.30"),
+            ("STUB_BAL_MS", "5.30"),
+            ("STUB_W70", "61.4"),
+            ("STUB_W70_BAL", "58.2"),
+        ],
     );
     s.assert_summary("NVIDIA H100 80GB HBM3");
     s.assert_summary("tests rc 0");
     s.assert_summary("cluster tiles rc 0");
     s.assert_summary("decode chain test rc 0");
     s.assert_summary(
-        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=3 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 0; chain: 1)",
+        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=3 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 (PDL variants skipped: 0; chain: 1)",
     );
     s.assert_summary("fastest: VLA_PDL=1 VLA_DECODE_CHAIN=0 (5.10 ms per graph step)");
+    // The first timing (PDL and chain on) found the balanced order no slower on the 7B step and
+    // faster on the width-70 % layer.
+    s.assert_summary("decode task order: 7B step 5.30 ms, balanced 5.30; width-70 % layer 61.4 µs, balanced 58.2 -> VLA_GEMV_BALANCE=1");
     s.assert_summary("attention prefill µs: unsplit 29.3, split 21.0 -> VLA_ATTN_SPLIT=1");
     s.assert_summary("attention prefill µs: two key groups 29.3, one 35.0 -> VLA_ATTN_GROUPS=2");
 
@@ -199,7 +214,7 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     assert!(tables[0].starts_with("vla-bench table3 --device cuda:0") && tables[1].starts_with("vla-bench table4"));
     assert!(tables[2].starts_with("vla-bench table3") && tables[2].contains("t3-floor8.json"), "{}", tables[2]);
     for t in &tables {
-        assert!(t.ends_with("| PDL=1 CHAIN=0 U8= CLUSTER= SPLIT=1 ROPE= STREAMS="), "{t}");
+        assert!(t.ends_with("| PDL=1 CHAIN=0 U8= CLUSTER= SPLIT=1 ROPE= STREAMS= BAL=1"), "{t}");
     }
     // The peer with both modes while time allows, then memcheck over the cluster tiles too (they
     // passed).
@@ -236,14 +251,18 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
             ("STUB_MS_01", "5.20"),
             ("STUB_MS_10", "1.00"),
             ("STUB_MS_11", "1.00"),
+            ("STUB_BAL_MS", "0.50"),
+            ("STUB_W70_BAL", "20.0"),
         ],
     );
     s.assert_summary("tests rc 101");
     s.assert_summary("cluster tiles rc 101");
     s.assert_summary("decode chain test rc 101");
     s.assert_summary(
-        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=3 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 (PDL variants skipped: 1; chain: 0)",
+        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=3 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 (PDL variants skipped: 1; chain: 0)",
     );
+    // Faster, but its tests (the q|k|v GEMV's and the chain's) panicked.
+    s.assert_summary("-> VLA_GEMV_BALANCE=0");
     // The PDL and chain test failed: their variants are not timed, however fast they would be.
     s.assert_summary("fastest: VLA_PDL=0 VLA_DECODE_CHAIN=0 (5.93 ms per graph step)");
     // The split is faster, but its test panicked.
@@ -260,7 +279,7 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
         "{tests:#?}"
     );
     for t in s.calls_of("vla-bench") {
-        assert!(t.ends_with("| PDL=0 CHAIN=0 U8= CLUSTER= SPLIT= ROPE=0 STREAMS="), "{t}");
+        assert!(t.ends_with("| PDL=0 CHAIN=0 U8= CLUSTER= SPLIT= ROPE=0 STREAMS= BAL="), "{t}");
     }
     let mc = s.calls_of("compute-sanitizer");
     assert!(mc.len() == 1 && mc[0].contains("--skip cluster_gemm_tiles_match_cpu"), "{mc:#?}");
@@ -288,7 +307,7 @@ fn a_second_call_runs_only_its_phases_with_the_knobs_given() {
     assert_eq!(tables.len(), 1, "{tables:#?}");
     assert!(
         tables[0].starts_with("vla-bench table4")
-            && tables[0].ends_with("| PDL=1 CHAIN=0 U8=1 CLUSTER=1 SPLIT=1 ROPE= STREAMS=")
+            && tables[0].ends_with("| PDL=1 CHAIN=0 U8=1 CLUSTER=1 SPLIT=1 ROPE= STREAMS= BAL=")
     );
     let peer = s.calls_of("python3");
     assert!(peer.len() == 1 && peer[0].contains("--modes static-compile "), "{peer:#?}");
@@ -299,11 +318,16 @@ fn a_second_call_runs_only_its_phases_with_the_knobs_given() {
 
 #[test]
 fn a_short_limit_keeps_the_tests_one_timing_and_memcheck() {
-    let s = run_session("short", &[("LIMIT", "150"), ("STUB_MS_11", "5.93"), ("STUB_MS_10", "1.00")]);
+    let s = run_session(
+        "short",
+        &[("LIMIT", "150"), ("STUB_MS_11", "5.93"), ("STUB_MS_10", "1.00"), ("STUB_BAL_MS", "5.93")],
+    );
     s.assert_summary("tests rc 0");
     let timings = s.timings();
     assert_eq!(timings.len(), 1, "only the default variant fits: {timings:#?}");
     s.assert_summary("fastest: VLA_PDL=1 VLA_DECODE_CHAIN=1 (5.93 ms");
+    // Balanced: the same 7B step, but slower on the width-70 % layer.
+    s.assert_summary("decode task order: 7B step 5.93 ms, balanced 5.93; width-70 % layer 61.4 µs, balanced 70.0 -> VLA_GEMV_BALANCE=0");
     assert!(s.calls_of("vla-bench").is_empty(), "no time for a table");
     assert!(s.calls_of("python3").is_empty(), "memcheck goes before the peer when time is short");
     assert_eq!(s.calls_of("compute-sanitizer").len(), 1);

@@ -173,6 +173,13 @@ pub struct Cuda {
     /// 128-byte lines of each of the next phase's rows the decode chain pulls into L2 before a
     /// barrier (`VLA_CHAIN_PREFETCH` in bytes, default 1024, or [`Cuda::set_chain_prefetch`]).
     chain_prefetch: AtomicUsize,
+    /// The balanced task order of the decode chain's phases and of the q|k|v GEMV (`gemv_task0`
+    /// in `gemv.cu`: every block the same number of rows to within one, and the q|k|v grid a
+    /// whole number of blocks per multiprocessor), with `VLA_GEMV_BALANCE=1` (or
+    /// [`Cuda::set_gemv_balance`]); off by default until a device run has timed it.
+    gemv_balance: AtomicBool,
+    /// Blocks of a kernel (256 threads) a multiprocessor holds at once, by kernel name.
+    resident: Mutex<HashMap<&'static str, u32>>,
     /// The second stream of [`Backend::fork_join`], made at the first fork.
     side: Mutex<Option<Arc<Side>>>,
     /// Streams the prefill's q, k and v products may take (`VLA_STREAMS`, 1–3, default 3: k and v
@@ -390,6 +397,8 @@ impl Cuda {
             chain_prefetch: AtomicUsize::new(prefetch_lines(
                 std::env::var("VLA_CHAIN_PREFETCH").ok().and_then(|v| v.parse().ok()).unwrap_or(CHAIN_PREFETCH_BYTES),
             )),
+            gemv_balance: AtomicBool::new(std::env::var("VLA_GEMV_BALANCE").is_ok_and(|v| v == "1")),
+            resident: Mutex::new(HashMap::new()),
             chain_bar,
             chain_grid: AtomicUsize::new(0),
             chain_coop: AtomicUsize::new(0),
@@ -431,6 +440,7 @@ impl Cuda {
         be.decode_chain.store(self.decode_chain.load(Ordering::Relaxed), Ordering::Relaxed);
         be.chain_qkv.store(self.chain_qkv.load(Ordering::Relaxed), Ordering::Relaxed);
         be.chain_prefetch.store(self.chain_prefetch.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.gemv_balance.store(self.gemv_balance.load(Ordering::Relaxed), Ordering::Relaxed);
         be.streams.store(self.streams.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
         *side = Some(s.clone());
@@ -605,30 +615,53 @@ impl Cuda {
             return Ok(g as u32);
         }
         // Both chain kernels (the same bound: 64 registers, 4 blocks), so one grid serves either.
-        let mut per_sm = u32::MAX;
-        for k in ["gemv_chain_r1", "gemv_chain_qkv_r1"] {
-            let n = self
-                .func(k)?
-                .occupancy_max_active_blocks_per_multiprocessor(256, 0, None)
-                .map_err(|e| err(format!("{k}: occupancy: {e}")))?;
-            if n == 0 {
-                return Err(err(format!("{k}: no block fits a multiprocessor")));
-            }
-            per_sm = per_sm.min(n);
-        }
+        let per_sm = self.resident_per_sm("gemv_chain_r1")?.min(self.resident_per_sm("gemv_chain_qkv_r1")?);
         let g = per_sm as usize * self.info.sms.max(1);
         debug!(per_sm, grid = g, "decode chain grid");
         self.chain_grid.store(g, Ordering::Relaxed);
         Ok(g as u32)
     }
 
+    /// Blocks of 256 threads of kernel `k` that one multiprocessor holds at once (the driver's
+    /// occupancy calculator, asked once per kernel).
+    fn resident_per_sm(&self, k: &'static str) -> Result<u32> {
+        let mut cache = self.resident.lock().map_err(|_| err("occupancy cache lock poisoned"))?;
+        if let Some(&n) = cache.get(k) {
+            return Ok(n);
+        }
+        let n = self
+            .func(k)?
+            .occupancy_max_active_blocks_per_multiprocessor(256, 0, None)
+            .map_err(|e| err(format!("{k}: occupancy: {e}")))?;
+        if n == 0 {
+            return Err(err(format!("{k}: no block fits a multiprocessor")));
+        }
+        cache.insert(k, n);
+        Ok(n)
+    }
+
+    /// A grid for `blocks` 8-warp blocks of work in the balanced task order: a whole number of
+    /// blocks per multiprocessor (so that none holds a block more than another), as few rounds as
+    /// hold the work, at most what `per_sm` allows at once.
+    fn balanced_grid(&self, blocks: usize, per_sm: u32) -> usize {
+        let sms = self.info.sms.max(1);
+        sms * blocks.div_ceil(sms).clamp(1, per_sm.max(1) as usize)
+    }
+
     /// Launches the decode chain: cooperatively (the driver then guarantees that its blocks are
     /// resident together) and programmatically on Hopper. A driver that refuses the pair at the
     /// first, eager launch gets plain (or programmatic) launches from then on, whose grid, sized
     /// by the occupancy, still fits the GPU.
-    /// The grid: [`Self::chain_grid`], or fewer blocks where the widest phase has fewer 8-warp blocks.
+    /// The grid: [`Self::chain_grid`], or fewer blocks where the widest phase has fewer 8-warp blocks
+    /// (in the balanced task order: the fewest whole blocks per multiprocessor that hold them).
     fn launch_chain<P: DeviceRepr + Copy>(&self, k: &'static str, widest: usize, p: P) -> Result<()> {
-        let grid = self.chain_grid()?.min(u32::try_from(widest).unwrap_or(u32::MAX));
+        let (full, sms) = (self.chain_grid()? as usize, self.info.sms.max(1));
+        let grid = if self.gemv_balance.load(Ordering::Relaxed) && full.is_multiple_of(sms) {
+            self.balanced_grid(widest, (full / sms) as u32)
+        } else {
+            full.min(widest)
+        };
+        let grid = u32::try_from(grid).map_err(|_| err("decode chain: grid too large"))?;
         let mut coop_value = CUlaunchAttributeValue { pad: [0; 64] };
         coop_value.cooperative = 1;
         // PDL first, so that dropping the last attribute drops the cooperative one.
@@ -663,6 +696,18 @@ impl Cuda {
     /// timing and testing both; the default is off unless `VLA_CHAIN_QKV=1`.
     pub fn set_chain_qkv(&self, on: bool) {
         self.chain_qkv.store(on, Ordering::Relaxed);
+    }
+
+    /// Turns the balanced task order of the decode chain and the q|k|v GEMV on or off (the same
+    /// bits either way), for timing and testing both; the default is off unless
+    /// `VLA_GEMV_BALANCE=1`.
+    pub fn set_gemv_balance(&self, on: bool) {
+        self.gemv_balance.store(on, Ordering::Relaxed);
+    }
+
+    /// Whether the decode chain and the q|k|v GEMV take the balanced task order.
+    pub fn gemv_balance(&self) -> bool {
+        self.gemv_balance.load(Ordering::Relaxed)
     }
 
     /// Whether the decode chain runs the next layer's q|k|v as its fourth phase.
@@ -759,7 +804,7 @@ impl Cuda {
             ],
             bar: ptr(&self.chain_bar, &self.stream),
             pf_lines: i32::try_from(self.chain_prefetch.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
-            pad: 0,
+            balanced: i32::from(self.gemv_balance.load(Ordering::Relaxed)),
         };
         Ok(Some((p, dim.max(f).div_ceil(8))))
     }
@@ -1299,7 +1344,7 @@ impl Cuda {
         rope: Option<RopeSpec>,
     ) -> Result<()> {
         let p = self.gemv3_params(xp, xl, rows, ws, outs, norm, rope)?;
-        let total: i32 = p.blocks.iter().sum();
+        let blocks = p.tasks.iter().map(|&t| t as usize).sum::<usize>().div_ceil(8);
         let name = match (rows, norm.is_some(), self.gemv_u8.load(Ordering::Relaxed)) {
             (1, false, true) => "gemv3_r1_u8",
             (1, false, false) => "gemv3_r1",
@@ -1308,7 +1353,8 @@ impl Cuda {
             (1, true, false) => "gemv3_r1_rn",
             (_, true, _) => "gemv3_r8_rn",
         };
-        self.launch_early(name, (total as u32, 1, 1), 256, p)
+        let grid = if p.balanced != 0 { self.balanced_grid(blocks, self.resident_per_sm(name)?) } else { blocks };
+        self.launch_early(name, (u32::try_from(grid).map_err(|_| err("gemv3: grid too large"))?, 1, 1), 256, p)
     }
 
     /// [`Self::gemv3`]'s parameters (also the decode chain's fourth phase).
@@ -1342,9 +1388,10 @@ impl Cuda {
                 (p.m[i].nw, p.m[i].eps) = (ptr(&nw.data, &self.stream), eps);
             }
             // A rotated matrix's warps compute two rows each.
-            let warps = if (p.rope >> i) & 1 == 1 { w.rows / 2 } else { w.rows };
-            p.blocks[i] = i32_of(warps.div_ceil(8), "blocks")?;
+            let tasks = if (p.rope >> i) & 1 == 1 { w.rows / 2 } else { w.rows };
+            p.tasks[i] = i32_of(tasks, "tasks")?;
         }
+        p.balanced = i32::from(self.gemv_balance.load(Ordering::Relaxed));
         Ok(p)
     }
 
@@ -1782,7 +1829,7 @@ impl Backend for Cuda {
         };
         let hp = ptr(&h.data, &self.stream);
         let qkv = self.gemv3_params(hp, Layout::rows(dim, 0), 1, ws, outs, Some(next_norm), Some(rope))?;
-        let widest = widest.max(qkv.blocks.iter().map(|&b| b as usize).sum());
+        let widest = widest.max(qkv.tasks.iter().map(|&t| t as usize).sum::<usize>().div_ceil(8));
         self.launch_chain("gemv_chain_qkv_r1", widest, ChainQkvParams { c, qkv })
     }
 

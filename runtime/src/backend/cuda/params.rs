@@ -98,11 +98,15 @@ pub struct Gemv3Params {
     pub m: [GemvParams; 3],
     /// The RoPE (cos, sin) table when `rope` is not 0.
     pub cs: u64,
-    pub blocks: [i32; 3],
+    /// Each matrix's warp tasks: its rows, or a rotated matrix's row pairs.
+    pub tasks: [i32; 3],
     /// Bit i: matrix i's rows are heads of `hd`, stored rotated at positions `pos0 + r`.
     pub rope: i32,
     pub hd: i32,
     pub pos0: i32,
+    /// 1: the balanced task order (`gemv_task0` in `gemv.cu`).
+    pub balanced: i32,
+    pub pad: i32,
 }
 
 /// `gemv_chain_r1`: o, gate|up (RMSNorm folded in), down, with a grid barrier between them.
@@ -114,7 +118,8 @@ pub struct ChainParams {
     pub bar: u64,
     /// 128-byte lines of each next row pulled into L2 before a barrier.
     pub pf_lines: i32,
-    pub pad: i32,
+    /// 1: the balanced task order (`gemv_task0` in `gemv.cu`).
+    pub balanced: i32,
 }
 
 /// `gemv_chain_qkv_r1`: the chain, then the next layer's RMSNorm + q|k|v + RoPE after a fourth
@@ -378,9 +383,9 @@ mod tests {
         assert_eq!(size_of::<ReduceParams>(), 56);
         assert_eq!(size_of::<ToBf16Params>(), 32);
         assert_eq!(size_of::<GemvParams>(), 96);
-        assert_eq!(size_of::<Gemv3Params>(), 320);
+        assert_eq!(size_of::<Gemv3Params>(), 328);
         assert_eq!(size_of::<ChainParams>(), 304);
-        assert_eq!(size_of::<ChainQkvParams>(), 624);
+        assert_eq!(size_of::<ChainQkvParams>(), 632);
         assert_eq!(size_of::<AttnParams>(), 112);
         assert_eq!(size_of::<NormParams>(), 48);
         assert_eq!(size_of::<RopeParams>(), 56);
