@@ -2135,6 +2135,24 @@ mod timing {
             bal_name(bal_default),
             bal_name(!bal_default)
         ));
+        // How much of each o row the chain pulls into L2 while the attention still runs (bytes;
+        // 16384 covers every row of a 4096-wide attention output).
+        let pfo_default = g.chain_prefetch_o();
+        let pfo_sweep = [0usize, 4096, 16384];
+        let mut cells = Vec::new();
+        for (i, &pf) in pfo_sweep.iter().enumerate() {
+            g.set_chain_prefetch_o(pf);
+            let graph = record(g, 0x7b0a + i as u64, &mut || {
+                g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
+                forward(1, t, &mut layers, &mut h, false);
+            });
+            cells.push(format!("{pf} B {:.3} ms", time_ms(g, 3, 20, &mut |_| replay(g, graph))));
+        }
+        g.set_chain_prefetch_o(pfo_default);
+        line(format!(
+            "7B decode step (CUDA graph replay) by the o rows' prefetch during the attention: {pfo_default} B (this run's) {t_graph:.3} ms, {}",
+            cells.join(", ")
+        ));
 
         // Pruned layers (Table III's width 50 % and 70 %: heads 16 and 10, MLP 5504 and 3302), 8 of
         // each (> L2), one decode step of those layers alone recorded as a graph: what a layer
@@ -2162,9 +2180,18 @@ mod timing {
             let graph = record(g, 0x7b40 + ph as u64, &mut || forward_parts(1, t, &mut small, &mut h, false, false, 7));
             let tg_bal = time_ms(g, 3, 20, &mut |_| replay(g, graph));
             g.set_gemv_balance(bal_default);
+            let mut pfo_cells = Vec::new();
+            for (i, &pf) in pfo_sweep.iter().enumerate() {
+                g.set_chain_prefetch_o(pf);
+                let graph = record(g, 0x7b80 + 4 * ph as u64 + i as u64, &mut || {
+                    forward_parts(1, t, &mut small, &mut h, false, false, 7)
+                });
+                pfo_cells.push(format!("{pf} B {:.1} µs", time_ms(g, 3, 20, &mut |_| replay(g, graph)) * 1e3 / 8.0));
+            }
+            g.set_chain_prefetch_o(pfo_default);
             let tp = time_ms(g, 3, 20, &mut |_| forward_parts(1, t, &mut small, &mut h, true, false, 7));
             line(format!(
-                "pruned decode layer, {name} ({ph} heads, MLP {pf}, {:.1} MB): graph {:.1} µs/layer = {:.1} % of copy ({:.1} µs with the next q|k|v {}; {:.1} µs in the {} task order; the chain's prefetch per next row {pf_default} B, else {}); products only (eager) {:.1} µs/layer = {:.1} % of copy",
+                "pruned decode layer, {name} ({ph} heads, MLP {pf}, {:.1} MB): graph {:.1} µs/layer = {:.1} % of copy ({:.1} µs with the next q|k|v {}; {:.1} µs in the {} task order; the chain's prefetch per next row {pf_default} B, else {}; per o row during the attention {pfo_default} B, else {}); products only (eager) {:.1} µs/layer = {:.1} % of copy",
                 bytes / 8.0 / 1e6,
                 tg * 1e3 / 8.0,
                 100.0 * bytes / tg / 1e6 / copy_bw,
@@ -2173,6 +2200,7 @@ mod timing {
                 tg_bal * 1e3 / 8.0,
                 bal_name(!bal_default),
                 pf_cells.join(", "),
+                pfo_cells.join(", "),
                 tp * 1e3 / 8.0,
                 100.0 * bytes / tp / 1e6 / copy_bw
             ));

@@ -331,6 +331,8 @@ struct ChainParams {
     unsigned* bar;    // [0]: arrivals (0 between barriers), [1]: generation
     int pf_lines;     // 128-byte lines of each next row pulled into L2 before a barrier
     int balanced;     // the balanced task order (gemv_task0)
+    int pf0_lines;    // the same for the o rows, pulled in while the attention still runs
+    int pad;
 };
 
 // Every block of the grid arrives, then all leave; memory written before is visible after. The
@@ -376,7 +378,9 @@ VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv) {
     const bool bal = p.balanced;
     const int t0 = gemv_task0(bal);
     pdl_trigger();
-    gemv_prefetch<false, false>(p.m[0], t0, p.pf_lines);
+    // The attention before reads little but its cache, so memory has room for more of o here than
+    // before a barrier, where the prefetch competes with the slowest blocks' loads.
+    gemv_prefetch<false, false>(p.m[0], t0, p.pf0_lines);
     pdl_wait();  // the attention output comes from the kernel before
     gemv_tasks(t, p.m[0].N, bal) gemv_body<1, 4, false, true, false, true, false, true>(p.m[0], t);
     gemv_prefetch<true, false>(p.m[1], t0, p.pf_lines);
@@ -404,5 +408,5 @@ extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_r1(const __g
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(Gemv3Params) == 328, "Gemv3Params layout");
 static_assert(sizeof(GemvParams) == 96, "GemvParams layout");
-static_assert(sizeof(ChainParams) == 304, "ChainParams layout");
-static_assert(sizeof(ChainQkvParams) == 632, "ChainQkvParams layout");
+static_assert(sizeof(ChainParams) == 312, "ChainParams layout");
+static_assert(sizeof(ChainQkvParams) == 640, "ChainQkvParams layout");

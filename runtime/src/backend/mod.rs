@@ -26,6 +26,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_DECODE_CHAIN",
     "VLA_CHAIN_QKV",
     "VLA_CHAIN_PREFETCH",
+    "VLA_CHAIN_PREFETCH_O",
     "VLA_GEMV_BALANCE",
     "VLA_STREAMS",
     "VLA_ROPE_IN_GEMV",

@@ -173,6 +173,9 @@ pub struct Cuda {
     /// 128-byte lines of each of the next phase's rows the decode chain pulls into L2 before a
     /// barrier (`VLA_CHAIN_PREFETCH` in bytes, default 1024, or [`Cuda::set_chain_prefetch`]).
     chain_prefetch: AtomicUsize,
+    /// The same for the o rows, which the chain pulls in while the attention before it still runs
+    /// (`VLA_CHAIN_PREFETCH_O` in bytes, default 1024, or [`Cuda::set_chain_prefetch_o`]).
+    chain_prefetch_o: AtomicUsize,
     /// The balanced task order of the decode chain's phases and of the q|k|v GEMV (`gemv_task0`
     /// in `gemv.cu`: every block the same number of rows to within one, and the q|k|v grid a
     /// whole number of blocks per multiprocessor), with `VLA_GEMV_BALANCE=1` (or
@@ -296,6 +299,11 @@ fn prefetch_lines(bytes: usize) -> usize {
     bytes.div_ceil(128)
 }
 
+/// The prefetch lines a knob gives in bytes ([`CHAIN_PREFETCH_BYTES`] when unset or not a number).
+fn prefetch_bytes_env(knob: &str) -> usize {
+    prefetch_lines(std::env::var(knob).ok().and_then(|v| v.parse().ok()).unwrap_or(CHAIN_PREFETCH_BYTES))
+}
+
 fn check(len: usize, need: usize, what: &str) -> Result<()> {
     if need > len {
         return Err(err(format!("{what}: needs {need} elements, buffer holds {len}")));
@@ -394,9 +402,8 @@ impl Cuda {
             rope_in_gemv: std::env::var("VLA_ROPE_IN_GEMV").map(|v| v != "0").unwrap_or(true),
             decode_chain: AtomicBool::new(std::env::var("VLA_DECODE_CHAIN").map(|v| v != "0").unwrap_or(true)),
             chain_qkv: AtomicBool::new(std::env::var("VLA_CHAIN_QKV").is_ok_and(|v| v == "1")),
-            chain_prefetch: AtomicUsize::new(prefetch_lines(
-                std::env::var("VLA_CHAIN_PREFETCH").ok().and_then(|v| v.parse().ok()).unwrap_or(CHAIN_PREFETCH_BYTES),
-            )),
+            chain_prefetch: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH")),
+            chain_prefetch_o: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH_O")),
             gemv_balance: AtomicBool::new(std::env::var("VLA_GEMV_BALANCE").is_ok_and(|v| v == "1")),
             resident: Mutex::new(HashMap::new()),
             chain_bar,
@@ -440,6 +447,7 @@ impl Cuda {
         be.decode_chain.store(self.decode_chain.load(Ordering::Relaxed), Ordering::Relaxed);
         be.chain_qkv.store(self.chain_qkv.load(Ordering::Relaxed), Ordering::Relaxed);
         be.chain_prefetch.store(self.chain_prefetch.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.chain_prefetch_o.store(self.chain_prefetch_o.load(Ordering::Relaxed), Ordering::Relaxed);
         be.gemv_balance.store(self.gemv_balance.load(Ordering::Relaxed), Ordering::Relaxed);
         be.streams.store(self.streams.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
@@ -739,6 +747,17 @@ impl Cuda {
         128 * self.chain_prefetch.load(Ordering::Relaxed)
     }
 
+    /// Sets how much of each o row the decode chain pulls into L2 while the attention before it
+    /// still runs, in bytes (as [`Self::set_chain_prefetch`]; `VLA_CHAIN_PREFETCH_O`).
+    pub fn set_chain_prefetch_o(&self, bytes: usize) {
+        self.chain_prefetch_o.store(prefetch_lines(bytes), Ordering::Relaxed);
+    }
+
+    /// Bytes of each o row the decode chain prefetches (whole 128-byte lines).
+    pub fn chain_prefetch_o(&self) -> usize {
+        128 * self.chain_prefetch_o.load(Ordering::Relaxed)
+    }
+
     /// Whether [`Backend::rms_qkv_rope`] runs as one GEMV launch with the norm and the rotation
     /// folded in (`gemv3_r1_rn`): one row, whole heads, matrices as wide as the input.
     fn qkv_in_gemv(&self, rows: usize, dim: usize, norm: &CudaVector, ws: [&CudaMat; 3], rope: RopeSpec) -> bool {
@@ -805,6 +824,8 @@ impl Cuda {
             bar: ptr(&self.chain_bar, &self.stream),
             pf_lines: i32::try_from(self.chain_prefetch.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
             balanced: i32::from(self.gemv_balance.load(Ordering::Relaxed)),
+            pf0_lines: i32::try_from(self.chain_prefetch_o.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
+            pad: 0,
         };
         Ok(Some((p, dim.max(f).div_ceil(8))))
     }

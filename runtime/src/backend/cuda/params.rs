@@ -120,6 +120,9 @@ pub struct ChainParams {
     pub pf_lines: i32,
     /// 1: the balanced task order (`gemv_task0` in `gemv.cu`).
     pub balanced: i32,
+    /// 128-byte lines of each o row pulled into L2 while the attention before still runs.
+    pub pf0_lines: i32,
+    pub pad: i32,
 }
 
 /// `gemv_chain_qkv_r1`: the chain, then the next layer's RMSNorm + q|k|v + RoPE after a fourth
@@ -384,8 +387,8 @@ mod tests {
         assert_eq!(size_of::<ToBf16Params>(), 32);
         assert_eq!(size_of::<GemvParams>(), 96);
         assert_eq!(size_of::<Gemv3Params>(), 328);
-        assert_eq!(size_of::<ChainParams>(), 304);
-        assert_eq!(size_of::<ChainQkvParams>(), 632);
+        assert_eq!(size_of::<ChainParams>(), 312);
+        assert_eq!(size_of::<ChainQkvParams>(), 640);
         assert_eq!(size_of::<AttnParams>(), 112);
         assert_eq!(size_of::<NormParams>(), 48);
         assert_eq!(size_of::<RopeParams>(), 56);
