@@ -963,6 +963,7 @@ fn decode_chain<B: Backend>(
                 head_dim: hd,
                 causal_offset: Some(pos),
                 scale: 1.0 / (hd as f32).sqrt(),
+                kv_ready: pos,
             };
             be.attention(q, Layout::rows(qw, 0), &l.kc, Layout::rows(kw, 0), &l.vc, Layout::rows(kw, 0), shape, o)
                 .unwrap();
@@ -1069,6 +1070,11 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     let early = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
     assert_bits(&early.0, &plain.0, "decode chain h, programmatic launches vs plain");
     assert_bits(&early.1, &plain.1, "decode chain KV cache, programmatic launches vs plain");
+    // The attention's cached rows loaded after its wait instead of before (`set_attn_early_kv`).
+    g.set_attn_early_kv(false);
+    let late = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
+    g.set_attn_early_kv(true);
+    assert_bits(&late.0, &plain.0, "decode chain h, programmatic launches, cached rows after the wait vs plain");
     let recorded = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
         assert!(g.graph_begin(0x0d0d).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
         decode_chain(&g, gl, gh, gs, pos0, steps, true);
@@ -1103,6 +1109,8 @@ fn check_attention(
         head_dim: hd,
         causal_offset: causal,
         scale,
+        // Half the keys as if cached earlier: the decode kernels load those before their wait.
+        kv_ready: kv_rows / 2,
     };
     let want_len = q_rows * qw;
     let mut want = vec![0.0; want_len];
@@ -1316,6 +1324,7 @@ fn prefill_attention_two_ways(g: &Cuda, rng: &mut Rng, set: &dyn Fn(bool)) -> [V
         head_dim: hd,
         causal_offset: Some(0),
         scale: 0.088,
+        kv_ready: 0,
     };
     [true, false].map(|on| {
         set(on);
@@ -1368,6 +1377,7 @@ fn attention_matches_cpu() {
         head_dim: hd,
         causal_offset: Some(kv - 1),
         scale: 0.088,
+        kv_ready: 0,
     };
     let (ql, kl, vl) = (Layout::rows(qw, 0), Layout::cols(0, w), Layout::cols(qw, w));
     let mut want = vec![0.0; qw];
@@ -1667,6 +1677,7 @@ fn attention_backward_matches_cpu() {
             head_dim: hd,
             causal_offset: causal,
             scale: 1.0 / (hd as f32).sqrt(),
+            kv_ready: 0,
         };
         let (q, k, v) = (rng.vec(nq * qw, 2.0), rng.vec(nk * kw, 2.0), rng.vec(nk * kw, 1.0));
         let dout = rng.vec(nq * qw, 1.0);
@@ -1987,6 +1998,7 @@ mod timing {
                         head_dim: hd,
                         causal_offset: Some(pos0),
                         scale: 1.0 / (hd as f32).sqrt(),
+                        kv_ready: pos0,
                     };
                     if parts & 2 != 0 {
                         g.attention(&q, qdense, &l.kc, qdense, &l.vc, qdense, shape, &mut o).unwrap();
@@ -2135,6 +2147,22 @@ mod timing {
             bal_name(bal_default),
             bal_name(!bal_default)
         ));
+        // The decode attention's cached rows loaded after its wait (VLA_ATTN_EARLY_KV=0) instead
+        // of before, while the q|k|v product still runs.
+        let ekv = g.attn_early_kv();
+        let when = |early: bool| if early { "before its wait" } else { "after its wait" };
+        g.set_attn_early_kv(!ekv);
+        let graph = record(g, 0x7b0d, &mut || {
+            g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
+            forward(1, t, &mut layers, &mut h, false);
+        });
+        let t_ekv = time_ms(g, 3, 20, &mut |_| replay(g, graph));
+        g.set_attn_early_kv(ekv);
+        line(format!(
+            "7B decode step (CUDA graph replay) by when the attention loads its cached rows: {} (this run's) {t_graph:.3} ms, {} {t_ekv:.3} ms",
+            when(ekv),
+            when(!ekv)
+        ));
         // How much of each o row the chain pulls into L2 while the attention still runs (bytes;
         // 16384 covers every row of a 4096-wide attention output).
         let pfo_default = g.chain_prefetch_o();
@@ -2226,6 +2254,13 @@ mod timing {
                 };
                 cells.push(format!("{part} {us:.1} µs{pct}"));
             }
+            g.set_attn_early_kv(!ekv);
+            let graph = record(g, 0x7c00 + 16 * ph as u64 + 8, &mut || {
+                forward_parts(1, t, &mut small, &mut h, false, false, 3)
+            });
+            let us = time_ms(g, 3, 20, &mut |_| replay(g, graph)) * 1e3 / 8.0;
+            g.set_attn_early_kv(ekv);
+            cells.push(format!("+ attention with its cached rows {} {us:.1} µs", when(!ekv)));
             line(format!("  {name} layer parts (graph, per layer): {}", cells.join("; ")));
             // The same layers' prefill (T rows from position 0), whole and in parts, against the
             // layer's GEMM FLOPs: where a narrow layer's prefill time goes.
@@ -2390,6 +2425,7 @@ mod timing {
                     head_dim: hd,
                     causal_offset: Some(0),
                     scale: 0.088,
+                    kv_ready: 0,
                 };
                 g.attention(
                     &q,
@@ -2417,6 +2453,7 @@ mod timing {
                     head_dim: 64,
                     causal_offset: None,
                     scale: 0.125,
+                    kv_ready: 0,
                 };
                 g.attention(
                     &qkv,
@@ -2543,6 +2580,7 @@ mod timing {
                 head_dim: hd,
                 causal_offset: Some(t),
                 scale: 0.088,
+                kv_ready: t,
             };
             g.attention(&q, Layout::rows(d, 0), &l.kc, Layout::rows(d, 0), &l.vc, Layout::rows(d, 0), shape, &mut ob)
                 .unwrap()

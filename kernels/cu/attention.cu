@@ -19,6 +19,8 @@ struct AttnParams {
     int causal, causal_off;  // causal: query row i sees keys 0 ..= causal_off + i
     int splits, chunk;
     float scale;
+    int kv_ready;  // warp decode kernels: key/value rows complete before the kernel before started
+    int pad;
 };
 
 template <int DPL>
@@ -636,10 +638,52 @@ VLA_DEVICE void ld_dpl(const float* p, float* v) {
 // in flight per lane, the chunk of 32 keys of a typical split in one round); the warps merge in
 // shared memory. O when splits = 1; else each split's unnormalized sum and (max, denominator),
 // merged into O by the head's last block (`ticket` set) or by attn_combine.
+// ld_dpl where `on`, into the same registers (which keep their value where not): a row loaded in
+// one of two passes then needs no second set of registers to choose from.
+template <int DPL>
+VLA_DEVICE void ld_dpl_if(bool on, const float* p, float* v) {
+    const unsigned o = on;
+    if (DPL == 4) {
+        asm volatile("{\n.reg .pred q;\nsetp.ne.u32 q, %4, 0;\n@q ld.global.nc.v4.f32 {%0, %1, %2, %3}, [%5];\n}\n"
+                     : "+f"(v[0]), "+f"(v[1]), "+f"(v[2]), "+f"(v[3])
+                     : "r"(o), "l"(p));
+    } else if (DPL == 2) {
+        asm volatile("{\n.reg .pred q;\nsetp.ne.u32 q, %2, 0;\n@q ld.global.nc.v2.f32 {%0, %1}, [%3];\n}\n"
+                     : "+f"(v[0]), "+f"(v[1])
+                     : "r"(o), "l"(p));
+    } else {
+#pragma unroll
+        for (int d = 0; d < DPL; ++d)
+            asm volatile("{\n.reg .pred q;\nsetp.ne.u32 q, %1, 0;\n@q ld.global.nc.f32 %0, [%2];\n}\n"
+                         : "+f"(v[d])
+                         : "r"(o), "l"(p + d));
+    }
+}
+
+// Rows j0 .. j0 + KU - 1 of K and V (lane l: its DPL dims) into kv and vv: the first pass (`early`)
+// zeros the rows from je on and loads those below `ready`, the second loads the rest below je.
+// (asm volatile: the first pass's loads stay ahead of the wait between the passes.)
+template <int DPL, int KU>
+VLA_DEVICE void attn_decode_rows(const AttnParams& p, int j0, int je, int ready, bool early, int kvh, int d0,
+                                 float (&kv)[KU][DPL], float (&vv)[KU][DPL]) {
+    constexpr int HD = DPL * 32;
+#pragma unroll
+    for (int u = 0; u < KU; ++u) {
+        const int j = j0 + u;
+        if (early && j >= je) {
+#pragma unroll
+            for (int d = 0; d < DPL; ++d) kv[u][d] = vv[u][d] = 0.0f;
+        }
+        const bool on = j < je && (early ? j < ready : j >= ready);
+        const size_t r = on ? (size_t)j : 0;  // no address past the rows is formed
+        ld_dpl_if<DPL>(on, p.K + r * p.ldk + kvh * HD + d0, kv[u]);
+        ld_dpl_if<DPL>(on, p.V + r * p.ldv + kvh * HD + d0, vv[u]);
+    }
+}
+
 template <int DPL>
 VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
     pdl_trigger();  // the output projection after it starts its weight prefetch
-    pdl_wait();     // launched programmatically on Hopper: q, k and v come from the kernel before
     constexpr int KU = 8, NW = 4, HD = DPL * 32;
     __shared__ float wm[NW], wl[NW];
     __shared__ float wacc[NW][HD];
@@ -649,22 +693,11 @@ VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
     const int jb = s * p.chunk, je = min(vis, jb + p.chunk);
     const int d0 = lane * DPL;
     float q[DPL], acc[DPL];
-    ld_dpl<DPL>(p.Q + h * HD + d0, q);
 #pragma unroll
     for (int d = 0; d < DPL; ++d) acc[d] = 0.0f;
     float m = -VLA_INF, l = 0.0f;
-    for (int j0 = jb + warp * KU; j0 < je; j0 += NW * KU) {
-        float kv[KU][DPL], vv[KU][DPL];
-#pragma unroll
-        for (int u = 0; u < KU; ++u) {
-            if (j0 + u < je) {
-                ld_dpl<DPL>(p.K + (size_t)(j0 + u) * p.ldk + kvh * HD + d0, kv[u]);
-                ld_dpl<DPL>(p.V + (size_t)(j0 + u) * p.ldv + kvh * HD + d0, vv[u]);
-            } else {
-#pragma unroll
-                for (int d = 0; d < DPL; ++d) kv[u][d] = vv[u][d] = 0.0f;
-            }
-        }
+    // One round: the online softmax over keys j0 .. j0 + KU - 1 (those below je).
+    auto round = [&](int j0, const float (&kv)[KU][DPL], const float (&vv)[KU][DPL]) {
         float sc[KU];
 #pragma unroll
         for (int u = 0; u < KU; ++u) {
@@ -693,6 +726,23 @@ VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
             }
         }
         m = mx;
+    };
+    // The first round's cached rows (complete before the kernel before, which is still writing
+    // q, k and v) load before the wait, so their memory latency overlaps that kernel's tail; q and
+    // the newer rows after it (launched programmatically on Hopper).
+    const int j1 = jb + warp * KU;
+    {
+        float kv[KU][DPL], vv[KU][DPL];
+        attn_decode_rows<DPL, KU>(p, j1, je, p.kv_ready, true, kvh, d0, kv, vv);
+        pdl_wait();
+        ld_dpl<DPL>(p.Q + h * HD + d0, q);
+        attn_decode_rows<DPL, KU>(p, j1, je, p.kv_ready, false, kvh, d0, kv, vv);
+        if (j1 < je) round(j1, kv, vv);
+    }
+    for (int j0 = j1 + NW * KU; j0 < je; j0 += NW * KU) {
+        float kv[KU][DPL], vv[KU][DPL];
+        attn_decode_rows<DPL, KU>(p, j0, je, je, true, kvh, d0, kv, vv);
+        round(j0, kv, vv);
     }
     if (lane == 0) {
         wm[warp] = m;
@@ -751,4 +801,4 @@ VLA_ATTN_DECODE_WARP(attn_decode_w128, 4)
 extern "C" __global__ void __launch_bounds__(128) attn_combine(AttnParams p) { attn_combine_head(p, blockIdx.x); }
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
-static_assert(sizeof(AttnParams) == 112, "AttnParams layout");
+static_assert(sizeof(AttnParams) == 120, "AttnParams layout");

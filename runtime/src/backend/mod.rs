@@ -27,6 +27,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_CHAIN_QKV",
     "VLA_CHAIN_PREFETCH",
     "VLA_CHAIN_PREFETCH_O",
+    "VLA_ATTN_EARLY_KV",
     "VLA_GEMV_BALANCE",
     "VLA_STREAMS",
     "VLA_ROPE_IN_GEMV",
@@ -101,6 +102,10 @@ pub struct AttentionShape {
     /// `Some(p)`: causal, query row `i` sits at position `p + i` and sees keys `0..=p + i`.
     pub causal_offset: Option<usize>,
     pub scale: f32,
+    /// Key/value rows already written before the current decode step began (its earlier
+    /// positions): a backend may read them while the work that computes this call's queries and
+    /// newest rows still runs. 0: none.
+    pub kv_ready: usize,
 }
 
 impl AttentionShape {
@@ -545,7 +550,16 @@ mod tests {
     use super::*;
 
     fn shape(num_heads: usize, num_kv_heads: usize) -> AttentionShape {
-        AttentionShape { q_rows: 1, kv_rows: 1, num_heads, num_kv_heads, head_dim: 8, causal_offset: None, scale: 1.0 }
+        AttentionShape {
+            q_rows: 1,
+            kv_rows: 1,
+            num_heads,
+            num_kv_heads,
+            head_dim: 8,
+            causal_offset: None,
+            scale: 1.0,
+            kv_ready: 0,
+        }
     }
 
     #[test]

@@ -273,6 +273,7 @@ impl<B: Backward> Llama<B> {
             head_dim: hd,
             causal_offset: Some(0),
             scale: 1.0 / (hd as f32).sqrt(),
+            kv_ready: 0,
         }
     }
 

@@ -303,6 +303,8 @@ impl<B: Backend> Llama<B> {
                 head_dim: hd,
                 causal_offset: Some(pos0),
                 scale: 1.0 / (hd as f32).sqrt(),
+                // The cache rows of earlier positions, written by earlier steps or the prefill.
+                kv_ready: pos0,
             };
             be.attention(
                 &st.q,

@@ -143,6 +143,7 @@ impl<B: Backend> Tower<B> {
             head_dim: hd,
             causal_offset: None,
             scale: 1.0 / (hd as f32).sqrt(),
+            kv_ready: 0,
         };
         for b in &self.blocks {
             let norm1 = (&b.norm1.0, &b.norm1.1, eps);

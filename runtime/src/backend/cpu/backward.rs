@@ -353,6 +353,7 @@ mod tests {
                 head_dim: hd,
                 causal_offset: causal,
                 scale: 0.7,
+                kv_ready: 0,
             };
             let (qw, kw) = (heads * hd, kvh * hd);
             let (q, k, v, dout) = (

@@ -659,6 +659,7 @@ mod tests {
             head_dim: hd,
             causal_offset: Some(p),
             scale: 0.3,
+            kv_ready: 0,
         };
         let (qw, kw) = (heads * hd, kv_heads * hd);
         be.attention(&q, Layout::rows(qw, 0), &k, Layout::rows(kw, 0), &v, Layout::rows(kw, 0), shape, &mut out)

@@ -176,6 +176,11 @@ pub struct Cuda {
     /// The same for the o rows, which the chain pulls in while the attention before it still runs
     /// (`VLA_CHAIN_PREFETCH_O` in bytes, default 1024, or [`Cuda::set_chain_prefetch_o`]).
     chain_prefetch_o: AtomicUsize,
+    /// The warp decode attention loads the key/value rows the caller marks ready
+    /// ([`AttentionShape::kv_ready`]) before it waits on the kernel before (`VLA_ATTN_EARLY_KV=0`,
+    /// or [`Cuda::set_attn_early_kv`]: after). Safe because every decode step starts with a plain
+    /// launch (the embedding), which waits until all work before it has finished.
+    attn_early_kv: AtomicBool,
     /// The balanced task order of the decode chain's phases and of the q|k|v GEMV (`gemv_task0`
     /// in `gemv.cu`: every block the same number of rows to within one, and the q|k|v grid a
     /// whole number of blocks per multiprocessor), with `VLA_GEMV_BALANCE=1` (or
@@ -404,6 +409,7 @@ impl Cuda {
             chain_qkv: AtomicBool::new(std::env::var("VLA_CHAIN_QKV").is_ok_and(|v| v == "1")),
             chain_prefetch: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH")),
             chain_prefetch_o: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH_O")),
+            attn_early_kv: AtomicBool::new(std::env::var("VLA_ATTN_EARLY_KV").map(|v| v != "0").unwrap_or(true)),
             gemv_balance: AtomicBool::new(std::env::var("VLA_GEMV_BALANCE").is_ok_and(|v| v == "1")),
             resident: Mutex::new(HashMap::new()),
             chain_bar,
@@ -449,6 +455,7 @@ impl Cuda {
         be.chain_prefetch.store(self.chain_prefetch.load(Ordering::Relaxed), Ordering::Relaxed);
         be.chain_prefetch_o.store(self.chain_prefetch_o.load(Ordering::Relaxed), Ordering::Relaxed);
         be.gemv_balance.store(self.gemv_balance.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.attn_early_kv.store(self.attn_early_kv.load(Ordering::Relaxed), Ordering::Relaxed);
         be.streams.store(self.streams.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
         *side = Some(s.clone());
@@ -711,6 +718,17 @@ impl Cuda {
     /// `VLA_GEMV_BALANCE=1`.
     pub fn set_gemv_balance(&self, on: bool) {
         self.gemv_balance.store(on, Ordering::Relaxed);
+    }
+
+    /// Turns the decode attention's early loads of the ready key/value rows on or off (the same
+    /// bits either way), for timing and testing both; on unless `VLA_ATTN_EARLY_KV=0`.
+    pub fn set_attn_early_kv(&self, on: bool) {
+        self.attn_early_kv.store(on, Ordering::Relaxed);
+    }
+
+    /// Whether the decode attention loads the ready key/value rows before its wait.
+    pub fn attn_early_kv(&self) -> bool {
+        self.attn_early_kv.load(Ordering::Relaxed)
     }
 
     /// Whether the decode chain and the q|k|v GEMV take the balanced task order.
@@ -2008,6 +2026,12 @@ impl Backend for Cuda {
             splits: 1,
             chunk: 0,
             scale: s.scale,
+            kv_ready: if self.attn_early_kv.load(Ordering::Relaxed) {
+                i32_of(s.kv_ready.min(s.kv_rows), "ready kv rows")?
+            } else {
+                0
+            },
+            pad: 0,
         };
         if s.q_rows == 1 {
             // Flash-decoding: split the visible keys so heads × splits fills the GPU.

@@ -159,6 +159,9 @@ pub struct AttnParams {
     pub splits: i32,
     pub chunk: i32,
     pub scale: f32,
+    /// Key/value rows the warp decode kernels may load before waiting on the kernel before.
+    pub kv_ready: i32,
+    pub pad: i32,
 }
 
 #[repr(C)]
@@ -389,7 +392,7 @@ mod tests {
         assert_eq!(size_of::<Gemv3Params>(), 328);
         assert_eq!(size_of::<ChainParams>(), 312);
         assert_eq!(size_of::<ChainQkvParams>(), 640);
-        assert_eq!(size_of::<AttnParams>(), 112);
+        assert_eq!(size_of::<AttnParams>(), 120);
         assert_eq!(size_of::<NormParams>(), 48);
         assert_eq!(size_of::<RopeParams>(), 56);
         assert_eq!(size_of::<BlockParams>(), 32);
