@@ -2067,9 +2067,19 @@ mod timing {
         let graph = record(g, 0x7b08, &mut || forward(t, 0, &mut layers, &mut h, false));
         let t_prefill_other = time_ms(g, 2, 10, &mut |_| replay(g, graph));
         g.set_streams(streams);
+        // And with the Hopper GEMM tiles launched plainly (or programmatically, the other way
+        // round from this run's VLA_PDL_GEMM).
+        let pdl_gemm = g.pdl_gemm();
+        g.set_pdl_gemm(!pdl_gemm);
+        let graph = record(g, 0x7b0e, &mut || forward(t, 0, &mut layers, &mut h, false));
+        let t_prefill_pdl = time_ms(g, 2, 10, &mut |_| replay(g, graph));
+        g.set_pdl_gemm(pdl_gemm);
+        let launched = |on: bool| if on { "programmatic" } else { "plain" };
         line(format!(
-            "7B prefill T={t} (CUDA graph replay, q|k|v on {streams} streams): {t_prefill_graph:.2} ms ({:.0} TFLOP/s); on {other} streams {t_prefill_other:.2} ms",
-            prefill_flops / t_prefill_graph / 1e9
+            "7B prefill T={t} (CUDA graph replay, q|k|v on {streams} streams): {t_prefill_graph:.2} ms ({:.0} TFLOP/s); on {other} streams {t_prefill_other:.2} ms; GEMM launches {} (this run's), {} {t_prefill_pdl:.2} ms",
+            prefill_flops / t_prefill_graph / 1e9,
+            launched(pdl_gemm),
+            launched(!pdl_gemm)
         ));
         let t_dec = time_ms(g, 3, 20, &mut |_| {
             g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
@@ -2279,6 +2289,13 @@ mod timing {
                 };
                 cells.push(format!("{part} {us:.1} µs{rate}"));
             }
+            g.set_pdl_gemm(!pdl_gemm);
+            let graph = record(g, 0x7d00 + 16 * ph as u64 + 8, &mut || {
+                forward_parts(t, 0, &mut small, &mut h, false, false, 7)
+            });
+            let us = time_ms(g, 2, 10, &mut |_| replay(g, graph)) * 1e3 / 8.0;
+            g.set_pdl_gemm(pdl_gemm);
+            cells.push(format!("whole with {} GEMM launches {us:.1} µs", launched(!pdl_gemm)));
             line(format!("  {name} prefill T={t} (graph, per layer): {}", cells.join("; ")));
         }
 

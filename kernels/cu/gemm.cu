@@ -208,6 +208,7 @@ struct ReduceParams {
 };
 
 extern "C" __global__ void __launch_bounds__(256) splitk_reduce(ReduceParams p) {
+    pdl_trigger();  // a Hopper GEMM after it sets up its stages meanwhile
     const long long total = (long long)p.M * p.N;
     for (long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x; i < total; i += (long long)gridDim.x * blockDim.x) {
         float s = 0.0f;
@@ -226,6 +227,7 @@ struct ToBf16Params {
 };
 
 extern "C" __global__ void __launch_bounds__(256) to_bf16(ToBf16Params p) {
+    pdl_trigger();  // the Hopper GEMM after it sets up its stages meanwhile
     const int per_row = p.ldd >> 3;
     const long long total = (long long)p.rows * per_row;
     for (long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x; i < total; i += (long long)gridDim.x * blockDim.x) {

@@ -197,6 +197,11 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
         asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
     }
     __syncthreads();
+    // Launched programmatically on Hopper (not in clusters): the launch and the setup above overlap
+    // the kernel before. Every global access (A, W, the epilogue's bias, residual and output) comes
+    // after the wait, so nothing here touches memory that kernel may still read or write.
+    pdl_trigger();
+    pdl_wait();
     // A cluster's blocks write each other's stages and barriers: all initialized first.
     if constexpr (CM > 1) cluster_sync();
 

@@ -26,7 +26,7 @@ VLA_DEVICE void zero_pad_row(const NormParams& p, bool b16) {
 
 template <bool B16>
 VLA_DEVICE void rms_norm_body(const NormParams& p) {
-    pdl_trigger();  // the decode products after it start their weight prefetch
+    pdl_trigger();  // the decode products (and Hopper GEMMs) after it start their prologue
     __shared__ float red[32];
     const float* x = p.X + (size_t)blockIdx.x * p.dim;
     float ss = 0.0f;
@@ -39,6 +39,7 @@ VLA_DEVICE void rms_norm_body(const NormParams& p) {
 
 template <bool B16>
 VLA_DEVICE void layer_norm_body(const NormParams& p) {
+    pdl_trigger();  // the Hopper GEMM after it sets up its stages meanwhile
     __shared__ float red[32];
     const float* x = p.X + (size_t)blockIdx.x * p.dim;
     float s = 0.0f;

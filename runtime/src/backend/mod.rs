@@ -19,6 +19,7 @@ use crate::error::{Error, Result};
 /// README's performance section), so a benchmark can record the ones a run was made with.
 pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_PDL",
+    "VLA_PDL_GEMM",
     "VLA_GEMV_U8",
     "VLA_GEMM_CLUSTER",
     "VLA_ATTN_SPLIT",

@@ -142,6 +142,10 @@ pub struct Cuda {
     /// Decode products and attention launched programmatically on Hopper (`VLA_PDL=0`: plain
     /// launches). Run 10 (H100): graph decode step 5.34 ms against 5.44 ms plain.
     pdl: AtomicBool,
+    /// The Hopper GEMM tiles (`gemm_tma_*`, not the cluster ones) launched programmatically too,
+    /// so that each one's launch and stage setup overlap the kernel before (`VLA_PDL_GEMM=0`, or
+    /// [`Cuda::set_pdl_gemm`]: plain launches; `VLA_PDL=0` turns both off).
+    pdl_gemm: AtomicBool,
     /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4
     /// (`VLA_GEMV_U8=1`, or [`Cuda::set_gemv_u8`]); slower in run 10 (H100, PDL on: 5.46 ms per
     /// graph decode step, against 5.34 ms with 4 in flight), and with the decode chain no faster
@@ -394,6 +398,7 @@ impl Cuda {
             tune_out: Mutex::new(Scratch { live: tune_out, retired: Vec::new() }),
             attn_tickets,
             pdl: AtomicBool::new(std::env::var("VLA_PDL").map(|v| v != "0").unwrap_or(true)),
+            pdl_gemm: AtomicBool::new(std::env::var("VLA_PDL_GEMM").map(|v| v != "0").unwrap_or(true)),
             gemv_u8: AtomicBool::new(std::env::var("VLA_GEMV_U8").is_ok_and(|v| v == "1")),
             gemm_cluster: AtomicBool::new(std::env::var("VLA_GEMM_CLUSTER").is_ok_and(|v| v == "1")),
             attn_split: AtomicBool::new(std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1")),
@@ -447,6 +452,7 @@ impl Cuda {
         be.gemm_force.store(self.gemm_force.load(Ordering::Relaxed), Ordering::Relaxed);
         be.gemv_u8.store(self.gemv_u8.load(Ordering::Relaxed), Ordering::Relaxed);
         be.pdl.store(self.pdl.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.pdl_gemm.store(self.pdl_gemm.load(Ordering::Relaxed), Ordering::Relaxed);
         be.gemm_cluster.store(self.gemm_cluster.load(Ordering::Relaxed), Ordering::Relaxed);
         be.attn_split.store(self.attn_split.load(Ordering::Relaxed), Ordering::Relaxed);
         be.attn_two_groups.store(self.attn_two_groups.load(Ordering::Relaxed), Ordering::Relaxed);
@@ -1215,6 +1221,17 @@ impl Cuda {
         self.attn_two_groups.store(two, Ordering::Relaxed);
     }
 
+    /// Turns programmatic launch of the Hopper GEMM tiles on or off (with [`Self::set_pdl`] on),
+    /// for timing and testing both; on unless `VLA_PDL_GEMM=0`.
+    pub fn set_pdl_gemm(&self, on: bool) {
+        self.pdl_gemm.store(on, Ordering::Relaxed);
+    }
+
+    /// Whether the Hopper GEMM tiles launch programmatically (with [`Self::set_pdl`] on).
+    pub fn pdl_gemm(&self) -> bool {
+        self.pdl_gemm.load(Ordering::Relaxed)
+    }
+
     /// Turns programmatic dependent launch of the decode kernels on or off (Hopper; elsewhere
     /// they always launch plainly), for timing and testing both; the default is on unless `VLA_PDL=0`.
     pub fn set_pdl(&self, on: bool) {
@@ -1576,6 +1593,8 @@ impl Cuda {
             };
             if tile.cluster > 1 {
                 self.launch_cluster(name, grid, tile.threads(), tile.smem(), tile.cluster as u32, tp)?;
+            } else if self.info.sm90a && self.pdl.load(Ordering::Relaxed) && self.pdl_gemm.load(Ordering::Relaxed) {
+                self.launch_with(name, grid, tile.threads(), tile.smem(), tp, &[pdl_attribute()])?;
             } else {
                 self.launch(name, grid, tile.threads(), tile.smem(), tp)?;
             }
