@@ -661,7 +661,7 @@ VLA_DEVICE void ld_dpl_if(bool on, const float* p, float* v) {
 }
 
 // Rows j0 .. j0 + KU - 1 of K and V (lane l: its DPL dims) into kv and vv: the first pass (`early`)
-// zeros the rows from je on and loads those below `ready`, the second loads the rest below je.
+// zeros every row and loads those below `ready` (and je), the second loads the rest below je.
 // (asm volatile: the first pass's loads stay ahead of the wait between the passes.)
 template <int DPL, int KU>
 VLA_DEVICE void attn_decode_rows(const AttnParams& p, int j0, int je, int ready, bool early, int kvh, int d0,
@@ -670,7 +670,7 @@ VLA_DEVICE void attn_decode_rows(const AttnParams& p, int j0, int je, int ready,
 #pragma unroll
     for (int u = 0; u < KU; ++u) {
         const int j = j0 + u;
-        if (early && j >= je) {
+        if (early) {
 #pragma unroll
             for (int d = 0; d < DPL; ++d) kv[u][d] = vv[u][d] = 0.0f;
         }
