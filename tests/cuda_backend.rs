@@ -322,6 +322,56 @@ fn every_gemm_tile_matches_cpu() {
     assert!(g.force_gemm_tile(Some("gemm_1x1")).is_err());
 }
 
+/// The prefill's o + MLP (`attn_out_mlp` on more rows than the GEMV takes): the gate|up product
+/// hands the SwiGLU activations to down as its bf16 operand (`set_mlp_handoff`), and must give the
+/// bits of the two-step path (f32 activations into `mlp`, then the conversion) on every tile, the
+/// padding columns of a ragged width included (f = 84: 4 columns past it in the operand), and stay
+/// close to the CPU. `mlp` stays unwritten then. A backend of its own (forced tiles).
+#[test]
+fn prefill_mlp_handoff_matches_two_steps_and_cpu() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let cpu = Cpu;
+    let mut rng = Rng::new(37);
+    for &(rows, dim, qw, f) in &[(37usize, 96usize, 64usize, 84usize), (280, 256, 128, 200)] {
+        let attn = rng.vec(rows * qw, 1.0);
+        let h0: Vec<f32> = rng.vec(rows * dim, 2.0).iter().map(|v| v + 0.25).collect();
+        let nw = rng.vec(dim, 1.0);
+        let shapes = [(dim, qw), (f, dim), (f, dim), (dim, f)];
+        let ws: Vec<Vec<f32>> = shapes.iter().map(|&(r, c)| rng.vec_bf16(r * c, 1.0 / (c as f32).sqrt())).collect();
+        let wc: Vec<_> = ws.iter().zip(shapes).map(|(w, (r, c))| cpu.matrix_from_f32(w, r, c).unwrap()).collect();
+        let wg: Vec<_> = ws.iter().zip(shapes).map(|(w, (r, c))| g.matrix_from_f32(w, r, c).unwrap()).collect();
+        let what = format!("prefill o + MLP rows {rows} dim {dim} f {f}");
+
+        let mut want = h0.clone();
+        let (mut normed, mut mlp) = (vec![0.0; rows * dim], vec![0.0; rows * f]);
+        let nc = cpu.vector(&nw).unwrap();
+        let mats = [&wc[1], &wc[2], &wc[3]];
+        cpu.attn_out_mlp(&attn, rows, (qw, dim, f), &wc[0], (&nc, 1e-5), &mut normed, mats, &mut mlp, &mut want)
+            .unwrap();
+
+        let (ag, ng) = (upload(&g, &attn), g.vector(&nw).unwrap());
+        let run = |handoff: bool| -> (Vec<f32>, Vec<f32>) {
+            g.set_mlp_handoff(handoff);
+            let mut hg = upload(&g, &h0);
+            let (mut normed, mut mlp) = (poisoned(&g, rows * dim), poisoned(&g, rows * f));
+            let mats = [&wg[1], &wg[2], &wg[3]];
+            g.attn_out_mlp(&ag, rows, (qw, dim, f), &wg[0], (&ng, 1e-5), &mut normed, mats, &mut mlp, &mut hg).unwrap();
+            (g.read(&hg, 0, rows * dim).unwrap(), g.read(&mlp, 0, rows * f).unwrap())
+        };
+        for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.cluster == 1) {
+            g.force_gemm_tile(Some(tile.plain)).unwrap();
+            let (two, _) = run(false);
+            let (one, mlp) = run(true);
+            assert_bits(&one, &two, &format!("{what}, tile {}: bf16 hand-off vs two steps", tile.plain));
+            assert!(mlp.iter().all(|v| v.is_nan()), "{what}: the hand-off wrote mlp");
+        }
+        g.force_gemm_tile(None).unwrap();
+        let (one, _) = run(true);
+        assert_close(&one, &want, 1e-2, &format!("{what}: bf16 hand-off vs CPU"));
+    }
+}
+
 /// The cluster tiles (Hopper; elsewhere forcing one falls back to an mma.sync tile): each block
 /// of a cluster loads a share of every weight box and the copy engine multicasts it. Row counts
 /// that leave whole blocks of a cluster past M (17, 300 with clusters of 2), ragged N and K (the
@@ -2075,11 +2125,21 @@ mod timing {
         let t_prefill_pdl = time_ms(g, 2, 10, &mut |_| replay(g, graph));
         g.set_pdl_gemm(pdl_gemm);
         let launched = |on: bool| if on { "programmatic" } else { "plain" };
+        // And the MLP's activations through f32 and a conversion pass (or straight to bf16, the
+        // other way round from this run's VLA_MLP_HANDOFF).
+        let handoff = g.mlp_handoff();
+        g.set_mlp_handoff(!handoff);
+        let graph = record(g, 0x7b0f, &mut || forward(t, 0, &mut layers, &mut h, false));
+        let t_prefill_handoff = time_ms(g, 2, 10, &mut |_| replay(g, graph));
+        g.set_mlp_handoff(handoff);
+        let handed = |on: bool| if on { "bf16 from the gate|up epilogue" } else { "f32, then converted" };
         line(format!(
-            "7B prefill T={t} (CUDA graph replay, q|k|v on {streams} streams): {t_prefill_graph:.2} ms ({:.0} TFLOP/s); on {other} streams {t_prefill_other:.2} ms; GEMM launches {} (this run's), {} {t_prefill_pdl:.2} ms",
+            "7B prefill T={t} (CUDA graph replay, q|k|v on {streams} streams): {t_prefill_graph:.2} ms ({:.0} TFLOP/s); on {other} streams {t_prefill_other:.2} ms; GEMM launches {} (this run's), {} {t_prefill_pdl:.2} ms; MLP activations {} (this run's), {} {t_prefill_handoff:.2} ms",
             prefill_flops / t_prefill_graph / 1e9,
             launched(pdl_gemm),
-            launched(!pdl_gemm)
+            launched(!pdl_gemm),
+            handed(handoff),
+            handed(!handoff)
         ));
         let t_dec = time_ms(g, 3, 20, &mut |_| {
             g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();

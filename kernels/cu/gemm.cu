@@ -16,7 +16,8 @@ struct GemmParams {
     Epilogue ep;
     int M, N, K, lda, ldw, ldc;
     int k_split;       // K range of one split (a multiple of 64, the K tile)
-    int pad;
+    int c_bf16;        // DUAL: C holds bf16 rows of ldc (the next product's A operand, as to_bf16
+                       // leaves it: rounded alike, columns N .. ldc zero)
 };
 
 // Writes a thread's accumulators (the m16n8 fragment layout, which mma.sync and wgmma share):
@@ -36,8 +37,18 @@ VLA_DEVICE void gemm_store(const GemmParams& p, float (&acc)[MI][NI][4], int row
             for (int j = 0; j < NI; ++j) {
                 if (DUAL) {
                     if (j & 1) continue;
-                    float* crow = p.C + (size_t)row * p.ldc;
                     const int col = n0 + ((cb + j * 8) >> 4) * 8 + 2 * t;
+                    if (p.c_bf16) {
+                        // The tiles cover N rounded up to 8 columns, so they write the padding too.
+                        bf16_t* crow = reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc;
+#pragma unroll
+                        for (int e = 0; e < 2; ++e) {
+                            if (col + e < p.N) crow[col + e] = f32_to_bf16(silu(acc[i][j][2 * h + e]) * acc[i][j + 1][2 * h + e]);
+                            else if (col + e < p.ldc) crow[col + e] = 0;
+                        }
+                        continue;
+                    }
+                    float* crow = p.C + (size_t)row * p.ldc;
 #pragma unroll
                     for (int e = 0; e < 2; ++e) {
                         if (col + e < p.N) crow[col + e] = silu(acc[i][j][2 * h + e]) * acc[i][j + 1][2 * h + e];

@@ -20,6 +20,7 @@ use crate::error::{Error, Result};
 pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_PDL",
     "VLA_PDL_GEMM",
+    "VLA_MLP_HANDOFF",
     "VLA_GEMV_U8",
     "VLA_GEMM_CLUSTER",
     "VLA_ATTN_SPLIT",
@@ -295,7 +296,8 @@ pub trait Backend {
     /// The rest of a decoder layer after its attention, on dense rows: `h += attn·Oᵀ` (attn `qw`
     /// wide, h `dim` wide), then `h += (SiLU(n·Gᵀ) ⊙ (n·Uᵀ))·Dᵀ` with `n` the RMSNorm of the new
     /// `h` (into `normed`) and the SwiGLU activations (`f` wide) into `mlp`. A backend may run it
-    /// as one launch (CUDA, one row: the decode chain), leaving `normed` unwritten.
+    /// as one launch (CUDA, one row: the decode chain), leaving `normed` unwritten, or keep the
+    /// activations in a scratch of its own (CUDA, prefill rows), leaving `mlp` unwritten.
     #[allow(clippy::too_many_arguments)]
     fn attn_out_mlp(
         &self,

@@ -123,6 +123,9 @@ pub struct Cuda {
     scratch: Mutex<Scratch<f32>>,
     /// bf16 copy of a GEMM's activation operand (rows × K padded to 8), and split-K partial sums.
     a16: Mutex<Scratch<u16>>,
+    /// The prefill's SwiGLU activations as the down product's bf16 operand
+    /// ([`Cuda::mlp_rows`]).
+    act16: Mutex<Scratch<u16>>,
     partial: Mutex<Scratch<f32>>,
     /// Recorded decode graphs by key, most recent last.
     graphs: Mutex<Vec<(u64, Graph)>>,
@@ -146,6 +149,10 @@ pub struct Cuda {
     /// so that each one's launch and stage setup overlap the kernel before (`VLA_PDL_GEMM=0`, or
     /// [`Cuda::set_pdl_gemm`]: plain launches; `VLA_PDL=0` turns both off).
     pdl_gemm: AtomicBool,
+    /// The prefill's gate|up product writes the SwiGLU activations as the down product's bf16
+    /// operand ([`Cuda::mlp_rows`]; `VLA_MLP_HANDOFF=0`, or [`Cuda::set_mlp_handoff`]: into `mlp`
+    /// in f32, then a conversion pass).
+    mlp_handoff: AtomicBool,
     /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4
     /// (`VLA_GEMV_U8=1`, or [`Cuda::set_gemv_u8`]); slower in run 10 (H100, PDL on: 5.46 ms per
     /// graph decode step, against 5.34 ms with 4 in flight), and with the decode chain no faster
@@ -372,6 +379,7 @@ impl Cuda {
             .alloc_zeros::<f32>(SCRATCH_FLOATS)
             .map_err(|e| err(format!("allocating attention scratch: {e}")))?;
         let a16 = o.stream.alloc_zeros::<u16>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
+        let act16 = o.stream.alloc_zeros::<u16>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
         let partial = o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
         let tune_out =
             o.stream.alloc_zeros::<f32>(1 << 16).map_err(|e| err(format!("allocating GEMM scratch: {e}")))?;
@@ -389,6 +397,7 @@ impl Cuda {
             err_flag,
             scratch: Mutex::new(Scratch { live, retired: Vec::new() }),
             a16: Mutex::new(Scratch { live: a16, retired: Vec::new() }),
+            act16: Mutex::new(Scratch { live: act16, retired: Vec::new() }),
             partial: Mutex::new(Scratch { live: partial, retired: Vec::new() }),
             graphs: Mutex::new(Vec::new()),
             capturing: AtomicBool::new(false),
@@ -399,6 +408,7 @@ impl Cuda {
             attn_tickets,
             pdl: AtomicBool::new(std::env::var("VLA_PDL").map(|v| v != "0").unwrap_or(true)),
             pdl_gemm: AtomicBool::new(std::env::var("VLA_PDL_GEMM").map(|v| v != "0").unwrap_or(true)),
+            mlp_handoff: AtomicBool::new(std::env::var("VLA_MLP_HANDOFF").map(|v| v != "0").unwrap_or(true)),
             gemv_u8: AtomicBool::new(std::env::var("VLA_GEMV_U8").is_ok_and(|v| v == "1")),
             gemm_cluster: AtomicBool::new(std::env::var("VLA_GEMM_CLUSTER").is_ok_and(|v| v == "1")),
             attn_split: AtomicBool::new(std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1")),
@@ -453,6 +463,7 @@ impl Cuda {
         be.gemv_u8.store(self.gemv_u8.load(Ordering::Relaxed), Ordering::Relaxed);
         be.pdl.store(self.pdl.load(Ordering::Relaxed), Ordering::Relaxed);
         be.pdl_gemm.store(self.pdl_gemm.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.mlp_handoff.store(self.mlp_handoff.load(Ordering::Relaxed), Ordering::Relaxed);
         be.gemm_cluster.store(self.gemm_cluster.load(Ordering::Relaxed), Ordering::Relaxed);
         be.attn_split.store(self.attn_split.load(Ordering::Relaxed), Ordering::Relaxed);
         be.attn_two_groups.store(self.attn_two_groups.load(Ordering::Relaxed), Ordering::Relaxed);
@@ -1227,6 +1238,17 @@ impl Cuda {
         self.pdl_gemm.store(on, Ordering::Relaxed);
     }
 
+    /// Turns the prefill MLP's bf16 hand-off ([`Self::mlp_rows`]) on or off (the same bits either
+    /// way), for timing and testing both; on unless `VLA_MLP_HANDOFF=0`.
+    pub fn set_mlp_handoff(&self, on: bool) {
+        self.mlp_handoff.store(on, Ordering::Relaxed);
+    }
+
+    /// Whether the prefill's gate|up product hands its activations to down in bf16.
+    pub fn mlp_handoff(&self) -> bool {
+        self.mlp_handoff.load(Ordering::Relaxed)
+    }
+
     /// Whether the Hopper GEMM tiles launch programmatically (with [`Self::set_pdl`] on).
     pub fn pdl_gemm(&self) -> bool {
         self.pdl_gemm.load(Ordering::Relaxed)
@@ -1500,15 +1522,81 @@ impl Cuda {
         out: u64,
         ldo: usize,
     ) -> Result<()> {
+        self.gemm_a16_into(a16, lda, rows, w, w2, ep, out, ldo, false)
+    }
+
+    /// The MLP of `rows` dense rows (more than the GEMV takes): `h += (SiLU(n·Gᵀ) ⊙ (n·Uᵀ))·Dᵀ`,
+    /// `n` the RMSNorm of `h`. The gate|up product's epilogue writes the activations as the down
+    /// product's bf16 operand, rounded as [`Self::to_a16`] rounds them (so the bits of the two-step
+    /// path), instead of f32 rows that a conversion pass reads again: one launch and, at the 7B
+    /// prefill's 280 rows, about 25 MB of traffic fewer per layer.
+    fn mlp_rows(
+        &self,
+        h: &mut CudaBuf,
+        rows: usize,
+        dim: usize,
+        norm: (&CudaVector, f32),
+        [gate, up, down]: [&CudaMat; 3],
+    ) -> Result<()> {
+        let f = gate.rows;
+        let shapes = (gate.cols, up.rows, up.cols, down.rows, down.cols) == (dim, f, dim, dim, f);
+        if !shapes || f == 0 {
+            return Err(err(format!(
+                "mlp: gate {}×{}, up {}×{}, down {}×{} do not fit a {dim}-wide layer",
+                gate.rows, gate.cols, up.rows, up.cols, down.rows, down.cols
+            )));
+        }
+        check(h.len, rows * dim, "mlp hidden state")?;
+        check(norm.0.len, dim, "mlp norm weight")?;
+        let (a16, lda) = self.norm_to_a16(h, rows, dim, norm.0, None, norm.1)?;
+        let ld16 = a16_stride(f);
+        let act = self.grow(&self.act16, rows * ld16, "SwiGLU activation scratch")?;
+        self.gemm_a16_into(a16, lda, rows, gate, Some(up), Epilogue::default(), act, ld16, true)?;
+        let residual = self.epilogue(None, None, Activation::None, true);
+        self.gemm_a16(act, ld16, rows, down, None, residual, ptr(&h.data, &self.stream), dim)
+    }
+
+    /// [`Self::gemm_a16`]; with `c_bf16` (dual products only) `out` takes bf16 rows of `ldo`, the
+    /// next product's operand as [`Self::to_a16`] leaves it.
+    #[allow(clippy::too_many_arguments)]
+    fn gemm_a16_into(
+        &self,
+        a16: u64,
+        lda: usize,
+        rows: usize,
+        w: &CudaMat,
+        w2: Option<&CudaMat>,
+        ep: Epilogue,
+        out: u64,
+        ldo: usize,
+        c_bf16: bool,
+    ) -> Result<()> {
         let (n, k) = (w.rows, w.cols);
         let dual = w2.is_some();
+        if c_bf16 && (!dual || ldo != a16_stride(n)) {
+            return Err(err("GEMM: bf16 output only from the dual product, rows padded to 8"));
+        }
         let w2p = w2.map(|m| ptr(&m.data, &self.stream)).unwrap_or(0);
         let wp = ptr(&w.data, &self.stream);
         let (ti, splits) = self.choose_gemm(rows, n, k, dual, &mut |ti, splits| {
             let tune = self.grow(&self.tune_out, rows * n, "GEMM tuning output")?;
-            self.launch_gemm(ti, splits, a16, lda, wp, w.ld, w2p, tune, n, Epilogue::default(), rows, n, k, dual)
+            self.launch_gemm(
+                ti,
+                splits,
+                a16,
+                lda,
+                wp,
+                w.ld,
+                w2p,
+                (tune, n, false),
+                Epilogue::default(),
+                rows,
+                n,
+                k,
+                dual,
+            )
         })?;
-        self.launch_gemm(ti, splits, a16, lda, wp, w.ld, w2p, out, ldo, ep, rows, n, k, dual)
+        self.launch_gemm(ti, splits, a16, lda, wp, w.ld, w2p, (out, ldo, c_bf16), ep, rows, n, k, dual)
     }
 
     /// One tensor-core product on tile `ti` with `splits` K ranges (bf16 activations at `a16`, row
@@ -1523,8 +1611,7 @@ impl Cuda {
         wp: u64,
         ldw: usize,
         w2p: u64,
-        out: u64,
-        ldo: usize,
+        (out, ldo, c_bf16): (u64, usize, bool),
         ep: Epilogue,
         rows: usize,
         n: usize,
@@ -1571,7 +1658,7 @@ impl Cuda {
             ldw: i32_of(ldw, "weight stride")?,
             ldc: ldy,
             k_split: i32_of(k_split.max(tiles::K_TILE), "K split")?,
-            pad: 0,
+            c_bf16: i32::from(c_bf16),
         };
         if tile.tma {
             let (w_box, w_last) = (tile.w_box_rows(dual), tile.w_box_rows_last(dual));
@@ -1861,6 +1948,21 @@ impl Backend for Cuda {
     ) -> Result<()> {
         match self.chain_params(attn, rows, (qw, dim, f), o, norm, [gate, up, down], mlp, h)? {
             Some((p, widest)) => self.launch_chain("gemv_chain_r1", widest, p),
+            None if rows > GEMV_MAX_ROWS && self.mlp_handoff.load(Ordering::Relaxed) => {
+                self.linear(
+                    attn,
+                    Layout::rows(qw, 0),
+                    rows,
+                    o,
+                    None,
+                    Activation::None,
+                    None,
+                    true,
+                    h,
+                    Layout::rows(dim, 0),
+                )?;
+                self.mlp_rows(h, rows, dim, norm, [gate, up, down])
+            }
             None => super::attn_out_mlp_each(self, attn, rows, (qw, dim, f), o, norm, normed, [gate, up, down], mlp, h),
         }
     }

@@ -28,7 +28,8 @@ pub struct GemmParams {
     pub ldw: i32,
     pub ldc: i32,
     pub k_split: i32,
-    pub pad: i32,
+    /// The dual product stores bf16 rows of `ldc` (the next product's operand), padding zeroed.
+    pub c_bf16: i32,
 }
 
 /// `TmaGemmParams` of `gemm_sm90.cu`: the tensor maps (opaque `CUtensorMap`s, 128-byte aligned)
