@@ -16,7 +16,7 @@ const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/device-sessio
 const VARIANTS_SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/device-variants.sh");
 
 /// Every stub logs its name, its arguments and the knobs it saw.
-const LOG_LINE: &str = r##"echo "$(basename "$0") $* | PDL=${VLA_PDL-} CHAIN=${VLA_DECODE_CHAIN-} U8=${VLA_GEMV_U8-} CLUSTER=${VLA_GEMM_CLUSTER-} SPLIT=${VLA_ATTN_SPLIT-} ROPE=${VLA_ROPE_IN_GEMV-} STREAMS=${VLA_STREAMS-} BAL=${VLA_GEMV_BALANCE-} EKV=${VLA_ATTN_EARLY_KV-} PG=${VLA_PDL_GEMM-}" >> "$STUB_LOG""##;
+const LOG_LINE: &str = r##"echo "$(basename "$0") $* | PDL=${VLA_PDL-} CHAIN=${VLA_DECODE_CHAIN-} U8=${VLA_GEMV_U8-} CLUSTER=${VLA_GEMM_CLUSTER-} SPLIT=${VLA_ATTN_SPLIT-} ROPE=${VLA_ROPE_IN_GEMV-} STREAMS=${VLA_STREAMS-} BAL=${VLA_GEMV_BALANCE-} EKV=${VLA_ATTN_EARLY_KV-} PG=${VLA_PDL_GEMM-} HO=${VLA_MLP_HANDOFF-}" >> "$STUB_LOG""##;
 
 /// The GPU test binary: the cluster test run apart (`STUB_CLUSTER_RC`), the 7B timing (graph step
 /// `STUB_MS_<pdl><chain>` ms, prefill attention `STUB_ATTN_ONE` / `STUB_ATTN_SPLIT` /
@@ -47,7 +47,7 @@ case " $* " in
     [ -n "${VLA_BENCH_OUT:-}" ] && echo "# 7B timing" > "$VLA_BENCH_OUT"
     exit 0 ;;
 esac
-for t in fork_join_matches_cpu_eager_and_recorded rms_qkv_rope_matches_cpu pdl_decode_chain_matches_plain_and_cpu attention_split_matches_cpu attention_groups_match_cpu attention_matches_cpu linear3_on_three_streams_eager_and_recorded_matches_cpu every_gemm_tile_matches_cpu cuda_policy_matches_cpu_dense cuda_policy_matches_cpu_pruned; do
+for t in fork_join_matches_cpu_eager_and_recorded rms_qkv_rope_matches_cpu pdl_decode_chain_matches_plain_and_cpu attention_split_matches_cpu attention_groups_match_cpu attention_matches_cpu linear3_on_three_streams_eager_and_recorded_matches_cpu every_gemm_tile_matches_cpu cuda_policy_matches_cpu_dense cuda_policy_matches_cpu_pruned prefill_mlp_handoff_matches_two_steps_and_cpu; do
   [[ " $* " == *" --skip $t "* ]] || one $t
 done
 echo "test result: ok. 3 passed; 0 failed"
@@ -148,6 +148,7 @@ fn run_script(script: &str, name: &str, env: &[(&str, &str)]) -> Session {
         "VLA_GEMV_BALANCE",
         "VLA_ATTN_EARLY_KV",
         "VLA_PDL_GEMM",
+        "VLA_MLP_HANDOFF",
         "PHASES",
         "PEER_MODES",
         "PEER_VARIANTS",
@@ -192,7 +193,7 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     s.assert_summary("cluster tiles rc 0");
     s.assert_summary("decode chain test rc 0");
     s.assert_summary(
-        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=3 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=1 VLA_PDL_GEMM=1 (PDL variants skipped: 0; chain: 1)",
+        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=3 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=1 VLA_PDL_GEMM=1 VLA_MLP_HANDOFF=1 (PDL variants skipped: 0; chain: 1)",
     );
     s.assert_summary("fastest: VLA_PDL=1 VLA_DECODE_CHAIN=0 (5.10 ms per graph step)");
     // The first timing (PDL and chain on) found the balanced order no slower on the 7B step and
@@ -216,7 +217,7 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     assert!(tables[0].starts_with("vla-bench table3 --device cuda:0") && tables[1].starts_with("vla-bench table4"));
     assert!(tables[2].starts_with("vla-bench table3") && tables[2].contains("t3-floor8.json"), "{}", tables[2]);
     for t in &tables {
-        assert!(t.ends_with("| PDL=1 CHAIN=0 U8= CLUSTER= SPLIT=1 ROPE= STREAMS= BAL=1 EKV= PG="), "{t}");
+        assert!(t.ends_with("| PDL=1 CHAIN=0 U8= CLUSTER= SPLIT=1 ROPE= STREAMS= BAL=1 EKV= PG= HO="), "{t}");
     }
     // The peer with both modes while time allows, then memcheck over the cluster tiles too (they
     // passed).
@@ -261,7 +262,7 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
     s.assert_summary("cluster tiles rc 101");
     s.assert_summary("decode chain test rc 101");
     s.assert_summary(
-        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=3 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=0 VLA_PDL_GEMM=0 (PDL variants skipped: 1; chain: 0)",
+        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=3 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=0 VLA_PDL_GEMM=0 VLA_MLP_HANDOFF=0 (PDL variants skipped: 1; chain: 0)",
     );
     // Faster, but its tests (the q|k|v GEMV's and the chain's) panicked.
     s.assert_summary("-> VLA_GEMV_BALANCE=0");
@@ -281,7 +282,7 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
         "{tests:#?}"
     );
     for t in s.calls_of("vla-bench") {
-        assert!(t.ends_with("| PDL=0 CHAIN=0 U8= CLUSTER= SPLIT= ROPE=0 STREAMS= BAL= EKV=0 PG=0"), "{t}");
+        assert!(t.ends_with("| PDL=0 CHAIN=0 U8= CLUSTER= SPLIT= ROPE=0 STREAMS= BAL= EKV=0 PG=0 HO=0"), "{t}");
     }
     let mc = s.calls_of("compute-sanitizer");
     assert!(mc.len() == 1 && mc[0].contains("--skip cluster_gemm_tiles_match_cpu"), "{mc:#?}");
@@ -309,7 +310,7 @@ fn a_second_call_runs_only_its_phases_with_the_knobs_given() {
     assert_eq!(tables.len(), 1, "{tables:#?}");
     assert!(
         tables[0].starts_with("vla-bench table4")
-            && tables[0].ends_with("| PDL=1 CHAIN=0 U8=1 CLUSTER=1 SPLIT=1 ROPE= STREAMS= BAL= EKV= PG=")
+            && tables[0].ends_with("| PDL=1 CHAIN=0 U8=1 CLUSTER=1 SPLIT=1 ROPE= STREAMS= BAL= EKV= PG= HO=")
     );
     let peer = s.calls_of("python3");
     assert!(peer.len() == 1 && peer[0].contains("--modes static-compile "), "{peer:#?}");
