@@ -16,7 +16,7 @@ use half::bf16;
 use serde_json::Value;
 use vla_runtime::backend::backward::Backward;
 use vla_runtime::backend::cpu::Cpu;
-use vla_runtime::backend::cuda::{Cuda, CudaBuf};
+use vla_runtime::backend::cuda::{Cuda, CudaBuf, Switch};
 use vla_runtime::backend::{Activation, AttentionShape, Backend, Layout, NextQkv, RopeSpec};
 use vla_runtime::image::RgbImage;
 use vla_runtime::{Device, Policy};
@@ -323,7 +323,7 @@ fn every_gemm_tile_matches_cpu() {
 }
 
 /// The prefill's o + MLP (`attn_out_mlp` on more rows than the GEMV takes): the gate|up product
-/// hands the SwiGLU activations to down as its bf16 operand (`set_mlp_handoff`), and must give the
+/// hands the SwiGLU activations to down as its bf16 operand (`Switch::MlpHandoff`), and must give the
 /// bits of the two-step path (f32 activations into `mlp`, then the conversion) on every tile, the
 /// padding columns of a ragged width included (f = 84: 4 columns past it in the operand), and stay
 /// close to the CPU. `mlp` stays unwritten then. A backend of its own (forced tiles).
@@ -352,7 +352,7 @@ fn prefill_mlp_handoff_matches_two_steps_and_cpu() {
 
         let (ag, ng) = (upload(&g, &attn), g.vector(&nw).unwrap());
         let run = |handoff: bool| -> (Vec<f32>, Vec<f32>) {
-            g.set_mlp_handoff(handoff);
+            g.set_switch(Switch::MlpHandoff, handoff);
             let mut hg = upload(&g, &h0);
             let (mut normed, mut mlp) = (poisoned(&g, rows * dim), poisoned(&g, rows * f));
             let mats = [&wg[1], &wg[2], &wg[3]];
@@ -452,13 +452,13 @@ fn rms_fused_products_match_cpu() {
     }
 }
 
-/// The one-row GEMV with 8 chunks in flight per lane (`set_gemv_u8`): plain, three products,
+/// The one-row GEMV with 8 chunks in flight per lane (`Switch::GemvU8`): plain, three products,
 /// the norm folded in; row lengths of full rounds, a partial last round, and a ragged K.
 #[test]
 fn gemv_u8_variant_matches_cpu() {
     let g = gpu();
     let mut rng = Rng::new(33);
-    g.set_gemv_u8(true);
+    g.set_switch(Switch::GemvU8, true);
     for &(n, k) in &[(4096, 4096), (200, 344), (128, 11008), (96, 588), (72, 2056)] {
         check_linear(g, &mut rng, 1, n, k, false, Activation::None, false, false, false);
         check_linear(g, &mut rng, 1, n, k, true, Activation::None, true, true, false);
@@ -471,7 +471,7 @@ fn gemv_u8_variant_matches_cpu() {
     ] {
         check_rms_fused(g, &mut rng, 1, k, f, widths);
     }
-    g.set_gemv_u8(false);
+    g.set_switch(Switch::GemvU8, false);
 }
 
 fn check_rms_fused(g: &Cuda, rng: &mut Rng, rows: usize, k: usize, f: usize, widths: [usize; 3]) {
@@ -704,7 +704,7 @@ fn rms_qkv_rope_matches_cpu() {
         (12, 128, 4, 4, 32, 0, false),
     ] {
         let what = format!("rms_qkv_rope rows {rows} K {k} heads {heads}/{kvh} hd {hd} pos {pos0} u8 {u8}");
-        g.set_gemv_u8(u8);
+        g.set_switch(Switch::GemvU8, u8);
         let (qw, kw) = (heads * hd, kvh * hd);
         let x: Vec<f32> = rng.vec(rows * k, 2.0).iter().map(|v| v + 0.25).collect();
         let nw = rng.vec(k, 1.0);
@@ -758,9 +758,9 @@ fn rms_qkv_rope_matches_cpu() {
         let (fused, steps) = (run(true), run(false));
         // The balanced task order (its own grid, warps looping over several tasks at 32 heads):
         // the same bits.
-        g.set_gemv_balance(true);
+        g.set_switch(Switch::GemvBalance, true);
         let balanced = run(true);
-        g.set_gemv_balance(false);
+        g.set_switch(Switch::GemvBalance, false);
         let tol = 2e-5 * (k as f64).sqrt();
         for (i, name) in ["q", "k", "v"].iter().enumerate() {
             let (l, w) = (ls[i], [qw, kw, kw][i]);
@@ -779,7 +779,7 @@ fn rms_qkv_rope_matches_cpu() {
             assert_bits(&balanced[i], &fused[i], &format!("{what} {name}, balanced task order vs consecutive"));
         }
     }
-    g.set_gemv_u8(false);
+    g.set_switch(Switch::GemvU8, false);
     // Rows that are not whole heads are refused, not rotated across a head's end.
     let (xg, nwg) = (upload(g, &rng.vec(64, 1.0)), g.vector(&rng.vec(64, 1.0)).unwrap());
     let wg: Vec<_> = (0..3).map(|_| g.matrix_from_f32(&rng.vec_bf16(64 * 64, 0.1), 64, 64).unwrap()).collect();
@@ -1039,7 +1039,7 @@ fn decode_chain<B: Backend>(
     }
 }
 
-/// Programmatic dependent launch (`set_pdl`, Hopper) changes only when a kernel may start, never
+/// Programmatic dependent launch (`Switch::Pdl`, Hopper) changes only when a kernel may start, never
 /// what it computes: three decode steps through three layers give the same bits with it off and
 /// on, eagerly and recorded as a graph, and match the CPU. A kernel that read its predecessor's
 /// output before `pdl_wait` would read stale values and break the bit equality.
@@ -1085,8 +1085,8 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
             .collect();
         (g.read(gh, 0, d).unwrap(), kv)
     };
-    g.set_pdl(false);
-    g.set_decode_chain(false);
+    g.set_switch(Switch::Pdl, false);
+    g.set_switch(Switch::DecodeChain, false);
     let plain = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
     assert_close(&plain.0, &ch, 1e-4, "decode chain, plain launches vs CPU");
     let ckv: Vec<f32> = cl.iter().flat_map(|l| [l.kc.clone(), l.vc.clone()].concat()).collect();
@@ -1094,13 +1094,13 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     // o, gate|up and down in one launch (`gemv_chain_r1`): the same bits as three, with the grid
     // the GPU holds and with 7 blocks, each then taking several tasks of every phase. And with the
     // next layer's norm + q|k|v + RoPE as a fourth phase (`gemv_chain_qkv_r1`), off
-    // (`set_chain_qkv(false)`: its own launch) and on; each in the consecutive and the balanced
-    // task order (`set_gemv_balance`, also the q|k|v GEMV's).
-    g.set_decode_chain(true);
+    // (`Switch::ChainQkv` off: its own launch) and on; each in the consecutive and the balanced
+    // task order (`Switch::GemvBalance`, also the q|k|v GEMV's).
+    g.set_switch(Switch::DecodeChain, true);
     for balanced in [false, true] {
-        g.set_gemv_balance(balanced);
+        g.set_switch(Switch::GemvBalance, balanced);
         for qkv in [false, true] {
-            g.set_chain_qkv(qkv);
+            g.set_switch(Switch::ChainQkv, qkv);
             for blocks in [0, 7] {
                 g.set_chain_grid(blocks);
                 let one = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
@@ -1114,16 +1114,16 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
             }
         }
     }
-    g.set_gemv_balance(false);
+    g.set_switch(Switch::GemvBalance, false);
     g.set_chain_grid(0);
-    g.set_pdl(true);
+    g.set_switch(Switch::Pdl, true);
     let early = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
     assert_bits(&early.0, &plain.0, "decode chain h, programmatic launches vs plain");
     assert_bits(&early.1, &plain.1, "decode chain KV cache, programmatic launches vs plain");
-    // The attention's cached rows loaded after its wait instead of before (`set_attn_early_kv`).
-    g.set_attn_early_kv(false);
+    // The attention's cached rows loaded after its wait instead of before (`Switch::AttnEarlyKv`).
+    g.set_switch(Switch::AttnEarlyKv, false);
     let late = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
-    g.set_attn_early_kv(true);
+    g.set_switch(Switch::AttnEarlyKv, true);
     assert_bits(&late.0, &plain.0, "decode chain h, programmatic launches, cached rows after the wait vs plain");
     let recorded = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
         assert!(g.graph_begin(0x0d0d).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
@@ -1296,7 +1296,7 @@ fn linear3_on_three_streams_eager_and_recorded_matches_cpu() {
     }
 }
 
-/// The tensor-core attention split over the keys (`set_attn_split`): each split's unnormalized
+/// The tensor-core attention split over the keys (`Switch::AttnSplit`): each split's unnormalized
 /// rows and (max, sum) merged by `attn_tc_merge`. The prefill (causal, so the early query tiles'
 /// later splits see no key), the towers (fused qkv rows, head dims 64 and 72), GQA, a few rows
 /// after a cached prefix, key counts that are not a multiple of the 64-key tile; against the CPU
@@ -1305,7 +1305,7 @@ fn linear3_on_three_streams_eager_and_recorded_matches_cpu() {
 fn attention_split_matches_cpu() {
     gpu();
     let g = &Cuda::new(0).unwrap();
-    g.set_attn_split(true);
+    g.set_switch(Switch::AttnSplit, true);
     let mut rng = Rng::new(62);
     for &(q_rows, kv_rows, heads, kvh, hd, causal, fused) in &[
         (280usize, 280usize, 32usize, 32usize, 128usize, Some(0usize), false),
@@ -1319,11 +1319,11 @@ fn attention_split_matches_cpu() {
     }
     // Split and unsplit on the same inputs: equal up to the probabilities' bf16 rounding, which
     // each split does against its own running maximum.
-    let [split, unsplit] = prefill_attention_two_ways(g, &mut rng, &|on| g.set_attn_split(on));
+    let [split, unsplit] = prefill_attention_two_ways(g, &mut rng, &|on| g.set_switch(Switch::AttnSplit, on));
     assert_close(&split, &unsplit, 4e-3, "attention split vs unsplit");
 }
 
-/// The tensor-core attention with one key group per block (`set_attn_groups(false)`; the default
+/// The tensor-core attention with one key group per block (`Switch::AttnTwoGroups` off; the default
 /// two groups are what `attention_matches_cpu` runs) and the two against each other: the causal
 /// prefill (the last query tile's keys split between the groups, the early tiles' second group
 /// with no key at all), the towers' head dims 64 and 72 on fused qkv rows, GQA, a cached prefix,
@@ -1344,18 +1344,18 @@ fn attention_groups_match_cpu() {
         (70, 70, 2, 2, 80, Some(0), false),
     ];
     for two in [false, true] {
-        g.set_attn_groups(two);
+        g.set_switch(Switch::AttnTwoGroups, two);
         for split in [false, true] {
-            g.set_attn_split(split);
+            g.set_switch(Switch::AttnSplit, split);
             for &(q_rows, kv_rows, heads, kvh, hd, causal, fused) in &cases {
                 check_attention(g, &mut rng, q_rows, kv_rows, heads, kvh, hd, causal, fused);
             }
         }
     }
-    g.set_attn_split(false);
+    g.set_switch(Switch::AttnSplit, false);
     // One group and two on the same inputs: equal up to the probabilities' bf16 rounding, which
     // each group does against its own running maximum.
-    let [two, one] = prefill_attention_two_ways(g, &mut rng, &|on| g.set_attn_groups(on));
+    let [two, one] = prefill_attention_two_ways(g, &mut rng, &|on| g.set_switch(Switch::AttnTwoGroups, on));
     assert_close(&two, &one, 4e-3, "attention two key groups vs one");
 }
 
@@ -2119,19 +2119,19 @@ mod timing {
         g.set_streams(streams);
         // And with the Hopper GEMM tiles launched plainly (or programmatically, the other way
         // round from this run's VLA_PDL_GEMM).
-        let pdl_gemm = g.pdl_gemm();
-        g.set_pdl_gemm(!pdl_gemm);
+        let pdl_gemm = g.switch(Switch::PdlGemm);
+        g.set_switch(Switch::PdlGemm, !pdl_gemm);
         let graph = record(g, 0x7b0e, &mut || forward(t, 0, &mut layers, &mut h, false));
         let t_prefill_pdl = time_ms(g, 2, 10, &mut |_| replay(g, graph));
-        g.set_pdl_gemm(pdl_gemm);
+        g.set_switch(Switch::PdlGemm, pdl_gemm);
         let launched = |on: bool| if on { "programmatic" } else { "plain" };
         // And the MLP's activations through f32 and a conversion pass (or straight to bf16, the
         // other way round from this run's VLA_MLP_HANDOFF).
-        let handoff = g.mlp_handoff();
-        g.set_mlp_handoff(!handoff);
+        let handoff = g.switch(Switch::MlpHandoff);
+        g.set_switch(Switch::MlpHandoff, !handoff);
         let graph = record(g, 0x7b0f, &mut || forward(t, 0, &mut layers, &mut h, false));
         let t_prefill_handoff = time_ms(g, 2, 10, &mut |_| replay(g, graph));
-        g.set_mlp_handoff(handoff);
+        g.set_switch(Switch::MlpHandoff, handoff);
         let handed = |on: bool| if on { "bf16 from the gate|up epilogue" } else { "f32, then converted" };
         line(format!(
             "7B prefill T={t} (CUDA graph replay, q|k|v on {streams} streams): {t_prefill_graph:.2} ms ({:.0} TFLOP/s); on {other} streams {t_prefill_other:.2} ms; GEMM launches {} (this run's), {} {t_prefill_pdl:.2} ms; MLP activations {} (this run's), {} {t_prefill_handoff:.2} ms",
@@ -2171,14 +2171,14 @@ mod timing {
         ));
         // The decode chain with its fourth phase (the next layer's q|k|v) the other way round from
         // this run's setting (VLA_CHAIN_QKV, off by default).
-        let qkv_default = g.chain_qkv();
-        g.set_chain_qkv(!qkv_default);
+        let qkv_default = g.switch(Switch::ChainQkv);
+        g.set_switch(Switch::ChainQkv, !qkv_default);
         let graph = record(g, 0x7b03, &mut || {
             g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
             forward(1, t, &mut layers, &mut h, false);
         });
         let t_other = time_ms(g, 3, 20, &mut |_| replay(g, graph));
-        g.set_chain_qkv(qkv_default);
+        g.set_switch(Switch::ChainQkv, qkv_default);
         line(format!(
             "7B decode step (CUDA graph replay, the next layer's q|k|v in the chain: {}): {t_other:.3} ms",
             if qkv_default { "no" } else { "yes" }
@@ -2203,15 +2203,15 @@ mod timing {
         ));
         // The chain's and the q|k|v GEMV's task order the other way round from this run's
         // (VLA_GEMV_BALANCE, off by default).
-        let bal_default = g.gemv_balance();
+        let bal_default = g.switch(Switch::GemvBalance);
         let bal_name = |on: bool| if on { "balanced" } else { "consecutive" };
-        g.set_gemv_balance(!bal_default);
+        g.set_switch(Switch::GemvBalance, !bal_default);
         let graph = record(g, 0x7b09, &mut || {
             g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
             forward(1, t, &mut layers, &mut h, false);
         });
         let t_bal = time_ms(g, 3, 20, &mut |_| replay(g, graph));
-        g.set_gemv_balance(bal_default);
+        g.set_switch(Switch::GemvBalance, bal_default);
         line(format!(
             "7B decode step (CUDA graph replay) by task order: {} (this run's) {t_graph:.3} ms, {} {t_bal:.3} ms",
             bal_name(bal_default),
@@ -2219,15 +2219,15 @@ mod timing {
         ));
         // The decode attention's cached rows loaded after its wait (VLA_ATTN_EARLY_KV=0) instead
         // of before, while the q|k|v product still runs.
-        let ekv = g.attn_early_kv();
+        let ekv = g.switch(Switch::AttnEarlyKv);
         let when = |early: bool| if early { "before its wait" } else { "after its wait" };
-        g.set_attn_early_kv(!ekv);
+        g.set_switch(Switch::AttnEarlyKv, !ekv);
         let graph = record(g, 0x7b0d, &mut || {
             g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
             forward(1, t, &mut layers, &mut h, false);
         });
         let t_ekv = time_ms(g, 3, 20, &mut |_| replay(g, graph));
-        g.set_attn_early_kv(ekv);
+        g.set_switch(Switch::AttnEarlyKv, ekv);
         line(format!(
             "7B decode step (CUDA graph replay) by when the attention loads its cached rows: {} (this run's) {t_graph:.3} ms, {} {t_ekv:.3} ms",
             when(ekv),
@@ -2261,10 +2261,10 @@ mod timing {
             g.synchronize().unwrap();
             let graph = record(g, 0x7b10 + ph as u64, &mut || forward_parts(1, t, &mut small, &mut h, false, false, 7));
             let tg = time_ms(g, 3, 20, &mut |_| replay(g, graph));
-            g.set_chain_qkv(!qkv_default);
+            g.set_switch(Switch::ChainQkv, !qkv_default);
             let graph = record(g, 0x7b20 + ph as u64, &mut || forward_parts(1, t, &mut small, &mut h, false, false, 7));
             let tg_other = time_ms(g, 3, 20, &mut |_| replay(g, graph));
-            g.set_chain_qkv(qkv_default);
+            g.set_switch(Switch::ChainQkv, qkv_default);
             let mut pf_cells = Vec::new();
             for (i, &pf) in pf_sweep.iter().enumerate() {
                 g.set_chain_prefetch(pf);
@@ -2274,10 +2274,10 @@ mod timing {
                 pf_cells.push(format!("{pf} B {:.1} µs", time_ms(g, 3, 20, &mut |_| replay(g, graph)) * 1e3 / 8.0));
             }
             g.set_chain_prefetch(pf_default);
-            g.set_gemv_balance(!bal_default);
+            g.set_switch(Switch::GemvBalance, !bal_default);
             let graph = record(g, 0x7b40 + ph as u64, &mut || forward_parts(1, t, &mut small, &mut h, false, false, 7));
             let tg_bal = time_ms(g, 3, 20, &mut |_| replay(g, graph));
-            g.set_gemv_balance(bal_default);
+            g.set_switch(Switch::GemvBalance, bal_default);
             let mut pfo_cells = Vec::new();
             for (i, &pf) in pfo_sweep.iter().enumerate() {
                 g.set_chain_prefetch_o(pf);
@@ -2324,12 +2324,12 @@ mod timing {
                 };
                 cells.push(format!("{part} {us:.1} µs{pct}"));
             }
-            g.set_attn_early_kv(!ekv);
+            g.set_switch(Switch::AttnEarlyKv, !ekv);
             let graph = record(g, 0x7c00 + 16 * ph as u64 + 8, &mut || {
                 forward_parts(1, t, &mut small, &mut h, false, false, 3)
             });
             let us = time_ms(g, 3, 20, &mut |_| replay(g, graph)) * 1e3 / 8.0;
-            g.set_attn_early_kv(ekv);
+            g.set_switch(Switch::AttnEarlyKv, ekv);
             cells.push(format!("+ attention with its cached rows {} {us:.1} µs", when(!ekv)));
             line(format!("  {name} layer parts (graph, per layer): {}", cells.join("; ")));
             // The same layers' prefill (T rows from position 0), whole and in parts, against the
@@ -2349,12 +2349,12 @@ mod timing {
                 };
                 cells.push(format!("{part} {us:.1} µs{rate}"));
             }
-            g.set_pdl_gemm(!pdl_gemm);
+            g.set_switch(Switch::PdlGemm, !pdl_gemm);
             let graph = record(g, 0x7d00 + 16 * ph as u64 + 8, &mut || {
                 forward_parts(t, 0, &mut small, &mut h, false, false, 7)
             });
             let us = time_ms(g, 2, 10, &mut |_| replay(g, graph)) * 1e3 / 8.0;
-            g.set_pdl_gemm(pdl_gemm);
+            g.set_switch(Switch::PdlGemm, pdl_gemm);
             cells.push(format!("whole with {} GEMM launches {us:.1} µs", launched(!pdl_gemm)));
             line(format!("  {name} prefill T={t} (graph, per layer): {}", cells.join("; ")));
         }
@@ -2485,8 +2485,8 @@ mod timing {
         let split_default = std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1");
         let groups_default = std::env::var("VLA_ATTN_GROUPS").map(|v| v != "1").unwrap_or(true);
         for (split, two) in [(false, true), (false, false), (true, true)] {
-            g.set_attn_split(split);
-            g.set_attn_groups(two);
+            g.set_switch(Switch::AttnSplit, split);
+            g.set_switch(Switch::AttnTwoGroups, two);
             let how = match (split, two) {
                 (false, true) => "one block per query tile",
                 (false, false) => "one block per query tile, one key group",
@@ -2550,8 +2550,8 @@ mod timing {
                 4.0 * 1024.0 * 261.0 * 261.0 / tta / 1e9
             ));
         }
-        g.set_attn_split(split_default);
-        g.set_attn_groups(groups_default);
+        g.set_switch(Switch::AttnSplit, split_default);
+        g.set_switch(Switch::AttnTwoGroups, groups_default);
         // `VLA_TIMING_DECODE_ONLY=1`: stop here (the launch-variant runs of device-session.sh).
         if std::env::var("VLA_TIMING_DECODE_ONLY").is_ok_and(|v| v == "1") {
             return;
@@ -2637,8 +2637,9 @@ mod timing {
             ));
             // The tile sweep: every tile forced on this shape (split-K still chosen per tile).
             let mut sweep = Vec::new();
-            for tile in
-                vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.cluster == 1 || g.cluster_tiles())
+            for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES
+                .iter()
+                .filter(|t| t.cluster == 1 || g.switch(Switch::GemmCluster))
             {
                 g.force_gemm_tile(Some(tile.plain)).unwrap();
                 let tm = time_ms(g, 2, 10, &mut run);

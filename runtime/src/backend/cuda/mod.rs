@@ -16,6 +16,7 @@ mod backward;
 mod device;
 pub mod floor;
 pub mod params;
+pub mod switches;
 pub mod tiles;
 
 use std::collections::HashMap;
@@ -34,6 +35,8 @@ use tracing::debug;
 pub use cudarc;
 pub use device::DeviceInfo;
 use params::*;
+pub use switches::Switch;
+use switches::Switches;
 
 use super::rope::RopeFreqs;
 use super::{extent, Activation, AttentionShape, Backend, Layout, NextQkv, RopeSpec};
@@ -142,61 +145,20 @@ pub struct Cuda {
     /// Per-head split counters of the warp decode attention ([`ATTN_TICKETS`] heads; each launch
     /// leaves them at zero).
     attn_tickets: CudaSlice<u32>,
-    /// Decode products and attention launched programmatically on Hopper (`VLA_PDL=0`: plain
-    /// launches). Run 10 (H100): graph decode step 5.34 ms against 5.44 ms plain.
-    pdl: AtomicBool,
-    /// The Hopper GEMM tiles (`gemm_tma_*`, not the cluster ones) launched programmatically too,
-    /// so that each one's launch and stage setup overlap the kernel before (`VLA_PDL_GEMM=0`, or
-    /// [`Cuda::set_pdl_gemm`]: plain launches; `VLA_PDL=0` turns both off).
-    pdl_gemm: AtomicBool,
-    /// The prefill's gate|up product writes the SwiGLU activations as the down product's bf16
-    /// operand ([`Cuda::mlp_rows`]; `VLA_MLP_HANDOFF=0`, or [`Cuda::set_mlp_handoff`]: into `mlp`
-    /// in f32, then a conversion pass).
-    mlp_handoff: AtomicBool,
-    /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4
-    /// (`VLA_GEMV_U8=1`, or [`Cuda::set_gemv_u8`]); slower in run 10 (H100, PDL on: 5.46 ms per
-    /// graph decode step, against 5.34 ms with 4 in flight), and with the decode chain no faster
-    /// on any `vla-bench table3` row (H200, 2026-12-21), so off by default.
-    gemv_u8: AtomicBool,
-    /// The cluster GEMM tiles (`tiles::GemmTile::cluster`) join the measured choice
-    /// (`VLA_GEMM_CLUSTER=1`, or [`Cuda::set_cluster_tiles`]); forcing one works regardless. Run 10
-    /// (H100): 7–33 % of cuBLAS at the 7B shapes, below a plain TMA tile at every one.
-    gemm_cluster: AtomicBool,
-    /// Prefill and tower attention split over the keys when its (query tile, head) blocks are too
-    /// few to fill the GPU, then merged (`VLA_ATTN_SPLIT=1`, or [`Cuda::set_attn_split`]). Run 10
-    /// (H100): slower (prefill 42.1 µs per layer against 28.0 µs, DINOv2 24.0 against 17.8 µs).
-    attn_split: AtomicBool,
-    /// The tensor-core attention with two key groups of 4 warps per block (`attn_tc2_*`, each
-    /// group every other key tile, merged at the end), which halves the chain of key tiles a block
-    /// walks; `VLA_ATTN_GROUPS=1` (or [`Cuda::set_attn_groups`]) takes the one-group kernel.
-    attn_two_groups: AtomicBool,
+    /// The on/off switches ([`Switch`]).
+    switches: Switches,
     /// Blocks of each cluster GEMM tile that run at once ([`Cuda::gemm_slots`]), by tile index.
     cluster_slots: Mutex<HashMap<usize, usize>>,
     /// RoPE (cos, sin) tables by (theta bits, head dim): `float2` `[pos][head_dim / 2]`, from
     /// [`RopeFreqs::table`]. Grown (never rewritten) outside graph recording; replaced tables are
     /// kept alive because recorded graphs point at them.
     rope_tables: Mutex<HashMap<(u32, usize), Scratch<f32>>>,
-    /// The decode chain's fourth phase: the next layer's RMSNorm + q|k|v + RoPE
-    /// ([`Backend::attn_out_mlp_qkv`], `gemv_chain_qkv_r1`), only with `VLA_CHAIN_QKV=1` (or
-    /// [`Cuda::set_chain_qkv`]): run 12 (H100) found it slower at width 50 % and 70 % than the
-    /// q|k|v's own launch.
-    chain_qkv: AtomicBool,
     /// 128-byte lines of each of the next phase's rows the decode chain pulls into L2 before a
     /// barrier (`VLA_CHAIN_PREFETCH` in bytes, default 1024, or [`Cuda::set_chain_prefetch`]).
     chain_prefetch: AtomicUsize,
     /// The same for the o rows, which the chain pulls in while the attention before it still runs
     /// (`VLA_CHAIN_PREFETCH_O` in bytes, default 1024, or [`Cuda::set_chain_prefetch_o`]).
     chain_prefetch_o: AtomicUsize,
-    /// The warp decode attention loads the key/value rows the caller marks ready
-    /// ([`AttentionShape::kv_ready`]) before it waits on the kernel before (`VLA_ATTN_EARLY_KV=0`,
-    /// or [`Cuda::set_attn_early_kv`]: after). Safe because every decode step starts with a plain
-    /// launch (the embedding), which waits until all work before it has finished.
-    attn_early_kv: AtomicBool,
-    /// The balanced task order of the decode chain's phases and of the q|k|v GEMV (`gemv_task0`
-    /// in `gemv.cu`: every block the same number of rows to within one, and the q|k|v grid a
-    /// whole number of blocks per multiprocessor), with `VLA_GEMV_BALANCE=1` (or
-    /// [`Cuda::set_gemv_balance`]); off by default until a device run has timed it.
-    gemv_balance: AtomicBool,
     /// Blocks of a kernel (256 threads) a multiprocessor holds at once, by kernel name.
     resident: Mutex<HashMap<&'static str, u32>>,
     /// The second stream of [`Backend::fork_join`], made at the first fork.
@@ -204,11 +166,6 @@ pub struct Cuda {
     /// Streams the prefill's q, k and v products may take (`VLA_STREAMS`, 1–3, default 3: k and v
     /// on the second stream's own side stream); 1 keeps everything on one stream.
     streams: AtomicUsize,
-    /// Decode q and k stored rotated by their GEMV (`VLA_ROPE_IN_GEMV=0`: a separate `rope_qk`).
-    rope_in_gemv: bool,
-    /// A one-row layer's o, RMSNorm + gate|up and down in one launch, `gemv_chain_r1`
-    /// (`VLA_DECODE_CHAIN=0`, or [`Cuda::set_decode_chain`]: three launches).
-    decode_chain: AtomicBool,
     /// The chain's grid barrier (arrivals, generation), one per stream.
     chain_bar: CudaSlice<u32>,
     /// The chain's grid, every block resident at once (0 until the first chain).
@@ -406,26 +363,15 @@ impl Cuda {
             gemm_autotune: std::env::var("VLA_GEMM_AUTOTUNE").map(|v| v != "0").unwrap_or(true),
             tune_out: Mutex::new(Scratch { live: tune_out, retired: Vec::new() }),
             attn_tickets,
-            pdl: AtomicBool::new(std::env::var("VLA_PDL").map(|v| v != "0").unwrap_or(true)),
-            pdl_gemm: AtomicBool::new(std::env::var("VLA_PDL_GEMM").map(|v| v != "0").unwrap_or(true)),
-            mlp_handoff: AtomicBool::new(std::env::var("VLA_MLP_HANDOFF").map(|v| v != "0").unwrap_or(true)),
-            gemv_u8: AtomicBool::new(std::env::var("VLA_GEMV_U8").is_ok_and(|v| v == "1")),
-            gemm_cluster: AtomicBool::new(std::env::var("VLA_GEMM_CLUSTER").is_ok_and(|v| v == "1")),
-            attn_split: AtomicBool::new(std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1")),
-            attn_two_groups: AtomicBool::new(std::env::var("VLA_ATTN_GROUPS").map(|v| v != "1").unwrap_or(true)),
+            switches: Switches::from_env(),
             cluster_slots: Mutex::new(HashMap::new()),
             rope_tables: Mutex::new(HashMap::new()),
             side: Mutex::new(None),
             streams: AtomicUsize::new(
                 std::env::var("VLA_STREAMS").ok().and_then(|v| v.parse().ok()).unwrap_or(3usize).clamp(1, 3),
             ),
-            rope_in_gemv: std::env::var("VLA_ROPE_IN_GEMV").map(|v| v != "0").unwrap_or(true),
-            decode_chain: AtomicBool::new(std::env::var("VLA_DECODE_CHAIN").map(|v| v != "0").unwrap_or(true)),
-            chain_qkv: AtomicBool::new(std::env::var("VLA_CHAIN_QKV").is_ok_and(|v| v == "1")),
             chain_prefetch: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH")),
             chain_prefetch_o: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH_O")),
-            attn_early_kv: AtomicBool::new(std::env::var("VLA_ATTN_EARLY_KV").map(|v| v != "0").unwrap_or(true)),
-            gemv_balance: AtomicBool::new(std::env::var("VLA_GEMV_BALANCE").is_ok_and(|v| v == "1")),
             resident: Mutex::new(HashMap::new()),
             chain_bar,
             chain_grid: AtomicUsize::new(0),
@@ -460,19 +406,9 @@ impl Cuda {
             info: self.info.clone(),
         })?;
         be.gemm_force.store(self.gemm_force.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.gemv_u8.store(self.gemv_u8.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.pdl.store(self.pdl.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.pdl_gemm.store(self.pdl_gemm.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.mlp_handoff.store(self.mlp_handoff.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.gemm_cluster.store(self.gemm_cluster.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.attn_split.store(self.attn_split.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.attn_two_groups.store(self.attn_two_groups.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.decode_chain.store(self.decode_chain.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.chain_qkv.store(self.chain_qkv.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.switches.copy_from(&self.switches);
         be.chain_prefetch.store(self.chain_prefetch.load(Ordering::Relaxed), Ordering::Relaxed);
         be.chain_prefetch_o.store(self.chain_prefetch_o.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.gemv_balance.store(self.gemv_balance.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.attn_early_kv.store(self.attn_early_kv.load(Ordering::Relaxed), Ordering::Relaxed);
         be.streams.store(self.streams.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
         *side = Some(s.clone());
@@ -633,7 +569,7 @@ impl Cuda {
     /// kernel may start while the previous one finishes (it must `pdl_wait` before reading that
     /// kernel's outputs: the GEMV family, which prefetches its weights first). Else a plain launch.
     fn launch_early<P: DeviceRepr>(&self, k: &'static str, grid: (u32, u32, u32), block: u32, p: P) -> Result<()> {
-        if !self.info.sm90a || !self.pdl.load(Ordering::Relaxed) {
+        if !self.info.sm90a || !self.switch(Switch::Pdl) {
             return self.launch(k, grid, block, 0, p);
         }
         self.launch_with(k, grid, block, 0, p, &[pdl_attribute()])
@@ -688,7 +624,7 @@ impl Cuda {
     /// (in the balanced task order: the fewest whole blocks per multiprocessor that hold them).
     fn launch_chain<P: DeviceRepr + Copy>(&self, k: &'static str, widest: usize, p: P) -> Result<()> {
         let (full, sms) = (self.chain_grid()? as usize, self.info.sms.max(1));
-        let grid = if self.gemv_balance.load(Ordering::Relaxed) && full.is_multiple_of(sms) {
+        let grid = if self.switch(Switch::GemvBalance) && full.is_multiple_of(sms) {
             self.balanced_grid(widest, (full / sms) as u32)
         } else {
             full.min(widest)
@@ -698,7 +634,7 @@ impl Cuda {
         coop_value.cooperative = 1;
         // PDL first, so that dropping the last attribute drops the cooperative one.
         let all = [pdl_attribute(), (CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_COOPERATIVE, coop_value)];
-        let attrs = if self.info.sm90a && self.pdl.load(Ordering::Relaxed) { &all[..] } else { &all[1..] };
+        let attrs = if self.info.sm90a && self.switch(Switch::Pdl) { &all[..] } else { &all[1..] };
         let coop = self.chain_coop.load(Ordering::Relaxed);
         let without_coop = &attrs[..attrs.len() - 1];
         let r = self.launch_with(k, (grid, 1, 1), 256, 0, p, if coop == 2 { without_coop } else { attrs });
@@ -718,44 +654,15 @@ impl Cuda {
         }
     }
 
-    /// Turns the decode chain on or off (off: three launches per layer), for timing and testing
-    /// both; the default is on unless `VLA_DECODE_CHAIN=0`.
-    pub fn set_decode_chain(&self, on: bool) {
-        self.decode_chain.store(on, Ordering::Relaxed);
+    /// Turns switch `s` on or off ([`Switch`]: the alternative paths kept for timing and testing
+    /// both; each starts as its environment variable says).
+    pub fn set_switch(&self, s: Switch, on: bool) {
+        self.switches.set(s, on);
     }
 
-    /// Turns the decode chain's fourth phase (the next layer's norm + q|k|v + RoPE) on or off, for
-    /// timing and testing both; the default is off unless `VLA_CHAIN_QKV=1`.
-    pub fn set_chain_qkv(&self, on: bool) {
-        self.chain_qkv.store(on, Ordering::Relaxed);
-    }
-
-    /// Turns the balanced task order of the decode chain and the q|k|v GEMV on or off (the same
-    /// bits either way), for timing and testing both; the default is off unless
-    /// `VLA_GEMV_BALANCE=1`.
-    pub fn set_gemv_balance(&self, on: bool) {
-        self.gemv_balance.store(on, Ordering::Relaxed);
-    }
-
-    /// Turns the decode attention's early loads of the ready key/value rows on or off (the same
-    /// bits either way), for timing and testing both; on unless `VLA_ATTN_EARLY_KV=0`.
-    pub fn set_attn_early_kv(&self, on: bool) {
-        self.attn_early_kv.store(on, Ordering::Relaxed);
-    }
-
-    /// Whether the decode attention loads the ready key/value rows before its wait.
-    pub fn attn_early_kv(&self) -> bool {
-        self.attn_early_kv.load(Ordering::Relaxed)
-    }
-
-    /// Whether the decode chain and the q|k|v GEMV take the balanced task order.
-    pub fn gemv_balance(&self) -> bool {
-        self.gemv_balance.load(Ordering::Relaxed)
-    }
-
-    /// Whether the decode chain runs the next layer's q|k|v as its fourth phase.
-    pub fn chain_qkv(&self) -> bool {
-        self.chain_qkv.load(Ordering::Relaxed)
+    /// Whether switch `s` is on.
+    pub fn switch(&self, s: Switch) -> bool {
+        self.switches.get(s)
     }
 
     /// Sets how many streams the prefill's q, k and v products may take (1–3, as `VLA_STREAMS`),
@@ -797,7 +704,7 @@ impl Cuda {
     /// folded in (`gemv3_r1_rn`): one row, whole heads, matrices as wide as the input.
     fn qkv_in_gemv(&self, rows: usize, dim: usize, norm: &CudaVector, ws: [&CudaMat; 3], rope: RopeSpec) -> bool {
         let hd = rope.head_dim;
-        self.rope_in_gemv
+        self.switch(Switch::RopeInGemv)
             && Self::gemv_fuses_norm(rows, dim, norm)
             && ws.iter().all(|w| w.cols == dim && w.rows > 0)
             && hd > 0
@@ -826,7 +733,7 @@ impl Cuda {
             && qw > 0
             && f > 0
             && shapes
-            && self.decode_chain.load(Ordering::Relaxed)
+            && self.switch(Switch::DecodeChain)
             && Self::gemv_fuses_norm(rows, dim, norm.0);
         if !chain {
             return Ok(None);
@@ -858,7 +765,7 @@ impl Cuda {
             ],
             bar: ptr(&self.chain_bar, &self.stream),
             pf_lines: i32::try_from(self.chain_prefetch.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
-            balanced: i32::from(self.gemv_balance.load(Ordering::Relaxed)),
+            balanced: i32::from(self.switch(Switch::GemvBalance)),
             pf0_lines: i32::try_from(self.chain_prefetch_o.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
             pad: 0,
         };
@@ -1144,7 +1051,7 @@ impl Cuda {
         if !self.gemm_autotune || self.capturing.load(Ordering::Acquire) {
             return Ok(self.pick_gemm(m, n_out, k, dual, None));
         }
-        let clusters = self.gemm_cluster.load(Ordering::Relaxed);
+        let clusters = self.switch(Switch::GemmCluster);
         let mut cands: Vec<(usize, usize)> = (0..tiles::GEMM_TILES.len())
             .filter(|&i| clusters || tiles::GEMM_TILES[i].cluster == 1)
             .map(|i| self.pick_gemm(m, n_out, k, dual, Some(i)))
@@ -1203,61 +1110,6 @@ impl Cuda {
             act: (act == Activation::Gelu) as i32,
             residual: residual as i32,
         }
-    }
-
-    /// Chooses the one-row GEMV variant (8 chunks in flight per lane when `on`, else 4), for
-    /// timing and testing both.
-    pub fn set_gemv_u8(&self, on: bool) {
-        self.gemv_u8.store(on, Ordering::Relaxed);
-    }
-
-    /// Lets the measured GEMM choice consider the cluster tiles (Hopper), for timing and testing.
-    pub fn set_cluster_tiles(&self, on: bool) {
-        self.gemm_cluster.store(on, Ordering::Relaxed);
-    }
-    /// Whether the measured GEMM choice considers the cluster tiles.
-    pub fn cluster_tiles(&self) -> bool {
-        self.gemm_cluster.load(Ordering::Relaxed)
-    }
-
-    /// Splits the tensor-core attention over the keys where its blocks are few, for timing and
-    /// testing both ways.
-    pub fn set_attn_split(&self, on: bool) {
-        self.attn_split.store(on, Ordering::Relaxed);
-    }
-
-    /// Runs the tensor-core attention with two key groups per block (`attn_tc2_*`, the default)
-    /// or one, for timing and testing both.
-    pub fn set_attn_groups(&self, two: bool) {
-        self.attn_two_groups.store(two, Ordering::Relaxed);
-    }
-
-    /// Turns programmatic launch of the Hopper GEMM tiles on or off (with [`Self::set_pdl`] on),
-    /// for timing and testing both; on unless `VLA_PDL_GEMM=0`.
-    pub fn set_pdl_gemm(&self, on: bool) {
-        self.pdl_gemm.store(on, Ordering::Relaxed);
-    }
-
-    /// Turns the prefill MLP's bf16 hand-off ([`Self::mlp_rows`]) on or off (the same bits either
-    /// way), for timing and testing both; on unless `VLA_MLP_HANDOFF=0`.
-    pub fn set_mlp_handoff(&self, on: bool) {
-        self.mlp_handoff.store(on, Ordering::Relaxed);
-    }
-
-    /// Whether the prefill's gate|up product hands its activations to down in bf16.
-    pub fn mlp_handoff(&self) -> bool {
-        self.mlp_handoff.load(Ordering::Relaxed)
-    }
-
-    /// Whether the Hopper GEMM tiles launch programmatically (with [`Self::set_pdl`] on).
-    pub fn pdl_gemm(&self) -> bool {
-        self.pdl_gemm.load(Ordering::Relaxed)
-    }
-
-    /// Turns programmatic dependent launch of the decode kernels on or off (Hopper; elsewhere
-    /// they always launch plainly), for timing and testing both; the default is on unless `VLA_PDL=0`.
-    pub fn set_pdl(&self, on: bool) {
-        self.pdl.store(on, Ordering::Relaxed);
     }
 
     /// `add_block` / `set_rows`: a `rows × cols` window of `x` combined with a dense parameter block.
@@ -1340,7 +1192,7 @@ impl Cuda {
         if rows <= GEMV_MAX_ROWS {
             let w2p = w2.map(|m| ptr(&m.data, &self.stream)).unwrap_or(0);
             let name = match (dual, rows == 1, gemv_x_aligned(xl, rows)) {
-                (false, true, true) if self.gemv_u8.load(Ordering::Relaxed) => "gemv_r1_u8",
+                (false, true, true) if self.switch(Switch::GemvU8) => "gemv_r1_u8",
                 (false, true, true) => "gemv_r1",
                 (false, true, false) => "gemv_r1_xs",
                 (false, false, true) => "gemv_r8",
@@ -1423,7 +1275,7 @@ impl Cuda {
     ) -> Result<()> {
         let p = self.gemv3_params(xp, xl, rows, ws, outs, norm, rope)?;
         let blocks = p.tasks.iter().map(|&t| t as usize).sum::<usize>().div_ceil(8);
-        let name = match (rows, norm.is_some(), self.gemv_u8.load(Ordering::Relaxed)) {
+        let name = match (rows, norm.is_some(), self.switch(Switch::GemvU8)) {
             (1, false, true) => "gemv3_r1_u8",
             (1, false, false) => "gemv3_r1",
             (_, false, _) => "gemv3_r8",
@@ -1469,7 +1321,7 @@ impl Cuda {
             let tasks = if (p.rope >> i) & 1 == 1 { w.rows / 2 } else { w.rows };
             p.tasks[i] = i32_of(tasks, "tasks")?;
         }
-        p.balanced = i32::from(self.gemv_balance.load(Ordering::Relaxed));
+        p.balanced = i32::from(self.switch(Switch::GemvBalance));
         Ok(p)
     }
 
@@ -1680,7 +1532,7 @@ impl Cuda {
             };
             if tile.cluster > 1 {
                 self.launch_cluster(name, grid, tile.threads(), tile.smem(), tile.cluster as u32, tp)?;
-            } else if self.info.sm90a && self.pdl.load(Ordering::Relaxed) && self.pdl_gemm.load(Ordering::Relaxed) {
+            } else if self.info.sm90a && self.switch(Switch::Pdl) && self.switch(Switch::PdlGemm) {
                 self.launch_with(name, grid, tile.threads(), tile.smem(), tp, &[pdl_attribute()])?;
             } else {
                 self.launch(name, grid, tile.threads(), tile.smem(), tp)?;
@@ -1948,7 +1800,7 @@ impl Backend for Cuda {
     ) -> Result<()> {
         match self.chain_params(attn, rows, (qw, dim, f), o, norm, [gate, up, down], mlp, h)? {
             Some((p, widest)) => self.launch_chain("gemv_chain_r1", widest, p),
-            None if rows > GEMV_MAX_ROWS && self.mlp_handoff.load(Ordering::Relaxed) => {
+            None if rows > GEMV_MAX_ROWS && self.switch(Switch::MlpHandoff) => {
                 self.linear(
                     attn,
                     Layout::rows(qw, 0),
@@ -1981,7 +1833,7 @@ impl Backend for Cuda {
         next: NextQkv<'_, Self>,
     ) -> Result<()> {
         let NextQkv { norm: next_norm, ws, outs, rope } = next;
-        let fused = self.chain_qkv.load(Ordering::Relaxed) && self.qkv_in_gemv(rows, dim, next_norm.0, ws, rope);
+        let fused = self.switch(Switch::ChainQkv) && self.qkv_in_gemv(rows, dim, next_norm.0, ws, rope);
         let chain = if fused { self.chain_params(attn, rows, (qw, dim, f), o, norm, mats, mlp, h)? } else { None };
         let Some((c, widest)) = chain else {
             self.attn_out_mlp(attn, rows, (qw, dim, f), o, norm, normed, mats, mlp, h)?;
@@ -2147,7 +1999,7 @@ impl Backend for Cuda {
             splits: 1,
             chunk: 0,
             scale: s.scale,
-            kv_ready: if self.attn_early_kv.load(Ordering::Relaxed) {
+            kv_ready: if self.switch(Switch::AttnEarlyKv) {
                 i32_of(s.kv_ready.min(s.kv_rows), "ready kv rows")?
             } else {
                 0
@@ -2225,7 +2077,7 @@ impl Backend for Cuda {
             // until there are about 4 blocks per SM, and merge.
             let target = 4 * self.info.sms;
             let mut splits = 1;
-            if self.attn_split.load(Ordering::Relaxed) && key_tiles > 1 && blocks < target {
+            if self.switch(Switch::AttnSplit) && key_tiles > 1 && blocks < target {
                 let chunk = s.kv_rows.div_ceil(target.div_ceil(blocks).min(key_tiles)).div_ceil(64) * 64;
                 splits = s.kv_rows.div_ceil(chunk);
                 if splits > 1 {
@@ -2236,7 +2088,7 @@ impl Backend for Cuda {
                     p.chunk = i32_of(chunk, "chunk")?;
                 }
             }
-            let (name, groups) = if self.attn_two_groups.load(Ordering::Relaxed) { (two, 2) } else { (one, 1) };
+            let (name, groups) = if self.switch(Switch::AttnTwoGroups) { (two, 2) } else { (one, 1) };
             self.launch(
                 name,
                 (q_tiles as u32, s.num_heads as u32, splits as u32),

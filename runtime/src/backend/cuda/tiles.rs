@@ -40,7 +40,7 @@ pub struct GemmTile {
     /// TMA tiles launched as clusters of this many blocks along M (1: no cluster): each block loads
     /// 1/cluster of every weight box and the copy engine multicasts it to the cluster's blocks, so
     /// a weight tile crosses L2 once per cluster. The grid's row tiles round up to a multiple.
-    /// Opt-in (`VLA_GEMM_CLUSTER=1`, [`super::Cuda::set_cluster_tiles`]): slower than the plain TMA tiles in run 10.
+    /// Opt-in (`VLA_GEMM_CLUSTER=1`, [`super::Switch::GemmCluster`]): slower than the plain TMA tiles in run 10.
     pub cluster: usize,
 }
 

@@ -1,0 +1,160 @@
+//! The CUDA backend's on/off switches. Each names a path that has an alternative: kept to time
+//! the two against each other on the device, and as an off-switch should a path misbehave on a
+//! card. A backend reads them from the environment when it opens; [`super::Cuda::set_switch`]
+//! changes one afterwards (tests and timings), and the second stream's backend copies them.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// One switch; its environment variable and default in [`Switch::knob`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Switch {
+    /// Decode products and attention launched programmatically on Hopper (`VLA_PDL=0`: plainly).
+    /// Run 10 (H100): graph decode step 5.34 ms against 5.44 ms plain.
+    Pdl,
+    /// The Hopper GEMM tiles (`gemm_tma_*`, not the cluster ones) launched programmatically too,
+    /// so that each one's launch and stage setup overlap the kernel before (`VLA_PDL_GEMM=0`:
+    /// plainly; `Pdl` off turns both off).
+    PdlGemm,
+    /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4
+    /// (`VLA_GEMV_U8=1`): slower in run 10 (H100, 5.46 ms per graph decode step against 5.34 ms),
+    /// and with the decode chain no faster on any `vla-bench table3` row (H200, 2026-12-21).
+    GemvU8,
+    /// The cluster GEMM tiles (`tiles::GemmTile::cluster`) join the measured choice
+    /// (`VLA_GEMM_CLUSTER=1`); forcing one works regardless. Run 10 (H100): 7–33 % of cuBLAS at
+    /// the 7B shapes, below a plain TMA tile at every one.
+    GemmCluster,
+    /// Prefill and tower attention split over the keys when its (query tile, head) blocks are too
+    /// few to fill the GPU, then merged (`VLA_ATTN_SPLIT=1`). Run 10 (H100): slower (prefill
+    /// 42.1 µs per layer against 28.0 µs, DINOv2 24.0 against 17.8 µs).
+    AttnSplit,
+    /// The tensor-core attention with two key groups of 4 warps per block (`attn_tc2_*`, each
+    /// group every other key tile, merged at the end), which halves the chain of key tiles a block
+    /// walks; `VLA_ATTN_GROUPS=1` takes the one-group kernel.
+    AttnTwoGroups,
+    /// A one-row layer's o, RMSNorm + gate|up and down in one launch, `gemv_chain_r1`
+    /// (`VLA_DECODE_CHAIN=0`: three launches).
+    DecodeChain,
+    /// The decode chain's fourth phase: the next layer's RMSNorm + q|k|v + RoPE
+    /// (`Backend::attn_out_mlp_qkv`, `gemv_chain_qkv_r1`), only with `VLA_CHAIN_QKV=1`: run 12
+    /// (H100) found it slower at width 50 % and 70 % than the q|k|v's own launch.
+    ChainQkv,
+    /// Decode q and k stored rotated by their GEMV (`VLA_ROPE_IN_GEMV=0`: a separate `rope_qk`).
+    RopeInGemv,
+    /// The balanced task order of the decode chain's phases and of the q|k|v GEMV (`gemv_task0`
+    /// in `gemv.cu`: every block the same number of rows to within one, and the q|k|v grid a
+    /// whole number of blocks per multiprocessor), with `VLA_GEMV_BALANCE=1`; off until a device
+    /// run has timed it.
+    GemvBalance,
+    /// The warp decode attention loads the key/value rows the caller marks ready
+    /// (`AttentionShape::kv_ready`) before it waits on the kernel before (`VLA_ATTN_EARLY_KV=0`:
+    /// after). Safe because every decode step starts with a plain launch (the embedding), which
+    /// waits until all work before it has finished.
+    AttnEarlyKv,
+    /// The prefill's gate|up product writes the SwiGLU activations as the down product's bf16
+    /// operand (`Cuda::mlp_rows`; `VLA_MLP_HANDOFF=0`: into `mlp` in f32, then a conversion pass).
+    MlpHandoff,
+}
+
+impl Switch {
+    pub const ALL: [Switch; 12] = [
+        Switch::Pdl,
+        Switch::PdlGemm,
+        Switch::GemvU8,
+        Switch::GemmCluster,
+        Switch::AttnSplit,
+        Switch::AttnTwoGroups,
+        Switch::DecodeChain,
+        Switch::ChainQkv,
+        Switch::RopeInGemv,
+        Switch::GemvBalance,
+        Switch::AttnEarlyKv,
+        Switch::MlpHandoff,
+    ];
+
+    /// The environment variable and the default: a switch on by default is off when the variable
+    /// is `0` (`VLA_ATTN_GROUPS`, which counts key groups: `1`); one off by default is on when it
+    /// is `1`.
+    pub const fn knob(self) -> (&'static str, bool) {
+        match self {
+            Switch::Pdl => ("VLA_PDL", true),
+            Switch::PdlGemm => ("VLA_PDL_GEMM", true),
+            Switch::GemvU8 => ("VLA_GEMV_U8", false),
+            Switch::GemmCluster => ("VLA_GEMM_CLUSTER", false),
+            Switch::AttnSplit => ("VLA_ATTN_SPLIT", false),
+            Switch::AttnTwoGroups => ("VLA_ATTN_GROUPS", true),
+            Switch::DecodeChain => ("VLA_DECODE_CHAIN", true),
+            Switch::ChainQkv => ("VLA_CHAIN_QKV", false),
+            Switch::RopeInGemv => ("VLA_ROPE_IN_GEMV", true),
+            Switch::GemvBalance => ("VLA_GEMV_BALANCE", false),
+            Switch::AttnEarlyKv => ("VLA_ATTN_EARLY_KV", true),
+            Switch::MlpHandoff => ("VLA_MLP_HANDOFF", true),
+        }
+    }
+
+    /// The setting a value of the switch's variable gives.
+    fn parse(self, v: &str) -> bool {
+        match self.knob() {
+            (_, false) => v == "1",
+            _ if self == Switch::AttnTwoGroups => v != "1",
+            _ => v != "0",
+        }
+    }
+}
+
+/// The switches of one backend.
+pub struct Switches([AtomicBool; Switch::ALL.len()]);
+
+impl Switches {
+    /// Every switch from its environment variable (its default where unset).
+    pub fn from_env() -> Switches {
+        Switches(Switch::ALL.map(|s| {
+            let (var, default) = s.knob();
+            AtomicBool::new(std::env::var(var).map(|v| s.parse(&v)).unwrap_or(default))
+        }))
+    }
+
+    pub fn get(&self, s: Switch) -> bool {
+        self.0[s as usize].load(Ordering::Relaxed)
+    }
+
+    pub fn set(&self, s: Switch, on: bool) {
+        self.0[s as usize].store(on, Ordering::Relaxed);
+    }
+
+    /// Every switch as `other` has it.
+    pub fn copy_from(&self, other: &Switches) {
+        for s in Switch::ALL {
+            self.set(s, other.get(s));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_switch_has_its_own_slot_and_variable() {
+        for (i, s) in Switch::ALL.iter().enumerate() {
+            assert_eq!(*s as usize, i, "{s:?}");
+        }
+        let vars: std::collections::HashSet<_> = Switch::ALL.iter().map(|s| s.knob().0).collect();
+        assert_eq!(vars.len(), Switch::ALL.len());
+        for s in Switch::ALL {
+            assert!(crate::backend::ENGINE_KNOBS.contains(&s.knob().0), "{s:?} missing from ENGINE_KNOBS");
+        }
+    }
+
+    #[test]
+    fn values_turn_switches_off_and_on_as_documented() {
+        assert!(!Switch::Pdl.parse("0") && Switch::Pdl.parse("1") && Switch::Pdl.parse("yes"));
+        assert!(Switch::GemvU8.parse("1") && !Switch::GemvU8.parse("0") && !Switch::GemvU8.parse("2"));
+        assert!(!Switch::AttnTwoGroups.parse("1") && Switch::AttnTwoGroups.parse("2"));
+        let s = Switches::from_env();
+        let t = Switches::from_env();
+        s.set(Switch::GemvBalance, true);
+        s.set(Switch::Pdl, false);
+        t.copy_from(&s);
+        assert!(t.get(Switch::GemvBalance) && !t.get(Switch::Pdl));
+    }
+}
