@@ -372,6 +372,76 @@ fn prefill_mlp_handoff_matches_two_steps_and_cpu() {
     }
 }
 
+/// A vision block's MLP (`layer_norm_mlp`: LayerNorm, fc1 + bias + GELU, fc2 + bias, LayerScale,
+/// residual): fc1 hands its activations to fc2 as its bf16 operand (`Switch::MlpHandoff`), and
+/// must give the bits of the two-step path on every tile (hidden = 84: four padding columns; K
+/// under 1024, so no tile splits K either way), leave `mid` unwritten, and stay close to the CPU.
+#[test]
+fn tower_mlp_handoff_matches_two_steps_and_cpu() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let cpu = Cpu;
+    let mut rng = Rng::new(38);
+    for &(rows, dim, hidden) in &[(261usize, 96usize, 84usize), (23, 128, 264)] {
+        let h0: Vec<f32> = rng.vec(rows * dim, 2.0).iter().map(|v| v + 0.25).collect();
+        let (nw, nb) = (rng.vec(dim, 1.0), rng.vec(dim, 0.5));
+        let (b1, b2, ls) = (rng.vec(hidden, 0.5), rng.vec(dim, 0.5), rng.vec(dim, 1.0));
+        let w1 = rng.vec_bf16(hidden * dim, 1.0 / (dim as f32).sqrt());
+        let w2 = rng.vec_bf16(dim * hidden, 1.0 / (hidden as f32).sqrt());
+        let what = format!("tower MLP rows {rows} dim {dim} hidden {hidden}");
+
+        let (c1, c2) = (cpu.matrix_from_f32(&w1, hidden, dim).unwrap(), cpu.matrix_from_f32(&w2, dim, hidden).unwrap());
+        let cv = |v: &[f32]| cpu.vector(v).unwrap();
+        let (cnw, cnb, cb1, cb2, cls) = (cv(&nw), cv(&nb), cv(&b1), cv(&b2), cv(&ls));
+        let mut want = h0.clone();
+        let (mut normed, mut mid) = (vec![0.0; rows * dim], vec![0.0; rows * hidden]);
+        cpu.layer_norm_mlp(
+            &mut want,
+            (rows, dim, hidden),
+            (&cnw, &cnb, 1e-6),
+            &mut normed,
+            (&c1, Some(&cb1)),
+            Activation::Gelu,
+            (&c2, Some(&cb2)),
+            Some(&cls),
+            &mut mid,
+        )
+        .unwrap();
+
+        let (g1, g2) = (g.matrix_from_f32(&w1, hidden, dim).unwrap(), g.matrix_from_f32(&w2, dim, hidden).unwrap());
+        let gv = |v: &[f32]| g.vector(v).unwrap();
+        let (gnw, gnb, gb1, gb2, gls) = (gv(&nw), gv(&nb), gv(&b1), gv(&b2), gv(&ls));
+        let run = |handoff: bool| -> (Vec<f32>, Vec<f32>) {
+            g.set_switch(Switch::MlpHandoff, handoff);
+            let mut hg = upload(&g, &h0);
+            let (mut normed, mut mid) = (poisoned(&g, rows * dim), poisoned(&g, rows * hidden));
+            g.layer_norm_mlp(
+                &mut hg,
+                (rows, dim, hidden),
+                (&gnw, &gnb, 1e-6),
+                &mut normed,
+                (&g1, Some(&gb1)),
+                Activation::Gelu,
+                (&g2, Some(&gb2)),
+                Some(&gls),
+                &mut mid,
+            )
+            .unwrap();
+            (g.read(&hg, 0, rows * dim).unwrap(), g.read(&mid, 0, rows * hidden).unwrap())
+        };
+        for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.cluster == 1) {
+            g.force_gemm_tile(Some(tile.plain)).unwrap();
+            let (two, _) = run(false);
+            let (one, mid) = run(true);
+            assert_bits(&one, &two, &format!("{what}, tile {}: bf16 hand-off vs two steps", tile.plain));
+            assert!(mid.iter().all(|v| v.is_nan()), "{what}: the hand-off wrote mid");
+        }
+        g.force_gemm_tile(None).unwrap();
+        let (one, _) = run(true);
+        assert_close(&one, &want, 1e-2, &format!("{what}: bf16 hand-off vs CPU"));
+    }
+}
+
 /// The cluster tiles (Hopper; elsewhere forcing one falls back to an mma.sync tile): each block
 /// of a cluster loads a share of every weight box and the copy engine multicasts it. Row counts
 /// that leave whole blocks of a cluster past M (17, 300 with clusters of 2), ragged N and K (the

@@ -16,8 +16,8 @@ struct GemmParams {
     Epilogue ep;
     int M, N, K, lda, ldw, ldc;
     int k_split;       // K range of one split (a multiple of 64, the K tile)
-    int c_bf16;        // DUAL: C holds bf16 rows of ldc (the next product's A operand, as to_bf16
-                       // leaves it: rounded alike, columns N .. ldc zero)
+    int c_bf16;        // C holds bf16 rows of ldc (the next product's A operand, as to_bf16 leaves
+                       // it: rounded alike, columns N .. ldc zero); no partials, no residual
 };
 
 // Writes a thread's accumulators (the m16n8 fragment layout, which mma.sync and wgmma share):
@@ -60,6 +60,13 @@ VLA_DEVICE void gemm_store(const GemmParams& p, float (&acc)[MI][NI][4], int row
 #pragma unroll
                         for (int e = 0; e < 2; ++e)
                             if (col + e < p.N) prow[col + e] = acc[i][j][2 * h + e];
+                    } else if (p.c_bf16) {
+                        bf16_t* crow = reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc;
+#pragma unroll
+                        for (int e = 0; e < 2; ++e) {
+                            if (col + e < p.N) crow[col + e] = f32_to_bf16(apply_epilogue(p.ep, acc[i][j][2 * h + e], col + e));
+                            else if (col + e < p.ldc) crow[col + e] = 0;
+                        }
                     } else {
                         float* crow = p.C + (size_t)row * p.ldc;
 #pragma unroll

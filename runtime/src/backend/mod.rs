@@ -276,6 +276,28 @@ pub trait Backend {
         self.linear(normed, Layout::rows(dim, 0), rows, w, bias, act, None, false, out, ol)
     }
 
+    /// A vision block's MLP on dense rows `0..rows` of `h`: `h += s ⊙ (act(n·W1ᵀ + b1)·W2ᵀ + b2)`,
+    /// `n` the LayerNorm of `h` (into `normed`), the `hidden`-wide activations into `mid`, `s` the
+    /// LayerScale when given. A backend may hand the activations from one product to the next in
+    /// a scratch of its own (CUDA), leaving `normed` and `mid` unwritten.
+    #[allow(clippy::too_many_arguments)]
+    fn layer_norm_mlp(
+        &self,
+        h: &mut Self::Buf,
+        (rows, dim, hidden): (usize, usize, usize),
+        norm: (&Self::Vector, &Self::Vector, f32),
+        normed: &mut Self::Buf,
+        fc1: (&Self::Mat, Option<&Self::Vector>),
+        act: Activation,
+        fc2: (&Self::Mat, Option<&Self::Vector>),
+        scale: Option<&Self::Vector>,
+        mid: &mut Self::Buf,
+    ) -> Result<()> {
+        let ml = Layout::rows(hidden, 0);
+        self.layer_norm_linear(h, rows, dim, norm, normed, fc1.0, fc1.1, act, mid, ml)?;
+        self.linear(mid, ml, rows, fc2.0, fc2.1, Activation::None, scale, true, h, Layout::rows(dim, 0))
+    }
+
     /// [`Backend::rms_norm`] then [`Backend::gate_up_silu`], fusable the same way.
     #[allow(clippy::too_many_arguments)]
     fn rms_gate_up_silu(

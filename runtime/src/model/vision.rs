@@ -181,31 +181,16 @@ impl<B: Backend> Tower<B> {
                 &mut s.h,
                 dense,
             )?;
-            let norm2 = (&b.norm2.0, &b.norm2.1, eps);
-            let mlp_l = Layout::rows(c.mlp_hidden_dim, 0);
-            be.layer_norm_linear(
-                &s.h,
-                n,
-                d,
-                norm2,
-                &mut s.a,
-                &b.fc1.0,
-                Some(&b.fc1.1),
-                Activation::Gelu,
-                &mut s.mlp,
-                mlp_l,
-            )?;
-            be.linear(
-                &s.mlp,
-                Layout::rows(c.mlp_hidden_dim, 0),
-                n,
-                &b.fc2.0,
-                Some(&b.fc2.1),
-                Activation::None,
-                b.ls2.as_ref(),
-                true,
+            be.layer_norm_mlp(
                 &mut s.h,
-                dense,
+                (n, d, c.mlp_hidden_dim),
+                (&b.norm2.0, &b.norm2.1, eps),
+                &mut s.a,
+                (&b.fc1.0, Some(&b.fc1.1)),
+                Activation::Gelu,
+                (&b.fc2.0, Some(&b.fc2.1)),
+                b.ls2.as_ref(),
+                &mut s.mlp,
             )?;
         }
         Ok(())

@@ -126,8 +126,8 @@ pub struct Cuda {
     scratch: Mutex<Scratch<f32>>,
     /// bf16 copy of a GEMM's activation operand (rows × K padded to 8), and split-K partial sums.
     a16: Mutex<Scratch<u16>>,
-    /// The prefill's SwiGLU activations as the down product's bf16 operand
-    /// ([`Cuda::mlp_rows`]).
+    /// An MLP's activations as its second product's bf16 operand ([`Cuda::mlp_rows`],
+    /// [`Backend::layer_norm_mlp`]).
     act16: Mutex<Scratch<u16>>,
     partial: Mutex<Scratch<f32>>,
     /// Recorded decode graphs by key, most recent last.
@@ -1408,8 +1408,9 @@ impl Cuda {
         self.gemm_a16(act, ld16, rows, down, None, residual, ptr(&h.data, &self.stream), dim)
     }
 
-    /// [`Self::gemm_a16`]; with `c_bf16` (dual products only) `out` takes bf16 rows of `ldo`, the
-    /// next product's operand as [`Self::to_a16`] leaves it.
+    /// [`Self::gemm_a16`]; with `c_bf16` `out` takes bf16 rows of `ldo`, the next product's
+    /// operand as [`Self::to_a16`] leaves it (no residual; one K range, as the epilogue is then
+    /// the product's own, not a split-K reduce's).
     #[allow(clippy::too_many_arguments)]
     fn gemm_a16_into(
         &self,
@@ -1425,8 +1426,8 @@ impl Cuda {
     ) -> Result<()> {
         let (n, k) = (w.rows, w.cols);
         let dual = w2.is_some();
-        if c_bf16 && (!dual || ldo != a16_stride(n)) {
-            return Err(err("GEMM: bf16 output only from the dual product, rows padded to 8"));
+        if c_bf16 && (ep.residual != 0 || ldo != a16_stride(n)) {
+            return Err(err("GEMM: bf16 output takes no residual and rows padded to 8"));
         }
         let w2p = w2.map(|m| ptr(&m.data, &self.stream)).unwrap_or(0);
         let wp = ptr(&w.data, &self.stream);
@@ -1448,6 +1449,7 @@ impl Cuda {
                 dual,
             )
         })?;
+        let splits = if c_bf16 { 1 } else { splits };
         self.launch_gemm(ti, splits, a16, lda, wp, w.ld, w2p, (out, ldo, c_bf16), ep, rows, n, k, dual)
     }
 
@@ -1745,6 +1747,39 @@ impl Backend for Cuda {
         let ep = self.epilogue(bias, None, act, false);
         let op = ptr(&out.data, &self.stream) + 4 * ol.offset as u64;
         self.gemm_a16(a16, lda, rows, w, None, ep, op, ol.stride)
+    }
+
+    fn layer_norm_mlp(
+        &self,
+        h: &mut CudaBuf,
+        (rows, dim, hidden): (usize, usize, usize),
+        norm: (&CudaVector, &CudaVector, f32),
+        normed: &mut CudaBuf,
+        fc1: (&CudaMat, Option<&CudaVector>),
+        act: Activation,
+        fc2: (&CudaMat, Option<&CudaVector>),
+        scale: Option<&CudaVector>,
+        mid: &mut CudaBuf,
+    ) -> Result<()> {
+        let shapes = (fc1.0.rows, fc1.0.cols, fc2.0.rows, fc2.0.cols) == (hidden, dim, dim, hidden);
+        if rows <= GEMV_MAX_ROWS || !shapes || hidden == 0 || !self.switch(Switch::MlpHandoff) {
+            let ml = Layout::rows(hidden, 0);
+            self.layer_norm_linear(h, rows, dim, norm, normed, fc1.0, fc1.1, act, mid, ml)?;
+            return self.linear(mid, ml, rows, fc2.0, fc2.1, Activation::None, scale, true, h, Layout::rows(dim, 0));
+        }
+        // The activations go from fc1's epilogue straight into fc2's bf16 operand (as `mlp_rows`).
+        check(h.len, rows * dim, "layer_norm_mlp hidden state")?;
+        for (v, n, what) in [(fc1.1, hidden, "fc1 bias"), (fc2.1, dim, "fc2 bias"), (scale, dim, "layer scale")] {
+            if let Some(v) = v {
+                check(v.len, n, what)?;
+            }
+        }
+        let (a16, lda) = self.norm_to_a16(h, rows, dim, norm.0, Some(norm.1), norm.2)?;
+        let ld16 = a16_stride(hidden);
+        let act16 = self.grow(&self.act16, rows * ld16, "MLP activation scratch")?;
+        self.gemm_a16_into(a16, lda, rows, fc1.0, None, self.epilogue(fc1.1, None, act, false), act16, ld16, true)?;
+        let ep = self.epilogue(fc2.1, scale, Activation::None, true);
+        self.gemm_a16(act16, ld16, rows, fc2.0, None, ep, ptr(&h.data, &self.stream), dim)
     }
 
     fn rms_gate_up_silu(

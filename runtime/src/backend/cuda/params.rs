@@ -28,7 +28,7 @@ pub struct GemmParams {
     pub ldw: i32,
     pub ldc: i32,
     pub k_split: i32,
-    /// The dual product stores bf16 rows of `ldc` (the next product's operand), padding zeroed.
+    /// The product stores bf16 rows of `ldc` (the next product's operand), padding zeroed.
     pub c_bf16: i32,
 }
 

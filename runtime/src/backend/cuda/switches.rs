@@ -50,8 +50,9 @@ pub enum Switch {
     /// after). Safe because every decode step starts with a plain launch (the embedding), which
     /// waits until all work before it has finished.
     AttnEarlyKv,
-    /// The prefill's gate|up product writes the SwiGLU activations as the down product's bf16
-    /// operand (`Cuda::mlp_rows`; `VLA_MLP_HANDOFF=0`: into `mlp` in f32, then a conversion pass).
+    /// An MLP's first product writes its activations as the second's bf16 operand: the prefill's
+    /// gate|up for down (`Cuda::mlp_rows`), the towers' fc1 for fc2 (`layer_norm_mlp`);
+    /// `VLA_MLP_HANDOFF=0`: in f32 into the caller's buffer, then a conversion pass.
     MlpHandoff,
 }
 
