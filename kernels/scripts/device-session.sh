@@ -46,7 +46,7 @@ passed rms_qkv_rope_matches_cpu && passed pdl_decode_chain_matches_plain_and_cpu
 policy_ok() { passed cuda_policy_matches_cpu_dense && passed cuda_policy_matches_cpu_pruned; }
 policy_ok || export VLA_ATTN_EARLY_KV=0
 { policy_ok && passed every_gemm_tile_matches_cpu && passed linear3_on_three_streams_eager_and_recorded_matches_cpu; } || export VLA_PDL_GEMM=0
-{ policy_ok && passed prefill_mlp_handoff_matches_two_steps_and_cpu; } || export VLA_MLP_HANDOFF=0
+{ policy_ok && passed prefill_mlp_handoff_matches_two_steps_and_cpu && passed tower_mlp_handoff_matches_two_steps_and_cpu; } || export VLA_MLP_HANDOFF=0
 fi
 echo "knobs: VLA_ATTN_GROUPS=${VLA_ATTN_GROUPS:-2} VLA_STREAMS=${VLA_STREAMS:-3} VLA_CHAIN_QKV=${VLA_CHAIN_QKV:-0} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0} VLA_GEMV_BALANCE=${VLA_GEMV_BALANCE:-0} VLA_ATTN_EARLY_KV=${VLA_ATTN_EARLY_KV:-1} VLA_PDL_GEMM=${VLA_PDL_GEMM:-1} VLA_MLP_HANDOFF=${VLA_MLP_HANDOFF:-1} (PDL variants skipped: ${NO_PDL:-not tested}; chain: ${VLA_DECODE_CHAIN:-1})" >> $S
 if on timing; then

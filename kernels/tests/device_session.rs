@@ -47,7 +47,7 @@ case " $* " in
     [ -n "${VLA_BENCH_OUT:-}" ] && echo "# 7B timing" > "$VLA_BENCH_OUT"
     exit 0 ;;
 esac
-for t in fork_join_matches_cpu_eager_and_recorded rms_qkv_rope_matches_cpu pdl_decode_chain_matches_plain_and_cpu attention_split_matches_cpu attention_groups_match_cpu attention_matches_cpu linear3_on_three_streams_eager_and_recorded_matches_cpu every_gemm_tile_matches_cpu cuda_policy_matches_cpu_dense cuda_policy_matches_cpu_pruned prefill_mlp_handoff_matches_two_steps_and_cpu; do
+for t in fork_join_matches_cpu_eager_and_recorded rms_qkv_rope_matches_cpu pdl_decode_chain_matches_plain_and_cpu attention_split_matches_cpu attention_groups_match_cpu attention_matches_cpu linear3_on_three_streams_eager_and_recorded_matches_cpu every_gemm_tile_matches_cpu cuda_policy_matches_cpu_dense cuda_policy_matches_cpu_pruned prefill_mlp_handoff_matches_two_steps_and_cpu tower_mlp_handoff_matches_two_steps_and_cpu; do
   [[ " $* " == *" --skip $t "* ]] || one $t
 done
 echo "test result: ok. 3 passed; 0 failed"
