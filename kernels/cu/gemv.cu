@@ -324,8 +324,8 @@ VLA_GEMV3(gemv3_r8_rn, 8, 4, true)
 // the kernel boundaries, and before each barrier every block pulls the first loads of its share
 // of the next product into L2, so memory stays busy while the slowest block finishes. The phases
 // are the stand-alone kernels' bodies (gemv_r1, gemv_dual_r1_rn, gemv_r1), so the bits are theirs.
-// Each block takes the phase's 8-warp blocks b, b + gridDim.x, ...; the whole grid must be resident
-// at once (the host sizes it by the occupancy and launches it cooperatively where it can).
+// Each block's warps take the phase's tasks in either order (`gemv_task0`); the whole grid must be
+// resident at once (the host sizes it by the occupancy and launches it cooperatively where it can).
 struct ChainParams {
     GemvParams m[3];  // o, gate|up (W2 = up, NW = the post-attention norm), down
     unsigned* bar;    // [0]: arrivals (0 between barriers), [1]: generation
