@@ -322,6 +322,22 @@ fn every_gemm_tile_matches_cpu() {
     assert!(g.force_gemm_tile(Some("gemm_1x1")).is_err());
 }
 
+/// An MLP's bf16 hand-off (`run(true)`: the output rows and the caller's activation buffer,
+/// poisoned before) against its two-step path (`run(false)`) on every non-cluster tile: the same
+/// bits, the activation buffer unwritten; then, on the tuned tiles, close to the CPU's `want`.
+fn check_handoff(g: &Cuda, what: &str, run: &dyn Fn(bool) -> (Vec<f32>, Vec<f32>), want: &[f32]) {
+    for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.cluster == 1) {
+        g.force_gemm_tile(Some(tile.plain)).unwrap();
+        let (two, _) = run(false);
+        let (one, mid) = run(true);
+        assert_bits(&one, &two, &format!("{what}, tile {}: bf16 hand-off vs two steps", tile.plain));
+        assert!(mid.iter().all(|v| v.is_nan()), "{what}: the hand-off wrote the caller's activation buffer");
+    }
+    g.force_gemm_tile(None).unwrap();
+    let (one, _) = run(true);
+    assert_close(&one, want, 1e-2, &format!("{what}: bf16 hand-off vs CPU"));
+}
+
 /// The prefill's o + MLP (`attn_out_mlp` on more rows than the GEMV takes): the gate|up product
 /// hands the SwiGLU activations to down as its bf16 operand (`Switch::MlpHandoff`), and must give the
 /// bits of the two-step path (f32 activations into `mlp`, then the conversion) on every tile, the
@@ -359,16 +375,7 @@ fn prefill_mlp_handoff_matches_two_steps_and_cpu() {
             g.attn_out_mlp(&ag, rows, (qw, dim, f), &wg[0], (&ng, 1e-5), &mut normed, mats, &mut mlp, &mut hg).unwrap();
             (g.read(&hg, 0, rows * dim).unwrap(), g.read(&mlp, 0, rows * f).unwrap())
         };
-        for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.cluster == 1) {
-            g.force_gemm_tile(Some(tile.plain)).unwrap();
-            let (two, _) = run(false);
-            let (one, mlp) = run(true);
-            assert_bits(&one, &two, &format!("{what}, tile {}: bf16 hand-off vs two steps", tile.plain));
-            assert!(mlp.iter().all(|v| v.is_nan()), "{what}: the hand-off wrote mlp");
-        }
-        g.force_gemm_tile(None).unwrap();
-        let (one, _) = run(true);
-        assert_close(&one, &want, 1e-2, &format!("{what}: bf16 hand-off vs CPU"));
+        check_handoff(&g, &what, &run, &want);
     }
 }
 
@@ -429,16 +436,7 @@ fn tower_mlp_handoff_matches_two_steps_and_cpu() {
             .unwrap();
             (g.read(&hg, 0, rows * dim).unwrap(), g.read(&mid, 0, rows * hidden).unwrap())
         };
-        for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.cluster == 1) {
-            g.force_gemm_tile(Some(tile.plain)).unwrap();
-            let (two, _) = run(false);
-            let (one, mid) = run(true);
-            assert_bits(&one, &two, &format!("{what}, tile {}: bf16 hand-off vs two steps", tile.plain));
-            assert!(mid.iter().all(|v| v.is_nan()), "{what}: the hand-off wrote mid");
-        }
-        g.force_gemm_tile(None).unwrap();
-        let (one, _) = run(true);
-        assert_close(&one, &want, 1e-2, &format!("{what}: bf16 hand-off vs CPU"));
+        check_handoff(&g, &what, &run, &want);
     }
 }
 
@@ -2228,12 +2226,16 @@ mod timing {
             bytes_step / t_gemv / 1e6,
             100.0 * bytes_step / t_gemv / 1e6 / copy_bw
         ));
-        // The same decode step recorded as a CUDA graph and replayed.
-        let graph = record(g, 0x7b01, &mut || {
-            g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
-            forward(1, t, &mut layers, &mut h, false);
-        });
-        let t_graph = time_ms(g, 3, 20, &mut |_| replay(g, graph));
+        // The same decode step recorded as a CUDA graph (with the settings of the moment) and
+        // replayed: its median.
+        let mut step_ms = |key: u64| {
+            let graph = record(g, key, &mut || {
+                g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
+                forward(1, t, &mut layers, &mut h, false);
+            });
+            time_ms(g, 3, 20, &mut |_| replay(g, graph))
+        };
+        let t_graph = step_ms(0x7b01);
         line(format!(
             "7B decode step (CUDA graph replay): {t_graph:.3} ms = {:.1} % of copy bandwidth; 6 steps {:.2} ms",
             100.0 * bytes_step / t_graph / 1e6 / copy_bw,
@@ -2243,11 +2245,7 @@ mod timing {
         // this run's setting (VLA_CHAIN_QKV, off by default).
         let qkv_default = g.switch(Switch::ChainQkv);
         g.set_switch(Switch::ChainQkv, !qkv_default);
-        let graph = record(g, 0x7b03, &mut || {
-            g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
-            forward(1, t, &mut layers, &mut h, false);
-        });
-        let t_other = time_ms(g, 3, 20, &mut |_| replay(g, graph));
+        let t_other = step_ms(0x7b03);
         g.set_switch(Switch::ChainQkv, qkv_default);
         line(format!(
             "7B decode step (CUDA graph replay, the next layer's q|k|v in the chain: {}): {t_other:.3} ms",
@@ -2260,11 +2258,7 @@ mod timing {
         let mut cells = Vec::new();
         for (i, &pf) in pf_sweep.iter().enumerate() {
             g.set_chain_prefetch(pf);
-            let graph = record(g, 0x7b04 + i as u64, &mut || {
-                g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
-                forward(1, t, &mut layers, &mut h, false);
-            });
-            cells.push(format!("{pf} B {:.3} ms", time_ms(g, 3, 20, &mut |_| replay(g, graph))));
+            cells.push(format!("{pf} B {:.3} ms", step_ms(0x7b04 + i as u64)));
         }
         g.set_chain_prefetch(pf_default);
         line(format!(
@@ -2276,11 +2270,7 @@ mod timing {
         let bal_default = g.switch(Switch::GemvBalance);
         let bal_name = |on: bool| if on { "balanced" } else { "consecutive" };
         g.set_switch(Switch::GemvBalance, !bal_default);
-        let graph = record(g, 0x7b09, &mut || {
-            g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
-            forward(1, t, &mut layers, &mut h, false);
-        });
-        let t_bal = time_ms(g, 3, 20, &mut |_| replay(g, graph));
+        let t_bal = step_ms(0x7b09);
         g.set_switch(Switch::GemvBalance, bal_default);
         line(format!(
             "7B decode step (CUDA graph replay) by task order: {} (this run's) {t_graph:.3} ms, {} {t_bal:.3} ms",
@@ -2292,11 +2282,7 @@ mod timing {
         let ekv = g.switch(Switch::AttnEarlyKv);
         let when = |early: bool| if early { "before its wait" } else { "after its wait" };
         g.set_switch(Switch::AttnEarlyKv, !ekv);
-        let graph = record(g, 0x7b0d, &mut || {
-            g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
-            forward(1, t, &mut layers, &mut h, false);
-        });
-        let t_ekv = time_ms(g, 3, 20, &mut |_| replay(g, graph));
+        let t_ekv = step_ms(0x7b0d);
         g.set_switch(Switch::AttnEarlyKv, ekv);
         line(format!(
             "7B decode step (CUDA graph replay) by when the attention loads its cached rows: {} (this run's) {t_graph:.3} ms, {} {t_ekv:.3} ms",
@@ -2310,11 +2296,7 @@ mod timing {
         let mut cells = Vec::new();
         for (i, &pf) in pfo_sweep.iter().enumerate() {
             g.set_chain_prefetch_o(pf);
-            let graph = record(g, 0x7b0a + i as u64, &mut || {
-                g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
-                forward(1, t, &mut layers, &mut h, false);
-            });
-            cells.push(format!("{pf} B {:.3} ms", time_ms(g, 3, 20, &mut |_| replay(g, graph))));
+            cells.push(format!("{pf} B {:.3} ms", step_ms(0x7b0a + i as u64)));
         }
         g.set_chain_prefetch_o(pfo_default);
         line(format!(

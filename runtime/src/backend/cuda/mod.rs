@@ -1400,12 +1400,26 @@ impl Cuda {
         }
         check(h.len, rows * dim, "mlp hidden state")?;
         check(norm.0.len, dim, "mlp norm weight")?;
-        let (a16, lda) = self.norm_to_a16(h, rows, dim, norm.0, None, norm.1)?;
-        let ld16 = a16_stride(f);
-        let act = self.grow(&self.act16, rows * ld16, "SwiGLU activation scratch")?;
-        self.gemm_a16_into(a16, lda, rows, gate, Some(up), Epilogue::default(), act, ld16, true)?;
+        let a = self.norm_to_a16(h, rows, dim, norm.0, None, norm.1)?;
         let residual = self.epilogue(None, None, Activation::None, true);
-        self.gemm_a16(act, ld16, rows, down, None, residual, ptr(&h.data, &self.stream), dim)
+        self.handoff_pair(a, rows, (gate, Some(up), Epilogue::default()), (down, residual), h)
+    }
+
+    /// Two products, the activations handed over in bf16: `first` (with the dual product's
+    /// second matrix and its epilogue) from the operand `a` (address, row stride) into the
+    /// activation scratch as bf16 rows, then `second` from there into `h` with its epilogue.
+    fn handoff_pair(
+        &self,
+        (a16, lda): (u64, usize),
+        rows: usize,
+        (w, w2, ep): (&CudaMat, Option<&CudaMat>, Epilogue),
+        (next, next_ep): (&CudaMat, Epilogue),
+        h: &CudaBuf,
+    ) -> Result<()> {
+        let ld16 = a16_stride(w.rows);
+        let act = self.grow(&self.act16, rows * ld16, "MLP activation scratch")?;
+        self.gemm_a16_into(a16, lda, rows, w, w2, ep, act, ld16, true)?;
+        self.gemm_a16(act, ld16, rows, next, None, next_ep, ptr(&h.data, &self.stream), next.rows)
     }
 
     /// [`Self::gemm_a16`]; with `c_bf16` `out` takes bf16 rows of `ldo`, the next product's
@@ -1774,12 +1788,10 @@ impl Backend for Cuda {
                 check(v.len, n, what)?;
             }
         }
-        let (a16, lda) = self.norm_to_a16(h, rows, dim, norm.0, Some(norm.1), norm.2)?;
-        let ld16 = a16_stride(hidden);
-        let act16 = self.grow(&self.act16, rows * ld16, "MLP activation scratch")?;
-        self.gemm_a16_into(a16, lda, rows, fc1.0, None, self.epilogue(fc1.1, None, act, false), act16, ld16, true)?;
-        let ep = self.epilogue(fc2.1, scale, Activation::None, true);
-        self.gemm_a16(act16, ld16, rows, fc2.0, None, ep, ptr(&h.data, &self.stream), dim)
+        let a = self.norm_to_a16(h, rows, dim, norm.0, Some(norm.1), norm.2)?;
+        let ep1 = self.epilogue(fc1.1, None, act, false);
+        let ep2 = self.epilogue(fc2.1, scale, Activation::None, true);
+        self.handoff_pair(a, rows, (fc1.0, None, ep1), (fc2.0, ep2), h)
     }
 
     fn rms_gate_up_silu(
