@@ -632,12 +632,6 @@ VLA_DEVICE void ld_dpl(const float* p, float* v) {
     }
 }
 
-// One query row (decode), head dim 32·DPL (≤ 128): grid (heads, splits), 4 warps per block, each warp
-// an online softmax over every 4th group of 8 keys of the block's chunk, lane l holding dims
-// DPL·l .. DPL·l + DPL - 1 (one vector load per key row and lane, a warp reads whole rows; 16 loads
-// in flight per lane, the chunk of 32 keys of a typical split in one round); the warps merge in
-// shared memory. O when splits = 1; else each split's unnormalized sum and (max, denominator),
-// merged into O by the head's last block (`ticket` set) or by attn_combine.
 // ld_dpl where `on`, into the same registers (which keep their value where not): a row loaded in
 // one of two passes then needs no second set of registers to choose from.
 template <int DPL>
@@ -681,6 +675,12 @@ VLA_DEVICE void attn_decode_rows(const AttnParams& p, int j0, int je, int ready,
     }
 }
 
+// One query row (decode), head dim 32·DPL (≤ 128): grid (heads, splits), 4 warps per block, each warp
+// an online softmax over every 4th group of 8 keys of the block's chunk, lane l holding dims
+// DPL·l .. DPL·l + DPL - 1 (one vector load per key row and lane, a warp reads whole rows; 16 loads
+// in flight per lane, the chunk of 32 keys of a typical split in one round); the warps merge in
+// shared memory. O when splits = 1; else each split's unnormalized sum and (max, denominator),
+// merged into O by the head's last block (`ticket` set) or by attn_combine.
 template <int DPL>
 VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
     pdl_trigger();  // the output projection after it starts its weight prefetch
