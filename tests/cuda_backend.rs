@@ -2175,30 +2175,32 @@ mod timing {
         let prefill_flops =
             2.0 * t as f64 * (nl * (4 * d * d + 3 * d * f)) as f64 + 4.0 * (d * nl) as f64 * (t * (t + 1) / 2) as f64;
         line(format!("7B prefill T={t}: {t_prefill:.2} ms ({:.0} TFLOP/s)", prefill_flops / t_prefill / 1e9));
-        // Recorded, the q, k and v products overlap on the backend's streams (VLA_STREAMS, default 3).
-        let graph = record(g, 0x7b02, &mut || forward(t, 0, &mut layers, &mut h, false));
-        let t_prefill_graph = time_ms(g, 2, 10, &mut |_| replay(g, graph));
+        // The prefill recorded as a graph (with the settings of the moment) and replayed, its
+        // median: recorded, the q, k and v products overlap on the backend's streams (VLA_STREAMS,
+        // default 3).
+        let mut prefill_ms = |key: u64| {
+            let graph = record(g, key, &mut || forward(t, 0, &mut layers, &mut h, false));
+            time_ms(g, 2, 10, &mut |_| replay(g, graph))
+        };
+        let t_prefill_graph = prefill_ms(0x7b02);
         // And with q on one stream, k then v on the second (VLA_STREAMS=2), on the same machine.
         let streams = g.streams();
         let other = if streams == 2 { 3 } else { 2 };
         g.set_streams(other);
-        let graph = record(g, 0x7b08, &mut || forward(t, 0, &mut layers, &mut h, false));
-        let t_prefill_other = time_ms(g, 2, 10, &mut |_| replay(g, graph));
+        let t_prefill_other = prefill_ms(0x7b08);
         g.set_streams(streams);
         // And with the Hopper GEMM tiles launched plainly (or programmatically, the other way
         // round from this run's VLA_PDL_GEMM).
         let pdl_gemm = g.switch(Switch::PdlGemm);
         g.set_switch(Switch::PdlGemm, !pdl_gemm);
-        let graph = record(g, 0x7b0e, &mut || forward(t, 0, &mut layers, &mut h, false));
-        let t_prefill_pdl = time_ms(g, 2, 10, &mut |_| replay(g, graph));
+        let t_prefill_pdl = prefill_ms(0x7b0e);
         g.set_switch(Switch::PdlGemm, pdl_gemm);
         let launched = |on: bool| if on { "programmatic" } else { "plain" };
         // And the MLP's activations through f32 and a conversion pass (or straight to bf16, the
         // other way round from this run's VLA_MLP_HANDOFF).
         let handoff = g.switch(Switch::MlpHandoff);
         g.set_switch(Switch::MlpHandoff, !handoff);
-        let graph = record(g, 0x7b0f, &mut || forward(t, 0, &mut layers, &mut h, false));
-        let t_prefill_handoff = time_ms(g, 2, 10, &mut |_| replay(g, graph));
+        let t_prefill_handoff = prefill_ms(0x7b0f);
         g.set_switch(Switch::MlpHandoff, handoff);
         let handed = |on: bool| if on { "bf16 from the gate|up epilogue" } else { "f32, then converted" };
         line(format!(

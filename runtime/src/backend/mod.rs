@@ -293,9 +293,7 @@ pub trait Backend {
         scale: Option<&Self::Vector>,
         mid: &mut Self::Buf,
     ) -> Result<()> {
-        let ml = Layout::rows(hidden, 0);
-        self.layer_norm_linear(h, rows, dim, norm, normed, fc1.0, fc1.1, act, mid, ml)?;
-        self.linear(mid, ml, rows, fc2.0, fc2.1, Activation::None, scale, true, h, Layout::rows(dim, 0))
+        layer_norm_mlp_each(self, h, (rows, dim, hidden), norm, normed, fc1, act, fc2, scale, mid)
     }
 
     /// [`Backend::rms_norm`] then [`Backend::gate_up_silu`], fusable the same way.
@@ -502,6 +500,25 @@ pub(crate) fn extent(l: Layout, rows: usize, cols: usize) -> usize {
     } else {
         l.offset + (rows - 1) * l.stride + cols
     }
+}
+
+/// [`Backend::layer_norm_mlp`] as its two steps.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn layer_norm_mlp_each<B: Backend + ?Sized>(
+    be: &B,
+    h: &mut B::Buf,
+    (rows, dim, hidden): (usize, usize, usize),
+    norm: (&B::Vector, &B::Vector, f32),
+    normed: &mut B::Buf,
+    fc1: (&B::Mat, Option<&B::Vector>),
+    act: Activation,
+    fc2: (&B::Mat, Option<&B::Vector>),
+    scale: Option<&B::Vector>,
+    mid: &mut B::Buf,
+) -> Result<()> {
+    let ml = Layout::rows(hidden, 0);
+    be.layer_norm_linear(h, rows, dim, norm, normed, fc1.0, fc1.1, act, mid, ml)?;
+    be.linear(mid, ml, rows, fc2.0, fc2.1, Activation::None, scale, true, h, Layout::rows(dim, 0))
 }
 
 /// [`Backend::attn_out_mlp`] as its three steps.

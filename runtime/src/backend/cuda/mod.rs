@@ -1777,9 +1777,7 @@ impl Backend for Cuda {
     ) -> Result<()> {
         let shapes = (fc1.0.rows, fc1.0.cols, fc2.0.rows, fc2.0.cols) == (hidden, dim, dim, hidden);
         if rows <= GEMV_MAX_ROWS || !shapes || hidden == 0 || !self.switch(Switch::MlpHandoff) {
-            let ml = Layout::rows(hidden, 0);
-            self.layer_norm_linear(h, rows, dim, norm, normed, fc1.0, fc1.1, act, mid, ml)?;
-            return self.linear(mid, ml, rows, fc2.0, fc2.1, Activation::None, scale, true, h, Layout::rows(dim, 0));
+            return super::layer_norm_mlp_each(self, h, (rows, dim, hidden), norm, normed, fc1, act, fc2, scale, mid);
         }
         // The activations go from fc1's epilogue straight into fc2's bf16 operand (as `mlp_rows`).
         check(h.len, rows * dim, "layer_norm_mlp hidden state")?;
