@@ -1312,8 +1312,8 @@ fn linear3_matches_cpu() {
 }
 
 /// The prefill's q, k and v products (`linear3`, more than 8 rows: one bf16 operand, three
-/// tensor-core products) on three streams (`VLA_STREAMS`, default 3: k and v on the second stream's
-/// own side stream): eagerly (which makes the streams), then recorded as a graph and replayed,
+/// tensor-core products) on three streams (`VLA_STREAMS=3`: v on the second stream's own side
+/// stream) and on two (the default): eagerly (which makes the streams), then recorded as a graph and replayed,
 /// each time against the CPU, with the outputs poisoned before.
 #[test]
 fn linear3_on_three_streams_eager_and_recorded_matches_cpu() {
@@ -1327,7 +1327,8 @@ fn linear3_on_three_streams_eager_and_recorded_matches_cpu() {
     let wg: Vec<_> = ws.iter().zip(widths).map(|(w, n)| g.matrix_from_f32(w, n, k).unwrap()).collect();
     let mut xg = g.alloc(rows * k).unwrap();
     let mut outs: Vec<CudaBuf> = widths.iter().map(|&n| g.alloc(rows * n).unwrap()).collect();
-    for step in ["eager", "recorded"] {
+    for (streams, step) in [(3, "eager"), (3, "recorded"), (2, "eager"), (2, "recorded")] {
+        g.set_streams(streams);
         let x = rng.vec(rows * k, 1.0);
         g.write(&mut xg, 0, &x).unwrap();
         for (b, &n) in outs.iter_mut().zip(&widths) {
@@ -1342,10 +1343,11 @@ fn linear3_on_three_streams_eager_and_recorded_matches_cpu() {
         if step == "eager" {
             go();
         } else {
-            assert!(g.graph_begin(0x0e3e).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
+            let key = 0x0e3e + streams as u64;
+            assert!(g.graph_begin(key).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
             go();
-            g.graph_end(0x0e3e).unwrap();
-            assert!(g.graph_replay(0x0e3e).unwrap());
+            g.graph_end(key).unwrap();
+            assert!(g.graph_replay(key).unwrap());
         }
         let xr: Vec<f32> = x.iter().map(|&v| bf(v)).collect();
         let mut want: Vec<Vec<f32>> = widths.iter().map(|&n| vec![0.0; rows * n]).collect();
@@ -1358,7 +1360,7 @@ fn linear3_on_three_streams_eager_and_recorded_matches_cpu() {
                 &g.read(b, 0, rows * widths[i]).unwrap(),
                 &want[i],
                 tol,
-                &format!("linear3 {step}, product {i}"),
+                &format!("linear3 on {streams} streams, {step}, product {i}"),
             );
         }
     }
@@ -2256,7 +2258,7 @@ mod timing {
         // How much of each next row the chain pulls into L2 before a barrier (bytes; the default
         // first, restored after).
         let pf_default = g.chain_prefetch();
-        let pf_sweep = [0usize, 256, 512, 2048];
+        let pf_sweep: Vec<usize> = [0usize, 256, 512, 1024, 2048].into_iter().filter(|&b| b != pf_default).collect();
         let mut cells = Vec::new();
         for (i, &pf) in pf_sweep.iter().enumerate() {
             g.set_chain_prefetch(pf);
@@ -2322,7 +2324,7 @@ mod timing {
             let mut pf_cells = Vec::new();
             for (i, &pf) in pf_sweep.iter().enumerate() {
                 g.set_chain_prefetch(pf);
-                let graph = record(g, 0x7b30 + 4 * ph as u64 + i as u64, &mut || {
+                let graph = record(g, 0x7b30 + 8 * ph as u64 + i as u64, &mut || {
                     forward_parts(1, t, &mut small, &mut h, false, false, 7)
                 });
                 pf_cells.push(format!("{pf} B {:.1} µs", time_ms(g, 3, 20, &mut |_| replay(g, graph)) * 1e3 / 8.0));

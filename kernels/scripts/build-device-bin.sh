@@ -23,4 +23,18 @@ cp kernels/scripts/device-session.sh .device-bin/session.sh
 cp kernels/scripts/device-profile.sh .device-bin/profile.sh
 cp kernels/scripts/device-variants.sh .device-bin/variants.sh
 cp kernels/scripts/device-short.sh .device-bin/short.sh
+# The kernel cache for sm_90 (H100/H200), compiled here with PyPI's libnvrtc 13.0 when it is found
+# (VLA_NVRTC_LIB or the CI venv): the device scripts copy it into their VLA_KERNEL_CACHE, so a cold
+# machine spends no device time in NVRTC (about 75 s in run 13).
+# Packed (gzip: about 5 MB against 29), as the device tool carries 64 MiB at most.
+rm -f .device-bin/kernels.tar.gz
+venv_lib=$(ls -d "${VLA_CI_VENV:-$HOME/.cache/vla-edge/ci-venv}"/lib/python3*/site-packages/nvidia/cu13/lib 2>/dev/null | head -1)
+if [ -n "${VLA_NVRTC_LIB:-$venv_lib}" ]; then
+    kc=$(mktemp -d)
+    VLA_NVRTC_LIB=${VLA_NVRTC_LIB:-$venv_lib} .device-bin/vla-tools make-kernel-cache --arch sm_90 --out "$kc"
+    tar czf .device-bin/kernels.tar.gz -C "$kc" --exclude '*.tmp' .
+    rm -rf "$kc"
+else
+    echo "no libnvrtc here: the device compiles its kernels on first use"
+fi
 du -sh .device-bin/*

@@ -9,6 +9,8 @@
 PHASE=${1:-all}
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
+# Kernels compiled on the development machine (build-device-bin.sh), if it could: no NVRTC here.
+[ -f .device-bin/kernels.tar.gz ] && mkdir -p /tmp/vla-kernels && tar xzf .device-bin/kernels.tar.gz -C /tmp/vla-kernels
 B=.device-bin; S=$OUT/summary.txt; W=${VLA_DWIP_WORK:-/tmp/dwip}
 mkdir -p $W
 (date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) | tee $S

@@ -9,6 +9,8 @@
 T0=$(date +%s); left() { echo $(( ${LIMIT:-300} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_KERNEL_CACHE=/tmp/vla-kernels VLA_CUDA_GRAPHS=0 VLA_GEMM_AUTOTUNE=0
+# Kernels compiled on the development machine (build-device-bin.sh), if it could: no NVRTC here.
+[ -f .device-bin/kernels.tar.gz ] && mkdir -p /tmp/vla-kernels && tar xzf .device-bin/kernels.tar.gz -C /tmp/vla-kernels
 B=.device-bin; W=$(mktemp -d)
 # Uniform width variants of the 7B config: every layer keeps `heads` heads and `f` MLP channels.
 python3 - "$W" <<'EOF'

@@ -3,7 +3,7 @@
 # GPU tests; the 7B timings under each launch variant (VLA_PDL, VLA_DECODE_CHAIN); table4 and
 # table3 under the fastest variant; the HF peer; memcheck of the test binary with what time is left.
 # Results in $OUT (at most 8 files come back). Expects .device-bin/ from build-device-bin.sh.
-# PHASES (comma list, default all: tests,timing,table3,table4,floor8,run,peer,memcheck) picks phases, so a
+# PHASES (comma list, default all: tests,timing,table3,table4,floor1,run,peer,memcheck) picks phases, so a
 # second call on the still-warm machine can do what the first had no time for, e.g.
 #   PHASES=table4,peer,memcheck VLA_PDL=1 VLA_DECODE_CHAIN=1 PEER_MODES=static-compile LIMIT=560 \
 #     bash .device-bin/session.sh
@@ -12,16 +12,21 @@
 T0=$(date +%s); left() { echo $(( ${LIMIT:-570} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
+# Kernels compiled on the development machine (build-device-bin.sh), if it could: no NVRTC here.
+[ -f .device-bin/kernels.tar.gz ] && mkdir -p /tmp/vla-kernels && tar xzf .device-bin/kernels.tar.gz -C /tmp/vla-kernels
 # Scratch logs (what does not come back in $OUT), apart for each call.
 W=$(mktemp -d)
 B=.device-bin; S=$OUT/summary.txt
-on() { [[ ",${PHASES:-tests,timing,table3,table4,floor8,run,peer,memcheck}," == *",$1,"* ]]; }
+on() { [[ ",${PHASES:-tests,timing,table3,table4,floor1,run,peer,memcheck}," == *",$1,"* ]]; }
 (date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) > $S
 if on tests; then
 echo "== tests (left $(left))" >> $S
 # The decode chain's test first and bounded (its grid barrier spans blocks; a stuck one traps in 4 s):
 # the chain stays off for everything after it unless the test passed.
-timeout 40 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain_matches_plain_and_cpu > $OUT/tests.log 2>&1; rc=$?
+# A cheap test first fills the kernel cache: a cold machine spends more than 40 s in NVRTC (run 13),
+# which must not count against the chain test's bound.
+timeout 240 $B/cuda_backend --test-threads=1 --nocapture --exact norms_match_cpu > $OUT/tests.log 2>&1
+timeout 40 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; rc=$?
 echo "decode chain test rc $rc" >> $S; [ $rc = 0 ] || export VLA_DECODE_CHAIN=0
 TT=$(left); TT=$(( TT > 220 ? 200 : TT - 20 ))
 timeout $TT $B/cuda_backend --test-threads=1 --nocapture --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
@@ -35,7 +40,7 @@ echo "cluster tiles rc $rc" >> $S; [ $rc = 0 ] && CLUSTER_OK=1
 # panicked (with --nocapture the test's output splits its "... ok" line; a panic names the test).
 passed() { grep -q "^test $1 \.\.\. " $OUT/tests.log && ! grep -q "'$1' .*panicked" $OUT/tests.log; }
 passed fork_join_matches_cpu_eager_and_recorded || export VLA_STREAMS=1
-[ "${VLA_STREAMS:-3}" = 3 ] && { passed linear3_on_three_streams_eager_and_recorded_matches_cpu || export VLA_STREAMS=2; }
+[ "${VLA_STREAMS:-2}" = 3 ] && { passed linear3_on_three_streams_eager_and_recorded_matches_cpu || export VLA_STREAMS=2; }
 passed rms_qkv_rope_matches_cpu || export VLA_ROPE_IN_GEMV=0
 NO_PDL=0; passed pdl_decode_chain_matches_plain_and_cpu || NO_PDL=1
 passed attention_split_matches_cpu && ATTN_SPLIT_OK=1
@@ -48,7 +53,7 @@ policy_ok || export VLA_ATTN_EARLY_KV=0
 { policy_ok && passed every_gemm_tile_matches_cpu && passed linear3_on_three_streams_eager_and_recorded_matches_cpu; } || export VLA_PDL_GEMM=0
 { policy_ok && passed prefill_mlp_handoff_matches_two_steps_and_cpu && passed tower_mlp_handoff_matches_two_steps_and_cpu; } || export VLA_MLP_HANDOFF=0
 fi
-echo "knobs: VLA_ATTN_GROUPS=${VLA_ATTN_GROUPS:-2} VLA_STREAMS=${VLA_STREAMS:-3} VLA_CHAIN_QKV=${VLA_CHAIN_QKV:-0} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0} VLA_GEMV_BALANCE=${VLA_GEMV_BALANCE:-0} VLA_ATTN_EARLY_KV=${VLA_ATTN_EARLY_KV:-1} VLA_PDL_GEMM=${VLA_PDL_GEMM:-1} VLA_MLP_HANDOFF=${VLA_MLP_HANDOFF:-1} (PDL variants skipped: ${NO_PDL:-not tested}; chain: ${VLA_DECODE_CHAIN:-1})" >> $S
+echo "knobs: VLA_ATTN_GROUPS=${VLA_ATTN_GROUPS:-2} VLA_STREAMS=${VLA_STREAMS:-2} VLA_CHAIN_QKV=${VLA_CHAIN_QKV:-0} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0} VLA_GEMV_BALANCE=${VLA_GEMV_BALANCE:-0} VLA_ATTN_EARLY_KV=${VLA_ATTN_EARLY_KV:-1} VLA_PDL_GEMM=${VLA_PDL_GEMM:-0} VLA_MLP_HANDOFF=${VLA_MLP_HANDOFF:-1} (PDL variants skipped: ${NO_PDL:-not tested}; chain: ${VLA_DECODE_CHAIN:-1})" >> $S
 if on timing; then
 best=""; best_ms=1e9; first=""
 for v in "1 1" "1 0" "0 1" "0 0"; do
@@ -100,11 +105,11 @@ echo "== table4 (left $(left))" >> $S
 timeout 150 $B/vla-bench table4 --device cuda:0 --json $OUT/t4.json --markdown $W/t4.md > $W/t4.log 2>&1; echo "table4 rc $?" >> $S
 cat $W/t4.md >> $S 2>/dev/null; tail -4 $W/t4.log >> $S
 }
-# table3 again with 8 back-to-back reference GEMMs per floor sample (VLA_FLOOR_BATCH): how much of
-# the floor, and of its noise, is one product between two events.
-on floor8 && [ $(left) -gt 200 ] && {
-echo "== table3, VLA_FLOOR_BATCH=8 (left $(left))" >> $S
-VLA_FLOOR_BATCH=8 timeout 150 $B/vla-bench table3 --device cuda:0 --json $OUT/t3-floor8.json --markdown $W/t3f.md > $W/t3f.log 2>&1; echo "table3 floor8 rc $?" >> $S
+# table3 again with one reference GEMM per floor sample (VLA_FLOOR_BATCH=1, the floor of the runs
+# before run 13, which counted each product's event and launch gaps): the two floors side by side.
+on floor1 && [ $(left) -gt 200 ] && {
+echo "== table3, VLA_FLOOR_BATCH=1 (left $(left))" >> $S
+VLA_FLOOR_BATCH=1 timeout 150 $B/vla-bench table3 --device cuda:0 --json $OUT/t3-floor1.json --markdown $W/t3f.md > $W/t3f.log 2>&1; echo "table3 floor1 rc $?" >> $S
 cat $W/t3f.md >> $S 2>/dev/null
 }
 on run && echo "== vla run (left $(left))" >> $S

@@ -5,20 +5,25 @@
 T0=$(date +%s); left() { echo $(( ${LIMIT:-330} - ($(date +%s) - T0) )); }
 B=.device-bin; S=$OUT/summary.txt
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64 VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
+# Kernels compiled on the development machine (build-device-bin.sh), if it could: no NVRTC here.
+[ -f .device-bin/kernels.tar.gz ] && mkdir -p /tmp/vla-kernels && tar xzf .device-bin/kernels.tar.gz -C /tmp/vla-kernels
 (date -u; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader) > $S
-timeout 40 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain_matches_plain_and_cpu > $OUT/tests.log 2>&1; rc=$?
+# A cheap test first fills the kernel cache: a cold machine spends more than 40 s in NVRTC (run 13),
+# which must not count against the chain test's bound.
+timeout 240 $B/cuda_backend --test-threads=1 --nocapture --exact norms_match_cpu > $OUT/tests.log 2>&1
+timeout 40 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; rc=$?
 echo "decode chain test rc $rc" >> $S; [ $rc = 0 ] || export VLA_DECODE_CHAIN=0
 timeout ${TT:-150} $B/cuda_backend --test-threads=1 --nocapture --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu --skip openvla7b >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
 grep -E "test result|panicked|FAILED|gpu tokens" $OUT/tests.log | head -20 >> $S
 passed() { grep -q "^test $1 \.\.\. " $OUT/tests.log && ! grep -q "'$1' .*panicked" $OUT/tests.log; }
 passed attention_groups_match_cpu || export VLA_ATTN_GROUPS=1
-passed linear3_on_three_streams_eager_and_recorded_matches_cpu || export VLA_STREAMS=2
+[ "${VLA_STREAMS:-2}" = 3 ] && { passed linear3_on_three_streams_eager_and_recorded_matches_cpu || export VLA_STREAMS=2; }
 { passed attention_matches_cpu && [ "${VLA_DECODE_CHAIN:-1}" = 1 ]; } || export VLA_ATTN_EARLY_KV=0
 # The whole policy against the golden tokens: the newest default paths off if it fails.
 { passed cuda_policy_matches_cpu_dense && passed cuda_policy_matches_cpu_pruned; } || export VLA_ATTN_EARLY_KV=0 VLA_PDL_GEMM=0
 passed every_gemm_tile_matches_cpu || export VLA_PDL_GEMM=0
 { passed prefill_mlp_handoff_matches_two_steps_and_cpu && passed tower_mlp_handoff_matches_two_steps_and_cpu; } || export VLA_MLP_HANDOFF=0
-echo "knobs: GROUPS=${VLA_ATTN_GROUPS:-2} STREAMS=${VLA_STREAMS:-3} CHAIN=${VLA_DECODE_CHAIN:-1} EARLY_KV=${VLA_ATTN_EARLY_KV:-1} PDL_GEMM=${VLA_PDL_GEMM:-1} HANDOFF=${VLA_MLP_HANDOFF:-1} (left $(left))" >> $S
+echo "knobs: GROUPS=${VLA_ATTN_GROUPS:-2} STREAMS=${VLA_STREAMS:-2} CHAIN=${VLA_DECODE_CHAIN:-1} EARLY_KV=${VLA_ATTN_EARLY_KV:-1} PDL_GEMM=${VLA_PDL_GEMM:-0} HANDOFF=${VLA_MLP_HANDOFF:-1} (left $(left))" >> $S
 [ $(left) -gt 100 ] && { timeout $(( $(left) - 10 )) $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown $OUT/t3.md > $OUT/t3.log 2>&1; echo "table3 rc $?" >> $S; }
 [ $(left) -gt 50 ] && { VLA_TIMING_DECODE_ONLY=1 VLA_BENCH_OUT=$OUT/timing.md timeout $(( $(left) - 5 )) $B/cuda_backend --ignored --nocapture openvla7b > $OUT/timing.log 2>&1; echo "timing rc $?" >> $S; }
 echo "end (left $(left))" >> $S; cat $S; cat $OUT/t3.md 2>/dev/null | head -30; grep -E "decode|GEMV|attention" $OUT/timing.log 2>/dev/null | head -20

@@ -7,9 +7,14 @@
 T0=$(date +%s); left() { echo $(( ${LIMIT:-400} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
+# Kernels compiled on the development machine (build-device-bin.sh), if it could: no NVRTC here.
+[ -f .device-bin/kernels.tar.gz ] && mkdir -p /tmp/vla-kernels && tar xzf .device-bin/kernels.tar.gz -C /tmp/vla-kernels
 W=$(mktemp -d); B=.device-bin; S=$OUT/summary.txt
 (date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader) > $S
-timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain_matches_plain_and_cpu > $OUT/tests.log 2>&1; rc=$?
+# A cheap test first fills the kernel cache: a cold machine spends more than 40 s in NVRTC (run 13),
+# which must not count against the chain test's bound.
+timeout 240 $B/cuda_backend --test-threads=1 --nocapture --exact norms_match_cpu > $OUT/tests.log 2>&1
+timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; rc=$?
 echo "decode chain test rc $rc" >> $S; CHAIN_OK=0; [ $rc = 0 ] && CHAIN_OK=1
 TT=$(left); TT=$(( TT > 200 ? 120 : TT / 2 ))
 timeout $TT $B/cuda_backend --test-threads=1 --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S

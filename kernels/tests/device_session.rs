@@ -193,7 +193,7 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     s.assert_summary("cluster tiles rc 0");
     s.assert_summary("decode chain test rc 0");
     s.assert_summary(
-        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=3 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=1 VLA_PDL_GEMM=1 VLA_MLP_HANDOFF=1 (PDL variants skipped: 0; chain: 1)",
+        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=2 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=1 VLA_PDL_GEMM=0 VLA_MLP_HANDOFF=1 (PDL variants skipped: 0; chain: 1)",
     );
     s.assert_summary("fastest: VLA_PDL=1 VLA_DECODE_CHAIN=0 (5.10 ms per graph step)");
     // The first timing (PDL and chain on) found the balanced order no slower on the 7B step and
@@ -211,11 +211,11 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
         assert!(timings.iter().any(|c| c.contains(&want)), "no timing with {want}: {timings:#?}");
     }
     // Both tables with the fastest variant and every new path that passed, then table3 with the
-    // batched floor.
+    // one-product floor.
     let tables = s.calls_of("vla-bench");
     assert_eq!(tables.len(), 3, "{tables:#?}");
     assert!(tables[0].starts_with("vla-bench table3 --device cuda:0") && tables[1].starts_with("vla-bench table4"));
-    assert!(tables[2].starts_with("vla-bench table3") && tables[2].contains("t3-floor8.json"), "{}", tables[2]);
+    assert!(tables[2].starts_with("vla-bench table3") && tables[2].contains("t3-floor1.json"), "{}", tables[2]);
     for t in &tables {
         assert!(t.ends_with("| PDL=1 CHAIN=0 U8= CLUSTER= SPLIT=1 ROPE= STREAMS= BAL=1 EKV= PG= HO="), "{t}");
     }
@@ -234,7 +234,7 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
         "timing.md",
         "t3.json",
         "t4.json",
-        "t3-floor8.json",
+        "t3-floor1.json",
         "hf.json",
         "memcheck.txt",
     ]);
@@ -262,7 +262,7 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
     s.assert_summary("cluster tiles rc 101");
     s.assert_summary("decode chain test rc 101");
     s.assert_summary(
-        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=3 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=0 VLA_PDL_GEMM=0 VLA_MLP_HANDOFF=0 (PDL variants skipped: 1; chain: 0)",
+        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=2 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=0 VLA_PDL_GEMM=0 VLA_MLP_HANDOFF=0 (PDL variants skipped: 1; chain: 0)",
     );
     // Faster, but its tests (the q|k|v GEMV's and the chain's) panicked.
     s.assert_summary("-> VLA_GEMV_BALANCE=0");

@@ -67,6 +67,18 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Compile every CUDA kernel for an architecture into the kernel cache, without a GPU (only
+    /// libnvrtc, of the version the target runs): a backend opened on that cache starts without
+    /// compiling, e.g. on a robot's first boot.
+    #[cfg(feature = "cuda")]
+    MakeKernelCache {
+        /// Target architecture: sm_80, sm_86, sm_87 (Jetson Orin), sm_89 (RTX 4090) or sm_90 (H100/H200).
+        #[arg(long)]
+        arch: String,
+        /// Cache folder (default: `VLA_KERNEL_CACHE`, else the user cache folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -93,6 +105,18 @@ fn run(cli: Cli) -> Result<()> {
             tiny::tokenizer::write_tokenizer_dir_with(&out, &v.pieces, &v.merges)
                 .map_err(|source| vla_tools::Error::Io { path: out.clone(), source })?;
             println!("wrote {} ({} pieces, {} merges)", out.display(), v.pieces.len(), v.merges.len());
+        }
+        #[cfg(feature = "cuda")]
+        Cmd::MakeKernelCache { arch, out } => {
+            let t0 = std::time::Instant::now();
+            let p = vla_runtime::backend::cuda::precompile_kernels(&arch, out.as_deref())?;
+            println!(
+                "{arch}: {} modules in {} ({} already cached), {:.1} s",
+                p.modules,
+                p.cache_dir.display(),
+                p.cached,
+                t0.elapsed().as_secs_f64()
+            );
         }
     }
     Ok(())

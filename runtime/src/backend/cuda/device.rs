@@ -112,26 +112,10 @@ pub(super) fn open(ordinal: usize) -> Result<Opened> {
     let total_mem = guarded("memory size", || ctx.total_mem())?;
 
     let nvrtc_from = nvrtc::load_nvrtc().map_err(|e| err(format!("NVRTC: {e}")))?;
-    let opts = CompileOptions { ptxas_verbose: true, line_info: true, cache_dir: nvrtc::default_cache_dir() };
     let t0 = Instant::now();
-    // Every source for the device's architecture; on Hopper also the sm_90a ones (wgmma).
     let sm90a = arch == "sm_90";
-    let jobs: Vec<(&vla_kernels::Source, String)> = vla_kernels::SOURCES
-        .iter()
-        .map(|s| (s, arch.clone()))
-        .chain(vla_kernels::SM90A_SOURCES.iter().filter(|_| sm90a).map(|s| (s, "sm_90a".to_string())))
-        .collect();
-    // Compile the sources in parallel (NVRTC programs are independent).
-    let compiled: Vec<std::result::Result<nvrtc::Compiled, String>> = std::thread::scope(|s| {
-        let handles: Vec<_> = jobs
-            .iter()
-            .map(|(src, arch)| {
-                let opts = &opts;
-                s.spawn(move || nvrtc::compile(src, arch, opts).map_err(|e| e.to_string()))
-            })
-            .collect();
-        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err("NVRTC thread panicked".to_string()))).collect()
-    });
+    let jobs = module_jobs(&arch);
+    let compiled = compile_jobs(&jobs, nvrtc::default_cache_dir());
     let compile_ms = t0.elapsed().as_secs_f64() * 1e3;
     let mut funcs = HashMap::new();
     let mut cached = 0;
@@ -172,4 +156,69 @@ pub(super) fn open(ordinal: usize) -> Result<Opened> {
     };
     info!(device = %info.name, arch = %info.arch, sms, cached, ms = compile_ms, "CUDA backend ready");
     Ok(Opened { ctx, stream, funcs, info })
+}
+
+/// The modules a device of `arch` loads: every source for its architecture, and on Hopper also the
+/// sm_90a ones (wgmma, TMA).
+fn module_jobs(arch: &str) -> Vec<(&'static vla_kernels::Source, String)> {
+    let sm90a = arch == "sm_90";
+    vla_kernels::SOURCES
+        .iter()
+        .map(|s| (s, arch.to_string()))
+        .chain(vla_kernels::SM90A_SOURCES.iter().filter(|_| sm90a).map(|s| (s, "sm_90a".to_string())))
+        .collect()
+}
+
+/// Compiles the modules in parallel (NVRTC programs are independent), each through the disk cache,
+/// with the options the backend loads them with (they are part of the cache key).
+fn compile_jobs(
+    jobs: &[(&'static vla_kernels::Source, String)],
+    cache_dir: Option<std::path::PathBuf>,
+) -> Vec<std::result::Result<nvrtc::Compiled, String>> {
+    let opts = CompileOptions { ptxas_verbose: true, line_info: true, cache_dir };
+    std::thread::scope(|s| {
+        let handles: Vec<_> = jobs
+            .iter()
+            .map(|(src, arch)| {
+                let opts = &opts;
+                s.spawn(move || nvrtc::compile(src, arch, opts).map_err(|e| e.to_string()))
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err("NVRTC thread panicked".to_string()))).collect()
+    })
+}
+
+/// What [`precompile_kernels`] did.
+#[derive(Debug, Clone)]
+pub struct Precompiled {
+    pub cache_dir: std::path::PathBuf,
+    pub modules: usize,
+    /// Of them, already in the cache.
+    pub cached: usize,
+}
+
+/// Compiles every module a GPU of `arch` (e.g. `sm_87` for a Jetson Orin) loads into the kernel
+/// cache at `cache_dir` (default: the backend's, `VLA_KERNEL_CACHE` or the user cache folder),
+/// without a GPU: only libnvrtc is needed, and it must be the version the target runs (its
+/// major.minor is in the cache key). A backend opened on that cache then starts without compiling.
+pub fn precompile_kernels(arch: &str, cache_dir: Option<&std::path::Path>) -> Result<Precompiled> {
+    let known = vla_kernels::TARGET_ARCHS.contains(&arch);
+    if !known {
+        return Err(err(format!(
+            "unknown architecture {arch}: the kernels target {}",
+            vla_kernels::TARGET_ARCHS.join(", ")
+        )));
+    }
+    let cache_dir = cache_dir.map(|p| p.to_path_buf()).or_else(nvrtc::default_cache_dir).ok_or_else(|| {
+        err("no kernel cache folder: VLA_KERNEL_CACHE is off and HOME is unset; name one".to_string())
+    })?;
+    nvrtc::load_nvrtc().map_err(|e| err(format!("NVRTC: {e}")))?;
+    let jobs = module_jobs(arch);
+    let mut cached = 0;
+    for ((src, arch), c) in jobs.iter().zip(compile_jobs(&jobs, Some(cache_dir.clone()))) {
+        let c = c.map_err(|e| err(format!("compiling {} for {arch}: {e}", src.name)))?;
+        cached += c.cached as usize;
+        info!(module = src.name, arch = %arch, cached = c.cached, "compiled");
+    }
+    Ok(Precompiled { cache_dir, modules: jobs.len(), cached })
 }

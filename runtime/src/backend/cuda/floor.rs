@@ -6,9 +6,11 @@
 //! The medians are not steady from run to run: on one H200 (2026-12-21) the full model's floor
 //! came out between 31.2 and 33.5 ms in five runs a minute apart, mostly through the towers' and
 //! the prefill's GEMMs; the fastest of the 20 sat 25–35 % below the median, so one GEMM between two
-//! events is a noisy sample. `VLA_FLOOR_BATCH=N` times N back-to-back products per sample (the
-//! weights still rotating) and divides, as the 7B timing test does; not yet run on a GPU, so the
-//! default stays 1.
+//! events is a noisy sample. So each sample times 8 back-to-back products (the weights still
+//! rotating) and divides, as a recorded graph runs them (`VLA_FLOOR_BATCH=N` for N; 1 for one
+//! product between two events, the floor of the runs before run 13). Run 13 (H100, 2026-12-22):
+//! the full model's floor 36.12 ms with 8 against 40.01 ms with 1, nearly all of it in the towers'
+//! and the prefill's GEMMs, whose event and launch gaps the single samples counted.
 //!
 //! Also [`random_matrix_any`]: the device-generated random matrix for any column count (the
 //! inherent [`Cuda::random_matrix`] needs a multiple of 8), which `Backend::random_matrix` uses.
@@ -75,13 +77,16 @@ pub(super) fn time_s(g: &Cuda, warm: usize, reps: usize, f: &mut dyn FnMut(usize
 }
 
 /// The floor of one GPU: copy bandwidth and cuBLAS bf16 GEMMs on the backend's stream.
+/// Reference GEMMs per timed floor sample by default.
+pub const FLOOR_BATCH: usize = 8;
+
 pub struct CudaFloor<'a> {
     g: &'a Cuda,
     blas: CudaBlas,
     /// Bytes per copy (default 1 GiB).
     pub copy_bytes: usize,
     /// Reference GEMMs per timed sample, back to back on rotating weights (`VLA_FLOOR_BATCH`,
-    /// default 1: one product between two events); the sample's time is divided by it.
+    /// default [`FLOOR_BATCH`]); the sample's time is divided by it.
     pub gemm_batch: usize,
 }
 
@@ -89,7 +94,8 @@ impl<'a> CudaFloor<'a> {
     pub fn new(g: &'a Cuda) -> Result<Self> {
         g.context().bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
         let blas = CudaBlas::new(g.stream().clone()).map_err(|e| err(format!("creating a cuBLAS handle: {e}")))?;
-        let gemm_batch = std::env::var("VLA_FLOOR_BATCH").ok().and_then(|v| v.parse().ok()).unwrap_or(1usize).max(1);
+        let gemm_batch =
+            std::env::var("VLA_FLOOR_BATCH").ok().and_then(|v| v.parse().ok()).unwrap_or(FLOOR_BATCH).max(1);
         Ok(CudaFloor { g, blas, copy_bytes: 1 << 30, gemm_batch })
     }
 

@@ -33,7 +33,7 @@ use tracing::debug;
 
 /// The cudarc this backend is built on (benchmarks and tests use its events, graphs and cuBLAS).
 pub use cudarc;
-pub use device::DeviceInfo;
+pub use device::{precompile_kernels, DeviceInfo, Precompiled};
 use params::*;
 pub use switches::Switch;
 use switches::Switches;
@@ -154,7 +154,7 @@ pub struct Cuda {
     /// kept alive because recorded graphs point at them.
     rope_tables: Mutex<HashMap<(u32, usize), Scratch<f32>>>,
     /// 128-byte lines of each of the next phase's rows the decode chain pulls into L2 before a
-    /// barrier (`VLA_CHAIN_PREFETCH` in bytes, default 1024, or [`Cuda::set_chain_prefetch`]).
+    /// barrier (`VLA_CHAIN_PREFETCH` in bytes, default 512, or [`Cuda::set_chain_prefetch`]).
     chain_prefetch: AtomicUsize,
     /// The same for the o rows, which the chain pulls in while the attention before it still runs
     /// (`VLA_CHAIN_PREFETCH_O` in bytes, default 1024, or [`Cuda::set_chain_prefetch_o`]).
@@ -163,8 +163,10 @@ pub struct Cuda {
     resident: Mutex<HashMap<&'static str, u32>>,
     /// The second stream of [`Backend::fork_join`], made at the first fork.
     side: Mutex<Option<Arc<Side>>>,
-    /// Streams the prefill's q, k and v products may take (`VLA_STREAMS`, 1–3, default 3: k and v
-    /// on the second stream's own side stream); 1 keeps everything on one stream.
+    /// Streams the prefill's q, k and v products may take (`VLA_STREAMS`, 1–3; default 2: q on
+    /// one, k then v on the second; 3: v on the second stream's own side stream; 1 keeps
+    /// everything on one stream). Run 13 (H100, three machines) timed the 7B prefill graph at
+    /// 12.28–12.95 ms on 2 against 12.35–13.03 ms on 3, 2 ahead each time by 0.03–0.10 ms.
     streams: AtomicUsize,
     /// The chain's grid barrier (arrivals, generation), one per stream.
     chain_bar: CudaSlice<u32>,
@@ -264,17 +266,23 @@ fn i32_of(v: usize, what: &str) -> Result<i32> {
 
 /// Bytes of each next row the decode chain pulls into L2 before a barrier, by default. Run 12
 /// (H100, graph replay): 1024 B took a 7B decode step from 5.12 to 5.02 ms and a width-70 % layer
-/// from 65.3 to 62.3 µs against 2048 B (4096 and 8192 B were slower still: 5.27 and 5.50 ms).
-pub const CHAIN_PREFETCH_BYTES: usize = 1024;
+/// from 65.3 to 62.3 µs against 2048 B (4096 and 8192 B were slower still: 5.27 and 5.50 ms);
+/// 512 B a little further in run 12 (5.012 against 5.034 ms) and run 13 (5.098 against 5.115 ms;
+/// a width-70 % layer 63.5 against 63.7 µs, width 50 % equal).
+pub const CHAIN_PREFETCH_BYTES: usize = 512;
+
+/// Bytes of each o row the chain pulls into L2 while the attention before it runs, by default.
+/// Run 13 (H100): no gain over none on the 7B step (5.115 ms both), 4096 and 16384 B slower.
+pub const CHAIN_PREFETCH_O_BYTES: usize = 1024;
 
 /// Bytes of each row the decode chain prefetches -> 128-byte lines (0: no prefetch).
 fn prefetch_lines(bytes: usize) -> usize {
     bytes.div_ceil(128)
 }
 
-/// The prefetch lines a knob gives in bytes ([`CHAIN_PREFETCH_BYTES`] when unset or not a number).
-fn prefetch_bytes_env(knob: &str) -> usize {
-    prefetch_lines(std::env::var(knob).ok().and_then(|v| v.parse().ok()).unwrap_or(CHAIN_PREFETCH_BYTES))
+/// The prefetch lines a knob gives in bytes (`default` when unset or not a number).
+fn prefetch_bytes_env(knob: &str, default: usize) -> usize {
+    prefetch_lines(std::env::var(knob).ok().and_then(|v| v.parse().ok()).unwrap_or(default))
 }
 
 fn check(len: usize, need: usize, what: &str) -> Result<()> {
@@ -368,10 +376,10 @@ impl Cuda {
             rope_tables: Mutex::new(HashMap::new()),
             side: Mutex::new(None),
             streams: AtomicUsize::new(
-                std::env::var("VLA_STREAMS").ok().and_then(|v| v.parse().ok()).unwrap_or(3usize).clamp(1, 3),
+                std::env::var("VLA_STREAMS").ok().and_then(|v| v.parse().ok()).unwrap_or(2usize).clamp(1, 3),
             ),
-            chain_prefetch: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH")),
-            chain_prefetch_o: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH_O")),
+            chain_prefetch: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH", CHAIN_PREFETCH_BYTES)),
+            chain_prefetch_o: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH_O", CHAIN_PREFETCH_O_BYTES)),
             resident: Mutex::new(HashMap::new()),
             chain_bar,
             chain_grid: AtomicUsize::new(0),

@@ -12,8 +12,10 @@ pub enum Switch {
     /// Run 10 (H100): graph decode step 5.34 ms against 5.44 ms plain.
     Pdl,
     /// The Hopper GEMM tiles (`gemm_tma_*`, not the cluster ones) launched programmatically too,
-    /// so that each one's launch and stage setup overlap the kernel before (`VLA_PDL_GEMM=0`:
-    /// plainly; `Pdl` off turns both off).
+    /// so that each one's launch and stage setup overlap the kernel before (`VLA_PDL_GEMM=1`;
+    /// `Pdl` off turns both off). Off: run 13 (H100, two machines) timed the 7B prefill graph at
+    /// 12.98–13.03 ms with it against 12.43–12.44 ms without, a width-50 % prefill layer at
+    /// 252.6–255.1 µs against 234.9–235.2 µs.
     PdlGemm,
     /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4
     /// (`VLA_GEMV_U8=1`): slower in run 10 (H100, 5.46 ms per graph decode step against 5.34 ms),
@@ -42,8 +44,9 @@ pub enum Switch {
     RopeInGemv,
     /// The balanced task order of the decode chain's phases and of the q|k|v GEMV (`gemv_task0`
     /// in `gemv.cu`: every block the same number of rows to within one, and the q|k|v grid a
-    /// whole number of blocks per multiprocessor), with `VLA_GEMV_BALANCE=1`; off until a device
-    /// run has timed it.
+    /// whole number of blocks per multiprocessor), with `VLA_GEMV_BALANCE=1`. Off: run 13 (H100)
+    /// timed it faster on a width-50 % decode layer (87.7 µs against 91.0 µs) but slower on the 7B
+    /// step (5.127 ms against 5.115 ms) and on a width-70 % layer (65.0 µs against 63.7 µs).
     GemvBalance,
     /// The warp decode attention loads the key/value rows the caller marks ready
     /// (`AttentionShape::kv_ready`) before it waits on the kernel before (`VLA_ATTN_EARLY_KV=0`:
@@ -78,7 +81,7 @@ impl Switch {
     pub const fn knob(self) -> (&'static str, bool) {
         match self {
             Switch::Pdl => ("VLA_PDL", true),
-            Switch::PdlGemm => ("VLA_PDL_GEMM", true),
+            Switch::PdlGemm => ("VLA_PDL_GEMM", false),
             Switch::GemvU8 => ("VLA_GEMV_U8", false),
             Switch::GemmCluster => ("VLA_GEMM_CLUSTER", false),
             Switch::AttnSplit => ("VLA_ATTN_SPLIT", false),
