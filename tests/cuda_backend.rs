@@ -1366,6 +1366,63 @@ fn linear3_on_three_streams_eager_and_recorded_matches_cpu() {
     }
 }
 
+/// Three products of one operand as one grouped launch of each Hopper TMA tile
+/// (`Switch::GemmGrouped`): ragged widths (group boundaries inside a column tile's reach), rows
+/// not a multiple of the row tile, outputs with offsets and strides as a KV cache has them; against
+/// the CPU, and the launch counted, so a silent fallback to three launches fails. Off (or before
+/// Hopper): no grouped launch. Its own backend.
+#[test]
+fn grouped_qkv_gemm_matches_cpu() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    // Without Hopper's TMA tiles the forced tile falls back and the products run as three launches.
+    let hopper = g.info().sm90a;
+    let cpu = Cpu;
+    let mut rng = Rng::new(41);
+    for (rows, k, widths) in
+        [(280usize, 512usize, [384usize, 128, 128]), (45, 256, [200, 72, 136]), (261, 1024, [1280, 640, 640])]
+    {
+        let ws: Vec<Vec<f32>> = widths.iter().map(|&n| rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt())).collect();
+        let wc: Vec<_> = ws.iter().zip(widths).map(|(w, n)| cpu.matrix_from_f32(w, n, k).unwrap()).collect();
+        let wg: Vec<_> = ws.iter().zip(widths).map(|(w, n)| g.matrix_from_f32(w, n, k).unwrap()).collect();
+        let x = rng.vec(rows * k, 1.0);
+        let mut xg = g.alloc(rows * k).unwrap();
+        g.write(&mut xg, 0, &x).unwrap();
+        // k and v into "caches" of 3 more rows than the products, after a 3-row prefix.
+        let ls = [
+            Layout::rows(widths[0], 0),
+            Layout::rows(widths[1], 3 * widths[1]),
+            Layout::rows(widths[2], 3 * widths[2]),
+        ];
+        let lens = [rows * widths[0], (rows + 3) * widths[1], (rows + 3) * widths[2]];
+        let xr: Vec<f32> = x.iter().map(|&v| bf(v)).collect();
+        let mut want: Vec<Vec<f32>> = lens.iter().map(|&n| vec![0.0; n]).collect();
+        let [w0, w1, w2] = &mut want[..] else { unreachable!() };
+        cpu.linear3(&xr, Layout::rows(k, 0), rows, [&wc[0], &wc[1], &wc[2]], [(w0, ls[0]), (w1, ls[1]), (w2, ls[2])])
+            .unwrap();
+        let tiles = vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.tma && t.cluster == 1);
+        for (tile, grouped) in tiles.flat_map(|t| [(t.plain, true), (t.plain, false)]) {
+            g.force_gemm_tile(Some(tile)).unwrap();
+            g.set_switch(Switch::GemmGrouped, grouped);
+            let mut outs: Vec<CudaBuf> = lens.iter().map(|&n| poisoned(&g, n)).collect();
+            let [o0, o1, o2] = &mut outs[..] else { unreachable!() };
+            let before = g.grouped_launches();
+            g.linear3(&xg, Layout::rows(k, 0), rows, [&wg[0], &wg[1], &wg[2]], [(o0, ls[0]), (o1, ls[1]), (o2, ls[2])])
+                .unwrap();
+            assert_eq!(g.grouped_launches() - before, usize::from(grouped && hopper), "{tile}: grouped launches");
+            for (i, b) in outs.iter().enumerate() {
+                let got = g.read(b, 0, lens[i]).unwrap();
+                let what = format!("{tile} grouped {grouped}, rows {rows} k {k} widths {widths:?}, product {i}");
+                // The prefix rows stay poisoned: nothing wrote there.
+                let start = ls[i].offset;
+                assert!(got[..start].iter().all(|v| v.is_nan()), "{what}: wrote before its offset");
+                assert_close(&got[start..], &want[i][start..], 2e-5 * (k as f64).sqrt(), &what);
+            }
+        }
+    }
+    g.force_gemm_tile(None).unwrap();
+}
+
 /// The tensor-core attention split over the keys (`Switch::AttnSplit`): each split's unnormalized
 /// rows and (max, sum) merged by `attn_tc_merge`. The prefill (causal, so the early query tiles'
 /// later splits see no key), the towers (fused qkv rows, head dims 64 and 72), GQA, a few rows
@@ -2205,13 +2262,22 @@ mod timing {
         let t_prefill_handoff = prefill_ms(0x7b0f);
         g.set_switch(Switch::MlpHandoff, handoff);
         let handed = |on: bool| if on { "bf16 from the gate|up epilogue" } else { "f32, then converted" };
+        // And q|k|v as three launches (or grouped where measured faster, the other way round from
+        // this run's VLA_GEMM_GROUPED).
+        let grouped = g.switch(Switch::GemmGrouped);
+        g.set_switch(Switch::GemmGrouped, !grouped);
+        let t_prefill_grouped = prefill_ms(0x7b10);
+        g.set_switch(Switch::GemmGrouped, grouped);
+        let qkv_as = |on: bool| if on { "one grouped launch where faster" } else { "three launches" };
         line(format!(
-            "7B prefill T={t} (CUDA graph replay, q|k|v on {streams} streams): {t_prefill_graph:.2} ms ({:.0} TFLOP/s); on {other} streams {t_prefill_other:.2} ms; GEMM launches {} (this run's), {} {t_prefill_pdl:.2} ms; MLP activations {} (this run's), {} {t_prefill_handoff:.2} ms",
+            "7B prefill T={t} (CUDA graph replay, q|k|v on {streams} streams): {t_prefill_graph:.2} ms ({:.0} TFLOP/s); on {other} streams {t_prefill_other:.2} ms; GEMM launches {} (this run's), {} {t_prefill_pdl:.2} ms; MLP activations {} (this run's), {} {t_prefill_handoff:.2} ms; q|k|v {} (this run's), {} {t_prefill_grouped:.2} ms",
             prefill_flops / t_prefill_graph / 1e9,
             launched(pdl_gemm),
             launched(!pdl_gemm),
             handed(handoff),
-            handed(!handoff)
+            handed(!handoff),
+            qkv_as(grouped),
+            qkv_as(!grouped)
         ));
         let t_dec = time_ms(g, 3, 20, &mut |_| {
             g.embed(&embed, &ids, 0, 1, &mut h, 0).unwrap();
@@ -2412,6 +2478,15 @@ mod timing {
             let us = time_ms(g, 2, 10, &mut |_| replay(g, graph)) * 1e3 / 8.0;
             g.set_switch(Switch::PdlGemm, pdl_gemm);
             cells.push(format!("whole with {} GEMM launches {us:.1} µs", launched(!pdl_gemm)));
+            g.set_switch(Switch::GemmGrouped, !grouped);
+            for (part, mask) in [("whole", 7u8), ("norm + q|k|v + RoPE", 1)] {
+                let graph = record(g, 0x7d00 + 16 * ph as u64 + 9 + mask as u64, &mut || {
+                    forward_parts(t, 0, &mut small, &mut h, false, false, mask)
+                });
+                let us = time_ms(g, 2, 10, &mut |_| replay(g, graph)) * 1e3 / 8.0;
+                cells.push(format!("{part} with q|k|v as {} {us:.1} µs", qkv_as(!grouped)));
+            }
+            g.set_switch(Switch::GemmGrouped, grouped);
             line(format!("  {name} prefill T={t} (graph, per layer): {}", cells.join("; ")));
         }
 

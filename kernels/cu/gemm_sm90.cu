@@ -72,12 +72,25 @@ struct __align__(128) TensorMap {
     unsigned long long v[16];
 };
 
-// `a`: A [M][K] in boxes of 64 (K) × BM rows; `w`, `w2`: W [N][K] (DUAL: gate and up) in boxes of
-// 64 × (BN, or a DUAL consumer's half of its columns) rows; in a cluster, of one block's share of
-// them, and `wl`, `w2l` of the last block's (larger) share.
+// A grouped launch (`on`): three products of one A, such as a prefill's q, k and v, in one grid.
+// Its column tiles take W's product (g's N, C, ldc), then W2's, then W3's (n, c, ldc below), so
+// that three products of a fraction of a wave each fill one wave together. No split-K, and only
+// the plain epilogue (no bias, residual or bf16 output).
+struct TmaGroup {
+    long long c[2];  // float* outputs of the second and third products
+    int n[2], ldc[2];
+    int on, pad;
+};
+
+// `a`: A [M][K] in boxes of 64 (K) × BM rows; `w`, `w2`: W [N][K] (DUAL: gate and up; grouped: the
+// first and second products) in boxes of 64 × (BN, or a DUAL consumer's half of its columns) rows;
+// in a cluster, of one block's share of them, and `wl`, `w2l` of the last block's (larger) share;
+// `w3`: a grouped launch's third weight.
 struct __align__(128) TmaGemmParams {
     TensorMap a, w, w2, wl, w2l;
     GemmParams g;
+    TensorMap w3;
+    TmaGroup grp;
 };
 
 VLA_DEVICE void mbar_init(u32 bar, u32 count) {
@@ -177,10 +190,26 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
     constexpr int WS = CM > 1 ? (WR / CM) & ~7 : WR;
     constexpr int WLAST = WR - (CM - 1) * WS;
     static_assert(WS >= 8 && WLAST >= WS && WLAST % 8 == 0, "cluster shares of whole swizzle atoms");
-    const GemmParams& p = P.g;
+    GemmParams p = P.g;
+    // The product this block's column tile belongs to (a grouped launch), and the tile within it.
+    const TensorMap* wmap = &P.w;
+    int by = blockIdx.y;
+    if constexpr (!DUAL && CM == 1) {
+        if (P.grp.on) {
+            const int t0 = (p.N + BN - 1) / BN, t1 = (P.grp.n[0] + BN - 1) / BN;
+            const int gi = by < t0 ? 0 : (by < t0 + t1 ? 1 : 2);
+            if (gi > 0) {
+                by -= gi == 1 ? t0 : t0 + t1;
+                p.C = reinterpret_cast<float*>(P.grp.c[gi - 1]);
+                p.N = P.grp.n[gi - 1];
+                p.ldc = P.grp.ldc[gi - 1];
+                wmap = gi == 1 ? &P.w2 : &P.w3;
+            }
+        }
+    }
     const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
     const int m0 = blockIdx.x * BM;
-    const int nb = blockIdx.y * (DUAL ? BN / 2 : BN);
+    const int nb = by * (DUAL ? BN / 2 : BN);
     const int kb = blockIdx.z * p.k_split;
     const int ke = min(p.K, kb + p.k_split);
     const int ktiles = ke > kb ? (ke - kb + BK - 1) / BK : 0;
@@ -228,7 +257,7 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
                     else tma_load_2d(d, map, k, row, bar);
                 };
                 if (!DUAL) {
-                    load_w(st + A_BYTES, &P.w, &P.wl, nb);
+                    load_w(st + A_BYTES, wmap, &P.wl, nb);
                 } else {
                     // Per consumer column range: its gate rows, then its up rows.
 #pragma unroll
@@ -334,4 +363,5 @@ VLA_GEMM_TMA_C(gemm_tma_64x192_c5, 64, 192, 6, false, 5)
 VLA_GEMM_TMA_C(gemm_dual_tma_64x192_c5, 64, 192, 6, true, 5)
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
-static_assert(sizeof(TmaGemmParams) == 768, "TmaGemmParams layout");
+static_assert(sizeof(TmaGemmParams) == 1024, "TmaGemmParams layout");
+static_assert(sizeof(TmaGroup) == 40, "TmaGroup layout");

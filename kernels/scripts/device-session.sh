@@ -52,8 +52,9 @@ policy_ok() { passed cuda_policy_matches_cpu_dense && passed cuda_policy_matches
 policy_ok || export VLA_ATTN_EARLY_KV=0
 { policy_ok && passed every_gemm_tile_matches_cpu && passed linear3_on_three_streams_eager_and_recorded_matches_cpu; } || export VLA_PDL_GEMM=0
 { policy_ok && passed prefill_mlp_handoff_matches_two_steps_and_cpu && passed tower_mlp_handoff_matches_two_steps_and_cpu; } || export VLA_MLP_HANDOFF=0
+{ policy_ok && passed grouped_qkv_gemm_matches_cpu; } || export VLA_GEMM_GROUPED=0
 fi
-echo "knobs: VLA_ATTN_GROUPS=${VLA_ATTN_GROUPS:-2} VLA_STREAMS=${VLA_STREAMS:-2} VLA_CHAIN_QKV=${VLA_CHAIN_QKV:-0} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0} VLA_GEMV_BALANCE=${VLA_GEMV_BALANCE:-0} VLA_ATTN_EARLY_KV=${VLA_ATTN_EARLY_KV:-1} VLA_PDL_GEMM=${VLA_PDL_GEMM:-0} VLA_MLP_HANDOFF=${VLA_MLP_HANDOFF:-1} (PDL variants skipped: ${NO_PDL:-not tested}; chain: ${VLA_DECODE_CHAIN:-1})" >> $S
+echo "knobs: VLA_ATTN_GROUPS=${VLA_ATTN_GROUPS:-2} VLA_STREAMS=${VLA_STREAMS:-2} VLA_CHAIN_QKV=${VLA_CHAIN_QKV:-0} VLA_ROPE_IN_GEMV=${VLA_ROPE_IN_GEMV:-1} VLA_GEMM_CLUSTER=${VLA_GEMM_CLUSTER:-0} VLA_GEMV_U8=${VLA_GEMV_U8:-0} VLA_GEMV_BALANCE=${VLA_GEMV_BALANCE:-0} VLA_ATTN_EARLY_KV=${VLA_ATTN_EARLY_KV:-1} VLA_PDL_GEMM=${VLA_PDL_GEMM:-0} VLA_MLP_HANDOFF=${VLA_MLP_HANDOFF:-1} VLA_GEMM_GROUPED=${VLA_GEMM_GROUPED:-1} (PDL variants skipped: ${NO_PDL:-not tested}; chain: ${VLA_DECODE_CHAIN:-1})" >> $S
 if on timing; then
 best=""; best_ms=1e9; first=""
 for v in "1 1" "1 0" "0 1" "0 0"; do

@@ -23,7 +23,8 @@ passed attention_groups_match_cpu || export VLA_ATTN_GROUPS=1
 { passed cuda_policy_matches_cpu_dense && passed cuda_policy_matches_cpu_pruned; } || export VLA_ATTN_EARLY_KV=0 VLA_PDL_GEMM=0
 passed every_gemm_tile_matches_cpu || export VLA_PDL_GEMM=0
 { passed prefill_mlp_handoff_matches_two_steps_and_cpu && passed tower_mlp_handoff_matches_two_steps_and_cpu; } || export VLA_MLP_HANDOFF=0
-echo "knobs: GROUPS=${VLA_ATTN_GROUPS:-2} STREAMS=${VLA_STREAMS:-2} CHAIN=${VLA_DECODE_CHAIN:-1} EARLY_KV=${VLA_ATTN_EARLY_KV:-1} PDL_GEMM=${VLA_PDL_GEMM:-0} HANDOFF=${VLA_MLP_HANDOFF:-1} (left $(left))" >> $S
+passed grouped_qkv_gemm_matches_cpu || export VLA_GEMM_GROUPED=0
+echo "knobs: GROUPS=${VLA_ATTN_GROUPS:-2} STREAMS=${VLA_STREAMS:-2} CHAIN=${VLA_DECODE_CHAIN:-1} EARLY_KV=${VLA_ATTN_EARLY_KV:-1} PDL_GEMM=${VLA_PDL_GEMM:-0} HANDOFF=${VLA_MLP_HANDOFF:-1} GROUPED=${VLA_GEMM_GROUPED:-1} (left $(left))" >> $S
 [ $(left) -gt 100 ] && { timeout $(( $(left) - 10 )) $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown $OUT/t3.md > $OUT/t3.log 2>&1; echo "table3 rc $?" >> $S; }
 [ $(left) -gt 50 ] && { VLA_TIMING_DECODE_ONLY=1 VLA_BENCH_OUT=$OUT/timing.md timeout $(( $(left) - 5 )) $B/cuda_backend --ignored --nocapture openvla7b > $OUT/timing.log 2>&1; echo "timing rc $?" >> $S; }
 echo "end (left $(left))" >> $S; cat $S; cat $OUT/t3.md 2>/dev/null | head -30; grep -E "decode|GEMV|attention" $OUT/timing.log 2>/dev/null | head -20

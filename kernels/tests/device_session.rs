@@ -47,7 +47,7 @@ case " $* " in
     [ -n "${VLA_BENCH_OUT:-}" ] && echo "# 7B timing" > "$VLA_BENCH_OUT"
     exit 0 ;;
 esac
-for t in fork_join_matches_cpu_eager_and_recorded rms_qkv_rope_matches_cpu pdl_decode_chain_matches_plain_and_cpu attention_split_matches_cpu attention_groups_match_cpu attention_matches_cpu linear3_on_three_streams_eager_and_recorded_matches_cpu every_gemm_tile_matches_cpu cuda_policy_matches_cpu_dense cuda_policy_matches_cpu_pruned prefill_mlp_handoff_matches_two_steps_and_cpu tower_mlp_handoff_matches_two_steps_and_cpu; do
+for t in fork_join_matches_cpu_eager_and_recorded rms_qkv_rope_matches_cpu pdl_decode_chain_matches_plain_and_cpu attention_split_matches_cpu attention_groups_match_cpu attention_matches_cpu linear3_on_three_streams_eager_and_recorded_matches_cpu every_gemm_tile_matches_cpu cuda_policy_matches_cpu_dense cuda_policy_matches_cpu_pruned prefill_mlp_handoff_matches_two_steps_and_cpu tower_mlp_handoff_matches_two_steps_and_cpu grouped_qkv_gemm_matches_cpu; do
   [[ " $* " == *" --skip $t "* ]] || one $t
 done
 echo "test result: ok. 3 passed; 0 failed"
@@ -193,7 +193,7 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     s.assert_summary("cluster tiles rc 0");
     s.assert_summary("decode chain test rc 0");
     s.assert_summary(
-        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=2 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=1 VLA_PDL_GEMM=0 VLA_MLP_HANDOFF=1 (PDL variants skipped: 0; chain: 1)",
+        "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=2 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=1 VLA_PDL_GEMM=0 VLA_MLP_HANDOFF=1 VLA_GEMM_GROUPED=1 (PDL variants skipped: 0; chain: 1)",
     );
     s.assert_summary("fastest: VLA_PDL=1 VLA_DECODE_CHAIN=0 (5.10 ms per graph step)");
     // The first timing (PDL and chain on) found the balanced order no slower on the 7B step and
@@ -262,7 +262,7 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
     s.assert_summary("cluster tiles rc 101");
     s.assert_summary("decode chain test rc 101");
     s.assert_summary(
-        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=2 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=0 VLA_PDL_GEMM=0 VLA_MLP_HANDOFF=0 (PDL variants skipped: 1; chain: 0)",
+        "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=2 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=0 VLA_PDL_GEMM=0 VLA_MLP_HANDOFF=0 VLA_GEMM_GROUPED=0 (PDL variants skipped: 1; chain: 0)",
     );
     // Faster, but its tests (the q|k|v GEMV's and the chain's) panicked.
     s.assert_summary("-> VLA_GEMV_BALANCE=0");

@@ -21,6 +21,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_PDL",
     "VLA_PDL_GEMM",
     "VLA_MLP_HANDOFF",
+    "VLA_GEMM_GROUPED",
     "VLA_GEMV_U8",
     "VLA_GEMM_CLUSTER",
     "VLA_ATTN_SPLIT",

@@ -139,6 +139,11 @@ pub struct Cuda {
     /// tile the first time it runs outside graph recording (`VLA_GEMM_AUTOTUNE=0`: the cost model
     /// only).
     gemm_tuned: Mutex<HashMap<GemmShape, (usize, usize)>>,
+    /// Measured choices for three products of one operand ([`Cuda::gemm3_a16`]) by (rows bucket,
+    /// the three widths, K): a TMA tile for one grouped launch, or `None` for three launches.
+    gemm3_tuned: Mutex<HashMap<(usize, [usize; 3], usize), Option<usize>>>,
+    /// Grouped launches made ([`Cuda::grouped_launches`]), for tests.
+    grouped: AtomicUsize,
     gemm_autotune: bool,
     /// Output of the tuning runs (a product's real output may be accumulated into).
     tune_out: Mutex<Scratch<f32>>,
@@ -368,6 +373,8 @@ impl Cuda {
             capturing: AtomicBool::new(false),
             gemm_force: AtomicUsize::new(usize::MAX),
             gemm_tuned: Mutex::new(HashMap::new()),
+            gemm3_tuned: Mutex::new(HashMap::new()),
+            grouped: AtomicUsize::new(0),
             gemm_autotune: std::env::var("VLA_GEMM_AUTOTUNE").map(|v| v != "0").unwrap_or(true),
             tune_out: Mutex::new(Scratch { live: tune_out, retired: Vec::new() }),
             attn_tickets,
@@ -1347,6 +1354,158 @@ impl Cuda {
         for (w, (out, ol)) in ws.iter().zip(&outs) {
             check(out.len, extent(*ol, rows, w.rows), "linear3 output")?;
         }
+        let ys =
+            [0, 1, 2].map(|i| (ptr(&outs[i].0.data, &self.stream) + 4 * outs[i].1.offset as u64, outs[i].1.stride));
+        match self.choose_gemm3(a16, lda, rows, ws, ys, outs)? {
+            (Some(ti), _) => self.launch_gemm3(ti, a16, lda, rows, ws, ys),
+            (None, outs) => self.gemm3_each(a16, lda, rows, ws, outs),
+        }
+    }
+
+    /// The grouped launch's tile for these three products, measured the first time their shape
+    /// runs outside graph recording against three launches on the streams; `None`: three launches
+    /// (no Hopper TMA tiles, `VLA_GEMM_GROUPED=0`, a forced tile that is not a TMA one, or slower).
+    /// Returns the outputs back when they were not consumed by the measurement.
+    #[allow(clippy::type_complexity)]
+    fn choose_gemm3<'o>(
+        &self,
+        a16: u64,
+        lda: usize,
+        rows: usize,
+        ws: [&CudaMat; 3],
+        ys: [(u64, usize); 3],
+        outs: [(&'o mut CudaBuf, Layout); 3],
+    ) -> Result<(Option<usize>, [(&'o mut CudaBuf, Layout); 3])> {
+        let groupable = |i: usize| {
+            let t = &tiles::GEMM_TILES[i];
+            t.tma && t.cluster == 1
+        };
+        let aligned = ws.iter().all(|w| ptr(&w.data, &self.stream).is_multiple_of(16) && w.ld.is_multiple_of(8))
+            && a16.is_multiple_of(16)
+            && lda.is_multiple_of(8);
+        if !self.info.sm90a || !self.switch(Switch::GemmGrouped) || !aligned || ws.iter().any(|w| w.rows == 0) {
+            return Ok((None, outs));
+        }
+        let (k, n) = (ws[0].cols, ws.map(|w| w.rows));
+        let forced = self.gemm_force.load(Ordering::Relaxed);
+        if forced < tiles::GEMM_TILES.len() {
+            return Ok((groupable(forced).then_some(forced), outs));
+        }
+        let key = (rows.div_ceil(32), n, k);
+        if let Some(c) = self.gemm3_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.get(&key) {
+            return Ok((*c, outs));
+        }
+        if !self.gemm_autotune || self.capturing.load(Ordering::Acquire) {
+            // The cost model's tile for the three widths side by side, if it is a TMA one.
+            let (i, _) = self.pick_gemm(rows, n.iter().sum(), k, false, None);
+            return Ok((groupable(i).then_some(i), outs));
+        }
+        let [(o0, l0), (o1, l1), (o2, l2)] = outs;
+        // Three launches per sample, as choose_gemm times them.
+        let mut best = (
+            None,
+            floor::time_s(self, 1, 3, &mut |_| {
+                self.gemm3_each(a16, lda, rows, ws, [(&mut *o0, l0), (&mut *o1, l1), (&mut *o2, l2)])
+            })?,
+        );
+        for i in (0..tiles::GEMM_TILES.len()).filter(|&i| groupable(i)) {
+            let t = floor::time_s(self, 1, 3, &mut |_| self.launch_gemm3(i, a16, lda, rows, ws, ys))?;
+            if t < best.1 {
+                best = (Some(i), t);
+            }
+        }
+        debug!(rows, ?n, k, tile = best.0.map(|i| tiles::GEMM_TILES[i].plain), us = best.1 * 1e6, "grouped GEMM tuned");
+        self.gemm3_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.insert(key, best.0);
+        Ok((best.0, [(o0, l0), (o1, l1), (o2, l2)]))
+    }
+
+    /// Three products of one bf16 operand in one launch of the TMA tile `ti`: the grid's column
+    /// tiles take `ws[0]`'s product, then `ws[1]`'s, then `ws[2]`'s, each into its output
+    /// (address, row stride). One K range, the plain epilogue.
+    fn launch_gemm3(
+        &self,
+        ti: usize,
+        a16: u64,
+        lda: usize,
+        rows: usize,
+        ws: [&CudaMat; 3],
+        ys: [(u64, usize); 3],
+    ) -> Result<()> {
+        let tile = tiles::GEMM_TILES[ti];
+        let k = ws[0].cols;
+        let col_tiles: usize = ws.iter().map(|w| w.rows.div_ceil(tile.bn)).sum();
+        let grid = (tile.row_tiles(rows) as u32, col_tiles as u32, 1);
+        if grid.1 > 65535 {
+            return Err(err(format!(
+                "grouped GEMM of {rows} rows and {col_tiles} column tiles exceeds the grid limit"
+            )));
+        }
+        let (ri, ki) = (i32_of(rows, "rows")?, i32_of(k, "K")?);
+        let map = |w: &CudaMat| tensor_map(ptr(&w.data, &self.stream), w.rows, k, w.ld, tile.w_box_rows(false));
+        let tp = TmaGemmParams {
+            a: tensor_map(a16, rows, k, lda, tile.bm)?,
+            w: map(ws[0])?,
+            w2: map(ws[1])?,
+            w3: map(ws[2])?,
+            g: GemmParams {
+                a: a16,
+                w: ptr(&ws[0].data, &self.stream),
+                c: ys[0].0,
+                m: ri,
+                n: i32_of(ws[0].rows, "N")?,
+                k: ki,
+                lda: i32_of(lda, "K")?,
+                ldw: i32_of(ws[0].ld, "weight stride")?,
+                ldc: i32_of(ys[0].1, "output stride")?,
+                k_split: i32_of(k.div_ceil(tiles::K_TILE) * tiles::K_TILE, "K split")?,
+                ..GemmParams::default()
+            },
+            grp: TmaGroup {
+                c: [ys[1].0, ys[2].0],
+                n: [i32_of(ws[1].rows, "N")?, i32_of(ws[2].rows, "N")?],
+                ldc: [i32_of(ys[1].1, "output stride")?, i32_of(ys[2].1, "output stride")?],
+                on: 1,
+                pad: 0,
+            },
+            ..TmaGemmParams::default()
+        };
+        self.launch_tma(tile.plain, grid, &tile, tp)?;
+        self.grouped.fetch_add(1, Ordering::Relaxed);
+        Ok(())
+    }
+
+    /// Grouped launches of three products ([`Switch::GemmGrouped`]) this backend has made.
+    pub fn grouped_launches(&self) -> usize {
+        self.grouped.load(Ordering::Relaxed)
+    }
+
+    /// Launches a TMA tile (a cluster, programmatically, or plainly, as the switches say).
+    fn launch_tma(
+        &self,
+        name: &'static str,
+        grid: (u32, u32, u32),
+        tile: &tiles::GemmTile,
+        tp: TmaGemmParams,
+    ) -> Result<()> {
+        if tile.cluster > 1 {
+            self.launch_cluster(name, grid, tile.threads(), tile.smem(), tile.cluster as u32, tp)
+        } else if self.info.sm90a && self.switch(Switch::Pdl) && self.switch(Switch::PdlGemm) {
+            self.launch_with(name, grid, tile.threads(), tile.smem(), tp, &[pdl_attribute()])
+        } else {
+            self.launch(name, grid, tile.threads(), tile.smem(), tp)
+        }
+    }
+
+    /// Three products of one bf16 operand as three launches: q here, k on the second stream and,
+    /// where allowed, v on a third (the second stream's own side stream).
+    fn gemm3_each(
+        &self,
+        a16: u64,
+        lda: usize,
+        rows: usize,
+        ws: [&CudaMat; 3],
+        outs: [(&mut CudaBuf, Layout); 3],
+    ) -> Result<()> {
         let one = |be: &Cuda, w: &CudaMat, out: &mut CudaBuf, ol: Layout| -> Result<()> {
             if w.rows == 0 {
                 return Ok(());
@@ -1355,8 +1514,7 @@ impl Cuda {
             be.gemm_a16(a16, lda, rows, w, None, Epilogue::default(), y, ol.stride)
         };
         let [(o0, l0), (o1, l1), (o2, l2)] = outs;
-        // q here, k on the second stream and, where allowed, v on a third (the second stream's
-        // own side stream): a pruned layer's three products are each a fraction of a wave.
+        // A pruned layer's three products are each a fraction of a wave.
         let three = self.streams.load(Ordering::Relaxed) >= 3;
         self.fork_join(&mut |be| one(be, ws[0], o0, l0), &mut |be| {
             if three {
@@ -1553,14 +1711,9 @@ impl Cuda {
                 wl: map(wp, clustered, w_last)?,
                 w2l: map(w2p, clustered && dual, w_last)?,
                 g: p,
+                ..TmaGemmParams::default()
             };
-            if tile.cluster > 1 {
-                self.launch_cluster(name, grid, tile.threads(), tile.smem(), tile.cluster as u32, tp)?;
-            } else if self.info.sm90a && self.switch(Switch::Pdl) && self.switch(Switch::PdlGemm) {
-                self.launch_with(name, grid, tile.threads(), tile.smem(), tp, &[pdl_attribute()])?;
-            } else {
-                self.launch(name, grid, tile.threads(), tile.smem(), tp)?;
-            }
+            self.launch_tma(name, grid, &tile, tp)?;
         } else {
             self.launch(name, grid, tile.threads(), tile.smem(), p)?;
         }

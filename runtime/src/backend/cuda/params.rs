@@ -33,8 +33,9 @@ pub struct GemmParams {
 }
 
 /// `TmaGemmParams` of `gemm_sm90.cu`: the tensor maps (opaque `CUtensorMap`s, 128-byte aligned)
-/// of A, W and W2 (the dual product's up projection; unused otherwise), of the last block's share
-/// of W and W2 (cluster tiles; unused otherwise), then the GEMM's own block.
+/// of A, W and W2 (the dual product's up projection, or a grouped launch's second weight; unused
+/// otherwise), of the last block's share of W and W2 (cluster tiles; unused otherwise), the GEMM's
+/// own block, and a grouped launch's third weight and outputs.
 #[repr(C, align(128))]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct TmaGemmParams {
@@ -44,6 +45,20 @@ pub struct TmaGemmParams {
     pub wl: TensorMap,
     pub w2l: TensorMap,
     pub g: GemmParams,
+    pub w3: TensorMap,
+    pub grp: TmaGroup,
+}
+
+/// `TmaGroup` of `gemm_sm90.cu`: with `on`, the grid's column tiles take W's product (`g`'s N, C
+/// and ldc), then W2's, then W3's, whose N, output and stride are here.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TmaGroup {
+    pub c: [u64; 2],
+    pub n: [i32; 2],
+    pub ldc: [i32; 2],
+    pub on: i32,
+    pub pad: i32,
 }
 
 #[repr(C, align(128))]
@@ -385,8 +400,11 @@ mod tests {
     fn layouts_match_the_cuda_structs() {
         assert_eq!(size_of::<Epilogue>(), 24);
         assert_eq!(size_of::<GemmParams>(), 96);
-        assert_eq!(size_of::<TmaGemmParams>(), 768);
+        assert_eq!(size_of::<TmaGemmParams>(), 1024);
         assert_eq!(std::mem::offset_of!(TmaGemmParams, g), 640);
+        assert_eq!(std::mem::offset_of!(TmaGemmParams, w3), 768);
+        assert_eq!(std::mem::offset_of!(TmaGemmParams, grp), 896);
+        assert_eq!(size_of::<TmaGroup>(), 40);
         assert_eq!(size_of::<ReduceParams>(), 56);
         assert_eq!(size_of::<ToBf16Params>(), 32);
         assert_eq!(size_of::<GemvParams>(), 96);

@@ -57,10 +57,15 @@ pub enum Switch {
     /// gate|up for down (`Cuda::mlp_rows`), the towers' fc1 for fc2 (`layer_norm_mlp`);
     /// `VLA_MLP_HANDOFF=0`: in f32 into the caller's buffer, then a conversion pass.
     MlpHandoff,
+    /// A prefill's (or any more-than-GEMV-rows) three products of one operand, q, k and v, as one
+    /// grouped launch of a Hopper TMA tile whose column tiles cover the three weights in turn, when
+    /// the tuning pass times it faster than three launches on the streams (`VLA_GEMM_GROUPED=0`:
+    /// always three launches). A width-70 % layer's three products are 35 blocks each at 280 rows.
+    GemmGrouped,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 12] = [
+    pub const ALL: [Switch; 13] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -73,6 +78,7 @@ impl Switch {
         Switch::GemvBalance,
         Switch::AttnEarlyKv,
         Switch::MlpHandoff,
+        Switch::GemmGrouped,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -92,6 +98,7 @@ impl Switch {
             Switch::GemvBalance => ("VLA_GEMV_BALANCE", false),
             Switch::AttnEarlyKv => ("VLA_ATTN_EARLY_KV", true),
             Switch::MlpHandoff => ("VLA_MLP_HANDOFF", true),
+            Switch::GemmGrouped => ("VLA_GEMM_GROUPED", true),
         }
     }
 
