@@ -1389,11 +1389,7 @@ fn grouped_qkv_gemm_matches_cpu() {
         let mut xg = g.alloc(rows * k).unwrap();
         g.write(&mut xg, 0, &x).unwrap();
         // k and v into "caches" of 3 more rows than the products, after a 3-row prefix.
-        let ls = [
-            Layout::rows(widths[0], 0),
-            Layout::rows(widths[1], 3 * widths[1]),
-            Layout::rows(widths[2], 3 * widths[2]),
-        ];
+        let ls = [Layout::rows(widths[0], 0), Layout::rows(widths[1], 3), Layout::rows(widths[2], 3)];
         let lens = [rows * widths[0], (rows + 3) * widths[1], (rows + 3) * widths[2]];
         let xr: Vec<f32> = x.iter().map(|&v| bf(v)).collect();
         let mut want: Vec<Vec<f32>> = lens.iter().map(|&n| vec![0.0; n]).collect();

@@ -296,3 +296,27 @@ fn dwip_fallback_best_reaches_the_depth_tau_alone_refuses() {
     assert_eq!(fallback, 1, "{v}");
     assert_eq!(v["decoder_layers"], 3, "{v}");
 }
+
+/// `vla-tools make-kernel-cache`: an unknown architecture is a clean error; a known one compiles
+/// every module into the folder without a GPU (libnvrtc from `VLA_NVRTC_LIB`, as CI installs it),
+/// and a second run finds them all cached. Needs the `cuda` feature and libnvrtc: CI runs it.
+#[cfg(feature = "cuda")]
+#[test]
+fn make_kernel_cache_fills_a_cache_without_a_gpu() {
+    let tmp = tempfile::tempdir().unwrap();
+    let tools = || Command::new(env!("CARGO_BIN_EXE_vla-tools"));
+    let out = tools().args(["make-kernel-cache", "--arch", "sm_99", "--out"]).arg(tmp.path()).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("unknown architecture sm_99") && err.contains("sm_87"), "{err}");
+    let first = stdout_of(tools().args(["make-kernel-cache", "--arch", "sm_80", "--out"]).arg(tmp.path()));
+    let modules: usize = first.split_whitespace().nth(1).and_then(|n| n.parse().ok()).unwrap_or(0);
+    assert!(modules > 0 && first.contains("(0 already cached)"), "{first}");
+    let cubins = std::fs::read_dir(tmp.path())
+        .unwrap()
+        .filter(|e| e.as_ref().is_ok_and(|e| e.path().extension().is_some_and(|x| x == "cubin")))
+        .count();
+    assert_eq!(cubins, modules, "{first}");
+    let again = stdout_of(tools().args(["make-kernel-cache", "--arch", "sm_80", "--out"]).arg(tmp.path()));
+    assert!(again.contains(&format!("({modules} already cached)")), "{again}");
+}

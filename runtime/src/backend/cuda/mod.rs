@@ -141,7 +141,7 @@ pub struct Cuda {
     gemm_tuned: Mutex<HashMap<GemmShape, (usize, usize)>>,
     /// Measured choices for three products of one operand ([`Cuda::gemm3_a16`]) by (rows bucket,
     /// the three widths, K): a TMA tile for one grouped launch, or `None` for three launches.
-    gemm3_tuned: Mutex<HashMap<(usize, [usize; 3], usize), Option<usize>>>,
+    gemm3_tuned: Mutex<HashMap<Gemm3Shape, Option<usize>>>,
     /// Grouped launches made ([`Cuda::grouped_launches`]), for tests.
     grouped: AtomicUsize,
     gemm_autotune: bool,
@@ -201,6 +201,10 @@ const ATTN_MAX_SPLITS: usize = 128;
 /// A product's shape for the tuning table: row bucket (rows / 32, rounded up), output columns, K,
 /// whether dual (SiLU·mul).
 type GemmShape = (usize, usize, usize, bool);
+/// Three products of one operand: (rows in buckets of 32, the three widths, K).
+type Gemm3Shape = (usize, [usize; 3], usize);
+/// Three outputs (buffer, layout) of three products.
+type Outs3<'o> = [(&'o mut CudaBuf, Layout); 3];
 
 struct Scratch<T> {
     live: CudaSlice<T>,
@@ -1366,7 +1370,6 @@ impl Cuda {
     /// runs outside graph recording against three launches on the streams; `None`: three launches
     /// (no Hopper TMA tiles, `VLA_GEMM_GROUPED=0`, a forced tile that is not a TMA one, or slower).
     /// Returns the outputs back when they were not consumed by the measurement.
-    #[allow(clippy::type_complexity)]
     fn choose_gemm3<'o>(
         &self,
         a16: u64,
@@ -1374,8 +1377,8 @@ impl Cuda {
         rows: usize,
         ws: [&CudaMat; 3],
         ys: [(u64, usize); 3],
-        outs: [(&'o mut CudaBuf, Layout); 3],
-    ) -> Result<(Option<usize>, [(&'o mut CudaBuf, Layout); 3])> {
+        outs: Outs3<'o>,
+    ) -> Result<(Option<usize>, Outs3<'o>)> {
         let groupable = |i: usize| {
             let t = &tiles::GEMM_TILES[i];
             t.tma && t.cluster == 1
