@@ -1345,8 +1345,9 @@ impl Cuda {
     }
 
     /// Three plain products of one bf16 operand (`linear3` on the tensor cores, the prefill's q, k
-    /// and v): the first on this stream, the other two beside it through [`Backend::fork_join`],
-    /// because at prefill lengths each fills only part of the GPU, the more so at pruned widths.
+    /// and v), which at prefill lengths each fill only part of the GPU, the more so at pruned
+    /// widths: one grouped launch where measured faster ([`Self::choose_gemm3`]), else three
+    /// launches side by side on the streams ([`Self::gemm3_each`]).
     fn gemm3_a16(
         &self,
         a16: u64,
@@ -1404,20 +1405,32 @@ impl Cuda {
             return Ok((groupable(i).then_some(i), outs));
         }
         let [(o0, l0), (o1, l1), (o2, l2)] = outs;
-        // Three launches per sample, as choose_gemm times them.
+        // Three runs per sample, as choose_gemm times a product, to keep the host's launch cost
+        // off the device clock.
         let mut best = (
             None,
             floor::time_s(self, 1, 3, &mut |_| {
-                self.gemm3_each(a16, lda, rows, ws, [(&mut *o0, l0), (&mut *o1, l1), (&mut *o2, l2)])
+                (0..3).try_for_each(|_| {
+                    self.gemm3_each(a16, lda, rows, ws, [(&mut *o0, l0), (&mut *o1, l1), (&mut *o2, l2)])
+                })
             })?,
         );
         for i in (0..tiles::GEMM_TILES.len()).filter(|&i| groupable(i)) {
-            let t = floor::time_s(self, 1, 3, &mut |_| self.launch_gemm3(i, a16, lda, rows, ws, ys))?;
+            let t = floor::time_s(self, 1, 3, &mut |_| {
+                (0..3).try_for_each(|_| self.launch_gemm3(i, a16, lda, rows, ws, ys))
+            })?;
             if t < best.1 {
                 best = (Some(i), t);
             }
         }
-        debug!(rows, ?n, k, tile = best.0.map(|i| tiles::GEMM_TILES[i].plain), us = best.1 * 1e6, "grouped GEMM tuned");
+        debug!(
+            rows,
+            ?n,
+            k,
+            tile = best.0.map(|i| tiles::GEMM_TILES[i].plain),
+            us = best.1 / 3.0 * 1e6,
+            "grouped GEMM tuned"
+        );
         self.gemm3_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.insert(key, best.0);
         Ok((best.0, [(o0, l0), (o1, l1), (o2, l2)]))
     }
