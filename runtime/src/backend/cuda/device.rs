@@ -113,7 +113,7 @@ pub(super) fn open(ordinal: usize) -> Result<Opened> {
 
     let nvrtc_from = nvrtc::load_nvrtc().map_err(|e| err(format!("NVRTC: {e}")))?;
     let t0 = Instant::now();
-    let sm90a = arch == "sm_90";
+    let sm90a = has_sm90a(&arch);
     let jobs = module_jobs(&arch);
     let compiled = compile_jobs(&jobs, nvrtc::default_cache_dir());
     let compile_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -158,14 +158,18 @@ pub(super) fn open(ordinal: usize) -> Result<Opened> {
     Ok(Opened { ctx, stream, funcs, info })
 }
 
+/// Whether a device of `arch` also loads the sm_90a sources (wgmma, TMA): Hopper.
+fn has_sm90a(arch: &str) -> bool {
+    arch == "sm_90"
+}
+
 /// The modules a device of `arch` loads: every source for its architecture, and on Hopper also the
-/// sm_90a ones (wgmma, TMA).
+/// sm_90a ones.
 fn module_jobs(arch: &str) -> Vec<(&'static vla_kernels::Source, String)> {
-    let sm90a = arch == "sm_90";
     vla_kernels::SOURCES
         .iter()
         .map(|s| (s, arch.to_string()))
-        .chain(vla_kernels::SM90A_SOURCES.iter().filter(|_| sm90a).map(|s| (s, "sm_90a".to_string())))
+        .chain(vla_kernels::SM90A_SOURCES.iter().filter(|_| has_sm90a(arch)).map(|s| (s, "sm_90a".to_string())))
         .collect()
 }
 
@@ -202,8 +206,7 @@ pub struct Precompiled {
 /// without a GPU: only libnvrtc is needed, and it must be the version the target runs (its
 /// major.minor is in the cache key). A backend opened on that cache then starts without compiling.
 pub fn precompile_kernels(arch: &str, cache_dir: Option<&std::path::Path>) -> Result<Precompiled> {
-    let known = vla_kernels::TARGET_ARCHS.contains(&arch);
-    if !known {
+    if !vla_kernels::TARGET_ARCHS.contains(&arch) {
         return Err(err(format!(
             "unknown architecture {arch}: the kernels target {}",
             vla_kernels::TARGET_ARCHS.join(", ")

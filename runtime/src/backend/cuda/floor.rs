@@ -76,10 +76,10 @@ pub(super) fn time_s(g: &Cuda, warm: usize, reps: usize, f: &mut dyn FnMut(usize
     Ok(median(&v))
 }
 
-/// The floor of one GPU: copy bandwidth and cuBLAS bf16 GEMMs on the backend's stream.
 /// Reference GEMMs per timed floor sample by default.
 pub const FLOOR_BATCH: usize = 8;
 
+/// The floor of one GPU: copy bandwidth and cuBLAS bf16 GEMMs on the backend's stream.
 pub struct CudaFloor<'a> {
     g: &'a Cuda,
     blas: CudaBlas,

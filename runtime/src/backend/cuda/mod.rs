@@ -294,6 +294,12 @@ fn prefetch_bytes_env(knob: &str, default: usize) -> usize {
     prefetch_lines(std::env::var(knob).ok().and_then(|v| v.parse().ok()).unwrap_or(default))
 }
 
+/// Whether the copy engine can load these operands: 16-byte aligned bases and row strides (in
+/// bf16 elements, multiples of 8) of the activations and of a weight.
+fn tma_aligned(a16: u64, lda: usize, wp: u64, ldw: usize) -> bool {
+    a16.is_multiple_of(16) && lda.is_multiple_of(8) && wp.is_multiple_of(16) && ldw.is_multiple_of(8)
+}
+
 fn check(len: usize, need: usize, what: &str) -> Result<()> {
     if need > len {
         return Err(err(format!("{what}: needs {need} elements, buffer holds {len}")));
@@ -1370,7 +1376,7 @@ impl Cuda {
     /// The grouped launch's tile for these three products, measured the first time their shape
     /// runs outside graph recording against three launches on the streams; `None`: three launches
     /// (no Hopper TMA tiles, `VLA_GEMM_GROUPED=0`, a forced tile that is not a TMA one, or slower).
-    /// Returns the outputs back when they were not consumed by the measurement.
+    /// Hands the outputs back: the measurement writes them, the caller then writes them for real.
     fn choose_gemm3<'o>(
         &self,
         a16: u64,
@@ -1384,10 +1390,8 @@ impl Cuda {
             let t = &tiles::GEMM_TILES[i];
             t.tma && t.cluster == 1
         };
-        let aligned = ws.iter().all(|w| ptr(&w.data, &self.stream).is_multiple_of(16) && w.ld.is_multiple_of(8))
-            && a16.is_multiple_of(16)
-            && lda.is_multiple_of(8);
-        if !self.info.sm90a || !self.switch(Switch::GemmGrouped) || !aligned || ws.iter().any(|w| w.rows == 0) {
+        let aligned = || ws.iter().all(|w| tma_aligned(a16, lda, ptr(&w.data, &self.stream), w.ld));
+        if !self.info.sm90a || !self.switch(Switch::GemmGrouped) || ws.iter().any(|w| w.rows == 0) || !aligned() {
             return Ok((None, outs));
         }
         let (k, n) = (ws[0].cols, ws.map(|w| w.rows));
@@ -1671,13 +1675,7 @@ impl Cuda {
         let mut tile = tiles::GEMM_TILES[ti];
         // The copy engine needs 16-byte aligned rows and bases; the weight views here always are
         // (K is a multiple of 8), so this fallback is a guard, not a path.
-        if tile.tma
-            && !(wp.is_multiple_of(16)
-                && w2p.is_multiple_of(16)
-                && ldw.is_multiple_of(8)
-                && a16.is_multiple_of(16)
-                && lda.is_multiple_of(8))
-        {
+        if tile.tma && !(tma_aligned(a16, lda, wp, ldw) && w2p.is_multiple_of(16)) {
             debug!(tile = tile.plain, "operands not 16-byte aligned for TMA: the mma.sync 64×64 tile instead");
             tile = tiles::GEMM_TILES[3];
         }
