@@ -19,6 +19,7 @@
 //! Synthetic weights are made on the device ([`vla_runtime::model::Synthetic`]); nothing is read
 //! from or written to disk.
 
+pub mod gemm;
 pub mod paper;
 pub mod plot;
 pub mod report;

@@ -7,6 +7,7 @@
 //! vla-bench table3 --json out.json --plot out.png      # every row of the paper's Table III
 //! vla-bench table4 --markdown out.md                   # Table IV (4.3 B budget)
 //! vla-bench --model models/openvla-7b-dlp30-wp32       # a real model directory
+//! vla-bench gemm --shape 280x4096x4096                 # one product on every GEMM tile vs cuBLAS
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -91,6 +92,21 @@ enum Cmd {
     Table4,
     /// A real model directory (same as `--model DIR`).
     Model { dir: PathBuf },
+    /// Times product shapes (default: the 7B prefill's and the towers') on every tensor-core tile
+    /// of the CUDA backend and with cuBLAS; --runs samples of --batch products each (with
+    /// `--runs 1 --warmup 0`, e.g. under a profiler, each tile launches --batch times).
+    Gemm {
+        /// M×N×K (or MxNxK), `:dual` for the gate|up product; repeatable.
+        #[arg(long = "shape", value_name = "MxNxK[:dual]")]
+        shapes: Vec<String>,
+        /// Only these tiles (e.g. tma_64x192; repeatable). Default: every tile, the cluster tiles
+        /// with VLA_GEMM_CLUSTER=1.
+        #[arg(long = "tile", value_name = "NAME")]
+        tiles: Vec<String>,
+        /// Products back to back per timed sample.
+        #[arg(long, default_value_t = 8)]
+        batch: usize,
+    },
     /// Re-renders an earlier run's `--json` report as markdown (stdout or --markdown) and, with
     /// --plot, as a PNG (e.g. on a machine with a TrueType font when the GPU machine had none).
     Render {
@@ -247,9 +263,57 @@ fn write_outputs(cli: &Cli, report: &BenchReport, json: Option<String>) -> Resul
     Ok(())
 }
 
+/// `vla-bench gemm`: the tile sweep, markdown to stdout, JSON where --json says.
+fn gemm(cli: &Cli, shapes: &[String], tiles: &[String], batch: usize) -> Result<()> {
+    let shapes = if shapes.is_empty() {
+        bench::gemm::default_shapes()
+    } else {
+        shapes.iter().map(|s| bench::gemm::parse_shape(s)).collect::<Result<_>>()?
+    };
+    let n = match cli.device.as_deref().map(str::parse::<Device>).transpose()? {
+        None => 0,
+        Some(Device::Cuda(n)) => n,
+        Some(Device::Cpu) => {
+            return Err(Error::Usage("vla-bench gemm times the CUDA backend's tiles: use --device cuda[:N]".into()))
+        }
+    };
+    #[cfg(feature = "cuda")]
+    {
+        let report = bench::gemm::run_cuda(n, &shapes, tiles, cli.runs, cli.warmup, batch)?;
+        let md = bench::gemm::markdown(&report);
+        let json = serde_json::to_string_pretty(&report).map_err(|e| Error::Usage(e.to_string()))?;
+        match cli.json.as_deref() {
+            Some("-") => {
+                eprint!("{md}");
+                println!("{json}");
+            }
+            Some(p) => {
+                std::fs::write(p, json + "\n").map_err(|source| Error::Io { path: p.into(), source })?;
+                print!("{md}");
+            }
+            None => print!("{md}"),
+        }
+        if let Some(p) = &cli.markdown {
+            std::fs::write(p, &md).map_err(|source| Error::Io { path: p.clone(), source })?;
+        }
+        Ok(())
+    }
+    #[cfg(not(feature = "cuda"))]
+    {
+        let _ = (n, tiles, batch);
+        Err(Error::Usage(format!(
+            "vla-bench gemm times the CUDA backend's tiles ({} shapes asked), and this build has none: build with --features cuda",
+            shapes.len()
+        )))
+    }
+}
+
 fn run(cli: Cli) -> Result<()> {
     if let Some(Cmd::Render { report }) = &cli.cmd {
         return render(&cli, report);
+    }
+    if let Some(Cmd::Gemm { shapes, tiles, batch }) = &cli.cmd {
+        return gemm(&cli, shapes, tiles, *batch);
     }
     let what =
         match (&cli.cmd, &cli.synthetic, &cli.model) {

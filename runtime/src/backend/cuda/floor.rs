@@ -88,6 +88,9 @@ pub struct CudaFloor<'a> {
     /// Reference GEMMs per timed sample, back to back on rotating weights (`VLA_FLOOR_BATCH`,
     /// default [`FLOOR_BATCH`]); the sample's time is divided by it.
     pub gemm_batch: usize,
+    /// Untimed samples, then timed samples (their median), per reference GEMM (3 and 20).
+    pub gemm_warm: usize,
+    pub gemm_reps: usize,
 }
 
 impl<'a> CudaFloor<'a> {
@@ -96,7 +99,7 @@ impl<'a> CudaFloor<'a> {
         let blas = CudaBlas::new(g.stream().clone()).map_err(|e| err(format!("creating a cuBLAS handle: {e}")))?;
         let gemm_batch =
             std::env::var("VLA_FLOOR_BATCH").ok().and_then(|v| v.parse().ok()).unwrap_or(FLOOR_BATCH).max(1);
-        Ok(CudaFloor { g, blas, copy_bytes: 1 << 30, gemm_batch })
+        Ok(CudaFloor { g, blas, copy_bytes: 1 << 30, gemm_batch, gemm_warm: 3, gemm_reps: 20 })
     }
 
     /// A bf16 device buffer of at least `n` random values (a 1-row random matrix).
@@ -148,7 +151,7 @@ impl FloorProbe for CudaFloor<'_> {
             g.stream().alloc_zeros::<bf16>(m * n).map_err(|e| err(format!("allocating {m}×{n} outputs: {e}")))?;
         // SAFETY: `transmute` reinterprets the u16 bits as bf16 over at most the allocated length.
         let av = unsafe { a.raw().transmute::<bf16>(m * k) }.ok_or_else(|| err("GEMM operand view"))?;
-        let (blas, batch) = (&self.blas, self.gemm_batch);
+        let (blas, batch, warm, reps) = (&self.blas, self.gemm_batch, self.gemm_warm, self.gemm_reps.max(1));
         let mut gemm = |w: &CudaMat| -> Result<()> {
             let wv = unsafe { w.raw().transmute::<bf16>(n * k) }.ok_or_else(|| err("GEMM weight view"))?;
             // Column-major view: C'[n×m] = W'[k×n]ᵀ · A'[k×m], i.e. C = A·Wᵀ in row-major terms.
@@ -167,7 +170,7 @@ impl FloorProbe for CudaFloor<'_> {
             // SAFETY: W is n×k, A is m×k, C is m×n, dense, as the config says.
             unsafe { blas.gemm(cfg, &wv, &av, &mut c) }.map_err(|e| err(format!("cuBLAS GEMM {m}×{n}×{k}: {e}")))
         };
-        let t = time_s(g, 3, 20, &mut |i| (0..batch).try_for_each(|j| gemm(&ws[(i * batch + j) % copies])))?;
+        let t = time_s(g, warm, reps, &mut |i| (0..batch).try_for_each(|j| gemm(&ws[(i * batch + j) % copies])))?;
         Ok(t / batch as f64)
     }
 }

@@ -16,6 +16,7 @@ mod backward;
 mod device;
 pub mod floor;
 pub mod params;
+pub mod sweep;
 pub mod switches;
 pub mod tiles;
 
@@ -201,6 +202,13 @@ const ATTN_MAX_SPLITS: usize = 128;
 /// A product's shape for the tuning table: row bucket (rows / 32, rounded up), output columns, K,
 /// whether dual (SiLU·mul).
 type GemmShape = (usize, usize, usize, bool);
+
+/// The tuning key of a product: rows in buckets of 32, so that prompts of nearby lengths share one
+/// measurement and a new instruction length rarely costs a tuning pass (the choice hardly moves
+/// within a bucket).
+fn gemm_key(m: usize, n_out: usize, k: usize, dual: bool) -> GemmShape {
+    (m.div_ceil(32), n_out, k, dual)
+}
 /// Three products of one operand: (rows in buckets of 32, the three widths, K).
 type Gemm3Shape = (usize, [usize; 3], usize);
 /// Three outputs (buffer, layout) of three products.
@@ -1002,7 +1010,7 @@ impl Cuda {
 
     /// The cost model's tile and split-K factor for an `m × n_out × k` product ([`tiles::pick`]),
     /// among every modelled tile or only tile `only`.
-    fn pick_gemm(&self, m: usize, n_out: usize, k: usize, dual: bool, only: Option<usize>) -> (usize, usize) {
+    pub(crate) fn pick_gemm(&self, m: usize, n_out: usize, k: usize, dual: bool, only: Option<usize>) -> (usize, usize) {
         let smem_max = self.info.smem_optin.max(48 * 1024);
         let slots = only.map_or(self.info.sms, |i| self.gemm_slots(i));
         tiles::pick(m, n_out, k, dual, slots, smem_max, self.info.sm90a, only)
@@ -1067,9 +1075,7 @@ impl Cuda {
         if forced < tiles::GEMM_TILES.len() {
             return Ok(self.pick_gemm(m, n_out, k, dual, Some(forced)));
         }
-        // Rows in buckets of 32: prompts of nearby lengths share one measurement, so a new
-        // instruction length rarely costs a tuning pass (the choice hardly moves within a bucket).
-        let key = (m.div_ceil(32), n_out, k, dual);
+        let key = gemm_key(m, n_out, k, dual);
         if let Some(c) = self.gemm_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.get(&key) {
             return Ok(*c);
         }
@@ -1104,6 +1110,18 @@ impl Cuda {
         debug!(m, n_out, k, dual, tile = tiles::GEMM_TILES[i].plain, splits, us = t / 3.0 * 1e6, "GEMM tuned");
         self.gemm_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.insert(key, (i, splits));
         Ok((i, splits))
+    }
+
+    /// The (tile index, split-K) a product of this shape gets now: the forced tile, the measured
+    /// choice, else the cost model's.
+    pub fn gemm_choice(&self, m: usize, n_out: usize, k: usize, dual: bool) -> Result<(usize, usize)> {
+        let forced = self.gemm_force.load(Ordering::Relaxed);
+        if forced < tiles::GEMM_TILES.len() {
+            return Ok(self.pick_gemm(m, n_out, k, dual, Some(forced)));
+        }
+        let key = gemm_key(m, n_out, k, dual);
+        let tuned = self.gemm_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.get(&key).copied();
+        Ok(tuned.unwrap_or_else(|| self.pick_gemm(m, n_out, k, dual, None)))
     }
 
     /// Makes every tensor-core product use the tile whose plain kernel is `name` (`None`: back to
