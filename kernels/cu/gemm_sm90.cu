@@ -24,6 +24,24 @@ VLA_DEVICE void wgmma_m64n128k16(float* d, u64 da, u64 db) {
         : "l"(da), "l"(db));
 }
 
+// d[0..31] += A(64 × 16) · B(16 × 64), both K-major in shared memory.
+VLA_DEVICE void wgmma_m64n64k16(float* d, u64 da, u64 db) {
+    asm volatile(
+        "{\n.reg .pred p;\nsetp.ne.b32 p, 1, 0;\n"
+        "wgmma.mma_async.sync.aligned.m64n64k16.f32.bf16.bf16 {%0, %1, %2, %3, %4, %5, %6, %7, %8, %9, %10, %11, %12, %13, %14, %15, %16, %17, %18, %19, %20, %21, %22, %23, %24, %25, %26, %27, %28, %29, %30, %31}, %32, %33, p, 1, 1, 0, 0;\n}\n"
+        : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3]), "+f"(d[4]), "+f"(d[5]), "+f"(d[6]), "+f"(d[7]), "+f"(d[8]), "+f"(d[9]), "+f"(d[10]), "+f"(d[11]), "+f"(d[12]), "+f"(d[13]), "+f"(d[14]), "+f"(d[15]), "+f"(d[16]), "+f"(d[17]), "+f"(d[18]), "+f"(d[19]), "+f"(d[20]), "+f"(d[21]), "+f"(d[22]), "+f"(d[23]), "+f"(d[24]), "+f"(d[25]), "+f"(d[26]), "+f"(d[27]), "+f"(d[28]), "+f"(d[29]), "+f"(d[30]), "+f"(d[31])
+        : "l"(da), "l"(db));
+}
+
+// d[0..35] += A(64 × 16) · B(16 × 72), both K-major in shared memory.
+VLA_DEVICE void wgmma_m64n72k16(float* d, u64 da, u64 db) {
+    asm volatile(
+        "{\n.reg .pred p;\nsetp.ne.b32 p, 1, 0;\n"
+        "wgmma.mma_async.sync.aligned.m64n72k16.f32.bf16.bf16 {%0, %1, %2, %3, %4, %5, %6, %7, %8, %9, %10, %11, %12, %13, %14, %15, %16, %17, %18, %19, %20, %21, %22, %23, %24, %25, %26, %27, %28, %29, %30, %31, %32, %33, %34, %35}, %36, %37, p, 1, 1, 0, 0;\n}\n"
+        : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3]), "+f"(d[4]), "+f"(d[5]), "+f"(d[6]), "+f"(d[7]), "+f"(d[8]), "+f"(d[9]), "+f"(d[10]), "+f"(d[11]), "+f"(d[12]), "+f"(d[13]), "+f"(d[14]), "+f"(d[15]), "+f"(d[16]), "+f"(d[17]), "+f"(d[18]), "+f"(d[19]), "+f"(d[20]), "+f"(d[21]), "+f"(d[22]), "+f"(d[23]), "+f"(d[24]), "+f"(d[25]), "+f"(d[26]), "+f"(d[27]), "+f"(d[28]), "+f"(d[29]), "+f"(d[30]), "+f"(d[31]), "+f"(d[32]), "+f"(d[33]), "+f"(d[34]), "+f"(d[35])
+        : "l"(da), "l"(db));
+}
+
 // d[0..47] += A(64 × 16) · B(16 × 96), both K-major in shared memory.
 VLA_DEVICE void wgmma_m64n96k16(float* d, u64 da, u64 db) {
     asm volatile(
@@ -39,6 +57,15 @@ VLA_DEVICE void wgmma_m64n192k16(float* d, u64 da, u64 db) {
         "{\n.reg .pred p;\nsetp.ne.b32 p, 1, 0;\n"
         "wgmma.mma_async.sync.aligned.m64n192k16.f32.bf16.bf16 {%0, %1, %2, %3, %4, %5, %6, %7, %8, %9, %10, %11, %12, %13, %14, %15, %16, %17, %18, %19, %20, %21, %22, %23, %24, %25, %26, %27, %28, %29, %30, %31, %32, %33, %34, %35, %36, %37, %38, %39, %40, %41, %42, %43, %44, %45, %46, %47, %48, %49, %50, %51, %52, %53, %54, %55, %56, %57, %58, %59, %60, %61, %62, %63, %64, %65, %66, %67, %68, %69, %70, %71, %72, %73, %74, %75, %76, %77, %78, %79, %80, %81, %82, %83, %84, %85, %86, %87, %88, %89, %90, %91, %92, %93, %94, %95}, %96, %97, p, 1, 1, 0, 0;\n}\n"
         : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3]), "+f"(d[4]), "+f"(d[5]), "+f"(d[6]), "+f"(d[7]), "+f"(d[8]), "+f"(d[9]), "+f"(d[10]), "+f"(d[11]), "+f"(d[12]), "+f"(d[13]), "+f"(d[14]), "+f"(d[15]), "+f"(d[16]), "+f"(d[17]), "+f"(d[18]), "+f"(d[19]), "+f"(d[20]), "+f"(d[21]), "+f"(d[22]), "+f"(d[23]), "+f"(d[24]), "+f"(d[25]), "+f"(d[26]), "+f"(d[27]), "+f"(d[28]), "+f"(d[29]), "+f"(d[30]), "+f"(d[31]), "+f"(d[32]), "+f"(d[33]), "+f"(d[34]), "+f"(d[35]), "+f"(d[36]), "+f"(d[37]), "+f"(d[38]), "+f"(d[39]), "+f"(d[40]), "+f"(d[41]), "+f"(d[42]), "+f"(d[43]), "+f"(d[44]), "+f"(d[45]), "+f"(d[46]), "+f"(d[47]), "+f"(d[48]), "+f"(d[49]), "+f"(d[50]), "+f"(d[51]), "+f"(d[52]), "+f"(d[53]), "+f"(d[54]), "+f"(d[55]), "+f"(d[56]), "+f"(d[57]), "+f"(d[58]), "+f"(d[59]), "+f"(d[60]), "+f"(d[61]), "+f"(d[62]), "+f"(d[63]), "+f"(d[64]), "+f"(d[65]), "+f"(d[66]), "+f"(d[67]), "+f"(d[68]), "+f"(d[69]), "+f"(d[70]), "+f"(d[71]), "+f"(d[72]), "+f"(d[73]), "+f"(d[74]), "+f"(d[75]), "+f"(d[76]), "+f"(d[77]), "+f"(d[78]), "+f"(d[79]), "+f"(d[80]), "+f"(d[81]), "+f"(d[82]), "+f"(d[83]), "+f"(d[84]), "+f"(d[85]), "+f"(d[86]), "+f"(d[87]), "+f"(d[88]), "+f"(d[89]), "+f"(d[90]), "+f"(d[91]), "+f"(d[92]), "+f"(d[93]), "+f"(d[94]), "+f"(d[95])
+        : "l"(da), "l"(db));
+}
+
+// d[0..71] += A(64 × 16) · B(16 × 144), both K-major in shared memory.
+VLA_DEVICE void wgmma_m64n144k16(float* d, u64 da, u64 db) {
+    asm volatile(
+        "{\n.reg .pred p;\nsetp.ne.b32 p, 1, 0;\n"
+        "wgmma.mma_async.sync.aligned.m64n144k16.f32.bf16.bf16 {%0, %1, %2, %3, %4, %5, %6, %7, %8, %9, %10, %11, %12, %13, %14, %15, %16, %17, %18, %19, %20, %21, %22, %23, %24, %25, %26, %27, %28, %29, %30, %31, %32, %33, %34, %35, %36, %37, %38, %39, %40, %41, %42, %43, %44, %45, %46, %47, %48, %49, %50, %51, %52, %53, %54, %55, %56, %57, %58, %59, %60, %61, %62, %63, %64, %65, %66, %67, %68, %69, %70, %71}, %72, %73, p, 1, 1, 0, 0;\n}\n"
+        : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3]), "+f"(d[4]), "+f"(d[5]), "+f"(d[6]), "+f"(d[7]), "+f"(d[8]), "+f"(d[9]), "+f"(d[10]), "+f"(d[11]), "+f"(d[12]), "+f"(d[13]), "+f"(d[14]), "+f"(d[15]), "+f"(d[16]), "+f"(d[17]), "+f"(d[18]), "+f"(d[19]), "+f"(d[20]), "+f"(d[21]), "+f"(d[22]), "+f"(d[23]), "+f"(d[24]), "+f"(d[25]), "+f"(d[26]), "+f"(d[27]), "+f"(d[28]), "+f"(d[29]), "+f"(d[30]), "+f"(d[31]), "+f"(d[32]), "+f"(d[33]), "+f"(d[34]), "+f"(d[35]), "+f"(d[36]), "+f"(d[37]), "+f"(d[38]), "+f"(d[39]), "+f"(d[40]), "+f"(d[41]), "+f"(d[42]), "+f"(d[43]), "+f"(d[44]), "+f"(d[45]), "+f"(d[46]), "+f"(d[47]), "+f"(d[48]), "+f"(d[49]), "+f"(d[50]), "+f"(d[51]), "+f"(d[52]), "+f"(d[53]), "+f"(d[54]), "+f"(d[55]), "+f"(d[56]), "+f"(d[57]), "+f"(d[58]), "+f"(d[59]), "+f"(d[60]), "+f"(d[61]), "+f"(d[62]), "+f"(d[63]), "+f"(d[64]), "+f"(d[65]), "+f"(d[66]), "+f"(d[67]), "+f"(d[68]), "+f"(d[69]), "+f"(d[70]), "+f"(d[71])
         : "l"(da), "l"(db));
 }
 
@@ -133,7 +160,7 @@ VLA_DEVICE void cluster_sync() { asm volatile("barrier.cluster.arrive.release;\n
 VLA_DEVICE void mbar_arrive_cluster(u32 bar, u32 cta) {
     asm volatile(
         "{\n.reg .b32 ra;\nmapa.shared::cluster.u32 ra, %0, %1;\n"
-        "mbarrier.arrive.release.cluster.shared::cluster.b64 _, [ra];\n}\n" ::"r"(bar),
+        "mbarrier.arrive.shared::cluster.b64 _, [ra];\n}\n" ::"r"(bar),
         "r"(cta)
         : "memory");
 }
@@ -145,14 +172,18 @@ VLA_DEVICE void tma_load_2d_multicast(u32 dst, const TensorMap* map, int c0, int
         "l"(reinterpret_cast<u64>(map)), "r"(c0), "r"(c1), "r"(bar), "h"(mask)
         : "memory");
 }
-// mbar_wait at cluster scope (the arrivals come from other blocks too), bounded: a protocol error
-// traps after 4 s (a launch error the host reports) instead of hanging the GPU.
+// mbar_wait where the arrivals come from other blocks too, bounded: a protocol error traps after
+// 4 s (a launch error the host reports) instead of hanging the GPU. Default (CTA-scope) semantics,
+// as for the remote arrivals: the data behind these barriers moves through the copy engine, whose
+// transaction counts order it, not through generic memory. With `.acquire.cluster` and
+// `.release.cluster` every poll and arrival was a cluster-scope fence: the cluster tiles ran at
+// 7–33 % of cuBLAS, with L2 traffic out of proportion to their work (Nsight Compute, 2026-12-22).
 VLA_DEVICE void mbar_wait_cluster(u32 bar, u32 parity) {
     u64 t0 = 0;
     for (u32 i = 0;; ++i) {
         u32 done;
         asm volatile(
-            "{\n.reg .pred p;\nmbarrier.try_wait.parity.acquire.cluster.shared::cta.b64 p, [%1], %2;\nselp.u32 %0, 1, 0, p;\n}\n"
+            "{\n.reg .pred p;\nmbarrier.try_wait.parity.shared::cta.b64 p, [%1], %2;\nselp.u32 %0, 1, 0, p;\n}\n"
             : "=r"(done)
             : "r"(bar), "r"(parity)
             : "memory");
@@ -168,7 +199,10 @@ VLA_DEVICE void mbar_wait_cluster(u32 bar, u32 parity) {
 
 template <int NC>
 VLA_DEVICE void wgmma_k16(float* d, u64 da, u64 db) {
-    if constexpr (NC == 96) wgmma_m64n96k16(d, da, db);
+    if constexpr (NC == 64) wgmma_m64n64k16(d, da, db);
+    else if constexpr (NC == 72) wgmma_m64n72k16(d, da, db);
+    else if constexpr (NC == 96) wgmma_m64n96k16(d, da, db);
+    else if constexpr (NC == 144) wgmma_m64n144k16(d, da, db);
     else if constexpr (NC == 128) wgmma_m64n128k16(d, da, db);
     else if constexpr (NC == 192) wgmma_m64n192k16(d, da, db);
     else wgmma_m64n256k16(d, da, db);
@@ -327,6 +361,172 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
     }
     if constexpr (CM > 1) cluster_sync();
 }
+
+// ---------------------------------------------------------------------------------------------
+// Swapped TMA tiles (`gemm_tmat_*`): the weights are the MMA's A side (64 rows per consumer
+// warpgroup, 128 per tile) and the activations its N side, BT rows of them. The wgmma N may be any
+// multiple of 8, so BT = 72 covers the prefill's 280 rows as 4 × 72 = 288 (64-row tiles: 320, 128-row
+// tiles: 384), and at N = 4096 the grid is 4 × 32 = 128 blocks, one wave. DUAL: consumer 0 takes
+// the gate rows and consumer 1 the up rows of the same 64 channels. The accumulators (weight rows
+// × activation rows) go through shared memory (the drained stages) to be written as C's rows.
+// Same parameters, barriers, producer and grouped launch as gemm_tma_body; no clusters.
+
+// One element of C: the split-K partial, or the fused epilogue into bf16 or f32 rows.
+VLA_DEVICE void gemm_store1(const GemmParams& p, int row, int col, float v) {
+    if (p.partial) {
+        if (col < p.N) p.partial[((size_t)blockIdx.z * p.M + row) * p.N + col] = v;
+    } else if (p.c_bf16) {
+        bf16_t* c = reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc + col;
+        if (col < p.N) *c = f32_to_bf16(apply_epilogue(p.ep, v, col));
+        else if (col < p.ldc) *c = 0;  // the next product's operand: padding columns zero
+    } else if (col < p.N) {
+        store_out(p.ep, p.C + (size_t)row * p.ldc + col, apply_epilogue(p.ep, v, col));
+    }
+}
+// One element of the DUAL product, SiLU(gate) ⊙ up (as gemm_store writes it).
+VLA_DEVICE void gemm_store1_dual(const GemmParams& p, int row, int col, float g, float u) {
+    if (p.c_bf16) {
+        bf16_t* c = reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc + col;
+        if (col < p.N) *c = f32_to_bf16(silu(g) * u);
+        else if (col < p.ldc) *c = 0;
+    } else if (col < p.N) {
+        p.C[(size_t)row * p.ldc + col] = silu(g) * u;
+    }
+}
+
+template <int BT, int STAGES, bool DUAL>
+VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
+    constexpr int BK = 64, BW = 128;      // weight rows of a tile
+    constexpr int BWO = DUAL ? 64 : 128;  // C columns of a tile
+    constexpr int NI = BT / 8;
+    constexpr int A_BYTES = BW * BK * 2, B_BYTES = BT * BK * 2, STAGE = A_BYTES + B_BYTES;
+    constexpr int LDS = BW + 4;  // f32 stride of the transposed tile: its writes hit 32 banks
+    static_assert(BT % 8 == 0 && BT >= 64 && BT <= 256, "a wgmma N");
+    static_assert(BT * LDS * 4 <= STAGES * STAGE, "the transposed tile fits the drained stages");
+    GemmParams p = P.g;
+    const TensorMap* wmap = &P.w;
+    int by = blockIdx.y;
+    if constexpr (!DUAL) {
+        if (P.grp.on) {
+            const int t0 = (p.N + BWO - 1) / BWO, t1 = (P.grp.n[0] + BWO - 1) / BWO;
+            const int gi = by < t0 ? 0 : (by < t0 + t1 ? 1 : 2);
+            if (gi > 0) {
+                by -= gi == 1 ? t0 : t0 + t1;
+                p.C = reinterpret_cast<float*>(P.grp.c[gi - 1]);
+                p.N = P.grp.n[gi - 1];
+                p.ldc = P.grp.ldc[gi - 1];
+                wmap = gi == 1 ? &P.w2 : &P.w3;
+            }
+        }
+    }
+    const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
+    const int m0 = blockIdx.x * BT;
+    const int nb = by * BWO;
+    const int kb = blockIdx.z * p.k_split;
+    const int ke = min(p.K, kb + p.k_split);
+    const int ktiles = ke > kb ? (ke - kb + BK - 1) / BK : 0;
+    const u32 base = (smem_u32(smem) + 1023u) & ~1023u;
+    const u32 full = base + STAGES * STAGE, empty = full + STAGES * 8;
+
+    if (tid == 256) {
+#pragma unroll
+        for (int s = 0; s < STAGES; ++s) {
+            mbar_init(full + 8 * s, 1);
+            mbar_init(empty + 8 * s, 8);  // lane 0 of each consumer warp
+        }
+        asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+    }
+    __syncthreads();
+    pdl_trigger();
+    pdl_wait();
+
+    if (warp == 8) {
+        if (lane == 0) {
+            for (int kt = 0; kt < ktiles; ++kt) {
+                const int s = kt % STAGES;
+                if (kt >= STAGES) mbar_wait(empty + 8 * s, ((kt / STAGES) - 1) & 1);
+                const u32 st = base + s * STAGE, bar = full + 8 * s;
+                const int k = kb + kt * BK;
+                mbar_expect_tx(bar, STAGE);
+                tma_load_2d(st + A_BYTES, &P.a, k, m0, bar);
+                if (!DUAL) {
+                    tma_load_2d(st, wmap, k, nb, bar);
+                } else {
+                    tma_load_2d(st, &P.w, k, nb, bar);
+                    tma_load_2d(st + 64 * 128, &P.w2, k, nb, bar);
+                }
+            }
+        }
+        return;
+    }
+
+    const int c = warp >> 2;  // consumer warpgroup: weight rows 64c .. 64c + 63 of the tile
+    const u32 a_off = c * 64 * 128;
+    float acc[NI][4];
+#pragma unroll
+    for (int j = 0; j < NI; ++j)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
+
+    for (int kt = 0; kt < ktiles; ++kt) {
+        const int s = kt % STAGES;
+        mbar_wait(full + 8 * s, (kt / STAGES) & 1);
+        const u32 st = base + s * STAGE;
+        wg_fence();
+#pragma unroll
+        for (int ks = 0; ks < BK / 16; ++ks)
+            wgmma_k16<BT>(&acc[0][0], wg_desc(st + a_off + ks * 32), wg_desc(st + A_BYTES + ks * 32));
+        wg_commit();
+        wg_wait1();
+        if (kt > 0 && lane == 0) mbar_arrive(empty + 8 * ((kt - 1) % STAGES));
+    }
+    wg_wait0();
+
+    // Both consumers' MMAs have read their last stage before it holds the transposed tile.
+    asm volatile("bar.sync 1, 256;\n" ::: "memory");
+    float* S = reinterpret_cast<float*>(smem + (base - smem_u32(smem)));
+    const int g = lane >> 2, t = lane & 3;
+    const int wr = c * 64 + (warp & 3) * 16 + g;
+#pragma unroll
+    for (int j = 0; j < NI; ++j)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) S[(8 * j + 2 * t + (e & 1)) * LDS + wr + (e >> 1) * 8] = acc[j][e];
+    asm volatile("bar.sync 1, 256;\n" ::: "memory");
+    // C's rows: BT rows × BWO columns, four consecutive columns per thread.
+    constexpr int Q = BWO / 4;
+    for (int i = tid; i < BT * Q; i += 256) {
+        const int r = i / Q, cq = (i % Q) * 4, row = m0 + r;
+        if (row >= p.M) continue;
+        const float4 v = *reinterpret_cast<const float4*>(S + r * LDS + cq);
+        const float x[4] = {v.x, v.y, v.z, v.w};
+        if constexpr (DUAL) {
+            const float4 u4 = *reinterpret_cast<const float4*>(S + r * LDS + 64 + cq);
+            const float u[4] = {u4.x, u4.y, u4.z, u4.w};
+#pragma unroll
+            for (int e = 0; e < 4; ++e) gemm_store1_dual(p, row, nb + cq + e, x[e], u[e]);
+        } else {
+#pragma unroll
+            for (int e = 0; e < 4; ++e) gemm_store1(p, row, nb + cq + e, x[e]);
+        }
+    }
+}
+
+#define VLA_GEMM_TMAT(name, BT, STAGES, DUAL)                                               \
+    extern "C" __global__ void __launch_bounds__(288, 1) name(const __grid_constant__ TmaGemmParams p) { \
+        extern __shared__ __align__(1024) char smem[];                                     \
+        gemm_tmat_body<BT, STAGES, DUAL>(p, smem);                                         \
+    }
+// Stages: as many as 227 KB hold (tiles.rs: `GemmTile::smem`).
+VLA_GEMM_TMAT(gemm_tmat_64, 64, 9, false)
+VLA_GEMM_TMAT(gemm_tmat_72, 72, 8, false)
+VLA_GEMM_TMAT(gemm_tmat_96, 96, 8, false)
+VLA_GEMM_TMAT(gemm_tmat_128, 128, 7, false)
+VLA_GEMM_TMAT(gemm_tmat_144, 144, 6, false)
+VLA_GEMM_TMAT(gemm_dual_tmat_64, 64, 9, true)
+VLA_GEMM_TMAT(gemm_dual_tmat_72, 72, 8, true)
+VLA_GEMM_TMAT(gemm_dual_tmat_96, 96, 8, true)
+VLA_GEMM_TMAT(gemm_dual_tmat_128, 128, 7, true)
+VLA_GEMM_TMAT(gemm_dual_tmat_144, 144, 6, true)
 
 // Dynamic shared memory: STAGES × (BM + BN) × 128 B, the 2 × STAGES barriers, and up to 1 KB to
 // align the base (tiles.rs: `GemmTile::smem`).

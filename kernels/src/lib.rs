@@ -161,6 +161,16 @@ pub const GEMM_SM90: Source = Source {
         "gemm_dual_tma_128x96_c3",
         "gemm_tma_64x192_c5",
         "gemm_dual_tma_64x192_c5",
+        "gemm_tmat_64",
+        "gemm_tmat_72",
+        "gemm_tmat_96",
+        "gemm_tmat_128",
+        "gemm_tmat_144",
+        "gemm_dual_tmat_64",
+        "gemm_dual_tmat_72",
+        "gemm_dual_tmat_96",
+        "gemm_dual_tmat_128",
+        "gemm_dual_tmat_144",
     ],
 };
 

@@ -42,6 +42,10 @@ pub struct GemmTile {
     /// a weight tile crosses L2 once per cluster. The grid's row tiles round up to a multiple.
     /// Opt-in (`VLA_GEMM_CLUSTER=1`, [`super::Switch::GemmCluster`]): slower than the plain TMA tiles in run 10.
     pub cluster: usize,
+    /// Swapped TMA tiles (`gemm_tmat_*`): the weights on the MMA's M side (128 rows, 64 per
+    /// consumer; dual: 64 gate and 64 up rows of 64 channels) and `bm` activation rows on its N
+    /// side, which any multiple of 8 can be (72 covers 280 rows as 288). `bn` is 128.
+    pub swap: bool,
 }
 
 impl GemmTile {
@@ -75,6 +79,9 @@ impl GemmTile {
         self.w_tile_rows(dual) - (self.cluster - 1) * self.w_box_rows(dual)
     }
     const fn w_tile_rows(&self, dual: bool) -> usize {
+        if self.swap {
+            return if dual { self.bn / 2 } else { self.bn };
+        }
         let per_consumer = if self.bm == 128 { self.bn } else { self.bn / 2 };
         if dual {
             per_consumer / 2
@@ -110,6 +117,7 @@ const fn mma(
         modelled,
         tma: false,
         cluster: 1,
+        swap: false,
     }
 }
 
@@ -129,6 +137,7 @@ const fn tma(plain: &'static str, dual: &'static str, bm: usize, bn: usize, stag
         modelled: true,
         tma: true,
         cluster: 1,
+        swap: false,
     }
 }
 
@@ -142,6 +151,12 @@ const fn tma_cluster(
     cluster: usize,
 ) -> GemmTile {
     GemmTile { modelled: false, cluster, ..tma(plain, dual, bm, bn, stages) }
+}
+
+/// A swapped TMA tile of `rows` activation rows (the wgmma N) and 128 weight rows; outside the
+/// cost model, so the tuner's timing decides where it runs.
+const fn tma_swap(plain: &'static str, dual: &'static str, rows: usize, stages: usize) -> GemmTile {
+    GemmTile { modelled: false, swap: true, ..tma(plain, dual, rows, 128, stages) }
 }
 
 /// Every tile, largest first.
@@ -162,6 +177,11 @@ pub const GEMM_TILES: &[GemmTile] = &[
     tma_cluster("gemm_tma_128x192_c3", "gemm_dual_tma_128x192_c3", 128, 192, 5, 3),
     tma_cluster("gemm_tma_128x96_c3", "gemm_dual_tma_128x96_c3", 128, 96, 7, 3),
     tma_cluster("gemm_tma_64x192_c5", "gemm_dual_tma_64x192_c5", 64, 192, 6, 5),
+    tma_swap("gemm_tmat_64", "gemm_dual_tmat_64", 64, 9),
+    tma_swap("gemm_tmat_72", "gemm_dual_tmat_72", 72, 8),
+    tma_swap("gemm_tmat_96", "gemm_dual_tmat_96", 96, 8),
+    tma_swap("gemm_tmat_128", "gemm_dual_tmat_128", 128, 7),
+    tma_swap("gemm_tmat_144", "gemm_dual_tmat_144", 144, 6),
 ];
 
 /// The tile named `name` (its plain kernel's name), as an index into [`GEMM_TILES`].
