@@ -369,7 +369,7 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
 // tiles: 384), and at N = 4096 the grid is 4 × 32 = 128 blocks, one wave. DUAL: consumer 0 takes
 // the gate rows and consumer 1 the up rows of the same 64 channels. The accumulators (weight rows
 // × activation rows) go through shared memory (the drained stages) to be written as C's rows.
-// Same parameters, barriers, producer and grouped launch as gemm_tma_body; no clusters.
+// Same parameters, barriers, producer, clusters and grouped launch as gemm_tma_body.
 
 // One element of C: the split-K partial, or the fused epilogue into bf16 or f32 rows.
 VLA_DEVICE void gemm_store1(const GemmParams& p, int row, int col, float v) {
@@ -394,10 +394,15 @@ VLA_DEVICE void gemm_store1_dual(const GemmParams& p, int row, int col, float g,
     }
 }
 
-template <int BT, int STAGES, bool DUAL>
+template <int BT, int STAGES, bool DUAL, int CM = 1>
 VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
     constexpr int BK = 64, BW = 128;      // weight rows of a tile
     constexpr int BWO = DUAL ? 64 : 128;  // C columns of a tile
+    // Rows of one weight box (the tile; DUAL: its gate or its up rows) and, in a cluster, each
+    // block's share of them in whole 8-row swizzle atoms (gemm_tma_body's scheme).
+    constexpr int WR = DUAL ? 64 : 128;
+    constexpr int WS = CM > 1 ? (WR / CM) & ~7 : WR;
+    static_assert(WS >= 8 && WR - (CM - 1) * WS >= WS, "cluster shares of whole swizzle atoms");
     constexpr int NI = BT / 8;
     constexpr int A_BYTES = BW * BK * 2, B_BYTES = BT * BK * 2, STAGE = A_BYTES + B_BYTES;
     constexpr int LDS = BW + 4;  // f32 stride of the transposed tile: its writes hit 32 banks
@@ -406,7 +411,7 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
     GemmParams p = P.g;
     const TensorMap* wmap = &P.w;
     int by = blockIdx.y;
-    if constexpr (!DUAL) {
+    if constexpr (!DUAL && CM == 1) {
         if (P.grp.on) {
             const int t0 = (p.N + BWO - 1) / BWO, t1 = (P.grp.n[0] + BWO - 1) / BWO;
             const int gi = by < t0 ? 0 : (by < t0 + t1 ? 1 : 2);
@@ -432,31 +437,45 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
 #pragma unroll
         for (int s = 0; s < STAGES; ++s) {
             mbar_init(full + 8 * s, 1);
-            mbar_init(empty + 8 * s, 8);  // lane 0 of each consumer warp
+            mbar_init(empty + 8 * s, 8 * CM);  // lane 0 of each consumer warp of the cluster
         }
         asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
     }
     __syncthreads();
     pdl_trigger();
     pdl_wait();
+    if constexpr (CM > 1) cluster_sync();
 
     if (warp == 8) {
         if (lane == 0) {
+            const u32 r = CM > 1 ? cluster_rank() : 0;
+            const bool last_share = CM > 1 && r == CM - 1;
             for (int kt = 0; kt < ktiles; ++kt) {
                 const int s = kt % STAGES;
-                if (kt >= STAGES) mbar_wait(empty + 8 * s, ((kt / STAGES) - 1) & 1);
+                if (kt >= STAGES) {
+                    if constexpr (CM > 1) mbar_wait_cluster(empty + 8 * s, ((kt / STAGES) - 1) & 1);
+                    else mbar_wait(empty + 8 * s, ((kt / STAGES) - 1) & 1);
+                }
                 const u32 st = base + s * STAGE, bar = full + 8 * s;
                 const int k = kb + kt * BK;
+                // All STAGE bytes land here, the weight shares from every block of the cluster.
                 mbar_expect_tx(bar, STAGE);
                 tma_load_2d(st + A_BYTES, &P.a, k, m0, bar);
+                auto load_w = [&](u32 d, const TensorMap* map, const TensorMap* map_last) {
+                    if constexpr (CM > 1)
+                        tma_load_2d_multicast(d + r * WS * 128, last_share ? map_last : map, k, nb + r * WS, bar, (1u << CM) - 1);
+                    else tma_load_2d(d, map, k, nb, bar);
+                };
                 if (!DUAL) {
-                    tma_load_2d(st, wmap, k, nb, bar);
+                    load_w(st, wmap, &P.wl);
                 } else {
-                    tma_load_2d(st, &P.w, k, nb, bar);
-                    tma_load_2d(st + 64 * 128, &P.w2, k, nb, bar);
+                    load_w(st, &P.w, &P.wl);
+                    load_w(st + 64 * 128, &P.w2, &P.w2l);
                 }
             }
         }
+        // No block may leave while the cluster's others can still reach its shared memory.
+        if constexpr (CM > 1) cluster_sync();
         return;
     }
 
@@ -470,7 +489,8 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
 
     for (int kt = 0; kt < ktiles; ++kt) {
         const int s = kt % STAGES;
-        mbar_wait(full + 8 * s, (kt / STAGES) & 1);
+        if constexpr (CM > 1) mbar_wait_cluster(full + 8 * s, (kt / STAGES) & 1);
+        else mbar_wait(full + 8 * s, (kt / STAGES) & 1);
         const u32 st = base + s * STAGE;
         wg_fence();
 #pragma unroll
@@ -478,7 +498,16 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
             wgmma_k16<BT>(&acc[0][0], wg_desc(st + a_off + ks * 32), wg_desc(st + A_BYTES + ks * 32));
         wg_commit();
         wg_wait1();
-        if (kt > 0 && lane == 0) mbar_arrive(empty + 8 * ((kt - 1) % STAGES));
+        // The previous stage is free again, in every block of the cluster (each writes a share there).
+        if (kt > 0 && lane == 0) {
+            const u32 e = empty + 8 * ((kt - 1) % STAGES);
+            if constexpr (CM > 1) {
+#pragma unroll
+                for (int b = 0; b < CM; ++b) mbar_arrive_cluster(e, b);
+            } else {
+                mbar_arrive(e);
+            }
+        }
     }
     wg_wait0();
 
@@ -509,13 +538,15 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
             for (int e = 0; e < 4; ++e) gemm_store1(p, row, nb + cq + e, x[e]);
         }
     }
+    if constexpr (CM > 1) cluster_sync();
 }
 
-#define VLA_GEMM_TMAT(name, BT, STAGES, DUAL)                                               \
+#define VLA_GEMM_TMAT_C(name, BT, STAGES, DUAL, CM)                                         \
     extern "C" __global__ void __launch_bounds__(288, 1) name(const __grid_constant__ TmaGemmParams p) { \
         extern __shared__ __align__(1024) char smem[];                                     \
-        gemm_tmat_body<BT, STAGES, DUAL>(p, smem);                                         \
+        gemm_tmat_body<BT, STAGES, DUAL, CM>(p, smem);                                     \
     }
+#define VLA_GEMM_TMAT(name, BT, STAGES, DUAL) VLA_GEMM_TMAT_C(name, BT, STAGES, DUAL, 1)
 // Stages: as many as 227 KB hold (tiles.rs: `GemmTile::smem`).
 VLA_GEMM_TMAT(gemm_tmat_64, 64, 9, false)
 VLA_GEMM_TMAT(gemm_tmat_72, 72, 8, false)
@@ -527,6 +558,15 @@ VLA_GEMM_TMAT(gemm_dual_tmat_72, 72, 8, true)
 VLA_GEMM_TMAT(gemm_dual_tmat_96, 96, 8, true)
 VLA_GEMM_TMAT(gemm_dual_tmat_128, 128, 7, true)
 VLA_GEMM_TMAT(gemm_dual_tmat_144, 144, 6, true)
+// In clusters along the activation rows, which share each weight tile (each block loads a share and
+// the copy engine multicasts it): 4 × 72 = 288 rows in one cluster of 4 (32 of them at N = 4096, one
+// wave: an H100's GPCs of 16–18 SMs hold four clusters of four), or two of 2.
+VLA_GEMM_TMAT_C(gemm_tmat_72_c2, 72, 8, false, 2)
+VLA_GEMM_TMAT_C(gemm_tmat_72_c4, 72, 8, false, 4)
+VLA_GEMM_TMAT_C(gemm_tmat_144_c2, 144, 6, false, 2)
+VLA_GEMM_TMAT_C(gemm_dual_tmat_72_c2, 72, 8, true, 2)
+VLA_GEMM_TMAT_C(gemm_dual_tmat_72_c4, 72, 8, true, 4)
+VLA_GEMM_TMAT_C(gemm_dual_tmat_144_c2, 144, 6, true, 2)
 
 // Dynamic shared memory: STAGES × (BM + BN) × 128 B, the 2 × STAGES barriers, and up to 1 KB to
 // align the base (tiles.rs: `GemmTile::smem`).

@@ -182,6 +182,9 @@ pub const GEMM_TILES: &[GemmTile] = &[
     tma_swap("gemm_tmat_96", "gemm_dual_tmat_96", 96, 8),
     tma_swap("gemm_tmat_128", "gemm_dual_tmat_128", 128, 7),
     tma_swap("gemm_tmat_144", "gemm_dual_tmat_144", 144, 6),
+    GemmTile { cluster: 2, ..tma_swap("gemm_tmat_72_c2", "gemm_dual_tmat_72_c2", 72, 8) },
+    GemmTile { cluster: 4, ..tma_swap("gemm_tmat_72_c4", "gemm_dual_tmat_72_c4", 72, 8) },
+    GemmTile { cluster: 2, ..tma_swap("gemm_tmat_144_c2", "gemm_dual_tmat_144_c2", 144, 6) },
 ];
 
 /// The tile named `name` (its plain kernel's name), as an index into [`GEMM_TILES`].
@@ -252,15 +255,20 @@ mod tests {
     #[test]
     fn cluster_tiles_split_their_weight_boxes_on_swizzle_atoms() {
         let clustered: Vec<_> = GEMM_TILES.iter().filter(|t| t.cluster > 1).collect();
-        assert_eq!(clustered.len(), 4);
+        assert_eq!(clustered.len(), 7);
         for t in clustered {
             // `gemm_tma_body`: shares of whole 8-row swizzle atoms, of the whole tile (plain) or of a
-            // consumer's gate or up half (dual; a consumer has all BN columns at BM = 128, half at 64).
+            // consumer's gate or up half (dual; a consumer has all BN columns at BM = 128, half at 64;
+            // a swapped tile's 128 weight rows are 64 gate and 64 up rows).
             assert!(t.tma && !t.modelled, "{t:?}");
             let consumer = if t.bm == 128 { t.bn } else { t.bn / 2 };
             for dual in [false, true] {
                 let (share, last) = (t.w_box_rows(dual), t.w_box_rows_last(dual));
-                let whole = if dual { consumer / 2 } else { t.bn };
+                let whole = match (t.swap, dual) {
+                    (true, true) => t.bn / 2,
+                    (false, true) => consumer / 2,
+                    (_, false) => t.bn,
+                };
                 assert!(share >= 8 && share % 8 == 0 && last >= share && last % 8 == 0, "{t:?} dual {dual}");
                 assert_eq!(share * (t.cluster - 1) + last, whole, "{t:?} dual {dual}");
             }
