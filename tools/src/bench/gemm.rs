@@ -44,8 +44,8 @@ pub fn parse_shape(text: &str) -> Result<Shape> {
     let v: Vec<usize> =
         dims.split(['x', '×']).map(|p| p.trim().parse::<usize>().map_err(|_| bad())).collect::<Result<_>>()?;
     let [m, n, k] = v[..] else { return Err(bad()) };
-    if m == 0 || n == 0 || k == 0 || k % 8 != 0 {
-        return Err(Error::Usage(format!("--shape {text}: every dimension positive and K a multiple of 8")));
+    if m == 0 || n == 0 || k == 0 {
+        return Err(Error::Usage(format!("--shape {text}: every dimension positive")));
     }
     Ok(Shape { name: text.to_string(), m, n, k, dual })
 }
@@ -176,7 +176,8 @@ mod tests {
         assert_eq!((s.m, s.n, s.k, s.dual), (280, 11008, 4096, true));
         let s = parse_shape("261×1024×4096").unwrap();
         assert_eq!((s.m, s.n, s.k, s.dual), (261, 1024, 4096, false));
-        for bad in ["280x4096", "280x4096x4097", "0x8x8", "1x2x8:triple", "axbxc"] {
+        assert_eq!(parse_shape("280x4096x3302").unwrap().k, 3302, "pruned widths: any K");
+        for bad in ["280x4096", "0x8x8", "1x2x8:triple", "axbxc"] {
             assert!(matches!(parse_shape(bad), Err(Error::Usage(_))), "{bad}");
         }
     }

@@ -4,7 +4,7 @@
 //! sample). Also the driver for a profiler: with one timed sample and no warm-up, each tile
 //! launches `batch` times.
 
-use super::floor::{time_s, CudaFloor};
+use super::floor::{random_matrix_any, time_s, CudaFloor};
 use super::{err, tiles, Cuda, CudaBuf, CudaMat, Switch};
 use crate::backend::floor::FloorProbe;
 use crate::backend::{Activation, Backend, Layout};
@@ -61,8 +61,8 @@ pub struct SweepTiming {
 /// cluster tiles only with [`Switch::GemmCluster`] on), and with cuBLAS.
 pub fn gemm_sweep(g: &Cuda, case: GemmCase, tile_names: &[String], timing: SweepTiming) -> Result<GemmSweep> {
     let GemmCase { m, n, k, dual } = case;
-    if m == 0 || n == 0 || k == 0 || k % 8 != 0 {
-        return Err(err(format!("GEMM sweep {m}×{n}×{k}: every dimension positive and K a multiple of 8")));
+    if m == 0 || n == 0 || k == 0 {
+        return Err(err(format!("GEMM sweep {m}×{n}×{k}: every dimension positive")));
     }
     let batch = timing.batch.max(1);
     let halves = if dual { 2 } else { 1 };
@@ -70,7 +70,8 @@ pub fn gemm_sweep(g: &Cuda, case: GemmCase, tile_names: &[String], timing: Sweep
     let ws: Vec<[CudaMat; 2]> = (0..copies)
         .map(|i| {
             let s = 1.0 / (k as f32).sqrt();
-            Ok([g.random_matrix(n, k, 100 + 2 * i as u64, s)?, g.random_matrix(n, k, 101 + 2 * i as u64, s)?])
+            let w = |seed| random_matrix_any(g, n, k, seed, s);
+            Ok([w(100 + 2 * i as u64)?, w(101 + 2 * i as u64)?])
         })
         .collect::<Result<_>>()?;
     let mut x = g.alloc(m * k)?;
