@@ -1,5 +1,5 @@
 //! `vla-bench` as a user runs it, on the CPU: Table III on the tiny shapes (7 rows, parameter counts
-//! equal to the plan's), the PNG plot, and a clear error for a bad config path.
+//! equal to the plan's), the PNG plot, and clear errors for a bad config path and for `gemm` without a GPU.
 
 use std::path::Path;
 use std::process::Command;
@@ -118,6 +118,21 @@ fn synthetic_on_a_bad_path_is_a_clear_error() {
     let out = bench().output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("nothing to measure"));
+}
+
+/// `vla-bench gemm` times the CUDA tiles: on the CPU, or with a malformed shape, a clear error.
+#[test]
+fn gemm_refuses_the_cpu_and_bad_shapes_clearly() {
+    for (args, want) in [
+        (&["gemm", "--device", "cpu"][..], "--device cuda"),
+        (&["gemm", "--shape", "280x4096", "--device", "cuda"][..], "--shape 280x4096"),
+        (&["gemm", "--shape", "280x4096x4096:triple"][..], "optionally :dual"),
+    ] {
+        let out = bench().args(args).output().unwrap();
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("error:") && err.contains(want) && !err.contains("panicked"), "{args:?}: {err}");
+    }
 }
 
 #[test]

@@ -35,7 +35,9 @@ pub fn default_shapes() -> Vec<Shape> {
 
 /// `M×N×K` (or `MxNxK`), with `:dual` for a gate|up product of two N-row weights.
 pub fn parse_shape(text: &str) -> Result<Shape> {
-    let bad = || Error::Usage(format!("--shape {text}: expected M×N×K or MxNxK, optionally :dual (e.g. 280x11008x4096:dual)"));
+    let bad = || {
+        Error::Usage(format!("--shape {text}: expected M×N×K or MxNxK, optionally :dual (e.g. 280x11008x4096:dual)"))
+    };
     let (dims, dual) = match text.split_once(':') {
         Some((d, "dual")) => (d, true),
         Some(_) => return Err(bad()),
@@ -126,7 +128,14 @@ pub fn markdown(r: &GemmReport) -> String {
 
 /// Sweeps every shape on GPU `n`.
 #[cfg(feature = "cuda")]
-pub fn run_cuda(n: usize, shapes: &[Shape], tiles: &[String], runs: usize, warmup: usize, batch: usize) -> Result<GemmReport> {
+pub fn run_cuda(
+    n: usize,
+    shapes: &[Shape],
+    tiles: &[String],
+    runs: usize,
+    warmup: usize,
+    batch: usize,
+) -> Result<GemmReport> {
     use vla_runtime::backend::cuda::sweep::{gemm_sweep, GemmCase, SweepTiming};
     use vla_runtime::backend::cuda::Cuda;
     let g = Cuda::new(n)?;

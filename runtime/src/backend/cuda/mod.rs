@@ -1010,7 +1010,14 @@ impl Cuda {
 
     /// The cost model's tile and split-K factor for an `m × n_out × k` product ([`tiles::pick`]),
     /// among every modelled tile or only tile `only`.
-    pub(crate) fn pick_gemm(&self, m: usize, n_out: usize, k: usize, dual: bool, only: Option<usize>) -> (usize, usize) {
+    pub(crate) fn pick_gemm(
+        &self,
+        m: usize,
+        n_out: usize,
+        k: usize,
+        dual: bool,
+        only: Option<usize>,
+    ) -> (usize, usize) {
         let smem_max = self.info.smem_optin.max(48 * 1024);
         let slots = only.map_or(self.info.sms, |i| self.gemm_slots(i));
         tiles::pick(m, n_out, k, dual, slots, smem_max, self.info.sm90a, only)

@@ -8,8 +8,8 @@ use super::floor::{random_matrix_any, time_s, CudaFloor};
 use super::{err, tiles, Cuda, CudaBuf, CudaMat, Switch};
 use crate::backend::floor::FloorProbe;
 use crate::backend::{Activation, Backend, Layout};
-use crate::rng::Rng;
 use crate::error::Result;
+use crate::rng::Rng;
 
 /// A product `C[m×n] = A[m×k]·Wᵀ`; `dual`: the gate|up product (two `n × k` weights, SiLU·mul).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -82,7 +82,18 @@ pub fn gemm_sweep(g: &Cuda, case: GemmCase, tile_names: &[String], timing: Sweep
         if dual {
             g.gate_up_silu(&x, m, &w[0], &w[1], &mut out)
         } else {
-            g.linear(&x, Layout::rows(k, 0), m, &w[0], None, Activation::None, None, false, &mut out, Layout::rows(n, 0))
+            g.linear(
+                &x,
+                Layout::rows(k, 0),
+                m,
+                &w[0],
+                None,
+                Activation::None,
+                None,
+                false,
+                &mut out,
+                Layout::rows(n, 0),
+            )
         }
     };
     let mut sample = |i: usize| (0..batch).try_for_each(|j| product(i * batch + j));
@@ -95,7 +106,9 @@ pub fn gemm_sweep(g: &Cuda, case: GemmCase, tile_names: &[String], timing: Sweep
     let clusters = g.switch(Switch::GemmCluster);
     let chosen: Vec<usize> = if tile_names.is_empty() {
         (0..tiles::GEMM_TILES.len())
-            .filter(|&i| (clusters || tiles::GEMM_TILES[i].cluster == 1) && (!tiles::GEMM_TILES[i].tma || g.info().sm90a))
+            .filter(|&i| {
+                (clusters || tiles::GEMM_TILES[i].cluster == 1) && (!tiles::GEMM_TILES[i].tma || g.info().sm90a)
+            })
             .collect()
     } else {
         tile_names

@@ -288,6 +288,25 @@ mod tests {
     }
 
     #[test]
+    fn swapped_tiles_box_the_weights_in_128_rows_and_the_activations_in_their_own() {
+        let swapped: Vec<_> = GEMM_TILES.iter().filter(|t| t.swap).collect();
+        assert_eq!(swapped.len(), 8);
+        for t in swapped {
+            // `gemm_tmat_body`: 128 weight rows (dual: 64 gate and 64 up rows of 64 channels), and
+            // `bm` activation rows, a wgmma N (a multiple of 8 up to 256).
+            assert!(t.tma && !t.modelled && t.bn == 128 && t.bm % 8 == 0 && t.bm <= 256, "{t:?}");
+            assert_eq!(t.w_box_rows(false) * t.cluster, 128, "{t:?}");
+            assert_eq!(t.w_box_rows(true) * t.cluster, 64, "{t:?}");
+            assert!(t.smem() <= 227 * 1024, "{t:?}: {} B of shared memory", t.smem());
+        }
+        let t72 = &GEMM_TILES[tile_index("gemm_tmat_72").unwrap()];
+        // The prefill's 280 rows in four tiles of 72 (288), the towers' 261 and 256 alike.
+        assert_eq!((t72.row_tiles(280), t72.row_tiles(261), t72.row_tiles(256)), (4, 4, 4));
+        let c4 = &GEMM_TILES[tile_index("gemm_tmat_72_c4").unwrap()];
+        assert_eq!((c4.row_tiles(280), c4.row_tiles(17), c4.w_box_rows(false), c4.w_box_rows(true)), (4, 4, 32, 16));
+    }
+
+    #[test]
     fn the_model_uses_modelled_tiles_and_a_forced_tile_is_kept() {
         let (i, _) = pick(280, 4096, 4096, false, 132, 227 * 1024, true, None);
         assert!(GEMM_TILES[i].modelled && GEMM_TILES[i].tma, "Hopper: a TMA tile");
