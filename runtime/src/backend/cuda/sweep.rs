@@ -57,91 +57,84 @@ pub struct SweepTiming {
     pub batch: usize,
 }
 
-/// Times `case` with the backend's choice, under each of `tile_names` (every tile when empty; the
-/// cluster tiles only with [`Switch::GemmCluster`] on), and with cuBLAS.
+/// The tiles a sweep times: those named (with or without the `gemm_` prefix), else every tile
+/// this device runs (the cluster tiles with [`Switch::GemmCluster`] on).
+fn sweep_tiles(g: &Cuda, names: &[String]) -> Result<Vec<usize>> {
+    if names.is_empty() {
+        let clusters = g.switch(Switch::GemmCluster);
+        let runs = |t: &tiles::GemmTile| (clusters || t.cluster == 1) && (!t.tma || g.info().sm90a);
+        return Ok((0..tiles::GEMM_TILES.len()).filter(|&i| runs(&tiles::GEMM_TILES[i])).collect());
+    }
+    names
+        .iter()
+        .map(|t| {
+            tiles::tile_index(t).or_else(|| tiles::tile_index(&format!("gemm_{t}"))).ok_or_else(|| {
+                let all: Vec<&str> = tiles::GEMM_TILES.iter().map(|t| t.plain).collect();
+                err(format!("unknown GEMM tile `{t}` (tiles: {})", all.join(", ")))
+            })
+        })
+        .collect()
+}
+
+/// Times `case` with the backend's choice, under each of `tile_names` (see [`sweep_tiles`]), and
+/// with cuBLAS.
 pub fn gemm_sweep(g: &Cuda, case: GemmCase, tile_names: &[String], timing: SweepTiming) -> Result<GemmSweep> {
     let GemmCase { m, n, k, dual } = case;
     if m == 0 || n == 0 || k == 0 {
         return Err(err(format!("GEMM sweep {m}×{n}×{k}: every dimension positive")));
     }
-    let batch = timing.batch.max(1);
+    let chosen = sweep_tiles(g, tile_names)?;
+    let SweepTiming { warm, reps, batch } = timing;
+    let batch = batch.max(1);
     let halves = if dual { 2 } else { 1 };
-    let copies = (256usize << 20).div_ceil(2 * n * k * halves).clamp(1, 8);
-    let ws: Vec<[CudaMat; 2]> = (0..copies)
-        .map(|i| {
-            let s = 1.0 / (k as f32).sqrt();
-            let w = |seed| random_matrix_any(g, n, k, seed, s);
-            Ok([w(100 + 2 * i as u64)?, w(101 + 2 * i as u64)?])
-        })
-        .collect::<Result<_>>()?;
-    let mut x = g.alloc(m * k)?;
-    g.write(&mut x, 0, &Rng::new(7).vec_f32(m * k))?;
-    let mut out: CudaBuf = g.alloc(m * n)?;
-    let mut product = |i: usize| -> Result<()> {
-        let w = &ws[i % copies];
-        if dual {
-            g.gate_up_silu(&x, m, &w[0], &w[1], &mut out)
-        } else {
-            g.linear(
-                &x,
-                Layout::rows(k, 0),
-                m,
-                &w[0],
-                None,
-                Activation::None,
-                None,
-                false,
-                &mut out,
-                Layout::rows(n, 0),
-            )
-        }
-    };
-    let mut sample = |i: usize| (0..batch).try_for_each(|j| product(i * batch + j));
-    let SweepTiming { warm, reps, .. } = timing;
-    // The first run tunes the shape (outside the timed samples).
-    g.force_gemm_tile(None)?;
-    sample(0)?;
-    let ours_s = time_s(g, warm, reps, &mut sample)? / batch as f64;
-    let (oi, ours_split_k) = g.gemm_choice(m, n, k, dual)?;
-    let clusters = g.switch(Switch::GemmCluster);
-    let chosen: Vec<usize> = if tile_names.is_empty() {
-        (0..tiles::GEMM_TILES.len())
-            .filter(|&i| {
-                (clusters || tiles::GEMM_TILES[i].cluster == 1) && (!tiles::GEMM_TILES[i].tma || g.info().sm90a)
+    // Our products, in a scope of their own: their weights are freed before cuBLAS's are made.
+    let (ours_s, times) = {
+        let copies = (256usize << 20).div_ceil(2 * n * k * halves).clamp(1, 8);
+        let ws: Vec<[CudaMat; 2]> = (0..copies)
+            .map(|i| {
+                let s = 1.0 / (k as f32).sqrt();
+                let w = |seed| random_matrix_any(g, n, k, seed, s);
+                Ok([w(100 + 2 * i as u64)?, w(101 + 2 * i as u64)?])
             })
-            .collect()
-    } else {
-        tile_names
-            .iter()
-            .map(|t| {
-                tiles::tile_index(t).or_else(|| tiles::tile_index(&format!("gemm_{t}"))).ok_or_else(|| {
-                    let names: Vec<&str> = tiles::GEMM_TILES.iter().map(|t| t.plain).collect();
-                    err(format!("unknown GEMM tile `{t}` (tiles: {})", names.join(", ")))
-                })
-            })
-            .collect::<Result<_>>()?
-    };
-    let mut times = Vec::new();
-    for i in chosen {
-        let t = &tiles::GEMM_TILES[i];
-        g.force_gemm_tile(Some(t.plain))?;
-        let (_, split_k) = g.pick_gemm(m, n, k, dual, Some(i));
-        let seconds = match time_s(g, warm, reps, &mut sample) {
-            Ok(s) => Some(s / batch as f64),
-            Err(e) if t.cluster > 1 => {
-                tracing::warn!(tile = t.plain, error = %e, "cluster tile refused");
-                None
-            }
-            Err(e) => {
-                g.force_gemm_tile(None)?;
-                return Err(e);
+            .collect::<Result<_>>()?;
+        let mut x = g.alloc(m * k)?;
+        g.write(&mut x, 0, &Rng::new(7).vec_f32(m * k))?;
+        let mut out: CudaBuf = g.alloc(m * n)?;
+        let mut product = |i: usize| -> Result<()> {
+            let w = &ws[i % copies];
+            if dual {
+                g.gate_up_silu(&x, m, &w[0], &w[1], &mut out)
+            } else {
+                let (xl, ol) = (Layout::rows(k, 0), Layout::rows(n, 0));
+                g.linear(&x, xl, m, &w[0], None, Activation::None, None, false, &mut out, ol)
             }
         };
-        times.push(TileTime { tile: t.plain, split_k, seconds });
-    }
-    g.force_gemm_tile(None)?;
-    drop(sample);
-    drop(ws);
+        let mut sample = |i: usize| (0..batch).try_for_each(|j| product(i * batch + j));
+        // The first run tunes the shape (outside the timed samples).
+        g.force_gemm_tile(None)?;
+        sample(0)?;
+        let ours_s = time_s(g, warm, reps, &mut sample)? / batch as f64;
+        let mut times = Vec::new();
+        for i in chosen {
+            let t = &tiles::GEMM_TILES[i];
+            g.force_gemm_tile(Some(t.plain))?;
+            let (_, split_k) = g.pick_gemm(m, n, k, dual, Some(i));
+            let timed = time_s(g, warm, reps, &mut sample);
+            g.force_gemm_tile(None)?;
+            let seconds = match timed {
+                Ok(s) => Some(s / batch as f64),
+                // A cluster the device cannot place is refused at launch: not a figure.
+                Err(e) if t.cluster > 1 => {
+                    tracing::warn!(tile = t.plain, error = %e, "cluster tile refused");
+                    None
+                }
+                Err(e) => return Err(e),
+            };
+            times.push(TileTime { tile: t.plain, split_k, seconds });
+        }
+        (ours_s, times)
+    };
+    let (oi, ours_split_k) = g.gemm_choice(m, n, k, dual)?;
     let mut floor = CudaFloor::new(g)?;
     floor.gemm_batch = batch;
     floor.gemm_warm = warm;
