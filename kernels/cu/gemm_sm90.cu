@@ -208,6 +208,63 @@ VLA_DEVICE void wgmma_k16(float* d, u64 da, u64 db) {
     else wgmma_m64n256k16(d, da, db);
 }
 
+// The stage barriers of a TMA tile (thread 256, the producer's first lane, initializes them):
+// `full[s]` takes the producer's arrival and the stage's bytes, `empty[s]` lane 0 of each consumer
+// warp of the cluster. Then, in a cluster, every block's are initialized before any is written.
+template <int STAGES, int CM>
+VLA_DEVICE void tma_barriers_init(u32 full, u32 empty) {
+    if (threadIdx.x == 256) {
+#pragma unroll
+        for (int s = 0; s < STAGES; ++s) {
+            mbar_init(full + 8 * s, 1);
+            mbar_init(empty + 8 * s, 8 * CM);
+        }
+        asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+    }
+    __syncthreads();
+    // Launched programmatically on Hopper (not in clusters): the launch and the setup above overlap
+    // the kernel before. Every global access (A, W, the epilogue's bias, residual and output) comes
+    // after the wait, so nothing here touches memory that kernel may still read or write.
+    pdl_trigger();
+    pdl_wait();
+    if constexpr (CM > 1) cluster_sync();
+}
+
+template <int CM>
+VLA_DEVICE void tma_stage_wait(u32 bar, u32 parity) {
+    if constexpr (CM > 1) mbar_wait_cluster(bar, parity);
+    else mbar_wait(bar, parity);
+}
+
+// A consumer warpgroup's main loop: per K tile, its stage's MMAs (A at `a_off`, B at `b_off` in
+// the stage) with one batch kept in flight, then the stage before handed back to the producer (in
+// a cluster, to every block's: each writes a share of the stage everywhere).
+template <int NC, int STAGES, int STAGE, int CM>
+VLA_DEVICE void tma_mma_loop(float* acc, u32 base, u32 full, u32 empty, u32 a_off, u32 b_off, int ktiles) {
+    for (int kt = 0; kt < ktiles; ++kt) {
+        const int s = kt % STAGES;
+        tma_stage_wait<CM>(full + 8 * s, (kt / STAGES) & 1);
+        const u32 st = base + s * STAGE;
+        wg_fence();
+#pragma unroll
+        for (int ks = 0; ks < 64 / 16; ++ks)  // the K tile: 64 columns, 4 MMAs of 16
+            wgmma_k16<NC>(acc, wg_desc(st + a_off + ks * 32), wg_desc(st + b_off + ks * 32));
+        wg_commit();
+        // The previous stage's MMAs are done: its buffers go back to the producer.
+        wg_wait1();
+        if (kt > 0 && (threadIdx.x & 31) == 0) {
+            const u32 e = empty + 8 * ((kt - 1) % STAGES);
+            if constexpr (CM > 1) {
+#pragma unroll
+                for (int b = 0; b < CM; ++b) mbar_arrive_cluster(e, b);
+            } else {
+                mbar_arrive(e);
+            }
+        }
+    }
+    wg_wait0();
+}
+
 template <int BM, int BN, int STAGES, bool DUAL, int CM = 1>
 VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
     constexpr int BK = 64;
@@ -251,22 +308,7 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
     const u32 base = (smem_u32(smem) + 1023u) & ~1023u;
     const u32 full = base + STAGES * STAGE, empty = full + STAGES * 8;
 
-    if (tid == 256) {
-#pragma unroll
-        for (int s = 0; s < STAGES; ++s) {
-            mbar_init(full + 8 * s, 1);
-            mbar_init(empty + 8 * s, 8 * CM);  // lane 0 of each consumer warp of the cluster
-        }
-        asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
-    }
-    __syncthreads();
-    // Launched programmatically on Hopper (not in clusters): the launch and the setup above overlap
-    // the kernel before. Every global access (A, W, the epilogue's bias, residual and output) comes
-    // after the wait, so nothing here touches memory that kernel may still read or write.
-    pdl_trigger();
-    pdl_wait();
-    // A cluster's blocks write each other's stages and barriers: all initialized first.
-    if constexpr (CM > 1) cluster_sync();
+    tma_barriers_init<STAGES, CM>(full, empty);
 
     if (warp == 8) {
         if (lane == 0) {
@@ -276,10 +318,7 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
             const u32 share = r * WS * 128;
             for (int kt = 0; kt < ktiles; ++kt) {
                 const int s = kt % STAGES;
-                if (kt >= STAGES) {
-                    if constexpr (CM > 1) mbar_wait_cluster(empty + 8 * s, ((kt / STAGES) - 1) & 1);
-                    else mbar_wait(empty + 8 * s, ((kt / STAGES) - 1) & 1);
-                }
+                if (kt >= STAGES) tma_stage_wait<CM>(empty + 8 * s, ((kt / STAGES) - 1) & 1);
                 const u32 st = base + s * STAGE, bar = full + 8 * s;
                 const int k = kb + kt * BK;
                 // All STAGE bytes land here, the weight shares from every block of the cluster.
@@ -317,30 +356,7 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
 #pragma unroll
         for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
 
-    for (int kt = 0; kt < ktiles; ++kt) {
-        const int s = kt % STAGES;
-        if constexpr (CM > 1) mbar_wait_cluster(full + 8 * s, (kt / STAGES) & 1);
-        else mbar_wait(full + 8 * s, (kt / STAGES) & 1);
-        const u32 st = base + s * STAGE;
-        wg_fence();
-#pragma unroll
-        for (int ks = 0; ks < BK / 16; ++ks)
-            wgmma_k16<NC>(&acc[0][0], wg_desc(st + a_off + ks * 32), wg_desc(st + b_off + ks * 32));
-        wg_commit();
-        // The previous stage's MMAs are done: hand its buffers back to the producer.
-        wg_wait1();
-        // (In a cluster, to every block's producer: each writes a share of the stage everywhere.)
-        if (kt > 0 && lane == 0) {
-            const u32 e = empty + 8 * ((kt - 1) % STAGES);
-            if constexpr (CM > 1) {
-#pragma unroll
-                for (int b = 0; b < CM; ++b) mbar_arrive_cluster(e, b);
-            } else {
-                mbar_arrive(e);
-            }
-        }
-    }
-    wg_wait0();
+    tma_mma_loop<NC, STAGES, STAGE, CM>(&acc[0][0], base, full, empty, a_off, b_off, ktiles);
 
     const int row0 = m0 + (MSPLIT ? c * 64 : 0) + (warp & 3) * 16;
     if (DUAL) {
@@ -433,18 +449,7 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
     const u32 base = (smem_u32(smem) + 1023u) & ~1023u;
     const u32 full = base + STAGES * STAGE, empty = full + STAGES * 8;
 
-    if (tid == 256) {
-#pragma unroll
-        for (int s = 0; s < STAGES; ++s) {
-            mbar_init(full + 8 * s, 1);
-            mbar_init(empty + 8 * s, 8 * CM);  // lane 0 of each consumer warp of the cluster
-        }
-        asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
-    }
-    __syncthreads();
-    pdl_trigger();
-    pdl_wait();
-    if constexpr (CM > 1) cluster_sync();
+    tma_barriers_init<STAGES, CM>(full, empty);
 
     if (warp == 8) {
         if (lane == 0) {
@@ -452,10 +457,7 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
             const bool last_share = CM > 1 && r == CM - 1;
             for (int kt = 0; kt < ktiles; ++kt) {
                 const int s = kt % STAGES;
-                if (kt >= STAGES) {
-                    if constexpr (CM > 1) mbar_wait_cluster(empty + 8 * s, ((kt / STAGES) - 1) & 1);
-                    else mbar_wait(empty + 8 * s, ((kt / STAGES) - 1) & 1);
-                }
+                if (kt >= STAGES) tma_stage_wait<CM>(empty + 8 * s, ((kt / STAGES) - 1) & 1);
                 const u32 st = base + s * STAGE, bar = full + 8 * s;
                 const int k = kb + kt * BK;
                 // All STAGE bytes land here, the weight shares from every block of the cluster.
@@ -487,29 +489,7 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
 #pragma unroll
         for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
 
-    for (int kt = 0; kt < ktiles; ++kt) {
-        const int s = kt % STAGES;
-        if constexpr (CM > 1) mbar_wait_cluster(full + 8 * s, (kt / STAGES) & 1);
-        else mbar_wait(full + 8 * s, (kt / STAGES) & 1);
-        const u32 st = base + s * STAGE;
-        wg_fence();
-#pragma unroll
-        for (int ks = 0; ks < BK / 16; ++ks)
-            wgmma_k16<BT>(&acc[0][0], wg_desc(st + a_off + ks * 32), wg_desc(st + A_BYTES + ks * 32));
-        wg_commit();
-        wg_wait1();
-        // The previous stage is free again, in every block of the cluster (each writes a share there).
-        if (kt > 0 && lane == 0) {
-            const u32 e = empty + 8 * ((kt - 1) % STAGES);
-            if constexpr (CM > 1) {
-#pragma unroll
-                for (int b = 0; b < CM; ++b) mbar_arrive_cluster(e, b);
-            } else {
-                mbar_arrive(e);
-            }
-        }
-    }
-    wg_wait0();
+    tma_mma_loop<BT, STAGES, STAGE, CM>(&acc[0][0], base, full, empty, a_off, A_BYTES, ktiles);
 
     // Both consumers' MMAs have read their last stage before it holds the transposed tile.
     asm volatile("bar.sync 1, 256;\n" ::: "memory");
