@@ -208,6 +208,21 @@ VLA_DEVICE void wgmma_k16(float* d, u64 da, u64 db) {
     else wgmma_m64n256k16(d, da, db);
 }
 
+// A grouped launch: column tile `by` (of `bn` columns) past the first product's tiles belongs to the
+// second or third product, whose output, width, stride and weight map replace the first's; `by`
+// becomes the tile within its product. Returns the weight map to load.
+VLA_DEVICE const TensorMap* tma_group_select(const TmaGemmParams& P, GemmParams& p, int& by, int bn) {
+    if (!P.grp.on) return &P.w;
+    const int t0 = (p.N + bn - 1) / bn, t1 = (P.grp.n[0] + bn - 1) / bn;
+    const int gi = by < t0 ? 0 : (by < t0 + t1 ? 1 : 2);
+    if (gi == 0) return &P.w;
+    by -= gi == 1 ? t0 : t0 + t1;
+    p.C = reinterpret_cast<float*>(P.grp.c[gi - 1]);
+    p.N = P.grp.n[gi - 1];
+    p.ldc = P.grp.ldc[gi - 1];
+    return gi == 1 ? &P.w2 : &P.w3;
+}
+
 // The stage barriers of a TMA tile (thread 256, the producer's first lane, initializes them):
 // `full[s]` takes the producer's arrival and the stage's bytes, `empty[s]` lane 0 of each consumer
 // warp of the cluster. Then, in a cluster, every block's are initialized before any is written.
@@ -285,19 +300,7 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
     // The product this block's column tile belongs to (a grouped launch), and the tile within it.
     const TensorMap* wmap = &P.w;
     int by = blockIdx.y;
-    if constexpr (!DUAL && CM == 1) {
-        if (P.grp.on) {
-            const int t0 = (p.N + BN - 1) / BN, t1 = (P.grp.n[0] + BN - 1) / BN;
-            const int gi = by < t0 ? 0 : (by < t0 + t1 ? 1 : 2);
-            if (gi > 0) {
-                by -= gi == 1 ? t0 : t0 + t1;
-                p.C = reinterpret_cast<float*>(P.grp.c[gi - 1]);
-                p.N = P.grp.n[gi - 1];
-                p.ldc = P.grp.ldc[gi - 1];
-                wmap = gi == 1 ? &P.w2 : &P.w3;
-            }
-        }
-    }
+    if constexpr (!DUAL && CM == 1) wmap = tma_group_select(P, p, by, BN);
     const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
     const int m0 = blockIdx.x * BM;
     const int nb = by * (DUAL ? BN / 2 : BN);
@@ -427,19 +430,7 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
     GemmParams p = P.g;
     const TensorMap* wmap = &P.w;
     int by = blockIdx.y;
-    if constexpr (!DUAL && CM == 1) {
-        if (P.grp.on) {
-            const int t0 = (p.N + BWO - 1) / BWO, t1 = (P.grp.n[0] + BWO - 1) / BWO;
-            const int gi = by < t0 ? 0 : (by < t0 + t1 ? 1 : 2);
-            if (gi > 0) {
-                by -= gi == 1 ? t0 : t0 + t1;
-                p.C = reinterpret_cast<float*>(P.grp.c[gi - 1]);
-                p.N = P.grp.n[gi - 1];
-                p.ldc = P.grp.ldc[gi - 1];
-                wmap = gi == 1 ? &P.w2 : &P.w3;
-            }
-        }
-    }
+    if constexpr (!DUAL && CM == 1) wmap = tma_group_select(P, p, by, BWO);
     const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
     const int m0 = blockIdx.x * BT;
     const int nb = by * BWO;
