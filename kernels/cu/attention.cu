@@ -144,7 +144,7 @@ VLA_DEVICE void attn_prefill_body(const AttnParams& p, float* sm) {
 VLA_ATTN(attn_prefill_d256, 8)
 
 // ---- Tensor-core flash attention (prefill and towers, head dims up to 128) ----
-// Grid (ceil(q_rows / 64), heads), 4 warps; each warp owns 16 query rows. Q, K and V tiles are
+// Grid (heads, ceil(q_rows / 64)), 4 warps; each warp owns 16 query rows. Q, K and V tiles are
 // rounded to bf16 into shared memory (the reference runs attention in bf16); S = Q·Kᵀ and O = P·V
 // on mma.sync m16n8k16 with f32 accumulators; the online softmax keeps f32 row statistics in base 2.
 // The S accumulators of two adjacent key n-tiles are exactly the A fragment of P for P·V, so P never
@@ -263,8 +263,11 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     bf16_t* Ks = sm + grp * TILES;  // [BKV][SS]; group 0's holds the Q tile before the loop
     bf16_t* Vs = Ks + BKV * SS;     // [BKV][SS]
     const int hd = p.hd;
-    const int h = blockIdx.y, kvh = h / (p.heads / p.kv_heads);
-    const int i0 = blockIdx.x * BQ;
+    // Grid (heads, query tiles): the last query tiles first, as the causal ones among them walk
+    // the most keys; a grid of more blocks than the GPU holds at once (the 7B prefill's 160 at one
+    // block per SM) then leaves the shortest for the second round.
+    const int h = blockIdx.x, kvh = h / (p.heads / p.kv_heads);
+    const int i0 = (gridDim.y - 1 - blockIdx.y) * BQ;
     const int lane = threadIdx.x & 31, warp = gt >> 5, g = lane >> 2, t = lane & 3;
     // The group's 128 threads (named barrier 1 + grp; barrier 0 is __syncthreads).
     auto group_sync = [&]() {

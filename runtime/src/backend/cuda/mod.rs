@@ -2336,7 +2336,7 @@ impl Backend for Cuda {
             let (name, groups) = if self.switch(Switch::AttnTwoGroups) { (two, 2) } else { (one, 1) };
             self.launch(
                 name,
-                (q_tiles as u32, s.num_heads as u32, splits as u32),
+                (s.num_heads as u32, q_tiles as u32, splits as u32),
                 128 * groups as u32,
                 groups * attn_tc_smem(dp),
                 p,
