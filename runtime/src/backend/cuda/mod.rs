@@ -209,6 +209,7 @@ type GemmShape = (usize, usize, usize, bool);
 fn gemm_key(m: usize, n_out: usize, k: usize, dual: bool) -> GemmShape {
     (m.div_ceil(32), n_out, k, dual)
 }
+
 /// Three products of one operand: (rows in buckets of 32, the three widths, K).
 type Gemm3Shape = (usize, [usize; 3], usize);
 /// Three outputs (buffer, layout) of three products.
@@ -1078,14 +1079,10 @@ impl Cuda {
         dual: bool,
         run: &mut dyn FnMut(usize, usize) -> Result<()>,
     ) -> Result<(usize, usize)> {
-        let forced = self.gemm_force.load(Ordering::Relaxed);
-        if forced < tiles::GEMM_TILES.len() {
-            return Ok(self.pick_gemm(m, n_out, k, dual, Some(forced)));
+        if let Some(c) = self.gemm_settled(m, n_out, k, dual)? {
+            return Ok(c);
         }
         let key = gemm_key(m, n_out, k, dual);
-        if let Some(c) = self.gemm_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.get(&key) {
-            return Ok(*c);
-        }
         if !self.gemm_autotune || self.capturing.load(Ordering::Acquire) {
             return Ok(self.pick_gemm(m, n_out, k, dual, None));
         }
@@ -1119,16 +1116,20 @@ impl Cuda {
         Ok((i, splits))
     }
 
+    /// The forced tile (at its modelled split-K), else the measured choice of this shape, if any.
+    fn gemm_settled(&self, m: usize, n_out: usize, k: usize, dual: bool) -> Result<Option<(usize, usize)>> {
+        let forced = self.gemm_force.load(Ordering::Relaxed);
+        if forced < tiles::GEMM_TILES.len() {
+            return Ok(Some(self.pick_gemm(m, n_out, k, dual, Some(forced))));
+        }
+        let key = gemm_key(m, n_out, k, dual);
+        Ok(self.gemm_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.get(&key).copied())
+    }
+
     /// The (tile index, split-K) a product of this shape gets now: the forced tile, the measured
     /// choice, else the cost model's.
     pub fn gemm_choice(&self, m: usize, n_out: usize, k: usize, dual: bool) -> Result<(usize, usize)> {
-        let forced = self.gemm_force.load(Ordering::Relaxed);
-        if forced < tiles::GEMM_TILES.len() {
-            return Ok(self.pick_gemm(m, n_out, k, dual, Some(forced)));
-        }
-        let key = gemm_key(m, n_out, k, dual);
-        let tuned = self.gemm_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.get(&key).copied();
-        Ok(tuned.unwrap_or_else(|| self.pick_gemm(m, n_out, k, dual, None)))
+        Ok(self.gemm_settled(m, n_out, k, dual)?.unwrap_or_else(|| self.pick_gemm(m, n_out, k, dual, None)))
     }
 
     /// Makes every tensor-core product use the tile whose plain kernel is `name` (`None`: back to
