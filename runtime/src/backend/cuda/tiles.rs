@@ -40,7 +40,8 @@ pub struct GemmTile {
     /// TMA tiles launched as clusters of this many blocks along M (1: no cluster): each block loads
     /// 1/cluster of every weight box and the copy engine multicasts it to the cluster's blocks, so
     /// a weight tile crosses L2 once per cluster. The grid's row tiles round up to a multiple.
-    /// Opt-in (`VLA_GEMM_CLUSTER=1`, [`super::Switch::GemmCluster`]): slower than the plain TMA tiles in run 10.
+    /// Opt-in (`VLA_GEMM_CLUSTER=1`, [`super::Switch::GemmCluster`]): slower than the best
+    /// unclustered tile in runs 10 and 14.
     pub cluster: usize,
     /// Swapped TMA tiles (`gemm_tmat_*`): the weights on the MMA's M side (128 rows, 64 per
     /// consumer; dual: 64 gate and 64 up rows of 64 channels) and `bm` activation rows on its N
