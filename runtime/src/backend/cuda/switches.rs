@@ -23,7 +23,7 @@ pub enum Switch {
     GemvU8,
     /// The cluster GEMM tiles (`tiles::GemmTile::cluster`) join the measured choice
     /// (`VLA_GEMM_CLUSTER=1`); forcing one works regardless. Run 10 (H100): 7–33 % of cuBLAS at
-    /// the 7B shapes; run 14, with CTA-scope barriers, 27–67 % (the swapped ones 34–82 %), still
+    /// the 7B shapes; run 14, with CTA-scope barriers, 27–67 % (the swapped ones 34–58 % at q/k/v/o), still
     /// below the best unclustered tile at nearly every prefill shape, and table3 within 1 %.
     GemmCluster,
     /// Prefill and tower attention split over the keys when its (query tile, head) blocks are too
