@@ -2,12 +2,12 @@
 //! against cuBLAS, the same way the floor times its reference (weights rotating, products back to
 //! back). The shapes parse and print everywhere; the timing needs the `cuda` feature and a GPU.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
 /// A product shape to sweep: `M×N×K`, plain or the dual gate|up one.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Shape {
     pub name: String,
     pub m: usize,
@@ -53,7 +53,7 @@ pub fn parse_shape(text: &str) -> Result<Shape> {
 }
 
 /// One tile's figure in the report.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TileRow {
     pub tile: String,
     pub split_k: usize,
@@ -63,7 +63,7 @@ pub struct TileRow {
 }
 
 /// One shape's figures.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ShapeRow {
     pub shape: Shape,
     pub ours_us: f64,
@@ -77,7 +77,7 @@ pub struct ShapeRow {
 }
 
 /// The whole sweep.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct GemmReport {
     pub device: String,
     pub runs: usize,
@@ -217,5 +217,15 @@ mod tests {
         let md = markdown(&r);
         assert!(md.contains("| prefill q/k/v/o | 280×4096×4096 | 36.0 | tma_64x192 (1) |"), "{md}");
         assert!(md.contains("tma_64x192 58 % (1), tma_64x192_c5 refused"), "{md}");
+        // The JSON reads back (what `vla-bench render` does), and the heat map is a PNG.
+        let back: GemmReport = serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
+        assert_eq!(markdown(&back), md);
+        let dir = tempfile::tempdir().unwrap();
+        let png = dir.path().join("gemm.png");
+        crate::bench::plot::write_gemm_plot(&back, &png).unwrap();
+        let bytes = std::fs::read(&png).unwrap();
+        assert!(bytes.len() > 1000 && bytes.starts_with(b"\x89PNG"), "{} bytes", bytes.len());
+        let empty = GemmReport { rows: vec![], ..back };
+        assert!(matches!(crate::bench::plot::write_gemm_plot(&empty, &png), Err(Error::Usage(_))));
     }
 }

@@ -94,7 +94,8 @@ enum Cmd {
     Model { dir: PathBuf },
     /// Times product shapes (default: the 7B prefill's and the towers') on every tensor-core tile
     /// of the CUDA backend and with cuBLAS; --runs samples of --batch products each (with
-    /// `--runs 1 --warmup 0`, e.g. under a profiler, each tile launches --batch times).
+    /// `--runs 1 --warmup 0`, e.g. under a profiler, each tile launches --batch times). --plot
+    /// writes a PNG map of each tile's percentage of cuBLAS.
     Gemm {
         /// M×N×K (or MxNxK), `:dual` for the gate|up product; repeatable.
         #[arg(long = "shape", value_name = "MxNxK[:dual]")]
@@ -107,8 +108,9 @@ enum Cmd {
         #[arg(long, default_value_t = 8)]
         batch: usize,
     },
-    /// Re-renders an earlier run's `--json` report as markdown (stdout or --markdown) and, with
-    /// --plot, as a PNG (e.g. on a machine with a TrueType font when the GPU machine had none).
+    /// Re-renders an earlier run's `--json` report (a table's or `gemm`'s) as markdown (stdout or
+    /// --markdown) and, with --plot, as a PNG (e.g. on a machine with a TrueType font when the GPU
+    /// machine had none).
     Render {
         /// A report written by `--json`.
         report: PathBuf,
@@ -234,6 +236,19 @@ fn device_name(d: Device) -> String {
 /// `vla-bench render REPORT.json`: the markdown and plot of a saved report, nothing measured.
 fn render(cli: &Cli, path: &Path) -> Result<()> {
     let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_path_buf(), source })?;
+    // A `vla-bench gemm` report (its rows carry `shape`), else a table's.
+    if let Ok(g) = serde_json::from_str::<bench::gemm::GemmReport>(&text) {
+        let md = bench::gemm::markdown(&g);
+        match &cli.markdown {
+            Some(p) => std::fs::write(p, &md).map_err(|source| Error::Io { path: p.clone(), source })?,
+            None => print!("{md}"),
+        }
+        if let Some(p) = &cli.plot {
+            bench::plot::write_gemm_plot(&g, p)?;
+            eprintln!("plot: {}", p.display());
+        }
+        return Ok(());
+    }
     let report: BenchReport = serde_json::from_str(&text)
         .map_err(|e| Error::Usage(format!("{}: not a vla-bench --json report: {e}", path.display())))?;
     write_outputs(cli, &report, None)
@@ -295,6 +310,10 @@ fn gemm(cli: &Cli, shapes: &[String], tiles: &[String], batch: usize) -> Result<
         }
         if let Some(p) = &cli.markdown {
             std::fs::write(p, &md).map_err(|source| Error::Io { path: p.clone(), source })?;
+        }
+        if let Some(p) = &cli.plot {
+            bench::plot::write_gemm_plot(&report, p)?;
+            eprintln!("plot: {}", p.display());
         }
         Ok(())
     }
