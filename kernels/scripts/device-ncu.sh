@@ -12,18 +12,7 @@ export PATH=/usr/local/cuda/bin:$PATH LD_LIBRARY_PATH=/usr/local/cuda/lib64 VLA_
 [ -f $B/kernels.tar.gz ] && mkdir -p /tmp/vla-kernels && tar xzf $B/kernels.tar.gz -C /tmp/vla-kernels
 (date -u; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; cat $B/COMMIT 2>/dev/null) >> $S
 W=$(mktemp -d)
-python3 - "$W" <<'EOF'
-import json, sys
-d = json.load(open("configs/openvla-7b.json"))
-json.dump(d, open(f"{sys.argv[1]}/full.json", "w"))
-for name, heads, f in [("w50", 16, 5504), ("w70", 10, 3302)]:
-    e = json.loads(json.dumps(d))
-    e["dwip"] = {"schema_version": 1, "head_dim": 128, "hidden_size": 4096, "num_hidden_layers": 32,
-                 "layers": [{"index": i, "num_attention_heads": heads, "num_key_value_heads": heads,
-                             "intermediate_size": f, "protected": False,
-                             "source": [{"layer": i, "coef": 1.0}]} for i in range(32)]}
-    json.dump(e, open(f"{sys.argv[1]}/{name}.json", "w"))
-EOF
+python3 kernels/scripts/width_configs.py "$W"
 n=0
 for spec in ${PROFILES:-full:^attn_tc2?_d128\$:1}; do
   n=$((n + 1)); IFS=: read -r cfg re count <<< "$spec"

@@ -12,20 +12,7 @@ export VLA_KERNEL_CACHE=/tmp/vla-kernels VLA_CUDA_GRAPHS=0 VLA_GEMM_AUTOTUNE=0
 # Kernels compiled on the development machine (build-device-bin.sh), if it could: no NVRTC here.
 [ -f .device-bin/kernels.tar.gz ] && mkdir -p /tmp/vla-kernels && tar xzf .device-bin/kernels.tar.gz -C /tmp/vla-kernels
 B=.device-bin; W=$(mktemp -d)
-# Uniform width variants of the 7B config: every layer keeps `heads` heads and `f` MLP channels.
-python3 - "$W" <<'EOF'
-import json, sys
-d = json.load(open("configs/openvla-7b.json"))
-json.dump(d, open(f"{sys.argv[1]}/full.json", "w"))
-for name, heads, f in [("w50", 16, 5504), ("w70", 10, 3302)]:
-    e = json.loads(json.dumps(d))
-    e["text_config"]["num_hidden_layers"] = 32
-    e["dwip"] = {"schema_version": 1, "head_dim": 128, "hidden_size": 4096, "num_hidden_layers": 32,
-                 "layers": [{"index": i, "num_attention_heads": heads, "num_key_value_heads": heads,
-                             "intermediate_size": f, "protected": False,
-                             "source": [{"layer": i, "coef": 1.0}]} for i in range(32)]}
-    json.dump(e, open(f"{sys.argv[1]}/{name}.json", "w"))
-EOF
+python3 kernels/scripts/width_configs.py "$W"
 M=gpu__time_duration.sum,dram__bytes_read.sum,dram__bytes_write.sum,launch__grid_size,launch__block_size,launch__registers_per_thread,sm__warps_active.avg.pct_of_peak_sustained_active
 for c in $(echo "${PROFILE:-full,w50,w70}" | tr , ' '); do
   [ $(left) -lt 60 ] && { echo "== $c skipped (left $(left))"; continue; }

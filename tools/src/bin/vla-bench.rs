@@ -238,25 +238,21 @@ fn render(cli: &Cli, path: &Path) -> Result<()> {
     let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_path_buf(), source })?;
     // A `vla-bench gemm` report (its rows carry `shape`), else a table's.
     if let Ok(g) = serde_json::from_str::<bench::gemm::GemmReport>(&text) {
-        let md = bench::gemm::markdown(&g);
-        match &cli.markdown {
-            Some(p) => std::fs::write(p, &md).map_err(|source| Error::Io { path: p.clone(), source })?,
-            None => print!("{md}"),
-        }
-        if let Some(p) = &cli.plot {
-            bench::plot::write_gemm_plot(&g, p)?;
-            eprintln!("plot: {}", p.display());
-        }
-        return Ok(());
+        return emit(cli, &bench::gemm::markdown(&g), None, &|p| bench::plot::write_gemm_plot(&g, p));
     }
     let report: BenchReport = serde_json::from_str(&text)
         .map_err(|e| Error::Usage(format!("{}: not a vla-bench --json report: {e}", path.display())))?;
     write_outputs(cli, &report, None)
 }
 
-/// Markdown to stdout (or --markdown), the JSON where --json says, the plot where --plot says.
+/// A table report's outputs ([`emit`]).
 fn write_outputs(cli: &Cli, report: &BenchReport, json: Option<String>) -> Result<()> {
-    let md = markdown(report);
+    emit(cli, &markdown(report), json, &|p| bench::plot::write_plot(report, p))
+}
+
+/// Markdown to stdout (or to stderr when the JSON goes to stdout), the JSON where --json says,
+/// the markdown file where --markdown says, the plot where --plot says.
+fn emit(cli: &Cli, md: &str, json: Option<String>, plot: &dyn Fn(&Path) -> Result<()>) -> Result<()> {
     match (cli.json.as_deref(), json) {
         (Some("-"), Some(json)) => {
             eprint!("{md}");
@@ -269,16 +265,16 @@ fn write_outputs(cli: &Cli, report: &BenchReport, json: Option<String>) -> Resul
         _ => print!("{md}"),
     }
     if let Some(p) = &cli.markdown {
-        std::fs::write(p, &md).map_err(|source| Error::Io { path: p.clone(), source })?;
+        std::fs::write(p, md).map_err(|source| Error::Io { path: p.clone(), source })?;
     }
     if let Some(p) = &cli.plot {
-        bench::plot::write_plot(report, p)?;
+        plot(p)?;
         eprintln!("plot: {}", p.display());
     }
     Ok(())
 }
 
-/// `vla-bench gemm`: the tile sweep, markdown to stdout, JSON where --json says.
+/// `vla-bench gemm`: the tile sweep, written as [`emit`] says.
 fn gemm(cli: &Cli, shapes: &[String], tiles: &[String], batch: usize) -> Result<()> {
     let shapes = if shapes.is_empty() {
         bench::gemm::default_shapes()
@@ -295,27 +291,8 @@ fn gemm(cli: &Cli, shapes: &[String], tiles: &[String], batch: usize) -> Result<
     #[cfg(feature = "cuda")]
     {
         let report = bench::gemm::run_cuda(n, &shapes, tiles, cli.runs, cli.warmup, batch)?;
-        let md = bench::gemm::markdown(&report);
         let json = serde_json::to_string_pretty(&report).map_err(|e| Error::Usage(e.to_string()))?;
-        match cli.json.as_deref() {
-            Some("-") => {
-                eprint!("{md}");
-                println!("{json}");
-            }
-            Some(p) => {
-                std::fs::write(p, json + "\n").map_err(|source| Error::Io { path: p.into(), source })?;
-                print!("{md}");
-            }
-            None => print!("{md}"),
-        }
-        if let Some(p) = &cli.markdown {
-            std::fs::write(p, &md).map_err(|source| Error::Io { path: p.clone(), source })?;
-        }
-        if let Some(p) = &cli.plot {
-            bench::plot::write_gemm_plot(&report, p)?;
-            eprintln!("plot: {}", p.display());
-        }
-        Ok(())
+        emit(cli, &bench::gemm::markdown(&report), Some(json), &|p| bench::plot::write_gemm_plot(&report, p))
     }
     #[cfg(not(feature = "cuda"))]
     {
