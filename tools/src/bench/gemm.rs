@@ -136,17 +136,20 @@ pub fn run_cuda(
     warmup: usize,
     batch: usize,
 ) -> Result<GemmReport> {
+    use vla_runtime::backend::cuda::floor::CudaFloor;
     use vla_runtime::backend::cuda::sweep::{gemm_sweep, GemmCase, SweepTiming};
     use vla_runtime::backend::cuda::Cuda;
     let g = Cuda::new(n)?;
-    let device = format!("cuda:{n} ({}, {}, {} SMs)", g.info().name, g.info().arch, g.info().sms);
+    let device = g.info().label();
+    // One cuBLAS handle for every shape's reference.
+    let mut floor = CudaFloor::new(&g)?;
     let timing = SweepTiming { warm: warmup, reps: runs.max(1), batch: batch.max(1) };
     let bar = indicatif::ProgressBar::new(shapes.len() as u64);
     let mut rows = Vec::new();
     for sh in shapes {
         bar.set_message(sh.name.clone());
         let case = GemmCase { m: sh.m, n: sh.n, k: sh.k, dual: sh.dual };
-        let w = gemm_sweep(&g, case, tiles, timing)?;
+        let w = gemm_sweep(&g, &mut floor, case, tiles, timing)?;
         let fl = case.flops();
         let tiles = w
             .tiles

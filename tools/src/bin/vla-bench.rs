@@ -366,7 +366,7 @@ fn run(cli: Cli) -> Result<()> {
         #[cfg(feature = "cuda")]
         Device::Cuda(n) => {
             let be = vla_runtime::backend::cuda::Cuda::new(n)?;
-            let label = format!("cuda:{n} ({}, {}, {} SMs)", be.info().name, be.info().arch, be.info().sms);
+            let label = be.info().label();
             let mut probe = vla_runtime::backend::cuda::floor::CudaFloor::new(&be)?;
             let (r, s) = run_jobs(&be, &mut probe, &jobs, &o, 2, true)?;
             (r, s, label)

@@ -37,6 +37,13 @@ pub struct DeviceInfo {
     pub compile_ms: f64,
 }
 
+impl DeviceInfo {
+    /// How reports name the device, e.g. `cuda:0 (NVIDIA H100 80GB HBM3, sm_90, 132 SMs)`.
+    pub fn label(&self) -> String {
+        format!("cuda:{} ({}, {}, {} SMs)", self.ordinal, self.name, self.arch, self.sms)
+    }
+}
+
 pub(super) struct Opened {
     pub ctx: Arc<CudaContext>,
     pub stream: Arc<CudaStream>,

@@ -77,8 +77,14 @@ fn sweep_tiles(g: &Cuda, names: &[String]) -> Result<Vec<usize>> {
 }
 
 /// Times `case` with the backend's choice, under each of `tile_names` (see [`sweep_tiles`]), and
-/// with cuBLAS.
-pub fn gemm_sweep(g: &Cuda, case: GemmCase, tile_names: &[String], timing: SweepTiming) -> Result<GemmSweep> {
+/// with cuBLAS through `floor` (on `g`), whose sample counts it sets to `timing`'s.
+pub fn gemm_sweep(
+    g: &Cuda,
+    floor: &mut CudaFloor,
+    case: GemmCase,
+    tile_names: &[String],
+    timing: SweepTiming,
+) -> Result<GemmSweep> {
     let GemmCase { m, n, k, dual } = case;
     if m == 0 || n == 0 || k == 0 {
         return Err(err(format!("GEMM sweep {m}×{n}×{k}: every dimension positive")));
@@ -135,7 +141,6 @@ pub fn gemm_sweep(g: &Cuda, case: GemmCase, tile_names: &[String], timing: Sweep
         (ours_s, times)
     };
     let (oi, ours_split_k) = g.gemm_choice(m, n, k, dual)?;
-    let mut floor = CudaFloor::new(g)?;
     floor.gemm_batch = batch;
     floor.gemm_warm = warm;
     floor.gemm_reps = reps;
