@@ -1163,45 +1163,69 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     // the GPU holds and with 7 blocks, each then taking several tasks of every phase. And with the
     // next layer's norm + q|k|v + RoPE as a fourth phase (`gemv_chain_qkv_r1`), off
     // (`Switch::ChainQkv` off: its own launch) and on; each in the consecutive and the balanced
-    // task order (`Switch::GemvBalance`, also the q|k|v GEMV's).
+    // task order (`Switch::GemvBalance`, also the q|k|v GEMV's); each with the weights prefetched
+    // into L2 (ring depth 0) and streamed through shared memory 4 and 8 pieces ahead
+    // (`gemv_ring_*`), whose lanes then cross every phase boundary with copies in flight.
     g.set_switch(Switch::DecodeChain, true);
-    for balanced in [false, true] {
-        g.set_switch(Switch::GemvBalance, balanced);
-        for qkv in [false, true] {
-            g.set_switch(Switch::ChainQkv, qkv);
-            for blocks in [0, 7] {
-                g.set_chain_grid(blocks);
-                let one = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
-                    decode_chain(&g, gl, gh, gs, pos0, steps, true)
-                });
-                let what = format!(
-                    "one launch ({blocks} blocks, 0: occupancy; next q|k|v in it: {qkv}; balanced: {balanced}) vs three"
-                );
-                assert_bits(&one.0, &plain.0, &format!("decode chain h, {what}"));
-                assert_bits(&one.1, &plain.1, &format!("decode chain KV cache, {what}"));
+    for ring in [0, 4, 8] {
+        g.set_chain_ring(ring);
+        assert_eq!(g.chain_ring(), ring);
+        for balanced in [false, true] {
+            g.set_switch(Switch::GemvBalance, balanced);
+            for qkv in [false, true] {
+                g.set_switch(Switch::ChainQkv, qkv);
+                for blocks in [0, 7] {
+                    g.set_chain_grid(blocks);
+                    let one = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
+                        decode_chain(&g, gl, gh, gs, pos0, steps, true)
+                    });
+                    let what = format!(
+                        "one launch ({blocks} blocks, 0: occupancy; next q|k|v in it: {qkv}; balanced: {balanced}; ring depth {ring}) vs three"
+                    );
+                    assert_bits(&one.0, &plain.0, &format!("decode chain h, {what}"));
+                    assert_bits(&one.1, &plain.1, &format!("decode chain KV cache, {what}"));
+                }
             }
         }
     }
     g.set_switch(Switch::GemvBalance, false);
     g.set_chain_grid(0);
     g.set_switch(Switch::Pdl, true);
-    let early = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
-    assert_bits(&early.0, &plain.0, "decode chain h, programmatic launches vs plain");
-    assert_bits(&early.1, &plain.1, "decode chain KV cache, programmatic launches vs plain");
-    // The attention's cached rows loaded after its wait instead of before (`Switch::AttnEarlyKv`).
-    g.set_switch(Switch::AttnEarlyKv, false);
-    let late = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
-    g.set_switch(Switch::AttnEarlyKv, true);
-    assert_bits(&late.0, &plain.0, "decode chain h, programmatic launches, cached rows after the wait vs plain");
-    let recorded = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
-        assert!(g.graph_begin(0x0d0d).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
-        decode_chain(&g, gl, gh, gs, pos0, steps, true);
-        g.graph_end(0x0d0d).unwrap();
-        // Recording ran nothing: the replay starts from the state `run` just wrote.
-        assert!(g.graph_replay(0x0d0d).unwrap());
-    });
-    assert_bits(&recorded.0, &plain.0, "decode chain h, programmatic launches recorded vs plain");
-    assert_bits(&recorded.1, &plain.1, "decode chain KV cache, programmatic launches recorded vs plain");
+    for (ring, qkv) in [(0, false), (8, false), (8, true), (4, true)] {
+        g.set_chain_ring(ring);
+        g.set_switch(Switch::ChainQkv, qkv);
+        let how = format!("ring depth {ring}, next q|k|v in the chain: {qkv}");
+        let early =
+            run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
+        assert_bits(&early.0, &plain.0, &format!("decode chain h, programmatic launches vs plain ({how})"));
+        assert_bits(&early.1, &plain.1, &format!("decode chain KV cache, programmatic launches vs plain ({how})"));
+        // The attention's cached rows loaded after its wait instead of before (`Switch::AttnEarlyKv`).
+        g.set_switch(Switch::AttnEarlyKv, false);
+        let late =
+            run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
+        g.set_switch(Switch::AttnEarlyKv, true);
+        assert_bits(
+            &late.0,
+            &plain.0,
+            &format!("decode chain h, programmatic launches, cached rows after the wait vs plain ({how})"),
+        );
+        let key = 0x0d0d + ring as u64 + 16 * u64::from(qkv);
+        let recorded = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
+            assert!(g.graph_begin(key).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
+            decode_chain(&g, gl, gh, gs, pos0, steps, true);
+            g.graph_end(key).unwrap();
+            // Recording ran nothing: the replay starts from the state `run` just wrote.
+            assert!(g.graph_replay(key).unwrap());
+        });
+        assert_bits(&recorded.0, &plain.0, &format!("decode chain h, programmatic launches recorded vs plain ({how})"));
+        assert_bits(
+            &recorded.1,
+            &plain.1,
+            &format!("decode chain KV cache, programmatic launches recorded vs plain ({how})"),
+        );
+    }
+    g.set_chain_ring(0);
+    g.set_switch(Switch::ChainQkv, false);
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -162,45 +162,14 @@ VLA_DEVICE void gemv_prefetch(const GemvParams& p, int task, int lines = 16, Rop
     }
 }
 
-// CHAIN: a phase of the decode chain (x written earlier in the same launch, read coherently; the
-// chain prefetches and waits itself). Else, with SELF, a kernel of its own, launched
-// programmatically on Hopper: it prefetches, lets the next kernel start, then waits for x; without
-// SELF, one task of a kernel that did that already.
-template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool REST_ROUND, bool ROPE = false, bool CHAIN = false,
-          bool SELF = !CHAIN>
-VLA_DEVICE void gemv_body(const GemvParams& p, int task, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
-    static_assert(!ROPE || DUAL, "ROPE computes its pairs on the DUAL path");
-    static_assert(!(CHAIN && SELF), "a chain phase does not wait on its own");
+// The end of a task: the columns past the last multiple of 8 one by one, then the sums across the
+// warp and the epilogue (shared by gemv_body and the streamed chain's tasks).
+template <int R, bool DUAL, bool NORM, bool ROPE>
+VLA_DEVICE void gemv_finish(const GemvParams& p, int n, const bf16_t* w, const bf16_t* w2, const RopeArgs& ra,
+                            float* acc, float* acc2, float* sq) {
     const int lane = threadIdx.x & 31;
     const int half = ROPE ? ra.hd >> 1 : 0;
-    int n;
-    const bf16_t *w, *w2;
-    if (SELF) {
-        pdl_trigger();
-        gemv_prefetch<DUAL, ROPE>(p, task, 16, ra);
-        pdl_wait();
-    }
-    // The row again rather than kept from the prefetch: holding it across the wait took 8 more
-    // registers in gemv_r1 and gemv_dual_r1_rn (an occupancy step each).
-    if (!gemv_row<DUAL, ROPE>(p, task, ra, n, w, w2)) return;
-    float acc[R], acc2[R], sq[R];
-#pragma unroll
-    for (int r = 0; r < R; ++r) acc[r] = acc2[r] = sq[r] = 0.0f;
-
-    // Full rounds of U chunks, then the rest of the row (fewer than U chunks): with REST_ROUND as
-    // one predicated round, so a pruned K (o and down) costs at most one more round, not one per
-    // leftover chunk; else chunk by chunk. The products of the hidden state (q|k|v, gate|up) have
-    // K = hidden, a multiple of 1024 in every LLaMA, and keep the predicated round's registers
-    // (an occupancy step) out.
     const int K8 = p.K & ~7;
-    int k = lane * 8;
-    for (; k + (U - 1) * 256 < K8; k += U * 256) gemv_round<R, U, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, U, acc, acc2, sq);
-    if (!REST_ROUND) {
-        for (; k < K8; k += 256) gemv_round<R, 1, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, 1, acc, acc2, sq);
-    } else if (k < K8) {
-        gemv_round<R, U, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, (K8 - k + 255) / 256, acc, acc2, sq);
-    }
-    // K not a multiple of 8: the last few columns one by one.
     for (int kk = K8 + lane; kk < p.K; kk += 32) {
         const float wf = bf16_to_f32(w[kk]);
         const float wf2 = DUAL ? bf16_to_f32(w2[kk]) : 0.0f;
@@ -236,6 +205,46 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int task, RopeArgs ra = RopeArgs{
             }
         }
     }
+}
+
+// CHAIN: a phase of the decode chain (x written earlier in the same launch, read coherently; the
+// chain prefetches and waits itself). Else, with SELF, a kernel of its own, launched
+// programmatically on Hopper: it prefetches, lets the next kernel start, then waits for x; without
+// SELF, one task of a kernel that did that already.
+template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool REST_ROUND, bool ROPE = false, bool CHAIN = false,
+          bool SELF = !CHAIN>
+VLA_DEVICE void gemv_body(const GemvParams& p, int task, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
+    static_assert(!ROPE || DUAL, "ROPE computes its pairs on the DUAL path");
+    static_assert(!(CHAIN && SELF), "a chain phase does not wait on its own");
+    const int lane = threadIdx.x & 31;
+    int n;
+    const bf16_t *w, *w2;
+    if (SELF) {
+        pdl_trigger();
+        gemv_prefetch<DUAL, ROPE>(p, task, 16, ra);
+        pdl_wait();
+    }
+    // The row again rather than kept from the prefetch: holding it across the wait took 8 more
+    // registers in gemv_r1 and gemv_dual_r1_rn (an occupancy step each).
+    if (!gemv_row<DUAL, ROPE>(p, task, ra, n, w, w2)) return;
+    float acc[R], acc2[R], sq[R];
+#pragma unroll
+    for (int r = 0; r < R; ++r) acc[r] = acc2[r] = sq[r] = 0.0f;
+
+    // Full rounds of U chunks, then the rest of the row (fewer than U chunks): with REST_ROUND as
+    // one predicated round, so a pruned K (o and down) costs at most one more round, not one per
+    // leftover chunk; else chunk by chunk. The products of the hidden state (q|k|v, gate|up) have
+    // K = hidden, a multiple of 1024 in every LLaMA, and keep the predicated round's registers
+    // (an occupancy step) out.
+    const int K8 = p.K & ~7;
+    int k = lane * 8;
+    for (; k + (U - 1) * 256 < K8; k += U * 256) gemv_round<R, U, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, U, acc, acc2, sq);
+    if (!REST_ROUND) {
+        for (; k < K8; k += 256) gemv_round<R, 1, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, 1, acc, acc2, sq);
+    } else if (k < K8) {
+        gemv_round<R, U, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, (K8 - k + 255) / 256, acc, acc2, sq);
+    }
+    gemv_finish<R, DUAL, NORM, ROPE>(p, n, w, w2, ra, acc, acc2, sq);
 }
 
 #define VLA_GEMV(name, R, U, DUAL, XVEC, NORM)                                 \
@@ -404,6 +413,191 @@ extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_r1(ChainParams p
 extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_r1(const __grid_constant__ ChainQkvParams p) {
     gemv_chain_body<true>(p.c, &p.qkv);
 }
+
+// ---- The streamed decode chain: the chain's phases with the weights read through shared memory ----
+// Every lane copies the 16-byte weight chunks it will read into its own slots of shared memory
+// (cp.async), D pieces ahead of their use, along its warp's whole sequence of tasks across the
+// phases. The weights do not depend on the activations, so these copies run on through the grid
+// barriers and, before pdl_wait, through the end of the kernel before: memory stays busy while
+// the slowest block finishes a phase, which the L2 prefetch of gemv_chain_r1 only partly achieves
+// (run 14, H100: a quarter of a width-70 % chain's stalls at its barriers). A piece is 2 KB of a
+// task's rows: 1024 columns of a one-row task, 512 of each row of a two-row task (gate|up, a RoPE
+// pair). A lane reads its chunks in the order gemv_body reads them, so the sums, and the bits, are
+// the chain's. A lane reads only the slots it filled, so waiting on its own copies
+// (cp.async.wait_group) orders everything: no barrier inside a warp or block.
+constexpr int RING_PIECE_BYTES = 2048;  // one slot of a warp: 4 chunks × 32 lanes × 16 bytes
+
+// The weight rows of task t of phase ph (0: o, 1: gate|up, 2: down, 3: the next q|k|v) and their
+// whole 8-column chunks; false past the phase's last task.
+VLA_DEVICE bool ring_rows(const ChainParams& p, const Gemv3Params* qkv, int ph, int t, const bf16_t*& w,
+                          const bf16_t*& w2, int& k8) {
+    if (ph < 3) {
+        const GemvParams& m = p.m[ph];
+        if (t >= m.N) return false;
+        w = m.W + (size_t)t * m.ldw;
+        w2 = ph == 1 ? m.W2 + (size_t)t * m.ldw : nullptr;
+        k8 = m.K & ~7;
+        return true;
+    }
+    if (t >= gemv3_ntasks(*qkv)) return false;
+    const int i = gemv3_matrix(*qkv, t);
+    const GemvParams& m = qkv->m[i];
+    k8 = m.K & ~7;
+    w2 = nullptr;
+    if ((qkv->rope >> i) & 1) {
+        int n;
+        gemv_row<true, true>(m, t, RopeArgs{qkv->cs, qkv->hd, qkv->pos0}, n, w, w2);
+    } else {
+        w = m.W + (size_t)t * m.ldw;
+    }
+    return true;
+}
+
+VLA_DEVICE int ring_pieces(bool two, int k8) { return two ? (k8 + 511) >> 9 : (k8 + 1023) >> 10; }
+
+// A lane's ring: the consumer's next slot, and the producer's cursor (phase, task, piece) with
+// the rows of the task it is at. The producer always fills the slot the consumer has just read.
+struct Ring {
+    u32 base;  // this lane's chunk 0 of slot 0
+    int slot;
+    int ph, t, pc, np, k8;
+    const bf16_t *w, *w2;
+    int t0, stride, nph;
+};
+
+// Moves the producer's cursor to the first task at or after (ph, t) that has a piece.
+VLA_DEVICE void ring_seek(Ring& r, const ChainParams& p, const Gemv3Params* qkv) {
+    while (r.ph < r.nph) {
+        if (!ring_rows(p, qkv, r.ph, r.t, r.w, r.w2, r.k8)) {
+            ++r.ph;
+            r.t = r.t0;
+            continue;
+        }
+        r.np = ring_pieces(r.w2 != nullptr, r.k8);
+        if (r.np > 0) return;
+        r.t += r.stride;
+    }
+}
+
+// Copies the producer's next piece into `slot` (nothing past the last one) as one commit group.
+VLA_DEVICE void ring_issue(Ring& r, const ChainParams& p, const Gemv3Params* qkv, int slot) {
+    if (r.ph < r.nph) {
+        const int lane = threadIdx.x & 31;
+        const u32 dst = r.base + slot * RING_PIECE_BYTES;
+        if (r.w2) {
+#pragma unroll
+            for (int u = 0; u < 2; ++u) {
+                const int k = r.pc * 512 + lane * 8 + u * 256;
+                if (k < r.k8) {
+                    cp_async16_u32(dst + u * 512, r.w + k, 16);
+                    cp_async16_u32(dst + (2 + u) * 512, r.w2 + k, 16);
+                }
+            }
+        } else {
+#pragma unroll
+            for (int u = 0; u < 4; ++u) {
+                const int k = r.pc * 1024 + lane * 8 + u * 256;
+                if (k < r.k8) cp_async16_u32(dst + u * 512, r.w + k, 16);
+            }
+        }
+        if (++r.pc == r.np) {
+            r.pc = 0;
+            r.t += r.stride;
+            ring_seek(r, p, qkv);
+        }
+    }
+    cp_async_commit();
+}
+
+VLA_DEVICE uint4 lds16(u32 a) {
+    uint4 v;
+    asm volatile("ld.shared.v4.u32 {%0,%1,%2,%3}, [%4];\n" : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w) : "r"(a));
+    return v;
+}
+
+// One task of a phase from the ring: a row (o, down, v) or two (gate|up: TWO; a RoPE pair: TWO and
+// ROPE), the sums in gemv_body's order, then its tail and epilogue.
+template <int D, bool TWO, bool NORM, bool ROPE>
+VLA_DEVICE void ring_task(Ring& r, const ChainParams& cp, const Gemv3Params* qkv, const GemvParams& p, int task,
+                          RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
+    const int lane = threadIdx.x & 31;
+    int n;
+    const bf16_t *w, *w2;
+    if (!gemv_row<TWO && !ROPE, ROPE>(p, task, ra, n, w, w2)) return;
+    float acc = 0.0f, acc2 = 0.0f, sq = 0.0f;
+    const int k8 = p.K & ~7, np = ring_pieces(TWO, k8);
+    for (int pc = 0; pc < np; ++pc) {
+        // The D groups in flight are this piece and the D - 1 after it.
+        asm volatile("cp.async.wait_group %0;\n" ::"n"(D - 1) : "memory");
+        const u32 src = r.base + r.slot * RING_PIECE_BYTES;
+#pragma unroll
+        for (int u = 0; u < (TWO ? 2 : 4); ++u) {
+            const int k = pc * (TWO ? 512 : 1024) + lane * 8 + u * 256;
+            if (k < k8) {
+                float xv[8];
+                load_x8<true, true>(p.X + k, xv);
+                norm_x8<NORM>(p.NW + k, xv, sq);
+                acc += dot8(lds16(src + u * 512), xv);
+                if (TWO) acc2 += dot8(lds16(src + (2 + u) * 512), xv);
+            }
+        }
+        ring_issue(r, cp, qkv, r.slot);
+        r.slot = r.slot + 1 == D ? 0 : r.slot + 1;
+    }
+    gemv_finish<1, TWO, NORM, ROPE>(p, n, w, w2, ra, &acc, &acc2, &sq);
+}
+
+// The chain (QKV: with the next layer's q|k|v) with its weights streamed: the ring of each lane
+// starts filling before pdl_wait, while the attention before still runs.
+template <int D, bool QKV>
+VLA_DEVICE void gemv_ring_body(const ChainParams& p, const Gemv3Params* qkv) {
+    extern __shared__ __align__(16) unsigned char ring_smem[];
+    const bool bal = p.balanced;
+    Ring r;
+    r.t0 = gemv_task0(bal);
+    r.stride = 8 * gridDim.x;
+    r.nph = QKV ? 4 : 3;
+    r.base = smem_u32(ring_smem) + (threadIdx.x >> 5) * D * RING_PIECE_BYTES + (threadIdx.x & 31) * 16;
+    r.slot = 0;
+    r.ph = 0;
+    r.t = r.t0;
+    r.pc = 0;
+    ring_seek(r, p, qkv);
+    pdl_trigger();
+#pragma unroll
+    for (int s = 0; s < D; ++s) ring_issue(r, p, qkv, s);
+    pdl_wait();  // the attention output comes from the kernel before
+    gemv_tasks(t, p.m[0].N, bal) ring_task<D, false, false, false>(r, p, qkv, p.m[0], t);
+    grid_barrier(p.bar);
+    gemv_tasks(t, p.m[1].N, bal) ring_task<D, true, true, false>(r, p, qkv, p.m[1], t);
+    grid_barrier(p.bar);
+    gemv_tasks(t, p.m[2].N, bal) ring_task<D, false, false, false>(r, p, qkv, p.m[2], t);
+    if constexpr (QKV) {
+        grid_barrier(p.bar);
+        gemv_tasks(t, gemv3_ntasks(*qkv), bal) {
+            int tt = t;
+            const int i = gemv3_matrix(*qkv, tt);
+            if ((qkv->rope >> i) & 1)
+                ring_task<D, true, true, true>(r, p, qkv, qkv->m[i], tt, RopeArgs{qkv->cs, qkv->hd, qkv->pos0});
+            else ring_task<D, false, true, false>(r, p, qkv, qkv->m[i], tt);
+        }
+    }
+    cp_async_wait<0>();  // the empty groups past the last piece
+}
+
+// Shared memory: 8 warps × D slots of 2 KB (D = 4: 64 KB, two blocks a multiprocessor; D = 8:
+// 128 KB, one). Layout: [warp][slot][chunk u][lane] × 16 bytes, so a warp's 16-byte reads of one
+// chunk are conflict-free.
+#define VLA_GEMV_RING(D, MINB)                                                                         \
+    extern "C" __global__ void __launch_bounds__(256, MINB) gemv_ring_r1_d##D(ChainParams p) {         \
+        gemv_ring_body<D, false>(p, nullptr);                                                          \
+    }                                                                                                  \
+    extern "C" __global__ void __launch_bounds__(256, MINB) gemv_ring_qkv_r1_d##D(                     \
+        const __grid_constant__ ChainQkvParams p) {                                                    \
+        gemv_ring_body<D, true>(p.c, &p.qkv);                                                          \
+    }
+VLA_GEMV_RING(4, 2)
+VLA_GEMV_RING(8, 1)
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(Gemv3Params) == 328, "Gemv3Params layout");

@@ -79,6 +79,10 @@ pub const GEMV: Source = Source {
         "gemv3_r8_rn",
         "gemv_chain_r1",
         "gemv_chain_qkv_r1",
+        "gemv_ring_r1_d4",
+        "gemv_ring_qkv_r1_d4",
+        "gemv_ring_r1_d8",
+        "gemv_ring_qkv_r1_d8",
     ],
 };
 pub const ATTENTION: Source = Source {

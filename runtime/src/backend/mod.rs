@@ -30,6 +30,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_CHAIN_QKV",
     "VLA_CHAIN_PREFETCH",
     "VLA_CHAIN_PREFETCH_O",
+    "VLA_CHAIN_RING",
     "VLA_ATTN_EARLY_KV",
     "VLA_GEMV_BALANCE",
     "VLA_STREAMS",

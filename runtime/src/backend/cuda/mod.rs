@@ -165,6 +165,10 @@ pub struct Cuda {
     /// The same for the o rows, which the chain pulls in while the attention before it still runs
     /// (`VLA_CHAIN_PREFETCH_O` in bytes, default 1024, or [`Cuda::set_chain_prefetch_o`]).
     chain_prefetch_o: AtomicUsize,
+    /// The decode chain's weights streamed through shared memory, this many 2-KB pieces ahead per
+    /// warp (`gemv_ring_*`; `VLA_CHAIN_RING`: 0 (default) for the L2-prefetching `gemv_chain_*`,
+    /// 4 or 8; [`Cuda::set_chain_ring`]).
+    chain_ring: AtomicUsize,
     /// Blocks of a kernel (256 threads) a multiprocessor holds at once, by kernel name.
     resident: Mutex<HashMap<&'static str, u32>>,
     /// The second stream of [`Backend::fork_join`], made at the first fork.
@@ -176,7 +180,8 @@ pub struct Cuda {
     streams: AtomicUsize,
     /// The chain's grid barrier (arrivals, generation), one per stream.
     chain_bar: CudaSlice<u32>,
-    /// The chain's grid, every block resident at once (0 until the first chain).
+    /// The chain's grid when a test sets one ([`Cuda::set_chain_grid`]; 0: every block the GPU
+    /// holds at once).
     chain_grid: AtomicUsize,
     /// Whether the chain launches cooperatively: 0 untried, 1 yes, 2 refused (then plainly,
     /// relying on its grid fitting the GPU).
@@ -293,6 +298,32 @@ pub const CHAIN_PREFETCH_BYTES: usize = 512;
 /// Run 13 (H100): no gain over none on the 7B step (5.115 ms both), 4096 and 16384 B slower.
 pub const CHAIN_PREFETCH_O_BYTES: usize = 1024;
 
+/// The streamed decode chain's depth by default (0: the L2-prefetching chain).
+pub const CHAIN_RING_DEPTH: usize = 0;
+
+/// The streamed chain's depths (pieces in flight per warp) that have kernels.
+pub const CHAIN_RING_DEPTHS: [usize; 2] = [4, 8];
+
+/// A requested ring depth -> one that has kernels: 0 (off), or the deepest of
+/// [`CHAIN_RING_DEPTHS`] not above it (4 for 1–7).
+fn ring_depth(d: usize) -> usize {
+    CHAIN_RING_DEPTHS.iter().rev().find(|&&k| k <= d).copied().unwrap_or(if d > 0 { CHAIN_RING_DEPTHS[0] } else { 0 })
+}
+
+/// The decode chain's kernel (`qkv`: with the next layer's q|k|v) and its dynamic shared memory
+/// for ring depth `depth` (0: the L2-prefetching chain): 8 warps × depth × 2 KB.
+pub(super) fn chain_kernel(qkv: bool, depth: usize) -> (&'static str, usize) {
+    let k = match (qkv, depth) {
+        (false, 0) => "gemv_chain_r1",
+        (true, 0) => "gemv_chain_qkv_r1",
+        (false, 4) => "gemv_ring_r1_d4",
+        (true, 4) => "gemv_ring_qkv_r1_d4",
+        (false, _) => "gemv_ring_r1_d8",
+        (true, _) => "gemv_ring_qkv_r1_d8",
+    };
+    (k, 8 * depth * 2048)
+}
+
 /// Bytes of each row the decode chain prefetches -> 128-byte lines (0: no prefetch).
 fn prefetch_lines(bytes: usize) -> usize {
     bytes.div_ceil(128)
@@ -406,6 +437,9 @@ impl Cuda {
             ),
             chain_prefetch: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH", CHAIN_PREFETCH_BYTES)),
             chain_prefetch_o: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH_O", CHAIN_PREFETCH_O_BYTES)),
+            chain_ring: AtomicUsize::new(ring_depth(
+                std::env::var("VLA_CHAIN_RING").ok().and_then(|v| v.parse().ok()).unwrap_or(CHAIN_RING_DEPTH),
+            )),
             resident: Mutex::new(HashMap::new()),
             chain_bar,
             chain_grid: AtomicUsize::new(0),
@@ -609,35 +643,34 @@ impl Cuda {
         self.launch_with(k, grid, block, 0, p, &[pdl_attribute()])
     }
 
-    /// The decode chain's grid: as many blocks as the GPU holds at once (its grid barrier needs
-    /// every block resident), measured once by the driver's occupancy calculator.
-    fn chain_grid(&self) -> Result<u32> {
+    /// The grid of decode chain kernel `k` (with `smem` bytes of dynamic shared memory): as many
+    /// blocks as the GPU holds at once (its grid barrier needs every block resident), from the
+    /// driver's occupancy calculator, unless a test set one.
+    fn chain_grid(&self, k: &'static str, smem: usize) -> Result<u32> {
         let g = self.chain_grid.load(Ordering::Relaxed);
         if g > 0 {
             return Ok(g as u32);
         }
-        // Both chain kernels (the same bound: 64 registers, 4 blocks), so one grid serves either.
-        let per_sm = self.resident_per_sm("gemv_chain_r1")?.min(self.resident_per_sm("gemv_chain_qkv_r1")?);
-        let g = per_sm as usize * self.info.sms.max(1);
-        debug!(per_sm, grid = g, "decode chain grid");
-        self.chain_grid.store(g, Ordering::Relaxed);
-        Ok(g as u32)
+        let g = self.resident_per_sm(k, smem)? as usize * self.info.sms.max(1);
+        u32::try_from(g).map_err(|_| err("decode chain: grid too large"))
     }
 
-    /// Blocks of 256 threads of kernel `k` that one multiprocessor holds at once (the driver's
-    /// occupancy calculator, asked once per kernel).
-    fn resident_per_sm(&self, k: &'static str) -> Result<u32> {
+    /// Blocks of 256 threads of kernel `k` (with `smem` bytes of dynamic shared memory, the same
+    /// at every launch of it) that one multiprocessor holds at once (the driver's occupancy
+    /// calculator, asked once per kernel).
+    fn resident_per_sm(&self, k: &'static str, smem: usize) -> Result<u32> {
         let mut cache = self.resident.lock().map_err(|_| err("occupancy cache lock poisoned"))?;
         if let Some(&n) = cache.get(k) {
             return Ok(n);
         }
         let n = self
             .func(k)?
-            .occupancy_max_active_blocks_per_multiprocessor(256, 0, None)
+            .occupancy_max_active_blocks_per_multiprocessor(256, smem, None)
             .map_err(|e| err(format!("{k}: occupancy: {e}")))?;
         if n == 0 {
             return Err(err(format!("{k}: no block fits a multiprocessor")));
         }
+        debug!(kernel = k, smem, per_sm = n, "resident blocks");
         cache.insert(k, n);
         Ok(n)
     }
@@ -656,8 +689,11 @@ impl Cuda {
     /// by the occupancy, still fits the GPU.
     /// The grid: [`Self::chain_grid`], or fewer blocks where the widest phase has fewer 8-warp blocks
     /// (in the balanced task order: the fewest whole blocks per multiprocessor that hold them).
-    fn launch_chain<P: DeviceRepr + Copy>(&self, k: &'static str, widest: usize, p: P) -> Result<()> {
-        let (full, sms) = (self.chain_grid()? as usize, self.info.sms.max(1));
+    /// The kernel: [`chain_kernel`] for `qkv` (the next layer's q|k|v as a fourth phase) at the
+    /// ring depth of the moment.
+    fn launch_chain<P: DeviceRepr + Copy>(&self, qkv: bool, widest: usize, p: P) -> Result<()> {
+        let (k, smem) = chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed));
+        let (full, sms) = (self.chain_grid(k, smem)? as usize, self.info.sms.max(1));
         let grid = if self.switch(Switch::GemvBalance) && full.is_multiple_of(sms) {
             self.balanced_grid(widest, (full / sms) as u32)
         } else {
@@ -671,12 +707,12 @@ impl Cuda {
         let attrs = if self.info.sm90a && self.switch(Switch::Pdl) { &all[..] } else { &all[1..] };
         let coop = self.chain_coop.load(Ordering::Relaxed);
         let without_coop = &attrs[..attrs.len() - 1];
-        let r = self.launch_with(k, (grid, 1, 1), 256, 0, p, if coop == 2 { without_coop } else { attrs });
+        let r = self.launch_with(k, (grid, 1, 1), 256, smem, p, if coop == 2 { without_coop } else { attrs });
         match r {
             Err(e) if coop == 0 && !self.capturing.load(Ordering::Acquire) => {
                 debug!(error = %e, "the decode chain launches without the cooperative attribute");
                 self.chain_coop.store(2, Ordering::Relaxed);
-                self.launch_with(k, (grid, 1, 1), 256, 0, p, without_coop)
+                self.launch_with(k, (grid, 1, 1), 256, smem, p, without_coop)
             }
             Ok(()) => {
                 if coop == 0 {
@@ -716,6 +752,18 @@ impl Cuda {
     /// `VLA_CHAIN_PREFETCH`), for timing.
     pub fn set_chain_prefetch(&self, bytes: usize) {
         self.chain_prefetch.store(prefetch_lines(bytes), Ordering::Relaxed);
+    }
+
+    /// Sets the decode chain's ring depth (pieces of 2 KB each warp streams ahead through shared
+    /// memory: 0 for the L2-prefetching chain, else 4 or 8, as `VLA_CHAIN_RING`), for timing and
+    /// testing both.
+    pub fn set_chain_ring(&self, depth: usize) {
+        self.chain_ring.store(ring_depth(depth), Ordering::Relaxed);
+    }
+
+    /// The decode chain's ring depth (0: off).
+    pub fn chain_ring(&self) -> usize {
+        self.chain_ring.load(Ordering::Relaxed)
     }
 
     /// Bytes of each next row the decode chain prefetches (whole 128-byte lines).
@@ -1334,7 +1382,7 @@ impl Cuda {
             (1, true, false) => "gemv3_r1_rn",
             (_, true, _) => "gemv3_r8_rn",
         };
-        let grid = if p.balanced != 0 { self.balanced_grid(blocks, self.resident_per_sm(name)?) } else { blocks };
+        let grid = if p.balanced != 0 { self.balanced_grid(blocks, self.resident_per_sm(name, 0)?) } else { blocks };
         self.launch_early(name, (u32::try_from(grid).map_err(|_| err("gemv3: grid too large"))?, 1, 1), 256, p)
     }
 
@@ -2045,7 +2093,7 @@ impl Backend for Cuda {
         h: &mut CudaBuf,
     ) -> Result<()> {
         match self.chain_params(attn, rows, (qw, dim, f), o, norm, [gate, up, down], mlp, h)? {
-            Some((p, widest)) => self.launch_chain("gemv_chain_r1", widest, p),
+            Some((p, widest)) => self.launch_chain(false, widest, p),
             None if rows > GEMV_MAX_ROWS && self.switch(Switch::MlpHandoff) => {
                 self.linear(
                     attn,
@@ -2088,7 +2136,7 @@ impl Backend for Cuda {
         let hp = ptr(&h.data, &self.stream);
         let qkv = self.gemv3_params(hp, Layout::rows(dim, 0), 1, ws, outs, Some(next_norm), Some(rope))?;
         let widest = widest.max(qkv.tasks.iter().map(|&t| t as usize).sum::<usize>().div_ceil(8));
-        self.launch_chain("gemv_chain_qkv_r1", widest, ChainQkvParams { c, qkv })
+        self.launch_chain(true, widest, ChainQkvParams { c, qkv })
     }
 
     fn gate_up_silu(&self, x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &mut CudaBuf) -> Result<()> {
