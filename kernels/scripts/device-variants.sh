@@ -1,9 +1,11 @@
 #!/bin/bash
-# One device call that sets decode launch variants side by side (VLA_DECODE_CHAIN × VLA_GEMV_U8,
-# PDL on): for each, the 7B decode timing (decode part only) and `vla-bench table3`, so each
-# variant's effect on every row is read from one machine. The GPU tests run first; a variant whose
-# path failed its test is left out. Results in $OUT/summary.txt (+ t3-<chain><u8>.json).
-#   VARIANTS="1:0 0:0 0:1" LIMIT=400 bash .device-bin/variants.sh
+# One device call that sets engine knobs side by side: for each variant, the 7B decode timing
+# (decode part only) and `vla-bench table3`, so each variant's effect on every row is read from one
+# machine. The GPU tests run first; a variant that runs the decode chain is left out if the chain's
+# test failed. A variant is a comma list of NAME=value (`-` for the defaults); results in
+# $OUT/summary.txt (+ t3-<n>.json, n = the variant's place in the list, from 1).
+#   VARIANTS="- VLA_CHAIN_RING=8 VLA_CHAIN_RING=8,VLA_CHAIN_QKV=1" LIMIT=400 bash .device-bin/variants.sh
+# TIMING=0 leaves the 7B timings out (table3 only).
 T0=$(date +%s); left() { echo $(( ${LIMIT:-400} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
@@ -16,19 +18,24 @@ W=$(mktemp -d); B=.device-bin; S=$OUT/summary.txt
 timeout 240 $B/cuda_backend --test-threads=1 --nocapture --exact norms_match_cpu > $OUT/tests.log 2>&1
 timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; rc=$?
 echo "decode chain test rc $rc" >> $S; CHAIN_OK=0; [ $rc = 0 ] && CHAIN_OK=1
+[ $CHAIN_OK = 1 ] || export VLA_DECODE_CHAIN=0
 TT=$(left); TT=$(( TT > 200 ? 120 : TT / 2 ))
 timeout $TT $B/cuda_backend --test-threads=1 --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
 grep -E "test result|panicked|FAILED" $OUT/tests.log | head -10 >> $S
-for v in ${VARIANTS:-1:0 0:0 0:1}; do
-  c=${v%%:*}; u=${v##*:}
-  [ "$c" = 1 ] && [ $CHAIN_OK = 0 ] && continue
+n=0
+for v in ${VARIANTS:--}; do
+  n=$((n + 1))
+  knobs=(); [ "$v" = - ] || IFS=, read -r -a knobs <<< "$v"
+  [ $CHAIN_OK = 0 ] && [[ ",$v," != *",VLA_DECODE_CHAIN=0,"* ]] && { echo "== variant $n: $v left out (the chain's test failed)" >> $S; continue; }
   [ $(left) -lt 40 ] && break
-  echo "== VLA_DECODE_CHAIN=$c VLA_GEMV_U8=$u (left $(left))" >> $S
-  VLA_TIMING_DECODE_ONLY=1 VLA_DECODE_CHAIN=$c VLA_GEMV_U8=$u timeout 90 $B/cuda_backend --ignored --nocapture openvla7b > $W/timing$c$u.log 2>&1; echo "timing rc $?" >> $S
-  grep -E "decode|GEMV|layer parts" $W/timing$c$u.log >> $S
-  VLA_DECODE_CHAIN=$c VLA_GEMV_U8=$u timeout 90 $B/vla-bench table3 --device cuda:0 --json $OUT/t3-$c$u.json --markdown $W/t3-$c$u.md > $W/t3.log 2>&1; echo "table3 rc $?" >> $S
-  sed -n '/^| row | params (B) | LLM/,/^$/p' $W/t3-$c$u.md >> $S
-  sed -n '/^| row | params (B) | width/,/^$/p' $W/t3-$c$u.md >> $S
+  echo "== variant $n: $v (left $(left))" >> $S
+  if [ "${TIMING:-1}" = 1 ]; then
+    env "${knobs[@]}" VLA_TIMING_DECODE_ONLY=1 timeout 90 $B/cuda_backend --ignored --nocapture openvla7b > $W/timing$n.log 2>&1; echo "timing rc $?" >> $S
+    grep -E "decode|GEMV|layer parts" $W/timing$n.log >> $S
+  fi
+  env "${knobs[@]}" timeout 90 $B/vla-bench table3 --device cuda:0 --json $OUT/t3-$n.json --markdown $W/t3-$n.md > $W/t3.log 2>&1; echo "table3 rc $?" >> $S
+  sed -n '/^| row | params (B) | LLM/,/^$/p' $W/t3-$n.md >> $S
+  sed -n '/^| row | params (B) | width/,/^$/p' $W/t3-$n.md >> $S
 done
 echo "end (left $(left))" >> $S
 tail -c 6000 $S

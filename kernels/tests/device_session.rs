@@ -16,7 +16,7 @@ const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/device-sessio
 const VARIANTS_SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/device-variants.sh");
 
 /// Every stub logs its name, its arguments and the knobs it saw.
-const LOG_LINE: &str = r##"echo "$(basename "$0") $* | PDL=${VLA_PDL-} CHAIN=${VLA_DECODE_CHAIN-} U8=${VLA_GEMV_U8-} CLUSTER=${VLA_GEMM_CLUSTER-} SPLIT=${VLA_ATTN_SPLIT-} ROPE=${VLA_ROPE_IN_GEMV-} STREAMS=${VLA_STREAMS-} BAL=${VLA_GEMV_BALANCE-} EKV=${VLA_ATTN_EARLY_KV-} PG=${VLA_PDL_GEMM-} HO=${VLA_MLP_HANDOFF-}" >> "$STUB_LOG""##;
+const LOG_LINE: &str = r##"echo "$(basename "$0") $* | PDL=${VLA_PDL-} CHAIN=${VLA_DECODE_CHAIN-} U8=${VLA_GEMV_U8-} CLUSTER=${VLA_GEMM_CLUSTER-} SPLIT=${VLA_ATTN_SPLIT-} ROPE=${VLA_ROPE_IN_GEMV-} STREAMS=${VLA_STREAMS-} BAL=${VLA_GEMV_BALANCE-} EKV=${VLA_ATTN_EARLY_KV-} PG=${VLA_PDL_GEMM-} HO=${VLA_MLP_HANDOFF-} RING=${VLA_CHAIN_RING-} QKV=${VLA_CHAIN_QKV-}" >> "$STUB_LOG""##;
 
 /// The GPU test binary: the cluster test run apart (`STUB_CLUSTER_RC`), the 7B timing (graph step
 /// `STUB_MS_<pdl><chain>` ms, prefill attention `STUB_ATTN_ONE` / `STUB_ATTN_SPLIT` /
@@ -149,6 +149,8 @@ fn run_script(script: &str, name: &str, env: &[(&str, &str)]) -> Session {
         "VLA_ATTN_EARLY_KV",
         "VLA_PDL_GEMM",
         "VLA_MLP_HANDOFF",
+        "VLA_CHAIN_RING",
+        "VLA_CHAIN_QKV",
         "PHASES",
         "PEER_MODES",
         "PEER_VARIANTS",
@@ -217,7 +219,7 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     assert!(tables[0].starts_with("vla-bench table3 --device cuda:0") && tables[1].starts_with("vla-bench table4"));
     assert!(tables[2].starts_with("vla-bench table3") && tables[2].contains("t3-floor1.json"), "{}", tables[2]);
     for t in &tables {
-        assert!(t.ends_with("| PDL=1 CHAIN=0 U8= CLUSTER= SPLIT=1 ROPE= STREAMS= BAL=1 EKV= PG= HO="), "{t}");
+        assert!(t.ends_with("| PDL=1 CHAIN=0 U8= CLUSTER= SPLIT=1 ROPE= STREAMS= BAL=1 EKV= PG= HO= RING= QKV="), "{t}");
     }
     // The peer with both modes while time allows, then memcheck over the cluster tiles too (they
     // passed).
@@ -282,7 +284,7 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
         "{tests:#?}"
     );
     for t in s.calls_of("vla-bench") {
-        assert!(t.ends_with("| PDL=0 CHAIN=0 U8= CLUSTER= SPLIT= ROPE=0 STREAMS= BAL= EKV=0 PG=0 HO=0"), "{t}");
+        assert!(t.ends_with("| PDL=0 CHAIN=0 U8= CLUSTER= SPLIT= ROPE=0 STREAMS= BAL= EKV=0 PG=0 HO=0 RING= QKV="), "{t}");
     }
     let mc = s.calls_of("compute-sanitizer");
     assert!(mc.len() == 1 && mc[0].contains("--skip cluster_gemm_tiles_match_cpu"), "{mc:#?}");
@@ -310,7 +312,7 @@ fn a_second_call_runs_only_its_phases_with_the_knobs_given() {
     assert_eq!(tables.len(), 1, "{tables:#?}");
     assert!(
         tables[0].starts_with("vla-bench table4")
-            && tables[0].ends_with("| PDL=1 CHAIN=0 U8=1 CLUSTER=1 SPLIT=1 ROPE= STREAMS= BAL= EKV= PG= HO=")
+            && tables[0].ends_with("| PDL=1 CHAIN=0 U8=1 CLUSTER=1 SPLIT=1 ROPE= STREAMS= BAL= EKV= PG= HO= RING= QKV=")
     );
     let peer = s.calls_of("python3");
     assert!(peer.len() == 1 && peer[0].contains("--modes static-compile "), "{peer:#?}");
@@ -355,26 +357,29 @@ fn tests_and_timing_only_when_little_device_time_is_left() {
 
 #[test]
 fn variants_are_timed_and_tabled_side_by_side_and_a_failed_chain_is_left_out() {
-    let s = run_script(VARIANTS_SCRIPT, "variants", &[("VARIANTS", "1:0 0:0 0:1")]);
+    let variants = "- VLA_CHAIN_RING=8 VLA_CHAIN_RING=4,VLA_CHAIN_QKV=1 VLA_DECODE_CHAIN=0";
+    let s = run_script(VARIANTS_SCRIPT, "variants", &[("VARIANTS", variants)]);
     s.assert_summary("decode chain test rc 0");
+    let want = [" RING= QKV=", " RING=8 QKV=", " RING=4 QKV=1", " RING= QKV="];
     let timings = s.timings();
-    assert_eq!(timings.len(), 3, "{timings:#?}");
+    assert_eq!(timings.len(), 4, "{timings:#?}");
     let tables = s.calls_of("vla-bench");
-    assert_eq!(tables.len(), 3, "{tables:#?}");
-    for (t, (c, u)) in timings.iter().zip([("1", "0"), ("0", "0"), ("0", "1")]) {
-        assert!(t.contains(&format!("CHAIN={c} U8={u} ")), "{t}");
+    assert_eq!(tables.len(), 4, "{tables:#?}");
+    for (i, w) in want.iter().enumerate() {
+        assert!(timings[i].ends_with(w) && tables[i].ends_with(w), "variant {}: {} / {}", i + 1, timings[i], tables[i]);
+        assert!(tables[i].starts_with("vla-bench table3"), "{}", tables[i]);
     }
-    for (t, (c, u)) in tables.iter().zip([("1", "0"), ("0", "0"), ("0", "1")]) {
-        assert!(t.starts_with("vla-bench table3") && t.contains(&format!("CHAIN={c} U8={u} ")), "{t}");
-    }
-    s.assert_out(&["summary.txt", "tests.log", "t3-10.json", "t3-00.json", "t3-01.json"]);
+    assert!(timings[3].contains(" CHAIN=0 ") && timings[0].contains(" CHAIN= "), "{timings:#?}");
+    s.assert_summary("== variant 3: VLA_CHAIN_RING=4,VLA_CHAIN_QKV=1 (left ");
+    s.assert_out(&["summary.txt", "tests.log", "t3-1.json", "t3-2.json", "t3-3.json", "t3-4.json"]);
 
     let s = run_script(
         VARIANTS_SCRIPT,
         "variants-fail",
-        &[("VARIANTS", "1:0 0:0"), ("STUB_PANIC", "pdl_decode_chain_matches_plain_and_cpu")],
+        &[("VARIANTS", "VLA_CHAIN_RING=8 VLA_DECODE_CHAIN=0"), ("STUB_PANIC", "pdl_decode_chain_matches_plain_and_cpu")],
     );
     s.assert_summary("decode chain test rc 101");
+    s.assert_summary("== variant 1: VLA_CHAIN_RING=8 left out");
     let timings = s.timings();
     assert!(timings.len() == 1 && timings[0].contains("CHAIN=0 "), "{timings:#?}");
     assert_eq!(s.calls_of("vla-bench").len(), 1);
