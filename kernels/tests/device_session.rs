@@ -219,7 +219,10 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     assert!(tables[0].starts_with("vla-bench table3 --device cuda:0") && tables[1].starts_with("vla-bench table4"));
     assert!(tables[2].starts_with("vla-bench table3") && tables[2].contains("t3-floor1.json"), "{}", tables[2]);
     for t in &tables {
-        assert!(t.ends_with("| PDL=1 CHAIN=0 U8= CLUSTER= SPLIT=1 ROPE= STREAMS= BAL=1 EKV= PG= HO= RING= QKV="), "{t}");
+        assert!(
+            t.ends_with("| PDL=1 CHAIN=0 U8= CLUSTER= SPLIT=1 ROPE= STREAMS= BAL=1 EKV= PG= HO= RING= QKV="),
+            "{t}"
+        );
     }
     // The peer with both modes while time allows, then memcheck over the cluster tiles too (they
     // passed).
@@ -284,7 +287,10 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
         "{tests:#?}"
     );
     for t in s.calls_of("vla-bench") {
-        assert!(t.ends_with("| PDL=0 CHAIN=0 U8= CLUSTER= SPLIT= ROPE=0 STREAMS= BAL= EKV=0 PG=0 HO=0 RING= QKV="), "{t}");
+        assert!(
+            t.ends_with("| PDL=0 CHAIN=0 U8= CLUSTER= SPLIT= ROPE=0 STREAMS= BAL= EKV=0 PG=0 HO=0 RING= QKV="),
+            "{t}"
+        );
     }
     let mc = s.calls_of("compute-sanitizer");
     assert!(mc.len() == 1 && mc[0].contains("--skip cluster_gemm_tiles_match_cpu"), "{mc:#?}");
@@ -312,7 +318,8 @@ fn a_second_call_runs_only_its_phases_with_the_knobs_given() {
     assert_eq!(tables.len(), 1, "{tables:#?}");
     assert!(
         tables[0].starts_with("vla-bench table4")
-            && tables[0].ends_with("| PDL=1 CHAIN=0 U8=1 CLUSTER=1 SPLIT=1 ROPE= STREAMS= BAL= EKV= PG= HO= RING= QKV=")
+            && tables[0]
+                .ends_with("| PDL=1 CHAIN=0 U8=1 CLUSTER=1 SPLIT=1 ROPE= STREAMS= BAL= EKV= PG= HO= RING= QKV=")
     );
     let peer = s.calls_of("python3");
     assert!(peer.len() == 1 && peer[0].contains("--modes static-compile "), "{peer:#?}");
@@ -376,7 +383,10 @@ fn variants_are_timed_and_tabled_side_by_side_and_a_failed_chain_is_left_out() {
     let s = run_script(
         VARIANTS_SCRIPT,
         "variants-fail",
-        &[("VARIANTS", "VLA_CHAIN_RING=8 VLA_DECODE_CHAIN=0"), ("STUB_PANIC", "pdl_decode_chain_matches_plain_and_cpu")],
+        &[
+            ("VARIANTS", "VLA_CHAIN_RING=8 VLA_DECODE_CHAIN=0"),
+            ("STUB_PANIC", "pdl_decode_chain_matches_plain_and_cpu"),
+        ],
     );
     s.assert_summary("decode chain test rc 101");
     s.assert_summary("== variant 1: VLA_CHAIN_RING=8 left out");

@@ -1383,7 +1383,8 @@ impl Cuda {
             (1, true, false) => "gemv3_r1_rn",
             (_, true, _) => "gemv3_r8_rn",
         };
-        let grid = if p.balanced != 0 { self.balanced_grid(blocks, self.resident_per_sm(name, 256, 0)?) } else { blocks };
+        let grid =
+            if p.balanced != 0 { self.balanced_grid(blocks, self.resident_per_sm(name, 256, 0)?) } else { blocks };
         self.launch_early(name, (u32::try_from(grid).map_err(|_| err("gemv3: grid too large"))?, 1, 1), 256, p)
     }
 
