@@ -348,9 +348,9 @@ struct ChainParams {
 // last to arrive resets the count before it bumps the generation, so the count is 0 again for the
 // next barrier and the next launch. Bounded: a block that never arrives (a grid the GPU could not
 // hold at once) traps after 4 s, a launch error the host reports, instead of hanging the GPU.
-VLA_DEVICE void grid_barrier(unsigned* bar, unsigned arriver = 0) {
+VLA_DEVICE void grid_barrier(unsigned* bar) {
     __syncthreads();
-    if (threadIdx.x == arriver) {
+    if (threadIdx.x == 0) {
         volatile unsigned* gen = bar + 1;
         const unsigned g = *gen;  // read before arriving: it cannot move until this block arrives
         __threadfence();
@@ -526,35 +526,19 @@ VLA_DEVICE void ring_task(Ring& r, const ChainParams& cp, const Gemv3Params* qkv
     if (!gemv_row<TWO && !ROPE, ROPE>(p, task, ra, n, w, w2)) return;
     float acc = 0.0f, acc2 = 0.0f, sq = 0.0f;
     const int k8 = p.K & ~7, np = ring_pieces(TWO, k8);
-    constexpr int U = TWO ? 2 : 4;
-    // EARLY (the one-block ring, which has the registers): the piece's x loaded (and normed)
-    // before the wait, as those loads do not wait on the copies.
-    constexpr bool EARLY = D >= 8;
     for (int pc = 0; pc < np; ++pc) {
-        float xv[U][8];
-        if (EARLY) {
-#pragma unroll
-            for (int u = 0; u < U; ++u) {
-                const int k = pc * (TWO ? 512 : 1024) + lane * 8 + u * 256;
-                if (k < k8) {
-                    load_x8<true, true>(p.X + k, xv[u]);
-                    norm_x8<NORM>(p.NW + k, xv[u], sq);
-                }
-            }
-        }
         // The D groups in flight are this piece and the D - 1 after it.
         asm volatile("cp.async.wait_group %0;\n" ::"n"(D - 1) : "memory");
         const u32 src = r.base + r.slot * RING_PIECE_BYTES;
 #pragma unroll
-        for (int u = 0; u < U; ++u) {
+        for (int u = 0; u < (TWO ? 2 : 4); ++u) {
             const int k = pc * (TWO ? 512 : 1024) + lane * 8 + u * 256;
             if (k < k8) {
-                if (!EARLY) {
-                    load_x8<true, true>(p.X + k, xv[u]);
-                    norm_x8<NORM>(p.NW + k, xv[u], sq);
-                }
-                acc += dot8(lds16(src + u * 512), xv[u]);
-                if (TWO) acc2 += dot8(lds16(src + (2 + u) * 512), xv[u]);
+                float xv[8];
+                load_x8<true, true>(p.X + k, xv);
+                norm_x8<NORM>(p.NW + k, xv, sq);
+                acc += dot8(lds16(src + u * 512), xv);
+                if (TWO) acc2 += dot8(lds16(src + (2 + u) * 512), xv);
             }
         }
         ring_issue(r, cp, qkv, r.slot);
@@ -565,19 +549,9 @@ VLA_DEVICE void ring_task(Ring& r, const ChainParams& cp, const Gemv3Params* qkv
 
 // The chain (QKV: with the next layer's q|k|v) with its weights streamed: the ring of each lane
 // starts filling before pdl_wait, while the attention before still runs.
-// Warps 0-7 take the tasks; warp 8 only arrives at the grid barriers. A fence waits for the
-// arriving thread's own copies in flight, which every lane of warps 0-7 has up to D pieces of, so
-// their arrival would hold each barrier until the ring drained.
-constexpr unsigned RING_ARRIVER = 256;
-
 template <int D, bool QKV>
 VLA_DEVICE void gemv_ring_body(const ChainParams& p, const Gemv3Params* qkv) {
     extern __shared__ __align__(16) unsigned char ring_smem[];
-    if (threadIdx.x >= RING_ARRIVER) {
-        pdl_trigger();
-        for (int b = 0; b < (QKV ? 3 : 2); ++b) grid_barrier(p.bar, RING_ARRIVER);
-        return;
-    }
     const bool bal = p.balanced;
     Ring r;
     r.t0 = gemv_task0(bal);
@@ -594,12 +568,12 @@ VLA_DEVICE void gemv_ring_body(const ChainParams& p, const Gemv3Params* qkv) {
     for (int s = 0; s < D; ++s) ring_issue(r, p, qkv, s);
     pdl_wait();  // the attention output comes from the kernel before
     gemv_tasks(t, p.m[0].N, bal) ring_task<D, false, false, false>(r, p, qkv, p.m[0], t);
-    grid_barrier(p.bar, RING_ARRIVER);
+    grid_barrier(p.bar);
     gemv_tasks(t, p.m[1].N, bal) ring_task<D, true, true, false>(r, p, qkv, p.m[1], t);
-    grid_barrier(p.bar, RING_ARRIVER);
+    grid_barrier(p.bar);
     gemv_tasks(t, p.m[2].N, bal) ring_task<D, false, false, false>(r, p, qkv, p.m[2], t);
     if constexpr (QKV) {
-        grid_barrier(p.bar, RING_ARRIVER);
+        grid_barrier(p.bar);
         gemv_tasks(t, gemv3_ntasks(*qkv), bal) {
             int tt = t;
             const int i = gemv3_matrix(*qkv, tt);
@@ -611,14 +585,14 @@ VLA_DEVICE void gemv_ring_body(const ChainParams& p, const Gemv3Params* qkv) {
     cp_async_wait<0>();  // the empty groups past the last piece
 }
 
-// Blocks of 288 threads (8 task warps and the barrier warp). Shared memory: 8 warps × D slots of
-// 2 KB (D = 4: 64 KB, two blocks a multiprocessor; D = 8: 128 KB, one). Layout: [warp][slot][chunk
-// u][lane] × 16 bytes, so a warp's 16-byte reads of one chunk are conflict-free.
+// Shared memory: 8 warps × D slots of 2 KB (D = 4: 64 KB, two blocks a multiprocessor; D = 8:
+// 128 KB, one). Layout: [warp][slot][chunk u][lane] × 16 bytes, so a warp's 16-byte reads of one
+// chunk are conflict-free.
 #define VLA_GEMV_RING(D, MINB)                                                                         \
-    extern "C" __global__ void __launch_bounds__(288, MINB) gemv_ring_r1_d##D(ChainParams p) {         \
+    extern "C" __global__ void __launch_bounds__(256, MINB) gemv_ring_r1_d##D(ChainParams p) {         \
         gemv_ring_body<D, false>(p, nullptr);                                                          \
     }                                                                                                  \
-    extern "C" __global__ void __launch_bounds__(288, MINB) gemv_ring_qkv_r1_d##D(                     \
+    extern "C" __global__ void __launch_bounds__(256, MINB) gemv_ring_qkv_r1_d##D(                     \
         const __grid_constant__ ChainQkvParams p) {                                                    \
         gemv_ring_body<D, true>(p.c, &p.qkv);                                                          \
     }

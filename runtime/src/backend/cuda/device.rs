@@ -78,10 +78,7 @@ fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
     v.extend(super::ATTN_TC.iter().map(|&(_, two, dp)| (two, 2 * super::attn_tc_smem(dp))));
     v.push(("attn_decode", 48 * 1024));
     for qkv in [false, true] {
-        v.extend(super::CHAIN_RING_DEPTHS.iter().map(|&d| {
-            let (k, _, smem) = super::chain_kernel(qkv, d);
-            (k, smem)
-        }));
+        v.extend(super::CHAIN_RING_DEPTHS.iter().map(|&d| super::chain_kernel(qkv, d)));
     }
     v
 }
@@ -153,19 +150,6 @@ pub(super) fn open(ordinal: usize) -> Result<Opened> {
                 f.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, v)
             })?;
         }
-    }
-    // VLA_DECODE_CARVEOUT=P: the decode kernels (the GEMV family, the decode attention) prefer P %
-    // of each multiprocessor's L1 + shared memory as shared memory. A multiprocessor changes that
-    // split only when idle, so a kernel whose preferred split differs from the running one's
-    // cannot start beside it (the streamed chain needs 64-128 KB; the GEMVs none).
-    if let Some(pct) = std::env::var("VLA_DECODE_CARVEOUT").ok().and_then(|v| v.parse::<i32>().ok()) {
-        let pct = pct.clamp(0, 100);
-        for (k, f) in funcs.iter().filter(|(k, _)| k.starts_with("gemv") || k.starts_with("attn_decode")) {
-            guarded(&format!("{k}: shared memory carveout"), || {
-                f.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_PREFERRED_SHARED_MEMORY_CARVEOUT, pct)
-            })?;
-        }
-        debug!(pct, "decode kernels' shared memory carveout");
     }
     let info = DeviceInfo {
         ordinal,

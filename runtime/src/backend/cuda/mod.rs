@@ -310,10 +310,9 @@ fn ring_depth(d: usize) -> usize {
     CHAIN_RING_DEPTHS.iter().rev().find(|&&k| k <= d).copied().unwrap_or(if d > 0 { CHAIN_RING_DEPTHS[0] } else { 0 })
 }
 
-/// The decode chain's kernel (`qkv`: with the next layer's q|k|v), its block size and its dynamic
-/// shared memory for ring depth `depth` (0: the L2-prefetching chain): 8 task warps × depth × 2
-/// KB, and the ring's barrier warp.
-pub(super) fn chain_kernel(qkv: bool, depth: usize) -> (&'static str, u32, usize) {
+/// The decode chain's kernel (`qkv`: with the next layer's q|k|v) and its dynamic shared memory
+/// for ring depth `depth` (0: the L2-prefetching chain): 8 warps × depth × 2 KB.
+pub(super) fn chain_kernel(qkv: bool, depth: usize) -> (&'static str, usize) {
     let k = match (qkv, depth) {
         (false, 0) => "gemv_chain_r1",
         (true, 0) => "gemv_chain_qkv_r1",
@@ -322,7 +321,7 @@ pub(super) fn chain_kernel(qkv: bool, depth: usize) -> (&'static str, u32, usize
         (false, _) => "gemv_ring_r1_d8",
         (true, _) => "gemv_ring_qkv_r1_d8",
     };
-    (k, if depth == 0 { 256 } else { 288 }, 8 * depth * 2048)
+    (k, 8 * depth * 2048)
 }
 
 /// Bytes of each row the decode chain prefetches -> 128-byte lines (0: no prefetch).
@@ -647,26 +646,26 @@ impl Cuda {
     /// The grid of decode chain kernel `k` (with `smem` bytes of dynamic shared memory): as many
     /// blocks as the GPU holds at once (its grid barrier needs every block resident), from the
     /// driver's occupancy calculator, unless a test set one.
-    fn chain_grid(&self, k: &'static str, threads: u32, smem: usize) -> Result<u32> {
+    fn chain_grid(&self, k: &'static str, smem: usize) -> Result<u32> {
         let g = self.chain_grid.load(Ordering::Relaxed);
         if g > 0 {
             return Ok(g as u32);
         }
-        let g = self.resident_per_sm(k, threads, smem)? as usize * self.info.sms.max(1);
+        let g = self.resident_per_sm(k, smem)? as usize * self.info.sms.max(1);
         u32::try_from(g).map_err(|_| err("decode chain: grid too large"))
     }
 
-    /// Blocks of `threads` threads of kernel `k` (with `smem` bytes of dynamic shared memory; both
-    /// the same at every launch of it) that one multiprocessor holds at once (the driver's
-    /// occupancy calculator, asked once per kernel).
-    fn resident_per_sm(&self, k: &'static str, threads: u32, smem: usize) -> Result<u32> {
+    /// Blocks of 256 threads of kernel `k` (with `smem` bytes of dynamic shared memory, the same
+    /// at every launch of it) that one multiprocessor holds at once (the driver's occupancy
+    /// calculator, asked once per kernel).
+    fn resident_per_sm(&self, k: &'static str, smem: usize) -> Result<u32> {
         let mut cache = self.resident.lock().map_err(|_| err("occupancy cache lock poisoned"))?;
         if let Some(&n) = cache.get(k) {
             return Ok(n);
         }
         let n = self
             .func(k)?
-            .occupancy_max_active_blocks_per_multiprocessor(threads, smem, None)
+            .occupancy_max_active_blocks_per_multiprocessor(256, smem, None)
             .map_err(|e| err(format!("{k}: occupancy: {e}")))?;
         if n == 0 {
             return Err(err(format!("{k}: no block fits a multiprocessor")));
@@ -693,8 +692,8 @@ impl Cuda {
     /// The kernel: [`chain_kernel`] for `qkv` (the next layer's q|k|v as a fourth phase) at the
     /// ring depth of the moment.
     fn launch_chain<P: DeviceRepr + Copy>(&self, qkv: bool, widest: usize, p: P) -> Result<()> {
-        let (k, threads, smem) = chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed));
-        let (full, sms) = (self.chain_grid(k, threads, smem)? as usize, self.info.sms.max(1));
+        let (k, smem) = chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed));
+        let (full, sms) = (self.chain_grid(k, smem)? as usize, self.info.sms.max(1));
         let grid = if self.switch(Switch::GemvBalance) && full.is_multiple_of(sms) {
             self.balanced_grid(widest, (full / sms) as u32)
         } else {
@@ -708,12 +707,12 @@ impl Cuda {
         let attrs = if self.info.sm90a && self.switch(Switch::Pdl) { &all[..] } else { &all[1..] };
         let coop = self.chain_coop.load(Ordering::Relaxed);
         let without_coop = &attrs[..attrs.len() - 1];
-        let r = self.launch_with(k, (grid, 1, 1), threads, smem, p, if coop == 2 { without_coop } else { attrs });
+        let r = self.launch_with(k, (grid, 1, 1), 256, smem, p, if coop == 2 { without_coop } else { attrs });
         match r {
             Err(e) if coop == 0 && !self.capturing.load(Ordering::Acquire) => {
                 debug!(error = %e, "the decode chain launches without the cooperative attribute");
                 self.chain_coop.store(2, Ordering::Relaxed);
-                self.launch_with(k, (grid, 1, 1), threads, smem, p, without_coop)
+                self.launch_with(k, (grid, 1, 1), 256, smem, p, without_coop)
             }
             Ok(()) => {
                 if coop == 0 {
@@ -1383,8 +1382,7 @@ impl Cuda {
             (1, true, false) => "gemv3_r1_rn",
             (_, true, _) => "gemv3_r8_rn",
         };
-        let grid =
-            if p.balanced != 0 { self.balanced_grid(blocks, self.resident_per_sm(name, 256, 0)?) } else { blocks };
+        let grid = if p.balanced != 0 { self.balanced_grid(blocks, self.resident_per_sm(name, 0)?) } else { blocks };
         self.launch_early(name, (u32::try_from(grid).map_err(|_| err("gemv3: grid too large"))?, 1, 1), 256, p)
     }
 
