@@ -178,6 +178,9 @@ pub struct Cuda {
     /// everything on one stream). Run 13 (H100, three machines) timed the 7B prefill graph at
     /// 12.28–12.95 ms on 2 against 12.35–13.03 ms on 3, 2 ahead each time by 0.03–0.10 ms.
     streams: AtomicUsize,
+    /// Decode attention blocks (heads × key splits) per multiprocessor that the split count aims
+    /// for (`VLA_ATTN_DECODE_FILL`, 1–8, default [`ATTN_DECODE_FILL`]).
+    attn_decode_fill: usize,
     /// The chain's grid barrier (arrivals, generation), one per stream.
     chain_bar: CudaSlice<u32>,
     /// The chain's grid when a test sets one ([`Cuda::set_chain_grid`]; 0: every block the GPU
@@ -297,6 +300,10 @@ pub const CHAIN_PREFETCH_BYTES: usize = 512;
 /// Bytes of each o row the chain pulls into L2 while the attention before it runs, by default.
 /// Run 13 (H100): no gain over none on the 7B step (5.115 ms both), 4096 and 16384 B slower.
 pub const CHAIN_PREFETCH_O_BYTES: usize = 1024;
+
+/// Decode attention blocks per multiprocessor the key splits aim for, by default: 2 (a width-70 %
+/// layer's 10 heads then take 26 splits of 11 keys at 281 keys).
+pub const ATTN_DECODE_FILL: usize = 2;
 
 /// The streamed decode chain's depth by default (0: the L2-prefetching chain).
 pub const CHAIN_RING_DEPTH: usize = 0;
@@ -435,6 +442,11 @@ impl Cuda {
             streams: AtomicUsize::new(
                 std::env::var("VLA_STREAMS").ok().and_then(|v| v.parse().ok()).unwrap_or(2usize).clamp(1, 3),
             ),
+            attn_decode_fill: std::env::var("VLA_ATTN_DECODE_FILL")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(ATTN_DECODE_FILL)
+                .clamp(1, 8),
             chain_prefetch: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH", CHAIN_PREFETCH_BYTES)),
             chain_prefetch_o: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH_O", CHAIN_PREFETCH_O_BYTES)),
             chain_ring: AtomicUsize::new(ring_depth(
@@ -2322,10 +2334,11 @@ impl Backend for Cuda {
             // The block kernel keeps its chunk's scores and q in dynamic shared memory, next to a
             // static 32-float reduction buffer, within the default 48 KB.
             let max_chunk = if warp_kernel.is_some() { usize::MAX } else { (48 * 1024 - 128) / 4 - hd };
-            // Enough blocks to fill the GPU twice, at most 64 splits, and about 64 keys per block
-            // for the warp kernel (16 per warp), 16 for the block kernel (short dependency chains).
+            // Enough blocks to fill the GPU `attn_decode_fill` times, at most 64 splits, and about
+            // 64 keys per block for the warp kernel (16 per warp), 16 for the block kernel (short
+            // dependency chains).
             let keys = if warp_kernel.is_some() { 64 } else { 16 };
-            let want = (2 * self.info.sms).div_ceil(s.num_heads).max(1);
+            let want = (self.attn_decode_fill * self.info.sms).div_ceil(s.num_heads).max(1);
             let mut splits = want.max(vis.div_ceil(keys)).min(64).min(vis).max(1);
             splits = splits.max(vis.div_ceil(max_chunk));
             let chunk = vis.div_ceil(splits);
