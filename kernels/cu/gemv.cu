@@ -425,6 +425,10 @@ extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_r1(const __g
 // pair). A lane reads its chunks in the order gemv_body reads them, so the sums, and the bits, are
 // the chain's. A lane reads only the slots it filled, so waiting on its own copies
 // (cp.async.wait_group) orders everything: no barrier inside a warp or block.
+// Off by default (VLA_CHAIN_RING): run 15 (H100) timed it slower than gemv_chain_r1 on every row.
+// With one or two blocks a multiprocessor it has too few warps to issue its ~200 instructions per
+// 2-KB piece at the memory's rate (1.66 TB/s at depth 8); a consumer on tensor cores would need
+// far fewer.
 constexpr int RING_PIECE_BYTES = 2048;  // one slot of a warp: 4 chunks × 32 lanes × 16 bytes
 
 // The weight rows of task t of phase ph (0: o, 1: gate|up, 2: down, 3: the next q|k|v) and their
