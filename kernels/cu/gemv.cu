@@ -592,16 +592,14 @@ VLA_DEVICE void gemv_ring_body(const ChainParams& p, const Gemv3Params* qkv) {
 // Shared memory: 8 warps × D slots of 2 KB (D = 4: 64 KB, two blocks a multiprocessor; D = 8:
 // 128 KB, one). Layout: [warp][slot][chunk u][lane] × 16 bytes, so a warp's 16-byte reads of one
 // chunk are conflict-free.
-#define VLA_GEMV_RING(D, MINB)                                                                         \
-    extern "C" __global__ void __launch_bounds__(256, MINB) gemv_ring_r1_d##D(ChainParams p) {         \
-        gemv_ring_body<D, false>(p, nullptr);                                                          \
-    }                                                                                                  \
-    extern "C" __global__ void __launch_bounds__(256, MINB) gemv_ring_qkv_r1_d##D(                     \
-        const __grid_constant__ ChainQkvParams p) {                                                    \
-        gemv_ring_body<D, true>(p.c, &p.qkv);                                                          \
-    }
-VLA_GEMV_RING(4, 2)
-VLA_GEMV_RING(8, 1)
+extern "C" __global__ void __launch_bounds__(256, 2) gemv_ring_r1_d4(ChainParams p) { gemv_ring_body<4, false>(p, nullptr); }
+extern "C" __global__ void __launch_bounds__(256, 2) gemv_ring_qkv_r1_d4(const __grid_constant__ ChainQkvParams p) {
+    gemv_ring_body<4, true>(p.c, &p.qkv);
+}
+extern "C" __global__ void __launch_bounds__(256, 1) gemv_ring_r1_d8(ChainParams p) { gemv_ring_body<8, false>(p, nullptr); }
+extern "C" __global__ void __launch_bounds__(256, 1) gemv_ring_qkv_r1_d8(const __grid_constant__ ChainQkvParams p) {
+    gemv_ring_body<8, true>(p.c, &p.qkv);
+}
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(Gemv3Params) == 328, "Gemv3Params layout");
