@@ -311,15 +311,20 @@ pub const CHAIN_RING_DEPTH: usize = 0;
 /// The streamed chain's depths (pieces in flight per warp) that have kernels.
 pub const CHAIN_RING_DEPTHS: [usize; 2] = [4, 8];
 
-/// A requested ring depth -> one that has kernels: 0 (off), or the deepest of
-/// [`CHAIN_RING_DEPTHS`] not above it (4 for 1–7).
+/// A requested ring depth -> one that has kernels ([`CHAIN_RING_DEPTHS`]): 0 (off), 4 for 1–7, else 8.
 fn ring_depth(d: usize) -> usize {
-    CHAIN_RING_DEPTHS.iter().rev().find(|&&k| k <= d).copied().unwrap_or(if d > 0 { CHAIN_RING_DEPTHS[0] } else { 0 })
+    match d {
+        0 => 0,
+        1..=7 => 4,
+        _ => 8,
+    }
 }
 
 /// The decode chain's kernel (`qkv`: with the next layer's q|k|v) and its dynamic shared memory
-/// for ring depth `depth` (0: the L2-prefetching chain): 8 warps × depth × 2 KB.
+/// for ring depth `depth` ([`ring_depth`] first; 0: the L2-prefetching chain): 8 warps × depth ×
+/// 2 KB.
 pub(super) fn chain_kernel(qkv: bool, depth: usize) -> (&'static str, usize) {
+    let depth = ring_depth(depth);
     let k = match (qkv, depth) {
         (false, 0) => "gemv_chain_r1",
         (true, 0) => "gemv_chain_qkv_r1",
@@ -2574,5 +2579,23 @@ impl Backend for Cuda {
         }
         g.push((key, Graph(graph)));
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_ring_depth_gets_the_kernel_its_shared_memory_is_sized_for() {
+        assert_eq!(chain_kernel(false, 0), ("gemv_chain_r1", 0));
+        for d in 1..=12 {
+            for qkv in [false, true] {
+                let (k, smem) = chain_kernel(qkv, d);
+                let depth = ring_depth(d);
+                assert!(CHAIN_RING_DEPTHS.contains(&depth), "{d} -> {depth}");
+                assert!(k.ends_with(&format!("_d{depth}")) && smem == 8 * depth * 2048, "{d}: {k} {smem}");
+            }
+        }
     }
 }
