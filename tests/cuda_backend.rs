@@ -1107,40 +1107,63 @@ fn decode_chain<B: Backend>(
     }
 }
 
-/// Programmatic dependent launch (`Switch::Pdl`, Hopper) changes only when a kernel may start, never
-/// what it computes: three decode steps through three layers give the same bits with it off and
-/// on, eagerly and recorded as a graph, and match the CPU. A kernel that read its predecessor's
-/// output before `pdl_wait` would read stale values and break the bit equality.
-#[test]
-fn pdl_decode_chain_matches_plain_and_cpu() {
-    gpu();
-    let g = Cuda::new(0).unwrap();
-    let mut rng = Rng::new(36);
-    let (d, heads, kvh, hd, f, rows) = CHAIN;
-    let (pos0, steps) = (37, 3);
-    let shapes = [(heads * hd, d), (kvh * hd, d), (kvh * hd, d), (d, heads * hd), (f, d), (f, d), (d, f)];
-    let seed: Vec<_> = (0..3)
-        .map(|_| {
-            let ms: Vec<Vec<f32>> = shapes.iter().map(|&(r, c)| rng.vec_bf16(r * c, 1.0 / (c as f32).sqrt())).collect();
-            (rng.vec(d, 1.0), rng.vec(d, 1.0), ms, rng.vec(rows * kvh * hd, 1.0), rng.vec(rows * kvh * hd, 1.0))
-        })
-        .collect();
-    let h0: Vec<f32> = rng.vec(d, 2.0).iter().map(|v| v + 0.25).collect();
-    let widths = [d, heads * hd, heads * hd, f];
+/// The chain tests' case: three layers of random weights and cache rows, a starting h, and the
+/// CPU's h and KV cache after the decode steps.
+struct ChainCase {
+    seed: Vec<ChainSeed>,
+    h0: Vec<f32>,
+    cpu: (Vec<f32>, Vec<f32>),
+}
 
-    let cpu = Cpu;
-    let mut cl = chain_layers(&cpu, &seed);
-    let mut ch = h0.clone();
-    let mut cs = widths.map(|w| vec![0.0f32; w]);
-    decode_chain(&cpu, &mut cl, &mut ch, &mut cs, pos0, steps, false);
+/// (first position, decode steps) of the chain tests.
+const CHAIN_STEPS: (usize, usize) = (37, 3);
 
-    let mut gl = chain_layers(&g, &seed);
-    let mut gh = upload(&g, &h0);
-    let mut gs = widths.map(|w| poisoned(&g, w));
-    let run = |g: &Cuda, gl: &mut Vec<ChainLayer<Cuda>>, gh: &mut CudaBuf, gs: &mut [CudaBuf; 4], go: &mut ChainRun| {
-        // The same starting state every time: h and the cache rows the steps write.
-        g.write(gh, 0, &h0).unwrap();
-        for (l, (_, _, _, kc, vc)) in gl.iter_mut().zip(&seed) {
+impl ChainCase {
+    fn new(rng: &mut Rng) -> ChainCase {
+        let (d, heads, kvh, hd, f, rows) = CHAIN;
+        let (pos0, steps) = CHAIN_STEPS;
+        let shapes = [(heads * hd, d), (kvh * hd, d), (kvh * hd, d), (d, heads * hd), (f, d), (f, d), (d, f)];
+        let seed: Vec<_> = (0..3)
+            .map(|_| {
+                let ms: Vec<Vec<f32>> =
+                    shapes.iter().map(|&(r, c)| rng.vec_bf16(r * c, 1.0 / (c as f32).sqrt())).collect();
+                (rng.vec(d, 1.0), rng.vec(d, 1.0), ms, rng.vec(rows * kvh * hd, 1.0), rng.vec(rows * kvh * hd, 1.0))
+            })
+            .collect();
+        let h0: Vec<f32> = rng.vec(d, 2.0).iter().map(|v| v + 0.25).collect();
+        let cpu = Cpu;
+        let mut cl = chain_layers(&cpu, &seed);
+        let mut ch = h0.clone();
+        let mut cs = Self::widths().map(|w| vec![0.0f32; w]);
+        decode_chain(&cpu, &mut cl, &mut ch, &mut cs, pos0, steps, false);
+        let ckv: Vec<f32> = cl.iter().flat_map(|l| [l.kc.clone(), l.vc.clone()].concat()).collect();
+        ChainCase { seed, h0, cpu: (ch, ckv) }
+    }
+
+    /// The scratch rows `decode_chain` takes: input to q|k|v, q, attention output, MLP.
+    fn widths() -> [usize; 4] {
+        let (d, heads, _, hd, f, _) = CHAIN;
+        [d, heads * hd, heads * hd, f]
+    }
+
+    /// The layers, h and poisoned scratch on the GPU.
+    fn on_gpu(&self, g: &Cuda) -> (Vec<ChainLayer<Cuda>>, CudaBuf, [CudaBuf; 4]) {
+        (chain_layers(g, &self.seed), upload(g, &self.h0), Self::widths().map(|w| poisoned(g, w)))
+    }
+
+    /// Runs `go` from the same starting state (h and the cache rows the steps write) and reads
+    /// back h and every layer's cache.
+    fn run(
+        &self,
+        g: &Cuda,
+        gl: &mut Vec<ChainLayer<Cuda>>,
+        gh: &mut CudaBuf,
+        gs: &mut [CudaBuf; 4],
+        go: &mut ChainRun,
+    ) -> (Vec<f32>, Vec<f32>) {
+        let (d, _, kvh, hd, _, rows) = CHAIN;
+        g.write(gh, 0, &self.h0).unwrap();
+        for (l, (_, _, _, kc, vc)) in gl.iter_mut().zip(&self.seed) {
             g.write(&mut l.kc, 0, kc).unwrap();
             g.write(&mut l.vc, 0, vc).unwrap();
         }
@@ -1152,13 +1175,28 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
             })
             .collect();
         (g.read(gh, 0, d).unwrap(), kv)
+    }
+}
+
+/// Programmatic dependent launch (`Switch::Pdl`, Hopper) changes only when a kernel may start, never
+/// what it computes: three decode steps through three layers give the same bits with it off and
+/// on, eagerly and recorded as a graph, and match the CPU. A kernel that read its predecessor's
+/// output before `pdl_wait` would read stale values and break the bit equality.
+#[test]
+fn pdl_decode_chain_matches_plain_and_cpu() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let case = ChainCase::new(&mut Rng::new(36));
+    let (pos0, steps) = CHAIN_STEPS;
+    let (mut gl, mut gh, mut gs) = case.on_gpu(&g);
+    let run = |g: &Cuda, gl: &mut Vec<ChainLayer<Cuda>>, gh: &mut CudaBuf, gs: &mut [CudaBuf; 4], go: &mut ChainRun| {
+        case.run(g, gl, gh, gs, go)
     };
     g.set_switch(Switch::Pdl, false);
     g.set_switch(Switch::DecodeChain, false);
     let plain = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
-    assert_close(&plain.0, &ch, 1e-4, "decode chain, plain launches vs CPU");
-    let ckv: Vec<f32> = cl.iter().flat_map(|l| [l.kc.clone(), l.vc.clone()].concat()).collect();
-    assert_close(&plain.1, &ckv, 1e-4, "decode chain KV cache, plain launches vs CPU");
+    assert_close(&plain.0, &case.cpu.0, 1e-4, "decode chain, plain launches vs CPU");
+    assert_close(&plain.1, &case.cpu.1, 1e-4, "decode chain KV cache, plain launches vs CPU");
     // o, gate|up and down in one launch (`gemv_chain_r1`): the same bits as three, with the grid
     // the GPU holds and with 7 blocks, each then taking several tasks of every phase. And with the
     // next layer's norm + q|k|v + RoPE as a fourth phase (`gemv_chain_qkv_r1`), off
@@ -1226,6 +1264,84 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     }
     g.set_chain_ring(0);
     g.set_switch(Switch::ChainQkv, false);
+}
+
+/// The decode chain on tensor cores (`Switch::ChainMma`, `gemv_mma_*`): x rounded to bf16, so
+/// not the one-row chain's bits, but within bf16 rounding of the CPU's f32 steps, on the change
+/// in h (what the layers added) and on the KV cache. Within the path the bits do not depend on the
+/// ring depth, the grid (every block's share of each phase), programmatic launches or a graph;
+/// with the next layer's q|k|v in the chain they are its own too (that phase on tensor cores).
+#[test]
+fn mma_decode_chain_matches_cpu() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let case = ChainCase::new(&mut Rng::new(38));
+    let (pos0, steps) = CHAIN_STEPS;
+    let (mut gl, mut gh, mut gs) = case.on_gpu(&g);
+    let delta = |h: &[f32]| -> Vec<f32> { h.iter().zip(&case.h0).map(|(a, b)| a - b).collect() };
+    let cpu_delta = delta(&case.cpu.0);
+    g.set_switch(Switch::DecodeChain, true);
+    g.set_switch(Switch::Pdl, false);
+    g.set_switch(Switch::ChainMma, false);
+    let one_row =
+        case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
+    g.set_switch(Switch::ChainMma, true);
+    for qkv in [false, true] {
+        g.set_switch(Switch::ChainQkv, qkv);
+        let mut first: Option<(Vec<f32>, Vec<f32>)> = None;
+        for (ring, blocks, pdl, graph) in [
+            (0, 0, false, false),
+            (4, 0, false, false),
+            (0, 7, false, false),
+            (4, 7, false, false),
+            (0, 0, true, false),
+            (4, 0, true, true),
+        ] {
+            g.set_chain_ring(ring);
+            g.set_chain_grid(blocks);
+            g.set_switch(Switch::Pdl, pdl);
+            let how = format!("ring depth {ring} (0: 8), {blocks} blocks (0: occupancy), q|k|v in the chain: {qkv}, programmatic: {pdl}, graph: {graph}");
+            let key = 0x0e0e + ring as u64 + 16 * u64::from(qkv);
+            let got = case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
+                if graph {
+                    assert!(
+                        g.graph_begin(key).unwrap(),
+                        "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on"
+                    );
+                    decode_chain(&g, gl, gh, gs, pos0, steps, true);
+                    g.graph_end(key).unwrap();
+                    assert!(g.graph_replay(key).unwrap());
+                } else {
+                    decode_chain(&g, gl, gh, gs, pos0, steps, true);
+                }
+            });
+            match &first {
+                None => {
+                    assert_close(
+                        &delta(&got.0),
+                        &cpu_delta,
+                        6e-3,
+                        &format!("tensor-core chain, change in h vs CPU ({how})"),
+                    );
+                    assert_close(&got.1, &case.cpu.1, 6e-3, &format!("tensor-core chain, KV cache vs CPU ({how})"));
+                    assert_ne!(
+                        got.0, one_row.0,
+                        "the tensor-core chain gave the one-row chain's bits: did it run? ({how})"
+                    );
+                    first = Some(got);
+                }
+                Some(f) => {
+                    assert_bits(&got.0, &f.0, &format!("tensor-core chain h, {how}"));
+                    assert_bits(&got.1, &f.1, &format!("tensor-core chain KV cache, {how}"));
+                }
+            }
+        }
+    }
+    g.set_switch(Switch::ChainMma, false);
+    g.set_switch(Switch::ChainQkv, false);
+    g.set_switch(Switch::Pdl, true);
+    g.set_chain_ring(0);
+    g.set_chain_grid(0);
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -601,6 +601,261 @@ extern "C" __global__ void __launch_bounds__(256, 1) gemv_ring_qkv_r1_d8(const _
     gemv_ring_body<8, true>(p.c, &p.qkv);
 }
 
+// ---- The decode chain on tensor cores: the ring's weights consumed by mma.sync ----
+// The ring above streams the weights with few warps, but its FMA consumer issues ~200
+// instructions per 2-KB piece, more than 9 warps a multiprocessor can issue at the memory's rate
+// (run 15). Here a warp's task is 8 weight rows, the B operand of mma.m16n8k16 (n = the row), and
+// x, staged once per phase in shared memory as bf16, is the A operand broadcast to all 16 of its
+// rows; so a 16-byte chunk of a row feeds two MMAs, and a piece takes ~45 instructions. The sum
+// over k is the MMA's, in f32; x is rounded to bf16 as the prefill's products round their
+// activations, so the bits are not the f32-x chain's: its own CPU comparison checks it.
+// Fragments: lane (g, t) = (lane / 4, lane % 4) copies 16 bytes of row g at column 8t of each
+// 32-column step, which make b0 b1 of one MMA (columns 8t .. 8t+3) and of the next (8t+4 .. 8t+7),
+// and reads x at the same columns for a0..a3 (rows g and g + 8 alike). The MMA sums over k in any
+// order, so that permutation of k (logical 2t, 2t+1, 2t+8, 2t+9 -> 8t .. 8t+3) is the same in A and
+// B, and C's column 2t, 2t+1 (in every row) are rows 2t, 2t+1 of the task.
+// Tasks: 8 rows (o, down, v); 4 channels of gate|up (rows gate c, up c interleaved, so that lane t
+// gets c's gate and up); 4 RoPE pairs (rows n, n + hd/2). Always in the balanced order, since a
+// phase has a quarter of the tasks of the one-row chain (consecutive, they would fill a quarter of
+// the blocks).
+constexpr int MMA_PIECE_K = 128;      // columns of a piece: 8 rows × 128 × 2 bytes = 2 KB
+constexpr int MMA_XS_MAX_K = 16384;   // x staged as bf16: 32 KB after the ring (the host checks K)
+
+// Kinds of task: 0 eight rows, 1 four gate|up channels, 2 four RoPE pairs.
+VLA_DEVICE int mma_ntasks(const GemvParams& m, int kind) {
+    return kind == 0 ? (m.N + 7) >> 3 : kind == 1 ? (m.N + 3) >> 2 : ((m.N >> 1) + 3) >> 2;
+}
+
+struct MmaTask {
+    const GemvParams* m;
+    int kind, tt;  // the kind and the task within matrix m
+};
+
+// Task t of phase ph (0: o, 1: gate|up, 2: down, 3: the next q|k|v); false past the last one.
+VLA_DEVICE bool mma_task(const ChainParams& p, const Gemv3Params* qkv, int ph, int t, MmaTask& r) {
+    if (ph < 3) {
+        r = MmaTask{&p.m[ph], ph == 1 ? 1 : 0, t};
+        return t < mma_ntasks(p.m[ph], r.kind);
+    }
+#pragma unroll
+    for (int i = 0; i < 3; ++i) {
+        const int kind = ((qkv->rope >> i) & 1) ? 2 : 0, n = mma_ntasks(qkv->m[i], kind);
+        if (t < n) {
+            r = MmaTask{&qkv->m[i], kind, t};
+            return true;
+        }
+        t -= n;
+    }
+    return false;
+}
+
+// Weight row j (0..7) of a task, or null past the matrix's rows (then its copies zero-fill).
+VLA_DEVICE const bf16_t* mma_row(const MmaTask& k, int j, int hd) {
+    const GemvParams& m = *k.m;
+    if (k.kind == 0) {
+        const int n = 8 * k.tt + j;
+        return n < m.N ? m.W + (size_t)n * m.ldw : nullptr;
+    }
+    const int c = 4 * k.tt + (j >> 1);
+    if (k.kind == 1) return c < m.N ? ((j & 1) ? m.W2 : m.W) + (size_t)c * m.ldw : nullptr;
+    const int half = hd >> 1;
+    if (c >= (m.N >> 1)) return nullptr;
+    return m.W + (size_t)((c / half) * hd + c % half + (j & 1) * half) * m.ldw;
+}
+
+// A lane's ring (as Ring, for 8-row tasks): the consumer's next slot; the producer's cursor
+// (phase, task, piece), the lane's row in that task (null: zeros) and a valid address to name
+// when it copies nothing.
+struct MmaRing {
+    u32 base;
+    int slot;
+    int ph, t, pc, np, K;
+    const bf16_t *w, *any;
+    int t0, stride, nph, hd;
+};
+
+VLA_DEVICE void mma_seek(MmaRing& r, const ChainParams& p, const Gemv3Params* qkv) {
+    while (r.ph < r.nph) {
+        MmaTask tk;
+        if (!mma_task(p, qkv, r.ph, r.t, tk)) {
+            ++r.ph;
+            r.t = r.t0;
+            continue;
+        }
+        r.K = tk.m->K;
+        r.np = (r.K + MMA_PIECE_K - 1) / MMA_PIECE_K;
+        r.w = mma_row(tk, (threadIdx.x & 31) >> 2, r.hd);
+        r.any = tk.m->W;
+        if (r.np > 0) return;
+        r.t += r.stride;
+    }
+}
+
+// Copies the producer's next piece into `slot` as one commit group: per 32-column step u, 16
+// bytes of the lane's row at column 8t, zeros past K (where x is zero too, but stale slots could
+// hold anything).
+VLA_DEVICE void mma_issue(MmaRing& r, const ChainParams& p, const Gemv3Params* qkv, int slot) {
+    if (r.ph < r.nph) {
+        const u32 dst = r.base + slot * RING_PIECE_BYTES;
+#pragma unroll
+        for (int u = 0; u < 4; ++u) {
+            const int k = r.pc * MMA_PIECE_K + u * 32 + (threadIdx.x & 3) * 8;
+            const int bytes = r.w && k < r.K ? min(16, 2 * (r.K - k)) : 0;
+            cp_async16_u32(dst + u * 512, bytes ? r.w + k : r.any, bytes);
+        }
+        if (++r.pc == r.np) {
+            r.pc = 0;
+            r.t += r.stride;
+            mma_seek(r, p, qkv);
+        }
+    }
+    cp_async_commit();
+}
+
+// A phase's x into shared memory as bf16 (NORM: x ⊙ nw), zeros from K to the next piece boundary;
+// returns NORM's 1 / rms(x) (else 1). Every thread of the block calls it; x is read coherently
+// (other blocks wrote it before the barrier).
+template <bool NORM>
+VLA_DEVICE float mma_stage_x(const GemvParams& m, u32* xs, float* red) {
+    const int K = m.K, kp = (K + MMA_PIECE_K - 1) / MMA_PIECE_K * MMA_PIECE_K;
+    const bool vec = ((size_t)m.X & 15) == 0 && (!NORM || ((size_t)m.NW & 15) == 0);
+    float sq = 0.0f;
+#pragma unroll 4
+    for (int k = 4 * threadIdx.x; k < kp; k += 4 * blockDim.x) {
+        float v[4], g[4] = {1.0f, 1.0f, 1.0f, 1.0f};
+        if (vec && k + 3 < K) {
+            const float4 a = *reinterpret_cast<const float4*>(m.X + k);
+            v[0] = a.x; v[1] = a.y; v[2] = a.z; v[3] = a.w;
+            if (NORM) {
+                const float4 b = *reinterpret_cast<const float4*>(m.NW + k);
+                g[0] = b.x; g[1] = b.y; g[2] = b.z; g[3] = b.w;
+            }
+        } else {
+#pragma unroll
+            for (int e = 0; e < 4; ++e) {
+                v[e] = k + e < K ? m.X[k + e] : 0.0f;
+                if (NORM) g[e] = k + e < K ? m.NW[k + e] : 0.0f;
+            }
+        }
+        if (NORM) {
+#pragma unroll
+            for (int e = 0; e < 4; ++e) {
+                sq = fmaf(v[e], v[e], sq);
+                v[e] *= g[e];
+            }
+        }
+        xs[k >> 1] = pack_bf16x2(v[0], v[1]);
+        xs[(k >> 1) + 1] = pack_bf16x2(v[2], v[3]);
+    }
+    const float inv = NORM ? 1.0f / sqrtf(block_sum(sq, red) / (float)K + m.eps) : 1.0f;
+    __syncthreads();
+    return inv;
+}
+
+// One task from the ring: two chains of MMAs (even and odd k of each chunk), then lanes 0..3
+// store rows 2t and 2t + 1 through the task's epilogue (NORM's 1 / rms applied first, as the
+// one-row chain applies it).
+template <int D>
+VLA_DEVICE void mma_run(MmaRing& r, const ChainParams& cp, const Gemv3Params* qkv, const MmaTask& tk, u32 xs,
+                        float inv, const RopeArgs& ra) {
+    const int lane = threadIdx.x & 31;
+    const GemvParams& p = *tk.m;
+    float c0[4] = {0.0f, 0.0f, 0.0f, 0.0f}, c1[4] = {0.0f, 0.0f, 0.0f, 0.0f};
+    const int np = (p.K + MMA_PIECE_K - 1) / MMA_PIECE_K;
+    const u32 xl = xs + (lane & 3) * 16;
+    __syncwarp();  // the MMAs need the whole warp: the last task's epilogue ran on 4 lanes
+    for (int pc = 0; pc < np; ++pc) {
+        asm volatile("cp.async.wait_group %0;\n" ::"n"(D - 1) : "memory");
+        const u32 src = r.base + r.slot * RING_PIECE_BYTES;
+#pragma unroll
+        for (int u = 0; u < 4; ++u) {
+            const uint4 w = lds16(src + u * 512);
+            const uint4 x = lds16(xl + 2 * (pc * MMA_PIECE_K + u * 32));
+            const u32 a0[4] = {x.x, x.x, x.y, x.y}, a1[4] = {x.z, x.z, x.w, x.w};
+            mma_bf16_16816(c0, a0, w.x, w.y);
+            mma_bf16_16816(c1, a1, w.z, w.w);
+        }
+        mma_issue(r, cp, qkv, r.slot);
+        r.slot = r.slot + 1 == D ? 0 : r.slot + 1;
+    }
+    if (lane >= 4) return;
+    const float s0 = (c0[0] + c1[0]) * inv, s1 = (c0[1] + c1[1]) * inv;
+    if (tk.kind == 0) {
+        const int n = 8 * tk.tt + 2 * lane;
+        if (n < p.N) store_out(p.ep, p.Y + n, apply_epilogue(p.ep, s0, n));
+        if (n + 1 < p.N) store_out(p.ep, p.Y + n + 1, apply_epilogue(p.ep, s1, n + 1));
+        return;
+    }
+    const int c = 4 * tk.tt + lane;
+    if (tk.kind == 1) {
+        if (c < p.N) p.Y[c] = silu(s0) * s1;
+        return;
+    }
+    const int half = ra.hd >> 1;
+    if (c >= (p.N >> 1)) return;
+    const int n = (c / half) * ra.hd + c % half;
+    // Rounded as `rope` and gemv_finish rotate.
+    const float2 cs = ra.cs[(size_t)ra.pos0 * half + c % half];
+    p.Y[n] = __fsub_rn(__fmul_rn(s0, cs.x), __fmul_rn(s1, cs.y));
+    p.Y[n + half] = __fadd_rn(__fmul_rn(s1, cs.x), __fmul_rn(s0, cs.y));
+}
+
+template <int D, bool QKV>
+VLA_DEVICE void gemv_mma_body(const ChainParams& p, const Gemv3Params* qkv) {
+    extern __shared__ __align__(16) unsigned char ring_smem[];
+    __shared__ float red[32];
+    u32* xsp = reinterpret_cast<u32*>(ring_smem + 8 * D * RING_PIECE_BYTES);
+    const u32 xs = smem_u32(xsp);
+    MmaRing r;
+    r.t0 = gemv_task0(true);
+    r.stride = 8 * gridDim.x;
+    r.nph = QKV ? 4 : 3;
+    r.hd = QKV ? qkv->hd : 0;
+    r.base = smem_u32(ring_smem) + (threadIdx.x >> 5) * D * RING_PIECE_BYTES + (threadIdx.x & 31) * 16;
+    r.slot = 0;
+    r.ph = 0;
+    r.t = r.t0;
+    r.pc = 0;
+    mma_seek(r, p, qkv);
+    pdl_trigger();
+#pragma unroll
+    for (int s = 0; s < D; ++s) mma_issue(r, p, qkv, s);
+    const RopeArgs none{nullptr, 0, 0};
+    pdl_wait();  // the attention output comes from the kernel before
+    float inv = mma_stage_x<false>(p.m[0], xsp, red);
+    gemv_tasks(t, mma_ntasks(p.m[0], 0), true) mma_run<D>(r, p, qkv, MmaTask{&p.m[0], 0, t}, xs, inv, none);
+    grid_barrier(p.bar);
+    inv = mma_stage_x<true>(p.m[1], xsp, red);
+    gemv_tasks(t, mma_ntasks(p.m[1], 1), true) mma_run<D>(r, p, qkv, MmaTask{&p.m[1], 1, t}, xs, inv, none);
+    grid_barrier(p.bar);
+    inv = mma_stage_x<false>(p.m[2], xsp, red);
+    gemv_tasks(t, mma_ntasks(p.m[2], 0), true) mma_run<D>(r, p, qkv, MmaTask{&p.m[2], 0, t}, xs, inv, none);
+    if constexpr (QKV) {
+        grid_barrier(p.bar);
+        // One x for the three (the same h, the same norm).
+        inv = mma_stage_x<true>(qkv->m[0], xsp, red);
+        const RopeArgs ra{qkv->cs, qkv->hd, qkv->pos0};
+        const int n = mma_ntasks(qkv->m[0], qkv->rope & 1 ? 2 : 0) + mma_ntasks(qkv->m[1], qkv->rope & 2 ? 2 : 0) +
+                      mma_ntasks(qkv->m[2], qkv->rope & 4 ? 2 : 0);
+        gemv_tasks(t, n, true) {
+            MmaTask tk;
+            if (mma_task(p, qkv, 3, t, tk)) mma_run<D>(r, p, qkv, tk, xs, inv, ra);
+        }
+    }
+    cp_async_wait<0>();
+}
+
+// Shared memory: the ring (8 warps × D × 2 KB), then x (32 KB): D = 4 is 96 KB (two blocks a
+// multiprocessor), D = 8 160 KB (one).
+extern "C" __global__ void __launch_bounds__(256, 2) gemv_mma_r1_d4(ChainParams p) { gemv_mma_body<4, false>(p, nullptr); }
+extern "C" __global__ void __launch_bounds__(256, 2) gemv_mma_qkv_r1_d4(const __grid_constant__ ChainQkvParams p) {
+    gemv_mma_body<4, true>(p.c, &p.qkv);
+}
+extern "C" __global__ void __launch_bounds__(256, 1) gemv_mma_r1_d8(ChainParams p) { gemv_mma_body<8, false>(p, nullptr); }
+extern "C" __global__ void __launch_bounds__(256, 1) gemv_mma_qkv_r1_d8(const __grid_constant__ ChainQkvParams p) {
+    gemv_mma_body<8, true>(p.c, &p.qkv);
+}
+
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(Gemv3Params) == 328, "Gemv3Params layout");
 static_assert(sizeof(GemvParams) == 96, "GemvParams layout");

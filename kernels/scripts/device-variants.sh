@@ -5,7 +5,9 @@
 # test failed. A variant is a comma list of NAME=value (`-` for the defaults); results in
 # $OUT/summary.txt (+ t3-<n>.json, n = the variant's place in the list, from 1).
 #   VARIANTS="- VLA_CHAIN_RING=8 VLA_CHAIN_RING=8,VLA_CHAIN_QKV=1" LIMIT=400 bash .device-bin/variants.sh
-# TIMING=0 leaves the 7B timings out (table3 only).
+# TIMING=0 leaves the 7B timings out (table3 only). VARIANT_TESTS="test_a test_b" runs those GPU
+# tests again under each variant's knobs first (e.g. the golden policies under a path that changes
+# bits); their lines go to the summary, the whole log to $OUT/vtests-<n>.log.
 T0=$(date +%s); left() { echo $(( ${LIMIT:-400} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
@@ -29,6 +31,10 @@ for v in ${VARIANTS:--}; do
   [ $CHAIN_OK = 0 ] && [[ ",$v," != *",VLA_DECODE_CHAIN=0,"* ]] && { echo "== variant $n: $v left out (the chain's test failed)" >> $S; continue; }
   [ $(left) -lt 40 ] && break
   echo "== variant $n: $v (left $(left))" >> $S
+  if [ -n "${VARIANT_TESTS:-}" ] && [ "$v" != - ]; then
+    env "${knobs[@]}" timeout 120 $B/cuda_backend --test-threads=1 --nocapture --exact $VARIANT_TESTS > $OUT/vtests-$n.log 2>&1; echo "variant tests rc $?" >> $S
+    grep -E "^test |test result|panicked|rel err|gpu tokens" $OUT/vtests-$n.log | head -40 >> $S
+  fi
   if [ "${TIMING:-1}" = 1 ]; then
     env "${knobs[@]}" VLA_TIMING_DECODE_ONLY=1 timeout 90 $B/cuda_backend --ignored --nocapture openvla7b > $W/timing$n.log 2>&1; echo "timing rc $?" >> $S
     grep -E "decode|GEMV|layer parts" $W/timing$n.log >> $S

@@ -78,7 +78,9 @@ fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
     v.extend(super::ATTN_TC.iter().map(|&(_, two, dp)| (two, 2 * super::attn_tc_smem(dp))));
     v.push(("attn_decode", 48 * 1024));
     for qkv in [false, true] {
-        v.extend(super::CHAIN_RING_DEPTHS.iter().map(|&d| super::chain_kernel(qkv, d)));
+        for mma in [false, true] {
+            v.extend(super::CHAIN_RING_DEPTHS.iter().map(|&d| super::chain_kernel(qkv, d, mma)));
+        }
     }
     v
 }

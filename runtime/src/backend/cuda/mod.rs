@@ -320,20 +320,34 @@ fn ring_depth(d: usize) -> usize {
     }
 }
 
+/// Bytes of x the tensor-core chain stages after its ring (`MMA_XS_MAX_K` bf16 in `gemv.cu`).
+const CHAIN_MMA_X_BYTES: usize = 32 * 1024;
+
+/// The widest input (K) the tensor-core chain stages in shared memory; wider layers take the
+/// one-row chain.
+pub const CHAIN_MMA_MAX_K: usize = CHAIN_MMA_X_BYTES / 2;
+
 /// The decode chain's kernel (`qkv`: with the next layer's q|k|v) and its dynamic shared memory
 /// for ring depth `depth` ([`ring_depth`] first; 0: the L2-prefetching chain): 8 warps × depth ×
-/// 2 KB.
-pub(super) fn chain_kernel(qkv: bool, depth: usize) -> (&'static str, usize) {
-    let depth = ring_depth(depth);
-    let k = match (qkv, depth) {
-        (false, 0) => "gemv_chain_r1",
-        (true, 0) => "gemv_chain_qkv_r1",
-        (false, 4) => "gemv_ring_r1_d4",
-        (true, 4) => "gemv_ring_qkv_r1_d4",
-        (false, _) => "gemv_ring_r1_d8",
-        (true, _) => "gemv_ring_qkv_r1_d8",
+/// 2 KB. With `mma` (tensor cores, `gemv_mma_*`), the ring at `depth` (8 for 0) plus x's 32 KB.
+pub(super) fn chain_kernel(qkv: bool, depth: usize, mma: bool) -> (&'static str, usize) {
+    let depth = match (ring_depth(depth), mma) {
+        (0, true) => 8,
+        (d, _) => d,
     };
-    (k, 8 * depth * 2048)
+    let k = match (mma, qkv, depth) {
+        (false, false, 0) => "gemv_chain_r1",
+        (false, true, 0) => "gemv_chain_qkv_r1",
+        (false, false, 4) => "gemv_ring_r1_d4",
+        (false, true, 4) => "gemv_ring_qkv_r1_d4",
+        (false, false, _) => "gemv_ring_r1_d8",
+        (false, true, _) => "gemv_ring_qkv_r1_d8",
+        (true, false, 4) => "gemv_mma_r1_d4",
+        (true, true, 4) => "gemv_mma_qkv_r1_d4",
+        (true, false, _) => "gemv_mma_r1_d8",
+        (true, true, _) => "gemv_mma_qkv_r1_d8",
+    };
+    (k, 8 * depth * 2048 + if mma { CHAIN_MMA_X_BYTES } else { 0 })
 }
 
 /// Bytes of each row the decode chain prefetches -> 128-byte lines (0: no prefetch).
@@ -707,11 +721,19 @@ impl Cuda {
     /// The grid: [`Self::chain_grid`], or fewer blocks where the widest phase has fewer 8-warp blocks
     /// (in the balanced task order: the fewest whole blocks per multiprocessor that hold them).
     /// The kernel: [`chain_kernel`] for `qkv` (the next layer's q|k|v as a fourth phase) at the
-    /// ring depth of the moment.
-    fn launch_chain<P: DeviceRepr + Copy>(&self, qkv: bool, widest: usize, p: P) -> Result<()> {
-        let (k, smem) = chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed));
+    /// ring depth of the moment, on tensor cores with `Switch::ChainMma` where every input is at
+    /// most [`CHAIN_MMA_MAX_K`] wide (`kmax`). Those take 4 or 8 rows a warp and always the
+    /// balanced order, so their grid is the balanced one for a quarter of `widest`.
+    fn launch_chain<P: DeviceRepr + Copy>(&self, qkv: bool, widest: usize, kmax: usize, p: P) -> Result<()> {
+        let mma = self.switch(Switch::ChainMma) && kmax <= CHAIN_MMA_MAX_K;
+        let (k, smem) = chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed), mma);
         let (full, sms) = (self.chain_grid(k, smem)? as usize, self.info.sms.max(1));
-        let grid = if self.switch(Switch::GemvBalance) && full.is_multiple_of(sms) {
+        let forced = self.chain_grid.load(Ordering::Relaxed) > 0;
+        let grid = if mma && !forced && full.is_multiple_of(sms) {
+            self.balanced_grid(widest.div_ceil(4), (full / sms) as u32)
+        } else if mma {
+            full
+        } else if self.switch(Switch::GemvBalance) && full.is_multiple_of(sms) {
             self.balanced_grid(widest, (full / sms) as u32)
         } else {
             full.min(widest)
@@ -2110,7 +2132,7 @@ impl Backend for Cuda {
         h: &mut CudaBuf,
     ) -> Result<()> {
         match self.chain_params(attn, rows, (qw, dim, f), o, norm, [gate, up, down], mlp, h)? {
-            Some((p, widest)) => self.launch_chain(false, widest, p),
+            Some((p, widest)) => self.launch_chain(false, widest, qw.max(dim).max(f), p),
             None if rows > GEMV_MAX_ROWS && self.switch(Switch::MlpHandoff) => {
                 self.linear(
                     attn,
@@ -2153,7 +2175,7 @@ impl Backend for Cuda {
         let hp = ptr(&h.data, &self.stream);
         let qkv = self.gemv3_params(hp, Layout::rows(dim, 0), 1, ws, outs, Some(next_norm), Some(rope))?;
         let widest = widest.max(qkv.tasks.iter().map(|&t| t as usize).sum::<usize>().div_ceil(8));
-        self.launch_chain(true, widest, ChainQkvParams { c, qkv })
+        self.launch_chain(true, widest, qw.max(dim).max(f), ChainQkvParams { c, qkv })
     }
 
     fn gate_up_silu(&self, x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &mut CudaBuf) -> Result<()> {
@@ -2588,13 +2610,19 @@ mod tests {
 
     #[test]
     fn every_ring_depth_gets_the_kernel_its_shared_memory_is_sized_for() {
-        assert_eq!(chain_kernel(false, 0), ("gemv_chain_r1", 0));
+        assert_eq!(chain_kernel(false, 0, false), ("gemv_chain_r1", 0));
+        assert_eq!(chain_kernel(true, 0, true), ("gemv_mma_qkv_r1_d8", 8 * 8 * 2048 + CHAIN_MMA_X_BYTES));
         for d in 1..=12 {
             for qkv in [false, true] {
-                let (k, smem) = chain_kernel(qkv, d);
-                let depth = ring_depth(d);
-                assert!(CHAIN_RING_DEPTHS.contains(&depth), "{d} -> {depth}");
-                assert!(k.ends_with(&format!("_d{depth}")) && smem == 8 * depth * 2048, "{d}: {k} {smem}");
+                for mma in [false, true] {
+                    let (k, smem) = chain_kernel(qkv, d, mma);
+                    let depth = ring_depth(d);
+                    let x = if mma { CHAIN_MMA_X_BYTES } else { 0 };
+                    assert!(CHAIN_RING_DEPTHS.contains(&depth), "{d} -> {depth}");
+                    assert!(k.ends_with(&format!("_d{depth}")) && smem == 8 * depth * 2048 + x, "{d}: {k} {smem}");
+                    assert_eq!(k.contains("_mma_"), mma, "{k}");
+                    assert_eq!(k.contains("_qkv_"), qkv, "{k}");
+                }
             }
         }
     }

@@ -63,10 +63,14 @@ pub enum Switch {
     /// the tuning pass times it faster than three launches on the streams (`VLA_GEMM_GROUPED=0`:
     /// always three launches). A width-70 % layer's three products are 35 blocks each at 280 rows.
     GemmGrouped,
+    /// The decode chain on tensor cores (`gemv_mma_*`, `VLA_CHAIN_MMA=1`): its ring of weights
+    /// (at `VLA_CHAIN_RING`'s depth, 8 for 0) feeds `mma.sync`, with x rounded to bf16 as the
+    /// prefill's products round it, so its bits are not the one-row chain's.
+    ChainMma,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 13] = [
+    pub const ALL: [Switch; 14] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -80,6 +84,7 @@ impl Switch {
         Switch::AttnEarlyKv,
         Switch::MlpHandoff,
         Switch::GemmGrouped,
+        Switch::ChainMma,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -100,6 +105,7 @@ impl Switch {
             Switch::AttnEarlyKv => ("VLA_ATTN_EARLY_KV", true),
             Switch::MlpHandoff => ("VLA_MLP_HANDOFF", true),
             Switch::GemmGrouped => ("VLA_GEMM_GROUPED", true),
+            Switch::ChainMma => ("VLA_CHAIN_MMA", false),
         }
     }
 
