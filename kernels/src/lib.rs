@@ -83,6 +83,10 @@ pub const GEMV: Source = Source {
         "gemv_ring_qkv_r1_d4",
         "gemv_ring_r1_d8",
         "gemv_ring_qkv_r1_d8",
+        "gemv_mma_r1_d4",
+        "gemv_mma_qkv_r1_d4",
+        "gemv_mma_r1_d8",
+        "gemv_mma_qkv_r1_d8",
     ],
 };
 pub const ATTENTION: Source = Source {
