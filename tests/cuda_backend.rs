@@ -1269,8 +1269,9 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
 /// The decode chain on tensor cores (`Switch::ChainMma`, `gemv_mma_*`): x rounded to bf16, so
 /// not the one-row chain's bits, but within bf16 rounding of the CPU's f32 steps, on the change
 /// in h (what the layers added) and on the KV cache. Within the path the bits do not depend on the
-/// ring depth, the grid (every block's share of each phase), programmatic launches or a graph;
-/// with the next layer's q|k|v in the chain they are its own too (that phase on tensor cores).
+/// ring depth (4 and 8 with 8 warps a block, 16 with 4), the grid (every block's share of each
+/// phase), programmatic launches or a graph; with the next layer's q|k|v in the chain they are its
+/// own too (that phase on tensor cores).
 #[test]
 fn mma_decode_chain_matches_cpu() {
     gpu();
@@ -1294,8 +1295,11 @@ fn mma_decode_chain_matches_cpu() {
             (4, 0, false, false),
             (0, 7, false, false),
             (4, 7, false, false),
+            (16, 0, false, false),
+            (16, 7, false, false),
             (0, 0, true, false),
             (4, 0, true, true),
+            (16, 0, true, true),
         ] {
             g.set_chain_ring(ring);
             g.set_chain_grid(blocks);

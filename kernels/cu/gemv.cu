@@ -800,15 +800,15 @@ VLA_DEVICE void mma_run(MmaRing& r, const ChainParams& cp, const Gemv3Params* qk
     p.Y[n + half] = __fadd_rn(__fmul_rn(s1, cs.x), __fmul_rn(s0, cs.y));
 }
 
-template <int D, bool QKV>
+template <int NW, int D, bool QKV>
 VLA_DEVICE void gemv_mma_body(const ChainParams& p, const Gemv3Params* qkv) {
     extern __shared__ __align__(16) unsigned char ring_smem[];
     __shared__ float red[32];
-    u32* xsp = reinterpret_cast<u32*>(ring_smem + 8 * D * RING_PIECE_BYTES);
+    u32* xsp = reinterpret_cast<u32*>(ring_smem + NW * D * RING_PIECE_BYTES);
     const u32 xs = smem_u32(xsp);
     MmaRing r;
     r.t0 = gemv_task0(true);
-    r.stride = 8 * gridDim.x;
+    r.stride = NW * gridDim.x;
     r.nph = QKV ? 4 : 3;
     r.hd = QKV ? qkv->hd : 0;
     r.base = smem_u32(ring_smem) + (threadIdx.x >> 5) * D * RING_PIECE_BYTES + (threadIdx.x & 31) * 16;
@@ -823,13 +823,13 @@ VLA_DEVICE void gemv_mma_body(const ChainParams& p, const Gemv3Params* qkv) {
     const RopeArgs none{nullptr, 0, 0};
     pdl_wait();  // the attention output comes from the kernel before
     float inv = mma_stage_x<false>(p.m[0], xsp, red);
-    gemv_tasks(t, mma_ntasks(p.m[0], 0), true) mma_run<D>(r, p, qkv, MmaTask{&p.m[0], 0, t}, xs, inv, none);
+    for (int t = r.t0; t < mma_ntasks(p.m[0], 0); t += r.stride) mma_run<D>(r, p, qkv, MmaTask{&p.m[0], 0, t}, xs, inv, none);
     grid_barrier(p.bar);
     inv = mma_stage_x<true>(p.m[1], xsp, red);
-    gemv_tasks(t, mma_ntasks(p.m[1], 1), true) mma_run<D>(r, p, qkv, MmaTask{&p.m[1], 1, t}, xs, inv, none);
+    for (int t = r.t0; t < mma_ntasks(p.m[1], 1); t += r.stride) mma_run<D>(r, p, qkv, MmaTask{&p.m[1], 1, t}, xs, inv, none);
     grid_barrier(p.bar);
     inv = mma_stage_x<false>(p.m[2], xsp, red);
-    gemv_tasks(t, mma_ntasks(p.m[2], 0), true) mma_run<D>(r, p, qkv, MmaTask{&p.m[2], 0, t}, xs, inv, none);
+    for (int t = r.t0; t < mma_ntasks(p.m[2], 0); t += r.stride) mma_run<D>(r, p, qkv, MmaTask{&p.m[2], 0, t}, xs, inv, none);
     if constexpr (QKV) {
         grid_barrier(p.bar);
         // One x for the three (the same h, the same norm).
@@ -837,7 +837,7 @@ VLA_DEVICE void gemv_mma_body(const ChainParams& p, const Gemv3Params* qkv) {
         const RopeArgs ra{qkv->cs, qkv->hd, qkv->pos0};
         const int n = mma_ntasks(qkv->m[0], qkv->rope & 1 ? 2 : 0) + mma_ntasks(qkv->m[1], qkv->rope & 2 ? 2 : 0) +
                       mma_ntasks(qkv->m[2], qkv->rope & 4 ? 2 : 0);
-        gemv_tasks(t, n, true) {
+        for (int t = r.t0; t < n; t += r.stride) {
             MmaTask tk;
             if (mma_task(p, qkv, 3, t, tk)) mma_run<D>(r, p, qkv, tk, xs, inv, ra);
         }
@@ -845,15 +845,22 @@ VLA_DEVICE void gemv_mma_body(const ChainParams& p, const Gemv3Params* qkv) {
     cp_async_wait<0>();
 }
 
-// Shared memory: the ring (8 warps × D × 2 KB), then x (32 KB): D = 4 is 96 KB (two blocks a
-// multiprocessor), D = 8 160 KB (one).
-extern "C" __global__ void __launch_bounds__(256, 2) gemv_mma_r1_d4(ChainParams p) { gemv_mma_body<4, false>(p, nullptr); }
+// Shared memory: the ring (NW warps × D × 2 KB), then x (32 KB): 8 warps at D = 4 is 96 KB (two
+// blocks a multiprocessor), 8 at D = 8 and 4 at D = 16 are 160 KB (one). Run 16 (H100, Nsight
+// Compute): with 8 warps at D = 8, a width-70 % layer's o and down phases keep only 4 of them busy
+// (a quarter of the one-row chain's tasks), which then wait on memory with 64 KB in flight per
+// multiprocessor; 4 warps at D = 16 have 128 KB in flight in every phase.
+extern "C" __global__ void __launch_bounds__(256, 2) gemv_mma_r1_d4(ChainParams p) { gemv_mma_body<8, 4, false>(p, nullptr); }
 extern "C" __global__ void __launch_bounds__(256, 2) gemv_mma_qkv_r1_d4(const __grid_constant__ ChainQkvParams p) {
-    gemv_mma_body<4, true>(p.c, &p.qkv);
+    gemv_mma_body<8, 4, true>(p.c, &p.qkv);
 }
-extern "C" __global__ void __launch_bounds__(256, 1) gemv_mma_r1_d8(ChainParams p) { gemv_mma_body<8, false>(p, nullptr); }
+extern "C" __global__ void __launch_bounds__(256, 1) gemv_mma_r1_d8(ChainParams p) { gemv_mma_body<8, 8, false>(p, nullptr); }
 extern "C" __global__ void __launch_bounds__(256, 1) gemv_mma_qkv_r1_d8(const __grid_constant__ ChainQkvParams p) {
-    gemv_mma_body<8, true>(p.c, &p.qkv);
+    gemv_mma_body<8, 8, true>(p.c, &p.qkv);
+}
+extern "C" __global__ void __launch_bounds__(128, 1) gemv_mma_r1_d16(ChainParams p) { gemv_mma_body<4, 16, false>(p, nullptr); }
+extern "C" __global__ void __launch_bounds__(128, 1) gemv_mma_qkv_r1_d16(const __grid_constant__ ChainQkvParams p) {
+    gemv_mma_body<4, 16, true>(p.c, &p.qkv);
 }
 
 // Layout shared with runtime/src/backend/cuda/params.rs.

@@ -87,6 +87,8 @@ pub const GEMV: Source = Source {
         "gemv_mma_qkv_r1_d4",
         "gemv_mma_r1_d8",
         "gemv_mma_qkv_r1_d8",
+        "gemv_mma_r1_d16",
+        "gemv_mma_qkv_r1_d16",
     ],
 };
 pub const ATTENTION: Source = Source {

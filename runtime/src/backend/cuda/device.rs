@@ -79,7 +79,9 @@ fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
     v.push(("attn_decode", 48 * 1024));
     for qkv in [false, true] {
         for mma in [false, true] {
-            v.extend(super::CHAIN_RING_DEPTHS.iter().map(|&d| super::chain_kernel(qkv, d, mma)));
+            v.extend(
+                super::CHAIN_RING_DEPTHS.iter().map(|&d| super::chain_kernel(qkv, d, mma)).map(|c| (c.name, c.smem)),
+            );
         }
     }
     v

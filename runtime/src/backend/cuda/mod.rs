@@ -167,9 +167,9 @@ pub struct Cuda {
     chain_prefetch_o: AtomicUsize,
     /// The decode chain's weights streamed through shared memory, this many 2-KB pieces ahead per
     /// warp (`gemv_ring_*`; `VLA_CHAIN_RING`: 0 (default) for the L2-prefetching `gemv_chain_*`,
-    /// 4 or 8; [`Cuda::set_chain_ring`]).
+    /// 4, 8 or 16 (the tensor-core chain's); [`Cuda::set_chain_ring`]).
     chain_ring: AtomicUsize,
-    /// Blocks of a kernel (256 threads) a multiprocessor holds at once, by kernel name.
+    /// Blocks of a kernel (at its launches' block size) a multiprocessor holds at once, by kernel name.
     resident: Mutex<HashMap<&'static str, u32>>,
     /// The second stream of [`Backend::fork_join`], made at the first fork.
     side: Mutex<Option<Arc<Side>>>,
@@ -308,15 +308,17 @@ pub const ATTN_DECODE_FILL: usize = 2;
 /// The streamed decode chain's depth by default (0: the L2-prefetching chain).
 pub const CHAIN_RING_DEPTH: usize = 0;
 
-/// The streamed chain's depths (pieces in flight per warp) that have kernels.
-pub const CHAIN_RING_DEPTHS: [usize; 2] = [4, 8];
+/// The streamed chain's depths (pieces in flight per warp) that have kernels: 4 and 8 with 8 warps
+/// a block; 16 (the tensor-core chain's only, with 4 warps; the FMA ring takes 8 for it).
+pub const CHAIN_RING_DEPTHS: [usize; 3] = [4, 8, 16];
 
-/// A requested ring depth -> one that has kernels ([`CHAIN_RING_DEPTHS`]): 0 (off), 4 for 1–7, else 8.
+/// A requested ring depth -> one of [`CHAIN_RING_DEPTHS`] (0: off): 4 for 1–7, 8 for 8–15, else 16.
 fn ring_depth(d: usize) -> usize {
     match d {
         0 => 0,
         1..=7 => 4,
-        _ => 8,
+        8..=15 => 8,
+        _ => 16,
     }
 }
 
@@ -327,15 +329,25 @@ const CHAIN_MMA_X_BYTES: usize = 32 * 1024;
 /// one-row chain.
 pub const CHAIN_MMA_MAX_K: usize = CHAIN_MMA_X_BYTES / 2;
 
-/// The decode chain's kernel (`qkv`: with the next layer's q|k|v) and its dynamic shared memory
-/// for ring depth `depth` ([`ring_depth`] first; 0: the L2-prefetching chain): 8 warps × depth ×
-/// 2 KB. With `mma` (tensor cores, `gemv_mma_*`), the ring at `depth` (8 for 0) plus x's 32 KB.
-pub(super) fn chain_kernel(qkv: bool, depth: usize, mma: bool) -> (&'static str, usize) {
+/// A decode chain kernel: its name, dynamic shared memory and threads a block.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) struct ChainKernel {
+    pub name: &'static str,
+    pub smem: usize,
+    pub threads: u32,
+}
+
+/// The decode chain's kernel (`qkv`: with the next layer's q|k|v) for ring depth `depth`
+/// ([`ring_depth`] first; 0: the L2-prefetching chain; the FMA ring has no depth 16 and takes
+/// 8): 8 warps × depth × 2 KB of shared memory. With `mma` (tensor cores, `gemv_mma_*`), the
+/// ring at `depth` (8 for 0; 4 warps at 16) plus x's 32 KB.
+pub(super) fn chain_kernel(qkv: bool, depth: usize, mma: bool) -> ChainKernel {
     let depth = match (ring_depth(depth), mma) {
         (0, true) => 8,
+        (16, false) => 8,
         (d, _) => d,
     };
-    let k = match (mma, qkv, depth) {
+    let name = match (mma, qkv, depth) {
         (false, false, 0) => "gemv_chain_r1",
         (false, true, 0) => "gemv_chain_qkv_r1",
         (false, false, 4) => "gemv_ring_r1_d4",
@@ -344,10 +356,14 @@ pub(super) fn chain_kernel(qkv: bool, depth: usize, mma: bool) -> (&'static str,
         (false, true, _) => "gemv_ring_qkv_r1_d8",
         (true, false, 4) => "gemv_mma_r1_d4",
         (true, true, 4) => "gemv_mma_qkv_r1_d4",
-        (true, false, _) => "gemv_mma_r1_d8",
-        (true, true, _) => "gemv_mma_qkv_r1_d8",
+        (true, false, 8) => "gemv_mma_r1_d8",
+        (true, true, 8) => "gemv_mma_qkv_r1_d8",
+        (true, false, _) => "gemv_mma_r1_d16",
+        (true, true, _) => "gemv_mma_qkv_r1_d16",
     };
-    (k, 8 * depth * 2048 + if mma { CHAIN_MMA_X_BYTES } else { 0 })
+    let warps = if depth == 16 { 4 } else { 8 };
+    let x = if mma { CHAIN_MMA_X_BYTES } else { 0 };
+    ChainKernel { name, smem: warps * depth * 2048 + x, threads: 32 * warps as u32 }
 }
 
 /// Bytes of each row the decode chain prefetches -> 128-byte lines (0: no prefetch).
@@ -674,29 +690,29 @@ impl Cuda {
         self.launch_with(k, grid, block, 0, p, &[pdl_attribute()])
     }
 
-    /// The grid of decode chain kernel `k` (with `smem` bytes of dynamic shared memory): as many
-    /// blocks as the GPU holds at once (its grid barrier needs every block resident), from the
-    /// driver's occupancy calculator, unless a test set one.
-    fn chain_grid(&self, k: &'static str, smem: usize) -> Result<u32> {
+    /// The grid of decode chain kernel `ck`: as many blocks as the GPU holds at once (its grid
+    /// barrier needs every block resident), from the driver's occupancy calculator, unless a test
+    /// set one.
+    fn chain_grid(&self, ck: ChainKernel) -> Result<u32> {
         let g = self.chain_grid.load(Ordering::Relaxed);
         if g > 0 {
             return Ok(g as u32);
         }
-        let g = self.resident_per_sm(k, smem)? as usize * self.info.sms.max(1);
+        let g = self.resident_per_sm(ck.name, ck.threads, ck.smem)? as usize * self.info.sms.max(1);
         u32::try_from(g).map_err(|_| err("decode chain: grid too large"))
     }
 
-    /// Blocks of 256 threads of kernel `k` (with `smem` bytes of dynamic shared memory, the same
-    /// at every launch of it) that one multiprocessor holds at once (the driver's occupancy
+    /// Blocks of `threads` threads of kernel `k` (with `smem` bytes of dynamic shared memory, the
+    /// same at every launch of it) that one multiprocessor holds at once (the driver's occupancy
     /// calculator, asked once per kernel).
-    fn resident_per_sm(&self, k: &'static str, smem: usize) -> Result<u32> {
+    fn resident_per_sm(&self, k: &'static str, threads: u32, smem: usize) -> Result<u32> {
         let mut cache = self.resident.lock().map_err(|_| err("occupancy cache lock poisoned"))?;
         if let Some(&n) = cache.get(k) {
             return Ok(n);
         }
         let n = self
             .func(k)?
-            .occupancy_max_active_blocks_per_multiprocessor(256, smem, None)
+            .occupancy_max_active_blocks_per_multiprocessor(threads, smem, None)
             .map_err(|e| err(format!("{k}: occupancy: {e}")))?;
         if n == 0 {
             return Err(err(format!("{k}: no block fits a multiprocessor")));
@@ -722,16 +738,14 @@ impl Cuda {
     /// (in the balanced task order: the fewest whole blocks per multiprocessor that hold them).
     /// The kernel: [`chain_kernel`] for `qkv` (the next layer's q|k|v as a fourth phase) at the
     /// ring depth of the moment, on tensor cores with `Switch::ChainMma` where every input is at
-    /// most [`CHAIN_MMA_MAX_K`] wide (`kmax`). Those take 4 or 8 rows a warp and always the
-    /// balanced order, so their grid is the balanced one for a quarter of `widest`.
+    /// most [`CHAIN_MMA_MAX_K`] wide (`kmax`). Those take 4 or 8 rows a warp in the balanced
+    /// order and the whole resident grid: their few warps with work need every multiprocessor.
     fn launch_chain<P: DeviceRepr + Copy>(&self, qkv: bool, widest: usize, kmax: usize, p: P) -> Result<()> {
         let mma = self.switch(Switch::ChainMma) && kmax <= CHAIN_MMA_MAX_K;
-        let (k, smem) = chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed), mma);
-        let (full, sms) = (self.chain_grid(k, smem)? as usize, self.info.sms.max(1));
-        let forced = self.chain_grid.load(Ordering::Relaxed) > 0;
-        let grid = if mma && !forced && full.is_multiple_of(sms) {
-            self.balanced_grid(widest.div_ceil(4), (full / sms) as u32)
-        } else if mma {
+        let ck = chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed), mma);
+        let (k, smem) = (ck.name, ck.smem);
+        let (full, sms) = (self.chain_grid(ck)? as usize, self.info.sms.max(1));
+        let grid = if mma {
             full
         } else if self.switch(Switch::GemvBalance) && full.is_multiple_of(sms) {
             self.balanced_grid(widest, (full / sms) as u32)
@@ -746,12 +760,12 @@ impl Cuda {
         let attrs = if self.info.sm90a && self.switch(Switch::Pdl) { &all[..] } else { &all[1..] };
         let coop = self.chain_coop.load(Ordering::Relaxed);
         let without_coop = &attrs[..attrs.len() - 1];
-        let r = self.launch_with(k, (grid, 1, 1), 256, smem, p, if coop == 2 { without_coop } else { attrs });
+        let r = self.launch_with(k, (grid, 1, 1), ck.threads, smem, p, if coop == 2 { without_coop } else { attrs });
         match r {
             Err(e) if coop == 0 && !self.capturing.load(Ordering::Acquire) => {
                 debug!(error = %e, "the decode chain launches without the cooperative attribute");
                 self.chain_coop.store(2, Ordering::Relaxed);
-                self.launch_with(k, (grid, 1, 1), 256, smem, p, without_coop)
+                self.launch_with(k, (grid, 1, 1), ck.threads, smem, p, without_coop)
             }
             Ok(()) => {
                 if coop == 0 {
@@ -794,8 +808,8 @@ impl Cuda {
     }
 
     /// Sets the decode chain's ring depth (pieces of 2 KB each warp streams ahead through shared
-    /// memory: 0 for the L2-prefetching chain, else 4 or 8, as `VLA_CHAIN_RING`), for timing and
-    /// testing both.
+    /// memory: 0 for the L2-prefetching chain, else 4, 8 or 16 (16: the tensor-core chain's; the
+    /// FMA ring takes 8), as `VLA_CHAIN_RING`), for timing and testing both.
     pub fn set_chain_ring(&self, depth: usize) {
         self.chain_ring.store(ring_depth(depth), Ordering::Relaxed);
     }
@@ -1421,7 +1435,8 @@ impl Cuda {
             (1, true, false) => "gemv3_r1_rn",
             (_, true, _) => "gemv3_r8_rn",
         };
-        let grid = if p.balanced != 0 { self.balanced_grid(blocks, self.resident_per_sm(name, 0)?) } else { blocks };
+        let grid =
+            if p.balanced != 0 { self.balanced_grid(blocks, self.resident_per_sm(name, 256, 0)?) } else { blocks };
         self.launch_early(name, (u32::try_from(grid).map_err(|_| err("gemv3: grid too large"))?, 1, 1), 256, p)
     }
 
@@ -2610,18 +2625,26 @@ mod tests {
 
     #[test]
     fn every_ring_depth_gets_the_kernel_its_shared_memory_is_sized_for() {
-        assert_eq!(chain_kernel(false, 0, false), ("gemv_chain_r1", 0));
-        assert_eq!(chain_kernel(true, 0, true), ("gemv_mma_qkv_r1_d8", 8 * 8 * 2048 + CHAIN_MMA_X_BYTES));
-        for d in 1..=12 {
+        let plain = chain_kernel(false, 0, false);
+        assert_eq!((plain.name, plain.smem, plain.threads), ("gemv_chain_r1", 0, 256));
+        let mma = chain_kernel(true, 0, true);
+        assert_eq!((mma.name, mma.smem), ("gemv_mma_qkv_r1_d8", 8 * 8 * 2048 + CHAIN_MMA_X_BYTES));
+        for d in 1..=20 {
             for qkv in [false, true] {
                 for mma in [false, true] {
-                    let (k, smem) = chain_kernel(qkv, d, mma);
-                    let depth = ring_depth(d);
+                    let ck = chain_kernel(qkv, d, mma);
+                    let depth = match ring_depth(d) {
+                        16 if !mma => 8,
+                        r => r,
+                    };
                     let x = if mma { CHAIN_MMA_X_BYTES } else { 0 };
+                    let warps = ck.threads as usize / 32;
                     assert!(CHAIN_RING_DEPTHS.contains(&depth), "{d} -> {depth}");
-                    assert!(k.ends_with(&format!("_d{depth}")) && smem == 8 * depth * 2048 + x, "{d}: {k} {smem}");
-                    assert_eq!(k.contains("_mma_"), mma, "{k}");
-                    assert_eq!(k.contains("_qkv_"), qkv, "{k}");
+                    assert_eq!(warps, if depth == 16 { 4 } else { 8 }, "{ck:?}");
+                    assert!(ck.name.ends_with(&format!("_d{depth}")), "{d}: {ck:?}");
+                    assert_eq!(ck.smem, warps * depth * 2048 + x, "{d}: {ck:?}");
+                    assert_eq!(ck.name.contains("_mma_"), mma, "{ck:?}");
+                    assert_eq!(ck.name.contains("_qkv_"), qkv, "{ck:?}");
                 }
             }
         }
