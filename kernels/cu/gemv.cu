@@ -469,6 +469,20 @@ struct Ring {
     int t0, stride, nph;
 };
 
+// A ring (Ring or MmaRing) at the start of a warp's tasks: from task t0 in steps of `warps` × the
+// grid, over `nph` phases; its slots are the warp's D pieces of `smem`, a lane's 16 bytes each.
+template <class R>
+VLA_DEVICE void ring_start(R& r, int t0, int warps, int nph, u32 smem, int D) {
+    r.t0 = t0;
+    r.stride = warps * gridDim.x;
+    r.nph = nph;
+    r.base = smem + (threadIdx.x >> 5) * D * RING_PIECE_BYTES + (threadIdx.x & 31) * 16;
+    r.slot = 0;
+    r.ph = 0;
+    r.t = t0;
+    r.pc = 0;
+}
+
 // Moves the producer's cursor to the first task at or after (ph, t) that has a piece.
 VLA_DEVICE void ring_seek(Ring& r, const ChainParams& p, const Gemv3Params* qkv) {
     while (r.ph < r.nph) {
@@ -558,14 +572,7 @@ VLA_DEVICE void gemv_ring_body(const ChainParams& p, const Gemv3Params* qkv) {
     extern __shared__ __align__(16) unsigned char ring_smem[];
     const bool bal = p.balanced;
     Ring r;
-    r.t0 = gemv_task0(bal);
-    r.stride = 8 * gridDim.x;
-    r.nph = QKV ? 4 : 3;
-    r.base = smem_u32(ring_smem) + (threadIdx.x >> 5) * D * RING_PIECE_BYTES + (threadIdx.x & 31) * 16;
-    r.slot = 0;
-    r.ph = 0;
-    r.t = r.t0;
-    r.pc = 0;
+    ring_start(r, gemv_task0(bal), 8, QKV ? 4 : 3, smem_u32(ring_smem), D);
     ring_seek(r, p, qkv);
     pdl_trigger();
 #pragma unroll
@@ -606,9 +613,13 @@ extern "C" __global__ void __launch_bounds__(256, 1) gemv_ring_qkv_r1_d8(const _
 // instructions per 2-KB piece, more than 9 warps a multiprocessor can issue at the memory's rate
 // (run 15). Here a warp's task is 8 weight rows, the B operand of mma.m16n8k16 (n = the row), and
 // x, staged once per phase in shared memory as bf16, is the A operand broadcast to all 16 of its
-// rows; so a 16-byte chunk of a row feeds two MMAs, and a piece takes ~45 instructions. The sum
-// over k is the MMA's, in f32; x is rounded to bf16 as the prefill's products round their
-// activations, so the bits are not the f32-x chain's: its own CPU comparison checks it.
+// rows; so a 16-byte chunk of a row feeds two MMAs. The sum over k is the MMA's, in f32; x is
+// rounded to bf16 as the prefill's products round their activations, so the bits are not the
+// f32-x chain's: its own CPU comparison checks it.
+// Off by default (VLA_CHAIN_MMA): run 16 (H100) timed it slower than gemv_chain_r1 at every depth
+// (a width-70 % layer 67.7 µs against 63.7). Nsight Compute: ~150 instructions per piece (the
+// copies' addressing, not the MMAs), and phases too coarse for the grid: 8-row tasks leave half of
+// a block's warps idle in o and down, and gate|up's 826 tasks give some multiprocessors 12 % more.
 // Fragments: lane (g, t) = (lane / 4, lane % 4) copies 16 bytes of row g at column 8t of each
 // 32-column step, which make b0 b1 of one MMA (columns 8t .. 8t+3) and of the next (8t+4 .. 8t+7),
 // and reads x at the same columns for a0..a3 (rows g and g + 8 alike). The MMA sums over k in any
@@ -807,15 +818,8 @@ VLA_DEVICE void gemv_mma_body(const ChainParams& p, const Gemv3Params* qkv) {
     u32* xsp = reinterpret_cast<u32*>(ring_smem + NW * D * RING_PIECE_BYTES);
     const u32 xs = smem_u32(xsp);
     MmaRing r;
-    r.t0 = gemv_task0(true);
-    r.stride = NW * gridDim.x;
-    r.nph = QKV ? 4 : 3;
+    ring_start(r, gemv_task0(true), NW, QKV ? 4 : 3, smem_u32(ring_smem), D);
     r.hd = QKV ? qkv->hd : 0;
-    r.base = smem_u32(ring_smem) + (threadIdx.x >> 5) * D * RING_PIECE_BYTES + (threadIdx.x & 31) * 16;
-    r.slot = 0;
-    r.ph = 0;
-    r.t = r.t0;
-    r.pc = 0;
     mma_seek(r, p, qkv);
     pdl_trigger();
 #pragma unroll
