@@ -2645,6 +2645,12 @@ mod tests {
                     assert_eq!(ck.smem, warps * depth * 2048 + x, "{d}: {ck:?}");
                     assert_eq!(ck.name.contains("_mma_"), mma, "{ck:?}");
                     assert_eq!(ck.name.contains("_qkv_"), qkv, "{ck:?}");
+                    // The backend opens only if every kernel it names is in a source's list.
+                    assert!(
+                        vla_kernels::GEMV.kernels.contains(&ck.name),
+                        "{} missing from vla-kernels' GEMV list",
+                        ck.name
+                    );
                 }
             }
         }
