@@ -1189,12 +1189,10 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     let case = ChainCase::new(&mut Rng::new(36));
     let (pos0, steps) = CHAIN_STEPS;
     let (mut gl, mut gh, mut gs) = case.on_gpu(&g);
-    let run = |g: &Cuda, gl: &mut Vec<ChainLayer<Cuda>>, gh: &mut CudaBuf, gs: &mut [CudaBuf; 4], go: &mut ChainRun| {
-        case.run(g, gl, gh, gs, go)
-    };
     g.set_switch(Switch::Pdl, false);
     g.set_switch(Switch::DecodeChain, false);
-    let plain = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
+    let plain =
+        case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
     assert_close(&plain.0, &case.cpu.0, 1e-4, "decode chain, plain launches vs CPU");
     assert_close(&plain.1, &case.cpu.1, 1e-4, "decode chain KV cache, plain launches vs CPU");
     // o, gate|up and down in one launch (`gemv_chain_r1`): the same bits as three, with the grid
@@ -1214,7 +1212,7 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
                 g.set_switch(Switch::ChainQkv, qkv);
                 for blocks in [0, 7] {
                     g.set_chain_grid(blocks);
-                    let one = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
+                    let one = case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
                         decode_chain(&g, gl, gh, gs, pos0, steps, true)
                     });
                     let what = format!(
@@ -1234,13 +1232,13 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
         g.set_switch(Switch::ChainQkv, qkv);
         let how = format!("ring depth {ring}, next q|k|v in the chain: {qkv}");
         let early =
-            run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
+            case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
         assert_bits(&early.0, &plain.0, &format!("decode chain h, programmatic launches vs plain ({how})"));
         assert_bits(&early.1, &plain.1, &format!("decode chain KV cache, programmatic launches vs plain ({how})"));
         // The attention's cached rows loaded after its wait instead of before (`Switch::AttnEarlyKv`).
         g.set_switch(Switch::AttnEarlyKv, false);
         let late =
-            run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
+            case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
         g.set_switch(Switch::AttnEarlyKv, true);
         assert_bits(
             &late.0,
@@ -1248,7 +1246,7 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
             &format!("decode chain h, programmatic launches, cached rows after the wait vs plain ({how})"),
         );
         let key = 0x0d0d + ring as u64 + 16 * u64::from(qkv);
-        let recorded = run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
+        let recorded = case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
             assert!(g.graph_begin(key).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
             decode_chain(&g, gl, gh, gs, pos0, steps, true);
             g.graph_end(key).unwrap();

@@ -850,10 +850,9 @@ VLA_DEVICE void gemv_mma_body(const ChainParams& p, const Gemv3Params* qkv) {
 }
 
 // Shared memory: the ring (NW warps × D × 2 KB), then x (32 KB): 8 warps at D = 4 is 96 KB (two
-// blocks a multiprocessor), 8 at D = 8 and 4 at D = 16 are 160 KB (one). Run 16 (H100, Nsight
-// Compute): with 8 warps at D = 8, a width-70 % layer's o and down phases keep only 4 of them busy
-// (a quarter of the one-row chain's tasks), which then wait on memory with 64 KB in flight per
-// multiprocessor; 4 warps at D = 16 have 128 KB in flight in every phase.
+// blocks a multiprocessor), 8 at D = 8 and 4 at D = 16 are 160 KB (one). 4 warps at D = 16 keep
+// 128 KB in flight in every phase, where 8 at D = 8 keep 64 KB in o and down (half of them idle);
+// run 16 (H100) timed D = 16 slower still (a width-70 % layer 72.0 µs against 67.7 at D = 8).
 extern "C" __global__ void __launch_bounds__(256, 2) gemv_mma_r1_d4(ChainParams p) { gemv_mma_body<8, 4, false>(p, nullptr); }
 extern "C" __global__ void __launch_bounds__(256, 2) gemv_mma_qkv_r1_d4(const __grid_constant__ ChainQkvParams p) {
     gemv_mma_body<8, 4, true>(p.c, &p.qkv);

@@ -312,14 +312,10 @@ pub const CHAIN_RING_DEPTH: usize = 0;
 /// a block; 16 (the tensor-core chain's only, with 4 warps; the FMA ring takes 8 for it).
 pub const CHAIN_RING_DEPTHS: [usize; 3] = [4, 8, 16];
 
-/// A requested ring depth -> one of [`CHAIN_RING_DEPTHS`] (0: off): 4 for 1–7, 8 for 8–15, else 16.
+/// A requested ring depth -> one that has kernels: 0 (off), or the deepest of
+/// [`CHAIN_RING_DEPTHS`] not above it (4 for 1–7, 8 for 8–15, else 16).
 fn ring_depth(d: usize) -> usize {
-    match d {
-        0 => 0,
-        1..=7 => 4,
-        8..=15 => 8,
-        _ => 16,
-    }
+    CHAIN_RING_DEPTHS.iter().rev().find(|&&k| k <= d).copied().unwrap_or(if d > 0 { CHAIN_RING_DEPTHS[0] } else { 0 })
 }
 
 /// Bytes of x the tensor-core chain stages after its ring (`MMA_XS_MAX_K` bf16 in `gemv.cu`).
