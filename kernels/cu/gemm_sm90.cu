@@ -238,12 +238,10 @@ VLA_DEVICE void tma_barriers_init(u32 full, u32 empty) {
     }
     __syncthreads();
     // Launched programmatically on Hopper (not in clusters): the launch and the setup above overlap
-    // the kernel before. Every global access but the producer's first weights (A, the epilogue's
-    // bias, residual and output) comes after the wait, so nothing here touches memory that kernel
-    // may still write. Out of a cluster the producer warp waits itself, after those weights
-    // (tma_produce).
+    // the kernel before. Every global access (A, W, the epilogue's bias, residual and output) comes
+    // after the wait, so nothing here touches memory that kernel may still read or write.
     pdl_trigger();
-    if (CM > 1 || (threadIdx.x >> 5) != 8) pdl_wait();
+    pdl_wait();
     if constexpr (CM > 1) cluster_sync();
 }
 
@@ -251,24 +249,6 @@ template <int CM>
 VLA_DEVICE void tma_stage_wait(u32 bar, u32 parity) {
     if constexpr (CM > 1) mbar_wait_cluster(bar, parity);
     else mbar_wait(bar, parity);
-}
-
-// The producer's loop over a tile's K tiles: `weights(kt, bar)` announces stage kt's bytes on its
-// full barrier and loads its weight boxes, `act(kt, bar)` its activation box. Out of a cluster the
-// first stages' weights go out before the wait on the kernel before: no kernel writes them, so a
-// block launched early (VLA_PDL_GEMM) fetches them during that kernel's tail instead of idling;
-// a plain launch's wait returns at once. A stage's barrier completes with its last byte either way.
-template <int STAGES, int CM, class Weights, class Act>
-VLA_DEVICE void tma_produce(u32 full, u32 empty, int ktiles, Weights weights, Act act) {
-    const int early = CM == 1 ? min(STAGES, ktiles) : 0;
-    for (int kt = 0; kt < early; ++kt) weights(kt, full + 8 * kt);
-    if constexpr (CM == 1) pdl_wait();
-    for (int kt = 0; kt < ktiles; ++kt) {
-        const int s = kt % STAGES;
-        if (kt >= STAGES) tma_stage_wait<CM>(empty + 8 * s, ((kt / STAGES) - 1) & 1);
-        if (kt >= early) weights(kt, full + 8 * s);
-        act(kt, full + 8 * s);
-    }
 }
 
 // A consumer warpgroup's main loop: per K tile, its stage's MMAs (A at `a_off`, B at `b_off` in
@@ -339,11 +319,14 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
             const u32 r = CM > 1 ? cluster_rank() : 0;
             const bool last_share = CM > 1 && r == CM - 1;
             const u32 share = r * WS * 128;
-            auto weights = [&](int kt, u32 bar) {
-                const u32 st = base + (kt % STAGES) * STAGE;
+            for (int kt = 0; kt < ktiles; ++kt) {
+                const int s = kt % STAGES;
+                if (kt >= STAGES) tma_stage_wait<CM>(empty + 8 * s, ((kt / STAGES) - 1) & 1);
+                const u32 st = base + s * STAGE, bar = full + 8 * s;
                 const int k = kb + kt * BK;
                 // All STAGE bytes land here, the weight shares from every block of the cluster.
                 mbar_expect_tx(bar, STAGE);
+                tma_load_2d(st, &P.a, k, m0, bar);
                 auto load_w = [&](u32 d, const TensorMap* map, const TensorMap* map_last, int row) {
                     if constexpr (CM > 1)
                         tma_load_2d_multicast(d + share, last_share ? map_last : map, k, row + r * WS, bar, (1u << CM) - 1);
@@ -360,9 +343,7 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
                         load_w(d + NC / 2 * 128, &P.w2, &P.w2l, nb + q * NC / 2);
                     }
                 }
-            };
-            auto act = [&](int kt, u32 bar) { tma_load_2d(base + (kt % STAGES) * STAGE, &P.a, kb + kt * BK, m0, bar); };
-            tma_produce<STAGES, CM>(full, empty, ktiles, weights, act);
+            }
         }
         // No block may leave while the cluster's others can still reach its shared memory.
         if constexpr (CM > 1) cluster_sync();
@@ -465,11 +446,14 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
         if (lane == 0) {
             const u32 r = CM > 1 ? cluster_rank() : 0;
             const bool last_share = CM > 1 && r == CM - 1;
-            auto weights = [&](int kt, u32 bar) {
-                const u32 st = base + (kt % STAGES) * STAGE;
+            for (int kt = 0; kt < ktiles; ++kt) {
+                const int s = kt % STAGES;
+                if (kt >= STAGES) tma_stage_wait<CM>(empty + 8 * s, ((kt / STAGES) - 1) & 1);
+                const u32 st = base + s * STAGE, bar = full + 8 * s;
                 const int k = kb + kt * BK;
                 // All STAGE bytes land here, the weight shares from every block of the cluster.
                 mbar_expect_tx(bar, STAGE);
+                tma_load_2d(st + A_BYTES, &P.a, k, m0, bar);
                 auto load_w = [&](u32 d, const TensorMap* map, const TensorMap* map_last) {
                     if constexpr (CM > 1)
                         tma_load_2d_multicast(d + r * WS * 128, last_share ? map_last : map, k, nb + r * WS, bar, (1u << CM) - 1);
@@ -481,11 +465,7 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
                     load_w(st, &P.w, &P.wl);
                     load_w(st + 64 * 128, &P.w2, &P.w2l);
                 }
-            };
-            auto act = [&](int kt, u32 bar) {
-                tma_load_2d(base + (kt % STAGES) * STAGE + A_BYTES, &P.a, kb + kt * BK, m0, bar);
-            };
-            tma_produce<STAGES, CM>(full, empty, ktiles, weights, act);
+            }
         }
         // No block may leave while the cluster's others can still reach its shared memory.
         if constexpr (CM > 1) cluster_sync();
