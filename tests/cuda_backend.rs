@@ -1200,15 +1200,11 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     // next layer's norm + q|k|v + RoPE as a fourth phase (`gemv_chain_qkv_r1`), off
     // (`Switch::ChainQkv` off: its own launch) and on; each in the consecutive and the balanced
     // task order (`Switch::GemvBalance`, also the q|k|v GEMV's); each with the weights prefetched
-    // into L2 (ring depth 0), the same with o's and down's first weights (preload 1) and
-    // gate|up's too (2) loaded into registers before their barrier (`gemv_chain_*pre*_r1`: a
-    // short first round at o and gate|up, a full one at down), and streamed through shared memory
-    // 4 and 8 pieces ahead (`gemv_ring_*`), whose lanes then cross every phase boundary with
-    // copies in flight.
+    // into L2 (ring depth 0) and streamed through shared memory 4 and 8 pieces ahead
+    // (`gemv_ring_*`), whose lanes then cross every phase boundary with copies in flight.
     g.set_switch(Switch::DecodeChain, true);
-    for (ring, pre) in [(0, 0), (0, 1), (0, 2), (4, 0), (8, 0)] {
+    for ring in [0, 4, 8] {
         g.set_chain_ring(ring);
-        g.set_chain_preload(pre);
         assert_eq!(g.chain_ring(), ring);
         for balanced in [false, true] {
             g.set_switch(Switch::GemvBalance, balanced);
@@ -1220,7 +1216,7 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
                         decode_chain(&g, gl, gh, gs, pos0, steps, true)
                     });
                     let what = format!(
-                        "one launch ({blocks} blocks, 0: occupancy; next q|k|v in it: {qkv}; balanced: {balanced}; ring depth {ring}; preload {pre}) vs three"
+                        "one launch ({blocks} blocks, 0: occupancy; next q|k|v in it: {qkv}; balanced: {balanced}; ring depth {ring}) vs three"
                     );
                     assert_bits(&one.0, &plain.0, &format!("decode chain h, {what}"));
                     assert_bits(&one.1, &plain.1, &format!("decode chain KV cache, {what}"));
@@ -1231,11 +1227,10 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     g.set_switch(Switch::GemvBalance, false);
     g.set_chain_grid(0);
     g.set_switch(Switch::Pdl, true);
-    for (ring, qkv, pre) in [(0, false, 0), (0, false, 1), (0, true, 2), (8, false, 0), (8, true, 0), (4, true, 0)] {
+    for (ring, qkv) in [(0, false), (8, false), (8, true), (4, true)] {
         g.set_chain_ring(ring);
-        g.set_chain_preload(pre);
         g.set_switch(Switch::ChainQkv, qkv);
-        let how = format!("ring depth {ring}, preload {pre}, next q|k|v in the chain: {qkv}");
+        let how = format!("ring depth {ring}, next q|k|v in the chain: {qkv}");
         let early =
             case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
         assert_bits(&early.0, &plain.0, &format!("decode chain h, programmatic launches vs plain ({how})"));
@@ -1250,7 +1245,7 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
             &plain.0,
             &format!("decode chain h, programmatic launches, cached rows after the wait vs plain ({how})"),
         );
-        let key = 0x0d0d + ring as u64 + 16 * u64::from(qkv) + 32 * pre as u64;
+        let key = 0x0d0d + ring as u64 + 16 * u64::from(qkv);
         let recorded = case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
             assert!(g.graph_begin(key).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
             decode_chain(&g, gl, gh, gs, pos0, steps, true);
@@ -1266,7 +1261,6 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
         );
     }
     g.set_chain_ring(0);
-    g.set_chain_preload(0);
     g.set_switch(Switch::ChainQkv, false);
 }
 

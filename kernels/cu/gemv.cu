@@ -76,9 +76,12 @@ VLA_DEVICE void norm_x8(const float* nw, float* xv, float& sq) {
     }
 }
 
-// The loads of one round of a lane: its chunks k, k + 256, ... (the first `nc` of U).
-template <int U, bool DUAL>
-VLA_DEVICE void gemv_round_load(const bf16_t* w, const bf16_t* w2, int k, int nc, uint4* wv, uint4* wv2) {
+// One round of a lane: its chunks k, k + 256, ... (the first `nc` of U), every load issued
+// before any is used.
+template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool COH>
+VLA_DEVICE void gemv_round(const GemvParams& p, const bf16_t* w, const bf16_t* w2, int k, int nc,
+                           float* acc, float* acc2, float* sq) {
+    uint4 wv[U], wv2[U];
 #pragma unroll
     for (int u = 0; u < U; ++u) {
         if (u < nc) {
@@ -86,12 +89,6 @@ VLA_DEVICE void gemv_round_load(const bf16_t* w, const bf16_t* w2, int k, int nc
             if (DUAL) wv2[u] = ld_stream16(w2 + k + u * 256);
         }
     }
-}
-
-// The sums of one round whose chunks are loaded (gemv_round_load).
-template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool COH>
-VLA_DEVICE void gemv_round_use(const GemvParams& p, const uint4* wv, const uint4* wv2, int k, int nc, float* acc,
-                               float* acc2, float* sq) {
 #pragma unroll
     for (int r = 0; r < R; ++r) {
         if (r < p.rows) {
@@ -108,28 +105,6 @@ VLA_DEVICE void gemv_round_use(const GemvParams& p, const uint4* wv, const uint4
         }
     }
 }
-
-// One round of a lane, every load issued before any is used.
-template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool COH>
-VLA_DEVICE void gemv_round(const GemvParams& p, const bf16_t* w, const bf16_t* w2, int k, int nc,
-                           float* acc, float* acc2, float* sq) {
-    uint4 wv[U], wv2[U];
-    gemv_round_load<U, DUAL>(w, w2, k, nc, wv, wv2);
-    gemv_round_use<R, U, DUAL, XVEC, NORM, COH>(p, wv, wv2, k, nc, acc, acc2, sq);
-}
-
-// The chunks of a lane's first round (nc of U, nc < U only where the row is that short), the
-// round that a chain phase's first task can load before its barrier (VLA_CHAIN_PRELOAD).
-template <int U>
-VLA_DEVICE int gemv_first_round(int K) {
-    const int K8 = K & ~7, k = (threadIdx.x & 31) * 8;
-    return k < K8 ? min(U, (K8 - k + 255) / 256) : 0;
-}
-
-// A lane's first round of one row (and DUAL's second matrix), in registers: see gemv_preload.
-struct GemvPre {
-    uint4 wv[4], wv2[4];
-};
 
 // U: 16-byte chunks in flight per lane and matrix. 4 by default; the `_u8` kernels (one row, one
 // matrix) take 8, a 4096-wide row in two rounds. Which is faster is measured (VLA_GEMV_U8).
@@ -236,14 +211,11 @@ VLA_DEVICE void gemv_finish(const GemvParams& p, int n, const bf16_t* w, const b
 // chain prefetches and waits itself). Else, with SELF, a kernel of its own, launched
 // programmatically on Hopper: it prefetches, lets the next kernel start, then waits for x; without
 // SELF, one task of a kernel that did that already.
-// With PRE (a chain phase's first task), the first round's chunks are in `pre` already.
 template <int R, int U, bool DUAL, bool XVEC, bool NORM, bool REST_ROUND, bool ROPE = false, bool CHAIN = false,
-          bool SELF = !CHAIN, bool PRE = false>
-VLA_DEVICE void gemv_body(const GemvParams& p, int task, RopeArgs ra = RopeArgs{nullptr, 0, 0},
-                          GemvPre pre = GemvPre{}) {
+          bool SELF = !CHAIN>
+VLA_DEVICE void gemv_body(const GemvParams& p, int task, RopeArgs ra = RopeArgs{nullptr, 0, 0}) {
     static_assert(!ROPE || DUAL, "ROPE computes its pairs on the DUAL path");
     static_assert(!(CHAIN && SELF), "a chain phase does not wait on its own");
-    static_assert(!PRE || (CHAIN && R == 1 && U == 4 && !ROPE), "the preloaded round is a chain phase's");
     const int lane = threadIdx.x & 31;
     int n;
     const bf16_t *w, *w2;
@@ -266,13 +238,6 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int task, RopeArgs ra = RopeArgs{
     // (an occupancy step) out.
     const int K8 = p.K & ~7;
     int k = lane * 8;
-    if constexpr (PRE) {
-        // The sums in the order below: a full first round is the loop's first, a shorter one the
-        // whole row (REST_ROUND's round, or its chunks one by one, which sum alike at R = 1).
-        gemv_round_use<R, U, DUAL, XVEC, NORM, CHAIN>(p, pre.wv, pre.wv2, k, gemv_first_round<U>(p.K), acc, acc2,
-                                                      sq);
-        k += U * 256;
-    }
     for (; k + (U - 1) * 256 < K8; k += U * 256) gemv_round<R, U, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, U, acc, acc2, sq);
     if (!REST_ROUND) {
         for (; k < K8; k += 256) gemv_round<R, 1, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, 1, acc, acc2, sq);
@@ -417,54 +382,22 @@ struct ChainQkvParams {
     Gemv3Params qkv;
 };
 
-// PRE (the `_pre` chains, VLA_CHAIN_PRELOAD=1; `_pre2`, =2, gate|up too): before the wait or
-// barrier ahead of o and down, each warp loads its first task's first round into registers (2 KB
-// of a row; 4 KB of gate|up's pair with PRE 2, which spills 40-48 bytes where PRE 1 spills at
-// most 8) instead of pulling 512 bytes of it into L2. The weights do not depend on the activations, so
-// their memory latency runs under the barrier; a narrow layer's o (one row of K = 1280 a warp at
-// width 70 %) is then 80 % loaded before the attention has finished.
-template <bool DUAL>
-VLA_DEVICE GemvPre gemv_preload(const GemvParams& p, int task) {
-    GemvPre pre{};
-    int n;
-    const bf16_t *w, *w2;
-    if (gemv_row<DUAL, false>(p, task, RopeArgs{nullptr, 0, 0}, n, w, w2))
-        gemv_round_load<4, DUAL>(w, w2, (threadIdx.x & 31) * 8, gemv_first_round<4>(p.K), pre.wv, pre.wv2);
-    return pre;
-}
-
-// One phase of the chain over the warp's tasks from t0 (gemv_tasks' order); with PRE the first
-// one's first round is in `pre`.
-template <bool DUAL, bool NORM, bool REST_ROUND, bool PRE>
-VLA_DEVICE void chain_phase(const GemvParams& m, int t0, GemvPre pre = GemvPre{}) {
-    int t = t0;
-    if (PRE) {
-        if (t < m.N) gemv_body<1, 4, DUAL, true, NORM, REST_ROUND, false, true, false, true>(m, t, RopeArgs{nullptr, 0, 0}, pre);
-        t += 8 * gridDim.x;
-    }
-    for (; t < m.N; t += 8 * gridDim.x) gemv_body<1, 4, DUAL, true, NORM, REST_ROUND, false, true>(m, t);
-}
-
-template <bool QKV, int PRE>
+template <bool QKV>
 VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv) {
     const bool bal = p.balanced;
     const int t0 = gemv_task0(bal);
-    GemvPre pre{};
     pdl_trigger();
     // The attention before reads little but its cache, so memory has room for more of o here than
     // before a barrier, where the prefetch competes with the slowest blocks' loads.
-    if (PRE) pre = gemv_preload<false>(p.m[0], t0);
-    else gemv_prefetch<false, false>(p.m[0], t0, p.pf0_lines);
+    gemv_prefetch<false, false>(p.m[0], t0, p.pf0_lines);
     pdl_wait();  // the attention output comes from the kernel before
-    chain_phase<false, false, true, PRE != 0>(p.m[0], t0, pre);
-    if (PRE == 2) pre = gemv_preload<true>(p.m[1], t0);
-    else gemv_prefetch<true, false>(p.m[1], t0, p.pf_lines);
+    gemv_tasks(t, p.m[0].N, bal) gemv_body<1, 4, false, true, false, true, false, true>(p.m[0], t);
+    gemv_prefetch<true, false>(p.m[1], t0, p.pf_lines);
     grid_barrier(p.bar);
-    chain_phase<true, true, false, PRE == 2>(p.m[1], t0, pre);
-    if (PRE) pre = gemv_preload<false>(p.m[2], t0);
-    else gemv_prefetch<false, false>(p.m[2], t0, p.pf_lines);
+    gemv_tasks(t, p.m[1].N, bal) gemv_body<1, 4, true, true, true, false, false, true>(p.m[1], t);
+    gemv_prefetch<false, false>(p.m[2], t0, p.pf_lines);
     grid_barrier(p.bar);
-    chain_phase<false, false, true, PRE != 0>(p.m[2], t0, pre);
+    gemv_tasks(t, p.m[2].N, bal) gemv_body<1, 4, false, true, false, true, false, true>(p.m[2], t);
     if constexpr (QKV) {
         gemv3_prefetch(*qkv, t0, p.pf_lines);
         grid_barrier(p.bar);
@@ -476,17 +409,9 @@ VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv) {
 // 8-warp blocks run in one round on 132 multiprocessors (unbounded, the union of the three
 // phases takes 80, and 3 blocks: a second round for a quarter of them); sm_90 spills 12 bytes
 // for it (NVRTC 13.0; the chain with the q|k|v phase: 16 to 24 bytes on every target).
-extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_r1(ChainParams p) { gemv_chain_body<false, 0>(p, nullptr); }
+extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_r1(ChainParams p) { gemv_chain_body<false>(p, nullptr); }
 extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_r1(const __grid_constant__ ChainQkvParams p) {
-    gemv_chain_body<true, 0>(p.c, &p.qkv);
-}
-extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_pre_r1(ChainParams p) { gemv_chain_body<false, 1>(p, nullptr); }
-extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_pre_r1(const __grid_constant__ ChainQkvParams p) {
-    gemv_chain_body<true, 1>(p.c, &p.qkv);
-}
-extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_pre2_r1(ChainParams p) { gemv_chain_body<false, 2>(p, nullptr); }
-extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_pre2_r1(const __grid_constant__ ChainQkvParams p) {
-    gemv_chain_body<true, 2>(p.c, &p.qkv);
+    gemv_chain_body<true>(p.c, &p.qkv);
 }
 
 // ---- The streamed decode chain: the chain's phases with the weights read through shared memory ----

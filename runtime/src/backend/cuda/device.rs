@@ -80,7 +80,7 @@ fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
     for qkv in [false, true] {
         for mma in [false, true] {
             v.extend(
-                super::CHAIN_RING_DEPTHS.iter().map(|&d| super::chain_kernel(qkv, d, mma, 0)).map(|c| (c.name, c.smem)),
+                super::CHAIN_RING_DEPTHS.iter().map(|&d| super::chain_kernel(qkv, d, mma)).map(|c| (c.name, c.smem)),
             );
         }
     }

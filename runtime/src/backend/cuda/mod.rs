@@ -169,10 +169,6 @@ pub struct Cuda {
     /// warp (`gemv_ring_*`; `VLA_CHAIN_RING`: 0 (default) for the L2-prefetching `gemv_chain_*`,
     /// 4, 8 or 16 (the tensor-core chain's); [`Cuda::set_chain_ring`]).
     chain_ring: AtomicUsize,
-    /// The L2-prefetching chain's first weights of a phase loaded into registers before its
-    /// barrier instead (`VLA_CHAIN_PRELOAD`: 0, default, none; 1 o and down; 2 gate|up too;
-    /// [`chain_kernel`], [`Cuda::set_chain_preload`]).
-    chain_preload: AtomicUsize,
     /// Blocks of a kernel (at its launches' block size) a multiprocessor holds at once, by kernel name.
     resident: Mutex<HashMap<&'static str, u32>>,
     /// The second stream of [`Backend::fork_join`], made at the first fork.
@@ -340,18 +336,16 @@ pub(super) struct ChainKernel {
 /// The decode chain's kernel (`qkv`: with the next layer's q|k|v) for ring depth `depth`
 /// ([`ring_depth`] first; 0: the L2-prefetching chain; the FMA ring has no depth 16 and takes
 /// 8): 8 warps × depth × 2 KB of shared memory. With `mma` (tensor cores, `gemv_mma_*`), the
-/// ring at `depth` (8 for 0; 4 warps at 16) plus x's 32 KB. `preload` (the L2-prefetching chain
-/// only): 1 for `gemv_chain_*pre_r1`, whose warps load their first weights of o and down into
-/// registers before the wait and barrier ahead of them, 2 (or more) for `*pre2_r1`, gate|up's too.
-pub(super) fn chain_kernel(qkv: bool, depth: usize, mma: bool, preload: usize) -> ChainKernel {
+/// ring at `depth` (8 for 0; 4 warps at 16) plus x's 32 KB.
+pub(super) fn chain_kernel(qkv: bool, depth: usize, mma: bool) -> ChainKernel {
     let depth = match (ring_depth(depth), mma) {
         (0, true) => 8,
         (16, false) => 8,
         (d, _) => d,
     };
     let name = match (mma, qkv, depth) {
-        (false, false, 0) => ["gemv_chain_r1", "gemv_chain_pre_r1", "gemv_chain_pre2_r1"][preload.min(2)],
-        (false, true, 0) => ["gemv_chain_qkv_r1", "gemv_chain_qkv_pre_r1", "gemv_chain_qkv_pre2_r1"][preload.min(2)],
+        (false, false, 0) => "gemv_chain_r1",
+        (false, true, 0) => "gemv_chain_qkv_r1",
         (false, false, 4) => "gemv_ring_r1_d4",
         (false, true, 4) => "gemv_ring_qkv_r1_d4",
         (false, false, _) => "gemv_ring_r1_d8",
@@ -489,9 +483,6 @@ impl Cuda {
             chain_ring: AtomicUsize::new(ring_depth(
                 std::env::var("VLA_CHAIN_RING").ok().and_then(|v| v.parse().ok()).unwrap_or(CHAIN_RING_DEPTH),
             )),
-            chain_preload: AtomicUsize::new(
-                std::env::var("VLA_CHAIN_PRELOAD").ok().and_then(|v| v.parse().ok()).unwrap_or(0).min(2),
-            ),
             resident: Mutex::new(HashMap::new()),
             chain_bar,
             chain_grid: AtomicUsize::new(0),
@@ -747,8 +738,7 @@ impl Cuda {
     /// order and the whole resident grid: their few warps with work need every multiprocessor.
     fn launch_chain<P: DeviceRepr + Copy>(&self, qkv: bool, widest: usize, kmax: usize, p: P) -> Result<()> {
         let mma = self.switch(Switch::ChainMma) && kmax <= CHAIN_MMA_MAX_K;
-        let ck =
-            chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed), mma, self.chain_preload.load(Ordering::Relaxed));
+        let ck = chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed), mma);
         let (k, smem) = (ck.name, ck.smem);
         let (full, sms) = (self.chain_grid(ck)? as usize, self.info.sms.max(1));
         let grid = if mma {
@@ -818,13 +808,6 @@ impl Cuda {
     /// FMA ring takes 8), as `VLA_CHAIN_RING`), for timing and testing both.
     pub fn set_chain_ring(&self, depth: usize) {
         self.chain_ring.store(ring_depth(depth), Ordering::Relaxed);
-    }
-
-    /// Sets which of the L2-prefetching decode chain's phases load their first weights into
-    /// registers before their barrier (0: none, 1: o and down, 2: gate|up too; as
-    /// `VLA_CHAIN_PRELOAD`), for timing and testing each.
-    pub fn set_chain_preload(&self, phases: usize) {
-        self.chain_preload.store(phases.min(2), Ordering::Relaxed);
     }
 
     /// The decode chain's ring depth (0: off).
@@ -2638,24 +2621,14 @@ mod tests {
 
     #[test]
     fn every_ring_depth_gets_the_kernel_its_shared_memory_is_sized_for() {
-        let plain = chain_kernel(false, 0, false, 0);
+        let plain = chain_kernel(false, 0, false);
         assert_eq!((plain.name, plain.smem, plain.threads), ("gemv_chain_r1", 0, 256));
-        for (qkv, pre, name) in [
-            (false, 1, "gemv_chain_pre_r1"),
-            (true, 1, "gemv_chain_qkv_pre_r1"),
-            (false, 2, "gemv_chain_pre2_r1"),
-            (true, 9, "gemv_chain_qkv_pre2_r1"),
-        ] {
-            let ck = chain_kernel(qkv, 0, false, pre);
-            assert_eq!((ck.name, ck.smem, ck.threads), (name, 0, 256));
-            assert!(vla_kernels::GEMV.kernels.contains(&ck.name), "{name} missing from vla-kernels' GEMV list");
-        }
-        let mma = chain_kernel(true, 0, true, 1);
+        let mma = chain_kernel(true, 0, true);
         assert_eq!((mma.name, mma.smem), ("gemv_mma_qkv_r1_d8", 8 * 8 * 2048 + CHAIN_MMA_X_BYTES));
         for d in 1..=20 {
             for qkv in [false, true] {
                 for mma in [false, true] {
-                    let ck = chain_kernel(qkv, d, mma, d % 3);
+                    let ck = chain_kernel(qkv, d, mma);
                     let depth = match ring_depth(d) {
                         16 if !mma => 8,
                         r => r,
