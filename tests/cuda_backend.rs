@@ -542,6 +542,92 @@ fn gemv_u8_variant_matches_cpu() {
     g.set_switch(Switch::GemvU8, false);
 }
 
+/// The TMA GEMV (`Switch::GemvTma`, `gemv_sm90.cu`; Hopper only, elsewhere the switch changes
+/// nothing and this checks the FMA GEMV): one row with every epilogue, gate|up, and gate|up of the
+/// RMSNorm, against the CPU on x rounded to bf16 as the kernel stages it (the norm's x ⊙ nw
+/// rounded, 1/rms applied to the sums). Shapes: a 7B row, pruned widths, N not a multiple of 8,
+/// K not a multiple of 64 and the widest K it stages, fewer tiles than blocks, many more; K not a
+/// multiple of 8 takes the FMA GEMV. Programmatic and plain launches; the output poisoned first.
+/// On Hopper the bits must differ from the FMA GEMV's (f32 x), which proves the TMA path ran.
+#[test]
+fn tma_gemv_matches_cpu() {
+    let g = gpu();
+    let cpu = Cpu;
+    let mut rng = Rng::new(39);
+    let hopper = g.info().arch == "sm_90";
+    let pdl = g.switch(Switch::Pdl);
+    for &(n, k) in &[(4096usize, 4096usize), (1283, 1288), (37, 11008), (8, 64), (13, 16384), (4101, 1280), (96, 588)] {
+        let tma = hopper && k % 8 == 0;
+        let x: Vec<f32> = rng.vec(k, 2.0).iter().map(|v| v + 0.25).collect();
+        let xr: Vec<f32> = x.iter().map(|&v| if tma { bf(v) } else { v }).collect();
+        let scale = 1.0 / (k as f32).sqrt();
+        let (w, w2) = (rng.vec_bf16(n * k, scale), rng.vec_bf16(n * k, scale));
+        let (b, sc, o0) = (rng.vec(n, 0.5), rng.vec(n, 1.0), rng.vec(n, 1.0));
+        let (wc, w2c) = (cpu.matrix_from_f32(&w, n, k).unwrap(), cpu.matrix_from_f32(&w2, n, k).unwrap());
+        let (wg, w2g) = (g.matrix_from_f32(&w, n, k).unwrap(), g.matrix_from_f32(&w2, n, k).unwrap());
+        let (bc, scc) = (cpu.vector(&b).unwrap(), cpu.vector(&sc).unwrap());
+        let (bg, scg) = (g.vector(&b).unwrap(), g.vector(&sc).unwrap());
+        let xg = upload(g, &x);
+        let (xl, ol) = (Layout::rows(k, 0), Layout::rows(n, 0));
+        let tol = 2e-5 * (k as f64).sqrt();
+        // (bias and scale with GELU, residual) and plain.
+        for (epi, residual) in [(true, true), (false, false)] {
+            let (bias, act, s) =
+                if epi { (Some(&bc), Activation::Gelu, Some(&scc)) } else { (None, Activation::None, None) };
+            let mut want = o0.clone();
+            cpu.linear(&xr, xl, 1, &wc, bias, act, s, residual, &mut want, ol).unwrap();
+            let (bias, s) = if epi { (Some(&bg), Some(&scg)) } else { (None, None) };
+            let run = |tma_on: bool, pdl_on: bool| {
+                g.set_switch(Switch::GemvTma, tma_on);
+                g.set_switch(Switch::Pdl, pdl_on);
+                let mut og = if residual { upload(g, &o0) } else { poisoned(g, n) };
+                g.linear(&xg, xl, 1, &wg, bias, act, s, residual, &mut og, ol).unwrap();
+                g.read(&og, 0, n).unwrap()
+            };
+            let what = format!("TMA GEMV N {n} K {k} epilogue {epi} residual {residual}");
+            let got = run(true, true);
+            assert_close(&got, &want, tol, &what);
+            assert_eq!(got, run(true, false), "{what}: programmatic and plain launches differ");
+            if tma {
+                assert_ne!(got, run(false, pdl), "{what}: the same bits as the FMA GEMV (did the TMA path run?)");
+            }
+        }
+        // gate|up, and gate|up of the RMSNorm (x ⊙ nw rounded, then 1/rms on the sums).
+        let nw = rng.vec(k, 1.0);
+        let eps = 1e-5f32;
+        let inv = 1.0 / ((x.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / k as f64 + eps as f64).sqrt());
+        let xn: Vec<f32> = x
+            .iter()
+            .zip(&nw)
+            .map(|(&v, &s)| if tma { bf(v * s) * inv as f32 } else { (v as f64 * s as f64 * inv) as f32 })
+            .collect();
+        let nwg = g.vector(&nw).unwrap();
+        for norm in [false, true] {
+            let mut want = vec![0.0; n];
+            cpu.gate_up_silu(if norm { &xn } else { &xr }, 1, &wc, &w2c, &mut want).unwrap();
+            let run = |tma_on: bool| {
+                g.set_switch(Switch::GemvTma, tma_on);
+                let mut og = poisoned(g, n);
+                if norm {
+                    let mut ng = poisoned(g, k);
+                    g.rms_gate_up_silu(&xg, 1, k, (&nwg, eps), &mut ng, &wg, &w2g, &mut og).unwrap();
+                } else {
+                    g.gate_up_silu(&xg, 1, &wg, &w2g, &mut og).unwrap();
+                }
+                g.read(&og, 0, n).unwrap()
+            };
+            let what = format!("TMA gate|up N {n} K {k} norm {norm}");
+            let got = run(true);
+            assert_close(&got, &want, if norm { 1e-4 } else { tol }, &what);
+            if tma {
+                assert_ne!(got, run(false), "{what}: the same bits as the FMA GEMV (did the TMA path run?)");
+            }
+        }
+    }
+    g.set_switch(Switch::GemvTma, false);
+    g.set_switch(Switch::Pdl, pdl);
+}
+
 fn check_rms_fused(g: &Cuda, rng: &mut Rng, rows: usize, k: usize, f: usize, widths: [usize; 3]) {
     let cpu = Cpu;
     let x: Vec<f32> = rng.vec(rows * k, 2.0).iter().map(|v| v + 0.25).collect();
@@ -2216,6 +2302,98 @@ mod timing {
             .collect()
     }
 
+    /// Device copy bandwidth (bytes read + written), 1 GiB each way: the driver's copy (ms, GB/s)
+    /// and our copy2d kernel (GB/s).
+    fn copy_bandwidth(g: &Cuda) -> (f64, f64, f64) {
+        let n = 1usize << 28;
+        let src = g.alloc(n).unwrap();
+        let mut dst = g.alloc(n).unwrap();
+        let (sp, dp, st) = (g.buf_ptr(&src), g.buf_ptr(&dst), g.stream().clone());
+        let t_copy = time_ms(g, 3, 20, &mut |_| unsafe {
+            vla_runtime::backend::cuda::cudarc::driver::result::memcpy_dtod_async(dp, sp, 4 * n, st.cu_stream())
+                .unwrap();
+        });
+        let t_copy2 = time_ms(g, 3, 20, &mut |_| {
+            g.copy(&src, Layout::rows(4096, 0), n / 4096, 4096, &mut dst, Layout::rows(4096, 0)).unwrap()
+        });
+        (t_copy, 8.0 * n as f64 / t_copy / 1e6, 8.0 * n as f64 / t_copy2 / 1e6)
+    }
+
+    /// The one-row products at the 7B's and width 70 %'s shapes and a sweep of row counts, on the
+    /// FMA GEMV and on the TMA GEMV (`Switch::GemvTma`), each eager (8 launches between two
+    /// events) and replayed from a graph of 8, rotating over enough weight copies that none sits
+    /// in L2. Prints µs and % of copy bandwidth; asserts nothing about speed.
+    #[test]
+    #[ignore = "GPU timing of the one-row products (FMA against TMA GEMV); run with --ignored"]
+    fn gemv_tma_timing() {
+        let g = gpu();
+        let info = g.info().clone();
+        eprintln!("device: {} ({}, {} SMs)", info.name, info.arch, info.sms);
+        let (_, copy_bw, _) = copy_bandwidth(g);
+        eprintln!("copy {copy_bw:.0} GB/s");
+        let mut rng = Rng::new(77);
+        let x = upload(g, &rng.vec(16384, 1.0));
+        let tma0 = g.switch(Switch::GemvTma);
+        let mut key = 0x7e00u64;
+        let mut shapes: Vec<(String, usize, usize, bool)> = vec![
+            ("7B q/k/v/o".into(), 4096, 4096, false),
+            ("7B gate|up".into(), 11008, 4096, true),
+            ("7B down".into(), 4096, 11008, false),
+            ("lm_head".into(), 32064, 4096, false),
+            ("w70 q".into(), 1280, 4096, false),
+            ("w70 o".into(), 4096, 1280, false),
+            ("w70 gate|up".into(), 3304, 4096, true),
+            ("w70 down".into(), 4096, 3304, false),
+        ];
+        for k in [1280usize, 4096] {
+            for n in [1024usize, 2048, 8192, 16384] {
+                shapes.push((format!("rows sweep K {k}"), n, k, false));
+            }
+        }
+        for (name, n, k, dual) in shapes {
+            let bytes = 2.0 * (n * k) as f64 * if dual { 2.0 } else { 1.0 };
+            let copies = ((256e6 / bytes).ceil() as usize).clamp(2, 32);
+            let ws: Vec<(CudaMat, CudaMat)> = (0..copies)
+                .map(|i| {
+                    let s = 1.0 / (k as f32).sqrt();
+                    (
+                        g.random_matrix(n, k, 900 + 2 * i as u64, s).unwrap(),
+                        g.random_matrix(n, k, 901 + 2 * i as u64, s).unwrap(),
+                    )
+                })
+                .collect();
+            let mut y = g.alloc(n).unwrap();
+            let mut product = |i: usize| {
+                let (w, u) = &ws[i % copies];
+                if dual {
+                    g.gate_up_silu(&x, 1, w, u, &mut y).unwrap()
+                } else {
+                    let (xl, yl) = (Layout::rows(k, 0), Layout::rows(n, 0));
+                    g.linear(&x, xl, 1, w, None, Activation::None, None, false, &mut y, yl).unwrap()
+                }
+            };
+            let mut cells = Vec::new();
+            for tma in [false, true] {
+                g.set_switch(Switch::GemvTma, tma);
+                let eager = time_ms(g, 3, 32, &mut product);
+                key += 1;
+                let graph = record(g, key, &mut || (0..8).for_each(&mut product));
+                let replayed = time_ms(g, 2, 16, &mut |_| replay(g, graph)) / 8.0;
+                let pct = |t: f64| 100.0 * bytes / t / 1e6 / copy_bw;
+                cells.push(format!(
+                    "{} eager {:.1} µs ({:.1} %), graph {:.1} µs ({:.1} %)",
+                    if tma { "TMA" } else { "FMA" },
+                    eager * 1e3,
+                    pct(eager),
+                    replayed * 1e3,
+                    pct(replayed)
+                ));
+            }
+            eprintln!("GEMV {name} {n}×{k}{}: {}", if dual { " dual" } else { "" }, cells.join("; "));
+        }
+        g.set_switch(Switch::GemvTma, tma0);
+    }
+
     #[test]
     #[ignore = "GPU timing with OpenVLA-7B shapes (13 GB of weights); run with --ignored"]
     fn openvla7b_timing() {
@@ -2231,22 +2409,8 @@ mod timing {
         let max_seq = 320;
         let st = g.stream().clone();
 
-        // Device copy bandwidth (bytes read + written), 1 GiB each way, driver copy and our copy2d.
-        let n = 1usize << 28;
-        let src = g.alloc(n).unwrap();
-        let mut dst = g.alloc(n).unwrap();
-        let (sp, dp) = (g.buf_ptr(&src), g.buf_ptr(&dst));
-        let t_copy = time_ms(g, 3, 20, &mut |_| unsafe {
-            vla_runtime::backend::cuda::cudarc::driver::result::memcpy_dtod_async(dp, sp, 4 * n, st.cu_stream())
-                .unwrap();
-        });
-        let copy_bw = 8.0 * n as f64 / t_copy / 1e6;
-        let t_copy2 = time_ms(g, 3, 20, &mut |_| {
-            g.copy(&src, Layout::rows(4096, 0), n / 4096, 4096, &mut dst, Layout::rows(4096, 0)).unwrap()
-        });
-        line(format!("device copy 1 GiB (cuMemcpyDtoD): {t_copy:.3} ms = {copy_bw:.0} GB/s (read + write); copy2d kernel {:.0} GB/s", 8.0 * n as f64 / t_copy2 / 1e6));
-        drop(src);
-        drop(dst);
+        let (t_copy, copy_bw, copy2_bw) = copy_bandwidth(g);
+        line(format!("device copy 1 GiB (cuMemcpyDtoD): {t_copy:.3} ms = {copy_bw:.0} GB/s (read + write); copy2d kernel {copy2_bw:.0} GB/s"));
 
         // A 7B decoder with random weights.
         let t0 = std::time::Instant::now();

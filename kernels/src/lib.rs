@@ -144,12 +144,19 @@ pub const PATCHIFY: Source =
     Source { name: "patchify", code: include_str!("../cu/patchify.cu"), kernels: &["patchify"] };
 pub const ARGMAX: Source = Source { name: "argmax", code: include_str!("../cu/argmax.cu"), kernels: &["argmax"] };
 
-/// The Hopper GEMM (TMA + `wgmma`), compiled for `sm_90a` only (the architecture-specific target its
-/// instructions need) and loaded on sm_90 devices next to [`SOURCES`]. Its text is `gemm.cu` followed
-/// by `gemm_sm90.cu`, which reuses the parameter block and the epilogue.
+/// The Hopper GEMM (TMA + `wgmma`) and the TMA-fed decode GEMV, compiled for `sm_90a` only (the
+/// architecture-specific target their instructions need) and loaded on sm_90 devices next to
+/// [`SOURCES`]. Its text is `gemm.cu`, then `gemm_sm90.cu`, which reuses the parameter block and the
+/// epilogue, then `gemv_sm90.cu`, which reuses the tensor maps and the mbarrier ring.
 pub const GEMM_SM90: Source = Source {
     name: "gemm_sm90",
-    code: concat!(include_str!("../cu/gemm.cu"), "\n", include_str!("../cu/gemm_sm90.cu")),
+    code: concat!(
+        include_str!("../cu/gemm.cu"),
+        "\n",
+        include_str!("../cu/gemm_sm90.cu"),
+        "\n",
+        include_str!("../cu/gemv_sm90.cu")
+    ),
     kernels: &[
         "gemm_tma_128x256",
         "gemm_tma_128x128",
@@ -187,6 +194,9 @@ pub const GEMM_SM90: Source = Source {
         "gemm_dual_tmat_72_c2",
         "gemm_dual_tmat_72_c4",
         "gemm_dual_tmat_144_c2",
+        "gemv_tma_r1",
+        "gemv_dual_tma_r1",
+        "gemv_dual_tma_r1_rn",
     ],
 };
 

@@ -32,6 +32,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_CHAIN_PREFETCH_O",
     "VLA_CHAIN_RING",
     "VLA_CHAIN_MMA",
+    "VLA_GEMV_TMA",
     "VLA_ATTN_DECODE_FILL",
     "VLA_ATTN_EARLY_KV",
     "VLA_GEMV_BALANCE",

@@ -77,6 +77,10 @@ fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
     v.push(("attn_prefill_d256", super::attn_prefill_smem(256)));
     v.extend(super::ATTN_TC.iter().map(|&(_, two, dp)| (two, 2 * super::attn_tc_smem(dp))));
     v.push(("attn_decode", 48 * 1024));
+    if sm90a {
+        v.push(("gemv_tma_r1", super::gemv_tma_smem(false)));
+        v.extend(["gemv_dual_tma_r1", "gemv_dual_tma_r1_rn"].map(|k| (k, super::gemv_tma_smem(true))));
+    }
     for qkv in [false, true] {
         for mma in [false, true] {
             v.extend(

@@ -362,6 +362,20 @@ pub(super) fn chain_kernel(qkv: bool, depth: usize, mma: bool) -> ChainKernel {
     ChainKernel { name, smem: warps * depth * 2048 + x, threads: 32 * warps as u32 }
 }
 
+/// The widest input (K) the TMA GEMV (`gemv_sm90.cu`) stages as bf16 in shared memory.
+pub const GEMV_TMA_MAX_K: usize = 16384;
+
+/// Threads of a TMA GEMV block: 4 consumer warps and the producer's.
+const GEMV_TMA_THREADS: u32 = 160;
+
+/// Dynamic shared memory of the TMA GEMV (`dual`: gate|up) at [`GEMV_TMA_MAX_K`], which every
+/// launch takes so that its occupancy is one figure: up to 1 KB to align the base, the ring (16
+/// stages of 4 KB, or 8 of 8 KB), its 2 barriers a stage, the norm's 4 partial sums, x as bf16.
+pub(super) const fn gemv_tma_smem(dual: bool) -> usize {
+    let (depth, stage) = if dual { (8, 8192) } else { (16, 4096) };
+    1024 + depth * stage + 16 * depth + 16 * 4 + 2 * GEMV_TMA_MAX_K
+}
+
 /// Bytes of each row the decode chain prefetches -> 128-byte lines (0: no prefetch).
 fn prefetch_lines(bytes: usize) -> usize {
     bytes.div_ceil(128)
@@ -1318,6 +1332,67 @@ impl Cuda {
         })
     }
 
+    /// One row through the TMA GEMV (`Switch::GemvTma`, Hopper): `out = x·Wᵀ` with the epilogue,
+    /// or with `w2` SiLU(x·Wᵀ)·(x·W2ᵀ), of RMSNorm(x) with `norm`. Returns false, launching
+    /// nothing, where it does not apply: another card, the switch off, K past
+    /// [`GEMV_TMA_MAX_K`], or operands the copy engine cannot load.
+    #[allow(clippy::too_many_arguments)]
+    fn gemv_tma(
+        &self,
+        x: u64,
+        w: &CudaMat,
+        w2: Option<&CudaMat>,
+        norm: Option<(&CudaVector, f32)>,
+        ep: Epilogue,
+        out: u64,
+    ) -> Result<bool> {
+        let (n, k) = (w.rows, w.cols);
+        let wp = ptr(&w.data, &self.stream);
+        let w2p = w2.map(|m| ptr(&m.data, &self.stream));
+        let loadable = |p: u64, m: &CudaMat| tma_aligned(0, 8, p, m.ld) && m.rows == n && m.cols == k;
+        if !self.info.sm90a
+            || !self.switch(Switch::GemvTma)
+            || k > GEMV_TMA_MAX_K
+            || !k.is_multiple_of(8)
+            || !loadable(wp, w)
+            || w2.zip(w2p).is_some_and(|(m, p)| !loadable(p, m))
+            || norm.is_some_and(|(nw, _)| nw.len != k)
+        {
+            return Ok(false);
+        }
+        let name = match (w2.is_some(), norm.is_some()) {
+            (false, false) => "gemv_tma_r1",
+            (true, false) => "gemv_dual_tma_r1",
+            (true, true) => "gemv_dual_tma_r1_rn",
+            (false, true) => return Ok(false),
+        };
+        let smem = gemv_tma_smem(w2.is_some());
+        let per_sm = self.resident_per_sm(name, GEMV_TMA_THREADS, smem)? as usize;
+        let grid = n.div_ceil(8).min(per_sm * self.info.sms.max(1));
+        let p = GemvTmaParams {
+            w: tensor_map(wp, n, k, w.ld, 8)?,
+            w2: match w2.zip(w2p) {
+                Some((m, p)) => tensor_map(p, n, k, m.ld, 8)?,
+                None => TensorMap::default(),
+            },
+            x,
+            y: out,
+            nw: norm.map(|(nw, _)| ptr(&nw.data, &self.stream)).unwrap_or(0),
+            ep,
+            n: i32_of(n, "N")?,
+            k: i32_of(k, "K")?,
+            eps: norm.map(|(_, e)| e).unwrap_or(0.0),
+            pad: 0,
+        };
+        let grid = (u32::try_from(grid).map_err(|_| err("TMA GEMV: grid too large"))?, 1, 1);
+        if self.switch(Switch::Pdl) {
+            self.launch_with(name, grid, GEMV_TMA_THREADS, smem, p, &[pdl_attribute()])?;
+        } else {
+            self.launch(name, grid, GEMV_TMA_THREADS, smem, p)?;
+        }
+        Ok(true)
+    }
+
     /// Whether the decode GEMV can fold an RMSNorm of `rows` dense rows of `dim` into its products.
     fn gemv_fuses_norm(rows: usize, dim: usize, norm: &CudaVector) -> bool {
         (1..=GEMV_MAX_ROWS).contains(&rows) && gemv_x_aligned(Layout::rows(dim, 0), rows) && norm.len == dim
@@ -1337,6 +1412,9 @@ impl Cuda {
     ) -> Result<()> {
         let (n, k) = (w.rows, w.cols);
         let dual = w2.is_some();
+        if rows == 1 && self.gemv_tma(x, w, w2, None, ep, out)? {
+            return Ok(());
+        }
         if rows <= GEMV_MAX_ROWS {
             let w2p = w2.map(|m| ptr(&m.data, &self.stream)).unwrap_or(0);
             let name = match (dual, rows == 1, gemv_x_aligned(xl, rows)) {
@@ -2112,17 +2190,21 @@ impl Backend for Cuda {
             let (a16, lda) = self.norm_to_a16(x, rows, dim, norm.0, None, norm.1)?;
             return self.gemm_a16(a16, lda, rows, gate, Some(up), Epilogue::default(), ptr(&out.data, &self.stream), f);
         }
+        let (xp, op) = (ptr(&x.data, &self.stream), ptr(&out.data, &self.stream));
+        if rows == 1 && self.gemv_tma(xp, gate, Some(up), Some(norm), Epilogue::default(), op)? {
+            return Ok(());
+        }
         let p = GemvParams {
             nw: ptr(&norm.0.data, &self.stream),
             eps: norm.1,
             ..self.gemv_params(
-                ptr(&x.data, &self.stream),
+                xp,
                 Layout::rows(k, 0),
                 rows,
                 gate,
                 ptr(&up.data, &self.stream),
                 Epilogue::default(),
-                ptr(&out.data, &self.stream),
+                op,
                 f,
             )?
         };

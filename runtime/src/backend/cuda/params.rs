@@ -65,6 +65,23 @@ pub struct TmaGroup {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct TensorMap(pub [u64; 16]);
 
+/// `GemvTmaParams` of `gemv_sm90.cu`: one row through the TMA GEMV. `w` (and the dual product's
+/// up projection `w2`) in boxes of 64 columns × 8 rows; `nw`: the `_rn` kernel's RMSNorm weights.
+#[repr(C, align(128))]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GemvTmaParams {
+    pub w: TensorMap,
+    pub w2: TensorMap,
+    pub x: u64,
+    pub y: u64,
+    pub nw: u64,
+    pub ep: Epilogue,
+    pub n: i32,
+    pub k: i32,
+    pub eps: f32,
+    pub pad: i32,
+}
+
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct ReduceParams {
@@ -371,6 +388,7 @@ unsafe impl DeviceRepr for TmaGemmParams {}
 unsafe impl DeviceRepr for ReduceParams {}
 unsafe impl DeviceRepr for ToBf16Params {}
 unsafe impl DeviceRepr for GemvParams {}
+unsafe impl DeviceRepr for GemvTmaParams {}
 unsafe impl DeviceRepr for Gemv3Params {}
 unsafe impl DeviceRepr for ChainParams {}
 unsafe impl DeviceRepr for ChainQkvParams {}
@@ -408,6 +426,8 @@ mod tests {
         assert_eq!(size_of::<ReduceParams>(), 56);
         assert_eq!(size_of::<ToBf16Params>(), 32);
         assert_eq!(size_of::<GemvParams>(), 96);
+        assert_eq!(size_of::<GemvTmaParams>(), 384);
+        assert_eq!(std::mem::offset_of!(GemvTmaParams, ep), 280);
         assert_eq!(size_of::<Gemv3Params>(), 328);
         assert_eq!(size_of::<ChainParams>(), 312);
         assert_eq!(size_of::<ChainQkvParams>(), 640);

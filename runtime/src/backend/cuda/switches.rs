@@ -67,10 +67,15 @@ pub enum Switch {
     /// (at `VLA_CHAIN_RING`'s depth, 8 for 0) feeds `mma.sync`, with x rounded to bf16 as the
     /// prefill's products round it, so its bits are not the one-row chain's.
     ChainMma,
+    /// One-row products outside the decode chain (o, gate|up, down and the lm_head with
+    /// `VLA_DECODE_CHAIN=0`, the stand-alone GEMV timings) on the TMA GEMV of `gemv_sm90.cu`
+    /// (`VLA_GEMV_TMA=1`, Hopper): the weights streamed by the copy engine into a shared-memory
+    /// ring before the programmatic wait, summed on tensor cores with x rounded to bf16.
+    GemvTma,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 14] = [
+    pub const ALL: [Switch; 15] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -85,6 +90,7 @@ impl Switch {
         Switch::MlpHandoff,
         Switch::GemmGrouped,
         Switch::ChainMma,
+        Switch::GemvTma,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -106,6 +112,7 @@ impl Switch {
             Switch::MlpHandoff => ("VLA_MLP_HANDOFF", true),
             Switch::GemmGrouped => ("VLA_GEMM_GROUPED", true),
             Switch::ChainMma => ("VLA_CHAIN_MMA", false),
+            Switch::GemvTma => ("VLA_GEMV_TMA", false),
         }
     }
 

@@ -1,0 +1,186 @@
+// Hopper one-row GEMV for decode (appended to gemm.cu and gemm_sm90.cu: it reuses the tensor maps,
+// the mbarrier ring and the epilogue): y[n] = sum_k x[k] W[n, k], bf16 W streamed by the Tensor
+// Memory Accelerator into a ring of shared-memory stages and summed on tensor cores.
+//
+// Why: the per-lane GEMV (gemv.cu) spends about two instructions per weight, so it needs 32 warps a
+// multiprocessor to keep memory busy, and a product of few rows pays a ramp and a tail of several
+// µs (run 14's sweep, H100: 4096 × 4096 at 69 % of copy, 16384 × 4096 at 98 %). Here one thread
+// issues a 1-KB box copy per 8 rows × 64 columns, and a consumer warp reads it with two ldmatrix
+// and four mma.sync: about 20 instructions per KB. The weights do not depend on the kernel before,
+// so the producer fills the whole ring before the programmatic wait: a launch's first bytes are in
+// flight while the kernel before it finishes.
+//
+// The MMA: x is the A side (16 equal rows, rounded to bf16 as the prefill rounds activations), a
+// box's 8 weight rows the B side (`ldmatrix` on the 128-byte swizzled layout the copy engine
+// writes), so each mma.m16n8k16 sums 16 columns of 8 rows. Lanes 0–3 hold rows 2t, 2t + 1 of the
+// tile at the end. Bits differ from the f32-x GEMV (bf16 x, the tensor cores' summation order).
+//
+// Work: tiles of 8 rows; block b takes tiles [b·T/G, (b+1)·T/G) (every block within one tile of
+// the mean), in groups of CW, one tile per consumer warp. Stage i holds group i / KT's boxes at K
+// step i % KT (KT = ⌈K / 64⌉), so a group's warps walk K in step. Rows past N and columns past K
+// come in as zeros (the tensor map's extents), and x is staged with zeros up to KT · 64.
+// DUAL: gate and up boxes of the same 8 channels, SiLU(gate)·up out. NORM: x is the raw residual
+// row, staged as x ⊙ nw, and the sums are scaled by 1 / rms(x) (gemv.cu's NORM).
+// The stage waits are the bounded ones of the cluster tiles (a protocol error traps after 4 s).
+
+struct GemvTmaParams {
+    TensorMap w;        // W [N][K] (DUAL: gate), boxes of 64 columns × 8 rows
+    TensorMap w2;       // DUAL: up
+    const float* X;     // x [K]
+    float* Y;           // y [N]
+    const float* NW;    // NORM: the RMSNorm weights [K]
+    Epilogue ep;
+    int N, K;
+    float eps;
+    int pad;
+};
+
+constexpr int GEMV_TMA_CW = 4;       // consumer warps; warp 4 is the producer
+constexpr int GEMV_TMA_BOX = 1024;   // 8 rows × 64 bf16
+
+// Dynamic shared memory (the host's `gemv_tma_smem` mirrors it): up to 1 KB to align the base,
+// D stages, 2·D barriers (16·D bytes), the norm's partial sums (16·CW), x as bf16 (2·64·KT).
+
+template <int D, bool DUAL, bool NORM>
+VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
+    constexpr int CW = GEMV_TMA_CW, NB = DUAL ? 2 : 1, STAGE = CW * NB * GEMV_TMA_BOX;
+    const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
+    const int tiles = (p.N + 7) >> 3, kt_n = (p.K + 63) >> 6;
+    const int tb = (int)((long long)blockIdx.x * tiles / gridDim.x);
+    const int te = (int)((long long)(blockIdx.x + 1) * tiles / gridDim.x);
+    const int steps = ((te - tb + CW - 1) / CW) * kt_n;
+    // The swizzle is a function of address bits 4–9: stages start on 1024-byte boundaries.
+    const u32 base = (smem_u32(smem) + 1023u) & ~1023u;
+    const u32 full = base + D * STAGE, empty = full + D * 8;
+    char* gen = smem + (base - smem_u32(smem));
+    float* red = reinterpret_cast<float*>(gen + D * STAGE + 16 * D);
+    u32* xs = reinterpret_cast<u32*>(gen + D * STAGE + 16 * D + 16 * CW);
+
+    if (tid == CW * 32) {
+#pragma unroll
+        for (int s = 0; s < D; ++s) {
+            mbar_init(full + 8 * s, 1);
+            mbar_init(empty + 8 * s, CW);
+        }
+        asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+    }
+    __syncthreads();
+    pdl_trigger();
+
+    if (warp == CW) {
+        // The producer reads only the weights, which no kernel writes: no programmatic wait.
+        if (lane == 0) {
+            for (int i = 0; i < steps; ++i) {
+                const int s = i % D;
+                if (i >= D) mbar_wait_cluster(empty + 8 * s, ((i / D) - 1) & 1);
+                const int t0 = tb + (i / kt_n) * CW, k = (i % kt_n) * 64;
+                const int nt = min(CW, te - t0);
+                const u32 st = base + s * STAGE, bar = full + 8 * s;
+                mbar_expect_tx(bar, nt * NB * GEMV_TMA_BOX);
+                for (int j = 0; j < nt; ++j) {
+                    tma_load_2d(st + j * NB * GEMV_TMA_BOX, &p.w, k, (t0 + j) * 8, bar);
+                    if (DUAL) tma_load_2d(st + (j * NB + 1) * GEMV_TMA_BOX, &p.w2, k, (t0 + j) * 8, bar);
+                }
+            }
+        }
+        return;
+    }
+
+    pdl_wait();  // x comes from the kernel before
+    // x (NORM: x ⊙ nw) as bf16 pairs, zeros past K (K is even: the contract's multiple of 8).
+    float sq = 0.0f;
+    for (int k = 2 * tid; k < kt_n * 64; k += 2 * CW * 32) {
+        float a = 0.0f, b = 0.0f;
+        if (k < p.K) {
+            a = p.X[k];
+            b = p.X[k + 1];
+            if (NORM) {
+                sq = fmaf(a, a, sq);
+                sq = fmaf(b, b, sq);
+                a *= p.NW[k];
+                b *= p.NW[k + 1];
+            }
+        }
+        xs[k >> 1] = pack_bf16x2(a, b);
+    }
+    if (NORM) {
+        sq = warp_sum(sq);
+        if (lane == 0) red[warp] = sq;
+    }
+    asm volatile("bar.sync 1, %0;\n" ::"n"(CW * 32) : "memory");
+    float inv = 1.0f;
+    if (NORM) {
+        float t = 0.0f;
+#pragma unroll
+        for (int w = 0; w < CW; ++w) t += red[w];  // the same order in every warp
+        inv = 1.0f / sqrtf(t / (float)p.K + p.eps);
+    }
+
+    const int g = lane >> 2, t = lane & 3;
+    const u32 xbase = smem_u32(xs) + 4 * t;  // lane's pair at k = 2t of each 16-column step
+    for (int i = 0; i < steps; i += kt_n) {
+        const int tile = tb + (i / kt_n) * CW + warp;
+        const bool mine = tile < te;
+        float acc[4] = {0.0f, 0.0f, 0.0f, 0.0f}, acc2[4] = {0.0f, 0.0f, 0.0f, 0.0f};
+        for (int kt = 0; kt < kt_n; ++kt) {
+            const int s = (i + kt) % D;
+            mbar_wait_cluster(full + 8 * s, ((i + kt) / D) & 1);
+            if (mine) {
+                const u32 box = base + s * STAGE + warp * NB * GEMV_TMA_BOX;
+                // ldmatrix.x4 of chunks 4h .. 4h + 3 (lanes 8m .. 8m + 7 address chunk 4h + m of
+                // rows 0–7, at chunk ^ row in the swizzle): b0, b1 of 16-column steps 2h and 2h + 1.
+                const int r = lane & 7, m = lane >> 3;
+#pragma unroll
+                for (int h = 0; h < 2; ++h) {
+                    const u32 off = r * 128 + (((4 * h + m) ^ r) << 4);
+                    u32 b[4], b2[4];
+                    asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+                                 : "=r"(b[0]), "=r"(b[1]), "=r"(b[2]), "=r"(b[3])
+                                 : "r"(box + off));
+                    if (DUAL)
+                        asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+                                     : "=r"(b2[0]), "=r"(b2[1]), "=r"(b2[2]), "=r"(b2[3])
+                                     : "r"(box + GEMV_TMA_BOX + off));
+#pragma unroll
+                    for (int q = 0; q < 2; ++q) {
+                        const u32 xk = xbase + (kt * 64 + h * 32 + q * 16) * 2;
+                        u32 x0, x1;
+                        asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(x0) : "r"(xk));
+                        asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(x1) : "r"(xk + 16));
+                        const u32 a[4] = {x0, x0, x1, x1};
+                        mma_bf16_16816(acc, a, b[2 * q], b[2 * q + 1]);
+                        if (DUAL) mma_bf16_16816(acc2, a, b2[2 * q], b2[2 * q + 1]);
+                    }
+                }
+            }
+            // Every consumer warp hands every stage back, busy or not, and only after its bytes
+            // landed, so no arrival can count towards a later round.
+            __syncwarp();
+            if (lane == 0) mbar_arrive(empty + 8 * s);
+        }
+        if (mine && g == 0) {
+#pragma unroll
+            for (int e = 0; e < 2; ++e) {
+                const int n = tile * 8 + 2 * t + e;
+                if (n < p.N) {
+                    const float s = acc[e] * inv;
+                    if (DUAL) p.Y[n] = silu(s) * (acc2[e] * inv);
+                    else store_out(p.ep, p.Y + n, apply_epilogue(p.ep, s, n));
+                }
+            }
+        }
+    }
+}
+
+#define VLA_GEMV_TMA(name, D, DUAL, NORM)                                                          \
+    extern "C" __global__ void __launch_bounds__(GEMV_TMA_CW * 32 + 32) name(const __grid_constant__ GemvTmaParams p) { \
+        extern __shared__ __align__(1024) char smem[];                                            \
+        gemv_tma_body<D, DUAL, NORM>(p, smem);                                                    \
+    }
+// Ring depths: 16 stages of 4 KB (one-matrix) or 8 of 8 KB (gate|up), 64 KB a block either way.
+VLA_GEMV_TMA(gemv_tma_r1, 16, false, false)
+VLA_GEMV_TMA(gemv_dual_tma_r1, 8, true, false)
+VLA_GEMV_TMA(gemv_dual_tma_r1_rn, 8, true, true)
+
+// Layout shared with runtime/src/backend/cuda/params.rs.
+static_assert(sizeof(GemvTmaParams) == 384, "GemvTmaParams layout");
