@@ -29,13 +29,22 @@ timeout 240 $B/cuda_backend --test-threads=1 --nocapture --exact norms_match_cpu
 timeout 40 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; rc=$?
 echo "decode chain test rc $rc" >> $S; [ $rc = 0 ] || export VLA_DECODE_CHAIN=0
 TT=$(left); TT=$(( TT > 220 ? 200 : TT - 20 ))
-timeout $TT $B/cuda_backend --test-threads=1 --nocapture --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
+timeout $TT $B/cuda_backend --test-threads=1 --nocapture --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu --skip tma_gemv_matches_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
 grep -E "test result|panicked|FAILED|gpu tokens" $OUT/tests.log | head -20 >> $S
 # The cluster GEMM tiles apart and bounded (their barriers span blocks; a stuck one traps in 4 s):
 # memcheck covers them if they passed. They stay out of the tile choice unless VLA_GEMM_CLUSTER=1 is
 # given (run 10: slower than the plain TMA tiles at every shape; the 7B timing's sweep still times them).
 timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact cluster_gemm_tiles_match_cpu >> $OUT/tests.log 2>&1; rc=$?
 echo "cluster tiles rc $rc" >> $S; [ $rc = 0 ] && CLUSTER_OK=1
+# The TMA GEMV apart and bounded too (its stage waits trap after 4 s, which would poison every test
+# after it in one process); then, if it passed, its timing against the FMA GEMV (GEMV_TMA_TIMING=0:
+# not). VLA_GEMV_TMA stays as given (off by default) for everything after.
+timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact tma_gemv_matches_cpu >> $OUT/tests.log 2>&1; rc=$?
+echo "TMA GEMV test rc $rc" >> $S
+if [ $rc = 0 ] && [ "${GEMV_TMA_TIMING:-1}" = 1 ] && [ $(left) -gt 300 ]; then
+  timeout 90 $B/cuda_backend --test-threads=1 --nocapture --ignored --exact timing::gemv_tma_timing > $OUT/gemv-tma.log 2>&1
+  echo "TMA GEMV timing rc $?" >> $S; grep -E "^(copy|GEMV)" $OUT/gemv-tma.log >> $S
+fi
 # Features new since the last device run stay off for the timings if their test did not run or
 # panicked (with --nocapture the test's output splits its "... ok" line; a panic names the test).
 passed() { grep -q "^test $1 \.\.\. " $OUT/tests.log && ! grep -q "'$1' .*panicked" $OUT/tests.log; }

@@ -22,7 +22,9 @@ timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain
 echo "decode chain test rc $rc" >> $S; CHAIN_OK=0; [ $rc = 0 ] && CHAIN_OK=1
 [ $CHAIN_OK = 1 ] || export VLA_DECODE_CHAIN=0
 TT=$(left); TT=$(( TT > 200 ? 120 : TT / 2 ))
-timeout $TT $B/cuda_backend --test-threads=1 --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
+timeout $TT $B/cuda_backend --test-threads=1 --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu --skip tma_gemv_matches_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
+# The TMA GEMV apart (its stage waits trap after 4 s, which would poison the tests after it).
+timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact tma_gemv_matches_cpu >> $OUT/tests.log 2>&1; echo "TMA GEMV test rc $?" >> $S
 grep -E "test result|panicked|FAILED" $OUT/tests.log | head -10 >> $S
 n=0
 for v in ${VARIANTS:--}; do

@@ -88,6 +88,9 @@ fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
             );
         }
     }
+    // The FMA ring takes depth 8 for 16: its kernels came twice.
+    v.sort_unstable();
+    v.dedup();
     v
 }
 

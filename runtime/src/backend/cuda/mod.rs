@@ -858,9 +858,9 @@ impl Cuda {
             && ws[1].rows == rope.kv_heads * hd
     }
 
-    /// The decode chain's parameters for [`Backend::attn_out_mlp`] and the widest phase's 8-warp
-    /// blocks, or None where the chain does not apply (more rows, pruned-away parts, other
-    /// shapes, the chain off).
+    /// The decode chain's parameters for [`Backend::attn_out_mlp`], the widest phase's 8-warp
+    /// blocks and the widest input (K) of its products, or None where the chain does not apply
+    /// (more rows, pruned-away parts, other shapes, the chain off).
     #[allow(clippy::too_many_arguments)]
     fn chain_params(
         &self,
@@ -872,7 +872,7 @@ impl Cuda {
         [gate, up, down]: [&CudaMat; 3],
         mlp: &mut CudaBuf,
         h: &mut CudaBuf,
-    ) -> Result<Option<(ChainParams, usize)>> {
+    ) -> Result<Option<(ChainParams, usize, usize)>> {
         let shapes = (o.rows, o.cols, gate.rows, gate.cols, down.rows, down.cols) == (dim, qw, f, dim, dim, f);
         let chain = rows == 1
             && qw > 0
@@ -914,7 +914,7 @@ impl Cuda {
             pf0_lines: i32::try_from(self.chain_prefetch_o.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
             pad: 0,
         };
-        Ok(Some((p, dim.max(f).div_ceil(8))))
+        Ok(Some((p, dim.max(f).div_ceil(8), qw.max(dim).max(f))))
     }
 
     /// Sets the decode chain's grid to `blocks` (0: as many as the GPU holds at once), for
@@ -2225,7 +2225,7 @@ impl Backend for Cuda {
         h: &mut CudaBuf,
     ) -> Result<()> {
         match self.chain_params(attn, rows, (qw, dim, f), o, norm, [gate, up, down], mlp, h)? {
-            Some((p, widest)) => self.launch_chain(false, widest, qw.max(dim).max(f), p),
+            Some((p, widest, kmax)) => self.launch_chain(false, widest, kmax, p),
             None if rows > GEMV_MAX_ROWS && self.switch(Switch::MlpHandoff) => {
                 self.linear(
                     attn,
@@ -2261,14 +2261,14 @@ impl Backend for Cuda {
         let NextQkv { norm: next_norm, ws, outs, rope } = next;
         let fused = self.switch(Switch::ChainQkv) && self.qkv_in_gemv(rows, dim, next_norm.0, ws, rope);
         let chain = if fused { self.chain_params(attn, rows, (qw, dim, f), o, norm, mats, mlp, h)? } else { None };
-        let Some((c, widest)) = chain else {
+        let Some((c, widest, kmax)) = chain else {
             self.attn_out_mlp(attn, rows, (qw, dim, f), o, norm, normed, mats, mlp, h)?;
             return self.rms_qkv_rope(h, rows, dim, next_norm, normed, ws, outs, rope);
         };
         let hp = ptr(&h.data, &self.stream);
         let qkv = self.gemv3_params(hp, Layout::rows(dim, 0), 1, ws, outs, Some(next_norm), Some(rope))?;
         let widest = widest.max(qkv.tasks.iter().map(|&t| t as usize).sum::<usize>().div_ceil(8));
-        self.launch_chain(true, widest, qw.max(dim).max(f), ChainQkvParams { c, qkv })
+        self.launch_chain(true, widest, kmax, ChainQkvParams { c, qkv })
     }
 
     fn gate_up_silu(&self, x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &mut CudaBuf) -> Result<()> {
@@ -2700,6 +2700,20 @@ impl Backend for Cuda {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The TMA GEMV's shared memory (the ring and x at the widest K) leaves room for two blocks a
+    /// Hopper multiprocessor (228 KB, 1 KB of it reserved per block), and its kernels are in the
+    /// sm_90a source's list (the backend opens only if every kernel it names is).
+    #[test]
+    fn tma_gemv_fits_two_blocks_a_multiprocessor() {
+        for dual in [false, true] {
+            let smem = gemv_tma_smem(dual);
+            assert!(smem > 48 * 1024 && 2 * (smem + 1024) <= 228 * 1024, "dual {dual}: {smem} B");
+        }
+        for k in ["gemv_tma_r1", "gemv_dual_tma_r1", "gemv_dual_tma_r1_rn"] {
+            assert!(vla_kernels::GEMM_SM90.kernels.contains(&k), "{k} missing from vla-kernels' sm_90a list");
+        }
+    }
 
     #[test]
     fn every_ring_depth_gets_the_kernel_its_shared_memory_is_sized_for() {
