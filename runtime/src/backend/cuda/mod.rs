@@ -1346,13 +1346,14 @@ impl Cuda {
         ep: Epilogue,
         out: u64,
     ) -> Result<bool> {
+        if !self.info.sm90a || !self.switch(Switch::GemvTma) {
+            return Ok(false);
+        }
         let (n, k) = (w.rows, w.cols);
         let wp = ptr(&w.data, &self.stream);
         let w2p = w2.map(|m| ptr(&m.data, &self.stream));
         let loadable = |p: u64, m: &CudaMat| tma_aligned(0, 8, p, m.ld) && m.rows == n && m.cols == k;
-        if !self.info.sm90a
-            || !self.switch(Switch::GemvTma)
-            || k > GEMV_TMA_MAX_K
+        if k > GEMV_TMA_MAX_K
             || !k.is_multiple_of(8)
             || !loadable(wp, w)
             || w2.zip(w2p).is_some_and(|(m, p)| !loadable(p, m))
