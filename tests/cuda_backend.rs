@@ -546,7 +546,7 @@ fn gemv_u8_variant_matches_cpu() {
 /// nothing and this checks the FMA GEMV): one row with every epilogue, gate|up, and gate|up of the
 /// RMSNorm, against the CPU on x rounded to bf16 as the kernel stages it (the norm's x ⊙ nw
 /// rounded, 1/rms applied to the sums). Shapes: a 7B row, pruned widths, N not a multiple of 8,
-/// K not a multiple of 64 and the widest K it stages, fewer tiles than blocks, many more; K not a
+/// K not a multiple of 64 (1288, 3304) and the widest K it stages, fewer tiles than blocks, many more; K not a
 /// multiple of 8 takes the FMA GEMV. Programmatic and plain launches; the output poisoned first.
 /// On Hopper the bits must differ from the FMA GEMV's (f32 x), which proves the TMA path ran.
 #[test]
@@ -556,7 +556,7 @@ fn tma_gemv_matches_cpu() {
     let mut rng = Rng::new(39);
     let hopper = g.info().arch == "sm_90";
     let pdl = g.switch(Switch::Pdl);
-    for &(n, k) in &[(4096usize, 4096usize), (1283, 1288), (37, 11008), (8, 64), (13, 16384), (4101, 1280), (96, 588)] {
+    for &(n, k) in &[(4096usize, 4096usize), (1283, 1288), (37, 11008), (4096, 3304), (8, 64), (13, 16384), (4101, 1280), (96, 588)] {
         let tma = hopper && k % 8 == 0;
         let x: Vec<f32> = rng.vec(k, 2.0).iter().map(|v| v + 0.25).collect();
         let xr: Vec<f32> = x.iter().map(|&v| if tma { bf(v) } else { v }).collect();
