@@ -546,8 +546,9 @@ fn gemv_u8_variant_matches_cpu() {
 /// nothing and this checks the FMA GEMV): one row with every epilogue, gate|up, and gate|up of the
 /// RMSNorm, against the CPU on x rounded to bf16 as the kernel stages it (the norm's x ⊙ nw
 /// rounded, 1/rms applied to the sums). Shapes: a 7B row, pruned widths, N not a multiple of 8,
-/// K not a multiple of 64 (1288, 3304) and the widest K it stages, fewer tiles than blocks, many more; K not a
-/// multiple of 8 takes the FMA GEMV. Programmatic and plain launches; the output poisoned first.
+/// K not a multiple of 64 (1288, 3304) and the widest K it stages, one 8-row tile and more tiles
+/// than the grid has blocks; K not a multiple of 8 takes the FMA GEMV. Programmatic and plain
+/// launches; the output poisoned first.
 /// On Hopper the bits must differ from the FMA GEMV's (f32 x), which proves the TMA path ran.
 #[test]
 fn tma_gemv_matches_cpu() {
