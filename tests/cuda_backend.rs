@@ -546,8 +546,8 @@ fn gemv_u8_variant_matches_cpu() {
 /// nothing and this checks the FMA GEMV): one row with every epilogue, gate|up, and gate|up of the
 /// RMSNorm, against the CPU on x rounded to bf16 as the kernel stages it (the norm's x ⊙ nw
 /// rounded, 1/rms applied to the sums). Shapes: a 7B row, pruned widths, N not a multiple of 8,
-/// K not a multiple of 64 (1288, 3304) and the widest K it stages, one 8-row tile and more tiles
-/// than the grid has blocks; K not a multiple of 8 takes the FMA GEMV. Programmatic and plain
+/// K not a multiple of 64 (1288, 3304) and the widest K it stages, one 8-row tile and many tiles a
+/// block, both rings and 1, 2 or 4 blocks a multiprocessor; K not a multiple of 8 takes the FMA GEMV. Programmatic and plain
 /// launches; the output poisoned first.
 /// On Hopper the bits must differ from the FMA GEMV's (f32 x), which proves the TMA path ran.
 #[test]
@@ -556,8 +556,20 @@ fn tma_gemv_matches_cpu() {
     let cpu = Cpu;
     let mut rng = Rng::new(39);
     let hopper = g.info().arch == "sm_90";
-    let pdl = g.switch(Switch::Pdl);
-    for &(n, k) in &[(4096usize, 4096usize), (1283, 1288), (37, 11008), (4096, 3304), (8, 64), (13, 16384), (4101, 1280), (96, 588)] {
+    let (pdl, setting) = (g.switch(Switch::Pdl), g.gemv_tma_setting());
+    // Each shape with one ring (KB) and grid (blocks per multiprocessor): 16389 rows on one block
+    // a multiprocessor are 15–16 tiles a block, four groups of the consumer warps.
+    for &(n, k, ring, blocks) in &[
+        (4096usize, 4096usize, 64usize, 2usize),
+        (16389, 1288, 64, 1),
+        (37, 11008, 32, 2),
+        (4096, 3304, 32, 4),
+        (8, 64, 64, 2),
+        (13, 16384, 32, 2),
+        (4101, 1280, 64, 2),
+        (96, 588, 64, 2),
+    ] {
+        g.set_gemv_tma(ring, blocks);
         let tma = hopper && k % 8 == 0;
         let x: Vec<f32> = rng.vec(k, 2.0).iter().map(|v| v + 0.25).collect();
         let xr: Vec<f32> = x.iter().map(|&v| if tma { bf(v) } else { v }).collect();
@@ -585,7 +597,7 @@ fn tma_gemv_matches_cpu() {
                 g.linear(&xg, xl, 1, &wg, bias, act, s, residual, &mut og, ol).unwrap();
                 g.read(&og, 0, n).unwrap()
             };
-            let what = format!("TMA GEMV N {n} K {k} epilogue {epi} residual {residual}");
+            let what = format!("TMA GEMV N {n} K {k} ring {ring} KB × {blocks} epilogue {epi} residual {residual}");
             let got = run(true, true);
             assert_close(&got, &want, tol, &what);
             assert_eq!(got, run(true, false), "{what}: programmatic and plain launches differ");
@@ -617,7 +629,7 @@ fn tma_gemv_matches_cpu() {
                 }
                 g.read(&og, 0, n).unwrap()
             };
-            let what = format!("TMA gate|up N {n} K {k} norm {norm}");
+            let what = format!("TMA gate|up N {n} K {k} ring {ring} KB × {blocks} norm {norm}");
             let got = run(true);
             assert_close(&got, &want, if norm { 1e-4 } else { tol }, &what);
             if tma {
@@ -627,6 +639,7 @@ fn tma_gemv_matches_cpu() {
     }
     g.set_switch(Switch::GemvTma, false);
     g.set_switch(Switch::Pdl, pdl);
+    g.set_gemv_tma(setting.0, setting.1);
 }
 
 fn check_rms_fused(g: &Cuda, rng: &mut Rng, rows: usize, k: usize, f: usize, widths: [usize; 3]) {
@@ -2321,8 +2334,8 @@ mod timing {
     }
 
     /// The one-row products at the 7B's and width 70 %'s shapes and a sweep of row counts, on the
-    /// FMA GEMV and on the TMA GEMV (`Switch::GemvTma`), each eager (8 launches between two
-    /// events) and replayed from a graph of 8, rotating over enough weight copies that none sits
+    /// FMA GEMV and on the TMA GEMV (`Switch::GemvTma`) at four ring and grid settings, each eager
+    /// (8 launches between two events) and replayed from a graph of 8, rotating over enough weight copies that none sits
     /// in L2. Prints µs and % of copy bandwidth; asserts nothing about speed.
     #[test]
     #[ignore = "GPU timing of the one-row products (FMA against TMA GEMV); run with --ignored"]
@@ -2334,7 +2347,7 @@ mod timing {
         eprintln!("copy {copy_bw:.0} GB/s");
         let mut rng = Rng::new(77);
         let x = upload(g, &rng.vec(16384, 1.0));
-        let tma0 = g.switch(Switch::GemvTma);
+        let (tma0, setting0) = (g.switch(Switch::GemvTma), g.gemv_tma_setting());
         let mut key = 0x7e00u64;
         let mut shapes: Vec<(String, usize, usize, bool)> = vec![
             ("7B q/k/v/o".into(), 4096, 4096, false),
@@ -2374,8 +2387,12 @@ mod timing {
                 }
             };
             let mut cells = Vec::new();
-            for tma in [false, true] {
+            // The FMA GEMV, then the TMA GEMV's (ring KB, blocks per multiprocessor) settings.
+            for (tma, ring, blocks) in [(false, 0, 0), (true, 64, 2), (true, 32, 2), (true, 32, 4), (true, 64, 1)] {
                 g.set_switch(Switch::GemvTma, tma);
+                if tma {
+                    g.set_gemv_tma(ring, blocks);
+                }
                 let eager = time_ms(g, 3, 32, &mut product);
                 key += 1;
                 let graph = record(g, key, &mut || (0..8).for_each(&mut product));
@@ -2383,7 +2400,7 @@ mod timing {
                 let pct = |t: f64| 100.0 * bytes / t / 1e6 / copy_bw;
                 cells.push(format!(
                     "{} eager {:.1} µs ({:.1} %), graph {:.1} µs ({:.1} %)",
-                    if tma { "TMA" } else { "FMA" },
+                    if tma { format!("TMA {ring} KB × {blocks}") } else { "FMA".into() },
                     eager * 1e3,
                     pct(eager),
                     replayed * 1e3,
@@ -2393,6 +2410,7 @@ mod timing {
             eprintln!("GEMV {name} {n}×{k}{}: {}", if dual { " dual" } else { "" }, cells.join("; "));
         }
         g.set_switch(Switch::GemvTma, tma0);
+        g.set_gemv_tma(setting0.0, setting0.1);
     }
 
     #[test]

@@ -39,7 +39,8 @@ constexpr int GEMV_TMA_CW = 4;       // consumer warps; warp 4 is the producer
 constexpr int GEMV_TMA_BOX = 1024;   // 8 rows × 64 bf16
 
 // Dynamic shared memory (the host's `gemv_tma_smem` mirrors it): up to 1 KB to align the base,
-// D stages, 2·D barriers (16·D bytes), the norm's partial sums (16·CW), x as bf16 (2·64·KT).
+// D stages, 2·D barriers (16·D bytes), the norm's partial sums (16·CW), x as bf16 (2·64·KT), so
+// a launch takes what its K needs.
 
 template <int D, bool DUAL, bool NORM>
 VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
@@ -177,10 +178,16 @@ VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
         extern __shared__ __align__(1024) char smem[];                                            \
         gemv_tma_body<D, DUAL, NORM>(p, smem);                                                    \
     }
-// Ring depths: 16 stages of 4 KB (one-matrix) or 8 of 8 KB (gate|up), 64 KB a block either way.
-VLA_GEMV_TMA(gemv_tma_r1, 16, false, false)
-VLA_GEMV_TMA(gemv_dual_tma_r1, 8, true, false)
-VLA_GEMV_TMA(gemv_dual_tma_r1_rn, 8, true, true)
+// Rings of 32 or 64 KB a block (`_k32`, `_k64`): stages of 4 KB (one matrix) or 8 KB (gate|up).
+// With 32 KB and x at K = 4096, a block takes about 41 KB, so two blocks of the next launch fit a
+// multiprocessor beside two of this one and fill their rings while it runs; with 64 KB the ring
+// holds twice the bytes in flight. Which pays is for the timing (VLA_GEMV_TMA_RING).
+VLA_GEMV_TMA(gemv_tma_r1_k32, 8, false, false)
+VLA_GEMV_TMA(gemv_tma_r1_k64, 16, false, false)
+VLA_GEMV_TMA(gemv_dual_tma_r1_k32, 4, true, false)
+VLA_GEMV_TMA(gemv_dual_tma_r1_k64, 8, true, false)
+VLA_GEMV_TMA(gemv_dual_tma_r1_rn_k32, 4, true, true)
+VLA_GEMV_TMA(gemv_dual_tma_r1_rn_k64, 8, true, true)
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(GemvTmaParams) == 384, "GemvTmaParams layout");

@@ -194,9 +194,12 @@ pub const GEMM_SM90: Source = Source {
         "gemm_dual_tmat_72_c2",
         "gemm_dual_tmat_72_c4",
         "gemm_dual_tmat_144_c2",
-        "gemv_tma_r1",
-        "gemv_dual_tma_r1",
-        "gemv_dual_tma_r1_rn",
+        "gemv_tma_r1_k32",
+        "gemv_tma_r1_k64",
+        "gemv_dual_tma_r1_k32",
+        "gemv_dual_tma_r1_k64",
+        "gemv_dual_tma_r1_rn_k32",
+        "gemv_dual_tma_r1_rn_k64",
     ],
 };
 

@@ -33,6 +33,8 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_CHAIN_RING",
     "VLA_CHAIN_MMA",
     "VLA_GEMV_TMA",
+    "VLA_GEMV_TMA_RING",
+    "VLA_GEMV_TMA_BLOCKS",
     "VLA_ATTN_DECODE_FILL",
     "VLA_ATTN_EARLY_KV",
     "VLA_GEMV_BALANCE",

@@ -78,8 +78,12 @@ fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
     v.extend(super::ATTN_TC.iter().map(|&(_, two, dp)| (two, 2 * super::attn_tc_smem(dp))));
     v.push(("attn_decode", 48 * 1024));
     if sm90a {
-        v.push(("gemv_tma_r1", super::gemv_tma_smem(false)));
-        v.extend(["gemv_dual_tma_r1", "gemv_dual_tma_r1_rn"].map(|k| (k, super::gemv_tma_smem(true))));
+        for (dual, norm) in [(false, false), (true, false), (true, true)] {
+            for ring in super::GEMV_TMA_RINGS_KB {
+                let k = super::gemv_tma_kernel(dual, norm, ring);
+                v.push((k, super::gemv_tma_smem(dual, ring, super::GEMV_TMA_MAX_K)));
+            }
+        }
     }
     for qkv in [false, true] {
         for mma in [false, true] {

@@ -169,6 +169,10 @@ pub struct Cuda {
     /// warp (`gemv_ring_*`; `VLA_CHAIN_RING`: 0 (default) for the L2-prefetching `gemv_chain_*`,
     /// 4, 8 or 16 (the tensor-core chain's); [`Cuda::set_chain_ring`]).
     chain_ring: AtomicUsize,
+    /// The TMA GEMV's ring (KB a block, [`GEMV_TMA_RINGS_KB`]) and its grid (blocks per
+    /// multiprocessor): `VLA_GEMV_TMA_RING`, `VLA_GEMV_TMA_BLOCKS`, or [`Cuda::set_gemv_tma`].
+    gemv_tma_ring: AtomicUsize,
+    gemv_tma_blocks: AtomicUsize,
     /// Blocks of a kernel (at its launches' block size) a multiprocessor holds at once, by kernel name.
     resident: Mutex<HashMap<&'static str, u32>>,
     /// The second stream of [`Backend::fork_join`], made at the first fork.
@@ -368,17 +372,44 @@ pub const GEMV_TMA_MAX_K: usize = 16384;
 /// Threads of a TMA GEMV block: 4 consumer warps and the producer's.
 const GEMV_TMA_THREADS: u32 = 160;
 
-/// Dynamic shared memory of the TMA GEMV (`dual`: gate|up) at [`GEMV_TMA_MAX_K`], which every
-/// launch takes so that its occupancy is one figure: up to 1 KB to align the base, the ring (16
-/// stages of 4 KB, or 8 of 8 KB), its 2 barriers a stage, the norm's 4 partial sums, x as bf16.
-pub(super) const fn gemv_tma_smem(dual: bool) -> usize {
-    let (depth, stage) = if dual { (8, 8192) } else { (16, 4096) };
-    1024 + depth * stage + 16 * depth + 16 * 4 + 2 * GEMV_TMA_MAX_K
+/// The TMA GEMV's ring sizes (KB a block) that have kernels (`_k32`, `_k64`).
+pub const GEMV_TMA_RINGS_KB: [usize; 2] = [32, 64];
+
+/// The TMA GEMV's ring by default (KB a block; `VLA_GEMV_TMA_RING`), and its blocks per
+/// multiprocessor (`VLA_GEMV_TMA_BLOCKS`): not yet timed, so the deeper ring, and two blocks.
+pub const GEMV_TMA_RING_KB: usize = 64;
+pub const GEMV_TMA_BLOCKS: usize = 2;
+
+/// The TMA GEMV kernel (`dual`: gate|up, `norm`: of the RMSNorm) with a ring of `ring_kb`
+/// (32 or less takes the 32-KB ring, more the 64-KB one).
+pub(super) fn gemv_tma_kernel(dual: bool, norm: bool, ring_kb: usize) -> &'static str {
+    match (dual, norm, ring_kb <= GEMV_TMA_RINGS_KB[0]) {
+        (false, _, true) => "gemv_tma_r1_k32",
+        (false, _, false) => "gemv_tma_r1_k64",
+        (true, false, true) => "gemv_dual_tma_r1_k32",
+        (true, false, false) => "gemv_dual_tma_r1_k64",
+        (true, true, true) => "gemv_dual_tma_r1_rn_k32",
+        (true, true, false) => "gemv_dual_tma_r1_rn_k64",
+    }
+}
+
+/// Dynamic shared memory of a TMA GEMV launch at K (`gemv_sm90.cu`): up to 1 KB to align the
+/// base, the ring (of [`GEMV_TMA_RINGS_KB`], stages of 4 KB, or 8 KB for gate|up) with 2 barriers
+/// a stage, the norm's 4 partial sums, and x as bf16 padded to a multiple of 64.
+pub(super) const fn gemv_tma_smem(dual: bool, ring_kb: usize, k: usize) -> usize {
+    let ring = if ring_kb <= GEMV_TMA_RINGS_KB[0] { GEMV_TMA_RINGS_KB[0] } else { GEMV_TMA_RINGS_KB[1] } * 1024;
+    let depth = ring / if dual { 8192 } else { 4096 };
+    1024 + ring + 16 * depth + 16 * 4 + 2 * k.div_ceil(64) * 64
 }
 
 /// Bytes of each row the decode chain prefetches -> 128-byte lines (0: no prefetch).
 fn prefetch_lines(bytes: usize) -> usize {
     bytes.div_ceil(128)
+}
+
+/// A knob's number (`default` when unset or not a number).
+fn env_usize(knob: &str, default: usize) -> usize {
+    std::env::var(knob).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
 }
 
 /// The prefetch lines a knob gives in bytes (`default` when unset or not a number).
@@ -497,6 +528,8 @@ impl Cuda {
             chain_ring: AtomicUsize::new(ring_depth(
                 std::env::var("VLA_CHAIN_RING").ok().and_then(|v| v.parse().ok()).unwrap_or(CHAIN_RING_DEPTH),
             )),
+            gemv_tma_ring: AtomicUsize::new(env_usize("VLA_GEMV_TMA_RING", GEMV_TMA_RING_KB)),
+            gemv_tma_blocks: AtomicUsize::new(env_usize("VLA_GEMV_TMA_BLOCKS", GEMV_TMA_BLOCKS).clamp(1, 8)),
             resident: Mutex::new(HashMap::new()),
             chain_bar,
             chain_grid: AtomicUsize::new(0),
@@ -827,6 +860,18 @@ impl Cuda {
     /// The decode chain's ring depth (0: off).
     pub fn chain_ring(&self) -> usize {
         self.chain_ring.load(Ordering::Relaxed)
+    }
+
+    /// The TMA GEMV's ring (KB a block: 32 or less takes 32, more 64) and blocks per
+    /// multiprocessor (1–8), as `VLA_GEMV_TMA_RING` and `VLA_GEMV_TMA_BLOCKS` set them, for timing.
+    pub fn set_gemv_tma(&self, ring_kb: usize, blocks: usize) {
+        self.gemv_tma_ring.store(ring_kb, Ordering::Relaxed);
+        self.gemv_tma_blocks.store(blocks.clamp(1, 8), Ordering::Relaxed);
+    }
+
+    /// The TMA GEMV's ring (KB) and blocks per multiprocessor ([`Self::set_gemv_tma`]).
+    pub fn gemv_tma_setting(&self) -> (usize, usize) {
+        (self.gemv_tma_ring.load(Ordering::Relaxed), self.gemv_tma_blocks.load(Ordering::Relaxed))
     }
 
     /// Bytes of each next row the decode chain prefetches (whole 128-byte lines).
@@ -1361,15 +1406,15 @@ impl Cuda {
         {
             return Ok(false);
         }
-        let name = match (w2.is_some(), norm.is_some()) {
-            (false, false) => "gemv_tma_r1",
-            (true, false) => "gemv_dual_tma_r1",
-            (true, true) => "gemv_dual_tma_r1_rn",
-            (false, true) => return Ok(false),
-        };
-        let smem = gemv_tma_smem(w2.is_some());
-        let per_sm = self.resident_per_sm(name, GEMV_TMA_THREADS, smem)? as usize;
-        let grid = n.div_ceil(8).min(per_sm * self.info.sms.max(1));
+        if norm.is_some() && w2.is_none() {
+            return Ok(false);
+        }
+        let (ring_kb, blocks) =
+            (self.gemv_tma_ring.load(Ordering::Relaxed), self.gemv_tma_blocks.load(Ordering::Relaxed));
+        let name = gemv_tma_kernel(w2.is_some(), norm.is_some(), ring_kb);
+        let smem = gemv_tma_smem(w2.is_some(), ring_kb, k);
+        // No grid barrier: blocks past what the GPU holds at once just wait for a place.
+        let grid = n.div_ceil(8).min(blocks.max(1) * self.info.sms.max(1));
         let p = GemvTmaParams {
             w: tensor_map(wp, n, k, w.ld, 8)?,
             w2: match w2.zip(w2p) {
@@ -2708,12 +2753,23 @@ mod tests {
     #[test]
     fn tma_gemv_fits_two_blocks_a_multiprocessor() {
         for dual in [false, true] {
-            let smem = gemv_tma_smem(dual);
-            assert!(smem > 48 * 1024 && 2 * (smem + 1024) <= 228 * 1024, "dual {dual}: {smem} B");
+            for norm in [false, dual] {
+                for ring in [1, 32, 33, 64, 100] {
+                    let k = gemv_tma_kernel(dual, norm, ring);
+                    let kb = if ring <= 32 { 32 } else { 64 };
+                    assert!(k.ends_with(&format!("_k{kb}")) && k.contains("_dual_") == dual, "{k}");
+                    assert_eq!(k.contains("_rn_"), norm, "{k}");
+                    assert!(vla_kernels::GEMM_SM90.kernels.contains(&k), "{k} missing from vla-kernels' sm_90a list");
+                    let widest = gemv_tma_smem(dual, ring, GEMV_TMA_MAX_K);
+                    assert!(2 * (widest + 1024) <= 228 * 1024, "{k}: {widest} B");
+                    // x padded to whole 64-column steps: K = 4096 and 4033..4096 take the same.
+                    assert_eq!(gemv_tma_smem(dual, ring, 4033), gemv_tma_smem(dual, ring, 4096));
+                    assert_eq!(gemv_tma_smem(dual, ring, 4097), gemv_tma_smem(dual, ring, 4096) + 128);
+                }
+            }
         }
-        for k in ["gemv_tma_r1", "gemv_dual_tma_r1", "gemv_dual_tma_r1_rn"] {
-            assert!(vla_kernels::GEMM_SM90.kernels.contains(&k), "{k} missing from vla-kernels' sm_90a list");
-        }
+        // With the small ring, two blocks of a 4096-wide launch fit beside two of the one before.
+        assert!(4 * (gemv_tma_smem(true, 32, 4096) + 1024) <= 228 * 1024);
     }
 
     #[test]
