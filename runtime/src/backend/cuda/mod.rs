@@ -414,7 +414,7 @@ fn env_usize(knob: &str, default: usize) -> usize {
 
 /// The prefetch lines a knob gives in bytes (`default` when unset or not a number).
 fn prefetch_bytes_env(knob: &str, default: usize) -> usize {
-    prefetch_lines(std::env::var(knob).ok().and_then(|v| v.parse().ok()).unwrap_or(default))
+    prefetch_lines(env_usize(knob, default))
 }
 
 /// Whether the copy engine can load these operands: 16-byte aligned bases and row strides (in
@@ -525,9 +525,7 @@ impl Cuda {
                 .clamp(1, 8),
             chain_prefetch: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH", CHAIN_PREFETCH_BYTES)),
             chain_prefetch_o: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH_O", CHAIN_PREFETCH_O_BYTES)),
-            chain_ring: AtomicUsize::new(ring_depth(
-                std::env::var("VLA_CHAIN_RING").ok().and_then(|v| v.parse().ok()).unwrap_or(CHAIN_RING_DEPTH),
-            )),
+            chain_ring: AtomicUsize::new(ring_depth(env_usize("VLA_CHAIN_RING", CHAIN_RING_DEPTH))),
             gemv_tma_ring: AtomicUsize::new(env_usize("VLA_GEMV_TMA_RING", GEMV_TMA_RING_KB)),
             gemv_tma_blocks: AtomicUsize::new(env_usize("VLA_GEMV_TMA_BLOCKS", GEMV_TMA_BLOCKS).clamp(1, 8)),
             resident: Mutex::new(HashMap::new()),
@@ -1402,11 +1400,8 @@ impl Cuda {
             || !k.is_multiple_of(8)
             || !loadable(wp, w)
             || w2.zip(w2p).is_some_and(|(m, p)| !loadable(p, m))
-            || norm.is_some_and(|(nw, _)| nw.len != k)
+            || norm.is_some_and(|(nw, _)| nw.len != k || w2.is_none())
         {
-            return Ok(false);
-        }
-        if norm.is_some() && w2.is_none() {
             return Ok(false);
         }
         let (ring_kb, blocks) =
