@@ -122,7 +122,9 @@ VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
     for (int i = 0; i < steps; i += kt_n) {
         const int tile = tb + (i / kt_n) * CW + warp;
         const bool mine = tile < te;
-        float acc[4] = {0.0f, 0.0f, 0.0f, 0.0f}, acc2[4] = {0.0f, 0.0f, 0.0f, 0.0f};
+        // Two sets of accumulators, one per 16-column step of a pair, so that consecutive MMAs do
+        // not wait on each other; added at the end.
+        float acc[2][4] = {}, acc2[2][4] = {};
         for (int kt = 0; kt < kt_n; ++kt) {
             const int s = (i + kt) % D;
             mbar_wait_cluster(full + 8 * s, ((i + kt) / D) & 1);
@@ -149,8 +151,8 @@ VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
                         asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(x0) : "r"(xk));
                         asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(x1) : "r"(xk + 16));
                         const u32 a[4] = {x0, x0, x1, x1};
-                        mma_bf16_16816(acc, a, b[2 * q], b[2 * q + 1]);
-                        if (DUAL) mma_bf16_16816(acc2, a, b2[2 * q], b2[2 * q + 1]);
+                        mma_bf16_16816(acc[q], a, b[2 * q], b[2 * q + 1]);
+                        if (DUAL) mma_bf16_16816(acc2[q], a, b2[2 * q], b2[2 * q + 1]);
                     }
                 }
             }
@@ -164,8 +166,8 @@ VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
             for (int e = 0; e < 2; ++e) {
                 const int n = tile * 8 + 2 * t + e;
                 if (n < p.N) {
-                    const float s = acc[e] * inv;
-                    if (DUAL) p.Y[n] = silu(s) * (acc2[e] * inv);
+                    const float s = (acc[0][e] + acc[1][e]) * inv;
+                    if (DUAL) p.Y[n] = silu(s) * ((acc2[0][e] + acc2[1][e]) * inv);
                     else store_out(p.ep, p.Y + n, apply_epilogue(p.ep, s, n));
                 }
             }
