@@ -18,7 +18,8 @@ const VARIANTS_SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/devi
 /// Every stub logs its name, its arguments and the knobs it saw.
 const LOG_LINE: &str = r##"echo "$(basename "$0") $* | PDL=${VLA_PDL-} CHAIN=${VLA_DECODE_CHAIN-} U8=${VLA_GEMV_U8-} CLUSTER=${VLA_GEMM_CLUSTER-} SPLIT=${VLA_ATTN_SPLIT-} ROPE=${VLA_ROPE_IN_GEMV-} STREAMS=${VLA_STREAMS-} BAL=${VLA_GEMV_BALANCE-} EKV=${VLA_ATTN_EARLY_KV-} PG=${VLA_PDL_GEMM-} HO=${VLA_MLP_HANDOFF-} RING=${VLA_CHAIN_RING-} QKV=${VLA_CHAIN_QKV-}" >> "$STUB_LOG""##;
 
-/// The GPU test binary: the cluster test run apart (`STUB_CLUSTER_RC`), the 7B timing (graph step
+/// The GPU test binary: the cluster test run apart (`STUB_CLUSTER_RC`), the chain's and the TMA
+/// GEMV's tests apart (failing where `STUB_PANIC` names them), the TMA GEMV's timing, the 7B timing (graph step
 /// `STUB_MS_<pdl><chain>` ms, prefill attention `STUB_ATTN_ONE` / `STUB_ATTN_SPLIT` /
 /// `STUB_ATTN_ONE_GROUP` µs, the other decode task order's 7B step `STUB_BAL_MS` ms and
 /// width-70 % layer `STUB_W70` / `STUB_W70_BAL` µs), or the
@@ -36,6 +37,11 @@ one() {
 case " $* " in
   *" --exact cluster_gemm_tiles_match_cpu "*) exit "${STUB_CLUSTER_RC:-0}" ;;
   *" --exact pdl_decode_chain_matches_plain_and_cpu "*) one pdl_decode_chain_matches_plain_and_cpu; exit $rc ;;
+  *" --exact tma_gemv_matches_cpu "*) one tma_gemv_matches_cpu; exit $rc ;;
+  *" --exact timing::gemv_tma_timing "*)
+    echo "copy 3000 GB/s"
+    echo "GEMV w70 o 4096×1280: FMA eager 5.0 µs (70.0 %), graph 4.5 µs (77.0 %); TMA 64 KB × 2 eager 4.0 µs (87.0 %), graph 3.8 µs (92.0 %)"
+    exit 0 ;;
   *" --ignored "*)
     v="STUB_MS_${VLA_PDL}${VLA_DECODE_CHAIN}"
     echo "7B decode step (CUDA graph replay): ${!v:-9.9} ms = 70.0 % of copy bandwidth; 6 steps 59.40 ms"
@@ -87,7 +93,15 @@ impl Session {
 
     /// The 7B timing runs of the GPU test binary.
     fn timings(&self) -> Vec<&str> {
-        self.calls_of("cuda_backend").into_iter().filter(|c| c.contains("--ignored")).collect()
+        self.calls_of("cuda_backend")
+            .into_iter()
+            .filter(|c| c.contains("--ignored") && c.contains("openvla7b"))
+            .collect()
+    }
+
+    /// The TMA GEMV timing runs of the GPU test binary.
+    fn tma_timings(&self) -> Vec<&str> {
+        self.calls_of("cuda_backend").into_iter().filter(|c| c.contains("timing::gemv_tma_timing")).collect()
     }
 
     fn assert_summary(&self, needle: &str) {
@@ -194,6 +208,11 @@ fn all_tests_pass_fastest_variant_and_new_paths_go_to_the_tables() {
     s.assert_summary("tests rc 0");
     s.assert_summary("cluster tiles rc 0");
     s.assert_summary("decode chain test rc 0");
+    // The TMA GEMV's test passed apart, so its timing ran and its figures are in the summary.
+    s.assert_summary("TMA GEMV test rc 0");
+    s.assert_summary("TMA GEMV timing rc 0");
+    s.assert_summary("GEMV w70 o 4096×1280: FMA");
+    assert_eq!(s.tma_timings().len(), 1);
     s.assert_summary(
         "knobs: VLA_ATTN_GROUPS=2 VLA_STREAMS=2 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=1 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=1 VLA_PDL_GEMM=0 VLA_MLP_HANDOFF=1 VLA_GEMM_GROUPED=1 (PDL variants skipped: 0; chain: 1)",
     );
@@ -252,7 +271,7 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
         &[
             (
                 "STUB_PANIC",
-                "rms_qkv_rope_matches_cpu,pdl_decode_chain_matches_plain_and_cpu,attention_split_matches_cpu,attention_groups_match_cpu,attention_matches_cpu,cuda_policy_matches_cpu_pruned",
+                "rms_qkv_rope_matches_cpu,pdl_decode_chain_matches_plain_and_cpu,attention_split_matches_cpu,attention_groups_match_cpu,attention_matches_cpu,cuda_policy_matches_cpu_pruned,tma_gemv_matches_cpu",
             ),
             ("STUB_CLUSTER_RC", "101"),
             ("STUB_MS_00", "5.93"),
@@ -266,6 +285,9 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
     s.assert_summary("tests rc 101");
     s.assert_summary("cluster tiles rc 101");
     s.assert_summary("decode chain test rc 101");
+    // The TMA GEMV's test failed: its timing does not run.
+    s.assert_summary("TMA GEMV test rc 101");
+    assert!(s.tma_timings().is_empty(), "{:#?}", s.tma_timings());
     s.assert_summary(
         "knobs: VLA_ATTN_GROUPS=1 VLA_STREAMS=2 VLA_CHAIN_QKV=0 VLA_ROPE_IN_GEMV=0 VLA_GEMM_CLUSTER=0 VLA_GEMV_U8=0 VLA_GEMV_BALANCE=0 VLA_ATTN_EARLY_KV=0 VLA_PDL_GEMM=0 VLA_MLP_HANDOFF=0 VLA_GEMM_GROUPED=0 (PDL variants skipped: 1; chain: 0)",
     );
@@ -283,7 +305,10 @@ fn a_failed_test_keeps_its_path_out_of_the_timings_and_tables() {
     // The rest of the tests ran with the chain off, and without its test a second time.
     let tests: Vec<_> = s.calls_of("cuda_backend").into_iter().filter(|c| c.contains("--skip cluster")).collect();
     assert!(
-        tests.len() == 1 && tests[0].contains("--skip pdl_decode_chain") && tests[0].contains("CHAIN=0 "),
+        tests.len() == 1
+            && tests[0].contains("--skip pdl_decode_chain")
+            && tests[0].contains("--skip tma_gemv_matches_cpu")
+            && tests[0].contains("CHAIN=0 "),
         "{tests:#?}"
     );
     for t in s.calls_of("vla-bench") {
