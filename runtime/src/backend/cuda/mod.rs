@@ -380,10 +380,19 @@ pub const GEMV_TMA_RINGS_KB: [usize; 2] = [32, 64];
 pub const GEMV_TMA_RING_KB: usize = 64;
 pub const GEMV_TMA_BLOCKS: usize = 2;
 
-/// The TMA GEMV kernel (`dual`: gate|up, `norm`: of the RMSNorm) with a ring of `ring_kb`
-/// (32 or less takes the 32-KB ring, more the 64-KB one).
+/// The ring of [`GEMV_TMA_RINGS_KB`] a requested size takes: 32 KB for 32 or less, else 64.
+const fn gemv_tma_ring(ring_kb: usize) -> usize {
+    if ring_kb <= GEMV_TMA_RINGS_KB[0] {
+        GEMV_TMA_RINGS_KB[0]
+    } else {
+        GEMV_TMA_RINGS_KB[1]
+    }
+}
+
+/// The TMA GEMV kernel (`dual`: gate|up, `norm`: of the RMSNorm) with the ring `ring_kb` takes
+/// ([`gemv_tma_ring`]).
 pub(super) fn gemv_tma_kernel(dual: bool, norm: bool, ring_kb: usize) -> &'static str {
-    match (dual, norm, ring_kb <= GEMV_TMA_RINGS_KB[0]) {
+    match (dual, norm, gemv_tma_ring(ring_kb) == GEMV_TMA_RINGS_KB[0]) {
         (false, _, true) => "gemv_tma_r1_k32",
         (false, _, false) => "gemv_tma_r1_k64",
         (true, false, true) => "gemv_dual_tma_r1_k32",
@@ -397,7 +406,7 @@ pub(super) fn gemv_tma_kernel(dual: bool, norm: bool, ring_kb: usize) -> &'stati
 /// base, the ring (of [`GEMV_TMA_RINGS_KB`], stages of 4 KB, or 8 KB for gate|up) with 2 barriers
 /// a stage, the norm's 4 partial sums, and x as bf16 padded to a multiple of 64.
 pub(super) const fn gemv_tma_smem(dual: bool, ring_kb: usize, k: usize) -> usize {
-    let ring = if ring_kb <= GEMV_TMA_RINGS_KB[0] { GEMV_TMA_RINGS_KB[0] } else { GEMV_TMA_RINGS_KB[1] } * 1024;
+    let ring = gemv_tma_ring(ring_kb) * 1024;
     let depth = ring / if dual { 8192 } else { 4096 };
     1024 + ring + 16 * depth + 16 * 4 + 2 * k.div_ceil(64) * 64
 }
@@ -1394,12 +1403,12 @@ impl Cuda {
         }
         let (n, k) = (w.rows, w.cols);
         let wp = ptr(&w.data, &self.stream);
-        let w2p = w2.map(|m| ptr(&m.data, &self.stream));
+        let up = w2.map(|m| (m, ptr(&m.data, &self.stream)));
         let loadable = |p: u64, m: &CudaMat| tma_aligned(0, 8, p, m.ld) && m.rows == n && m.cols == k;
         if k > GEMV_TMA_MAX_K
             || !k.is_multiple_of(8)
             || !loadable(wp, w)
-            || w2.zip(w2p).is_some_and(|(m, p)| !loadable(p, m))
+            || up.is_some_and(|(m, p)| !loadable(p, m))
             || norm.is_some_and(|(nw, _)| nw.len != k || w2.is_none())
         {
             return Ok(false);
@@ -1409,10 +1418,10 @@ impl Cuda {
         let name = gemv_tma_kernel(w2.is_some(), norm.is_some(), ring_kb);
         let smem = gemv_tma_smem(w2.is_some(), ring_kb, k);
         // No grid barrier: blocks past what the GPU holds at once just wait for a place.
-        let grid = n.div_ceil(8).min(blocks.max(1) * self.info.sms.max(1));
+        let grid = n.div_ceil(8).min(blocks * self.info.sms.max(1));
         let p = GemvTmaParams {
             w: tensor_map(wp, n, k, w.ld, 8)?,
-            w2: match w2.zip(w2p) {
+            w2: match up {
                 Some((m, p)) => tensor_map(p, n, k, m.ld, 8)?,
                 None => TensorMap::default(),
             },
