@@ -16,9 +16,15 @@
 // tile at the end. Bits differ from the f32-x GEMV (bf16 x, the tensor cores' summation order).
 //
 // Work: tiles of 8 rows; block b takes tiles [b·T/G, (b+1)·T/G) (every block within one tile of
-// the mean), in groups of CW, one tile per consumer warp. Stage i holds group i / KT's boxes at K
-// step i % KT (KT = ⌈K / 64⌉), so a group's warps walk K in step. Rows past N and columns past K
-// come in as zeros (the tensor map's extents), and x is staged with zeros up to KT · 64.
+// the mean), in groups of up to CW tiles. A stage holds one group's boxes at one K step (KT = ⌈K /
+// 64⌉ steps a group), and the K steps are split over the consumer warps: warp w sums steps w, w +
+// CW, ... of every tile of the group, in stages of its own (D / CW of the ring), so the warps work
+// on different stages at once and each stage's tiles give its MMAs independent chains. (Run 18's
+// first form gave each warp one tile and walked K in step: one stage's wait, loads and MMAs at a
+// time, so a block of one or two tiles ran at 3.8 GB/s.) The warps' partial sums meet in shared
+// memory, added in warp order, so the bits do not depend on timing.
+// Rows past N and columns past K come in as zeros (the tensor map's extents), and x is staged with
+// zeros up to KT · 64.
 // DUAL: gate and up boxes of the same 8 channels, SiLU(gate)·up out. NORM: x is the raw residual
 // row, staged as x ⊙ nw, and the sums are scaled by 1 / rms(x) (gemv.cu's NORM).
 // The stage waits are the bounded ones of the cluster tiles (a protocol error traps after 4 s).
@@ -39,29 +45,35 @@ constexpr int GEMV_TMA_CW = 4;       // consumer warps; warp 4 is the producer
 constexpr int GEMV_TMA_BOX = 1024;   // 8 rows × 64 bf16
 
 // Dynamic shared memory (the host's `gemv_tma_smem` mirrors it): up to 1 KB to align the base,
-// D stages, 2·D barriers (16·D bytes), the norm's partial sums (16·CW), x as bf16 (2·64·KT), so
-// a launch takes what its K needs.
+// D stages, 2·D barriers (16·D bytes), the norm's partial sums (16·CW), the warps' partial sums
+// of a group, double-buffered (2 · CW · 32 floats, twice for gate|up), x as bf16 (2·64·KT), so a
+// launch takes what its K needs.
+
+// K steps of a group that warp w sums (w, w + CW, ... below kt_n).
+VLA_DEVICE int gemv_tma_warp_steps(int kt_n, int w) { return kt_n > w ? (kt_n - 1 - w) / GEMV_TMA_CW + 1 : 0; }
 
 template <int D, bool DUAL, bool NORM>
 VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
-    constexpr int CW = GEMV_TMA_CW, NB = DUAL ? 2 : 1, STAGE = CW * NB * GEMV_TMA_BOX;
+    constexpr int CW = GEMV_TMA_CW, NB = DUAL ? 2 : 1, STAGE = CW * NB * GEMV_TMA_BOX, DW = D / CW;
+    static_assert(D % CW == 0, "each consumer warp owns D / CW stages of the ring");
     const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
     const int tiles = (p.N + 7) >> 3, kt_n = (p.K + 63) >> 6;
     const int tb = (int)((long long)blockIdx.x * tiles / gridDim.x);
     const int te = (int)((long long)(blockIdx.x + 1) * tiles / gridDim.x);
-    const int steps = ((te - tb + CW - 1) / CW) * kt_n;
+    const int groups = (te - tb + CW - 1) / CW;
     // The swizzle is a function of address bits 4–9: stages start on 1024-byte boundaries.
     const u32 base = (smem_u32(smem) + 1023u) & ~1023u;
     const u32 full = base + D * STAGE, empty = full + D * 8;
     char* gen = smem + (base - smem_u32(smem));
     float* red = reinterpret_cast<float*>(gen + D * STAGE + 16 * D);
-    u32* xs = reinterpret_cast<u32*>(gen + D * STAGE + 16 * D + 16 * CW);
+    float* part = reinterpret_cast<float*>(gen + D * STAGE + 16 * D + 16 * CW);
+    u32* xs = reinterpret_cast<u32*>(gen + D * STAGE + 16 * D + 16 * CW + 2 * CW * 32 * NB * 4);
 
     if (tid == CW * 32) {
 #pragma unroll
         for (int s = 0; s < D; ++s) {
             mbar_init(full + 8 * s, 1);
-            mbar_init(empty + 8 * s, CW);
+            mbar_init(empty + 8 * s, 1);
         }
         asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
     }
@@ -70,17 +82,21 @@ VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
 
     if (warp == CW) {
         // The producer reads only the weights, which no kernel writes: no programmatic wait.
+        // Stages go out in K order, so the warps' turns interleave; the j-th stage of warp w
+        // takes its slot w · DW + j % DW.
         if (lane == 0) {
-            for (int i = 0; i < steps; ++i) {
-                const int s = i % D;
-                if (i >= D) mbar_wait_cluster(empty + 8 * s, ((i / D) - 1) & 1);
-                const int t0 = tb + (i / kt_n) * CW, k = (i % kt_n) * 64;
-                const int nt = min(CW, te - t0);
-                const u32 st = base + s * STAGE, bar = full + 8 * s;
-                mbar_expect_tx(bar, nt * NB * GEMV_TMA_BOX);
-                for (int j = 0; j < nt; ++j) {
-                    tma_load_2d(st + j * NB * GEMV_TMA_BOX, &p.w, k, (t0 + j) * 8, bar);
-                    if (DUAL) tma_load_2d(st + (j * NB + 1) * GEMV_TMA_BOX, &p.w2, k, (t0 + j) * 8, bar);
+            for (int gi = 0; gi < groups; ++gi) {
+                const int t0 = tb + gi * CW, nt = min(CW, te - t0);
+                for (int k = 0; k < kt_n; ++k) {
+                    const int w = k % CW, j = gi * gemv_tma_warp_steps(kt_n, w) + k / CW;
+                    const int s = w * DW + j % DW;
+                    if (j >= DW) mbar_wait_cluster(empty + 8 * s, ((j / DW) - 1) & 1);
+                    const u32 st = base + s * STAGE, bar = full + 8 * s;
+                    mbar_expect_tx(bar, nt * NB * GEMV_TMA_BOX);
+                    for (int q = 0; q < nt; ++q) {
+                        tma_load_2d(st + q * NB * GEMV_TMA_BOX, &p.w, k * 64, (t0 + q) * 8, bar);
+                        if (DUAL) tma_load_2d(st + (q * NB + 1) * GEMV_TMA_BOX, &p.w2, k * 64, (t0 + q) * 8, bar);
+                    }
                 }
             }
         }
@@ -119,64 +135,86 @@ VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
 
     const int g = lane >> 2, t = lane & 3;
     const u32 xbase = smem_u32(xs) + 4 * t;  // lane's pair at k = 2t of each 16-column step
-    for (int i = 0; i < steps; i += kt_n) {
-        const int tile = tb + (i / kt_n) * CW + warp;
-        const bool mine = tile < te;
-        // Two sets of accumulators, one per 16-column step of a pair, so that consecutive MMAs do
-        // not wait on each other; added at the end.
-        float acc[2][4] = {}, acc2[2][4] = {};
-        for (int kt = 0; kt < kt_n; ++kt) {
-            const int s = (i + kt) % D;
-            mbar_wait_cluster(full + 8 * s, ((i + kt) / D) & 1);
-            if (mine) {
-                const u32 box = base + s * STAGE + warp * NB * GEMV_TMA_BOX;
-                // ldmatrix.x4 of chunks 4h .. 4h + 3 (lanes 8m .. 8m + 7 address chunk 4h + m of
-                // rows 0–7, at chunk ^ row in the swizzle): b0, b1 of 16-column steps 2h and 2h + 1.
-                const int r = lane & 7, m = lane >> 3;
+    // ldmatrix.x4 of chunks 4h .. 4h + 3 (lanes 8m .. 8m + 7 address chunk 4h + m of rows 0–7, at
+    // chunk ^ row in the swizzle): b0, b1 of 16-column steps 2h and 2h + 1.
+    const int r = lane & 7, m = lane >> 3;
+    int j = 0;  // this warp's stages so far
+    for (int gi = 0; gi < groups; ++gi) {
+        const int t0 = tb + gi * CW, nt = min(CW, te - t0);
+        float acc[CW][4] = {}, acc2[CW][4] = {};
+        for (int k = warp; k < kt_n; k += CW, ++j) {
+            const int s = warp * DW + j % DW;
+            mbar_wait_cluster(full + 8 * s, (j / DW) & 1);
+            // The step's x, shared by the group's tiles: a = {x0, x0, x1, x1} (16 equal rows).
+            u32 xa[2][2][2];
 #pragma unroll
-                for (int h = 0; h < 2; ++h) {
-                    const u32 off = r * 128 + (((4 * h + m) ^ r) << 4);
-                    u32 b[4], b2[4];
-                    asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
-                                 : "=r"(b[0]), "=r"(b[1]), "=r"(b[2]), "=r"(b[3])
-                                 : "r"(box + off));
-                    if (DUAL)
+            for (int h = 0; h < 2; ++h)
+#pragma unroll
+                for (int q = 0; q < 2; ++q) {
+                    const u32 xk = xbase + (k * 64 + h * 32 + q * 16) * 2;
+                    asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(xa[h][q][0]) : "r"(xk));
+                    asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(xa[h][q][1]) : "r"(xk + 16));
+                }
+#pragma unroll
+            for (int q = 0; q < CW; ++q) {
+                if (q < nt) {
+                    const u32 box = base + s * STAGE + q * NB * GEMV_TMA_BOX;
+#pragma unroll
+                    for (int h = 0; h < 2; ++h) {
+                        const u32 off = r * 128 + (((4 * h + m) ^ r) << 4);
+                        u32 b[4], b2[4];
                         asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
-                                     : "=r"(b2[0]), "=r"(b2[1]), "=r"(b2[2]), "=r"(b2[3])
-                                     : "r"(box + GEMV_TMA_BOX + off));
+                                     : "=r"(b[0]), "=r"(b[1]), "=r"(b[2]), "=r"(b[3])
+                                     : "r"(box + off));
+                        if (DUAL)
+                            asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+                                         : "=r"(b2[0]), "=r"(b2[1]), "=r"(b2[2]), "=r"(b2[3])
+                                         : "r"(box + GEMV_TMA_BOX + off));
 #pragma unroll
-                    for (int q = 0; q < 2; ++q) {
-                        const u32 xk = xbase + (kt * 64 + h * 32 + q * 16) * 2;
-                        u32 x0, x1;
-                        asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(x0) : "r"(xk));
-                        asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(x1) : "r"(xk + 16));
-                        const u32 a[4] = {x0, x0, x1, x1};
-                        mma_bf16_16816(acc[q], a, b[2 * q], b[2 * q + 1]);
-                        if (DUAL) mma_bf16_16816(acc2[q], a, b2[2 * q], b2[2 * q + 1]);
+                        for (int c = 0; c < 2; ++c) {
+                            const u32 a[4] = {xa[h][c][0], xa[h][c][0], xa[h][c][1], xa[h][c][1]};
+                            mma_bf16_16816(acc[q], a, b[2 * c], b[2 * c + 1]);
+                            if (DUAL) mma_bf16_16816(acc2[q], a, b2[2 * c], b2[2 * c + 1]);
+                        }
                     }
                 }
             }
-            // Every consumer warp hands every stage back, busy or not, and only after its bytes
-            // landed, so no arrival can count towards a later round.
+            // Handed back only after its bytes landed, so no arrival counts towards a later round.
             __syncwarp();
             if (lane == 0) mbar_arrive(empty + 8 * s);
         }
-        if (mine && g == 0) {
+        // Lanes 0–3 hold rows 2t, 2t + 1 of each tile; the warps' sums meet in the buffer of this
+        // group's parity. Warp 0 reads it after the barrier and before the next one, so the group
+        // after next may write it again.
+        float* pb = part + (gi & 1) * CW * 32 * NB;
+        if (g == 0) {
 #pragma unroll
-            for (int e = 0; e < 2; ++e) {
-                const int n = tile * 8 + 2 * t + e;
-                if (n < p.N) {
-                    const float s = (acc[0][e] + acc[1][e]) * inv;
-                    if (DUAL) p.Y[n] = silu(s) * ((acc2[0][e] + acc2[1][e]) * inv);
-                    else store_out(p.ep, p.Y + n, apply_epilogue(p.ep, s, n));
+            for (int q = 0; q < CW; ++q)
+#pragma unroll
+                for (int e = 0; e < 2; ++e) {
+                    pb[warp * 32 * NB + q * 8 + 2 * t + e] = acc[q][e];
+                    if (DUAL) pb[warp * 32 * NB + 32 + q * 8 + 2 * t + e] = acc2[q][e];
                 }
+        }
+        asm volatile("bar.sync 1, %0;\n" ::"n"(CW * 32) : "memory");
+        if (warp == 0) {
+            const int q = lane >> 3, n = (t0 + q) * 8 + (lane & 7);
+            float sum = 0.0f, sum2 = 0.0f;
+#pragma unroll
+            for (int w = 0; w < CW; ++w) {
+                sum += pb[w * 32 * NB + lane];
+                if (DUAL) sum2 += pb[w * 32 * NB + 32 + lane];
+            }
+            if (q < nt && n < p.N) {
+                if (DUAL) p.Y[n] = silu(sum * inv) * (sum2 * inv);
+                else store_out(p.ep, p.Y + n, apply_epilogue(p.ep, sum * inv, n));
             }
         }
     }
 }
 
 #define VLA_GEMV_TMA(name, D, DUAL, NORM)                                                          \
-    extern "C" __global__ void __launch_bounds__(GEMV_TMA_CW * 32 + 32) name(const __grid_constant__ GemvTmaParams p) { \
+    extern "C" __global__ void __launch_bounds__(GEMV_TMA_CW * 32 + 32, 1) name(const __grid_constant__ GemvTmaParams p) { \
         extern __shared__ __align__(1024) char smem[];                                            \
         gemv_tma_body<D, DUAL, NORM>(p, smem);                                                    \
     }
