@@ -188,10 +188,12 @@ VLA_DEVICE void mbar_wait_cluster(u32 bar, u32 parity) {
             : "r"(bar), "r"(parity)
             : "memory");
         if (done) return;
-        if ((i & 1023) == 0) {
+        // The clock from the 1024th failed poll on, so a wait that ends sooner reads no timer: a
+        // read on the first failed poll sat on the path of every stage wait (run 18 times both).
+        if ((i & 1023) == 1023) {
             u64 t;
             asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
-            if (i == 0) t0 = t;
+            if (t0 == 0) t0 = t;
             else if (t - t0 > 4000000000ull) __trap();
         }
     }

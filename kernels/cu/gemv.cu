@@ -362,10 +362,10 @@ VLA_DEVICE void grid_barrier(unsigned* bar) {
             u64 t0 = 0;
             for (u32 i = 0; *gen == g; ++i) {
                 __nanosleep(32);
-                if ((i & 1023) == 0) {
+                if ((i & 1023) == 1023) {  // no timer read in a wait that ends sooner
                     u64 t;
                     asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
-                    if (i == 0) t0 = t;
+                    if (t0 == 0) t0 = t;
                     else if (t - t0 > 4000000000ull) __trap();
                 }
             }
