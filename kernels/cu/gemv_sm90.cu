@@ -4,11 +4,11 @@
 //
 // Why: the per-lane GEMV (gemv.cu) spends about two instructions per weight, so it needs 32 warps a
 // multiprocessor to keep memory busy, and a product of few rows pays a ramp and a tail of several
-// µs (run 14's sweep, H100: 4096 × 4096 at 69 % of copy, 16384 × 4096 at 98 %). Here one thread
-// issues a 1-KB box copy per 8 rows × 64 columns, and a consumer warp reads it with two ldmatrix
-// and four mma.sync: about 20 instructions per KB. The weights do not depend on the kernel before,
-// so the producer fills the whole ring before the programmatic wait: a launch's first bytes are in
-// flight while the kernel before it finishes.
+// µs (run 14's sweep, H100: 4096 × 4096 at 69 % of copy, 16384 × 4096 at 98 %). Here a box copy
+// brings 8 rows × 64 columns (1 KB), and a warp reads it with two ldmatrix and four mma.sync: about
+// 20 instructions per KB. The weights do not depend on the kernel before, so each warp issues its
+// first stages before the programmatic wait: a launch's first bytes are in flight while the kernel
+// before it finishes.
 //
 // The MMA: x is the A side (16 equal rows, rounded to bf16 as the prefill rounds activations), a
 // box's 8 weight rows the B side (`ldmatrix` on the 128-byte swizzled layout the copy engine
@@ -17,12 +17,13 @@
 //
 // Work: tiles of 8 rows; block b takes tiles [b·T/G, (b+1)·T/G) (every block within one tile of
 // the mean), in groups of up to CW tiles. A stage holds one group's boxes at one K step (KT = ⌈K /
-// 64⌉ steps a group), and the K steps are split over the consumer warps: warp w sums steps w, w +
-// CW, ... of every tile of the group, in stages of its own (D / CW of the ring), so the warps work
-// on different stages at once and each stage's tiles give its MMAs independent chains. (Run 18's
-// first form gave each warp one tile and walked K in step: one stage's wait, loads and MMAs at a
-// time, so a block of one or two tiles ran at 3.8 GB/s.) The warps' partial sums meet in shared
-// memory, added in warp order, so the bits do not depend on timing.
+// 64⌉ steps a group), and the K steps are split over the warps: warp w sums steps w, w + CW, ...
+// of every tile of the group, in stages of its own (D / CW of the ring), which it also issues: it
+// refills a stage as soon as it has read it. Run 18 timed two earlier forms. With one warp per
+// tile walking K in step, a block had one stage in flight through its waits, loads and MMAs. With
+// the K steps split but one producer thread for the block, a block still moved about 1 KB per
+// 150–200 ns whatever its ring depth: one issuing thread was the bound. The warps' partial sums
+// meet in shared memory, added in warp order, so the bits do not depend on timing.
 // Rows past N and columns past K come in as zeros (the tensor map's extents), and x is staged with
 // zeros up to KT · 64.
 // DUAL: gate and up boxes of the same 8 channels, SiLU(gate)·up out. NORM: x is the raw residual
@@ -41,11 +42,11 @@ struct GemvTmaParams {
     int pad;
 };
 
-constexpr int GEMV_TMA_CW = 4;       // consumer warps; warp 4 is the producer
+constexpr int GEMV_TMA_CW = 4;       // warps, each its own stages' producer and consumer
 constexpr int GEMV_TMA_BOX = 1024;   // 8 rows × 64 bf16
 
 // Dynamic shared memory (the host's `gemv_tma_smem` mirrors it): up to 1 KB to align the base,
-// D stages, 2·D barriers (16·D bytes), the norm's partial sums (16·CW), the warps' partial sums
+// D stages, D barriers (8·D bytes), the norm's partial sums (16·CW), the warps' partial sums
 // of a group, double-buffered (2 · CW · 32 floats, twice for gate|up), x as bf16 (2·64·KT), so a
 // launch takes what its K needs.
 
@@ -63,45 +64,35 @@ VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
     const int groups = (te - tb + CW - 1) / CW;
     // The swizzle is a function of address bits 4–9: stages start on 1024-byte boundaries.
     const u32 base = (smem_u32(smem) + 1023u) & ~1023u;
-    const u32 full = base + D * STAGE, empty = full + D * 8;
+    const u32 full = base + D * STAGE;
     char* gen = smem + (base - smem_u32(smem));
-    float* red = reinterpret_cast<float*>(gen + D * STAGE + 16 * D);
-    float* part = reinterpret_cast<float*>(gen + D * STAGE + 16 * D + 16 * CW);
-    u32* xs = reinterpret_cast<u32*>(gen + D * STAGE + 16 * D + 16 * CW + 2 * CW * 32 * NB * 4);
+    float* red = reinterpret_cast<float*>(gen + D * STAGE + 8 * D);
+    float* part = reinterpret_cast<float*>(gen + D * STAGE + 8 * D + 16 * CW);
+    u32* xs = reinterpret_cast<u32*>(gen + D * STAGE + 8 * D + 16 * CW + 2 * CW * 32 * NB * 4);
 
-    if (tid == CW * 32) {
+    if (tid == 0) {
 #pragma unroll
-        for (int s = 0; s < D; ++s) {
-            mbar_init(full + 8 * s, 1);
-            mbar_init(empty + 8 * s, 1);
-        }
+        for (int s = 0; s < D; ++s) mbar_init(full + 8 * s, 1);
         asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
     }
     __syncthreads();
     pdl_trigger();
 
-    if (warp == CW) {
-        // The producer reads only the weights, which no kernel writes: no programmatic wait.
-        // Stages go out in K order, so the warps' turns interleave; the j-th stage of warp w
-        // takes its slot w · DW + j % DW.
-        if (lane == 0) {
-            for (int gi = 0; gi < groups; ++gi) {
-                const int t0 = tb + gi * CW, nt = min(CW, te - t0);
-                for (int k = 0; k < kt_n; ++k) {
-                    const int w = k % CW, j = gi * gemv_tma_warp_steps(kt_n, w) + k / CW;
-                    const int s = w * DW + j % DW;
-                    if (j >= DW) mbar_wait_cluster(empty + 8 * s, ((j / DW) - 1) & 1);
-                    const u32 st = base + s * STAGE, bar = full + 8 * s;
-                    mbar_expect_tx(bar, nt * NB * GEMV_TMA_BOX);
-                    for (int q = 0; q < nt; ++q) {
-                        tma_load_2d(st + q * NB * GEMV_TMA_BOX, &p.w, k * 64, (t0 + q) * 8, bar);
-                        if (DUAL) tma_load_2d(st + (q * NB + 1) * GEMV_TMA_BOX, &p.w2, k * 64, (t0 + q) * 8, bar);
-                    }
-                }
-            }
+    // This warp's stage jj: group jj / nw, K step warp + (jj % nw) · CW, slot warp · DW + jj % DW.
+    const int nw = gemv_tma_warp_steps(kt_n, warp), total = groups * nw;
+    auto issue = [&](int jj) {
+        const int gi = jj / nw, k = warp + (jj % nw) * CW;
+        const int t0 = tb + gi * CW, nt = min(CW, te - t0);
+        const u32 st = base + (warp * DW + jj % DW) * STAGE, bar = full + 8 * (warp * DW + jj % DW);
+        mbar_expect_tx(bar, nt * NB * GEMV_TMA_BOX);
+        for (int q = 0; q < nt; ++q) {
+            tma_load_2d(st + q * NB * GEMV_TMA_BOX, &p.w, k * 64, (t0 + q) * 8, bar);
+            if (DUAL) tma_load_2d(st + (q * NB + 1) * GEMV_TMA_BOX, &p.w2, k * 64, (t0 + q) * 8, bar);
         }
-        return;
-    }
+    };
+    // The weights are no kernel's output: the first stages go out before the programmatic wait.
+    if (lane == 0)
+        for (int jj = 0; jj < min(DW, total); ++jj) issue(jj);
 
     pdl_wait();  // x comes from the kernel before
     // x (NORM: x ⊙ nw) as bf16 pairs, zeros past K (K is even: the contract's multiple of 8).
@@ -179,9 +170,13 @@ VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
                     }
                 }
             }
-            // Handed back only after its bytes landed, so no arrival counts towards a later round.
+            // Every lane has read the stage: the copy engine may overwrite it (the proxy fence
+            // orders those reads before the bulk copy's writes).
             __syncwarp();
-            if (lane == 0) mbar_arrive(empty + 8 * s);
+            if (lane == 0 && j + DW < total) {
+                asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory");
+                issue(j + DW);
+            }
         }
         // Lanes 0–3 hold rows 2t, 2t + 1 of each tile; the warps' sums meet in the buffer of this
         // group's parity. Warp 0 reads it after the barrier and before the next one, so the group
@@ -214,7 +209,7 @@ VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
 }
 
 #define VLA_GEMV_TMA(name, D, DUAL, NORM)                                                          \
-    extern "C" __global__ void __launch_bounds__(GEMV_TMA_CW * 32 + 32, 1) name(const __grid_constant__ GemvTmaParams p) { \
+    extern "C" __global__ void __launch_bounds__(GEMV_TMA_CW * 32, 1) name(const __grid_constant__ GemvTmaParams p) { \
         extern __shared__ __align__(1024) char smem[];                                            \
         gemv_tma_body<D, DUAL, NORM>(p, smem);                                                    \
     }

@@ -369,8 +369,8 @@ pub(super) fn chain_kernel(qkv: bool, depth: usize, mma: bool) -> ChainKernel {
 /// The widest input (K) the TMA GEMV (`gemv_sm90.cu`) stages as bf16 in shared memory.
 pub const GEMV_TMA_MAX_K: usize = 16384;
 
-/// Threads of a TMA GEMV block: 4 consumer warps and the producer's.
-const GEMV_TMA_THREADS: u32 = 160;
+/// Threads of a TMA GEMV block: 4 warps, each issuing and summing its own stages.
+const GEMV_TMA_THREADS: u32 = 128;
 
 /// The TMA GEMV's ring sizes (KB a block) that have kernels (`_k32`, `_k64`).
 pub const GEMV_TMA_RINGS_KB: [usize; 2] = [32, 64];
@@ -403,13 +403,13 @@ pub(super) fn gemv_tma_kernel(dual: bool, norm: bool, ring_kb: usize) -> &'stati
 }
 
 /// Dynamic shared memory of a TMA GEMV launch at K (`gemv_sm90.cu`): up to 1 KB to align the
-/// base, the ring (of [`GEMV_TMA_RINGS_KB`], stages of 4 KB, or 8 KB for gate|up) with 2 barriers
+/// base, the ring (of [`GEMV_TMA_RINGS_KB`], stages of 4 KB, or 8 KB for gate|up) with a barrier
 /// a stage, the norm's 4 partial sums, the 4 warps' partial sums of a group's 32 rows (two
 /// buffers, twice for gate|up), and x as bf16 padded to a multiple of 64.
 pub(super) const fn gemv_tma_smem(dual: bool, ring_kb: usize, k: usize) -> usize {
     let ring = gemv_tma_ring(ring_kb) * 1024;
     let (depth, matrices) = if dual { (ring / 8192, 2) } else { (ring / 4096, 1) };
-    1024 + ring + 16 * depth + 16 * 4 + 2 * 4 * 32 * 4 * matrices + 2 * k.div_ceil(64) * 64
+    1024 + ring + 8 * depth + 16 * 4 + 2 * 4 * 32 * 4 * matrices + 2 * k.div_ceil(64) * 64
 }
 
 /// Bytes of each row the decode chain prefetches -> 128-byte lines (0: no prefetch).
