@@ -188,8 +188,8 @@ VLA_DEVICE void mbar_wait_cluster(u32 bar, u32 parity) {
             : "r"(bar), "r"(parity)
             : "memory");
         if (done) return;
-        // The clock from the 1024th failed poll on, so a wait that ends sooner reads no timer: a
-        // read on the first failed poll sat on the path of every stage wait (run 18 times both).
+        // The clock from the 1024th failed poll on, so a short wait reads no timer (run 18: no
+        // change it could measure either way).
         if ((i & 1023) == 1023) {
             u64 t;
             asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));

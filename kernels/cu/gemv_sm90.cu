@@ -56,7 +56,7 @@ VLA_DEVICE int gemv_tma_warp_steps(int kt_n, int w) { return kt_n > w ? (kt_n - 
 template <int D, bool DUAL, bool NORM>
 VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
     constexpr int CW = GEMV_TMA_CW, NB = DUAL ? 2 : 1, STAGE = CW * NB * GEMV_TMA_BOX, DW = D / CW;
-    static_assert(D % CW == 0, "each consumer warp owns D / CW stages of the ring");
+    static_assert(D % CW == 0, "each warp owns D / CW stages of the ring");
     const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
     const int tiles = (p.N + 7) >> 3, kt_n = (p.K + 63) >> 6;
     const int tb = (int)((long long)blockIdx.x * tiles / gridDim.x);
