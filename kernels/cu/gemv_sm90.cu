@@ -83,7 +83,8 @@ VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
     auto issue = [&](int jj) {
         const int gi = jj / nw, k = warp + (jj % nw) * CW;
         const int t0 = tb + gi * CW, nt = min(CW, te - t0);
-        const u32 st = base + (warp * DW + jj % DW) * STAGE, bar = full + 8 * (warp * DW + jj % DW);
+        const int s = warp * DW + jj % DW;
+        const u32 st = base + s * STAGE, bar = full + 8 * s;
         mbar_expect_tx(bar, nt * NB * GEMV_TMA_BOX);
         for (int q = 0; q < nt; ++q) {
             tma_load_2d(st + q * NB * GEMV_TMA_BOX, &p.w, k * 64, (t0 + q) * 8, bar);

@@ -376,7 +376,8 @@ const GEMV_TMA_THREADS: u32 = 128;
 pub const GEMV_TMA_RINGS_KB: [usize; 2] = [32, 64];
 
 /// The TMA GEMV's ring by default (KB a block; `VLA_GEMV_TMA_RING`), and its blocks per
-/// multiprocessor (`VLA_GEMV_TMA_BLOCKS`): not yet timed, so the deeper ring, and two blocks.
+/// multiprocessor (`VLA_GEMV_TMA_BLOCKS`): run 18 (H100) found 64 KB × 2 the fastest of its four
+/// settings on most shapes.
 pub const GEMV_TMA_RING_KB: usize = 64;
 pub const GEMV_TMA_BLOCKS: usize = 2;
 
@@ -1414,8 +1415,7 @@ impl Cuda {
         {
             return Ok(false);
         }
-        let (ring_kb, blocks) =
-            (self.gemv_tma_ring.load(Ordering::Relaxed), self.gemv_tma_blocks.load(Ordering::Relaxed));
+        let (ring_kb, blocks) = self.gemv_tma_setting();
         let name = gemv_tma_kernel(w2.is_some(), norm.is_some(), ring_kb);
         let smem = gemv_tma_smem(w2.is_some(), ring_kb, k);
         // No grid barrier: blocks past what the GPU holds at once just wait for a place.
