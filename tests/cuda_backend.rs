@@ -1446,6 +1446,76 @@ fn mma_decode_chain_matches_cpu() {
     g.set_chain_grid(0);
 }
 
+/// The decode chain on the TMA GEMV (`Switch::ChainTma`, `gemv_tma_chain_*`; Hopper only,
+/// elsewhere the switch changes nothing and this checks the one-row chain): x rounded to bf16, so
+/// within bf16 rounding of the CPU's f32 steps, on the change in h and on the KV cache. Grids: the
+/// occupancy's (most blocks with no tile of a 512-row phase), 7 blocks (groups of 4, 4 and 1 tiles,
+/// so stages of one and of four K steps; gate|up's odd last tile, two) and 200. At one grid the
+/// bits do not depend on the ring (32 or 64 KB), programmatic launches or a graph; across grids
+/// they may (each block's groups set the order of the sums).
+#[test]
+fn tma_decode_chain_matches_cpu() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let hopper = g.info().arch == "sm_90";
+    let case = ChainCase::new(&mut Rng::new(40));
+    let (pos0, steps) = CHAIN_STEPS;
+    let (mut gl, mut gh, mut gs) = case.on_gpu(&g);
+    let delta = |h: &[f32]| -> Vec<f32> { h.iter().zip(&case.h0).map(|(a, b)| a - b).collect() };
+    let cpu_delta = delta(&case.cpu.0);
+    let setting = g.gemv_tma_setting();
+    g.set_switch(Switch::DecodeChain, true);
+    g.set_switch(Switch::Pdl, false);
+    g.set_switch(Switch::ChainTma, false);
+    let one_row =
+        case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
+    g.set_switch(Switch::ChainTma, true);
+    for blocks in [0, 7, 200] {
+        g.set_chain_grid(blocks);
+        let mut first: Option<(Vec<f32>, Vec<f32>)> = None;
+        for (ring, pdl, graph) in [(64, false, false), (32, false, false), (64, true, false), (64, true, true)] {
+            g.set_gemv_tma(ring, 2);
+            g.set_switch(Switch::Pdl, pdl);
+            let how = format!("{blocks} blocks (0: occupancy), ring {ring} KB, programmatic: {pdl}, graph: {graph}");
+            let key = 0x0c0c + blocks as u64 + 1024 * u64::from(ring == 32);
+            let got = case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
+                if graph {
+                    assert!(
+                        g.graph_begin(key).unwrap(),
+                        "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on"
+                    );
+                    decode_chain(&g, gl, gh, gs, pos0, steps, true);
+                    g.graph_end(key).unwrap();
+                    assert!(g.graph_replay(key).unwrap());
+                } else {
+                    decode_chain(&g, gl, gh, gs, pos0, steps, true);
+                }
+            });
+            match &first {
+                None => {
+                    assert_close(&delta(&got.0), &cpu_delta, 6e-3, &format!("TMA chain, change in h vs CPU ({how})"));
+                    assert_close(&got.1, &case.cpu.1, 6e-3, &format!("TMA chain, KV cache vs CPU ({how})"));
+                    if hopper {
+                        assert_ne!(
+                            got.0, one_row.0,
+                            "the TMA chain gave the one-row chain's bits: did it run? ({how})"
+                        );
+                    }
+                    first = Some(got);
+                }
+                Some(f) => {
+                    assert_bits(&got.0, &f.0, &format!("TMA chain h, {how}"));
+                    assert_bits(&got.1, &f.1, &format!("TMA chain KV cache, {how}"));
+                }
+            }
+        }
+    }
+    g.set_switch(Switch::ChainTma, false);
+    g.set_switch(Switch::Pdl, true);
+    g.set_gemv_tma(setting.0, setting.1);
+    g.set_chain_grid(0);
+}
+
 #[allow(clippy::too_many_arguments)]
 fn check_attention(
     g: &Cuda,

@@ -344,37 +344,6 @@ struct ChainParams {
     int pad;
 };
 
-// Every block of the grid arrives, then all leave; memory written before is visible after. The
-// last to arrive resets the count before it bumps the generation, so the count is 0 again for the
-// next barrier and the next launch. Bounded: a block that never arrives (a grid the GPU could not
-// hold at once) traps after 4 s, a launch error the host reports, instead of hanging the GPU.
-VLA_DEVICE void grid_barrier(unsigned* bar) {
-    __syncthreads();
-    if (threadIdx.x == 0) {
-        volatile unsigned* gen = bar + 1;
-        const unsigned g = *gen;  // read before arriving: it cannot move until this block arrives
-        __threadfence();
-        if (atomicAdd(bar, 1u) == gridDim.x - 1) {
-            atomicExch(bar, 0u);
-            __threadfence();
-            atomicAdd(bar + 1, 1u);
-        } else {
-            u64 t0 = 0;
-            for (u32 i = 0; *gen == g; ++i) {
-                __nanosleep(32);
-                if ((i & 1023) == 1023) {  // no timer read in a wait that ends sooner
-                    u64 t;
-                    asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
-                    if (t0 == 0) t0 = t;
-                    else if (t - t0 > 4000000000ull) __trap();
-                }
-            }
-        }
-        __threadfence();
-    }
-    __syncthreads();
-}
-
 // The chain with the next layer's RMSNorm + q|k|v + RoPE (gemv3_r1_rn's body) as a fourth phase,
 // on the h the down product has just written: one kernel boundary fewer per layer.
 struct ChainQkvParams {

@@ -225,5 +225,280 @@ VLA_GEMV_TMA(gemv_dual_tma_r1_k64, 8, true, false)
 VLA_GEMV_TMA(gemv_dual_tma_r1_rn_k32, 4, true, true)
 VLA_GEMV_TMA(gemv_dual_tma_r1_rn_k64, 8, true, true)
 
+// ---- The decode chain on the TMA GEMV: o, RMSNorm + gate|up, down in one persistent launch ----
+// The phases of gemv.cu's decode chain (o + residual into h, the post-attention RMSNorm with
+// gate|up and SiLU·mul, down + residual into h), each a TMA GEMV, with grid barriers between them.
+// Why: a warp of the FMA chain loads only what it is about to sum, so memory idles at each grid
+// barrier until the slowest block arrives, three times a layer (run 17: a quarter of a width-70 %
+// chain's stalls at its barriers). Here each warp's list of stages runs on across the phases: the
+// weights are no phase's output, so the refill after a warp's last stage of one phase already
+// issues the next phase's first, and those land while the grid waits. Likewise the first stages
+// (up to 64 KB a block, at 2 blocks a multiprocessor about 17 MB on 132: all of a narrow layer's o)
+// go out before the programmatic wait, while the attention still runs. Only x waits for a barrier:
+// it is staged after it through L2 (other blocks wrote it in this launch).
+// Stages are 4 KB (4 boxes) in every phase. A group is up to 4 tiles of one matrix, or 2 of
+// gate|up (a gate and an up box each); where a group has fewer boxes, a stage holds several of its
+// K steps (a chunk), so a block with one or two tiles of a phase still keeps 4 KB a stage in
+// flight, the stand-alone kernel's weak spot at few rows. Warp w sums chunks w, w + 4, ... of each
+// group; the warps' partial sums meet in shared memory in warp order, as in gemv_tma_body, so the
+// bits depend on the grid (each block's tiles) but not on timing.
+struct GemvTmaChainParams {
+    GemvTmaParams m[3];  // o (residual), gate|up (w2: up; NW: the norm), down (residual)
+    unsigned* bar;       // the grid barrier (arrivals, generation), as ChainParams.bar
+};
+
+constexpr int TMA_CHAIN_STAGE = 4 * GEMV_TMA_BOX;
+
+// Phase ph's matrices a tile (gate|up: 2).
+VLA_DEVICE int tma_chain_nb(int ph) { return ph == 1 ? 2 : 1; }
+
+// A group of a block's tiles in one phase: tiles t0 .. t0 + nt, na boxes a K step (nt · matrices),
+// s K steps a stage, ch chunks of s steps.
+struct TmaChainGroup {
+    int t0, nt, na, s, ch;
+};
+
+// Block b's tiles of a phase: [b·T/G, (b+1)·T/G), every block within one tile of the mean.
+VLA_DEVICE void tma_chain_range(const GemvTmaParams& m, int& tb, int& te) {
+    const int tiles = (m.N + 7) >> 3;
+    tb = (int)((long long)blockIdx.x * tiles / gridDim.x);
+    te = (int)((long long)(blockIdx.x + 1) * tiles / gridDim.x);
+}
+
+VLA_DEVICE TmaChainGroup tma_chain_group(const GemvTmaParams& m, int nb, int tb, int te, int gi) {
+    TmaChainGroup g;
+    g.t0 = tb + gi * (4 / nb);
+    g.nt = min(4 / nb, te - g.t0);
+    g.na = g.nt * nb;
+    g.s = 4 / g.na;
+    g.ch = (((m.K + 63) >> 6) + g.s - 1) / g.s;
+    return g;
+}
+
+// A warp's producer cursor: the next stage it issues is chunk c of group gi of phase ph (ph = 3:
+// none left). Every lane keeps it (the same values); lane 0 issues.
+struct TmaChainCursor {
+    int ph, gi, c, tb, te, groups;
+    TmaChainGroup g;
+};
+
+VLA_DEVICE void tma_chain_phase(const GemvTmaChainParams& p, TmaChainCursor& c, int ph) {
+    c.ph = ph;
+    c.gi = 0;
+    c.c = threadIdx.x >> 5;
+    c.groups = 0;
+    if (ph < 3) {
+        tma_chain_range(p.m[ph], c.tb, c.te);
+        const int gt = 4 / tma_chain_nb(ph);
+        c.groups = (c.te - c.tb + gt - 1) / gt;
+    }
+}
+
+// From where the cursor is to the first stage this warp has, across groups and phases.
+VLA_DEVICE void tma_chain_seek(const GemvTmaChainParams& p, TmaChainCursor& c) {
+    while (c.ph < 3) {
+        if (c.gi >= c.groups) {
+            tma_chain_phase(p, c, c.ph + 1);
+            continue;
+        }
+        c.g = tma_chain_group(p.m[c.ph], tma_chain_nb(c.ph), c.tb, c.te, c.gi);
+        if (c.c < c.g.ch) return;
+        ++c.gi;
+        c.c = threadIdx.x >> 5;
+    }
+}
+
+// Lane 0: the cursor's stage into `st` (box (s, q, matrix) at (s·na + q·nb + matrix) KB), then the
+// cursor moves on (every lane).
+VLA_DEVICE void tma_chain_issue(const GemvTmaChainParams& p, TmaChainCursor& c, u32 st, u32 bar) {
+    if ((threadIdx.x & 31) == 0) {
+        const GemvTmaParams& m = p.m[c.ph];
+        const int nb = tma_chain_nb(c.ph), k0 = c.c * c.g.s, ns = min(c.g.s, ((m.K + 63) >> 6) - k0);
+        mbar_expect_tx(bar, ns * c.g.na * GEMV_TMA_BOX);
+        for (int s = 0; s < ns; ++s)
+            for (int q = 0; q < c.g.nt; ++q) {
+                const u32 d = st + (s * c.g.na + q * nb) * GEMV_TMA_BOX;
+                tma_load_2d(d, &m.w, (k0 + s) * 64, (c.g.t0 + q) * 8, bar);
+                if (nb == 2) tma_load_2d(d + GEMV_TMA_BOX, &m.w2, (k0 + s) * 64, (c.g.t0 + q) * 8, bar);
+            }
+    }
+    c.c += GEMV_TMA_CW;
+    tma_chain_seek(p, c);
+}
+
+// Shared memory of the chain (the host's `tma_chain_smem` mirrors it).
+struct TmaChainSmem {
+    u32 base, full;  // the ring's first stage (1024-aligned) and its barriers
+    float *red, *part;
+    u32* xs;
+};
+
+// One phase (ph: its matrices, DUAL for gate|up with NORM's scale): stage x, then every group of
+// this block's tiles from the ring; j counts this warp's stages, gp the block's groups (the
+// partial sums' buffer parity), both across phases.
+template <int D, bool DUAL>
+VLA_DEVICE void tma_chain_run(const GemvTmaChainParams& p, int ph, const TmaChainSmem& sm, TmaChainCursor& pc,
+                              int& j, int& gp) {
+    constexpr int CW = GEMV_TMA_CW, DW = D / CW, NB = DUAL ? 2 : 1;
+    const GemvTmaParams& m = p.m[ph];
+    const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
+    const int kt = (m.K + 63) >> 6;
+    // x (gate|up: x ⊙ nw) as bf16 pairs, zeros past K (the host checks that K is even).
+    float sq = 0.0f;
+    for (int k = 2 * tid; k < kt * 64; k += 2 * CW * 32) {
+        float a = 0.0f, b = 0.0f;
+        if (k < m.K) {
+            a = __ldcg(m.X + k);
+            b = __ldcg(m.X + k + 1);
+            if (DUAL) {
+                sq = fmaf(a, a, sq);
+                sq = fmaf(b, b, sq);
+                a *= __ldg(m.NW + k);
+                b *= __ldg(m.NW + k + 1);
+            }
+        }
+        sm.xs[k >> 1] = pack_bf16x2(a, b);
+    }
+    if (DUAL) {
+        sq = warp_sum(sq);
+        if (lane == 0) sm.red[warp] = sq;
+    }
+    asm volatile("bar.sync 1, %0;\n" ::"n"(CW * 32) : "memory");
+    float inv = 1.0f;
+    if (DUAL) {
+        float t = 0.0f;
+#pragma unroll
+        for (int w = 0; w < CW; ++w) t += sm.red[w];  // the same order in every warp and block
+        inv = 1.0f / sqrtf(t / (float)m.K + m.eps);
+    }
+    int tb, te;
+    tma_chain_range(m, tb, te);
+    const int groups = (te - tb + 4 / NB - 1) / (4 / NB);
+    const int g8 = lane >> 2, t = lane & 3, r = lane & 7, mq = lane >> 3;
+    const u32 xbase = smem_u32(sm.xs) + 4 * t;
+    for (int gi = 0; gi < groups; ++gi, ++gp) {
+        const TmaChainGroup g = tma_chain_group(m, NB, tb, te, gi);
+        float acc[4][4] = {};
+        for (int c = warp; c < g.ch; c += CW, ++j) {
+            const int slot = warp * DW + j % DW;
+            const u32 st = sm.base + slot * TMA_CHAIN_STAGE;
+            mbar_wait_cluster(sm.full + 8 * slot, (j / DW) & 1);
+            const int k0 = c * g.s, ns = min(g.s, kt - k0);
+            for (int s = 0; s < ns; ++s) {
+                const int k = k0 + s;
+                u32 xa[2][2][2];
+#pragma unroll
+                for (int h = 0; h < 2; ++h)
+#pragma unroll
+                    for (int q = 0; q < 2; ++q) {
+                        const u32 xk = xbase + (k * 64 + h * 32 + q * 16) * 2;
+                        asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(xa[h][q][0]) : "r"(xk));
+                        asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(xa[h][q][1]) : "r"(xk + 16));
+                    }
+#pragma unroll
+                for (int a = 0; a < 4; ++a) {
+                    if (a < g.na) {
+                        const u32 box = st + (s * g.na + a) * GEMV_TMA_BOX;
+#pragma unroll
+                        for (int h = 0; h < 2; ++h) {
+                            u32 b[4];
+                            asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+                                         : "=r"(b[0]), "=r"(b[1]), "=r"(b[2]), "=r"(b[3])
+                                         : "r"(box + r * 128 + (((4 * h + mq) ^ r) << 4)));
+#pragma unroll
+                            for (int cc = 0; cc < 2; ++cc) {
+                                const u32 fa[4] = {xa[h][cc][0], xa[h][cc][0], xa[h][cc][1], xa[h][cc][1]};
+                                mma_bf16_16816(acc[a], fa, b[2 * cc], b[2 * cc + 1]);
+                            }
+                        }
+                    }
+                }
+            }
+            // Every lane has read the stage: refill it with the warp's next one, which may be
+            // the next phase's (the proxy fence orders the reads before the copy's writes).
+            __syncwarp();
+            if (pc.ph < 3) {
+                if (lane == 0) asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory");
+                tma_chain_issue(p, pc, st, sm.full + 8 * slot);
+            }
+        }
+        // Lanes 0–3 hold rows 2t, 2t + 1 of each box column a (tile a / NB, matrix a % NB).
+        float* pb = sm.part + (gp & 1) * CW * 32;
+        if (g8 == 0) {
+#pragma unroll
+            for (int a = 0; a < 4; ++a) {
+                pb[warp * 32 + a * 8 + 2 * t] = acc[a][0];
+                pb[warp * 32 + a * 8 + 2 * t + 1] = acc[a][1];
+            }
+        }
+        asm volatile("bar.sync 1, %0;\n" ::"n"(CW * 32) : "memory");
+        if (warp == 0) {
+            // Non-DUAL: lane = (tile q, row); DUAL: lanes 0–15 = (tile q, row), gate and up.
+            const int q = lane >> 3, n = (g.t0 + q) * 8 + r;
+            if (q < g.nt && n < m.N) {
+                float sum = 0.0f, sum2 = 0.0f;
+#pragma unroll
+                for (int w = 0; w < CW; ++w) {
+                    if (DUAL) {
+                        sum += pb[w * 32 + (2 * q) * 8 + r];
+                        sum2 += pb[w * 32 + (2 * q + 1) * 8 + r];
+                    } else {
+                        sum += pb[w * 32 + lane];
+                    }
+                }
+                if (DUAL) m.Y[n] = silu(sum * inv) * (sum2 * inv);
+                else store_out(m.ep, m.Y + n, apply_epilogue(m.ep, sum, n));
+            }
+        }
+    }
+}
+
+template <int D>
+VLA_DEVICE void gemv_tma_chain_body(const GemvTmaChainParams& p, char* smem) {
+    constexpr int CW = GEMV_TMA_CW, DW = D / CW;
+    static_assert(D % CW == 0, "each warp owns D / CW stages of the ring");
+    const int tid = threadIdx.x, warp = tid >> 5;
+    TmaChainSmem sm;
+    sm.base = (smem_u32(smem) + 1023u) & ~1023u;
+    sm.full = sm.base + D * TMA_CHAIN_STAGE;
+    char* gen = smem + (sm.base - smem_u32(smem));
+    sm.red = reinterpret_cast<float*>(gen + D * TMA_CHAIN_STAGE + 8 * D);
+    sm.part = sm.red + 4 * CW;
+    sm.xs = reinterpret_cast<u32*>(sm.part + 2 * CW * 32);
+    if (tid == 0) {
+#pragma unroll
+        for (int s = 0; s < D; ++s) mbar_init(sm.full + 8 * s, 1);
+        asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+    }
+    __syncthreads();
+    pdl_trigger();
+    TmaChainCursor pc;
+    tma_chain_phase(p, pc, 0);
+    tma_chain_seek(p, pc);
+    // The weights are no kernel's output: the first stages go out before the programmatic wait.
+    for (int s = 0; s < DW && pc.ph < 3; ++s) {
+        const int slot = warp * DW + s;
+        tma_chain_issue(p, pc, sm.base + slot * TMA_CHAIN_STAGE, sm.full + 8 * slot);
+    }
+    pdl_wait();  // the attention output comes from the kernel before
+    int j = 0, gp = 0;
+    tma_chain_run<D, false>(p, 0, sm, pc, j, gp);
+    grid_barrier(p.bar);
+    tma_chain_run<D, true>(p, 1, sm, pc, j, gp);
+    grid_barrier(p.bar);
+    tma_chain_run<D, false>(p, 2, sm, pc, j, gp);
+}
+
+// Rings of 32 and 64 KB a block (8 and 16 stages of 4 KB), as the stand-alone kernels'.
+extern "C" __global__ void __launch_bounds__(GEMV_TMA_CW * 32, 1) gemv_tma_chain_k32(const __grid_constant__ GemvTmaChainParams p) {
+    extern __shared__ __align__(1024) char smem[];
+    gemv_tma_chain_body<8>(p, smem);
+}
+extern "C" __global__ void __launch_bounds__(GEMV_TMA_CW * 32, 1) gemv_tma_chain_k64(const __grid_constant__ GemvTmaChainParams p) {
+    extern __shared__ __align__(1024) char smem[];
+    gemv_tma_chain_body<16>(p, smem);
+}
+
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(GemvTmaParams) == 384, "GemvTmaParams layout");
+static_assert(sizeof(GemvTmaChainParams) == 1280, "GemvTmaChainParams layout");

@@ -200,6 +200,8 @@ pub const GEMM_SM90: Source = Source {
         "gemv_dual_tma_r1_k64",
         "gemv_dual_tma_r1_rn_k32",
         "gemv_dual_tma_r1_rn_k64",
+        "gemv_tma_chain_k32",
+        "gemv_tma_chain_k64",
     ],
 };
 

@@ -35,6 +35,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_GEMV_TMA",
     "VLA_GEMV_TMA_RING",
     "VLA_GEMV_TMA_BLOCKS",
+    "VLA_CHAIN_TMA",
     "VLA_ATTN_DECODE_FILL",
     "VLA_ATTN_EARLY_KV",
     "VLA_GEMV_BALANCE",

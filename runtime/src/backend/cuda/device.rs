@@ -84,6 +84,9 @@ fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
                 v.push((k, super::gemv_tma_smem(dual, ring, super::GEMV_TMA_MAX_K)));
             }
         }
+        for ring in super::GEMV_TMA_RINGS_KB {
+            v.push((super::tma_chain_kernel(ring), super::tma_chain_smem(ring, super::GEMV_TMA_MAX_K)));
+        }
     }
     for qkv in [false, true] {
         for mma in [false, true] {

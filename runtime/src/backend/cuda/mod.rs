@@ -413,6 +413,25 @@ pub(super) const fn gemv_tma_smem(dual: bool, ring_kb: usize, k: usize) -> usize
     1024 + ring + 8 * depth + 16 * 4 + 2 * 4 * 32 * 4 * matrices + 2 * k.div_ceil(64) * 64
 }
 
+/// The decode chain on the TMA GEMV (`gemv_tma_chain_*`) for the ring `ring_kb` takes
+/// ([`gemv_tma_ring`]: 8 or 16 stages of 4 KB).
+pub(super) fn tma_chain_kernel(ring_kb: usize) -> &'static str {
+    if gemv_tma_ring(ring_kb) == GEMV_TMA_RINGS_KB[0] {
+        "gemv_tma_chain_k32"
+    } else {
+        "gemv_tma_chain_k64"
+    }
+}
+
+/// Dynamic shared memory of a TMA chain launch whose widest input is `kmax` (`gemv_sm90.cu`'s
+/// `gemv_tma_chain_body`): up to 1 KB to align the base, the ring with a barrier a 4-KB stage, the
+/// norm's 4 partial sums, the 4 warps' partial sums of a group (two buffers of 4 × 32 floats), and
+/// x as bf16 padded to a multiple of 64.
+pub(super) const fn tma_chain_smem(ring_kb: usize, kmax: usize) -> usize {
+    let ring = gemv_tma_ring(ring_kb) * 1024;
+    1024 + ring + 8 * (ring / 4096) + 16 * 4 + 2 * 4 * 32 * 4 + 2 * kmax.div_ceil(64) * 64
+}
+
 /// Bytes of each row the decode chain prefetches -> 128-byte lines (0: no prefetch).
 fn prefetch_lines(bytes: usize) -> usize {
     bytes.div_ceil(128)
@@ -782,10 +801,7 @@ impl Cuda {
         sms * blocks.div_ceil(sms).clamp(1, per_sm.max(1) as usize)
     }
 
-    /// Launches the decode chain: cooperatively (the driver then guarantees that its blocks are
-    /// resident together) and programmatically on Hopper. A driver that refuses the pair at the
-    /// first, eager launch gets plain (or programmatic) launches from then on, whose grid, sized
-    /// by the occupancy, still fits the GPU.
+    /// Launches the decode chain ([`Self::launch_coop`]).
     /// The grid: [`Self::chain_grid`], or fewer blocks where the widest phase has fewer 8-warp blocks
     /// (in the balanced task order: the fewest whole blocks per multiprocessor that hold them).
     /// The kernel: [`chain_kernel`] for `qkv` (the next layer's q|k|v as a fourth phase) at the
@@ -805,6 +821,70 @@ impl Cuda {
             full.min(widest)
         };
         let grid = u32::try_from(grid).map_err(|_| err("decode chain: grid too large"))?;
+        self.launch_coop(k, grid, ck.threads, smem, p)
+    }
+
+    /// The decode chain `c` on the TMA GEMV (`Switch::ChainTma`, Hopper): its three products'
+    /// weights as tensor maps, the grid every block the GPU holds at once up to the TMA GEMV's
+    /// blocks per multiprocessor (or the test's [`Self::set_chain_grid`]). Returns false, launching
+    /// nothing, where it does not apply: another card, the switch off, an odd or too wide input,
+    /// or weights the copy engine cannot load.
+    fn launch_tma_chain(&self, c: &ChainParams) -> Result<bool> {
+        if !self.info.sm90a || !self.switch(Switch::ChainTma) {
+            return Ok(false);
+        }
+        let fits = |m: &GemvParams| {
+            m.k > 0 && m.k % 2 == 0 && m.k as usize <= GEMV_TMA_MAX_K && tma_aligned(0, 8, m.w, m.ldw as usize)
+        };
+        if !c.m.iter().all(fits) || !tma_aligned(0, 8, c.m[1].w2, c.m[1].ldw as usize) {
+            return Ok(false);
+        }
+        let map = |w: u64, m: &GemvParams| tensor_map(w, m.n as usize, m.k as usize, m.ldw as usize, 8);
+        let tp = |m: &GemvParams| -> Result<GemvTmaParams> {
+            Ok(GemvTmaParams {
+                w: map(m.w, m)?,
+                w2: if m.w2 != 0 { map(m.w2, m)? } else { TensorMap::default() },
+                x: m.x,
+                y: m.y,
+                nw: m.nw,
+                ep: m.ep,
+                n: m.n,
+                k: m.k,
+                eps: m.eps,
+                pad: 0,
+            })
+        };
+        let p = GemvTmaChainParams { m: [tp(&c.m[0])?, tp(&c.m[1])?, tp(&c.m[2])?], bar: c.bar };
+        let (ring_kb, blocks) = self.gemv_tma_setting();
+        let name = tma_chain_kernel(ring_kb);
+        let smem = tma_chain_smem(ring_kb, c.m.iter().map(|m| m.k as usize).max().unwrap_or(0));
+        let grid = match self.chain_grid.load(Ordering::Relaxed) {
+            0 => {
+                // Asked at the widest x (the answer is cached by kernel): a grid that fits then
+                // fits every launch of it.
+                let widest = tma_chain_smem(ring_kb, GEMV_TMA_MAX_K);
+                let per_sm = self.resident_per_sm(name, GEMV_TMA_THREADS, widest)? as usize;
+                per_sm.min(blocks) * self.info.sms.max(1)
+            }
+            g => g,
+        };
+        let grid = u32::try_from(grid).map_err(|_| err("TMA decode chain: grid too large"))?;
+        self.launch_coop(name, grid, GEMV_TMA_THREADS, smem, p)?;
+        Ok(true)
+    }
+
+    /// A persistent chain kernel's launch: cooperative (the driver then guarantees that its
+    /// blocks are resident together) and programmatic on Hopper. A driver that refuses the pair at
+    /// the first, eager launch gets plain (or programmatic) launches from then on, whose grid,
+    /// sized by the occupancy, still fits the GPU.
+    fn launch_coop<P: DeviceRepr + Copy>(
+        &self,
+        k: &'static str,
+        grid: u32,
+        threads: u32,
+        smem: usize,
+        p: P,
+    ) -> Result<()> {
         let mut coop_value = CUlaunchAttributeValue { pad: [0; 64] };
         coop_value.cooperative = 1;
         // PDL first, so that dropping the last attribute drops the cooperative one.
@@ -812,12 +892,12 @@ impl Cuda {
         let attrs = if self.info.sm90a && self.switch(Switch::Pdl) { &all[..] } else { &all[1..] };
         let coop = self.chain_coop.load(Ordering::Relaxed);
         let without_coop = &attrs[..attrs.len() - 1];
-        let r = self.launch_with(k, (grid, 1, 1), ck.threads, smem, p, if coop == 2 { without_coop } else { attrs });
+        let r = self.launch_with(k, (grid, 1, 1), threads, smem, p, if coop == 2 { without_coop } else { attrs });
         match r {
             Err(e) if coop == 0 && !self.capturing.load(Ordering::Acquire) => {
                 debug!(error = %e, "the decode chain launches without the cooperative attribute");
                 self.chain_coop.store(2, Ordering::Relaxed);
-                self.launch_with(k, (grid, 1, 1), ck.threads, smem, p, without_coop)
+                self.launch_with(k, (grid, 1, 1), threads, smem, p, without_coop)
             }
             Ok(()) => {
                 if coop == 0 {
@@ -2276,6 +2356,7 @@ impl Backend for Cuda {
         h: &mut CudaBuf,
     ) -> Result<()> {
         match self.chain_params(attn, rows, (qw, dim, f), o, norm, [gate, up, down], mlp, h)? {
+            Some((p, _, _)) if self.launch_tma_chain(&p)? => Ok(()),
             Some((p, widest, kmax)) => self.launch_chain(false, widest, kmax, p),
             None if rows > GEMV_MAX_ROWS && self.switch(Switch::MlpHandoff) => {
                 self.linear(
@@ -2775,6 +2856,20 @@ mod tests {
         }
         // With the small ring, two blocks of a 4096-wide launch fit beside two of the one before.
         assert!(4 * (gemv_tma_smem(true, 32, 4096) + 1024) <= 228 * 1024);
+    }
+
+    #[test]
+    fn tma_chain_fits_two_blocks_a_multiprocessor() {
+        for (ring, kb) in [(1, 32), (32, 32), (33, 64), (64, 64), (100, 64)] {
+            let k = tma_chain_kernel(ring);
+            assert_eq!(k, format!("gemv_tma_chain_k{kb}"));
+            assert!(vla_kernels::GEMM_SM90.kernels.contains(&k), "{k} missing from vla-kernels' sm_90a list");
+            // Two blocks at the widest x (the grid's occupancy question) on a 228-KB multiprocessor.
+            let widest = tma_chain_smem(ring, GEMV_TMA_MAX_K);
+            assert!(2 * (widest + 1024) <= 228 * 1024, "{k}: {widest} B");
+            assert_eq!(tma_chain_smem(ring, 4033), tma_chain_smem(ring, 4096));
+            assert_eq!(tma_chain_smem(ring, 4096), 1024 + kb * 1024 + 8 * (kb / 4) + 64 + 1024 + 8192);
+        }
     }
 
     #[test]

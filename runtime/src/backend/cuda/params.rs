@@ -82,6 +82,17 @@ pub struct GemvTmaParams {
     pub pad: i32,
 }
 
+/// `GemvTmaChainParams` of `gemv_sm90.cu`: the decode chain on the TMA GEMV, o (residual into
+/// h), RMSNorm + gate|up (`w2`: up, `nw`: the norm), down (residual into h), with the chain's grid
+/// barrier.
+#[repr(C, align(128))]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GemvTmaChainParams {
+    pub m: [GemvTmaParams; 3],
+    /// Two u32: the barrier's arrivals (0 between barriers) and its generation.
+    pub bar: u64,
+}
+
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct ReduceParams {
@@ -389,6 +400,7 @@ unsafe impl DeviceRepr for ReduceParams {}
 unsafe impl DeviceRepr for ToBf16Params {}
 unsafe impl DeviceRepr for GemvParams {}
 unsafe impl DeviceRepr for GemvTmaParams {}
+unsafe impl DeviceRepr for GemvTmaChainParams {}
 unsafe impl DeviceRepr for Gemv3Params {}
 unsafe impl DeviceRepr for ChainParams {}
 unsafe impl DeviceRepr for ChainQkvParams {}
@@ -428,6 +440,8 @@ mod tests {
         assert_eq!(size_of::<GemvParams>(), 96);
         assert_eq!(size_of::<GemvTmaParams>(), 384);
         assert_eq!(std::mem::offset_of!(GemvTmaParams, ep), 280);
+        assert_eq!(size_of::<GemvTmaChainParams>(), 1280);
+        assert_eq!(std::mem::offset_of!(GemvTmaChainParams, bar), 1152);
         assert_eq!(size_of::<Gemv3Params>(), 328);
         assert_eq!(size_of::<ChainParams>(), 312);
         assert_eq!(size_of::<ChainQkvParams>(), 640);

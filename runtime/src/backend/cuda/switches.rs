@@ -72,10 +72,16 @@ pub enum Switch {
     /// (`VLA_GEMV_TMA=1`, Hopper): the weights streamed by the copy engine into a shared-memory
     /// ring before the programmatic wait, summed on tensor cores with x rounded to bf16.
     GemvTma,
+    /// The decode chain (o, RMSNorm + gate|up, down in one persistent launch) on the TMA GEMV
+    /// (`gemv_tma_chain_*`, `VLA_CHAIN_TMA=1`, Hopper): each warp's weight stages run on across
+    /// the grid barriers, and its first ones go out while the attention before still runs. x is
+    /// rounded to bf16 (the TMA GEMV's bits); the ring and blocks per multiprocessor are
+    /// `VLA_GEMV_TMA_RING` and `VLA_GEMV_TMA_BLOCKS`'.
+    ChainTma,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 15] = [
+    pub const ALL: [Switch; 16] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -91,6 +97,7 @@ impl Switch {
         Switch::GemmGrouped,
         Switch::ChainMma,
         Switch::GemvTma,
+        Switch::ChainTma,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -113,6 +120,7 @@ impl Switch {
             Switch::GemmGrouped => ("VLA_GEMM_GROUPED", true),
             Switch::ChainMma => ("VLA_CHAIN_MMA", false),
             Switch::GemvTma => ("VLA_GEMV_TMA", false),
+            Switch::ChainTma => ("VLA_CHAIN_TMA", false),
         }
     }
 
