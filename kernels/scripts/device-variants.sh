@@ -5,7 +5,8 @@
 # test failed. A variant is a comma list of NAME=value (`-` for the defaults); results in
 # $OUT/summary.txt (+ t3-<n>.json, n = the variant's place in the list, from 1).
 #   VARIANTS="- VLA_CHAIN_RING=8 VLA_CHAIN_RING=8,VLA_CHAIN_QKV=1" LIMIT=400 bash .device-bin/variants.sh
-# TIMING=0 leaves the 7B timings out (table3 only). VARIANT_TESTS="test_a test_b" runs those GPU
+# TIMING=0 leaves the 7B timings out (table3 only); SUITE=0 the GPU test suite and the TMA GEMV's
+# test (the chain tests still run). VARIANT_TESTS="test_a test_b" runs those GPU
 # tests again under each variant's knobs first (e.g. the golden policies under a path that changes
 # bits); their lines go to the summary, the whole log to $OUT/vtests-<n>.log.
 T0=$(date +%s); left() { echo $(( ${LIMIT:-400} - ($(date +%s) - T0) )); }
@@ -22,13 +23,13 @@ timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain
 echo "decode chain test rc $rc" >> $S; CHAIN_OK=0; [ $rc = 0 ] && CHAIN_OK=1
 [ $CHAIN_OK = 1 ] || export VLA_DECODE_CHAIN=0
 TT=$(left); TT=$(( TT > 200 ? 120 : TT / 2 ))
-timeout $TT $B/cuda_backend --test-threads=1 --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu --skip tma_gemv_matches_cpu --skip tma_decode_chain_matches_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
+[ "${SUITE:-1}" = 1 ] && { timeout $TT $B/cuda_backend --test-threads=1 --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu --skip tma_gemv_matches_cpu --skip tma_decode_chain_matches_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S; }
 # The TMA GEMV apart (its stage waits trap after 4 s, which would poison the tests after it).
-timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact tma_gemv_matches_cpu >> $OUT/tests.log 2>&1; echo "TMA GEMV test rc $?" >> $S
+[ "${SUITE:-1}" = 1 ] && { timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact tma_gemv_matches_cpu >> $OUT/tests.log 2>&1; echo "TMA GEMV test rc $?" >> $S; }
 # The TMA chain apart too; a variant that turns it on is left out if its test failed.
 timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact tma_decode_chain_matches_cpu >> $OUT/tests.log 2>&1; rc=$?
 echo "TMA chain test rc $rc" >> $S; TMA_CHAIN_OK=0; [ $rc = 0 ] && TMA_CHAIN_OK=1
-grep -E "test result|panicked|FAILED" $OUT/tests.log | head -10 >> $S
+grep -E -A3 "test result|panicked|FAILED" $OUT/tests.log | head -24 >> $S
 n=0
 for v in ${VARIANTS:--}; do
   n=$((n + 1))
