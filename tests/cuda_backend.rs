@@ -1276,6 +1276,48 @@ impl ChainCase {
             .collect();
         (g.read(gh, 0, d).unwrap(), kv)
     }
+
+    /// The chain tests' decode steps (the next layer's q|k|v fused where the chain takes it), eagerly
+    /// or, with `graph`, recorded under that key and replayed.
+    fn steps(
+        &self,
+        g: &Cuda,
+        gl: &mut Vec<ChainLayer<Cuda>>,
+        gh: &mut CudaBuf,
+        gs: &mut [CudaBuf; 4],
+        graph: Option<u64>,
+    ) -> (Vec<f32>, Vec<f32>) {
+        let (pos0, steps) = CHAIN_STEPS;
+        self.run(g, gl, gh, gs, &mut |gl, gh, gs| match graph {
+            Some(key) => {
+                assert!(g.graph_begin(key).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
+                decode_chain(g, gl, gh, gs, pos0, steps, true);
+                g.graph_end(key).unwrap();
+                assert!(g.graph_replay(key).unwrap());
+            }
+            None => decode_chain(g, gl, gh, gs, pos0, steps, true),
+        })
+    }
+}
+
+/// A path whose bits must not change across settings: the first result goes through `check`
+/// (against the CPU) and is kept; every later one must equal it bit for bit.
+fn same_bits_as_first(
+    first: &mut Option<(Vec<f32>, Vec<f32>)>,
+    got: (Vec<f32>, Vec<f32>),
+    what: &str,
+    check: impl FnOnce(&(Vec<f32>, Vec<f32>)),
+) {
+    match first {
+        None => {
+            check(&got);
+            *first = Some(got);
+        }
+        Some(f) => {
+            assert_bits(&got.0, &f.0, &format!("{what} h"));
+            assert_bits(&got.1, &f.1, &format!("{what} KV cache"));
+        }
+    }
 }
 
 /// Programmatic dependent launch (`Switch::Pdl`, Hopper) changes only when a kernel may start, never
@@ -1375,15 +1417,13 @@ fn mma_decode_chain_matches_cpu() {
     gpu();
     let g = Cuda::new(0).unwrap();
     let case = ChainCase::new(&mut Rng::new(38));
-    let (pos0, steps) = CHAIN_STEPS;
     let (mut gl, mut gh, mut gs) = case.on_gpu(&g);
     let delta = |h: &[f32]| -> Vec<f32> { h.iter().zip(&case.h0).map(|(a, b)| a - b).collect() };
     let cpu_delta = delta(&case.cpu.0);
     g.set_switch(Switch::DecodeChain, true);
     g.set_switch(Switch::Pdl, false);
     g.set_switch(Switch::ChainMma, false);
-    let one_row =
-        case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
+    let one_row = case.steps(&g, &mut gl, &mut gh, &mut gs, None);
     g.set_switch(Switch::ChainMma, true);
     for qkv in [false, true] {
         g.set_switch(Switch::ChainQkv, qkv);
@@ -1404,39 +1444,20 @@ fn mma_decode_chain_matches_cpu() {
             g.set_switch(Switch::Pdl, pdl);
             let how = format!("ring depth {ring} (0: 8), {blocks} blocks (0: occupancy), q|k|v in the chain: {qkv}, programmatic: {pdl}, graph: {graph}");
             let key = 0x0e0e + ring as u64 + 16 * u64::from(qkv);
-            let got = case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
-                if graph {
-                    assert!(
-                        g.graph_begin(key).unwrap(),
-                        "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on"
-                    );
-                    decode_chain(&g, gl, gh, gs, pos0, steps, true);
-                    g.graph_end(key).unwrap();
-                    assert!(g.graph_replay(key).unwrap());
-                } else {
-                    decode_chain(&g, gl, gh, gs, pos0, steps, true);
-                }
+            let got = case.steps(&g, &mut gl, &mut gh, &mut gs, graph.then_some(key));
+            same_bits_as_first(&mut first, got, &format!("tensor-core chain ({how})"), |got| {
+                assert_close(
+                    &delta(&got.0),
+                    &cpu_delta,
+                    6e-3,
+                    &format!("tensor-core chain, change in h vs CPU ({how})"),
+                );
+                assert_close(&got.1, &case.cpu.1, 6e-3, &format!("tensor-core chain, KV cache vs CPU ({how})"));
+                assert_ne!(
+                    got.0, one_row.0,
+                    "the tensor-core chain gave the one-row chain's bits: did it run? ({how})"
+                );
             });
-            match &first {
-                None => {
-                    assert_close(
-                        &delta(&got.0),
-                        &cpu_delta,
-                        6e-3,
-                        &format!("tensor-core chain, change in h vs CPU ({how})"),
-                    );
-                    assert_close(&got.1, &case.cpu.1, 6e-3, &format!("tensor-core chain, KV cache vs CPU ({how})"));
-                    assert_ne!(
-                        got.0, one_row.0,
-                        "the tensor-core chain gave the one-row chain's bits: did it run? ({how})"
-                    );
-                    first = Some(got);
-                }
-                Some(f) => {
-                    assert_bits(&got.0, &f.0, &format!("tensor-core chain h, {how}"));
-                    assert_bits(&got.1, &f.1, &format!("tensor-core chain KV cache, {how}"));
-                }
-            }
         }
     }
     g.set_switch(Switch::ChainMma, false);
@@ -1459,7 +1480,6 @@ fn tma_decode_chain_matches_cpu() {
     let g = Cuda::new(0).unwrap();
     let hopper = g.info().arch == "sm_90";
     let case = ChainCase::new(&mut Rng::new(40));
-    let (pos0, steps) = CHAIN_STEPS;
     let (mut gl, mut gh, mut gs) = case.on_gpu(&g);
     let delta = |h: &[f32]| -> Vec<f32> { h.iter().zip(&case.h0).map(|(a, b)| a - b).collect() };
     let cpu_delta = delta(&case.cpu.0);
@@ -1467,8 +1487,7 @@ fn tma_decode_chain_matches_cpu() {
     g.set_switch(Switch::DecodeChain, true);
     g.set_switch(Switch::Pdl, false);
     g.set_switch(Switch::ChainTma, false);
-    let one_row =
-        case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
+    let one_row = case.steps(&g, &mut gl, &mut gh, &mut gs, None);
     g.set_switch(Switch::ChainTma, true);
     for blocks in [0, 7, 200] {
         g.set_chain_grid(blocks);
@@ -1478,36 +1497,14 @@ fn tma_decode_chain_matches_cpu() {
             g.set_switch(Switch::Pdl, pdl);
             let how = format!("{blocks} blocks (0: occupancy), ring {ring} KB, programmatic: {pdl}, graph: {graph}");
             let key = 0x0c0c + blocks as u64 + 1024 * u64::from(ring == 32);
-            let got = case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
-                if graph {
-                    assert!(
-                        g.graph_begin(key).unwrap(),
-                        "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on"
-                    );
-                    decode_chain(&g, gl, gh, gs, pos0, steps, true);
-                    g.graph_end(key).unwrap();
-                    assert!(g.graph_replay(key).unwrap());
-                } else {
-                    decode_chain(&g, gl, gh, gs, pos0, steps, true);
+            let got = case.steps(&g, &mut gl, &mut gh, &mut gs, graph.then_some(key));
+            same_bits_as_first(&mut first, got, &format!("TMA chain ({how})"), |got| {
+                assert_close(&delta(&got.0), &cpu_delta, 6e-3, &format!("TMA chain, change in h vs CPU ({how})"));
+                assert_close(&got.1, &case.cpu.1, 6e-3, &format!("TMA chain, KV cache vs CPU ({how})"));
+                if hopper {
+                    assert_ne!(got.0, one_row.0, "the TMA chain gave the one-row chain's bits: did it run? ({how})");
                 }
             });
-            match &first {
-                None => {
-                    assert_close(&delta(&got.0), &cpu_delta, 6e-3, &format!("TMA chain, change in h vs CPU ({how})"));
-                    assert_close(&got.1, &case.cpu.1, 6e-3, &format!("TMA chain, KV cache vs CPU ({how})"));
-                    if hopper {
-                        assert_ne!(
-                            got.0, one_row.0,
-                            "the TMA chain gave the one-row chain's bits: did it run? ({how})"
-                        );
-                    }
-                    first = Some(got);
-                }
-                Some(f) => {
-                    assert_bits(&got.0, &f.0, &format!("TMA chain h, {how}"));
-                    assert_bits(&got.1, &f.1, &format!("TMA chain KV cache, {how}"));
-                }
-            }
         }
     }
     g.set_switch(Switch::ChainTma, false);

@@ -53,6 +53,19 @@ constexpr int GEMV_TMA_BOX = 1024;   // 8 rows × 64 bf16
 // K steps of a group that warp w sums (w, w + CW, ... below kt_n).
 VLA_DEVICE int gemv_tma_warp_steps(int kt_n, int w) { return kt_n > w ? (kt_n - 1 - w) / GEMV_TMA_CW + 1 : 0; }
 
+// The x fragments of K step k, x[h][q] for its 16-column steps 2h + q: a = {x0, x0, x1, x1} of
+// the MMA (16 equal rows). x is staged as bf16 pairs; xbase is the lane's pair at k = 2t.
+VLA_DEVICE void gemv_tma_x_step(u32 xbase, int k, u32 (&xa)[2][2][2]) {
+#pragma unroll
+    for (int h = 0; h < 2; ++h)
+#pragma unroll
+        for (int q = 0; q < 2; ++q) {
+            const u32 xk = xbase + (k * 64 + h * 32 + q * 16) * 2;
+            asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(xa[h][q][0]) : "r"(xk));
+            asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(xa[h][q][1]) : "r"(xk + 16));
+        }
+}
+
 template <int D, bool DUAL, bool NORM>
 VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
     constexpr int CW = GEMV_TMA_CW, NB = DUAL ? 2 : 1, STAGE = CW * NB * GEMV_TMA_BOX, DW = D / CW;
@@ -137,16 +150,9 @@ VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
         for (int k = warp; k < kt_n; k += CW, ++j) {
             const int s = warp * DW + j % DW;
             mbar_wait_cluster(full + 8 * s, (j / DW) & 1);
-            // The step's x, shared by the group's tiles: a = {x0, x0, x1, x1} (16 equal rows).
+            // The step's x, shared by the group's tiles.
             u32 xa[2][2][2];
-#pragma unroll
-            for (int h = 0; h < 2; ++h)
-#pragma unroll
-                for (int q = 0; q < 2; ++q) {
-                    const u32 xk = xbase + (k * 64 + h * 32 + q * 16) * 2;
-                    asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(xa[h][q][0]) : "r"(xk));
-                    asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(xa[h][q][1]) : "r"(xk + 16));
-                }
+            gemv_tma_x_step(xbase, k, xa);
 #pragma unroll
             for (int q = 0; q < CW; ++q) {
                 if (q < nt) {
@@ -387,14 +393,7 @@ VLA_DEVICE void tma_chain_run(const GemvTmaChainParams& p, int ph, const TmaChai
             for (int s = 0; s < ns; ++s) {
                 const int k = k0 + s;
                 u32 xa[2][2][2];
-#pragma unroll
-                for (int h = 0; h < 2; ++h)
-#pragma unroll
-                    for (int q = 0; q < 2; ++q) {
-                        const u32 xk = xbase + (k * 64 + h * 32 + q * 16) * 2;
-                        asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(xa[h][q][0]) : "r"(xk));
-                        asm volatile("ld.shared.u32 %0, [%1];\n" : "=r"(xa[h][q][1]) : "r"(xk + 16));
-                    }
+                gemv_tma_x_step(xbase, k, xa);
 #pragma unroll
                 for (int a = 0; a < 4; ++a) {
                     if (a < g.na) {
