@@ -349,21 +349,33 @@ VLA_DEVICE void tma_chain_run(const GemvTmaChainParams& p, int ph, const TmaChai
     const GemvTmaParams& m = p.m[ph];
     const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
     const int kt = (m.K + 63) >> 6;
-    // x (gate|up: x ⊙ nw) as bf16 pairs, zeros past K (the host checks that K is even).
+    // x (gate|up: x ⊙ nw) as bf16 pairs, zeros past K (the host checks that K is even and x and
+    // nw 8-byte aligned). This is the one wait on the grid after a barrier (the weights are in
+    // flight already), so each thread issues XB pairs' loads before it uses any: one trip to L2
+    // for up to 4096 columns, not one per pair.
+    constexpr int XB = 16;
     float sq = 0.0f;
-    for (int k = 2 * tid; k < kt * 64; k += 2 * CW * 32) {
-        float a = 0.0f, b = 0.0f;
-        if (k < m.K) {
-            a = __ldcg(m.X + k);
-            b = __ldcg(m.X + k + 1);
-            if (DUAL) {
-                sq = fmaf(a, a, sq);
-                sq = fmaf(b, b, sq);
-                a *= __ldg(m.NW + k);
-                b *= __ldg(m.NW + k + 1);
+    for (int k0 = 2 * tid; k0 < kt * 64; k0 += XB * 2 * CW * 32) {
+        float2 v[XB], g[XB];
+#pragma unroll
+        for (int i = 0; i < XB; ++i) {
+            const int k = k0 + i * 2 * CW * 32;
+            v[i] = k < m.K ? __ldcg(reinterpret_cast<const float2*>(m.X + k)) : make_float2(0.0f, 0.0f);
+            if (DUAL) g[i] = k < m.K ? __ldg(reinterpret_cast<const float2*>(m.NW + k)) : make_float2(0.0f, 0.0f);
+        }
+#pragma unroll
+        for (int i = 0; i < XB; ++i) {
+            const int k = k0 + i * 2 * CW * 32;
+            if (k < kt * 64) {
+                if (DUAL) {
+                    sq = fmaf(v[i].x, v[i].x, sq);
+                    sq = fmaf(v[i].y, v[i].y, sq);
+                    v[i].x *= g[i].x;
+                    v[i].y *= g[i].y;
+                }
+                sm.xs[k >> 1] = pack_bf16x2(v[i].x, v[i].y);
             }
         }
-        sm.xs[k >> 1] = pack_bf16x2(a, b);
     }
     if (DUAL) {
         sq = warp_sum(sq);

@@ -828,13 +828,19 @@ impl Cuda {
     /// weights as tensor maps, the grid every block the GPU holds at once up to the TMA GEMV's
     /// blocks per multiprocessor (or the test's [`Self::set_chain_grid`]). Returns false, launching
     /// nothing, where it does not apply: another card, the switch off, an odd or too wide input,
-    /// or weights the copy engine cannot load.
+    /// inputs not 8-byte aligned, or weights the copy engine cannot load.
     fn launch_tma_chain(&self, c: &ChainParams) -> Result<bool> {
         if !self.info.sm90a || !self.switch(Switch::ChainTma) {
             return Ok(false);
         }
+        // x and the norm's weights are staged in pairs (8-byte loads).
         let fits = |m: &GemvParams| {
-            m.k > 0 && m.k % 2 == 0 && m.k as usize <= GEMV_TMA_MAX_K && tma_aligned(0, 8, m.w, m.ldw as usize)
+            m.k > 0
+                && m.k % 2 == 0
+                && m.k as usize <= GEMV_TMA_MAX_K
+                && tma_aligned(0, 8, m.w, m.ldw as usize)
+                && m.x.is_multiple_of(8)
+                && m.nw.is_multiple_of(8)
         };
         if !c.m.iter().all(fits) || !tma_aligned(0, 8, c.m[1].w2, c.m[1].ldw as usize) {
             return Ok(false);
