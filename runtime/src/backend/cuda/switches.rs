@@ -76,7 +76,8 @@ pub enum Switch {
     /// (`gemv_tma_chain_*`, `VLA_CHAIN_TMA=1`, Hopper): each warp's weight stages run on across
     /// the grid barriers, and its first ones go out while the attention before still runs. x is
     /// rounded to bf16 (the TMA GEMV's bits); the ring and blocks per multiprocessor are
-    /// `VLA_GEMV_TMA_RING` and `VLA_GEMV_TMA_BLOCKS`'.
+    /// `VLA_GEMV_TMA_RING` and `VLA_GEMV_TMA_BLOCKS`. Off: written 2026-12-24 and not yet run on a
+    /// GPU.
     ChainTma,
 }
 
