@@ -66,14 +66,22 @@ VLA_DEVICE void gemv_tma_x_step(u32 xbase, int k, u32 (&xa)[2][2][2]) {
         }
 }
 
+// Block b's 8-row tiles of an N-row product: [b·T/G, (b+1)·T/G), every block within one tile of
+// the mean.
+VLA_DEVICE void gemv_tma_range(int N, int& tb, int& te) {
+    const int tiles = (N + 7) >> 3;
+    tb = (int)((long long)blockIdx.x * tiles / gridDim.x);
+    te = (int)((long long)(blockIdx.x + 1) * tiles / gridDim.x);
+}
+
 template <int D, bool DUAL, bool NORM>
 VLA_DEVICE void gemv_tma_body(const GemvTmaParams& p, char* smem) {
     constexpr int CW = GEMV_TMA_CW, NB = DUAL ? 2 : 1, STAGE = CW * NB * GEMV_TMA_BOX, DW = D / CW;
     static_assert(D % CW == 0, "each warp owns D / CW stages of the ring");
     const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
-    const int tiles = (p.N + 7) >> 3, kt_n = (p.K + 63) >> 6;
-    const int tb = (int)((long long)blockIdx.x * tiles / gridDim.x);
-    const int te = (int)((long long)(blockIdx.x + 1) * tiles / gridDim.x);
+    const int kt_n = (p.K + 63) >> 6;
+    int tb, te;
+    gemv_tma_range(p.N, tb, te);
     const int groups = (te - tb + CW - 1) / CW;
     // The swizzle is a function of address bits 4–9: stages start on 1024-byte boundaries.
     const u32 base = (smem_u32(smem) + 1023u) & ~1023u;
@@ -264,12 +272,8 @@ struct TmaChainGroup {
     int t0, nt, na, s, ch;
 };
 
-// Block b's tiles of a phase: [b·T/G, (b+1)·T/G), every block within one tile of the mean.
-VLA_DEVICE void tma_chain_range(const GemvTmaParams& m, int& tb, int& te) {
-    const int tiles = (m.N + 7) >> 3;
-    tb = (int)((long long)blockIdx.x * tiles / gridDim.x);
-    te = (int)((long long)(blockIdx.x + 1) * tiles / gridDim.x);
-}
+// Groups of tiles tb .. te at nb matrices a tile (4 / nb tiles a group).
+VLA_DEVICE int tma_chain_groups(int tb, int te, int nb) { return (te - tb + 4 / nb - 1) / (4 / nb); }
 
 VLA_DEVICE TmaChainGroup tma_chain_group(const GemvTmaParams& m, int nb, int tb, int te, int gi) {
     TmaChainGroup g;
@@ -294,13 +298,13 @@ VLA_DEVICE void tma_chain_phase(const GemvTmaChainParams& p, TmaChainCursor& c, 
     c.c = threadIdx.x >> 5;
     c.groups = 0;
     if (ph < 3) {
-        tma_chain_range(p.m[ph], c.tb, c.te);
-        const int gt = 4 / tma_chain_nb(ph);
-        c.groups = (c.te - c.tb + gt - 1) / gt;
+        gemv_tma_range(p.m[ph].N, c.tb, c.te);
+        c.groups = tma_chain_groups(c.tb, c.te, tma_chain_nb(ph));
     }
 }
 
-// From where the cursor is to the first stage this warp has, across groups and phases.
+// From group gi of the cursor's phase on, to the first group with a chunk for this warp (c), across
+// phases; the group's shape is computed here, once a group.
 VLA_DEVICE void tma_chain_seek(const GemvTmaChainParams& p, TmaChainCursor& c) {
     while (c.ph < 3) {
         if (c.gi >= c.groups) {
@@ -329,7 +333,11 @@ VLA_DEVICE void tma_chain_issue(const GemvTmaChainParams& p, TmaChainCursor& c, 
             }
     }
     c.c += GEMV_TMA_CW;
-    tma_chain_seek(p, c);
+    if (c.c >= c.g.ch) {
+        ++c.gi;
+        c.c = threadIdx.x >> 5;
+        tma_chain_seek(p, c);
+    }
 }
 
 // Shared memory of the chain (the host's `tma_chain_smem` mirrors it).
@@ -390,8 +398,8 @@ VLA_DEVICE void tma_chain_run(const GemvTmaChainParams& p, int ph, const TmaChai
         inv = 1.0f / sqrtf(t / (float)m.K + m.eps);
     }
     int tb, te;
-    tma_chain_range(m, tb, te);
-    const int groups = (te - tb + 4 / NB - 1) / (4 / NB);
+    gemv_tma_range(m.N, tb, te);
+    const int groups = tma_chain_groups(tb, te, NB);
     const int g8 = lane >> 2, t = lane & 3, r = lane & 7, mq = lane >> 3;
     const u32 xbase = smem_u32(sm.xs) + 4 * t;
     for (int gi = 0; gi < groups; ++gi, ++gp) {
