@@ -17,7 +17,7 @@ use serde_json::Value;
 use vla_runtime::backend::backward::Backward;
 use vla_runtime::backend::cpu::Cpu;
 use vla_runtime::backend::cuda::{Cuda, CudaBuf, Switch};
-use vla_runtime::backend::{Activation, AttentionShape, Backend, Layout, NextQkv, RopeSpec};
+use vla_runtime::backend::{Activation, AttentionShape, AttnInputs, Backend, Layout, NextQkv, RopeSpec};
 use vla_runtime::image::RgbImage;
 use vla_runtime::{Device, Policy};
 use vla_tools::tiny::{write_tiny, Variant};
@@ -1183,9 +1183,21 @@ fn decode_chain<B: Backend>(
                 scale: 1.0 / (hd as f32).sqrt(),
                 kv_ready: pos,
             };
+            let mlp_ws = [&l.m[4], &l.m[5], &l.m[6]];
+            if be.fuses_attention(1) {
+                // The attention inside the layer's launch, as the model runs it; the next q|k|v apart.
+                let att = AttnInputs {
+                    q: (&*q, Layout::rows(qw, 0)),
+                    k: (&l.kc, Layout::rows(kw, 0)),
+                    v: (&l.vc, Layout::rows(kw, 0)),
+                    shape,
+                };
+                be.attention_out_mlp(att, o, 1, (qw, d, f), &l.m[3], (&l.norm2, 1e-5), a, mlp_ws, mlp, h).unwrap();
+                qkv_done = false;
+                continue;
+            }
             be.attention(q, Layout::rows(qw, 0), &l.kc, Layout::rows(kw, 0), &l.vc, Layout::rows(kw, 0), shape, o)
                 .unwrap();
-            let mlp_ws = [&l.m[4], &l.m[5], &l.m[6]];
             qkv_done = fuse_next && !rest.is_empty();
             if qkv_done {
                 let n = &mut rest[0];
@@ -1508,6 +1520,48 @@ fn tma_decode_chain_matches_cpu() {
         }
     }
     g.set_switch(Switch::ChainTma, false);
+    g.set_switch(Switch::Pdl, true);
+    g.set_gemv_tma(setting.0, setting.1);
+    g.set_chain_grid(0);
+}
+
+/// The decode attention as the TMA chain's first phase (`Switch::ChainTmaAttn`,
+/// `gemv_tma_chain_attn_*`; Hopper only, elsewhere the switch changes nothing): it runs the
+/// attention kernel's body with the same splits, so at each grid (the occupancy's, 7 blocks, each
+/// then walking many (head, split) tasks, and 200) the steps must give the bits of the TMA chain
+/// after a separate attention launch, eagerly, with programmatic launches and as a graph.
+#[test]
+fn tma_chain_attention_matches_unfused() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let hopper = g.info().arch == "sm_90";
+    let case = ChainCase::new(&mut Rng::new(41));
+    let (mut gl, mut gh, mut gs) = case.on_gpu(&g);
+    let setting = g.gemv_tma_setting();
+    g.set_switch(Switch::DecodeChain, true);
+    g.set_switch(Switch::ChainTma, true);
+    for blocks in [0, 7, 200] {
+        g.set_chain_grid(blocks);
+        for ring in [64, 32] {
+            g.set_gemv_tma(ring, 2);
+            g.set_switch(Switch::Pdl, false);
+            g.set_switch(Switch::ChainTmaAttn, false);
+            let apart = case.steps(&g, &mut gl, &mut gh, &mut gs, None);
+            assert_close(&apart.0, &case.cpu.0, 6e-3, &format!("TMA chain vs CPU ({blocks} blocks, ring {ring} KB)"));
+            g.set_switch(Switch::ChainTmaAttn, true);
+            assert_eq!(g.fuses_attention(1), hopper);
+            for (pdl, graph) in [(false, false), (true, false), (true, true)] {
+                g.set_switch(Switch::Pdl, pdl);
+                let how = format!("{blocks} blocks (0: occupancy), ring {ring} KB, programmatic: {pdl}, graph: {graph}");
+                let key = 0x0d0d + blocks as u64 + 1024 * u64::from(ring == 32);
+                let got = case.steps(&g, &mut gl, &mut gh, &mut gs, graph.then_some(key));
+                assert_bits(&got.0, &apart.0, &format!("attention in the TMA chain, h ({how})"));
+                assert_bits(&got.1, &apart.1, &format!("attention in the TMA chain, KV cache ({how})"));
+            }
+        }
+    }
+    g.set_switch(Switch::ChainTma, false);
+    g.set_switch(Switch::ChainTmaAttn, false);
     g.set_switch(Switch::Pdl, true);
     g.set_gemv_tma(setting.0, setting.1);
     g.set_chain_grid(0);

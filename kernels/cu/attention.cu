@@ -4,24 +4,8 @@
 // of 32 in shared memory, 4 query rows per warp. Decode (one query row): split over the keys
 // (flash-decoding), one block per (head, split), in f32 with the precise expf; head dims 32, 64 and
 // 128 take the warp-parallel attn_decode_w* kernels, whose last block per head merges the splits,
-// other head dims a combine kernel.
-
-struct AttnParams {
-    const float* Q;
-    const float* K;
-    const float* V;
-    float* O;        // dense rows of heads * hd
-    float* part_o;   // decode splits: [heads][splits][hd]; attn_tc key splits: [splits][q_rows][heads][hd]
-    float* part_ml;  // decode splits: [heads][splits][2] = (max, sum); attn_tc: [splits][q_rows][heads][2]
-    unsigned int* ticket;  // warp decode kernels: per-head count of finished splits (0 between launches), or null
-    int q_rows, kv_rows, heads, kv_heads, hd;
-    int ldq, ldk, ldv, ldo;
-    int causal, causal_off;  // causal: query row i sees keys 0 ..= causal_off + i
-    int splits, chunk;
-    float scale;
-    int kv_ready;  // warp decode kernels: key/value rows complete before the kernel before started
-    int pad;
-};
+// other head dims a combine kernel. The decode's shared part (its parameters, the warp body, the
+// splits' merge) is attention_decode.cuh, compiled in front of this file.
 
 template <int DPL>
 VLA_DEVICE void attn_prefill_body(const AttnParams& p, float* sm) {
@@ -502,16 +486,6 @@ VLA_ATTN_TC(attn_tc2_d80, 80, 2)
 VLA_ATTN_TC(attn_tc2_d96, 96, 2)
 VLA_ATTN_TC(attn_tc2_d128, 128, 2)
 
-VLA_DEVICE float block_max(float v, float* sh) {
-    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nw = blockDim.x >> 5;
-    v = warp_max(v);
-    __syncthreads();
-    if (lane == 0) sh[warp] = v;
-    __syncthreads();
-    float t = lane < nw ? sh[lane] : -VLA_INF;
-    return warp_max(t);
-}
-
 // One query row (decode). Grid (heads, splits), 128 threads; dynamic smem: hd + chunk floats.
 extern "C" __global__ void __launch_bounds__(128) attn_decode(AttnParams p) {
     extern __shared__ __align__(16) float sm_dec[];
@@ -578,224 +552,12 @@ extern "C" __global__ void __launch_bounds__(128) attn_decode(AttnParams p) {
     }
 }
 
-// Merges the decode splits of head h (the block's threads over the head dims). The partials may
-// come from other blocks of the same launch: read through L2 (__ldcg), never a stale L1 line.
-VLA_DEVICE void attn_combine_head(const AttnParams& p, int h) {
-    const int hd = p.hd, tid = threadIdx.x;
-    const float* ml = p.part_ml + (size_t)h * p.splits * 2;
-    const float* po = p.part_o + (size_t)h * p.splits * hd;
-    // One split per thread (the host allows at most 128 splits, the warp kernels 64): every
-    // split's (max, denominator) is loaded at once and its weight computed once, then each dim
-    // sums over the splits with 8 loads in flight. A loop that loaded and used one split at a time
-    // made a chain of dependent L2 reads as long as the splits (27 for a 10-head layer at ctx 281).
-    __shared__ float se[128], sl[128], red[32];
-    float m = -VLA_INF, l = 0.0f;
-    if (tid < p.splits) {
-        m = __ldcg(ml + 2 * tid);
-        l = __ldcg(ml + 2 * tid + 1);
+// Grid (heads, splits). The trigger first: the output projection after it starts its weight prefetch.
+#define VLA_ATTN_DECODE_WARP(name, DPL)                                 \
+    extern "C" __global__ void __launch_bounds__(128) name(AttnParams p) { \
+        pdl_trigger();                                                  \
+        attn_decode_warp_task<DPL>(p, blockIdx.x, blockIdx.y);          \
     }
-    const float M = block_max(l > 0.0f ? m : -VLA_INF, red);
-    if (tid < p.splits) {
-        se[tid] = l > 0.0f ? expf(m - M) : 0.0f;
-        sl[tid] = l;
-    }
-    __syncthreads();
-    float den = 0.0f;
-    for (int s = 0; s < p.splits; ++s)
-        if (sl[s] > 0.0f) den += se[s] * sl[s];
-    for (int d = tid; d < hd; d += blockDim.x) {
-        float num = 0.0f;
-        int s = 0;
-        for (; s + 8 <= p.splits; s += 8) {
-            float o[8];
-#pragma unroll
-            for (int u = 0; u < 8; ++u) o[u] = __ldcg(po + (size_t)(s + u) * hd + d);
-#pragma unroll
-            for (int u = 0; u < 8; ++u)
-                if (sl[s + u] > 0.0f) num += se[s + u] * o[u];
-        }
-        for (; s < p.splits; ++s)
-            if (sl[s] > 0.0f) num += se[s] * __ldcg(po + (size_t)s * hd + d);
-        p.O[h * hd + d] = num / den;
-    }
-}
-
-// DPL consecutive floats (one 4-, 8- or 16-byte load; the host checks the alignment).
-template <int DPL>
-VLA_DEVICE void ld_dpl(const float* p, float* v) {
-    if (DPL == 4) {
-        const float4 a = __ldg(reinterpret_cast<const float4*>(p));
-        v[0] = a.x; v[1] = a.y; v[2] = a.z; v[3] = a.w;
-    } else if (DPL == 2) {
-        const float2 a = __ldg(reinterpret_cast<const float2*>(p));
-        v[0] = a.x; v[1] = a.y;
-    } else {
-#pragma unroll
-        for (int d = 0; d < DPL; ++d) v[d] = __ldg(p + d);
-    }
-}
-
-// ld_dpl where `on`, into the same registers (which keep their value where not): a row loaded in
-// one of two passes then needs no second set of registers to choose from.
-template <int DPL>
-VLA_DEVICE void ld_dpl_if(bool on, const float* p, float* v) {
-    const unsigned o = on;
-    if (DPL == 4) {
-        asm volatile("{\n.reg .pred q;\nsetp.ne.u32 q, %4, 0;\n@q ld.global.nc.v4.f32 {%0, %1, %2, %3}, [%5];\n}\n"
-                     : "+f"(v[0]), "+f"(v[1]), "+f"(v[2]), "+f"(v[3])
-                     : "r"(o), "l"(p));
-    } else if (DPL == 2) {
-        asm volatile("{\n.reg .pred q;\nsetp.ne.u32 q, %2, 0;\n@q ld.global.nc.v2.f32 {%0, %1}, [%3];\n}\n"
-                     : "+f"(v[0]), "+f"(v[1])
-                     : "r"(o), "l"(p));
-    } else {
-#pragma unroll
-        for (int d = 0; d < DPL; ++d)
-            asm volatile("{\n.reg .pred q;\nsetp.ne.u32 q, %1, 0;\n@q ld.global.nc.f32 %0, [%2];\n}\n"
-                         : "+f"(v[d])
-                         : "r"(o), "l"(p + d));
-    }
-}
-
-// Rows j0 .. j0 + KU - 1 of K and V (lane l: its DPL dims) into kv and vv: the first pass (`early`)
-// zeros every row and loads those below `ready` (and je), the second loads the rest below je.
-// (asm volatile: the first pass's loads stay ahead of the wait between the passes.)
-template <int DPL, int KU>
-VLA_DEVICE void attn_decode_rows(const AttnParams& p, int j0, int je, int ready, bool early, int kvh, int d0,
-                                 float (&kv)[KU][DPL], float (&vv)[KU][DPL]) {
-    constexpr int HD = DPL * 32;
-#pragma unroll
-    for (int u = 0; u < KU; ++u) {
-        const int j = j0 + u;
-        if (early) {
-#pragma unroll
-            for (int d = 0; d < DPL; ++d) kv[u][d] = vv[u][d] = 0.0f;
-        }
-        const bool on = j < je && (early ? j < ready : j >= ready);
-        const size_t r = on ? (size_t)j : 0;  // no address past the rows is formed
-        ld_dpl_if<DPL>(on, p.K + r * p.ldk + kvh * HD + d0, kv[u]);
-        ld_dpl_if<DPL>(on, p.V + r * p.ldv + kvh * HD + d0, vv[u]);
-    }
-}
-
-// One query row (decode), head dim 32·DPL (≤ 128): grid (heads, splits), 4 warps per block, each warp
-// an online softmax over every 4th group of 8 keys of the block's chunk, lane l holding dims
-// DPL·l .. DPL·l + DPL - 1 (one vector load per key row and lane, a warp reads whole rows; 16 loads
-// in flight per lane, the chunk of 32 keys of a typical split in one round); the warps merge in
-// shared memory. O when splits = 1; else each split's unnormalized sum and (max, denominator),
-// merged into O by the head's last block (`ticket` set) or by attn_combine.
-template <int DPL>
-VLA_DEVICE void attn_decode_warp_body(const AttnParams& p) {
-    pdl_trigger();  // the output projection after it starts its weight prefetch
-    constexpr int KU = 8, NW = 4, HD = DPL * 32;
-    __shared__ float wm[NW], wl[NW];
-    __shared__ float wacc[NW][HD];
-    const int h = blockIdx.x, s = blockIdx.y, kvh = h / (p.heads / p.kv_heads);
-    const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
-    const int vis = p.causal ? min(p.kv_rows, p.causal_off + 1) : p.kv_rows;
-    const int jb = s * p.chunk, je = min(vis, jb + p.chunk);
-    const int d0 = lane * DPL;
-    float q[DPL], acc[DPL];
-#pragma unroll
-    for (int d = 0; d < DPL; ++d) acc[d] = 0.0f;
-    float m = -VLA_INF, l = 0.0f;
-    // One round: the online softmax over keys j0 .. j0 + KU - 1 (those below je).
-    auto round = [&](int j0, const float (&kv)[KU][DPL], const float (&vv)[KU][DPL]) {
-        float sc[KU];
-#pragma unroll
-        for (int u = 0; u < KU; ++u) {
-            float a = 0.0f;
-#pragma unroll
-            for (int d = 0; d < DPL; ++d) a = fmaf(q[d], kv[u][d], a);
-            sc[u] = a;
-        }
-#pragma unroll
-        for (int u = 0; u < KU; ++u) sc[u] = warp_sum(sc[u]) * p.scale;
-        float mx = m;
-#pragma unroll
-        for (int u = 0; u < KU; ++u)
-            if (j0 + u < je) mx = fmaxf(mx, sc[u]);
-        const float corr = expf(m - mx);  // j0 < je: mx is finite; m = -inf gives 0
-        l *= corr;
-#pragma unroll
-        for (int d = 0; d < DPL; ++d) acc[d] *= corr;
-#pragma unroll
-        for (int u = 0; u < KU; ++u) {
-            if (j0 + u < je) {
-                const float e = expf(sc[u] - mx);
-                l += e;
-#pragma unroll
-                for (int d = 0; d < DPL; ++d) acc[d] = fmaf(e, vv[u][d], acc[d]);
-            }
-        }
-        m = mx;
-    };
-    // The first round's cached rows (complete before the kernel before, which is still writing
-    // q, k and v) load before the wait, so their memory latency overlaps that kernel's tail; q and
-    // the newer rows after it (launched programmatically on Hopper).
-    const int j1 = jb + warp * KU;
-    {
-        float kv[KU][DPL], vv[KU][DPL];
-        attn_decode_rows<DPL, KU>(p, j1, je, p.kv_ready, true, kvh, d0, kv, vv);
-        pdl_wait();
-        ld_dpl<DPL>(p.Q + h * HD + d0, q);
-        attn_decode_rows<DPL, KU>(p, j1, je, p.kv_ready, false, kvh, d0, kv, vv);
-        if (j1 < je) round(j1, kv, vv);
-    }
-    for (int j0 = j1 + NW * KU; j0 < je; j0 += NW * KU) {
-        float kv[KU][DPL], vv[KU][DPL];
-        attn_decode_rows<DPL, KU>(p, j0, je, je, true, kvh, d0, kv, vv);
-        round(j0, kv, vv);
-    }
-    if (lane == 0) {
-        wm[warp] = m;
-        wl[warp] = l;
-    }
-#pragma unroll
-    for (int d = 0; d < DPL; ++d) wacc[warp][d0 + d] = acc[d];
-    __syncthreads();
-    if (tid < HD) {
-        float M = -VLA_INF;
-#pragma unroll
-        for (int w = 0; w < NW; ++w)
-            if (wl[w] > 0.0f) M = fmaxf(M, wm[w]);
-        float den = 0.0f, num = 0.0f;
-#pragma unroll
-        for (int w = 0; w < NW; ++w) {
-            if (wl[w] > 0.0f) {
-                const float e = expf(wm[w] - M);
-                den = fmaf(e, wl[w], den);
-                num = fmaf(e, wacc[w][tid], num);
-            }
-        }
-        if (p.splits == 1) {
-            p.O[h * HD + tid] = num / den;
-        } else {
-            p.part_o[((size_t)h * p.splits + s) * HD + tid] = num;
-            if (tid == 0) {
-                p.part_ml[((size_t)h * p.splits + s) * 2] = den > 0.0f ? M : -VLA_INF;
-                p.part_ml[((size_t)h * p.splits + s) * 2 + 1] = den;
-            }
-        }
-    }
-    if (p.splits == 1 || !p.ticket) return;
-    // The head's last split to finish merges all of them (no second launch): each block publishes
-    // its partial before taking a ticket; the last one resets the count for the next launch.
-    __shared__ bool last;
-    __threadfence();
-    __syncthreads();
-    if (tid == 0) {
-        last = atomicAdd(p.ticket + h, 1u) == (unsigned)p.splits - 1;
-        if (last) p.ticket[h] = 0;
-    }
-    __syncthreads();
-    if (!last) return;
-    __threadfence();
-    attn_combine_head(p, h);
-}
-
-#define VLA_ATTN_DECODE_WARP(name, DPL) \
-    extern "C" __global__ void __launch_bounds__(128) name(AttnParams p) { attn_decode_warp_body<DPL>(p); }
 VLA_ATTN_DECODE_WARP(attn_decode_w32, 1)
 VLA_ATTN_DECODE_WARP(attn_decode_w64, 2)
 VLA_ATTN_DECODE_WARP(attn_decode_w128, 4)

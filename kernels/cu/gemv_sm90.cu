@@ -256,9 +256,14 @@ VLA_GEMV_TMA(gemv_dual_tma_r1_rn_k64, 8, true, true)
 // flight, the stand-alone kernel's weak spot at few rows. Warp w sums chunks w, w + 4, ... of each
 // group; the warps' partial sums meet in shared memory in warp order, as in gemv_tma_body, so the
 // bits depend on the grid (each block's tiles) but not on timing.
+// The `_attn` kernels run the layer's decode attention first (attention_decode.cuh's warp task,
+// head dim 128): its (head, split) tasks spread over the grid, the last split of a head merges
+// them (the tickets), and a grid barrier makes O whole before the o phase stages it as x. That is
+// one launch fewer a layer, and o's first stages, issued at the start, land during the attention.
 struct GemvTmaChainParams {
     GemvTmaParams m[3];  // o (residual), gate|up (w2: up; NW: the norm), down (residual)
     unsigned* bar;       // the grid barrier (arrivals, generation), as ChainParams.bar
+    AttnParams att;      // `_attn` kernels: the attention, whose O is o's x
 };
 
 constexpr int TMA_CHAIN_STAGE = 4 * GEMV_TMA_BOX;
@@ -472,7 +477,7 @@ VLA_DEVICE void tma_chain_run(const GemvTmaChainParams& p, int ph, const TmaChai
     }
 }
 
-template <int D>
+template <int D, bool ATT>
 VLA_DEVICE void gemv_tma_chain_body(const GemvTmaChainParams& p, char* smem) {
     constexpr int CW = GEMV_TMA_CW, DW = D / CW;
     static_assert(D % CW == 0, "each warp owns D / CW stages of the ring");
@@ -499,7 +504,15 @@ VLA_DEVICE void gemv_tma_chain_body(const GemvTmaChainParams& p, char* smem) {
         const int slot = warp * DW + s;
         tma_chain_issue(p, pc, sm.base + slot * TMA_CHAIN_STAGE, sm.full + 8 * slot);
     }
-    pdl_wait();  // the attention output comes from the kernel before
+    pdl_wait();  // the attention's inputs (or its output) come from the kernel before
+    if (ATT) {
+        const int tasks = p.att.heads * p.att.splits;
+        for (int t = blockIdx.x; t < tasks; t += gridDim.x) {
+            __syncthreads();  // the task's shared buffers, reused
+            attn_decode_warp_task<4>(p.att, t / p.att.splits, t % p.att.splits);
+        }
+        grid_barrier(p.bar);
+    }
     int j = 0, gp = 0;
     tma_chain_run<D, false>(p, 0, sm, pc, j, gp);
     grid_barrier(p.bar);
@@ -509,15 +522,17 @@ VLA_DEVICE void gemv_tma_chain_body(const GemvTmaChainParams& p, char* smem) {
 }
 
 // Rings of 32 and 64 KB a block (8 and 16 stages of 4 KB), as the stand-alone kernels'.
-extern "C" __global__ void __launch_bounds__(GEMV_TMA_CW * 32, 1) gemv_tma_chain_k32(const __grid_constant__ GemvTmaChainParams p) {
-    extern __shared__ __align__(1024) char smem[];
-    gemv_tma_chain_body<8>(p, smem);
-}
-extern "C" __global__ void __launch_bounds__(GEMV_TMA_CW * 32, 1) gemv_tma_chain_k64(const __grid_constant__ GemvTmaChainParams p) {
-    extern __shared__ __align__(1024) char smem[];
-    gemv_tma_chain_body<16>(p, smem);
-}
+#define VLA_GEMV_TMA_CHAIN(name, D, ATT)                                                           \
+    extern "C" __global__ void __launch_bounds__(GEMV_TMA_CW * 32, 1) name(const __grid_constant__ GemvTmaChainParams p) { \
+        extern __shared__ __align__(1024) char smem[];                                             \
+        gemv_tma_chain_body<D, ATT>(p, smem);                                                      \
+    }
+VLA_GEMV_TMA_CHAIN(gemv_tma_chain_k32, 8, false)
+VLA_GEMV_TMA_CHAIN(gemv_tma_chain_k64, 16, false)
+VLA_GEMV_TMA_CHAIN(gemv_tma_chain_attn_k32, 8, true)
+VLA_GEMV_TMA_CHAIN(gemv_tma_chain_attn_k64, 16, true)
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(GemvTmaParams) == 384, "GemvTmaParams layout");
 static_assert(sizeof(GemvTmaChainParams) == 1280, "GemvTmaChainParams layout");
+static_assert(3 * sizeof(GemvTmaParams) + sizeof(unsigned*) == 1160 && alignof(AttnParams) == 8, "GemvTmaChainParams layout: att at 1160");

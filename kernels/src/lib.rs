@@ -93,7 +93,12 @@ pub const GEMV: Source = Source {
 };
 pub const ATTENTION: Source = Source {
     name: "attention",
-    code: include_str!("../cu/attention.cu"),
+    code: concat!(
+        "#line 1 \"attention_decode.cuh\"\n",
+        include_str!("../cu/attention_decode.cuh"),
+        "\n#line 1 \"attention.cu\"\n",
+        include_str!("../cu/attention.cu")
+    ),
     kernels: &[
         "attn_prefill_d256",
         "attn_tc_d32",
@@ -147,13 +152,17 @@ pub const ARGMAX: Source = Source { name: "argmax", code: include_str!("../cu/ar
 /// The Hopper GEMM (TMA + `wgmma`) and the TMA-fed decode GEMV, compiled for `sm_90a` only (the
 /// architecture-specific target their instructions need) and loaded on sm_90 devices next to
 /// [`SOURCES`]. Its text is `gemm.cu`, then `gemm_sm90.cu`, which reuses the parameter block and the
-/// epilogue, then `gemv_sm90.cu`, which reuses the tensor maps and the mbarrier ring.
+/// epilogue, then the decode attention's shared part (`attention_decode.cuh`) and `gemv_sm90.cu`,
+/// which reuses the tensor maps and the mbarrier ring, and whose TMA decode chain can run the
+/// attention as its first phase.
 pub const GEMM_SM90: Source = Source {
     name: "gemm_sm90",
     code: concat!(
         include_str!("../cu/gemm.cu"),
         "\n",
         include_str!("../cu/gemm_sm90.cu"),
+        "\n",
+        include_str!("../cu/attention_decode.cuh"),
         "\n",
         include_str!("../cu/gemv_sm90.cu")
     ),
@@ -202,6 +211,8 @@ pub const GEMM_SM90: Source = Source {
         "gemv_dual_tma_r1_rn_k64",
         "gemv_tma_chain_k32",
         "gemv_tma_chain_k64",
+        "gemv_tma_chain_attn_k32",
+        "gemv_tma_chain_attn_k64",
     ],
 };
 

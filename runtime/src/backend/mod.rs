@@ -36,6 +36,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_GEMV_TMA_RING",
     "VLA_GEMV_TMA_BLOCKS",
     "VLA_CHAIN_TMA",
+    "VLA_CHAIN_TMA_ATTN",
     "VLA_ATTN_DECODE_FILL",
     "VLA_ATTN_EARLY_KV",
     "VLA_GEMV_BALANCE",
@@ -97,6 +98,16 @@ pub struct NextQkv<'a, B: Backend + ?Sized> {
     pub ws: [&'a B::Mat; 3],
     pub outs: [(&'a mut B::Buf, Layout); 3],
     pub rope: RopeSpec,
+}
+
+/// One layer's attention inputs (q, the key and value caches, each with its layout, and the
+/// shape), handed to [`Backend::attention_out_mlp`] so that a backend may run the attention with
+/// the rest of the layer.
+pub struct AttnInputs<'a, B: Backend + ?Sized> {
+    pub q: (&'a B::Buf, Layout),
+    pub k: (&'a B::Buf, Layout),
+    pub v: (&'a B::Buf, Layout),
+    pub shape: AttentionShape,
 }
 
 /// Shape of one attention call.
@@ -340,6 +351,35 @@ pub trait Backend {
         h: &mut Self::Buf,
     ) -> Result<()> {
         attn_out_mlp_each(self, attn, rows, (qw, dim, f), o, norm, normed, [gate, up, down], mlp, h)
+    }
+
+    /// Whether [`Backend::attention_out_mlp`] may run a layer's attention and the rest of it as
+    /// one launch at `rows` rows; then the model calls it, and runs the next layer's q|k|v apart,
+    /// rather than [`Backend::attn_out_mlp_qkv`].
+    fn fuses_attention(&self, _rows: usize) -> bool {
+        false
+    }
+
+    /// [`Backend::attention`] of `att` into `attn`, then [`Backend::attn_out_mlp`] of it. A
+    /// backend may run both as one launch (CUDA, one row: the TMA decode chain with the attention
+    /// as its first phase).
+    #[allow(clippy::too_many_arguments)]
+    fn attention_out_mlp(
+        &self,
+        att: AttnInputs<'_, Self>,
+        attn: &mut Self::Buf,
+        rows: usize,
+        dims: (usize, usize, usize),
+        o: &Self::Mat,
+        norm: (&Self::Vector, f32),
+        normed: &mut Self::Buf,
+        mats: [&Self::Mat; 3],
+        mlp: &mut Self::Buf,
+        h: &mut Self::Buf,
+    ) -> Result<()> {
+        let AttnInputs { q, k, v, shape } = att;
+        self.attention(q.0, q.1, k.0, k.1, v.0, v.1, shape, attn)?;
+        self.attn_out_mlp(attn, rows, dims, o, norm, normed, mats, mlp, h)
     }
 
     /// [`Backend::attn_out_mlp`], then the next layer's [`Backend::rms_qkv_rope`] of the new `h`

@@ -2,7 +2,7 @@
 //! and MLP channels (a DWIP-pruned checkpoint), and a layer with zero heads or zero channels keeps
 //! only its residual path. The KV cache is sized per layer by that layer's KV heads.
 
-use crate::backend::{Activation, AttentionShape, Backend, Layout, NextQkv, RopeSpec};
+use crate::backend::{Activation, AttentionShape, AttnInputs, Backend, Layout, NextQkv, RopeSpec};
 use crate::config::{LayerSpec, LlmSpec};
 use crate::error::{Error, Result};
 use crate::model::weights::Weights;
@@ -306,6 +306,20 @@ impl<B: Backend> Llama<B> {
                 // The cache rows of earlier positions, written by earlier steps or the prefill.
                 kv_ready: pos0,
             };
+            let mats = [&l.gate, &l.up, &l.down];
+            if f > 0 && be.fuses_attention(rows) {
+                // The attention, the output projection and the MLP in one call (one launch on
+                // CUDA); the next layer's q|k|v then runs on its own.
+                let att = AttnInputs {
+                    q: (&st.q, Layout::rows(qw, 0)),
+                    k: (&st.k_cache[i], Layout::rows(kw, 0)),
+                    v: (&st.v_cache[i], Layout::rows(kw, 0)),
+                    shape,
+                };
+                let (o, norm) = (&l.o, (&l.post_norm, eps));
+                be.attention_out_mlp(att, &mut st.o, rows, (qw, d, f), o, norm, &mut st.a, mats, &mut st.mlp, &mut st.h)?;
+                return Ok(false);
+            }
             be.attention(
                 &st.q,
                 Layout::rows(qw, 0),
@@ -319,7 +333,6 @@ impl<B: Backend> Llama<B> {
             if f > 0 {
                 // The output projection and the MLP (and the next layer's q|k|v): one launch per
                 // decode step on CUDA.
-                let mats = [&l.gate, &l.up, &l.down];
                 let next = fuse_next.then(|| &self.layers[i + 1]).filter(|n| n.spec.num_heads > 0);
                 let Some(n) = next else {
                     be.attn_out_mlp(

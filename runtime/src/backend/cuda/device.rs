@@ -85,7 +85,9 @@ fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
             }
         }
         for ring in super::GEMV_TMA_RINGS_KB {
-            v.push((super::tma_chain_kernel(ring), super::tma_chain_smem(ring, super::GEMV_TMA_MAX_K)));
+            for attn in [false, true] {
+                v.push((super::tma_chain_kernel(ring, attn), super::tma_chain_smem(ring, super::GEMV_TMA_MAX_K)));
+            }
         }
     }
     for qkv in [false, true] {

@@ -40,7 +40,7 @@ pub use switches::Switch;
 use switches::Switches;
 
 use super::rope::RopeFreqs;
-use super::{extent, Activation, AttentionShape, Backend, Layout, NextQkv, RopeSpec};
+use super::{extent, Activation, AttentionShape, AttnInputs, Backend, Layout, NextQkv, RopeSpec};
 use crate::checkpoint::{Dtype, TensorRef};
 use crate::error::{Error, Result};
 
@@ -414,12 +414,13 @@ pub(super) const fn gemv_tma_smem(dual: bool, ring_kb: usize, k: usize) -> usize
 }
 
 /// The decode chain on the TMA GEMV (`gemv_tma_chain_*`) for the ring `ring_kb` takes
-/// ([`gemv_tma_ring`]: 8 or 16 stages of 4 KB).
-pub(super) fn tma_chain_kernel(ring_kb: usize) -> &'static str {
-    if gemv_tma_ring(ring_kb) == GEMV_TMA_RINGS_KB[0] {
-        "gemv_tma_chain_k32"
-    } else {
-        "gemv_tma_chain_k64"
+/// ([`gemv_tma_ring`]: 8 or 16 stages of 4 KB); `attn`: the one that runs the attention first.
+pub(super) fn tma_chain_kernel(ring_kb: usize, attn: bool) -> &'static str {
+    match (gemv_tma_ring(ring_kb) == GEMV_TMA_RINGS_KB[0], attn) {
+        (true, false) => "gemv_tma_chain_k32",
+        (false, false) => "gemv_tma_chain_k64",
+        (true, true) => "gemv_tma_chain_attn_k32",
+        (false, true) => "gemv_tma_chain_attn_k64",
     }
 }
 
@@ -824,12 +825,139 @@ impl Cuda {
         self.launch_coop(k, grid, ck.threads, smem, p)
     }
 
+    /// The attention's parameter block after its shape checks (splits unset), or None where there
+    /// is nothing to compute.
+    fn attn_params(
+        &self,
+        (q, ql): (&CudaBuf, Layout),
+        (k, kl): (&CudaBuf, Layout),
+        (v, vl): (&CudaBuf, Layout),
+        s: AttentionShape,
+        out: &CudaBuf,
+    ) -> Result<Option<AttnParams>> {
+        let hd = s.head_dim;
+        s.group("cuda", "attention")?;
+        let qw = s.num_heads * hd;
+        let kw = s.num_kv_heads * hd;
+        check(q.len, extent(ql, s.q_rows, qw), "attention q")?;
+        check(k.len, extent(kl, s.kv_rows, kw), "attention k")?;
+        check(v.len, extent(vl, s.kv_rows, kw), "attention v")?;
+        check(out.len, s.q_rows * qw, "attention output")?;
+        if let Some(p) = s.causal_offset {
+            if p + s.q_rows > s.kv_rows {
+                return Err(err("attention: causal queries beyond the keys"));
+            }
+        }
+        if s.q_rows == 0 || qw == 0 {
+            return Ok(None);
+        }
+        if hd > 256 {
+            return Err(err(format!("attention: head dim {hd} > 256 is not supported")));
+        }
+        if s.kv_rows == 0 {
+            return Err(err("attention: no keys"));
+        }
+        Ok(Some(AttnParams {
+            q: ptr(&q.data, &self.stream) + 4 * ql.offset as u64,
+            k: ptr(&k.data, &self.stream) + 4 * kl.offset as u64,
+            v: ptr(&v.data, &self.stream) + 4 * vl.offset as u64,
+            o: ptr(&out.data, &self.stream),
+            part_o: 0,
+            part_ml: 0,
+            ticket: 0,
+            q_rows: i32_of(s.q_rows, "q rows")?,
+            kv_rows: i32_of(s.kv_rows, "kv rows")?,
+            heads: i32_of(s.num_heads, "heads")?,
+            kv_heads: i32_of(s.num_kv_heads, "kv heads")?,
+            hd: hd as i32,
+            ldq: i32_of(ql.stride, "q stride")?,
+            ldk: i32_of(kl.stride, "k stride")?,
+            ldv: i32_of(vl.stride, "v stride")?,
+            ldo: qw as i32,
+            causal: s.causal_offset.is_some() as i32,
+            causal_off: i32_of(s.causal_offset.unwrap_or(0), "causal offset")?,
+            splits: 1,
+            chunk: 0,
+            scale: s.scale,
+            kv_ready: if self.switch(Switch::AttnEarlyKv) {
+                i32_of(s.kv_ready.min(s.kv_rows), "ready kv rows")?
+            } else {
+                0
+            },
+            pad: 0,
+        }))
+    }
+
+    /// Flash-decoding's plan for one query row, into `p`: the splits of the visible keys (so that
+    /// heads × splits fills the GPU), their scratch and the merge's counters. Returns the
+    /// warp-parallel kernel where the head dim and the alignment allow one (None: the block kernel)
+    /// and whether its last block per head merges the splits (else `attn_combine` must).
+    fn decode_splits(
+        &self,
+        p: &mut AttnParams,
+        s: AttentionShape,
+        [ql, kl, vl]: [Layout; 3],
+    ) -> Result<(Option<&'static str>, bool)> {
+        let hd = s.head_dim;
+        let vis = match s.causal_offset {
+            Some(o) => o + 1,
+            None => s.kv_rows,
+        };
+        // The warp-parallel kernel for the usual head dims (any chunk; its rows are read in
+        // vectors of hd / 32 floats, so every row start must be aligned to that); else the
+        // block kernel, whose chunk of scores must fit its shared memory.
+        let vec = (hd / 32).max(1);
+        let aligned =
+            [ql.offset, ql.stride, kl.offset, kl.stride, vl.offset, vl.stride].iter().all(|&o| o % vec == 0);
+        let warp_kernel = match hd {
+            32 => Some("attn_decode_w32"),
+            64 => Some("attn_decode_w64"),
+            128 => Some("attn_decode_w128"),
+            _ => None,
+        }
+        .filter(|_| aligned);
+        // The block kernel keeps its chunk's scores and q in dynamic shared memory, next to a
+        // static 32-float reduction buffer, within the default 48 KB.
+        let max_chunk = if warp_kernel.is_some() { usize::MAX } else { (48 * 1024 - 128) / 4 - hd };
+        // Enough blocks to fill the GPU `attn_decode_fill` times, at most 64 splits, and about
+        // 64 keys per block for the warp kernel (16 per warp), 16 for the block kernel (short
+        // dependency chains).
+        let keys = if warp_kernel.is_some() { 64 } else { 16 };
+        let want = (self.attn_decode_fill * self.info.sms).div_ceil(s.num_heads).max(1);
+        let mut splits = want.max(vis.div_ceil(keys)).min(64).min(vis).max(1);
+        splits = splits.max(vis.div_ceil(max_chunk));
+        let chunk = vis.div_ceil(splits);
+        let splits = vis.div_ceil(chunk);
+        if splits > ATTN_MAX_SPLITS {
+            // Only the block kernel gets here, at more than a million keys (its chunk must fit
+            // its shared memory).
+            return Err(err(format!(
+                "attention: {vis} keys at head dim {hd} need {splits} splits, more than {ATTN_MAX_SPLITS}"
+            )));
+        }
+        p.splits = i32_of(splits, "splits")?;
+        p.chunk = i32_of(chunk, "chunk")?;
+        if splits > 1 {
+            let n_o = s.num_heads * splits * hd;
+            let base = self.scratch_ptr(n_o + 2 * s.num_heads * splits)?;
+            p.part_o = base;
+            p.part_ml = base + 4 * n_o as u64;
+        }
+        // The warp kernels merge the splits in the last block of each head; the block kernel
+        // (and more heads than counters) takes a second launch.
+        let fused = warp_kernel.is_some() && s.num_heads <= ATTN_TICKETS;
+        if fused {
+            p.ticket = ptr(&self.attn_tickets, &self.stream);
+        }
+        Ok((warp_kernel, fused))
+    }
+
     /// The decode chain `c` on the TMA GEMV (`Switch::ChainTma`, Hopper): its three products'
     /// weights as tensor maps, the grid every block the GPU holds at once up to the TMA GEMV's
     /// blocks per multiprocessor (or the test's [`Self::set_chain_grid`]). Returns false, launching
     /// nothing, where it does not apply: another card, the switch off, an odd or too wide input,
     /// inputs not 8-byte aligned, or weights the copy engine cannot load.
-    fn launch_tma_chain(&self, c: &ChainParams) -> Result<bool> {
+    fn launch_tma_chain(&self, c: &ChainParams, att: Option<AttnParams>) -> Result<bool> {
         if !self.info.sm90a || !self.switch(Switch::ChainTma) {
             return Ok(false);
         }
@@ -860,9 +988,13 @@ impl Cuda {
                 pad: 0,
             })
         };
-        let p = GemvTmaChainParams { m: [tp(&c.m[0])?, tp(&c.m[1])?, tp(&c.m[2])?], bar: c.bar };
+        let p = GemvTmaChainParams {
+            m: [tp(&c.m[0])?, tp(&c.m[1])?, tp(&c.m[2])?],
+            bar: c.bar,
+            att: att.unwrap_or_default(),
+        };
         let (ring_kb, blocks) = self.gemv_tma_setting();
-        let name = tma_chain_kernel(ring_kb);
+        let name = tma_chain_kernel(ring_kb, att.is_some());
         let smem = tma_chain_smem(ring_kb, c.m.iter().map(|m| m.k as usize).max().unwrap_or(0));
         let grid = match self.chain_grid.load(Ordering::Relaxed) {
             0 => {
@@ -2362,7 +2494,7 @@ impl Backend for Cuda {
         h: &mut CudaBuf,
     ) -> Result<()> {
         match self.chain_params(attn, rows, (qw, dim, f), o, norm, [gate, up, down], mlp, h)? {
-            Some((p, _, _)) if self.launch_tma_chain(&p)? => Ok(()),
+            Some((p, _, _)) if self.launch_tma_chain(&p, None)? => Ok(()),
             Some((p, widest, kmax)) => self.launch_chain(false, widest, kmax, p),
             None if rows > GEMV_MAX_ROWS && self.switch(Switch::MlpHandoff) => {
                 self.linear(
@@ -2381,6 +2513,44 @@ impl Backend for Cuda {
             }
             None => super::attn_out_mlp_each(self, attn, rows, (qw, dim, f), o, norm, normed, [gate, up, down], mlp, h),
         }
+    }
+
+    fn fuses_attention(&self, rows: usize) -> bool {
+        rows == 1
+            && self.info.sm90a
+            && self.switch(Switch::DecodeChain)
+            && self.switch(Switch::ChainTma)
+            && self.switch(Switch::ChainTmaAttn)
+    }
+
+    fn attention_out_mlp(
+        &self,
+        att: AttnInputs<'_, Self>,
+        attn: &mut CudaBuf,
+        rows: usize,
+        dims: (usize, usize, usize),
+        o: &CudaMat,
+        norm: (&CudaVector, f32),
+        normed: &mut CudaBuf,
+        mats: [&CudaMat; 3],
+        mlp: &mut CudaBuf,
+        h: &mut CudaBuf,
+    ) -> Result<()> {
+        let AttnInputs { q, k, v, shape } = att;
+        // The chain's attention phase is the warp kernel's body at head dim 128, whose splits
+        // the last block of each head merges (the tickets): O is whole at the chain's barrier.
+        if self.fuses_attention(rows) && shape.q_rows == 1 && shape.head_dim == 128 {
+            if let Some((c, _, _)) = self.chain_params(attn, rows, dims, o, norm, mats, mlp, h)? {
+                if let Some(mut ap) = self.attn_params(q, k, v, shape, attn)? {
+                    let (warp, merged) = self.decode_splits(&mut ap, shape, [q.1, k.1, v.1])?;
+                    if warp.is_some() && (ap.splits == 1 || merged) && self.launch_tma_chain(&c, Some(ap))? {
+                        return Ok(());
+                    }
+                }
+            }
+        }
+        self.attention(q.0, q.1, k.0, k.1, v.0, v.1, shape, attn)?;
+        self.attn_out_mlp(attn, rows, dims, o, norm, normed, mats, mlp, h)
     }
 
     fn attn_out_mlp_qkv(
@@ -2520,114 +2690,19 @@ impl Backend for Cuda {
         out: &mut CudaBuf,
     ) -> Result<()> {
         let hd = s.head_dim;
-        s.group("cuda", "attention")?;
         let qw = s.num_heads * hd;
-        let kw = s.num_kv_heads * hd;
-        check(q.len, extent(ql, s.q_rows, qw), "attention q")?;
-        check(k.len, extent(kl, s.kv_rows, kw), "attention k")?;
-        check(v.len, extent(vl, s.kv_rows, kw), "attention v")?;
-        check(out.len, s.q_rows * qw, "attention output")?;
-        if let Some(p) = s.causal_offset {
-            if p + s.q_rows > s.kv_rows {
-                return Err(err("attention: causal queries beyond the keys"));
-            }
-        }
-        if s.q_rows == 0 || qw == 0 {
+        let Some(mut p) = self.attn_params((q, ql), (k, kl), (v, vl), s, out)? else {
             return Ok(());
-        }
-        if hd > 256 {
-            return Err(err(format!("attention: head dim {hd} > 256 is not supported")));
-        }
-        if s.kv_rows == 0 {
-            return Err(err("attention: no keys"));
-        }
-        let mut p = AttnParams {
-            q: ptr(&q.data, &self.stream) + 4 * ql.offset as u64,
-            k: ptr(&k.data, &self.stream) + 4 * kl.offset as u64,
-            v: ptr(&v.data, &self.stream) + 4 * vl.offset as u64,
-            o: ptr(&out.data, &self.stream),
-            part_o: 0,
-            part_ml: 0,
-            ticket: 0,
-            q_rows: i32_of(s.q_rows, "q rows")?,
-            kv_rows: i32_of(s.kv_rows, "kv rows")?,
-            heads: i32_of(s.num_heads, "heads")?,
-            kv_heads: i32_of(s.num_kv_heads, "kv heads")?,
-            hd: hd as i32,
-            ldq: i32_of(ql.stride, "q stride")?,
-            ldk: i32_of(kl.stride, "k stride")?,
-            ldv: i32_of(vl.stride, "v stride")?,
-            ldo: qw as i32,
-            causal: s.causal_offset.is_some() as i32,
-            causal_off: i32_of(s.causal_offset.unwrap_or(0), "causal offset")?,
-            splits: 1,
-            chunk: 0,
-            scale: s.scale,
-            kv_ready: if self.switch(Switch::AttnEarlyKv) {
-                i32_of(s.kv_ready.min(s.kv_rows), "ready kv rows")?
-            } else {
-                0
-            },
-            pad: 0,
         };
         if s.q_rows == 1 {
-            // Flash-decoding: split the visible keys so heads × splits fills the GPU.
-            let vis = match s.causal_offset {
-                Some(o) => o + 1,
-                None => s.kv_rows,
-            };
-            // The warp-parallel kernel for the usual head dims (any chunk; its rows are read in
-            // vectors of hd / 32 floats, so every row start must be aligned to that); else the
-            // block kernel, whose chunk of scores must fit its shared memory.
-            let vec = (hd / 32).max(1);
-            let aligned =
-                [ql.offset, ql.stride, kl.offset, kl.stride, vl.offset, vl.stride].iter().all(|&o| o % vec == 0);
-            let warp_kernel = match hd {
-                32 => Some("attn_decode_w32"),
-                64 => Some("attn_decode_w64"),
-                128 => Some("attn_decode_w128"),
-                _ => None,
-            }
-            .filter(|_| aligned);
-            // The block kernel keeps its chunk's scores and q in dynamic shared memory, next to a
-            // static 32-float reduction buffer, within the default 48 KB.
-            let max_chunk = if warp_kernel.is_some() { usize::MAX } else { (48 * 1024 - 128) / 4 - hd };
-            // Enough blocks to fill the GPU `attn_decode_fill` times, at most 64 splits, and about
-            // 64 keys per block for the warp kernel (16 per warp), 16 for the block kernel (short
-            // dependency chains).
-            let keys = if warp_kernel.is_some() { 64 } else { 16 };
-            let want = (self.attn_decode_fill * self.info.sms).div_ceil(s.num_heads).max(1);
-            let mut splits = want.max(vis.div_ceil(keys)).min(64).min(vis).max(1);
-            splits = splits.max(vis.div_ceil(max_chunk));
-            let chunk = vis.div_ceil(splits);
-            let splits = vis.div_ceil(chunk);
-            if splits > ATTN_MAX_SPLITS {
-                // Only the block kernel gets here, at more than a million keys (its chunk must fit
-                // its shared memory).
-                return Err(err(format!(
-                    "attention: {vis} keys at head dim {hd} need {splits} splits, more than {ATTN_MAX_SPLITS}"
-                )));
-            }
-            p.splits = i32_of(splits, "splits")?;
-            p.chunk = i32_of(chunk, "chunk")?;
-            if splits > 1 {
-                let n_o = s.num_heads * splits * hd;
-                let base = self.scratch_ptr(n_o + 2 * s.num_heads * splits)?;
-                p.part_o = base;
-                p.part_ml = base + 4 * n_o as u64;
-            }
-            // The warp kernels merge the splits in the last block of each head; the block kernel
-            // (and more heads than counters) takes a second launch.
-            let fused = warp_kernel.is_some() && s.num_heads <= ATTN_TICKETS;
-            if fused {
-                p.ticket = ptr(&self.attn_tickets, &self.stream);
-            }
+            let (warp_kernel, fused) = self.decode_splits(&mut p, s, [ql, kl, vl])?;
+            let (heads, splits) = (s.num_heads as u32, p.splits as u32);
             match warp_kernel {
-                Some(k) => self.launch_early(k, (s.num_heads as u32, splits as u32, 1), 128, p)?,
-                None => self.launch("attn_decode", (s.num_heads as u32, splits as u32, 1), 128, (hd + chunk) * 4, p)?,
+                Some(k) => self.launch_early(k, (heads, splits, 1), 128, p)?,
+                None => self.launch("attn_decode", (heads, splits, 1), 128, (hd + p.chunk as usize) * 4, p)?,
             }
             if splits > 1 && !fused {
-                self.launch("attn_combine", (s.num_heads as u32, 1, 1), 128, 0, p)?;
+                self.launch("attn_combine", (heads, 1, 1), 128, 0, p)?;
             }
             return Ok(());
         }
@@ -2867,12 +2942,15 @@ mod tests {
     #[test]
     fn tma_chain_fits_two_blocks_a_multiprocessor() {
         for (ring, kb) in [(1, 32), (32, 32), (33, 64), (64, 64), (100, 64)] {
-            let k = tma_chain_kernel(ring);
-            assert_eq!(k, format!("gemv_tma_chain_k{kb}"));
-            assert!(vla_kernels::GEMM_SM90.kernels.contains(&k), "{k} missing from vla-kernels' sm_90a list");
-            // Two blocks at the widest x (the grid's occupancy question) on a 228-KB multiprocessor.
+            for (attn, name) in [(false, ""), (true, "attn_")] {
+                let k = tma_chain_kernel(ring, attn);
+                assert_eq!(k, format!("gemv_tma_chain_{name}k{kb}"));
+                assert!(vla_kernels::GEMM_SM90.kernels.contains(&k), "{k} missing from vla-kernels' sm_90a list");
+            }
+            // Two blocks at the widest x (the grid's occupancy question) on a 228-KB multiprocessor,
+            // with the attention phase's static buffers (about 3.2 KB at head dim 128).
             let widest = tma_chain_smem(ring, GEMV_TMA_MAX_K);
-            assert!(2 * (widest + 1024) <= 228 * 1024, "{k}: {widest} B");
+            assert!(2 * (widest + 4 * 1024 + 1024) <= 228 * 1024, "{ring} KB: {widest} B");
             assert_eq!(tma_chain_smem(ring, 4033), tma_chain_smem(ring, 4096));
             assert_eq!(tma_chain_smem(ring, 4096), 1024 + kb * 1024 + 8 * (kb / 4) + 64 + 1024 + 8192);
         }

@@ -84,13 +84,14 @@ pub struct GemvTmaParams {
 
 /// `GemvTmaChainParams` of `gemv_sm90.cu`: the decode chain on the TMA GEMV, o (residual into
 /// h), RMSNorm + gate|up (`w2`: up, `nw`: the norm), down (residual into h), with the chain's grid
-/// barrier.
+/// barrier; the `_attn` kernels run the layer's decode attention `att` first.
 #[repr(C, align(128))]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct GemvTmaChainParams {
     pub m: [GemvTmaParams; 3],
     /// Two u32: the barrier's arrivals (0 between barriers) and its generation.
     pub bar: u64,
+    pub att: AttnParams,
 }
 
 #[repr(C)]
@@ -442,6 +443,7 @@ mod tests {
         assert_eq!(std::mem::offset_of!(GemvTmaParams, ep), 280);
         assert_eq!(size_of::<GemvTmaChainParams>(), 1280);
         assert_eq!(std::mem::offset_of!(GemvTmaChainParams, bar), 1152);
+        assert_eq!(std::mem::offset_of!(GemvTmaChainParams, att), 1160);
         assert_eq!(size_of::<Gemv3Params>(), 328);
         assert_eq!(size_of::<ChainParams>(), 312);
         assert_eq!(size_of::<ChainQkvParams>(), 640);

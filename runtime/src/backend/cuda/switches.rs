@@ -79,10 +79,15 @@ pub enum Switch {
     /// `VLA_GEMV_TMA_RING` and `VLA_GEMV_TMA_BLOCKS`. Off: written 2026-12-24 and not yet run on a
     /// GPU.
     ChainTma,
+    /// The TMA decode chain runs the layer's decode attention too, as a first phase in the same
+    /// launch (head dim 128; [`Switch::ChainTma`] on as well): one launch fewer a layer, and the
+    /// output projection's first weights land during the attention. Off: written 2026-12-24 and
+    /// not yet run on a GPU.
+    ChainTmaAttn,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 16] = [
+    pub const ALL: [Switch; 17] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -99,6 +104,7 @@ impl Switch {
         Switch::ChainMma,
         Switch::GemvTma,
         Switch::ChainTma,
+        Switch::ChainTmaAttn,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -122,6 +128,7 @@ impl Switch {
             Switch::ChainMma => ("VLA_CHAIN_MMA", false),
             Switch::GemvTma => ("VLA_GEMV_TMA", false),
             Switch::ChainTma => ("VLA_CHAIN_TMA", false),
+            Switch::ChainTmaAttn => ("VLA_CHAIN_TMA_ATTN", false),
         }
     }
 
