@@ -1552,7 +1552,8 @@ fn tma_chain_attention_matches_unfused() {
             assert_eq!(g.fuses_attention(1), hopper);
             for (pdl, graph) in [(false, false), (true, false), (true, true)] {
                 g.set_switch(Switch::Pdl, pdl);
-                let how = format!("{blocks} blocks (0: occupancy), ring {ring} KB, programmatic: {pdl}, graph: {graph}");
+                let how =
+                    format!("{blocks} blocks (0: occupancy), ring {ring} KB, programmatic: {pdl}, graph: {graph}");
                 let key = 0x0d0d + blocks as u64 + 1024 * u64::from(ring == 32);
                 let got = case.steps(&g, &mut gl, &mut gh, &mut gs, graph.then_some(key));
                 assert_bits(&got.0, &apart.0, &format!("attention in the TMA chain, h ({how})"));

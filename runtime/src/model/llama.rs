@@ -317,7 +317,18 @@ impl<B: Backend> Llama<B> {
                     shape,
                 };
                 let (o, norm) = (&l.o, (&l.post_norm, eps));
-                be.attention_out_mlp(att, &mut st.o, rows, (qw, d, f), o, norm, &mut st.a, mats, &mut st.mlp, &mut st.h)?;
+                be.attention_out_mlp(
+                    att,
+                    &mut st.o,
+                    rows,
+                    (qw, d, f),
+                    o,
+                    norm,
+                    &mut st.a,
+                    mats,
+                    &mut st.mlp,
+                    &mut st.h,
+                )?;
                 return Ok(false);
             }
             be.attention(

@@ -907,8 +907,7 @@ impl Cuda {
         // vectors of hd / 32 floats, so every row start must be aligned to that); else the
         // block kernel, whose chunk of scores must fit its shared memory.
         let vec = (hd / 32).max(1);
-        let aligned =
-            [ql.offset, ql.stride, kl.offset, kl.stride, vl.offset, vl.stride].iter().all(|&o| o % vec == 0);
+        let aligned = [ql.offset, ql.stride, kl.offset, kl.stride, vl.offset, vl.stride].iter().all(|&o| o % vec == 0);
         let warp_kernel = match hd {
             32 => Some("attn_decode_w32"),
             64 => Some("attn_decode_w64"),
