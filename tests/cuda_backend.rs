@@ -1555,7 +1555,11 @@ fn tma_chain_attention_matches_unfused() {
                 let how =
                     format!("{blocks} blocks (0: occupancy), ring {ring} KB, programmatic: {pdl}, graph: {graph}");
                 let key = 0x0d0d + blocks as u64 + 1024 * u64::from(ring == 32);
+                let before = g.fused_attention_layers();
                 let got = case.steps(&g, &mut gl, &mut gh, &mut gs, graph.then_some(key));
+                // Every layer of every step took the fused launch (recorded once into a graph).
+                let layers = if hopper { 3 * CHAIN_STEPS.1 } else { 0 };
+                assert_eq!(g.fused_attention_layers() - before, layers, "fused attention launches ({how})");
                 assert_bits(&got.0, &apart.0, &format!("attention in the TMA chain, h ({how})"));
                 assert_bits(&got.1, &apart.1, &format!("attention in the TMA chain, KV cache ({how})"));
             }
@@ -2592,6 +2596,9 @@ mod timing {
             // The whole layer (parts 7) runs each layer's rest with the next layer's q|k|v, as
             // model/llama.rs does (one launch on CUDA: the decode chain's fourth phase).
             let fuse = parts == 7 && !gemv_only;
+            // The attention inside the layer's launch where the backend runs it so
+            // (`Switch::ChainTmaAttn`), as model/llama.rs calls it; the next q|k|v then apart.
+            let fuse_att = !gemv_only && parts & 6 == 6 && g.fuses_attention(rows);
             let mut qkv_done = false;
             for i in 0..layers.len() {
                 let (cur, rest) = layers.split_at_mut(i + 1);
@@ -2603,6 +2610,16 @@ mod timing {
                     (&mut l.kc, Layout::rows(heads * hd, pos0)),
                     (&mut l.vc, Layout::rows(heads * hd, pos0)),
                 ];
+                let shape = AttentionShape {
+                    q_rows: rows,
+                    kv_rows: pos0 + rows,
+                    num_heads: heads,
+                    num_kv_heads: heads,
+                    head_dim: hd,
+                    causal_offset: Some(pos0),
+                    scale: 1.0 / (hd as f32).sqrt(),
+                    kv_ready: pos0,
+                };
                 if gemv_only {
                     g.linear3(&a, dense, rows, [&l.q, &l.k, &l.v], outs).unwrap();
                 } else {
@@ -2610,17 +2627,7 @@ mod timing {
                     if parts & 1 != 0 && !qkv_done {
                         g.rms_qkv_rope(h, rows, d, (&norm, 1e-6), &mut a, [&l.q, &l.k, &l.v], outs, rope).unwrap();
                     }
-                    let shape = AttentionShape {
-                        q_rows: rows,
-                        kv_rows: pos0 + rows,
-                        num_heads: heads,
-                        num_kv_heads: heads,
-                        head_dim: hd,
-                        causal_offset: Some(pos0),
-                        scale: 1.0 / (hd as f32).sqrt(),
-                        kv_ready: pos0,
-                    };
-                    if parts & 2 != 0 {
+                    if parts & 2 != 0 && !fuse_att {
                         g.attention(&q, qdense, &l.kc, qdense, &l.vc, qdense, shape, &mut o).unwrap();
                     }
                 }
@@ -2632,8 +2639,12 @@ mod timing {
                 } else if parts & 4 != 0 {
                     let ws = [&l.gate, &l.up, &l.down];
                     let dims = (heads * hd, d, f);
-                    qkv_done = fuse && !rest.is_empty();
-                    if qkv_done {
+                    qkv_done = fuse && !fuse_att && !rest.is_empty();
+                    if fuse_att {
+                        let att = AttnInputs { q: (&q, qdense), k: (&l.kc, qdense), v: (&l.vc, qdense), shape };
+                        g.attention_out_mlp(att, &mut o, rows, dims, &l.o, (&norm, 1e-6), &mut a, ws, &mut mlp, h)
+                            .unwrap();
+                    } else if qkv_done {
                         let n = &mut rest[0];
                         let nq = Layout::rows(n.heads * hd, 0);
                         let next = NextQkv {

@@ -193,6 +193,8 @@ pub struct Cuda {
     /// Whether the chain launches cooperatively: 0 untried, 1 yes, 2 refused (then plainly,
     /// relying on its grid fitting the GPU).
     chain_coop: AtomicUsize,
+    /// Layers whose attention ran inside the TMA chain's launch ([`Cuda::fused_attention_layers`]).
+    attn_in_chain: AtomicUsize,
 }
 
 /// A second stream's backend and the two events that order it against the first stream.
@@ -563,6 +565,7 @@ impl Cuda {
             chain_bar,
             chain_grid: AtomicUsize::new(0),
             chain_coop: AtomicUsize::new(0),
+            attn_in_chain: AtomicUsize::new(0),
         })
     }
 
@@ -1186,6 +1189,14 @@ impl Cuda {
             pad: 0,
         };
         Ok(Some((p, dim.max(f).div_ceil(8), qw.max(dim).max(f))))
+    }
+
+    /// How many layers' attention has run inside the TMA chain's launch so far
+    /// ([`Backend::attention_out_mlp`] under [`Switch::ChainTmaAttn`]; eager launches and graph
+    /// recordings count, replays do not), so that a test can tell the fused path from its fallback,
+    /// whose bits are the same.
+    pub fn fused_attention_layers(&self) -> usize {
+        self.attn_in_chain.load(Ordering::Relaxed)
     }
 
     /// Sets the decode chain's grid to `blocks` (0: as many as the GPU holds at once), for
@@ -2543,6 +2554,7 @@ impl Backend for Cuda {
                 if let Some(mut ap) = self.attn_params(q, k, v, shape, attn)? {
                     let (warp, merged) = self.decode_splits(&mut ap, shape, [q.1, k.1, v.1])?;
                     if warp.is_some() && (ap.splits == 1 || merged) && self.launch_tma_chain(&c, Some(ap))? {
+                        self.attn_in_chain.fetch_add(1, Ordering::Relaxed);
                         return Ok(());
                     }
                 }

@@ -76,13 +76,13 @@ pub enum Switch {
     /// (`gemv_tma_chain_*`, `VLA_CHAIN_TMA=1`, Hopper): each warp's weight stages run on across
     /// the grid barriers, and its first ones go out while the attention before still runs. x is
     /// rounded to bf16 (the TMA GEMV's bits); the ring and blocks per multiprocessor are
-    /// `VLA_GEMV_TMA_RING` and `VLA_GEMV_TMA_BLOCKS`. Off: written 2026-12-24 and not yet run on a
-    /// GPU.
+    /// `VLA_GEMV_TMA_RING` and `VLA_GEMV_TMA_BLOCKS`. Off: run 19 (H100) found it correct but
+    /// slower than the one-row FMA chain (a width-70 % layer's o + MLP 47.8 µs against 41.4).
     ChainTma,
     /// The TMA decode chain runs the layer's decode attention too, as a first phase in the same
     /// launch (head dim 128; [`Switch::ChainTma`] on as well): one launch fewer a layer, and the
-    /// output projection's first weights land during the attention. Off: written 2026-12-24 and
-    /// not yet run on a GPU.
+    /// output projection's first weights land during the attention. Off: its test passed on an
+    /// H100 (run 19), its timing is still to come.
     ChainTmaAttn,
 }
 
