@@ -307,40 +307,21 @@ impl<B: Backend> Llama<B> {
                 kv_ready: pos0,
             };
             let mats = [&l.gate, &l.up, &l.down];
+            let att = AttnInputs {
+                q: (&st.q, Layout::rows(qw, 0)),
+                k: (&st.k_cache[i], Layout::rows(kw, 0)),
+                v: (&st.v_cache[i], Layout::rows(kw, 0)),
+                shape,
+            };
             if f > 0 && be.fuses_attention(rows) {
                 // The attention, the output projection and the MLP in one call (one launch on
                 // CUDA); the next layer's q|k|v then runs on its own.
-                let att = AttnInputs {
-                    q: (&st.q, Layout::rows(qw, 0)),
-                    k: (&st.k_cache[i], Layout::rows(kw, 0)),
-                    v: (&st.v_cache[i], Layout::rows(kw, 0)),
-                    shape,
-                };
-                let (o, norm) = (&l.o, (&l.post_norm, eps));
-                be.attention_out_mlp(
-                    att,
-                    &mut st.o,
-                    rows,
-                    (qw, d, f),
-                    o,
-                    norm,
-                    &mut st.a,
-                    mats,
-                    &mut st.mlp,
-                    &mut st.h,
-                )?;
+                let (dims, norm) = ((qw, d, f), (&l.post_norm, eps));
+                be.attention_out_mlp(att, &mut st.o, rows, dims, &l.o, norm, &mut st.a, mats, &mut st.mlp, &mut st.h)?;
                 return Ok(false);
             }
-            be.attention(
-                &st.q,
-                Layout::rows(qw, 0),
-                &st.k_cache[i],
-                Layout::rows(kw, 0),
-                &st.v_cache[i],
-                Layout::rows(kw, 0),
-                shape,
-                &mut st.o,
-            )?;
+            let AttnInputs { q, k, v, shape } = att;
+            be.attention(q.0, q.1, k.0, k.1, v.0, v.1, shape, &mut st.o)?;
             if f > 0 {
                 // The output projection and the MLP (and the next layer's q|k|v): one launch per
                 // decode step on CUDA.
