@@ -1572,6 +1572,42 @@ fn tma_chain_attention_matches_unfused() {
     g.set_chain_grid(0);
 }
 
+/// The decode attention as the one-row chain's first phase (`Switch::ChainAttn`,
+/// `gemv_chain_attn_r1`): every layer of every step takes the fused launch, the steps match the
+/// CPU within the one-row chain's tolerance, and the bits do not depend on the grid (the
+/// occupancy's, 7 blocks, each walking many (head, split) tasks and rows), programmatic launches
+/// or a graph. Its attention sums in another order than the stand-alone kernel's, so its bits are
+/// its own.
+#[test]
+fn chain_attention_matches_cpu() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let case = ChainCase::new(&mut Rng::new(42));
+    let (mut gl, mut gh, mut gs) = case.on_gpu(&g);
+    g.set_switch(Switch::DecodeChain, true);
+    g.set_switch(Switch::ChainAttn, true);
+    assert!(g.fuses_attention(1));
+    let mut first: Option<(Vec<f32>, Vec<f32>)> = None;
+    for blocks in [0, 7] {
+        g.set_chain_grid(blocks);
+        for (pdl, graph) in [(false, false), (true, false), (true, true)] {
+            g.set_switch(Switch::Pdl, pdl);
+            let how = format!("{blocks} blocks (0: occupancy), programmatic: {pdl}, graph: {graph}");
+            let before = g.fused_attention_layers();
+            let key = 0x0e0e + blocks as u64;
+            let got = case.steps(&g, &mut gl, &mut gh, &mut gs, graph.then_some(key));
+            assert_eq!(g.fused_attention_layers() - before, 3 * CHAIN_STEPS.1, "fused attention launches ({how})");
+            same_bits_as_first(&mut first, got, &format!("attention in the chain ({how})"), |got| {
+                assert_close(&got.0, &case.cpu.0, 1e-4, &format!("attention in the chain, h vs CPU ({how})"));
+                assert_close(&got.1, &case.cpu.1, 1e-4, &format!("attention in the chain, KV cache vs CPU ({how})"));
+            });
+        }
+    }
+    g.set_switch(Switch::ChainAttn, false);
+    g.set_switch(Switch::Pdl, true);
+    g.set_chain_grid(0);
+}
+
 #[allow(clippy::too_many_arguments)]
 fn check_attention(
     g: &Cuda,

@@ -130,16 +130,18 @@ VLA_DEVICE void attn_decode_rows(const AttnParams& p, int j0, int je, int ready,
     }
 }
 
-// Split s of head h of one query row (decode), head dim 32·DPL (≤ 128), by a block of 4 warps, each
-// an online softmax over every 4th group of 8 keys of the split's chunk, lane l holding dims
-// DPL·l .. DPL·l + DPL - 1 (one vector load per key row and lane, a warp reads whole rows; 16 loads
-// in flight per lane, the chunk of 32 keys of a typical split in one round); the warps merge in
-// shared memory. O when splits = 1; else each split's unnormalized sum and (max, denominator),
-// merged into O by the head's last block (`ticket` set) or by attn_combine. A block that runs
-// several tasks needs a __syncthreads between them (their shared buffers are reused).
-template <int DPL>
+// Split s of head h of one query row (decode), head dim 32·DPL (≤ 128), by a block of NW warps,
+// each an online softmax over every NW-th group of KU keys of the split's chunk, lane l holding
+// dims DPL·l .. DPL·l + DPL - 1 (one vector load per key row and lane, a warp reads whole rows;
+// 2·KU loads in flight per lane; the stand-alone kernels' 4 × 8 take a typical split's 32 keys in
+// one round); the warps merge in shared memory. O when splits = 1; else each split's unnormalized
+// sum and (max, denominator), merged into O by the head's last block (`ticket` set) or by
+// attn_combine. A block that runs several tasks needs a __syncthreads between them (their shared
+// buffers are reused). The bits depend on NW and KU (the order of the sums).
+template <int DPL, int NW = 4, int KU = 8>
 VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s) {
-    constexpr int KU = 8, NW = 4, HD = DPL * 32;
+    constexpr int HD = DPL * 32;
+    static_assert(NW * 32 >= HD, "the merge takes one thread a dim");
     __shared__ float wm[NW], wl[NW];
     __shared__ float wacc[NW][HD];
     const int kvh = h / (p.heads / p.kv_heads);

@@ -351,15 +351,32 @@ struct ChainQkvParams {
     Gemv3Params qkv;
 };
 
-template <bool QKV>
-VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv) {
+// The chain with the layer's decode attention as a first phase (attention_decode.cuh's task, head
+// dim 128, in 8 warps of 4 keys a round, which fits the chain's 64 registers): (head, split)
+// tasks over the grid, each head merged by its last split, then a grid barrier that makes O whole
+// before o reads it. One launch fewer a layer; o's rows are prefetched during the attention.
+struct ChainAttnParams {
+    ChainParams c;
+    AttnParams att;
+};
+
+template <bool QKV, bool ATT = false>
+VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, const AttnParams* att = nullptr) {
     const bool bal = p.balanced;
     const int t0 = gemv_task0(bal);
     pdl_trigger();
     // The attention before reads little but its cache, so memory has room for more of o here than
     // before a barrier, where the prefetch competes with the slowest blocks' loads.
     gemv_prefetch<false, false>(p.m[0], t0, p.pf0_lines);
-    pdl_wait();  // the attention output comes from the kernel before
+    pdl_wait();  // the attention output (ATT: its inputs) comes from the kernel before
+    if constexpr (ATT) {
+        const int tasks = att->heads * att->splits;
+        for (int t = blockIdx.x; t < tasks; t += gridDim.x) {
+            __syncthreads();  // the task's shared buffers, reused
+            attn_decode_warp_task<4, 8, 4>(*att, t / att->splits, t % att->splits);
+        }
+        grid_barrier(p.bar);
+    }
     gemv_tasks(t, p.m[0].N, bal) gemv_body<1, 4, false, true, false, true, false, true>(p.m[0], t);
     gemv_prefetch<true, false>(p.m[1], t0, p.pf_lines);
     grid_barrier(p.bar);
@@ -381,6 +398,9 @@ VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv) {
 extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_r1(ChainParams p) { gemv_chain_body<false>(p, nullptr); }
 extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_r1(const __grid_constant__ ChainQkvParams p) {
     gemv_chain_body<true>(p.c, &p.qkv);
+}
+extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_attn_r1(const __grid_constant__ ChainAttnParams p) {
+    gemv_chain_body<false, true>(p.c, nullptr, &p.att);
 }
 
 // ---- The streamed decode chain: the chain's phases with the weights read through shared memory ----
@@ -840,3 +860,4 @@ static_assert(sizeof(Gemv3Params) == 328, "Gemv3Params layout");
 static_assert(sizeof(GemvParams) == 96, "GemvParams layout");
 static_assert(sizeof(ChainParams) == 312, "ChainParams layout");
 static_assert(sizeof(ChainQkvParams) == 640, "ChainQkvParams layout");
+static_assert(sizeof(ChainAttnParams) == 432, "ChainAttnParams layout");

@@ -29,7 +29,7 @@ timeout 240 $B/cuda_backend --test-threads=1 --nocapture --exact norms_match_cpu
 timeout 40 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain_matches_plain_and_cpu >> $OUT/tests.log 2>&1; rc=$?
 echo "decode chain test rc $rc" >> $S; [ $rc = 0 ] || export VLA_DECODE_CHAIN=0
 TT=$(left); TT=$(( TT > 220 ? 200 : TT - 20 ))
-timeout $TT $B/cuda_backend --test-threads=1 --nocapture --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu --skip tma_gemv_matches_cpu --skip tma_decode_chain_matches_cpu --skip tma_chain_attention_matches_unfused >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
+timeout $TT $B/cuda_backend --test-threads=1 --nocapture --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu --skip tma_gemv_matches_cpu --skip tma_decode_chain_matches_cpu --skip tma_chain_attention_matches_unfused --skip chain_attention_matches_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S
 grep -E "test result|panicked|FAILED|gpu tokens" $OUT/tests.log | head -20 >> $S
 # The cluster GEMM tiles apart and bounded (their barriers span blocks; a stuck one traps in 4 s):
 # memcheck covers them if they passed. They stay out of the tile choice unless VLA_GEMM_CLUSTER=1 is
@@ -46,6 +46,8 @@ timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact tma_decode_chain
 echo "TMA chain test rc $?" >> $S
 timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact tma_chain_attention_matches_unfused >> $OUT/tests.log 2>&1
 echo "TMA chain attention test rc $?" >> $S
+timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact chain_attention_matches_cpu >> $OUT/tests.log 2>&1
+echo "chain attention test rc $?" >> $S
 if [ $rc = 0 ] && [ "${GEMV_TMA_TIMING:-1}" = 1 ] && [ $(left) -gt 300 ]; then
   timeout 90 $B/cuda_backend --test-threads=1 --nocapture --ignored --exact timing::gemv_tma_timing > $OUT/gemv-tma.log 2>&1
   echo "TMA GEMV timing rc $?" >> $S; grep -E "^(copy|GEMV)" $OUT/gemv-tma.log >> $S

@@ -23,7 +23,7 @@ timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact pdl_decode_chain
 echo "decode chain test rc $rc" >> $S; CHAIN_OK=0; [ $rc = 0 ] && CHAIN_OK=1
 [ $CHAIN_OK = 1 ] || export VLA_DECODE_CHAIN=0
 TT=$(left); TT=$(( TT > 200 ? 120 : TT / 2 ))
-[ "${SUITE:-1}" = 1 ] && { timeout $TT $B/cuda_backend --test-threads=1 --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu --skip tma_gemv_matches_cpu --skip tma_decode_chain_matches_cpu --skip tma_chain_attention_matches_unfused >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S; }
+[ "${SUITE:-1}" = 1 ] && { timeout $TT $B/cuda_backend --test-threads=1 --skip cluster_gemm_tiles_match_cpu --skip pdl_decode_chain_matches_plain_and_cpu --skip tma_gemv_matches_cpu --skip tma_decode_chain_matches_cpu --skip tma_chain_attention_matches_unfused --skip chain_attention_matches_cpu >> $OUT/tests.log 2>&1; echo "tests rc $?" >> $S; }
 # The TMA GEMV apart (its stage waits trap after 4 s, which would poison the tests after it).
 [ "${SUITE:-1}" = 1 ] && { timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact tma_gemv_matches_cpu >> $OUT/tests.log 2>&1; echo "TMA GEMV test rc $?" >> $S; }
 # The TMA chain apart too; a variant that turns it on is left out if its test failed.
@@ -31,6 +31,8 @@ timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact tma_decode_chain
 echo "TMA chain test rc $rc" >> $S; TMA_CHAIN_OK=0; [ $rc = 0 ] && TMA_CHAIN_OK=1
 timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact tma_chain_attention_matches_unfused >> $OUT/tests.log 2>&1; rc=$?
 echo "TMA chain attention test rc $rc" >> $S; TMA_ATTN_OK=0; [ $rc = 0 ] && [ $TMA_CHAIN_OK = 1 ] && TMA_ATTN_OK=1
+timeout 60 $B/cuda_backend --test-threads=1 --nocapture --exact chain_attention_matches_cpu >> $OUT/tests.log 2>&1; rc=$?
+echo "chain attention test rc $rc" >> $S; ATTN_OK=0; [ $rc = 0 ] && [ $CHAIN_OK = 1 ] && ATTN_OK=1
 grep -E -A3 "test result|panicked|FAILED" $OUT/tests.log | head -24 >> $S
 n=0
 for v in ${VARIANTS:--}; do
@@ -39,6 +41,7 @@ for v in ${VARIANTS:--}; do
   [ $CHAIN_OK = 0 ] && [[ ",$v," != *",VLA_DECODE_CHAIN=0,"* ]] && { echo "== variant $n: $v left out (the chain's test failed)" >> $S; continue; }
   [ $TMA_CHAIN_OK = 0 ] && [[ ",$v," == *",VLA_CHAIN_TMA=1,"* ]] && { echo "== variant $n: $v left out (the TMA chain's test failed)" >> $S; continue; }
   [ $TMA_ATTN_OK = 0 ] && [[ ",$v," == *",VLA_CHAIN_TMA_ATTN=1,"* ]] && { echo "== variant $n: $v left out (the TMA chain's attention test failed)" >> $S; continue; }
+  [ $ATTN_OK = 0 ] && [[ ",$v," == *",VLA_CHAIN_ATTN=1,"* ]] && { echo "== variant $n: $v left out (the chain's attention test failed)" >> $S; continue; }
   [ $(left) -lt 40 ] && break
   echo "== variant $n: $v (left $(left))" >> $S
   if [ -n "${VARIANT_TESTS:-}" ] && [ "$v" != - ]; then

@@ -59,7 +59,13 @@ pub const GEMM: Source = Source {
 };
 pub const GEMV: Source = Source {
     name: "gemv",
-    code: include_str!("../cu/gemv.cu"),
+    // The decode attention's shared part first: the decode chain can run it as its first phase.
+    code: concat!(
+        "#line 1 \"attention_decode.cuh\"\n",
+        include_str!("../cu/attention_decode.cuh"),
+        "\n#line 1 \"gemv.cu\"\n",
+        include_str!("../cu/gemv.cu")
+    ),
     kernels: &[
         "gemv_r1",
         "gemv_r1_u8",
@@ -79,6 +85,7 @@ pub const GEMV: Source = Source {
         "gemv3_r8_rn",
         "gemv_chain_r1",
         "gemv_chain_qkv_r1",
+        "gemv_chain_attn_r1",
         "gemv_ring_r1_d4",
         "gemv_ring_qkv_r1_d4",
         "gemv_ring_r1_d8",

@@ -37,6 +37,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_GEMV_TMA_BLOCKS",
     "VLA_CHAIN_TMA",
     "VLA_CHAIN_TMA_ATTN",
+    "VLA_CHAIN_ATTN",
     "VLA_ATTN_DECODE_FILL",
     "VLA_ATTN_EARLY_KV",
     "VLA_GEMV_BALANCE",

@@ -813,8 +813,32 @@ impl Cuda {
     /// most [`CHAIN_MMA_MAX_K`] wide (`kmax`). Those take 4 or 8 rows a warp in the balanced
     /// order and the whole resident grid: their few warps with work need every multiprocessor.
     fn launch_chain<P: DeviceRepr + Copy>(&self, qkv: bool, widest: usize, kmax: usize, p: P) -> Result<()> {
-        let mma = self.switch(Switch::ChainMma) && kmax <= CHAIN_MMA_MAX_K;
+        let mma = self.chain_mma(kmax);
         let ck = chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed), mma);
+        self.launch_chain_kernel(ck, mma, widest, p)
+    }
+
+    /// Whether the decode chain takes its tensor-core form at widest input `kmax`.
+    fn chain_mma(&self, kmax: usize) -> bool {
+        self.switch(Switch::ChainMma) && kmax <= CHAIN_MMA_MAX_K
+    }
+
+    /// The one-row chain with the layer's decode attention `att` as its first phase
+    /// (`gemv_chain_attn_r1`, [`Switch::ChainAttn`]), on the plain chain's grid. Returns false,
+    /// launching nothing, where the chain takes its ring or tensor-core form (neither has the
+    /// phase).
+    fn launch_chain_attn(&self, widest: usize, kmax: usize, c: ChainParams, att: AttnParams) -> Result<bool> {
+        if !self.switch(Switch::ChainAttn) || self.chain_ring.load(Ordering::Relaxed) != 0 || self.chain_mma(kmax) {
+            return Ok(false);
+        }
+        let ck = ChainKernel { name: "gemv_chain_attn_r1", smem: 0, threads: 256 };
+        self.launch_chain_kernel(ck, false, widest, ChainAttnParams { c, att })?;
+        Ok(true)
+    }
+
+    /// A decode chain kernel's cooperative launch on the grid the GPU holds at once (the plain
+    /// chain: at most one block per 8 rows of its widest phase, or the balanced grid).
+    fn launch_chain_kernel<P: DeviceRepr + Copy>(&self, ck: ChainKernel, mma: bool, widest: usize, p: P) -> Result<()> {
         let (k, smem) = (ck.name, ck.smem);
         let (full, sms) = (self.chain_grid(ck)? as usize, self.info.sms.max(1));
         let grid = if mma {
@@ -2526,11 +2550,8 @@ impl Backend for Cuda {
     }
 
     fn fuses_attention(&self, rows: usize) -> bool {
-        rows == 1
-            && self.info.sm90a
-            && self.switch(Switch::DecodeChain)
-            && self.switch(Switch::ChainTma)
-            && self.switch(Switch::ChainTmaAttn)
+        let tma = self.info.sm90a && self.switch(Switch::ChainTma) && self.switch(Switch::ChainTmaAttn);
+        rows == 1 && self.switch(Switch::DecodeChain) && (tma || self.switch(Switch::ChainAttn))
     }
 
     fn attention_out_mlp(
@@ -2547,13 +2568,18 @@ impl Backend for Cuda {
         h: &mut CudaBuf,
     ) -> Result<()> {
         let AttnInputs { q, k, v, shape } = att;
-        // The chain's attention phase is the warp kernel's body at head dim 128, whose splits
+        // The chains' attention phase is the warp kernel's body at head dim 128, whose splits
         // the last block of each head merges (the tickets): O is whole at the chain's barrier.
+        // The TMA chain's where it runs, else the one-row chain's (`Switch::ChainAttn`).
         if self.fuses_attention(rows) && shape.q_rows == 1 && shape.head_dim == 128 {
-            if let Some((c, _, _)) = self.chain_params(attn, rows, dims, o, norm, mats, mlp, h)? {
+            if let Some((c, widest, kmax)) = self.chain_params(attn, rows, dims, o, norm, mats, mlp, h)? {
                 if let Some(mut ap) = self.attn_params(q, k, v, shape, attn)? {
                     let (warp, merged) = self.decode_splits(&mut ap, shape, [q.1, k.1, v.1])?;
-                    if warp.is_some() && (ap.splits == 1 || merged) && self.launch_tma_chain(&c, Some(ap))? {
+                    if warp.is_some()
+                        && (ap.splits == 1 || merged)
+                        && ((self.switch(Switch::ChainTmaAttn) && self.launch_tma_chain(&c, Some(ap))?)
+                            || self.launch_chain_attn(widest, kmax, c, ap)?)
+                    {
                         self.attn_in_chain.fetch_add(1, Ordering::Relaxed);
                         return Ok(());
                     }

@@ -179,6 +179,14 @@ pub struct ChainQkvParams {
     pub qkv: Gemv3Params,
 }
 
+/// `gemv_chain_attn_r1`: the layer's decode attention, a grid barrier, then the chain.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ChainAttnParams {
+    pub c: ChainParams,
+    pub att: AttnParams,
+}
+
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct AttnParams {
@@ -405,6 +413,7 @@ unsafe impl DeviceRepr for GemvTmaChainParams {}
 unsafe impl DeviceRepr for Gemv3Params {}
 unsafe impl DeviceRepr for ChainParams {}
 unsafe impl DeviceRepr for ChainQkvParams {}
+unsafe impl DeviceRepr for ChainAttnParams {}
 unsafe impl DeviceRepr for AttnParams {}
 unsafe impl DeviceRepr for NormParams {}
 unsafe impl DeviceRepr for RopeParams {}
@@ -447,6 +456,7 @@ mod tests {
         assert_eq!(size_of::<Gemv3Params>(), 328);
         assert_eq!(size_of::<ChainParams>(), 312);
         assert_eq!(size_of::<ChainQkvParams>(), 640);
+        assert_eq!(size_of::<ChainAttnParams>(), 432);
         assert_eq!(size_of::<AttnParams>(), 120);
         assert_eq!(size_of::<NormParams>(), 48);
         assert_eq!(size_of::<RopeParams>(), 56);

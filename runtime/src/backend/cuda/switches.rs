@@ -84,10 +84,16 @@ pub enum Switch {
     /// output projection's first weights land during the attention. Off: its test passed on an
     /// H100 (run 19), its timing is still to come.
     ChainTmaAttn,
+    /// The one-row decode chain (`gemv_chain_attn_r1`) runs the layer's decode attention as its
+    /// first phase (head dim 128; the chain's plain form, not its ring or tensor-core one): one
+    /// launch fewer a layer. Its attention sums in another order than the stand-alone kernel's
+    /// (8 warps of 4 keys a round, for the chain's 64 registers), so its bits differ. Off:
+    /// written 2026-12-24 and not yet run on a GPU.
+    ChainAttn,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 17] = [
+    pub const ALL: [Switch; 18] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -105,6 +111,7 @@ impl Switch {
         Switch::GemvTma,
         Switch::ChainTma,
         Switch::ChainTmaAttn,
+        Switch::ChainAttn,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -129,6 +136,7 @@ impl Switch {
             Switch::GemvTma => ("VLA_GEMV_TMA", false),
             Switch::ChainTma => ("VLA_CHAIN_TMA", false),
             Switch::ChainTmaAttn => ("VLA_CHAIN_TMA_ATTN", false),
+            Switch::ChainAttn => ("VLA_CHAIN_ATTN", false),
         }
     }
 
