@@ -20,16 +20,6 @@ struct AttnParams {
     int pad;
 };
 
-VLA_DEVICE float block_max(float v, float* sh) {
-    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nw = blockDim.x >> 5;
-    v = warp_max(v);
-    __syncthreads();
-    if (lane == 0) sh[warp] = v;
-    __syncthreads();
-    float t = lane < nw ? sh[lane] : -VLA_INF;
-    return warp_max(t);
-}
-
 // Merges the decode splits of head h (the block's threads over the head dims). The partials may
 // come from other blocks of the same launch: read through L2 (__ldcg), never a stale L1 line.
 VLA_DEVICE void attn_combine_head(const AttnParams& p, int h) {
@@ -248,3 +238,13 @@ VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s) {
     attn_combine_head(p, h);
 }
 
+// Every (head, split) task of `p`, walked over a persistent grid's blocks (the decode chains'
+// attention phase); the caller's grid barrier after it makes O whole.
+template <int DPL, int NW, int KU>
+VLA_DEVICE void attn_decode_tasks(const AttnParams& p) {
+    const int tasks = p.heads * p.splits;
+    for (int t = blockIdx.x; t < tasks; t += gridDim.x) {
+        __syncthreads();  // the task's shared buffers, reused
+        attn_decode_warp_task<DPL, NW, KU>(p, t / p.splits, t % p.splits);
+    }
+}

@@ -39,16 +39,20 @@ VLA_DEVICE float warp_max(float v) {
     return v;
 }
 
-// Block-wide sum for blockDim.x a multiple of 32 (<= 1024); `sh` holds 32 floats. All threads get it.
-VLA_DEVICE float block_sum(float v, float* sh) {
+// Block-wide sum (MAX: maximum) for blockDim.x a multiple of 32 (<= 1024); `sh` holds 32 floats.
+// All threads get it.
+template <bool MAX>
+VLA_DEVICE float block_reduce(float v, float* sh) {
     const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nw = blockDim.x >> 5;
-    v = warp_sum(v);
+    v = MAX ? warp_max(v) : warp_sum(v);
     __syncthreads();
     if (lane == 0) sh[warp] = v;
     __syncthreads();
-    float t = lane < nw ? sh[lane] : 0.0f;
-    return warp_sum(t);
+    const float t = lane < nw ? sh[lane] : (MAX ? -VLA_INF : 0.0f);
+    return MAX ? warp_max(t) : warp_sum(t);
 }
+VLA_DEVICE float block_sum(float v, float* sh) { return block_reduce<false>(v, sh); }
+VLA_DEVICE float block_max(float v, float* sh) { return block_reduce<true>(v, sh); }
 
 // Epilogue shared by the GEMM and GEMV kernels: y = act(acc + bias) * scale; out = y or out += y.
 // act: 0 none, 1 exact GELU.

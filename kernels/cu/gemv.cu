@@ -370,11 +370,7 @@ VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, co
     gemv_prefetch<false, false>(p.m[0], t0, p.pf0_lines);
     pdl_wait();  // the attention output (ATT: its inputs) comes from the kernel before
     if constexpr (ATT) {
-        const int tasks = att->heads * att->splits;
-        for (int t = blockIdx.x; t < tasks; t += gridDim.x) {
-            __syncthreads();  // the task's shared buffers, reused
-            attn_decode_warp_task<4, 8, 4>(*att, t / att->splits, t % att->splits);
-        }
+        attn_decode_tasks<4, 8, 4>(*att);
         grid_barrier(p.bar);
     }
     gemv_tasks(t, p.m[0].N, bal) gemv_body<1, 4, false, true, false, true, false, true>(p.m[0], t);

@@ -506,11 +506,7 @@ VLA_DEVICE void gemv_tma_chain_body(const GemvTmaChainParams& p, char* smem) {
     }
     pdl_wait();  // the attention's inputs (or its output) come from the kernel before
     if (ATT) {
-        const int tasks = p.att.heads * p.att.splits;
-        for (int t = blockIdx.x; t < tasks; t += gridDim.x) {
-            __syncthreads();  // the task's shared buffers, reused
-            attn_decode_warp_task<4>(p.att, t / p.att.splits, t % p.att.splits);
-        }
+        attn_decode_tasks<4, 4, 8>(p.att);
         grid_barrier(p.bar);
     }
     int j = 0, gp = 0;

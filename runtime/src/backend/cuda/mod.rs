@@ -193,7 +193,7 @@ pub struct Cuda {
     /// Whether the chain launches cooperatively: 0 untried, 1 yes, 2 refused (then plainly,
     /// relying on its grid fitting the GPU).
     chain_coop: AtomicUsize,
-    /// Layers whose attention ran inside the TMA chain's launch ([`Cuda::fused_attention_layers`]).
+    /// Layers whose attention ran inside a decode chain's launch ([`Cuda::fused_attention_layers`]).
     attn_in_chain: AtomicUsize,
 }
 
@@ -1215,10 +1215,10 @@ impl Cuda {
         Ok(Some((p, dim.max(f).div_ceil(8), qw.max(dim).max(f))))
     }
 
-    /// How many layers' attention has run inside the TMA chain's launch so far
-    /// ([`Backend::attention_out_mlp`] under [`Switch::ChainTmaAttn`]; eager launches and graph
-    /// recordings count, replays do not), so that a test can tell the fused path from its fallback,
-    /// whose bits are the same.
+    /// How many layers' attention has run inside a decode chain's launch so far
+    /// ([`Backend::attention_out_mlp`] under [`Switch::ChainTmaAttn`] or [`Switch::ChainAttn`];
+    /// eager launches and graph recordings count, replays do not), so that a test can tell the
+    /// fused path from its fallback (whose bits may be the same).
     pub fn fused_attention_layers(&self) -> usize {
         self.attn_in_chain.load(Ordering::Relaxed)
     }
