@@ -91,30 +91,30 @@ VLA_DEVICE void pdl_trigger() {
 }
 
 // ---- The grid barrier of the persistent decode chains (gemv.cu, gemv_sm90.cu) ----
-// Every block of the grid arrives, then all leave; memory written before is visible after. The
-// last to arrive resets the count before it bumps the generation, so the count is 0 again for the
-// next barrier and the next launch. Bounded: a block that never arrives (a grid the GPU could not
-// hold at once) traps after 4 s, a launch error the host reports, instead of hanging the GPU.
+// Every block of the grid arrives, then all leave; memory written before is visible after. One
+// atomic a block and nothing else on the way out: block 0 adds 2^31 - (n - 1) and the others 1, so
+// the word gains exactly 2^31 once all n have arrived. Its top bit flips, its low bits come back to
+// where they were (for the next barrier and the next launch, of any grid), and each block waits
+// for the flip against the value its own atomic returned. The form before read a generation
+// first, and the last block reset the count (its round trip) before bumping that generation: two
+// trips to L2 more on the path from the slowest block to the rest. Bounded: a block that never
+// arrives (a grid the GPU could not hold at once) traps after 4 s, a launch error the host
+// reports, instead of hanging the GPU.
 VLA_DEVICE void grid_barrier(unsigned* bar) {
     __syncthreads();
     if (threadIdx.x == 0) {
-        volatile unsigned* gen = bar + 1;
-        const unsigned g = *gen;  // read before arriving: it cannot move until this block arrives
+        volatile unsigned* word = bar;
+        const unsigned add = blockIdx.x == 0 ? 0x80000000u - (gridDim.x - 1) : 1u;
         __threadfence();
-        if (atomicAdd(bar, 1u) == gridDim.x - 1) {
-            atomicExch(bar, 0u);
-            __threadfence();
-            atomicAdd(bar + 1, 1u);
-        } else {
-            u64 t0 = 0;
-            for (u32 i = 0; *gen == g; ++i) {
-                __nanosleep(32);
-                if ((i & 1023) == 1023) {  // no timer read in a wait that ends sooner
-                    u64 t;
-                    asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
-                    if (t0 == 0) t0 = t;
-                    else if (t - t0 > 4000000000ull) __trap();
-                }
+        const unsigned old = atomicAdd(bar, add);
+        u64 t0 = 0;
+        for (u32 i = 0; ((*word ^ old) & 0x80000000u) == 0; ++i) {
+            __nanosleep(32);
+            if ((i & 1023) == 1023) {  // no timer read in a wait that ends sooner
+                u64 t;
+                asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
+                if (t0 == 0) t0 = t;
+                else if (t - t0 > 4000000000ull) __trap();
             }
         }
         __threadfence();

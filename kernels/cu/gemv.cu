@@ -337,7 +337,7 @@ VLA_GEMV3(gemv3_r8_rn, 8, 4, true)
 // resident at once (the host sizes it by the occupancy and launches it cooperatively where it can).
 struct ChainParams {
     GemvParams m[3];  // o, gate|up (W2 = up, NW = the post-attention norm), down
-    unsigned* bar;    // [0]: arrivals (0 between barriers), [1]: generation
+    unsigned* bar;    // the grid barrier's word (common.cuh)
     int pf_lines;     // 128-byte lines of each next row pulled into L2 before a barrier
     int balanced;     // the balanced task order (gemv_task0)
     int pf0_lines;    // the same for the o rows, pulled in while the attention still runs

@@ -262,7 +262,7 @@ VLA_GEMV_TMA(gemv_dual_tma_r1_rn_k64, 8, true, true)
 // one launch fewer a layer, and o's first stages, issued at the start, land during the attention.
 struct GemvTmaChainParams {
     GemvTmaParams m[3];  // o (residual), gate|up (w2: up; NW: the norm), down (residual)
-    unsigned* bar;       // the grid barrier (arrivals, generation), as ChainParams.bar
+    unsigned* bar;       // the grid barrier's word, as ChainParams.bar
     AttnParams att;      // `_attn` kernels: the attention, whose O is o's x
 };
 

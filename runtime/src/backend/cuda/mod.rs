@@ -185,7 +185,7 @@ pub struct Cuda {
     /// Decode attention blocks (heads × key splits) per multiprocessor that the split count aims
     /// for (`VLA_ATTN_DECODE_FILL`, 1–8, default [`ATTN_DECODE_FILL`]).
     attn_decode_fill: usize,
-    /// The chain's grid barrier (arrivals, generation), one per stream.
+    /// The chains' grid barrier word (its top bit flips at each barrier), one per stream.
     chain_bar: CudaSlice<u32>,
     /// The chain's grid when a test sets one ([`Cuda::set_chain_grid`]; 0: every block the GPU
     /// holds at once).
@@ -524,7 +524,7 @@ impl Cuda {
             .alloc_zeros::<u32>(ATTN_TICKETS)
             .map_err(|e| err(format!("allocating attention counters: {e}")))?;
         let chain_bar =
-            o.stream.alloc_zeros::<u32>(2).map_err(|e| err(format!("allocating the decode chain barrier: {e}")))?;
+            o.stream.alloc_zeros::<u32>(1).map_err(|e| err(format!("allocating the decode chain barrier: {e}")))?;
         Ok(Cuda {
             ctx: o.ctx,
             stream: o.stream,

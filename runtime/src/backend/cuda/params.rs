@@ -89,7 +89,7 @@ pub struct GemvTmaParams {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct GemvTmaChainParams {
     pub m: [GemvTmaParams; 3],
-    /// Two u32: the barrier's arrivals (0 between barriers) and its generation.
+    /// The grid barrier's one u32 word (`grid_barrier` in `common.cuh`).
     pub bar: u64,
     pub att: AttnParams,
 }
@@ -159,7 +159,7 @@ pub struct Gemv3Params {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct ChainParams {
     pub m: [GemvParams; 3],
-    /// Two u32: the barrier's arrivals (0 between barriers) and its generation.
+    /// The grid barrier's one u32 word (`grid_barrier` in `common.cuh`).
     pub bar: u64,
     /// 128-byte lines of each next row pulled into L2 before a barrier.
     pub pf_lines: i32,
