@@ -1121,7 +1121,7 @@ const CHAIN: (usize, usize, usize, usize, usize, usize) = (512, 4, 2, 128, 1380,
 type ChainSeed = (Vec<f32>, Vec<f32>, Vec<Vec<f32>>, Vec<f32>, Vec<f32>);
 
 /// One way of running the chain's decode steps on the GPU layers, state and outputs.
-type ChainRun<'a> = dyn FnMut(&mut Vec<ChainLayer<Cuda>>, &mut CudaBuf, &mut [CudaBuf; 4]) + 'a;
+type ChainRun<'a> = dyn FnMut(&mut Vec<ChainLayer<Cuda>>, &mut CudaBuf, &mut [CudaBuf; 5]) + 'a;
 
 fn chain_layers<B: Backend>(be: &B, seed: &[ChainSeed]) -> Vec<ChainLayer<B>> {
     let (d, heads, kvh, hd, f, _) = CHAIN;
@@ -1151,14 +1151,14 @@ fn decode_chain<B: Backend>(
     be: &B,
     layers: &mut [ChainLayer<B>],
     h: &mut B::Buf,
-    scratch: &mut [B::Buf; 4],
+    scratch: &mut [B::Buf; 5],
     pos0: usize,
     steps: usize,
     fuse_next: bool,
 ) {
     let (d, heads, kvh, hd, f, _) = CHAIN;
     let (qw, kw) = (heads * hd, kvh * hd);
-    let [a, q, o, mlp] = scratch;
+    let [a, q, o, mlp, q_next] = scratch;
     for pos in pos0..pos0 + steps {
         let rope = RopeSpec { heads, kv_heads: kvh, head_dim: hd, pos0: pos, theta: 10000.0 };
         let mut qkv_done = false;
@@ -1185,15 +1185,30 @@ fn decode_chain<B: Backend>(
             };
             let mlp_ws = [&l.m[4], &l.m[5], &l.m[6]];
             if be.fuses_attention(1) {
-                // The attention inside the layer's launch, as the model runs it; the next q|k|v apart.
+                // The attention inside the layer's launch, as the model runs it, with the next
+                // layer's q|k|v (into the other q, as the model's state does).
                 let att = AttnInputs {
                     q: (&*q, Layout::rows(qw, 0)),
                     k: (&l.kc, Layout::rows(kw, 0)),
                     v: (&l.vc, Layout::rows(kw, 0)),
                     shape,
                 };
-                be.attention_out_mlp(att, o, 1, (qw, d, f), &l.m[3], (&l.norm2, 1e-5), a, mlp_ws, mlp, h).unwrap();
-                qkv_done = false;
+                qkv_done = fuse_next && !rest.is_empty();
+                let next = rest.first_mut().filter(|_| qkv_done).map(|n| NextQkv {
+                    norm: (&n.norm1, 1e-5),
+                    ws: [&n.m[0], &n.m[1], &n.m[2]],
+                    outs: [
+                        (&mut *q_next, Layout::rows(qw, 0)),
+                        (&mut n.kc, Layout::rows(kw, pos)),
+                        (&mut n.vc, Layout::rows(kw, pos)),
+                    ],
+                    rope,
+                });
+                be.attention_out_mlp(att, o, 1, (qw, d, f), &l.m[3], (&l.norm2, 1e-5), a, mlp_ws, mlp, h, next)
+                    .unwrap();
+                if qkv_done {
+                    std::mem::swap(q, q_next);
+                }
                 continue;
             }
             be.attention(q, Layout::rows(qw, 0), &l.kc, Layout::rows(kw, 0), &l.vc, Layout::rows(kw, 0), shape, o)
@@ -1252,14 +1267,15 @@ impl ChainCase {
         ChainCase { seed, h0, cpu: (ch, ckv) }
     }
 
-    /// The scratch rows `decode_chain` takes: input to q|k|v, q, attention output, MLP.
-    fn widths() -> [usize; 4] {
+    /// The scratch rows `decode_chain` takes: input to q|k|v, q, attention output, MLP, and the
+    /// next layer's q where one call reads q and writes the next (then the two swap).
+    fn widths() -> [usize; 5] {
         let (d, heads, _, hd, f, _) = CHAIN;
-        [d, heads * hd, heads * hd, f]
+        [d, heads * hd, heads * hd, f, heads * hd]
     }
 
     /// The layers, h and poisoned scratch on the GPU.
-    fn on_gpu(&self, g: &Cuda) -> (Vec<ChainLayer<Cuda>>, CudaBuf, [CudaBuf; 4]) {
+    fn on_gpu(&self, g: &Cuda) -> (Vec<ChainLayer<Cuda>>, CudaBuf, [CudaBuf; 5]) {
         (chain_layers(g, &self.seed), upload(g, &self.h0), Self::widths().map(|w| poisoned(g, w)))
     }
 
@@ -1270,7 +1286,7 @@ impl ChainCase {
         g: &Cuda,
         gl: &mut Vec<ChainLayer<Cuda>>,
         gh: &mut CudaBuf,
-        gs: &mut [CudaBuf; 4],
+        gs: &mut [CudaBuf; 5],
         go: &mut ChainRun,
     ) -> (Vec<f32>, Vec<f32>) {
         let (d, _, kvh, hd, _, rows) = CHAIN;
@@ -1296,7 +1312,7 @@ impl ChainCase {
         g: &Cuda,
         gl: &mut Vec<ChainLayer<Cuda>>,
         gh: &mut CudaBuf,
-        gs: &mut [CudaBuf; 4],
+        gs: &mut [CudaBuf; 5],
         graph: Option<u64>,
     ) -> (Vec<f32>, Vec<f32>) {
         let (pos0, steps) = CHAIN_STEPS;
@@ -1577,7 +1593,8 @@ fn tma_chain_attention_matches_unfused() {
 /// CPU within the one-row chain's tolerance, and the bits do not depend on the grid (the
 /// occupancy's, 7 blocks, each walking many (head, split) tasks and rows), programmatic launches
 /// or a graph. Its attention sums in another order than the stand-alone kernel's, so its bits are
-/// its own.
+/// its own. With the next layer's q|k|v as the launch's last phase too (`Switch::ChainQkv`), the
+/// bits are the same, and every layer but the last takes that launch.
 #[test]
 fn chain_attention_matches_cpu() {
     gpu();
@@ -1586,23 +1603,38 @@ fn chain_attention_matches_cpu() {
     let (mut gl, mut gh, mut gs) = case.on_gpu(&g);
     g.set_switch(Switch::DecodeChain, true);
     g.set_switch(Switch::ChainAttn, true);
+    g.set_switch(Switch::GemvU8, false);
     assert!(g.fuses_attention(1));
     let mut first: Option<(Vec<f32>, Vec<f32>)> = None;
-    for blocks in [0, 7] {
-        g.set_chain_grid(blocks);
-        for (pdl, graph) in [(false, false), (true, false), (true, true)] {
-            g.set_switch(Switch::Pdl, pdl);
-            let how = format!("{blocks} blocks (0: occupancy), programmatic: {pdl}, graph: {graph}");
-            let before = g.fused_attention_layers();
-            let key = 0x0e0e + blocks as u64;
-            let got = case.steps(&g, &mut gl, &mut gh, &mut gs, graph.then_some(key));
-            assert_eq!(g.fused_attention_layers() - before, 3 * CHAIN_STEPS.1, "fused attention launches ({how})");
-            same_bits_as_first(&mut first, got, &format!("attention in the chain ({how})"), |got| {
-                assert_close(&got.0, &case.cpu.0, 1e-4, &format!("attention in the chain, h vs CPU ({how})"));
-                assert_close(&got.1, &case.cpu.1, 1e-4, &format!("attention in the chain, KV cache vs CPU ({how})"));
-            });
+    // With `Switch::ChainQkv` the next layer's q|k|v is the launch's last phase (a whole layer a
+    // launch, `gemv_chain_qkv_attn_r1`): the bits of its own launch (`gemv3_r1_rn`).
+    for qkv in [false, true] {
+        g.set_switch(Switch::ChainQkv, qkv);
+        for blocks in [0, 7] {
+            g.set_chain_grid(blocks);
+            for (pdl, graph) in [(false, false), (true, false), (true, true)] {
+                g.set_switch(Switch::Pdl, pdl);
+                let how = format!("{blocks} blocks (0: occupancy), programmatic: {pdl}, graph: {graph}, next q|k|v in the launch: {qkv}");
+                let (before, layers_before) = (g.fused_attention_layers(), g.fused_layer_launches());
+                let key = 0x0e0e + blocks as u64 + 16 * u64::from(qkv);
+                let got = case.steps(&g, &mut gl, &mut gh, &mut gs, graph.then_some(key));
+                let steps = CHAIN_STEPS.1;
+                assert_eq!(g.fused_attention_layers() - before, 3 * steps, "fused attention launches ({how})");
+                let whole = if qkv { 2 * steps } else { 0 };
+                assert_eq!(g.fused_layer_launches() - layers_before, whole, "whole-layer launches ({how})");
+                same_bits_as_first(&mut first, got, &format!("attention in the chain ({how})"), |got| {
+                    assert_close(&got.0, &case.cpu.0, 1e-4, &format!("attention in the chain, h vs CPU ({how})"));
+                    assert_close(
+                        &got.1,
+                        &case.cpu.1,
+                        1e-4,
+                        &format!("attention in the chain, KV cache vs CPU ({how})"),
+                    );
+                });
+            }
         }
     }
+    g.set_switch(Switch::ChainQkv, false);
     g.set_switch(Switch::ChainAttn, false);
     g.set_switch(Switch::Pdl, true);
     g.set_chain_grid(0);
@@ -2607,6 +2639,7 @@ mod timing {
         let mut h = upload(g, &rng.vec(max_seq * d, 1.0));
         let mut a = g.alloc(max_seq * d).unwrap();
         let mut q = g.alloc(max_seq * d).unwrap();
+        let mut q_next = g.alloc(max_seq * d).unwrap();
         let mut o = g.alloc(max_seq * d).unwrap();
         let mut mlp = g.alloc(max_seq * f).unwrap();
         let mut y = g.alloc(d).unwrap();
@@ -2633,9 +2666,11 @@ mod timing {
             // model/llama.rs does (one launch on CUDA: the decode chain's fourth phase).
             let fuse = parts == 7 && !gemv_only;
             // The attention inside the layer's launch where the backend runs it so
-            // (`Switch::ChainTmaAttn`), as model/llama.rs calls it; the next q|k|v then apart.
+            // (`Switch::ChainAttn`, `Switch::ChainTmaAttn`), as model/llama.rs calls it, with the
+            // next q|k|v into the other q buffer (then the two swap, and back at the end).
             let fuse_att = !gemv_only && parts & 6 == 6 && g.fuses_attention(rows);
             let mut qkv_done = false;
+            let mut swapped = false;
             for i in 0..layers.len() {
                 let (cur, rest) = layers.split_at_mut(i + 1);
                 let l = &mut cur[i];
@@ -2675,11 +2710,37 @@ mod timing {
                 } else if parts & 4 != 0 {
                     let ws = [&l.gate, &l.up, &l.down];
                     let dims = (heads * hd, d, f);
-                    qkv_done = fuse && !fuse_att && !rest.is_empty();
+                    qkv_done = fuse && !rest.is_empty();
                     if fuse_att {
                         let att = AttnInputs { q: (&q, qdense), k: (&l.kc, qdense), v: (&l.vc, qdense), shape };
-                        g.attention_out_mlp(att, &mut o, rows, dims, &l.o, (&norm, 1e-6), &mut a, ws, &mut mlp, h)
-                            .unwrap();
+                        let next = rest.first_mut().filter(|_| qkv_done).map(|n| NextQkv {
+                            norm: (&norm, 1e-6),
+                            ws: [&n.q, &n.k, &n.v],
+                            outs: [
+                                (&mut q_next, Layout::rows(n.heads * hd, 0)),
+                                (&mut n.kc, Layout::rows(n.heads * hd, pos0)),
+                                (&mut n.vc, Layout::rows(n.heads * hd, pos0)),
+                            ],
+                            rope: RopeSpec { heads: n.heads, kv_heads: n.heads, head_dim: hd, pos0, theta: 10000.0 },
+                        });
+                        g.attention_out_mlp(
+                            att,
+                            &mut o,
+                            rows,
+                            dims,
+                            &l.o,
+                            (&norm, 1e-6),
+                            &mut a,
+                            ws,
+                            &mut mlp,
+                            h,
+                            next,
+                        )
+                        .unwrap();
+                        if qkv_done {
+                            std::mem::swap(&mut q, &mut q_next);
+                            swapped = !swapped;
+                        }
                     } else if qkv_done {
                         let n = &mut rest[0];
                         let nq = Layout::rows(n.heads * hd, 0);
@@ -2698,6 +2759,9 @@ mod timing {
                         g.attn_out_mlp(&o, rows, dims, &l.o, (&norm, 1e-6), &mut a, ws, &mut mlp, h).unwrap();
                     }
                 }
+            }
+            if swapped {
+                std::mem::swap(&mut q, &mut q_next);
             }
             if !head {
                 return;

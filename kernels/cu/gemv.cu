@@ -360,6 +360,14 @@ struct ChainAttnParams {
     AttnParams att;
 };
 
+// Both: the attention, o, gate|up, down, then the next layer's q|k|v: a whole decode layer (and
+// the next one's first product) in one launch.
+struct ChainQkvAttnParams {
+    ChainParams c;
+    Gemv3Params qkv;
+    AttnParams att;
+};
+
 template <bool QKV, bool ATT = false>
 VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, const AttnParams* att = nullptr) {
     const bool bal = p.balanced;
@@ -397,6 +405,9 @@ extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_r1(const __g
 }
 extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_attn_r1(const __grid_constant__ ChainAttnParams p) {
     gemv_chain_body<false, true>(p.c, nullptr, &p.att);
+}
+extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_attn_r1(const __grid_constant__ ChainQkvAttnParams p) {
+    gemv_chain_body<true, true>(p.c, &p.qkv, &p.att);
 }
 
 // ---- The streamed decode chain: the chain's phases with the weights read through shared memory ----

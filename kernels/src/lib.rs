@@ -86,6 +86,7 @@ pub const GEMV: Source = Source {
         "gemv_chain_r1",
         "gemv_chain_qkv_r1",
         "gemv_chain_attn_r1",
+        "gemv_chain_qkv_attn_r1",
         "gemv_ring_r1_d4",
         "gemv_ring_qkv_r1_d4",
         "gemv_ring_r1_d8",

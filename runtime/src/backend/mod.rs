@@ -355,15 +355,16 @@ pub trait Backend {
     }
 
     /// Whether [`Backend::attention_out_mlp`] may run a layer's attention and the rest of it as
-    /// one launch at `rows` rows; then the model calls it, and runs the next layer's q|k|v apart,
-    /// rather than [`Backend::attn_out_mlp_qkv`].
+    /// one launch at `rows` rows; then the model calls it (with the next layer's q|k|v) rather
+    /// than [`Backend::attn_out_mlp_qkv`].
     fn fuses_attention(&self, _rows: usize) -> bool {
         false
     }
 
-    /// [`Backend::attention`] of `att` into `attn`, then [`Backend::attn_out_mlp`] of it. A
-    /// backend may run both as one launch (CUDA, one row: the TMA decode chain with the attention
-    /// as its first phase).
+    /// [`Backend::attention`] of `att` into `attn`, then [`Backend::attn_out_mlp`] of it, or
+    /// [`Backend::attn_out_mlp_qkv`] with `next`. A backend may run them as one launch (CUDA, one
+    /// row: a decode chain with the attention as its first phase, and the one-row chain with the
+    /// next layer's q|k|v as its last too).
     #[allow(clippy::too_many_arguments)]
     fn attention_out_mlp(
         &self,
@@ -377,10 +378,14 @@ pub trait Backend {
         mats: [&Self::Mat; 3],
         mlp: &mut Self::Buf,
         h: &mut Self::Buf,
+        next: Option<NextQkv<'_, Self>>,
     ) -> Result<()> {
         let AttnInputs { q, k, v, shape } = att;
         self.attention(q.0, q.1, k.0, k.1, v.0, v.1, shape, attn)?;
-        self.attn_out_mlp(attn, rows, dims, o, norm, normed, mats, mlp, h)
+        match next {
+            Some(next) => self.attn_out_mlp_qkv(attn, rows, dims, o, norm, normed, mats, mlp, h, next),
+            None => self.attn_out_mlp(attn, rows, dims, o, norm, normed, mats, mlp, h),
+        }
     }
 
     /// [`Backend::attn_out_mlp`], then the next layer's [`Backend::rms_qkv_rope`] of the new `h`

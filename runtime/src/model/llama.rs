@@ -71,6 +71,12 @@ pub struct LlmState<B: Backend> {
     pub h: B::Buf,
     a: B::Buf,
     q: B::Buf,
+    /// The next layer's q where one call reads this layer's `q` and writes the next one's
+    /// ([`Backend::attention_out_mlp`] with the next q|k|v); then the two swap.
+    q_next: B::Buf,
+    /// Whether `q` and `q_next` are swapped: `forward` swaps them back at its end, so every
+    /// step starts on the same buffers (a recorded graph replays the first step's).
+    q_swapped: bool,
     o: B::Buf,
     mlp: B::Buf,
     /// Final-norm output of the last row and its logits.
@@ -195,6 +201,8 @@ impl<B: Backend> Llama<B> {
             h: be.alloc(max_seq * s.hidden)?,
             a: be.alloc(max_seq * s.hidden)?,
             q: be.alloc(max_seq * max_q)?,
+            q_next: be.alloc(max_seq * max_q)?,
+            q_swapped: false,
             o: be.alloc(max_seq * max_q)?,
             mlp: be.alloc(max_seq * max_f)?,
             y: be.alloc(s.hidden)?,
@@ -221,6 +229,10 @@ impl<B: Backend> Llama<B> {
                 self.layer_qkv(be, st, i, rows, pos0)?;
             }
             qkv_done = self.layer_rest(be, st, i, rows, pos0, i + 1 < self.layers.len())?;
+        }
+        if st.q_swapped {
+            std::mem::swap(&mut st.q, &mut st.q_next);
+            st.q_swapped = false;
         }
         self.head(be, st, rows - 1)
     }
@@ -307,25 +319,38 @@ impl<B: Backend> Llama<B> {
                 kv_ready: pos0,
             };
             let mats = [&l.gate, &l.up, &l.down];
+            let next = fuse_next.then(|| &self.layers[i + 1]).filter(|n| n.spec.num_heads > 0);
+            // This layer's cache is read, and the next one's may be written in the same call.
+            let (kc, kc_next) = st.k_cache.split_at_mut(i + 1);
+            let (vc, vc_next) = st.v_cache.split_at_mut(i + 1);
             let att = AttnInputs {
                 q: (&st.q, Layout::rows(qw, 0)),
-                k: (&st.k_cache[i], Layout::rows(kw, 0)),
-                v: (&st.v_cache[i], Layout::rows(kw, 0)),
+                k: (&kc[i], Layout::rows(kw, 0)),
+                v: (&vc[i], Layout::rows(kw, 0)),
                 shape,
             };
             if f > 0 && be.fuses_attention(rows) {
-                // The attention, the output projection and the MLP in one call (one launch on
-                // CUDA); the next layer's q|k|v then runs on its own.
+                // The attention, the output projection, the MLP and the next layer's q|k|v in one
+                // call (one or two launches on CUDA).
                 let (dims, norm) = ((qw, d, f), (&l.post_norm, eps));
-                be.attention_out_mlp(att, &mut st.o, rows, dims, &l.o, norm, &mut st.a, mats, &mut st.mlp, &mut st.h)?;
-                return Ok(false);
+                let (o, a, mlp, h) = (&mut st.o, &mut st.a, &mut st.mlp, &mut st.h);
+                let (Some(n), [kn, ..], [vn, ..]) = (next, kc_next, vc_next) else {
+                    be.attention_out_mlp(att, o, rows, dims, &l.o, norm, a, mats, mlp, h, None)?;
+                    return Ok(false);
+                };
+                // The next q into the other buffer: this layer's attention reads `q`.
+                let (ws, outs, rope) = self.qkv_args(i + 1, &mut st.q_next, kn, vn, pos0);
+                let next = NextQkv { norm: (&n.input_norm, eps), ws, outs, rope };
+                be.attention_out_mlp(att, o, rows, dims, &l.o, norm, a, mats, mlp, h, Some(next))?;
+                std::mem::swap(&mut st.q, &mut st.q_next);
+                st.q_swapped = !st.q_swapped;
+                return Ok(true);
             }
             let AttnInputs { q, k, v, shape } = att;
             be.attention(q.0, q.1, k.0, k.1, v.0, v.1, shape, &mut st.o)?;
             if f > 0 {
                 // The output projection and the MLP (and the next layer's q|k|v): one launch per
                 // decode step on CUDA.
-                let next = fuse_next.then(|| &self.layers[i + 1]).filter(|n| n.spec.num_heads > 0);
                 let Some(n) = next else {
                     be.attn_out_mlp(
                         &st.o,

@@ -195,6 +195,9 @@ pub struct Cuda {
     chain_coop: AtomicUsize,
     /// Layers whose attention ran inside a decode chain's launch ([`Cuda::fused_attention_layers`]).
     attn_in_chain: AtomicUsize,
+    /// Of those, the layers whose launch also ran the next layer's q|k|v
+    /// ([`Cuda::fused_layer_launches`]).
+    layer_in_chain: AtomicUsize,
 }
 
 /// A second stream's backend and the two events that order it against the first stream.
@@ -566,6 +569,7 @@ impl Cuda {
             chain_grid: AtomicUsize::new(0),
             chain_coop: AtomicUsize::new(0),
             attn_in_chain: AtomicUsize::new(0),
+            layer_in_chain: AtomicUsize::new(0),
         })
     }
 
@@ -823,17 +827,34 @@ impl Cuda {
         self.switch(Switch::ChainMma) && kmax <= CHAIN_MMA_MAX_K
     }
 
+    /// Whether the one-row chain takes the layer's decode attention as its first phase
+    /// ([`Switch::ChainAttn`]) at widest input `kmax`: not in its ring or tensor-core form
+    /// (neither has the phase).
+    fn chain_attn_applies(&self, kmax: usize) -> bool {
+        self.switch(Switch::ChainAttn) && self.chain_ring.load(Ordering::Relaxed) == 0 && !self.chain_mma(kmax)
+    }
+
     /// The one-row chain with the layer's decode attention `att` as its first phase
-    /// (`gemv_chain_attn_r1`, [`Switch::ChainAttn`]), on the plain chain's grid. Returns false,
-    /// launching nothing, where the chain takes its ring or tensor-core form (neither has the
-    /// phase).
-    fn launch_chain_attn(&self, widest: usize, kmax: usize, c: ChainParams, att: AttnParams) -> Result<bool> {
-        if !self.switch(Switch::ChainAttn) || self.chain_ring.load(Ordering::Relaxed) != 0 || self.chain_mma(kmax) {
-            return Ok(false);
+    /// (`gemv_chain_attn_r1`), and with `qkv` the next layer's q|k|v as its last
+    /// (`gemv_chain_qkv_attn_r1`), on the plain chain's grid, where [`Cuda::chain_attn_applies`].
+    fn launch_chain_attn(
+        &self,
+        widest: usize,
+        c: ChainParams,
+        att: AttnParams,
+        qkv: Option<Gemv3Params>,
+    ) -> Result<()> {
+        match qkv {
+            None => {
+                let ck = ChainKernel { name: "gemv_chain_attn_r1", smem: 0, threads: 256 };
+                self.launch_chain_kernel(ck, false, widest, ChainAttnParams { c, att })
+            }
+            Some(qkv) => {
+                let ck = ChainKernel { name: "gemv_chain_qkv_attn_r1", smem: 0, threads: 256 };
+                let widest = widest.max(qkv.tasks.iter().map(|&t| t as usize).sum::<usize>().div_ceil(8));
+                self.launch_chain_kernel(ck, false, widest, ChainQkvAttnParams { c, qkv, att })
+            }
         }
-        let ck = ChainKernel { name: "gemv_chain_attn_r1", smem: 0, threads: 256 };
-        self.launch_chain_kernel(ck, false, widest, ChainAttnParams { c, att })?;
-        Ok(true)
     }
 
     /// A decode chain kernel's cooperative launch on the grid the GPU holds at once (the plain
@@ -1221,6 +1242,13 @@ impl Cuda {
     /// fused path from its fallback (whose bits may be the same).
     pub fn fused_attention_layers(&self) -> usize {
         self.attn_in_chain.load(Ordering::Relaxed)
+    }
+
+    /// Of [`Cuda::fused_attention_layers`], how many launches also ran the next layer's q|k|v
+    /// (`gemv_chain_qkv_attn_r1`: [`Switch::ChainAttn`] with [`Switch::ChainQkv`]), counted the
+    /// same way.
+    pub fn fused_layer_launches(&self) -> usize {
+        self.layer_in_chain.load(Ordering::Relaxed)
     }
 
     /// Sets the decode chain's grid to `blocks` (0: as many as the GPU holds at once), for
@@ -2566,28 +2594,60 @@ impl Backend for Cuda {
         mats: [&CudaMat; 3],
         mlp: &mut CudaBuf,
         h: &mut CudaBuf,
+        mut next: Option<NextQkv<'_, Self>>,
     ) -> Result<()> {
         let AttnInputs { q, k, v, shape } = att;
+        let dim = dims.1;
         // The chains' attention phase is the warp kernel's body at head dim 128, whose splits
         // the last block of each head merges (the tickets): O is whole at the chain's barrier.
-        // The TMA chain's where it runs, else the one-row chain's (`Switch::ChainAttn`).
+        // The TMA chain's where it runs, else the one-row chain's (`Switch::ChainAttn`), which
+        // also takes the next layer's q|k|v as a last phase under `Switch::ChainQkv`.
         if self.fuses_attention(rows) && shape.q_rows == 1 && shape.head_dim == 128 {
             if let Some((c, widest, kmax)) = self.chain_params(attn, rows, dims, o, norm, mats, mlp, h)? {
                 if let Some(mut ap) = self.attn_params(q, k, v, shape, attn)? {
                     let (warp, merged) = self.decode_splits(&mut ap, shape, [q.1, k.1, v.1])?;
-                    if warp.is_some()
-                        && (ap.splits == 1 || merged)
-                        && ((self.switch(Switch::ChainTmaAttn) && self.launch_tma_chain(&c, Some(ap))?)
-                            || self.launch_chain_attn(widest, kmax, c, ap)?)
-                    {
+                    let mut fused = false;
+                    if warp.is_some() && (ap.splits == 1 || merged) {
+                        if self.switch(Switch::ChainTmaAttn) && self.launch_tma_chain(&c, Some(ap))? {
+                            fused = true;
+                        } else if self.chain_attn_applies(kmax) {
+                            let qkv_last = self.switch(Switch::ChainQkv)
+                                && next.as_ref().is_some_and(|n| self.qkv_in_gemv(rows, dim, n.norm.0, n.ws, n.rope));
+                            let qkv = match next.take_if(|_| qkv_last) {
+                                Some(NextQkv { norm, ws, outs, rope }) => {
+                                    self.layer_in_chain.fetch_add(1, Ordering::Relaxed);
+                                    let hp = ptr(&h.data, &self.stream);
+                                    Some(self.gemv3_params(
+                                        hp,
+                                        Layout::rows(dim, 0),
+                                        1,
+                                        ws,
+                                        outs,
+                                        Some(norm),
+                                        Some(rope),
+                                    )?)
+                                }
+                                None => None,
+                            };
+                            self.launch_chain_attn(widest, c, ap, qkv)?;
+                            fused = true;
+                        }
+                    }
+                    if fused {
                         self.attn_in_chain.fetch_add(1, Ordering::Relaxed);
-                        return Ok(());
+                        return match next {
+                            Some(n) => self.rms_qkv_rope(h, rows, dim, n.norm, normed, n.ws, n.outs, n.rope),
+                            None => Ok(()),
+                        };
                     }
                 }
             }
         }
         self.attention(q.0, q.1, k.0, k.1, v.0, v.1, shape, attn)?;
-        self.attn_out_mlp(attn, rows, dims, o, norm, normed, mats, mlp, h)
+        match next {
+            Some(n) => self.attn_out_mlp_qkv(attn, rows, dims, o, norm, normed, mats, mlp, h, n),
+            None => self.attn_out_mlp(attn, rows, dims, o, norm, normed, mats, mlp, h),
+        }
     }
 
     fn attn_out_mlp_qkv(

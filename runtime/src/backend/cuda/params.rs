@@ -187,6 +187,15 @@ pub struct ChainAttnParams {
     pub att: AttnParams,
 }
 
+/// `gemv_chain_qkv_attn_r1`: the attention, the chain, then the next layer's q|k|v.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ChainQkvAttnParams {
+    pub c: ChainParams,
+    pub qkv: Gemv3Params,
+    pub att: AttnParams,
+}
+
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct AttnParams {
@@ -414,6 +423,7 @@ unsafe impl DeviceRepr for Gemv3Params {}
 unsafe impl DeviceRepr for ChainParams {}
 unsafe impl DeviceRepr for ChainQkvParams {}
 unsafe impl DeviceRepr for ChainAttnParams {}
+unsafe impl DeviceRepr for ChainQkvAttnParams {}
 unsafe impl DeviceRepr for AttnParams {}
 unsafe impl DeviceRepr for NormParams {}
 unsafe impl DeviceRepr for RopeParams {}
@@ -457,6 +467,7 @@ mod tests {
         assert_eq!(size_of::<ChainParams>(), 312);
         assert_eq!(size_of::<ChainQkvParams>(), 640);
         assert_eq!(size_of::<ChainAttnParams>(), 432);
+        assert_eq!(size_of::<ChainQkvAttnParams>(), 760);
         assert_eq!(size_of::<AttnParams>(), 120);
         assert_eq!(size_of::<NormParams>(), 48);
         assert_eq!(size_of::<RopeParams>(), 56);
