@@ -25,6 +25,7 @@ cp kernels/scripts/device-variants.sh .device-bin/variants.sh
 cp kernels/scripts/device-short.sh .device-bin/short.sh
 cp kernels/scripts/device-gemm.sh .device-bin/gemm.sh
 cp kernels/scripts/device-ncu.sh .device-bin/ncu.sh
+cp kernels/scripts/device-ab.sh .device-bin/ab.sh
 # The kernel cache for sm_90 (H100/H200), compiled here with PyPI's libnvrtc 13.0 when it is found
 # (VLA_NVRTC_LIB or the CI venv): the device scripts unpack it into their VLA_KERNEL_CACHE, so a cold
 # machine spends no device time in NVRTC (about 75 s in run 13).

@@ -87,8 +87,10 @@ pub enum Switch {
     /// The one-row decode chain (`gemv_chain_attn_r1`) runs the layer's decode attention as its
     /// first phase (head dim 128; the chain's plain form, not its ring or tensor-core one): one
     /// launch fewer a layer. Its attention sums in another order than the stand-alone kernel's
-    /// (8 warps of 4 keys a round, for the chain's 64 registers), so its bits differ. Off:
-    /// written 2026-12-24 and not yet run on a GPU.
+    /// (8 warps of 4 keys a round, for the chain's 64 registers), so its bits differ. With
+    /// [`Switch::ChainQkv`] too, the next layer's q|k|v is that launch's last phase
+    /// (`gemv_chain_qkv_attn_r1`): a whole layer a launch. Off: written 2026-12-24 and not yet
+    /// run on a GPU.
     ChainAttn,
 }
 
