@@ -1184,51 +1184,39 @@ fn decode_chain<B: Backend>(
                 kv_ready: pos,
             };
             let mlp_ws = [&l.m[4], &l.m[5], &l.m[6]];
+            // The next layer's q|k|v with this layer's rest, into the other q (as the model's
+            // state does: a fused launch reads this layer's q and writes the next one's).
+            qkv_done = fuse_next && !rest.is_empty();
+            let next = rest.first_mut().filter(|_| qkv_done).map(|n| NextQkv {
+                norm: (&n.norm1, 1e-5),
+                ws: [&n.m[0], &n.m[1], &n.m[2]],
+                outs: [
+                    (&mut *q_next, Layout::rows(qw, 0)),
+                    (&mut n.kc, Layout::rows(kw, pos)),
+                    (&mut n.vc, Layout::rows(kw, pos)),
+                ],
+                rope,
+            });
+            let (dims, norm2) = ((qw, d, f), (&l.norm2, 1e-5));
             if be.fuses_attention(1) {
-                // The attention inside the layer's launch, as the model runs it, with the next
-                // layer's q|k|v (into the other q, as the model's state does).
+                // The attention inside the layer's launch, as the model runs it.
                 let att = AttnInputs {
                     q: (&*q, Layout::rows(qw, 0)),
                     k: (&l.kc, Layout::rows(kw, 0)),
                     v: (&l.vc, Layout::rows(kw, 0)),
                     shape,
                 };
-                qkv_done = fuse_next && !rest.is_empty();
-                let next = rest.first_mut().filter(|_| qkv_done).map(|n| NextQkv {
-                    norm: (&n.norm1, 1e-5),
-                    ws: [&n.m[0], &n.m[1], &n.m[2]],
-                    outs: [
-                        (&mut *q_next, Layout::rows(qw, 0)),
-                        (&mut n.kc, Layout::rows(kw, pos)),
-                        (&mut n.vc, Layout::rows(kw, pos)),
-                    ],
-                    rope,
-                });
-                be.attention_out_mlp(att, o, 1, (qw, d, f), &l.m[3], (&l.norm2, 1e-5), a, mlp_ws, mlp, h, next)
-                    .unwrap();
-                if qkv_done {
-                    std::mem::swap(q, q_next);
-                }
-                continue;
-            }
-            be.attention(q, Layout::rows(qw, 0), &l.kc, Layout::rows(kw, 0), &l.vc, Layout::rows(kw, 0), shape, o)
-                .unwrap();
-            qkv_done = fuse_next && !rest.is_empty();
-            if qkv_done {
-                let n = &mut rest[0];
-                let next = NextQkv {
-                    norm: (&n.norm1, 1e-5),
-                    ws: [&n.m[0], &n.m[1], &n.m[2]],
-                    outs: [
-                        (&mut *q, Layout::rows(qw, 0)),
-                        (&mut n.kc, Layout::rows(kw, pos)),
-                        (&mut n.vc, Layout::rows(kw, pos)),
-                    ],
-                    rope,
-                };
-                be.attn_out_mlp_qkv(o, 1, (qw, d, f), &l.m[3], (&l.norm2, 1e-5), a, mlp_ws, mlp, h, next).unwrap();
+                be.attention_out_mlp(att, o, 1, dims, &l.m[3], norm2, a, mlp_ws, mlp, h, next).unwrap();
             } else {
-                be.attn_out_mlp(o, 1, (qw, d, f), &l.m[3], (&l.norm2, 1e-5), a, mlp_ws, mlp, h).unwrap();
+                be.attention(q, Layout::rows(qw, 0), &l.kc, Layout::rows(kw, 0), &l.vc, Layout::rows(kw, 0), shape, o)
+                    .unwrap();
+                match next {
+                    Some(n) => be.attn_out_mlp_qkv(o, 1, dims, &l.m[3], norm2, a, mlp_ws, mlp, h, n).unwrap(),
+                    None => be.attn_out_mlp(o, 1, dims, &l.m[3], norm2, a, mlp_ws, mlp, h).unwrap(),
+                }
+            }
+            if qkv_done {
+                std::mem::swap(q, q_next);
             }
         }
     }
