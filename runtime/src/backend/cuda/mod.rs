@@ -816,10 +816,34 @@ impl Cuda {
     /// ring depth of the moment, on tensor cores with `Switch::ChainMma` where every input is at
     /// most [`CHAIN_MMA_MAX_K`] wide (`kmax`). Those take 4 or 8 rows a warp in the balanced
     /// order and the whole resident grid: their few warps with work need every multiprocessor.
-    fn launch_chain<P: DeviceRepr + Copy>(&self, qkv: bool, widest: usize, kmax: usize, p: P) -> Result<()> {
+    fn launch_chain<P: DeviceRepr + Copy>(
+        &self,
+        qkv: bool,
+        c: &ChainParams,
+        widest: usize,
+        kmax: usize,
+        p: P,
+    ) -> Result<()> {
         let mma = self.chain_mma(kmax);
         let ck = chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed), mma);
-        self.launch_chain_kernel(ck, mma, widest, p)
+        self.launch_chain_kernel(ck, mma, c.balanced != 0, widest, p)
+    }
+
+    /// Whether the decode chain walks its tasks in the balanced order (`gemv_task0` in `gemv.cu`)
+    /// when its widest phase has `tasks` rows: always under [`Switch::GemvBalance`] (with the
+    /// q|k|v GEMV's) or [`Switch::ChainBalance`] (the chain's alone), and under
+    /// [`Switch::ChainBalanceRounds`] where those rows take more than one round of the plain
+    /// chain's resident warps and at most two (a partial second round, which the consecutive order
+    /// puts on the first blocks alone).
+    fn chain_balanced(&self, tasks: usize) -> Result<bool> {
+        if self.switch(Switch::GemvBalance) || self.switch(Switch::ChainBalance) {
+            return Ok(true);
+        }
+        if !self.switch(Switch::ChainBalanceRounds) {
+            return Ok(false);
+        }
+        let warps = 8 * self.chain_grid(chain_kernel(false, 0, false))? as usize;
+        Ok(tasks > warps && tasks <= 2 * warps)
     }
 
     /// Whether the decode chain takes its tensor-core form at widest input `kmax`.
@@ -847,24 +871,32 @@ impl Cuda {
         match qkv {
             None => {
                 let ck = ChainKernel { name: "gemv_chain_attn_r1", smem: 0, threads: 256 };
-                self.launch_chain_kernel(ck, false, widest, ChainAttnParams { c, att })
+                self.launch_chain_kernel(ck, false, c.balanced != 0, widest, ChainAttnParams { c, att })
             }
             Some(qkv) => {
                 let ck = ChainKernel { name: "gemv_chain_qkv_attn_r1", smem: 0, threads: 256 };
                 let widest = widest.max(qkv.tasks.iter().map(|&t| t as usize).sum::<usize>().div_ceil(8));
-                self.launch_chain_kernel(ck, false, widest, ChainQkvAttnParams { c, qkv, att })
+                self.launch_chain_kernel(ck, false, c.balanced != 0, widest, ChainQkvAttnParams { c, qkv, att })
             }
         }
     }
 
     /// A decode chain kernel's cooperative launch on the grid the GPU holds at once (the plain
-    /// chain: at most one block per 8 rows of its widest phase, or the balanced grid).
-    fn launch_chain_kernel<P: DeviceRepr + Copy>(&self, ck: ChainKernel, mma: bool, widest: usize, p: P) -> Result<()> {
+    /// chain: at most one block per 8 rows of its widest phase, or in the `balanced` task order
+    /// the balanced grid).
+    fn launch_chain_kernel<P: DeviceRepr + Copy>(
+        &self,
+        ck: ChainKernel,
+        mma: bool,
+        balanced: bool,
+        widest: usize,
+        p: P,
+    ) -> Result<()> {
         let (k, smem) = (ck.name, ck.smem);
         let (full, sms) = (self.chain_grid(ck)? as usize, self.info.sms.max(1));
         let grid = if mma {
             full
-        } else if self.switch(Switch::GemvBalance) && full.is_multiple_of(sms) {
+        } else if balanced && full.is_multiple_of(sms) {
             self.balanced_grid(widest, (full / sms) as u32)
         } else {
             full.min(widest)
@@ -1229,7 +1261,7 @@ impl Cuda {
             ],
             bar: ptr(&self.chain_bar, &self.stream),
             pf_lines: i32::try_from(self.chain_prefetch.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
-            balanced: i32::from(self.switch(Switch::GemvBalance)),
+            balanced: i32::from(self.chain_balanced(dim.max(f))?),
             pf0_lines: i32::try_from(self.chain_prefetch_o.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
             pad: 0,
         };
@@ -2557,7 +2589,7 @@ impl Backend for Cuda {
     ) -> Result<()> {
         match self.chain_params(attn, rows, (qw, dim, f), o, norm, [gate, up, down], mlp, h)? {
             Some((p, _, _)) if self.launch_tma_chain(&p, None)? => Ok(()),
-            Some((p, widest, kmax)) => self.launch_chain(false, widest, kmax, p),
+            Some((p, widest, kmax)) => self.launch_chain(false, &p, widest, kmax, p),
             None if rows > GEMV_MAX_ROWS && self.switch(Switch::MlpHandoff) => {
                 self.linear(
                     attn,
@@ -2673,7 +2705,7 @@ impl Backend for Cuda {
         let hp = ptr(&h.data, &self.stream);
         let qkv = self.gemv3_params(hp, Layout::rows(dim, 0), 1, ws, outs, Some(next_norm), Some(rope))?;
         let widest = widest.max(qkv.tasks.iter().map(|&t| t as usize).sum::<usize>().div_ceil(8));
-        self.launch_chain(true, widest, kmax, ChainQkvParams { c, qkv })
+        self.launch_chain(true, &c, widest, kmax, ChainQkvParams { c, qkv })
     }
 
     fn gate_up_silu(&self, x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &mut CudaBuf) -> Result<()> {

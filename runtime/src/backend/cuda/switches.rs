@@ -49,6 +49,14 @@ pub enum Switch {
     /// timed it faster on a width-50 % decode layer (87.7 µs against 91.0 µs) but slower on the 7B
     /// step (5.127 ms against 5.115 ms) and on a width-70 % layer (65.0 µs against 63.7 µs).
     GemvBalance,
+    /// The decode chain alone in the balanced task order (`VLA_CHAIN_BALANCE=1`; the q|k|v GEMV
+    /// keeps its own), to tell the two apart in a timing. Off.
+    ChainBalance,
+    /// The decode chain in the balanced order only where its widest phase takes more than one
+    /// round of its warps and at most two (`VLA_CHAIN_BALANCE_ROUNDS=1`): run 20 (H100) timed the
+    /// balanced order faster on a width-50 % layer (gate|up: 1.3 rounds) and slower on width 70 %
+    /// (under one) and the 7B (2.6). Off.
+    ChainBalanceRounds,
     /// The warp decode attention loads the key/value rows the caller marks ready
     /// (`AttentionShape::kv_ready`) before it waits on the kernel before (`VLA_ATTN_EARLY_KV=0`:
     /// after). Safe because every decode step starts with a plain launch (the embedding), which
@@ -95,7 +103,7 @@ pub enum Switch {
 }
 
 impl Switch {
-    pub const ALL: [Switch; 18] = [
+    pub const ALL: [Switch; 20] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -106,6 +114,8 @@ impl Switch {
         Switch::ChainQkv,
         Switch::RopeInGemv,
         Switch::GemvBalance,
+        Switch::ChainBalance,
+        Switch::ChainBalanceRounds,
         Switch::AttnEarlyKv,
         Switch::MlpHandoff,
         Switch::GemmGrouped,
@@ -131,6 +141,8 @@ impl Switch {
             Switch::ChainQkv => ("VLA_CHAIN_QKV", false),
             Switch::RopeInGemv => ("VLA_ROPE_IN_GEMV", true),
             Switch::GemvBalance => ("VLA_GEMV_BALANCE", false),
+            Switch::ChainBalance => ("VLA_CHAIN_BALANCE", false),
+            Switch::ChainBalanceRounds => ("VLA_CHAIN_BALANCE_ROUNDS", false),
             Switch::AttnEarlyKv => ("VLA_ATTN_EARLY_KV", true),
             Switch::MlpHandoff => ("VLA_MLP_HANDOFF", true),
             Switch::GemmGrouped => ("VLA_GEMM_GROUPED", true),
