@@ -89,16 +89,17 @@ pub enum Switch {
     ChainTma,
     /// The TMA decode chain runs the layer's decode attention too, as a first phase in the same
     /// launch (head dim 128; [`Switch::ChainTma`] on as well): one launch fewer a layer, and the
-    /// output projection's first weights land during the attention. Off: its test passed on an
-    /// H100 (run 19), its timing is still to come.
+    /// output projection's first weights land during the attention. Off: correct on an H100
+    /// (run 19), and 5–6 µs a layer slower than the default chain after its own attention (run 20).
     ChainTmaAttn,
     /// The one-row decode chain (`gemv_chain_attn_r1`) runs the layer's decode attention as its
     /// first phase (head dim 128; the chain's plain form, not its ring or tensor-core one): one
     /// launch fewer a layer. Its attention sums in another order than the stand-alone kernel's
     /// (8 warps of 4 keys a round, for the chain's 64 registers), so its bits differ. With
     /// [`Switch::ChainQkv`] too, the next layer's q|k|v is that launch's last phase
-    /// (`gemv_chain_qkv_attn_r1`): a whole layer a launch. Off: written 2026-12-24 and not yet
-    /// run on a GPU.
+    /// (`gemv_chain_qkv_attn_r1`): a whole layer a launch. Off: correct on an H100 (run 20), but
+    /// no faster: a width-70 % layer 63.9 µs (63.3 with the q|k|v phase) against the default's
+    /// 62.7, the 7B step 5.125 ms (5.072) against 5.084.
     ChainAttn,
 }
 
