@@ -875,7 +875,7 @@ impl Cuda {
             }
             Some(qkv) => {
                 let ck = ChainKernel { name: "gemv_chain_qkv_attn_r1", smem: 0, threads: 256 };
-                let widest = widest.max(qkv.tasks.iter().map(|&t| t as usize).sum::<usize>().div_ceil(8));
+                let widest = widest.max(qkv.blocks());
                 self.launch_chain_kernel(ck, false, c.balanced != 0, widest, ChainQkvAttnParams { c, qkv, att })
             }
         }
@@ -1863,7 +1863,7 @@ impl Cuda {
         rope: Option<RopeSpec>,
     ) -> Result<()> {
         let p = self.gemv3_params(xp, xl, rows, ws, outs, norm, rope)?;
-        let blocks = p.tasks.iter().map(|&t| t as usize).sum::<usize>().div_ceil(8);
+        let blocks = p.blocks();
         let name = match (rows, norm.is_some(), self.switch(Switch::GemvU8)) {
             (1, false, true) => "gemv3_r1_u8",
             (1, false, false) => "gemv3_r1",
@@ -2647,7 +2647,6 @@ impl Backend for Cuda {
                                 && next.as_ref().is_some_and(|n| self.qkv_in_gemv(rows, dim, n.norm.0, n.ws, n.rope));
                             let qkv = match next.take_if(|_| qkv_last) {
                                 Some(NextQkv { norm, ws, outs, rope }) => {
-                                    self.layer_in_chain.fetch_add(1, Ordering::Relaxed);
                                     let hp = ptr(&h.data, &self.stream);
                                     Some(self.gemv3_params(
                                         hp,
@@ -2661,7 +2660,11 @@ impl Backend for Cuda {
                                 }
                                 None => None,
                             };
+                            let whole = qkv.is_some();
                             self.launch_chain_attn(widest, c, ap, qkv)?;
+                            if whole {
+                                self.layer_in_chain.fetch_add(1, Ordering::Relaxed);
+                            }
                             fused = true;
                         }
                     }
@@ -2704,7 +2707,7 @@ impl Backend for Cuda {
         };
         let hp = ptr(&h.data, &self.stream);
         let qkv = self.gemv3_params(hp, Layout::rows(dim, 0), 1, ws, outs, Some(next_norm), Some(rope))?;
-        let widest = widest.max(qkv.tasks.iter().map(|&t| t as usize).sum::<usize>().div_ceil(8));
+        let widest = widest.max(qkv.blocks());
         self.launch_chain(true, &c, widest, kmax, ChainQkvParams { c, qkv })
     }
 

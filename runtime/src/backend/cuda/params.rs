@@ -154,6 +154,13 @@ pub struct Gemv3Params {
     pub pad: i32,
 }
 
+impl Gemv3Params {
+    /// 8-warp blocks of its warp tasks (one block per 8 tasks of the three matrices).
+    pub fn blocks(&self) -> usize {
+        self.tasks.iter().map(|&t| t.max(0) as usize).sum::<usize>().div_ceil(8)
+    }
+}
+
 /// `gemv_chain_r1`: o, gate|up (RMSNorm folded in), down, with a grid barrier between them.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default)]
