@@ -50,3 +50,7 @@ t3 new-attn-qkv $N VLA_CHAIN_ATTN=1 VLA_CHAIN_QKV=1
 t3 new-attn $N VLA_CHAIN_ATTN=1
 echo "end (left $(left))" >> $S
 tail -c 9000 $S
+# A device call brings back at most 8 files: past that, all but the summaries go into one archive.
+if [ "$(find "$OUT" -type f | wc -l)" -gt 8 ]; then
+  (cd "$OUT" && find . -type f ! -name 'summary*' ! -name files.tar.gz | tar czf files.tar.gz -T - --remove-files)
+fi

@@ -33,3 +33,7 @@ VLA_BENCH_OUT=$OUT/timing.md timeout ${T_TIMING:-100} $B/cuda_backend --ignored 
 grep -vE "^$|running|^test " /tmp/timing.log | tail -60 >> $S
 fi
 cat $S | tail -70
+# A device call brings back at most 8 files: past that, all but the summaries go into one archive.
+if [ "$(find "$OUT" -type f | wc -l)" -gt 8 ]; then
+  (cd "$OUT" && find . -type f ! -name 'summary*' ! -name files.tar.gz | tar czf files.tar.gz -T - --remove-files)
+fi

@@ -43,3 +43,7 @@ python3 -c "import json,sys; d=json.load(open('$OUT/dwip.json')); print('planned
 echo "== pruned checkpoint on the GPU" >> $S
 timeout 120 $B/vla run --model $W/pruned --image tests/golden/images/scene_224.png --instruction "open the top drawer" --device cuda --json >> $S 2>&1; echo "rc $?" >> $S
 cat $S
+# A device call brings back at most 8 files: past that, all but the summaries go into one archive.
+if [ "$(find "$OUT" -type f | wc -l)" -gt 8 ]; then
+  (cd "$OUT" && find . -type f ! -name 'summary*' ! -name files.tar.gz | tar czf files.tar.gz -T - --remove-files)
+fi

@@ -23,3 +23,7 @@ if [ $(left) -gt 40 ]; then
   ncu --import $W/gemm.ncu-rep --csv --page raw 2>/dev/null | gzip > $OUT/ncu-raw.csv.gz
 fi
 echo "end (left $(left))" >> $S; cat $S; cat $OUT/gemm.md
+# A device call brings back at most 8 files: past that, all but the summaries go into one archive.
+if [ "$(find "$OUT" -type f | wc -l)" -gt 8 ]; then
+  (cd "$OUT" && find . -type f ! -name 'summary*' ! -name files.tar.gz | tar czf files.tar.gz -T - --remove-files)
+fi

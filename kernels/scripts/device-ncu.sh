@@ -24,3 +24,7 @@ for spec in ${PROFILES:-full:^attn_tc2?_d128\$:1}; do
   ncu --import $W/p$n.ncu-rep --csv --page raw 2>/dev/null | gzip > $OUT/ncu-$n-raw.csv.gz
 done
 echo "end (left $(left))" >> $S; cat $S
+# A device call brings back at most 8 files: past that, all but the summaries go into one archive.
+if [ "$(find "$OUT" -type f | wc -l)" -gt 8 ]; then
+  (cd "$OUT" && find . -type f ! -name 'summary*' ! -name files.tar.gz | tar czf files.tar.gz -T - --remove-files)
+fi

@@ -26,3 +26,7 @@ for c in $(echo "${PROFILE:-full,w50,w70}" | tr , ' '); do
 done
 python3 kernels/scripts/ncu_summary.py $OUT/ncu-*.csv > $OUT/profile.md; echo "summary rc $?"
 cat $OUT/profile.md
+# A device call brings back at most 8 files: past that, all but the summaries go into one archive.
+if [ "$(find "$OUT" -type f | wc -l)" -gt 8 ]; then
+  (cd "$OUT" && find . -type f ! -name 'summary*' ! -name files.tar.gz | tar czf files.tar.gz -T - --remove-files)
+fi

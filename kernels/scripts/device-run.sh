@@ -20,3 +20,7 @@ VLA_BENCH_OUT=$OUT/timing.md timeout 150 $B/cuda_backend --ignored --nocapture o
 echo "== memcheck" | tee -a $OUT/summary.txt
 timeout ${MEMCHECK_S:-200} compute-sanitizer --tool memcheck --error-exitcode 9 $B/cuda_backend --test-threads=1 --skip openvla7b > $OUT/memcheck.log 2>&1; echo "memcheck rc $?" | tee -a $OUT/summary.txt
 grep -E "ERROR SUMMARY|test result|Invalid|========= " $OUT/memcheck.log | head -20 | tee -a $OUT/summary.txt
+# A device call brings back at most 8 files: past that, all but the summaries go into one archive.
+if [ "$(find "$OUT" -type f | wc -l)" -gt 8 ]; then
+  (cd "$OUT" && find . -type f ! -name 'summary*' ! -name files.tar.gz | tar czf files.tar.gz -T - --remove-files)
+fi

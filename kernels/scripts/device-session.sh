@@ -148,3 +148,7 @@ if [ $L -gt 40 ]; then
 fi
 echo "end (left $(left))" >> $S
 tail -c 8000 $S
+# A device call brings back at most 8 files: past that, all but the summaries go into one archive.
+if [ "$(find "$OUT" -type f | wc -l)" -gt 8 ]; then
+  (cd "$OUT" && find . -type f ! -name 'summary*' ! -name files.tar.gz | tar czf files.tar.gz -T - --remove-files)
+fi

@@ -31,3 +31,7 @@ echo "knobs: GROUPS=${VLA_ATTN_GROUPS:-2} STREAMS=${VLA_STREAMS:-2} CHAIN=${VLA_
 [ $(left) -gt 100 ] && { timeout $(( $(left) - 10 )) $B/vla-bench table3 --device cuda:0 --json $OUT/t3.json --markdown $OUT/t3.md > $OUT/t3.log 2>&1; echo "table3 rc $?" >> $S; }
 [ $(left) -gt 50 ] && { VLA_TIMING_DECODE_ONLY=1 VLA_BENCH_OUT=$OUT/timing.md timeout $(( $(left) - 5 )) $B/cuda_backend --ignored --nocapture openvla7b > $OUT/timing.log 2>&1; echo "timing rc $?" >> $S; }
 echo "end (left $(left))" >> $S; cat $S; cat $OUT/t3.md 2>/dev/null | head -30; grep -E "decode|GEMV|attention" $OUT/timing.log 2>/dev/null | head -20
+# A device call brings back at most 8 files: past that, all but the summaries go into one archive.
+if [ "$(find "$OUT" -type f | wc -l)" -gt 8 ]; then
+  (cd "$OUT" && find . -type f ! -name 'summary*' ! -name files.tar.gz | tar czf files.tar.gz -T - --remove-files)
+fi

@@ -108,9 +108,22 @@ impl Session {
         assert!(self.summary.contains(needle), "summary.txt lacks {needle:?}:\n{}", self.summary);
     }
 
+    /// Each of `files` is in $OUT, or in the archive the script packs them into when there are
+    /// more than the device tool brings back (8).
     fn assert_out(&self, files: &[&str]) {
+        let out = self.dir.join("out");
+        let archive = out.join("files.tar.gz");
+        let packed = if archive.is_file() {
+            let o = Command::new("tar").arg("tzf").arg(&archive).output().unwrap();
+            String::from_utf8_lossy(&o.stdout).lines().map(|l| l.trim_start_matches("./").to_string()).collect()
+        } else {
+            Vec::new()
+        };
+        let n = fs::read_dir(&out).unwrap().count();
+        assert!(n <= 8, "{n} entries in $OUT: the device tool brings back 8");
         for f in files {
-            assert!(self.dir.join("out").join(f).is_file(), "$OUT/{f} missing; summary:\n{}", self.summary);
+            let there = out.join(f).is_file() || packed.iter().any(|p| p == f);
+            assert!(there, "$OUT/{f} missing; summary:\n{}", self.summary);
         }
     }
 }
