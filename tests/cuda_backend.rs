@@ -2699,52 +2699,30 @@ mod timing {
                     let ws = [&l.gate, &l.up, &l.down];
                     let dims = (heads * hd, d, f);
                     qkv_done = fuse && !rest.is_empty();
+                    // The next q|k|v into the other q buffer, as model/llama.rs writes it.
+                    let next = rest.first_mut().filter(|_| qkv_done).map(|n| NextQkv {
+                        norm: (&norm, 1e-6),
+                        ws: [&n.q, &n.k, &n.v],
+                        outs: [
+                            (&mut q_next, Layout::rows(n.heads * hd, 0)),
+                            (&mut n.kc, Layout::rows(n.heads * hd, pos0)),
+                            (&mut n.vc, Layout::rows(n.heads * hd, pos0)),
+                        ],
+                        rope: RopeSpec { heads: n.heads, kv_heads: n.heads, head_dim: hd, pos0, theta: 10000.0 },
+                    });
+                    let norm2 = (&norm, 1e-6);
                     if fuse_att {
                         let att = AttnInputs { q: (&q, qdense), k: (&l.kc, qdense), v: (&l.vc, qdense), shape };
-                        let next = rest.first_mut().filter(|_| qkv_done).map(|n| NextQkv {
-                            norm: (&norm, 1e-6),
-                            ws: [&n.q, &n.k, &n.v],
-                            outs: [
-                                (&mut q_next, Layout::rows(n.heads * hd, 0)),
-                                (&mut n.kc, Layout::rows(n.heads * hd, pos0)),
-                                (&mut n.vc, Layout::rows(n.heads * hd, pos0)),
-                            ],
-                            rope: RopeSpec { heads: n.heads, kv_heads: n.heads, head_dim: hd, pos0, theta: 10000.0 },
-                        });
-                        g.attention_out_mlp(
-                            att,
-                            &mut o,
-                            rows,
-                            dims,
-                            &l.o,
-                            (&norm, 1e-6),
-                            &mut a,
-                            ws,
-                            &mut mlp,
-                            h,
-                            next,
-                        )
-                        .unwrap();
-                        if qkv_done {
-                            std::mem::swap(&mut q, &mut q_next);
-                            swapped = !swapped;
-                        }
-                    } else if qkv_done {
-                        let n = &mut rest[0];
-                        let nq = Layout::rows(n.heads * hd, 0);
-                        let next = NextQkv {
-                            norm: (&norm, 1e-6),
-                            ws: [&n.q, &n.k, &n.v],
-                            outs: [
-                                (&mut q, nq),
-                                (&mut n.kc, Layout::rows(n.heads * hd, pos0)),
-                                (&mut n.vc, Layout::rows(n.heads * hd, pos0)),
-                            ],
-                            rope: RopeSpec { heads: n.heads, kv_heads: n.heads, head_dim: hd, pos0, theta: 10000.0 },
-                        };
-                        g.attn_out_mlp_qkv(&o, rows, dims, &l.o, (&norm, 1e-6), &mut a, ws, &mut mlp, h, next).unwrap();
+                        g.attention_out_mlp(att, &mut o, rows, dims, &l.o, norm2, &mut a, ws, &mut mlp, h, next)
+                            .unwrap();
+                    } else if let Some(next) = next {
+                        g.attn_out_mlp_qkv(&o, rows, dims, &l.o, norm2, &mut a, ws, &mut mlp, h, next).unwrap();
                     } else {
-                        g.attn_out_mlp(&o, rows, dims, &l.o, (&norm, 1e-6), &mut a, ws, &mut mlp, h).unwrap();
+                        g.attn_out_mlp(&o, rows, dims, &l.o, norm2, &mut a, ws, &mut mlp, h).unwrap();
+                    }
+                    if qkv_done {
+                        std::mem::swap(&mut q, &mut q_next);
+                        swapped = !swapped;
                     }
                 }
             }

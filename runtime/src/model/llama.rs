@@ -71,8 +71,8 @@ pub struct LlmState<B: Backend> {
     pub h: B::Buf,
     a: B::Buf,
     q: B::Buf,
-    /// The next layer's q where one call reads this layer's `q` and writes the next one's
-    /// ([`Backend::attention_out_mlp`] with the next q|k|v); then the two swap.
+    /// The next layer's q where a layer's rest writes it (one call may still read this layer's
+    /// `q`: [`Backend::attention_out_mlp`] with the next q|k|v); then the two swap.
     q_next: B::Buf,
     /// Whether `q` and `q_next` are swapped: `forward` swaps them back at its end, so every
     /// step starts on the same buffers (a recorded graph replays the first step's).
@@ -319,7 +319,7 @@ impl<B: Backend> Llama<B> {
                 kv_ready: pos0,
             };
             let mats = [&l.gate, &l.up, &l.down];
-            let next = fuse_next.then(|| &self.layers[i + 1]).filter(|n| n.spec.num_heads > 0);
+            let next_layer = fuse_next.then(|| &self.layers[i + 1]).filter(|n| n.spec.num_heads > 0);
             // This layer's cache is read, and the next one's may be written in the same call.
             let (kc, kc_next) = st.k_cache.split_at_mut(i + 1);
             let (vc, vc_next) = st.v_cache.split_at_mut(i + 1);
@@ -329,60 +329,38 @@ impl<B: Backend> Llama<B> {
                 v: (&vc[i], Layout::rows(kw, 0)),
                 shape,
             };
-            if f > 0 && be.fuses_attention(rows) {
-                // The attention, the output projection, the MLP and the next layer's q|k|v in one
-                // call (one or two launches on CUDA).
+            if f > 0 {
+                // The output projection, the MLP and the next layer's q|k|v (one launch per decode
+                // step on CUDA, the attention in it too where the backend fuses it). The next q
+                // goes to the other buffer, as a fused call reads this layer's `q`; then they swap.
+                let next = match (next_layer, kc_next, vc_next) {
+                    (Some(n), [kn, ..], [vn, ..]) => {
+                        let (ws, outs, rope) = self.qkv_args(i + 1, &mut st.q_next, kn, vn, pos0);
+                        Some(NextQkv { norm: (&n.input_norm, eps), ws, outs, rope })
+                    }
+                    _ => None,
+                };
+                let qkv_done = next.is_some();
                 let (dims, norm) = ((qw, d, f), (&l.post_norm, eps));
                 let (o, a, mlp, h) = (&mut st.o, &mut st.a, &mut st.mlp, &mut st.h);
-                let (Some(n), [kn, ..], [vn, ..]) = (next, kc_next, vc_next) else {
-                    be.attention_out_mlp(att, o, rows, dims, &l.o, norm, a, mats, mlp, h, None)?;
-                    return Ok(false);
-                };
-                // The next q into the other buffer: this layer's attention reads `q`.
-                let (ws, outs, rope) = self.qkv_args(i + 1, &mut st.q_next, kn, vn, pos0);
-                let next = NextQkv { norm: (&n.input_norm, eps), ws, outs, rope };
-                be.attention_out_mlp(att, o, rows, dims, &l.o, norm, a, mats, mlp, h, Some(next))?;
-                std::mem::swap(&mut st.q, &mut st.q_next);
-                st.q_swapped = !st.q_swapped;
-                return Ok(true);
+                if be.fuses_attention(rows) {
+                    be.attention_out_mlp(att, o, rows, dims, &l.o, norm, a, mats, mlp, h, next)?;
+                } else {
+                    let AttnInputs { q, k, v, shape } = att;
+                    be.attention(q.0, q.1, k.0, k.1, v.0, v.1, shape, o)?;
+                    match next {
+                        Some(n) => be.attn_out_mlp_qkv(o, rows, dims, &l.o, norm, a, mats, mlp, h, n)?,
+                        None => be.attn_out_mlp(o, rows, dims, &l.o, norm, a, mats, mlp, h)?,
+                    }
+                }
+                if qkv_done {
+                    std::mem::swap(&mut st.q, &mut st.q_next);
+                    st.q_swapped = !st.q_swapped;
+                }
+                return Ok(qkv_done);
             }
             let AttnInputs { q, k, v, shape } = att;
             be.attention(q.0, q.1, k.0, k.1, v.0, v.1, shape, &mut st.o)?;
-            if f > 0 {
-                // The output projection and the MLP (and the next layer's q|k|v): one launch per
-                // decode step on CUDA.
-                let Some(n) = next else {
-                    be.attn_out_mlp(
-                        &st.o,
-                        rows,
-                        (qw, d, f),
-                        &l.o,
-                        (&l.post_norm, eps),
-                        &mut st.a,
-                        mats,
-                        &mut st.mlp,
-                        &mut st.h,
-                    )?;
-                    return Ok(false);
-                };
-                let (kc, vc) = (&mut st.k_cache[i + 1], &mut st.v_cache[i + 1]);
-                let (ws, outs, rope) = self.qkv_args(i + 1, &mut st.q, kc, vc, pos0);
-                let next = NextQkv { norm: (&n.input_norm, eps), ws, outs, rope };
-                let dims = (qw, d, f);
-                be.attn_out_mlp_qkv(
-                    &st.o,
-                    rows,
-                    dims,
-                    &l.o,
-                    (&l.post_norm, eps),
-                    &mut st.a,
-                    mats,
-                    &mut st.mlp,
-                    &mut st.h,
-                    next,
-                )?;
-                return Ok(true);
-            }
             be.linear(&st.o, Layout::rows(qw, 0), rows, &l.o, None, Activation::None, None, true, &mut st.h, dense)?;
         }
         if f > 0 {
