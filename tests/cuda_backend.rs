@@ -1953,6 +1953,9 @@ fn attention_matches_cpu() {
     // A width-pruned layer's 10 heads: 27 splits merged by the head's last block.
     check_attention(g, &mut rng, 1, 281, 10, 10, 128, Some(280), false);
     check_attention(g, &mut rng, 1, 2048, 32, 32, 128, Some(2047), false);
+    // The merge loads up to 32 splits a trip: 64 splits (two trips) and 33 (a second trip of one).
+    check_attention(g, &mut rng, 1, 4000, 4, 4, 128, Some(3999), false);
+    check_attention(g, &mut rng, 1, 2100, 32, 32, 64, Some(2099), false);
     check_attention(g, &mut rng, 1, 100, 8, 2, 64, Some(99), false);
     // Decode with head dims outside the warp kernel's (the block kernel).
     check_attention(g, &mut rng, 1, 150, 4, 4, 40, Some(149), false);

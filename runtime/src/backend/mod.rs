@@ -42,6 +42,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_ATTN_EARLY_KV",
     "VLA_GEMV_BALANCE",
     "VLA_CHAIN_BALANCE",
+    "VLA_QKV_BALANCE",
     "VLA_CHAIN_BALANCE_ROUNDS",
     "VLA_STREAMS",
     "VLA_ROPE_IN_GEMV",

@@ -1911,7 +1911,7 @@ impl Cuda {
             let tasks = if (p.rope >> i) & 1 == 1 { w.rows / 2 } else { w.rows };
             p.tasks[i] = i32_of(tasks, "tasks")?;
         }
-        p.balanced = i32::from(self.switch(Switch::GemvBalance));
+        p.balanced = i32::from(self.switch(Switch::GemvBalance) || self.switch(Switch::QkvBalance));
         Ok(p)
     }
 

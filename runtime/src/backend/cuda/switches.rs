@@ -52,10 +52,16 @@ pub enum Switch {
     /// The decode chain alone in the balanced task order (`VLA_CHAIN_BALANCE=1`; the q|k|v GEMV
     /// keeps its own), to tell the two apart in a timing. Off.
     ChainBalance,
+    /// The q|k|v GEMV alone in the balanced task order (`VLA_QKV_BALANCE=1`; the chain keeps its
+    /// own). Off: run 21 (H200) timed `VLA_GEMV_BALANCE=1`'s q|k|v phase faster at both pruned
+    /// widths (16.4 → 15.5 µs at width 50 %, 13.6 → 13.0 at 70 %) while its chain lost at width
+    /// 70 %, so this tells the q|k|v's share apart in the next timing.
+    QkvBalance,
     /// The decode chain in the balanced order only where its widest phase takes more than one
-    /// round of its warps and at most two (`VLA_CHAIN_BALANCE_ROUNDS=1`): run 20 (H100) timed the
-    /// balanced order faster on a width-50 % layer (gate|up: 1.3 rounds) and slower on width 70 %
-    /// (under one) and the 7B (2.6). Off.
+    /// round of its warps and at most two (`VLA_CHAIN_BALANCE_ROUNDS=0`: never): run 20 (H100)
+    /// timed the balanced order faster on a width-50 % layer (gate|up: 1.3 rounds) and slower on
+    /// width 70 % (under one) and the 7B (2.6). On since run 21 (H200): a width-50 % layer 70.7
+    /// against 75.0 µs, the width-70 % layer and the 7B step unchanged.
     ChainBalanceRounds,
     /// The warp decode attention loads the key/value rows the caller marks ready
     /// (`AttentionShape::kv_ready`) before it waits on the kernel before (`VLA_ATTN_EARLY_KV=0`:
@@ -104,7 +110,7 @@ pub enum Switch {
 }
 
 impl Switch {
-    pub const ALL: [Switch; 20] = [
+    pub const ALL: [Switch; 21] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -116,6 +122,7 @@ impl Switch {
         Switch::RopeInGemv,
         Switch::GemvBalance,
         Switch::ChainBalance,
+        Switch::QkvBalance,
         Switch::ChainBalanceRounds,
         Switch::AttnEarlyKv,
         Switch::MlpHandoff,
@@ -143,7 +150,8 @@ impl Switch {
             Switch::RopeInGemv => ("VLA_ROPE_IN_GEMV", true),
             Switch::GemvBalance => ("VLA_GEMV_BALANCE", false),
             Switch::ChainBalance => ("VLA_CHAIN_BALANCE", false),
-            Switch::ChainBalanceRounds => ("VLA_CHAIN_BALANCE_ROUNDS", false),
+            Switch::QkvBalance => ("VLA_QKV_BALANCE", false),
+            Switch::ChainBalanceRounds => ("VLA_CHAIN_BALANCE_ROUNDS", true),
             Switch::AttnEarlyKv => ("VLA_ATTN_EARLY_KV", true),
             Switch::MlpHandoff => ("VLA_MLP_HANDOFF", true),
             Switch::GemmGrouped => ("VLA_GEMM_GROUPED", true),
