@@ -923,12 +923,14 @@ fn rms_qkv_rope_matches_cpu() {
             }
             got.iter().zip(lens).map(|(b, l)| g.read(b, 0, l).unwrap()).collect()
         };
+        // The consecutive task order, then the balanced one (its own grid, warps looping over
+        // several tasks at 32 heads; the q|k|v GEMV's default): the same bits.
+        let qkv_bal = g.switch(Switch::QkvBalance);
+        g.set_switch(Switch::QkvBalance, false);
         let (fused, steps) = (run(true), run(false));
-        // The balanced task order (its own grid, warps looping over several tasks at 32 heads):
-        // the same bits.
-        g.set_switch(Switch::GemvBalance, true);
+        g.set_switch(Switch::QkvBalance, true);
         let balanced = run(true);
-        g.set_switch(Switch::GemvBalance, false);
+        g.set_switch(Switch::QkvBalance, qkv_bal);
         let tol = 2e-5 * (k as f64).sqrt();
         for (i, name) in ["q", "k", "v"].iter().enumerate() {
             let (l, w) = (ls[i], [qw, kw, kw][i]);
@@ -1361,11 +1363,17 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     // into L2 (ring depth 0) and streamed through shared memory 4 and 8 pieces ahead
     // (`gemv_ring_*`), whose lanes then cross every phase boundary with copies in flight.
     g.set_switch(Switch::DecodeChain, true);
+    let balance_rules = [Switch::GemvBalance, Switch::QkvBalance, Switch::ChainBalanceRounds];
+    let balance_set = balance_rules.map(|s| g.switch(s));
     for ring in [0, 4, 8] {
         g.set_chain_ring(ring);
         assert_eq!(g.chain_ring(), ring);
         for balanced in [false, true] {
+            // Consecutive: every balancing rule off (the defaults' rules for the q|k|v GEMV and
+            // the chain among them).
             g.set_switch(Switch::GemvBalance, balanced);
+            g.set_switch(Switch::QkvBalance, balanced);
+            g.set_switch(Switch::ChainBalanceRounds, balanced);
             for qkv in [false, true] {
                 g.set_switch(Switch::ChainQkv, qkv);
                 for blocks in [0, 7] {
@@ -1382,7 +1390,9 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
             }
         }
     }
-    g.set_switch(Switch::GemvBalance, false);
+    for (s, on) in balance_rules.into_iter().zip(balance_set) {
+        g.set_switch(s, on);
+    }
     g.set_chain_grid(0);
     g.set_switch(Switch::Pdl, true);
     for (ring, qkv) in [(0, false), (8, false), (8, true), (4, true)] {
@@ -2858,10 +2868,11 @@ mod timing {
             "7B decode step (CUDA graph replay) by the chain's prefetch per next row: {pf_default} B (this run's) {t_graph:.3} ms, {}",
             cells.join(", ")
         ));
-        // The chain's and the q|k|v GEMV's task order the other way round from this run's
-        // (VLA_GEMV_BALANCE, off by default).
+        // The chain's and the q|k|v GEMV's task order with VLA_GEMV_BALANCE the other way round
+        // from this run's (off by default: then each takes its own rule, VLA_QKV_BALANCE and
+        // VLA_CHAIN_BALANCE_ROUNDS; on: both balanced).
         let bal_default = g.switch(Switch::GemvBalance);
-        let bal_name = |on: bool| if on { "balanced" } else { "consecutive" };
+        let bal_name = |on: bool| if on { "both balanced" } else { "each its own rule" };
         g.set_switch(Switch::GemvBalance, !bal_default);
         let t_bal = step_ms(0x7b09);
         g.set_switch(Switch::GemvBalance, bal_default);

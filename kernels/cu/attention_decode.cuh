@@ -22,49 +22,42 @@ struct AttnParams {
 
 // Merges the decode splits of head h (the block's threads over the head dims). The partials may
 // come from other blocks of the same launch: read through L2 (__ldcg), never a stale L1 line.
-// The merge sits on the layer's serial path (the last split's block runs it before the output
-// projection can start), so its loads go out together: every split's (max, denominator), one per
-// thread, and in the same trip each thread's first dim of up to MB splits' partial sums. A loop
-// that loaded and used 8 splits at a time made a chain of dependent L2 reads as long as
-// splits / 8 (a 10-head layer at ctx 281 has 27). The sums run over the splits in order, so the
-// bits do not depend on MB. The decode chains, whose blocks keep 64 registers, take MB = 8 (32
-// spills there).
-template <int MB = 32>
 VLA_DEVICE void attn_combine_head(const AttnParams& p, int h) {
-    const int hd = p.hd, tid = threadIdx.x, splits = p.splits;
-    const float* ml = p.part_ml + (size_t)h * splits * 2;
-    const float* po = p.part_o + (size_t)h * splits * hd;
+    const int hd = p.hd, tid = threadIdx.x;
+    const float* ml = p.part_ml + (size_t)h * p.splits * 2;
+    const float* po = p.part_o + (size_t)h * p.splits * hd;
+    // One split per thread (the host allows at most 128 splits, the warp kernels 64): every
+    // split's (max, denominator) is loaded at once and its weight computed once, then each dim
+    // sums over the splits with 8 loads in flight. A loop that loaded and used one split at a time
+    // made a chain of dependent L2 reads as long as the splits (27 for a 10-head layer at ctx 281).
     __shared__ float se[128], sl[128], red[32];
-    // Loads splits s0 .. s0 + MB - 1 of dim d (those below `splits`) into o.
-    auto load = [&](int d, int s0, float (&o)[MB]) {
-#pragma unroll
-        for (int u = 0; u < MB; ++u)
-            if (s0 + u < splits) o[u] = __ldcg(po + (size_t)(s0 + u) * hd + d);
-    };
-    float o[MB];
-    if (tid < hd) load(tid, 0, o);
     float m = -VLA_INF, l = 0.0f;
-    if (tid < splits) {
+    if (tid < p.splits) {
         m = __ldcg(ml + 2 * tid);
         l = __ldcg(ml + 2 * tid + 1);
     }
     const float M = block_max(l > 0.0f ? m : -VLA_INF, red);
-    if (tid < splits) {
+    if (tid < p.splits) {
         se[tid] = l > 0.0f ? expf(m - M) : 0.0f;
         sl[tid] = l;
     }
     __syncthreads();
     float den = 0.0f;
-    for (int s = 0; s < splits; ++s)
+    for (int s = 0; s < p.splits; ++s)
         if (sl[s] > 0.0f) den += se[s] * sl[s];
     for (int d = tid; d < hd; d += blockDim.x) {
         float num = 0.0f;
-        for (int s0 = 0; s0 < splits; s0 += MB) {
-            if (d != tid || s0 != 0) load(d, s0, o);
+        int s = 0;
+        for (; s + 8 <= p.splits; s += 8) {
+            float o[8];
 #pragma unroll
-            for (int u = 0; u < MB; ++u)
-                if (s0 + u < splits && sl[s0 + u] > 0.0f) num += se[s0 + u] * o[u];
+            for (int u = 0; u < 8; ++u) o[u] = __ldcg(po + (size_t)(s + u) * hd + d);
+#pragma unroll
+            for (int u = 0; u < 8; ++u)
+                if (sl[s + u] > 0.0f) num += se[s + u] * o[u];
         }
+        for (; s < p.splits; ++s)
+            if (sl[s] > 0.0f) num += se[s] * __ldcg(po + (size_t)s * hd + d);
         p.O[h * hd + d] = num / den;
     }
 }
@@ -135,7 +128,7 @@ VLA_DEVICE void attn_decode_rows(const AttnParams& p, int j0, int je, int ready,
 // sum and (max, denominator), merged into O by the head's last block (`ticket` set) or by
 // attn_combine. A block that runs several tasks needs a __syncthreads between them (their shared
 // buffers are reused). The bits depend on NW and KU (the order of the sums).
-template <int DPL, int NW = 4, int KU = 8, int MB = 32>
+template <int DPL, int NW = 4, int KU = 8>
 VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s) {
     constexpr int HD = DPL * 32;
     static_assert(NW * 32 >= HD, "the merge takes one thread a dim");
@@ -242,17 +235,16 @@ VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s) {
     __syncthreads();
     if (!last) return;
     __threadfence();
-    attn_combine_head<MB>(p, h);
+    attn_combine_head(p, h);
 }
 
 // Every (head, split) task of `p`, walked over a persistent grid's blocks (the decode chains'
-// attention phase); the caller's grid barrier after it makes O whole. The merge batches 8 splits
-// (the chains' 64 registers).
+// attention phase); the caller's grid barrier after it makes O whole.
 template <int DPL, int NW, int KU>
 VLA_DEVICE void attn_decode_tasks(const AttnParams& p) {
     const int tasks = p.heads * p.splits;
     for (int t = blockIdx.x; t < tasks; t += gridDim.x) {
         __syncthreads();  // the task's shared buffers, reused
-        attn_decode_warp_task<DPL, NW, KU, 8>(p, t / p.splits, t % p.splits);
+        attn_decode_warp_task<DPL, NW, KU>(p, t / p.splits, t % p.splits);
     }
 }

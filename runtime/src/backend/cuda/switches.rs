@@ -52,10 +52,10 @@ pub enum Switch {
     /// The decode chain alone in the balanced task order (`VLA_CHAIN_BALANCE=1`; the q|k|v GEMV
     /// keeps its own), to tell the two apart in a timing. Off.
     ChainBalance,
-    /// The q|k|v GEMV alone in the balanced task order (`VLA_QKV_BALANCE=1`; the chain keeps its
-    /// own). Off: run 21 (H200) timed `VLA_GEMV_BALANCE=1`'s q|k|v phase faster at both pruned
-    /// widths (16.4 → 15.5 µs at width 50 %, 13.6 → 13.0 at 70 %) while its chain lost at width
-    /// 70 %, so this tells the q|k|v's share apart in the next timing.
+    /// The q|k|v GEMV alone in the balanced task order (`VLA_QKV_BALANCE=0`: consecutive; the
+    /// chain keeps its own). On since run 21 (H200): its q|k|v phase 16.3 → 15.4 µs at width 50 %,
+    /// 13.6 → 13.0 µs at 70 %, and every table3 row 0.1–0.2 ms faster, while the chain in that
+    /// order (`VLA_GEMV_BALANCE=1`, both) lost at width 70 %.
     QkvBalance,
     /// The decode chain in the balanced order only where its widest phase takes more than one
     /// round of its warps and at most two (`VLA_CHAIN_BALANCE_ROUNDS=0`: never): run 20 (H100)
@@ -150,7 +150,7 @@ impl Switch {
             Switch::RopeInGemv => ("VLA_ROPE_IN_GEMV", true),
             Switch::GemvBalance => ("VLA_GEMV_BALANCE", false),
             Switch::ChainBalance => ("VLA_CHAIN_BALANCE", false),
-            Switch::QkvBalance => ("VLA_QKV_BALANCE", false),
+            Switch::QkvBalance => ("VLA_QKV_BALANCE", true),
             Switch::ChainBalanceRounds => ("VLA_CHAIN_BALANCE_ROUNDS", true),
             Switch::AttnEarlyKv => ("VLA_ATTN_EARLY_KV", true),
             Switch::MlpHandoff => ("VLA_MLP_HANDOFF", true),
