@@ -1880,6 +1880,41 @@ fn attention_split_matches_cpu() {
     assert_close(&split, &unsplit, 4e-3, "attention split vs unsplit");
 }
 
+/// The decode attention with a head's splits as one cluster (`Switch::AttnCluster`, Hopper): 1 to
+/// 8 splits (up to two 64-key rounds each), GQA, every warp head dim, half the keys loaded before
+/// the programmatic wait, against the CPU; past 1024 keys it hands over to the ticket kernels.
+/// Its own backend.
+#[test]
+fn attention_cluster_matches_cpu() {
+    gpu();
+    let g = &Cuda::new(0).unwrap();
+    if !g.info().sm90a {
+        eprintln!("attention_cluster_matches_cpu: no clusters before Hopper, the ticket kernels run");
+        return;
+    }
+    g.set_switch(Switch::AttnCluster, true);
+    let mut rng = Rng::new(63);
+    let cases: &[(usize, usize, usize, usize)] = &[
+        // (keys, heads, kv heads, head dim)
+        (1, 4, 4, 128),
+        (40, 4, 4, 128),
+        (281, 10, 10, 128),
+        (290, 32, 32, 128),
+        (283, 4, 4, 32),
+        (100, 8, 2, 64),
+        (1000, 4, 4, 128),
+        (1024, 2, 2, 64),
+    ];
+    for &(kv, heads, kvh, hd) in cases {
+        let before = g.attn_cluster_launches();
+        check_attention(g, &mut rng, 1, kv, heads, kvh, hd, Some(kv - 1), false);
+        assert_eq!(g.attn_cluster_launches() - before, 1, "cluster launch at {kv} keys, {heads} heads, hd {hd}");
+    }
+    let before = g.attn_cluster_launches();
+    check_attention(g, &mut rng, 1, 1025, 4, 4, 128, Some(1024), false);
+    assert_eq!(g.attn_cluster_launches(), before, "1025 keys: the ticket kernels");
+}
+
 /// The tensor-core attention with one key group per block (`Switch::AttnTwoGroups` off; the default
 /// two groups are what `attention_matches_cpu` runs) and the two against each other: the causal
 /// prefill (the last query tile's keys split between the groups, the early tiles' second group

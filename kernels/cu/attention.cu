@@ -562,6 +562,65 @@ VLA_ATTN_DECODE_WARP(attn_decode_w32, 1)
 VLA_ATTN_DECODE_WARP(attn_decode_w64, 2)
 VLA_ATTN_DECODE_WARP(attn_decode_w128, 4)
 
+#if __CUDA_ARCH__ >= 900
+// Decode with a head's splits as one thread-block cluster (Hopper; grid (splits, heads), clusters
+// of `splits` ≤ 8 along x, 8 warps a block: 64 keys a round). Each block leaves its partial in its
+// own shared memory; after a cluster barrier, block 0 reads every split's through distributed
+// shared memory (one trip, no L2) and writes O. The ticket kernels' merge instead takes a fence, an
+// atomic and two trips to L2 after the last split, all on the layer's serial path. The merge sums
+// over the splits in order, as attn_combine_head does.
+template <int DPL>
+VLA_DEVICE void attn_decode_cluster(const AttnParams& p) {
+    constexpr int HD = DPL * 32, MAXS = 8;
+    __shared__ float cl[HD + 2];
+    const int h = blockIdx.y, tid = threadIdx.x;
+    attn_decode_warp_task<DPL, 8, 8, true>(p, h, blockIdx.x, cl);
+    if (p.splits == 1) return;
+    cluster_sync();  // every split's partial in its block's shared memory
+    if (cluster_rank() == 0 && tid < HD) {
+        float m[MAXS], l[MAXS], o[MAXS];
+#pragma unroll
+        for (int r = 0; r < MAXS; ++r) {
+            m[r] = -VLA_INF;
+            l[r] = o[r] = 0.0f;
+            if (r < p.splits) {
+                m[r] = ld_cluster_f32(cl + HD, r);
+                l[r] = ld_cluster_f32(cl + HD + 1, r);
+                o[r] = ld_cluster_f32(cl + tid, r);
+            }
+        }
+        float M = -VLA_INF;
+#pragma unroll
+        for (int r = 0; r < MAXS; ++r)
+            if (l[r] > 0.0f) M = fmaxf(M, m[r]);
+        float den = 0.0f, num = 0.0f;
+#pragma unroll
+        for (int r = 0; r < MAXS; ++r) {
+            if (l[r] > 0.0f) {
+                const float e = expf(m[r] - M);
+                den += e * l[r];
+                num += e * o[r];
+            }
+        }
+        p.O[h * HD + tid] = num / den;
+    }
+    cluster_sync();  // no block leaves while block 0 may still read its shared memory
+}
+#else
+// No clusters before sm_90: the host launches these only on Hopper.
+template <int DPL>
+VLA_DEVICE void attn_decode_cluster(const AttnParams&) { __trap(); }
+#endif
+
+#define VLA_ATTN_DECODE_CLUSTER(name, DPL)                              \
+    extern "C" __global__ void __launch_bounds__(256) name(AttnParams p) { \
+        pdl_trigger();                                                  \
+        attn_decode_cluster<DPL>(p);                                    \
+    }
+VLA_ATTN_DECODE_CLUSTER(attn_decode_cl32, 1)
+VLA_ATTN_DECODE_CLUSTER(attn_decode_cl64, 2)
+VLA_ATTN_DECODE_CLUSTER(attn_decode_cl128, 4)
+
 // Merges the decode splits of each head (the block decode kernel's second launch). Grid (heads).
 extern "C" __global__ void __launch_bounds__(128) attn_combine(AttnParams p) { attn_combine_head(p, blockIdx.x); }
 

@@ -126,10 +126,12 @@ VLA_DEVICE void attn_decode_rows(const AttnParams& p, int j0, int je, int ready,
 // 2·KU loads in flight per lane; the stand-alone kernels' 4 × 8 take a typical split's 32 keys in
 // one round); the warps merge in shared memory. O when splits = 1; else each split's unnormalized
 // sum and (max, denominator), merged into O by the head's last block (`ticket` set) or by
-// attn_combine. A block that runs several tasks needs a __syncthreads between them (their shared
-// buffers are reused). The bits depend on NW and KU (the order of the sums).
-template <int DPL, int NW = 4, int KU = 8>
-VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s) {
+// attn_combine; with CL, into `cl` instead (HD sums, then max and denominator: this block's shared
+// memory, which the cluster kernel's merge reads). A block that runs several tasks needs a
+// __syncthreads between them (their shared buffers are reused). The bits depend on NW and KU (the
+// order of the sums).
+template <int DPL, int NW = 4, int KU = 8, bool CL = false>
+VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s, float* cl = nullptr) {
     constexpr int HD = DPL * 32;
     static_assert(NW * 32 >= HD, "the merge takes one thread a dim");
     __shared__ float wm[NW], wl[NW];
@@ -214,6 +216,12 @@ VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s) {
         }
         if (p.splits == 1) {
             p.O[h * HD + tid] = num / den;
+        } else if (CL) {
+            cl[tid] = num;
+            if (tid == 0) {
+                cl[HD] = den > 0.0f ? M : -VLA_INF;
+                cl[HD + 1] = den;
+            }
         } else {
             p.part_o[((size_t)h * p.splits + s) * HD + tid] = num;
             if (tid == 0) {
@@ -222,7 +230,7 @@ VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s) {
             }
         }
     }
-    if (p.splits == 1 || !p.ticket) return;
+    if (CL || p.splits == 1 || !p.ticket) return;
     // The head's last split to finish merges all of them (no second launch): each block publishes
     // its partial before taking a ticket; the last one resets the count for the next launch.
     __shared__ bool last;

@@ -160,3 +160,24 @@ VLA_DEVICE void mma_bf16_16816(float* d, const u32* a, u32 b0, u32 b1) {
         : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
         : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
 }
+
+// ---- Thread-block clusters (Hopper; absent before sm_90) ----
+#if __CUDA_ARCH__ >= 900
+VLA_DEVICE u32 cluster_rank() {
+    u32 r;
+    asm volatile("mov.u32 %0, %%cluster_ctarank;\n" : "=r"(r));
+    return r;
+}
+// Every thread of every block of the cluster (not .aligned: the producer warp arrives diverged).
+VLA_DEVICE void cluster_sync() { asm volatile("barrier.cluster.arrive.release;\nbarrier.cluster.wait.acquire;\n" ::: "memory"); }
+// The float at `p` (this block's shared memory) in the shared memory of the cluster's block `cta`.
+VLA_DEVICE float ld_cluster_f32(const float* p, u32 cta) {
+    float v;
+    asm volatile(
+        "{\n.reg .b32 ra;\nmapa.shared::cluster.u32 ra, %1, %2;\nld.shared::cluster.f32 %0, [ra];\n}\n"
+        : "=f"(v)
+        : "r"(smem_u32(p)), "r"(cta)
+        : "memory");
+    return v;
+}
+#endif

@@ -149,13 +149,7 @@ VLA_DEVICE void wg_wait1() { asm volatile("wgmma.wait_group.sync.aligned 1;\n" :
 // its rows and the copy engine multicasts them into every block of the cluster, so a weight tile
 // crosses L2 once per cluster instead of once per row tile (at M = 280 three times with 128-row
 // tiles; by run 9's figures the prefill products are bound by that L2 traffic, not by the MMAs).
-VLA_DEVICE u32 cluster_rank() {
-    u32 r;
-    asm volatile("mov.u32 %0, %%cluster_ctarank;\n" : "=r"(r));
-    return r;
-}
-// Every thread of every block of the cluster (not .aligned: the producer warp arrives diverged).
-VLA_DEVICE void cluster_sync() { asm volatile("barrier.cluster.arrive.release;\nbarrier.cluster.wait.acquire;\n" ::: "memory"); }
+// (cluster_rank and cluster_sync: common.cuh.)
 // Arrive on the barrier at offset `bar` of the cluster's block `cta`.
 VLA_DEVICE void mbar_arrive_cluster(u32 bar, u32 cta) {
     asm volatile(

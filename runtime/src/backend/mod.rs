@@ -40,6 +40,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_CHAIN_ATTN",
     "VLA_ATTN_DECODE_FILL",
     "VLA_ATTN_EARLY_KV",
+    "VLA_ATTN_CLUSTER",
     "VLA_GEMV_BALANCE",
     "VLA_CHAIN_BALANCE",
     "VLA_QKV_BALANCE",

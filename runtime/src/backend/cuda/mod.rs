@@ -195,6 +195,8 @@ pub struct Cuda {
     chain_coop: AtomicUsize,
     /// Layers whose attention ran inside a decode chain's launch ([`Cuda::fused_attention_layers`]).
     attn_in_chain: AtomicUsize,
+    /// Decode attentions launched as clusters ([`Switch::AttnCluster`]), for the tests.
+    attn_cluster_launches: AtomicUsize,
     /// Of those, the layers whose launch also ran the next layer's q|k|v
     /// ([`Cuda::fused_layer_launches`]).
     layer_in_chain: AtomicUsize,
@@ -493,6 +495,13 @@ fn pdl_attribute() -> (CUlaunchAttributeID, CUlaunchAttributeValue) {
     (CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION, value)
 }
 
+/// Whether the warp decode kernels' vector loads (head dim / 32 floats) fit the q, k and v rows:
+/// every offset and stride a multiple of the vector.
+fn warp_rows_aligned(hd: usize, layouts: [Layout; 3]) -> bool {
+    let vec = (hd / 32).max(1);
+    layouts.iter().all(|l| l.offset % vec == 0 && l.stride % vec == 0)
+}
+
 fn grid1d(total: usize, block: usize) -> u32 {
     total.div_ceil(block).clamp(1, 1 << 16) as u32
 }
@@ -569,6 +578,7 @@ impl Cuda {
             chain_grid: AtomicUsize::new(0),
             chain_coop: AtomicUsize::new(0),
             attn_in_chain: AtomicUsize::new(0),
+            attn_cluster_launches: AtomicUsize::new(0),
             layer_in_chain: AtomicUsize::new(0),
         })
     }
@@ -968,6 +978,40 @@ impl Cuda {
         }))
     }
 
+    /// The cluster decode attention's kernel and plan for one query row, into `p`
+    /// ([`Switch::AttnCluster`], Hopper): a head's splits, at most 8 of 64 keys or more each, as one
+    /// cluster merged through distributed shared memory. None (nothing set) where it does not
+    /// apply: the switch off, another card, a head dim without a warp kernel, rows not aligned to
+    /// its vectors, or more than 1024 visible keys (more than two rounds a block: the ticket
+    /// kernels' more splits are shorter there).
+    fn decode_cluster(&self, p: &mut AttnParams, s: AttentionShape, layouts: [Layout; 3]) -> Option<&'static str> {
+        const MAX_KEYS: usize = 1024;
+        if !self.switch(Switch::AttnCluster) || !self.info.sm90a || !warp_rows_aligned(s.head_dim, layouts) {
+            return None;
+        }
+        let k = match s.head_dim {
+            32 => "attn_decode_cl32",
+            64 => "attn_decode_cl64",
+            128 => "attn_decode_cl128",
+            _ => return None,
+        };
+        let vis = s.causal_offset.map_or(s.kv_rows, |o| o + 1);
+        if vis == 0 || vis > MAX_KEYS {
+            return None;
+        }
+        let chunk = vis.div_ceil(vis.div_ceil(64).min(8));
+        // Both fit i32: at most 1024 keys and 8 splits.
+        (p.splits, p.chunk) = (vis.div_ceil(chunk) as i32, chunk as i32);
+        (p.part_o, p.part_ml, p.ticket) = (0, 0, 0);
+        Some(k)
+    }
+
+    /// How many decode attentions have launched as clusters so far ([`Switch::AttnCluster`];
+    /// eager launches and graph recordings count, replays do not).
+    pub fn attn_cluster_launches(&self) -> usize {
+        self.attn_cluster_launches.load(Ordering::Relaxed)
+    }
+
     /// Flash-decoding's plan for one query row, into `p`: the splits of the visible keys (so that
     /// heads × splits fills the GPU), their scratch and the merge's counters. Returns the
     /// warp-parallel kernel where the head dim and the alignment allow one (None: the block kernel)
@@ -986,8 +1030,7 @@ impl Cuda {
         // The warp-parallel kernel for the usual head dims (any chunk; its rows are read in
         // vectors of hd / 32 floats, so every row start must be aligned to that); else the
         // block kernel, whose chunk of scores must fit its shared memory.
-        let vec = (hd / 32).max(1);
-        let aligned = [ql.offset, ql.stride, kl.offset, kl.stride, vl.offset, vl.stride].iter().all(|&o| o % vec == 0);
+        let aligned = warp_rows_aligned(hd, [ql, kl, vl]);
         let warp_kernel = match hd {
             32 => Some("attn_decode_w32"),
             64 => Some("attn_decode_w64"),
@@ -2827,6 +2870,19 @@ impl Backend for Cuda {
             return Ok(());
         };
         if s.q_rows == 1 {
+            if let Some(k) = self.decode_cluster(&mut p, s, [ql, kl, vl]) {
+                let mut cluster = CUlaunchAttributeValue { pad: [0; 64] };
+                (cluster.clusterDim.x, cluster.clusterDim.y, cluster.clusterDim.z) = (p.splits as u32, 1, 1);
+                let cluster = (CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION, cluster);
+                let grid = (p.splits as u32, s.num_heads as u32, 1);
+                if self.switch(Switch::Pdl) {
+                    self.launch_with(k, grid, 256, 0, p, &[cluster, pdl_attribute()])?;
+                } else {
+                    self.launch_with(k, grid, 256, 0, p, &[cluster])?;
+                }
+                self.attn_cluster_launches.fetch_add(1, Ordering::Relaxed);
+                return Ok(());
+            }
             let (warp_kernel, fused) = self.decode_splits(&mut p, s, [ql, kl, vl])?;
             let (heads, splits) = (s.num_heads as u32, p.splits as u32);
             match warp_kernel {

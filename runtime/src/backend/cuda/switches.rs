@@ -107,10 +107,15 @@ pub enum Switch {
     /// no faster: a width-70 % layer 63.9 µs (63.3 with the q|k|v phase) against the default's
     /// 62.7, the 7B step 5.125 ms (5.072) against 5.084.
     ChainAttn,
+    /// The decode attention with a head's splits as one thread-block cluster, merged through
+    /// distributed shared memory (`attn_decode_cl*`, Hopper, up to 1024 keys), with
+    /// `VLA_ATTN_CLUSTER=1`; else the ticket kernels (`attn_decode_w*`), whose last split merges
+    /// through L2. Off until timed.
+    AttnCluster,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 21] = [
+    pub const ALL: [Switch; 22] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -132,6 +137,7 @@ impl Switch {
         Switch::ChainTma,
         Switch::ChainTmaAttn,
         Switch::ChainAttn,
+        Switch::AttnCluster,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -160,6 +166,7 @@ impl Switch {
             Switch::ChainTma => ("VLA_CHAIN_TMA", false),
             Switch::ChainTmaAttn => ("VLA_CHAIN_TMA_ATTN", false),
             Switch::ChainAttn => ("VLA_CHAIN_ATTN", false),
+            Switch::AttnCluster => ("VLA_ATTN_CLUSTER", false),
         }
     }
 
