@@ -1554,6 +1554,9 @@ fn tma_chain_attention_matches_unfused() {
     let setting = g.gemv_tma_setting();
     g.set_switch(Switch::DecodeChain, true);
     g.set_switch(Switch::ChainTma, true);
+    // The chain's attention phase sums as the ticket kernels do (4 warps × 8 keys), not as the
+    // cluster kernel (8 warps): the separate launch to compare with is the ticket kernel's.
+    g.set_switch(Switch::AttnCluster, false);
     for blocks in [0, 7, 200] {
         g.set_chain_grid(blocks);
         for ring in [64, 32] {
@@ -1880,19 +1883,19 @@ fn attention_split_matches_cpu() {
     assert_close(&split, &unsplit, 4e-3, "attention split vs unsplit");
 }
 
-/// The decode attention with a head's splits as one cluster (`Switch::AttnCluster`, Hopper): 1 to
-/// 8 splits (up to two 64-key rounds each), GQA, every warp head dim, half the keys loaded before
-/// the programmatic wait, against the CPU; past 1024 keys it hands over to the ticket kernels.
-/// Its own backend.
+/// The two decode attentions on Hopper, each against the CPU: a head's splits as one cluster
+/// (`Switch::AttnCluster`, the default: 1 to 8 splits of up to two 64-key rounds each) and the
+/// ticket kernels (the switch off: up to 64 splits, the head's last merging through L2). GQA,
+/// every warp head dim, half the keys loaded before the programmatic wait; past 1024 keys the
+/// cluster path hands over to the ticket kernels. Its own backend.
 #[test]
-fn attention_cluster_matches_cpu() {
+fn attention_cluster_and_ticket_match_cpu() {
     gpu();
     let g = &Cuda::new(0).unwrap();
     if !g.info().sm90a {
-        eprintln!("attention_cluster_matches_cpu: no clusters before Hopper, the ticket kernels run");
+        eprintln!("attention_cluster_and_ticket_match_cpu: no clusters before Hopper, the ticket kernels run");
         return;
     }
-    g.set_switch(Switch::AttnCluster, true);
     let mut rng = Rng::new(63);
     let cases: &[(usize, usize, usize, usize)] = &[
         // (keys, heads, kv heads, head dim)
@@ -1905,11 +1908,20 @@ fn attention_cluster_matches_cpu() {
         (1000, 4, 4, 128),
         (1024, 2, 2, 64),
     ];
-    for &(kv, heads, kvh, hd) in cases {
-        let before = g.attn_cluster_launches();
-        check_attention(g, &mut rng, 1, kv, heads, kvh, hd, Some(kv - 1), false);
-        assert_eq!(g.attn_cluster_launches() - before, 1, "cluster launch at {kv} keys, {heads} heads, hd {hd}");
+    for cluster in [true, false] {
+        g.set_switch(Switch::AttnCluster, cluster);
+        for &(kv, heads, kvh, hd) in cases {
+            let before = g.attn_cluster_launches();
+            check_attention(g, &mut rng, 1, kv, heads, kvh, hd, Some(kv - 1), false);
+            let want = usize::from(cluster);
+            assert_eq!(
+                g.attn_cluster_launches() - before,
+                want,
+                "cluster launches at {kv} keys, {heads} heads, hd {hd}"
+            );
+        }
     }
+    g.set_switch(Switch::AttnCluster, true);
     let before = g.attn_cluster_launches();
     check_attention(g, &mut rng, 1, 1025, 4, 4, 128, Some(1024), false);
     assert_eq!(g.attn_cluster_launches(), before, "1025 keys: the ticket kernels");

@@ -108,9 +108,10 @@ pub enum Switch {
     /// 62.7, the 7B step 5.125 ms (5.072) against 5.084.
     ChainAttn,
     /// The decode attention with a head's splits as one thread-block cluster, merged through
-    /// distributed shared memory (`attn_decode_cl*`, Hopper, up to 1024 keys), with
-    /// `VLA_ATTN_CLUSTER=1`; else the ticket kernels (`attn_decode_w*`), whose last split merges
-    /// through L2. Off until timed.
+    /// distributed shared memory (`attn_decode_cl*`, Hopper, up to 1024 keys); `VLA_ATTN_CLUSTER=0`:
+    /// the ticket kernels (`attn_decode_w*`), whose last split merges through L2. On since run 21
+    /// (H100): the attention alone 6.0 against 6.9 µs at width 50 %, 5.1 against 6.8 at 70 %, and
+    /// every table3 row 0.1–0.8 % faster.
     AttnCluster,
 }
 
@@ -166,7 +167,7 @@ impl Switch {
             Switch::ChainTma => ("VLA_CHAIN_TMA", false),
             Switch::ChainTmaAttn => ("VLA_CHAIN_TMA_ATTN", false),
             Switch::ChainAttn => ("VLA_CHAIN_ATTN", false),
-            Switch::AttnCluster => ("VLA_ATTN_CLUSTER", false),
+            Switch::AttnCluster => ("VLA_ATTN_CLUSTER", true),
         }
     }
 
