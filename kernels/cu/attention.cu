@@ -589,19 +589,8 @@ VLA_DEVICE void attn_decode_cluster(const AttnParams& p) {
                 o[r] = ld_cluster_f32(cl + tid, r);
             }
         }
-        float M = -VLA_INF;
-#pragma unroll
-        for (int r = 0; r < MAXS; ++r)
-            if (l[r] > 0.0f) M = fmaxf(M, m[r]);
-        float den = 0.0f, num = 0.0f;
-#pragma unroll
-        for (int r = 0; r < MAXS; ++r) {
-            if (l[r] > 0.0f) {
-                const float e = expf(m[r] - M);
-                den += e * l[r];
-                num += e * o[r];
-            }
-        }
+        float M, den, num;
+        merge_parts<MAXS>(m, l, o, M, den, num);
         p.O[h * HD + tid] = num / den;
     }
     cluster_sync();  // no block leaves while block 0 may still read its shared memory

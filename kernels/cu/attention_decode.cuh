@@ -120,6 +120,26 @@ VLA_DEVICE void attn_decode_rows(const AttnParams& p, int j0, int je, int ready,
     }
 }
 
+// The softmax merge of N partial results in order (each a maximum m, a denominator l and an
+// unnormalized sum o; l = 0: no key): the common maximum M, the denominator and the sum over it.
+template <int N>
+VLA_DEVICE void merge_parts(const float (&m)[N], const float (&l)[N], const float (&o)[N], float& M, float& den,
+                            float& num) {
+    M = -VLA_INF;
+#pragma unroll
+    for (int i = 0; i < N; ++i)
+        if (l[i] > 0.0f) M = fmaxf(M, m[i]);
+    den = num = 0.0f;
+#pragma unroll
+    for (int i = 0; i < N; ++i) {
+        if (l[i] > 0.0f) {
+            const float e = expf(m[i] - M);
+            den = fmaf(e, l[i], den);
+            num = fmaf(e, o[i], num);
+        }
+    }
+}
+
 // Split s of head h of one query row (decode), head dim 32·DPL (≤ 128), by a block of NW warps,
 // each an online softmax over every NW-th group of KU keys of the split's chunk, lane l holding
 // dims DPL·l .. DPL·l + DPL - 1 (one vector load per key row and lane, a warp reads whole rows;
@@ -201,19 +221,14 @@ VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s, float* 
     for (int d = 0; d < DPL; ++d) wacc[warp][d0 + d] = acc[d];
     __syncthreads();
     if (tid < HD) {
-        float M = -VLA_INF;
-#pragma unroll
-        for (int w = 0; w < NW; ++w)
-            if (wl[w] > 0.0f) M = fmaxf(M, wm[w]);
-        float den = 0.0f, num = 0.0f;
+        float pm[NW], pl[NW], po[NW], M, den, num;
 #pragma unroll
         for (int w = 0; w < NW; ++w) {
-            if (wl[w] > 0.0f) {
-                const float e = expf(wm[w] - M);
-                den = fmaf(e, wl[w], den);
-                num = fmaf(e, wacc[w][tid], num);
-            }
+            pm[w] = wm[w];
+            pl[w] = wl[w];
+            po[w] = wacc[w][tid];
         }
+        merge_parts<NW>(pm, pl, po, M, den, num);
         if (p.splits == 1) {
             p.O[h * HD + tid] = num / den;
         } else if (CL) {
