@@ -195,11 +195,11 @@ pub struct Cuda {
     chain_coop: AtomicUsize,
     /// Layers whose attention ran inside a decode chain's launch ([`Cuda::fused_attention_layers`]).
     attn_in_chain: AtomicUsize,
-    /// Decode attentions launched as clusters ([`Switch::AttnCluster`]), for the tests.
-    attn_cluster_launches: AtomicUsize,
     /// Of those, the layers whose launch also ran the next layer's q|k|v
     /// ([`Cuda::fused_layer_launches`]).
     layer_in_chain: AtomicUsize,
+    /// Decode attentions launched as clusters ([`Cuda::attn_cluster_launches`]).
+    attn_cluster_launches: AtomicUsize,
 }
 
 /// A second stream's backend and the two events that order it against the first stream.
