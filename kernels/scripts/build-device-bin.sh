@@ -13,8 +13,12 @@ for l in sys.stdin:
         print(m["executable"])')
 mkdir -p .device-bin
 objcopy --strip-debug "$test_bin" .device-bin/cuda_backend
-for b in vla vla-bench vla-tools vla-prune; do
-    objcopy --strip-debug "target/release/$b" ".device-bin/$b"
+objcopy --strip-debug target/release/vla-bench .device-bin/vla-bench
+# The tools the device scripts use least lose their symbols too (a backtrace there shows addresses
+# only): the device tool carries 64 MiB with the tree, and .device-bin/ with symbols everywhere
+# (54 MB) no longer fit beside it (run 21).
+for b in vla vla-tools vla-prune; do
+    strip --strip-all -o ".device-bin/$b" "target/release/$b"
 done
 cp kernels/scripts/device-all.sh .device-bin/all.sh
 cp kernels/scripts/device-dwip.sh .device-bin/dwip.sh
@@ -41,3 +45,6 @@ else
     echo "no libnvrtc here: the device compiles its kernels on first use"
 fi
 du -sh .device-bin/*
+tree=$(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1)
+bin=$(du -sb .device-bin | cut -f1)
+echo "carry: .device-bin $((bin >> 20)) MiB + tree $((tree >> 20)) MiB (the device tool takes 64 MiB)"
