@@ -502,6 +502,18 @@ fn warp_rows_aligned(hd: usize, layouts: [Layout; 3]) -> bool {
     layouts.iter().all(|l| l.offset % vec == 0 && l.stride % vec == 0)
 }
 
+/// The cluster decode attention's splits and keys a split for `vis` visible keys: as many 64-key
+/// splits as it takes, at most 8 (a portable cluster), every one non-empty; None past 1024 keys
+/// (more than two 64-key rounds a block, where the ticket kernels' more splits are shorter).
+fn cluster_splits(vis: usize) -> Option<(usize, usize)> {
+    const MAX_KEYS: usize = 1024;
+    if vis == 0 || vis > MAX_KEYS {
+        return None;
+    }
+    let chunk = vis.div_ceil(vis.div_ceil(64).min(8));
+    Some((vis.div_ceil(chunk), chunk))
+}
+
 fn grid1d(total: usize, block: usize) -> u32 {
     total.div_ceil(block).clamp(1, 1 << 16) as u32
 }
@@ -985,7 +997,6 @@ impl Cuda {
     /// its vectors, or more than 1024 visible keys (more than two rounds a block: the ticket
     /// kernels' more splits are shorter there).
     fn decode_cluster(&self, p: &mut AttnParams, s: AttentionShape, layouts: [Layout; 3]) -> Option<&'static str> {
-        const MAX_KEYS: usize = 1024;
         if !self.switch(Switch::AttnCluster) || !self.info.sm90a || !warp_rows_aligned(s.head_dim, layouts) {
             return None;
         }
@@ -995,13 +1006,9 @@ impl Cuda {
             128 => "attn_decode_cl128",
             _ => return None,
         };
-        let vis = s.causal_offset.map_or(s.kv_rows, |o| o + 1);
-        if vis == 0 || vis > MAX_KEYS {
-            return None;
-        }
-        let chunk = vis.div_ceil(vis.div_ceil(64).min(8));
+        let (splits, chunk) = cluster_splits(s.causal_offset.map_or(s.kv_rows, |o| o + 1))?;
         // Both fit i32: at most 1024 keys and 8 splits.
-        (p.splits, p.chunk) = (vis.div_ceil(chunk) as i32, chunk as i32);
+        (p.splits, p.chunk) = (splits as i32, chunk as i32);
         (p.part_o, p.part_ml, p.ticket) = (0, 0, 0);
         Some(k)
     }
@@ -3101,6 +3108,23 @@ impl Backend for Cuda {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The cluster decode attention's plan: 1 to 8 splits covering the keys, none empty, at most
+    /// two 64-key rounds of an 8-warp block each, and nothing past 1024 keys.
+    #[test]
+    fn cluster_splits_cover_the_keys_in_at_most_8() {
+        for vis in 1..=1024 {
+            let (splits, chunk) = cluster_splits(vis).unwrap();
+            assert!((1..=8).contains(&splits) && chunk <= 128, "{vis}: {splits} × {chunk}");
+            assert!(splits * chunk >= vis && (splits - 1) * chunk < vis, "{vis}: {splits} × {chunk}");
+            if vis <= 512 {
+                assert!(chunk <= 64, "{vis}: one round a block");
+            }
+        }
+        assert_eq!(cluster_splits(281), Some((5, 57)));
+        assert_eq!(cluster_splits(0), None);
+        assert_eq!(cluster_splits(1025), None);
+    }
 
     /// The TMA GEMV's shared memory (the ring and x at the widest K) leaves room for two blocks a
     /// Hopper multiprocessor (228 KB, 1 KB of it reserved per block), and its kernels are in the
