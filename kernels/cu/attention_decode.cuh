@@ -231,17 +231,14 @@ VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s, float* 
         merge_parts<NW>(pm, pl, po, M, den, num);
         if (p.splits == 1) {
             p.O[h * HD + tid] = num / den;
-        } else if (CL) {
-            cl[tid] = num;
-            if (tid == 0) {
-                cl[HD] = den > 0.0f ? M : -VLA_INF;
-                cl[HD + 1] = den;
-            }
         } else {
-            p.part_o[((size_t)h * p.splits + s) * HD + tid] = num;
+            // The split's partial: the sums, then (max, denominator).
+            float* po = CL ? cl : p.part_o + ((size_t)h * p.splits + s) * HD;
+            float* pml = CL ? cl + HD : p.part_ml + ((size_t)h * p.splits + s) * 2;
+            po[tid] = num;
             if (tid == 0) {
-                p.part_ml[((size_t)h * p.splits + s) * 2] = den > 0.0f ? M : -VLA_INF;
-                p.part_ml[((size_t)h * p.splits + s) * 2 + 1] = den;
+                pml[0] = den > 0.0f ? M : -VLA_INF;
+                pml[1] = den;
             }
         }
     }

@@ -2880,13 +2880,9 @@ impl Backend for Cuda {
             if let Some(k) = self.decode_cluster(&mut p, s, [ql, kl, vl]) {
                 let mut cluster = CUlaunchAttributeValue { pad: [0; 64] };
                 (cluster.clusterDim.x, cluster.clusterDim.y, cluster.clusterDim.z) = (p.splits as u32, 1, 1);
-                let cluster = (CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION, cluster);
-                let grid = (p.splits as u32, s.num_heads as u32, 1);
-                if self.switch(Switch::Pdl) {
-                    self.launch_with(k, grid, 256, 0, p, &[cluster, pdl_attribute()])?;
-                } else {
-                    self.launch_with(k, grid, 256, 0, p, &[cluster])?;
-                }
+                let attrs = [(CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION, cluster), pdl_attribute()];
+                let n = if self.switch(Switch::Pdl) { 2 } else { 1 };
+                self.launch_with(k, (p.splits as u32, s.num_heads as u32, 1), 256, 0, p, &attrs[..n])?;
                 self.attn_cluster_launches.fetch_add(1, Ordering::Relaxed);
                 return Ok(());
             }
