@@ -1865,6 +1865,8 @@ fn grouped_qkv_gemm_matches_cpu() {
 fn attention_split_matches_cpu() {
     gpu();
     let g = &Cuda::new(0).unwrap();
+    // The cluster split would take these shapes first.
+    g.set_switch(Switch::AttnPrefillCluster, false);
     g.set_switch(Switch::AttnSplit, true);
     let mut rng = Rng::new(62);
     for &(q_rows, kv_rows, heads, kvh, hd, causal, fused) in &[
@@ -1927,6 +1929,55 @@ fn attention_cluster_and_ticket_match_cpu() {
     assert_eq!(g.attn_cluster_launches(), before, "1025 keys: the ticket kernels");
 }
 
+/// The prefill and tower attention as a cluster of key splits per (head, query tile) on Hopper
+/// (`Switch::AttnPrefillCluster`), each against the CPU: the causal prefill
+/// (the early query tiles' later splits with no key), the towers' head dims 64 and 72 on fused qkv
+/// rows, GQA, a cached prefix, ragged key counts, every head dim, few heads (as many splits as key
+/// tiles) and many keys (8 splits of two key tiles and more); a counter shows the cluster path
+/// ran, and a single key tile takes the plain kernel. Then cluster and plain on the same inputs.
+/// Its own backend.
+#[test]
+fn attention_prefill_cluster_matches_cpu() {
+    gpu();
+    let g = &Cuda::new(0).unwrap();
+    if !g.info().sm90a {
+        eprintln!("attention_prefill_cluster_matches_cpu: no clusters before Hopper");
+        return;
+    }
+    g.set_switch(Switch::AttnPrefillCluster, true);
+    let mut rng = Rng::new(64);
+    let cases = [
+        // (q rows, kv rows, heads, kv heads, head dim, causal offset, fused qkv rows)
+        (280usize, 280usize, 32usize, 32usize, 128usize, Some(0usize), false),
+        (280, 280, 10, 10, 128, Some(0), false),
+        (280, 280, 2, 2, 128, Some(0), false),
+        (261, 261, 16, 16, 64, None, true),
+        (256, 256, 16, 16, 72, None, true),
+        (278, 278, 8, 2, 64, Some(0), false),
+        (17, 300, 4, 4, 32, Some(283), false),
+        (65, 65, 3, 3, 96, None, false),
+        (70, 70, 2, 2, 80, Some(0), false),
+        (600, 600, 1, 1, 128, Some(0), false),
+        (130, 1100, 2, 1, 64, Some(970), false),
+    ];
+    for &(q_rows, kv_rows, heads, kvh, hd, causal, fused) in &cases {
+        let before = g.attn_prefill_cluster_launches();
+        check_attention(g, &mut rng, q_rows, kv_rows, heads, kvh, hd, causal, fused);
+        assert_eq!(
+            g.attn_prefill_cluster_launches() - before,
+            1,
+            "cluster launch at {q_rows} × {kv_rows}, {heads} heads"
+        );
+    }
+    let before = g.attn_prefill_cluster_launches();
+    check_attention(g, &mut rng, 40, 40, 4, 4, 64, Some(0), false);
+    assert_eq!(g.attn_prefill_cluster_launches(), before, "one key tile: the plain kernel");
+    // Cluster and plain on the same inputs: equal up to the probabilities' bf16 rounding, which
+    // each split does against its own running maximum.
+    let [cluster, plain] = prefill_attention_two_ways(g, &mut rng, &|on| g.set_switch(Switch::AttnPrefillCluster, on));
+    assert_close(&cluster, &plain, 4e-3, "attention cluster split vs one block per query tile");
+}
+
 /// The tensor-core attention with one key group per block (`Switch::AttnTwoGroups` off; the default
 /// two groups are what `attention_matches_cpu` runs) and the two against each other: the causal
 /// prefill (the last query tile's keys split between the groups, the early tiles' second group
@@ -1937,6 +1988,7 @@ fn attention_cluster_and_ticket_match_cpu() {
 fn attention_groups_match_cpu() {
     gpu();
     let g = &Cuda::new(0).unwrap();
+    g.set_switch(Switch::AttnPrefillCluster, false);
     let mut rng = Rng::new(63);
     let cases = [
         (280usize, 280usize, 32usize, 32usize, 128usize, Some(0usize), false),
@@ -3189,81 +3241,72 @@ mod timing {
             line(format!("  GEMV rows sweep, K = {k_} (% of copy): {}", cells.join("; ")));
         }
 
-        // Attention: prefill (causal, 32 × 128) and the DINOv2 tower (16 × 64, fused qkv rows).
-        let qkv = upload(g, &rng.vec(261 * 3 * 1024, 1.0));
+        // Attention: prefill (causal; the 7B's 32 heads of 128, width 50 %'s 16 and width 70 %'s
+        // 10) and the towers (DINOv2 16 × 64, SigLIP 16 × 72, fused qkv rows).
+        let qkv = upload(g, &rng.vec(261 * 3 * 1152, 1.0));
         let mut ob = g.alloc(t * d).unwrap();
-        // Unsplit and split over the keys (`VLA_ATTN_SPLIT`), with two key groups per block and
-        // with one (`VLA_ATTN_GROUPS`), whatever the environment chose.
-        let split_default = std::env::var("VLA_ATTN_SPLIT").is_ok_and(|v| v == "1");
-        let groups_default = std::env::var("VLA_ATTN_GROUPS").map(|v| v != "1").unwrap_or(true);
-        for (split, two) in [(false, true), (false, false), (true, true)] {
+        // The cluster of key splits (`VLA_ATTN_PREFILL_CLUSTER`, Hopper), one block per query
+        // tile with two key groups and with one (`VLA_ATTN_GROUPS`), and the key split merged by
+        // a second launch (`VLA_ATTN_SPLIT`); then the switches as they were.
+        let before = [Switch::AttnPrefillCluster, Switch::AttnSplit, Switch::AttnTwoGroups].map(|s| g.switch(s));
+        for (how, cluster, split, two) in [
+            ("cluster of key splits", true, false, true),
+            ("one block per query tile", false, false, true),
+            ("one block per query tile, one key group", false, false, false),
+            ("split over the keys", false, true, true),
+        ] {
+            if cluster && !g.info().sm90a {
+                continue;
+            }
+            g.set_switch(Switch::AttnPrefillCluster, cluster);
             g.set_switch(Switch::AttnSplit, split);
             g.set_switch(Switch::AttnTwoGroups, two);
-            let how = match (split, two) {
-                (false, true) => "one block per query tile",
-                (false, false) => "one block per query tile, one key group",
-                _ => "split over the keys",
-            };
-            let tpa = time_ms(g, 3, 20, &mut |j| {
-                let l = &layers[j % nl];
-                let shape = AttentionShape {
-                    q_rows: t,
-                    kv_rows: t,
-                    num_heads: heads,
-                    num_kv_heads: heads,
-                    head_dim: hd,
-                    causal_offset: Some(0),
-                    scale: 0.088,
-                    kv_ready: 0,
-                };
-                g.attention(
-                    &q,
-                    Layout::rows(d, 0),
-                    &l.kc,
-                    Layout::rows(d, 0),
-                    &l.vc,
-                    Layout::rows(d, 0),
-                    shape,
-                    &mut ob,
-                )
-                .unwrap()
-            });
-            line(format!(
-                "  attention prefill T={t} 32×128 causal, {how}: {:.1} µs ({:.1} TFLOP/s)",
-                tpa * 1e3,
-                2.0 * 2.0 * (heads * hd) as f64 * (t * (t + 1) / 2) as f64 / tpa / 1e9
-            ));
-            let tta = time_ms(g, 3, 20, &mut |_| {
-                let shape = AttentionShape {
-                    q_rows: 261,
-                    kv_rows: 261,
-                    num_heads: 16,
-                    num_kv_heads: 16,
-                    head_dim: 64,
-                    causal_offset: None,
-                    scale: 0.125,
-                    kv_ready: 0,
-                };
-                g.attention(
-                    &qkv,
-                    Layout::cols(0, 3072),
-                    &qkv,
-                    Layout::cols(1024, 3072),
-                    &qkv,
-                    Layout::cols(2048, 3072),
-                    shape,
-                    &mut ob,
-                )
-                .unwrap()
-            });
-            line(format!(
-                "  attention DINOv2 261 16×64, {how}: {:.1} µs ({:.1} TFLOP/s)",
-                tta * 1e3,
-                4.0 * 1024.0 * 261.0 * 261.0 / tta / 1e9
-            ));
+            let mut cells = Vec::new();
+            for nh in [heads, 16, 10] {
+                let tpa = time_ms(g, 3, 20, &mut |j| {
+                    let l = &layers[j % nl];
+                    let shape = AttentionShape {
+                        q_rows: t,
+                        kv_rows: t,
+                        num_heads: nh,
+                        num_kv_heads: nh,
+                        head_dim: hd,
+                        causal_offset: Some(0),
+                        scale: 0.088,
+                        kv_ready: 0,
+                    };
+                    let rows = Layout::rows(d, 0);
+                    g.attention(&q, rows, &l.kc, rows, &l.vc, rows, shape, &mut ob).unwrap()
+                });
+                let flops = 2.0 * 2.0 * (nh * hd) as f64 * (t * (t + 1) / 2) as f64;
+                cells.push(format!("{nh} heads {:.1} µs ({:.1} TFLOP/s)", tpa * 1e3, flops / tpa / 1e9));
+            }
+            line(format!("  attention prefill T={t} ×128 causal, {how}: {}", cells.join("; ")));
+            let mut cells = Vec::new();
+            for (tower, rows, thd) in [("DINOv2", 261usize, 64usize), ("SigLIP", 256, 72)] {
+                let w = 16 * thd;
+                let tta = time_ms(g, 3, 20, &mut |_| {
+                    let shape = AttentionShape {
+                        q_rows: rows,
+                        kv_rows: rows,
+                        num_heads: 16,
+                        num_kv_heads: 16,
+                        head_dim: thd,
+                        causal_offset: None,
+                        scale: 1.0 / (thd as f32).sqrt(),
+                        kv_ready: 0,
+                    };
+                    let (ql, kl, vl) = (Layout::cols(0, 3 * w), Layout::cols(w, 3 * w), Layout::cols(2 * w, 3 * w));
+                    g.attention(&qkv, ql, &qkv, kl, &qkv, vl, shape, &mut ob).unwrap()
+                });
+                let flops = 4.0 * w as f64 * (rows * rows) as f64;
+                cells.push(format!("{tower} {rows} 16×{thd} {:.1} µs ({:.1} TFLOP/s)", tta * 1e3, flops / tta / 1e9));
+            }
+            line(format!("  attention towers, {how}: {}", cells.join("; ")));
         }
-        g.set_switch(Switch::AttnSplit, split_default);
-        g.set_switch(Switch::AttnTwoGroups, groups_default);
+        for (s, on) in [Switch::AttnPrefillCluster, Switch::AttnSplit, Switch::AttnTwoGroups].into_iter().zip(before) {
+            g.set_switch(s, on);
+        }
         // `VLA_TIMING_DECODE_ONLY=1`: stop here (the launch-variant runs of device-session.sh).
         if std::env::var("VLA_TIMING_DECODE_ONLY").is_ok_and(|v| v == "1") {
             return;

@@ -30,7 +30,7 @@ for e in ${TIMINGS:-old new old}; do
   [ $(left) -lt 30 ] && { echo "timing $e skipped (left $(left))" >> $S; continue; }
   env $(knobs_of $e) VLA_TIMING_DECODE_ONLY=1 timeout 60 $(bin_of $e)/cuda_backend --ignored --nocapture openvla7b > $OUT/tm-$n.log 2>&1
   echo "== timing $e rc $? (left $(left))" >> $S
-  grep -E "decode step \(CUDA graph replay\):|graph .* µs/layer|layer parts" $OUT/tm-$n.log | cut -c1-400 >> $S
+  grep -E "decode step \(CUDA graph replay\):|graph .* µs/layer|layer parts|attention prefill|attention towers" $OUT/tm-$n.log | cut -c1-400 >> $S
 done
 for e in ${POLICIES:-new}; do
   [ $(left) -lt 60 ] && { echo "policies $e skipped" >> $S; continue; }
