@@ -27,9 +27,9 @@ use crate::backend::Backend;
 use crate::error::Result;
 
 /// A `rows × cols` bf16 matrix, uniform in `[-scale, scale)`, generated on the device. Rows are
-/// padded to a multiple of 8 elements with zeros, as [`Cuda::matrix_from_bf16`] pads them.
+/// padded with zeros to [`super::bf16_row_stride`], as [`Cuda::matrix_from_bf16`] pads them.
 pub fn random_matrix_any(g: &Cuda, rows: usize, cols: usize, seed: u64, scale: f32) -> Result<CudaMat> {
-    let ld = cols.div_ceil(8).max(1) * 8;
+    let ld = super::bf16_row_stride(cols);
     if ld == cols {
         return g.random_matrix(rows, cols, seed, scale);
     }

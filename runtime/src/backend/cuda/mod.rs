@@ -30,7 +30,7 @@ use cudarc::driver::{
     PushKernelArg,
 };
 use half::bf16;
-use tracing::debug;
+use tracing::{debug, warn};
 
 /// The cudarc this backend is built on (benchmarks and tests use its events, graphs and cuBLAS).
 pub use cudarc;
@@ -481,9 +481,28 @@ fn check_gate_up(x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &C
     check(out.len, rows * f, &format!("{what} output"))
 }
 
-/// Row stride of the tensor cores' bf16 activation operand for K columns (16-byte rows).
+/// Row stride of the tensor cores' bf16 activation operand for K columns: [`bf16_row_stride`].
 fn a16_stride(k: usize) -> usize {
-    k.div_ceil(8).max(1) * 8
+    bf16_row_stride(k)
+}
+
+/// Row stride (elements) of every bf16 matrix and activation operand of `cols` columns: `cols`
+/// rounded up to `VLA_ROW_ALIGN` elements (a multiple of 8 up to 256; default 8, 16-byte rows,
+/// what the copy engine needs). The columns past `cols` hold zeros where a kernel may read them
+/// (up to the next multiple of 8). A pruned width such as 3302 leaves 8-aligned rows off the
+/// 128-byte lines the tensor-map boxes and the L2 work in; 64 puts every row on them.
+pub(crate) fn bf16_row_stride(cols: usize) -> usize {
+    static ALIGN: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let align = *ALIGN.get_or_init(|| {
+        let a = env_usize("VLA_ROW_ALIGN", 8);
+        if a.is_multiple_of(8) && (8..=256).contains(&a) {
+            a
+        } else {
+            warn!(value = a, "VLA_ROW_ALIGN must be a multiple of 8 from 8 to 256: using 8");
+            8
+        }
+    });
+    cols.div_ceil(align).max(1) * align
 }
 
 /// The GEMV's 16-byte input loads need 4-float alignment of every input row.
@@ -674,7 +693,7 @@ impl Cuda {
     /// A bf16 matrix from raw bf16 bits (`rows × cols`, dense).
     pub fn matrix_from_bf16(&self, data: &[u16], rows: usize, cols: usize) -> Result<CudaMat> {
         check(data.len(), rows * cols, "matrix")?;
-        let ld = cols.div_ceil(8).max(1) * 8;
+        let ld = bf16_row_stride(cols);
         self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
         let dev = if ld == cols && rows > 0 {
             self.stream.clone_htod(&data[..rows * cols])
