@@ -1865,8 +1865,6 @@ fn grouped_qkv_gemm_matches_cpu() {
 fn attention_split_matches_cpu() {
     gpu();
     let g = &Cuda::new(0).unwrap();
-    // The cluster split would take these shapes first.
-    g.set_switch(Switch::AttnPrefillCluster, false);
     g.set_switch(Switch::AttnSplit, true);
     let mut rng = Rng::new(62);
     for &(q_rows, kv_rows, heads, kvh, hd, causal, fused) in &[
@@ -1929,55 +1927,6 @@ fn attention_cluster_and_ticket_match_cpu() {
     assert_eq!(g.attn_cluster_launches(), before, "1025 keys: the ticket kernels");
 }
 
-/// The prefill and tower attention as a cluster of key splits per (head, query tile) on Hopper
-/// (`Switch::AttnPrefillCluster`), each against the CPU: the causal prefill
-/// (the early query tiles' later splits with no key), the towers' head dims 64 and 72 on fused qkv
-/// rows, GQA, a cached prefix, ragged key counts, every head dim, few heads (as many splits as key
-/// tiles) and many keys (8 splits of two key tiles and more); a counter shows the cluster path
-/// ran, and a single key tile takes the plain kernel. Then cluster and plain on the same inputs.
-/// Its own backend.
-#[test]
-fn attention_prefill_cluster_matches_cpu() {
-    gpu();
-    let g = &Cuda::new(0).unwrap();
-    if !g.info().sm90a {
-        eprintln!("attention_prefill_cluster_matches_cpu: no clusters before Hopper");
-        return;
-    }
-    g.set_switch(Switch::AttnPrefillCluster, true);
-    let mut rng = Rng::new(64);
-    let cases = [
-        // (q rows, kv rows, heads, kv heads, head dim, causal offset, fused qkv rows)
-        (280usize, 280usize, 32usize, 32usize, 128usize, Some(0usize), false),
-        (280, 280, 10, 10, 128, Some(0), false),
-        (280, 280, 2, 2, 128, Some(0), false),
-        (261, 261, 16, 16, 64, None, true),
-        (256, 256, 16, 16, 72, None, true),
-        (278, 278, 8, 2, 64, Some(0), false),
-        (17, 300, 4, 4, 32, Some(283), false),
-        (65, 65, 3, 3, 96, None, false),
-        (70, 70, 2, 2, 80, Some(0), false),
-        (600, 600, 1, 1, 128, Some(0), false),
-        (130, 1100, 2, 1, 64, Some(970), false),
-    ];
-    for &(q_rows, kv_rows, heads, kvh, hd, causal, fused) in &cases {
-        let before = g.attn_prefill_cluster_launches();
-        check_attention(g, &mut rng, q_rows, kv_rows, heads, kvh, hd, causal, fused);
-        assert_eq!(
-            g.attn_prefill_cluster_launches() - before,
-            1,
-            "cluster launch at {q_rows} × {kv_rows}, {heads} heads"
-        );
-    }
-    let before = g.attn_prefill_cluster_launches();
-    check_attention(g, &mut rng, 40, 40, 4, 4, 64, Some(0), false);
-    assert_eq!(g.attn_prefill_cluster_launches(), before, "one key tile: the plain kernel");
-    // Cluster and plain on the same inputs: equal up to the probabilities' bf16 rounding, which
-    // each split does against its own running maximum.
-    let [cluster, plain] = prefill_attention_two_ways(g, &mut rng, &|on| g.set_switch(Switch::AttnPrefillCluster, on));
-    assert_close(&cluster, &plain, 4e-3, "attention cluster split vs one block per query tile");
-}
-
 /// The tensor-core attention with one key group per block (`Switch::AttnTwoGroups` off; the default
 /// two groups are what `attention_matches_cpu` runs) and the two against each other: the causal
 /// prefill (the last query tile's keys split between the groups, the early tiles' second group
@@ -1988,7 +1937,6 @@ fn attention_prefill_cluster_matches_cpu() {
 fn attention_groups_match_cpu() {
     gpu();
     let g = &Cuda::new(0).unwrap();
-    g.set_switch(Switch::AttnPrefillCluster, false);
     let mut rng = Rng::new(63);
     let cases = [
         (280usize, 280usize, 32usize, 32usize, 128usize, Some(0usize), false),
@@ -3245,20 +3193,14 @@ mod timing {
         // 10) and the towers (DINOv2 16 × 64, SigLIP 16 × 72, fused qkv rows).
         let qkv = upload(g, &rng.vec(261 * 3 * 1152, 1.0));
         let mut ob = g.alloc(t * d).unwrap();
-        // The cluster of key splits (`VLA_ATTN_PREFILL_CLUSTER`, Hopper), one block per query
-        // tile with two key groups and with one (`VLA_ATTN_GROUPS`), and the key split merged by
-        // a second launch (`VLA_ATTN_SPLIT`); then the switches as they were.
-        let before = [Switch::AttnPrefillCluster, Switch::AttnSplit, Switch::AttnTwoGroups].map(|s| g.switch(s));
-        for (how, cluster, split, two) in [
-            ("cluster of key splits", true, false, true),
-            ("one block per query tile", false, false, true),
-            ("one block per query tile, one key group", false, false, false),
-            ("split over the keys", false, true, true),
+        // One block per query tile with two key groups and with one (`VLA_ATTN_GROUPS`), and the
+        // key split merged by a second launch (`VLA_ATTN_SPLIT`); then the switches as they were.
+        let before = [Switch::AttnSplit, Switch::AttnTwoGroups].map(|s| g.switch(s));
+        for (how, split, two) in [
+            ("one block per query tile", false, true),
+            ("one block per query tile, one key group", false, false),
+            ("split over the keys", true, true),
         ] {
-            if cluster && !g.info().sm90a {
-                continue;
-            }
-            g.set_switch(Switch::AttnPrefillCluster, cluster);
             g.set_switch(Switch::AttnSplit, split);
             g.set_switch(Switch::AttnTwoGroups, two);
             let mut cells = Vec::new();
@@ -3304,7 +3246,7 @@ mod timing {
             }
             line(format!("  attention towers, {how}: {}", cells.join("; ")));
         }
-        for (s, on) in [Switch::AttnPrefillCluster, Switch::AttnSplit, Switch::AttnTwoGroups].into_iter().zip(before) {
+        for (s, on) in [Switch::AttnSplit, Switch::AttnTwoGroups].into_iter().zip(before) {
             g.set_switch(s, on);
         }
         // `VLA_TIMING_DECODE_ONLY=1`: stop here (the launch-variant runs of device-session.sh).

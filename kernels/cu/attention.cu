@@ -233,86 +233,16 @@ VLA_DEVICE void kv_store_bf16(bf16_t* kd, bf16_t* vd, const KvRegs<DP>& t, int g
 
 VLA_DEVICE bool aligned16(const float* p, int ld) { return (((unsigned long long)p | ((unsigned long long)ld * 4)) & 15) == 0; }
 
-// The cluster split's end (attn_tc_body with CL): this block's unnormalized rows o (a warp's 16
-// rows, fragment layout) and their (max in base 2, sum) into its shared memory, which the last K and
-// V tiles held; after a cluster barrier, rows c, c + S, ... of the query tile merged from the S
-// splits' partials in split order, a warp a row and 4 columns a lane; a second barrier keeps every
-// block's partial until all are merged.
-template <int DP>
-VLA_DEVICE void attn_tc_cluster_merge(const AttnParams& p, bf16_t* sm, const float (&o)[DP / 8][4], const float (&mrow)[2],
-                                      const float (&lrow)[2], int i0, int h) {
-#if __CUDA_ARCH__ >= 900
-    constexpr int BQ = 64, PS = DP + 4, NT = DP / 8, MAXS = 8;
-    static_assert(BQ * PS * 4 + BQ * 8 <= 2 * 64 * (DP + 8) * 2, "the partial fits the K and V tiles");
-    float* part = reinterpret_cast<float*>(sm);  // [BQ][PS]
-    float* ml = part + BQ * PS;                  // [BQ][2]
-    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, g = lane >> 2, t = lane & 3;
-    __syncthreads();  // every warp is done with the last K and V tiles
-#pragma unroll
-    for (int hh = 0; hh < 2; ++hh) {
-        const int r = warp * 16 + g + 8 * hh;
-#pragma unroll
-        for (int n = 0; n < NT; ++n)
-            *reinterpret_cast<float2*>(part + r * PS + n * 8 + 2 * t) = make_float2(o[n][2 * hh], o[n][2 * hh + 1]);
-        if (t == 0) {
-            ml[2 * r] = mrow[hh];
-            ml[2 * r + 1] = lrow[hh];
-        }
-    }
-    cluster_sync();
-    const int S = (int)gridDim.z, c = (int)cluster_rank(), hd = p.hd, col = lane * 4;
-    const int valid = min(BQ, p.q_rows - i0);
-    for (int r = c + warp * S; r < valid; r += 4 * S) {
-        float m[MAXS], M = -VLA_INF;
-#pragma unroll
-        for (int s = 0; s < MAXS; ++s) {
-            m[s] = s < S ? ld_cluster_f32(ml + 2 * r, s) : -VLA_INF;
-            M = fmaxf(M, m[s]);
-        }
-        float den = 0.0f, num[4] = {0.0f, 0.0f, 0.0f, 0.0f};
-#pragma unroll
-        for (int s = 0; s < MAXS; ++s) {
-            if (m[s] == -VLA_INF) continue;  // a split that saw no key of this row (or none at all)
-            const float w = exp2f(m[s] - M);
-            den += w * ld_cluster_f32(ml + 2 * r + 1, s);
-            if (col < hd) {
-                const float4 x = ld_cluster_f32x4(part + r * PS + col, s);
-                num[0] += w * x.x;
-                num[1] += w * x.y;
-                num[2] += w * x.z;
-                num[3] += w * x.w;
-            }
-        }
-        const float inv = den > 0.0f ? 1.0f / den : 0.0f;
-        float* orow = p.O + (size_t)(i0 + r) * p.ldo + h * hd;
-#pragma unroll
-        for (int e = 0; e < 4; ++e)
-            if (col + e < hd) orow[col + e] = num[e] * inv;
-    }
-    cluster_sync();
-#else
-    __trap();  // no clusters before sm_90: the host launches the CL kernels only on Hopper
-#endif
-}
-
 // G key groups of 4 warps (G = 2: 256 threads): every group owns the same 64 query rows and takes
 // every G-th key tile into its own K and V buffers, synchronizing on its own named barrier, and the
 // groups' online softmaxes are merged at the end. A block walks its keys one tile after another, so
 // the last causal query tile (or any tower tile) waited for 5 tiles in a row; two groups halve that
 // chain and each hides the other's loads.
-//
-// CL (Hopper, one group): the block is one of a cluster of gridDim.z splits of its query tile's
-// visible key tiles (whole tiles, as evenly as they go; a split past them has no key). Each split
-// leaves its unnormalized rows and their (max, sum) in its own shared memory; after a cluster
-// barrier every block merges every gridDim.z-th row of the tile from all of them through
-// distributed shared memory and writes O. No partials in global memory and no second launch,
-// which made the key split of `p.chunk` (attn_tc_merge) slower than the unsplit kernel.
-template <int DP, int G, bool CL = false>
+template <int DP, int G>
 VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     constexpr int BQ = 64, BKV = 64, SS = DP + 8;  // SS*2 bytes is an odd multiple of 16: conflict-free ldmatrix
     constexpr int KT = DP / 16, NT = DP / 8, ST = BKV / 8, TILES = 2 * BKV * SS;
     static_assert(G == 1 || G == 2, "one or two key groups");
-    static_assert(!CL || G == 1, "a cluster split is one key group");
     const int grp = G > 1 ? threadIdx.x >> 7 : 0, gt = threadIdx.x & 127;
     bf16_t* Ks = sm + grp * TILES;  // [BKV][SS]; group 0's holds the Q tile before the loop
     bf16_t* Vs = Ks + BKV * SS;     // [BKV][SS]
@@ -335,38 +265,24 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     const bool vk = (hd & 3) == 0 && aligned16(kb, p.ldk);
     const bool vv = (hd & 3) == 0 && aligned16(vb, p.ldv);
 
-    const int last = min(i0 + BQ, p.q_rows) - 1;
-    int kv_lo, kv_end;
-    if constexpr (CL) {
-        // The tile's visible keys in gridDim.z splits of whole key tiles.
-        const int vis_end = p.causal ? min(p.kv_rows, p.causal_off + last + 1) : p.kv_rows;
-        const int per = ((vis_end + BKV - 1) / BKV + (int)gridDim.z - 1) / (int)gridDim.z * BKV;
-        kv_lo = blockIdx.z * per;
-        kv_end = min(vis_end, kv_lo + per);
-    } else {
-        // Key splits (blockIdx.z, `chunk` keys each, a multiple of BKV): this block's keys only;
-        // its unnormalized rows and their (max, sum) go to the partials, which attn_tc_merge
-        // combines.
-        kv_lo = p.splits > 1 ? blockIdx.z * p.chunk : 0;
-        const int kv_hi = p.splits > 1 ? min(p.kv_rows, kv_lo + p.chunk) : p.kv_rows;
-        kv_end = p.causal ? min(kv_hi, p.causal_off + last + 1) : kv_hi;
-    }
-
+    tile_to_bf16<DP, 128 * G>(sm, qb, p.ldq, i0, min(BQ, p.q_rows - i0), hd, vq);
+    __syncthreads();
     u32 qf[KT][4];
-    // A cluster split with no key skips its Q tile (block-uniform).
-    if (!CL || kv_lo < kv_end) {
-        tile_to_bf16<DP, 128 * G>(sm, qb, p.ldq, i0, min(BQ, p.q_rows - i0), hd, vq);
-        __syncthreads();
 #pragma unroll
-        for (int kk = 0; kk < KT; ++kk)
-            ldmatrix_x4(qf[kk][0], qf[kk][1], qf[kk][2], qf[kk][3], sm + (warp * 16 + (lane & 15)) * SS + kk * 16 + (lane >> 4) * 8);
-        if constexpr (G > 1) __syncthreads();  // group 0 overwrites the Q tile with its first keys
-    }
+    for (int kk = 0; kk < KT; ++kk)
+        ldmatrix_x4(qf[kk][0], qf[kk][1], qf[kk][2], qf[kk][3], sm + (warp * 16 + (lane & 15)) * SS + kk * 16 + (lane >> 4) * 8);
+    if constexpr (G > 1) __syncthreads();  // group 0 overwrites the Q tile with its first keys
 
     float o[NT][4];
 #pragma unroll
     for (int n = 0; n < NT; ++n) o[n][0] = o[n][1] = o[n][2] = o[n][3] = 0.0f;
     float mrow[2] = {-VLA_INF, -VLA_INF}, lrow[2] = {0.0f, 0.0f};
+    const int last = min(i0 + BQ, p.q_rows) - 1;
+    // Key splits (blockIdx.z, `chunk` keys each, a multiple of BKV): this block's keys only; its
+    // unnormalized rows and their (max, sum) go to the partials, which attn_tc_merge combines.
+    const int kv_lo = p.splits > 1 ? blockIdx.z * p.chunk : 0;
+    const int kv_hi = p.splits > 1 ? min(p.kv_rows, kv_lo + p.chunk) : p.kv_rows;
+    const int kv_end = p.causal ? min(kv_hi, p.causal_off + last + 1) : kv_hi;
     const int r0 = i0 + warp * 16 + g;
     // Keys j < vis[r] are visible to this thread's rows r0 and r0 + 8.
     const int vis0 = p.causal ? min(kv_end, p.causal_off + r0 + 1) : kv_end;
@@ -505,10 +421,6 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
         lrow[r] = l;
         inv[r] = p.splits > 1 ? 1.0f : l > 0.0f ? 1.0f / l : 0.0f;
     }
-    if constexpr (CL) {
-        attn_tc_cluster_merge<DP>(p, sm, o, mrow, lrow, i0, h);
-        return;
-    }
 #pragma unroll
     for (int hh = 0; hh < 2; ++hh) {
         const int i = r0 + 8 * hh;
@@ -573,18 +485,6 @@ VLA_ATTN_TC(attn_tc2_d64, 64, 2)
 VLA_ATTN_TC(attn_tc2_d80, 80, 2)
 VLA_ATTN_TC(attn_tc2_d96, 96, 2)
 VLA_ATTN_TC(attn_tc2_d128, 128, 2)
-
-#define VLA_ATTN_TCC(name, DP)                                                   \
-    extern "C" __global__ void __launch_bounds__(128) name(AttnParams p) {       \
-        extern __shared__ __align__(16) bf16_t sm_tc[];                          \
-        attn_tc_body<DP, 1, true>(p, sm_tc);                                     \
-    }
-
-VLA_ATTN_TCC(attn_tcc_d32, 32)
-VLA_ATTN_TCC(attn_tcc_d64, 64)
-VLA_ATTN_TCC(attn_tcc_d80, 80)
-VLA_ATTN_TCC(attn_tcc_d96, 96)
-VLA_ATTN_TCC(attn_tcc_d128, 128)
 
 // One query row (decode). Grid (heads, splits), 128 threads; dynamic smem: hd + chunk floats.
 extern "C" __global__ void __launch_bounds__(128) attn_decode(AttnParams p) {

@@ -180,14 +180,4 @@ VLA_DEVICE float ld_cluster_f32(const float* p, u32 cta) {
         : "memory");
     return v;
 }
-// Four floats at `p` (16-byte aligned) in the shared memory of the cluster's block `cta`.
-VLA_DEVICE float4 ld_cluster_f32x4(const float* p, u32 cta) {
-    float4 v;
-    asm volatile(
-        "{\n.reg .b32 ra;\nmapa.shared::cluster.u32 ra, %4, %5;\nld.shared::cluster.v4.f32 {%0, %1, %2, %3}, [ra];\n}\n"
-        : "=f"(v.x), "=f"(v.y), "=f"(v.z), "=f"(v.w)
-        : "r"(smem_u32(p)), "r"(cta)
-        : "memory");
-    return v;
-}
 #endif

@@ -92,8 +92,6 @@ cp $W/timing-$first.md $OUT/timing.md 2>/dev/null
 # (The 7B's 32 heads: each line's first cell.)
 us() { grep -oE "attention prefill .*, $1: [0-9]+ heads [0-9.]+" $W/timing$first.log | grep -oE "[0-9.]+$"; }
 a=$(us "one block per query tile"); b=$(us "split over the keys")
-cl=$(us "cluster of key splits")
-echo "attention prefill µs: cluster of key splits ${cl:-?} (first on Hopper with VLA_ATTN_PREFILL_CLUSTER=1)" >> $S
 [ "${ATTN_SPLIT_OK:-0}" = 1 ] && [ -n "$a" ] && [ -n "$b" ] && awk "BEGIN{exit !($b < $a)}" && export VLA_ATTN_SPLIT=1
 echo "attention prefill µs: unsplit ${a:-?}, split ${b:-?} -> VLA_ATTN_SPLIT=${VLA_ATTN_SPLIT:-0}" >> $S
 # One key group per block instead of two when the 7B timing found it faster.

@@ -45,9 +45,9 @@ case " $* " in
   *" --ignored "*)
     v="STUB_MS_${VLA_PDL}${VLA_DECODE_CHAIN}"
     echo "7B decode step (CUDA graph replay): ${!v:-9.9} ms = 70.0 % of copy bandwidth; 6 steps 59.40 ms"
-    echo "  attention prefill T=280 32×128 causal, one block per query tile: ${STUB_ATTN_ONE} µs (22.0 TFLOP/s)"
-    echo "  attention prefill T=280 32×128 causal, split over the keys: ${STUB_ATTN_SPLIT} µs (30.0 TFLOP/s)"
-    echo "  attention prefill T=280 32×128 causal, one block per query tile, one key group: ${STUB_ATTN_ONE_GROUP:-} µs (20.0 TFLOP/s)"
+    echo "  attention prefill T=280 ×128 causal, one block per query tile: 32 heads ${STUB_ATTN_ONE} µs (22.0 TFLOP/s); 16 heads 19.0 µs (13.0 TFLOP/s)"
+    echo "  attention prefill T=280 ×128 causal, split over the keys: 32 heads ${STUB_ATTN_SPLIT} µs (30.0 TFLOP/s); 16 heads 18.0 µs (14.0 TFLOP/s)"
+    echo "  attention prefill T=280 ×128 causal, one block per query tile, one key group: 32 heads ${STUB_ATTN_ONE_GROUP:-} µs (20.0 TFLOP/s); 16 heads 20.0 µs (12.0 TFLOP/s)"
     echo "7B decode step (CUDA graph replay) by task order: consecutive (this run's) ${!v:-9.9} ms, balanced ${STUB_BAL_MS:-9.9} ms"
     echo "pruned decode layer, width 70 % (10 heads, MLP 3302, 123.1 MB): graph ${STUB_W70:-61.4} µs/layer = 66.2 % of copy (62.3 µs with the next q|k|v in the chain; ${STUB_W70_BAL:-70.0} µs in the balanced task order; the chain's prefetch per next row 1024 B, else 0 B 62.0 µs); products only (eager) 56.9 µs/layer = 71.5 % of copy"
     [ -n "${VLA_BENCH_OUT:-}" ] && echo "# 7B timing" > "$VLA_BENCH_OUT"

@@ -54,14 +54,13 @@ pub(crate) const fn attn_prefill_smem(hd: usize) -> usize {
 }
 
 /// The tensor-core attention kernels by the (padded) head dim each handles: one key group per
-/// block, two (`attn_tc2_*`: each group its own K and V tiles, twice the shared memory), and one
-/// group as a cluster of key splits (`attn_tcc_*`, Hopper).
-pub(crate) const ATTN_TC: &[(&str, &str, &str, usize)] = &[
-    ("attn_tc_d32", "attn_tc2_d32", "attn_tcc_d32", 32),
-    ("attn_tc_d64", "attn_tc2_d64", "attn_tcc_d64", 64),
-    ("attn_tc_d80", "attn_tc2_d80", "attn_tcc_d80", 80),
-    ("attn_tc_d96", "attn_tc2_d96", "attn_tcc_d96", 96),
-    ("attn_tc_d128", "attn_tc2_d128", "attn_tcc_d128", 128),
+/// block, and two (`attn_tc2_*`: each group its own K and V tiles, twice the shared memory).
+pub(crate) const ATTN_TC: &[(&str, &str, usize)] = &[
+    ("attn_tc_d32", "attn_tc2_d32", 32),
+    ("attn_tc_d64", "attn_tc2_d64", 64),
+    ("attn_tc_d80", "attn_tc2_d80", 80),
+    ("attn_tc_d96", "attn_tc2_d96", 96),
+    ("attn_tc_d128", "attn_tc2_d128", 128),
 ];
 
 /// Dynamic shared memory of the tensor-core attention kernel (per key group): K and V tiles of
@@ -201,8 +200,6 @@ pub struct Cuda {
     layer_in_chain: AtomicUsize,
     /// Decode attentions launched as clusters ([`Cuda::attn_cluster_launches`]).
     attn_cluster_launches: AtomicUsize,
-    /// Prefill and tower attentions launched as clusters ([`Cuda::attn_prefill_cluster_launches`]).
-    attn_prefill_cluster_launches: AtomicUsize,
 }
 
 /// A second stream's backend and the two events that order it against the first stream.
@@ -536,14 +533,6 @@ fn cluster_splits(vis: usize) -> Option<(usize, usize)> {
     Some((vis.div_ceil(chunk), chunk))
 }
 
-/// Key splits a (head, query tile) block of the cluster prefill attention: enough that the grid
-/// holds about two blocks (of 4 warps) a multiprocessor, at least 2, at most one a key tile and 8
-/// (a portable cluster); None for a single key tile.
-fn prefill_cluster_splits(blocks: usize, key_tiles: usize, sms: usize) -> Option<usize> {
-    let most = key_tiles.min(8);
-    (most >= 2).then(|| (2 * sms).div_ceil(blocks.max(1)).clamp(2, most))
-}
-
 fn grid1d(total: usize, block: usize) -> u32 {
     total.div_ceil(block).clamp(1, 1 << 16) as u32
 }
@@ -621,7 +610,6 @@ impl Cuda {
             chain_coop: AtomicUsize::new(0),
             attn_in_chain: AtomicUsize::new(0),
             attn_cluster_launches: AtomicUsize::new(0),
-            attn_prefill_cluster_launches: AtomicUsize::new(0),
             layer_in_chain: AtomicUsize::new(0),
         })
     }
@@ -1048,22 +1036,6 @@ impl Cuda {
     /// eager launches and graph recordings count, replays do not).
     pub fn attn_cluster_launches(&self) -> usize {
         self.attn_cluster_launches.load(Ordering::Relaxed)
-    }
-
-    /// The cluster prefill attention's splits for `blocks` (head, query tile) blocks over
-    /// `key_tiles` 64-key tiles ([`Switch::AttnPrefillCluster`], Hopper): None where it is off or
-    /// there is one key tile.
-    fn prefill_cluster_splits(&self, blocks: usize, key_tiles: usize) -> Option<usize> {
-        if !self.switch(Switch::AttnPrefillCluster) || !self.info.sm90a {
-            return None;
-        }
-        prefill_cluster_splits(blocks, key_tiles, self.info.sms)
-    }
-
-    /// How many prefill or tower attentions have launched as clusters of key splits so far
-    /// ([`Switch::AttnPrefillCluster`]; replays do not count).
-    pub fn attn_prefill_cluster_launches(&self) -> usize {
-        self.attn_prefill_cluster_launches.load(Ordering::Relaxed)
     }
 
     /// Flash-decoding's plan for one query row, into `p`: the splits of the visible keys (so that
@@ -2946,20 +2918,10 @@ impl Backend for Cuda {
         }
         // Tensor cores for head dims up to 128 (every OpenVLA and tiny-model shape): the head dim
         // is padded to the next instantiated width.
-        if let Some(&(one, two, cl, dp)) = ATTN_TC.iter().find(|&&(_, _, _, dp)| hd <= dp) {
+        if let Some(&(one, two, dp)) = ATTN_TC.iter().find(|&&(_, _, dp)| hd <= dp) {
             let q_tiles = s.q_rows.div_ceil(64);
             let blocks = q_tiles * s.num_heads;
             let key_tiles = s.kv_rows.div_ceil(64);
-            if let Some(splits) = self.prefill_cluster_splits(blocks, key_tiles) {
-                p.splits = i32_of(splits, "splits")?;
-                let mut cluster = CUlaunchAttributeValue { pad: [0; 64] };
-                (cluster.clusterDim.x, cluster.clusterDim.y, cluster.clusterDim.z) = (1, 1, splits as u32);
-                let attrs = [(CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION, cluster)];
-                let grid = (s.num_heads as u32, q_tiles as u32, splits as u32);
-                self.launch_with(cl, grid, 128, attn_tc_smem(dp), p, &attrs)?;
-                self.attn_prefill_cluster_launches.fetch_add(1, Ordering::Relaxed);
-                return Ok(());
-            }
             // Too few blocks for the GPU (the prefill: 5 query tiles × 32 heads; DINOv2 5 × 16):
             // each block walks its keys one tile after another, so split them (whole 64-key tiles)
             // until there are about 4 blocks per SM, and merge.
@@ -3177,28 +3139,6 @@ mod tests {
         assert_eq!(cluster_splits(281), Some((5, 57)));
         assert_eq!(cluster_splits(0), None);
         assert_eq!(cluster_splits(1025), None);
-    }
-
-    /// The cluster prefill attention's splits: 2 to 8 and never more than the key tiles, about
-    /// two blocks a multiprocessor where the keys allow, none for one key tile.
-    #[test]
-    fn prefill_cluster_splits_fill_two_blocks_a_multiprocessor() {
-        for blocks in 1..=400 {
-            for key_tiles in 1..=20 {
-                let Some(s) = prefill_cluster_splits(blocks, key_tiles, 132) else {
-                    assert_eq!(key_tiles, 1, "{blocks} blocks, {key_tiles} key tiles");
-                    continue;
-                };
-                assert!((2..=8).contains(&s) && s <= key_tiles, "{blocks} blocks, {key_tiles} tiles: {s}");
-                if s < key_tiles.min(8) && s > 2 {
-                    assert!(blocks * s >= 264 && blocks * (s - 1) < 264, "{blocks} blocks: {s} splits");
-                }
-            }
-        }
-        // The 280-row prefill (5 query and key tiles): the 7B's 32 heads, width 50 %'s 16, 70 %'s
-        // 10; the towers' 16 heads over 5 and 4 tiles.
-        let plan = |heads: usize, tiles: usize| prefill_cluster_splits(heads * tiles, tiles, 132);
-        assert_eq!([plan(32, 5), plan(16, 5), plan(10, 5), plan(16, 4)], [Some(2), Some(4), Some(5), Some(4)]);
     }
 
     /// The TMA GEMV's shared memory (the ring and x at the widest K) leaves room for two blocks a

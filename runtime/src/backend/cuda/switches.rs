@@ -113,16 +113,10 @@ pub enum Switch {
     /// (H100): the attention alone 6.0 against 6.9 µs at width 50 %, 5.1 against 6.8 at 70 %, and
     /// every table3 row 0.1–0.8 % faster.
     AttnCluster,
-    /// The prefill and tower attention on Hopper as a cluster of key splits per (head, query
-    /// tile) (`attn_tcc_*`: one-group blocks of 4 warps, two a multiprocessor; each split's
-    /// partial merged through distributed shared memory): enough splits that the grid holds about
-    /// two blocks a multiprocessor, at most one per visible key tile and 8
-    /// (`VLA_ATTN_PREFILL_CLUSTER=1`; off: one block per query tile, `attn_tc2_*`).
-    AttnPrefillCluster,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 23] = [
+    pub const ALL: [Switch; 22] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -145,7 +139,6 @@ impl Switch {
         Switch::ChainTmaAttn,
         Switch::ChainAttn,
         Switch::AttnCluster,
-        Switch::AttnPrefillCluster,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -175,7 +168,6 @@ impl Switch {
             Switch::ChainTmaAttn => ("VLA_CHAIN_TMA_ATTN", false),
             Switch::ChainAttn => ("VLA_CHAIN_ATTN", false),
             Switch::AttnCluster => ("VLA_ATTN_CLUSTER", true),
-            Switch::AttnPrefillCluster => ("VLA_ATTN_PREFILL_CLUSTER", false),
         }
     }
 
