@@ -484,19 +484,22 @@ fn a16_stride(k: usize) -> usize {
 }
 
 /// Row stride (elements) of every bf16 matrix and activation operand of `cols` columns: `cols`
-/// rounded up to `VLA_ROW_ALIGN` elements (a multiple of 8 up to 256; default 8, 16-byte rows,
-/// what the copy engine needs). The columns past `cols` hold zeros where a kernel may read them
-/// (up to the next multiple of 8). A pruned width such as 3302 leaves 8-aligned rows off the
-/// 128-byte lines the tensor-map boxes and the L2 work in; 64 puts every row on them.
+/// rounded up to `VLA_ROW_ALIGN` elements (a multiple of 8 up to 256; default 64: 128-byte rows;
+/// 8 would give the 16-byte rows the copy engine needs at least). The columns past `cols` hold
+/// zeros where a kernel may read them (up to the next multiple of 8). At a pruned width such as
+/// 3302, 16-byte rows start off the 32-byte sectors: run 22 (H200) timed the prefill's down
+/// product of width 70 % (280 × 4096 × 3302) at 40.7 µs with them and 25.6 µs with 128-byte rows,
+/// and table3's width-70 % row 0.6–0.7 ms faster, the other rows within noise.
 pub(crate) fn bf16_row_stride(cols: usize) -> usize {
+    const DEFAULT: usize = 64;
     static ALIGN: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
     let align = *ALIGN.get_or_init(|| {
-        let a = env_usize("VLA_ROW_ALIGN", 8);
+        let a = env_usize("VLA_ROW_ALIGN", DEFAULT);
         if a.is_multiple_of(8) && (8..=256).contains(&a) {
             a
         } else {
-            warn!(value = a, "VLA_ROW_ALIGN must be a multiple of 8 from 8 to 256: using 8");
-            8
+            warn!(value = a, "VLA_ROW_ALIGN must be a multiple of 8 from 8 to 256: using {DEFAULT}");
+            DEFAULT
         }
     });
     cols.div_ceil(align).max(1) * align
