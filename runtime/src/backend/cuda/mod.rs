@@ -3144,6 +3144,22 @@ mod tests {
         assert_eq!(cluster_splits(1025), None);
     }
 
+    /// The bf16 row stride: every row padded to the same multiple of 8 (64 unless `VLA_ROW_ALIGN`
+    /// says otherwise), by less than one multiple, and at least one element wide.
+    #[test]
+    fn bf16_rows_pad_to_the_row_alignment() {
+        let align = bf16_row_stride(1);
+        assert!(align.is_multiple_of(8) && (8..=256).contains(&align), "{align}");
+        for cols in 1..=5000 {
+            let s = bf16_row_stride(cols);
+            assert!(s >= cols && s.is_multiple_of(align) && s - cols < align, "{cols}: {s}");
+        }
+        assert_eq!(bf16_row_stride(0), align);
+        if std::env::var("VLA_ROW_ALIGN").is_err() {
+            assert_eq!([bf16_row_stride(3302), bf16_row_stride(4096), bf16_row_stride(7705)], [3328, 4096, 7744]);
+        }
+    }
+
     /// The TMA GEMV's shared memory (the ring and x at the widest K) leaves room for two blocks a
     /// Hopper multiprocessor (228 KB, 1 KB of it reserved per block), and its kernels are in the
     /// sm_90a source's list (the backend opens only if every kernel it names is).
