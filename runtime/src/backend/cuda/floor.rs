@@ -27,7 +27,7 @@ use crate::backend::Backend;
 use crate::error::Result;
 
 /// A `rows × cols` bf16 matrix, uniform in `[-scale, scale)`, generated on the device. Rows are
-/// padded with zeros to [`super::bf16_row_stride`], as [`Cuda::matrix_from_bf16`] pads them.
+/// padded with zeros to the backend's bf16 row stride, as [`Cuda::matrix_from_bf16`] pads them.
 pub fn random_matrix_any(g: &Cuda, rows: usize, cols: usize, seed: u64, scale: f32) -> Result<CudaMat> {
     let ld = super::bf16_row_stride(cols);
     if ld == cols {

@@ -1,8 +1,8 @@
 //! The CUDA backend (feature `cuda`): the kernels of `vla-kernels`, compiled with NVRTC for the
 //! GPU's own architecture at construction (CUBINs cached on disk), launched on one stream.
 //!
-//! Storage: weight matrices are bf16 on the device, uploaded once, rows padded to a multiple of 8
-//! elements (zeros) so every weight row is 16-byte aligned; activations, parameter vectors and the KV
+//! Storage: weight matrices are bf16 on the device, uploaded once, rows padded with zeros to
+//! `bf16_row_stride` (128 bytes by default) so every weight row is aligned; activations, parameter vectors and the KV
 //! cache are f32, like the CPU reference, so every elementwise op, norm and softmax matches it to
 //! f32 rounding. Products round their activation operand to bf16 on the tensor-core path (rows > 8,
 //! as the reference's bf16 activations are) and keep it f32 on the GEMV path (decode, rows ≤ 8).
@@ -87,7 +87,7 @@ impl CudaBuf {
     }
 }
 
-/// A weight matrix `[rows, cols]` in bf16, row stride `ld` (a multiple of 8, zero padded).
+/// A weight matrix `[rows, cols]` in bf16, row stride `ld` (`bf16_row_stride`, zero padded).
 pub struct CudaMat {
     pub rows: usize,
     pub cols: usize,
@@ -125,7 +125,7 @@ pub struct Cuda {
     /// Decode attention split partials; grows only for very long contexts, and never while a graph
     /// is being recorded. Replaced buffers are kept alive (recorded graphs may point at them).
     scratch: Mutex<Scratch<f32>>,
-    /// bf16 copy of a GEMM's activation operand (rows × K padded to 8), and split-K partial sums.
+    /// bf16 copy of a GEMM's activation operand (rows × K padded to [`bf16_row_stride`]), and split-K partial sums.
     a16: Mutex<Scratch<u16>>,
     /// An MLP's activations as its second product's bf16 operand ([`Cuda::mlp_rows`],
     /// [`Backend::layer_norm_mlp`]).
@@ -476,11 +476,6 @@ fn check_gate_up(x: &CudaBuf, rows: usize, gate: &CudaMat, up: &CudaMat, out: &C
     }
     check(x.len, rows * k, &format!("{what} input"))?;
     check(out.len, rows * f, &format!("{what} output"))
-}
-
-/// Row stride of the tensor cores' bf16 activation operand for K columns: [`bf16_row_stride`].
-fn a16_stride(k: usize) -> usize {
-    bf16_row_stride(k)
 }
 
 /// Row stride (elements) of every bf16 matrix and activation operand of `cols` columns: `cols`
@@ -1869,11 +1864,11 @@ impl Cuda {
         self.gemm_a16(a16, lda, rows, w, w2, ep, out, ldo)
     }
 
-    /// The tensor cores' activation operand: `rows × k` of `x` as bf16 rows padded with zeros to a
-    /// multiple of 8 (this is where activations are rounded to bf16, as the reference rounds them
+    /// The tensor cores' activation operand: `rows × k` of `x` as bf16 rows padded with zeros to
+    /// [`bf16_row_stride`] (this is where activations are rounded to bf16, as the reference rounds them
     /// before every product), in the shared scratch. Returns its address and row stride.
     fn to_a16(&self, x: u64, xl: Layout, rows: usize, k: usize) -> Result<(u64, usize)> {
-        let lda = a16_stride(k);
+        let lda = bf16_row_stride(k);
         let a16 = self.grow(&self.a16, rows * lda, "GEMM activation scratch")?;
         let conv = ToBf16Params {
             s: x,
@@ -1904,7 +1899,7 @@ impl Cuda {
         if let Some(b) = b {
             check(b.len, dim, "norm bias")?;
         }
-        let lda = a16_stride(dim);
+        let lda = bf16_row_stride(dim);
         let a16 = self.grow(&self.a16, rows * lda, "GEMM activation scratch")?;
         let p = NormParams {
             x: ptr(&x.data, &self.stream),
@@ -2239,7 +2234,7 @@ impl Cuda {
         (next, next_ep): (&CudaMat, Epilogue),
         h: &CudaBuf,
     ) -> Result<()> {
-        let ld16 = a16_stride(w.rows);
+        let ld16 = bf16_row_stride(w.rows);
         let act = self.grow(&self.act16, rows * ld16, "MLP activation scratch")?;
         self.gemm_a16_into(a16, lda, rows, w, w2, ep, act, ld16, true)?;
         self.gemm_a16(act, ld16, rows, next, None, next_ep, ptr(&h.data, &self.stream), next.rows)
@@ -2263,8 +2258,8 @@ impl Cuda {
     ) -> Result<()> {
         let (n, k) = (w.rows, w.cols);
         let dual = w2.is_some();
-        if c_bf16 && (ep.residual != 0 || ldo != a16_stride(n)) {
-            return Err(err("GEMM: bf16 output takes no residual and rows padded to 8"));
+        if c_bf16 && (ep.residual != 0 || ldo != bf16_row_stride(n)) {
+            return Err(err("GEMM: bf16 output takes no residual and rows padded to the bf16 row stride"));
         }
         let w2p = w2.map(|m| ptr(&m.data, &self.stream)).unwrap_or(0);
         let wp = ptr(&w.data, &self.stream);
