@@ -313,8 +313,12 @@ fn every_gemm_tile_matches_cpu() {
     // script runs apart, bounded in time: their barriers span blocks.
     for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.cluster == 1) {
         g.force_gemm_tile(Some(tile.plain)).unwrap();
-        for &(rows, n, k) in &[(300, 256, 344), (261, 1024, 4096), (17, 216, 64), (278, 520, 1024)] {
+        // N = 218: rows of an even, not a 4-multiple, width (the pairs' vector stores, not the
+        // quads'). The strided layouts take the element stores; the dense ones, with every
+        // epilogue feature, the vector stores (the residual read as a vector too).
+        for &(rows, n, k) in &[(300, 256, 344), (261, 1024, 4096), (17, 216, 64), (278, 520, 1024), (33, 218, 136)] {
             check_linear(&g, &mut rng, rows, n, k, true, Activation::Gelu, true, true, true);
+            check_linear(&g, &mut rng, rows, n, k, true, Activation::Gelu, true, true, false);
             check_linear(&g, &mut rng, rows, n, k, false, Activation::None, false, false, false);
         }
         check_dual_tile(&g, &mut rng, tile.plain, 280, 344, 256);

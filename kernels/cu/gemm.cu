@@ -20,6 +20,60 @@ struct GemmParams {
                        // it: rounded alike, columns N .. ldc zero); no partials, no residual
 };
 
+// Whether gemm_store2 may write its pairs as one access: the destination's base and row stride
+// keep every even column on an 8-byte (f32) or 4-byte (bf16) boundary.
+VLA_DEVICE bool gemm_vec2(const GemmParams& p) {
+    if (p.partial) return p.N % 2 == 0 && reinterpret_cast<u64>(p.partial) % 8 == 0;
+    if (p.c_bf16) return p.ldc % 2 == 0 && reinterpret_cast<u64>(p.C) % 4 == 0;
+    return p.ldc % 2 == 0 && reinterpret_cast<u64>(p.C) % 8 == 0;
+}
+
+// C's elements (row, col) and (row, col + 1), col even, from the accumulators a0, a1 (DUAL: the
+// gate's, with b0, b1 the up's): the split-K partial, the fused epilogue into f32 (or added to the
+// residual) or bf16 rows (whose padding columns N .. ldc get zeros), or SiLU(gate) ⊙ up. Where
+// `vec` (gemm_vec2) and both columns lie inside N, one 8-byte (f32) or 4-byte (bf16) access each:
+// element stores touched each 32-byte sector several times over (run 14's profiles).
+template <bool DUAL>
+VLA_DEVICE void gemm_store2(const GemmParams& p, bool vec, int row, int col, float a0, float a1, float b0, float b1) {
+    auto value = [&](int e) {
+        const float a = e ? a1 : a0;
+        if constexpr (DUAL) return silu(a) * (e ? b1 : b0);
+        else return p.partial ? a : apply_epilogue(p.ep, a, col + e);
+    };
+    if (vec && col + 2 <= p.N) {
+        const float y0 = value(0), y1 = value(1);
+        if (!DUAL && p.partial) {
+            *reinterpret_cast<float2*>(p.partial + ((size_t)blockIdx.z * p.M + row) * p.N + col) = make_float2(y0, y1);
+        } else if (p.c_bf16) {
+            *reinterpret_cast<u32*>(reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc + col) = pack_bf16x2(y0, y1);
+        } else {
+            float2* c = reinterpret_cast<float2*>(p.C + (size_t)row * p.ldc + col);
+            if (!DUAL && p.ep.residual) {
+                const float2 o = *c;
+                *c = make_float2(o.x + y0, o.y + y1);
+            } else {
+                *c = make_float2(y0, y1);
+            }
+        }
+        return;
+    }
+#pragma unroll
+    for (int e = 0; e < 2; ++e) {
+        const int cc = col + e;
+        if (!DUAL && p.partial) {
+            if (cc < p.N) p.partial[((size_t)blockIdx.z * p.M + row) * p.N + cc] = value(e);
+        } else if (p.c_bf16) {
+            // The tiles cover N rounded up to 8 columns, so they write the padding too.
+            bf16_t* c = reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc + cc;
+            if (cc < p.N) *c = f32_to_bf16(value(e));
+            else if (cc < p.ldc) *c = 0;
+        } else if (cc < p.N) {
+            if constexpr (DUAL) p.C[(size_t)row * p.ldc + cc] = value(e);
+            else store_out(p.ep, p.C + (size_t)row * p.ldc + cc, value(e));
+        }
+    }
+}
+
 // Writes a thread's accumulators (the m16n8 fragment layout, which mma.sync and wgmma share):
 // acc[i][j] covers rows row0 + i·rstep + g (+ 8) and the n-tile j of the thread's columns, which
 // start at tile column `cb` (n0: the block's first output column). Fused epilogue, split-K partials
@@ -27,6 +81,7 @@ struct GemmParams {
 template <int MI, int NI, bool DUAL>
 VLA_DEVICE void gemm_store(const GemmParams& p, float (&acc)[MI][NI][4], int row0, int rstep, int n0, int cb) {
     const int lane = threadIdx.x & 31, g = lane >> 2, t = lane & 3;
+    const bool vec = gemm_vec2(p);
 #pragma unroll
     for (int i = 0; i < MI; ++i) {
 #pragma unroll
@@ -35,45 +90,13 @@ VLA_DEVICE void gemm_store(const GemmParams& p, float (&acc)[MI][NI][4], int row
             if (row >= p.M) continue;
 #pragma unroll
             for (int j = 0; j < NI; ++j) {
-                if (DUAL) {
+                const float* a = &acc[i][j][2 * h];
+                if constexpr (DUAL) {
                     if (j & 1) continue;
-                    const int col = n0 + ((cb + j * 8) >> 4) * 8 + 2 * t;
-                    if (p.c_bf16) {
-                        // The tiles cover N rounded up to 8 columns, so they write the padding too.
-                        bf16_t* crow = reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc;
-#pragma unroll
-                        for (int e = 0; e < 2; ++e) {
-                            if (col + e < p.N) crow[col + e] = f32_to_bf16(silu(acc[i][j][2 * h + e]) * acc[i][j + 1][2 * h + e]);
-                            else if (col + e < p.ldc) crow[col + e] = 0;
-                        }
-                        continue;
-                    }
-                    float* crow = p.C + (size_t)row * p.ldc;
-#pragma unroll
-                    for (int e = 0; e < 2; ++e) {
-                        if (col + e < p.N) crow[col + e] = silu(acc[i][j][2 * h + e]) * acc[i][j + 1][2 * h + e];
-                    }
+                    const float* b = &acc[i][j + 1][2 * h];
+                    gemm_store2<true>(p, vec, row, n0 + ((cb + j * 8) >> 4) * 8 + 2 * t, a[0], a[1], b[0], b[1]);
                 } else {
-                    const int col = n0 + cb + j * 8 + 2 * t;
-                    if (p.partial) {
-                        float* prow = p.partial + ((size_t)blockIdx.z * p.M + row) * p.N;
-#pragma unroll
-                        for (int e = 0; e < 2; ++e)
-                            if (col + e < p.N) prow[col + e] = acc[i][j][2 * h + e];
-                    } else if (p.c_bf16) {
-                        bf16_t* crow = reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc;
-#pragma unroll
-                        for (int e = 0; e < 2; ++e) {
-                            if (col + e < p.N) crow[col + e] = f32_to_bf16(apply_epilogue(p.ep, acc[i][j][2 * h + e], col + e));
-                            else if (col + e < p.ldc) crow[col + e] = 0;
-                        }
-                    } else {
-                        float* crow = p.C + (size_t)row * p.ldc;
-#pragma unroll
-                        for (int e = 0; e < 2; ++e) {
-                            if (col + e < p.N) store_out(p.ep, crow + col + e, apply_epilogue(p.ep, acc[i][j][2 * h + e], col + e));
-                        }
-                    }
+                    gemm_store2<false>(p, vec, row, n0 + cb + j * 8 + 2 * t, a[0], a[1], 0.0f, 0.0f);
                 }
             }
         }

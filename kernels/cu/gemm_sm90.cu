@@ -386,27 +386,45 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
 // × activation rows) go through shared memory (the drained stages) to be written as C's rows.
 // Same parameters, barriers, producer, clusters and grouped launch as gemm_tma_body.
 
-// One element of C: the split-K partial, or the fused epilogue into bf16 or f32 rows.
-VLA_DEVICE void gemm_store1(const GemmParams& p, int row, int col, float v) {
-    if (p.partial) {
-        if (col < p.N) p.partial[((size_t)blockIdx.z * p.M + row) * p.N + col] = v;
+// Four consecutive elements of C from column `col` (a multiple of 4), with gemm_store2's bits.
+// Where `vec4` (gemm_vec4) and all four columns lie inside N, one 16-byte (f32) or 8-byte (bf16)
+// access each for the residual, the partial and the output; else two of gemm_store2's pairs
+// (`vec2`: gemm_vec2). One 4-byte store per element touched each 32-byte sector four times:
+// Nsight Compute counted 3.5 times the output's sectors written at the prefill's shapes (run 14,
+// call 8), where cuBLAS writes each once.
+template <bool DUAL>
+VLA_DEVICE void gemm_store4(const GemmParams& p, bool vec4, bool vec2, int row, int col, const float (&x)[4], const float (&u)[4]) {
+    if (!vec4 || col + 4 > p.N) {
+        gemm_store2<DUAL>(p, vec2, row, col, x[0], x[1], u[0], u[1]);
+        gemm_store2<DUAL>(p, vec2, row, col + 2, x[2], x[3], u[2], u[3]);
+        return;
+    }
+    float y[4];
+#pragma unroll
+    for (int e = 0; e < 4; ++e) {
+        if constexpr (DUAL) y[e] = silu(x[e]) * u[e];
+        else y[e] = p.partial ? x[e] : apply_epilogue(p.ep, x[e], col + e);
+    }
+    if (!DUAL && p.partial) {
+        *reinterpret_cast<float4*>(p.partial + ((size_t)blockIdx.z * p.M + row) * p.N + col) = make_float4(y[0], y[1], y[2], y[3]);
     } else if (p.c_bf16) {
         bf16_t* c = reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc + col;
-        if (col < p.N) *c = f32_to_bf16(apply_epilogue(p.ep, v, col));
-        else if (col < p.ldc) *c = 0;  // the next product's operand: padding columns zero
-    } else if (col < p.N) {
-        store_out(p.ep, p.C + (size_t)row * p.ldc + col, apply_epilogue(p.ep, v, col));
+        *reinterpret_cast<uint2*>(c) = make_uint2(pack_bf16x2(y[0], y[1]), pack_bf16x2(y[2], y[3]));
+    } else {
+        float4* c = reinterpret_cast<float4*>(p.C + (size_t)row * p.ldc + col);
+        if (!DUAL && p.ep.residual) {
+            const float4 o = *c;
+            y[0] = o.x + y[0], y[1] = o.y + y[1], y[2] = o.z + y[2], y[3] = o.w + y[3];
+        }
+        *c = make_float4(y[0], y[1], y[2], y[3]);
     }
 }
-// One element of the DUAL product, SiLU(gate) ⊙ up (as gemm_store writes it).
-VLA_DEVICE void gemm_store1_dual(const GemmParams& p, int row, int col, float g, float u) {
-    if (p.c_bf16) {
-        bf16_t* c = reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc + col;
-        if (col < p.N) *c = f32_to_bf16(silu(g) * u);
-        else if (col < p.ldc) *c = 0;
-    } else if (col < p.N) {
-        p.C[(size_t)row * p.ldc + col] = silu(g) * u;
-    }
+// Whether gemm_store4 may use vector accesses: the destination's base and row stride keep every
+// 4-column group on a 16-byte (f32) or 8-byte (bf16) boundary.
+VLA_DEVICE bool gemm_vec4(const GemmParams& p) {
+    if (p.partial) return p.N % 4 == 0 && reinterpret_cast<u64>(p.partial) % 16 == 0;
+    if (p.c_bf16) return p.ldc % 4 == 0 && reinterpret_cast<u64>(p.C) % 8 == 0;
+    return p.ldc % 4 == 0 && reinterpret_cast<u64>(p.C) % 16 == 0;
 }
 
 template <int BT, int STAGES, bool DUAL, int CM = 1>
@@ -490,20 +508,18 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
     asm volatile("bar.sync 1, 256;\n" ::: "memory");
     // C's rows: BT rows × BWO columns, four consecutive columns per thread.
     constexpr int Q = BWO / 4;
+    const bool vec4 = gemm_vec4(p), vec2 = gemm_vec2(p);
     for (int i = tid; i < BT * Q; i += 256) {
         const int r = i / Q, cq = (i % Q) * 4, row = m0 + r;
         if (row >= p.M) continue;
         const float4 v = *reinterpret_cast<const float4*>(S + r * LDS + cq);
         const float x[4] = {v.x, v.y, v.z, v.w};
+        float u[4] = {0.0f, 0.0f, 0.0f, 0.0f};
         if constexpr (DUAL) {
             const float4 u4 = *reinterpret_cast<const float4*>(S + r * LDS + 64 + cq);
-            const float u[4] = {u4.x, u4.y, u4.z, u4.w};
-#pragma unroll
-            for (int e = 0; e < 4; ++e) gemm_store1_dual(p, row, nb + cq + e, x[e], u[e]);
-        } else {
-#pragma unroll
-            for (int e = 0; e < 4; ++e) gemm_store1(p, row, nb + cq + e, x[e]);
+            u[0] = u4.x, u[1] = u4.y, u[2] = u4.z, u[3] = u4.w;
         }
+        gemm_store4<DUAL>(p, vec4, vec2, row, nb + cq, x, u);
     }
     if constexpr (CM > 1) cluster_sync();
 }
