@@ -137,6 +137,11 @@ VLA_DEVICE void mbar_wait(u32 bar, u32 parity) {
         "r"(parity)
         : "memory");
 }
+// Starts fetching a tensor map (a kernel parameter) into the copy engine's descriptor cache, so
+// the first box copy does not wait for it.
+VLA_DEVICE void tma_prefetch_map(const TensorMap* map) {
+    asm volatile("prefetch.tensormap [%0];\n" ::"l"(reinterpret_cast<u64>(map)) : "memory");
+}
 VLA_DEVICE void tma_load_2d(u32 dst, const TensorMap* map, int c0, int c1, u32 bar) {
     asm volatile(
         "cp.async.bulk.tensor.2d.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1, {%2, %3}], [%4];\n" ::"r"(dst),
@@ -307,6 +312,11 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
     const u32 base = (smem_u32(smem) + 1023u) & ~1023u;
     const u32 full = base + STAGES * STAGE, empty = full + STAGES * 8;
 
+    if (tid == 256) {  // the producer lane, which issues the copies
+        tma_prefetch_map(&P.a);
+        tma_prefetch_map(wmap);
+        if constexpr (DUAL) tma_prefetch_map(&P.w2);
+    }
     tma_barriers_init<STAGES, CM>(full, empty);
 
     if (warp == 8) {
@@ -386,45 +396,94 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
 // × activation rows) go through shared memory (the drained stages) to be written as C's rows.
 // Same parameters, barriers, producer, clusters and grouped launch as gemm_tma_body.
 
-// Four consecutive elements of C from column `col` (a multiple of 4), with gemm_store2's bits.
-// Where `vec4` (gemm_vec4) and all four columns lie inside N, one 16-byte (f32) or 8-byte (bf16)
-// access each for the residual, the partial and the output; else two of gemm_store2's pairs
-// (`vec2`: gemm_vec2). One 4-byte store per element touched each 32-byte sector four times:
-// Nsight Compute counted 3.5 times the output's sectors written at the prefill's shapes (run 14,
-// call 8), where cuBLAS writes each once.
-template <bool DUAL>
-VLA_DEVICE void gemm_store4(const GemmParams& p, bool vec4, bool vec2, int row, int col, const float (&x)[4], const float (&u)[4]) {
-    if (!vec4 || col + 4 > p.N) {
-        gemm_store2<DUAL>(p, vec2, row, col, x[0], x[1], u[0], u[1]);
-        gemm_store2<DUAL>(p, vec2, row, col + 2, x[2], x[3], u[2], u[3]);
-        return;
-    }
-    float y[4];
-#pragma unroll
-    for (int e = 0; e < 4; ++e) {
-        if constexpr (DUAL) y[e] = silu(x[e]) * u[e];
-        else y[e] = p.partial ? x[e] : apply_epilogue(p.ep, x[e], col + e);
-    }
-    if (!DUAL && p.partial) {
-        *reinterpret_cast<float4*>(p.partial + ((size_t)blockIdx.z * p.M + row) * p.N + col) = make_float4(y[0], y[1], y[2], y[3]);
-    } else if (p.c_bf16) {
-        bf16_t* c = reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc + col;
-        *reinterpret_cast<uint2*>(c) = make_uint2(pack_bf16x2(y[0], y[1]), pack_bf16x2(y[2], y[3]));
-    } else {
-        float4* c = reinterpret_cast<float4*>(p.C + (size_t)row * p.ldc + col);
-        if (!DUAL && p.ep.residual) {
-            const float4 o = *c;
-            y[0] = o.x + y[0], y[1] = o.y + y[1], y[2] = o.z + y[2], y[3] = o.w + y[3];
-        }
-        *c = make_float4(y[0], y[1], y[2], y[3]);
-    }
-}
-// Whether gemm_store4 may use vector accesses: the destination's base and row stride keep every
+// Whether tmat_store may use vector accesses: the destination's base and row stride keep every
 // 4-column group on a 16-byte (f32) or 8-byte (bf16) boundary.
 VLA_DEVICE bool gemm_vec4(const GemmParams& p) {
     if (p.partial) return p.N % 4 == 0 && reinterpret_cast<u64>(p.partial) % 16 == 0;
     if (p.c_bf16) return p.ldc % 4 == 0 && reinterpret_cast<u64>(p.C) % 8 == 0;
     return p.ldc % 4 == 0 && reinterpret_cast<u64>(p.C) % 16 == 0;
+}
+
+// A swapped tile's C rows from the transposed accumulators S (BT rows of BWO columns, row stride
+// `lds`; DUAL: the gate's 64 columns, then the up's), with gemm_store2's bits. Each thread keeps
+// one group of four columns over rows r0, r0 + RS, ...: where the destination allows (gemm_vec4)
+// and the group lies inside N, its bias and scale are read once, its residual rows all before the
+// first store (in a loop of load, add, store, each row's read would wait for the store before it,
+// which may alias it), and each row goes out as one 16-byte (f32) or 8-byte (bf16) access. Else
+// gemm_store2's pairs. One 4-byte store per element touched each 32-byte sector four times: Nsight
+// Compute counted 3.5 times the output's sectors written (run 14, call 8), where cuBLAS writes
+// each once.
+template <int BT, int BWO, bool DUAL>
+VLA_DEVICE void tmat_store(const GemmParams& p, const float* S, int lds, int m0, int nb) {
+    constexpr int Q = BWO / 4, RS = 256 / Q, IT = (BT + RS - 1) / RS;
+    static_assert(256 % Q == 0, "a thread's columns stay fixed");
+    const int tid = threadIdx.x, cq = (tid % Q) * 4, r0 = tid / Q, col = nb + cq;
+    auto xs = [&](int r, int off, float (&x)[4]) {
+        const float4 v = *reinterpret_cast<const float4*>(S + r * lds + off + cq);
+        x[0] = v.x, x[1] = v.y, x[2] = v.z, x[3] = v.w;
+    };
+    if (!gemm_vec4(p) || col + 4 > p.N) {
+        const bool vec2 = gemm_vec2(p);
+        for (int it = 0; it < IT; ++it) {
+            const int r = r0 + it * RS, row = m0 + r;
+            if (r >= BT || row >= p.M) break;
+            float x[4], u[4] = {0.0f, 0.0f, 0.0f, 0.0f};
+            xs(r, 0, x);
+            if constexpr (DUAL) xs(r, 64, u);
+            gemm_store2<DUAL>(p, vec2, row, col, x[0], x[1], u[0], u[1]);
+            gemm_store2<DUAL>(p, vec2, row, col + 2, x[2], x[3], u[2], u[3]);
+        }
+        return;
+    }
+    // The rows this thread writes: IT, or fewer at the grid's (or a ragged M's) last tile.
+    const int rows = min(IT, (min(BT, p.M - m0) - r0 + RS - 1) / RS);
+    float b[4] = {0.0f, 0.0f, 0.0f, 0.0f}, sc[4] = {1.0f, 1.0f, 1.0f, 1.0f};
+    const bool epi = !DUAL && !p.partial;
+    if (epi && p.ep.bias)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) b[e] = p.ep.bias[col + e];
+    if (epi && p.ep.scale)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) sc[e] = p.ep.scale[col + e];
+    float4 old[IT];
+    const bool res = epi && !p.c_bf16 && p.ep.residual;
+    if (res)
+#pragma unroll
+        for (int it = 0; it < IT; ++it)
+            if (it < rows) old[it] = *reinterpret_cast<const float4*>(p.C + (size_t)(m0 + r0 + it * RS) * p.ldc + col);
+#pragma unroll
+    for (int it = 0; it < IT; ++it) {
+        if (it >= rows) break;
+        const int row = m0 + r0 + it * RS;
+        float y[4];
+        xs(r0 + it * RS, 0, y);
+        if constexpr (DUAL) {
+            float u[4];
+            xs(r0 + it * RS, 64, u);
+#pragma unroll
+            for (int e = 0; e < 4; ++e) y[e] = silu(y[e]) * u[e];
+        } else if (epi) {
+            // apply_epilogue's steps, with this thread's bias and scale.
+#pragma unroll
+            for (int e = 0; e < 4; ++e) {
+                if (p.ep.bias) y[e] += b[e];
+                if (p.ep.act == 1) y[e] = gelu_erf(y[e]);
+                if (p.ep.scale) y[e] *= sc[e];
+            }
+        }
+        if (!DUAL && p.partial) {
+            *reinterpret_cast<float4*>(p.partial + ((size_t)blockIdx.z * p.M + row) * p.N + col) = make_float4(y[0], y[1], y[2], y[3]);
+        } else if (p.c_bf16) {
+            bf16_t* c = reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc + col;
+            *reinterpret_cast<uint2*>(c) = make_uint2(pack_bf16x2(y[0], y[1]), pack_bf16x2(y[2], y[3]));
+        } else {
+            if (res) {
+                const float4 o = old[it];
+                y[0] = o.x + y[0], y[1] = o.y + y[1], y[2] = o.z + y[2], y[3] = o.w + y[3];
+            }
+            *reinterpret_cast<float4*>(p.C + (size_t)row * p.ldc + col) = make_float4(y[0], y[1], y[2], y[3]);
+        }
+    }
 }
 
 template <int BT, int STAGES, bool DUAL, int CM = 1>
@@ -454,6 +513,11 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
     const u32 base = (smem_u32(smem) + 1023u) & ~1023u;
     const u32 full = base + STAGES * STAGE, empty = full + STAGES * 8;
 
+    if (tid == 256) {  // the producer lane, which issues the copies
+        tma_prefetch_map(&P.a);
+        tma_prefetch_map(wmap);
+        if constexpr (DUAL) tma_prefetch_map(&P.w2);
+    }
     tma_barriers_init<STAGES, CM>(full, empty);
 
     if (warp == 8) {
@@ -506,21 +570,7 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
 #pragma unroll
         for (int e = 0; e < 4; ++e) S[(8 * j + 2 * t + (e & 1)) * LDS + wr + (e >> 1) * 8] = acc[j][e];
     asm volatile("bar.sync 1, 256;\n" ::: "memory");
-    // C's rows: BT rows × BWO columns, four consecutive columns per thread.
-    constexpr int Q = BWO / 4;
-    const bool vec4 = gemm_vec4(p), vec2 = gemm_vec2(p);
-    for (int i = tid; i < BT * Q; i += 256) {
-        const int r = i / Q, cq = (i % Q) * 4, row = m0 + r;
-        if (row >= p.M) continue;
-        const float4 v = *reinterpret_cast<const float4*>(S + r * LDS + cq);
-        const float x[4] = {v.x, v.y, v.z, v.w};
-        float u[4] = {0.0f, 0.0f, 0.0f, 0.0f};
-        if constexpr (DUAL) {
-            const float4 u4 = *reinterpret_cast<const float4*>(S + r * LDS + 64 + cq);
-            u[0] = u4.x, u[1] = u4.y, u[2] = u4.z, u[3] = u4.w;
-        }
-        gemm_store4<DUAL>(p, vec4, vec2, row, nb + cq, x, u);
-    }
+    tmat_store<BT, BWO, DUAL>(p, S, LDS, m0, nb);
     if constexpr (CM > 1) cluster_sync();
 }
 
