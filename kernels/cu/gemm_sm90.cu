@@ -255,7 +255,9 @@ VLA_DEVICE void tma_stage_wait(u32 bar, u32 parity) {
 // A consumer warpgroup's main loop: per K tile, its stage's MMAs (A at `a_off`, B at `b_off` in
 // the stage) with one batch kept in flight, then the stage before handed back to the producer (in
 // a cluster, to every block's: each writes a share of the stage everywhere).
-template <int NC, int STAGES, int STAGE, int CM>
+// MT: m64 row blocks of A per consumer (64 rows apart in the stage), each with its NC / 2
+// accumulators after the one before.
+template <int NC, int STAGES, int STAGE, int CM, int MT = 1>
 VLA_DEVICE void tma_mma_loop(float* acc, u32 base, u32 full, u32 empty, u32 a_off, u32 b_off, int ktiles) {
     for (int kt = 0; kt < ktiles; ++kt) {
         const int s = kt % STAGES;
@@ -264,7 +266,9 @@ VLA_DEVICE void tma_mma_loop(float* acc, u32 base, u32 full, u32 empty, u32 a_of
         wg_fence();
 #pragma unroll
         for (int ks = 0; ks < 64 / 16; ++ks)  // the K tile: 64 columns, 4 MMAs of 16
-            wgmma_k16<NC>(acc, wg_desc(st + a_off + ks * 32), wg_desc(st + b_off + ks * 32));
+#pragma unroll
+            for (int mi = 0; mi < MT; ++mi)
+                wgmma_k16<NC>(acc + mi * (NC / 2), wg_desc(st + a_off + mi * 64 * 128 + ks * 32), wg_desc(st + b_off + ks * 32));
         wg_commit();
         // The previous stage's MMAs are done: its buffers go back to the producer.
         wg_wait1();
@@ -429,7 +433,7 @@ VLA_DEVICE void tmat_store(const GemmParams& p, const float* S, int lds, int m0,
             if (r >= BT || row >= p.M) break;
             float x[4], u[4] = {0.0f, 0.0f, 0.0f, 0.0f};
             xs(r, 0, x);
-            if constexpr (DUAL) xs(r, 64, u);
+            if constexpr (DUAL) xs(r, BWO, u);
             gemm_store2<DUAL>(p, vec2, row, col, x[0], x[1], u[0], u[1]);
             gemm_store2<DUAL>(p, vec2, row, col + 2, x[2], x[3], u[2], u[3]);
         }
@@ -459,7 +463,7 @@ VLA_DEVICE void tmat_store(const GemmParams& p, const float* S, int lds, int m0,
         xs(r0 + it * RS, 0, y);
         if constexpr (DUAL) {
             float u[4];
-            xs(r0 + it * RS, 64, u);
+            xs(r0 + it * RS, BWO, u);
 #pragma unroll
             for (int e = 0; e < 4; ++e) y[e] = silu(y[e]) * u[e];
         } else if (epi) {
@@ -486,13 +490,15 @@ VLA_DEVICE void tmat_store(const GemmParams& p, const float* S, int lds, int m0,
     }
 }
 
-template <int BT, int STAGES, bool DUAL, int CM = 1>
+template <int BT, int STAGES, bool DUAL, int CM = 1, int BW = 128>
 VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
-    constexpr int BK = 64, BW = 128;      // weight rows of a tile
-    constexpr int BWO = DUAL ? 64 : 128;  // C columns of a tile
+    // BW weight rows a tile (128, or 256: two m64 row blocks a consumer, MT), BWO columns of C.
+    constexpr int BK = 64, MW = BW / 2, MT = MW / 64;
+    constexpr int BWO = DUAL ? BW / 2 : BW;
+    static_assert(BW == 128 || (BW == 256 && CM == 1), "128 or 256 weight rows, clusters at 128");
     // Rows of one weight box (the tile; DUAL: its gate or its up rows) and, in a cluster, each
     // block's share of them in whole 8-row swizzle atoms (gemm_tma_body's scheme).
-    constexpr int WR = DUAL ? 64 : 128;
+    constexpr int WR = DUAL ? BW / 2 : BW;
     constexpr int WS = CM > 1 ? (WR / CM) & ~7 : WR;
     static_assert(WS >= 8 && WR - (CM - 1) * WS >= WS, "cluster shares of whole swizzle atoms");
     constexpr int NI = BT / 8;
@@ -541,7 +547,7 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
                     load_w(st, wmap, &P.wl);
                 } else {
                     load_w(st, &P.w, &P.wl);
-                    load_w(st + 64 * 128, &P.w2, &P.w2l);
+                    load_w(st + WR * 128, &P.w2, &P.w2l);
                 }
             }
         }
@@ -550,35 +556,40 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
         return;
     }
 
-    const int c = warp >> 2;  // consumer warpgroup: weight rows 64c .. 64c + 63 of the tile
-    const u32 a_off = c * 64 * 128;
-    float acc[NI][4];
+    const int c = warp >> 2;  // consumer warpgroup: weight rows MW·c .. MW·c + MW − 1 of the tile
+    const u32 a_off = c * MW * 128;
+    float acc[MT][NI][4];
 #pragma unroll
-    for (int j = 0; j < NI; ++j)
+    for (int mi = 0; mi < MT; ++mi)
 #pragma unroll
-        for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
+        for (int j = 0; j < NI; ++j)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) acc[mi][j][e] = 0.0f;
 
-    tma_mma_loop<BT, STAGES, STAGE, CM>(&acc[0][0], base, full, empty, a_off, A_BYTES, ktiles);
+    tma_mma_loop<BT, STAGES, STAGE, CM, MT>(&acc[0][0][0], base, full, empty, a_off, A_BYTES, ktiles);
 
     // Both consumers' MMAs have read their last stage before it holds the transposed tile.
     asm volatile("bar.sync 1, 256;\n" ::: "memory");
     float* S = reinterpret_cast<float*>(smem + (base - smem_u32(smem)));
     const int g = lane >> 2, t = lane & 3;
-    const int wr = c * 64 + (warp & 3) * 16 + g;
+    const int wr = c * MW + (warp & 3) * 16 + g;
 #pragma unroll
-    for (int j = 0; j < NI; ++j)
+    for (int mi = 0; mi < MT; ++mi)
 #pragma unroll
-        for (int e = 0; e < 4; ++e) S[(8 * j + 2 * t + (e & 1)) * LDS + wr + (e >> 1) * 8] = acc[j][e];
+        for (int j = 0; j < NI; ++j)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) S[(8 * j + 2 * t + (e & 1)) * LDS + wr + mi * 64 + (e >> 1) * 8] = acc[mi][j][e];
     asm volatile("bar.sync 1, 256;\n" ::: "memory");
     tmat_store<BT, BWO, DUAL>(p, S, LDS, m0, nb);
     if constexpr (CM > 1) cluster_sync();
 }
 
-#define VLA_GEMM_TMAT_C(name, BT, STAGES, DUAL, CM)                                         \
+#define VLA_GEMM_TMAT_W(name, BT, STAGES, DUAL, CM, BW)                                     \
     extern "C" __global__ void __launch_bounds__(288, 1) name(const __grid_constant__ TmaGemmParams p) { \
         extern __shared__ __align__(1024) char smem[];                                     \
-        gemm_tmat_body<BT, STAGES, DUAL, CM>(p, smem);                                     \
+        gemm_tmat_body<BT, STAGES, DUAL, CM, BW>(p, smem);                                 \
     }
+#define VLA_GEMM_TMAT_C(name, BT, STAGES, DUAL, CM) VLA_GEMM_TMAT_W(name, BT, STAGES, DUAL, CM, 128)
 #define VLA_GEMM_TMAT(name, BT, STAGES, DUAL) VLA_GEMM_TMAT_C(name, BT, STAGES, DUAL, 1)
 // Stages: as many as 227 KB hold (tiles.rs: `GemmTile::smem`).
 VLA_GEMM_TMAT(gemm_tmat_64, 64, 9, false)
@@ -591,6 +602,11 @@ VLA_GEMM_TMAT(gemm_dual_tmat_72, 72, 8, true)
 VLA_GEMM_TMAT(gemm_dual_tmat_96, 96, 8, true)
 VLA_GEMM_TMAT(gemm_dual_tmat_128, 128, 7, true)
 VLA_GEMM_TMAT(gemm_dual_tmat_144, 144, 6, true)
+// 256 weight rows (dual: 128 gate and 128 up rows of 128 channels): half the column tiles, for
+// widths whose 64-channel tiles make a wave and a bit (width 50 %'s 5504 channels: 86 × 3 = 258
+// blocks of 96 rows at 64 channels, 43 × 3 = 129 at 128).
+VLA_GEMM_TMAT_W(gemm_tmatw_96, 96, 5, false, 1, 256)
+VLA_GEMM_TMAT_W(gemm_dual_tmatw_96, 96, 5, true, 1, 256)
 // In clusters along the activation rows, which share each weight tile (each block loads a share and
 // the copy engine multicasts it): 4 × 72 = 288 rows in one cluster of 4 (32 of them at N = 4096, one
 // wave: an H100's GPCs of 16–18 SMs hold four clusters of four), or two of 2.

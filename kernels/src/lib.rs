@@ -208,6 +208,8 @@ pub const GEMM_SM90: Source = Source {
         "gemm_dual_tmat_96",
         "gemm_dual_tmat_128",
         "gemm_dual_tmat_144",
+        "gemm_tmatw_96",
+        "gemm_dual_tmatw_96",
         "gemm_tmat_72_c2",
         "gemm_tmat_72_c4",
         "gemm_tmat_144_c2",

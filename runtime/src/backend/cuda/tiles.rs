@@ -43,9 +43,9 @@ pub struct GemmTile {
     /// Opt-in (`VLA_GEMM_CLUSTER=1`, [`super::Switch::GemmCluster`]): slower than the best
     /// unclustered tile in runs 10 and 14.
     pub cluster: usize,
-    /// Swapped TMA tiles (`gemm_tmat_*`): the weights on the MMA's M side (128 rows, 64 per
-    /// consumer; dual: 64 gate and 64 up rows of 64 channels) and `bm` activation rows on its N
-    /// side, which any multiple of 8 can be (72 covers 280 rows as 288). `bn` is 128.
+    /// Swapped TMA tiles (`gemm_tmat_*`): the weights on the MMA's M side (`bn` rows, 128 or 256,
+    /// half per consumer; dual: `bn / 2` gate and `bn / 2` up rows of `bn / 2` channels) and `bm`
+    /// activation rows on its N side, which any multiple of 8 can be (72 covers 280 rows as 288).
     pub swap: bool,
 }
 
@@ -154,8 +154,8 @@ const fn tma_cluster(
     GemmTile { modelled: false, cluster, ..tma(plain, dual, bm, bn, stages) }
 }
 
-/// A swapped TMA tile of `rows` activation rows (the wgmma N) and 128 weight rows; outside the
-/// cost model, so the tuner's timing decides where it runs.
+/// A swapped TMA tile of `rows` activation rows (the wgmma N) and 128 weight rows (or `bn` set
+/// to 256); outside the cost model, so the tuner's timing decides where it runs.
 const fn tma_swap(plain: &'static str, dual: &'static str, rows: usize, stages: usize) -> GemmTile {
     GemmTile { modelled: false, swap: true, ..tma(plain, dual, rows, 128, stages) }
 }
@@ -183,6 +183,8 @@ pub const GEMM_TILES: &[GemmTile] = &[
     tma_swap("gemm_tmat_96", "gemm_dual_tmat_96", 96, 8),
     tma_swap("gemm_tmat_128", "gemm_dual_tmat_128", 128, 7),
     tma_swap("gemm_tmat_144", "gemm_dual_tmat_144", 144, 6),
+    // 256 weight rows (dual: 128 channels a tile): half the column tiles.
+    GemmTile { bn: 256, ..tma_swap("gemm_tmatw_96", "gemm_dual_tmatw_96", 96, 5) },
     GemmTile { cluster: 2, ..tma_swap("gemm_tmat_72_c2", "gemm_dual_tmat_72_c2", 72, 8) },
     GemmTile { cluster: 4, ..tma_swap("gemm_tmat_72_c4", "gemm_dual_tmat_72_c4", 72, 8) },
     GemmTile { cluster: 2, ..tma_swap("gemm_tmat_144_c2", "gemm_dual_tmat_144_c2", 144, 6) },
@@ -291,13 +293,14 @@ mod tests {
     #[test]
     fn swapped_tiles_box_the_weights_in_128_rows_and_the_activations_in_their_own() {
         let swapped: Vec<_> = GEMM_TILES.iter().filter(|t| t.swap).collect();
-        assert_eq!(swapped.len(), 8);
+        assert_eq!(swapped.len(), 9);
         for t in swapped {
-            // `gemm_tmat_body`: 128 weight rows (dual: 64 gate and 64 up rows of 64 channels), and
-            // `bm` activation rows, a wgmma N (a multiple of 8 up to 256).
-            assert!(t.tma && !t.modelled && t.bn == 128 && t.bm % 8 == 0 && t.bm <= 256, "{t:?}");
-            assert_eq!(t.w_box_rows(false) * t.cluster, 128, "{t:?}");
-            assert_eq!(t.w_box_rows(true) * t.cluster, 64, "{t:?}");
+            // `gemm_tmat_body`: 128 or 256 weight rows (dual: half gate and half up rows), clusters
+            // only at 128, and `bm` activation rows, a wgmma N (a multiple of 8 up to 256).
+            assert!(t.tma && !t.modelled && t.bm % 8 == 0 && t.bm <= 256, "{t:?}");
+            assert!(t.bn == 128 || (t.bn == 256 && t.cluster == 1), "{t:?}");
+            assert_eq!(t.w_box_rows(false) * t.cluster, t.bn, "{t:?}");
+            assert_eq!(t.w_box_rows(true) * t.cluster, t.bn / 2, "{t:?}");
             assert!(t.smem() <= 227 * 1024, "{t:?}: {} B of shared memory", t.smem());
         }
         let t72 = &GEMM_TILES[tile_index("gemm_tmat_72").unwrap()];
