@@ -393,10 +393,10 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
 
 // ---------------------------------------------------------------------------------------------
 // Swapped TMA tiles (`gemm_tmat_*`): the weights are the MMA's A side (64 rows per consumer
-// warpgroup, 128 per tile) and the activations its N side, BT rows of them. The wgmma N may be any
+// warpgroup, 128 per tile; `gemm_tmatw_*`: 128 and 256) and the activations its N side, BT rows. The wgmma N may be any
 // multiple of 8, so BT = 72 covers the prefill's 280 rows as 4 × 72 = 288 (64-row tiles: 320, 128-row
 // tiles: 384), and at N = 4096 the grid is 4 × 32 = 128 blocks, one wave. DUAL: consumer 0 takes
-// the gate rows and consumer 1 the up rows of the same 64 channels. The accumulators (weight rows
+// the gate rows and consumer 1 the up rows of the same 64 (or 128) channels. The accumulators (weight rows
 // × activation rows) go through shared memory (the drained stages) to be written as C's rows.
 // Same parameters, barriers, producer, clusters and grouped launch as gemm_tma_body.
 
@@ -409,7 +409,7 @@ VLA_DEVICE bool gemm_vec4(const GemmParams& p) {
 }
 
 // A swapped tile's C rows from the transposed accumulators S (BT rows of BWO columns, row stride
-// `lds`; DUAL: the gate's 64 columns, then the up's), with gemm_store2's bits. Each thread keeps
+// `lds`; DUAL: the gate's BWO columns, then the up's), with gemm_store2's bits. Each thread keeps
 // one group of four columns over rows r0, r0 + RS, ...: where the destination allows (gemm_vec4)
 // and the group lies inside N, its bias and scale are read once, its residual rows all before the
 // first store (in a loop of load, add, store, each row's read would wait for the store before it,
