@@ -1640,10 +1640,8 @@ impl Cuda {
         cands.dedup();
         let mut best = (self.pick_gemm(m, n_out, k, dual, None), f64::INFINITY);
         for &(i, splits) in &cands {
-            // Three launches per sample keep the host's launch cost off the device clock; the
-            // median of 5 samples after 2 warm-ups (run 23: with 3 after 1, two runs of one build
-            // chose different tiles for the towers' products, and their phase moved by 0.4 ms).
-            let t = match floor::time_s(self, 2, 5, &mut |_| (0..3).try_for_each(|_| run(i, splits))) {
+            // Three launches per sample keep the host's launch cost off the device clock.
+            let t = match floor::time_s(self, 1, 3, &mut |_| (0..3).try_for_each(|_| run(i, splits))) {
                 Ok(t) => t,
                 // A cluster shape the device cannot schedule is refused at launch: not a candidate.
                 Err(e) if tiles::GEMM_TILES[i].cluster > 1 => {
