@@ -2208,6 +2208,44 @@ fn check_policy(variant: Variant, file: &str) {
     }
 }
 
+/// The action split by clock stamps (eager, recorded, replayed) gives the CPU's tokens, and its
+/// phases tile the device span with every tower ending by the end of vision.
+#[test]
+fn phased_action_matches_cpu_and_tiles_its_span() {
+    use vla_runtime::model::{OpenVla, Phase};
+    use vla_runtime::policy::open_checkpoint;
+    let g = gpu();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("model");
+    write_tiny(&dir, 0, Variant::Pruned).unwrap();
+    let (_, spec, ck) = open_checkpoint(&dir).unwrap();
+    let (mc, mg) = (OpenVla::load(&Cpu, &ck, &spec).unwrap(), OpenVla::load(g, &ck, &spec).unwrap());
+    let (mut wc, mut wg) = (mc.workspace(&Cpu, 16, 7).unwrap(), mg.workspace(g, 16, 7).unwrap());
+    let mut rng = Rng::new(0x57a3);
+    let pixels = rng.vec(mc.pixel_len(), 1.0);
+    let ids = [1u32, 450, 3 + (rng.next() % 900) as u32, 29871, 13];
+    let want = mc.generate(&Cpu, &mut wc, &pixels, &ids, 7, false).unwrap().tokens;
+    for call in 0..3 {
+        let a = mg.generate_phased(g, &mut wg, &pixels, &ids, 7).unwrap();
+        eprintln!(
+            "phased call {call}: {:?}, span {:.3} ms, wall {:.3} ms",
+            a.phases,
+            a.device_seconds * 1e3,
+            a.wall_seconds * 1e3
+        );
+        assert_eq!(a.generation.tokens, want, "phased call {call}");
+        let of = |p: Phase| a.phases.iter().find(|t| t.phase == p).map(|t| t.seconds).unwrap();
+        for i in 0..spec.towers.len() {
+            assert!(of(Phase::Tower(i)) > 0.0 && of(Phase::Tower(i)) <= of(Phase::Vision), "call {call}: tower {i}");
+        }
+        let tiled: f64 = a.phases.iter().filter(|t| !matches!(t.phase, Phase::Tower(_))).map(|t| t.seconds).sum();
+        assert!((tiled - a.device_seconds).abs() < 1e-8, "call {call}: phases {tiled} s, span {} s", a.device_seconds);
+        assert!(a.phases.iter().all(|t| t.seconds > 0.0) && a.wall_seconds >= a.device_seconds, "call {call}");
+    }
+    // The plain action's graph is another recording: the same tokens after the stamped ones.
+    assert_eq!(mg.generate(g, &mut wg, &pixels, &ids, 7, false).unwrap().tokens, want);
+}
+
 #[test]
 fn cuda_policy_matches_cpu_dense() {
     check_policy(Variant::Dense, "tiny-dense.json");

@@ -1,5 +1,6 @@
 // Strided 2-D copy of f32 rows (tower features into the fused matrix, projector output into the
-// decoder sequence), and a fill used to poison buffers in tests.
+// decoder sequence), a fill used to poison buffers in tests, and the clock stamps that split a
+// replayed action into its phases.
 
 struct CopyParams {
     const float* S;  // row r at S + r * lds
@@ -24,6 +25,19 @@ struct FillParams {
 extern "C" __global__ void __launch_bounds__(256) fill_u32(FillParams p) {
     for (long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x; i < p.n; i += (long long)gridDim.x * blockDim.x)
         p.D[i] = p.value;
+}
+
+struct StampParams {
+    u32* D;  // the stamp's low half at D[2 * slot], its high half after it
+    int slot, pad;
+};
+
+// One thread: the global nanosecond clock, once the work before this launch is done.
+extern "C" __global__ void stamp_clock(StampParams p) {
+    u64 t;
+    asm volatile("mov.u64 %0, %%globaltimer;" : "=l"(t));
+    p.D[2 * p.slot] = (u32)t;
+    p.D[2 * p.slot + 1] = (u32)(t >> 32);
 }
 
 // Uniform random bf16 values in [-scale, scale) from a counter hash (benchmark weights made on the
@@ -58,3 +72,4 @@ extern "C" __global__ void __launch_bounds__(256) fill_random_bf16(RandParams p)
 static_assert(sizeof(CopyParams) == 32, "CopyParams layout");
 static_assert(sizeof(FillParams) == 24, "FillParams layout");
 static_assert(sizeof(RandParams) == 32, "RandParams layout");
+static_assert(sizeof(StampParams) == 16, "StampParams layout");

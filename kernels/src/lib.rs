@@ -152,8 +152,11 @@ pub const ELEMENTWISE: Source = Source {
     code: include_str!("../cu/elementwise.cu"),
     kernels: &["add_block", "set_rows", "swiglu_backward"],
 };
-pub const COPY: Source =
-    Source { name: "copy", code: include_str!("../cu/copy.cu"), kernels: &["copy2d", "fill_u32", "fill_random_bf16"] };
+pub const COPY: Source = Source {
+    name: "copy",
+    code: include_str!("../cu/copy.cu"),
+    kernels: &["copy2d", "fill_u32", "fill_random_bf16", "stamp_clock"],
+};
 pub const EMBEDDING: Source =
     Source { name: "embedding", code: include_str!("../cu/embedding.cu"), kernels: &["embed"] };
 pub const PATCHIFY: Source =

@@ -533,6 +533,15 @@ pub trait Backend {
     /// `ids[slot] = argmax(logits[0..n])`, ties to the lowest id, on the device.
     fn argmax(&self, logits: &Self::Buf, n: usize, ids: &mut Self::Ids, slot: usize) -> Result<()>;
 
+    /// Writes the device's clock (nanoseconds, as the low and high halves at `ids[2·slot]` and
+    /// `ids[2·slot + 1]`) when the work before it on this stream is done, eagerly or inside a
+    /// recording, so a replayed action can be split into its phases. The default, for backends that
+    /// run every op before returning, writes the host's clock.
+    fn stamp(&self, ids: &mut Self::Ids, slot: usize) -> Result<()> {
+        let ns = host_epoch().elapsed().as_nanos() as u64;
+        self.write_ids(ids, 2 * slot, &[ns as u32, (ns >> 32) as u32])
+    }
+
     /// Replays the work recorded under `key` (a CUDA graph of the decode steps). `Ok(false)` when
     /// nothing is recorded under `key`; the default backend records nothing.
     fn graph_replay(&self, _key: u64) -> Result<bool> {
@@ -550,6 +559,12 @@ pub trait Backend {
     fn graph_end(&self, _key: u64) -> Result<()> {
         Ok(())
     }
+}
+
+/// The instant the host clock of [`Backend::stamp`] counts from.
+fn host_epoch() -> std::time::Instant {
+    static EPOCH: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+    *EPOCH.get_or_init(std::time::Instant::now)
 }
 
 /// Last element touched by a `rows × cols` window, plus one (buffer-length checks of every backend).

@@ -22,8 +22,12 @@ pub use weights::{Synthetic, Weights};
 /// A phase of one generation, as [`OpenVla::generate_phased`] observes it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Phase {
-    /// Vision tower `i` (tower 0 includes the upload of the pixels).
+    /// From the action's start to the end of vision tower `i`. The towers overlap where the
+    /// backend runs them on two streams, so these do not add up.
     Tower(usize),
+    /// Every tower, from the action's start until the last one is done.
+    Vision,
+    /// The towers' features into one matrix, and the projector.
     Projector,
     /// Embedding, assembly of `[BOS, patches, prompt]`, all decoder layers, the first token.
     Prefill,
@@ -35,6 +39,7 @@ impl Phase {
     pub fn label(&self) -> String {
         match self {
             Phase::Tower(i) => format!("tower {i}"),
+            Phase::Vision => "vision".into(),
             Phase::Projector => "projector".into(),
             Phase::Prefill => "prefill".into(),
             Phase::Decode(k) => format!("decode {k}"),
@@ -42,39 +47,36 @@ impl Phase {
     }
 }
 
-/// Wall time of one phase.
+/// Device time of one phase.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PhaseTime {
     pub phase: Phase,
     pub seconds: f64,
 }
 
-/// Marks phase boundaries: waits for the device ([`Backend::synchronize`]) and records the time
-/// since the previous mark.
-struct PhaseClock {
-    last: std::time::Instant,
-    times: Vec<PhaseTime>,
+/// An action split into its phases by [`OpenVla::generate_phased`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct PhasedAction {
+    pub generation: Generation,
+    pub phases: Vec<PhaseTime>,
+    /// Device time from the action's first op to its last.
+    pub device_seconds: f64,
+    /// Wall time of the whole call (inputs uploaded, the action launched, the tokens read back).
+    pub wall_seconds: f64,
 }
 
-impl PhaseClock {
-    fn start<B: Backend>(be: &B) -> Result<Self> {
-        be.synchronize()?;
-        Ok(PhaseClock { last: std::time::Instant::now(), times: Vec::new() })
-    }
-    fn mark<B: Backend>(&mut self, be: &B, phase: Phase) -> Result<()> {
-        be.synchronize()?;
-        let now = std::time::Instant::now();
-        self.times.push(PhaseTime { phase, seconds: (now - self.last).as_secs_f64() });
-        self.last = now;
+/// Stamp slots of [`Workspace::stamps`]: the start, then the end of each phase.
+const STAMP_START: usize = 0;
+const STAMP_VISION: usize = 1;
+const STAMP_PROJECTOR: usize = 2;
+const STAMP_PREFILL: usize = 3;
+
+/// Stamps `slot` of `ids` when stamping (see [`Backend::stamp`]).
+fn stamp_if<B: Backend>(on: bool, be: &B, ids: &mut B::Ids, slot: usize) -> Result<()> {
+    if on {
+        be.stamp(ids, slot)
+    } else {
         Ok(())
-    }
-}
-
-/// Marks `phase` when a clock is running.
-fn mark<B: Backend>(clock: &mut Option<&mut PhaseClock>, be: &B, phase: Phase) -> Result<()> {
-    match clock {
-        Some(c) => c.mark(be, phase),
-        None => Ok(()),
     }
 }
 
@@ -96,6 +98,11 @@ pub struct Workspace<B: Backend> {
     proj_a: B::Buf,
     proj_b: B::Buf,
     ids: B::Ids,
+    /// Phase stamps of [`OpenVla::generate_phased`] (two ids each): the start, vision, projector,
+    /// prefill, then each decode step.
+    stamps: B::Ids,
+    /// The end of each tower, stamped on the stream that ran it.
+    tower_stamps: Vec<B::Ids>,
     pub llm: LlmState<B>,
     max_text: usize,
     max_new: usize,
@@ -158,6 +165,8 @@ impl<B: Backend> OpenVla<B> {
             proj_a: be.alloc(np * widest)?,
             proj_b: be.alloc(np * widest)?,
             ids: be.alloc_ids(max_text + new_tokens)?,
+            stamps: be.alloc_ids(2 * (STAMP_PREFILL + new_tokens))?,
+            tower_stamps: self.towers.iter().map(|_| be.alloc_ids(2)).collect::<Result<Vec<_>>>()?,
             llm: self.llm.state(be, np + max_text + new_tokens)?,
             max_text,
             max_new: new_tokens,
@@ -170,7 +179,7 @@ impl<B: Backend> OpenVla<B> {
     /// or `ws.proj_b` (the returned flag says which: true = `proj_a`).
     fn image_embeddings(&self, be: &B, ws: &mut Workspace<B>, pixels: &[f32]) -> Result<bool> {
         self.write_pixels(be, ws, pixels)?;
-        self.image_embeddings_observed(be, ws, None)
+        self.image_embeddings_stamped(be, ws, false)
     }
 
     /// Checks and uploads one image's pixel values into the workspace.
@@ -186,38 +195,44 @@ impl<B: Backend> OpenVla<B> {
         be.write(&mut ws.pixels, 0, pixels)
     }
 
-    /// The towers and the projector over the pixels already in `ws.pixels`.
-    fn image_embeddings_observed(
-        &self,
-        be: &B,
-        ws: &mut Workspace<B>,
-        mut clock: Option<&mut PhaseClock>,
-    ) -> Result<bool> {
+    /// The towers and the projector over the pixels already in `ws.pixels`; with `stamped`, the
+    /// end of each tower, of vision and of the projector are stamped.
+    fn image_embeddings_stamped(&self, be: &B, ws: &mut Workspace<B>, stamped: bool) -> Result<bool> {
         let vision_dim = self.spec.projector.dims[0];
-        let overlap = clock.is_none() && self.towers.len() > 1;
-        if overlap {
+        let pixels = &ws.pixels;
+        if self.towers.len() > 1 {
             // The first tower alongside the others (the backend may overlap them), then the features.
             let (t0, rest) = self.towers.split_at(1);
             let (s0, srest) = ws.towers.split_at_mut(1);
-            let pixels = &ws.pixels;
-            be.fork_join(&mut |be| t0[0].forward_hidden(be, pixels, 0, &mut s0[0]), &mut |be| {
-                rest.iter()
-                    .zip(srest.iter_mut())
-                    .enumerate()
-                    .try_for_each(|(i, (t, s))| t.forward_hidden(be, pixels, 3 * (i + 1), s))
-            })?;
-        }
-        let mut col = 0;
-        for (i, (t, s)) in self.towers.iter().zip(ws.towers.iter_mut()).enumerate() {
-            if !overlap {
-                t.forward_hidden(be, &ws.pixels, 3 * i, s)?;
+            let (st0, strest) = ws.tower_stamps.split_at_mut(1);
+            be.fork_join(
+                &mut |be| {
+                    t0[0].forward_hidden(be, pixels, 0, &mut s0[0])?;
+                    stamp_if(stamped, be, &mut st0[0], 0)
+                },
+                &mut |be| {
+                    rest.iter().zip(srest.iter_mut()).zip(strest.iter_mut()).enumerate().try_for_each(
+                        |(i, ((t, s), st))| {
+                            t.forward_hidden(be, pixels, 3 * (i + 1), s)?;
+                            stamp_if(stamped, be, st, 0)
+                        },
+                    )
+                },
+            )?;
+        } else {
+            for (t, (s, st)) in self.towers.iter().zip(ws.towers.iter_mut().zip(ws.tower_stamps.iter_mut())) {
+                t.forward_hidden(be, pixels, 0, s)?;
+                stamp_if(stamped, be, st, 0)?;
             }
+        }
+        stamp_if(stamped, be, &mut ws.stamps, STAMP_VISION)?;
+        let mut col = 0;
+        for (t, s) in self.towers.iter().zip(ws.towers.iter_mut()) {
             t.write_features(be, s, &mut ws.features, col, vision_dim)?;
             col += t.cfg.embed_dim;
-            mark(&mut clock, be, Phase::Tower(i))?;
         }
         let in_a = self.projector.forward(be, &ws.features, self.num_patches(), &mut ws.proj_a, &mut ws.proj_b)?;
-        mark(&mut clock, be, Phase::Projector)?;
+        stamp_if(stamped, be, &mut ws.stamps, STAMP_PROJECTOR)?;
         Ok(in_a)
     }
 
@@ -241,40 +256,46 @@ impl<B: Backend> OpenVla<B> {
         let t = base + self.num_patches();
         let mut hidden = Vec::new();
         if keep_hidden || n == 1 {
-            self.action(be, ws, base, n, keep_hidden.then_some(&mut hidden))?;
+            self.action(be, ws, base, n, keep_hidden.then_some(&mut hidden), false)?;
         } else {
-            // The whole action (towers, projector, prefill, decode steps) needs nothing more from
-            // the host: where the backend can, it is recorded once per (workspace, prompt length,
-            // tokens) as a graph and replayed. The first call of a key runs eagerly so every scratch
-            // buffer reaches its size before a recording (which must not allocate).
-            let key = (ws.id << 32) ^ ((t as u64) << 8) ^ n as u64;
-            if !be.graph_replay(key)? {
-                if ws.warmed.contains(&key) && be.graph_begin(key)? {
-                    let recorded = self.action(be, ws, base, n, None);
-                    let ended = be.graph_end(key);
-                    recorded?;
-                    ended?;
-                    if !be.graph_replay(key)? {
-                        return Err(Error::Backend {
-                            backend: be.name(),
-                            msg: "recorded action graph is missing".into(),
-                        });
-                    }
-                } else {
-                    self.action(be, ws, base, n, None)?;
-                    if !ws.warmed.contains(&key) {
-                        ws.warmed.push(key);
-                    }
-                }
-            }
+            self.recorded_action(be, ws, base, n, false)?;
         }
         let tokens = be.read_ids(&ws.ids, base, n)?;
         Ok(Generation { tokens, hidden, seq_len: t })
     }
 
+    /// The whole action (towers, projector, prefill, decode steps) from the inputs in the
+    /// workspace. It needs nothing more from the host, so where the backend can, it is recorded
+    /// once per (workspace, prompt length, tokens, stamped) as a graph and replayed. The first call
+    /// of a key runs eagerly so every scratch buffer reaches its size before a recording (which
+    /// must not allocate).
+    fn recorded_action(&self, be: &B, ws: &mut Workspace<B>, base: usize, n: usize, stamped: bool) -> Result<()> {
+        let t = base + self.num_patches();
+        let key = (ws.id << 32) ^ ((t as u64) << 8) ^ n as u64 ^ ((stamped as u64) << 63);
+        if be.graph_replay(key)? {
+            return Ok(());
+        }
+        if ws.warmed.contains(&key) && be.graph_begin(key)? {
+            let recorded = self.action(be, ws, base, n, None, stamped);
+            let ended = be.graph_end(key);
+            recorded?;
+            ended?;
+            if !be.graph_replay(key)? {
+                return Err(Error::Backend { backend: be.name(), msg: "recorded action graph is missing".into() });
+            }
+            return Ok(());
+        }
+        self.action(be, ws, base, n, None, stamped)?;
+        if !ws.warmed.contains(&key) {
+            ws.warmed.push(key);
+        }
+        Ok(())
+    }
+
     /// One action from the inputs already in the workspace: image embeddings, prefill, the first
     /// token and the decode steps, all on the device; with `hidden`, each deciding position's
-    /// final-norm hidden state is read back too.
+    /// final-norm hidden state is read back too; with `stamped`, every phase boundary is stamped
+    /// into `ws.stamps`.
     fn action(
         &self,
         be: &B,
@@ -282,14 +303,29 @@ impl<B: Backend> OpenVla<B> {
         base: usize,
         n: usize,
         mut hidden: Option<&mut Vec<f32>>,
+        stamped: bool,
     ) -> Result<()> {
-        let in_a = self.image_embeddings_observed(be, ws, None)?;
+        stamp_if(stamped, be, &mut ws.stamps, STAMP_START)?;
+        let in_a = self.image_embeddings_stamped(be, ws, stamped)?;
         let t = self.prefill(be, ws, base, in_a)?;
         if let Some(h) = hidden.as_deref_mut() {
             h.extend(be.read(&ws.llm.y, 0, self.spec.llm.hidden)?);
         }
         be.argmax(&ws.llm.logits, self.spec.llm.vocab, &mut ws.ids, base)?;
-        self.decode_steps(be, ws, base, t, n, hidden)
+        stamp_if(stamped, be, &mut ws.stamps, STAMP_PREFILL)?;
+        let d = self.spec.llm.hidden;
+        let st = &mut ws.llm;
+        for k in 1..n {
+            // The token chosen at step k-1 is embedded on the device (no host round trip).
+            be.embed(&self.llm.embed, &ws.ids, base + k - 1, 1, &mut st.h, 0)?;
+            self.llm.forward(be, st, 1, t + k - 1)?;
+            if let Some(h) = hidden.as_deref_mut() {
+                h.extend(be.read(&st.y, 0, d)?);
+            }
+            be.argmax(&st.logits, self.spec.llm.vocab, &mut ws.ids, base + k)?;
+            stamp_if(stamped, be, &mut ws.stamps, STAMP_PREFILL + k)?;
+        }
+        Ok(())
     }
 
     /// Checks a generation request against the workspace's plan.
@@ -325,11 +361,12 @@ impl<B: Backend> OpenVla<B> {
         Ok(t)
     }
 
-    /// [`generate`](Self::generate) with its phases observed: the backend is synchronized
-    /// ([`Backend::synchronize`]) at every phase boundary (each vision tower, the projector, the
-    /// prefill with its first token, each decode step) and the wall time of each phase is returned.
-    /// The decode steps run eagerly, one at a time (no graph replay), so the sum of the phases is
-    /// an upper bound of what `generate` takes; time `generate` itself for the headline figure.
+    /// [`generate`](Self::generate) split into its phases: the same action, recorded and replayed
+    /// the same way, with the device's clock stamped ([`Backend::stamp`]) at its start and after
+    /// each tower (on the tower's stream), all of vision, the projector, the prefill with its first
+    /// token and each decode step. The stamps are single-thread launches between phases, so the
+    /// phases add up to what the action takes on the device; the wall time adds the input upload,
+    /// the launch and the token read-back.
     pub fn generate_phased(
         &self,
         be: &B,
@@ -337,57 +374,34 @@ impl<B: Backend> OpenVla<B> {
         pixels: &[f32],
         ids: &[u32],
         n: usize,
-    ) -> Result<(Generation, Vec<PhaseTime>)> {
+    ) -> Result<PhasedAction> {
         self.check_request(ws, ids, n)?;
+        let t0 = std::time::Instant::now();
         self.write_pixels(be, ws, pixels)?;
         be.write_ids(&mut ws.ids, 0, ids)?;
-        let mut clock = PhaseClock::start(be)?;
-        let in_a = self.image_embeddings_observed(be, ws, Some(&mut clock))?;
-        let t = self.prefill(be, ws, ids.len(), in_a)?;
         let base = ids.len();
-        be.argmax(&ws.llm.logits, self.spec.llm.vocab, &mut ws.ids, base)?;
-        clock.mark(be, Phase::Prefill)?;
-        self.decode_steps_observed(be, ws, base, t, n, None, Some(&mut clock))?;
+        self.recorded_action(be, ws, base, n, true)?;
         let tokens = be.read_ids(&ws.ids, base, n)?;
-        Ok((Generation { tokens, hidden: Vec::new(), seq_len: t }, clock.times))
-    }
-
-    /// Decode steps 1..n after a prefill of `t` positions: the token chosen at step k-1 is embedded
-    /// on the device (no host round trip), so the steps can be recorded as one graph.
-    fn decode_steps(
-        &self,
-        be: &B,
-        ws: &mut Workspace<B>,
-        base: usize,
-        t: usize,
-        n: usize,
-        hidden: Option<&mut Vec<f32>>,
-    ) -> Result<()> {
-        self.decode_steps_observed(be, ws, base, t, n, hidden, None)
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn decode_steps_observed(
-        &self,
-        be: &B,
-        ws: &mut Workspace<B>,
-        base: usize,
-        t: usize,
-        n: usize,
-        mut hidden: Option<&mut Vec<f32>>,
-        mut clock: Option<&mut PhaseClock>,
-    ) -> Result<()> {
-        let d = self.spec.llm.hidden;
-        let st = &mut ws.llm;
-        for k in 1..n {
-            be.embed(&self.llm.embed, &ws.ids, base + k - 1, 1, &mut st.h, 0)?;
-            self.llm.forward(be, st, 1, t + k - 1)?;
-            if let Some(h) = hidden.as_deref_mut() {
-                h.extend(be.read(&st.y, 0, d)?);
-            }
-            be.argmax(&st.logits, self.spec.llm.vocab, &mut ws.ids, base + k)?;
-            mark(&mut clock, be, Phase::Decode(k))?;
+        let wall_seconds = t0.elapsed().as_secs_f64();
+        let clock = |v: Vec<u32>| -> Vec<u64> { v.chunks(2).map(|c| c[0] as u64 | (c[1] as u64) << 32).collect() };
+        let at = clock(be.read_ids(&ws.stamps, 0, 2 * (STAMP_PREFILL + n))?);
+        let mut phases = Vec::with_capacity(self.towers.len() + 2 + n);
+        let span = |a: u64, b: u64| b.saturating_sub(a) as f64 * 1e-9;
+        for (i, st) in ws.tower_stamps.iter().enumerate() {
+            let end = clock(be.read_ids(st, 0, 2)?)[0];
+            phases.push(PhaseTime { phase: Phase::Tower(i), seconds: span(at[STAMP_START], end) });
         }
-        Ok(())
+        let bounds =
+            [(Phase::Vision, STAMP_VISION), (Phase::Projector, STAMP_PROJECTOR), (Phase::Prefill, STAMP_PREFILL)];
+        for (phase, slot) in bounds.into_iter().chain((1..n).map(|k| (Phase::Decode(k), STAMP_PREFILL + k))) {
+            phases.push(PhaseTime { phase, seconds: span(at[slot - 1], at[slot]) });
+        }
+        let device_seconds = span(at[STAMP_START], at[STAMP_PREFILL + n - 1]);
+        Ok(PhasedAction {
+            generation: Generation { tokens, hidden: Vec::new(), seq_len: base + self.num_patches() },
+            phases,
+            device_seconds,
+            wall_seconds,
+        })
     }
 }

@@ -7,8 +7,9 @@
 //! * **latency**: `OpenVla::generate` (the normal fast path: CUDA-graph replay of the decode steps
 //!   on the GPU) on random pixels and a prompt of `prompt_tokens` ids, 7 tokens; median and p90 of
 //!   `runs` after `warmup`, wall time including the pixel upload and the token read-back;
-//! * **phases**: `OpenVla::generate_phased` (the device synchronized at every phase boundary, decode
-//!   steps launched eagerly), medians per phase over `runs` further runs;
+//! * **phases**: `OpenVla::generate_phased` (the same recorded action with the device's clock
+//!   stamped at every phase boundary), medians per phase over `runs` further runs, and what the
+//!   call takes outside the device's span (input upload, launch, read-back);
 //! * **floor** of one action: Σ reference-GEMM time of every product of the towers, the projector and
 //!   the prefill (cached by shape; each the faster of the exact shape and the shape padded to
 //!   multiples of 64, because the reference is slow at some pruned widths), plus the bytes that must be read once per decode step (every
@@ -315,18 +316,23 @@ impl<'p> FloorCache<'p> {
     }
 }
 
-/// Per-phase medians (ms) of the observed runs.
+/// Per-phase medians (ms) of the stamped runs, on the device's clock.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Phases {
-    /// Each vision tower (tower 0 includes the pixel upload).
+    /// From the action's start to each vision tower's end (the towers overlap on two streams).
     pub towers_ms: Vec<f64>,
+    /// From the action's start until every tower is done.
     pub vision_ms: f64,
     pub projector_ms: f64,
     pub prefill_ms: f64,
     /// Decode steps 1..n-1.
     pub decode_ms: Vec<f64>,
-    /// Median of the sum of the phases (eager decode, synchronized at every boundary).
+    /// Median device span of the action, first op to last (the phases add up to it).
     pub total_ms: f64,
+    /// Median of the call's wall time less its device span: the pixel and id upload, the launch
+    /// and the token read-back (older reports lack it).
+    #[serde(default)]
+    pub outside_ms: f64,
 }
 
 /// Parameter and FLOP counts of a configuration.
@@ -425,26 +431,30 @@ pub fn measure<B: Backend>(
         last = g.tokens;
     }
     let latency = Stats::of(lat);
-    // Phases: one untimed observed run, then `runs` observed runs.
-    model.generate_phased(be, &mut ws, &pixels, &ids, ACTION_TOKENS)?;
+    // Phases: two untimed stamped runs (the first runs eagerly, the second records), then `runs`.
+    for _ in 0..2 {
+        model.generate_phased(be, &mut ws, &pixels, &ids, ACTION_TOKENS)?;
+    }
     let mut by_phase: BTreeMap<String, Vec<f64>> = BTreeMap::new();
-    let mut totals = Vec::new();
+    let (mut totals, mut outside) = (Vec::new(), Vec::new());
     for _ in 0..o.runs {
-        let (_, times) = model.generate_phased(be, &mut ws, &pixels, &ids, ACTION_TOKENS)?;
-        totals.push(times.iter().map(|p| p.seconds).sum::<f64>() * 1e3);
-        for p in times {
+        let a = model.generate_phased(be, &mut ws, &pixels, &ids, ACTION_TOKENS)?;
+        totals.push(a.device_seconds * 1e3);
+        outside.push((a.wall_seconds - a.device_seconds) * 1e3);
+        for p in a.phases {
             by_phase.entry(phase_key(p.phase)).or_default().push(p.seconds * 1e3);
         }
     }
     let med = |k: String| by_phase.get(&k).map(|v| vla_runtime::backend::floor::median(v)).unwrap_or(0.0);
     let towers_ms: Vec<f64> = (0..spec.towers.len()).map(|i| med(phase_key(Phase::Tower(i)))).collect();
     let phases = Phases {
-        vision_ms: towers_ms.iter().sum(),
+        vision_ms: med(phase_key(Phase::Vision)),
         towers_ms,
         projector_ms: med(phase_key(Phase::Projector)),
         prefill_ms: med(phase_key(Phase::Prefill)),
         decode_ms: (1..ACTION_TOKENS).map(|k| med(phase_key(Phase::Decode(k)))).collect(),
         total_ms: vla_runtime::backend::floor::median(&totals),
+        outside_ms: vla_runtime::backend::floor::median(&outside),
     };
     let hz = 1e3 / latency.median_ms;
     let fraction = fl.total_ms / latency.median_ms;
@@ -479,6 +489,7 @@ pub fn measure<B: Backend>(
 fn phase_key(p: Phase) -> String {
     match p {
         Phase::Tower(i) => format!("0 tower {i:03}"),
+        Phase::Vision => "0 vision".into(),
         Phase::Projector => "1 projector".into(),
         Phase::Prefill => "2 prefill".into(),
         Phase::Decode(k) => format!("3 decode {k:03}"),

@@ -38,8 +38,10 @@ pub fn standard_notes(o: &BenchOptions, tiny: bool) -> Vec<String> {
              steps, token read-back), random pixels and {} prompt ids, median and p90 of {} runs after {} warm-up runs",
             o.prompt_tokens, o.runs, o.warmup
         ),
-        "phases: OpenVla::generate_phased (device synchronized at every boundary, decode steps launched eagerly, \
-         no graph replay), medians of the same number of runs"
+        "phases: OpenVla::generate_phased (the same recorded action with the device's clock stamped at every phase \
+         boundary: towers from the action's start to each tower's end, overlapping; vision until both are done), \
+         medians of the same number of runs; outside = the call's wall time less the device span (input upload, \
+         launch, read-back)"
             .into(),
         "floor = Σ reference-GEMM time of every product of the towers, projector and prefill (each the faster of \
          its exact shape and the shape padded to multiples of 64, where the reference is slow at a pruned width) + \
@@ -175,30 +177,30 @@ pub fn markdown(r: &BenchReport) -> String {
         );
     }
 
-    let _ = writeln!(s, "\n### Phases (medians, ms; synchronized at every boundary, eager decode)\n");
+    let _ = writeln!(s, "\n### Phases (medians, ms on the device's clock, inside the recorded action)\n");
     let nd = r.rows.iter().map(|x| x.phases.decode_ms.len()).max().unwrap_or(0);
     let nt = r.rows.iter().map(|x| x.phases.towers_ms.len()).max().unwrap_or(0);
     let _ = write!(s, "| row |");
     for i in 0..nt {
-        let _ = write!(s, " tower {i} |");
+        let _ = write!(s, " tower {i} ends |");
     }
-    let _ = write!(s, " projector | prefill |");
+    let _ = write!(s, " vision | projector | prefill |");
     for k in 1..=nd {
         let _ = write!(s, " decode {k} |");
     }
-    let _ = writeln!(s, " sum of phases | fast path (median) |");
-    let _ = writeln!(s, "|---|{}", "---|".repeat(nt + 2 + nd + 2));
+    let _ = writeln!(s, " device span | outside | fast path (median) |");
+    let _ = writeln!(s, "|---|{}", "---|".repeat(nt + 3 + nd + 3));
     for x in &r.rows {
         let p = &x.phases;
         let _ = write!(s, "| {} |", x.label);
         for i in 0..nt {
             let _ = write!(s, " {} |", opt(p.towers_ms.get(i).copied(), 2));
         }
-        let _ = write!(s, " {:.2} | {:.2} |", p.projector_ms, p.prefill_ms);
+        let _ = write!(s, " {:.2} | {:.2} | {:.2} |", p.vision_ms, p.projector_ms, p.prefill_ms);
         for k in 0..nd {
             let _ = write!(s, " {} |", opt(p.decode_ms.get(k).copied(), 3));
         }
-        let _ = writeln!(s, " {:.2} | {:.2} |", p.total_ms, x.latency.median_ms);
+        let _ = writeln!(s, " {:.2} | {:.2} | {:.2} |", p.total_ms, p.outside_ms, x.latency.median_ms);
     }
 
     let _ = writeln!(s, "\n### Floor of one action (ms)\n");

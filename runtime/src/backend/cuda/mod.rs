@@ -3051,6 +3051,14 @@ impl Backend for Cuda {
         self.launch("argmax", (1, 1, 1), 1024, 0, p)
     }
 
+    fn stamp(&self, ids: &mut CudaIds, slot: usize) -> Result<()> {
+        if 2 * slot + 1 >= ids.len {
+            return Err(err(format!("stamp: slot {slot} needs {} ids, the buffer holds {}", 2 * slot + 2, ids.len)));
+        }
+        let p = StampParams { d: ptr(&ids.data, &self.stream), slot: i32_of(slot, "slot")?, pad: 0 };
+        self.launch("stamp_clock", (1, 1, 1), 1, 0, p)
+    }
+
     fn graph_replay(&self, key: u64) -> Result<bool> {
         let g = self.graphs.lock().map_err(|_| err("graph table lock poisoned"))?;
         match g.iter().find(|(k, _)| *k == key) {

@@ -286,6 +286,15 @@ pub struct CopyParams {
     pub ldd: i32,
 }
 
+/// `stamp_clock`: the device clock into `d[2 * slot]` (low) and `d[2 * slot + 1]` (high).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StampParams {
+    pub d: u64,
+    pub slot: i32,
+    pub pad: i32,
+}
+
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct FillParams {
@@ -437,6 +446,7 @@ unsafe impl DeviceRepr for RopeParams {}
 unsafe impl DeviceRepr for BlockParams {}
 unsafe impl DeviceRepr for CopyParams {}
 unsafe impl DeviceRepr for FillParams {}
+unsafe impl DeviceRepr for StampParams {}
 unsafe impl DeviceRepr for RandParams {}
 unsafe impl DeviceRepr for EmbedParams {}
 unsafe impl DeviceRepr for PatchParams {}
@@ -481,6 +491,7 @@ mod tests {
         assert_eq!(size_of::<BlockParams>(), 32);
         assert_eq!(size_of::<CopyParams>(), 32);
         assert_eq!(size_of::<FillParams>(), 24);
+        assert_eq!(size_of::<StampParams>(), 16);
         assert_eq!(size_of::<RandParams>(), 32);
         assert_eq!(size_of::<EmbedParams>(), 56);
         assert_eq!(size_of::<PatchParams>(), 32);
