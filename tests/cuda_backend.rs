@@ -765,31 +765,6 @@ fn layer_norm_linear_matches_cpu() {
     }
 }
 
-/// Uploads through the page-locked staging buffer (and, switched off, from pageable memory) land
-/// whole: back-to-back uploads of fresh data into poisoned buffers, the second reusing the
-/// staging buffer while the first copy may still run, read back equal; a small one is unstaged.
-#[test]
-fn staged_uploads_match_their_data() {
-    let g = gpu();
-    let mut rng = Rng::new(0x57a9);
-    let was = g.switch(Switch::PinnedUpload);
-    for staged in [true, false] {
-        g.set_switch(Switch::PinnedUpload, staged);
-        for n in [1usize << 15, 301_056, 77] {
-            let (x, y) = (rng.vec(n, 3.0), rng.vec(n, 3.0));
-            let (mut a, mut b) = (g.alloc(n + 5).unwrap(), g.alloc(n + 5).unwrap());
-            g.fill_bits(&mut a, NAN_BITS).unwrap();
-            g.fill_bits(&mut b, NAN_BITS).unwrap();
-            g.write(&mut a, 5, &x).unwrap();
-            g.write(&mut b, 5, &y).unwrap();
-            assert_eq!(g.read(&a, 5, n).unwrap(), x, "staged {staged}, n {n}: first upload");
-            assert_eq!(g.read(&b, 5, n).unwrap(), y, "staged {staged}, n {n}: second upload");
-            assert!(g.read(&a, 0, 5).unwrap().iter().all(|v| v.is_nan()), "staged {staged}, n {n}: before the offset");
-        }
-    }
-    g.set_switch(Switch::PinnedUpload, was);
-}
-
 #[test]
 fn norms_match_cpu() {
     let g = gpu();

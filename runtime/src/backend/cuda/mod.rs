@@ -26,8 +26,8 @@ use std::sync::{Arc, Mutex};
 
 use cudarc::driver::sys::{CUgraphInstantiate_flags, CUlaunchAttributeID, CUlaunchAttributeValue, CUstreamCaptureMode};
 use cudarc::driver::{
-    CudaContext, CudaEvent, CudaFunction, CudaGraph, CudaSlice, CudaStream, DevicePtr, DeviceRepr, HostSlice,
-    LaunchConfig, PinnedHostSlice, PushKernelArg,
+    CudaContext, CudaEvent, CudaFunction, CudaGraph, CudaSlice, CudaStream, DevicePtr, DeviceRepr, LaunchConfig,
+    PushKernelArg,
 };
 use half::bf16;
 use tracing::{debug, warn};
@@ -131,9 +131,6 @@ pub struct Cuda {
     /// [`Backend::layer_norm_mlp`]).
     act16: Mutex<Scratch<u16>>,
     partial: Mutex<Scratch<f32>>,
-    /// Page-locked staging of large uploads ([`Switch::PinnedUpload`]); its event marks the end of
-    /// the last copy out of it. Grown outside graph recording.
-    staging: Mutex<Option<PinnedHostSlice<u8>>>,
     /// Recorded decode graphs by key, most recent last.
     graphs: Mutex<Vec<(u64, Graph)>>,
     capturing: AtomicBool,
@@ -254,8 +251,6 @@ const MAX_GRAPHS: usize = 16;
 /// Floats of attention split scratch allocated up front: heads × splits × (head_dim + 2) for
 /// heads × splits ≤ 2·SMs + heads, head_dim ≤ 256 — far more than any decode shape up to 12k keys.
 const SCRATCH_FLOATS: usize = 1 << 20;
-/// Uploads of at least this many bytes go through the page-locked staging buffer.
-const STAGED_UPLOAD_BYTES: usize = 64 << 10;
 
 fn ptr<T>(s: &CudaSlice<T>, st: &CudaStream) -> u64 {
     // Event tracking is off: the guard records nothing.
@@ -581,7 +576,6 @@ impl Cuda {
             a16: Mutex::new(Scratch { live: a16, retired: Vec::new() }),
             act16: Mutex::new(Scratch { live: act16, retired: Vec::new() }),
             partial: Mutex::new(Scratch { live: partial, retired: Vec::new() }),
-            staging: Mutex::new(None),
             graphs: Mutex::new(Vec::new()),
             capturing: AtomicBool::new(false),
             gemm_force: AtomicUsize::new(usize::MAX),
@@ -1478,39 +1472,10 @@ impl Cuda {
         }
         self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
         let at = ptr(dst, &self.stream) + (std::mem::size_of::<T>() * offset) as u64;
-        let bytes = std::mem::size_of_val(data);
-        if bytes >= STAGED_UPLOAD_BYTES && self.switch(Switch::PinnedUpload) && !self.capturing.load(Ordering::Acquire)
-        {
-            return self.upload_staged(at, data, what);
-        }
         // SAFETY: the destination range was checked against the allocation; a pageable source is
         // staged by the driver before the call returns.
         unsafe { cudarc::driver::result::memcpy_htod_async(at, data, self.stream.cu_stream()) }
             .map_err(|e| err(format!("{what}: copy of {} elements: {e}", data.len())))
-    }
-
-    /// [`Self::upload`] through the page-locked staging buffer: the host copies `data` into it
-    /// (after the previous copy out of it is done) and the stream copies it to `at` by DMA.
-    fn upload_staged<T: DeviceRepr>(&self, at: u64, data: &[T], what: &str) -> Result<()> {
-        let bytes = std::mem::size_of_val(data);
-        let mut staging = self.staging.lock().map_err(|_| err("staging buffer lock poisoned"))?;
-        if staging.as_ref().is_none_or(|s| s.len() < bytes) {
-            // SAFETY: the buffer is written below before any copy reads it.
-            let fresh = unsafe { self.ctx.alloc_pinned::<u8>(bytes.next_power_of_two()) }
-                .map_err(|e| err(format!("{what}: page-locked staging of {bytes} bytes: {e}")))?;
-            *staging = Some(fresh);
-        }
-        let buf = staging.as_mut().ok_or_else(|| err("staging buffer missing"))?;
-        // Waits until the previous copy out of the buffer is done.
-        let host = buf.as_mut_slice().map_err(|e| err(format!("{what}: waiting for the staging buffer: {e}")))?;
-        // SAFETY: `data` is `bytes` bytes of plain device-representable values.
-        let src = unsafe { std::slice::from_raw_parts(data.as_ptr() as *const u8, bytes) };
-        host[..bytes].copy_from_slice(src);
-        // SAFETY: the source is page-locked and lives in `self.staging`; dropping `_done` records
-        // its event after the copy, which the next staged upload waits for.
-        let (src, _done) = unsafe { buf.stream_synced_slice(&self.stream) };
-        unsafe { cudarc::driver::result::memcpy_htod_async(at, &src[..bytes], self.stream.cu_stream()) }
-            .map_err(|e| err(format!("{what}: staged copy of {} elements: {e}", data.len())))
     }
 
     /// Device → host: elements `offset..offset + n` of `src` (`len` of them usable), after the

@@ -113,15 +113,10 @@ pub enum Switch {
     /// (H100): the attention alone 6.0 against 6.9 µs at width 50 %, 5.1 against 6.8 at 70 %, and
     /// every table3 row 0.1–0.8 % faster.
     AttnCluster,
-    /// Host → device copies of 64 KiB or more (an action's pixels) go through a page-locked
-    /// staging buffer, so the stream copies them by DMA while the host goes on to launch the
-    /// action (`VLA_PINNED_UPLOAD=0`: from the caller's pageable memory, which the driver stages
-    /// before the call returns).
-    PinnedUpload,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 23] = [
+    pub const ALL: [Switch; 22] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -144,7 +139,6 @@ impl Switch {
         Switch::ChainTmaAttn,
         Switch::ChainAttn,
         Switch::AttnCluster,
-        Switch::PinnedUpload,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -174,7 +168,6 @@ impl Switch {
             Switch::ChainTmaAttn => ("VLA_CHAIN_TMA_ATTN", false),
             Switch::ChainAttn => ("VLA_CHAIN_ATTN", false),
             Switch::AttnCluster => ("VLA_ATTN_CLUSTER", true),
-            Switch::PinnedUpload => ("VLA_PINNED_UPLOAD", true),
         }
     }
 
