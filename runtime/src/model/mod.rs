@@ -63,6 +63,12 @@ pub struct PhasedAction {
     pub device_seconds: f64,
     /// Wall time of the whole call (inputs uploaded, the action launched, the tokens read back).
     pub wall_seconds: f64,
+    /// Host time of the call's parts: the pixel and id upload, the action's launch (a graph
+    /// replay returns once queued; an eager action once its ops are), the tokens' read-back (which
+    /// waits for the device).
+    pub upload_seconds: f64,
+    pub launch_seconds: f64,
+    pub readback_seconds: f64,
 }
 
 /// Stamp slots of [`Workspace::stamps`]: the start, then the end of each phase.
@@ -379,10 +385,13 @@ impl<B: Backend> OpenVla<B> {
         let t0 = std::time::Instant::now();
         self.write_pixels(be, ws, pixels)?;
         be.write_ids(&mut ws.ids, 0, ids)?;
+        let t1 = std::time::Instant::now();
         let base = ids.len();
         self.recorded_action(be, ws, base, n, true)?;
+        let t2 = std::time::Instant::now();
         let tokens = be.read_ids(&ws.ids, base, n)?;
-        let wall_seconds = t0.elapsed().as_secs_f64();
+        let t3 = std::time::Instant::now();
+        let wall_seconds = (t3 - t0).as_secs_f64();
         let clock = |v: Vec<u32>| -> Vec<u64> { v.chunks(2).map(|c| c[0] as u64 | (c[1] as u64) << 32).collect() };
         let at = clock(be.read_ids(&ws.stamps, 0, 2 * (STAMP_PREFILL + n))?);
         let mut phases = Vec::with_capacity(self.towers.len() + 2 + n);
@@ -402,6 +411,9 @@ impl<B: Backend> OpenVla<B> {
             phases,
             device_seconds,
             wall_seconds,
+            upload_seconds: (t1 - t0).as_secs_f64(),
+            launch_seconds: (t2 - t1).as_secs_f64(),
+            readback_seconds: (t3 - t2).as_secs_f64(),
         })
     }
 }

@@ -333,6 +333,14 @@ pub struct Phases {
     /// and the token read-back (older reports lack it).
     #[serde(default)]
     pub outside_ms: f64,
+    /// Host medians of the call's parts: the input upload, the launch call, the read-back (which
+    /// waits for the device to finish).
+    #[serde(default)]
+    pub upload_ms: f64,
+    #[serde(default)]
+    pub launch_ms: f64,
+    #[serde(default)]
+    pub readback_ms: f64,
 }
 
 /// Parameter and FLOP counts of a configuration.
@@ -437,10 +445,14 @@ pub fn measure<B: Backend>(
     }
     let mut by_phase: BTreeMap<String, Vec<f64>> = BTreeMap::new();
     let (mut totals, mut outside) = (Vec::new(), Vec::new());
+    let mut host: [Vec<f64>; 3] = Default::default();
     for _ in 0..o.runs {
         let a = model.generate_phased(be, &mut ws, &pixels, &ids, ACTION_TOKENS)?;
         totals.push(a.device_seconds * 1e3);
         outside.push((a.wall_seconds - a.device_seconds) * 1e3);
+        for (v, x) in host.iter_mut().zip([a.upload_seconds, a.launch_seconds, a.readback_seconds]) {
+            v.push(x * 1e3);
+        }
         for p in a.phases {
             by_phase.entry(phase_key(p.phase)).or_default().push(p.seconds * 1e3);
         }
@@ -455,6 +467,9 @@ pub fn measure<B: Backend>(
         decode_ms: (1..ACTION_TOKENS).map(|k| med(phase_key(Phase::Decode(k)))).collect(),
         total_ms: vla_runtime::backend::floor::median(&totals),
         outside_ms: vla_runtime::backend::floor::median(&outside),
+        upload_ms: vla_runtime::backend::floor::median(&host[0]),
+        launch_ms: vla_runtime::backend::floor::median(&host[1]),
+        readback_ms: vla_runtime::backend::floor::median(&host[2]),
     };
     let hz = 1e3 / latency.median_ms;
     let fraction = fl.total_ms / latency.median_ms;

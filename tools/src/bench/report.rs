@@ -188,8 +188,8 @@ pub fn markdown(r: &BenchReport) -> String {
     for k in 1..=nd {
         let _ = write!(s, " decode {k} |");
     }
-    let _ = writeln!(s, " device span | outside | fast path (median) |");
-    let _ = writeln!(s, "|---|{}", "---|".repeat(nt + 3 + nd + 3));
+    let _ = writeln!(s, " device span | outside | host: upload / launch / read-back | fast path (median) |");
+    let _ = writeln!(s, "|---|{}", "---|".repeat(nt + 3 + nd + 4));
     for x in &r.rows {
         let p = &x.phases;
         let _ = write!(s, "| {} |", x.label);
@@ -200,7 +200,11 @@ pub fn markdown(r: &BenchReport) -> String {
         for k in 0..nd {
             let _ = write!(s, " {} |", opt(p.decode_ms.get(k).copied(), 3));
         }
-        let _ = writeln!(s, " {:.2} | {:.2} | {:.2} |", p.total_ms, p.outside_ms, x.latency.median_ms);
+        let _ = writeln!(
+            s,
+            " {:.2} | {:.2} | {:.3} / {:.3} / {:.2} | {:.2} |",
+            p.total_ms, p.outside_ms, p.upload_ms, p.launch_ms, p.readback_ms, x.latency.median_ms
+        );
     }
 
     let _ = writeln!(s, "\n### Floor of one action (ms)\n");
