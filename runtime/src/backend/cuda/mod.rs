@@ -182,6 +182,11 @@ pub struct Cuda {
     /// everything on one stream). Run 13 (H100, three machines) timed the 7B prefill graph at
     /// 12.28–12.95 ms on 2 against 12.35–13.03 ms on 3, 2 ahead each time by 0.03–0.10 ms.
     streams: AtomicUsize,
+    /// How many branches of [`Backend::fork_join`] run beside each other where this backend's
+    /// launches go (1 outside one). The GEMM cost model gives a product 1 / sharing of the
+    /// multiprocessors, so a tower's products, which replay beside the other tower's, are not
+    /// split over K to fill a GPU they do not have (`VLA_BRANCH_SHARE=0`: always the whole GPU).
+    sharing: AtomicUsize,
     /// Decode attention blocks (heads × key splits) per multiprocessor that the split count aims
     /// for (`VLA_ATTN_DECODE_FILL`, 1–8, default [`ATTN_DECODE_FILL`]).
     attn_decode_fill: usize,
@@ -220,13 +225,13 @@ const ATTN_MAX_SPLITS: usize = 128;
 
 /// A product's shape for the tuning table: row bucket (rows / 32, rounded up), output columns, K,
 /// whether dual (SiLU·mul).
-type GemmShape = (usize, usize, usize, bool);
+type GemmShape = (usize, usize, usize, bool, usize);
 
 /// The tuning key of a product: rows in buckets of 32, so that prompts of nearby lengths share one
 /// measurement and a new instruction length rarely costs a tuning pass (the choice hardly moves
-/// within a bucket).
-fn gemm_key(m: usize, n_out: usize, k: usize, dual: bool) -> GemmShape {
-    (m.div_ceil(32), n_out, k, dual)
+/// within a bucket); and how many branches of a [`Backend::fork_join`] share the GPU with it.
+fn gemm_key(m: usize, n_out: usize, k: usize, dual: bool, sharing: usize) -> GemmShape {
+    (m.div_ceil(32), n_out, k, dual, sharing)
 }
 
 /// Three products of one operand: (rows in buckets of 32, the three widths, K).
@@ -451,6 +456,13 @@ fn env_usize(knob: &str, default: usize) -> usize {
 }
 
 /// The prefetch lines a knob gives in bytes (`default` when unset or not a number).
+/// Whether [`Backend::fork_join`]'s branches are modelled as sharing the GPU (`VLA_BRANCH_SHARE=0`:
+/// each as if alone), read once.
+fn branch_share() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var("VLA_BRANCH_SHARE").map(|v| v != "0").unwrap_or(true))
+}
+
 fn prefetch_bytes_env(knob: &str, default: usize) -> usize {
     prefetch_lines(env_usize(knob, default))
 }
@@ -592,6 +604,7 @@ impl Cuda {
             streams: AtomicUsize::new(
                 std::env::var("VLA_STREAMS").ok().and_then(|v| v.parse().ok()).unwrap_or(2usize).clamp(1, 3),
             ),
+            sharing: AtomicUsize::new(1),
             attn_decode_fill: std::env::var("VLA_ATTN_DECODE_FILL")
                 .ok()
                 .and_then(|v| v.parse().ok())
@@ -650,6 +663,11 @@ impl Cuda {
 
     pub fn info(&self) -> &DeviceInfo {
         &self.info
+    }
+
+    /// Branches sharing the GPU where this backend launches now (see [`Cuda::sharing`]'s field).
+    fn sharing(&self) -> usize {
+        self.sharing.load(Ordering::Relaxed).max(1)
     }
 
     pub fn stream(&self) -> &Arc<CudaStream> {
@@ -1564,7 +1582,7 @@ impl Cuda {
         only: Option<usize>,
     ) -> (usize, usize) {
         let smem_max = self.info.smem_optin.max(48 * 1024);
-        let slots = only.map_or(self.info.sms, |i| self.gemm_slots(i));
+        let slots = only.map_or(self.info.sms, |i| self.gemm_slots(i)) / self.sharing();
         tiles::pick(m, n_out, k, dual, slots, smem_max, self.info.sm90a, only)
     }
 
@@ -1626,7 +1644,7 @@ impl Cuda {
         if let Some(c) = self.gemm_settled(m, n_out, k, dual)? {
             return Ok(c);
         }
-        let key = gemm_key(m, n_out, k, dual);
+        let key = gemm_key(m, n_out, k, dual, self.sharing());
         if !self.gemm_autotune || self.capturing.load(Ordering::Acquire) {
             return Ok(self.pick_gemm(m, n_out, k, dual, None));
         }
@@ -1666,7 +1684,7 @@ impl Cuda {
         if forced < tiles::GEMM_TILES.len() {
             return Ok(Some(self.pick_gemm(m, n_out, k, dual, Some(forced))));
         }
-        let key = gemm_key(m, n_out, k, dual);
+        let key = gemm_key(m, n_out, k, dual, self.sharing());
         Ok(self.gemm_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.get(&key).copied())
     }
 
@@ -3077,21 +3095,31 @@ impl Backend for Cuda {
         }
         let side = self.side()?;
         let capturing = self.capturing.load(Ordering::Acquire);
-        // Eagerly the side stream starts when `a` is done: each runs alone, so the GEMM tuner times
-        // its shapes undisturbed. While recording it starts with `a`, and the replays overlap them.
-        if !capturing {
-            a(self)?;
-        }
-        side.fork.record(&self.stream).map_err(|e| err(format!("fork_join: recording the fork: {e}")))?;
-        side.be.stream.wait(&side.fork).map_err(|e| err(format!("fork_join: waiting for the fork: {e}")))?;
-        let ra = if capturing { a(self) } else { Ok(()) };
-        side.be.capturing.store(capturing, Ordering::Release);
-        let rb = if ra.is_ok() { b(&side.be) } else { Ok(()) };
-        side.be.capturing.store(false, Ordering::Release);
-        // Always joined: a recording must not end with the side stream still in it.
-        side.join.record(&side.be.stream).map_err(|e| err(format!("fork_join: recording the join: {e}")))?;
-        self.stream.wait(&side.join).map_err(|e| err(format!("fork_join: waiting for the join: {e}")))?;
-        ra.and(rb)
+        // Both branches are modelled as sharing the GPU, as the replays do.
+        let shared = if branch_share() { self.sharing() + 1 } else { 1 };
+        let outer = self.sharing.swap(shared, Ordering::Relaxed);
+        side.be.sharing.store(shared, Ordering::Relaxed);
+        let r = (|| {
+            // Eagerly the side stream starts when `a` is done: each runs alone, so the GEMM tuner
+            // times its shapes undisturbed. While recording it starts with `a`, and the replays
+            // overlap them.
+            if !capturing {
+                a(self)?;
+            }
+            side.fork.record(&self.stream).map_err(|e| err(format!("fork_join: recording the fork: {e}")))?;
+            side.be.stream.wait(&side.fork).map_err(|e| err(format!("fork_join: waiting for the fork: {e}")))?;
+            let ra = if capturing { a(self) } else { Ok(()) };
+            side.be.capturing.store(capturing, Ordering::Release);
+            let rb = if ra.is_ok() { b(&side.be) } else { Ok(()) };
+            side.be.capturing.store(false, Ordering::Release);
+            // Always joined: a recording must not end with the side stream still in it.
+            side.join.record(&side.be.stream).map_err(|e| err(format!("fork_join: recording the join: {e}")))?;
+            self.stream.wait(&side.join).map_err(|e| err(format!("fork_join: waiting for the join: {e}")))?;
+            ra.and(rb)
+        })();
+        self.sharing.store(outer, Ordering::Relaxed);
+        side.be.sharing.store(1, Ordering::Relaxed);
+        r
     }
 
     fn graph_begin(&self, _key: u64) -> Result<bool> {
