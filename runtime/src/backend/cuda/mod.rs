@@ -1649,8 +1649,14 @@ impl Cuda {
             return Ok(self.pick_gemm(m, n_out, k, dual, None));
         }
         let clusters = self.switch(Switch::GemmCluster);
+        // Beside another branch, the unswapped Hopper tiles lose what their timing alone shows:
+        // SigLIP's fc1 (256 × 4304 × 1152) on `gemm_tma_128x96` timed as fast as on `gemm_tmat_96`
+        // alone, and cost the towers 0.3-0.4 ms beside DINOv2 (run 24, H100). Where the swapped
+        // tiles exist they are the candidates.
+        let swapped_only = self.sharing() > 1 && self.info.sm90a;
         let mut cands: Vec<(usize, usize)> = (0..tiles::GEMM_TILES.len())
             .filter(|&i| clusters || tiles::GEMM_TILES[i].cluster == 1)
+            .filter(|&i| !swapped_only || !tiles::GEMM_TILES[i].tma || tiles::GEMM_TILES[i].swap)
             .map(|i| self.pick_gemm(m, n_out, k, dual, Some(i)))
             .collect();
         // Tiles this device lacks all map to the same fallback: time each choice once.
