@@ -182,11 +182,9 @@ pub struct Cuda {
     /// everything on one stream). Run 13 (H100, three machines) timed the 7B prefill graph at
     /// 12.28–12.95 ms on 2 against 12.35–13.03 ms on 3, 2 ahead each time by 0.03–0.10 ms.
     streams: AtomicUsize,
-    /// How many branches of [`Backend::fork_join`] run beside each other where this backend's
-    /// launches go (1 outside one). The GEMM cost model gives a product 1 / sharing of the
-    /// multiprocessors, so a tower's products, which replay beside the other tower's, are not
-    /// split over K to fill a GPU they do not have (`VLA_BRANCH_SHARE=0`: always the whole GPU).
-    sharing: AtomicUsize,
+    /// Whether this backend's launches are in a branch of [`Backend::fork_join`] now (a tower,
+    /// which replays beside the other; see [`Switch::BranchSwapped`]).
+    branch: AtomicBool,
     /// Decode attention blocks (heads × key splits) per multiprocessor that the split count aims
     /// for (`VLA_ATTN_DECODE_FILL`, 1–8, default [`ATTN_DECODE_FILL`]).
     attn_decode_fill: usize,
@@ -225,13 +223,14 @@ const ATTN_MAX_SPLITS: usize = 128;
 
 /// A product's shape for the tuning table: row bucket (rows / 32, rounded up), output columns, K,
 /// whether dual (SiLU·mul).
-type GemmShape = (usize, usize, usize, bool, usize);
+type GemmShape = (usize, usize, usize, bool, bool);
 
 /// The tuning key of a product: rows in buckets of 32, so that prompts of nearby lengths share one
 /// measurement and a new instruction length rarely costs a tuning pass (the choice hardly moves
-/// within a bucket); and how many branches of a [`Backend::fork_join`] share the GPU with it.
-fn gemm_key(m: usize, n_out: usize, k: usize, dual: bool, sharing: usize) -> GemmShape {
-    (m.div_ceil(32), n_out, k, dual, sharing)
+/// within a bucket); and whether it runs in a branch of [`Backend::fork_join`] (its candidates
+/// differ there).
+fn gemm_key(m: usize, n_out: usize, k: usize, dual: bool, branch: bool) -> GemmShape {
+    (m.div_ceil(32), n_out, k, dual, branch)
 }
 
 /// Three products of one operand: (rows in buckets of 32, the three widths, K).
@@ -456,13 +455,6 @@ fn env_usize(knob: &str, default: usize) -> usize {
 }
 
 /// The prefetch lines a knob gives in bytes (`default` when unset or not a number).
-/// Whether [`Backend::fork_join`]'s branches are modelled as sharing the GPU (`VLA_BRANCH_SHARE=0`:
-/// each as if alone), read once.
-fn branch_share() -> bool {
-    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ON.get_or_init(|| std::env::var("VLA_BRANCH_SHARE").map(|v| v != "0").unwrap_or(true))
-}
-
 fn prefetch_bytes_env(knob: &str, default: usize) -> usize {
     prefetch_lines(env_usize(knob, default))
 }
@@ -604,7 +596,7 @@ impl Cuda {
             streams: AtomicUsize::new(
                 std::env::var("VLA_STREAMS").ok().and_then(|v| v.parse().ok()).unwrap_or(2usize).clamp(1, 3),
             ),
-            sharing: AtomicUsize::new(1),
+            branch: AtomicBool::new(false),
             attn_decode_fill: std::env::var("VLA_ATTN_DECODE_FILL")
                 .ok()
                 .and_then(|v| v.parse().ok())
@@ -663,11 +655,6 @@ impl Cuda {
 
     pub fn info(&self) -> &DeviceInfo {
         &self.info
-    }
-
-    /// Branches sharing the GPU where this backend launches now (see [`Cuda::sharing`]'s field).
-    fn sharing(&self) -> usize {
-        self.sharing.load(Ordering::Relaxed).max(1)
     }
 
     pub fn stream(&self) -> &Arc<CudaStream> {
@@ -1582,7 +1569,7 @@ impl Cuda {
         only: Option<usize>,
     ) -> (usize, usize) {
         let smem_max = self.info.smem_optin.max(48 * 1024);
-        let slots = only.map_or(self.info.sms, |i| self.gemm_slots(i)) / self.sharing();
+        let slots = only.map_or(self.info.sms, |i| self.gemm_slots(i));
         tiles::pick(m, n_out, k, dual, slots, smem_max, self.info.sm90a, only)
     }
 
@@ -1644,16 +1631,14 @@ impl Cuda {
         if let Some(c) = self.gemm_settled(m, n_out, k, dual)? {
             return Ok(c);
         }
-        let key = gemm_key(m, n_out, k, dual, self.sharing());
+        let key = gemm_key(m, n_out, k, dual, self.branch.load(Ordering::Relaxed));
         if !self.gemm_autotune || self.capturing.load(Ordering::Acquire) {
             return Ok(self.pick_gemm(m, n_out, k, dual, None));
         }
         let clusters = self.switch(Switch::GemmCluster);
-        // Beside another branch, the unswapped Hopper tiles lose what their timing alone shows:
-        // SigLIP's fc1 (256 × 4304 × 1152) on `gemm_tma_128x96` timed as fast as on `gemm_tmat_96`
-        // alone, and cost the towers 0.3-0.4 ms beside DINOv2 (run 24, H100). Where the swapped
-        // tiles exist they are the candidates.
-        let swapped_only = self.sharing() > 1 && self.info.sm90a;
+        // Beside another branch the unswapped Hopper tiles lose what their timing alone cannot
+        // show (see `Switch::BranchSwapped`).
+        let swapped_only = self.branch.load(Ordering::Relaxed) && self.info.sm90a && self.switch(Switch::BranchSwapped);
         let mut cands: Vec<(usize, usize)> = (0..tiles::GEMM_TILES.len())
             .filter(|&i| clusters || tiles::GEMM_TILES[i].cluster == 1)
             .filter(|&i| !swapped_only || !tiles::GEMM_TILES[i].tma || tiles::GEMM_TILES[i].swap)
@@ -1690,7 +1675,7 @@ impl Cuda {
         if forced < tiles::GEMM_TILES.len() {
             return Ok(Some(self.pick_gemm(m, n_out, k, dual, Some(forced))));
         }
-        let key = gemm_key(m, n_out, k, dual, self.sharing());
+        let key = gemm_key(m, n_out, k, dual, self.branch.load(Ordering::Relaxed));
         Ok(self.gemm_tuned.lock().map_err(|_| err("GEMM tuning lock poisoned"))?.get(&key).copied())
     }
 
@@ -3101,10 +3086,9 @@ impl Backend for Cuda {
         }
         let side = self.side()?;
         let capturing = self.capturing.load(Ordering::Acquire);
-        // Both branches are modelled as sharing the GPU, as the replays do.
-        let shared = if branch_share() { self.sharing() + 1 } else { 1 };
-        let outer = self.sharing.swap(shared, Ordering::Relaxed);
-        side.be.sharing.store(shared, Ordering::Relaxed);
+        // Both sides are branches (the replays run them beside each other).
+        let outer = self.branch.swap(true, Ordering::Relaxed);
+        side.be.branch.store(true, Ordering::Relaxed);
         let r = (|| {
             // Eagerly the side stream starts when `a` is done: each runs alone, so the GEMM tuner
             // times its shapes undisturbed. While recording it starts with `a`, and the replays
@@ -3123,8 +3107,8 @@ impl Backend for Cuda {
             self.stream.wait(&side.join).map_err(|e| err(format!("fork_join: waiting for the join: {e}")))?;
             ra.and(rb)
         })();
-        self.sharing.store(outer, Ordering::Relaxed);
-        side.be.sharing.store(1, Ordering::Relaxed);
+        self.branch.store(outer, Ordering::Relaxed);
+        side.be.branch.store(false, Ordering::Relaxed);
         r
     }
 

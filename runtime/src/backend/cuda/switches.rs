@@ -113,10 +113,17 @@ pub enum Switch {
     /// (H100): the attention alone 6.0 against 6.9 µs at width 50 %, 5.1 against 6.8 at 70 %, and
     /// every table3 row 0.1–0.8 % faster.
     AttnCluster,
+    /// A product in a branch of `fork_join` (a vision tower, which replays beside the other) is
+    /// tuned over the swapped Hopper tiles only (`VLA_BRANCH_SWAPPED=0`: over every tile). The
+    /// tuner times each candidate alone, and alone the unswapped ones can tie: run 24 (H100) timed
+    /// SigLIP's fc1 (256 × 4304 × 1152) at 15.1–15.5 µs on `gemm_tma_128x96` and 14.3–15.6 µs on
+    /// `gemm_tmat_96`, but the five tables whose tuner took the former spent 2.72–2.85 ms in vision
+    /// in the action, the eleven that took the latter 2.38–2.56 ms.
+    BranchSwapped,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 22] = [
+    pub const ALL: [Switch; 23] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -139,6 +146,7 @@ impl Switch {
         Switch::ChainTmaAttn,
         Switch::ChainAttn,
         Switch::AttnCluster,
+        Switch::BranchSwapped,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -168,6 +176,7 @@ impl Switch {
             Switch::ChainTmaAttn => ("VLA_CHAIN_TMA_ATTN", false),
             Switch::ChainAttn => ("VLA_CHAIN_ATTN", false),
             Switch::AttnCluster => ("VLA_ATTN_CLUSTER", true),
+            Switch::BranchSwapped => ("VLA_BRANCH_SWAPPED", true),
         }
     }
 
