@@ -20,5 +20,5 @@ for f in sorted(glob.glob('t*.json')):
     print(f, ' '.join('%s %.2f (%.1f) v%.2f' % (r['name'].split('-', 1)[1], r['latency']['median_ms'], 100 * r['fraction_of_floor'], r['phases']['vision_ms']) for r in d['rows']))
 PY
 for i in 1 2 3; do sed 's/\x1b\[[0-9;]*m//g' t3-$i.log | grep "GEMM tuned" | grep -E "m=(256|261) " | sed 's/.*GEMM tuned //' | sort -u > tuned-$i.txt; done
-tar czf files.tar.gz suite t3-*.log t3-2.* t4.log suite.log tuned-*.txt && rm -rf suite t3-*.log t3-2.* t4.log suite.log tuned-*.txt
+tar czf files.tar.gz suite t3-*.log t3-2.* t3-1.md t4.log suite.log tuned-*.txt && rm -rf suite t3-*.log t3-2.* t3-1.md t4.log suite.log tuned-*.txt
 cat s.txt; grep -v "^|---" summary-suite.txt | cut -c1-160 | grep -E "rc|result" | head -20
