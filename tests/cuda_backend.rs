@@ -1365,12 +1365,15 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     // (`Switch::ChainQkv` off: its own launch) and on; each in the consecutive and the balanced
     // task order (`Switch::GemvBalance`, also the q|k|v GEMV's); each with the weights prefetched
     // into L2 (ring depth 0) and streamed through shared memory 4 and 8 pieces ahead
-    // (`gemv_ring_*`), whose lanes then cross every phase boundary with copies in flight.
+    // (`gemv_ring_*`), whose lanes then cross every phase boundary with copies in flight; and the
+    // L2-prefetching chain in 32-warp blocks (`Switch::ChainWide`, `gemv_chain_*_w`).
     g.set_switch(Switch::DecodeChain, true);
     let balance_rules = [Switch::GemvBalance, Switch::QkvBalance, Switch::ChainBalanceRounds];
     let balance_set = balance_rules.map(|s| g.switch(s));
-    for ring in [0, 4, 8] {
+    let wide_set = g.switch(Switch::ChainWide);
+    for (ring, wide) in [(0, false), (0, true), (4, false), (8, false)] {
         g.set_chain_ring(ring);
+        g.set_switch(Switch::ChainWide, wide);
         assert_eq!(g.chain_ring(), ring);
         for balanced in [false, true] {
             // Consecutive: every balancing rule off (the defaults' rules for the q|k|v GEMV and
@@ -1386,7 +1389,7 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
                         decode_chain(&g, gl, gh, gs, pos0, steps, true)
                     });
                     let what = format!(
-                        "one launch ({blocks} blocks, 0: occupancy; next q|k|v in it: {qkv}; balanced: {balanced}; ring depth {ring}) vs three"
+                        "one launch ({blocks} blocks, 0: occupancy; next q|k|v in it: {qkv}; balanced: {balanced}; ring depth {ring}; 32-warp blocks: {wide}) vs three"
                     );
                     assert_bits(&one.0, &plain.0, &format!("decode chain h, {what}"));
                     assert_bits(&one.1, &plain.1, &format!("decode chain KV cache, {what}"));
@@ -1399,10 +1402,13 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     }
     g.set_chain_grid(0);
     g.set_switch(Switch::Pdl, true);
-    for (ring, qkv) in [(0, false), (8, false), (8, true), (4, true)] {
+    for (ring, qkv, wide) in
+        [(0, false, false), (0, false, true), (0, true, true), (8, false, false), (8, true, false), (4, true, false)]
+    {
         g.set_chain_ring(ring);
         g.set_switch(Switch::ChainQkv, qkv);
-        let how = format!("ring depth {ring}, next q|k|v in the chain: {qkv}");
+        g.set_switch(Switch::ChainWide, wide);
+        let how = format!("ring depth {ring}, next q|k|v in the chain: {qkv}, 32-warp blocks: {wide}");
         let early =
             case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| decode_chain(&g, gl, gh, gs, pos0, steps, true));
         assert_bits(&early.0, &plain.0, &format!("decode chain h, programmatic launches vs plain ({how})"));
@@ -1417,7 +1423,7 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
             &plain.0,
             &format!("decode chain h, programmatic launches, cached rows after the wait vs plain ({how})"),
         );
-        let key = 0x0d0d + ring as u64 + 16 * u64::from(qkv);
+        let key = 0x0d0d + ring as u64 + 16 * u64::from(qkv) + 32 * u64::from(wide);
         let recorded = case.run(&g, &mut gl, &mut gh, &mut gs, &mut |gl, gh, gs| {
             assert!(g.graph_begin(key).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
             decode_chain(&g, gl, gh, gs, pos0, steps, true);
@@ -1434,6 +1440,7 @@ fn pdl_decode_chain_matches_plain_and_cpu() {
     }
     g.set_chain_ring(0);
     g.set_switch(Switch::ChainQkv, false);
+    g.set_switch(Switch::ChainWide, wide_set);
 }
 
 /// The decode chain on tensor cores (`Switch::ChainMma`, `gemv_mma_*`): x rounded to bf16, so

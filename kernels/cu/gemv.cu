@@ -121,11 +121,13 @@ struct RopeArgs {
 // b + G, b + 2G, ..., the same number to within one in every block. With consecutive tasks, a phase
 // smaller than the grid leaves its last blocks idle and puts up to a whole block of rows more on
 // some multiprocessors (a width-70 % layer's gate|up: 413 busy blocks of 512; its q|k|v: 320).
+// Blocks of any number of warps W (the wide chain's 32): consecutive t0 = Wb + w, step WG.
 VLA_DEVICE int gemv_task0(bool balanced) {
     const int w = threadIdx.x >> 5;
-    return balanced ? w * gridDim.x + blockIdx.x : blockIdx.x * 8 + w;
+    return balanced ? w * gridDim.x + blockIdx.x : blockIdx.x * (blockDim.x >> 5) + w;
 }
-#define gemv_tasks(t, n, balanced) for (int t = gemv_task0(balanced); t < (n); t += 8 * gridDim.x)
+#define gemv_tasks(t, n, balanced) \
+    for (int t = gemv_task0(balanced); t < (n); t += (blockDim.x >> 5) * gridDim.x)
 
 // Tasks of one matrix: rows, or ROPE's pairs.
 template <bool ROPE>
@@ -401,6 +403,15 @@ VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, co
 // for it (NVRTC 13.0; the chain with the q|k|v phase: 16 to 24 bytes on every target).
 extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_r1(ChainParams p) { gemv_chain_body<false>(p, nullptr); }
 extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_r1(const __grid_constant__ ChainQkvParams p) {
+    gemv_chain_body<true>(p.c, &p.qkv);
+}
+// The same in one 32-warp block a multiprocessor (`Switch::ChainWide`, always in the balanced
+// order): a grid barrier of 132 blocks on an H100 instead of 528 (an experiment's barrier alone,
+// `kernels/experiments/narrow_chain.cu`: 1.33 against 2.43 µs), and every multiprocessor holds
+// exactly its share of each phase whatever the block scheduler does. A row's sum is its warp's,
+// so the bits are the 8-warp chain's.
+extern "C" __global__ void __launch_bounds__(1024, 1) gemv_chain_r1_w(ChainParams p) { gemv_chain_body<false>(p, nullptr); }
+extern "C" __global__ void __launch_bounds__(1024, 1) gemv_chain_qkv_r1_w(const __grid_constant__ ChainQkvParams p) {
     gemv_chain_body<true>(p.c, &p.qkv);
 }
 extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_attn_r1(const __grid_constant__ ChainAttnParams p) {

@@ -85,6 +85,8 @@ pub const GEMV: Source = Source {
         "gemv3_r8_rn",
         "gemv_chain_r1",
         "gemv_chain_qkv_r1",
+        "gemv_chain_r1_w",
+        "gemv_chain_qkv_r1_w",
         "gemv_chain_attn_r1",
         "gemv_chain_qkv_attn_r1",
         "gemv_ring_r1_d4",

@@ -42,6 +42,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_ATTN_EARLY_KV",
     "VLA_ATTN_CLUSTER",
     "VLA_BRANCH_SWAPPED",
+    "VLA_CHAIN_WIDE",
     "VLA_ROW_ALIGN",
     "VLA_GEMV_BALANCE",
     "VLA_CHAIN_BALANCE",

@@ -91,6 +91,8 @@ fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
         }
     }
     for qkv in [false, true] {
+        let wide = super::wide_chain_kernel(qkv);
+        v.push((wide.name, wide.smem));
         for mma in [false, true] {
             v.extend(
                 super::CHAIN_RING_DEPTHS.iter().map(|&d| super::chain_kernel(qkv, d, mma)).map(|c| (c.name, c.smem)),

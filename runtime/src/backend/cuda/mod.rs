@@ -377,6 +377,11 @@ pub(super) fn chain_kernel(qkv: bool, depth: usize, mma: bool) -> ChainKernel {
     ChainKernel { name, smem: warps * depth * 2048 + x, threads: 32 * warps as u32 }
 }
 
+/// The one-row chain in one 32-warp block a multiprocessor (`Switch::ChainWide`).
+pub(super) fn wide_chain_kernel(qkv: bool) -> ChainKernel {
+    ChainKernel { name: if qkv { "gemv_chain_qkv_r1_w" } else { "gemv_chain_r1_w" }, smem: 0, threads: 1024 }
+}
+
 /// The widest input (K) the TMA GEMV (`gemv_sm90.cu`) stages as bf16 in shared memory.
 pub const GEMV_TMA_MAX_K: usize = 16384;
 
@@ -869,8 +874,18 @@ impl Cuda {
         p: P,
     ) -> Result<()> {
         let mma = self.chain_mma(kmax);
-        let ck = chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed), mma);
+        let ck = if self.chain_wide(kmax) {
+            wide_chain_kernel(qkv)
+        } else {
+            chain_kernel(qkv, self.chain_ring.load(Ordering::Relaxed), mma)
+        };
         self.launch_chain_kernel(ck, mma, c.balanced != 0, widest, p)
+    }
+
+    /// Whether the decode chain takes its 32-warp form ([`Switch::ChainWide`]) at widest input
+    /// `kmax`: the one-row chain's (no ring, not on tensor cores).
+    fn chain_wide(&self, kmax: usize) -> bool {
+        self.switch(Switch::ChainWide) && self.chain_ring.load(Ordering::Relaxed) == 0 && !self.chain_mma(kmax)
     }
 
     /// Whether the decode chain walks its tasks in the balanced order (`gemv_task0` in `gemv.cu`)
@@ -1333,7 +1348,9 @@ impl Cuda {
             ],
             bar: ptr(&self.chain_bar, &self.stream),
             pf_lines: i32::try_from(self.chain_prefetch.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
-            balanced: i32::from(self.chain_balanced(dim.max(f))?),
+            // The wide chain's 32 warps a block take their rows in the balanced order: in the
+            // consecutive one a phase of fewer rows than warps would leave whole multiprocessors idle.
+            balanced: i32::from(self.chain_wide(qw.max(dim).max(f)) || self.chain_balanced(dim.max(f))?),
             pf0_lines: i32::try_from(self.chain_prefetch_o.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
             pad: 0,
         };
@@ -3227,6 +3244,11 @@ mod tests {
     fn every_ring_depth_gets_the_kernel_its_shared_memory_is_sized_for() {
         let plain = chain_kernel(false, 0, false);
         assert_eq!((plain.name, plain.smem, plain.threads), ("gemv_chain_r1", 0, 256));
+        for qkv in [false, true] {
+            let wide = wide_chain_kernel(qkv);
+            assert_eq!((wide.smem, wide.threads), (0, 1024));
+            assert!(vla_kernels::GEMV.kernels.contains(&wide.name), "{} missing from the GEMV list", wide.name);
+        }
         let mma = chain_kernel(true, 0, true);
         assert_eq!((mma.name, mma.smem), ("gemv_mma_qkv_r1_d8", 8 * 8 * 2048 + CHAIN_MMA_X_BYTES));
         for d in 1..=20 {

@@ -120,10 +120,14 @@ pub enum Switch {
     /// `gemm_tmat_96`, but the five tables whose tuner took the former spent 2.72–2.85 ms in vision
     /// in the action, the eleven that took the latter 2.38–2.56 ms.
     BranchSwapped,
+    /// The one-row decode chain (`gemv_chain_r1`, `gemv_chain_qkv_r1`; no ring, no tensor cores,
+    /// no attention phase) in one 32-warp block a multiprocessor, `gemv_chain_*_w`, in the balanced
+    /// order (`VLA_CHAIN_WIDE=1`). Its grid barrier has a quarter of the blocks to gather.
+    ChainWide,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 23] = [
+    pub const ALL: [Switch; 24] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -147,6 +151,7 @@ impl Switch {
         Switch::ChainAttn,
         Switch::AttnCluster,
         Switch::BranchSwapped,
+        Switch::ChainWide,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -177,6 +182,7 @@ impl Switch {
             Switch::ChainAttn => ("VLA_CHAIN_ATTN", false),
             Switch::AttnCluster => ("VLA_ATTN_CLUSTER", true),
             Switch::BranchSwapped => ("VLA_BRANCH_SWAPPED", true),
+            Switch::ChainWide => ("VLA_CHAIN_WIDE", false),
         }
     }
 
