@@ -1617,35 +1617,42 @@ fn chain_attention_matches_cpu() {
     g.set_switch(Switch::ChainAttn, true);
     g.set_switch(Switch::GemvU8, false);
     assert!(g.fuses_attention(1));
-    let mut first: Option<(Vec<f32>, Vec<f32>)> = None;
-    // With `Switch::ChainQkv` the next layer's q|k|v is the launch's last phase (a whole layer a
-    // launch, `gemv_chain_qkv_attn_r1`): the bits of its own launch (`gemv3_r1_rn`).
-    for qkv in [false, true] {
-        g.set_switch(Switch::ChainQkv, qkv);
-        for blocks in [0, 7] {
-            g.set_chain_grid(blocks);
-            for (pdl, graph) in [(false, false), (true, false), (true, true)] {
-                g.set_switch(Switch::Pdl, pdl);
-                let how = format!("{blocks} blocks (0: occupancy), programmatic: {pdl}, graph: {graph}, next q|k|v in the launch: {qkv}");
-                let (before, layers_before) = (g.fused_attention_layers(), g.fused_layer_launches());
-                let key = 0x0e0e + blocks as u64 + 16 * u64::from(qkv);
-                let got = case.steps(&g, &mut gl, &mut gh, &mut gs, graph.then_some(key));
-                let steps = CHAIN_STEPS.1;
-                assert_eq!(g.fused_attention_layers() - before, 3 * steps, "fused attention launches ({how})");
-                let whole = if qkv { 2 * steps } else { 0 };
-                assert_eq!(g.fused_layer_launches() - layers_before, whole, "whole-layer launches ({how})");
-                same_bits_as_first(&mut first, got, &format!("attention in the chain ({how})"), |got| {
-                    assert_close(&got.0, &case.cpu.0, 1e-4, &format!("attention in the chain, h vs CPU ({how})"));
-                    assert_close(
-                        &got.1,
-                        &case.cpu.1,
-                        1e-4,
-                        &format!("attention in the chain, KV cache vs CPU ({how})"),
-                    );
-                });
+    let wide_set = g.switch(Switch::ChainWide);
+    // In 8-warp blocks and in the wide chain's 32-warp ones (`Switch::ChainWide`, `_w`), whose
+    // attention tasks run on 32 warps: bits of their own, each the same at every grid and launch.
+    for wide in [false, true] {
+        g.set_switch(Switch::ChainWide, wide);
+        let mut first: Option<(Vec<f32>, Vec<f32>)> = None;
+        // With `Switch::ChainQkv` the next layer's q|k|v is the launch's last phase (a whole layer a
+        // launch, `gemv_chain_qkv_attn_r1`): the bits of its own launch (`gemv3_r1_rn`).
+        for qkv in [false, true] {
+            g.set_switch(Switch::ChainQkv, qkv);
+            for blocks in [0, 7] {
+                g.set_chain_grid(blocks);
+                for (pdl, graph) in [(false, false), (true, false), (true, true)] {
+                    g.set_switch(Switch::Pdl, pdl);
+                    let how = format!("{blocks} blocks (0: occupancy), programmatic: {pdl}, graph: {graph}, next q|k|v in the launch: {qkv}, 32-warp blocks: {wide}");
+                    let (before, layers_before) = (g.fused_attention_layers(), g.fused_layer_launches());
+                    let key = 0x0e0e + blocks as u64 + 16 * u64::from(qkv) + 32 * u64::from(wide);
+                    let got = case.steps(&g, &mut gl, &mut gh, &mut gs, graph.then_some(key));
+                    let steps = CHAIN_STEPS.1;
+                    assert_eq!(g.fused_attention_layers() - before, 3 * steps, "fused attention launches ({how})");
+                    let whole = if qkv { 2 * steps } else { 0 };
+                    assert_eq!(g.fused_layer_launches() - layers_before, whole, "whole-layer launches ({how})");
+                    same_bits_as_first(&mut first, got, &format!("attention in the chain ({how})"), |got| {
+                        assert_close(&got.0, &case.cpu.0, 1e-4, &format!("attention in the chain, h vs CPU ({how})"));
+                        assert_close(
+                            &got.1,
+                            &case.cpu.1,
+                            1e-4,
+                            &format!("attention in the chain, KV cache vs CPU ({how})"),
+                        );
+                    });
+                }
             }
         }
     }
+    g.set_switch(Switch::ChainWide, wide_set);
     g.set_switch(Switch::ChainQkv, false);
     g.set_switch(Switch::ChainAttn, false);
     g.set_switch(Switch::Pdl, true);

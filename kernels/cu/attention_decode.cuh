@@ -221,14 +221,32 @@ VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s, float* 
     for (int d = 0; d < DPL; ++d) wacc[warp][d0 + d] = acc[d];
     __syncthreads();
     if (tid < HD) {
-        float pm[NW], pl[NW], po[NW], M, den, num;
+        float M, den, num;
+        if constexpr (NW <= 8) {
+            float pm[NW], pl[NW], po[NW];
 #pragma unroll
-        for (int w = 0; w < NW; ++w) {
-            pm[w] = wm[w];
-            pl[w] = wl[w];
-            po[w] = wacc[w][tid];
+            for (int w = 0; w < NW; ++w) {
+                pm[w] = wm[w];
+                pl[w] = wl[w];
+                po[w] = wacc[w][tid];
+            }
+            merge_parts<NW>(pm, pl, po, M, den, num);
+        } else {
+            // merge_parts' sums in its order, read from shared memory as they go: 32 warps'
+            // partials held in registers spill (the wide decode chain's attention phase).
+            M = -VLA_INF;
+            for (int w = 0; w < NW; ++w)
+                if (wl[w] > 0.0f) M = fmaxf(M, wm[w]);
+            den = num = 0.0f;
+            for (int w = 0; w < NW; ++w) {
+                const float lw = wl[w];
+                if (lw > 0.0f) {
+                    const float e = expf(wm[w] - M);
+                    den = fmaf(e, lw, den);
+                    num = fmaf(e, wacc[w][tid], num);
+                }
+            }
         }
-        merge_parts<NW>(pm, pl, po, M, den, num);
         if (p.splits == 1) {
             p.O[h * HD + tid] = num / den;
         } else {

@@ -99,17 +99,20 @@ VLA_DEVICE void pdl_trigger() {
 // first, and the last block reset the count (its round trip) before bumping that generation: two
 // trips to L2 more on the path from the slowest block to the rest. Bounded: a block that never
 // arrives (a grid the GPU could not hold at once) traps after 4 s, a launch error the host
-// reports, instead of hanging the GPU.
+// reports, instead of hanging the GPU. The atomic carries the release and each poll the acquire
+// (PTX's gpu scope), where a fence before the atomic and after the wait did the same at more cost:
+// an experiment's five barriers of 132 blocks took 5.31 against 6.76 µs on an H100, of 528 blocks
+// 9.69 against 12.17 (`kernels/experiments/narrow_chain.cu`).
 VLA_DEVICE void grid_barrier(unsigned* bar) {
     __syncthreads();
     if (threadIdx.x == 0) {
-        volatile unsigned* word = bar;
         const unsigned add = blockIdx.x == 0 ? 0x80000000u - (gridDim.x - 1) : 1u;
-        __threadfence();
-        const unsigned old = atomicAdd(bar, add);
+        unsigned old, cur;
+        asm volatile("atom.add.release.gpu.global.u32 %0, [%1], %2;\n" : "=r"(old) : "l"(bar), "r"(add) : "memory");
         u64 t0 = 0;
-        for (u32 i = 0; ((*word ^ old) & 0x80000000u) == 0; ++i) {
-            __nanosleep(32);
+        for (u32 i = 0;; ++i) {
+            asm volatile("ld.acquire.gpu.global.u32 %0, [%1];\n" : "=r"(cur) : "l"(bar) : "memory");
+            if ((cur ^ old) & 0x80000000u) break;
             if ((i & 1023) == 1023) {  // no timer read in a wait that ends sooner
                 u64 t;
                 asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
@@ -117,7 +120,6 @@ VLA_DEVICE void grid_barrier(unsigned* bar) {
                 else if (t - t0 > 4000000000ull) __trap();
             }
         }
-        __threadfence();
     }
     __syncthreads();
 }

@@ -89,6 +89,8 @@ pub const GEMV: Source = Source {
         "gemv_chain_qkv_r1_w",
         "gemv_chain_attn_r1",
         "gemv_chain_qkv_attn_r1",
+        "gemv_chain_attn_r1_w",
+        "gemv_chain_qkv_attn_r1_w",
         "gemv_ring_r1_d4",
         "gemv_ring_qkv_r1_d4",
         "gemv_ring_r1_d8",

@@ -920,20 +920,25 @@ impl Cuda {
     /// The one-row chain with the layer's decode attention `att` as its first phase
     /// (`gemv_chain_attn_r1`), and with `qkv` the next layer's q|k|v as its last
     /// (`gemv_chain_qkv_attn_r1`), on the plain chain's grid, where [`Cuda::chain_attn_applies`].
+    /// With `wide` ([`Cuda::chain_wide`]), their 32-warp forms (`_w`).
     fn launch_chain_attn(
         &self,
         widest: usize,
         c: ChainParams,
         att: AttnParams,
         qkv: Option<Gemv3Params>,
+        wide: bool,
     ) -> Result<()> {
+        let threads = if wide { 1024 } else { 256 };
         match qkv {
             None => {
-                let ck = ChainKernel { name: "gemv_chain_attn_r1", smem: 0, threads: 256 };
+                let name = if wide { "gemv_chain_attn_r1_w" } else { "gemv_chain_attn_r1" };
+                let ck = ChainKernel { name, smem: 0, threads };
                 self.launch_chain_kernel(ck, false, c.balanced != 0, widest, ChainAttnParams { c, att })
             }
             Some(qkv) => {
-                let ck = ChainKernel { name: "gemv_chain_qkv_attn_r1", smem: 0, threads: 256 };
+                let name = if wide { "gemv_chain_qkv_attn_r1_w" } else { "gemv_chain_qkv_attn_r1" };
+                let ck = ChainKernel { name, smem: 0, threads };
                 let widest = widest.max(qkv.blocks());
                 self.launch_chain_kernel(ck, false, c.balanced != 0, widest, ChainQkvAttnParams { c, qkv, att })
             }
@@ -2754,7 +2759,7 @@ impl Backend for Cuda {
                                 None => None,
                             };
                             let whole = qkv.is_some();
-                            self.launch_chain_attn(widest, c, ap, qkv)?;
+                            self.launch_chain_attn(widest, c, ap, qkv, self.chain_wide(kmax))?;
                             if whole {
                                 self.layer_in_chain.fetch_add(1, Ordering::Relaxed);
                             }

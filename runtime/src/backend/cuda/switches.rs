@@ -120,9 +120,11 @@ pub enum Switch {
     /// `gemm_tmat_96`, but the five tables whose tuner took the former spent 2.72–2.85 ms in vision
     /// in the action, the eleven that took the latter 2.38–2.56 ms.
     BranchSwapped,
-    /// The one-row decode chain (`gemv_chain_r1`, `gemv_chain_qkv_r1`; no ring, no tensor cores,
-    /// no attention phase) in one 32-warp block a multiprocessor, `gemv_chain_*_w`, in the balanced
-    /// order (`VLA_CHAIN_WIDE=1`). Its grid barrier has a quarter of the blocks to gather.
+    /// The one-row decode chain (`gemv_chain_r1` and its q|k|v and attention forms; not the ring
+    /// or tensor-core ones) in one 32-warp block a multiprocessor, `gemv_chain_*_w`, in the
+    /// balanced order (`VLA_CHAIN_WIDE=0`: 8-warp blocks). Its grid barrier gathers a quarter of
+    /// the blocks. On since run 25 (H100, one machine): a width-70 % decode layer 62.7 → 61.4 µs,
+    /// the 7B step 5.053 → 5.018 ms, every table3 row 0.03–0.25 ms faster.
     ChainWide,
 }
 
@@ -182,7 +184,7 @@ impl Switch {
             Switch::ChainAttn => ("VLA_CHAIN_ATTN", false),
             Switch::AttnCluster => ("VLA_ATTN_CLUSTER", true),
             Switch::BranchSwapped => ("VLA_BRANCH_SWAPPED", true),
-            Switch::ChainWide => ("VLA_CHAIN_WIDE", false),
+            Switch::ChainWide => ("VLA_CHAIN_WIDE", true),
         }
     }
 
