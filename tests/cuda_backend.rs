@@ -1618,11 +1618,11 @@ fn chain_attention_matches_cpu() {
     g.set_switch(Switch::GemvU8, false);
     assert!(g.fuses_attention(1));
     let wide_set = g.switch(Switch::ChainWide);
-    // In 8-warp blocks and in the wide chain's 32-warp ones (`Switch::ChainWide`, `_w`), whose
-    // attention tasks run on 32 warps: bits of their own, each the same at every grid and launch.
+    // In 8-warp blocks and in the wide chain's 32-warp ones (`Switch::ChainWide`, `_w`), whose four
+    // 8-warp groups each run their own attention tasks: the same bits at every grid and launch.
+    let mut first: Option<(Vec<f32>, Vec<f32>)> = None;
     for wide in [false, true] {
         g.set_switch(Switch::ChainWide, wide);
-        let mut first: Option<(Vec<f32>, Vec<f32>)> = None;
         // With `Switch::ChainQkv` the next layer's q|k|v is the launch's last phase (a whole layer a
         // launch, `gemv_chain_qkv_attn_r1`): the bits of its own launch (`gemv3_r1_rn`).
         for qkv in [false, true] {

@@ -20,32 +20,53 @@ struct AttnParams {
     int pad;
 };
 
-// Merges the decode splits of head h (the block's threads over the head dims). The partials may
-// come from other blocks of the same launch: read through L2 (__ldcg), never a stale L1 line.
-VLA_DEVICE void attn_combine_head(const AttnParams& p, int h) {
-    const int hd = p.hd, tid = threadIdx.x;
+// A block of G groups of NT threads (G = 1: the whole block) synchronizes group g alone: a named
+// barrier of its own (1 + g; 0 is __syncthreads'), so one group's task does not wait for another's.
+template <int G, int NT>
+VLA_DEVICE void group_sync(int g) {
+    if (G == 1) __syncthreads();
+    else asm volatile("bar.sync %0, %1;\n" ::"r"(1 + g), "n"(NT) : "memory");
+}
+
+// Merges the decode splits of head h (the threads of group g of G, NT each, over the head dims).
+// The partials may come from other blocks of the same launch: read through L2 (__ldcg), never a
+// stale L1 line.
+template <int G = 1, int NT = 0>
+VLA_DEVICE void attn_combine_head(const AttnParams& p, int h, int g = 0) {
+    const int nt = G == 1 ? (int)blockDim.x : NT;
+    const int hd = p.hd, tid = threadIdx.x - g * nt;
     const float* ml = p.part_ml + (size_t)h * p.splits * 2;
     const float* po = p.part_o + (size_t)h * p.splits * hd;
     // One split per thread (the host allows at most 128 splits, the warp kernels 64): every
     // split's (max, denominator) is loaded at once and its weight computed once, then each dim
     // sums over the splits with 8 loads in flight. A loop that loaded and used one split at a time
     // made a chain of dependent L2 reads as long as the splits (27 for a 10-head layer at ctx 281).
-    __shared__ float se[128], sl[128], red[32];
+    __shared__ float se_[G][128], sl_[G][128], red_[G][32];
+    float *se = se_[g], *sl = sl_[g], *red = red_[g];
     float m = -VLA_INF, l = 0.0f;
     if (tid < p.splits) {
         m = __ldcg(ml + 2 * tid);
         l = __ldcg(ml + 2 * tid + 1);
     }
-    const float M = block_max(l > 0.0f ? m : -VLA_INF, red);
+    float M;
+    if (G == 1) {
+        M = block_max(l > 0.0f ? m : -VLA_INF, red);
+    } else {  // block_max over the group
+        const int lane = tid & 31, warp = tid >> 5;
+        const float v = warp_max(l > 0.0f ? m : -VLA_INF);
+        if (lane == 0) red[warp] = v;
+        group_sync<G, NT>(g);
+        M = warp_max(lane < NT / 32 ? red[lane] : -VLA_INF);
+    }
     if (tid < p.splits) {
         se[tid] = l > 0.0f ? expf(m - M) : 0.0f;
         sl[tid] = l;
     }
-    __syncthreads();
+    group_sync<G, NT>(g);
     float den = 0.0f;
     for (int s = 0; s < p.splits; ++s)
         if (sl[s] > 0.0f) den += se[s] * sl[s];
-    for (int d = tid; d < hd; d += blockDim.x) {
+    for (int d = tid; d < hd; d += nt) {
         float num = 0.0f;
         int s = 0;
         for (; s + 8 <= p.splits; s += 8) {
@@ -150,14 +171,19 @@ VLA_DEVICE void merge_parts(const float (&m)[N], const float (&l)[N], const floa
 // memory, which the cluster kernel's merge reads). A block that runs several tasks needs a
 // __syncthreads between them (their shared buffers are reused). The bits depend on NW and KU (the
 // order of the sums).
-template <int DPL, int NW = 4, int KU = 8, bool CL = false>
-VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s, float* cl = nullptr) {
+// With G > 1 the block is G groups of NW warps, group g running this task on its own (its own
+// shared buffers and named barrier): the bits are the NW-warp block's.
+template <int DPL, int NW = 4, int KU = 8, bool CL = false, int G = 1>
+VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s, float* cl = nullptr, int g = 0) {
     constexpr int HD = DPL * 32;
     static_assert(NW * 32 >= HD, "the merge takes one thread a dim");
-    __shared__ float wm[NW], wl[NW];
-    __shared__ float wacc[NW][HD];
+    static_assert(G == 1 || !CL, "the cluster kernel's merge reads the whole block's buffer");
+    __shared__ float wm_[G][NW], wl_[G][NW];
+    __shared__ float wacc_[G][NW][HD];
+    float *wm = wm_[g], *wl = wl_[g];
+    float(*wacc)[HD] = wacc_[g];
     const int kvh = h / (p.heads / p.kv_heads);
-    const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
+    const int tid = threadIdx.x - g * NW * 32, lane = tid & 31, warp = tid >> 5;
     const int vis = p.causal ? min(p.kv_rows, p.causal_off + 1) : p.kv_rows;
     const int jb = s * p.chunk, je = min(vis, jb + p.chunk);
     const int d0 = lane * DPL;
@@ -219,34 +245,16 @@ VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s, float* 
     }
 #pragma unroll
     for (int d = 0; d < DPL; ++d) wacc[warp][d0 + d] = acc[d];
-    __syncthreads();
+    group_sync<G, NW * 32>(g);
     if (tid < HD) {
-        float M, den, num;
-        if constexpr (NW <= 8) {
-            float pm[NW], pl[NW], po[NW];
+        float pm[NW], pl[NW], po[NW], M, den, num;
 #pragma unroll
-            for (int w = 0; w < NW; ++w) {
-                pm[w] = wm[w];
-                pl[w] = wl[w];
-                po[w] = wacc[w][tid];
-            }
-            merge_parts<NW>(pm, pl, po, M, den, num);
-        } else {
-            // merge_parts' sums in its order, read from shared memory as they go: 32 warps'
-            // partials held in registers spill (the wide decode chain's attention phase).
-            M = -VLA_INF;
-            for (int w = 0; w < NW; ++w)
-                if (wl[w] > 0.0f) M = fmaxf(M, wm[w]);
-            den = num = 0.0f;
-            for (int w = 0; w < NW; ++w) {
-                const float lw = wl[w];
-                if (lw > 0.0f) {
-                    const float e = expf(wm[w] - M);
-                    den = fmaf(e, lw, den);
-                    num = fmaf(e, wacc[w][tid], num);
-                }
-            }
+        for (int w = 0; w < NW; ++w) {
+            pm[w] = wm[w];
+            pl[w] = wl[w];
+            po[w] = wacc[w][tid];
         }
+        merge_parts<NW>(pm, pl, po, M, den, num);
         if (p.splits == 1) {
             p.O[h * HD + tid] = num / den;
         } else {
@@ -263,26 +271,28 @@ VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s, float* 
     if (CL || p.splits == 1 || !p.ticket) return;
     // The head's last split to finish merges all of them (no second launch): each block publishes
     // its partial before taking a ticket; the last one resets the count for the next launch.
-    __shared__ bool last;
+    __shared__ bool last_[G];
     __threadfence();
-    __syncthreads();
+    group_sync<G, NW * 32>(g);
     if (tid == 0) {
-        last = atomicAdd(p.ticket + h, 1u) == (unsigned)p.splits - 1;
-        if (last) p.ticket[h] = 0;
+        last_[g] = atomicAdd(p.ticket + h, 1u) == (unsigned)p.splits - 1;
+        if (last_[g]) p.ticket[h] = 0;
     }
-    __syncthreads();
-    if (!last) return;
+    group_sync<G, NW * 32>(g);
+    if (!last_[g]) return;
     __threadfence();
-    attn_combine_head(p, h);
+    attn_combine_head<G, NW * 32>(p, h, g);
 }
 
 // Every (head, split) task of `p`, walked over a persistent grid's blocks (the decode chains'
 // attention phase); the caller's grid barrier after it makes O whole.
-template <int DPL, int NW, int KU>
+// With G groups of NW warps a block (the wide chain's 4 × 8), each group walks its own tasks.
+template <int DPL, int NW, int KU, int G = 1>
 VLA_DEVICE void attn_decode_tasks(const AttnParams& p) {
     const int tasks = p.heads * p.splits;
-    for (int t = blockIdx.x; t < tasks; t += gridDim.x) {
-        __syncthreads();  // the task's shared buffers, reused
-        attn_decode_warp_task<DPL, NW, KU>(p, t / p.splits, t % p.splits);
+    const int g = G == 1 ? 0 : (int)threadIdx.x / (NW * 32);
+    for (int t = blockIdx.x * G + g; t < tasks; t += gridDim.x * G) {
+        group_sync<G, NW * 32>(g);  // the task's shared buffers, reused
+        attn_decode_warp_task<DPL, NW, KU, false, G>(p, t / p.splits, t % p.splits, nullptr, g);
     }
 }

@@ -370,9 +370,9 @@ struct ChainQkvAttnParams {
     AttnParams att;
 };
 
-// AW: the warps of a block that run one (head, split) task of the attention phase: all of them
-// (8, or the wide chain's 32: its own bits, as the warps' partial sums meet in another order).
-template <bool QKV, bool ATT = false, int AW = 8>
+// AG: the groups of 8 warps a block that each run their own (head, split) tasks of the attention
+// phase (1, or the wide chain's 4): the same bits either way.
+template <bool QKV, bool ATT = false, int AG = 1>
 VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, const AttnParams* att = nullptr) {
     const bool bal = p.balanced;
     const int t0 = gemv_task0(bal);
@@ -382,7 +382,7 @@ VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, co
     gemv_prefetch<false, false>(p.m[0], t0, p.pf0_lines);
     pdl_wait();  // the attention output (ATT: its inputs) comes from the kernel before
     if constexpr (ATT) {
-        attn_decode_tasks<4, AW, 4>(*att);
+        attn_decode_tasks<4, 8, 4, AG>(*att);
         grid_barrier(p.bar);
     }
     gemv_tasks(t, p.m[0].N, bal) gemv_body<1, 4, false, true, false, true, false, true>(p.m[0], t);
@@ -422,12 +422,13 @@ extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_attn_r1(const __
 extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_attn_r1(const __grid_constant__ ChainQkvAttnParams p) {
     gemv_chain_body<true, true>(p.c, &p.qkv, &p.att);
 }
-// Both in the wide chain's blocks, each (head, split) task on all 32 warps (4 keys a warp a round).
+// Both in the wide chain's blocks, whose four 8-warp groups each take their own attention tasks
+// (run 25, call 5: the tasks on all 32 warps of a block made a width-70 % layer 9 µs slower).
 extern "C" __global__ void __launch_bounds__(1024, 1) gemv_chain_attn_r1_w(const __grid_constant__ ChainAttnParams p) {
-    gemv_chain_body<false, true, 32>(p.c, nullptr, &p.att);
+    gemv_chain_body<false, true, 4>(p.c, nullptr, &p.att);
 }
 extern "C" __global__ void __launch_bounds__(1024, 1) gemv_chain_qkv_attn_r1_w(const __grid_constant__ ChainQkvAttnParams p) {
-    gemv_chain_body<true, true, 32>(p.c, &p.qkv, &p.att);
+    gemv_chain_body<true, true, 4>(p.c, &p.qkv, &p.att);
 }
 
 // ---- The streamed decode chain: the chain's phases with the weights read through shared memory ----

@@ -38,8 +38,10 @@ pub enum Switch {
     /// (`VLA_DECODE_CHAIN=0`: three launches).
     DecodeChain,
     /// The decode chain's fourth phase: the next layer's RMSNorm + q|k|v + RoPE
-    /// (`Backend::attn_out_mlp_qkv`, `gemv_chain_qkv_r1`), only with `VLA_CHAIN_QKV=1`: run 12
-    /// (H100) found it slower at width 50 % and 70 % than the q|k|v's own launch.
+    /// (`Backend::attn_out_mlp_qkv`, `gemv_chain_qkv_r1`; `VLA_CHAIN_QKV=0`: its own launch).
+    /// Run 12 (H100) found it slower at width 50 % and 70 % in 8-warp blocks; on since run 25
+    /// (H100), where in the wide chain with the release/acquire barrier it took a width-70 % layer
+    /// 60.6 → 59.8 µs, the 7B step 4.99 → 4.97 ms, table3's width 70 % 21.56 → 21.27 ms.
     ChainQkv,
     /// Decode q and k stored rotated by their GEMV (`VLA_ROPE_IN_GEMV=0`: a separate `rope_qk`).
     RopeInGemv,
@@ -168,7 +170,7 @@ impl Switch {
             Switch::AttnSplit => ("VLA_ATTN_SPLIT", false),
             Switch::AttnTwoGroups => ("VLA_ATTN_GROUPS", true),
             Switch::DecodeChain => ("VLA_DECODE_CHAIN", true),
-            Switch::ChainQkv => ("VLA_CHAIN_QKV", false),
+            Switch::ChainQkv => ("VLA_CHAIN_QKV", true),
             Switch::RopeInGemv => ("VLA_ROPE_IN_GEMV", true),
             Switch::GemvBalance => ("VLA_GEMV_BALANCE", false),
             Switch::ChainBalance => ("VLA_CHAIN_BALANCE", false),
