@@ -819,14 +819,14 @@ impl Cuda {
     }
 
     /// The grid of decode chain kernel `ck`: as many blocks as the GPU holds at once (its grid
-    /// barrier needs every block resident), from the driver's occupancy calculator, unless a test
-    /// set one.
+    /// barrier needs every block resident), from the driver's occupancy calculator, or the one a
+    /// test set if that is fewer (the wide chain's blocks are a whole multiprocessor each).
     fn chain_grid(&self, ck: ChainKernel) -> Result<u32> {
-        let g = self.chain_grid.load(Ordering::Relaxed);
-        if g > 0 {
-            return Ok(g as u32);
-        }
-        let g = self.resident_per_sm(ck.name, ck.threads, ck.smem)? as usize * self.info.sms.max(1);
+        let full = self.resident_per_sm(ck.name, ck.threads, ck.smem)? as usize * self.info.sms.max(1);
+        let g = match self.chain_grid.load(Ordering::Relaxed) {
+            0 => full,
+            set => set.min(full),
+        };
         u32::try_from(g).map_err(|_| err("decode chain: grid too large"))
     }
 
@@ -2797,7 +2797,10 @@ impl Backend for Cuda {
         next: NextQkv<'_, Self>,
     ) -> Result<()> {
         let NextQkv { norm: next_norm, ws, outs, rope } = next;
-        let fused = self.switch(Switch::ChainQkv) && self.qkv_in_gemv(rows, dim, next_norm.0, ws, rope);
+        // The TMA chain, where its switch is on, takes the layer (it has no q|k|v phase: that
+        // runs apart).
+        let tma = self.info.sm90a && self.switch(Switch::ChainTma);
+        let fused = self.switch(Switch::ChainQkv) && !tma && self.qkv_in_gemv(rows, dim, next_norm.0, ws, rope);
         let chain = if fused { self.chain_params(attn, rows, (qw, dim, f), o, norm, mats, mlp, h)? } else { None };
         let Some((c, widest, kmax)) = chain else {
             self.attn_out_mlp(attn, rows, (qw, dim, f), o, norm, normed, mats, mlp, h)?;
