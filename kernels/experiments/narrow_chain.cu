@@ -385,6 +385,43 @@ __global__ void __launch_bounds__(BLOCK, 1024 / BLOCK) chain(Args a) {
     }
 }
 
+// The runtime's launch shape (run 25): per layer the attention's stand-in as a kernel of its own
+// (80 blocks), then a chain of o, gate|up, down and the next layer's q|k|v (release/acquire
+// barriers between them), both launched programmatically with PDL: what two kernel boundaries
+// cost against the single launch's two barriers.
+template <bool PDL>
+__global__ void __launch_bounds__(256) attn_standin(Args a, int lp) {
+    if (PDL) asm volatile("griddepcontrol.launch_dependents;\n" ::: "memory");
+    const Layer& l = a.L[lp];
+    float s = 0.0f;  // the cached rows do not depend on the kernel before
+    for (int i = threadIdx.x * 4; i < KV_FLOATS; i += 256 * 4) {
+        const float4 v = __ldcs(reinterpret_cast<const float4*>(l.kv + blockIdx.x * KV_FLOATS + i));
+        s += v.x + v.y + v.z + v.w;
+    }
+    if (PDL) asm volatile("griddepcontrol.wait;\n" ::: "memory");
+    for (int i = blockIdx.x * 256 + threadIdx.x; i < QW; i += gridDim.x * 256)
+        a.att[i] = a.qkv[i] * a.qkv[QW + i] * 1e-3f + a.qkv[2 * QW + i] + s * 1e-9f;
+}
+
+template <bool PDL, int BLOCK>
+__global__ void __launch_bounds__(BLOCK, 1024 / BLOCK) chain_part(Args a, int lp) {
+    const int warp = threadIdx.x >> 5;
+    const int t0 = warp * gridDim.x + blockIdx.x;
+    Prefetcher pf{0, 0, 0, false};
+    unsigned gen = 0;
+    if (PDL) asm volatile("griddepcontrol.launch_dependents;\n" ::: "memory");
+    if (PDL) asm volatile("griddepcontrol.wait;\n" ::: "memory");
+    weighted_phase<256, 2>(a, lp, pf, t0);
+    sync_grid<256>(a, gen);
+    weighted_phase<256, 3>(a, lp, pf, t0);
+    sync_grid<256>(a, gen);
+    weighted_phase<256, 4>(a, lp, pf, t0);
+    if (lp + 1 < a.nl) {
+        sync_grid<256>(a, gen);
+        weighted_phase<256, 0>(a, lp + 1, pf, t0);
+    }
+}
+
 // The floor: every weight byte of the layers read once, as fast as the card streams.
 extern "C" __global__ void __launch_bounds__(256) read_all(const uint4* p, size_t n, float* sink) {
     u32 acc = 0;
@@ -526,6 +563,38 @@ int main(int argc, char** argv) {
         run(chain<1 | 8 | 4>, 13, 8, "barriers + smem round 0 a phase ahead + L2 prefetch");
         run(chain<0>, 0, 0, "no barriers (streaming bound)");
         run(chain<8>, 8, 0, "no barriers + smem round 0 a phase ahead");
+    }
+    // The runtime's launch shape: two launches a layer.
+    auto split = [&](auto attn, auto part, bool pdl, int block, const char* name) {
+        CK(cudaMemset(bar, 0, 4096 * 4));
+        int per_sm = 0;
+        CK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, part, block, 0));
+        const int grid = std::min(per_sm, 1024 / block) * sms;
+        Args a{dl, NL, 0, 0, 0, act, act + D, act + D + 3 * QW, act + D + 4 * QW, sink, bar};
+        cudaLaunchAttribute at[1];
+        at[0].id = cudaLaunchAttributeProgrammaticStreamSerialization;
+        at[0].val.programmaticStreamSerializationAllowed = pdl ? 1 : 0;
+        auto launch = [&](auto k, int g, int b, int lp) {
+            cudaLaunchConfig_t cfg{};
+            cfg.gridDim = dim3(g);
+            cfg.blockDim = dim3(b);
+            cfg.attrs = at;
+            cfg.numAttrs = 1;
+            CK(cudaLaunchKernelEx(&cfg, k, a, lp));
+        };
+        const double us = timed([&] {
+            for (int lp = 0; lp < NL; ++lp) {
+                launch(attn, KV_BLOCKS, 256, lp);
+                launch(part, grid, block, lp);
+            }
+        });
+        printf("%-58s %7.2f us/layer  %5.1f %% of copy  (grid %d)\n", name, us, 100.0 * copy_us / us, grid);
+    };
+    for (int pass = 0; pass < 2; ++pass) {
+        run(chain<256, 1024>, 256, 0, "one launch, release/acquire barriers, 1024-thread blocks", 1024);
+        split(attn_standin<true>, chain_part<true, 1024>, true, 1024, "two launches a layer (PDL), 1024-thread blocks");
+        split(attn_standin<false>, chain_part<false, 1024>, false, 1024, "two launches a layer (plain), 1024-thread blocks");
+        split(attn_standin<true>, chain_part<true, 256>, true, 256, "two launches a layer (PDL), 256-thread blocks");
     }
     return 0;
 }
