@@ -188,6 +188,9 @@ pub struct Cuda {
     /// Decode attention blocks (heads × key splits) per multiprocessor that the split count aims
     /// for (`VLA_ATTN_DECODE_FILL`, 1–8, default [`ATTN_DECODE_FILL`]).
     attn_decode_fill: usize,
+    /// Keys a cluster decode attention split aims for (`VLA_ATTN_CLUSTER_KEYS`, 8–128, default
+    /// [`ATTN_CLUSTER_KEYS`]).
+    attn_cluster_keys: usize,
     /// The chains' grid barrier word (its top bit flips at each barrier), one per stream.
     chain_bar: CudaSlice<u32>,
     /// The chain's grid when a test sets one ([`Cuda::set_chain_grid`]; 0: every block the GPU
@@ -528,15 +531,19 @@ fn warp_rows_aligned(hd: usize, layouts: [Layout; 3]) -> bool {
     layouts.iter().all(|l| l.offset % vec == 0 && l.stride % vec == 0)
 }
 
-/// The cluster decode attention's splits and keys a split for `vis` visible keys: as many 64-key
-/// splits as it takes, at most 8 (a portable cluster), every one non-empty; None past 1024 keys
-/// (more than two 64-key rounds a block, where the ticket kernels' more splits are shorter).
-fn cluster_splits(vis: usize) -> Option<(usize, usize)> {
+/// Keys a cluster decode attention split aims for, by default (`VLA_ATTN_CLUSTER_KEYS`): one
+/// 64-key round of an 8-warp block.
+pub const ATTN_CLUSTER_KEYS: usize = 64;
+
+/// The cluster decode attention's splits and keys a split for `vis` visible keys: as many splits
+/// of about `keys` keys as it takes, at most 8 (a portable cluster), every one non-empty; None past
+/// 1024 keys (more than two 64-key rounds a block, where the ticket kernels' more splits are shorter).
+fn cluster_splits(vis: usize, keys: usize) -> Option<(usize, usize)> {
     const MAX_KEYS: usize = 1024;
     if vis == 0 || vis > MAX_KEYS {
         return None;
     }
-    let chunk = vis.div_ceil(vis.div_ceil(64).min(8));
+    let chunk = vis.div_ceil(vis.div_ceil(keys.max(1)).min(8));
     Some((vis.div_ceil(chunk), chunk))
 }
 
@@ -607,6 +614,7 @@ impl Cuda {
                 .and_then(|v| v.parse().ok())
                 .unwrap_or(ATTN_DECODE_FILL)
                 .clamp(1, 8),
+            attn_cluster_keys: env_usize("VLA_ATTN_CLUSTER_KEYS", ATTN_CLUSTER_KEYS).clamp(8, 128),
             chain_prefetch: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH", CHAIN_PREFETCH_BYTES)),
             chain_prefetch_o: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH_O", CHAIN_PREFETCH_O_BYTES)),
             chain_ring: AtomicUsize::new(ring_depth(env_usize("VLA_CHAIN_RING", CHAIN_RING_DEPTH))),
@@ -1048,7 +1056,7 @@ impl Cuda {
             128 => "attn_decode_cl128",
             _ => return None,
         };
-        let (splits, chunk) = cluster_splits(s.causal_offset.map_or(s.kv_rows, |o| o + 1))?;
+        let (splits, chunk) = cluster_splits(s.causal_offset.map_or(s.kv_rows, |o| o + 1), self.attn_cluster_keys)?;
         // Both fit i32: at most 1024 keys and 8 splits.
         (p.splits, p.chunk) = (splits as i32, chunk as i32);
         (p.part_o, p.part_ml, p.ticket) = (0, 0, 0);
@@ -3177,17 +3185,20 @@ mod tests {
     /// two 64-key rounds of an 8-warp block each, and nothing past 1024 keys.
     #[test]
     fn cluster_splits_cover_the_keys_in_at_most_8() {
-        for vis in 1..=1024 {
-            let (splits, chunk) = cluster_splits(vis).unwrap();
-            assert!((1..=8).contains(&splits) && chunk <= 128, "{vis}: {splits} × {chunk}");
-            assert!(splits * chunk >= vis && (splits - 1) * chunk < vis, "{vis}: {splits} × {chunk}");
-            if vis <= 512 {
-                assert!(chunk <= 64, "{vis}: one round a block");
+        for keys in [8, 16, 32, 48, ATTN_CLUSTER_KEYS, 128] {
+            for vis in 1..=1024 {
+                let (splits, chunk) = cluster_splits(vis, keys).unwrap();
+                assert!((1..=8).contains(&splits) && chunk <= 128, "{vis}, {keys}: {splits} × {chunk}");
+                assert!(splits * chunk >= vis && (splits - 1) * chunk < vis, "{vis}, {keys}: {splits} × {chunk}");
+                if keys <= 64 && vis <= 8 * keys {
+                    assert!(chunk <= keys, "{vis}, {keys}: splits of at most the keys asked for");
+                }
             }
         }
-        assert_eq!(cluster_splits(281), Some((5, 57)));
-        assert_eq!(cluster_splits(0), None);
-        assert_eq!(cluster_splits(1025), None);
+        assert_eq!(cluster_splits(281, ATTN_CLUSTER_KEYS), Some((5, 57)));
+        assert_eq!(cluster_splits(281, 32), Some((8, 36)));
+        assert_eq!(cluster_splits(0, 64), None);
+        assert_eq!(cluster_splits(1025, 64), None);
     }
 
     /// The bf16 row stride: every row padded to the same multiple of 8 (64 unless `VLA_ROW_ALIGN`
