@@ -39,7 +39,7 @@ struct Layer {
 };
 struct Args {
     const Layer* L;
-    int nl, mode, pf_lines, pad;
+    int nl, pf_lines;
     float *h, *qkv, *att, *mlp, *sink;
     unsigned* bar;
 };
@@ -242,7 +242,6 @@ DEV float silu(float x) { return x / (1.0f + expf(-x)); }
 
 struct Prefetcher {
     u32 slot, bar, parity;
-    bool pending;
 };
 
 // Issue this warp's first task of phase (lp, ph) into its slot (lane 0), if it has one there.
@@ -251,7 +250,6 @@ DEV void prefetch_first(const Args& a, Prefetcher& pf, int lp, int ph, int t0) {
         if (++ph == 5) ph = 0, ++lp;
     }
     if (lp >= a.nl) return;
-    pf.pending = true;
     if ((threadIdx.x & 31) == 0) {
         const Task tk = task_of(a.L[lp], ph, t0);
         const bool two = tk.w2 != nullptr;
@@ -339,7 +337,7 @@ __global__ void __launch_bounds__(BLOCK, 1024 / BLOCK) chain(Args a) {
     const int G = gridDim.x;
     const int t0 = warp * G + blockIdx.x;  // the balanced order
     const u32 base = (u32)__cvta_generic_to_shared(smem);
-    Prefetcher pf{base + warp * SLOT, base + (BLOCK / 32) * SLOT + warp * 8, 0, false};
+    Prefetcher pf{base + warp * SLOT, base + (BLOCK / 32) * SLOT + warp * 8, 0};
     if (SMEM) {
         if (lane == 0) mbar_init(pf.bar);
         asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
@@ -407,7 +405,7 @@ template <bool PDL, int BLOCK>
 __global__ void __launch_bounds__(BLOCK, 1024 / BLOCK) chain_part(Args a, int lp) {
     const int warp = threadIdx.x >> 5;
     const int t0 = warp * gridDim.x + blockIdx.x;
-    Prefetcher pf{0, 0, 0, false};
+    Prefetcher pf{0, 0, 0};
     unsigned gen = 0;
     if (PDL) asm volatile("griddepcontrol.launch_dependents;\n" ::: "memory");
     if (PDL) asm volatile("griddepcontrol.wait;\n" ::: "memory");
@@ -522,7 +520,7 @@ int main(int argc, char** argv) {
     const double copy_us = layer_mb * 1e6 / (copy_gbs * 1e9) * 1e6;
     printf("layer: %.1f MB (weights + cache); read floor %.2f us/layer (%.0f GB/s); copy %.0f GB/s -> %.2f us/layer\n",
            layer_mb, rd, per_layer * 2 / (rd * 1e-6) / 1e9, copy_gbs, copy_us);
-    auto run = [&](auto kernel, int mode, int pf, const char* name, int block = 256, int want_per_sm = 0) {
+    auto run = [&](auto kernel, int pf, const char* name, int block = 256, int want_per_sm = 0) {
         CK(cudaMemset(bar, 0, 4096 * 4));
         const int smem_bytes = (block / 32) * (SLOT + 8) + 64;
         CK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, smem_max));
@@ -532,37 +530,37 @@ int main(int argc, char** argv) {
         CK(cudaFuncGetAttributes(&fa, kernel));
         per_sm = std::min(per_sm, want_per_sm ? want_per_sm : 1024 / block);
         const int grid = per_sm * sms;
-        Args a{dl, NL, mode, pf, 0, act, act + D, act + D + 3 * QW, act + D + 4 * QW, sink, bar};
+        Args a{dl, NL, pf, act, act + D, act + D + 3 * QW, act + D + 4 * QW, sink, bar};
         const double us = timed([&] { kernel<<<grid, block, smem_bytes>>>(a); });
         CK(cudaGetLastError());
         printf("%-58s %7.2f us/layer  %5.1f %% of copy  (%d regs, %zu B local, grid %d)\n", name, us, 100.0 * copy_us / us,
                fa.numRegs, fa.localSizeBytes, grid);
     };
     for (int pass = 0; pass < 2; ++pass) {
-        run(chain<16>, 16, 0, "five barriers alone, 528 blocks");
-        run(chain<16>, 16, 0, "five barriers alone, 264 blocks", 256, 2);
-        run(chain<16>, 16, 0, "five barriers alone, 132 blocks", 256, 1);
-        run(chain<16 | 64>, 16, 0, "five barriers alone, 528 blocks, no sleep");
-        run(chain<16 | 128>, 16, 0, "five barriers alone, 528 blocks, sleep 256 ns");
-        run(chain<16 | 256>, 16, 0, "five release/acquire barriers alone, 528 blocks");
-        run(chain<16 | 256, 1024>, 16, 0, "five release/acquire barriers alone, 1024-thread blocks", 1024);
-        run(chain<256, 1024>, 256, 0, "release/acquire barriers, 1024-thread blocks", 1024);
-        run(chain<1 | 4, 1024>, 5, 8, "barriers + L2 prefetch 1 KB, 1024-thread blocks", 1024);
-        run(chain<16 | 32>, 16, 0, "five tree barriers alone, 528 blocks");
-        run(chain<16 | 32>, 16, 0, "five tree barriers alone, 132 blocks", 256, 1);
-        run(chain<16, 1024>, 16, 0, "five barriers alone, 1024-thread blocks", 1024);
-        run(chain<32>, 32, 0, "tree barriers");
-        run(chain<32 | 8>, 40, 0, "tree barriers + smem round 0 a phase ahead");
-        run(chain<1, 1024>, 1, 0, "barriers, 1024-thread blocks", 1024);
-        run(chain<0, 1024>, 0, 0, "no barriers, 1024-thread blocks", 1024);
-        run(chain<1, 512>, 1, 0, "barriers, 512-thread blocks", 512);
-        run(chain<1>, 1, 0, "barriers");
-        run(chain<1 | 4>, 5, 8, "barriers + L2 prefetch 1 KB (the runtime's chain)");
-        run(chain<1 | 2>, 3, 0, "barriers + smem round 0, copied at the task's end");
-        run(chain<1 | 8>, 9, 0, "barriers + smem round 0, copied a phase ahead");
-        run(chain<1 | 8 | 4>, 13, 8, "barriers + smem round 0 a phase ahead + L2 prefetch");
-        run(chain<0>, 0, 0, "no barriers (streaming bound)");
-        run(chain<8>, 8, 0, "no barriers + smem round 0 a phase ahead");
+        run(chain<16>, 0, "five barriers alone, 528 blocks");
+        run(chain<16>, 0, "five barriers alone, 264 blocks", 256, 2);
+        run(chain<16>, 0, "five barriers alone, 132 blocks", 256, 1);
+        run(chain<16 | 64>, 0, "five barriers alone, 528 blocks, no sleep");
+        run(chain<16 | 128>, 0, "five barriers alone, 528 blocks, sleep 256 ns");
+        run(chain<16 | 256>, 0, "five release/acquire barriers alone, 528 blocks");
+        run(chain<16 | 256, 1024>, 0, "five release/acquire barriers alone, 1024-thread blocks", 1024);
+        run(chain<256, 1024>, 0, "release/acquire barriers, 1024-thread blocks", 1024);
+        run(chain<1 | 4, 1024>, 8, "barriers + L2 prefetch 1 KB, 1024-thread blocks", 1024);
+        run(chain<16 | 32>, 0, "five tree barriers alone, 528 blocks");
+        run(chain<16 | 32>, 0, "five tree barriers alone, 132 blocks", 256, 1);
+        run(chain<16, 1024>, 0, "five barriers alone, 1024-thread blocks", 1024);
+        run(chain<32>, 0, "tree barriers");
+        run(chain<32 | 8>, 0, "tree barriers + smem round 0 a phase ahead");
+        run(chain<1, 1024>, 0, "barriers, 1024-thread blocks", 1024);
+        run(chain<0, 1024>, 0, "no barriers, 1024-thread blocks", 1024);
+        run(chain<1, 512>, 0, "barriers, 512-thread blocks", 512);
+        run(chain<1>, 0, "barriers");
+        run(chain<1 | 4>, 8, "barriers + L2 prefetch 1 KB (the runtime's chain)");
+        run(chain<1 | 2>, 0, "barriers + smem round 0, copied at the task's end");
+        run(chain<1 | 8>, 0, "barriers + smem round 0, copied a phase ahead");
+        run(chain<1 | 8 | 4>, 8, "barriers + smem round 0 a phase ahead + L2 prefetch");
+        run(chain<0>, 0, "no barriers (streaming bound)");
+        run(chain<8>, 0, "no barriers + smem round 0 a phase ahead");
     }
     // The runtime's launch shape: two launches a layer.
     auto split = [&](auto attn, auto part, bool pdl, int block, const char* name) {
@@ -570,7 +568,7 @@ int main(int argc, char** argv) {
         int per_sm = 0;
         CK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, part, block, 0));
         const int grid = std::min(per_sm, 1024 / block) * sms;
-        Args a{dl, NL, 0, 0, 0, act, act + D, act + D + 3 * QW, act + D + 4 * QW, sink, bar};
+        Args a{dl, NL, 0, act, act + D, act + D + 3 * QW, act + D + 4 * QW, sink, bar};
         cudaLaunchAttribute at[1];
         at[0].id = cudaLaunchAttributeProgrammaticStreamSerialization;
         at[0].val.programmaticStreamSerializationAllowed = pdl ? 1 : 0;
@@ -591,7 +589,7 @@ int main(int argc, char** argv) {
         printf("%-58s %7.2f us/layer  %5.1f %% of copy  (grid %d)\n", name, us, 100.0 * copy_us / us, grid);
     };
     for (int pass = 0; pass < 2; ++pass) {
-        run(chain<256, 1024>, 256, 0, "one launch, release/acquire barriers, 1024-thread blocks", 1024);
+        run(chain<256, 1024>, 0, "one launch, release/acquire barriers, 1024-thread blocks", 1024);
         split(attn_standin<true>, chain_part<true, 1024>, true, 1024, "two launches a layer (PDL), 1024-thread blocks");
         split(attn_standin<false>, chain_part<false, 1024>, false, 1024, "two launches a layer (plain), 1024-thread blocks");
         split(attn_standin<true>, chain_part<true, 256>, true, 256, "two launches a layer (PDL), 256-thread blocks");
