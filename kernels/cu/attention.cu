@@ -564,36 +564,46 @@ VLA_ATTN_DECODE_WARP(attn_decode_w128, 4)
 
 #if __CUDA_ARCH__ >= 900
 // Decode with a head's splits as one thread-block cluster (Hopper; grid (splits, heads), clusters
-// of `splits` ≤ 8 along x, 8 warps a block: 64 keys a round). Each block leaves its partial in its
-// own shared memory; after a cluster barrier, block 0 reads every split's through distributed
-// shared memory (one trip, no L2) and writes O. The ticket kernels' merge instead takes a fence, an
-// atomic and two trips to L2 after the last split, all on the layer's serial path. The merge sums
-// over the splits in order, as attn_combine_head does.
+// of `splits` ≤ 8 along x, 8 warps a block: 64 keys a round). Each block stores its partial into
+// block 0's shared memory (distributed shared memory) and arrives on a cluster barrier; after it
+// the others leave and block 0 merges from its own shared memory and writes O. (The form before
+// had block 0 read every split's partial remotely between two cluster barriers: a width-70 %
+// layer 0.6 µs slower on an H100, `kernels/experiments/decode_layer.cu`.) The ticket kernels'
+// merge instead takes a fence, an atomic and two trips to L2 after the last split, all on the
+// layer's serial path. The merge sums over the splits in order, as attn_combine_head does.
 template <int DPL>
 VLA_DEVICE void attn_decode_cluster(const AttnParams& p) {
     constexpr int HD = DPL * 32, MAXS = 8;
     __shared__ float cl[HD + 2];
+    __shared__ float parts[MAXS][HD + 2];  // block 0's: every split's sums, max and denominator
     const int h = blockIdx.y, tid = threadIdx.x;
+    // Arrived on now and waited on before the remote stores: block 0 has started by then.
+    if (p.splits > 1) asm volatile("barrier.cluster.arrive.relaxed;\n" ::: "memory");
     attn_decode_warp_task<DPL, 8, 8, true>(p, h, blockIdx.x, cl);
     if (p.splits == 1) return;
-    cluster_sync();  // every split's partial in its block's shared memory
-    if (cluster_rank() == 0 && tid < HD) {
+    __syncthreads();  // cl whole
+    const u32 rank = cluster_rank();
+    asm volatile("barrier.cluster.wait;\n" ::: "memory");
+    if (tid < HD + 2) st_cluster_f32(&parts[rank][tid], 0, cl[tid]);
+    VLA_STAMP(2);
+    cluster_sync();  // every split's partial in block 0's shared memory
+    VLA_STAMP(3);
+    if (rank == 0 && tid < HD) {
         float m[MAXS], l[MAXS], o[MAXS];
 #pragma unroll
         for (int r = 0; r < MAXS; ++r) {
             m[r] = -VLA_INF;
             l[r] = o[r] = 0.0f;
             if (r < p.splits) {
-                m[r] = ld_cluster_f32(cl + HD, r);
-                l[r] = ld_cluster_f32(cl + HD + 1, r);
-                o[r] = ld_cluster_f32(cl + tid, r);
+                m[r] = parts[r][HD];
+                l[r] = parts[r][HD + 1];
+                o[r] = parts[r][tid];
             }
         }
         float M, den, num;
         merge_parts<MAXS>(m, l, o, M, den, num);
         p.O[h * HD + tid] = num / den;
     }
-    cluster_sync();  // no block leaves while block 0 may still read its shared memory
 }
 #else
 // No clusters before sm_90: the host launches these only on Hopper.

@@ -230,9 +230,11 @@ VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s, float* 
         float kv[KU][DPL], vv[KU][DPL];
         attn_decode_rows<DPL, KU>(p, j1, je, p.kv_ready, true, kvh, d0, kv, vv);
         pdl_wait();
+        VLA_STAMP(1);
         ld_dpl<DPL>(p.Q + h * HD + d0, q);
         attn_decode_rows<DPL, KU>(p, j1, je, p.kv_ready, false, kvh, d0, kv, vv);
         if (j1 < je) round(j1, kv, vv);
+        VLA_STAMP(4);
     }
     for (int j0 = j1 + NW * KU; j0 < je; j0 += NW * KU) {
         float kv[KU][DPL], vv[KU][DPL];
@@ -246,6 +248,7 @@ VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s, float* 
 #pragma unroll
     for (int d = 0; d < DPL; ++d) wacc[warp][d0 + d] = acc[d];
     group_sync<G, NW * 32>(g);
+    VLA_STAMP(5);
     if (tid < HD) {
         float pm[NW], pl[NW], po[NW], M, den, num;
 #pragma unroll

@@ -10,6 +10,13 @@ typedef unsigned long long u64;
 #define VLA_INF __int_as_float(0x7f800000)
 #define VLA_DEVICE __device__ __forceinline__
 
+// A timeline stamp at step `point` of a kernel (the decode chain's and the decode attention's
+// steps): nothing here. An experiment that includes these sources (kernels/experiments) defines it
+// first, to record the device clock there.
+#ifndef VLA_STAMP
+#define VLA_STAMP(point)
+#endif
+
 VLA_DEVICE float bf16_to_f32(bf16_t b) { return __uint_as_float(((u32)b) << 16); }
 
 // Two packed bf16 (low half = element 0) to two floats.
@@ -172,14 +179,11 @@ VLA_DEVICE u32 cluster_rank() {
 }
 // Every thread of every block of the cluster (not .aligned: the producer warp arrives diverged).
 VLA_DEVICE void cluster_sync() { asm volatile("barrier.cluster.arrive.release;\nbarrier.cluster.wait.acquire;\n" ::: "memory"); }
-// The float at `p` (this block's shared memory) in the shared memory of the cluster's block `cta`.
-VLA_DEVICE float ld_cluster_f32(const float* p, u32 cta) {
-    float v;
-    asm volatile(
-        "{\n.reg .b32 ra;\nmapa.shared::cluster.u32 ra, %1, %2;\nld.shared::cluster.f32 %0, [ra];\n}\n"
-        : "=f"(v)
-        : "r"(smem_u32(p)), "r"(cta)
-        : "memory");
-    return v;
+// Stores v at `p` (this block's shared memory) in the shared memory of the cluster's block `cta`.
+VLA_DEVICE void st_cluster_f32(const float* p, u32 cta, float v) {
+    asm volatile("{\n.reg .b32 ra;\nmapa.shared::cluster.u32 ra, %0, %1;\nst.shared::cluster.f32 [ra], %2;\n}\n" ::"r"(
+                     smem_u32(p)),
+                 "r"(cta), "f"(v)
+                 : "memory");
 }
 #endif

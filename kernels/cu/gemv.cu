@@ -371,30 +371,39 @@ struct ChainQkvAttnParams {
 };
 
 // AG: the groups of 8 warps a block that each run their own (head, split) tasks of the attention
-// phase (1, or the wide chain's 4): the same bits either way.
-template <bool QKV, bool ATT = false, int AG = 1>
+// phase (1, or the wide chain's 4): the same bits either way. WIDE: the wide chain, always in the
+// balanced order, known here at compile time (run 26, an experiment on an H100: a width-70 %
+// layer 0.5 µs faster than with the order read from the parameters).
+template <bool QKV, bool ATT = false, int AG = 1, bool WIDE = false>
 VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, const AttnParams* att = nullptr) {
-    const bool bal = p.balanced;
+    const bool bal = WIDE || p.balanced;
     const int t0 = gemv_task0(bal);
     pdl_trigger();
     // The attention before reads little but its cache, so memory has room for more of o here than
     // before a barrier, where the prefetch competes with the slowest blocks' loads.
     gemv_prefetch<false, false>(p.m[0], t0, p.pf0_lines);
     pdl_wait();  // the attention output (ATT: its inputs) comes from the kernel before
+    VLA_STAMP(1);
     if constexpr (ATT) {
         attn_decode_tasks<4, 8, 4, AG>(*att);
         grid_barrier(p.bar);
     }
     gemv_tasks(t, p.m[0].N, bal) gemv_body<1, 4, false, true, false, true, false, true>(p.m[0], t);
     gemv_prefetch<true, false>(p.m[1], t0, p.pf_lines);
+    VLA_STAMP(2);
     grid_barrier(p.bar);
+    VLA_STAMP(3);
     gemv_tasks(t, p.m[1].N, bal) gemv_body<1, 4, true, true, true, false, false, true>(p.m[1], t);
     gemv_prefetch<false, false>(p.m[2], t0, p.pf_lines);
+    VLA_STAMP(4);
     grid_barrier(p.bar);
+    VLA_STAMP(5);
     gemv_tasks(t, p.m[2].N, bal) gemv_body<1, 4, false, true, false, true, false, true>(p.m[2], t);
     if constexpr (QKV) {
         gemv3_prefetch(*qkv, t0, p.pf_lines);
+        VLA_STAMP(6);
         grid_barrier(p.bar);
+        VLA_STAMP(7);
         gemv_tasks(t, gemv3_ntasks(*qkv), bal) gemv3_task<1, 4, true, true>(*qkv, t);
     }
 }
@@ -412,9 +421,11 @@ extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_r1(const __g
 // `kernels/experiments/narrow_chain.cu`: 1.33 against 2.43 µs), and every multiprocessor holds
 // exactly its share of each phase whatever the block scheduler does. A row's sum is its warp's,
 // so the bits are the 8-warp chain's.
-extern "C" __global__ void __launch_bounds__(1024, 1) gemv_chain_r1_w(ChainParams p) { gemv_chain_body<false>(p, nullptr); }
+extern "C" __global__ void __launch_bounds__(1024, 1) gemv_chain_r1_w(ChainParams p) {
+    gemv_chain_body<false, false, 1, true>(p, nullptr);
+}
 extern "C" __global__ void __launch_bounds__(1024, 1) gemv_chain_qkv_r1_w(const __grid_constant__ ChainQkvParams p) {
-    gemv_chain_body<true>(p.c, &p.qkv);
+    gemv_chain_body<true, false, 1, true>(p.c, &p.qkv);
 }
 extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_attn_r1(const __grid_constant__ ChainAttnParams p) {
     gemv_chain_body<false, true>(p.c, nullptr, &p.att);
@@ -425,10 +436,10 @@ extern "C" __global__ void __launch_bounds__(256, 4) gemv_chain_qkv_attn_r1(cons
 // Both in the wide chain's blocks, whose four 8-warp groups each take their own attention tasks
 // (run 25, call 5: the tasks on all 32 warps of a block made a width-70 % layer 9 µs slower).
 extern "C" __global__ void __launch_bounds__(1024, 1) gemv_chain_attn_r1_w(const __grid_constant__ ChainAttnParams p) {
-    gemv_chain_body<false, true, 4>(p.c, nullptr, &p.att);
+    gemv_chain_body<false, true, 4, true>(p.c, nullptr, &p.att);
 }
 extern "C" __global__ void __launch_bounds__(1024, 1) gemv_chain_qkv_attn_r1_w(const __grid_constant__ ChainQkvAttnParams p) {
-    gemv_chain_body<true, true, 4>(p.c, &p.qkv, &p.att);
+    gemv_chain_body<true, true, 4, true>(p.c, &p.qkv, &p.att);
 }
 
 // ---- The streamed decode chain: the chain's phases with the weights read through shared memory ----

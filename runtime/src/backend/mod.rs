@@ -44,6 +44,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_ATTN_CLUSTER_KEYS",
     "VLA_BRANCH_SWAPPED",
     "VLA_CHAIN_WIDE",
+    "VLA_CHAIN_COOP",
     "VLA_ROW_ALIGN",
     "VLA_GEMV_BALANCE",
     "VLA_CHAIN_BALANCE",

@@ -1190,10 +1190,11 @@ impl Cuda {
         Ok(true)
     }
 
-    /// A persistent chain kernel's launch: cooperative (the driver then guarantees that its
-    /// blocks are resident together) and programmatic on Hopper. A driver that refuses the pair at
-    /// the first, eager launch gets plain (or programmatic) launches from then on, whose grid,
-    /// sized by the occupancy, still fits the GPU.
+    /// A persistent chain kernel's launch: programmatic on Hopper, cooperative elsewhere (the
+    /// driver then guarantees that its blocks are resident together; on Hopper too with
+    /// [`Switch::ChainCoop`]). A driver that refuses the cooperative attribute at the first, eager
+    /// launch gets plain (or programmatic) launches from then on, whose grid, sized by the
+    /// occupancy, still fits the GPU.
     fn launch_coop<P: DeviceRepr + Copy>(
         &self,
         k: &'static str,
@@ -1206,7 +1207,13 @@ impl Cuda {
         coop_value.cooperative = 1;
         // PDL first, so that dropping the last attribute drops the cooperative one.
         let all = [pdl_attribute(), (CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_COOPERATIVE, coop_value)];
-        let attrs = if self.info.sm90a && self.switch(Switch::Pdl) { &all[..] } else { &all[1..] };
+        let pdl = self.info.sm90a && self.switch(Switch::Pdl);
+        if pdl && !self.switch(Switch::ChainCoop) {
+            // Programmatic alone (`Switch::ChainCoop`): the blocks start before the kernel
+            // before ends, on the multiprocessors it leaves free.
+            return self.launch_with(k, (grid, 1, 1), threads, smem, p, &all[..1]);
+        }
+        let attrs = if pdl { &all[..] } else { &all[1..] };
         let coop = self.chain_coop.load(Ordering::Relaxed);
         let without_coop = &attrs[..attrs.len() - 1];
         let r = self.launch_with(k, (grid, 1, 1), threads, smem, p, if coop == 2 { without_coop } else { attrs });

@@ -128,10 +128,17 @@ pub enum Switch {
     /// the blocks. On since run 25 (H100, one machine): a width-70 % decode layer 62.7 → 61.4 µs,
     /// the 7B step 5.053 → 5.018 ms, every table3 row 0.03–0.25 ms faster.
     ChainWide,
+    /// The persistent decode chains launched with the cooperative attribute even where they
+    /// launch programmatically (`VLA_CHAIN_COOP=1`). Off: a cooperative launch waits for the
+    /// kernel before it to end, so its blocks started about 2 µs after the attention's on an H100
+    /// (`kernels/experiments/decode_layer.cu`, run 26), where a programmatic one is resident
+    /// early on the multiprocessors the attention leaves free. The grid is sized to be resident
+    /// at once either way, and the grid barrier's timeout turns a grid that is not into an error.
+    ChainCoop,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 24] = [
+    pub const ALL: [Switch; 25] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -156,6 +163,7 @@ impl Switch {
         Switch::AttnCluster,
         Switch::BranchSwapped,
         Switch::ChainWide,
+        Switch::ChainCoop,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -187,6 +195,7 @@ impl Switch {
             Switch::AttnCluster => ("VLA_ATTN_CLUSTER", true),
             Switch::BranchSwapped => ("VLA_BRANCH_SWAPPED", true),
             Switch::ChainWide => ("VLA_CHAIN_WIDE", true),
+            Switch::ChainCoop => ("VLA_CHAIN_COOP", false),
         }
     }
 
