@@ -164,11 +164,21 @@ VLA_DEVICE void gemv_prefetch(const GemvParams& p, int task, int lines = 16, Rop
     }
 }
 
+// What a one-row chain task loads at its start instead of after its sums (gemv_body), so that
+// the trips to L2 overlap the row's loads: a phase's tasks are about one a warp, and each trip
+// after the sums was on the phase's path. The bits stay: the values are the same, used as before.
+// (Loading the columns past the last multiple of 8 early too was no faster: run 26, H200.)
+struct GemvEarly {
+    float old;  // the residual output's value before (only this warp writes it in the phase)
+    float2 cs;  // ROPE: row 0's (cos, sin), from a table nothing writes
+};
+
 // The end of a task: the columns past the last multiple of 8 one by one, then the sums across the
-// warp and the epilogue (shared by gemv_body and the streamed chain's tasks).
+// warp and the epilogue (shared by gemv_body and the streamed chain's tasks). `e`: what the task
+// loaded early (one row), or null.
 template <int R, bool DUAL, bool NORM, bool ROPE>
 VLA_DEVICE void gemv_finish(const GemvParams& p, int n, const bf16_t* w, const bf16_t* w2, const RopeArgs& ra,
-                            float* acc, float* acc2, float* sq) {
+                            float* acc, float* acc2, float* sq, const GemvEarly* e = nullptr) {
     const int lane = threadIdx.x & 31;
     const int half = ROPE ? ra.hd >> 1 : 0;
     const int K8 = p.K & ~7;
@@ -199,10 +209,11 @@ VLA_DEVICE void gemv_finish(const GemvParams& p, int n, const bf16_t* w, const b
                 float* y = p.Y + (size_t)r * p.ldy + n;
                 if (ROPE) {
                     // Explicitly rounded, as `rope` and the CPU reference rotate: the same bits.
-                    const float2 cs = ra.cs[(size_t)(ra.pos0 + r) * half + (n % ra.hd)];
+                    const float2 cs = e ? e->cs : ra.cs[(size_t)(ra.pos0 + r) * half + (n % ra.hd)];
                     y[0] = __fsub_rn(__fmul_rn(s, cs.x), __fmul_rn(s2, cs.y));
                     y[half] = __fadd_rn(__fmul_rn(s2, cs.x), __fmul_rn(s, cs.y));
                 } else if (DUAL) *y = silu(s) * s2;
+                else if (e && p.ep.residual) *y = e->old + apply_epilogue(p.ep, s, n);  // store_out's sum
                 else store_out(p.ep, y, apply_epilogue(p.ep, s, n));
             }
         }
@@ -232,6 +243,15 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int task, RopeArgs ra = RopeArgs{
     float acc[R], acc2[R], sq[R];
 #pragma unroll
     for (int r = 0; r < R; ++r) acc[r] = acc2[r] = sq[r] = 0.0f;
+    // A chain phase's task (one row) loads what its end needs now (GemvEarly): run 26 (H200, an
+    // experiment) a width-70 % layer 50.1 → 48.9 µs. What wrote the residual output did so before
+    // a barrier or before the launch.
+    constexpr bool EARLY = CHAIN && R == 1;
+    GemvEarly early{};
+    if (EARLY && lane == 0) {
+        if (!DUAL && !ROPE && p.ep.residual) early.old = p.Y[n];
+        if (ROPE) early.cs = ra.cs[(size_t)ra.pos0 * (ra.hd >> 1) + (n % ra.hd)];
+    }
 
     // Full rounds of U chunks, then the rest of the row (fewer than U chunks): with REST_ROUND as
     // one predicated round, so a pruned K (o and down) costs at most one more round, not one per
@@ -246,7 +266,7 @@ VLA_DEVICE void gemv_body(const GemvParams& p, int task, RopeArgs ra = RopeArgs{
     } else if (k < K8) {
         gemv_round<R, U, DUAL, XVEC, NORM, CHAIN>(p, w, w2, k, (K8 - k + 255) / 256, acc, acc2, sq);
     }
-    gemv_finish<R, DUAL, NORM, ROPE>(p, n, w, w2, ra, acc, acc2, sq);
+    gemv_finish<R, DUAL, NORM, ROPE>(p, n, w, w2, ra, acc, acc2, sq, EARLY ? &early : nullptr);
 }
 
 #define VLA_GEMV(name, R, U, DUAL, XVEC, NORM)                                 \

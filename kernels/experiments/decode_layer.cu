@@ -16,7 +16,9 @@
 // this one too: the chain cooperative, the merge read remotely between two cluster barriers, the
 // balanced order read from the parameters; the attention as the chain's first phase, merged in
 // every block, was 9 µs slower; more chunks in flight for o, down or v no faster; o's rows on
-// the 82 blocks that start before the attention ends, 2.5 µs slower.)
+// the 82 blocks that start before the attention ends, 2.5 µs slower; the late blocks' o rows
+// prefetched by the early ones, 0.4 µs slower; the attention in 16 warps of 4 keys or 32 of 2,
+// or in 8 splits of 36 keys, no faster.)
 //
 // Build (PyPI's nvcc 13.0 is enough): nvcc -O3 -arch=sm_90a -o decode_layer decode_layer.cu;
 // run: ./decode_layer [reps].
