@@ -22,7 +22,7 @@
 //
 // Build (PyPI's nvcc 13.0 is enough): nvcc -O3 -arch=sm_90a -o decode_layer decode_layer.cu;
 // run: ./decode_layer [reps].
-#include <cuda_runtime.h>
+#include "experiment.cuh"
 
 #include <algorithm>
 #include <cstdio>
@@ -102,25 +102,7 @@ __global__ void __launch_bounds__(1024, 1) chain_qkv(const __grid_constant__ Cha
     vla_stamp(9);
 }
 
-#define CK(x)                                                                                   \
-    do {                                                                                        \
-        cudaError_t e = (x);                                                                    \
-        if (e != cudaSuccess) {                                                                 \
-            fprintf(stderr, "%s:%d %s: %s\n", __FILE__, __LINE__, #x, cudaGetErrorString(e));   \
-            exit(1);                                                                            \
-        }                                                                                       \
-    } while (0)
 
-__global__ void fill_bf16(u32* p, size_t n, u32 seed) {
-    for (size_t i = blockIdx.x * 256 + threadIdx.x; i < n; i += (size_t)gridDim.x * 256) {
-        u32 x = (u32)i * 2654435761u ^ seed;
-        x ^= x >> 13;
-        x *= 0x5bd1e995u;
-        x ^= x >> 15;
-        const u32 lo = 0x3c00u | (x & 0x80ffu), hi = 0x3c00u | ((x >> 16) & 0x80ffu);  // |w| < 2^-7
-        p[i] = lo | (hi << 16);
-    }
-}
 __global__ void fill_f32(float* p, size_t n, u32 seed, float scale) {
     for (size_t i = blockIdx.x * 256 + threadIdx.x; i < n; i += (size_t)gridDim.x * 256) {
         u32 x = (u32)i * 2654435761u ^ seed;
@@ -143,7 +125,7 @@ int main(int argc, char** argv) {
     const size_t per_layer = (size_t)3 * QW * D + (size_t)D * QW + (size_t)2 * F * D + (size_t)D * FLD;
     bf16_t* w;
     CK(cudaMalloc(&w, per_layer * NL * 2));
-    fill_bf16<<<1024, 256>>>(reinterpret_cast<u32*>(w), per_layer * NL / 2, 7u);
+    fill_bf16_pairs<<<1024, 256>>>(reinterpret_cast<u32*>(w), per_layer * NL / 2, 7u, 0x3c00u);
     float* cache;
     const size_t cache_per = (size_t)MAXSEQ * QW;
     CK(cudaMalloc(&cache, cache_per * 2 * NL * 4));

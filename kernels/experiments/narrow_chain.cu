@@ -17,7 +17,7 @@
 // tests own correctness), only summed into a sink so nothing is optimized away.
 //
 // Build: nvcc -O3 -arch=sm_90a -o narrow_chain narrow_chain.cu; run: ./narrow_chain [reps].
-#include <cuda_runtime.h>
+#include "experiment.cuh"
 
 #include <cstdint>
 #include <cstdio>
@@ -433,26 +433,7 @@ extern "C" __global__ void __launch_bounds__(256) read_all(const uint4* p, size_
     if (acc == 0x12345678u) sink[0] = 1.0f;
 }
 
-#define CK(x)                                                                        \
-    do {                                                                             \
-        cudaError_t e = (x);                                                         \
-        if (e != cudaSuccess) {                                                      \
-            fprintf(stderr, "%s:%d %s: %s\n", __FILE__, __LINE__, #x, cudaGetErrorString(e)); \
-            exit(1);                                                                 \
-        }                                                                            \
-    } while (0)
 
-__global__ void fill(u32* p, size_t n, u32 seed) {
-    for (size_t i = blockIdx.x * 256 + threadIdx.x; i < n; i += (size_t)gridDim.x * 256) {
-        u32 x = (u32)i * 2654435761u ^ seed;
-        x ^= x >> 13;
-        x *= 0x5bd1e995u;
-        x ^= x >> 15;
-        // two bf16 of magnitude < 2^-4 with random signs and mantissas
-        const u32 lo = 0x3d00u | (x & 0x80ffu), hi = 0x3d00u | ((x >> 16) & 0x80ffu);
-        p[i] = lo | (hi << 16);
-    }
-}
 
 int main(int argc, char** argv) {
     const int reps = argc > 1 ? atoi(argv[1]) : 10;
@@ -460,7 +441,7 @@ int main(int argc, char** argv) {
     const size_t total = per_layer * NL;
     bf16_t* w;
     CK(cudaMalloc(&w, total * 2));
-    fill<<<1024, 256>>>(reinterpret_cast<u32*>(w), total / 2, 7u);
+    fill_bf16_pairs<<<1024, 256>>>(reinterpret_cast<u32*>(w), total / 2, 7u, 0x3d00u);
     float *kv, *nw, *act, *sink;
     CK(cudaMalloc(&kv, (size_t)NL * KV_BLOCKS * KV_FLOATS * 4));
     CK(cudaMemset(kv, 0, (size_t)NL * KV_BLOCKS * KV_FLOATS * 4));

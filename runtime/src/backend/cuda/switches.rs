@@ -133,7 +133,9 @@ pub enum Switch {
     /// kernel before it to end, so its blocks started about 2 µs after the attention's on an H100
     /// (`kernels/experiments/decode_layer.cu`, run 26), where a programmatic one is resident
     /// early on the multiprocessors the attention leaves free. The grid is sized to be resident
-    /// at once either way, and the grid barrier's timeout turns a grid that is not into an error.
+    /// at once either way, and the grid barrier's timeout turns a grid that is not into an error:
+    /// where decodes run on several streams at once, two chains could each hold part of the GPU,
+    /// which the cooperative launch rules out (set the switch there).
     ChainCoop,
 }
 
