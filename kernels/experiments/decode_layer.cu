@@ -65,8 +65,8 @@ __global__ void __launch_bounds__(256) attn_cluster(AttnParams p, unsigned long 
     vla_stamp(9);
 }
 
-// The same splits without the merge: each block writes its unnormalized partial as O (wrong
-// values, the same work but the cluster barriers and the distributed-shared-memory reads).
+// The same splits without the merge: each split's first block writes its unnormalized partial
+// as O (wrong values; the same work but the stores into block 0 and the cluster barrier).
 __global__ void __launch_bounds__(256) attn_nomerge(AttnParams p, unsigned long long* tr) {
     trace_begin(tr, blockIdx.y * gridDim.x + blockIdx.x);
     pdl_trigger();
@@ -102,7 +102,7 @@ __global__ void __launch_bounds__(1024, 1) chain_qkv(const __grid_constant__ Cha
     vla_stamp(9);
 }
 
-
+// Uniform random f32 in [-scale / 2, scale / 2) (the hidden state, the norms, the cache, RoPE's table).
 __global__ void fill_f32(float* p, size_t n, u32 seed, float scale) {
     for (size_t i = blockIdx.x * 256 + threadIdx.x; i < n; i += (size_t)gridDim.x * 256) {
         u32 x = (u32)i * 2654435761u ^ seed;
