@@ -102,17 +102,6 @@ __global__ void __launch_bounds__(1024, 1) chain_qkv(const __grid_constant__ Cha
     vla_stamp(9);
 }
 
-// Uniform random f32 in [-scale / 2, scale / 2) (the hidden state, the norms, the cache, RoPE's table).
-__global__ void fill_f32(float* p, size_t n, u32 seed, float scale) {
-    for (size_t i = blockIdx.x * 256 + threadIdx.x; i < n; i += (size_t)gridDim.x * 256) {
-        u32 x = (u32)i * 2654435761u ^ seed;
-        x ^= x >> 15;
-        x *= 0x2c1b3c6du;
-        x ^= x >> 12;
-        p[i] = ((float)(x & 0xffffff) / 16777216.0f - 0.5f) * scale;
-    }
-}
-
 struct LayerW {
     bf16_t *q, *k, *v, *o, *g, *u, *dn;
     float *kc, *vc;

@@ -14,15 +14,27 @@
         }                                                                                     \
     } while (0)
 
+// A hash of element i's index and a seed: the experiments' random values.
+__device__ __forceinline__ unsigned experiment_hash(size_t i, unsigned seed) {
+    unsigned x = (unsigned)i * 2654435761u ^ seed;
+    x ^= x >> 13;
+    x *= 0x5bd1e995u;
+    x ^= x >> 15;
+    return x;
+}
+
 // n words of two bf16 each, with random signs and mantissas and the exponent bits `expo` (0x3d00:
 // magnitudes under 2^-4, 0x3c00: under 2^-7).
 __global__ void fill_bf16_pairs(unsigned* p, size_t n, unsigned seed, unsigned expo) {
     for (size_t i = blockIdx.x * 256 + threadIdx.x; i < n; i += (size_t)gridDim.x * 256) {
-        unsigned x = (unsigned)i * 2654435761u ^ seed;
-        x ^= x >> 13;
-        x *= 0x5bd1e995u;
-        x ^= x >> 15;
+        const unsigned x = experiment_hash(i, seed);
         const unsigned lo = expo | (x & 0x80ffu), hi = expo | ((x >> 16) & 0x80ffu);
         p[i] = lo | (hi << 16);
     }
+}
+
+// n uniform random floats in [-scale / 2, scale / 2).
+__global__ void fill_f32(float* p, size_t n, unsigned seed, float scale) {
+    for (size_t i = blockIdx.x * 256 + threadIdx.x; i < n; i += (size_t)gridDim.x * 256)
+        p[i] = ((float)(experiment_hash(i, seed) & 0xffffff) / 16777216.0f - 0.5f) * scale;
 }

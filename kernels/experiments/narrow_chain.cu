@@ -13,8 +13,10 @@
 // structure), 2 shared-memory first round (each warp's first 2 KB of its next phase's first task,
 // per matrix, copied by one bulk copy as soon as its slot is free, so it lands during the phase
 // before and its barrier), 4 L2 prefetch of the next task's first lines before each barrier (the
-// runtime's chain). The numbers it prints are µs per layer; bits are not checked (the runtime's
-// tests own correctness), only summed into a sink so nothing is optimized away.
+// runtime's chain), 256 the runtime's release/acquire grid barrier (common.cuh; run 25 timed a
+// copy of it without the timeout) in place of the fenced one it replaced. The GEMV's pieces are
+// the runtime's own (gemv.cu). The numbers it prints are µs per layer; bits are not checked (the
+// runtime's tests own correctness), only summed into a sink so nothing is optimized away.
 //
 // Build: nvcc -O3 -arch=sm_90a -o narrow_chain narrow_chain.cu; run: ./narrow_chain [reps].
 #include "experiment.cuh"
@@ -25,9 +27,11 @@
 #include <algorithm>
 #include <vector>
 
-typedef unsigned short bf16_t;
-typedef unsigned int u32;
-typedef unsigned long long u64;
+// The runtime's GEMV pieces (ld_stream16, dot8, load_x8, warp_sum, silu): the phases below are
+// its one-row FMA products.
+#include "../cu/common.cuh"
+#include "../cu/attention_decode.cuh"
+#include "../cu/gemv.cu"
 
 constexpr int D = 4096, QW = 1280, F = 3302, FLD = 3328, NL = 29, HD = 128;
 constexpr int KV_BLOCKS = 80, KV_FLOATS = 9216;  // 80 × 36 KB: 2.9 MB of f32 cache a layer
@@ -46,46 +50,15 @@ struct Args {
 
 #define DEV __device__ __forceinline__
 
-DEV float bf16lo(u32 w) { return __uint_as_float(w << 16); }
-DEV float bf16hi(u32 w) { return __uint_as_float(w & 0xffff0000u); }
-DEV float warp_sum(float v) {
-#pragma unroll
-    for (int o = 16; o > 0; o >>= 1) v += __shfl_xor_sync(0xffffffffu, v, o);
-    return v;
-}
-DEV uint4 ld_stream16(const bf16_t* p) {
-    uint4 v;
-    asm volatile("ld.global.nc.L1::no_allocate.v4.u32 {%0,%1,%2,%3}, [%4];\n"
-                 : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
-                 : "l"(p));
-    return v;
-}
 DEV uint4 ld_shared16(u32 a) {
     uint4 v;
     asm volatile("ld.shared.v4.u32 {%0,%1,%2,%3}, [%4];\n" : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w) : "r"(a));
     return v;
 }
-DEV float dot8(const uint4& w, const float* x) {
-    float s = bf16lo(w.x) * x[0];
-    s = fmaf(bf16hi(w.x), x[1], s);
-    s = fmaf(bf16lo(w.y), x[2], s);
-    s = fmaf(bf16hi(w.y), x[3], s);
-    s = fmaf(bf16lo(w.z), x[4], s);
-    s = fmaf(bf16hi(w.z), x[5], s);
-    s = fmaf(bf16lo(w.w), x[6], s);
-    s = fmaf(bf16hi(w.w), x[7], s);
-    return s;
-}
-DEV void load_x8(const float* x, float* v) {
-    const float4 a = *reinterpret_cast<const float4*>(x);
-    const float4 b = *reinterpret_cast<const float4*>(x + 4);
-    v[0] = a.x; v[1] = a.y; v[2] = a.z; v[3] = a.w;
-    v[4] = b.x; v[5] = b.y; v[6] = b.z; v[7] = b.w;
-}
-
-// The runtime's one-atomic grid barrier (common.cuh), without its timeout.
+// The runtime's one-atomic grid barrier as it was before run 25 (fences around the atomic, a
+// sleep between polls), without its timeout.
 template <int SLEEP = 32>
-DEV void grid_barrier(unsigned* bar) {
+DEV void grid_barrier_fenced(unsigned* bar) {
     __syncthreads();
     if (threadIdx.x == 0) {
         volatile unsigned* word = bar;
@@ -95,20 +68,6 @@ DEV void grid_barrier(unsigned* bar) {
         while (((*word ^ old) & 0x80000000u) == 0)
             if (SLEEP) __nanosleep(SLEEP);
         __threadfence();
-    }
-    __syncthreads();
-}
-
-// The same with the fences folded into the atomic (release) and the polls (acquire).
-DEV void grid_barrier_ra(unsigned* bar) {
-    __syncthreads();
-    if (threadIdx.x == 0) {
-        const unsigned add = blockIdx.x == 0 ? 0x80000000u - (gridDim.x - 1) : 1u;
-        unsigned old, cur;
-        asm volatile("atom.add.release.gpu.global.u32 %0, [%1], %2;\n" : "=r"(old) : "l"(bar), "r"(add) : "memory");
-        do {
-            asm volatile("ld.acquire.gpu.global.u32 %0, [%1];\n" : "=r"(cur) : "l"(bar) : "memory");
-        } while (((cur ^ old) & 0x80000000u) == 0);
     }
     __syncthreads();
 }
@@ -220,10 +179,10 @@ DEV void row_task(const Task& tk, const float* x, const float* nw, bool pre, u32
         for (int u = 0; u < 4; ++u)
             if (k + u * 256 < K8) {
                 float xv[8];
-                load_x8(x + k + u * 256, xv);
+                load_x8<true, true>(x + k + u * 256, xv);
                 if (NORM) {
                     float g[8];
-                    load_x8(nw + k + u * 256, g);
+                    load_x8<true, true>(nw + k + u * 256, g);
 #pragma unroll
                     for (int e = 0; e < 8; ++e) {
                         sq = fmaf(xv[e], xv[e], sq);
@@ -238,7 +197,6 @@ DEV void row_task(const Task& tk, const float* x, const float* nw, bool pre, u32
     for (int kk = K8 + lane; kk < tk.K; kk += 32) acc = fmaf(__uint_as_float((u32)tk.w[kk] << 16), x[kk], acc);
 }
 
-DEV float silu(float x) { return x / (1.0f + expf(-x)); }
 
 struct Prefetcher {
     u32 slot, bar, parity;
@@ -325,8 +283,8 @@ DEV void l2_prefetch(const Args& a, int lp, int t0) {
 template <int MODE>
 DEV void sync_grid(const Args& a, unsigned& gen) {
     if (MODE & 32) tree_barrier(a.bar, ++gen);
-    else if (MODE & 256) grid_barrier_ra(a.bar);
-    else if (MODE & 1) grid_barrier(a.bar);
+    else if (MODE & 256) grid_barrier(a.bar);
+    else if (MODE & 1) grid_barrier_fenced(a.bar);
 }
 
 template <int MODE, int BLOCK = 256>
@@ -349,10 +307,10 @@ __global__ void __launch_bounds__(BLOCK, 1024 / BLOCK) chain(Args a) {
     if (MODE & 16) {  // the barriers alone: five a layer, no work
         for (int i = 0; i < 5 * a.nl; ++i) {
             if (MODE & 32) tree_barrier(a.bar, ++gen);
-            else if (MODE & 64) grid_barrier<0>(a.bar);
-            else if (MODE & 256) grid_barrier_ra(a.bar);
-            else if (MODE & 128) grid_barrier<256>(a.bar);
-            else grid_barrier(a.bar);
+            else if (MODE & 64) grid_barrier_fenced<0>(a.bar);
+            else if (MODE & 256) grid_barrier(a.bar);
+            else if (MODE & 128) grid_barrier_fenced<256>(a.bar);
+            else grid_barrier_fenced(a.bar);
         }
         return;
     }
