@@ -1981,6 +1981,117 @@ fn attention_groups_match_cpu() {
     assert_close(&two, &one, 4e-3, "attention two key groups vs one");
 }
 
+/// The prefill's RoPE and attention on bf16 keys and values (`Switch::AttnKv16`: `rope_qk16` also
+/// writes the rotated keys and the values as bf16, which `attn_tc16_d128` copies with cp.async):
+/// `rms_qkv_rope` then `attention` give the same bits as with the switch off (the f32 tiles), q, k
+/// and v included, for GQA and query tiles that are not whole; eagerly, and recorded then replayed
+/// on fresh inputs with the outputs poisoned. The bf16 rows serve only the attention on the very
+/// rows they copy: another cache, or rows from a later position, take the f32 tiles. Its own
+/// backend (switches, a recording).
+#[test]
+fn prefill_attention_on_bf16_rows_matches_f32_bits() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    // Two stages of two key groups' tiles: 136 KiB (H100, H200, A100, Orin; not the 99 KiB cards).
+    let bf16_fits = g.info().smem_optin >= 139_264;
+    let mut rng = Rng::new(71);
+    let hd = 128;
+    // (rows, K, heads, kv heads)
+    for &(rows, k, heads, kvh) in &[(280usize, 256usize, 10usize, 10usize), (280, 128, 32, 32), (97, 256, 8, 2)] {
+        let what = format!("prefill {rows} rows, {heads}/{kvh} heads");
+        let (qw, kw) = (heads * hd, kvh * hd);
+        let ws: Vec<_> = [qw, kw, kw]
+            .iter()
+            .map(|&n| g.matrix_from_f32(&rng.vec_bf16(n * k, 1.0 / (k as f32).sqrt()), n, k).unwrap())
+            .collect();
+        let nwg = g.vector(&rng.vec(k, 1.0)).unwrap();
+        let mut xg = upload(&g, &rng.vec(rows * k, 2.0));
+        let shape = |pos0: usize| AttentionShape {
+            q_rows: rows,
+            kv_rows: pos0 + rows,
+            num_heads: heads,
+            num_kv_heads: kvh,
+            head_dim: hd,
+            causal_offset: Some(pos0),
+            scale: 1.0 / (hd as f32).sqrt(),
+            kv_ready: 0,
+        };
+        let mut bufs: Vec<CudaBuf> =
+            [rows * qw, 2 * rows * kw, 2 * rows * kw].iter().map(|&l| poisoned(&g, l)).collect();
+        let mut ng = poisoned(&g, rows * k);
+        let mut o = poisoned(&g, rows * qw);
+        // The layer's q|k|v from position `pos0` (its caches' rows from there), then its
+        // attention on its caches or (`other`) on copies of them.
+        type Bufs<'a> = (&'a CudaBuf, &'a mut CudaBuf, &'a mut [CudaBuf], &'a mut CudaBuf);
+        let layer = |g: &Cuda, (x, ng, bufs, o): Bufs, pos0: usize, other: bool| {
+            let spec = RopeSpec { heads, kv_heads: kvh, head_dim: hd, pos0, theta: 10000.0 };
+            let [q, kb, vb] = bufs else { unreachable!() };
+            let outs = [
+                (&mut *q, Layout::rows(qw, 0)),
+                (&mut *kb, Layout::rows(kw, pos0)),
+                (&mut *vb, Layout::rows(kw, pos0)),
+            ];
+            g.rms_qkv_rope(x, rows, k, (&nwg, 1e-5), ng, [&ws[0], &ws[1], &ws[2]], outs, spec)?;
+            let copies = other.then(|| [&*kb, &*vb].map(|b| upload(g, &g.read(b, 0, b.len()).unwrap())));
+            let [kc, vc] = copies.as_ref().map_or([&*kb, &*vb], |[a, b]| [a, b]);
+            g.attention(q, Layout::rows(qw, 0), kc, Layout::rows(kw, 0), vc, Layout::rows(kw, 0), shape(pos0), o)
+        };
+        // Before each run: the cache rows below the step's random, the rest and q and o NaN.
+        let cache_init = |pos0: usize| -> Vec<f32> {
+            let mut v = Rng::new(72).vec(2 * rows * kw, 1.0);
+            v[pos0 * kw..].fill(f32::NAN);
+            v
+        };
+        let read = |g: &Cuda, bufs: &[CudaBuf], o: &CudaBuf| -> Vec<Vec<f32>> {
+            bufs.iter().chain([o]).map(|b| g.read(b, 0, b.len()).unwrap()).collect()
+        };
+        let poison = |g: &Cuda, pos0: usize, bufs: &mut [CudaBuf], o: &mut CudaBuf| {
+            g.fill_bits(&mut bufs[0], NAN_BITS).unwrap();
+            g.fill_bits(o, NAN_BITS).unwrap();
+            for b in &mut bufs[1..] {
+                g.write(b, 0, &cache_init(pos0)).unwrap();
+            }
+        };
+        let case = |g: &Cuda, on: bool, pos0: usize, other: bool, (x, ng, bufs, o): Bufs| {
+            g.set_switch(Switch::AttnKv16, on);
+            poison(g, pos0, &mut *bufs, &mut *o);
+            let before = g.attn_kv16_launches();
+            layer(g, (x, &mut *ng, &mut *bufs, &mut *o), pos0, other).unwrap();
+            let used = g.attn_kv16_launches() - before;
+            let want = usize::from(on && bf16_fits && pos0 == 0 && !other);
+            assert_eq!(used, want, "{what}: bf16 attentions (on {on}, position {pos0}, another cache {other})");
+            read(g, bufs, o)
+        };
+        for (pos0, other) in [(0, false), (5, false), (0, true)] {
+            let f32_tiles = case(&g, false, pos0, other, (&xg, &mut ng, &mut bufs, &mut o));
+            let bf16_rows = case(&g, true, pos0, other, (&xg, &mut ng, &mut bufs, &mut o));
+            for (i, name) in ["q", "k", "v", "attention"].iter().enumerate() {
+                assert_bits(&bf16_rows[i], &f32_tiles[i], &format!("{what} at {pos0} (another cache {other}): {name}"));
+            }
+            let (q, att) = (&f32_tiles[0], &f32_tiles[3]);
+            assert!(q.iter().chain(att).all(|v| v.is_finite()), "{what} at {pos0}: q or the attention left NaN");
+            let rows_written = &f32_tiles[1][pos0 * kw..(pos0 + rows) * kw];
+            assert!(rows_written.iter().all(|v| v.is_finite()), "{what} at {pos0}: key rows left NaN");
+        }
+        // Recorded with the bf16 rows (after an eager run of the shape), replayed on fresh inputs
+        // with everything poisoned: the f32 tiles' bits on those inputs.
+        g.set_switch(Switch::AttnKv16, true);
+        layer(&g, (&xg, &mut ng, &mut bufs, &mut o), 0, false).unwrap();
+        assert!(g.graph_begin(0x1616).unwrap(), "graph recording is off (VLA_CUDA_GRAPHS): this test needs it on");
+        let recorded = layer(&g, (&xg, &mut ng, &mut bufs, &mut o), 0, false);
+        g.graph_end(0x1616).unwrap();
+        recorded.unwrap();
+        g.write(&mut xg, 0, &rng.vec(rows * k, 2.0)).unwrap();
+        poison(&g, 0, &mut bufs, &mut o);
+        assert!(g.graph_replay(0x1616).unwrap());
+        let replayed = read(&g, &bufs, &o);
+        let f32_tiles = case(&g, false, 0, false, (&xg, &mut ng, &mut bufs, &mut o));
+        for (i, name) in ["q", "k", "v", "attention"].iter().enumerate() {
+            assert_bits(&replayed[i], &f32_tiles[i], &format!("{what} replayed: {name}"));
+        }
+    }
+}
+
 /// The prefill's attention (280 rows, 32 heads of 128, causal) on the same fresh inputs with a
 /// knob on (`set(true)`) and then off: both outputs, each into a poisoned buffer.
 fn prefill_attention_two_ways(g: &Cuda, rng: &mut Rng, set: &dyn Fn(bool)) -> [Vec<f32>; 2] {

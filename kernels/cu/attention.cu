@@ -231,6 +231,26 @@ VLA_DEVICE void kv_store_bf16(bf16_t* kd, bf16_t* vd, const KvRegs<DP>& t, int g
     }
 }
 
+// The K and V tiles of one key block from bf16 rows (head dim DP exactly; the host checks the
+// 16-byte alignment) as 16-byte cp.async copies, zeros past `valid` rows: nothing passes through
+// registers, so the next block's copies fly during this one's MMAs at any head dim, and no thread
+// converts. One commit group per call.
+template <int DP>
+VLA_DEVICE void kv16_tiles_async(bf16_t* kd, bf16_t* vd, const bf16_t* ks, const bf16_t* vs, int ldk, int ldv, int r0, int valid, int gt) {
+    constexpr int SS = DP + 8, CPR = DP / 8, N = 64 * CPR / 128;
+    static_assert(64 * CPR % 128 == 0, "whole chunks a thread");
+    const u32 kb = smem_u32(kd), vb = smem_u32(vd);
+#pragma unroll
+    for (int u = 0; u < N; ++u) {
+        const int c = gt + u * 128, r = c / CPR, d = (c % CPR) * 8;
+        const bool ok = r < valid;
+        const size_t row = (size_t)r0 + (ok ? r : 0);  // an address inside the rows either way
+        cp_async16_u32(kb + 2 * (r * SS + d), ks + row * ldk + d, ok ? 16 : 0);
+        cp_async16_u32(vb + 2 * (r * SS + d), vs + row * ldv + d, ok ? 16 : 0);
+    }
+    cp_async_commit();
+}
+
 VLA_DEVICE bool aligned16(const float* p, int ld) { return (((unsigned long long)p | ((unsigned long long)ld * 4)) & 15) == 0; }
 
 // G key groups of 4 warps (G = 2: 256 threads): every group owns the same 64 query rows and takes
@@ -238,14 +258,19 @@ VLA_DEVICE bool aligned16(const float* p, int ld) { return (((unsigned long long
 // groups' online softmaxes are merged at the end. A block walks its keys one tile after another, so
 // the last causal query tile (or any tower tile) waited for 5 tiles in a row; two groups halve that
 // chain and each hides the other's loads.
-template <int DP, int G>
+// KV16 (`attn_tc16_*`, the LLaMA prefill): K and V come as bf16 rows (K16, V16, written with the
+// keys' RoPE), copied with cp.async into two stages a group, the next tile's while this one's MMAs
+// run. The bits are the f32 kernel's: the same bf16 values, in the same order.
+template <int DP, int G, bool KV16 = false>
 VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     constexpr int BQ = 64, BKV = 64, SS = DP + 8;  // SS*2 bytes is an odd multiple of 16: conflict-free ldmatrix
-    constexpr int KT = DP / 16, NT = DP / 8, ST = BKV / 8, TILES = 2 * BKV * SS;
+    constexpr int KT = DP / 16, NT = DP / 8, ST = BKV / 8, TILES = 2 * BKV * SS, STAGES = KV16 ? 2 : 1;
     static_assert(G == 1 || G == 2, "one or two key groups");
     const int grp = G > 1 ? threadIdx.x >> 7 : 0, gt = threadIdx.x & 127;
-    bf16_t* Ks = sm + grp * TILES;  // [BKV][SS]; group 0's holds the Q tile before the loop
-    bf16_t* Vs = Ks + BKV * SS;     // [BKV][SS]
+    // A group's stages, each [BKV][SS] of K then of V. The Q tile goes before the loop to group
+    // 0's first stage (KV16: its second, as the first key tile's copies are in flight by then).
+    bf16_t* kst = sm + grp * STAGES * TILES;
+    bf16_t* qs = sm + (KV16 ? TILES : 0);
     const int hd = p.hd;
     // Grid (heads, query tiles): the last query tiles first, as the causal ones among them walk
     // the most keys; a grid of more blocks than the GPU holds at once (the 7B prefill's 160 at one
@@ -265,24 +290,32 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     const bool vk = (hd & 3) == 0 && aligned16(kb, p.ldk);
     const bool vv = (hd & 3) == 0 && aligned16(vb, p.ldv);
 
-    tile_to_bf16<DP, 128 * G>(sm, qb, p.ldq, i0, min(BQ, p.q_rows - i0), hd, vq);
+    const bf16_t* kb16 = KV16 ? p.K16 + kvh * hd : nullptr;
+    const bf16_t* vb16 = KV16 ? p.V16 + kvh * hd : nullptr;
+    // Key splits (blockIdx.z, `chunk` keys each, a multiple of BKV): this block's keys only; its
+    // unnormalized rows and their (max, sum) go to the partials, which attn_tc_merge combines.
+    const int last = min(i0 + BQ, p.q_rows) - 1;
+    const int kv_lo = p.splits > 1 ? blockIdx.z * p.chunk : 0;
+    const int kv_hi = p.splits > 1 ? min(p.kv_rows, kv_lo + p.chunk) : p.kv_rows;
+    const int kv_end = p.causal ? min(kv_hi, p.causal_off + last + 1) : kv_hi;
+    const int first = kv_lo + grp * BKV;
+    if constexpr (KV16) {
+        if (first < kv_end) kv16_tiles_async<DP>(kst, kst + BKV * SS, kb16, vb16, p.ldk, p.ldv, first, min(BKV, kv_end - first), gt);
+        else cp_async_commit();
+    }
+
+    tile_to_bf16<DP, 128 * G>(qs, qb, p.ldq, i0, min(BQ, p.q_rows - i0), hd, vq);
     __syncthreads();
     u32 qf[KT][4];
 #pragma unroll
     for (int kk = 0; kk < KT; ++kk)
-        ldmatrix_x4(qf[kk][0], qf[kk][1], qf[kk][2], qf[kk][3], sm + (warp * 16 + (lane & 15)) * SS + kk * 16 + (lane >> 4) * 8);
-    if constexpr (G > 1) __syncthreads();  // group 0 overwrites the Q tile with its first keys
+        ldmatrix_x4(qf[kk][0], qf[kk][1], qf[kk][2], qf[kk][3], qs + (warp * 16 + (lane & 15)) * SS + kk * 16 + (lane >> 4) * 8);
+    if constexpr (G > 1) __syncthreads();  // group 0 overwrites the Q tile with its keys
 
     float o[NT][4];
 #pragma unroll
     for (int n = 0; n < NT; ++n) o[n][0] = o[n][1] = o[n][2] = o[n][3] = 0.0f;
     float mrow[2] = {-VLA_INF, -VLA_INF}, lrow[2] = {0.0f, 0.0f};
-    const int last = min(i0 + BQ, p.q_rows) - 1;
-    // Key splits (blockIdx.z, `chunk` keys each, a multiple of BKV): this block's keys only; its
-    // unnormalized rows and their (max, sum) go to the partials, which attn_tc_merge combines.
-    const int kv_lo = p.splits > 1 ? blockIdx.z * p.chunk : 0;
-    const int kv_hi = p.splits > 1 ? min(p.kv_rows, kv_lo + p.chunk) : p.kv_rows;
-    const int kv_end = p.causal ? min(kv_hi, p.causal_off + last + 1) : kv_hi;
     const int r0 = i0 + warp * 16 + g;
     // Keys j < vis[r] are visible to this thread's rows r0 and r0 + 8.
     const int vis0 = p.causal ? min(kv_end, p.causal_off + r0 + 1) : kv_end;
@@ -293,15 +326,24 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     // Head dims ≤ 64 (DINOv2, the tiny model) prefetch the next key block into registers during
     // this one's MMAs (255 registers: the tower grids are under one block per SM anyway); wider
     // heads would spill, and load each block after the previous.
-    constexpr bool PREFETCH = DP <= 64;
+    constexpr bool PREFETCH = DP <= 64 && !KV16;
     KvRegs<PREFETCH ? DP : 32> next;
-    const int first = kv_lo + grp * BKV;
     if constexpr (PREFETCH) {
         if (kv_end > first) kv_load<DP>(next, kb, vb, p.ldk, p.ldv, first, min(BKV, kv_end - first), hd, vk, vv, gt);
     }
-    for (int j0 = first; j0 < kv_end; j0 += G * BKV) {
+    for (int j0 = first, it = 0; j0 < kv_end; j0 += G * BKV, ++it) {
+        bf16_t* Ks = kst + (KV16 ? (it & 1) * TILES : 0);  // [BKV][SS]
+        bf16_t* Vs = Ks + BKV * SS;                         // [BKV][SS]
         group_sync();  // the previous tile (or the Q tile) is consumed
-        if constexpr (PREFETCH) {
+        if constexpr (KV16) {
+            // The next tile's copies into the other stage (read by the tile before), then this
+            // tile's own wait: the thread's copies, then the group's barrier.
+            const int jn = j0 + G * BKV;
+            bf16_t* kn = kst + ((it + 1) & 1) * TILES;
+            if (jn < kv_end) kv16_tiles_async<DP>(kn, kn + BKV * SS, kb16, vb16, p.ldk, p.ldv, jn, min(BKV, kv_end - jn), gt);
+            else cp_async_commit();
+            cp_async_wait<1>();
+        } else if constexpr (PREFETCH) {
             kv_store_bf16<DP>(Ks, Vs, next, gt);
         } else {
             kv_tiles_to_bf16<DP>(Ks, Vs, kb, vb, p.ldk, p.ldv, j0, min(BKV, kv_end - j0), hd, vk, vv, gt);
@@ -380,9 +422,10 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
     }
     if constexpr (G > 1) {
         // Group 1 hands its rows' (o, max, per-lane sum) to group 0 through its own buffers, thread
-        // by thread (the same rows and columns), stored column-major: conflict-free. Exactly fits:
-        // 128 × (DP / 2 + 4) floats = 2 × 64 × SS bf16.
-        float* xs = reinterpret_cast<float*>(sm + TILES);
+        // by thread (the same rows and columns), stored column-major: conflict-free. Exactly fits
+        // group 1's first stage: 128 × (DP / 2 + 4) floats = 2 × 64 × SS bf16.
+        float* xs = reinterpret_cast<float*>(sm + STAGES * TILES);
+        if constexpr (KV16) cp_async_wait<0>();  // the empty groups past the last tile
         __syncthreads();  // every group is done with its tiles
         if (grp == 1) {
 #pragma unroll
@@ -469,22 +512,24 @@ extern "C" __global__ void __launch_bounds__(256) attn_tc_merge(AttnParams p) {
     }
 }
 
-#define VLA_ATTN_TC(name, DP, G)                                                     \
+#define VLA_ATTN_TC(name, DP, G, KV16)                                               \
     extern "C" __global__ void __launch_bounds__(128 * G) name(AttnParams p) {       \
         extern __shared__ __align__(16) bf16_t sm_tc[];                              \
-        attn_tc_body<DP, G>(p, sm_tc);                                               \
+        attn_tc_body<DP, G, KV16>(p, sm_tc);                                         \
     }
 
-VLA_ATTN_TC(attn_tc_d32, 32, 1)
-VLA_ATTN_TC(attn_tc_d64, 64, 1)
-VLA_ATTN_TC(attn_tc_d80, 80, 1)
-VLA_ATTN_TC(attn_tc_d96, 96, 1)
-VLA_ATTN_TC(attn_tc_d128, 128, 1)
-VLA_ATTN_TC(attn_tc2_d32, 32, 2)
-VLA_ATTN_TC(attn_tc2_d64, 64, 2)
-VLA_ATTN_TC(attn_tc2_d80, 80, 2)
-VLA_ATTN_TC(attn_tc2_d96, 96, 2)
-VLA_ATTN_TC(attn_tc2_d128, 128, 2)
+VLA_ATTN_TC(attn_tc_d32, 32, 1, false)
+VLA_ATTN_TC(attn_tc_d64, 64, 1, false)
+VLA_ATTN_TC(attn_tc_d80, 80, 1, false)
+VLA_ATTN_TC(attn_tc_d96, 96, 1, false)
+VLA_ATTN_TC(attn_tc_d128, 128, 1, false)
+VLA_ATTN_TC(attn_tc2_d32, 32, 2, false)
+VLA_ATTN_TC(attn_tc2_d64, 64, 2, false)
+VLA_ATTN_TC(attn_tc2_d80, 80, 2, false)
+VLA_ATTN_TC(attn_tc2_d96, 96, 2, false)
+VLA_ATTN_TC(attn_tc2_d128, 128, 2, false)
+// bf16 keys and values at the LLaMA head dim, two stages a group: 136 KiB of shared memory.
+VLA_ATTN_TC(attn_tc16_d128, 128, 2, true)
 
 // One query row (decode). Grid (heads, splits), 128 threads; dynamic smem: hd + chunk floats.
 extern "C" __global__ void __launch_bounds__(128) attn_decode(AttnParams p) {
@@ -571,6 +616,10 @@ VLA_ATTN_DECODE_WARP(attn_decode_w128, 4)
 // layer 0.6 µs slower on an H100, `kernels/experiments/decode_layer.cu`.) The ticket kernels'
 // merge instead takes a fence, an atomic and two trips to L2 after the last split, all on the
 // layer's serial path. The merge sums over the splits in order, as attn_combine_head does.
+// It lets the next kernel launch only after its wait (TRIG): launched at its start, the next
+// chain's launch made this wait release 0.3 µs later after the chain before, and a width-70 %
+// layer 0.6 µs slower (run 27, `kernels/experiments/decode_layer.cu` on an H100: 57.2 against
+// 56.6 µs; at its end, 56.6 too).
 template <int DPL>
 VLA_DEVICE void attn_decode_cluster(const AttnParams& p) {
     constexpr int HD = DPL * 32, MAXS = 8;
@@ -579,7 +628,7 @@ VLA_DEVICE void attn_decode_cluster(const AttnParams& p) {
     const int h = blockIdx.y, tid = threadIdx.x;
     // Arrived on now and waited on before the remote stores: block 0 has started by then.
     if (p.splits > 1) asm volatile("barrier.cluster.arrive.relaxed;\n" ::: "memory");
-    attn_decode_warp_task<DPL, 8, 8, true>(p, h, blockIdx.x, cl);
+    attn_decode_warp_task<DPL, 8, 8, true, 1, true>(p, h, blockIdx.x, cl);
     if (p.splits == 1) return;
     __syncthreads();  // cl whole
     const u32 rank = cluster_rank();
@@ -612,10 +661,7 @@ VLA_DEVICE void attn_decode_cluster(const AttnParams&) { __trap(); }
 #endif
 
 #define VLA_ATTN_DECODE_CLUSTER(name, DPL)                              \
-    extern "C" __global__ void __launch_bounds__(256) name(AttnParams p) { \
-        pdl_trigger();                                                  \
-        attn_decode_cluster<DPL>(p);                                    \
-    }
+    extern "C" __global__ void __launch_bounds__(256) name(AttnParams p) { attn_decode_cluster<DPL>(p); }
 VLA_ATTN_DECODE_CLUSTER(attn_decode_cl32, 1)
 VLA_ATTN_DECODE_CLUSTER(attn_decode_cl64, 2)
 VLA_ATTN_DECODE_CLUSTER(attn_decode_cl128, 4)
@@ -624,4 +670,4 @@ VLA_ATTN_DECODE_CLUSTER(attn_decode_cl128, 4)
 extern "C" __global__ void __launch_bounds__(128) attn_combine(AttnParams p) { attn_combine_head(p, blockIdx.x); }
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
-static_assert(sizeof(AttnParams) == 120, "AttnParams layout");
+static_assert(sizeof(AttnParams) == 136, "AttnParams layout");

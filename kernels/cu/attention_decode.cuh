@@ -18,6 +18,8 @@ struct AttnParams {
     float scale;
     int kv_ready;  // warp decode kernels: key/value rows complete before the kernel before started
     int pad;
+    const bf16_t* K16;  // attn_tc16_*: K and V rounded to bf16 (row strides ldk, ldv), else null
+    const bf16_t* V16;
 };
 
 // A block of G groups of NT threads (G = 1: the whole block) synchronizes group g alone: a named
@@ -172,8 +174,9 @@ VLA_DEVICE void merge_parts(const float (&m)[N], const float (&l)[N], const floa
 // __syncthreads between them (their shared buffers are reused). The bits depend on NW and KU (the
 // order of the sums).
 // With G > 1 the block is G groups of NW warps, group g running this task on its own (its own
-// shared buffers and named barrier): the bits are the NW-warp block's.
-template <int DPL, int NW = 4, int KU = 8, bool CL = false, int G = 1>
+// shared buffers and named barrier): the bits are the NW-warp block's. TRIG: the block lets the
+// next kernel launch right after its wait.
+template <int DPL, int NW = 4, int KU = 8, bool CL = false, int G = 1, bool TRIG = false>
 VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s, float* cl = nullptr, int g = 0) {
     constexpr int HD = DPL * 32;
     static_assert(NW * 32 >= HD, "the merge takes one thread a dim");
@@ -230,6 +233,7 @@ VLA_DEVICE void attn_decode_warp_task(const AttnParams& p, int h, int s, float* 
         float kv[KU][DPL], vv[KU][DPL];
         attn_decode_rows<DPL, KU>(p, j1, je, p.kv_ready, true, kvh, d0, kv, vv);
         pdl_wait();
+        if (TRIG) pdl_trigger();
         VLA_STAMP(1);
         ld_dpl<DPL>(p.Q + h * HD + d0, q);
         attn_decode_rows<DPL, KU>(p, j1, je, p.kv_ready, false, kvh, d0, kv, vv);

@@ -919,5 +919,5 @@ static_assert(sizeof(Gemv3Params) == 328, "Gemv3Params layout");
 static_assert(sizeof(GemvParams) == 96, "GemvParams layout");
 static_assert(sizeof(ChainParams) == 312, "ChainParams layout");
 static_assert(sizeof(ChainQkvParams) == 640, "ChainQkvParams layout");
-static_assert(sizeof(ChainAttnParams) == 432, "ChainAttnParams layout");
-static_assert(sizeof(ChainQkvAttnParams) == 760, "ChainQkvAttnParams layout");
+static_assert(sizeof(ChainAttnParams) == 448, "ChainAttnParams layout");
+static_assert(sizeof(ChainQkvAttnParams) == 776, "ChainQkvAttnParams layout");

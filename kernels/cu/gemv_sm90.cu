@@ -530,5 +530,5 @@ VLA_GEMV_TMA_CHAIN(gemv_tma_chain_attn_k64, 16, true)
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(GemvTmaParams) == 384, "GemvTmaParams layout");
-static_assert(sizeof(GemvTmaChainParams) == 1280, "GemvTmaChainParams layout");
+static_assert(sizeof(GemvTmaChainParams) == 1408, "GemvTmaChainParams layout");
 static_assert(3 * sizeof(GemvTmaParams) + sizeof(unsigned*) == 1160 && alignof(AttnParams) == 8, "GemvTmaChainParams layout: att at 1160");

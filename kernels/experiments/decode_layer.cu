@@ -18,7 +18,11 @@
 // every block, was 9 µs slower; more chunks in flight for o, down or v no faster; o's rows on
 // the 82 blocks that start before the attention ends, 2.5 µs slower; the late blocks' o rows
 // prefetched by the early ones, 0.4 µs slower; the attention in 16 warps of 4 keys or 32 of 2,
-// or in 8 splits of 36 keys, no faster.)
+// or in 8 splits of 36 keys, no faster. Run 27: the next attention's cached rows pulled into L2
+// by the chain, before its down or its q|k|v phase, plain or evict-last, made the attention
+// 0.5 µs shorter and the chain as much longer; the next chain's launch allowed after the
+// attention's wait, after its warps, after its cluster barrier or at its end: 56.6, 56.9, 56.7
+// and 56.6 µs a layer against 57.2 at its start.)
 //
 // Build (PyPI's nvcc 13.0 is enough): nvcc -O3 -arch=sm_90a -o decode_layer decode_layer.cu;
 // run: ./decode_layer [reps].
@@ -59,6 +63,13 @@ __device__ __forceinline__ void trace_begin(unsigned long long* tr, int block) {
 
 // The runtime's cluster decode attention (attn_decode_cl128).
 __global__ void __launch_bounds__(256) attn_cluster(AttnParams p, unsigned long long* tr) {
+    trace_begin(tr, blockIdx.y * gridDim.x + blockIdx.x);
+    attn_decode_cluster<4>(p);
+    vla_stamp(9);
+}
+
+// The form before run 27: the next chain's launch allowed at the attention's start.
+__global__ void __launch_bounds__(256) attn_cluster_early(AttnParams p, unsigned long long* tr) {
     trace_begin(tr, blockIdx.y * gridDim.x + blockIdx.x);
     pdl_trigger();
     attn_decode_cluster<4>(p);
@@ -272,7 +283,8 @@ int main(int argc, char** argv) {
         int pf0;
     };
     const V vs[] = {
-        {"the runtime's (run 26): cluster attention + wide chain", attn_cluster, true, true, false, 8},
+        {"the runtime's (run 27): cluster attention + wide chain", attn_cluster, true, true, false, 8},
+        {"the next chain launched at the attention's start (run 26)", attn_cluster_early, true, true, false, 8},
         {"the chain cooperative (VLA_CHAIN_COOP=1)", attn_cluster, true, true, true, 8},
         {"attention without its merge", attn_nomerge, false, true, false, 8},
         {"attention stand-in (cache and q reads only)", attn_standin, false, true, false, 8},

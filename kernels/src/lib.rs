@@ -123,6 +123,7 @@ pub const ATTENTION: Source = Source {
         "attn_tc2_d80",
         "attn_tc2_d96",
         "attn_tc2_d128",
+        "attn_tc16_d128",
         "attn_decode",
         "attn_decode_w32",
         "attn_decode_w64",
@@ -149,8 +150,11 @@ pub const NORM: Source = Source {
     code: include_str!("../cu/norm.cu"),
     kernels: &["rms_norm", "rms_norm_bf16", "layer_norm", "layer_norm_bf16", "rms_norm_backward"],
 };
-pub const ROPE: Source =
-    Source { name: "rope", code: include_str!("../cu/rope.cu"), kernels: &["rope", "rope_qk", "rope_inverse"] };
+pub const ROPE: Source = Source {
+    name: "rope",
+    code: include_str!("../cu/rope.cu"),
+    kernels: &["rope", "rope_qk", "rope_qk16", "rope_inverse"],
+};
 pub const ELEMENTWISE: Source = Source {
     name: "elementwise",
     code: include_str!("../cu/elementwise.cu"),

@@ -15,6 +15,7 @@
 mod backward;
 mod device;
 pub mod floor;
+mod kv16;
 pub mod params;
 pub mod sweep;
 pub mod switches;
@@ -206,6 +207,8 @@ pub struct Cuda {
     layer_in_chain: AtomicUsize,
     /// Decode attentions launched as clusters ([`Cuda::attn_cluster_launches`]).
     attn_cluster_launches: AtomicUsize,
+    /// The prefill's keys and values as bf16 ([`Switch::AttnKv16`], `kv16.rs`).
+    kv16: kv16::Kv16,
 }
 
 /// A second stream's backend and the two events that order it against the first stream.
@@ -582,6 +585,7 @@ impl Cuda {
             .map_err(|e| err(format!("allocating attention counters: {e}")))?;
         let chain_bar =
             o.stream.alloc_zeros::<u32>(1).map_err(|e| err(format!("allocating the decode chain barrier: {e}")))?;
+        let kv16 = o.stream.alloc_zeros::<u16>(1 << 10).map_err(|e| err(format!("allocating bf16 key rows: {e}")))?;
         Ok(Cuda {
             ctx: o.ctx,
             stream: o.stream,
@@ -627,6 +631,7 @@ impl Cuda {
             attn_in_chain: AtomicUsize::new(0),
             attn_cluster_launches: AtomicUsize::new(0),
             layer_in_chain: AtomicUsize::new(0),
+            kv16: kv16::Kv16::new(kv16),
         })
     }
 
@@ -760,23 +765,43 @@ impl Cuda {
         pos0: usize,
         theta: f32,
     ) -> Result<()> {
+        let y = y.map(|(b, r, h)| (&*b, r, h));
+        match self.rope_params(x, row0, heads, y, rows, head_dim, pos0, theta)? {
+            Some(p) => self.launch_rope(kernel, p),
+            None => Ok(()),
+        }
+    }
+
+    /// [`Cuda::rope_kernel`]'s parameters after its checks; None where there is nothing to rotate.
+    #[allow(clippy::too_many_arguments)]
+    fn rope_params(
+        &self,
+        x: &CudaBuf,
+        row0: usize,
+        heads: usize,
+        y: Option<(&CudaBuf, usize, usize)>,
+        rows: usize,
+        head_dim: usize,
+        pos0: usize,
+        theta: f32,
+    ) -> Result<Option<RopeParams>> {
         let width = heads * head_dim;
-        check(x.len, (row0 + rows) * width, kernel)?;
+        check(x.len, (row0 + rows) * width, "rope")?;
         let (y, heads_y) = match y {
             Some((y, y_row0, heads_y)) => {
                 let width_y = heads_y * head_dim;
-                check(y.len, (y_row0 + rows) * width_y, kernel)?;
+                check(y.len, (y_row0 + rows) * width_y, "rope keys")?;
                 (ptr(&y.data, &self.stream) + 4 * (y_row0 * width_y) as u64, heads_y)
             }
             None => (0, 0),
         };
         let total = rows * (heads + heads_y) * (head_dim / 2);
         if total == 0 {
-            return Ok(());
+            return Ok(None);
         }
         i32_of(total, "rope elements")?;
         let cs = self.rope_table(theta, head_dim, pos0 + rows)?;
-        let p = RopeParams {
+        Ok(Some(RopeParams {
             x: ptr(&x.data, &self.stream) + 4 * (row0 * width) as u64,
             y,
             cs,
@@ -790,8 +815,12 @@ impl Cuda {
                 i32_of(pos0 + rows, "position")?;
                 pos0 as i32
             },
-            pad: 0,
-        };
+            ..RopeParams::default()
+        }))
+    }
+
+    fn launch_rope(&self, kernel: &'static str, p: RopeParams) -> Result<()> {
+        let total = p.rows as usize * (p.heads + p.heads_y) as usize * (p.hd as usize / 2);
         self.launch(kernel, (grid1d(total, 256), 1, 1), 256, 0, p)
     }
 
@@ -1036,7 +1065,7 @@ impl Cuda {
             } else {
                 0
             },
-            pad: 0,
+            ..AttnParams::default()
         }))
     }
 
@@ -2581,7 +2610,12 @@ impl Backend for Cuda {
         outs: [(&mut CudaBuf, Layout); 3],
         rope: RopeSpec,
     ) -> Result<()> {
+        self.kv16_forget()?;
         if !self.qkv_in_gemv(rows, dim, norm.0, ws, rope) {
+            let mut outs = outs;
+            if rows > GEMV_MAX_ROWS && self.rms_qkv_rope16(x, rows, dim, norm, normed, ws, &mut outs, rope)? {
+                return Ok(());
+            }
             return super::rms_qkv_rope_each(self, x, rows, dim, norm, normed, ws, outs, rope);
         }
         check(x.len, rows * dim, "rms_qkv_rope input")?;
@@ -2965,6 +2999,7 @@ impl Backend for Cuda {
         }
         // Tensor cores for head dims up to 128 (every OpenVLA and tiny-model shape): the head dim
         // is padded to the next instantiated width.
+        let kv16 = self.kv16_attention(&mut p, (kl, vl), s)?;
         if let Some(&(one, two, dp)) = ATTN_TC.iter().find(|&&(_, _, dp)| hd <= dp) {
             let q_tiles = s.q_rows.div_ceil(64);
             let blocks = q_tiles * s.num_heads;
@@ -2986,13 +3021,8 @@ impl Backend for Cuda {
                 }
             }
             let (name, groups) = if self.switch(Switch::AttnTwoGroups) { (two, 2) } else { (one, 1) };
-            self.launch(
-                name,
-                (s.num_heads as u32, q_tiles as u32, splits as u32),
-                128 * groups as u32,
-                groups * attn_tc_smem(dp),
-                p,
-            )?;
+            let (name, smem) = kv16.unwrap_or((name, groups * attn_tc_smem(dp)));
+            self.launch(name, (s.num_heads as u32, q_tiles as u32, splits as u32), 128 * groups as u32, smem, p)?;
             if splits > 1 {
                 self.launch("attn_tc_merge", (grid1d(s.q_rows * qw, 256), 1, 1), 256, 0, p)?;
             }

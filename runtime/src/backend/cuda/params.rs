@@ -231,6 +231,9 @@ pub struct AttnParams {
     /// Key/value rows the warp decode kernels may load before waiting on the kernel before.
     pub kv_ready: i32,
     pub pad: i32,
+    /// `attn_tc16_*`: the keys and values as bf16 rows of the f32 ones' strides (else 0).
+    pub k16: u64,
+    pub v16: u64,
 }
 
 #[repr(C)]
@@ -263,6 +266,11 @@ pub struct RopeParams {
     pub ldy: i32,
     pub pos0: i32,
     pub pad: i32,
+    /// `rope_qk16`: the values (laid out as `y`), and where the rotated keys and the values go
+    /// as bf16 (laid out as `y` too); 0 otherwise.
+    pub v: u64,
+    pub y16: u64,
+    pub v16: u64,
 }
 
 #[repr(C)]
@@ -477,17 +485,17 @@ mod tests {
         assert_eq!(size_of::<GemvParams>(), 96);
         assert_eq!(size_of::<GemvTmaParams>(), 384);
         assert_eq!(std::mem::offset_of!(GemvTmaParams, ep), 280);
-        assert_eq!(size_of::<GemvTmaChainParams>(), 1280);
+        assert_eq!(size_of::<GemvTmaChainParams>(), 1408);
         assert_eq!(std::mem::offset_of!(GemvTmaChainParams, bar), 1152);
         assert_eq!(std::mem::offset_of!(GemvTmaChainParams, att), 1160);
         assert_eq!(size_of::<Gemv3Params>(), 328);
         assert_eq!(size_of::<ChainParams>(), 312);
         assert_eq!(size_of::<ChainQkvParams>(), 640);
-        assert_eq!(size_of::<ChainAttnParams>(), 432);
-        assert_eq!(size_of::<ChainQkvAttnParams>(), 760);
-        assert_eq!(size_of::<AttnParams>(), 120);
+        assert_eq!(size_of::<ChainAttnParams>(), 448);
+        assert_eq!(size_of::<ChainQkvAttnParams>(), 776);
+        assert_eq!(size_of::<AttnParams>(), 136);
         assert_eq!(size_of::<NormParams>(), 48);
-        assert_eq!(size_of::<RopeParams>(), 56);
+        assert_eq!(size_of::<RopeParams>(), 80);
         assert_eq!(size_of::<BlockParams>(), 32);
         assert_eq!(size_of::<CopyParams>(), 32);
         assert_eq!(size_of::<FillParams>(), 24);

@@ -137,10 +137,17 @@ pub enum Switch {
     /// where decodes run on several streams at once, two chains could each hold part of the GPU,
     /// which the cooperative launch rules out (set the switch there).
     ChainCoop,
+    /// The LLaMA prefill's attention on bf16 keys and values (`attn_tc16_d128`): the RoPE launch
+    /// (`rope_qk16`) also writes the rotated keys and the values rounded to bf16, and the attention
+    /// copies those tiles with cp.async, the next one's during this one's MMAs, instead of
+    /// loading and converting f32 tiles one after another (`VLA_ATTN_KV16=0`). The bits are the
+    /// same. Run 27 (H100, `kernels/experiments/prefill_attention.cu`): at 280 rows and 10 heads
+    /// of 128 the RoPE and the attention 21.8 → 17.4 µs a layer, at 32 heads 31.4 → 27.7.
+    AttnKv16,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 25] = [
+    pub const ALL: [Switch; 26] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -166,6 +173,7 @@ impl Switch {
         Switch::BranchSwapped,
         Switch::ChainWide,
         Switch::ChainCoop,
+        Switch::AttnKv16,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -198,6 +206,7 @@ impl Switch {
             Switch::BranchSwapped => ("VLA_BRANCH_SWAPPED", true),
             Switch::ChainWide => ("VLA_CHAIN_WIDE", true),
             Switch::ChainCoop => ("VLA_CHAIN_COOP", false),
+            Switch::AttnKv16 => ("VLA_ATTN_KV16", true),
         }
     }
 
