@@ -398,7 +398,6 @@ template <bool QKV, bool ATT = false, int AG = 1, bool WIDE = false>
 VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, const AttnParams* att = nullptr) {
     const bool bal = WIDE || p.balanced;
     const int t0 = gemv_task0(bal);
-    pdl_trigger();
     // The attention before reads little but its cache, so memory has room for more of o here than
     // before a barrier, where the prefetch competes with the slowest blocks' loads.
     gemv_prefetch<false, false>(p.m[0], t0, p.pf0_lines);
@@ -417,6 +416,11 @@ VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, co
     gemv_prefetch<false, false>(p.m[2], t0, p.pf_lines);
     VLA_STAMP(4);
     grid_barrier(p.bar);
+    // The next kernel (the attention) launches from here, not from the start: its pending launch
+    // made the chain 0.3 µs slower a width-70 % layer (run 27, `kernels/experiments/decode_layer.cu`
+    // on an H100: 57.45 against 57.11 µs; after the last barrier, 57.17). Its blocks land as this
+    // grid's leave either way.
+    pdl_trigger();
     VLA_STAMP(5);
     gemv_tasks(t, p.m[2].N, bal) gemv_body<1, 4, false, true, false, true, false, true>(p.m[2], t);
     if constexpr (QKV) {

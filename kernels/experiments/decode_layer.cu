@@ -22,7 +22,9 @@
 // by the chain, before its down or its q|k|v phase, plain or evict-last, made the attention
 // 0.5 µs shorter and the chain as much longer; the next chain's launch allowed after the
 // attention's wait, after its warps, after its cluster barrier or at its end: 56.6, 56.9, 56.7
-// and 56.6 µs a layer against 57.2 at its start.)
+// and 56.6 µs a layer against 57.2 at its start; then the attention's launch allowed by the chain
+// after its second or its last barrier instead of at its start: 57.1 and 57.2 against 57.45 on
+// another H100.)
 //
 // Build (PyPI's nvcc 13.0 is enough): nvcc -O3 -arch=sm_90a -o decode_layer decode_layer.cu;
 // run: ./decode_layer [reps].
