@@ -76,6 +76,7 @@ fn smem_needs(sm90a: bool) -> Vec<(&'static str, usize)> {
         .collect();
     v.push(("attn_prefill_d256", super::attn_prefill_smem(256)));
     v.extend(super::ATTN_TC.iter().map(|&(_, two, dp)| (two, 2 * super::attn_tc_smem(dp))));
+    v.push(("attn_tc16_d128", super::kv16::KV16_SMEM));
     v.push(("attn_decode", 48 * 1024));
     if sm90a {
         for (dual, norm) in [(false, false), (true, false), (true, true)] {

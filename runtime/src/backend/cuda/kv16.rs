@@ -21,7 +21,7 @@ use crate::error::Result;
 
 /// The bf16 kernel's head dim and shared memory (two key groups, two stages each).
 const KV16_HEAD_DIM: usize = 128;
-pub(super) const KV16_SMEM: usize = 2 * 2 * attn_tc_smem(KV16_HEAD_DIM);
+pub(crate) const KV16_SMEM: usize = 2 * 2 * attn_tc_smem(KV16_HEAD_DIM);
 
 /// The f32 cache rows a `rope_qk16` launch copied (device addresses of row 0, row width, rows
 /// from 0) and where their bf16 copies are.
