@@ -2036,9 +2036,11 @@ fn prefill_attention_on_bf16_rows_matches_f32_bits() {
             let [kc, vc] = copies.as_ref().map_or([&*kb, &*vb], |[a, b]| [a, b]);
             g.attention(q, Layout::rows(qw, 0), kc, Layout::rows(kw, 0), vc, Layout::rows(kw, 0), shape(pos0), o)
         };
-        // Before each run: the cache rows below the step's random, the rest and q and o NaN.
+        // Before each run: the cache rows below the step's random (the same each run), the rest
+        // and q and o NaN.
+        let earlier = rng.vec(2 * rows * kw, 1.0);
         let cache_init = |pos0: usize| -> Vec<f32> {
-            let mut v = Rng::new(72).vec(2 * rows * kw, 1.0);
+            let mut v = earlier.clone();
             v[pos0 * kw..].fill(f32::NAN);
             v
         };
