@@ -142,7 +142,8 @@ pub enum Switch {
     /// copies those tiles with cp.async, the next one's during this one's MMAs, instead of
     /// loading and converting f32 tiles one after another (`VLA_ATTN_KV16=0`). The bits are the
     /// same. Run 27 (H100, `kernels/experiments/prefill_attention.cu`): at 280 rows and 10 heads
-    /// of 128 the RoPE and the attention 21.8 → 17.4 µs a layer, at 32 heads 31.4 → 27.7.
+    /// of 128 the RoPE and the attention 21.8 → 17.4 µs a layer, at 32 heads 31.4 → 27.7; table3
+    /// on an H200: width 70 %'s prefill 4.45 → 4.30 ms, the original's 8.56 → 8.49.
     AttnKv16,
 }
 
