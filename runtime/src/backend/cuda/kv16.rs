@@ -99,7 +99,9 @@ impl Cuda {
         rope_row0(kl, kvh, hd, "k")?;
         check(v.len, rows * width, "rope_qk16 values")?;
         self.rms_linear3(x, rows, dim, norm, normed, ws, [(&mut **q, ql), (&mut **k, kl), (&mut **v, vl)])?;
-        let Some(mut p) = self.rope_params(q, q0, rope.heads, Some((k, 0, kvh)), rows, hd, 0, rope.theta)? else {
+        let Some(mut p) =
+            self.rope_params("rope_qk16", q, q0, rope.heads, Some((k, 0, kvh)), rows, hd, 0, rope.theta)?
+        else {
             return Ok(true);
         };
         let base = self.grow(&self.kv16.buf, 2 * rows * width, "bf16 keys and values")?;
@@ -127,11 +129,11 @@ impl Cuda {
     ) -> Result<Option<(&'static str, usize)>> {
         let taken = self.kv16.copied.lock().map_err(|_| err("bf16 key/value lock poisoned"))?.take();
         let Some(c) = taken else { return Ok(None) };
-        let same = p.k == c.k + 4 * kl.offset as u64 && p.v == c.v + 4 * vl.offset as u64;
+        // The same rows from row 0 (p.k and p.v include the layouts' offsets), of the same width;
+        // the kernel reads the keys below `visible` only.
+        let same = (p.k, p.v) == (c.k, c.v) && (kl.stride, vl.stride) == (c.width, c.width);
         let visible = s.causal_offset.map_or(s.kv_rows, |o| (o + s.q_rows).min(s.kv_rows));
-        let fits = kl.offset == 0 && vl.offset == 0 && (kl.stride, vl.stride) == (c.width, c.width);
-        // The kernel reads the keys below `visible` only.
-        if !(same && fits && visible <= c.rows && s.q_rows > 1 && self.kv16_applies(s.head_dim)) {
+        if !(same && visible <= c.rows && s.q_rows > 1 && self.kv16_applies(s.head_dim)) {
             return Ok(None);
         }
         (p.k16, p.v16) = (c.k16, c.v16);

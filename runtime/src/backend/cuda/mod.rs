@@ -766,7 +766,7 @@ impl Cuda {
         theta: f32,
     ) -> Result<()> {
         let y = y.map(|(b, r, h)| (&*b, r, h));
-        match self.rope_params(x, row0, heads, y, rows, head_dim, pos0, theta)? {
+        match self.rope_params(kernel, x, row0, heads, y, rows, head_dim, pos0, theta)? {
             Some(p) => self.launch_rope(kernel, p),
             None => Ok(()),
         }
@@ -776,6 +776,7 @@ impl Cuda {
     #[allow(clippy::too_many_arguments)]
     fn rope_params(
         &self,
+        kernel: &str,
         x: &CudaBuf,
         row0: usize,
         heads: usize,
@@ -786,11 +787,11 @@ impl Cuda {
         theta: f32,
     ) -> Result<Option<RopeParams>> {
         let width = heads * head_dim;
-        check(x.len, (row0 + rows) * width, "rope")?;
+        check(x.len, (row0 + rows) * width, kernel)?;
         let (y, heads_y) = match y {
             Some((y, y_row0, heads_y)) => {
                 let width_y = heads_y * head_dim;
-                check(y.len, (y_row0 + rows) * width_y, "rope keys")?;
+                check(y.len, (y_row0 + rows) * width_y, kernel)?;
                 (ptr(&y.data, &self.stream) + 4 * (y_row0 * width_y) as u64, heads_y)
             }
             None => (0, 0),
