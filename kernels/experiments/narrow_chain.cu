@@ -304,7 +304,7 @@ __global__ void __launch_bounds__(BLOCK, 1024 / BLOCK) chain(Args a) {
     }
     unsigned gen = 0;
     if (threadIdx.x == 0 && (MODE & 32)) gen = *(volatile unsigned*)(a.bar + 32 * (blockIdx.x % TREE_S) + 1);
-    if (MODE & 16) {  // the barriers alone: five a layer, no work
+    if constexpr ((MODE & 16) != 0) {  // the barriers alone: five a layer, no work
         for (int i = 0; i < 5 * a.nl; ++i) {
             if (MODE & 32) tree_barrier(a.bar, ++gen);
             else if (MODE & 64) grid_barrier_fenced<0>(a.bar);
@@ -312,32 +312,32 @@ __global__ void __launch_bounds__(BLOCK, 1024 / BLOCK) chain(Args a) {
             else if (MODE & 128) grid_barrier_fenced<256>(a.bar);
             else grid_barrier_fenced(a.bar);
         }
-        return;
-    }
-    for (int lp = 0; lp < a.nl; ++lp) {
-        const Layer& l = a.L[lp];
-        weighted_phase<MODE, 0>(a, lp, pf, t0);
-        l2_prefetch<MODE, 0>(a, lp, t0);
-        sync_grid<MODE>(a, gen);
-        // The attention's stand-in: 80 blocks each read 36 KB of cache, then mix q, k, v.
-        float s = 0.0f;
-        if (blockIdx.x < KV_BLOCKS)
-            for (int i = threadIdx.x * 4; i < KV_FLOATS; i += BLOCK * 4) {
-                const float4 v = __ldcs(reinterpret_cast<const float4*>(l.kv + blockIdx.x * KV_FLOATS + i));
-                s += v.x + v.y + v.z + v.w;
-            }
-        for (int i = blockIdx.x * BLOCK + threadIdx.x; i < QW; i += G * BLOCK)
-            a.att[i] = a.qkv[i] * a.qkv[QW + i] * 1e-3f + a.qkv[2 * QW + i] + s * 1e-9f;
-        sync_grid<MODE>(a, gen);
-        weighted_phase<MODE, 2>(a, lp, pf, t0);
-        l2_prefetch<MODE, 2>(a, lp, t0);
-        sync_grid<MODE>(a, gen);
-        weighted_phase<MODE, 3>(a, lp, pf, t0);
-        l2_prefetch<MODE, 3>(a, lp, t0);
-        sync_grid<MODE>(a, gen);
-        weighted_phase<MODE, 4>(a, lp, pf, t0);
-        l2_prefetch<MODE, 4>(a, lp, t0);
-        sync_grid<MODE>(a, gen);
+    } else {
+        for (int lp = 0; lp < a.nl; ++lp) {
+            const Layer& l = a.L[lp];
+            weighted_phase<MODE, 0>(a, lp, pf, t0);
+            l2_prefetch<MODE, 0>(a, lp, t0);
+            sync_grid<MODE>(a, gen);
+            // The attention's stand-in: 80 blocks each read 36 KB of cache, then mix q, k, v.
+            float s = 0.0f;
+            if (blockIdx.x < KV_BLOCKS)
+                for (int i = threadIdx.x * 4; i < KV_FLOATS; i += BLOCK * 4) {
+                    const float4 v = __ldcs(reinterpret_cast<const float4*>(l.kv + blockIdx.x * KV_FLOATS + i));
+                    s += v.x + v.y + v.z + v.w;
+                }
+            for (int i = blockIdx.x * BLOCK + threadIdx.x; i < QW; i += G * BLOCK)
+                a.att[i] = a.qkv[i] * a.qkv[QW + i] * 1e-3f + a.qkv[2 * QW + i] + s * 1e-9f;
+            sync_grid<MODE>(a, gen);
+            weighted_phase<MODE, 2>(a, lp, pf, t0);
+            l2_prefetch<MODE, 2>(a, lp, t0);
+            sync_grid<MODE>(a, gen);
+            weighted_phase<MODE, 3>(a, lp, pf, t0);
+            l2_prefetch<MODE, 3>(a, lp, t0);
+            sync_grid<MODE>(a, gen);
+            weighted_phase<MODE, 4>(a, lp, pf, t0);
+            l2_prefetch<MODE, 4>(a, lp, t0);
+            sync_grid<MODE>(a, gen);
+        }
     }
 }
 
