@@ -218,23 +218,11 @@ int main(int argc, char** argv) {
         cfg.numAttrs = coop ? 2 : 1;
         CK(cudaLaunchKernelEx(&cfg, chain_qkv, chains[i], tr ? tr + (size_t)(2 * i + 1) * MAXBLK * PTS : nullptr));
     };
-    cudaEvent_t e0, e1;
-    CK(cudaEventCreate(&e0));
-    CK(cudaEventCreate(&e1));
     auto all_layers = [&](AttnKernel ak, bool cluster, bool with_attn, unsigned long long* tr) {
         for (int i = 0; i < NL; ++i) launch_layer(i, ak, cluster, with_attn, tr);
     };
     auto timed = [&](AttnKernel ak, bool cluster, bool with_attn) {
-        all_layers(ak, cluster, with_attn, nullptr);
-        CK(cudaDeviceSynchronize());
-        CK(cudaEventRecord(e0));
-        for (int r = 0; r < reps; ++r) all_layers(ak, cluster, with_attn, nullptr);
-        CK(cudaEventRecord(e1));
-        CK(cudaEventSynchronize(e1));
-        CK(cudaGetLastError());
-        float ms;
-        CK(cudaEventElapsedTime(&ms, e0, e1));
-        return ms * 1000.0 / reps / NL;
+        return time_us(reps, [&] { all_layers(ak, cluster, with_attn, nullptr); }) / NL;
     };
     // The timeline of one pass: per layer, each step's min / mean / max over the blocks, relative
     // to the previous chain's last block end; printed as the mean over layers 1..NL-1.

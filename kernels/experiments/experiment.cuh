@@ -33,6 +33,27 @@ __global__ void fill_bf16_pairs(unsigned* p, size_t n, unsigned seed, unsigned e
     }
 }
 
+// µs a repetition of `f` (launches on the default stream): one pass untimed, then `reps` passes
+// between two events.
+template <class F>
+double time_us(int reps, const F& f) {
+    cudaEvent_t e0, e1;
+    CK(cudaEventCreate(&e0));
+    CK(cudaEventCreate(&e1));
+    f();
+    CK(cudaDeviceSynchronize());
+    CK(cudaEventRecord(e0));
+    for (int r = 0; r < reps; ++r) f();
+    CK(cudaEventRecord(e1));
+    CK(cudaEventSynchronize(e1));
+    CK(cudaGetLastError());
+    float ms;
+    CK(cudaEventElapsedTime(&ms, e0, e1));
+    CK(cudaEventDestroy(e0));
+    CK(cudaEventDestroy(e1));
+    return ms * 1000.0 / reps;
+}
+
 // n uniform random floats in [-scale / 2, scale / 2).
 __global__ void fill_f32(float* p, size_t n, unsigned seed, float scale) {
     for (size_t i = blockIdx.x * 256 + threadIdx.x; i < n; i += (size_t)gridDim.x * 256)

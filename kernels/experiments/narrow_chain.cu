@@ -427,35 +427,16 @@ int main(int argc, char** argv) {
     int dev = 0, sms = 0;
     CK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev));
     const int smem_max = 32 * (SLOT + 8) + 64;
-    cudaEvent_t e0, e1;
-    CK(cudaEventCreate(&e0));
-    CK(cudaEventCreate(&e1));
     const double layer_mb = per_layer * 2 / 1e6 + KV_BLOCKS * KV_FLOATS * 4 / 1e6;
-    auto timed = [&](auto launch) {
-        launch();
-        CK(cudaDeviceSynchronize());
-        CK(cudaEventRecord(e0));
-        for (int r = 0; r < reps; ++r) launch();
-        CK(cudaEventRecord(e1));
-        CK(cudaEventSynchronize(e1));
-        float ms;
-        CK(cudaEventElapsedTime(&ms, e0, e1));
-        return ms * 1000.0 / reps / NL;  // µs a layer
-    };
+    auto timed = [&](auto launch) { return time_us(reps, launch) / NL; };  // µs a layer
     // Floors: a pure read of the layers' weights, and a device copy (bytes read + written).
     const double rd = timed([&] { read_all<<<sms * 8, 256>>>(reinterpret_cast<const uint4*>(w), total * 2 / 16, sink); });
     const size_t cp_bytes = (size_t)1 << 30;
     void *ca, *cb;
     CK(cudaMalloc(&ca, cp_bytes));
     CK(cudaMalloc(&cb, cp_bytes));
-    CK(cudaMemcpy(cb, ca, cp_bytes, cudaMemcpyDeviceToDevice));
-    CK(cudaEventRecord(e0));
-    for (int r = 0; r < 5; ++r) CK(cudaMemcpy(cb, ca, cp_bytes, cudaMemcpyDeviceToDevice));
-    CK(cudaEventRecord(e1));
-    CK(cudaEventSynchronize(e1));
-    float cms;
-    CK(cudaEventElapsedTime(&cms, e0, e1));
-    const double copy_gbs = 2.0 * cp_bytes * 5 / (cms * 1e-3) / 1e9;
+    const double cus = time_us(5, [&] { CK(cudaMemcpy(cb, ca, cp_bytes, cudaMemcpyDeviceToDevice)); });
+    const double copy_gbs = 2.0 * cp_bytes / (cus * 1e-6) / 1e9;
     const double copy_us = layer_mb * 1e6 / (copy_gbs * 1e9) * 1e6;
     printf("layer: %.1f MB (weights + cache); read floor %.2f us/layer (%.0f GB/s); copy %.0f GB/s -> %.2f us/layer\n",
            layer_mb, rd, per_layer * 2 / (rd * 1e-6) / 1e9, copy_gbs, copy_us);

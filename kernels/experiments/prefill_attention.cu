@@ -34,23 +34,6 @@ __global__ void fill_cs(float2* cs, size_t n) {
     }
 }
 
-template <class F>
-static float timed(int reps, const F& f) {
-    cudaEvent_t e0, e1;
-    CK(cudaEventCreate(&e0));
-    CK(cudaEventCreate(&e1));
-    f();
-    CK(cudaDeviceSynchronize());
-    CK(cudaEventRecord(e0));
-    for (int r = 0; r < reps; ++r) f();
-    CK(cudaEventRecord(e1));
-    CK(cudaEventSynchronize(e1));
-    CK(cudaGetLastError());
-    float ms;
-    CK(cudaEventElapsedTime(&ms, e0, e1));
-    return ms * 1000.0f / reps;
-}
-
 int main(int argc, char** argv) {
     const int reps = argc > 1 ? atoi(argv[1]) : 200;
     constexpr int SMEM2 = 2 * 2 * 64 * (HD + 8) * 2, SMEM16 = 2 * SMEM2;
@@ -108,15 +91,15 @@ int main(int argc, char** argv) {
         printf("%d heads: outputs differing in bits %zu of %zu (NaN in the f32 path's: %zu); rotated keys the same: %s\n",
                heads, diff, n, nan, keys_same ? "yes" : "no");
 
-        const float t_rope = timed(reps, [&] { rope_qk<<<rope_grid, 256>>>(r); });
-        const float t_rope16 = timed(reps, [&] { rope_qk16<<<rope_grid, 256>>>(r16); });
-        const float t_att = timed(reps, [&] { attn_tc2_d128<<<grid, 256, SMEM2>>>(a); });
-        const float t_att16 = timed(reps, [&] { attn_tc16_d128<<<grid, 256, SMEM16>>>(a16); });
-        const float t_pair = timed(reps, [&] {
+        const double t_rope = time_us(reps, [&] { rope_qk<<<rope_grid, 256>>>(r); });
+        const double t_rope16 = time_us(reps, [&] { rope_qk16<<<rope_grid, 256>>>(r16); });
+        const double t_att = time_us(reps, [&] { attn_tc2_d128<<<grid, 256, SMEM2>>>(a); });
+        const double t_att16 = time_us(reps, [&] { attn_tc16_d128<<<grid, 256, SMEM16>>>(a16); });
+        const double t_pair = time_us(reps, [&] {
             rope_qk<<<rope_grid, 256>>>(r);
             attn_tc2_d128<<<grid, 256, SMEM2>>>(a);
         });
-        const float t_pair16 = timed(reps, [&] {
+        const double t_pair16 = time_us(reps, [&] {
             rope_qk16<<<rope_grid, 256>>>(r16);
             attn_tc16_d128<<<grid, 256, SMEM16>>>(a16);
         });
