@@ -363,7 +363,7 @@ struct ChainParams {
     int pf_lines;     // 128-byte lines of each next row pulled into L2 before a barrier
     int balanced;     // the balanced task order (gemv_task0)
     int pf0_lines;    // the same for the o rows, pulled in while the attention still runs
-    int pad;
+    int pf_mlp_rows;  // gate|up rows (of both matrices) pulled into L2 whole at the start (gemv_chain_mlp_ahead)
 };
 
 // The chain with the next layer's RMSNorm + q|k|v + RoPE (gemv3_r1_rn's body) as a fourth phase,
@@ -394,6 +394,22 @@ struct ChainQkvAttnParams {
 // phase (1, or the wide chain's 4): the same bits either way. WIDE: the wide chain, always in the
 // balanced order, known here at compile time (run 26, an experiment on an H100: a width-70 %
 // layer 0.5 µs faster than with the order read from the parameters).
+// Pulls the first `rows` rows of both gate|up matrices into L2, spread over the grid's threads,
+// at the chain's start: memory is mostly idle through the attention before and the o phase (about
+// 13 µs of a width-70 % layer for 4.5 µs of bytes), while gate|up, the largest phase, is bound by
+// its bytes. The rows read from L2 there are bytes taken off its path.
+VLA_DEVICE void gemv_chain_mlp_ahead(const GemvParams& g, int rows) {
+    rows = min(rows, g.N);
+    if (rows <= 0) return;
+    const int per_row = (g.K + 63) >> 6;  // 128-byte lines of a row
+    const size_t lines = (size_t)rows * per_row;
+    for (size_t l = (size_t)blockIdx.x * blockDim.x + threadIdx.x; l < lines; l += (size_t)gridDim.x * blockDim.x) {
+        const size_t off = (l / per_row) * g.ldw + (l % per_row) * 64;
+        asm volatile("prefetch.global.L2 [%0];\n" ::"l"(g.W + off));
+        asm volatile("prefetch.global.L2 [%0];\n" ::"l"(g.W2 + off));
+    }
+}
+
 template <bool QKV, bool ATT = false, int AG = 1, bool WIDE = false>
 VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, const AttnParams* att = nullptr) {
     const bool bal = WIDE || p.balanced;
@@ -401,6 +417,7 @@ VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, co
     // The attention before reads little but its cache, so memory has room for more of o here than
     // before a barrier, where the prefetch competes with the slowest blocks' loads.
     gemv_prefetch<false, false>(p.m[0], t0, p.pf0_lines);
+    gemv_chain_mlp_ahead(p.m[1], p.pf_mlp_rows);
     pdl_wait();  // the attention output (ATT: its inputs) comes from the kernel before
     VLA_STAMP(1);
     if constexpr (ATT) {

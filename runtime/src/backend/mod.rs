@@ -31,6 +31,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_CHAIN_QKV",
     "VLA_CHAIN_PREFETCH",
     "VLA_CHAIN_PREFETCH_O",
+    "VLA_CHAIN_PREFETCH_MLP",
     "VLA_CHAIN_RING",
     "VLA_CHAIN_MMA",
     "VLA_GEMV_TMA",

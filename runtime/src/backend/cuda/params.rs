@@ -174,7 +174,8 @@ pub struct ChainParams {
     pub balanced: i32,
     /// 128-byte lines of each o row pulled into L2 while the attention before still runs.
     pub pf0_lines: i32,
-    pub pad: i32,
+    /// Rows of both gate|up matrices pulled into L2 whole at the chain's start.
+    pub pf_mlp_rows: i32,
 }
 
 /// `gemv_chain_qkv_r1`: the chain, then the next layer's RMSNorm + q|k|v + RoPE after a fourth
