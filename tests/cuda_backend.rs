@@ -2373,6 +2373,57 @@ fn phased_action_matches_cpu_and_tiles_its_span() {
     assert_eq!(mg.generate(g, &mut wg, &pixels, &ids, 7, false).unwrap().tokens, want);
 }
 
+/// The 8-bit image path on the GPU: `normalize_rgb8` writes the host preprocessing's bits into a
+/// poisoned buffer, and actions handed the 8-bit image (eager, recorded, replayed) give the
+/// tokens of those handed the host's values, alternating with them (the two are recorded apart).
+#[test]
+fn rgb8_image_gives_the_host_values_bits_and_tokens() {
+    use vla_runtime::image::{PreprocessorConfig, ResolvedPreprocess};
+    use vla_runtime::model::{OpenVla, Pixels};
+    use vla_runtime::policy::open_checkpoint;
+    let g = gpu();
+    let mut rng = Rng::new(0x0b8b);
+    let openvla = PreprocessorConfig::default_openvla().resolve().unwrap();
+    for side in [224u32, 15] {
+        let pre = ResolvedPreprocess { width: side, height: side, ..openvla.clone() };
+        let img = RgbImage::new(side, side, (0..3 * side * side).map(|_| rng.next() as u8).collect()).unwrap();
+        let want = pre.apply(&img).unwrap();
+        let hw = (side * side) as usize;
+        let mut rgb = g.alloc_ids((3 * hw).div_ceil(4)).unwrap();
+        g.write_bytes(&mut rgb, &img.data).unwrap();
+        let mut out = poisoned(g, want.len());
+        g.normalize_rgb8(&rgb, hw, &pre.mean, &pre.std, &mut out).unwrap();
+        let got = g.read(&out, 0, want.len()).unwrap();
+        let diff = want.iter().zip(&got).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        assert_eq!(diff, 0, "side {side}: {diff} of {} values differ from the host's", want.len());
+    }
+
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("model");
+    write_tiny(&dir, 0, Variant::Pruned).unwrap();
+    let (_, spec, ck) = open_checkpoint(&dir).unwrap();
+    let pre = PreprocessorConfig::load(&dir).unwrap().resolve().unwrap();
+    let side = spec.towers[0].image_size as u32;
+    let (mc, mg) = (OpenVla::load(&Cpu, &ck, &spec).unwrap(), OpenVla::load(g, &ck, &spec).unwrap());
+    let (mut wc, mut wg) = (mc.workspace(&Cpu, 16, 7).unwrap(), mg.workspace(g, 16, 7).unwrap());
+    let ids = [1u32, 450, 3 + (rng.next() % 900) as u32, 29871, 13];
+    let imgs: Vec<RgbImage> = (0..2)
+        .map(|_| RgbImage::new(side, side, (0..3 * side * side).map(|_| rng.next() as u8).collect()).unwrap())
+        .collect();
+    let values: Vec<Vec<f32>> = imgs.iter().map(|i| pre.apply(i).unwrap()).collect();
+    let want: Vec<Vec<u32>> =
+        values.iter().map(|v| mc.generate(&Cpu, &mut wc, v, &ids, 7, false).unwrap().tokens).collect();
+    for call in 0..4 {
+        let k = call % 2;
+        let got = mg.generate(g, &mut wg, Pixels::rgb8(&imgs[k], &pre), &ids, 7, false).unwrap().tokens;
+        assert_eq!(got, want[k], "8-bit call {call}");
+        let got = mg.generate(g, &mut wg, &values[k], &ids, 7, false).unwrap().tokens;
+        assert_eq!(got, want[k], "host values call {call}");
+    }
+    let a = mg.generate_phased(g, &mut wg, Pixels::rgb8(&imgs[1], &pre), &ids, 7).unwrap();
+    assert_eq!(a.generation.tokens, want[1], "phased 8-bit action");
+}
+
 #[test]
 fn cuda_policy_matches_cpu_dense() {
     check_policy(Variant::Dense, "tiny-dense.json");

@@ -20,5 +20,30 @@ extern "C" __global__ void __launch_bounds__(256) patchify(PatchParams p) {
     }
 }
 
-// Layout shared with runtime/src/backend/cuda/params.rs.
+// An 8-bit RGB image (HWC, already at the towers' size) to each tower's normalised CHW planes,
+// stacked: what the host's preprocessing writes (image/preprocess.rs), so that only the bytes
+// cross the bus (a quarter of one tower's floats). The same IEEE operations in the same order,
+// to-tensor's u8 / 255 then normalize's (x - mean) / std, give the host's bits.
+constexpr int NORM_MAX_TOWERS = 4;
+struct NormRgbParams {
+    const unsigned char* rgb;  // hw * 3 bytes
+    float* out;                // [towers * 3][hw]
+    int hw, towers;
+    float mean[NORM_MAX_TOWERS * 3], std[NORM_MAX_TOWERS * 3];
+};
+
+extern "C" __global__ void __launch_bounds__(256) normalize_rgb8(NormRgbParams p) {
+    for (int i = blockIdx.x * blockDim.x + threadIdx.x; i < p.hw; i += gridDim.x * blockDim.x) {
+        float x[3];
+#pragma unroll
+        for (int c = 0; c < 3; ++c) x[c] = __fdiv_rn((float)p.rgb[(size_t)i * 3 + c], 255.0f);
+        for (int t = 0; t < p.towers; ++t)
+#pragma unroll
+            for (int c = 0; c < 3; ++c)
+                p.out[(size_t)(t * 3 + c) * p.hw + i] = __fdiv_rn(__fsub_rn(x[c], p.mean[t * 3 + c]), p.std[t * 3 + c]);
+    }
+}
+
+// Layouts shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(PatchParams) == 32, "PatchParams layout");
+static_assert(sizeof(NormRgbParams) == 120, "NormRgbParams layout");

@@ -168,7 +168,7 @@ pub const COPY: Source = Source {
 pub const EMBEDDING: Source =
     Source { name: "embedding", code: include_str!("../cu/embedding.cu"), kernels: &["embed"] };
 pub const PATCHIFY: Source =
-    Source { name: "patchify", code: include_str!("../cu/patchify.cu"), kernels: &["patchify"] };
+    Source { name: "patchify", code: include_str!("../cu/patchify.cu"), kernels: &["patchify", "normalize_rgb8"] };
 pub const ARGMAX: Source = Source { name: "argmax", code: include_str!("../cu/argmax.cu"), kernels: &["argmax"] };
 
 /// The Hopper GEMM (TMA + `wgmma`) and the TMA-fed decode GEMV, compiled for `sm_90a` only (the

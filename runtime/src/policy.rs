@@ -10,8 +10,8 @@ use crate::backend::{cpu::Cpu, Backend};
 use crate::checkpoint::Checkpoint;
 use crate::config::{ModelSpec, OpenVlaConfig};
 use crate::error::{Error, Result};
-use crate::image::{self, PreprocessorConfig, RgbImage};
-use crate::model::{Generation, OpenVla, Workspace};
+use crate::image::{self, PreprocessorConfig, ResolvedPreprocess, RgbImage};
+use crate::model::{Generation, OpenVla, Pixels, Workspace};
 use crate::prompt::PromptTokenizer;
 use crate::schema::model_tensors;
 
@@ -81,12 +81,17 @@ pub struct Timings {
 pub struct Prediction {
     pub action: Action,
     pub prompt_ids: Vec<u32>,
+    /// The normalised pixel values, as the reference processor makes them: filled by
+    /// [`Policy::predict_detailed`] with `keep_hidden` (the action itself normalises the 8-bit
+    /// image on the device where the towers share one size), else empty.
     pub pixel_values: Vec<f32>,
     pub generation: Generation,
 }
 
 trait Engine: Send {
-    fn generate(&mut self, pixels: &[f32], ids: &[u32], n: usize, keep_hidden: bool) -> Result<Generation>;
+    fn generate(&mut self, pixels: Pixels<'_>, ids: &[u32], n: usize, keep_hidden: bool) -> Result<Generation>;
+    /// Whether the model takes the 8-bit image ([`Pixels::Rgb8`]) at `w × h`.
+    fn takes_rgb8(&self, w: u32, h: u32) -> bool;
 }
 
 struct BackendEngine<B: Backend> {
@@ -99,8 +104,12 @@ impl<B: Backend> Engine for BackendEngine<B>
 where
     BackendEngine<B>: Send,
 {
-    fn generate(&mut self, pixels: &[f32], ids: &[u32], n: usize, keep_hidden: bool) -> Result<Generation> {
+    fn generate(&mut self, pixels: Pixels<'_>, ids: &[u32], n: usize, keep_hidden: bool) -> Result<Generation> {
         self.model.generate(&self.be, &mut self.ws, pixels, ids, n, keep_hidden)
+    }
+
+    fn takes_rgb8(&self, w: u32, h: u32) -> bool {
+        w == h && self.model.rgb_len() == Some(3 * w as usize * h as usize)
     }
 }
 
@@ -121,7 +130,8 @@ pub struct Policy {
     pub spec: ModelSpec,
     pub options: PolicyOptions,
     tokenizer: PromptTokenizer,
-    preprocessor: PreprocessorConfig,
+    /// `preprocessor_config.json` resolved: the towers' size and normalisation.
+    resolved: ResolvedPreprocess,
     decoder: ActionDecoder,
     engine: Box<dyn Engine>,
     last: Timings,
@@ -148,7 +158,7 @@ impl Policy {
         let dir = dir.as_ref();
         let t0 = Instant::now();
         let tokenizer = PromptTokenizer::load(dir)?;
-        let preprocessor = PreprocessorConfig::load(dir)?;
+        let resolved = PreprocessorConfig::load(dir)?.resolve()?;
         let (config, spec, ck) = open_checkpoint(dir)?;
         let decoder =
             ActionDecoder::new(&config.norm_stats, options.unnorm_key.as_deref(), spec.n_action_bins, spec.base_vocab)?;
@@ -192,7 +202,7 @@ impl Policy {
             spec,
             options,
             tokenizer,
-            preprocessor,
+            resolved,
             decoder,
             engine,
             last: Timings::default(),
@@ -217,9 +227,21 @@ impl Policy {
         } else {
             image
         };
-        let pixel_values = image::pixel_values(img, &self.preprocessor)?;
+        let pre = &self.resolved;
+        let sized = pre.resized(img)?;
+        let pixel_values = if keep_hidden { pre.apply(&sized)? } else { Vec::new() };
+        let rgb8 = self.engine.takes_rgb8(pre.width, pre.height);
+        let host_values;
+        let pixels = if rgb8 {
+            Pixels::rgb8(&sized, pre)
+        } else if keep_hidden {
+            Pixels::Values(&pixel_values)
+        } else {
+            host_values = pre.apply(&sized)?;
+            Pixels::Values(&host_values)
+        };
         let t1 = Instant::now();
-        let generation = self.engine.generate(&pixel_values, &prompt_ids, self.decoder.dim(), keep_hidden)?;
+        let generation = self.engine.generate(pixels, &prompt_ids, self.decoder.dim(), keep_hidden)?;
         let mut action = self.decoder.decode(&generation.tokens);
         if self.options.libero_gripper {
             libero_gripper(&mut action);

@@ -199,6 +199,9 @@ pub trait Backend {
     /// Device → host.
     fn read(&self, src: &Self::Buf, offset: usize, len: usize) -> Result<Vec<f32>>;
     fn write_ids(&self, dst: &mut Self::Ids, offset: usize, ids: &[u32]) -> Result<()>;
+    /// Host → device: bytes into an id buffer from its start, packed four to a word
+    /// (little-endian; the last word's unused bytes are left as they were).
+    fn write_bytes(&self, dst: &mut Self::Ids, data: &[u8]) -> Result<()>;
     fn read_ids(&self, src: &Self::Ids, offset: usize, len: usize) -> Result<Vec<u32>>;
 
     /// `y = act(x·Wᵀ + bias) ⊙ scale`, then `out = y` or, with `residual`, `out += y`.
@@ -522,6 +525,19 @@ pub trait Backend {
         channels: usize,
         size: usize,
         patch: usize,
+        out: &mut Self::Buf,
+    ) -> Result<()>;
+
+    /// An 8-bit RGB image of `hw` pixels (HWC, as [`Self::write_bytes`] packs it into `rgb`) into
+    /// each tower's normalised CHW planes, stacked: plane `3 t + c` of `out` holds
+    /// [`normalize_u8`](crate::image::normalize_u8)`(byte, mean[t][c], std[t][c])`, the host
+    /// preprocessing's values.
+    fn normalize_rgb8(
+        &self,
+        rgb: &Self::Ids,
+        hw: usize,
+        mean: &[[f32; 3]],
+        std: &[[f32; 3]],
         out: &mut Self::Buf,
     ) -> Result<()>;
 

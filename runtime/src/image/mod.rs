@@ -44,8 +44,8 @@ pub use libero::{
 };
 pub use pil_resize::{resize_bicubic_pil, resize_pil, PassOrder, PilFilter};
 pub use preprocess::{
-    pixel_stats, pixel_values, pixel_values_bf16, NormalizeParams, PreprocessorConfig, ResolvedPreprocess,
-    TvfCropParams, TvfResizeParams, PREPROCESSOR_CONFIG_FILE,
+    normalize_u8, pixel_stats, pixel_values, pixel_values_bf16, NormalizeParams, PreprocessorConfig,
+    ResolvedPreprocess, TvfCropParams, TvfResizeParams, PREPROCESSOR_CONFIG_FILE,
 };
 
 use crate::{Error, Result};

@@ -341,8 +341,8 @@ impl ResolvedPreprocess {
         3 * self.num_towers() * self.height as usize * self.width as usize
     }
 
-    /// Resize (PIL bicubic, only when the size differs) and normalise; CHW per tower, stacked.
-    pub fn apply(&self, img: &RgbImage) -> Result<Vec<f32>> {
+    /// The image at the towers' size: resized with PIL bicubic when its size differs, else itself.
+    pub fn resized<'a>(&self, img: &'a RgbImage) -> Result<std::borrow::Cow<'a, RgbImage>> {
         let expect = img.width as usize * img.height as usize * 3;
         if img.width == 0 || img.height == 0 || img.data.len() != expect {
             return Err(Error::Image(format!(
@@ -352,28 +352,35 @@ impl ResolvedPreprocess {
                 img.data.len()
             )));
         }
-        let resized;
-        let src = if (img.width, img.height) == (self.width, self.height) {
-            img
+        Ok(if (img.width, img.height) == (self.width, self.height) {
+            std::borrow::Cow::Borrowed(img)
         } else {
-            resized = resize_bicubic_pil(img, self.width, self.height);
-            &resized
-        };
+            std::borrow::Cow::Owned(resize_bicubic_pil(img, self.width, self.height))
+        })
+    }
+
+    /// Resize (PIL bicubic, only when the size differs) and normalise; CHW per tower, stacked.
+    pub fn apply(&self, img: &RgbImage) -> Result<Vec<f32>> {
+        let src = self.resized(img)?;
         let hw = self.width as usize * self.height as usize;
         let mut out = vec![0f32; self.output_len()];
         for (t, (m, s)) in self.mean.iter().zip(&self.std).enumerate() {
             for c in 0..3 {
                 let plane = &mut out[(t * 3 + c) * hw..(t * 3 + c + 1) * hw];
-                let (m, s) = (m[c], s[c]);
                 for (o, px) in plane.iter_mut().zip(src.data.chunks_exact(3)) {
-                    // torchvision: to_tensor divides by 255 in f32, normalize does sub_ then div_.
-                    let x = px[c] as f32 / 255.0f32;
-                    *o = (x - m) / s;
+                    *o = normalize_u8(px[c], m[c], s[c]);
                 }
             }
         }
         Ok(out)
     }
+}
+
+/// One channel value as the reference normalises it: torchvision's to-tensor divides the byte by
+/// 255 in f32, then normalize subtracts the mean and divides by the std (`sub_`, then `div_`). The
+/// CUDA backend's `normalize_rgb8` runs the same three IEEE operations, so its bits are these.
+pub fn normalize_u8(byte: u8, mean: f32, std: f32) -> f32 {
+    (byte as f32 / 255.0f32 - mean) / std
 }
 
 /// The reference processor's `pixel_values` for one image: resize-naive to the config's input size with

@@ -99,6 +99,10 @@ pub struct Generation {
 /// Every buffer of one forward pass, planned at load.
 pub struct Workspace<B: Backend> {
     pixels: B::Buf,
+    /// An 8-bit image's bytes ([`Pixels::Rgb8`]), four to a word, and how the action normalises
+    /// them into `pixels` (None: `pixels` was written directly).
+    rgb: B::Ids,
+    rgb_norm: Option<DeviceNorm>,
     towers: Vec<TowerScratch<B>>,
     features: B::Buf,
     proj_a: B::Buf,
@@ -116,6 +120,57 @@ pub struct Workspace<B: Backend> {
     id: u64,
     /// Graph keys that already ran once eagerly (their scratch buffers are sized).
     warmed: Vec<u64>,
+}
+
+/// One camera image as an action takes it.
+#[derive(Debug, Clone, Copy)]
+pub enum Pixels<'a> {
+    /// Each tower's normalised CHW planes, stacked ([`OpenVla::pixel_len`] values, as
+    /// [`ResolvedPreprocess::apply`](crate::image::ResolvedPreprocess::apply) writes them).
+    Values(&'a [f32]),
+    /// The 8-bit RGB image already at the towers' (common) size, HWC, with each tower's
+    /// normalisation: the device normalises it ([`Backend::normalize_rgb8`], the host's bits), so
+    /// a twelfth of the values' bytes cross the bus and the host does no per-pixel work.
+    Rgb8 { data: &'a [u8], mean: &'a [[f32; 3]], std: &'a [[f32; 3]] },
+}
+
+impl<'a> From<&'a [f32]> for Pixels<'a> {
+    fn from(v: &'a [f32]) -> Self {
+        Pixels::Values(v)
+    }
+}
+
+impl<'a> From<&'a Vec<f32>> for Pixels<'a> {
+    fn from(v: &'a Vec<f32>) -> Self {
+        Pixels::Values(v)
+    }
+}
+
+impl<'a> Pixels<'a> {
+    /// An image at the preprocessor's size (see
+    /// [`ResolvedPreprocess::resized`](crate::image::ResolvedPreprocess::resized)) with its
+    /// normalisation.
+    pub fn rgb8(img: &'a crate::image::RgbImage, pre: &'a crate::image::ResolvedPreprocess) -> Self {
+        Pixels::Rgb8 { data: &img.data, mean: &pre.mean, std: &pre.std }
+    }
+}
+
+/// The normalisation the device applies to the image in the workspace, for graph keys.
+#[derive(Debug, Clone, PartialEq)]
+struct DeviceNorm {
+    mean: Vec<[f32; 3]>,
+    std: Vec<[f32; 3]>,
+}
+
+impl DeviceNorm {
+    /// A key for recorded graphs (the values are baked into the recorded launch).
+    fn key(&self) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for v in self.mean.iter().chain(&self.std).flatten() {
+            h = (h ^ v.to_bits() as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+        h | 1
+    }
 }
 
 static NEXT_WORKSPACE: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
@@ -159,6 +214,13 @@ impl<B: Backend> OpenVla<B> {
         self.spec.towers.iter().map(|t| 3 * t.image_size * t.image_size).sum()
     }
 
+    /// Bytes of the 8-bit RGB image that [`Pixels::Rgb8`] takes: every tower's size, which must be
+    /// one (None where the towers' sizes differ).
+    pub fn rgb_len(&self) -> Option<usize> {
+        let s = self.spec.towers.first()?.image_size;
+        self.spec.towers.iter().all(|t| t.image_size == s).then_some(3 * s * s)
+    }
+
     /// Plans the buffers for prompts of up to `max_text` token ids and `new_tokens` generated ones.
     pub fn workspace(&self, be: &B, max_text: usize, new_tokens: usize) -> Result<Workspace<B>> {
         let np = self.num_patches();
@@ -166,6 +228,8 @@ impl<B: Backend> OpenVla<B> {
         let widest = self.spec.projector.dims.iter().copied().max().unwrap_or(0);
         Ok(Workspace {
             pixels: be.alloc(self.pixel_len())?,
+            rgb: be.alloc_ids(self.rgb_len().unwrap_or(0).div_ceil(4))?,
+            rgb_norm: None,
             towers: self.towers.iter().map(|t| t.scratch(be)).collect::<Result<Vec<_>>>()?,
             features: be.alloc(np * vision_dim)?,
             proj_a: be.alloc(np * widest)?,
@@ -184,26 +248,60 @@ impl<B: Backend> OpenVla<B> {
     /// The image half: pixels (CHW per tower, stacked) → one embedding per patch, left in `ws.proj_a`
     /// or `ws.proj_b` (the returned flag says which: true = `proj_a`).
     fn image_embeddings(&self, be: &B, ws: &mut Workspace<B>, pixels: &[f32]) -> Result<bool> {
-        self.write_pixels(be, ws, pixels)?;
+        self.write_pixels(be, ws, Pixels::Values(pixels))?;
         self.image_embeddings_stamped(be, ws, false)
     }
 
-    /// Checks and uploads one image's pixel values into the workspace.
-    fn write_pixels(&self, be: &B, ws: &mut Workspace<B>, pixels: &[f32]) -> Result<()> {
-        if pixels.len() != self.pixel_len() {
-            return Err(Error::Input(format!(
-                "expected {} pixel values ({} towers × 3 × H × W), got {}",
-                self.pixel_len(),
-                self.towers.len(),
-                pixels.len()
-            )));
+    /// Checks and uploads one image into the workspace.
+    fn write_pixels(&self, be: &B, ws: &mut Workspace<B>, pixels: Pixels<'_>) -> Result<()> {
+        match pixels {
+            Pixels::Values(v) => {
+                if v.len() != self.pixel_len() {
+                    return Err(Error::Input(format!(
+                        "expected {} pixel values ({} towers × 3 × H × W), got {}",
+                        self.pixel_len(),
+                        self.towers.len(),
+                        v.len()
+                    )));
+                }
+                ws.rgb_norm = None;
+                be.write(&mut ws.pixels, 0, v)
+            }
+            Pixels::Rgb8 { data, mean, std } => {
+                let Some(len) = self.rgb_len() else {
+                    return Err(Error::Input(
+                        "an 8-bit image needs towers of one size; these differ (pass normalised pixel values)".into(),
+                    ));
+                };
+                if data.len() != len {
+                    return Err(Error::Input(format!(
+                        "expected an 8-bit RGB image of {len} bytes (the towers' {} × {} × 3), got {}",
+                        self.spec.towers[0].image_size,
+                        self.spec.towers[0].image_size,
+                        data.len()
+                    )));
+                }
+                if mean.len() != self.towers.len() || std.len() != self.towers.len() {
+                    return Err(Error::Input(format!(
+                        "{} means and {} stds for {} towers",
+                        mean.len(),
+                        std.len(),
+                        self.towers.len()
+                    )));
+                }
+                ws.rgb_norm = Some(DeviceNorm { mean: mean.to_vec(), std: std.to_vec() });
+                be.write_bytes(&mut ws.rgb, data)
+            }
         }
-        be.write(&mut ws.pixels, 0, pixels)
     }
 
     /// The towers and the projector over the pixels already in `ws.pixels`; with `stamped`, the
     /// end of each tower, of vision and of the projector are stamped.
     fn image_embeddings_stamped(&self, be: &B, ws: &mut Workspace<B>, stamped: bool) -> Result<bool> {
+        if let Some(n) = &ws.rgb_norm {
+            let s = self.spec.towers[0].image_size;
+            be.normalize_rgb8(&ws.rgb, s * s, &n.mean, &n.std, &mut ws.pixels)?;
+        }
         let vision_dim = self.spec.projector.dims[0];
         let pixels = &ws.pixels;
         if self.towers.len() > 1 {
@@ -245,18 +343,18 @@ impl<B: Backend> OpenVla<B> {
     /// Greedy generation of `n` tokens for one image and one tokenized prompt (`ids[0]` is BOS; the
     /// image embeddings go right after it). With `keep_hidden`, the final-norm hidden state of every
     /// deciding position is read back too (tests and pruning tools); otherwise only the tokens are.
-    pub fn generate(
+    pub fn generate<'p>(
         &self,
         be: &B,
         ws: &mut Workspace<B>,
-        pixels: &[f32],
+        pixels: impl Into<Pixels<'p>>,
         ids: &[u32],
         n: usize,
         keep_hidden: bool,
     ) -> Result<Generation> {
         self.check_request(ws, ids, n)?;
         // Host inputs first: a recorded graph reads them from the workspace.
-        self.write_pixels(be, ws, pixels)?;
+        self.write_pixels(be, ws, pixels.into())?;
         be.write_ids(&mut ws.ids, 0, ids)?;
         let base = ids.len();
         let t = base + self.num_patches();
@@ -277,7 +375,8 @@ impl<B: Backend> OpenVla<B> {
     /// must not allocate).
     fn recorded_action(&self, be: &B, ws: &mut Workspace<B>, base: usize, n: usize, stamped: bool) -> Result<()> {
         let t = base + self.num_patches();
-        let key = (ws.id << 32) ^ ((t as u64) << 8) ^ n as u64 ^ ((stamped as u64) << 63);
+        let norm = ws.rgb_norm.as_ref().map_or(0, DeviceNorm::key);
+        let key = (ws.id << 32) ^ ((t as u64) << 8) ^ n as u64 ^ ((stamped as u64) << 63) ^ norm.rotate_left(20);
         if be.graph_replay(key)? {
             return Ok(());
         }
@@ -373,17 +472,17 @@ impl<B: Backend> OpenVla<B> {
     /// token and each decode step. The stamps are single-thread launches between phases, so the
     /// phases add up to what the action takes on the device; the wall time adds the input upload,
     /// the launch and the token read-back.
-    pub fn generate_phased(
+    pub fn generate_phased<'p>(
         &self,
         be: &B,
         ws: &mut Workspace<B>,
-        pixels: &[f32],
+        pixels: impl Into<Pixels<'p>>,
         ids: &[u32],
         n: usize,
     ) -> Result<PhasedAction> {
         self.check_request(ws, ids, n)?;
         let t0 = std::time::Instant::now();
-        self.write_pixels(be, ws, pixels)?;
+        self.write_pixels(be, ws, pixels.into())?;
         be.write_ids(&mut ws.ids, 0, ids)?;
         let t1 = std::time::Instant::now();
         let base = ids.len();

@@ -34,7 +34,8 @@ use tracing::info;
 use vla_runtime::backend::floor::{CopyBandwidth, FloorProbe};
 use vla_runtime::backend::Backend;
 use vla_runtime::config::{ModelSpec, OpenVlaConfig};
-use vla_runtime::model::{OpenVla, Phase, Weights};
+use vla_runtime::image::{PreprocessorConfig, ResolvedPreprocess};
+use vla_runtime::model::{OpenVla, Phase, Pixels, Weights};
 use vla_runtime::rng::Rng;
 use vla_runtime::schema::{model_tensors, Module};
 
@@ -54,12 +55,26 @@ pub struct BenchOptions {
     /// 280 prefill positions).
     pub prompt_tokens: usize,
     pub seed: u64,
+    /// What the action takes as its image.
+    pub input: ImageInput,
 }
 
 impl Default for BenchOptions {
     fn default() -> Self {
-        BenchOptions { runs: 20, warmup: 3, prompt_tokens: 24, seed: 0 }
+        BenchOptions { runs: 20, warmup: 3, prompt_tokens: 24, seed: 0, input: ImageInput::Rgb8 }
     }
+}
+
+/// The image an action is handed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ImageInput {
+    /// The 8-bit RGB image at the towers' size, normalised on the device (what `Policy` hands
+    /// over); normalised f32 values where the towers' sizes differ.
+    #[default]
+    Rgb8,
+    /// Each tower's normalised f32 planes, made on the host (twelve times the bytes to upload).
+    F32,
 }
 
 /// Which kind of pruning a row is (the plot's series).
@@ -426,28 +441,39 @@ pub fn measure<B: Backend>(
     let pixels: Vec<f32> = rng.vec_f32(model.pixel_len());
     let base_vocab = spec.base_vocab.max(4) as u32;
     let ids: Vec<u32> = std::iter::once(1).chain((1..o.prompt_tokens).map(|_| rng.range(3, base_vocab - 1))).collect();
+    let rgb: Vec<u8> = (0..model.rgb_len().unwrap_or(0)).map(|_| rng.byte()).collect();
+    // OpenVLA's normalisation (DINOv2, then SigLIP) for two towers, SigLIP's for any other count.
+    let norm = match spec.towers.len() {
+        2 => PreprocessorConfig::default_openvla().resolve()?,
+        n => ResolvedPreprocess { width: 0, height: 0, mean: vec![[0.5; 3]; n], std: vec![[0.5; 3]; n] },
+    };
+    let input = if o.input == ImageInput::Rgb8 && model.rgb_len().is_some() {
+        Pixels::Rgb8 { data: &rgb, mean: &norm.mean, std: &norm.std }
+    } else {
+        Pixels::Values(&pixels)
+    };
 
     for _ in 0..o.warmup {
-        model.generate(be, &mut ws, &pixels, &ids, ACTION_TOKENS, false)?;
+        model.generate(be, &mut ws, input, &ids, ACTION_TOKENS, false)?;
     }
     let mut lat = Vec::with_capacity(o.runs);
     let mut last = Vec::new();
     for _ in 0..o.runs {
         let t0 = Instant::now();
-        let g = model.generate(be, &mut ws, &pixels, &ids, ACTION_TOKENS, false)?;
+        let g = model.generate(be, &mut ws, input, &ids, ACTION_TOKENS, false)?;
         lat.push(t0.elapsed().as_secs_f64() * 1e3);
         last = g.tokens;
     }
     let latency = Stats::of(lat);
     // Phases: two untimed stamped runs (the first runs eagerly, the second records), then `runs`.
     for _ in 0..2 {
-        model.generate_phased(be, &mut ws, &pixels, &ids, ACTION_TOKENS)?;
+        model.generate_phased(be, &mut ws, input, &ids, ACTION_TOKENS)?;
     }
     let mut by_phase: BTreeMap<String, Vec<f64>> = BTreeMap::new();
     let (mut totals, mut outside) = (Vec::new(), Vec::new());
     let mut host: [Vec<f64>; 3] = Default::default();
     for _ in 0..o.runs {
-        let a = model.generate_phased(be, &mut ws, &pixels, &ids, ACTION_TOKENS)?;
+        let a = model.generate_phased(be, &mut ws, input, &ids, ACTION_TOKENS)?;
         totals.push(a.device_seconds * 1e3);
         outside.push((a.wall_seconds - a.device_seconds) * 1e3);
         for (v, x) in host.iter_mut().zip([a.upload_seconds, a.launch_seconds, a.readback_seconds]) {

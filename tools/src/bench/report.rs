@@ -5,7 +5,7 @@ use std::fmt::Write as _;
 use serde::{Deserialize, Serialize};
 use vla_runtime::backend::floor::CopyBandwidth;
 
-use super::{BenchOptions, GemmShape, RowResult, Series};
+use super::{BenchOptions, GemmShape, ImageInput, RowResult, Series};
 
 /// Everything one run measured.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -34,9 +34,16 @@ pub struct BenchReport {
 pub fn standard_notes(o: &BenchOptions, tiny: bool) -> Vec<String> {
     let mut n = vec![
         format!(
-            "latency: wall time of one action (OpenVla::generate: pixel upload, towers, projector, prefill, 6 decode \
-             steps, token read-back), random pixels and {} prompt ids, median and p90 of {} runs after {} warm-up runs",
-            o.prompt_tokens, o.runs, o.warmup
+            "latency: wall time of one action (OpenVla::generate: image upload, towers, projector, prefill, 6 decode \
+             steps, token read-back), a random image ({}) and {} prompt ids, median and p90 of {} runs after {} warm-up \
+             runs",
+            match o.input {
+                ImageInput::Rgb8 => "8-bit RGB, normalised on the device",
+                ImageInput::F32 => "normalised f32 planes made on the host",
+            },
+            o.prompt_tokens,
+            o.runs,
+            o.warmup
         ),
         "phases: OpenVla::generate_phased (the same recorded action with the device's clock stamped at every phase \
          boundary: towers from the action's start to each tower's end, overlapping; vision until both are done), \

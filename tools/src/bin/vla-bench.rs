@@ -22,7 +22,7 @@ use vla_runtime::model::Synthetic;
 use vla_runtime::policy::open_checkpoint;
 use vla_runtime::Device;
 use vla_tools::bench::report::{markdown, standard_notes, BenchReport};
-use vla_tools::bench::{self, Base, BenchOptions, FloorCache, Job, RowResult, Series, Table};
+use vla_tools::bench::{self, Base, BenchOptions, FloorCache, ImageInput, Job, RowResult, Series, Table};
 use vla_tools::{Error, Result};
 
 #[derive(Parser)]
@@ -56,6 +56,10 @@ struct Cli {
     /// Seed of the synthetic weights and inputs.
     #[arg(long, global = true, default_value_t = 0)]
     seed: u64,
+    /// The image each action is handed: rgb8, the 8-bit image normalised on the device (what a
+    /// policy hands over), or f32, each tower's normalised planes made on the host (12× the bytes).
+    #[arg(long, global = true, value_enum, default_value_t = ImageInput::Rgb8)]
+    input: ImageInput,
     /// Write the full report as JSON to PATH (`-`: stdout, and the tables go to stderr).
     #[arg(long, global = true, value_name = "PATH|-")]
     json: Option<String>,
@@ -326,7 +330,13 @@ fn run(cli: Cli) -> Result<()> {
             )),
             _ => return Err(Error::Usage("give one of: a subcommand, --synthetic CONFIG, --model DIR".into())),
         };
-    let o = BenchOptions { runs: cli.runs, warmup: cli.warmup, prompt_tokens: cli.prompt_tokens, seed: cli.seed };
+    let o = BenchOptions {
+        runs: cli.runs,
+        warmup: cli.warmup,
+        prompt_tokens: cli.prompt_tokens,
+        seed: cli.seed,
+        input: cli.input,
+    };
     if o.runs == 0 {
         return Err(Error::Usage("--runs must be at least 1".into()));
     }

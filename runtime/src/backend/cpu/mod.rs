@@ -301,6 +301,16 @@ impl Backend for Cpu {
         Ok(())
     }
 
+    fn write_bytes(&self, dst: &mut Vec<u32>, data: &[u8]) -> Result<()> {
+        check(4 * dst.len(), data.len(), "write_bytes")?;
+        for (w, b) in dst.iter_mut().zip(data.chunks(4)) {
+            let mut le = w.to_le_bytes();
+            le[..b.len()].copy_from_slice(b);
+            *w = u32::from_le_bytes(le);
+        }
+        Ok(())
+    }
+
     fn read_ids(&self, src: &Vec<u32>, offset: usize, len: usize) -> Result<Vec<u32>> {
         if offset + len > src.len() {
             return Err(err(format!("read_ids: {len} ids at {offset} exceed {}", src.len())));
@@ -543,6 +553,31 @@ impl Backend for Cpu {
                 }
             }
         });
+        Ok(())
+    }
+
+    fn normalize_rgb8(
+        &self,
+        rgb: &Vec<u32>,
+        hw: usize,
+        mean: &[[f32; 3]],
+        std: &[[f32; 3]],
+        out: &mut Vec<f32>,
+    ) -> Result<()> {
+        if mean.len() != std.len() {
+            return Err(err(format!("normalize_rgb8: {} means against {} stds", mean.len(), std.len())));
+        }
+        check(4 * rgb.len(), 3 * hw, "normalize_rgb8 image")?;
+        check(out.len(), 3 * mean.len() * hw, "normalize_rgb8 output")?;
+        let byte = |i: usize| rgb[i / 4].to_le_bytes()[i % 4];
+        for (t, (m, s)) in mean.iter().zip(std).enumerate() {
+            for c in 0..3 {
+                out[(3 * t + c) * hw..(3 * t + c + 1) * hw]
+                    .par_iter_mut()
+                    .enumerate()
+                    .for_each(|(i, o)| *o = crate::image::normalize_u8(byte(3 * i + c), m[c], s[c]));
+            }
+        }
         Ok(())
     }
 

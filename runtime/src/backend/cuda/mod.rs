@@ -2543,6 +2543,20 @@ impl Backend for Cuda {
         self.upload(&dst.data, dst.len, offset, ids, "write_ids")
     }
 
+    fn write_bytes(&self, dst: &mut CudaIds, data: &[u8]) -> Result<()> {
+        check(4 * dst.len, data.len(), "write_bytes")?;
+        if data.is_empty() {
+            return Ok(());
+        }
+        self.ctx.bind_to_thread().map_err(|e| err(format!("binding the context: {e}")))?;
+        // SAFETY: the destination's bytes were checked against the allocation; a pageable source
+        // is staged by the driver before the call returns.
+        unsafe {
+            cudarc::driver::result::memcpy_htod_async(ptr(&dst.data, &self.stream), data, self.stream.cu_stream())
+        }
+        .map_err(|e| err(format!("write_bytes: copy of {} bytes: {e}", data.len())))
+    }
+
     fn read_ids(&self, src: &CudaIds, offset: usize, len: usize) -> Result<Vec<u32>> {
         self.download(&src.data, src.len, offset, len, "read_ids")
     }
@@ -3115,6 +3129,40 @@ impl Backend for Cuda {
             patch: i32_of(patch, "patch")?,
         };
         self.launch("patchify", (grid1d(g * g * pl, 256), 1, 1), 256, 0, p)
+    }
+
+    fn normalize_rgb8(
+        &self,
+        rgb: &CudaIds,
+        hw: usize,
+        mean: &[[f32; 3]],
+        std: &[[f32; 3]],
+        out: &mut CudaBuf,
+    ) -> Result<()> {
+        let towers = mean.len();
+        if towers != std.len() || towers > NORM_MAX_TOWERS {
+            return Err(err(format!(
+                "normalize_rgb8: {towers} means and {} stds (at most {NORM_MAX_TOWERS} towers)",
+                std.len()
+            )));
+        }
+        check(4 * rgb.len, 3 * hw, "normalize_rgb8 image")?;
+        check(out.len, 3 * towers * hw, "normalize_rgb8 output")?;
+        if hw == 0 || towers == 0 {
+            return Ok(());
+        }
+        let mut p = NormRgbParams {
+            rgb: ptr(&rgb.data, &self.stream),
+            out: ptr(&out.data, &self.stream),
+            hw: i32_of(hw, "pixels")?,
+            towers: towers as i32,
+            ..Default::default()
+        };
+        for (t, (m, s)) in mean.iter().zip(std).enumerate() {
+            p.mean[3 * t..3 * t + 3].copy_from_slice(m);
+            p.std[3 * t..3 * t + 3].copy_from_slice(s);
+        }
+        self.launch("normalize_rgb8", (grid1d(hw, 256), 1, 1), 256, 0, p)
     }
 
     fn embed(&self, table: &CudaMat, ids: &CudaIds, i0: usize, n: usize, out: &mut CudaBuf, row0: usize) -> Result<()> {

@@ -346,6 +346,21 @@ pub struct PatchParams {
     pub patch: i32,
 }
 
+/// Towers `normalize_rgb8` normalises for at once (`NORM_MAX_TOWERS` in `patchify.cu`).
+pub const NORM_MAX_TOWERS: usize = 4;
+
+/// `normalize_rgb8`: an 8-bit HWC image to each tower's normalised CHW planes.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NormRgbParams {
+    pub rgb: u64,
+    pub out: u64,
+    pub hw: i32,
+    pub towers: i32,
+    pub mean: [f32; NORM_MAX_TOWERS * 3],
+    pub std: [f32; NORM_MAX_TOWERS * 3],
+}
+
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct ArgmaxParams {
@@ -459,6 +474,7 @@ unsafe impl DeviceRepr for StampParams {}
 unsafe impl DeviceRepr for RandParams {}
 unsafe impl DeviceRepr for EmbedParams {}
 unsafe impl DeviceRepr for PatchParams {}
+unsafe impl DeviceRepr for NormRgbParams {}
 unsafe impl DeviceRepr for ArgmaxParams {}
 unsafe impl DeviceRepr for MmParams {}
 unsafe impl DeviceRepr for SalienceParams {}
@@ -504,6 +520,7 @@ mod tests {
         assert_eq!(size_of::<RandParams>(), 32);
         assert_eq!(size_of::<EmbedParams>(), 56);
         assert_eq!(size_of::<PatchParams>(), 32);
+        assert_eq!(size_of::<NormRgbParams>(), 120);
         assert_eq!(size_of::<ArgmaxParams>(), 24);
         assert_eq!(size_of::<MmParams>(), 80);
         assert_eq!(size_of::<SalienceParams>(), 64);
