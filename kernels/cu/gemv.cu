@@ -399,14 +399,19 @@ struct ChainQkvAttnParams {
 // 13 µs of a width-70 % layer for 4.5 µs of bytes), while gate|up, the largest phase, is bound by
 // its bytes. The rows read from L2 there are bytes taken off its path.
 VLA_DEVICE void gemv_chain_mlp_ahead(const GemvParams& g, int rows) {
+    // A row a warp, its 128-byte lines over the lanes (32-bit indices: a row is at most 64 KB).
+    const int lane = threadIdx.x & 31, warps = blockDim.x >> 5;
+    const int lines = (g.K + 63) >> 6;
     rows = min(rows, g.N);
-    if (rows <= 0) return;
-    const int per_row = (g.K + 63) >> 6;  // 128-byte lines of a row
-    const size_t lines = (size_t)rows * per_row;
-    for (size_t l = (size_t)blockIdx.x * blockDim.x + threadIdx.x; l < lines; l += (size_t)gridDim.x * blockDim.x) {
-        const size_t off = (l / per_row) * g.ldw + (l % per_row) * 64;
-        asm volatile("prefetch.global.L2 [%0];\n" ::"l"(g.W + off));
-        asm volatile("prefetch.global.L2 [%0];\n" ::"l"(g.W2 + off));
+#pragma unroll 1
+    for (int r = blockIdx.x * warps + (threadIdx.x >> 5); r < rows; r += gridDim.x * warps) {
+        const bf16_t* w = g.W + (size_t)r * g.ldw;
+        const bf16_t* w2 = g.W2 + (size_t)r * g.ldw;
+#pragma unroll 1
+        for (int l = lane; l < lines; l += 32) {
+            asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w + l * 64));
+            asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w2 + l * 64));
+        }
     }
 }
 

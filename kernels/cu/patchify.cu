@@ -37,10 +37,13 @@ extern "C" __global__ void __launch_bounds__(256) normalize_rgb8(NormRgbParams p
         float x[3];
 #pragma unroll
         for (int c = 0; c < 3; ++c) x[c] = __fdiv_rn((float)p.rgb[(size_t)i * 3 + c], 255.0f);
-        for (int t = 0; t < p.towers; ++t)
+        // Unrolled over the most towers, so the parameters are indexed statically (no local copy).
+#pragma unroll
+        for (int t = 0; t < NORM_MAX_TOWERS; ++t)
 #pragma unroll
             for (int c = 0; c < 3; ++c)
-                p.out[(size_t)(t * 3 + c) * p.hw + i] = __fdiv_rn(__fsub_rn(x[c], p.mean[t * 3 + c]), p.std[t * 3 + c]);
+                if (t < p.towers)
+                    p.out[(size_t)(t * 3 + c) * p.hw + i] = __fdiv_rn(__fsub_rn(x[c], p.mean[t * 3 + c]), p.std[t * 3 + c]);
     }
 }
 
