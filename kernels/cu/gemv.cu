@@ -363,7 +363,9 @@ struct ChainParams {
     int pf_lines;     // 128-byte lines of each next row pulled into L2 before a barrier
     int balanced;     // the balanced task order (gemv_task0)
     int pf0_lines;    // the same for the o rows, pulled in while the attention still runs
-    int pf_mlp_rows;  // gate|up rows (of both matrices) pulled into L2 whole at the start (gemv_chain_mlp_ahead)
+    int pf_mlp_lines; // the same for each warp's first gate|up rows (both matrices), at the start
+    int pf_down_lines;  // the same for each warp's first down row, at the start
+    int pad;
 };
 
 // The chain with the next layer's RMSNorm + q|k|v + RoPE (gemv3_r1_rn's body) as a fourth phase,
@@ -394,27 +396,6 @@ struct ChainQkvAttnParams {
 // phase (1, or the wide chain's 4): the same bits either way. WIDE: the wide chain, always in the
 // balanced order, known here at compile time (run 26, an experiment on an H100: a width-70 %
 // layer 0.5 µs faster than with the order read from the parameters).
-// Pulls the first `rows` rows of both gate|up matrices into L2, spread over the grid's threads,
-// at the chain's start: memory is mostly idle through the attention before and the o phase (about
-// 13 µs of a width-70 % layer for 4.5 µs of bytes), while gate|up, the largest phase, is bound by
-// its bytes. The rows read from L2 there are bytes taken off its path.
-VLA_DEVICE void gemv_chain_mlp_ahead(const GemvParams& g, int rows) {
-    // A row a warp, its 128-byte lines over the lanes (32-bit indices: a row is at most 64 KB).
-    const int lane = threadIdx.x & 31, warps = blockDim.x >> 5;
-    const int lines = (g.K + 63) >> 6;
-    rows = min(rows, g.N);
-#pragma unroll 1
-    for (int r = blockIdx.x * warps + (threadIdx.x >> 5); r < rows; r += gridDim.x * warps) {
-        const bf16_t* w = g.W + (size_t)r * g.ldw;
-        const bf16_t* w2 = g.W2 + (size_t)r * g.ldw;
-#pragma unroll 1
-        for (int l = lane; l < lines; l += 32) {
-            asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w + l * 64));
-            asm volatile("prefetch.global.L2 [%0];\n" ::"l"(w2 + l * 64));
-        }
-    }
-}
-
 template <bool QKV, bool ATT = false, int AG = 1, bool WIDE = false>
 VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, const AttnParams* att = nullptr) {
     const bool bal = WIDE || p.balanced;
@@ -422,7 +403,12 @@ VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, co
     // The attention before reads little but its cache, so memory has room for more of o here than
     // before a barrier, where the prefetch competes with the slowest blocks' loads.
     gemv_prefetch<false, false>(p.m[0], t0, p.pf0_lines);
-    gemv_chain_mlp_ahead(p.m[1], p.pf_mlp_rows);
+    // Memory is mostly idle through the attention and the o phase (about 13 µs of a width-70 %
+    // layer for 4.5 µs of bytes): each warp's later rows start in L2 too. A warp takes its row
+    // in rounds, each a trip to memory, so the first lines of every row (each warp's first
+    // rounds) shorten every warp's path, where whole rows for some warps shorten only theirs.
+    gemv_prefetch<true, false>(p.m[1], t0, p.pf_mlp_lines);
+    gemv_prefetch<false, false>(p.m[2], t0, p.pf_down_lines);
     pdl_wait();  // the attention output (ATT: its inputs) comes from the kernel before
     VLA_STAMP(1);
     if constexpr (ATT) {
@@ -943,7 +929,7 @@ extern "C" __global__ void __launch_bounds__(128, 1) gemv_mma_qkv_r1_d16(const _
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(Gemv3Params) == 328, "Gemv3Params layout");
 static_assert(sizeof(GemvParams) == 96, "GemvParams layout");
-static_assert(sizeof(ChainParams) == 312, "ChainParams layout");
-static_assert(sizeof(ChainQkvParams) == 640, "ChainQkvParams layout");
-static_assert(sizeof(ChainAttnParams) == 448, "ChainAttnParams layout");
-static_assert(sizeof(ChainQkvAttnParams) == 776, "ChainQkvAttnParams layout");
+static_assert(sizeof(ChainParams) == 320, "ChainParams layout");
+static_assert(sizeof(ChainQkvParams) == 648, "ChainQkvParams layout");
+static_assert(sizeof(ChainAttnParams) == 456, "ChainAttnParams layout");
+static_assert(sizeof(ChainQkvAttnParams) == 784, "ChainQkvAttnParams layout");

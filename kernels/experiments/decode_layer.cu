@@ -271,7 +271,7 @@ int main(int argc, char** argv) {
         AttnKernel k;
         bool cluster, with_attn, coop;
         int pf0;
-        int pfm = 0;  // gate|up rows pulled into L2 at the chain's start (pf_mlp_rows)
+        int pfm = 0, pfd = 0;  // lines of each warp's gate|up and down rows pulled in at the start
     };
     const V vs[] = {
         {"the runtime's (run 27): cluster attention + wide chain", attn_cluster, true, true, false, 8},
@@ -282,17 +282,19 @@ int main(int argc, char** argv) {
         {"no attention launch (chains back to back)", attn_standin, false, false, false, 8},
         {"o prefetch 0", attn_cluster, true, true, false, 0},
         {"o prefetch 2.5 KB (whole rows)", attn_cluster, true, true, false, 20},
-        {"gate|up rows ahead: 400 (6.6 MB)", attn_cluster, true, true, false, 8, 400},
-        {"gate|up rows ahead: 800 (13 MB)", attn_cluster, true, true, false, 8, 800},
-        {"gate|up rows ahead: 1200 (20 MB)", attn_cluster, true, true, false, 8, 1200},
-        {"gate|up rows ahead: 1600 (26 MB)", attn_cluster, true, true, false, 8, 1600},
-        {"gate|up rows ahead: 2400 (39 MB)", attn_cluster, true, true, false, 8, 2400},
-        {"gate|up rows ahead: 800, o prefetch 0", attn_cluster, true, true, false, 0, 800},
-        {"gate|up rows ahead: 800, no attention", attn_standin, false, false, false, 8, 800},
+        {"gate|up rows' first 1 KB ahead (6.8 MB)", attn_cluster, true, true, false, 8, 8},
+        {"gate|up rows' first 2 KB ahead (13.5 MB)", attn_cluster, true, true, false, 8, 16},
+        {"gate|up rows' first 3 KB ahead (20 MB)", attn_cluster, true, true, false, 8, 24},
+        {"gate|up rows' first 4 KB ahead (27 MB)", attn_cluster, true, true, false, 8, 32},
+        {"gate|up rows whole ahead (54 MB)", attn_cluster, true, true, false, 8, 64},
+        {"gate|up 2 KB, down rows' first 1 KB ahead", attn_cluster, true, true, false, 8, 16, 8},
+        {"gate|up 2 KB, down 2 KB", attn_cluster, true, true, false, 8, 16, 16},
+        {"gate|up 3 KB, o 2.5 KB (whole)", attn_cluster, true, true, false, 20, 24},
+        {"gate|up 2 KB ahead, no attention", attn_standin, false, false, false, 8, 16},
     };
     auto set = [&](const V& v) {
         coop = v.coop;
-        for (auto& c : chains) c.c.pf0_lines = v.pf0, c.c.pf_mlp_rows = v.pfm;
+        for (auto& c : chains) c.c.pf0_lines = v.pf0, c.c.pf_mlp_lines = v.pfm, c.c.pf_down_lines = v.pfd;
     };
     for (int pass = 0; pass < 2; ++pass)
         for (const V& v : vs) {

@@ -166,11 +166,13 @@ pub struct Cuda {
     /// The same for the o rows, which the chain pulls in while the attention before it still runs
     /// (`VLA_CHAIN_PREFETCH_O` in bytes, default 1024, or [`Cuda::set_chain_prefetch_o`]).
     chain_prefetch_o: AtomicUsize,
-    /// Bytes of the gate|up matrices (both, from their first rows) the chain pulls into L2 whole
-    /// at its start, while the attention before it and the o phase leave memory mostly idle
-    /// (`VLA_CHAIN_PREFETCH_MLP`, default [`CHAIN_PREFETCH_MLP_BYTES`], or
+    /// 128-byte lines of each warp's first gate|up rows (both matrices) and of its first down
+    /// row that the chain pulls into L2 at its start, while the attention before it and the o
+    /// phase leave memory mostly idle (`VLA_CHAIN_PREFETCH_MLP` and `VLA_CHAIN_PREFETCH_DOWN` in
+    /// bytes a row, [`CHAIN_PREFETCH_MLP_BYTES`] and [`CHAIN_PREFETCH_DOWN_BYTES`] by default, or
     /// [`Cuda::set_chain_prefetch_mlp`]).
     chain_prefetch_mlp: AtomicUsize,
+    chain_prefetch_down: AtomicUsize,
     /// The decode chain's weights streamed through shared memory, this many 2-KB pieces ahead per
     /// warp (`gemv_ring_*`; `VLA_CHAIN_RING`: 0 (default) for the L2-prefetching `gemv_chain_*`,
     /// 4, 8 or 16 (the tensor-core chain's); [`Cuda::set_chain_ring`]).
@@ -327,8 +329,11 @@ pub const CHAIN_PREFETCH_BYTES: usize = 512;
 /// Run 13 (H100): no gain over none on the 7B step (5.115 ms both), 4096 and 16384 B slower.
 pub const CHAIN_PREFETCH_O_BYTES: usize = 1024;
 
-/// Bytes of the gate|up matrices the chain pulls into L2 at its start, by default.
+/// Bytes of each gate|up row (of both matrices) the chain pulls into L2 at its start, by default.
 pub const CHAIN_PREFETCH_MLP_BYTES: usize = 0;
+
+/// Bytes of each down row the chain pulls into L2 at its start, by default.
+pub const CHAIN_PREFETCH_DOWN_BYTES: usize = 0;
 
 /// Decode attention blocks per multiprocessor the key splits aim for, by default: 2 (a width-70 %
 /// layer's 10 heads then take 26 splits of 11 keys at 281 keys).
@@ -629,7 +634,14 @@ impl Cuda {
             attn_cluster_keys: env_usize("VLA_ATTN_CLUSTER_KEYS", ATTN_CLUSTER_KEYS).clamp(8, 128),
             chain_prefetch: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH", CHAIN_PREFETCH_BYTES)),
             chain_prefetch_o: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH_O", CHAIN_PREFETCH_O_BYTES)),
-            chain_prefetch_mlp: AtomicUsize::new(env_usize("VLA_CHAIN_PREFETCH_MLP", CHAIN_PREFETCH_MLP_BYTES)),
+            chain_prefetch_mlp: AtomicUsize::new(prefetch_bytes_env(
+                "VLA_CHAIN_PREFETCH_MLP",
+                CHAIN_PREFETCH_MLP_BYTES,
+            )),
+            chain_prefetch_down: AtomicUsize::new(prefetch_bytes_env(
+                "VLA_CHAIN_PREFETCH_DOWN",
+                CHAIN_PREFETCH_DOWN_BYTES,
+            )),
             chain_ring: AtomicUsize::new(ring_depth(env_usize("VLA_CHAIN_RING", CHAIN_RING_DEPTH))),
             gemv_tma_ring: AtomicUsize::new(env_usize("VLA_GEMV_TMA_RING", GEMV_TMA_RING_KB)),
             gemv_tma_blocks: AtomicUsize::new(env_usize("VLA_GEMV_TMA_BLOCKS", GEMV_TMA_BLOCKS).clamp(1, 8)),
@@ -675,6 +687,7 @@ impl Cuda {
         be.chain_prefetch.store(self.chain_prefetch.load(Ordering::Relaxed), Ordering::Relaxed);
         be.chain_prefetch_o.store(self.chain_prefetch_o.load(Ordering::Relaxed), Ordering::Relaxed);
         be.chain_prefetch_mlp.store(self.chain_prefetch_mlp.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.chain_prefetch_down.store(self.chain_prefetch_down.load(Ordering::Relaxed), Ordering::Relaxed);
         be.streams.store(self.streams.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
         *side = Some(s.clone());
@@ -1343,15 +1356,17 @@ impl Cuda {
         128 * self.chain_prefetch_o.load(Ordering::Relaxed)
     }
 
-    /// Sets how many bytes of the gate|up matrices the decode chain pulls into L2 at its start
-    /// (whole rows of both, 0 for none; `VLA_CHAIN_PREFETCH_MLP`), for timing.
-    pub fn set_chain_prefetch_mlp(&self, bytes: usize) {
-        self.chain_prefetch_mlp.store(bytes, Ordering::Relaxed);
+    /// Sets how much of each warp's first gate|up rows and of its first down row the decode chain
+    /// pulls into L2 at its start, in bytes a row (as [`Self::set_chain_prefetch`];
+    /// `VLA_CHAIN_PREFETCH_MLP`, `VLA_CHAIN_PREFETCH_DOWN`).
+    pub fn set_chain_prefetch_mlp(&self, gate_up: usize, down: usize) {
+        self.chain_prefetch_mlp.store(prefetch_lines(gate_up), Ordering::Relaxed);
+        self.chain_prefetch_down.store(prefetch_lines(down), Ordering::Relaxed);
     }
 
-    /// Bytes of the gate|up matrices the decode chain pulls into L2 at its start.
-    pub fn chain_prefetch_mlp(&self) -> usize {
-        self.chain_prefetch_mlp.load(Ordering::Relaxed)
+    /// Bytes of each gate|up row and of each down row the decode chain prefetches at its start.
+    pub fn chain_prefetch_mlp(&self) -> (usize, usize) {
+        (128 * self.chain_prefetch_mlp.load(Ordering::Relaxed), 128 * self.chain_prefetch_down.load(Ordering::Relaxed))
     }
 
     /// Whether [`Backend::rms_qkv_rope`] runs as one GEMV launch with the norm and the rotation
@@ -1423,9 +1438,9 @@ impl Cuda {
             // consecutive one a phase of fewer rows than warps would leave whole multiprocessors idle.
             balanced: i32::from(self.chain_wide(qw.max(dim).max(f)) || self.chain_balanced(dim.max(f))?),
             pf0_lines: i32::try_from(self.chain_prefetch_o.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
-            // Whole rows of both matrices: gate's and up's row of one output are 2 × 2 × dim bytes.
-            pf_mlp_rows: i32::try_from(self.chain_prefetch_mlp.load(Ordering::Relaxed) / (4 * dim).max(1))
-                .unwrap_or(i32::MAX),
+            pf_mlp_lines: i32::try_from(self.chain_prefetch_mlp.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
+            pf_down_lines: i32::try_from(self.chain_prefetch_down.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
+            pad: 0,
         };
         Ok(Some((p, dim.max(f).div_ceil(8), qw.max(dim).max(f))))
     }

@@ -174,8 +174,12 @@ pub struct ChainParams {
     pub balanced: i32,
     /// 128-byte lines of each o row pulled into L2 while the attention before still runs.
     pub pf0_lines: i32,
-    /// Rows of both gate|up matrices pulled into L2 whole at the chain's start.
-    pub pf_mlp_rows: i32,
+    /// 128-byte lines of each warp's first gate|up rows (both matrices) pulled into L2 at the
+    /// chain's start.
+    pub pf_mlp_lines: i32,
+    /// The same for each warp's first down row.
+    pub pf_down_lines: i32,
+    pub pad: i32,
 }
 
 /// `gemv_chain_qkv_r1`: the chain, then the next layer's RMSNorm + q|k|v + RoPE after a fourth
@@ -506,10 +510,10 @@ mod tests {
         assert_eq!(std::mem::offset_of!(GemvTmaChainParams, bar), 1152);
         assert_eq!(std::mem::offset_of!(GemvTmaChainParams, att), 1160);
         assert_eq!(size_of::<Gemv3Params>(), 328);
-        assert_eq!(size_of::<ChainParams>(), 312);
-        assert_eq!(size_of::<ChainQkvParams>(), 640);
-        assert_eq!(size_of::<ChainAttnParams>(), 448);
-        assert_eq!(size_of::<ChainQkvAttnParams>(), 776);
+        assert_eq!(size_of::<ChainParams>(), 320);
+        assert_eq!(size_of::<ChainQkvParams>(), 648);
+        assert_eq!(size_of::<ChainAttnParams>(), 456);
+        assert_eq!(size_of::<ChainQkvAttnParams>(), 784);
         assert_eq!(size_of::<AttnParams>(), 136);
         assert_eq!(size_of::<NormParams>(), 48);
         assert_eq!(size_of::<RopeParams>(), 80);
