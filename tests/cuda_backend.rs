@@ -2075,6 +2075,34 @@ fn prefill_attention_on_bf16_rows_matches_f32_bits() {
             let rows_written = &f32_tiles[1][pos0 * kw..(pos0 + rows) * kw];
             assert!(rows_written.iter().all(|v| v.is_finite()), "{what} at {pos0}: key rows left NaN");
         }
+        // The rotation and the bf16 rows in the grouped q|k|v launch's store (Switch::RopeInGemm),
+        // on swapped tiles of 128 and 256 weight rows: the bits of the same tile with `rope_qk16`.
+        if g.info().sm90a {
+            for tile in ["gemm_tmat_72", "gemm_tmatw_96"] {
+                g.force_gemm_tile(Some(tile)).unwrap();
+                for pos0 in [0, 5] {
+                    let rope_launch = case(&g, true, pos0, false, (&xg, &mut ng, &mut bufs, &mut o));
+                    g.set_switch(Switch::RopeInGemm, true);
+                    let before = g.rope_in_gemm_launches();
+                    let in_store = case(&g, true, pos0, false, (&xg, &mut ng, &mut bufs, &mut o));
+                    let folded = g.rope_in_gemm_launches() - before;
+                    g.set_switch(Switch::RopeInGemm, false);
+                    assert_eq!(
+                        folded,
+                        usize::from(bf16_fits && pos0 == 0),
+                        "{what} on {tile} at {pos0}: folded launches"
+                    );
+                    for (i, name) in ["q", "k", "v", "attention"].iter().enumerate() {
+                        assert_bits(
+                            &in_store[i],
+                            &rope_launch[i],
+                            &format!("{what} on {tile} at {pos0}, RoPE in the store: {name}"),
+                        );
+                    }
+                }
+            }
+            g.force_gemm_tile(None).unwrap();
+        }
         // Recorded with the bf16 rows (after an eager run of the shape), replayed on fresh inputs
         // with everything poisoned: the f32 tiles' bits on those inputs.
         g.set_switch(Switch::AttnKv16, true);
@@ -2090,6 +2118,22 @@ fn prefill_attention_on_bf16_rows_matches_f32_bits() {
         let f32_tiles = case(&g, false, 0, false, (&xg, &mut ng, &mut bufs, &mut o));
         for (i, name) in ["q", "k", "v", "attention"].iter().enumerate() {
             assert_bits(&replayed[i], &f32_tiles[i], &format!("{what} replayed: {name}"));
+        }
+        // The same replayed with the rotation in the store, on the tile the tuner picked.
+        if g.info().sm90a {
+            g.set_switch(Switch::RopeInGemm, true);
+            let want = case(&g, true, 0, false, (&xg, &mut ng, &mut bufs, &mut o));
+            assert!(g.graph_begin(0x1617).unwrap());
+            let recorded = layer(&g, (&xg, &mut ng, &mut bufs, &mut o), 0, false);
+            g.graph_end(0x1617).unwrap();
+            recorded.unwrap();
+            g.set_switch(Switch::RopeInGemm, false);
+            poison(&g, 0, &mut bufs, &mut o);
+            assert!(g.graph_replay(0x1617).unwrap());
+            let replayed = read(&g, &bufs, &o);
+            for (i, name) in ["q", "k", "v", "attention"].iter().enumerate() {
+                assert_bits(&replayed[i], &want[i], &format!("{what} replayed, RoPE in the store: {name}"));
+            }
         }
     }
 }

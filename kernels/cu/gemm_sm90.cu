@@ -106,7 +106,14 @@ struct __align__(128) TensorMap {
 struct TmaGroup {
     long long c[2];  // float* outputs of the second and third products
     int n[2], ldc[2];
-    int on, pad;
+    int on;
+    // A prefill's q|k|v (swapped tiles, `tmat_store`): with rope_hd, the first two products are
+    // rotated (RoPE, head dim rope_hd, positions pos0 + row) as `rope_qk` rotates them, and with
+    // k16 the second and third are also stored as bf16 rows of their width (`rope_qk16`'s).
+    int rope_hd;
+    const float2* cs;  // (cos, sin) of position p, pair i at cs[p * (rope_hd / 2) + i]
+    bf16_t *k16, *v16;
+    int pos0, pad;
 };
 
 // `a`: A [M][K] in boxes of 64 (K) × BM rows; `w`, `w2`: W [N][K] (DUAL: gate and up; grouped: the
@@ -212,10 +219,11 @@ VLA_DEVICE void wgmma_k16(float* d, u64 da, u64 db) {
 // A grouped launch: column tile `by` (of `bn` columns) past the first product's tiles belongs to the
 // second or third product, whose output, width, stride and weight map replace the first's; `by`
 // becomes the tile within its product. Returns the weight map to load.
-VLA_DEVICE const TensorMap* tma_group_select(const TmaGemmParams& P, GemmParams& p, int& by, int bn) {
+VLA_DEVICE const TensorMap* tma_group_select(const TmaGemmParams& P, GemmParams& p, int& by, int bn, int* which = nullptr) {
     if (!P.grp.on) return &P.w;
     const int t0 = (p.N + bn - 1) / bn, t1 = (P.grp.n[0] + bn - 1) / bn;
     const int gi = by < t0 ? 0 : (by < t0 + t1 ? 1 : 2);
+    if (which) *which = gi;
     if (gi == 0) return &P.w;
     by -= gi == 1 ? t0 : t0 + t1;
     p.C = reinterpret_cast<float*>(P.grp.c[gi - 1]);
@@ -417,8 +425,17 @@ VLA_DEVICE bool gemm_vec4(const GemmParams& p) {
 // gemm_store2's pairs. One 4-byte store per element touched each 32-byte sector four times: Nsight
 // Compute counted 3.5 times the output's sectors written (run 14, call 8), where cuBLAS writes
 // each once.
+// What a grouped q|k|v launch's store does beyond the plain epilogue (TmaGroup's fields for the
+// product being stored): rotate its pairs, and copy its values as bf16 rows.
+struct TmatRope {
+    int hd;            // 0: no rotation
+    const float2* cs;  // (cos, sin) by position and pair
+    int pos0;
+    bf16_t* y16;       // bf16 rows of ldc columns, or null
+};
+
 template <int BT, int BWO, bool DUAL>
-VLA_DEVICE void tmat_store(const GemmParams& p, const float* S, int lds, int m0, int nb) {
+VLA_DEVICE void tmat_store(const GemmParams& p, const float* S, int lds, int m0, int nb, TmatRope rp = TmatRope{0, nullptr, 0, nullptr}) {
     constexpr int Q = BWO / 4, RS = 256 / Q, IT = (BT + RS - 1) / RS;
     static_assert(256 % Q == 0, "a thread's columns stay fixed");
     const int tid = threadIdx.x, cq = (tid % Q) * 4, r0 = tid / Q, col = nb + cq;
@@ -480,6 +497,29 @@ VLA_DEVICE void tmat_store(const GemmParams& p, const float* S, int lds, int m0,
         } else if (p.c_bf16) {
             bf16_t* c = reinterpret_cast<bf16_t*>(p.C) + (size_t)row * p.ldc + col;
             *reinterpret_cast<uint2*>(c) = make_uint2(pack_bf16x2(y[0], y[1]), pack_bf16x2(y[2], y[3]));
+        } else if (!DUAL && (rp.hd || rp.y16)) {
+            // A warp holds one row's BWO columns, 4 a lane, so a head's pair partner (hd / 2 columns
+            // on) is the lane hd / 8 away. Explicitly rounded, as rope_body: the same bits.
+            if (rp.hd) {
+                const int half = rp.hd >> 1, i = (col % rp.hd) % half;
+                const bool first = (col % rp.hd) < half;
+                const float2* cs = rp.cs + (size_t)(rp.pos0 + row) * half + i;
+                float z[4];
+#pragma unroll
+                for (int e = 0; e < 4; ++e) {
+                    const float q = __shfl_xor_sync(0xffffffffu, y[e], rp.hd >> 3);
+                    const float2 c = cs[e];
+                    z[e] = first ? __fsub_rn(__fmul_rn(y[e], c.x), __fmul_rn(q, c.y))
+                                 : __fadd_rn(__fmul_rn(y[e], c.x), __fmul_rn(q, c.y));
+                }
+#pragma unroll
+                for (int e = 0; e < 4; ++e) y[e] = z[e];
+            }
+            *reinterpret_cast<float4*>(p.C + (size_t)row * p.ldc + col) = make_float4(y[0], y[1], y[2], y[3]);
+            if (rp.y16) {
+                bf16_t* c = rp.y16 + (size_t)row * p.ldc + col;
+                *reinterpret_cast<uint2*>(c) = make_uint2(pack_bf16x2(y[0], y[1]), pack_bf16x2(y[2], y[3]));
+            }
         } else {
             if (res) {
                 const float4 o = old[it];
@@ -509,7 +549,8 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
     GemmParams p = P.g;
     const TensorMap* wmap = &P.w;
     int by = blockIdx.y;
-    if constexpr (!DUAL && CM == 1) wmap = tma_group_select(P, p, by, BWO);
+    int gi = 0;
+    if constexpr (!DUAL && CM == 1) wmap = tma_group_select(P, p, by, BWO, &gi);
     const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
     const int m0 = blockIdx.x * BT;
     const int nb = by * BWO;
@@ -580,7 +621,13 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
 #pragma unroll
             for (int e = 0; e < 4; ++e) S[(8 * j + 2 * t + (e & 1)) * LDS + wr + mi * 64 + (e >> 1) * 8] = acc[mi][j][e];
     asm volatile("bar.sync 1, 256;\n" ::: "memory");
-    tmat_store<BT, BWO, DUAL>(p, S, LDS, m0, nb);
+    TmatRope rp{0, nullptr, 0, nullptr};
+    if (!DUAL && CM == 1 && P.grp.on) {
+        rp.hd = gi < 2 ? P.grp.rope_hd : 0;
+        rp.cs = P.grp.cs, rp.pos0 = P.grp.pos0;
+        rp.y16 = gi == 1 ? P.grp.k16 : gi == 2 ? P.grp.v16 : nullptr;
+    }
+    tmat_store<BT, BWO, DUAL>(p, S, LDS, m0, nb, rp);
     if constexpr (CM > 1) cluster_sync();
 }
 
@@ -653,4 +700,4 @@ VLA_GEMM_TMA_C(gemm_dual_tma_64x192_c5, 64, 192, 6, true, 5)
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(TmaGemmParams) == 1024, "TmaGemmParams layout");
-static_assert(sizeof(TmaGroup) == 40, "TmaGroup layout");
+static_assert(sizeof(TmaGroup) == 72, "TmaGroup layout");

@@ -55,6 +55,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_CHAIN_BALANCE_ROUNDS",
     "VLA_STREAMS",
     "VLA_ROPE_IN_GEMV",
+    "VLA_ROPE_IN_GEMM",
     "VLA_GEMM_TILE",
     "VLA_GEMM_AUTOTUNE",
     "VLA_CUDA_GRAPHS",

@@ -15,7 +15,7 @@ use std::sync::Mutex;
 
 use super::params::AttnParams;
 use super::switches::Switch;
-use super::{attn_tc_smem, check, err, ptr, Cuda, CudaBuf, CudaMat, CudaVector, Scratch};
+use super::{attn_tc_smem, check, err, ptr, Cuda, CudaBuf, CudaMat, CudaVector, GroupRope, Scratch};
 use crate::backend::{rope_row0, AttentionShape, Backend, Layout, RopeSpec};
 use crate::error::Result;
 
@@ -98,19 +98,41 @@ impl Cuda {
         let q0 = rope_row0(ql, rope.heads, hd, "q")?;
         rope_row0(kl, kvh, hd, "k")?;
         check(v.len, rows * width, "rope_qk16 values")?;
-        self.rms_linear3(x, rows, dim, norm, normed, ws, [(&mut **q, ql), (&mut **k, kl), (&mut **v, vl)])?;
+        if rows * width == 0 {
+            self.rms_linear3(x, rows, dim, norm, normed, ws, [(&mut **q, ql), (&mut **k, kl), (&mut **v, vl)])?;
+            return Ok(true);
+        }
+        let base = self.grow(&self.kv16.buf, 2 * rows * width, "bf16 keys and values")?;
+        let (k16, v16) = (base, base + 2 * (rows * width) as u64);
+        let copied = Copied { k: ptr(&k.data, &self.stream), v: ptr(&v.data, &self.stream), width, rows, k16, v16 };
+        // The rotation and the bf16 rows in the grouped launch's store, where its tile can.
+        if self.switch(Switch::RopeInGemm) && ws.iter().all(|w| w.cols == dim) {
+            let (a16, lda) = self.norm_to_a16(x, rows, dim, norm.0, None, norm.1)?;
+            let cs = self.rope_table(rope.theta, hd, rows)?;
+            let gr = GroupRope { hd, cs, pos0: 0, k16, v16 };
+            if self.gemm3_a16(a16, lda, rows, ws, [(&mut **q, ql), (&mut **k, kl), (&mut **v, vl)], Some(gr))? {
+                self.rope_in_gemm.fetch_add(1, Ordering::Relaxed);
+                self.kv16.set(Some(copied))?;
+                return Ok(true);
+            }
+        } else {
+            self.rms_linear3(x, rows, dim, norm, normed, ws, [(&mut **q, ql), (&mut **k, kl), (&mut **v, vl)])?;
+        }
         let Some(mut p) =
             self.rope_params("rope_qk16", q, q0, rope.heads, Some((k, 0, kvh)), rows, hd, 0, rope.theta)?
         else {
             return Ok(true);
         };
-        let base = self.grow(&self.kv16.buf, 2 * rows * width, "bf16 keys and values")?;
-        let (k16, v16) = (base, base + 2 * (rows * width) as u64);
-        (p.v, p.y16, p.v16) = (ptr(&v.data, &self.stream), k16, v16);
+        (p.v, p.y16, p.v16) = (copied.v, k16, v16);
         self.launch_rope("rope_qk16", p)?;
-        let (k, v) = (ptr(&k.data, &self.stream), p.v);
-        self.kv16.set(Some(Copied { k, v, width, rows, k16, v16 }))?;
+        self.kv16.set(Some(copied))?;
         Ok(true)
+    }
+
+    /// How many prefill q|k|v launches have rotated in their store ([`Switch::RopeInGemm`]; eager
+    /// launches and graph recordings count, replays do not).
+    pub fn rope_in_gemm_launches(&self) -> usize {
+        self.rope_in_gemm.load(Ordering::Relaxed)
     }
 
     /// Forgets the bf16 rows: a layer's q|k|v is being rewritten.

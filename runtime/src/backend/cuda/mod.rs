@@ -144,8 +144,10 @@ pub struct Cuda {
     /// Measured choices for three products of one operand ([`Cuda::gemm3_a16`]) by (rows bucket,
     /// the three widths, K): a TMA tile for one grouped launch, or `None` for three launches.
     gemm3_tuned: Mutex<HashMap<Gemm3Shape, Option<usize>>>,
-    /// Grouped launches made ([`Cuda::grouped_launches`]), for tests.
+    /// Grouped launches made ([`Cuda::grouped_launches`]), and those of them that rotated their
+    /// q and k ([`Cuda::rope_in_gemm_launches`]), for tests.
     grouped: AtomicUsize,
+    rope_in_gemm: AtomicUsize,
     gemm_autotune: bool,
     /// Output of the tuning runs (a product's real output may be accumulated into).
     tune_out: Mutex<Scratch<f32>>,
@@ -312,6 +314,33 @@ fn tensor_map(addr: u64, rows: usize, cols: usize, ld: usize, box_rows: usize) -
         )));
     }
     Ok(TensorMap(map.opaque))
+}
+
+/// The RoPE and bf16 rows a grouped q|k|v launch may do in its store ([`Switch::RopeInGemm`]).
+#[derive(Debug, Clone, Copy)]
+struct GroupRope {
+    /// Head dim (a divisor of 128, a multiple of 8) and the (cos, sin) table from position 0.
+    hd: usize,
+    cs: u64,
+    pos0: i32,
+    /// bf16 rows of the keys and the values, as wide as their f32 rows.
+    k16: u64,
+    v16: u64,
+}
+
+impl GroupRope {
+    /// Whether the launch's tile can: a swapped tile, whose warps each hold 128 columns of one
+    /// row from a multiple of 128, stored four columns a lane (16-byte rows and bases).
+    fn fits(&self, t: &tiles::GemmTile, ws: [&CudaMat; 3], ys: [(u64, usize); 3]) -> bool {
+        t.tma
+            && t.swap
+            && t.cluster == 1
+            && self.hd.is_multiple_of(8)
+            && 128 % self.hd.max(1) == 0
+            && ws.iter().all(|w| w.rows.is_multiple_of(4))
+            && ys.iter().all(|&(y, ld)| y.is_multiple_of(16) && ld.is_multiple_of(4))
+            && [self.k16, self.v16].iter().all(|a| a.is_multiple_of(8))
+    }
 }
 
 fn i32_of(v: usize, what: &str) -> Result<i32> {
@@ -615,6 +644,7 @@ impl Cuda {
             gemm_tuned: Mutex::new(HashMap::new()),
             gemm3_tuned: Mutex::new(HashMap::new()),
             grouped: AtomicUsize::new(0),
+            rope_in_gemm: AtomicUsize::new(0),
             gemm_autotune: std::env::var("VLA_GEMM_AUTOTUNE").map(|v| v != "0").unwrap_or(true),
             tune_out: Mutex::new(Scratch { live: tune_out, retired: Vec::new() }),
             attn_tickets,
@@ -2107,15 +2137,20 @@ impl Cuda {
         rows: usize,
         ws: [&CudaMat; 3],
         outs: [(&mut CudaBuf, Layout); 3],
-    ) -> Result<()> {
+        rope: Option<GroupRope>,
+    ) -> Result<bool> {
         for (w, (out, ol)) in ws.iter().zip(&outs) {
             check(out.len, extent(*ol, rows, w.rows), "linear3 output")?;
         }
         let ys =
             [0, 1, 2].map(|i| (ptr(&outs[i].0.data, &self.stream) + 4 * outs[i].1.offset as u64, outs[i].1.stride));
         match self.choose_gemm3(a16, lda, rows, ws, ys, outs)? {
-            (Some(ti), _) => self.launch_gemm3(ti, a16, lda, rows, ws, ys),
-            (None, outs) => self.gemm3_each(a16, lda, rows, ws, outs),
+            (Some(ti), _) => {
+                let rope = rope.filter(|r| r.fits(&tiles::GEMM_TILES[ti], ws, ys));
+                self.launch_gemm3(ti, a16, lda, rows, ws, ys, rope.as_ref())?;
+                Ok(rope.is_some())
+            }
+            (None, outs) => self.gemm3_each(a16, lda, rows, ws, outs).map(|_| false),
         }
     }
 
@@ -2167,7 +2202,7 @@ impl Cuda {
         );
         for i in (0..tiles::GEMM_TILES.len()).filter(|&i| groupable(i)) {
             let t = floor::time_s(self, 1, 3, &mut |_| {
-                (0..3).try_for_each(|_| self.launch_gemm3(i, a16, lda, rows, ws, ys))
+                (0..3).try_for_each(|_| self.launch_gemm3(i, a16, lda, rows, ws, ys, None))
             })?;
             if t < best.1 {
                 best = (Some(i), t);
@@ -2196,6 +2231,7 @@ impl Cuda {
         rows: usize,
         ws: [&CudaMat; 3],
         ys: [(u64, usize); 3],
+        rope: Option<&GroupRope>,
     ) -> Result<()> {
         let tile = tiles::GEMM_TILES[ti];
         let k = ws[0].cols;
@@ -2231,6 +2267,11 @@ impl Cuda {
                 n: [i32_of(ws[1].rows, "N")?, i32_of(ws[2].rows, "N")?],
                 ldc: [i32_of(ys[1].1, "output stride")?, i32_of(ys[2].1, "output stride")?],
                 on: 1,
+                rope_hd: rope.map_or(0, |r| r.hd as i32),
+                cs: rope.map_or(0, |r| r.cs),
+                k16: rope.map_or(0, |r| r.k16),
+                v16: rope.map_or(0, |r| r.v16),
+                pos0: rope.map_or(0, |r| r.pos0),
                 pad: 0,
             },
             ..TmaGemmParams::default()
@@ -2617,7 +2658,7 @@ impl Backend for Cuda {
             // One bf16 operand for the three products.
             check(x.len, extent(xl, rows, k), "linear3 input")?;
             let (a16, lda) = self.to_a16(ptr(&x.data, &self.stream) + 4 * xl.offset as u64, xl, rows, k)?;
-            return self.gemm3_a16(a16, lda, rows, ws, outs);
+            return self.gemm3_a16(a16, lda, rows, ws, outs, None).map(|_| ());
         }
         let one_launch = (1..=GEMV_MAX_ROWS).contains(&rows)
             && gemv_x_aligned(xl, rows)
@@ -2642,7 +2683,7 @@ impl Backend for Cuda {
         if rows > GEMV_MAX_ROWS && ws.iter().all(|w| w.cols == dim) {
             // Prefill: the norm writes the products' bf16 operand directly.
             let (a16, lda) = self.norm_to_a16(x, rows, dim, norm.0, None, norm.1)?;
-            return self.gemm3_a16(a16, lda, rows, ws, outs);
+            return self.gemm3_a16(a16, lda, rows, ws, outs, None).map(|_| ());
         }
         if !Self::gemv_fuses_norm(rows, dim, norm.0) || ws.iter().any(|w| w.cols != dim || w.rows == 0) {
             self.rms_norm(x, 0, rows, dim, norm.0, norm.1, normed)?;

@@ -145,10 +145,16 @@ pub enum Switch {
     /// of 128 the RoPE and the attention 21.8 → 17.4 µs a layer, at 32 heads 31.4 → 27.7; table3
     /// on an H200: width 70 %'s prefill 4.45 → 4.30 ms, the original's 8.56 → 8.49.
     AttnKv16,
+    /// The prefill's RoPE (and, with [`Switch::AttnKv16`], its bf16 key and value rows) in the
+    /// store of the grouped q|k|v launch where its tile is a swapped one (`gemm_tmat_*`): a warp
+    /// there holds one row's 128 columns, a head, so a pair's partner is a lane away. One launch
+    /// fewer a layer (`rope_qk16`: about 4.7 µs at 10 heads, 9.3 at 32, run 27). The same bits
+    /// (`VLA_ROPE_IN_GEMM=1`; off until timed on a GPU).
+    RopeInGemm,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 26] = [
+    pub const ALL: [Switch; 27] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -175,6 +181,7 @@ impl Switch {
         Switch::ChainWide,
         Switch::ChainCoop,
         Switch::AttnKv16,
+        Switch::RopeInGemm,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -208,6 +215,7 @@ impl Switch {
             Switch::ChainWide => ("VLA_CHAIN_WIDE", true),
             Switch::ChainCoop => ("VLA_CHAIN_COOP", false),
             Switch::AttnKv16 => ("VLA_ATTN_KV16", true),
+            Switch::RopeInGemm => ("VLA_ROPE_IN_GEMM", false),
         }
     }
 
