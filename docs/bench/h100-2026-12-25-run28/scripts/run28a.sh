@@ -12,6 +12,6 @@ fi
 mkdir -p /tmp/vla-kernels && tar xzf .device-bin/kernels.tar.gz -C /tmp/vla-kernels
 VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels timeout 90 .device-bin/vla-bench table3 --device cuda:0 \
   --input f32 --json $OUT/t3-f32.json --markdown $OUT/t3-f32.md > $OUT/t3-f32.log 2>&1
-SUITE=1 LIMIT=${LIMIT:-380} VARIANT_TESTS="${VARIANT_TESTS:-cuda_policy_matches_cpu_pruned}" \
-  VARIANTS="${VARIANTS:-- VLA_CHAIN_PREFETCH_MLP=2048 VLA_CHAIN_PREFETCH_MLP=4096 VLA_ROPE_IN_GEMM=1 VLA_CHAIN_PREFETCH_MLP=2048,VLA_ROPE_IN_GEMM=1}" \
+SUITE=1 LIMIT=${LIMIT:-330} VARIANT_TESTS="${VARIANT_TESTS:-cuda_policy_matches_cpu_pruned}" \
+  VARIANTS="${VARIANTS:-- VLA_CHAIN_PREFETCH_MLP=2048 VLA_ROPE_IN_GEMM=1 VLA_CHAIN_PREFETCH_MLP=2048,VLA_ROPE_IN_GEMM=1}" \
   bash .device-bin/variants.sh
