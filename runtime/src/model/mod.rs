@@ -130,7 +130,7 @@ pub enum Pixels<'a> {
     Values(&'a [f32]),
     /// The 8-bit RGB image already at the towers' (common) size, HWC, with each tower's
     /// normalisation: the device normalises it ([`Backend::normalize_rgb8`], the host's bits), so
-    /// a twelfth of the values' bytes cross the bus and the host does no per-pixel work.
+    /// an eighth of two towers' values' bytes cross the bus and the host does no per-pixel work.
     Rgb8 { data: &'a [u8], mean: &'a [[f32; 3]], std: &'a [[f32; 3]] },
 }
 

@@ -73,7 +73,7 @@ pub enum ImageInput {
     /// over); normalised f32 values where the towers' sizes differ.
     #[default]
     Rgb8,
-    /// Each tower's normalised f32 planes, made on the host (twelve times the bytes to upload).
+    /// Each tower's normalised f32 planes, made on the host (eight times the bytes to upload for two towers).
     F32,
 }
 

@@ -57,7 +57,7 @@ struct Cli {
     #[arg(long, global = true, default_value_t = 0)]
     seed: u64,
     /// The image each action is handed: rgb8, the 8-bit image normalised on the device (what a
-    /// policy hands over), or f32, each tower's normalised planes made on the host (12× the bytes).
+    /// policy hands over), or f32, each tower's normalised planes made on the host (8× the bytes for two towers).
     #[arg(long, global = true, value_enum, default_value_t = ImageInput::Rgb8)]
     input: ImageInput,
     /// Write the full report as JSON to PATH (`-`: stdout, and the tables go to stderr).
