@@ -24,7 +24,9 @@
 // attention's wait, after its warps, after its cluster barrier or at its end: 56.6, 56.9, 56.7
 // and 56.6 µs a layer against 57.2 at its start; then the attention's launch allowed by the chain
 // after its second or its last barrier instead of at its start: 57.1 and 57.2 against 57.45 on
-// another H100.)
+// another H100. Run 28, call 1: the first 1200 rows of both gate|up matrices pulled into L2
+// whole at the chain's start, spread over the grid, 55.3 against 56.9 µs (400 rows 55.6, 2400
+// rows 55.8); the variants now time each warp pulling in the first lines of its own rows.)
 //
 // Build (PyPI's nvcc 13.0 is enough): nvcc -O3 -arch=sm_90a -o decode_layer decode_layer.cu;
 // run: ./decode_layer [reps].
