@@ -44,6 +44,12 @@ if [ -n "${VLA_NVRTC_LIB:-$venv_lib}" ]; then
 else
     echo "no libnvrtc here: the device compiles its kernels on first use"
 fi
+# LEAN=1 leaves out the tools that only session.sh and dwip.sh run (vla, vla-tools, vla-prune:
+# 12 MiB), so an experiment's binary fits the carry beside .device-bin (run 28's scripts need only
+# cuda_backend and vla-bench).
+if [ "${LEAN:-0}" = 1 ]; then
+    rm -f .device-bin/vla .device-bin/vla-tools .device-bin/vla-prune
+fi
 du -sh .device-bin/*
 tree=$(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1)
 bin=$(du -sb .device-bin | cut -f1)
