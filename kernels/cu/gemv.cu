@@ -365,7 +365,7 @@ struct ChainParams {
     int pf0_lines;    // the same for the o rows, pulled in while the attention still runs
     int pf_mlp_lines; // the same for each warp's first gate|up rows (both matrices), at the start
     int pf_down_lines;  // the same for each warp's first down row, at the start
-    int pad;
+    int pf_qkv_lines;   // the same for each warp's first row of the next layer's q|k|v (QKV chains)
 };
 
 // The chain with the next layer's RMSNorm + q|k|v + RoPE (gemv3_r1_rn's body) as a fourth phase,
@@ -409,6 +409,7 @@ VLA_DEVICE void gemv_chain_body(const ChainParams& p, const Gemv3Params* qkv, co
     // rounds) shorten every warp's path, where whole rows for some warps shorten only theirs.
     gemv_prefetch<true, false>(p.m[1], t0, p.pf_mlp_lines);
     gemv_prefetch<false, false>(p.m[2], t0, p.pf_down_lines);
+    if constexpr (QKV) gemv3_prefetch(*qkv, t0, p.pf_qkv_lines);
     pdl_wait();  // the attention output (ATT: its inputs) comes from the kernel before
     VLA_STAMP(1);
     if constexpr (ATT) {

@@ -273,7 +273,7 @@ int main(int argc, char** argv) {
         AttnKernel k;
         bool cluster, with_attn, coop;
         int pf0;
-        int pfm = 0, pfd = 0;  // lines of each warp's gate|up and down rows pulled in at the start
+        int pfm = 0, pfd = 0, pfq = 0;  // lines of each warp's gate|up, down, next q|k|v rows pulled in at the start
     };
     const V vs[] = {
         {"the runtime's (run 27): cluster attention + wide chain", attn_cluster, true, true, false, 8},
@@ -292,11 +292,13 @@ int main(int argc, char** argv) {
         {"gate|up 2 KB, down rows' first 1 KB ahead", attn_cluster, true, true, false, 8, 16, 8},
         {"gate|up 2 KB, down 2 KB", attn_cluster, true, true, false, 8, 16, 16},
         {"gate|up 3 KB, o 2.5 KB (whole)", attn_cluster, true, true, false, 20, 24},
+        {"gate|up 2 KB, next q|k|v 1 KB", attn_cluster, true, true, false, 8, 16, 0, 8},
+        {"gate|up 2 KB, down 1 KB, next q|k|v 1 KB", attn_cluster, true, true, false, 8, 16, 8, 8},
         {"gate|up 2 KB ahead, no attention", attn_standin, false, false, false, 8, 16},
     };
     auto set = [&](const V& v) {
         coop = v.coop;
-        for (auto& c : chains) c.c.pf0_lines = v.pf0, c.c.pf_mlp_lines = v.pfm, c.c.pf_down_lines = v.pfd;
+        for (auto& c : chains) c.c.pf0_lines = v.pf0, c.c.pf_mlp_lines = v.pfm, c.c.pf_down_lines = v.pfd, c.c.pf_qkv_lines = v.pfq;
     };
     for (int pass = 0; pass < 2; ++pass)
         for (const V& v : vs) {

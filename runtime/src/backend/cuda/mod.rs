@@ -168,13 +168,14 @@ pub struct Cuda {
     /// The same for the o rows, which the chain pulls in while the attention before it still runs
     /// (`VLA_CHAIN_PREFETCH_O` in bytes, default 1024, or [`Cuda::set_chain_prefetch_o`]).
     chain_prefetch_o: AtomicUsize,
-    /// 128-byte lines of each warp's first gate|up rows (both matrices) and of its first down
-    /// row that the chain pulls into L2 at its start, while the attention before it and the o
-    /// phase leave memory mostly idle (`VLA_CHAIN_PREFETCH_MLP` and `VLA_CHAIN_PREFETCH_DOWN` in
-    /// bytes a row, [`CHAIN_PREFETCH_MLP_BYTES`] and [`CHAIN_PREFETCH_DOWN_BYTES`] by default, or
-    /// [`Cuda::set_chain_prefetch_mlp`]).
+    /// 128-byte lines of each warp's first gate|up rows (both matrices), of its first down row
+    /// and of its first row of the next layer's q|k|v that the chain pulls into L2 at its start,
+    /// while the attention before it and the o phase leave memory mostly idle
+    /// (`VLA_CHAIN_PREFETCH_MLP`, `VLA_CHAIN_PREFETCH_DOWN` and `VLA_CHAIN_PREFETCH_QKV` in bytes
+    /// a row, [`CHAIN_PREFETCH_MLP_BYTES`] by default, or [`Cuda::set_chain_prefetch_mlp`]).
     chain_prefetch_mlp: AtomicUsize,
     chain_prefetch_down: AtomicUsize,
+    chain_prefetch_qkv: AtomicUsize,
     /// The decode chain's weights streamed through shared memory, this many 2-KB pieces ahead per
     /// warp (`gemv_ring_*`; `VLA_CHAIN_RING`: 0 (default) for the L2-prefetching `gemv_chain_*`,
     /// 4, 8 or 16 (the tensor-core chain's); [`Cuda::set_chain_ring`]).
@@ -358,11 +359,10 @@ pub const CHAIN_PREFETCH_BYTES: usize = 512;
 /// Run 13 (H100): no gain over none on the 7B step (5.115 ms both), 4096 and 16384 B slower.
 pub const CHAIN_PREFETCH_O_BYTES: usize = 1024;
 
-/// Bytes of each gate|up row (of both matrices) the chain pulls into L2 at its start, by default.
+/// Bytes of each gate|up row (of both matrices), down row and next q|k|v row the chain pulls into
+/// L2 at its start, by default: off until timed in the runtime (run 28's experiment, H100: the
+/// first 1200 gate|up rows whole, 1.7 µs off a width-70 % layer).
 pub const CHAIN_PREFETCH_MLP_BYTES: usize = 0;
-
-/// Bytes of each down row the chain pulls into L2 at its start, by default.
-pub const CHAIN_PREFETCH_DOWN_BYTES: usize = 0;
 
 /// Decode attention blocks per multiprocessor the key splits aim for, by default: 2 (a width-70 %
 /// layer's 10 heads then take 26 splits of 11 keys at 281 keys).
@@ -670,7 +670,11 @@ impl Cuda {
             )),
             chain_prefetch_down: AtomicUsize::new(prefetch_bytes_env(
                 "VLA_CHAIN_PREFETCH_DOWN",
-                CHAIN_PREFETCH_DOWN_BYTES,
+                CHAIN_PREFETCH_MLP_BYTES,
+            )),
+            chain_prefetch_qkv: AtomicUsize::new(prefetch_bytes_env(
+                "VLA_CHAIN_PREFETCH_QKV",
+                CHAIN_PREFETCH_MLP_BYTES,
             )),
             chain_ring: AtomicUsize::new(ring_depth(env_usize("VLA_CHAIN_RING", CHAIN_RING_DEPTH))),
             gemv_tma_ring: AtomicUsize::new(env_usize("VLA_GEMV_TMA_RING", GEMV_TMA_RING_KB)),
@@ -718,6 +722,7 @@ impl Cuda {
         be.chain_prefetch_o.store(self.chain_prefetch_o.load(Ordering::Relaxed), Ordering::Relaxed);
         be.chain_prefetch_mlp.store(self.chain_prefetch_mlp.load(Ordering::Relaxed), Ordering::Relaxed);
         be.chain_prefetch_down.store(self.chain_prefetch_down.load(Ordering::Relaxed), Ordering::Relaxed);
+        be.chain_prefetch_qkv.store(self.chain_prefetch_qkv.load(Ordering::Relaxed), Ordering::Relaxed);
         be.streams.store(self.streams.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
         *side = Some(s.clone());
@@ -1386,17 +1391,20 @@ impl Cuda {
         128 * self.chain_prefetch_o.load(Ordering::Relaxed)
     }
 
-    /// Sets how much of each warp's first gate|up rows and of its first down row the decode chain
-    /// pulls into L2 at its start, in bytes a row (as [`Self::set_chain_prefetch`];
-    /// `VLA_CHAIN_PREFETCH_MLP`, `VLA_CHAIN_PREFETCH_DOWN`).
-    pub fn set_chain_prefetch_mlp(&self, gate_up: usize, down: usize) {
+    /// Sets how much of each warp's first gate|up rows, of its first down row and of its first
+    /// next q|k|v row the decode chain pulls into L2 at its start, in bytes a row (as
+    /// [`Self::set_chain_prefetch`]; `VLA_CHAIN_PREFETCH_MLP`, `_DOWN`, `_QKV`).
+    pub fn set_chain_prefetch_mlp(&self, gate_up: usize, down: usize, qkv: usize) {
         self.chain_prefetch_mlp.store(prefetch_lines(gate_up), Ordering::Relaxed);
         self.chain_prefetch_down.store(prefetch_lines(down), Ordering::Relaxed);
+        self.chain_prefetch_qkv.store(prefetch_lines(qkv), Ordering::Relaxed);
     }
 
-    /// Bytes of each gate|up row and of each down row the decode chain prefetches at its start.
-    pub fn chain_prefetch_mlp(&self) -> (usize, usize) {
-        (128 * self.chain_prefetch_mlp.load(Ordering::Relaxed), 128 * self.chain_prefetch_down.load(Ordering::Relaxed))
+    /// Bytes of each gate|up row, down row and next q|k|v row the decode chain prefetches at its
+    /// start.
+    pub fn chain_prefetch_mlp(&self) -> [usize; 3] {
+        [&self.chain_prefetch_mlp, &self.chain_prefetch_down, &self.chain_prefetch_qkv]
+            .map(|a| 128 * a.load(Ordering::Relaxed))
     }
 
     /// Whether [`Backend::rms_qkv_rope`] runs as one GEMV launch with the norm and the rotation
@@ -1470,7 +1478,7 @@ impl Cuda {
             pf0_lines: i32::try_from(self.chain_prefetch_o.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
             pf_mlp_lines: i32::try_from(self.chain_prefetch_mlp.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
             pf_down_lines: i32::try_from(self.chain_prefetch_down.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
-            pad: 0,
+            pf_qkv_lines: i32::try_from(self.chain_prefetch_qkv.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
         };
         Ok(Some((p, dim.max(f).div_ceil(8), qw.max(dim).max(f))))
     }

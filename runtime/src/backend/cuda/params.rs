@@ -184,9 +184,10 @@ pub struct ChainParams {
     /// 128-byte lines of each warp's first gate|up rows (both matrices) pulled into L2 at the
     /// chain's start.
     pub pf_mlp_lines: i32,
-    /// The same for each warp's first down row.
+    /// The same for each warp's first down row, and for its first row of the next layer's q|k|v
+    /// (the chains with that phase).
     pub pf_down_lines: i32,
-    pub pad: i32,
+    pub pf_qkv_lines: i32,
 }
 
 /// `gemv_chain_qkv_r1`: the chain, then the next layer's RMSNorm + q|k|v + RoPE after a fourth
