@@ -331,13 +331,16 @@ struct GroupRope {
 
 impl GroupRope {
     /// Whether the launch's tile can: a swapped tile, whose warps each hold 128 columns of one
-    /// row from a multiple of 128, stored four columns a lane (16-byte rows and bases).
+    /// row from a multiple of 128, stored four columns a lane (16-byte rows and bases). The
+    /// rotated products' widths are multiples of 128 too, so no warp's lanes straddle their end
+    /// (a lane past it leaves before the shuffles).
     fn fits(&self, t: &tiles::GemmTile, ws: [&CudaMat; 3], ys: [(u64, usize); 3]) -> bool {
         t.tma
             && t.swap
             && t.cluster == 1
             && self.hd.is_multiple_of(8)
             && 128 % self.hd.max(1) == 0
+            && ws[..2].iter().all(|w| w.rows.is_multiple_of(128))
             && ws.iter().all(|w| w.rows.is_multiple_of(4))
             && ys.iter().all(|&(y, ld)| y.is_multiple_of(16) && ld.is_multiple_of(4))
             && [self.k16, self.v16].iter().all(|a| a.is_multiple_of(8))
