@@ -2,12 +2,13 @@
 //! bit, and an action handed the 8-bit image (`Pixels::Rgb8`) gives the tokens of one handed the
 //! host's normalised values, whichever came first.
 
+mod common;
+
 use vla_runtime::backend::{cpu::Cpu, Backend};
 use vla_runtime::image::{PreprocessorConfig, RgbImage};
-use vla_runtime::model::{OpenVla, Pixels};
-use vla_runtime::policy::open_checkpoint;
+use vla_runtime::model::Pixels;
 use vla_runtime::rng::Rng;
-use vla_tools::tiny::{write_tiny, Variant};
+use vla_tools::tiny::Variant;
 
 fn seed() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64
@@ -42,13 +43,8 @@ fn device_normalisation_matches_the_host_preprocessing_bits() {
 
 #[test]
 fn an_action_on_the_8_bit_image_gives_the_tokens_of_its_host_values() {
-    let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path().join("tiny");
-    write_tiny(&dir, 0, Variant::Pruned).unwrap();
-    let (_, spec, ck) = open_checkpoint(&dir).unwrap();
+    let common::Tiny { _tmp, dir, spec, model, mut ws } = common::tiny_on_cpu(Variant::Pruned, 16);
     let be = Cpu;
-    let model = OpenVla::load(&be, &ck, &spec).unwrap();
-    let mut ws = model.workspace(&be, 16, 7).unwrap();
     let side = spec.towers[0].image_size as u32;
     let pre = PreprocessorConfig::load(&dir).unwrap().resolve().unwrap();
     let mut rng = Rng::new(seed());

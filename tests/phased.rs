@@ -2,20 +2,16 @@
 //! phases tile the device span: vision, projector, prefill and each decode step add up to it, and
 //! every tower ends by the end of vision. On the CPU backend the stamps are the host's clock.
 
+mod common;
+
 use vla_runtime::backend::cpu::Cpu;
-use vla_runtime::model::{OpenVla, Phase};
-use vla_runtime::policy::open_checkpoint;
-use vla_tools::tiny::{write_tiny, Variant};
+use vla_runtime::model::Phase;
+use vla_tools::tiny::Variant;
 
 #[test]
 fn phased_action_gives_the_tokens_and_its_phases_tile_the_span() {
-    let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path().join("tiny");
-    write_tiny(&dir, 0, Variant::Pruned).unwrap();
-    let (_, spec, ck) = open_checkpoint(&dir).unwrap();
+    let common::Tiny { spec, model, mut ws, .. } = common::tiny_on_cpu(Variant::Pruned, 16);
     let be = Cpu;
-    let model = OpenVla::load(&be, &ck, &spec).unwrap();
-    let mut ws = model.workspace(&be, 16, 7).unwrap();
     let seed = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64;
     let pixels: Vec<f32> = (0..model.pixel_len()).map(|i| ((i as u64 ^ seed) % 255) as f32 / 127.0 - 1.0).collect();
     let ids = [1u32, 450, 7 + (seed % 900) as u32, 29871, 13];

@@ -2,13 +2,13 @@
 //! generated tokens back as targets gives the same hidden states and the same argmax at each
 //! deciding position; skipping a layer changes them.
 
+mod common;
+
 use vla_runtime::backend::cpu::Cpu;
 use vla_runtime::image::{pixel_values, PreprocessorConfig};
 use vla_runtime::model::teacher::Positions;
-use vla_runtime::model::OpenVla;
-use vla_runtime::policy::open_checkpoint;
 use vla_runtime::prompt::PromptTokenizer;
-use vla_tools::tiny::{write_tiny, Variant};
+use vla_tools::tiny::Variant;
 
 fn cosine(a: &[f32], b: &[f32]) -> f64 {
     let ab: f64 = a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum();
@@ -19,13 +19,8 @@ fn cosine(a: &[f32], b: &[f32]) -> f64 {
 
 #[test]
 fn teacher_forcing_reproduces_generation_and_skips_change_it() {
-    let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path().join("tiny");
-    write_tiny(&dir, 0, Variant::Pruned).unwrap();
-    let (_, spec, ck) = open_checkpoint(&dir).unwrap();
+    let common::Tiny { _tmp, dir, spec, model, mut ws } = common::tiny_on_cpu(Variant::Pruned, 64);
     let be = Cpu;
-    let model = OpenVla::load(&be, &ck, &spec).unwrap();
-    let mut ws = model.workspace(&be, 64, 7).unwrap();
     let tok = PromptTokenizer::load(&dir).unwrap();
     let ids = tok.prompt_ids("put the eggplant in the basket").unwrap();
     let frame = vla_tools::sample::example_frame(320, 240, 5);

@@ -2234,6 +2234,7 @@ impl Cuda {
     /// Three products of one bf16 operand in one launch of the TMA tile `ti`: the grid's column
     /// tiles take `ws[0]`'s product, then `ws[1]`'s, then `ws[2]`'s, each into its output
     /// (address, row stride). One K range, the plain epilogue.
+    #[allow(clippy::too_many_arguments)]
     fn launch_gemm3(
         &self,
         ti: usize,
