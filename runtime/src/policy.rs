@@ -82,15 +82,15 @@ pub struct Prediction {
     pub action: Action,
     pub prompt_ids: Vec<u32>,
     /// The normalised pixel values, as the reference processor makes them: filled by
-    /// [`Policy::predict_detailed`] with `keep_hidden` (the action itself normalises the 8-bit
-    /// image on the device where the towers share one size), else empty.
+    /// [`Policy::predict_detailed`] with `keep_hidden`, else empty (the action may have normalised
+    /// the 8-bit image on the device: [`Backend::image_on_device`]).
     pub pixel_values: Vec<f32>,
     pub generation: Generation,
 }
 
 trait Engine: Send {
     fn generate(&mut self, pixels: Pixels<'_>, ids: &[u32], n: usize, keep_hidden: bool) -> Result<Generation>;
-    /// Whether the model takes the 8-bit image ([`Pixels::Rgb8`]) at `w × h`.
+    /// Whether the model takes the 8-bit image ([`Pixels::Rgb8`]) at `w × h` on this backend.
     fn takes_rgb8(&self, w: u32, h: u32) -> bool;
 }
 
@@ -109,7 +109,7 @@ where
     }
 
     fn takes_rgb8(&self, w: u32, h: u32) -> bool {
-        w == h && self.model.rgb_len() == Some(3 * w as usize * h as usize)
+        self.be.image_on_device() && w == h && self.model.rgb_len() == Some(3 * w as usize * h as usize)
     }
 }
 

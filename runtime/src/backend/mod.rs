@@ -57,6 +57,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_STREAMS",
     "VLA_ROPE_IN_GEMV",
     "VLA_ROPE_IN_GEMM",
+    "VLA_IMAGE_ON_DEVICE",
     "VLA_GEMM_TILE",
     "VLA_GEMM_AUTOTUNE",
     "VLA_CUDA_GRAPHS",
@@ -530,6 +531,13 @@ pub trait Backend {
         patch: usize,
         out: &mut Self::Buf,
     ) -> Result<()>;
+
+    /// Whether [`Policy`](crate::Policy) hands this backend the 8-bit frame
+    /// ([`Pixels::Rgb8`](crate::model::Pixels::Rgb8), normalised by [`Self::normalize_rgb8`])
+    /// rather than the host's normalised values. Both give the same bits.
+    fn image_on_device(&self) -> bool {
+        true
+    }
 
     /// An 8-bit RGB image of `hw` pixels (HWC, as [`Self::write_bytes`] packs it into `rgb`) into
     /// each tower's normalised CHW planes, stacked: plane `3 t + c` of `out` holds

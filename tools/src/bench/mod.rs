@@ -61,7 +61,7 @@ pub struct BenchOptions {
 
 impl Default for BenchOptions {
     fn default() -> Self {
-        BenchOptions { runs: 20, warmup: 3, prompt_tokens: 24, seed: 0, input: ImageInput::Rgb8 }
+        BenchOptions { runs: 20, warmup: 3, prompt_tokens: 24, seed: 0, input: ImageInput::Auto }
     }
 }
 
@@ -69,9 +69,11 @@ impl Default for BenchOptions {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum ImageInput {
-    /// The 8-bit RGB image at the towers' size, normalised on the device (what `Policy` hands
-    /// over); normalised f32 values where the towers' sizes differ.
+    /// What `Policy` hands this backend ([`Backend::image_on_device`]).
     #[default]
+    Auto,
+    /// The 8-bit RGB image at the towers' size, normalised on the device; normalised f32 values
+    /// where the towers' sizes differ.
     Rgb8,
     /// Each tower's normalised f32 planes, made on the host (eight times the bytes to upload for two towers).
     F32,
@@ -447,7 +449,12 @@ pub fn measure<B: Backend>(
         2 => PreprocessorConfig::default_openvla().resolve()?,
         n => ResolvedPreprocess { width: 0, height: 0, mean: vec![[0.5; 3]; n], std: vec![[0.5; 3]; n] },
     };
-    let input = if o.input == ImageInput::Rgb8 && model.rgb_len().is_some() {
+    let rgb8 = match o.input {
+        ImageInput::Auto => be.image_on_device(),
+        ImageInput::Rgb8 => true,
+        ImageInput::F32 => false,
+    };
+    let input = if rgb8 && model.rgb_len().is_some() {
         Pixels::Rgb8 { data: &rgb, mean: &norm.mean, std: &norm.std }
     } else {
         Pixels::Values(&pixels)

@@ -56,9 +56,10 @@ struct Cli {
     /// Seed of the synthetic weights and inputs.
     #[arg(long, global = true, default_value_t = 0)]
     seed: u64,
-    /// The image each action is handed: rgb8, the 8-bit image normalised on the device (what a
-    /// policy hands over), or f32, each tower's normalised planes made on the host (8× the bytes for two towers).
-    #[arg(long, global = true, value_enum, default_value_t = ImageInput::Rgb8)]
+    /// The image each action is handed: auto, what a policy hands this backend
+    /// (`VLA_IMAGE_ON_DEVICE` on the GPU); rgb8, the 8-bit image normalised on the device; or
+    /// f32, each tower's normalised planes made on the host (8× the bytes for two towers).
+    #[arg(long, global = true, value_enum, default_value_t = ImageInput::Auto)]
     input: ImageInput,
     /// Write the full report as JSON to PATH (`-`: stdout, and the tables go to stderr).
     #[arg(long, global = true, value_name = "PATH|-")]

@@ -1,8 +1,8 @@
 #!/bin/bash
 # Run 28, call B (from the repository root, carrying .device-bin and .device-exp/decode_layer.gz),
 # short for the device time left: the decode-layer experiment; the new GPU tests and the golden
-# policies under the RoPE-in-store switch; table3 with the defaults, with both new knobs, with the
-# host's f32 pixels, and with the defaults again.
+# policies under the session's three knobs; table3 with the defaults, with the three knobs, with
+# the 8-bit image (`--input rgb8`), and with the defaults again.
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
 S=$OUT/summary.txt; B=.device-bin
@@ -19,9 +19,9 @@ echo "chain test rc $?" >> $S
 timeout 90 $B/cuda_backend --test-threads=1 --exact prefill_attention_on_bf16_rows_matches_f32_bits \
   rgb8_image_gives_the_host_values_bits_and_tokens phased_action_matches_cpu_and_tiles_its_span >> $OUT/tests.log 2>&1
 echo "new tests rc $?" >> $S
-VLA_ROPE_IN_GEMM=1 VLA_CHAIN_PREFETCH_MLP=2048 timeout 60 $B/cuda_backend --test-threads=1 --exact \
-  cuda_policy_matches_cpu_dense cuda_policy_matches_cpu_pruned >> $OUT/tests.log 2>&1
-echo "golden policies, both knobs, rc $?" >> $S
+VLA_ROPE_IN_GEMM=1 VLA_CHAIN_PREFETCH_MLP=2048 VLA_IMAGE_ON_DEVICE=1 timeout 60 $B/cuda_backend --test-threads=1 \
+  --exact cuda_policy_matches_cpu_dense cuda_policy_matches_cpu_pruned >> $OUT/tests.log 2>&1
+echo "golden policies, the three knobs, rc $?" >> $S
 grep -E "^test |test result|panicked" $OUT/tests.log >> $S
 t3() {  # name, env assignments (one word, comma-separated, or -), vla-bench flags
   local n=$1 e=$2; shift 2
@@ -32,7 +32,7 @@ t3() {  # name, env assignments (one word, comma-separated, or -), vla-bench fla
   sed -n '/^| row | params (B) | width/,/^$/p' $OUT/t3-$n.md | cut -d'|' -f2,6 >> $S
 }
 t3 1 -
-t3 2 VLA_CHAIN_PREFETCH_MLP=2048,VLA_ROPE_IN_GEMM=1
-t3 3 - --input f32
+t3 2 VLA_CHAIN_PREFETCH_MLP=2048,VLA_ROPE_IN_GEMM=1,VLA_IMAGE_ON_DEVICE=1
+t3 3 - --input rgb8
 t3 4 -
 tail -c 5000 $S

@@ -3199,6 +3199,10 @@ impl Backend for Cuda {
         self.launch("patchify", (grid1d(g * g * pl, 256), 1, 1), 256, 0, p)
     }
 
+    fn image_on_device(&self) -> bool {
+        self.switch(Switch::ImageOnDevice)
+    }
+
     fn normalize_rgb8(
         &self,
         rgb: &CudaIds,

@@ -151,10 +151,15 @@ pub enum Switch {
     /// fewer a layer (`rope_qk16`: about 4.7 µs at 10 heads, 9.3 at 32, run 27). The same bits
     /// (`VLA_ROPE_IN_GEMM=1`; off until timed on a GPU).
     RopeInGemm,
+    /// `Policy` hands this backend the 8-bit frame, normalised by the action's first launch
+    /// (`normalize_rgb8`, the host's bits), instead of 1.2 MB of host-normalised f32 values
+    /// ([`Backend::image_on_device`](crate::backend::Backend::image_on_device);
+    /// `VLA_IMAGE_ON_DEVICE=1`; off until its GPU test and the golden policies have run).
+    ImageOnDevice,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 27] = [
+    pub const ALL: [Switch; 28] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -182,6 +187,7 @@ impl Switch {
         Switch::ChainCoop,
         Switch::AttnKv16,
         Switch::RopeInGemm,
+        Switch::ImageOnDevice,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -216,6 +222,7 @@ impl Switch {
             Switch::ChainCoop => ("VLA_CHAIN_COOP", false),
             Switch::AttnKv16 => ("VLA_ATTN_KV16", true),
             Switch::RopeInGemm => ("VLA_ROPE_IN_GEMM", false),
+            Switch::ImageOnDevice => ("VLA_IMAGE_ON_DEVICE", false),
         }
     }
 
