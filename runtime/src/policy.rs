@@ -81,9 +81,9 @@ pub struct Timings {
 pub struct Prediction {
     pub action: Action,
     pub prompt_ids: Vec<u32>,
-    /// The normalised pixel values, as the reference processor makes them: filled by
-    /// [`Policy::predict_detailed`] with `keep_hidden`, else empty (the action may have normalised
-    /// the 8-bit image on the device: [`Backend::image_on_device`]).
+    /// The normalised pixel values, as the reference processor makes them: always with
+    /// `keep_hidden`; otherwise empty where the action normalised the 8-bit image on the device
+    /// ([`Backend::image_on_device`]).
     pub pixel_values: Vec<f32>,
     pub generation: Generation,
 }
@@ -229,17 +229,9 @@ impl Policy {
         };
         let pre = &self.resolved;
         let sized = pre.resized(img)?;
-        let pixel_values = if keep_hidden { pre.apply(&sized)? } else { Vec::new() };
         let rgb8 = self.engine.takes_rgb8(pre.width, pre.height);
-        let host_values;
-        let pixels = if rgb8 {
-            Pixels::rgb8(&sized, pre)
-        } else if keep_hidden {
-            Pixels::Values(&pixel_values)
-        } else {
-            host_values = pre.apply(&sized)?;
-            Pixels::Values(&host_values)
-        };
+        let pixel_values = if keep_hidden || !rgb8 { pre.apply(&sized)? } else { Vec::new() };
+        let pixels = if rgb8 { Pixels::rgb8(&sized, pre) } else { Pixels::Values(&pixel_values) };
         let t1 = Instant::now();
         let generation = self.engine.generate(pixels, &prompt_ids, self.decoder.dim(), keep_hidden)?;
         let mut action = self.decoder.decode(&generation.tokens);
