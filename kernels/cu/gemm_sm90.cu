@@ -108,12 +108,11 @@ struct TmaGroup {
     int n[2], ldc[2];
     int on;
     // A prefill's q|k|v (swapped tiles, `tmat_store`): with rope_hd, the first two products are
-    // rotated (RoPE, head dim rope_hd, positions pos0 + row) as `rope_qk` rotates them, and with
+    // rotated (RoPE, head dim rope_hd, row r at position r) as `rope_qk` rotates them, and with
     // k16 the second and third are also stored as bf16 rows of their width (`rope_qk16`'s).
     int rope_hd;
     const float2* cs;  // (cos, sin) of position p, pair i at cs[p * (rope_hd / 2) + i]
     bf16_t *k16, *v16;
-    int pos0, pad;
 };
 
 // `a`: A [M][K] in boxes of 64 (K) × BM rows; `w`, `w2`: W [N][K] (DUAL: gate and up; grouped: the
@@ -429,13 +428,12 @@ VLA_DEVICE bool gemm_vec4(const GemmParams& p) {
 // product being stored): rotate its pairs, and copy its values as bf16 rows.
 struct TmatRope {
     int hd;            // 0: no rotation
-    const float2* cs;  // (cos, sin) by position and pair
-    int pos0;
+    const float2* cs;  // (cos, sin) by position (the row) and pair
     bf16_t* y16;       // bf16 rows of ldc columns, or null
 };
 
 template <int BT, int BWO, bool DUAL>
-VLA_DEVICE void tmat_store(const GemmParams& p, const float* S, int lds, int m0, int nb, TmatRope rp = TmatRope{0, nullptr, 0, nullptr}) {
+VLA_DEVICE void tmat_store(const GemmParams& p, const float* S, int lds, int m0, int nb, TmatRope rp = TmatRope{0, nullptr, nullptr}) {
     constexpr int Q = BWO / 4, RS = 256 / Q, IT = (BT + RS - 1) / RS;
     static_assert(256 % Q == 0, "a thread's columns stay fixed");
     const int tid = threadIdx.x, cq = (tid % Q) * 4, r0 = tid / Q, col = nb + cq;
@@ -503,7 +501,7 @@ VLA_DEVICE void tmat_store(const GemmParams& p, const float* S, int lds, int m0,
             if (rp.hd) {
                 const int half = rp.hd >> 1, i = (col % rp.hd) % half;
                 const bool first = (col % rp.hd) < half;
-                const float2* cs = rp.cs + (size_t)(rp.pos0 + row) * half + i;
+                const float2* cs = rp.cs + (size_t)row * half + i;
                 float z[4];
 #pragma unroll
                 for (int e = 0; e < 4; ++e) {
@@ -621,10 +619,10 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
 #pragma unroll
             for (int e = 0; e < 4; ++e) S[(8 * j + 2 * t + (e & 1)) * LDS + wr + mi * 64 + (e >> 1) * 8] = acc[mi][j][e];
     asm volatile("bar.sync 1, 256;\n" ::: "memory");
-    TmatRope rp{0, nullptr, 0, nullptr};
+    TmatRope rp{0, nullptr, nullptr};
     if (!DUAL && CM == 1 && P.grp.on) {
         rp.hd = gi < 2 ? P.grp.rope_hd : 0;
-        rp.cs = P.grp.cs, rp.pos0 = P.grp.pos0;
+        rp.cs = P.grp.cs;
         rp.y16 = gi == 1 ? P.grp.k16 : gi == 2 ? P.grp.v16 : nullptr;
     }
     tmat_store<BT, BWO, DUAL>(p, S, LDS, m0, nb, rp);
@@ -700,4 +698,4 @@ VLA_GEMM_TMA_C(gemm_dual_tma_64x192_c5, 64, 192, 6, true, 5)
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
 static_assert(sizeof(TmaGemmParams) == 1024, "TmaGemmParams layout");
-static_assert(sizeof(TmaGroup) == 72, "TmaGroup layout");
+static_assert(sizeof(TmaGroup) == 64, "TmaGroup layout");

@@ -289,7 +289,10 @@ impl<B: Backend> OpenVla<B> {
                         self.towers.len()
                     )));
                 }
-                ws.rgb_norm = Some(DeviceNorm { mean: mean.to_vec(), std: std.to_vec() });
+                // Kept across actions with the same normalisation: no allocation per frame.
+                if ws.rgb_norm.as_ref().is_none_or(|n| (n.mean.as_slice(), n.std.as_slice()) != (mean, std)) {
+                    ws.rgb_norm = Some(DeviceNorm { mean: mean.to_vec(), std: std.to_vec() });
+                }
                 be.write_bytes(&mut ws.rgb, data)
             }
         }

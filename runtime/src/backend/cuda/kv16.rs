@@ -109,7 +109,7 @@ impl Cuda {
         if self.switch(Switch::RopeInGemm) && ws.iter().all(|w| w.cols == dim) {
             let (a16, lda) = self.norm_to_a16(x, rows, dim, norm.0, None, norm.1)?;
             let cs = self.rope_table(rope.theta, hd, rows)?;
-            let gr = GroupRope { hd, cs, pos0: 0, k16, v16 };
+            let gr = GroupRope { hd, cs, k16, v16 };
             if self.gemm3_a16(a16, lda, rows, ws, [(&mut **q, ql), (&mut **k, kl), (&mut **v, vl)], Some(gr))? {
                 self.rope_in_gemm.fetch_add(1, Ordering::Relaxed);
                 self.kv16.set(Some(copied))?;

@@ -171,11 +171,8 @@ pub struct Cuda {
     /// 128-byte lines of each warp's first gate|up rows (both matrices), of its first down row
     /// and of its first row of the next layer's q|k|v that the chain pulls into L2 at its start,
     /// while the attention before it and the o phase leave memory mostly idle
-    /// (`VLA_CHAIN_PREFETCH_MLP`, `VLA_CHAIN_PREFETCH_DOWN` and `VLA_CHAIN_PREFETCH_QKV` in bytes
-    /// a row, [`CHAIN_PREFETCH_MLP_BYTES`] by default, or [`Cuda::set_chain_prefetch_mlp`]).
-    chain_prefetch_mlp: AtomicUsize,
-    chain_prefetch_down: AtomicUsize,
-    chain_prefetch_qkv: AtomicUsize,
+    /// ([`CHAIN_PREFETCH_START_KNOBS`] in bytes a row, [`CHAIN_PREFETCH_MLP_BYTES`] by default).
+    chain_prefetch_start: [AtomicUsize; 3],
     /// The decode chain's weights streamed through shared memory, this many 2-KB pieces ahead per
     /// warp (`gemv_ring_*`; `VLA_CHAIN_RING`: 0 (default) for the L2-prefetching `gemv_chain_*`,
     /// 4, 8 or 16 (the tensor-core chain's); [`Cuda::set_chain_ring`]).
@@ -320,10 +317,10 @@ fn tensor_map(addr: u64, rows: usize, cols: usize, ld: usize, box_rows: usize) -
 /// The RoPE and bf16 rows a grouped q|k|v launch may do in its store ([`Switch::RopeInGemm`]).
 #[derive(Debug, Clone, Copy)]
 struct GroupRope {
-    /// Head dim (a divisor of 128, a multiple of 8) and the (cos, sin) table from position 0.
+    /// Head dim (a divisor of 128, a multiple of 8) and the (cos, sin) table from position 0
+    /// (the prefill's rows start there).
     hd: usize,
     cs: u64,
-    pos0: i32,
     /// bf16 rows of the keys and the values, as wide as their f32 rows.
     k16: u64,
     v16: u64,
@@ -366,6 +363,10 @@ pub const CHAIN_PREFETCH_O_BYTES: usize = 1024;
 /// L2 at its start, by default: off until timed in the runtime (run 28's experiment, H100: the
 /// first 1200 gate|up rows whole, 1.7 µs off a width-70 % layer).
 pub const CHAIN_PREFETCH_MLP_BYTES: usize = 0;
+
+/// The knobs of the chain's prefetch at its start: gate|up, down, the next layer's q|k|v.
+const CHAIN_PREFETCH_START_KNOBS: [&str; 3] =
+    ["VLA_CHAIN_PREFETCH_MLP", "VLA_CHAIN_PREFETCH_DOWN", "VLA_CHAIN_PREFETCH_QKV"];
 
 /// Decode attention blocks per multiprocessor the key splits aim for, by default: 2 (a width-70 %
 /// layer's 10 heads then take 26 splits of 11 keys at 281 keys).
@@ -667,18 +668,8 @@ impl Cuda {
             attn_cluster_keys: env_usize("VLA_ATTN_CLUSTER_KEYS", ATTN_CLUSTER_KEYS).clamp(8, 128),
             chain_prefetch: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH", CHAIN_PREFETCH_BYTES)),
             chain_prefetch_o: AtomicUsize::new(prefetch_bytes_env("VLA_CHAIN_PREFETCH_O", CHAIN_PREFETCH_O_BYTES)),
-            chain_prefetch_mlp: AtomicUsize::new(prefetch_bytes_env(
-                "VLA_CHAIN_PREFETCH_MLP",
-                CHAIN_PREFETCH_MLP_BYTES,
-            )),
-            chain_prefetch_down: AtomicUsize::new(prefetch_bytes_env(
-                "VLA_CHAIN_PREFETCH_DOWN",
-                CHAIN_PREFETCH_MLP_BYTES,
-            )),
-            chain_prefetch_qkv: AtomicUsize::new(prefetch_bytes_env(
-                "VLA_CHAIN_PREFETCH_QKV",
-                CHAIN_PREFETCH_MLP_BYTES,
-            )),
+            chain_prefetch_start: CHAIN_PREFETCH_START_KNOBS
+                .map(|k| AtomicUsize::new(prefetch_bytes_env(k, CHAIN_PREFETCH_MLP_BYTES))),
             chain_ring: AtomicUsize::new(ring_depth(env_usize("VLA_CHAIN_RING", CHAIN_RING_DEPTH))),
             gemv_tma_ring: AtomicUsize::new(env_usize("VLA_GEMV_TMA_RING", GEMV_TMA_RING_KB)),
             gemv_tma_blocks: AtomicUsize::new(env_usize("VLA_GEMV_TMA_BLOCKS", GEMV_TMA_BLOCKS).clamp(1, 8)),
@@ -723,9 +714,9 @@ impl Cuda {
         be.switches.copy_from(&self.switches);
         be.chain_prefetch.store(self.chain_prefetch.load(Ordering::Relaxed), Ordering::Relaxed);
         be.chain_prefetch_o.store(self.chain_prefetch_o.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.chain_prefetch_mlp.store(self.chain_prefetch_mlp.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.chain_prefetch_down.store(self.chain_prefetch_down.load(Ordering::Relaxed), Ordering::Relaxed);
-        be.chain_prefetch_qkv.store(self.chain_prefetch_qkv.load(Ordering::Relaxed), Ordering::Relaxed);
+        for (b, a) in be.chain_prefetch_start.iter().zip(&self.chain_prefetch_start) {
+            b.store(a.load(Ordering::Relaxed), Ordering::Relaxed);
+        }
         be.streams.store(self.streams.load(Ordering::Relaxed), Ordering::Relaxed);
         let s = Arc::new(Side { be, fork, join });
         *side = Some(s.clone());
@@ -1394,22 +1385,6 @@ impl Cuda {
         128 * self.chain_prefetch_o.load(Ordering::Relaxed)
     }
 
-    /// Sets how much of each warp's first gate|up rows, of its first down row and of its first
-    /// next q|k|v row the decode chain pulls into L2 at its start, in bytes a row (as
-    /// [`Self::set_chain_prefetch`]; `VLA_CHAIN_PREFETCH_MLP`, `_DOWN`, `_QKV`).
-    pub fn set_chain_prefetch_mlp(&self, gate_up: usize, down: usize, qkv: usize) {
-        self.chain_prefetch_mlp.store(prefetch_lines(gate_up), Ordering::Relaxed);
-        self.chain_prefetch_down.store(prefetch_lines(down), Ordering::Relaxed);
-        self.chain_prefetch_qkv.store(prefetch_lines(qkv), Ordering::Relaxed);
-    }
-
-    /// Bytes of each gate|up row, down row and next q|k|v row the decode chain prefetches at its
-    /// start.
-    pub fn chain_prefetch_mlp(&self) -> [usize; 3] {
-        [&self.chain_prefetch_mlp, &self.chain_prefetch_down, &self.chain_prefetch_qkv]
-            .map(|a| 128 * a.load(Ordering::Relaxed))
-    }
-
     /// Whether [`Backend::rms_qkv_rope`] runs as one GEMV launch with the norm and the rotation
     /// folded in (`gemv3_r1_rn`): one row, whole heads, matrices as wide as the input.
     fn qkv_in_gemv(&self, rows: usize, dim: usize, norm: &CudaVector, ws: [&CudaMat; 3], rope: RopeSpec) -> bool {
@@ -1467,6 +1442,8 @@ impl Cuda {
                 f,
             )?
         };
+        let start_lines =
+            self.chain_prefetch_start.each_ref().map(|a| i32::try_from(a.load(Ordering::Relaxed)).unwrap_or(i32::MAX));
         let p = ChainParams {
             m: [
                 self.gemv_params(ap, Layout::rows(qw, 0), 1, o, 0, residual, hp, dim)?,
@@ -1479,9 +1456,9 @@ impl Cuda {
             // consecutive one a phase of fewer rows than warps would leave whole multiprocessors idle.
             balanced: i32::from(self.chain_wide(qw.max(dim).max(f)) || self.chain_balanced(dim.max(f))?),
             pf0_lines: i32::try_from(self.chain_prefetch_o.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
-            pf_mlp_lines: i32::try_from(self.chain_prefetch_mlp.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
-            pf_down_lines: i32::try_from(self.chain_prefetch_down.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
-            pf_qkv_lines: i32::try_from(self.chain_prefetch_qkv.load(Ordering::Relaxed)).unwrap_or(i32::MAX),
+            pf_mlp_lines: start_lines[0],
+            pf_down_lines: start_lines[1],
+            pf_qkv_lines: start_lines[2],
         };
         Ok(Some((p, dim.max(f).div_ceil(8), qw.max(dim).max(f))))
     }
@@ -2283,8 +2260,6 @@ impl Cuda {
                 cs: rope.map_or(0, |r| r.cs),
                 k16: rope.map_or(0, |r| r.k16),
                 v16: rope.map_or(0, |r| r.v16),
-                pos0: rope.map_or(0, |r| r.pos0),
-                pad: 0,
             },
             ..TmaGemmParams::default()
         };

@@ -59,13 +59,12 @@ pub struct TmaGroup {
     pub ldc: [i32; 2],
     pub on: i32,
     /// A prefill's q|k|v in swapped tiles: head dim of the RoPE of the first two products (0:
-    /// none), its (cos, sin) table, and bf16 rows of the second and third (0: none).
+    /// none; row r at position r), its (cos, sin) table, and bf16 rows of the second and third
+    /// (0: none).
     pub rope_hd: i32,
     pub cs: u64,
     pub k16: u64,
     pub v16: u64,
-    pub pos0: i32,
-    pub pad: i32,
 }
 
 #[repr(C, align(128))]
@@ -508,7 +507,7 @@ mod tests {
         assert_eq!(std::mem::offset_of!(TmaGemmParams, g), 640);
         assert_eq!(std::mem::offset_of!(TmaGemmParams, w3), 768);
         assert_eq!(std::mem::offset_of!(TmaGemmParams, grp), 896);
-        assert_eq!(size_of::<TmaGroup>(), 72);
+        assert_eq!(size_of::<TmaGroup>(), 64);
         assert_eq!(size_of::<ReduceParams>(), 56);
         assert_eq!(size_of::<ToBf16Params>(), 32);
         assert_eq!(size_of::<GemvParams>(), 96);
