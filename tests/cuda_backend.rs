@@ -1992,6 +1992,8 @@ fn attention_groups_match_cpu() {
 fn prefill_attention_on_bf16_rows_matches_f32_bits() {
     gpu();
     let g = Cuda::new(0).unwrap();
+    // The RoPE launch unless a case turns the rotation in the store on.
+    g.set_switch(Switch::RopeInGemm, false);
     // Two stages of two key groups' tiles: 136 KiB (H100, H200, A100, Orin; not the 99 KiB cards).
     let bf16_fits = g.info().smem_optin >= 139_264;
     let mut rng = Rng::new(71);

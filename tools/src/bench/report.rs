@@ -39,8 +39,8 @@ pub fn standard_notes(o: &BenchOptions, tiny: bool) -> Vec<String> {
              runs",
             match o.input {
                 ImageInput::Auto => {
-                    "as a policy hands it: 8-bit RGB normalised on the device on the CPU, and on the GPU with \
-                     VLA_IMAGE_ON_DEVICE=1; else normalised f32 planes made on the host"
+                    "as a policy hands it: 8-bit RGB normalised on the device (on the GPU unless \
+                     VLA_IMAGE_ON_DEVICE=0; then normalised f32 planes made on the host)"
                 }
                 ImageInput::Rgb8 => "8-bit RGB, normalised on the device",
                 ImageInput::F32 => "normalised f32 planes made on the host",

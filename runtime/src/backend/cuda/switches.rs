@@ -149,12 +149,15 @@ pub enum Switch {
     /// store of the grouped q|k|v launch where its tile is a swapped one (`gemm_tmat_*`): a warp
     /// there holds one row's 128 columns, a head, so a pair's partner is a lane away. One launch
     /// fewer a layer (`rope_qk16`: about 4.7 µs at 10 heads, 9.3 at 32, run 27). The same bits
-    /// (`VLA_ROPE_IN_GEMM=1`; off until timed on a GPU).
+    /// (`VLA_ROPE_IN_GEMM=0` keeps the launch). Run 29 (H100): its tests passed, and table3's
+    /// original prefill went from 9.43 to 9.25 ms.
     RopeInGemm,
     /// `Policy` hands this backend the 8-bit frame, normalised by the action's first launch
     /// (`normalize_rgb8`, the host's bits), instead of 1.2 MB of host-normalised f32 values
     /// ([`Backend::image_on_device`](crate::backend::Backend::image_on_device);
-    /// `VLA_IMAGE_ON_DEVICE=1`; off until its GPU test and the golden policies have run).
+    /// `VLA_IMAGE_ON_DEVICE=0`: the host's values). Run 29 (H100): its GPU test and the golden
+    /// policies passed, and each table3 action's time outside the device span went from about
+    /// 0.20 to 0.07 ms.
     ImageOnDevice,
 }
 
@@ -221,8 +224,8 @@ impl Switch {
             Switch::ChainWide => ("VLA_CHAIN_WIDE", true),
             Switch::ChainCoop => ("VLA_CHAIN_COOP", false),
             Switch::AttnKv16 => ("VLA_ATTN_KV16", true),
-            Switch::RopeInGemm => ("VLA_ROPE_IN_GEMM", false),
-            Switch::ImageOnDevice => ("VLA_IMAGE_ON_DEVICE", false),
+            Switch::RopeInGemm => ("VLA_ROPE_IN_GEMM", true),
+            Switch::ImageOnDevice => ("VLA_IMAGE_ON_DEVICE", true),
         }
     }
 
