@@ -276,6 +276,9 @@ pub fn markdown(r: &BenchReport) -> String {
             );
         }
     }
+    if !cmp.is_empty() {
+        layer_cost_section(&mut s, r);
+    }
     if !r.tiny_shapes {
         let _ = writeln!(s, "\n### Projection to other cards (ms)\n");
         let _ = writeln!(
@@ -354,9 +357,214 @@ pub fn width_vs_depth(points: &[(&str, Series, f64, Option<f64>)]) -> Vec<WidthV
         .collect()
 }
 
+/// Where each width row's latency exceeds the depth series' at its parameter count: the fit over
+/// the table's rows, then, per width row, the gap split into what its floor adds and what its
+/// extra layers cost at the fitted per-layer cost.
+fn layer_cost_section(s: &mut String, r: &BenchReport) {
+    let pts: Vec<RowPoint> = r
+        .rows
+        .iter()
+        .map(|x| RowPoint {
+            series: x.series,
+            params: x.counts.params as f64,
+            latency_ms: x.latency.median_ms,
+            floor_ms: x.floor.total_ms,
+            layers: x.counts.decoder_layers as f64,
+        })
+        .collect();
+    let Some(fit) = fit_layer_cost(&pts) else { return };
+    let worst = pts.iter().map(|p| (p.latency_ms - fit.predict(p)).abs()).fold(0.0, f64::max);
+    let _ = writeln!(s, "\n### Where width trails depth: the cost of a layer\n");
+    let _ = writeln!(
+        s,
+        "A least-squares fit over this table's rows: latency ≈ {:.2} ms + {:.3} × floor + {:.1} µs × decoder \
+         layers (every row within {:.2} ms of it). The last term is what a layer costs whatever its width: its \
+         launches, grid barriers, attention and each phase's ramp, once in the prefill and once in each decode \
+         step. At equal parameters a width row has more layers than the depth series (interpolated as above); its \
+         latency gap splits into what its floor adds (the reference's narrow products are slower too) and what \
+         those layers cost. The last column takes the per-layer term off both sides.\n",
+        fit.fixed_ms,
+        fit.floor_scale,
+        fit.per_layer_ms * 1e3,
+        worst
+    );
+    let _ = writeln!(
+        s,
+        "| row | layers (depth at equal params) | latency gap ms | from the floor | from the layers | rest | ratio without the per-layer term |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    for (x, p) in r.rows.iter().zip(&pts).filter(|(_, p)| p.series == Series::Width) {
+        let Some(d) = depth_at(&pts, p.params) else { continue };
+        let g = fit.gap(p, &d);
+        let _ = writeln!(
+            s,
+            "| {} | {:.0} ({:.1}) | {:.2} | {:.2} | {:.2} | {:.2} | {:.3} |",
+            x.label, p.layers, d.layers, g.total_ms, g.floor_ms, g.layers_ms, g.rest_ms, g.ratio_without_layers
+        );
+    }
+}
+
+/// One row as the layer-cost fit sees it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RowPoint {
+    pub series: Series,
+    pub params: f64,
+    pub latency_ms: f64,
+    pub floor_ms: f64,
+    pub layers: f64,
+}
+
+/// latency ≈ fixed_ms + floor_scale · floor + per_layer_ms · layers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LayerCostFit {
+    pub fixed_ms: f64,
+    pub floor_scale: f64,
+    pub per_layer_ms: f64,
+}
+
+/// A width row's latency less the depth series' at its parameter count, in parts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DepthGap {
+    pub total_ms: f64,
+    /// floor_scale × the floors' difference.
+    pub floor_ms: f64,
+    /// per_layer_ms × the layer counts' difference.
+    pub layers_ms: f64,
+    pub rest_ms: f64,
+    /// The width/depth ratio at equal parameters with the per-layer term taken off both latencies.
+    pub ratio_without_layers: f64,
+}
+
+impl LayerCostFit {
+    pub fn predict(&self, p: &RowPoint) -> f64 {
+        self.fixed_ms + self.floor_scale * p.floor_ms + self.per_layer_ms * p.layers
+    }
+
+    /// `w` against the depth point `d` at its parameter count.
+    pub fn gap(&self, w: &RowPoint, d: &RowPoint) -> DepthGap {
+        let total_ms = w.latency_ms - d.latency_ms;
+        let floor_ms = self.floor_scale * (w.floor_ms - d.floor_ms);
+        let layers_ms = self.per_layer_ms * (w.layers - d.layers);
+        let off = |p: &RowPoint| p.latency_ms - self.per_layer_ms * p.layers;
+        DepthGap {
+            total_ms,
+            floor_ms,
+            layers_ms,
+            rest_ms: total_ms - floor_ms - layers_ms,
+            ratio_without_layers: off(d) / off(w),
+        }
+    }
+}
+
+/// Fits latency to (1, floor, layers) by least squares over the rows; `None` with fewer than four
+/// rows or where the three do not vary independently (one layer count everywhere).
+pub fn fit_layer_cost(pts: &[RowPoint]) -> Option<LayerCostFit> {
+    if pts.len() < 4 {
+        return None;
+    }
+    // The normal equations AᵀA x = Aᵀy, solved by Cramer's rule.
+    let cols = |p: &RowPoint| [1.0, p.floor_ms, p.layers];
+    let mut m = [[0.0f64; 3]; 3];
+    let mut v = [0.0f64; 3];
+    for p in pts {
+        let c = cols(p);
+        for i in 0..3 {
+            v[i] += c[i] * p.latency_ms;
+            for j in 0..3 {
+                m[i][j] += c[i] * c[j];
+            }
+        }
+    }
+    let det = |m: &[[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let d = det(&m);
+    let scale: f64 = m.iter().flatten().map(|x| x.abs()).fold(0.0, f64::max);
+    if !d.is_finite() || d.abs() <= 1e-9 * scale.powi(3) {
+        return None;
+    }
+    let solve = |k: usize| {
+        let mut mk = m;
+        for (row, vi) in mk.iter_mut().zip(v) {
+            row[k] = vi;
+        }
+        det(&mk) / d
+    };
+    Some(LayerCostFit { fixed_ms: solve(0), floor_scale: solve(1), per_layer_ms: solve(2) })
+}
+
+/// The depth series (original row included) at `params`: latency, floor and layers interpolated
+/// linearly between the two rows that bracket it, as [`width_vs_depth`] interpolates latency.
+pub fn depth_at(pts: &[RowPoint], params: f64) -> Option<RowPoint> {
+    let mut d: Vec<&RowPoint> =
+        pts.iter().filter(|p| matches!(p.series, Series::Original | Series::Depth) && p.params.is_finite()).collect();
+    d.sort_by(|a, b| a.params.total_cmp(&b.params));
+    d.windows(2).find(|w| w[0].params <= params && params <= w[1].params).map(|w| {
+        let (a, b) = (w[0], w[1]);
+        let t = if b.params == a.params { 0.0 } else { (params - a.params) / (b.params - a.params) };
+        let lerp = |x: f64, y: f64| x + (y - x) * t;
+        RowPoint {
+            series: Series::Depth,
+            params,
+            latency_ms: lerp(a.latency_ms, b.latency_ms),
+            floor_ms: lerp(a.floor_ms, b.floor_ms),
+            layers: lerp(a.layers, b.layers),
+        }
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn point(series: Series, params: f64, floor_ms: f64, layers: f64, fit: &LayerCostFit) -> RowPoint {
+        let mut p = RowPoint { series, params, latency_ms: 0.0, floor_ms, layers };
+        p.latency_ms = fit.predict(&p);
+        p
+    }
+
+    #[test]
+    fn the_fit_recovers_a_per_layer_cost_and_splits_the_gap() {
+        let truth = LayerCostFit { fixed_ms: 1.1, floor_scale: 1.05, per_layer_ms: 0.072 };
+        let mut pts = vec![
+            point(Series::Original, 7.5, 36.6, 32.0, &truth),
+            point(Series::Depth, 5.5, 26.0, 22.0, &truth),
+            point(Series::Depth, 4.3, 19.7, 16.0, &truth),
+            point(Series::Depth, 2.9, 12.3, 9.0, &truth),
+            point(Series::Width, 3.46, 16.5, 32.0, &truth),
+        ];
+        // Off the model by 0.2 ms: the rest of the gap.
+        pts[4].latency_ms += 0.2;
+        let fit = fit_layer_cost(&pts).expect("five rows, three layer counts");
+        // The width row's 0.2 ms pulls the fit a little; every part still adds up.
+        assert!((fit.per_layer_ms - 0.072).abs() < 0.02, "{fit:?}");
+        let d = depth_at(&pts, 3.46).expect("between depth 70 and depth 50");
+        assert!((d.layers - (9.0 + 7.0 * (3.46 - 2.9) / (4.3 - 2.9))).abs() < 1e-12, "{d:?}");
+        let g = fit.gap(&pts[4], &d);
+        assert!((g.floor_ms + g.layers_ms + g.rest_ms - g.total_ms).abs() < 1e-12, "{g:?}");
+        assert!(g.layers_ms > 1.0 && g.floor_ms > 0.0, "{g:?}");
+        // Exact data: the fit is the truth and nothing is left over.
+        pts[4].latency_ms -= 0.2;
+        let exact = fit_layer_cost(&pts).unwrap();
+        for (a, b) in [
+            (exact.fixed_ms, truth.fixed_ms),
+            (exact.floor_scale, truth.floor_scale),
+            (exact.per_layer_ms, truth.per_layer_ms),
+        ] {
+            assert!((a - b).abs() < 1e-9, "{exact:?}");
+        }
+        assert!(exact.gap(&pts[4], &d).rest_ms.abs() < 1e-9);
+    }
+
+    #[test]
+    fn one_layer_count_or_too_few_rows_give_no_fit() {
+        let f = LayerCostFit { fixed_ms: 1.0, floor_scale: 1.0, per_layer_ms: 0.1 };
+        let same: Vec<_> = (0..5).map(|i| point(Series::Width, 3.0 + i as f64, 10.0 + i as f64, 32.0, &f)).collect();
+        assert_eq!(fit_layer_cost(&same), None);
+        let few: Vec<_> = (0..3).map(|i| point(Series::Depth, 3.0 + i as f64, 10.0, 8.0 * i as f64, &f)).collect();
+        assert_eq!(fit_layer_cost(&few), None);
+    }
 
     #[test]
     fn width_rows_meet_the_depth_series_at_their_parameter_count() {
