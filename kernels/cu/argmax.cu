@@ -19,9 +19,18 @@ extern "C" __global__ void __launch_bounds__(1024) argmax(ArgmaxParams p) {
     __shared__ int si[32];
     float bv = __int_as_float(0x7fc00000);
     int bi = 0x7fffffff;
-    for (int i = threadIdx.x; i < p.n; i += blockDim.x) {
-        const float v = p.X[i];
-        if (better(v, i, bv, bi)) { bv = v; bi = i; }
+    // Eight loads in flight a thread (32000 logits: 31 a thread, waited on one at a time before,
+    // 10 µs a step on an H200 in run 29). `better` is a strict order on (value, id), so the winner
+    // does not depend on the order the candidates are compared in.
+    constexpr int NB = 8;
+    const int bd = blockDim.x;
+    for (int i = threadIdx.x; i < p.n; i += NB * bd) {
+        float v[NB];
+#pragma unroll
+        for (int u = 0; u < NB; ++u) v[u] = i + u * bd < p.n ? p.X[i + u * bd] : 0.0f;
+#pragma unroll
+        for (int u = 0; u < NB; ++u)
+            if (i + u * bd < p.n && better(v[u], i + u * bd, bv, bi)) { bv = v[u]; bi = i + u * bd; }
     }
 #pragma unroll
     for (int o = 16; o > 0; o >>= 1) {

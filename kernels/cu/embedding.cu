@@ -21,7 +21,18 @@ extern "C" __global__ void __launch_bounds__(128) embed(EmbedParams p) {
         return;
     }
     const bf16_t* row = p.table + (size_t)id * p.ldw;
-    for (int c = threadIdx.x; c < p.dim; c += blockDim.x) o[c] = bf16_to_f32(row[c]);
+    // Sixteen loads in flight a thread before the stores: one at a time, a decode step's single
+    // 4096-wide row took 13.5 µs on an H200 (run 29), each of a thread's 32 loads waited on in turn.
+    constexpr int NB = 16;
+    const int bd = blockDim.x;
+    for (int c = threadIdx.x; c < p.dim; c += NB * bd) {
+        float v[NB];
+#pragma unroll
+        for (int u = 0; u < NB; ++u) v[u] = c + u * bd < p.dim ? bf16_to_f32(row[c + u * bd]) : 0.0f;
+#pragma unroll
+        for (int u = 0; u < NB; ++u)
+            if (c + u * bd < p.dim) o[c + u * bd] = v[u];
+    }
 }
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
