@@ -19,10 +19,10 @@ extern "C" __global__ void __launch_bounds__(1024) argmax(ArgmaxParams p) {
     __shared__ int si[32];
     float bv = __int_as_float(0x7fc00000);
     int bi = 0x7fffffff;
-    // Eight loads in flight a thread (32000 logits: 31 a thread, waited on one at a time before,
+    // Sixteen loads in flight a thread (32000 logits: 31 a thread, waited on one at a time before,
     // 10 µs a step on an H200 in run 29). `better` is a strict order on (value, id), so the winner
     // does not depend on the order the candidates are compared in.
-    constexpr int NB = 8;
+    constexpr int NB = 16;
     const int bd = blockDim.x;
     for (int i = threadIdx.x; i < p.n; i += NB * bd) {
         float v[NB];

@@ -24,23 +24,24 @@ VLA_DEVICE void zero_pad_row(const NormParams& p, bool b16) {
             reinterpret_cast<bf16_t*>(p.Y)[(size_t)blockIdx.x * p.ld16 + j] = f32_to_bf16(0.0f);
 }
 
-// A thread's elements of a row are j = threadIdx.x + i·blockDim.x. The loops below take them
-// NORM_BATCH at a time, every load of a batch issued before its first use: with one load per
+// A thread's elements of a row are j = threadIdx.x + i·blockDim.x. The loops below take them NB
+// at a time, every load of a batch issued before its first use: with one load per
 // iteration, each thread waited for each of its 16 elements of a 4096-wide row in turn (10.6 µs a
-// 280-row norm on an H200, run 29, for 1.6 µs of bytes). The sums still run over j in order, so
-// the bits are those of the one-at-a-time loop.
-constexpr int NORM_BATCH = 8;
+// 280-row norm on an H200, run 29, for 1.6 µs of bytes; 5.8 µs with batches of 8). The sums
+// still run over j in order, so the bits are those of the one-at-a-time loop. RMSNorm's rows
+// (4096 wide, 16 elements a thread) take one batch of 16; LayerNorm's (the towers' 1024 and 1152)
+// one of 8, which keeps its registers at about 48 (105 with 16, two blocks a multiprocessor).
 
 // acc = f(acc, x[j]) over the thread's elements, in order of j.
-template <typename F>
+template <int NB, typename F>
 VLA_DEVICE float row_fold(const float* x, int dim, float acc, F f) {
     const int bd = blockDim.x;
-    for (int j = threadIdx.x; j < dim; j += NORM_BATCH * bd) {
-        float v[NORM_BATCH];
+    for (int j = threadIdx.x; j < dim; j += NB * bd) {
+        float v[NB];
 #pragma unroll
-        for (int u = 0; u < NORM_BATCH; ++u) v[u] = j + u * bd < dim ? x[j + u * bd] : 0.0f;
+        for (int u = 0; u < NB; ++u) v[u] = j + u * bd < dim ? x[j + u * bd] : 0.0f;
 #pragma unroll
-        for (int u = 0; u < NORM_BATCH; ++u)
+        for (int u = 0; u < NB; ++u)
             if (j + u * bd < dim) acc = f(acc, v[u]);
     }
     return acc;
@@ -48,20 +49,20 @@ VLA_DEVICE float row_fold(const float* x, int dim, float acc, F f) {
 
 // out(j, x[j], w[j], b[j]) for each of the thread's elements (b null: 0), a batch's loads before
 // its stores.
-template <typename F>
+template <int NB, typename F>
 VLA_DEVICE void row_map(const float* x, const float* w, const float* b, int dim, F out) {
     const int bd = blockDim.x;
-    for (int j = threadIdx.x; j < dim; j += NORM_BATCH * bd) {
-        float v[NORM_BATCH], g[NORM_BATCH], c[NORM_BATCH];
+    for (int j = threadIdx.x; j < dim; j += NB * bd) {
+        float v[NB], g[NB], c[NB];
 #pragma unroll
-        for (int u = 0; u < NORM_BATCH; ++u) {
+        for (int u = 0; u < NB; ++u) {
             const bool in = j + u * bd < dim;
             v[u] = in ? x[j + u * bd] : 0.0f;
             g[u] = in ? w[j + u * bd] : 0.0f;
             c[u] = in && b ? b[j + u * bd] : 0.0f;
         }
 #pragma unroll
-        for (int u = 0; u < NORM_BATCH; ++u)
+        for (int u = 0; u < NB; ++u)
             if (j + u * bd < dim) out(j + u * bd, v[u], g[u], c[u]);
     }
 }
@@ -71,10 +72,10 @@ VLA_DEVICE void rms_norm_body(const NormParams& p) {
     pdl_trigger();  // the decode products (and Hopper GEMMs) after it start their prologue
     __shared__ float red[32];
     const float* x = p.X + (size_t)blockIdx.x * p.dim;
-    float ss = row_fold(x, p.dim, 0.0f, [](float a, float v) { return fmaf(v, v, a); });
+    float ss = row_fold<16>(x, p.dim, 0.0f, [](float a, float v) { return fmaf(v, v, a); });
     ss = block_sum(ss, red);
     const float inv = 1.0f / sqrtf(ss / (float)p.dim + p.eps);
-    row_map(x, p.W, nullptr, p.dim, [&](int j, float v, float g, float) { store_norm_row(p, j, g * (v * inv), B16); });
+    row_map<16>(x, p.W, nullptr, p.dim, [&](int j, float v, float g, float) { store_norm_row(p, j, g * (v * inv), B16); });
     zero_pad_row(p, B16);
 }
 
@@ -83,15 +84,15 @@ VLA_DEVICE void layer_norm_body(const NormParams& p) {
     pdl_trigger();  // the Hopper GEMM after it sets up its stages meanwhile
     __shared__ float red[32];
     const float* x = p.X + (size_t)blockIdx.x * p.dim;
-    const float s = row_fold(x, p.dim, 0.0f, [](float a, float v) { return a + v; });
+    const float s = row_fold<8>(x, p.dim, 0.0f, [](float a, float v) { return a + v; });
     const float mean = block_sum(s, red) / (float)p.dim;
-    const float v = row_fold(x, p.dim, 0.0f, [mean](float a, float e) {
+    const float v = row_fold<8>(x, p.dim, 0.0f, [mean](float a, float e) {
         const float c = e - mean;
         return fmaf(c, c, a);
     });
     const float var = block_sum(v, red) / (float)p.dim;
     const float inv = 1.0f / sqrtf(var + p.eps);
-    row_map(x, p.W, p.B, p.dim, [&](int j, float e, float g, float c) { store_norm_row(p, j, ((e - mean) * inv) * g + c, B16); });
+    row_map<8>(x, p.W, p.B, p.dim, [&](int j, float e, float g, float c) { store_norm_row(p, j, ((e - mean) * inv) * g + c, B16); });
     zero_pad_row(p, B16);
 }
 
