@@ -770,7 +770,8 @@ fn norms_match_cpu() {
     let g = gpu();
     let mut rng = Rng::new(4);
     let cpu = Cpu;
-    for &(rows, dim) in &[(261, 128), (256, 144), (3, 1024), (1, 4096), (7, 72)] {
+    // The towers' and the LLM's widths, and widths past one batch of the kernels' loads.
+    for &(rows, dim) in &[(261, 128), (256, 144), (3, 1024), (1, 4096), (7, 72), (4, 4168), (2, 5000)] {
         let x: Vec<f32> = rng.vec(rows * dim, 2.0).iter().map(|v| v + 0.3).collect();
         let (w, b) = (rng.vec(dim, 1.0), rng.vec(dim, 0.5));
         let mut want = vec![0.0; rows * dim];
@@ -2261,26 +2262,30 @@ fn embed_and_argmax_match_cpu() {
     let g = gpu();
     let mut rng = Rng::new(8);
     let cpu = Cpu;
-    let (vocab, d) = (32064, 136);
-    let table = rng.vec_bf16(vocab * d, 1.0);
-    let tc = cpu.matrix_from_f32(&table, vocab, d).unwrap();
-    let tg = g.matrix_from_f32(&table, vocab, d).unwrap();
+    let vocab = 32064;
     let ids: Vec<u32> =
         (0..20).map(|i| if i == 3 { vocab as u32 - 1 } else { (rng.next() % vocab as u64) as u32 }).collect();
     let mut idc = cpu.alloc_ids(32).unwrap();
     let mut idg = g.alloc_ids(32).unwrap();
     cpu.write_ids(&mut idc, 4, &ids).unwrap();
     g.write_ids(&mut idg, 4, &ids).unwrap();
-    let mut want = vec![0.0; 30 * d];
-    cpu.embed(&tc, &idc, 5, 17, &mut want, 9).unwrap();
-    let mut og = upload(g, &want.iter().map(|_| 0.0).collect::<Vec<_>>());
-    g.embed(&tg, &idg, 5, 17, &mut og, 9).unwrap();
-    assert_eq!(g.read(&og, 0, want.len()).unwrap(), want, "embed");
-    // An id outside the vocabulary is an error (raised by the device, seen at the next read).
-    g.write_ids(&mut idg, 0, &[vocab as u32]).unwrap();
-    g.embed(&tg, &idg, 0, 1, &mut og, 0).unwrap();
-    assert!(g.read(&og, 0, d).is_err(), "out-of-vocabulary id must fail");
-    assert!(g.read(&og, 0, d).is_ok(), "the error flag is cleared once reported");
+    // Rows narrower than one batch of the kernel's loads, and wider than two (the last partial).
+    for d in [136, 4136] {
+        let table = rng.vec_bf16(vocab * d, 1.0);
+        let tc = cpu.matrix_from_f32(&table, vocab, d).unwrap();
+        let tg = g.matrix_from_f32(&table, vocab, d).unwrap();
+        // The rows outside 9..26 keep their sentinel.
+        let mut want = vec![-7.5; 30 * d];
+        cpu.embed(&tc, &idc, 5, 17, &mut want, 9).unwrap();
+        let mut og = upload(g, &vec![-7.5; 30 * d]);
+        g.embed(&tg, &idg, 5, 17, &mut og, 9).unwrap();
+        assert_eq!(g.read(&og, 0, want.len()).unwrap(), want, "embed, rows of {d}");
+        // An id outside the vocabulary is an error (raised by the device, seen at the next read).
+        g.write_ids(&mut idg, 0, &[vocab as u32]).unwrap();
+        g.embed(&tg, &idg, 0, 1, &mut og, 0).unwrap();
+        assert!(g.read(&og, 0, d).is_err(), "out-of-vocabulary id must fail (rows of {d})");
+        assert!(g.read(&og, 0, d).is_ok(), "the error flag is cleared once reported");
+    }
 
     // argmax: random, ties (lowest id wins), NaN never wins, all-NaN gives 0.
     for case in 0..5 {
