@@ -26,7 +26,9 @@
 // after its second or its last barrier instead of at its start: 57.1 and 57.2 against 57.45 on
 // another H100. Run 28, call 1: the first 1200 rows of both gate|up matrices pulled into L2
 // whole at the chain's start, spread over the grid, 55.3 against 56.9 µs (400 rows 55.6, 2400
-// rows 55.8); the variants now time each warp pulling in the first lines of its own rows.)
+// rows 55.8); the variants now time each warp pulling in the first lines of its own rows. Run 29,
+// call 1: its first 1, 2, 3 or 4 KB 56.5, 56.7, 56.4 and 56.7 µs against 56.9, whole rows 57.2,
+// with down's or the next q|k|v's first KB no faster, so the runtime's knobs stay off.)
 //
 // Build (PyPI's nvcc 13.0 is enough): nvcc -O3 -arch=sm_90a -o decode_layer decode_layer.cu;
 // run: ./decode_layer [reps].

@@ -1,6 +1,8 @@
 """Sums Nsight Compute's per-launch durations (a `--csv --page raw` log with gpu__time_duration.sum)
 of one eager action by kernel, for the LLM's prefill (from the prompt's embedding to the first
-decode product) and for the decode steps after it. Usage: python3 kernels/scripts/ncu_launches.py LOG..."""
+decode product) and for the decode steps after it; a capture filtered to a few kernels (no gemv
+launches) puts everything after the first embedding in the prefill. Usage:
+python3 kernels/scripts/ncu_launches.py LOG..."""
 import collections
 import csv
 import sys
