@@ -340,13 +340,7 @@ pub fn width_vs_depth(points: &[(&str, Series, f64, Option<f64>)]) -> Vec<WidthV
         .map(|(p, v)| (p, 1.0 / v))
         .collect();
     depth.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let at = |p: f64| -> Option<f64> {
-        depth.windows(2).find(|w| w[0].0 <= p && p <= w[1].0).map(|w| {
-            let (a, b) = (w[0], w[1]);
-            let latency = if b.0 == a.0 { a.1 } else { a.1 + (b.1 - a.1) * (p - a.0) / (b.0 - a.0) };
-            1.0 / latency
-        })
-    };
+    let at = |p: f64| bracket(&depth, |d| d.0, p).map(|(a, b, t)| 1.0 / (a.1 + (b.1 - a.1) * t));
     points
         .iter()
         .filter(|x| x.1 == Series::Width)
@@ -500,9 +494,7 @@ pub fn depth_at(pts: &[RowPoint], params: f64) -> Option<RowPoint> {
     let mut d: Vec<&RowPoint> =
         pts.iter().filter(|p| matches!(p.series, Series::Original | Series::Depth) && p.params.is_finite()).collect();
     d.sort_by(|a, b| a.params.total_cmp(&b.params));
-    d.windows(2).find(|w| w[0].params <= params && params <= w[1].params).map(|w| {
-        let (a, b) = (w[0], w[1]);
-        let t = if b.params == a.params { 0.0 } else { (params - a.params) / (b.params - a.params) };
+    bracket(&d, |p| p.params, params).map(|(a, b, t)| {
         let lerp = |x: f64, y: f64| x + (y - x) * t;
         RowPoint {
             series: Series::Depth,
@@ -511,6 +503,15 @@ pub fn depth_at(pts: &[RowPoint], params: f64) -> Option<RowPoint> {
             floor_ms: lerp(a.floor_ms, b.floor_ms),
             layers: lerp(a.layers, b.layers),
         }
+    })
+}
+
+/// The two neighbours of `sorted` (by `key`, ascending) whose keys bracket `p`, and how far `p`
+/// lies from the first to the second (0 where their keys are equal).
+fn bracket<T>(sorted: &[T], key: impl Fn(&T) -> f64, p: f64) -> Option<(&T, &T, f64)> {
+    sorted.windows(2).find(|w| key(&w[0]) <= p && p <= key(&w[1])).map(|w| {
+        let (a, b) = (key(&w[0]), key(&w[1]));
+        (&w[0], &w[1], if b == a { 0.0 } else { (p - a) / (b - a) })
     })
 }
 

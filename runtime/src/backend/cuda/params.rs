@@ -183,9 +183,9 @@ pub struct ChainParams {
     /// 128-byte lines of each warp's first gate|up rows (both matrices) pulled into L2 at the
     /// chain's start.
     pub pf_mlp_lines: i32,
-    /// The same for each warp's first down row, and for its first row of the next layer's q|k|v
-    /// (the chains with that phase).
+    /// The same for each warp's first down row.
     pub pf_down_lines: i32,
+    /// The same for each warp's first row of the next layer's q|k|v (the chains with that phase).
     pub pf_qkv_lines: i32,
 }
 
