@@ -246,10 +246,11 @@ VLA_DEVICE void tma_barriers_init(u32 full, u32 empty) {
     }
     __syncthreads();
     // Launched programmatically on Hopper (not in clusters): the launch and the setup above overlap
-    // the kernel before. Every global access (A, W, the epilogue's bias, residual and output) comes
-    // after the wait, so nothing here touches memory that kernel may still read or write.
+    // the kernel before. Every access to what that kernel may still read or write (A, the
+    // epilogue's bias, residual and output) comes after the wait. The producer lane of a tile
+    // outside a cluster waits in tma_produce instead, after its first stages' weights.
     pdl_trigger();
-    pdl_wait();
+    if (CM > 1 || threadIdx.x != 256) pdl_wait();
     if constexpr (CM > 1) cluster_sync();
 }
 
@@ -257,6 +258,31 @@ template <int CM>
 VLA_DEVICE void tma_stage_wait(u32 bar, u32 parity) {
     if constexpr (CM > 1) mbar_wait_cluster(bar, parity);
     else mbar_wait(bar, parity);
+}
+
+// The producer lane's loop: per K tile, once the consumers have handed its stage back, the stage
+// expects STAGE bytes and gets the activation box (`load_act(kt, stage, bar)`) and the weight boxes
+// (`load_w`). Outside a cluster the first STAGES tiles' weights go out before the programmatic
+// wait: weights are no kernel's output, so they stream in while the kernel before (a norm, the
+// attention's conversion) still runs, and the first MMAs wait only for the activations. A stage's
+// barrier completes once both its arrival and all its bytes are in, in whatever order they land.
+template <int STAGES, int STAGE, int CM, typename LA, typename LW>
+VLA_DEVICE void tma_produce(u32 base, u32 full, u32 empty, int ktiles, LA load_act, LW load_w) {
+    const int pre = CM == 1 ? min(STAGES, ktiles) : 0;
+    for (int kt = 0; kt < pre; ++kt) {
+        mbar_expect_tx(full + 8 * kt, STAGE);
+        load_w(kt, base + kt * STAGE, full + 8 * kt);
+    }
+    if constexpr (CM == 1) pdl_wait();
+    for (int kt = 0; kt < ktiles; ++kt) {
+        const int s = kt % STAGES;
+        if (kt >= STAGES) tma_stage_wait<CM>(empty + 8 * s, ((kt / STAGES) - 1) & 1);
+        const u32 st = base + s * STAGE, bar = full + 8 * s;
+        // All STAGE bytes land here (in a cluster, the weight shares from every block).
+        if (kt >= pre) mbar_expect_tx(bar, STAGE);
+        load_act(kt, st, bar);
+        if (kt >= pre) load_w(kt, st, bar);
+    }
 }
 
 // A consumer warpgroup's main loop: per K tile, its stage's MMAs (A at `a_off`, B at `b_off` in
@@ -336,14 +362,9 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
             const u32 r = CM > 1 ? cluster_rank() : 0;
             const bool last_share = CM > 1 && r == CM - 1;
             const u32 share = r * WS * 128;
-            for (int kt = 0; kt < ktiles; ++kt) {
-                const int s = kt % STAGES;
-                if (kt >= STAGES) tma_stage_wait<CM>(empty + 8 * s, ((kt / STAGES) - 1) & 1);
-                const u32 st = base + s * STAGE, bar = full + 8 * s;
+            auto load_act = [&](int kt, u32 st, u32 bar) { tma_load_2d(st, &P.a, kb + kt * BK, m0, bar); };
+            auto load_ws = [&](int kt, u32 st, u32 bar) {
                 const int k = kb + kt * BK;
-                // All STAGE bytes land here, the weight shares from every block of the cluster.
-                mbar_expect_tx(bar, STAGE);
-                tma_load_2d(st, &P.a, k, m0, bar);
                 auto load_w = [&](u32 d, const TensorMap* map, const TensorMap* map_last, int row) {
                     if constexpr (CM > 1)
                         tma_load_2d_multicast(d + share, last_share ? map_last : map, k, row + r * WS, bar, (1u << CM) - 1);
@@ -360,7 +381,8 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
                         load_w(d + NC / 2 * 128, &P.w2, &P.w2l, nb + q * NC / 2);
                     }
                 }
-            }
+            };
+            tma_produce<STAGES, STAGE, CM>(base, full, empty, ktiles, load_act, load_ws);
         }
         // No block may leave while the cluster's others can still reach its shared memory.
         if constexpr (CM > 1) cluster_sync();
@@ -569,14 +591,9 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
         if (lane == 0) {
             const u32 r = CM > 1 ? cluster_rank() : 0;
             const bool last_share = CM > 1 && r == CM - 1;
-            for (int kt = 0; kt < ktiles; ++kt) {
-                const int s = kt % STAGES;
-                if (kt >= STAGES) tma_stage_wait<CM>(empty + 8 * s, ((kt / STAGES) - 1) & 1);
-                const u32 st = base + s * STAGE, bar = full + 8 * s;
+            auto load_act = [&](int kt, u32 st, u32 bar) { tma_load_2d(st + A_BYTES, &P.a, kb + kt * BK, m0, bar); };
+            auto load_ws = [&](int kt, u32 st, u32 bar) {
                 const int k = kb + kt * BK;
-                // All STAGE bytes land here, the weight shares from every block of the cluster.
-                mbar_expect_tx(bar, STAGE);
-                tma_load_2d(st + A_BYTES, &P.a, k, m0, bar);
                 auto load_w = [&](u32 d, const TensorMap* map, const TensorMap* map_last) {
                     if constexpr (CM > 1)
                         tma_load_2d_multicast(d + r * WS * 128, last_share ? map_last : map, k, nb + r * WS, bar, (1u << CM) - 1);
@@ -588,7 +605,8 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
                     load_w(st, &P.w, &P.wl);
                     load_w(st + WR * 128, &P.w2, &P.w2l);
                 }
-            }
+            };
+            tma_produce<STAGES, STAGE, CM>(base, full, empty, ktiles, load_act, load_ws);
         }
         // No block may leave while the cluster's others can still reach its shared memory.
         if constexpr (CM > 1) cluster_sync();
