@@ -383,6 +383,55 @@ fn prefill_mlp_handoff_matches_two_steps_and_cpu() {
     }
 }
 
+/// The Hopper GEMM tiles launched programmatically (`Switch::PdlGemm`): each may start while the
+/// kernel before it runs, its producer issuing the first stages' weights before the wait, and must
+/// give the plain launch's bits on every unclustered TMA tile, in a sequence where every product's
+/// operand comes from the launch just before it (the conversion, o, the norm, gate|up, down). K
+/// spans fewer K tiles than a tile has stages (the first shape) and more (the second: every
+/// product's loop goes on past its early stages; down's 1088 may split K). A backend of its own.
+#[test]
+fn pdl_gemm_launches_match_plain_bits() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let cpu = Cpu;
+    let mut rng = Rng::new(41);
+    for &(rows, dim, qw, f) in &[(37usize, 96usize, 64usize, 84usize), (280, 1152, 640, 1088)] {
+        let attn = rng.vec(rows * qw, 1.0);
+        let h0: Vec<f32> = rng.vec(rows * dim, 2.0).iter().map(|v| v + 0.25).collect();
+        let nw = rng.vec(dim, 1.0);
+        let shapes = [(dim, qw), (f, dim), (f, dim), (dim, f)];
+        let ws: Vec<Vec<f32>> = shapes.iter().map(|&(r, c)| rng.vec_bf16(r * c, 1.0 / (c as f32).sqrt())).collect();
+        let wc: Vec<_> = ws.iter().zip(shapes).map(|(w, (r, c))| cpu.matrix_from_f32(w, r, c).unwrap()).collect();
+        let wg: Vec<_> = ws.iter().zip(shapes).map(|(w, (r, c))| g.matrix_from_f32(w, r, c).unwrap()).collect();
+        let what = format!("prefill o + MLP rows {rows} dim {dim} f {f}");
+
+        let mut want = h0.clone();
+        let (mut normed, mut mlp) = (vec![0.0; rows * dim], vec![0.0; rows * f]);
+        let nc = cpu.vector(&nw).unwrap();
+        let mats = [&wc[1], &wc[2], &wc[3]];
+        cpu.attn_out_mlp(&attn, rows, (qw, dim, f), &wc[0], (&nc, 1e-5), &mut normed, mats, &mut mlp, &mut want)
+            .unwrap();
+
+        let (ag, ng) = (upload(&g, &attn), g.vector(&nw).unwrap());
+        let run = |pdl: bool| -> Vec<f32> {
+            g.set_switch(Switch::PdlGemm, pdl);
+            let mut hg = upload(&g, &h0);
+            let (mut normed, mut mlp) = (poisoned(&g, rows * dim), poisoned(&g, rows * f));
+            let mats = [&wg[1], &wg[2], &wg[3]];
+            g.attn_out_mlp(&ag, rows, (qw, dim, f), &wg[0], (&ng, 1e-5), &mut normed, mats, &mut mlp, &mut hg).unwrap();
+            g.read(&hg, 0, rows * dim).unwrap()
+        };
+        for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.tma && t.cluster == 1) {
+            g.force_gemm_tile(Some(tile.plain)).unwrap();
+            let plain = run(false);
+            assert_bits(&run(true), &plain, &format!("{what}, tile {}: programmatic vs plain launches", tile.plain));
+            assert_close(&plain, &want, 1e-2, &format!("{what}, tile {}: vs CPU", tile.plain));
+        }
+        g.force_gemm_tile(None).unwrap();
+        assert_close(&run(true), &want, 1e-2, &format!("{what}: programmatic launches vs CPU"));
+    }
+}
+
 /// A vision block's MLP (`layer_norm_mlp`: LayerNorm, fc1 + bias + GELU, fc2 + bias, LayerScale,
 /// residual): fc1 hands its activations to fc2 as its bf16 operand (`Switch::MlpHandoff`), and
 /// must give the bits of the two-step path on every tile (hidden = 84: four padding columns; K
