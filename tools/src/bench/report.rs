@@ -251,11 +251,17 @@ pub fn markdown(r: &BenchReport) -> String {
             s,
             "Each width row's speed-up, against the depth series' at the same parameter count: its latency \
              interpolated linearly in parameters (the original row included), as latency that follows bytes is \
-             linear in them. Such latency gives a ratio of 1.\n"
+             linear in them. Such latency gives a ratio of 1. The floor's ratio is the same comparison of the rows' \
+             floors (each row's floor against the original's): what this card's reference products and bytes give, \
+             where the narrow prefill products already run below the rate of the wide ones.\n"
         );
-        let _ =
-            writeln!(s, "| row | params (B) | width speed-up | depth speed-up at equal params | ratio | paper ratio |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|");
+        let _ = writeln!(
+            s,
+            "| row | params (B) | width speed-up | depth speed-up at equal params | ratio | floor's ratio | paper ratio |"
+        );
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+        let floors = floor_speedups(r);
+        let floor_cmp = width_vs_depth(&floors);
         let paper: Vec<_> = r
             .rows
             .iter()
@@ -263,16 +269,19 @@ pub fn markdown(r: &BenchReport) -> String {
             .collect();
         let paper = width_vs_depth(&paper);
         for c in &cmp {
-            let pr = paper.iter().find(|p| p.label == c.label).map(|p| format!("{:.3}", p.ratio));
+            let ratio_of = |v: &[WidthVsDepth]| {
+                v.iter().find(|p| p.label == c.label).map_or_else(|| "–".into(), |p| format!("{:.3}", p.ratio))
+            };
             let _ = writeln!(
                 s,
-                "| {} | {:.3} | {:.2}x | {:.2}x | {:.3} | {} |",
+                "| {} | {:.3} | {:.2}x | {:.2}x | {:.3} | {} | {} |",
                 c.label,
                 c.params / 1e9,
                 c.width_speedup,
                 c.depth_speedup,
                 c.ratio,
-                pr.unwrap_or_else(|| "–".into())
+                ratio_of(&floor_cmp),
+                ratio_of(&paper)
             );
         }
     }
@@ -311,6 +320,21 @@ pub fn markdown(r: &BenchReport) -> String {
         let _ = writeln!(s, "- {n}");
     }
     s
+}
+
+/// Each row's floor as a speed-up (the original row's floor over its own), for [`width_vs_depth`]:
+/// the ratio the floor itself gives at equal parameters. Rows without a positive floor, or a table
+/// without an original row, give none.
+fn floor_speedups(r: &BenchReport) -> Vec<(&str, Series, f64, Option<f64>)> {
+    let base = r.rows.iter().find(|x| x.series == Series::Original).map(|x| x.floor.total_ms);
+    r.rows
+        .iter()
+        .map(|x| {
+            let f = x.floor.total_ms;
+            let v = base.filter(|b| *b > 0.0 && f > 0.0).map(|b| b / f);
+            (x.label.as_str(), x.series, x.counts.params as f64, v)
+        })
+        .collect()
 }
 
 /// One width row set against the depth series at its parameter count.
