@@ -2190,6 +2190,91 @@ fn prefill_attention_on_bf16_rows_matches_f32_bits() {
     }
 }
 
+/// A prefill layer after its q|k|v (`rms_qkv_rope`, whose bf16 key and value rows the attention
+/// reads where they apply) through `attention_out_mlp`: with `Switch::AttnOperand` the attention
+/// also writes o's bf16 operand and the conversion launch goes. The layer's output and the f32
+/// attention output must keep the bits of the conversion path, each into poisoned buffers, the
+/// attention must report the operand written exactly when the switch is on, and the layer must
+/// stay close to the CPU's. Two shapes: 280 rows of 3 heads, 97 rows of 2 (a ragged last tile).
+#[test]
+fn prefill_attention_writes_o_operand_with_the_conversions_bits() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let cpu = Cpu;
+    let mut rng = Rng::new(43);
+    let (hd, eps) = (128, 1e-5);
+    for &(rows, d, heads, f) in &[(280usize, 384usize, 3usize, 320usize), (97, 256, 2, 192)] {
+        let what = format!("prefill layer {rows} rows, {heads} heads, dim {d}, MLP {f}");
+        let qw = heads * hd;
+        let h0: Vec<f32> = rng.vec(rows * d, 2.0).iter().map(|v| v + 0.25).collect();
+        let (n1, n2) = (rng.vec(d, 1.0), rng.vec(d, 1.0));
+        // q, k, v, o, gate, up, down
+        let shapes = [(qw, d), (qw, d), (qw, d), (d, qw), (f, d), (f, d), (d, f)];
+        let ws: Vec<Vec<f32>> = shapes.iter().map(|&(r, c)| rng.vec_bf16(r * c, 1.0 / (c as f32).sqrt())).collect();
+        let wc: Vec<_> = ws.iter().zip(shapes).map(|(w, (r, c))| cpu.matrix_from_f32(w, r, c).unwrap()).collect();
+        let wg: Vec<_> = ws.iter().zip(shapes).map(|(w, (r, c))| g.matrix_from_f32(w, r, c).unwrap()).collect();
+        let dense = Layout::rows(qw, 0);
+        let rope = RopeSpec { heads, kv_heads: heads, head_dim: hd, pos0: 0, theta: 10000.0 };
+        let shape = AttentionShape {
+            q_rows: rows,
+            kv_rows: rows,
+            num_heads: heads,
+            num_kv_heads: heads,
+            head_dim: hd,
+            causal_offset: Some(0),
+            scale: 1.0 / (hd as f32).sqrt(),
+            kv_ready: 0,
+        };
+
+        let mut want = h0.clone();
+        let (mut q, mut k, mut v, mut o) =
+            (vec![0.0; rows * qw], vec![0.0; rows * qw], vec![0.0; rows * qw], vec![0.0; rows * qw]);
+        let (mut a, mut mlp) = (vec![0.0; rows * d], vec![0.0; rows * f]);
+        let (n1c, n2c) = (cpu.vector(&n1).unwrap(), cpu.vector(&n2).unwrap());
+        let outs = [(&mut q, dense), (&mut k, dense), (&mut v, dense)];
+        cpu.rms_qkv_rope(&want, rows, d, (&n1c, eps), &mut a, [&wc[0], &wc[1], &wc[2]], outs, rope).unwrap();
+        cpu.attention(&q, dense, &k, dense, &v, dense, shape, &mut o).unwrap();
+        let mats = [&wc[4], &wc[5], &wc[6]];
+        cpu.attn_out_mlp(&o, rows, (qw, d, f), &wc[3], (&n2c, eps), &mut a, mats, &mut mlp, &mut want).unwrap();
+
+        let (n1g, n2g) = (g.vector(&n1).unwrap(), g.vector(&n2).unwrap());
+        let run = |operand: bool| -> (Vec<f32>, Vec<f32>) {
+            g.set_switch(Switch::AttnOperand, operand);
+            let mut h = upload(&g, &h0);
+            let [mut q, mut k, mut v, mut o] = [0; 4].map(|_| poisoned(&g, rows * qw));
+            let (mut a, mut mlp) = (poisoned(&g, rows * d), poisoned(&g, rows * f));
+            let outs = [(&mut q, dense), (&mut k, dense), (&mut v, dense)];
+            g.rms_qkv_rope(&h, rows, d, (&n1g, eps), &mut a, [&wg[0], &wg[1], &wg[2]], outs, rope).unwrap();
+            assert_eq!(g.fuses_attention(rows), operand, "{what}: the model hands the attention over");
+            let before = g.attn_operand_launches();
+            let att = AttnInputs { q: (&q, dense), k: (&k, dense), v: (&v, dense), shape };
+            let mats = [&wg[4], &wg[5], &wg[6]];
+            g.attention_out_mlp(
+                att,
+                &mut o,
+                rows,
+                (qw, d, f),
+                &wg[3],
+                (&n2g, eps),
+                &mut a,
+                mats,
+                &mut mlp,
+                &mut h,
+                None,
+            )
+            .unwrap();
+            let wrote = g.attn_operand_launches() - before;
+            assert_eq!(wrote, operand as usize, "{what}: operand written with the switch {operand}");
+            (g.read(&h, 0, rows * d).unwrap(), g.read(&o, 0, rows * qw).unwrap())
+        };
+        let (h_conv, o_conv) = run(false);
+        let (h_op, o_op) = run(true);
+        assert_bits(&o_op, &o_conv, &format!("{what}: the f32 attention output, operand vs conversion"));
+        assert_bits(&h_op, &h_conv, &format!("{what}: the layer's output, operand vs conversion"));
+        assert_close(&h_op, &want, 1e-2, &format!("{what}: vs CPU"));
+    }
+}
+
 /// The prefill's attention (280 rows, 32 heads of 128, causal) on the same fresh inputs with a
 /// knob on (`set(true)`) and then off: both outputs, each into a poisoned buffer.
 fn prefill_attention_two_ways(g: &Cuda, rng: &mut Rng, set: &dyn Fn(bool)) -> [Vec<f32>; 2] {

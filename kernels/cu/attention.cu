@@ -481,11 +481,16 @@ VLA_DEVICE void attn_tc_body(const AttnParams& p, bf16_t* sm) {
             // merge skips it by its max, so its partial row is not written.
             if (mrow[hh] == -VLA_INF) continue;
         }
+        // One split: also the bf16 rows the o product reads, rounded as to_bf16 rounds O.
+        bf16_t* o16 = p.splits == 1 && p.O16 ? p.O16 + (size_t)i * p.ldo + h * hd : nullptr;
 #pragma unroll
         for (int n = 0; n < NT; ++n) {
             const int c = n * 8 + 2 * t;
-            if (c < hd) orow[c] = o[n][2 * hh] * inv[hh];
-            if (c + 1 < hd) orow[c + 1] = o[n][2 * hh + 1] * inv[hh];
+            const float y0 = o[n][2 * hh] * inv[hh], y1 = o[n][2 * hh + 1] * inv[hh];
+            if (c < hd) orow[c] = y0;
+            if (c + 1 < hd) orow[c + 1] = y1;
+            if (o16 && c + 1 < hd) *reinterpret_cast<u32*>(o16 + c) = pack_bf16x2(y0, y1);
+            else if (o16 && c < hd) o16[c] = f32_to_bf16(y0);
         }
     }
 }
@@ -670,4 +675,4 @@ VLA_ATTN_DECODE_CLUSTER(attn_decode_cl128, 4)
 extern "C" __global__ void __launch_bounds__(128) attn_combine(AttnParams p) { attn_combine_head(p, blockIdx.x); }
 
 // Layout shared with runtime/src/backend/cuda/params.rs.
-static_assert(sizeof(AttnParams) == 136, "AttnParams layout");
+static_assert(sizeof(AttnParams) == 144, "AttnParams layout");

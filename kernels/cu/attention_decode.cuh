@@ -20,6 +20,7 @@ struct AttnParams {
     int pad;
     const bf16_t* K16;  // attn_tc16_*: K and V rounded to bf16 (row strides ldk, ldv), else null
     const bf16_t* V16;
+    bf16_t* O16;  // attn_tc*, one split: O also as bf16 rows of ldo (the o product's operand), else null
 };
 
 // A block of G groups of NT threads (G = 1: the whole block) synchronizes group g alone: a named

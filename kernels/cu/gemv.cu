@@ -932,5 +932,5 @@ static_assert(sizeof(Gemv3Params) == 328, "Gemv3Params layout");
 static_assert(sizeof(GemvParams) == 96, "GemvParams layout");
 static_assert(sizeof(ChainParams) == 320, "ChainParams layout");
 static_assert(sizeof(ChainQkvParams) == 648, "ChainQkvParams layout");
-static_assert(sizeof(ChainAttnParams) == 456, "ChainAttnParams layout");
-static_assert(sizeof(ChainQkvAttnParams) == 784, "ChainQkvAttnParams layout");
+static_assert(sizeof(ChainAttnParams) == 464, "ChainAttnParams layout");
+static_assert(sizeof(ChainQkvAttnParams) == 792, "ChainQkvAttnParams layout");

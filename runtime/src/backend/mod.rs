@@ -27,6 +27,7 @@ pub const ENGINE_KNOBS: &[&str] = &[
     "VLA_ATTN_SPLIT",
     "VLA_ATTN_GROUPS",
     "VLA_ATTN_KV16",
+    "VLA_ATTN_OPERAND",
     "VLA_DECODE_CHAIN",
     "VLA_CHAIN_QKV",
     "VLA_CHAIN_PREFETCH",

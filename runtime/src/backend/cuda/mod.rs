@@ -214,6 +214,8 @@ pub struct Cuda {
     layer_in_chain: AtomicUsize,
     /// Decode attentions launched as clusters ([`Cuda::attn_cluster_launches`]).
     attn_cluster_launches: AtomicUsize,
+    /// Prefill attentions that wrote the o product's operand ([`Cuda::attn_operand_launches`]).
+    attn_operand_launches: AtomicUsize,
     /// The prefill's keys and values as bf16 ([`Switch::AttnKv16`], `kv16.rs`).
     kv16: kv16::Kv16,
 }
@@ -679,6 +681,7 @@ impl Cuda {
             chain_coop: AtomicUsize::new(0),
             attn_in_chain: AtomicUsize::new(0),
             attn_cluster_launches: AtomicUsize::new(0),
+            attn_operand_launches: AtomicUsize::new(0),
             layer_in_chain: AtomicUsize::new(0),
             kv16: kv16::Kv16::new(kv16),
         })
@@ -1149,6 +1152,17 @@ impl Cuda {
     /// eager launches and graph recordings count, replays do not).
     pub fn attn_cluster_launches(&self) -> usize {
         self.attn_cluster_launches.load(Ordering::Relaxed)
+    }
+
+    /// How many prefill attentions have also written the o product's bf16 operand so far
+    /// ([`Switch::AttnOperand`]; eager launches and graph recordings count, replays do not).
+    pub fn attn_operand_launches(&self) -> usize {
+        self.attn_operand_launches.load(Ordering::Relaxed)
+    }
+
+    /// Whether a layer of `rows` rows takes the prefill attention that writes o's operand.
+    fn attn_operand_applies(&self, rows: usize) -> bool {
+        rows > GEMV_MAX_ROWS && self.switch(Switch::AttnOperand) && self.switch(Switch::MlpHandoff)
     }
 
     /// Flash-decoding's plan for one query row, into `p`: the splits of the visible keys (so that
@@ -2511,6 +2525,91 @@ impl Cuda {
         }
         Ok(())
     }
+
+    /// [`Backend::attention`], and with `o16` (a bf16 operand of `q_rows` rows of the output's width)
+    /// the output also rounded into those rows where the tensor-core kernel runs it in one split.
+    /// Returns whether it wrote them.
+    #[allow(clippy::type_complexity)]
+    fn attention_to(
+        &self,
+        (q, ql): (&CudaBuf, Layout),
+        (k, kl): (&CudaBuf, Layout),
+        (v, vl): (&CudaBuf, Layout),
+        s: AttentionShape,
+        out: &mut CudaBuf,
+        o16: Option<u64>,
+    ) -> Result<bool> {
+        let hd = s.head_dim;
+        let qw = s.num_heads * hd;
+        let Some(mut p) = self.attn_params((q, ql), (k, kl), (v, vl), s, out)? else {
+            return Ok(false);
+        };
+        if s.q_rows == 1 {
+            if let Some(k) = self.decode_cluster(&mut p, s, [ql, kl, vl]) {
+                let mut cluster = CUlaunchAttributeValue { pad: [0; 64] };
+                (cluster.clusterDim.x, cluster.clusterDim.y, cluster.clusterDim.z) = (p.splits as u32, 1, 1);
+                let attrs = [(CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION, cluster), pdl_attribute()];
+                let n = if self.switch(Switch::Pdl) { 2 } else { 1 };
+                self.launch_with(k, (p.splits as u32, s.num_heads as u32, 1), 256, 0, p, &attrs[..n])?;
+                self.attn_cluster_launches.fetch_add(1, Ordering::Relaxed);
+                return Ok(false);
+            }
+            let (warp_kernel, fused) = self.decode_splits(&mut p, s, [ql, kl, vl])?;
+            let (heads, splits) = (s.num_heads as u32, p.splits as u32);
+            match warp_kernel {
+                Some(k) => self.launch_early(k, (heads, splits, 1), 128, p)?,
+                None => self.launch("attn_decode", (heads, splits, 1), 128, (hd + p.chunk as usize) * 4, p)?,
+            }
+            if splits > 1 && !fused {
+                self.launch("attn_combine", (heads, 1, 1), 128, 0, p)?;
+            }
+            return Ok(false);
+        }
+        // Tensor cores for head dims up to 128 (every OpenVLA and tiny-model shape): the head dim
+        // is padded to the next instantiated width.
+        let kv16 = self.kv16_attention(&mut p, (kl, vl), s)?;
+        if let Some(&(one, two, dp)) = ATTN_TC.iter().find(|&&(_, _, dp)| hd <= dp) {
+            let q_tiles = s.q_rows.div_ceil(64);
+            let blocks = q_tiles * s.num_heads;
+            let key_tiles = s.kv_rows.div_ceil(64);
+            // Too few blocks for the GPU (the prefill: 5 query tiles × 32 heads; DINOv2 5 × 16):
+            // each block walks its keys one tile after another, so split them (whole 64-key tiles)
+            // until there are about 4 blocks per SM, and merge.
+            let target = 4 * self.info.sms;
+            let mut splits = 1;
+            if self.switch(Switch::AttnSplit) && key_tiles > 1 && blocks < target {
+                let chunk = s.kv_rows.div_ceil(target.div_ceil(blocks).min(key_tiles)).div_ceil(64) * 64;
+                splits = s.kv_rows.div_ceil(chunk);
+                if splits > 1 {
+                    let n_o = splits * s.q_rows * qw;
+                    let base = self.scratch_ptr(n_o + 2 * splits * s.q_rows * s.num_heads)?;
+                    (p.part_o, p.part_ml) = (base, base + 4 * n_o as u64);
+                    p.splits = i32_of(splits, "splits")?;
+                    p.chunk = i32_of(chunk, "chunk")?;
+                }
+            }
+            let (name, groups) = if self.switch(Switch::AttnTwoGroups) { (two, 2) } else { (one, 1) };
+            let (name, smem) = kv16.unwrap_or((name, groups * attn_tc_smem(dp)));
+            let wrote16 = splits == 1 && o16.is_some();
+            if wrote16 {
+                p.o16 = o16.unwrap_or(0);
+            }
+            self.launch(name, (s.num_heads as u32, q_tiles as u32, splits as u32), 128 * groups as u32, smem, p)?;
+            if splits > 1 {
+                self.launch("attn_tc_merge", (grid1d(s.q_rows * qw, 256), 1, 1), 256, 0, p)?;
+            }
+            return Ok(wrote16);
+        }
+        // Wider heads (up to 256): the f32 CUDA-core kernel.
+        let name = "attn_prefill_d256";
+        let smem = attn_prefill_smem(hd);
+        if smem > self.info.smem_optin.max(48 * 1024) {
+            return Err(err(format!("attention: head dim {hd} needs {smem} B of shared memory")));
+        }
+        let grid = (s.q_rows.div_ceil(16) as u32, s.num_heads as u32, 1);
+        self.launch(name, grid, 128, smem, p)?;
+        Ok(false)
+    }
 }
 
 impl Backend for Cuda {
@@ -2839,7 +2938,8 @@ impl Backend for Cuda {
 
     fn fuses_attention(&self, rows: usize) -> bool {
         let tma = self.info.sm90a && self.switch(Switch::ChainTma) && self.switch(Switch::ChainTmaAttn);
-        rows == 1 && self.switch(Switch::DecodeChain) && (tma || self.switch(Switch::ChainAttn))
+        let decode = rows == 1 && self.switch(Switch::DecodeChain) && (tma || self.switch(Switch::ChainAttn));
+        decode || self.attn_operand_applies(rows)
     }
 
     fn attention_out_mlp(
@@ -2906,7 +3006,29 @@ impl Backend for Cuda {
                 }
             }
         }
-        self.attention(q.0, q.1, k.0, k.1, v.0, v.1, shape, attn)?;
+        // The prefill: the attention also writes o's bf16 operand, where its rows are dense (no
+        // padding columns to zero) and o takes the attention's width; then the rest as
+        // `attn_out_mlp`'s hand-off path without the conversion.
+        let (qw, _, f) = dims;
+        let lda = bf16_row_stride(qw);
+        let operand = self.attn_operand_applies(rows)
+            && shape.q_rows == rows
+            && lda == qw
+            && (o.rows, o.cols) == (dim, qw)
+            && f > 0;
+        let a16 = if operand { Some(self.grow(&self.a16, rows * lda, "GEMM activation scratch")?) } else { None };
+        let wrote = self.attention_to(q, k, v, shape, attn, a16)?;
+        if let Some(a16) = a16.filter(|_| wrote) {
+            self.attn_operand_launches.fetch_add(1, Ordering::Relaxed);
+            check(h.len, rows * dim, "attention_out_mlp hidden state")?;
+            let ep = self.epilogue(None, None, Activation::None, true);
+            self.gemm_a16(a16, lda, rows, o, None, ep, ptr(&h.data, &self.stream), dim)?;
+            self.mlp_rows(h, rows, dim, norm, mats)?;
+            return match next {
+                Some(n) => self.rms_qkv_rope(h, rows, dim, n.norm, normed, n.ws, n.outs, n.rope),
+                None => Ok(()),
+            };
+        }
         match next {
             Some(n) => self.attn_out_mlp_qkv(attn, rows, dims, o, norm, normed, mats, mlp, h, n),
             None => self.attn_out_mlp(attn, rows, dims, o, norm, normed, mats, mlp, h),
@@ -3052,71 +3174,7 @@ impl Backend for Cuda {
         s: AttentionShape,
         out: &mut CudaBuf,
     ) -> Result<()> {
-        let hd = s.head_dim;
-        let qw = s.num_heads * hd;
-        let Some(mut p) = self.attn_params((q, ql), (k, kl), (v, vl), s, out)? else {
-            return Ok(());
-        };
-        if s.q_rows == 1 {
-            if let Some(k) = self.decode_cluster(&mut p, s, [ql, kl, vl]) {
-                let mut cluster = CUlaunchAttributeValue { pad: [0; 64] };
-                (cluster.clusterDim.x, cluster.clusterDim.y, cluster.clusterDim.z) = (p.splits as u32, 1, 1);
-                let attrs = [(CUlaunchAttributeID::CU_LAUNCH_ATTRIBUTE_CLUSTER_DIMENSION, cluster), pdl_attribute()];
-                let n = if self.switch(Switch::Pdl) { 2 } else { 1 };
-                self.launch_with(k, (p.splits as u32, s.num_heads as u32, 1), 256, 0, p, &attrs[..n])?;
-                self.attn_cluster_launches.fetch_add(1, Ordering::Relaxed);
-                return Ok(());
-            }
-            let (warp_kernel, fused) = self.decode_splits(&mut p, s, [ql, kl, vl])?;
-            let (heads, splits) = (s.num_heads as u32, p.splits as u32);
-            match warp_kernel {
-                Some(k) => self.launch_early(k, (heads, splits, 1), 128, p)?,
-                None => self.launch("attn_decode", (heads, splits, 1), 128, (hd + p.chunk as usize) * 4, p)?,
-            }
-            if splits > 1 && !fused {
-                self.launch("attn_combine", (heads, 1, 1), 128, 0, p)?;
-            }
-            return Ok(());
-        }
-        // Tensor cores for head dims up to 128 (every OpenVLA and tiny-model shape): the head dim
-        // is padded to the next instantiated width.
-        let kv16 = self.kv16_attention(&mut p, (kl, vl), s)?;
-        if let Some(&(one, two, dp)) = ATTN_TC.iter().find(|&&(_, _, dp)| hd <= dp) {
-            let q_tiles = s.q_rows.div_ceil(64);
-            let blocks = q_tiles * s.num_heads;
-            let key_tiles = s.kv_rows.div_ceil(64);
-            // Too few blocks for the GPU (the prefill: 5 query tiles × 32 heads; DINOv2 5 × 16):
-            // each block walks its keys one tile after another, so split them (whole 64-key tiles)
-            // until there are about 4 blocks per SM, and merge.
-            let target = 4 * self.info.sms;
-            let mut splits = 1;
-            if self.switch(Switch::AttnSplit) && key_tiles > 1 && blocks < target {
-                let chunk = s.kv_rows.div_ceil(target.div_ceil(blocks).min(key_tiles)).div_ceil(64) * 64;
-                splits = s.kv_rows.div_ceil(chunk);
-                if splits > 1 {
-                    let n_o = splits * s.q_rows * qw;
-                    let base = self.scratch_ptr(n_o + 2 * splits * s.q_rows * s.num_heads)?;
-                    (p.part_o, p.part_ml) = (base, base + 4 * n_o as u64);
-                    p.splits = i32_of(splits, "splits")?;
-                    p.chunk = i32_of(chunk, "chunk")?;
-                }
-            }
-            let (name, groups) = if self.switch(Switch::AttnTwoGroups) { (two, 2) } else { (one, 1) };
-            let (name, smem) = kv16.unwrap_or((name, groups * attn_tc_smem(dp)));
-            self.launch(name, (s.num_heads as u32, q_tiles as u32, splits as u32), 128 * groups as u32, smem, p)?;
-            if splits > 1 {
-                self.launch("attn_tc_merge", (grid1d(s.q_rows * qw, 256), 1, 1), 256, 0, p)?;
-            }
-            return Ok(());
-        }
-        // Wider heads (up to 256): the f32 CUDA-core kernel.
-        let name = "attn_prefill_d256";
-        let smem = attn_prefill_smem(hd);
-        if smem > self.info.smem_optin.max(48 * 1024) {
-            return Err(err(format!("attention: head dim {hd} needs {smem} B of shared memory")));
-        }
-        let grid = (s.q_rows.div_ceil(16) as u32, s.num_heads as u32, 1);
-        self.launch(name, grid, 128, smem, p)
+        self.attention_to((q, ql), (k, kl), (v, vl), s, out, None).map(|_| ())
     }
 
     fn copy(&self, src: &CudaBuf, sl: Layout, rows: usize, cols: usize, dst: &mut CudaBuf, dl: Layout) -> Result<()> {

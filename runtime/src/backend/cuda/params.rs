@@ -246,6 +246,8 @@ pub struct AttnParams {
     /// `attn_tc16_*`: the keys and values as bf16 rows of the f32 ones' strides (else 0).
     pub k16: u64,
     pub v16: u64,
+    /// `attn_tc*` with one split: the output also as bf16 rows of `ldo` (else 0).
+    pub o16: u64,
 }
 
 #[repr(C)]
@@ -519,9 +521,9 @@ mod tests {
         assert_eq!(size_of::<Gemv3Params>(), 328);
         assert_eq!(size_of::<ChainParams>(), 320);
         assert_eq!(size_of::<ChainQkvParams>(), 648);
-        assert_eq!(size_of::<ChainAttnParams>(), 456);
-        assert_eq!(size_of::<ChainQkvAttnParams>(), 784);
-        assert_eq!(size_of::<AttnParams>(), 136);
+        assert_eq!(size_of::<ChainAttnParams>(), 464);
+        assert_eq!(size_of::<ChainQkvAttnParams>(), 792);
+        assert_eq!(size_of::<AttnParams>(), 144);
         assert_eq!(size_of::<NormParams>(), 48);
         assert_eq!(size_of::<RopeParams>(), 80);
         assert_eq!(size_of::<BlockParams>(), 32);

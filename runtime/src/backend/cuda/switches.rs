@@ -159,10 +159,17 @@ pub enum Switch {
     /// policies passed, and each table3 action's time outside the device span went from about
     /// 0.20 to 0.07 ms.
     ImageOnDevice,
+    /// The prefill attention (the tensor-core kernel in one split) also writes its output as the
+    /// o product's bf16 operand, so the conversion launch before o goes (`VLA_ATTN_OPERAND=0`:
+    /// it stays). The same roundings, so the same bits. Where it applies, the model hands the
+    /// attention and the rest of the layer to one call ([`Backend::attention_out_mlp`]).
+    ///
+    /// [`Backend::attention_out_mlp`]: crate::backend::Backend::attention_out_mlp
+    AttnOperand,
 }
 
 impl Switch {
-    pub const ALL: [Switch; 28] = [
+    pub const ALL: [Switch; 29] = [
         Switch::Pdl,
         Switch::PdlGemm,
         Switch::GemvU8,
@@ -191,6 +198,7 @@ impl Switch {
         Switch::AttnKv16,
         Switch::RopeInGemm,
         Switch::ImageOnDevice,
+        Switch::AttnOperand,
     ];
 
     /// The environment variable and the default: a switch on by default is off when the variable
@@ -226,6 +234,7 @@ impl Switch {
             Switch::AttnKv16 => ("VLA_ATTN_KV16", true),
             Switch::RopeInGemm => ("VLA_ROPE_IN_GEMM", true),
             Switch::ImageOnDevice => ("VLA_IMAGE_ON_DEVICE", true),
+            Switch::AttnOperand => ("VLA_ATTN_OPERAND", true),
         }
     }
 
