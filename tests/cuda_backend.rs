@@ -342,44 +342,71 @@ fn check_handoff(g: &Cuda, what: &str, run: &dyn Fn(bool) -> (Vec<f32>, Vec<f32>
     assert_close(&one, want, 1e-2, &format!("{what}: bf16 hand-off vs CPU"));
 }
 
-/// The prefill's o + MLP (`attn_out_mlp` on more rows than the GEMV takes): the gate|up product
-/// hands the SwiGLU activations to down as its bf16 operand (`Switch::MlpHandoff`), and must give the
-/// bits of the two-step path (f32 activations into `mlp`, then the conversion) on every tile, the
-/// padding columns of a ragged width included (f = 84: 4 columns past it in the operand), and stay
-/// close to the CPU. `mlp` stays unwritten then. A backend of its own (forced tiles).
-#[test]
-fn prefill_mlp_handoff_matches_two_steps_and_cpu() {
-    gpu();
-    let g = Cuda::new(0).unwrap();
-    let cpu = Cpu;
-    let mut rng = Rng::new(37);
-    for &(rows, dim, qw, f) in &[(37usize, 96usize, 64usize, 84usize), (280, 256, 128, 200)] {
+/// A prefill o + MLP case (`attn_out_mlp` on more rows than the GEMV takes) on fresh inputs: the
+/// CPU's result and the GPU's inputs.
+struct OMlpCase {
+    dims: (usize, usize, usize, usize),
+    attn: Vec<f32>,
+    h0: Vec<f32>,
+    nw: Vec<f32>,
+    wg: Vec<vla_runtime::backend::cuda::CudaMat>,
+    want: Vec<f32>,
+}
+
+impl OMlpCase {
+    /// (rows, dim, q width, MLP width).
+    fn new(g: &Cuda, rng: &mut Rng, (rows, dim, qw, f): (usize, usize, usize, usize)) -> OMlpCase {
+        let cpu = Cpu;
         let attn = rng.vec(rows * qw, 1.0);
         let h0: Vec<f32> = rng.vec(rows * dim, 2.0).iter().map(|v| v + 0.25).collect();
         let nw = rng.vec(dim, 1.0);
         let shapes = [(dim, qw), (f, dim), (f, dim), (dim, f)];
         let ws: Vec<Vec<f32>> = shapes.iter().map(|&(r, c)| rng.vec_bf16(r * c, 1.0 / (c as f32).sqrt())).collect();
         let wc: Vec<_> = ws.iter().zip(shapes).map(|(w, (r, c))| cpu.matrix_from_f32(w, r, c).unwrap()).collect();
-        let wg: Vec<_> = ws.iter().zip(shapes).map(|(w, (r, c))| g.matrix_from_f32(w, r, c).unwrap()).collect();
-        let what = format!("prefill o + MLP rows {rows} dim {dim} f {f}");
-
+        let wg = ws.iter().zip(shapes).map(|(w, (r, c))| g.matrix_from_f32(w, r, c).unwrap()).collect();
         let mut want = h0.clone();
         let (mut normed, mut mlp) = (vec![0.0; rows * dim], vec![0.0; rows * f]);
         let nc = cpu.vector(&nw).unwrap();
         let mats = [&wc[1], &wc[2], &wc[3]];
         cpu.attn_out_mlp(&attn, rows, (qw, dim, f), &wc[0], (&nc, 1e-5), &mut normed, mats, &mut mlp, &mut want)
             .unwrap();
+        OMlpCase { dims: (rows, dim, qw, f), attn, h0, nw, wg, want }
+    }
 
-        let (ag, ng) = (upload(&g, &attn), g.vector(&nw).unwrap());
-        let run = |handoff: bool| -> (Vec<f32>, Vec<f32>) {
+    fn what(&self) -> String {
+        let (rows, dim, _, f) = self.dims;
+        format!("prefill o + MLP rows {rows} dim {dim} f {f}")
+    }
+
+    /// The GPU's h and `mlp`, each from a fresh upload or a poisoned buffer, with `g`'s switches
+    /// as they stand.
+    fn run(&self, g: &Cuda) -> (Vec<f32>, Vec<f32>) {
+        let (rows, dim, qw, f) = self.dims;
+        let (ag, ng, mut hg) = (upload(g, &self.attn), g.vector(&self.nw).unwrap(), upload(g, &self.h0));
+        let (mut normed, mut mlp) = (poisoned(g, rows * dim), poisoned(g, rows * f));
+        let (wg, mats) = (&self.wg, [&self.wg[1], &self.wg[2], &self.wg[3]]);
+        g.attn_out_mlp(&ag, rows, (qw, dim, f), &wg[0], (&ng, 1e-5), &mut normed, mats, &mut mlp, &mut hg).unwrap();
+        (g.read(&hg, 0, rows * dim).unwrap(), g.read(&mlp, 0, rows * f).unwrap())
+    }
+}
+
+/// The prefill's o + MLP: the gate|up product hands the SwiGLU activations to down as its bf16
+/// operand (`Switch::MlpHandoff`), and must give the bits of the two-step path (f32 activations
+/// into `mlp`, then the conversion) on every tile, the padding columns of a ragged width included
+/// (f = 84: 4 columns past it in the operand), and stay close to the CPU. `mlp` stays unwritten
+/// then. A backend of its own (forced tiles).
+#[test]
+fn prefill_mlp_handoff_matches_two_steps_and_cpu() {
+    gpu();
+    let g = Cuda::new(0).unwrap();
+    let mut rng = Rng::new(37);
+    for &dims in &[(37usize, 96usize, 64usize, 84usize), (280, 256, 128, 200)] {
+        let case = OMlpCase::new(&g, &mut rng, dims);
+        let run = |handoff: bool| {
             g.set_switch(Switch::MlpHandoff, handoff);
-            let mut hg = upload(&g, &h0);
-            let (mut normed, mut mlp) = (poisoned(&g, rows * dim), poisoned(&g, rows * f));
-            let mats = [&wg[1], &wg[2], &wg[3]];
-            g.attn_out_mlp(&ag, rows, (qw, dim, f), &wg[0], (&ng, 1e-5), &mut normed, mats, &mut mlp, &mut hg).unwrap();
-            (g.read(&hg, 0, rows * dim).unwrap(), g.read(&mlp, 0, rows * f).unwrap())
+            case.run(&g)
         };
-        check_handoff(&g, &what, &run, &want);
+        check_handoff(&g, &case.what(), &run, &case.want);
     }
 }
 
@@ -393,42 +420,22 @@ fn prefill_mlp_handoff_matches_two_steps_and_cpu() {
 fn pdl_gemm_launches_match_plain_bits() {
     gpu();
     let g = Cuda::new(0).unwrap();
-    let cpu = Cpu;
     let mut rng = Rng::new(41);
-    for &(rows, dim, qw, f) in &[(37usize, 96usize, 64usize, 84usize), (280, 1152, 640, 1088)] {
-        let attn = rng.vec(rows * qw, 1.0);
-        let h0: Vec<f32> = rng.vec(rows * dim, 2.0).iter().map(|v| v + 0.25).collect();
-        let nw = rng.vec(dim, 1.0);
-        let shapes = [(dim, qw), (f, dim), (f, dim), (dim, f)];
-        let ws: Vec<Vec<f32>> = shapes.iter().map(|&(r, c)| rng.vec_bf16(r * c, 1.0 / (c as f32).sqrt())).collect();
-        let wc: Vec<_> = ws.iter().zip(shapes).map(|(w, (r, c))| cpu.matrix_from_f32(w, r, c).unwrap()).collect();
-        let wg: Vec<_> = ws.iter().zip(shapes).map(|(w, (r, c))| g.matrix_from_f32(w, r, c).unwrap()).collect();
-        let what = format!("prefill o + MLP rows {rows} dim {dim} f {f}");
-
-        let mut want = h0.clone();
-        let (mut normed, mut mlp) = (vec![0.0; rows * dim], vec![0.0; rows * f]);
-        let nc = cpu.vector(&nw).unwrap();
-        let mats = [&wc[1], &wc[2], &wc[3]];
-        cpu.attn_out_mlp(&attn, rows, (qw, dim, f), &wc[0], (&nc, 1e-5), &mut normed, mats, &mut mlp, &mut want)
-            .unwrap();
-
-        let (ag, ng) = (upload(&g, &attn), g.vector(&nw).unwrap());
-        let run = |pdl: bool| -> Vec<f32> {
+    for &dims in &[(37usize, 96usize, 64usize, 84usize), (280, 1152, 640, 1088)] {
+        let case = OMlpCase::new(&g, &mut rng, dims);
+        let (what, want) = (case.what(), &case.want);
+        let run = |pdl: bool| {
             g.set_switch(Switch::PdlGemm, pdl);
-            let mut hg = upload(&g, &h0);
-            let (mut normed, mut mlp) = (poisoned(&g, rows * dim), poisoned(&g, rows * f));
-            let mats = [&wg[1], &wg[2], &wg[3]];
-            g.attn_out_mlp(&ag, rows, (qw, dim, f), &wg[0], (&ng, 1e-5), &mut normed, mats, &mut mlp, &mut hg).unwrap();
-            g.read(&hg, 0, rows * dim).unwrap()
+            case.run(&g).0
         };
         for tile in vla_runtime::backend::cuda::tiles::GEMM_TILES.iter().filter(|t| t.tma && t.cluster == 1) {
             g.force_gemm_tile(Some(tile.plain)).unwrap();
             let plain = run(false);
             assert_bits(&run(true), &plain, &format!("{what}, tile {}: programmatic vs plain launches", tile.plain));
-            assert_close(&plain, &want, 1e-2, &format!("{what}, tile {}: vs CPU", tile.plain));
+            assert_close(&plain, want, 1e-2, &format!("{what}, tile {}: vs CPU", tile.plain));
         }
         g.force_gemm_tile(None).unwrap();
-        assert_close(&run(true), &want, 1e-2, &format!("{what}: programmatic launches vs CPU"));
+        assert_close(&run(true), want, 1e-2, &format!("{what}: programmatic launches vs CPU"));
     }
 }
 
