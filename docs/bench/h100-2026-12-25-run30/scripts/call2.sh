@@ -3,9 +3,8 @@
 # cache, new = 29c686c's build: the TMA GEMM's weights issued before the programmatic wait, the
 # prefill attention writing o's operand): the new GPU tests and the golden policies, table3 of new,
 # old, new with VLA_PDL_GEMM=1 (the only setting under which the early weights can overlap the
-# kernel before) and new with VLA_ATTN_OPERAND=0, the products' tests under VLA_PDL_GEMM=1, the whole GPU
-# suite as time allows, then
-# table3 of old with VLA_PDL_GEMM=1.
+# kernel before) and new with VLA_ATTN_OPERAND=0, the products' tests under VLA_PDL_GEMM=1, the
+# whole GPU suite as time allows, then table3 of old with VLA_PDL_GEMM=1.
 T0=$(date +%s); left() { echo $(( ${LIMIT:-560} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-} PATH=/usr/local/cuda/bin:$PATH
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
