@@ -124,6 +124,7 @@ struct __align__(128) TmaGemmParams {
     GemmParams g;
     TensorMap w3;
     TmaGroup grp;
+    int early_w;  // launched programmatically: the first stages' weights go out before the wait
 };
 
 VLA_DEVICE void mbar_init(u32 bar, u32 count) {
@@ -262,13 +263,14 @@ VLA_DEVICE void tma_stage_wait(u32 bar, u32 parity) {
 
 // The producer lane's loop: per K tile, once the consumers have handed its stage back, the stage
 // expects STAGE bytes and gets the activation box (`load_act(kt, stage, bar)`) and the weight boxes
-// (`load_w`). Outside a cluster the first STAGES tiles' weights go out before the programmatic
-// wait: weights are no kernel's output, so they stream in while the kernel before (a norm, the
-// attention's conversion) still runs, and the first MMAs wait only for the activations. A stage's
-// barrier completes once both its arrival and all its bytes are in, in whatever order they land.
+// (`load_w`). With `early` (a programmatic launch outside a cluster) the first STAGES tiles'
+// weights go out before the programmatic wait: weights are no kernel's output, so they stream in
+// while the kernel before (a norm, the attention's conversion) still runs, and the first MMAs wait
+// only for the activations. A stage's barrier completes once both its arrival and all its bytes
+// are in, in whatever order they land.
 template <int STAGES, int STAGE, int CM, typename LA, typename LW>
-VLA_DEVICE void tma_produce(u32 base, u32 full, u32 empty, int ktiles, LA load_act, LW load_w) {
-    const int pre = CM == 1 ? min(STAGES, ktiles) : 0;
+VLA_DEVICE void tma_produce(u32 base, u32 full, u32 empty, int ktiles, bool early, LA load_act, LW load_w) {
+    const int pre = CM == 1 && early ? min(STAGES, ktiles) : 0;
     for (int kt = 0; kt < pre; ++kt) {
         mbar_expect_tx(full + 8 * kt, STAGE);
         load_w(kt, base + kt * STAGE, full + 8 * kt);
@@ -382,7 +384,7 @@ VLA_DEVICE void gemm_tma_body(const TmaGemmParams& P, char* smem) {
                     }
                 }
             };
-            tma_produce<STAGES, STAGE, CM>(base, full, empty, ktiles, load_act, load_ws);
+            tma_produce<STAGES, STAGE, CM>(base, full, empty, ktiles, P.early_w != 0, load_act, load_ws);
         }
         // No block may leave while the cluster's others can still reach its shared memory.
         if constexpr (CM > 1) cluster_sync();
@@ -606,7 +608,7 @@ VLA_DEVICE void gemm_tmat_body(const TmaGemmParams& P, char* smem) {
                     load_w(st + WR * 128, &P.w2, &P.w2l);
                 }
             };
-            tma_produce<STAGES, STAGE, CM>(base, full, empty, ktiles, load_act, load_ws);
+            tma_produce<STAGES, STAGE, CM>(base, full, empty, ktiles, P.early_w != 0, load_act, load_ws);
         }
         // No block may leave while the cluster's others can still reach its shared memory.
         if constexpr (CM > 1) cluster_sync();

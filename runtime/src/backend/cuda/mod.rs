@@ -2298,6 +2298,7 @@ impl Cuda {
         if tile.cluster > 1 {
             self.launch_cluster(name, grid, tile.threads(), tile.smem(), tile.cluster as u32, tp)
         } else if self.info.sm90a && self.switch(Switch::Pdl) && self.switch(Switch::PdlGemm) {
+            let tp = TmaGemmParams { early_w: 1, ..tp };
             self.launch_with(name, grid, tile.threads(), tile.smem(), tp, &[pdl_attribute()])
         } else {
             self.launch(name, grid, tile.threads(), tile.smem(), tp)

@@ -47,6 +47,8 @@ pub struct TmaGemmParams {
     pub g: GemmParams,
     pub w3: TensorMap,
     pub grp: TmaGroup,
+    /// Launched programmatically: the producer issues its first stages' weights before the wait.
+    pub early_w: i32,
 }
 
 /// `TmaGroup` of `gemm_sm90.cu`: with `on`, the grid's column tiles take W's product (`g`'s N, C

@@ -15,7 +15,9 @@ pub enum Switch {
     /// so that each one's launch and stage setup overlap the kernel before (`VLA_PDL_GEMM=1`;
     /// `Pdl` off turns both off). Off: run 13 (H100, two machines) timed the 7B prefill graph at
     /// 12.98–13.03 ms with it against 12.43–12.44 ms without, a width-50 % prefill layer at
-    /// 252.6–255.1 µs against 234.9–235.2 µs.
+    /// 252.6–255.1 µs against 234.9–235.2 µs. Since the session of 2026-12-25 13:44 UTC such a
+    /// launch also issues its first stages' weights before the wait (`TmaGemmParams::early_w`),
+    /// which no GPU has timed yet.
     PdlGemm,
     /// One-row products on the GEMV variant with 8 chunks in flight per lane instead of 4
     /// (`VLA_GEMV_U8=1`): slower in run 10 (H100, 5.46 ms per graph decode step against 5.34 ms),
@@ -160,9 +162,11 @@ pub enum Switch {
     /// 0.20 to 0.07 ms.
     ImageOnDevice,
     /// The prefill attention (the tensor-core kernel in one split) also writes its output as the
-    /// o product's bf16 operand, so the conversion launch before o goes (`VLA_ATTN_OPERAND=0`:
-    /// it stays). The same roundings, so the same bits. Where it applies, the model hands the
-    /// attention and the rest of the layer to one call ([`Backend::attention_out_mlp`]).
+    /// o product's bf16 operand, so the conversion launch before o goes (`VLA_ATTN_OPERAND=1`).
+    /// The same roundings, so the same bits. Where it applies, the model hands the attention and
+    /// the rest of the layer to one call ([`Backend::attention_out_mlp`]). Off until its GPU test
+    /// (`prefill_attention_writes_o_operand_with_the_conversions_bits`) and the golden policies
+    /// have run with it: written in the session of 2026-12-25 13:44 UTC, which got no machine.
     ///
     /// [`Backend::attention_out_mlp`]: crate::backend::Backend::attention_out_mlp
     AttnOperand,
@@ -234,7 +238,7 @@ impl Switch {
             Switch::AttnKv16 => ("VLA_ATTN_KV16", true),
             Switch::RopeInGemm => ("VLA_ROPE_IN_GEMM", true),
             Switch::ImageOnDevice => ("VLA_IMAGE_ON_DEVICE", true),
-            Switch::AttnOperand => ("VLA_ATTN_OPERAND", true),
+            Switch::AttnOperand => ("VLA_ATTN_OPERAND", false),
         }
     }
 
