@@ -1,10 +1,12 @@
 #!/bin/bash
-# Run 30, call 2 (from the repository root, carrying .device-ab: old = 1a9eb76's vla-bench and kernel
-# cache, new = 29c686c's build: the TMA GEMM's weights issued before the programmatic wait, the
-# prefill attention writing o's operand): the new GPU tests and the golden policies, table3 of new,
-# old, new with VLA_PDL_GEMM=1 (the only setting under which the early weights can overlap the
-# kernel before) and new with VLA_ATTN_OPERAND=0, the products' tests under VLA_PDL_GEMM=1, the
-# whole GPU suite as time allows, then table3 of old with VLA_PDL_GEMM=1.
+# Run 30: never ran (the session got no machine); for the next session's first call. From
+# the repository root, carrying .device-ab: old = 1a9eb76's vla-bench and kernel cache (the build
+# before run 30's changes), new = a LEAN=1 build of the session's last commit (cuda_backend,
+# vla-bench, kernels.tar.gz, COMMIT). It runs the session's new GPU tests and the golden policies
+# (those with VLA_ATTN_OPERAND=1 too), table3 of new, old, new with VLA_ATTN_OPERAND=1 and new with
+# VLA_PDL_GEMM=1 (the only setting under which the GEMM's early weights can overlap the kernel
+# before), the products' tests under VLA_PDL_GEMM=1, the whole GPU suite as time allows, then
+# table3 of old with VLA_PDL_GEMM=1. LIMIT (s, default 560) bounds it.
 T0=$(date +%s); left() { echo $(( ${LIMIT:-560} - ($(date +%s) - T0) )); }
 export LD_LIBRARY_PATH=/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-} PATH=/usr/local/cuda/bin:$PATH
 export VLA_REQUIRE_GPU=1 VLA_KERNEL_CACHE=/tmp/vla-kernels RUST_BACKTRACE=1
@@ -16,6 +18,9 @@ timeout 150 $N/cuda_backend --test-threads=1 --exact pdl_gemm_launches_match_pla
   prefill_attention_writes_o_operand_with_the_conversions_bits cuda_policy_matches_cpu_dense cuda_policy_matches_cpu_pruned \
   norms_match_cpu embed_and_argmax_match_cpu > $W/tests-new.log 2>&1
 echo "new tests rc $? (left $(left))" >> $S; grep -E "^test |test result|panicked" $W/tests-new.log >> $S
+VLA_ATTN_OPERAND=1 timeout 100 $N/cuda_backend --test-threads=1 --exact cuda_policy_matches_cpu_dense \
+  cuda_policy_matches_cpu_pruned phased_action_matches_cpu_and_tiles_its_span > $W/tests-operand.log 2>&1
+echo "VLA_ATTN_OPERAND=1 tests rc $? (left $(left))" >> $S; grep -E "^test |test result|panicked" $W/tests-operand.log >> $S
 t3() {
   local e=$1 b=${1%%:*} k=${1#*:} n=$(echo $1 | tr ':=' '_.')
   [ "$k" = "$e" ] && k=X=1
@@ -26,7 +31,7 @@ t3() {
   sed -n '/^| row | tower 0/,/^$/p' $W/t3-$n.md | cut -d'|' -f2,7,8,15 >> $S
   sed -n '/^| row | params (B) | width/,/^$/p' $W/t3-$n.md | cut -d'|' -f2,6,7 >> $S
 }
-for e in new old new:VLA_PDL_GEMM=1 new:VLA_ATTN_OPERAND=0; do t3 $e; done
+for e in new old new:VLA_ATTN_OPERAND=1 new:VLA_PDL_GEMM=1; do t3 $e; done
 VLA_PDL_GEMM=1 timeout 100 $N/cuda_backend --test-threads=1 --exact every_gemm_tile_matches_cpu \
   prefill_mlp_handoff_matches_two_steps_and_cpu grouped_qkv_gemm_matches_cpu prefill_attention_on_bf16_rows_matches_f32_bits \
   cuda_policy_matches_cpu_dense cuda_policy_matches_cpu_pruned phased_action_matches_cpu_and_tiles_its_span > $W/tests-pdl.log 2>&1
