@@ -2530,7 +2530,6 @@ impl Cuda {
     /// [`Backend::attention`], and with `o16` (a bf16 operand of `q_rows` rows of the output's width)
     /// the output also rounded into those rows where the tensor-core kernel runs it in one split.
     /// Returns whether it wrote them.
-    #[allow(clippy::type_complexity)]
     fn attention_to(
         &self,
         (q, ql): (&CudaBuf, Layout),
@@ -2591,15 +2590,14 @@ impl Cuda {
             }
             let (name, groups) = if self.switch(Switch::AttnTwoGroups) { (two, 2) } else { (one, 1) };
             let (name, smem) = kv16.unwrap_or((name, groups * attn_tc_smem(dp)));
-            let wrote16 = splits == 1 && o16.is_some();
-            if wrote16 {
-                p.o16 = o16.unwrap_or(0);
+            if let Some(o16) = o16.filter(|_| splits == 1) {
+                p.o16 = o16;
             }
             self.launch(name, (s.num_heads as u32, q_tiles as u32, splits as u32), 128 * groups as u32, smem, p)?;
             if splits > 1 {
                 self.launch("attn_tc_merge", (grid1d(s.q_rows * qw, 256), 1, 1), 256, 0, p)?;
             }
-            return Ok(wrote16);
+            return Ok(p.o16 != 0);
         }
         // Wider heads (up to 256): the f32 CUDA-core kernel.
         let name = "attn_prefill_d256";
