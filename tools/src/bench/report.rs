@@ -543,6 +543,27 @@ fn bracket<T>(sorted: &[T], key: impl Fn(&T) -> f64, p: f64) -> Option<(&T, &T, 
 mod tests {
     use super::*;
 
+    #[test]
+    fn the_floors_ratio_compares_each_rows_floor_against_the_originals() {
+        // Run 29's H100 table (call 5): the floors, compared as the latencies are.
+        let text = include_str!("../../../docs/bench/h100-2026-12-25-run29/t3-1-call5.json");
+        let r: BenchReport = serde_json::from_str(text).unwrap();
+        let floors = floor_speedups(&r);
+        assert_eq!(floors.len(), r.rows.len());
+        let orig = r.rows.iter().find(|x| x.series == Series::Original).unwrap().floor.total_ms;
+        for (f, x) in floors.iter().zip(&r.rows) {
+            assert_eq!((f.0, f.1), (x.label.as_str(), x.series));
+            assert!((f.3.unwrap() - orig / x.floor.total_ms).abs() < 1e-12, "{f:?}");
+        }
+        let c = width_vs_depth(&floors);
+        let ratios: Vec<f64> = c.iter().map(|x| (x.ratio * 1e3).round() / 1e3).collect();
+        assert_eq!(ratios, [0.950, 0.971, 0.928], "{c:?}");
+        // No original row: no floor speed-ups.
+        let mut none = r.clone();
+        none.rows.retain(|x| x.series != Series::Original);
+        assert!(floor_speedups(&none).iter().all(|f| f.3.is_none()));
+    }
+
     fn point(series: Series, params: f64, floor_ms: f64, layers: f64, fit: &LayerCostFit) -> RowPoint {
         let mut p = RowPoint { series, params, latency_ms: 0.0, floor_ms, layers };
         p.latency_ms = fit.predict(&p);
